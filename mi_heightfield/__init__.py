@@ -1,0 +1,13 @@
+"""Mitsuba 3 height fields ray traced directly with maximum mipmaps (Tevs et al. 2008).
+
+Importing the package selects a JIT variant (``llvm_ad_rgb`` unless one is set), checks
+the LLVM that Dr.Jit loaded, and registers the ``heightfield`` shape plugin.
+"""
+
+from .runtime import VARIANT  # noqa: F401  (first: variant and LLVM check)
+from .shape import HeightField, HeightFieldError, tensor, register
+from .heightmap import HeightMapError
+
+register()
+
+__all__ = ['HeightField', 'HeightFieldError', 'HeightMapError', 'tensor', 'VARIANT']

@@ -1,0 +1,222 @@
+"""The stackless maximum-mipmap traversal: one ``dr.while_loop`` per ray wavefront.
+
+Rays are given in *grid space*: ``x`` in ``[0, nx]`` and ``y`` in ``[0, ny]`` are cell units
+(cell ``(ix, iy)`` is ``[ix, ix+1] x [iy, iy+1]``), ``z`` is raw height (see
+:mod:`mi_heightfield.mipmap`). The grid transform is affine, so the ray parameter ``t``
+is the same as in world space.
+
+Each lane holds one node ``(level, ix, iy)`` of the quadtree and the parameter ``s`` where
+the ray currently is inside it. One iteration looks at the ray's stretch ``[s, s_exit]``
+inside the node; the lowest z of that stretch (an end point, the ray is straight) is
+compared with the node's maximum:
+
+* above the maximum: the node is skipped. The lane steps to the neighbour across the
+  exit face, and goes *one level up* when that neighbour has a different parent (the
+  policy the paper found best; going up only then also saves iterations);
+* at or below it, above level 0: the lane refines to the child that contains the ray
+  at the point where it sinks below the node's maximum;
+* at or below it at level 0: the cell's surface is intersected by the leaf; a hit ends
+  the lane, otherwise it steps on.
+
+Robustness (cf. the pitfalls listed in the package README): the node is tracked by
+integer coordinates, never re-derived from a floored position after a step; a step
+sets the exit axis exactly and keeps the other; only a refinement floors a position,
+and clamps it to the parent's children. Direction components smaller than ``TINY`` are
+replaced by a signed ``TINY`` before the reciprocal, so ``-0.0`` never produces NaN. The
+skip test has a tolerance of ``2^-20`` of the height range, so float32 rounding of
+``s_exit`` can only cause extra refinement, never a leak.
+
+Every node is processed at most once per ray and the ray crosses at most
+``ceil(nx / 2^L) + ceil(ny / 2^L) + 1`` nodes of level ``L``, so a lane ends after at most
+:func:`iteration_bound` iterations; the loop also stops there, whatever happens, and
+reports such lanes as ``exhausted`` (tests assert there are none).
+"""
+
+from dataclasses import dataclass
+
+import drjit as dr
+import mitsuba as mi
+
+TINY = 1e-20
+SKIP_TOLERANCE = 2.0 ** -20
+
+
+def iteration_bound(nx, ny, top):
+    """Upper bound on loop iterations for one ray over ``nx x ny`` cells, ``top`` levels.
+
+    Twice the number of nodes a straight ray can touch (summed over all levels), plus
+    the refinements, with a small constant for corner crossings.
+    """
+    crossed = sum(((nx + (1 << level) - 1) >> level) + ((ny + (1 << level) - 1) >> level) + 1
+                  for level in range(top + 1))
+    return 2 * crossed + 2 * (top + 1) + 16
+
+
+@dataclass
+class TraversalResult:
+    """Per-ray outcome of :func:`traverse` (all Dr.Jit arrays, one entry per ray)."""
+    hit: mi.Bool          # the ray hit the surface within [tmin, tmax]
+    t: mi.Float           # hit distance in the ray's parameter (inf on a miss)
+    cell_x: mi.Int32      # hit cell (ix, iy); 0 on a miss
+    cell_y: mi.Int32
+    u: mi.Float           # in-cell coordinates of the hit, [0, 1] (up to the leaf slack)
+    v: mi.Float
+    iterations: mi.UInt32  # loop iterations the ray took
+    exhausted: mi.Bool    # still running when the iteration bound stopped the loop
+
+
+@dataclass
+class GridConstants:
+    """The mipmap's sizes and bounds as opaque values (one kernel for every field size)."""
+    nx: mi.Int32
+    ny: mi.Int32
+    cols: mi.Int32
+    top: mi.Int32
+    z_lo: mi.Float
+    z_hi: mi.Float
+    tolerance: mi.Float
+    bound: mi.UInt32
+
+    @staticmethod
+    def of(mip):
+        lo, hi = mip.height_range
+        span = max(abs(lo), abs(hi), hi - lo, 1e-30)
+        tolerance = SKIP_TOLERANCE * span
+        return GridConstants(
+            nx=dr.opaque(mi.Int32, mip.nx), ny=dr.opaque(mi.Int32, mip.ny),
+            cols=dr.opaque(mi.Int32, mip.cols), top=dr.opaque(mi.Int32, mip.top),
+            z_lo=dr.opaque(mi.Float, lo - tolerance), z_hi=dr.opaque(mi.Float, hi + tolerance),
+            tolerance=dr.opaque(mi.Float, tolerance),
+            bound=dr.opaque(mi.UInt32, iteration_bound(mip.nx, mip.ny, mip.top)))
+
+
+def _safe_direction(d):
+    """``d`` with components of magnitude below ``TINY`` replaced by a signed ``TINY``."""
+    return mi.Vector3f([dr.select(dr.abs(c) < TINY, dr.copysign(TINY, c), c) for c in d])
+
+
+def clip_to_grid(o, d, inv, k, tmin, tmax):
+    """Parameter range ``[t_lo, t_hi]`` of the ray inside the grid's bounding box."""
+    lo = mi.Vector3f(0, 0, k.z_lo)
+    hi = mi.Vector3f(mi.Float(k.nx), mi.Float(k.ny), k.z_hi)
+    t_a, t_b = (lo - o) * inv, (hi - o) * inv
+    t_near, t_far = dr.minimum(t_a, t_b), dr.maximum(t_a, t_b)
+    t_lo = dr.maximum(dr.max(t_near), tmin)
+    t_hi = dr.minimum(dr.min(t_far), tmax)
+    return t_lo, t_hi
+
+
+def traverse(mip, leaf, o, d, tmin, tmax, active=True):
+    """Nearest hit of grid-space rays ``o + t d``, ``tmin <= t <= tmax``, with the field.
+
+    ``leaf`` is one of the intersectors of :mod:`mi_heightfield.leaf`. The traversal
+    visits cells front to back, so the first hit found is the nearest one and the lane
+    stops there: the same call serves closest-hit queries and shadow tests.
+    """
+    k = GridConstants.of(mip)
+    d_safe = _safe_direction(d)
+    inv = dr.rcp(d_safe)
+    t_lo, t_hi = clip_to_grid(o, d, inv, k, mi.Float(tmin), mi.Float(tmax))
+    active = mi.Bool(active) & (t_lo <= t_hi)
+    # Restart the ray at its entry into the box: positions stay within the grid's
+    # magnitude, whatever the origin's, and s = t - t_lo.
+    t_lo = dr.select(active, t_lo, 0)
+    o = dr.fma(d, t_lo, o)
+    s_end = dr.select(active, t_hi - t_lo, 0)
+    s_min = mi.Float(tmin) - t_lo
+    step_x = dr.select(d_safe.x > 0, mi.Int32(1), mi.Int32(-1))
+    step_y = dr.select(d_safe.y > 0, mi.Int32(1), mi.Int32(-1))
+    descending = d_safe.z < 0
+
+    def level_width(level, n):
+        return (n + (mi.Int32(1) << level) - 1) >> level
+
+    def node_maximum(level, ix, iy, on):
+        index = dr.gather(mi.UInt32, mip.offsets, mi.UInt32(level), on)
+        index += mi.UInt32(iy * level_width(level, k.nx) + ix)
+        return dr.gather(mi.Float, mip.maxima, index, on)
+
+    def corners(ix, iy, on):
+        base = mi.UInt32(iy * k.cols + ix)
+        return (dr.gather(mi.Float, mip.heights, base, on),
+                dr.gather(mi.Float, mip.heights, base + 1, on),
+                dr.gather(mi.Float, mip.heights, base + mi.UInt32(k.cols), on),
+                dr.gather(mi.Float, mip.heights, base + mi.UInt32(k.cols) + 1, on))
+
+    def run_leaf(s, s_exit, ix, iy, h00, h10, h01, h11):
+        p = mi.Vector3f(dr.fma(d.x, s, o.x) - mi.Float(ix), dr.fma(d.y, s, o.y) - mi.Float(iy),
+                        dr.fma(d.z, s, o.z))
+        found, s_leaf, u, v = leaf(p, d, h00, h10, h01, h11, s_min - s, s_end - s, s_exit - s)
+        return found, s + s_leaf, u, v
+
+    def no_leaf(s, s_exit, ix, iy, h00, h10, h01, h11):
+        return mi.Bool(False), mi.Float(0), mi.Float(0), mi.Float(0)
+
+    def cond(on, s, level, ix, iy, hit, s_hit, hx, hy, hu, hv, it):
+        return on & (it < k.bound)
+
+    def body(on, s, level, ix, iy, hit, s_hit, hx, hy, hu, hv, it):
+        size = mi.Int32(1) << level
+        x0, y0 = ix << level, iy << level
+        x1, y1 = dr.minimum(x0 + size, k.nx), dr.minimum(y0 + size, k.ny)
+        sx = (mi.Float(dr.select(step_x > 0, x1, x0)) - o.x) * inv.x
+        sy = (mi.Float(dr.select(step_y > 0, y1, y0)) - o.y) * inv.y
+        s_exit = dr.maximum(dr.minimum(dr.minimum(sx, sy), s_end), s)
+
+        at_leaf = level == 0
+        h00, h10, h01, h11 = corners(ix, iy, on & at_leaf)
+        top = dr.select(at_leaf, dr.maximum(dr.maximum(h00, h10), dr.maximum(h01, h11)),
+                        node_maximum(level, ix, iy, on & ~at_leaf))
+        z_low = dr.fma(d.z, dr.select(descending, s_exit, s), o.z)
+        overlap = on & (z_low <= top + k.tolerance)
+
+        found, s_leaf, u, v = dr.if_stmt(
+            args=(s, s_exit, ix, iy, h00, h10, h01, h11), cond=overlap & at_leaf,
+            true_fn=run_leaf, false_fn=no_leaf, label='heightfield_leaf')
+        found &= overlap & at_leaf
+        hit |= found
+        s_hit = dr.select(found, s_leaf, s_hit)
+        hx, hy = dr.select(found, ix, hx), dr.select(found, iy, hy)
+        hu, hv = dr.select(found, u, hu), dr.select(found, v, hv)
+
+        # Refine: enter the child holding the point where the ray sinks below `top`.
+        refine = overlap & ~at_leaf
+        z_now = dr.fma(d.z, s, o.z)
+        s_sink = dr.select(descending & (z_now > top),
+                           dr.minimum(dr.maximum((top - o.z) * inv.z, s), s_exit), s)
+        half = size >> 1
+        child_level = level - 1
+        inv_half = dr.rcp(mi.Float(half))
+        cx = mi.Int32(dr.floor(dr.fma(d.x, s_sink, o.x) * inv_half))
+        cy = mi.Int32(dr.floor(dr.fma(d.y, s_sink, o.y) * inv_half))
+        cx = dr.clip(cx, 2 * ix, dr.minimum(2 * ix + 1, level_width(child_level, k.nx) - 1))
+        cy = dr.clip(cy, 2 * iy, dr.minimum(2 * iy + 1, level_width(child_level, k.ny) - 1))
+
+        # Step: cross the exit face; go one level up when the parent changes.
+        step = on & ~found & ~refine
+        leave_x = sx <= sy
+        ends = dr.minimum(sx, sy) >= s_end
+        nx_ = ix + dr.select(leave_x, step_x, 0)
+        ny_ = iy + dr.select(leave_x, 0, step_y)
+        outside = ((nx_ < 0) | (ny_ < 0) | (nx_ >= level_width(level, k.nx))
+                   | (ny_ >= level_width(level, k.ny)))
+        up = ((nx_ >> 1) != (ix >> 1)) | ((ny_ >> 1) != (iy >> 1))
+        up &= level < k.top
+
+        s = dr.select(refine, s_sink, dr.select(step, s_exit, s))
+        ix = dr.select(refine, cx, dr.select(step, dr.select(up, nx_ >> 1, nx_), ix))
+        iy = dr.select(refine, cy, dr.select(step, dr.select(up, ny_ >> 1, ny_), iy))
+        level = dr.select(refine, child_level, dr.select(step & up, level + 1, level))
+        on &= ~found & ~(step & (ends | outside))
+        return on, s, level, ix, iy, hit, s_hit, hx, hy, hu, hv, it + 1
+
+    zero_i = dr.zeros(mi.Int32, dr.width(active))
+    state = (active, mi.Float(0), mi.Int32(k.top) + zero_i, mi.Int32(zero_i), mi.Int32(zero_i),
+             mi.Bool(False), mi.Float(dr.inf), mi.Int32(zero_i), mi.Int32(zero_i),
+             mi.Float(0), mi.Float(0), mi.UInt32(0))
+    on, _, _, _, _, hit, s_hit, hx, hy, hu, hv, it = dr.while_loop(
+        state=state, cond=cond, body=body, label='heightfield_traversal',
+        labels=('active', 's', 'level', 'ix', 'iy', 'hit', 's_hit', 'hit_x', 'hit_y', 'u', 'v',
+                'iterations'))
+    return TraversalResult(hit=hit, t=dr.select(hit, t_lo + s_hit, dr.inf), cell_x=hx,
+                           cell_y=hy, u=hu, v=hv, iterations=it, exhausted=on)

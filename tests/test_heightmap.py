@@ -1,0 +1,290 @@
+import numpy as np
+import pytest
+
+import mitsuba as mi
+
+mi.set_variant('llvm_ad_rgb')
+
+import OpenEXR  # noqa: E402
+from matplotlib import cbook  # noqa: E402
+
+from mi_heightfield import heightmap  # noqa: E402
+from mi_heightfield.heightmap import (  # noqa: E402
+    MAX_SAMPLES, MIN_SAMPLES, HeightMapError, as_height_grid, load_height_file)
+
+RNG = np.random.default_rng(1)
+
+
+def _write_exr(path, channels):
+    header = {'compression': OpenEXR.ZIP_COMPRESSION, 'type': OpenEXR.scanlineimage}
+    OpenEXR.File(header, channels).write(str(path))
+
+
+def _check_grid(grid, expected):
+    assert grid.dtype == np.float32 and grid.flags.c_contiguous
+    assert grid.shape == expected.shape
+    np.testing.assert_array_equal(grid, expected)
+
+
+# --- file round trips -------------------------------------------------------
+
+@pytest.mark.parametrize('shape', [(5, 7), (344, 403), (2, 2)])
+def test_exr_single_channel_round_trip(tmp_path, shape):
+    heights = RNG.uniform(-100, 3000, shape).astype(np.float32)
+    _write_exr(tmp_path / 'h.exr', {'Y': heights})
+    _check_grid(load_height_file(tmp_path / 'h.exr'), heights)
+
+
+def test_exr_multi_channel_needs_channel(tmp_path):
+    r, z = (RNG.uniform(0, 10, (6, 9)).astype(np.float32) for _ in range(2))
+    path = tmp_path / 'multi.exr'
+    _write_exr(path, {'R': r, 'G': r + 1, 'B': r + 2, 'Z': z})
+    _check_grid(load_height_file(path, channel='Z'), z)
+    _check_grid(load_height_file(str(path), channel='R'), r)
+    with pytest.raises(HeightMapError, match=r'multi\.exr.*B, G, R, Z.*channel='):
+        load_height_file(path)
+    with pytest.raises(HeightMapError, match=r"multi\.exr.*channel='Q'.*B, G, R, Z"):
+        load_height_file(path, channel='Q')
+
+
+def test_exr_float16_and_mitsuba_writer(tmp_path):
+    half = np.arange(12, dtype=np.float16).reshape(3, 4) / 4
+    _write_exr(tmp_path / 'half.exr', {'Z': half})
+    _check_grid(load_height_file(tmp_path / 'half.exr'), half.astype(np.float32))
+    heights = RNG.uniform(0, 1, (4, 5)).astype(np.float32)
+    mi.Bitmap(heights).write(str(tmp_path / 'mi.exr'))
+    _check_grid(load_height_file(tmp_path / 'mi.exr'), heights)
+
+
+@pytest.mark.parametrize('dtype', [np.uint8, np.uint16])
+def test_png_raw_integer_codes(tmp_path, dtype):
+    top = 255 if dtype is np.uint8 else 65534  # 65535 is the uint16 no-data sentinel
+    codes = RNG.integers(0, top, (5, 7), endpoint=True).astype(dtype)
+    codes[0, 0], codes[-1, -1] = 0, top
+    mi.Bitmap(codes).write(str(tmp_path / 'h.png'))
+    _check_grid(load_height_file(tmp_path / 'h.png'), codes.astype(np.float32))
+
+
+def test_png_rgb_needs_channel(tmp_path):
+    rgb = RNG.integers(0, 255, (4, 6, 3)).astype(np.uint8)
+    path = tmp_path / 'rgb.png'
+    mi.Bitmap(rgb).write(str(path))
+    _check_grid(load_height_file(path, channel='G'), rgb[..., 1].astype(np.float32))
+    with pytest.raises(HeightMapError, match=r'rgb\.png.*R, G, B.*channel='):
+        load_height_file(path)
+
+
+def test_pfm_and_npy_round_trip(tmp_path):
+    heights = RNG.uniform(-5, 5, (7, 5)).astype(np.float32)
+    mi.Bitmap(heights).write(str(tmp_path / 'h.pfm'))
+    _check_grid(load_height_file(tmp_path / 'h.pfm'), heights)
+    np.save(tmp_path / 'h.npy', heights.astype(np.float64))
+    _check_grid(load_height_file(tmp_path / 'h.npy'), heights)
+    with pytest.raises(HeightMapError, match=r"h\.npy.*channel='Y'"):
+        load_height_file(tmp_path / 'h.npy', channel='Y')
+
+
+def test_file_nodata_options_are_forwarded(tmp_path):
+    heights = np.array([[1, -9999], [3, 4]], np.float32)
+    np.save(tmp_path / 'hole.npy', heights)
+    with pytest.raises(HeightMapError, match=r'hole\.npy.*nodata=-9999'):
+        load_height_file(tmp_path / 'hole.npy', nodata=-9999)
+    grid = load_height_file(tmp_path / 'hole.npy', nodata=-9999, nodata_fill='min')
+    _check_grid(grid, np.array([[1, 1], [3, 4]], np.float32))
+
+
+# --- file errors -------------------------------------------------------------
+
+def test_missing_file(tmp_path):
+    with pytest.raises(HeightMapError, match=r'nope\.exr does not exist; check the path'):
+        load_height_file(tmp_path / 'nope.exr')
+
+
+@pytest.mark.parametrize('name', ['bad.exr', 'bad.png', 'bad.npy', 'bad.pfm'])
+def test_corrupt_file(tmp_path, name):
+    (tmp_path / name).write_bytes(b'\x00garbage, not an image\xff' * 20)
+    with pytest.raises(HeightMapError, match=rf'cannot read .*{name}: .+corrupt'):
+        load_height_file(tmp_path / name)
+
+
+def test_npy_pickle_is_refused(tmp_path):
+    np.save(tmp_path / 'obj.npy', np.array([[{}, {}], [{}, {}]], dtype=object))
+    with pytest.raises(HeightMapError, match=r'cannot read .*obj\.npy'):
+        load_height_file(tmp_path / 'obj.npy')
+
+
+@pytest.mark.parametrize('name', ['dem.tif', 'dem.TIFF'])
+def test_tiff_is_unsupported(tmp_path, name):
+    (tmp_path / name).write_bytes(b'II*\x00')
+    with pytest.raises(HeightMapError, match=rf'{name}: TIFF is not supported.*EXR or \.npy'):
+        load_height_file(tmp_path / name)
+
+
+def test_unsupported_extension(tmp_path):
+    (tmp_path / 'dem.jpg').write_bytes(b'')
+    with pytest.raises(HeightMapError, match=r"dem\.jpg.*'\.jpg'.*\.exr, \.png, \.pfm, \.npy"):
+        load_height_file(tmp_path / 'dem.jpg')
+
+
+# --- arrays ------------------------------------------------------------------
+
+def test_real_dem_unchanged():
+    data = cbook.get_sample_data('jacksboro_fault_dem.npz')  # an NpzFile in matplotlib >= 3.8
+    dem = (data if hasattr(data, 'files') else np.load(data))['elevation']
+    assert dem.dtype == np.int16 and dem.shape == (344, 403)
+    before = dem.copy()
+    grid = as_height_grid(dem)
+    _check_grid(grid, dem.astype(np.float32))
+    assert grid.min() == 236 and grid.max() == 1076
+    np.testing.assert_array_equal(dem, before)
+
+
+def test_inputs_lists_tensors_and_copies():
+    _check_grid(as_height_grid([[1, 2, 3], [4, 5, 6]]),
+                np.array([[1, 2, 3], [4, 5, 6]], np.float32))
+    heights = RNG.uniform(0, 1, (3, 4, 1)).astype(np.float32)
+    _check_grid(as_height_grid(mi.TensorXf(heights)), heights[..., 0])
+    _check_grid(as_height_grid(heights), heights[..., 0])
+
+    class Torchish:  # only a .numpy() method, like a CPU torch tensor
+        def numpy(self):
+            return heights[..., 0]
+    _check_grid(as_height_grid(Torchish()), heights[..., 0])
+
+    strided = np.asfortranarray(heights[::-1, ::2, 0])
+    grid = as_height_grid(strided)
+    _check_grid(grid, strided)
+    assert not np.shares_memory(grid, strided)
+    same = heights[..., 0].copy()
+    assert not np.shares_memory(as_height_grid(same), same)
+
+
+@pytest.mark.parametrize('values, shape', [
+    (np.zeros(5), r'\(5,\)'),
+    (np.zeros((3, 4, 3)), r'\(3, 4, 3\)'),
+    (np.zeros((2, 3, 4, 1)), r'\(2, 3, 4, 1\)'),
+    (np.float32(1), r'\(\)'),
+])
+def test_bad_shapes(values, shape):
+    with pytest.raises(HeightMapError, match=rf'grid7: got an array of shape {shape}; expected'):
+        as_height_grid(values, source='grid7')
+
+
+@pytest.mark.parametrize('shape', [(1, 9), (9, 1), (0, 0), (1, 1, 1)])
+def test_too_few_samples(shape):
+    with pytest.raises(HeightMapError, match=r'tiny: .*at least 2x2 samples \(one cell\)'):
+        as_height_grid(np.zeros(shape), source='tiny')
+    assert MIN_SAMPLES == 2
+
+
+@pytest.mark.parametrize('values', [
+    np.ones((2, 2), bool), np.ones((2, 2), complex),
+    np.array([['a', 'b'], ['c', 'd']]), np.ones((2, 2), object)])
+def test_bad_dtypes(values):
+    with pytest.raises(HeightMapError, match=r'data: unsupported dtype'):
+        as_height_grid(values)
+
+
+def test_ragged_list():
+    with pytest.raises(HeightMapError, match=r'data: cannot convert list'):
+        as_height_grid([[1, 2], [3]])
+
+
+def test_absurd_size_never_allocates():
+    huge = np.broadcast_to(np.float32(0), (200000, 200000))
+    with pytest.raises(HeightMapError, match=r'200000 x 200000 = 40000000000 samples '
+                       r'\(~\d+\.\d GiB needed\) is too large.*MAX_SAMPLES.*downsample or tile'):
+        as_height_grid(huge)
+    assert MAX_SAMPLES == 2**31 - 1
+
+
+def test_more_than_physical_memory(monkeypatch):
+    monkeypatch.setattr(heightmap.os, 'sysconf', lambda name: 1024)  # 1 MiB "machine"
+    lazy = np.broadcast_to(np.float32(0), (1000, 1000))
+    with pytest.raises(HeightMapError, match=r'1000 x 1000 = 1000000 samples .*GiB.*'
+                       r'physical memory; downsample or tile'):
+        as_height_grid(lazy)
+
+
+# --- no-data -----------------------------------------------------------------
+
+@pytest.mark.parametrize('bad', [np.nan, np.inf, -np.inf])
+def test_non_finite_is_an_error(bad):
+    values = np.arange(12, dtype=np.float64).reshape(3, 4)
+    values[1, 2] = values[2, 3] = bad
+    with pytest.raises(HeightMapError, match=r"scan: 2 invalid samples .*\(row, col\) = \(1, 2\).*"
+                       r"nodata_fill='min' or 'nearest'"):
+        as_height_grid(values, source='scan')
+
+
+@pytest.mark.parametrize('dtype, sentinel', [
+    (np.int16, -32768), (np.uint16, 65535),
+    (np.float32, -3.4028235e38), (np.float64, -1.7976931348623157e308)])
+def test_sentinels_need_nodata(dtype, sentinel):
+    values = np.array([[10, 20, 30], [40, sentinel, 60]], dtype=dtype)
+    with pytest.raises(HeightMapError, match=r'dem: 1 samples equal .*no-data value; pass nodata='):
+        as_height_grid(values, source='dem', nodata_fill='nearest')
+    grid = as_height_grid(values, nodata=values[1, 1].item(), nodata_fill='min')
+    _check_grid(grid, np.array([[10, 20, 30], [40, 10, 60]], np.float32))
+
+
+def test_int16_sentinel_message():
+    dem = np.full((4, 4), 100, np.int16)
+    dem[0, :3] = -32768
+    with pytest.raises(HeightMapError, match=r'3 samples equal -32768.*int16.*nodata=-32768.*nodata_fill'):
+        as_height_grid(dem)
+
+
+HOLES = np.array([[1, np.nan, np.nan, 4, 5],
+                  [1, np.nan, np.nan, 4, 5],
+                  [2, 2, np.nan, 3, -7]])
+
+
+def test_fill_min():
+    expected = np.where(np.isnan(HOLES), -7, HOLES).astype(np.float32)
+    _check_grid(as_height_grid(HOLES, nodata_fill='min'), expected)
+
+
+def test_fill_nearest():
+    # Each hole takes the value of a valid sample at the fewest 4-neighbour
+    # steps; ties go to the neighbour above, then below, left, right:
+    # (1, 1) has 2 below and 1 left -> 2; (2, 2) has 2 left and 3 right -> 2.
+    expected = np.array([[1, 1, 4, 4, 5],
+                         [1, 2, 4, 4, 5],
+                         [2, 2, 2, 3, -7]], np.float32)
+    _check_grid(as_height_grid(HOLES, nodata_fill='nearest'), expected)
+
+
+def test_fill_nearest_large_hole_and_nodata():
+    values = np.full((30, 41), -9999.0)  # odd corner-to-corner distance: no ties
+    values[29, 40] = 7.5
+    values[0, 0] = 2.5
+    grid = as_height_grid(values, nodata=-9999, nodata_fill='nearest')
+    rows, cols = np.indices(values.shape)
+    expected = np.where(rows + cols < (29 - rows) + (40 - cols), 2.5, 7.5)
+    _check_grid(grid, expected.astype(np.float32))
+    assert np.count_nonzero(values == -9999) == 30 * 41 - 2  # caller's array untouched
+
+
+@pytest.mark.parametrize('fill', ['error', 'min', 'nearest'])
+def test_all_invalid(fill):
+    with pytest.raises(HeightMapError, match=r'void: all 6 samples are invalid'):
+        as_height_grid(np.full((2, 3), np.nan), nodata_fill=fill, source='void')
+    with pytest.raises(HeightMapError, match=r'all 4 samples are invalid .*nodata=0'):
+        as_height_grid(np.zeros((2, 2), np.int32), nodata=0, nodata_fill=fill)
+
+
+def test_unknown_nodata_fill():
+    with pytest.raises(HeightMapError, match=r"m: unknown nodata_fill='mean'; valid values are "
+                       r"'error', 'min', 'nearest'"):
+        as_height_grid(np.zeros((2, 2)), nodata_fill='mean', source='m')
+
+
+@pytest.mark.parametrize('nodata', ['-9999', True, [0]])
+def test_bad_nodata(nodata):
+    with pytest.raises(HeightMapError, match=r'data: nodata must be a real number'):
+        as_height_grid(np.zeros((2, 2)), nodata=nodata)
+
+
+def test_error_is_value_error():
+    assert issubclass(HeightMapError, ValueError)
