@@ -70,7 +70,7 @@ class HeightFieldError(ValueError):
 
 def _read_heights(props):
     """The validated (rows, cols) float32 height grid named by ``filename`` or ``data``."""
-    has_file, has_data = props.has_property('filename'), props.has_property('data')
+    has_file, has_data = 'filename' in props, 'data' in props
     if has_file == has_data:
         raise HeightFieldError("heightfield: give exactly one of 'filename' (a height map file) "
                                "and 'data' (a 2-D mi.TensorXf of heights)")
@@ -103,6 +103,12 @@ def leaf_intersector(name, linear_steps=8, binary_steps=4):
                            f"{', '.join(leaves.LEAVES)}")
 
 
+def _transform64(transform):
+    """Any Mitsuba scalar transform (or 4x4 matrix) as a double-precision transform."""
+    matrix = getattr(transform, 'matrix', transform)
+    return mi.ScalarTransform4d(np.array(matrix, dtype=np.float64))
+
+
 class HeightField(mi.Mesh):
     """A height field traced with a maximum mipmap (see the module docstring)."""
 
@@ -121,7 +127,7 @@ class HeightField(mi.Mesh):
         except ValueError as error:
             raise HeightFieldError(f"heightfield: 'search_linear_steps' must be >= 1 and "
                                    f"'search_binary_steps' >= 0 ({error})") from None
-        self.to_world = mi.ScalarTransform4f(props.get('to_world', mi.ScalarTransform4f()))
+        self.to_world = _transform64(props.get('to_world', mi.ScalarTransform4f()))
         super().__init__(props.id() or PLUGIN_NAME, 3, 1, props)
         self.mipmap = MaxMipmap(mi.Float(heights.ravel()), *heights.shape)
         self._update_geometry()
@@ -131,7 +137,7 @@ class HeightField(mi.Mesh):
     def _update_geometry(self):
         """Recompute the grid transform and the degenerate triangle spanning the bbox."""
         mip = self.mipmap
-        to_world = np.array(self.to_world.matrix, dtype=np.float64)
+        to_world = np.array(self.to_world.matrix)
         grid_from_object = np.diag([mip.nx / 2, mip.ny / 2, 1 / self.scale, 1.0])
         grid_from_object[:2, 3] = [mip.nx / 2, mip.ny / 2]
         self._grid_from_world = dr.opaque(
@@ -150,7 +156,7 @@ class HeightField(mi.Mesh):
     def bbox(self):
         box, local = mi.ScalarBoundingBox3f(), self.object_bbox()
         for corner in range(8):
-            box.expand(self.to_world @ local.corner(corner))
+            box.expand(mi.ScalarPoint3f(self.to_world @ mi.ScalarPoint3d(local.corner(corner))))
         return box
 
     # -- ray queries (signatures of mi.Shape) -------------------------------------------

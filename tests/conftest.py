@@ -1,0 +1,68 @@
+"""Shared fixtures: camera rays, fields as shapes, and their Embree meshes."""
+
+import numpy as np
+import pytest
+import drjit as dr
+
+import mi_heightfield  # noqa: F401  (selects the variant, registers the plugin)
+import mitsuba as mi
+from mi_heightfield import tensor
+from mi_heightfield.tessellate import tessellate
+
+
+def camera_rays(origin, target, width, height=None, fov=45.0):
+    """Primary rays through pixel centres of a perspective camera (z up)."""
+    height = width if height is None else height
+    sensor = mi.load_dict({
+        'type': 'perspective', 'fov': fov,
+        'to_world': mi.ScalarTransform4f().look_at(origin=origin, target=target, up=[0, 0, 1]),
+        'film': {'type': 'hdrfilm', 'width': width, 'height': height}})
+    index = dr.arange(mi.UInt32, width * height)
+    row = index // width
+    pixel = mi.Point2f(mi.Float(index - row * width) + 0.5, mi.Float(row) + 0.5)
+    ray, _ = sensor.sample_ray(0, 0.5, pixel / mi.ScalarVector2f(width, height), mi.Point2f(0.5))
+    dr.make_opaque(ray)
+    return ray
+
+
+def heightfield(heights, **params):
+    """A ``heightfield`` shape of the array ``heights`` (NumPy) with plugin ``params``."""
+    return mi.load_dict({'type': 'heightfield', 'data': tensor(heights), **params})
+
+
+def mesh_scene(heights, scale=1.0, to_world=None, subdivision=1):
+    """A Mitsuba scene holding only the tessellated field (Embree's reference)."""
+    mesh = tessellate(heights, scale, to_world, subdivision)
+    return mi.load_dict({'type': 'scene', 'mesh': mesh})
+
+
+def ray_arrays(ray):
+    """(origins, directions, maxt) of a Mitsuba ray as float64 NumPy arrays."""
+    return (np.array(ray.o, dtype=np.float64).T, np.array(ray.d, dtype=np.float64).T,
+            np.array(ray.maxt, dtype=np.float64))
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(12345)
+
+
+def random_rays(rng, heights, scale, to_world, count):
+    """World-space rays from around the field towards random points of its bounding box.
+
+    Origins lie up to one field-width beside the field and up to 1.5 height ranges
+    above it (some below), so the set mixes steep, oblique and grazing rays, rays that
+    start inside the bounding box, and misses.
+    """
+    lo, hi = scale * float(heights.min()), scale * float(heights.max())
+    span = max(abs(hi - lo), 1e-6)
+    target = np.stack([rng.uniform(-1.05, 1.05, count), rng.uniform(-1.05, 1.05, count),
+                       rng.uniform(min(lo, hi), max(lo, hi), count)], -1)
+    origin = np.stack([rng.uniform(-2, 2, count), rng.uniform(-2, 2, count),
+                       target[:, 2] + rng.uniform(-0.5, 1.5, count) * span], -1)
+    matrix = np.array(to_world.matrix, dtype=np.float64)
+    origin, target = (points @ matrix[:3, :3].T + matrix[:3, 3] for points in (origin, target))
+    direction = target - origin
+    direction /= np.linalg.norm(direction, axis=1)[:, None]
+    return mi.Ray3f(o=mi.Point3f(origin.T.astype(np.float32)),
+                    d=mi.Vector3f(direction.T.astype(np.float32)))

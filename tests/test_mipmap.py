@@ -1,0 +1,71 @@
+"""The maximum mipmap: every level against the float64 reference, updates, memory."""
+
+import numpy as np
+import pytest
+import drjit as dr
+
+import mitsuba as mi
+from mi_heightfield.mipmap import MaxMipmap, top_level
+from mi_heightfield.reference import mipmap_levels
+from mi_heightfield.terrain import fbm
+
+from conftest import camera_rays, heightfield
+
+SHAPES = [(2, 2), (2, 9), (3, 5), (17, 33), (64, 65), (100, 37), (129, 129), (344, 403)]
+
+
+def build(heights):
+    return MaxMipmap(mi.Float(heights.ravel()), *heights.shape)
+
+
+@pytest.mark.parametrize('shape', SHAPES)
+def test_every_level_matches_reference(shape):
+    heights = fbm(*shape, seed=sum(shape)) - 0.1  # negative heights too
+    mip = build(heights)
+    reference = mipmap_levels(heights)
+    assert mip.top + 1 == len(reference)
+    assert mip.top == top_level(shape[1] - 1, shape[0] - 1)
+    for level, expected in enumerate(reference):
+        np.testing.assert_array_equal(mip.level(level), expected.astype(np.float32))
+    assert mip.height_range == (float(heights.min()), float(heights.max()))
+
+
+def test_update_equals_fresh_build():
+    first, second = fbm(77, 50, seed=1), fbm(77, 50, seed=2) * 3 - 1
+    mip = build(first)
+    mip.update(mi.Float(second.ravel()))
+    fresh = build(second)
+    np.testing.assert_array_equal(mip.maxima.numpy(), fresh.maxima.numpy())
+    np.testing.assert_array_equal(mip.heights.numpy(), fresh.heights.numpy())
+    assert mip.height_range == fresh.height_range
+    with pytest.raises(ValueError, match='77x50'):
+        mip.update(mi.Float(np.zeros(10, np.float32)))
+
+
+@pytest.mark.parametrize('n', [257, 1025])
+def test_memory_per_sample(n):
+    mip = build(fbm(n, seed=n))
+    stored = 4 * (n * n + sum(w * h for w, h in mip.shapes[1:]))
+    assert mip.nbytes == stored + 4 * len(mip.level_offsets)
+    # heights (4 B) plus about a third of a value per cell for levels >= 1
+    assert 5.3 < mip.bytes_per_sample <= 5.34
+    assert mip.bytes_per_sample <= 6.0
+
+
+def test_update_reuses_the_traversal_kernel():
+    shape = heightfield(fbm(65, 80, seed=5))
+    ray = camera_rays([2.5, -2.5, 1.5], [0, 0, 0], 64)
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        def traversal_kernels():
+            dr.kernel_history_clear()
+            dr.eval(shape.trace(ray).t)
+            return [k for k in dr.kernel_history() if k['type'] == dr.KernelType.JIT]
+        before = traversal_kernels()
+        shape.mipmap.update(mi.Float(fbm(65, 80, seed=6).ravel() * 2))
+        after = traversal_kernels()
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    assert len(after) == 1
+    assert after[0]['hash'] == before[-1]['hash']
+    assert after[0]['cache_hit']
