@@ -57,6 +57,7 @@ import mitsuba as mi
 
 from . import heightmap, leaf as leaves
 from .mipmap import MaxMipmap
+from .surface import object_geometry
 from .traversal import traverse
 
 PLUGIN_NAME = 'heightfield'
@@ -77,7 +78,7 @@ def _read_heights(props):
     options = dict(nodata=props.get('nodata', None),
                    nodata_fill=props.get('nodata_fill', 'error'))
     if has_file:
-        resolved = mi.Thread.thread().file_resolver().resolve(props['filename'])
+        resolved = mi.file_resolver().resolve(props['filename'])
         return heightmap.load_height_file(str(resolved), channel=props.get('channel', None),
                                           **options)
     return heightmap.as_height_grid(props['data'], source="heightfield 'data'", **options)
@@ -142,6 +143,7 @@ class HeightField(mi.Mesh):
         grid_from_object[:2, 3] = [mip.nx / 2, mip.ny / 2]
         self._grid_from_world = dr.opaque(
             mi.Transform4f(grid_from_object @ np.linalg.inv(to_world)))
+        self._to_world = dr.opaque(mi.Transform4f(to_world))
         box = self.bbox()
         params = mi.traverse(self)
         params['vertex_positions'] = mi.Float(np.array([box.min, box.max, box.max]).ravel())
@@ -178,6 +180,38 @@ class HeightField(mi.Mesh):
 
     def ray_test(self, ray, coherent=False, active=True):
         return self.trace(ray, active).hit
+
+    def compute_surface_interaction(self, ray, pi, ray_flags=mi.RayFlags.All,
+                                    recursion_depth=0, active=True):
+        """World-space surface interaction of a hit found by :meth:`ray_intersect_preliminary`.
+
+        ``p`` lies on the leaf's surface (evaluated from the cell and ``(u, v)``, more
+        accurate than ``ray(t)``), ``n`` is the geometric normal (``+z`` in object
+        space), ``uv`` covers the field in ``[0, 1]^2`` and ``dp_du``, ``dp_dv`` are the
+        world-space derivatives along it; the shading frame is ``n`` with its tangent
+        along ``dp_du``, as on Mitsuba's meshes.
+        """
+        active = mi.Bool(active) & dr.isfinite(pi.t)
+        nx = self.mipmap.nx
+        iy = pi.prim_index // nx
+        ix = pi.prim_index - iy * nx
+        p, dp_du, dp_dv, uv = object_geometry(self.mipmap, self.leaf, self.scale, ix, iy,
+                                              pi.prim_uv.x, pi.prim_uv.y, active)
+        si = dr.zeros(mi.SurfaceInteraction3f, dr.width(pi.t))
+        si.t = dr.select(active, pi.t, dr.inf)
+        si.p = self._to_world @ p
+        si.dp_du, si.dp_dv = self._to_world @ dp_du, self._to_world @ dp_dv
+        si.n = dr.normalize(dr.cross(si.dp_du, si.dp_dv))
+        # Shading frame as on Mitsuba's meshes: tangent s along dp_du (Gram-Schmidt).
+        tangent = dr.normalize(dr.fma(-si.n, dr.dot(si.n, si.dp_du), si.dp_du))
+        si.sh_frame = mi.Frame3f(tangent, dr.cross(si.n, tangent), si.n)
+        si.uv = uv
+        si.wi = dr.select(active, si.to_local(-ray.d), -ray.d)
+        si.shape = dr.select(active, mi.ShapePtr(self), dr.zeros(mi.ShapePtr))
+        si.prim_index = pi.prim_index
+        si.time = ray.time
+        si.wavelengths = ray.wavelengths
+        return si
 
     def to_string(self):
         mip = self.mipmap

@@ -37,6 +37,8 @@ from dataclasses import dataclass
 import drjit as dr
 import mitsuba as mi
 
+from .surface import cell_corners
+
 TINY = 1e-20
 SKIP_TOLERANCE = 2.0 ** -20
 
@@ -136,13 +138,6 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True):
         index += mi.UInt32(iy * level_width(level, k.nx) + ix)
         return dr.gather(mi.Float, mip.maxima, index, on)
 
-    def corners(ix, iy, on):
-        base = mi.UInt32(iy * k.cols + ix)
-        return (dr.gather(mi.Float, mip.heights, base, on),
-                dr.gather(mi.Float, mip.heights, base + 1, on),
-                dr.gather(mi.Float, mip.heights, base + mi.UInt32(k.cols), on),
-                dr.gather(mi.Float, mip.heights, base + mi.UInt32(k.cols) + 1, on))
-
     def run_leaf(s, s_exit, ix, iy, h00, h10, h01, h11):
         p = mi.Vector3f(dr.fma(d.x, s, o.x) - mi.Float(ix), dr.fma(d.y, s, o.y) - mi.Float(iy),
                         dr.fma(d.z, s, o.z))
@@ -164,7 +159,7 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True):
         s_exit = dr.maximum(dr.minimum(dr.minimum(sx, sy), s_end), s)
 
         at_leaf = level == 0
-        h00, h10, h01, h11 = corners(ix, iy, on & at_leaf)
+        h00, h10, h01, h11 = cell_corners(mip.heights, k.cols, ix, iy, on & at_leaf)
         top = dr.select(at_leaf, dr.maximum(dr.maximum(h00, h10), dr.maximum(h01, h11)),
                         node_maximum(level, ix, iy, on & ~at_leaf))
         z_low = dr.fma(d.z, dr.select(descending, s_exit, s), o.z)
