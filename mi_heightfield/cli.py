@@ -1,0 +1,81 @@
+"""Command line: ``mi-heightfield trace`` (a shaded preview of a height field)."""
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _field_dict(args):
+    """The ``heightfield`` dict for ``--input`` (a file, or ``dem`` for the sample DEM)."""
+    from . import tensor
+    from .terrain import jacksboro_dem, jacksboro_extent
+    import mitsuba as mi
+    params = {'type': 'heightfield', 'leaf': args.leaf}
+    if args.input == 'dem':
+        # x spans 2 object units over the DEM's east-west extent; heights in metres.
+        east_west, north_south = jacksboro_extent()
+        params['data'] = tensor(jacksboro_dem())
+        params['scale'] = 2.0 / east_west * args.exaggeration
+        params['to_world'] = mi.ScalarTransform4f().scale([1, north_south / east_west, 1])
+    else:
+        params['filename'] = args.input
+        params['scale'] = args.scale * args.exaggeration
+    return params
+
+
+def trace_command(args):
+    import mitsuba as mi
+    from . import runtime
+    from .preview import render_preview, write_png
+    start = time.perf_counter()
+    shape = mi.load_dict(_field_dict(args))
+    loaded = time.perf_counter() - start
+    box = shape.bbox()
+    centre, extent = box.center(), max(box.extents())
+    sensor = mi.load_dict({
+        'type': 'perspective', 'fov': 40,
+        'to_world': mi.ScalarTransform4f().look_at(
+            origin=centre + mi.ScalarVector3f(0.75, -0.95, 0.55) * extent,
+            target=centre, up=[0, 0, 1]),
+        'film': {'type': 'hdrfilm', 'width': args.width, 'height': args.width * 3 // 4}})
+    preview = render_preview(shape, sensor)
+    output = Path(args.output)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    write_png(output, preview.image)
+    rays = preview.depth.size
+    hit = np.isfinite(preview.depth)
+    print(f"{shape}\nvariant {runtime.VARIANT}; loaded and built in {loaded * 1e3:.1f} ms")
+    print(f"{rays} primary rays in {preview.trace_seconds * 1e3:.1f} ms "
+          f"({rays / preview.trace_seconds / 1e6:.2f} Mrays/s), {hit.mean():.1%} hit; "
+          f"iterations per ray mean {preview.iterations.mean():.1f}, max {preview.iterations.max()}")
+    print(f"wrote {output}")
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(prog='mi-heightfield', description=__doc__)
+    commands = parser.add_subparsers(dest='command', required=True)
+    trace = commands.add_parser('trace', help='trace a height field from an oblique camera '
+                                              'and write a shaded PNG')
+    trace.add_argument('--input', default='dem',
+                       help="height map file (EXR, PNG, PFM, NPY) or 'dem' for matplotlib's "
+                            "sample DEM (default)")
+    trace.add_argument('--scale', type=float, default=1.0, help='height scale for a file')
+    trace.add_argument('--exaggeration', type=float, default=3.0,
+                       help='vertical exaggeration (default 3)')
+    trace.add_argument('--leaf', default='bilinear', choices=['bilinear', 'triangles', 'search'])
+    trace.add_argument('--width', type=int, default=800, help='image width in pixels')
+    trace.add_argument('-o', '--output', default='figures/dem_preview.png')
+    args = parser.parse_args(argv)
+    try:
+        trace_command(args)
+    except (ValueError, RuntimeError, OSError) as error:
+        print(f"mi-heightfield: {error}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

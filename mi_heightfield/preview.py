@@ -1,0 +1,61 @@
+"""A quick look at a height field: primary rays from a camera, shaded by the normal.
+
+No path tracing: each pixel is traced once through its centre and shaded with a
+Lambertian sun plus a constant sky term, which is enough to judge the geometry and to
+time the traversal. Used by ``mi-heightfield trace``.
+"""
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import drjit as dr
+import mitsuba as mi
+
+
+@dataclass
+class Preview:
+    image: np.ndarray      # (height, width, 3) linear RGB in [0, 1]
+    depth: np.ndarray      # (height, width) hit distance, inf where the ray missed
+    trace_seconds: float   # traversal only, warm kernel
+    iterations: np.ndarray  # (height, width) traversal iterations per ray
+
+
+def camera_rays(sensor):
+    """One ray through the centre of every pixel of ``sensor``'s film (row-major)."""
+    width, height = sensor.film().size()
+    index = dr.arange(mi.UInt32, width * height)
+    row = index // width
+    pixel = mi.Point2f(mi.Float(index - row * width) + 0.5, mi.Float(row) + 0.5)
+    ray, _ = sensor.sample_ray(0, 0.5, pixel / mi.ScalarVector2f(width, height), mi.Point2f(0.5))
+    dr.make_opaque(ray)
+    return ray
+
+
+def render_preview(shape, sensor, sun=(0.4, -0.5, 0.75), albedo=(0.62, 0.58, 0.5)):
+    """Trace ``shape`` from ``sensor`` and shade it (see the module docstring)."""
+    ray = camera_rays(sensor)
+    dr.eval(shape.trace(ray).t)  # compile, and warm the caches
+    start = time.perf_counter()
+    pi = shape.ray_intersect_preliminary(ray)
+    dr.eval(pi.t)
+    dr.sync_thread()
+    seconds = time.perf_counter() - start
+    si = shape.compute_surface_interaction(ray, pi)
+    light = dr.normalize(mi.Vector3f(sun))
+    facing = dr.select(dr.dot(si.n, ray.d) < 0, si.n, -si.n)
+    shade = 0.2 + 0.8 * dr.maximum(dr.dot(facing, light), 0)
+    hit = dr.isfinite(pi.t)
+    width, height = sensor.film().size()
+    sky = np.array([0.55, 0.7, 0.9])
+    shade = np.where(hit.numpy(), shade.numpy(), np.nan).reshape(height, width, 1)
+    image = np.where(np.isnan(shade), sky, shade * np.array(albedo))
+    iterations = shape.trace(ray).iterations.numpy().reshape(height, width)
+    return Preview(image=image.astype(np.float32), depth=pi.t.numpy().reshape(height, width),
+                   trace_seconds=seconds, iterations=iterations)
+
+
+def write_png(path, image):
+    """Write linear RGB ``image`` as an sRGB 8-bit PNG."""
+    bitmap = mi.Bitmap(np.ascontiguousarray(image, dtype=np.float32), mi.Bitmap.PixelFormat.RGB)
+    bitmap.convert(mi.Bitmap.PixelFormat.RGB, mi.Struct.Type.UInt8, srgb_gamma=True).write(str(path))
