@@ -29,18 +29,14 @@ def _field_dict(args):
 def trace_command(args):
     import mitsuba as mi
     from . import runtime
-    from .preview import render_preview, write_png
+    from .preview import perspective_sensor, render_preview, write_png
     start = time.perf_counter()
     shape = mi.load_dict(_field_dict(args))
     loaded = time.perf_counter() - start
     box = shape.bbox()
     centre, extent = box.center(), max(box.extents())
-    sensor = mi.load_dict({
-        'type': 'perspective', 'fov': 40,
-        'to_world': mi.ScalarTransform4f().look_at(
-            origin=centre + mi.ScalarVector3f(0.75, -0.95, 0.55) * extent,
-            target=centre, up=[0, 0, 1]),
-        'film': {'type': 'hdrfilm', 'width': args.width, 'height': args.width * 3 // 4}})
+    sensor = perspective_sensor(centre + mi.ScalarVector3f(0.75, -0.95, 0.55) * extent, centre,
+                                args.width, args.width * 3 // 4, fov=40)
     preview = render_preview(shape, sensor)
     output = Path(args.output)
     output.parent.mkdir(parents=True, exist_ok=True)

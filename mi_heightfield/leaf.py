@@ -9,9 +9,11 @@ parameter units; ``s_lo <= s <= s_hi`` is the part of the ray that may report a 
 find the roots of the cell's own surface, wherever the ray is).
 
 The corner heights are ``h00`` at (0, 0), ``h10`` at (1, 0), ``h01`` at (0, 1) and ``h11``
-at (1, 1). A hit must lie inside the cell up to ``CELL_SLACK`` (in cell units): the
-slack closes float32 cracks along shared cell edges; roots are never restricted to the
-cell's own t-range, so a hit just past an edge is still the same surface point.
+at (1, 1). A hit must lie inside the cell up to ``slack`` (in cell units, at least
+``CELL_SLACK``; the traversal widens it with the grid's size, see
+:func:`mi_heightfield.traversal.grid_slack`): the slack closes float32 cracks along
+shared cell edges and at the field's border; roots are never restricted to the cell's own
+t-range, so a hit just past an edge is still the same surface point.
 
 Each function returns ``(found, s, u, v)``.
 """
@@ -23,8 +25,8 @@ LEAVES = ('bilinear', 'triangles', 'search')
 CELL_SLACK = 1e-5
 
 
-def _inside_cell(u, v):
-    return (u >= -CELL_SLACK) & (u <= 1 + CELL_SLACK) & (v >= -CELL_SLACK) & (v <= 1 + CELL_SLACK)
+def _inside_cell(u, v, slack):
+    return (u >= -slack) & (u <= 1 + slack) & (v >= -slack) & (v <= 1 + slack)
 
 
 def _nearest(found_a, s_a, found_b, s_b):
@@ -43,7 +45,7 @@ def bilinear_height(coefficients, u, v):
     return dr.fma(dr.fma(d, u, c), v, dr.fma(b, u, a))
 
 
-def intersect_bilinear(p, d, h00, h10, h01, h11, s_lo, s_hi, s_exit):
+def intersect_bilinear(p, d, h00, h10, h01, h11, s_lo, s_hi, s_exit, slack):
     """Exact ray / bilinear patch intersection (nearest root in the cell).
 
     Substituting the ray into the patch gives ``a s^2 + b s + c = 0``. The roots are
@@ -69,7 +71,7 @@ def intersect_bilinear(p, d, h00, h10, h01, h11, s_lo, s_hi, s_exit):
         slope = dr.fma(2 * a, s, b)
         s = dr.select(dr.abs(slope) > 0, s - f / slope, s)
         u, v = dr.fma(s, d.x, p.x), dr.fma(s, d.y, p.y)
-        ok = real & dr.isfinite(s) & (s >= s_lo) & (s <= s_hi) & _inside_cell(u, v)
+        ok = real & dr.isfinite(s) & (s >= s_lo) & (s <= s_hi) & _inside_cell(u, v, slack)
         return ok, s
 
     found_a, s_a = candidate(q / a)
@@ -78,7 +80,7 @@ def intersect_bilinear(p, d, h00, h10, h01, h11, s_lo, s_hi, s_exit):
     return found, s, dr.fma(s, d.x, p.x), dr.fma(s, d.y, p.y)
 
 
-def intersect_triangles(p, d, h00, h10, h01, h11, s_lo, s_hi, s_exit):
+def intersect_triangles(p, d, h00, h10, h01, h11, s_lo, s_hi, s_exit, slack):
     """The cell as two triangles split along the (0, 0)-(1, 1) diagonal.
 
     Lower triangle (0,0),(1,0),(1,1) covers ``v <= u`` and lies in the plane
@@ -93,15 +95,18 @@ def intersect_triangles(p, d, h00, h10, h01, h11, s_lo, s_hi, s_exit):
         denominator = d.z - slope_u * d.x - slope_v * d.y
         s = numerator / denominator
         u, v = dr.fma(s, d.x, p.x), dr.fma(s, d.y, p.y)
-        in_half = (v <= u + CELL_SLACK) if lower else (u <= v + CELL_SLACK)
+        in_half = (v <= u + slack) if lower else (u <= v + slack)
         ok = ((denominator != 0) & dr.isfinite(s) & (s >= s_lo) & (s <= s_hi)
-              & _inside_cell(u, v) & in_half)
+              & _inside_cell(u, v, slack) & in_half)
         return ok, s
 
     found_l, s_l = plane(h10 - h00, h11 - h10, True)
     found_u, s_u = plane(h11 - h01, h01 - h00, False)
-    found, s, _ = _nearest(found_l, s_l, found_u, s_u)
-    return found, s, dr.fma(s, d.x, p.x), dr.fma(s, d.y, p.y)
+    found, s, upper = _nearest(found_l, s_l, found_u, s_u)
+    u, v = dr.fma(s, d.x, p.x), dr.fma(s, d.y, p.y)
+    # Snap a hit within the slack of the diagonal onto its own triangle, so that the
+    # surface interaction evaluates the plane that was intersected.
+    return found, s, dr.select(upper, dr.minimum(u, v), u), dr.select(upper, v, dr.minimum(u, v))
 
 
 def search_intersector(linear_steps, binary_steps):
@@ -117,7 +122,7 @@ def search_intersector(linear_steps, binary_steps):
     if linear_steps < 1 or binary_steps < 0:
         raise ValueError("search needs linear_steps >= 1 and binary_steps >= 0")
 
-    def intersect_search(p, d, h00, h10, h01, h11, s_lo, s_hi, s_exit):
+    def intersect_search(p, d, h00, h10, h01, h11, s_lo, s_hi, s_exit, slack):
         coefficients = bilinear_coefficients(h00, h10, h01, h11)
 
         def gap(s):

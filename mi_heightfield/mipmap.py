@@ -92,7 +92,7 @@ class MaxMipmap:
         self.heights = heights
         dr.eval(self.heights)
         self.maxima = self._build_maxima()
-        # The root holds the maximum; the minimum needs its own reduction.
+        # (lowest, highest) sample: the z extent of the field's bounding box.
         self.height_range = (float(dr.min(self.heights)[0]), float(dr.max(self.heights)[0]))
 
     def _build_maxima(self):

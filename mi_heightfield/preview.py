@@ -21,6 +21,15 @@ class Preview:
     iterations: np.ndarray  # (height, width) traversal iterations per ray
 
 
+def perspective_sensor(origin, target, width, height=None, fov=45.0):
+    """A pinhole camera at ``origin`` looking at ``target`` with +z up."""
+    return mi.load_dict({
+        'type': 'perspective', 'fov': fov,
+        'to_world': mi.ScalarTransform4f().look_at(origin=origin, target=target, up=[0, 0, 1]),
+        'film': {'type': 'hdrfilm', 'width': width,
+                 'height': width if height is None else height}})
+
+
 def camera_rays(sensor):
     """One ray through the centre of every pixel of ``sensor``'s film (row-major)."""
     width, height = sensor.film().size()

@@ -49,6 +49,11 @@ def check_llvm(version):
             f"kernels (LLVM < {MIN_LLVM_VERSION[0]} cannot select 'fmaximum'). " + LLVM_REMEDY)
 
 
+def loaded_llvm_version():
+    """Version of the libLLVM Dr.Jit loaded, or None if it found none (compiles nothing)."""
+    return dr.detail.llvm_version() if dr.has_backend(dr.JitBackend.LLVM) else None
+
+
 def select_variant():
     """Select the default variant if none is set, validate it, and return its name."""
     variant = mi.variant()
@@ -57,12 +62,12 @@ def select_variant():
             raise RuntimeSetupError(
                 f"This Mitsuba build has no '{DEFAULT_VARIANT}' variant (available: "
                 f"{', '.join(mi.variants())}); select an llvm_* or cuda_* variant first.")
-        check_llvm(dr.detail.llvm_version() if dr.has_backend(dr.JitBackend.LLVM) else None)
+        check_llvm(loaded_llvm_version())
         mi.set_variant(DEFAULT_VARIANT)
         return DEFAULT_VARIANT
     check_variant(variant)
     if variant.startswith('llvm_'):
-        check_llvm(dr.detail.llvm_version() if dr.has_backend(dr.JitBackend.LLVM) else None)
+        check_llvm(loaded_llvm_version())
     return variant
 
 

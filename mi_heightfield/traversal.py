@@ -23,8 +23,10 @@ integer coordinates, never re-derived from a floored position after a step; a st
 sets the exit axis exactly and keeps the other; only a refinement floors a position,
 and clamps it to the parent's children. Direction components smaller than ``TINY`` are
 replaced by a signed ``TINY`` before the reciprocal, so ``-0.0`` never produces NaN. The
-skip test has a tolerance of ``2^-20`` of the height range, so float32 rounding of
-``s_exit`` can only cause extra refinement, never a leak.
+skip test has a tolerance of ``2^-20`` of the height range, and node faces, the bounding
+box and the leaves' in-cell tests are widened by :func:`grid_slack`, so float32 rounding
+(of ``s_exit``, or of a ray exactly on the field's border) can only cause extra work,
+never a leak.
 
 Every node is processed at most once per ray and the ray crosses at most
 ``ceil(nx / 2^L) + ceil(ny / 2^L) + 1`` nodes of level ``L``, so a lane ends after at most
@@ -37,10 +39,21 @@ from dataclasses import dataclass
 import drjit as dr
 import mitsuba as mi
 
+from .leaf import CELL_SLACK
 from .surface import cell_corners
 
 TINY = 1e-20
 SKIP_TOLERANCE = 2.0 ** -20
+
+
+def grid_slack(nx, ny):
+    """Tolerance in cell units for in-cell tests and node faces on an ``nx x ny`` grid.
+
+    Grid-space positions are float32 numbers up to ``max(nx, ny)``, so they carry an
+    absolute rounding error of a few ulps of that size; a ray exactly on the field's border
+    (or on a cell edge) must not fall through that gap.
+    """
+    return CELL_SLACK + 4 * max(nx, ny) * 2.0 ** -24
 
 
 def iteration_bound(nx, ny, top):
@@ -77,6 +90,7 @@ class GridConstants:
     z_lo: mi.Float
     z_hi: mi.Float
     tolerance: mi.Float
+    slack: mi.Float
     bound: mi.UInt32
 
     @staticmethod
@@ -89,6 +103,7 @@ class GridConstants:
             cols=dr.opaque(mi.Int32, mip.cols), top=dr.opaque(mi.Int32, mip.top),
             z_lo=dr.opaque(mi.Float, lo - tolerance), z_hi=dr.opaque(mi.Float, hi + tolerance),
             tolerance=dr.opaque(mi.Float, tolerance),
+            slack=dr.opaque(mi.Float, grid_slack(mip.nx, mip.ny)),
             bound=dr.opaque(mi.UInt32, iteration_bound(mip.nx, mip.ny, mip.top)))
 
 
@@ -99,8 +114,8 @@ def _safe_direction(d):
 
 def clip_to_grid(o, d, inv, k, tmin, tmax):
     """Parameter range ``[t_lo, t_hi]`` of the ray inside the grid's bounding box."""
-    lo = mi.Vector3f(0, 0, k.z_lo)
-    hi = mi.Vector3f(mi.Float(k.nx), mi.Float(k.ny), k.z_hi)
+    lo = mi.Vector3f(-k.slack, -k.slack, k.z_lo)
+    hi = mi.Vector3f(mi.Float(k.nx) + k.slack, mi.Float(k.ny) + k.slack, k.z_hi)
     t_a, t_b = (lo - o) * inv, (hi - o) * inv
     t_near, t_far = dr.minimum(t_a, t_b), dr.maximum(t_a, t_b)
     t_lo = dr.maximum(dr.max(t_near), tmin)
@@ -141,7 +156,8 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True):
     def run_leaf(s, s_exit, ix, iy, h00, h10, h01, h11):
         p = mi.Vector3f(dr.fma(d.x, s, o.x) - mi.Float(ix), dr.fma(d.y, s, o.y) - mi.Float(iy),
                         dr.fma(d.z, s, o.z))
-        found, s_leaf, u, v = leaf(p, d, h00, h10, h01, h11, s_min - s, s_end - s, s_exit - s)
+        found, s_leaf, u, v = leaf(p, d, h00, h10, h01, h11, s_min - s, s_end - s, s_exit - s,
+                                  k.slack)
         return found, s + s_leaf, u, v
 
     def no_leaf(s, s_exit, ix, iy, h00, h10, h01, h11):
@@ -154,8 +170,9 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True):
         size = mi.Int32(1) << level
         x0, y0 = ix << level, iy << level
         x1, y1 = dr.minimum(x0 + size, k.nx), dr.minimum(y0 + size, k.ny)
-        sx = (mi.Float(dr.select(step_x > 0, x1, x0)) - o.x) * inv.x
-        sy = (mi.Float(dr.select(step_y > 0, y1, y0)) - o.y) * inv.y
+        # Exit faces pushed out by the slack: rounding may only lengthen the stretch.
+        sx = (dr.select(step_x > 0, mi.Float(x1) + k.slack, mi.Float(x0) - k.slack) - o.x) * inv.x
+        sy = (dr.select(step_y > 0, mi.Float(y1) + k.slack, mi.Float(y0) - k.slack) - o.y) * inv.y
         s_exit = dr.maximum(dr.minimum(dr.minimum(sx, sy), s_end), s)
 
         at_leaf = level == 0

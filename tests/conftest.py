@@ -6,23 +6,13 @@ import drjit as dr
 
 import mi_heightfield  # noqa: F401  (selects the variant, registers the plugin)
 import mitsuba as mi
-from mi_heightfield import tensor
+from mi_heightfield import preview, tensor
 from mi_heightfield.tessellate import tessellate
 
 
 def camera_rays(origin, target, width, height=None, fov=45.0):
     """Primary rays through pixel centres of a perspective camera (z up)."""
-    height = width if height is None else height
-    sensor = mi.load_dict({
-        'type': 'perspective', 'fov': fov,
-        'to_world': mi.ScalarTransform4f().look_at(origin=origin, target=target, up=[0, 0, 1]),
-        'film': {'type': 'hdrfilm', 'width': width, 'height': height}})
-    index = dr.arange(mi.UInt32, width * height)
-    row = index // width
-    pixel = mi.Point2f(mi.Float(index - row * width) + 0.5, mi.Float(row) + 0.5)
-    ray, _ = sensor.sample_ray(0, 0.5, pixel / mi.ScalarVector2f(width, height), mi.Point2f(0.5))
-    dr.make_opaque(ray)
-    return ray
+    return preview.camera_rays(preview.perspective_sensor(origin, target, width, height, fov))
 
 
 def heightfield(heights, **params):

@@ -49,8 +49,12 @@ def test_surface_interaction_matches_embree_mesh():
     embree = mesh_scene(heights, 1.0, to_world).ray_intersect(ray)
     hit = np.isfinite(ours.t.numpy()) & np.isfinite(embree.t.numpy())
     assert hit.mean() > 0.5
-    for field, tolerance in [('p', 2e-5), ('n', 1e-5), ('uv', 1e-5), ('dp_du', 1e-4),
-                             ('dp_dv', 1e-4), ('wi', 1e-4)]:
-        difference = np.abs(np.array(getattr(ours, field)) - np.array(getattr(embree, field)))
-        assert difference.T[hit].max() < tolerance, field
+    def difference(field):
+        return np.abs(np.array(getattr(ours, field)) - np.array(getattr(embree, field))).T[hit].max(1)
+    for field, tolerance in [('p', 2e-5), ('uv', 1e-5)]:
+        assert difference(field).max() < tolerance, field
+    # Normals and tangents jump across cell edges: a hit on an edge (to float32
+    # precision) may take either side's, so allow 1 in 1000 to differ.
+    for field, tolerance in [('n', 1e-5), ('dp_du', 1e-4), ('dp_dv', 1e-4), ('wi', 1e-4)]:
+        assert (difference(field) > tolerance).mean() < 1e-3, field
     assert ours.bsdf().numpy()[np.flatnonzero(hit)[0]] is not None
