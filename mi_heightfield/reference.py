@@ -103,8 +103,9 @@ def intersect(heights, origins, directions, tmax=np.inf, leaf='bilinear', chunk=
         p = o[rays, None, :] - corner[None]
         dd = np.broadcast_to(d[rays, None, :], p.shape)
         for s in roots_of(p, dd, h00, h10, h01, h11):
-            u, v = p[..., 0] + s * dd[..., 0], p[..., 1] + s * dd[..., 1]
-            ok = _inside(u, v) & (s >= 0) & (s <= tmax[rays, None])
+            with np.errstate(invalid='ignore'):  # inf * 0 for rays along an axis: no root
+                u, v = p[..., 0] + s * dd[..., 0], p[..., 1] + s * dd[..., 1]
+                ok = _inside(u, v) & (s >= 0) & (s <= tmax[rays, None])
             s = np.where(ok, s, np.inf)
             cell = np.argmin(s, axis=1)
             rows = np.arange(len(cell))
