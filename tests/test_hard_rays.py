@@ -63,7 +63,8 @@ def test_no_leaks_on_grid_lines_vertices_and_border(leaf):
         # The in-cell slack (~2e-5 cells) may turn a ray that skims a convex vertex by
         # less than that into a hit there: allowed on at most 1 in 2000 of these rays.
         both = hit_ref & np.isfinite(t)
-        wrong = (~hit_ref & np.isfinite(t)) | (both & (np.abs(t - np.where(both, t_ref, t)) > 1e-5))
+        error = np.abs(np.where(both, t, 0) - np.where(both, t_ref, 0))
+        wrong = (~hit_ref & np.isfinite(t)) | (error > 1e-5)
         assert wrong.mean() <= 5e-4, f"{name}: {wrong.sum()} rays disagree"
 
 
