@@ -27,6 +27,7 @@ with Dr.Jit kernels whose sizes are the same for the same grid, so neither the b
 kernels nor the traversal kernel (which reads every size as an opaque value) recompile.
 """
 
+import numpy as np
 import drjit as dr
 import mitsuba as mi
 
@@ -132,7 +133,6 @@ class MaxMipmap:
 
     def level(self, index):
         """Level ``index`` as a NumPy array of shape ``(height, width)`` (for tests, tools)."""
-        import numpy as np
         width, height = self.shapes[index]
         if index == 0:
             h = self.heights.numpy().reshape(self.rows, self.cols)

@@ -185,7 +185,6 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True):
         found, s_leaf, u, v = dr.if_stmt(
             args=(s, s_exit, ix, iy, h00, h10, h01, h11), cond=overlap & at_leaf,
             true_fn=run_leaf, false_fn=no_leaf, label='heightfield_leaf')
-        found &= overlap & at_leaf
         hit |= found
         s_hit = dr.select(found, s_leaf, s_hit)
         hx, hy = dr.select(found, ix, hx), dr.select(found, iy, hy)
