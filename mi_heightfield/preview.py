@@ -44,7 +44,8 @@ def camera_rays(sensor):
 def render_preview(shape, sensor, sun=(0.4, -0.5, 0.75), albedo=(0.62, 0.58, 0.5)):
     """Trace ``shape`` from ``sensor`` and shade it (see the module docstring)."""
     ray = camera_rays(sensor)
-    dr.eval(shape.trace(ray).t)  # compile, and warm the caches
+    warm_up = shape.trace(ray)  # compiles the kernel, warms the caches, counts iterations
+    dr.eval(warm_up.t, warm_up.iterations)
     start = time.perf_counter()
     pi = shape.ray_intersect_preliminary(ray)
     dr.eval(pi.t)
@@ -59,7 +60,7 @@ def render_preview(shape, sensor, sun=(0.4, -0.5, 0.75), albedo=(0.62, 0.58, 0.5
     sky = np.array([0.55, 0.7, 0.9])
     shade = np.where(hit.numpy(), shade.numpy(), np.nan).reshape(height, width, 1)
     image = np.where(np.isnan(shade), sky, shade * np.array(albedo))
-    iterations = shape.trace(ray).iterations.numpy().reshape(height, width)
+    iterations = warm_up.iterations.numpy().reshape(height, width)
     return Preview(image=image.astype(np.float32), depth=pi.t.numpy().reshape(height, width),
                    trace_seconds=seconds, iterations=iterations)
 

@@ -28,7 +28,11 @@ def mipmap_levels(heights):
 
 
 def grid_from_world(rows, cols, scale=1.0, to_world=None):
-    """The 4x4 float64 matrix taking world-space points to grid space."""
+    """The 4x4 float64 matrix taking world-space points to grid space.
+
+    Restated from the documented convention rather than imported from the shape, so
+    that a slip in the shape's own transform shows up in the tests.
+    """
     nx, ny = cols - 1, rows - 1
     grid_from_object = np.diag([nx / 2, ny / 2, 1 / scale, 1.0])
     grid_from_object[:2, 3] = [nx / 2, ny / 2]
