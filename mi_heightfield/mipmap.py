@@ -14,6 +14,8 @@ What is stored, and why:
 * ``heights``: the samples themselves, float32, row-major (``rows * cols`` values).
 * ``maxima``: the maxima of levels ``1 .. K`` one after the other, float32, level ``L``
   row-major at ``offsets[L]``.
+* ``minima`` (only after :meth:`MaxMipmap.enable_minima`): the minima, same layout, for
+  rays that travel below the surface.
 
 The level-0 maxima (one per cell) are *not* stored: the traversal fetches a cell's four
 corner heights anyway to intersect the patch, and their maximum is the cell's bound.
@@ -50,18 +52,18 @@ def _node_coordinates(width, height):
     return index - j * width, j
 
 
-def _max_over(source, source_width, xs, ys):
-    """Maximum of ``source[y * source_width + x]`` over all pairs of ``xs`` and ``ys``."""
+def _reduce_over(reduce, source, source_width, xs, ys):
+    """``reduce`` (max or min) of ``source[y * source_width + x]`` over all ``xs`` x ``ys``."""
     result = None
     for y in ys:
         for x in xs:
             value = dr.gather(mi.Float, source, y * source_width + x)
-            result = value if result is None else dr.maximum(result, value)
+            result = value if result is None else reduce(result, value)
     return result
 
 
 class MaxMipmap:
-    """Maximum mipmap over a ``rows x cols`` height grid held in Dr.Jit arrays.
+    """Maximum (and on demand minimum) mipmap over a ``rows x cols`` height grid.
 
     ``heights`` is a flat ``mi.Float`` of ``rows * cols`` finite samples (row-major,
     validated by the caller, see :mod:`mi_heightfield.heightmap`).
@@ -80,7 +82,6 @@ class MaxMipmap:
             offsets.append(total)
         # offsets[L] is where level L starts in `maxima` (levels 1..K; entry 0 is unused).
         self.level_offsets = offsets[:self.top + 1]
-        self.maxima_count = total
         self.offsets = mi.UInt32(self.level_offsets)
         self.update(heights)
 
@@ -92,12 +93,26 @@ class MaxMipmap:
                              f"samples, got {dr.width(heights)}")
         self.heights = heights
         dr.eval(self.heights)
-        self.maxima = self._build_maxima()
+        self.maxima = self._build_levels(dr.maximum)
+        if self.minima is not None:
+            self.minima = self._build_levels(dr.minimum)
         # (lowest, highest) sample: the z extent of the field's bounding box.
         self.height_range = (float(dr.min(self.heights)[0]), float(dr.max(self.heights)[0]))
 
-    def _build_maxima(self):
-        """All levels >= 1 in one flat array (one small kernel per level)."""
+    minima = None
+
+    def enable_minima(self):
+        """Also build (and keep up to date) a minimum mipmap, in the same layout.
+
+        Only rays that travel *below* the surface (refraction into water, a camera under
+        it) need minimum bounds to skip empty space; reflective scenes never pay for them.
+        Doubles the levels' share of the memory: about 6.7 bytes per sample in total.
+        """
+        if self.minima is None:
+            self.minima = self._build_levels(dr.minimum)
+
+    def _build_levels(self, reduce):
+        """All levels >= 1 of the ``reduce`` (max or min) mipmap in one flat array."""
         if self.top == 0:
             return dr.zeros(mi.Float, 1)  # a single cell: nothing above level 0
         levels = []
@@ -106,7 +121,7 @@ class MaxMipmap:
         # Level-1 node (i, j) covers cells 2i..2i+1, i.e. samples 2i..2i+2 (clipped).
         xs = [dr.minimum(2 * i + k, self.nx) for k in range(3)]
         ys = [dr.minimum(2 * j + k, self.ny) for k in range(3)]
-        level = _max_over(self.heights, self.cols, xs, ys)
+        level = _reduce_over(reduce, self.heights, self.cols, xs, ys)
         dr.eval(level)
         levels.append(level)
         for below in range(1, self.top):
@@ -115,27 +130,30 @@ class MaxMipmap:
             i, j = _node_coordinates(width, height)
             xs = [2 * i, dr.minimum(2 * i + 1, below_width - 1)]
             ys = [2 * j, dr.minimum(2 * j + 1, below_height - 1)]
-            level = _max_over(levels[-1], below_width, xs, ys)
+            level = _reduce_over(reduce, levels[-1], below_width, xs, ys)
             dr.eval(level)
             levels.append(level)
-        maxima = dr.concat(levels) if len(levels) > 1 else levels[0]
-        dr.eval(maxima)
-        return maxima
+        result = dr.concat(levels) if len(levels) > 1 else levels[0]
+        dr.eval(result)
+        return result
 
     @property
     def nbytes(self):
         """Bytes held on the device: heights, all stored levels and the offset table."""
-        return 4 * (self.rows * self.cols + dr.width(self.maxima) + len(self.level_offsets))
+        stored = dr.width(self.maxima) + (0 if self.minima is None else dr.width(self.minima))
+        return 4 * (self.rows * self.cols + stored + len(self.level_offsets))
 
     @property
     def bytes_per_sample(self):
         return self.nbytes / (self.rows * self.cols)
 
-    def level(self, index):
-        """Level ``index`` as a NumPy array of shape ``(height, width)`` (for tests, tools)."""
+    def level(self, index, minimum=False):
+        """Level ``index`` of the max (or min) mipmap as a NumPy ``(height, width)`` array."""
         width, height = self.shapes[index]
         if index == 0:
             h = self.heights.numpy().reshape(self.rows, self.cols)
-            return np.maximum.reduce([h[:-1, :-1], h[:-1, 1:], h[1:, :-1], h[1:, 1:]])
+            reduce = np.minimum if minimum else np.maximum
+            return reduce.reduce([h[:-1, :-1], h[:-1, 1:], h[1:, :-1], h[1:, 1:]])
         start = self.level_offsets[index]
-        return self.maxima.numpy()[start:start + width * height].reshape(height, width)
+        levels = self.minima if minimum else self.maxima
+        return levels.numpy()[start:start + width * height].reshape(height, width)

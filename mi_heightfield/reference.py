@@ -13,16 +13,18 @@ import numpy as np
 REFERENCE_SLACK = 1e-9
 
 
-def mipmap_levels(heights):
-    """Every level of the maximum mipmap, level 0 (cell maxima) first."""
+def mipmap_levels(heights, minimum=False):
+    """Every level of the maximum (or minimum) mipmap, level 0 (per cell) first."""
     h = np.asarray(heights, dtype=np.float64)
-    level = np.maximum.reduce([h[:-1, :-1], h[:-1, 1:], h[1:, :-1], h[1:, 1:]])
+    reduce, pad = (np.minimum, np.inf) if minimum else (np.maximum, -np.inf)
+    level = reduce.reduce([h[:-1, :-1], h[:-1, 1:], h[1:, :-1], h[1:, 1:]])
     levels = [level]
     while level.shape != (1, 1):
         rows, cols = level.shape
-        padded = np.full((rows + rows % 2, cols + cols % 2), -np.inf)
+        padded = np.full((rows + rows % 2, cols + cols % 2), pad)
         padded[:rows, :cols] = level
-        level = padded.reshape(padded.shape[0] // 2, 2, padded.shape[1] // 2, 2).max(axis=(1, 3))
+        blocks = padded.reshape(padded.shape[0] // 2, 2, padded.shape[1] // 2, 2)
+        level = reduce.reduce(reduce.reduce(blocks, axis=3), axis=1)
         levels.append(level)
     return levels
 

@@ -34,6 +34,13 @@
    * - ``search_linear_steps``, ``search_binary_steps``
      - integer
      - Steps of the ``search`` leaf (default 8 and 4).
+   * - ``normals``
+     - string
+     - Shading normals: ``'smooth'`` (default; vertex normals from central differences
+       of the heights, interpolated bilinearly) or ``'flat'`` (the geometric normal).
+   * - ``flip_normals``
+     - boolean
+     - Make the normals point to ``-z`` in object space instead of ``+z``. Default: false.
    * - (nested) ``bsdf``
      - BSDF
      - The surface's BSDF. Default: diffuse.
@@ -49,6 +56,12 @@ Mitsuba 3.9.1 cannot subclass ``mi.Shape`` from Python, so the plugin is a ``mi.
 whose only triangle is degenerate (invisible to Embree, but spanning the field's bounding
 box so the scene's bounds are right). It offers ``ray_intersect_preliminary`` and
 ``ray_test`` with the signatures of ``mi.Shape``; the package's integrators call them.
+
+``mi.traverse`` exposes ``data`` (the heights as a ``mi.TensorXf``), ``scale`` and
+``to_world`` (and the BSDF's parameters). Changing them and calling ``params.update()``
+validates the new values and rebuilds the mipmap in place (a few milliseconds, the
+traversal kernel is not recompiled for the same grid size); a rejected update raises and
+leaves the previous field in place.
 """
 
 import numpy as np
@@ -57,12 +70,13 @@ import mitsuba as mi
 
 from . import heightmap, leaf as leaves
 from .mipmap import MaxMipmap
-from .surface import object_geometry
+from .surface import object_geometry, smooth_normal
 from .traversal import traverse
 
 PLUGIN_NAME = 'heightfield'
 PARAMETERS = ('filename', 'data', 'channel', 'nodata', 'nodata_fill', 'scale', 'to_world',
-              'leaf', 'search_linear_steps', 'search_binary_steps')
+              'leaf', 'search_linear_steps', 'search_binary_steps', 'normals', 'flip_normals')
+NORMALS = ('smooth', 'flat')
 
 
 class HeightFieldError(ValueError):
@@ -86,28 +100,57 @@ def _read_heights(props):
 
 def _check_parameters(props):
     for key in props.keys():
+        if isinstance(props[key], mi.Emitter):
+            raise HeightFieldError(
+                "heightfield: a nested emitter (area light) is not supported on a height field; "
+                "light the field with another shape's area light or an environment emitter")
         if key not in PARAMETERS and not isinstance(props[key], mi.BSDF):
             raise HeightFieldError(
                 f"heightfield: unknown parameter '{key}'; the parameters are "
                 f"{', '.join(PARAMETERS)} and a nested bsdf")
 
 
+def _checked_choice(name, value, choices):
+    if value not in choices:
+        raise HeightFieldError(f"heightfield: unknown {name} '{value}'; use one of "
+                               f"{', '.join(choices)}")
+    return value
+
+
+def _checked_scale(value):
+    scale = float(value)
+    if not np.isfinite(scale) or scale == 0:
+        raise HeightFieldError(f"heightfield: 'scale' must be finite and non-zero, got "
+                               f"{scale} (a zero scale would flatten the field; use a "
+                               f"tiny value such as 1e-6 for an almost flat one)")
+    return scale
+
+
+def _checked_data(data):
+    """Validate a ``data`` tensor given through ``mi.traverse`` (kept on the device)."""
+    shape = tuple(data.shape)
+    if len(shape) != 2 or min(shape) < heightmap.MIN_SAMPLES:
+        raise HeightFieldError(f"heightfield: 'data' must be a 2-D tensor of at least 2x2 "
+                               f"heights, got shape {shape}")
+    if not dr.all(dr.isfinite(data.array))[0]:
+        raise HeightFieldError("heightfield: 'data' contains NaN or Inf heights; fill them "
+                               "first (mi_heightfield.heightmap.as_height_grid(..., "
+                               "nodata_fill='nearest'))")
+    return shape
+
+
 def leaf_intersector(name, linear_steps=8, binary_steps=4):
     """The leaf function called ``name`` (see :mod:`mi_heightfield.leaf`)."""
+    _checked_choice('leaf', name, leaves.LEAVES)
     if name == 'bilinear':
         return leaves.intersect_bilinear
     if name == 'triangles':
         return leaves.intersect_triangles
-    if name == 'search':
+    try:
         return leaves.search_intersector(linear_steps, binary_steps)
-    raise HeightFieldError(f"heightfield: unknown leaf '{name}'; use one of "
-                           f"{', '.join(leaves.LEAVES)}")
-
-
-def _transform64(transform):
-    """Any Mitsuba scalar transform (or 4x4 matrix) as a double-precision transform."""
-    matrix = getattr(transform, 'matrix', transform)
-    return mi.ScalarTransform4d(np.array(matrix, dtype=np.float64))
+    except ValueError as error:
+        raise HeightFieldError(f"heightfield: 'search_linear_steps' must be >= 1 and "
+                               f"'search_binary_steps' >= 0 ({error})") from None
 
 
 class HeightField(mi.Mesh):
@@ -116,49 +159,108 @@ class HeightField(mi.Mesh):
     def __init__(self, props):
         _check_parameters(props)
         heights = _read_heights(props)
-        self.scale = float(props.get('scale', 1.0))
-        if not np.isfinite(self.scale) or self.scale == 0:
-            raise HeightFieldError(f"heightfield: 'scale' must be finite and non-zero, got "
-                                   f"{self.scale} (a zero scale would flatten the field; use a "
-                                   f"tiny value such as 1e-6 for an almost flat one)")
+        self.scale = mi.Float(_checked_scale(props.get('scale', 1.0)))
         self.leaf = props.get('leaf', 'bilinear')
-        steps = (int(props.get('search_linear_steps', 8)), int(props.get('search_binary_steps', 4)))
-        try:
-            self._intersect_leaf = leaf_intersector(self.leaf, *steps)
-        except ValueError as error:
-            raise HeightFieldError(f"heightfield: 'search_linear_steps' must be >= 1 and "
-                                   f"'search_binary_steps' >= 0 ({error})") from None
-        self.to_world = _transform64(props.get('to_world', mi.ScalarTransform4f()))
+        self._intersect_leaf = leaf_intersector(
+            self.leaf, int(props.get('search_linear_steps', 8)),
+            int(props.get('search_binary_steps', 4)))
+        self.normals = _checked_choice('normals', props.get('normals', 'smooth'), NORMALS)
+        self.flip_normals = bool(props.get('flip_normals', False))
+        matrix = np.array(props.get('to_world', mi.ScalarTransform4f()).matrix, dtype=np.float64)
+        self.to_world = mi.ScalarTransform4f(matrix.astype(np.float32))
         super().__init__(props.id() or PLUGIN_NAME, 3, 1, props)
-        self.mipmap = MaxMipmap(mi.Float(heights.ravel()), *heights.shape)
-        self._update_geometry()
+        self.data = mi.TensorXf(heights)
+        self.mipmap = MaxMipmap(self.data.array, *heights.shape)
+        self.below = False
+        self._commit(matrix)
 
-    # -- geometry ---------------------------------------------------------------------
+    # -- parameters and updates ---------------------------------------------------------
 
-    def _update_geometry(self):
-        """Recompute the grid transform and the degenerate triangle spanning the bbox."""
+    _mesh_buffers = False
+
+    def traverse(self, callback):
+        if self._mesh_buffers:
+            super().traverse(callback)
+            return
+        callback.put('data', self.data, mi.ParamFlags.NonDifferentiable)
+        callback.put('scale', self.scale, mi.ParamFlags.NonDifferentiable)
+        callback.put('to_world', self.to_world, mi.ParamFlags.NonDifferentiable)
+        callback.put('bsdf', self.bsdf(), mi.ParamFlags.Differentiable)
+
+    def parameters_changed(self, keys=()):
+        """Validate and apply new ``data`` / ``scale`` / ``to_world``; roll back on error."""
+        if 'vertex_positions' in keys:  # the bounding-box triangle (see _set_bbox_triangle)
+            super().parameters_changed(keys)
+            return
+        data, scale, to_world = self._committed
+        try:
+            shape = _checked_data(self.data)
+            _checked_scale(self.scale[0])
+            matrix = np.array(self.to_world.matrix, dtype=np.float64)
+            if not np.isfinite(matrix).all() or abs(np.linalg.det(matrix[:3, :3])) < 1e-30:
+                raise HeightFieldError("heightfield: 'to_world' must be finite and invertible")
+        except (HeightFieldError, ValueError):
+            self.data, self.scale, self.to_world = data, scale, to_world
+            raise
+        if shape == (self.mipmap.rows, self.mipmap.cols):
+            self.mipmap.update(self.data.array)
+        else:
+            keep_minima = self.mipmap.minima is not None
+            self.mipmap = MaxMipmap(self.data.array, *shape)
+            if keep_minima:
+                self.mipmap.enable_minima()
+        self._commit(matrix)
+
+    def _commit(self, to_world):
+        """Derive everything the kernels read from the current parameters."""
         mip = self.mipmap
-        to_world = np.array(self.to_world.matrix)
-        grid_from_object = np.diag([mip.nx / 2, mip.ny / 2, 1 / self.scale, 1.0])
+        scale = float(self.scale[0])
+        grid_from_object = np.diag([mip.nx / 2, mip.ny / 2, 1 / scale, 1.0])
         grid_from_object[:2, 3] = [mip.nx / 2, mip.ny / 2]
+        self._to_world64 = to_world
         self._grid_from_world = dr.opaque(
             mi.Transform4f(grid_from_object @ np.linalg.inv(to_world)))
         self._to_world = dr.opaque(mi.Transform4f(to_world))
-        box = self.bbox()
-        params = mi.traverse(self)
+        self._scale = dr.opaque(mi.Float, scale)
+        # Geometric normals are cross(dp_du, dp_dv), which a mirroring to_world flips;
+        # shading normals (transformed by the inverse transpose) must follow them.
+        self._normal_sign = (-1.0 if self.flip_normals else 1.0) * np.sign(
+            np.linalg.det(to_world[:3, :3]))
+        self._committed = (self.data, self.scale, self.to_world)
+        self._set_bbox_triangle(self.bbox())
+
+    def _set_bbox_triangle(self, box):
+        """Make the single (degenerate) triangle span ``box``: right scene bounds, no hits."""
+        self._mesh_buffers = True  # let mi.traverse see the mesh's own buffers, once
+        try:
+            params = mi.traverse(self)
+        finally:
+            self._mesh_buffers = False
         params['vertex_positions'] = mi.Float(np.array([box.min, box.max, box.max]).ravel())
         params['faces'] = mi.UInt32([0, 1, 2])
         params.update()
 
+    def rays_from_below(self):
+        """Build minimum bounds, so rays under the surface skip empty space too.
+
+        Called by the scene analysis when rays can travel below the field (a transmissive
+        BSDF on it, a sensor or emitter under it); reflective scenes never pay for it.
+        """
+        self.mipmap.enable_minima()
+        self.below = True
+
+    # -- geometry ---------------------------------------------------------------------
+
     def object_bbox(self):
         """Object-space bounds: ``[-1, 1]^2`` by the scaled height range."""
-        lo, hi = sorted(self.scale * h for h in self.mipmap.height_range)
+        lo, hi = sorted(float(self.scale[0]) * h for h in self.mipmap.height_range)
         return mi.ScalarBoundingBox3f([-1, -1, lo], [1, 1, hi])
 
     def bbox(self):
         box, local = mi.ScalarBoundingBox3f(), self.object_bbox()
         for corner in range(8):
-            box.expand(mi.ScalarPoint3f(self.to_world @ mi.ScalarPoint3d(local.corner(corner))))
+            corner = np.append(np.array(local.corner(corner), dtype=np.float64), 1.0)
+            box.expand(mi.ScalarPoint3f((self._to_world64 @ corner)[:3]))
         return box
 
     # -- ray queries (signatures of mi.Shape) -------------------------------------------
@@ -167,7 +269,8 @@ class HeightField(mi.Mesh):
         """Traverse the field with world-space ``ray``: a :class:`TraversalResult`."""
         o = self._grid_from_world @ mi.Point3f(ray.o)
         d = self._grid_from_world @ mi.Vector3f(ray.d)
-        return traverse(self.mipmap, self._intersect_leaf, o, d, 0.0, ray.maxt, active)
+        return traverse(self.mipmap, self._intersect_leaf, o, d, 0.0, ray.maxt, active,
+                        below=self.below)
 
     def ray_intersect_preliminary(self, ray, coherent=False, active=True):
         result = self.trace(ray, active)
@@ -195,16 +298,23 @@ class HeightField(mi.Mesh):
         nx = self.mipmap.nx
         iy = pi.prim_index // nx
         ix = pi.prim_index - iy * nx
-        p, dp_du, dp_dv, uv = object_geometry(self.mipmap, self.leaf, self.scale, ix, iy,
-                                              pi.prim_uv.x, pi.prim_uv.y, active)
+        u, v = pi.prim_uv.x, pi.prim_uv.y
+        p, dp_du, dp_dv, uv = object_geometry(self.mipmap, self.leaf, self._scale, ix, iy, u, v,
+                                              active)
         si = dr.zeros(mi.SurfaceInteraction3f, dr.width(pi.t))
         si.t = dr.select(active, pi.t, dr.inf)
         si.p = self._to_world @ p
         si.dp_du, si.dp_dv = self._to_world @ dp_du, self._to_world @ dp_dv
         si.n = dr.normalize(dr.cross(si.dp_du, si.dp_dv))
+        if self.flip_normals:
+            si.n = -si.n
+        shading = si.n
+        if self.normals == 'smooth':
+            n_object = smooth_normal(self.mipmap, self._scale, ix, iy, u, v, active)
+            shading = self._normal_sign * dr.normalize(self._to_world @ mi.Normal3f(n_object))
         # Shading frame as on Mitsuba's meshes: tangent s along dp_du (Gram-Schmidt).
-        tangent = dr.normalize(dr.fma(-si.n, dr.dot(si.n, si.dp_du), si.dp_du))
-        si.sh_frame = mi.Frame3f(tangent, dr.cross(si.n, tangent), si.n)
+        tangent = dr.normalize(dr.fma(-shading, dr.dot(shading, si.dp_du), si.dp_du))
+        si.sh_frame = mi.Frame3f(tangent, dr.cross(shading, tangent), shading)
         si.uv = uv
         si.wi = dr.select(active, si.to_local(-ray.d), -ray.d)
         si.shape = dr.select(active, mi.ShapePtr(self), dr.zeros(mi.ShapePtr))
@@ -213,9 +323,26 @@ class HeightField(mi.Mesh):
         si.wavelengths = ray.wavelengths
         return si
 
+    def surface_area(self):
+        """World-space area of the two triangles of every cell (the bilinear patches' area
+        to second order in the cell size), summed on the device."""
+        mip = self.mipmap
+        cell = dr.arange(mi.UInt32, mip.nx * mip.ny)
+        iy = cell // mip.nx
+        ix = cell - iy * mip.nx
+
+        def corner(dx, dy):
+            gx, gy = mi.Float(ix + dx), mi.Float(iy + dy)
+            h = dr.gather(mi.Float, mip.heights, (iy + dy) * mip.cols + ix + dx)
+            return self._to_world @ mi.Point3f(2 * gx / mip.nx - 1, 2 * gy / mip.ny - 1,
+                                               self._scale * h)
+        p00, p10, p01, p11 = corner(0, 0), corner(1, 0), corner(0, 1), corner(1, 1)
+        area = (dr.norm(dr.cross(p10 - p00, p11 - p00)) + dr.norm(dr.cross(p11 - p00, p01 - p00)))
+        return float(dr.sum(0.5 * area)[0])
+
     def to_string(self):
         mip = self.mipmap
-        return (f"HeightField[{mip.rows}x{mip.cols} samples, scale={self.scale}, "
+        return (f"HeightField[{mip.rows}x{mip.cols} samples, scale={float(self.scale[0])}, "
                 f"leaf='{self.leaf}', {mip.bytes_per_sample:.2f} bytes/sample]")
 
 

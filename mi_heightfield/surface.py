@@ -44,3 +44,32 @@ def object_geometry(mip, leaf, scale, ix, iy, u, v, active=True):
     dp_du = mi.Vector3f(2, 0, scale * slope_u * mip.nx)
     dp_dv = mi.Vector3f(0, 2, scale * slope_v * mip.ny)
     return p, dp_du, dp_dv, uv
+
+
+def _sample(mip, r, c, active):
+    return dr.gather(mi.Float, mip.heights, mi.UInt32(r) * mip.cols + mi.UInt32(c), active)
+
+
+def vertex_normal(mip, scale, r, c, active=True):
+    """Object-space unit normal at sample ``(r, c)`` from central differences of heights.
+
+    One-sided differences at the border. ``(-scale dh/dgx nx / 2, -scale dh/dgy ny / 2, 1)``
+    is the cross product of the surface's grid-space tangents, scaled to have z = 1.
+    """
+    c0, c1 = dr.maximum(c - 1, 0), dr.minimum(c + 1, mip.nx)
+    r0, r1 = dr.maximum(r - 1, 0), dr.minimum(r + 1, mip.ny)
+    slope_x = (_sample(mip, r, c1, active) - _sample(mip, r, c0, active)) / mi.Float(c1 - c0)
+    slope_y = (_sample(mip, r1, c, active) - _sample(mip, r0, c, active)) / mi.Float(r1 - r0)
+    return dr.normalize(mi.Vector3f(-scale * slope_x * (mip.nx / 2),
+                                    -scale * slope_y * (mip.ny / 2), 1))
+
+
+def smooth_normal(mip, scale, ix, iy, u, v, active=True):
+    """Object-space shading normal: the corners' vertex normals interpolated bilinearly."""
+    ix, iy = mi.Int32(ix), mi.Int32(iy)
+    u, v = dr.clip(u, 0, 1), dr.clip(v, 0, 1)
+    n00 = vertex_normal(mip, scale, iy, ix, active)
+    n10 = vertex_normal(mip, scale, iy, ix + 1, active)
+    n01 = vertex_normal(mip, scale, iy + 1, ix, active)
+    n11 = vertex_normal(mip, scale, iy + 1, ix + 1, active)
+    return dr.normalize(dr.lerp(dr.lerp(n00, n10, u), dr.lerp(n01, n11, u), v))

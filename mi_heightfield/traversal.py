@@ -123,13 +123,19 @@ def clip_to_grid(o, d, inv, k, tmin, tmax):
     return t_lo, t_hi
 
 
-def traverse(mip, leaf, o, d, tmin, tmax, active=True):
+def traverse(mip, leaf, o, d, tmin, tmax, active=True, below=False):
     """Nearest hit of grid-space rays ``o + t d``, ``tmin <= t <= tmax``, with the field.
 
     ``leaf`` is one of the intersectors of :mod:`mi_heightfield.leaf`. The traversal
     visits cells front to back, so the first hit found is the nearest one and the lane
     stops there: the same call serves closest-hit queries and shadow tests.
+
+    With ``below=True`` (the mipmap must have minima) a node is also skipped when the ray
+    passes entirely *under* its minimum, so rays travelling below the surface skip empty
+    space as well. Without it such rays are still exact, but refine into every cell.
     """
+    if below and mip.minima is None:
+        raise ValueError("traverse(below=True) needs the mipmap's minima: call enable_minima()")
     k = GridConstants.of(mip)
     d_safe = _safe_direction(d)
     inv = dr.rcp(d_safe)
@@ -148,10 +154,9 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True):
     def level_width(level, n):
         return (n + (mi.Int32(1) << level) - 1) >> level
 
-    def node_maximum(level, ix, iy, on):
+    def node_index(level, ix, iy, on):
         index = dr.gather(mi.UInt32, mip.offsets, mi.UInt32(level), on)
-        index += mi.UInt32(iy * level_width(level, k.nx) + ix)
-        return dr.gather(mi.Float, mip.maxima, index, on)
+        return index + mi.UInt32(iy * level_width(level, k.nx) + ix)
 
     def run_leaf(s, s_exit, ix, iy, h00, h10, h01, h11):
         p = mi.Vector3f(dr.fma(d.x, s, o.x) - mi.Float(ix), dr.fma(d.y, s, o.y) - mi.Float(iy),
@@ -177,10 +182,21 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True):
 
         at_leaf = level == 0
         h00, h10, h01, h11 = cell_corners(mip.heights, k.cols, ix, iy, on & at_leaf)
+        index = node_index(level, ix, iy, on & ~at_leaf)
         top = dr.select(at_leaf, dr.maximum(dr.maximum(h00, h10), dr.maximum(h01, h11)),
-                        node_maximum(level, ix, iy, on & ~at_leaf))
+                        dr.gather(mi.Float, mip.maxima, index, on & ~at_leaf))
         z_low = dr.fma(d.z, dr.select(descending, s_exit, s), o.z)
         overlap = on & (z_low <= top + k.tolerance)
+        z_now = dr.fma(d.z, s, o.z)
+        # Where the ray enters the node's [bottom, top] slab (it may start above or below).
+        s_sink = dr.select(descending & (z_now > top), (top - o.z) * inv.z, s)
+        if below:
+            bottom = dr.select(at_leaf, dr.minimum(dr.minimum(h00, h10), dr.minimum(h01, h11)),
+                               dr.gather(mi.Float, mip.minima, index, on & ~at_leaf))
+            z_high = dr.fma(d.z, dr.select(descending, s, s_exit), o.z)
+            overlap &= z_high >= bottom - k.tolerance
+            s_sink = dr.select(~descending & (z_now < bottom), (bottom - o.z) * inv.z, s_sink)
+        s_sink = dr.minimum(dr.maximum(s_sink, s), s_exit)
 
         found, s_leaf, u, v = dr.if_stmt(
             args=(s, s_exit, ix, iy, h00, h10, h01, h11), cond=overlap & at_leaf,
@@ -190,11 +206,8 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True):
         hx, hy = dr.select(found, ix, hx), dr.select(found, iy, hy)
         hu, hv = dr.select(found, u, hu), dr.select(found, v, hv)
 
-        # Refine: enter the child holding the point where the ray sinks below `top`.
+        # Refine: enter the child holding the point where the ray enters the slab.
         refine = overlap & ~at_leaf
-        z_now = dr.fma(d.z, s, o.z)
-        s_sink = dr.select(descending & (z_now > top),
-                           dr.minimum(dr.maximum((top - o.z) * inv.z, s), s_exit), s)
         half = size >> 1
         child_level = level - 1
         inv_half = dr.rcp(mi.Float(half))

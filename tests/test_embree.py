@@ -43,7 +43,7 @@ def test_surface_interaction_matches_embree_mesh():
     import mitsuba as mi
     heights = fbm(33, 41, seed=2)
     to_world = mi.ScalarTransform4f().rotate([0, 0, 1], 20).scale([1, 2, 0.5])
-    shape = heightfield(heights, to_world=to_world, leaf='triangles')
+    shape = heightfield(heights, to_world=to_world, leaf='triangles', normals='flat')
     ray = camera_rays([1.5, -1.5, 1.0], [0, 0, 0], 128)
     ours = shape.compute_surface_interaction(ray, shape.ray_intersect_preliminary(ray))
     embree = mesh_scene(heights, 1.0, to_world).ray_intersect(ray)

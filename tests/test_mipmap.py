@@ -27,15 +27,22 @@ def test_every_level_matches_reference(shape):
     assert mip.top == top_level(shape[1] - 1, shape[0] - 1)
     for level, expected in enumerate(reference):
         np.testing.assert_array_equal(mip.level(level), expected.astype(np.float32))
+    assert mip.minima is None  # built only on demand
+    mip.enable_minima()
+    for level, expected in enumerate(mipmap_levels(heights, minimum=True)):
+        np.testing.assert_array_equal(mip.level(level, minimum=True), expected.astype(np.float32))
     assert mip.height_range == (float(heights.min()), float(heights.max()))
 
 
 def test_update_equals_fresh_build():
     first, second = fbm(77, 50, seed=1), fbm(77, 50, seed=2) * 3 - 1
     mip = build(first)
+    mip.enable_minima()
     mip.update(mi.Float(second.ravel()))
     fresh = build(second)
+    fresh.enable_minima()
     np.testing.assert_array_equal(mip.maxima.numpy(), fresh.maxima.numpy())
+    np.testing.assert_array_equal(mip.minima.numpy(), fresh.minima.numpy())
     np.testing.assert_array_equal(mip.heights.numpy(), fresh.heights.numpy())
     assert mip.height_range == fresh.height_range
     with pytest.raises(ValueError, match='77x50'):
