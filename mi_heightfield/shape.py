@@ -192,7 +192,6 @@ class HeightField(mi.Mesh):
         if 'vertex_positions' in keys:  # the bounding-box triangle (see _set_bbox_triangle)
             super().parameters_changed(keys)
             return
-        data, scale, to_world = self._committed
         try:
             shape = _checked_data(self.data)
             _checked_scale(self.scale[0])
@@ -200,7 +199,7 @@ class HeightField(mi.Mesh):
             if not np.isfinite(matrix).all() or abs(np.linalg.det(matrix[:3, :3])) < 1e-30:
                 raise HeightFieldError("heightfield: 'to_world' must be finite and invertible")
         except (HeightFieldError, ValueError):
-            self.data, self.scale, self.to_world = data, scale, to_world
+            self._roll_back()
             raise
         if shape == (self.mipmap.rows, self.mipmap.cols):
             self.mipmap.update(self.data.array)
@@ -224,10 +223,17 @@ class HeightField(mi.Mesh):
         self._scale = dr.opaque(mi.Float, scale)
         # Geometric normals are cross(dp_du, dp_dv), which a mirroring to_world flips;
         # shading normals (transformed by the inverse transpose) must follow them.
-        self._normal_sign = (-1.0 if self.flip_normals else 1.0) * np.sign(
-            np.linalg.det(to_world[:3, :3]))
-        self._committed = (self.data, self.scale, self.to_world)
+        self._normal_sign = (-1.0 if self.flip_normals else 1.0) * float(np.sign(
+            np.linalg.det(to_world[:3, :3])))
         self._set_bbox_triangle(self.bbox())
+
+    def _roll_back(self):
+        """Restore the parameters of the last accepted update (the mipmap still holds them;
+        ``mi.traverse`` may have changed the exposed objects in place)."""
+        mip = self.mipmap
+        self.data = mi.TensorXf(mip.heights, (mip.rows, mip.cols))
+        self.scale = mi.Float(float(self._scale[0]))
+        self.to_world = mi.ScalarTransform4f(self._to_world64.astype(np.float32))
 
     def _set_bbox_triangle(self, box):
         """Make the single (degenerate) triangle span ``box``: right scene bounds, no hits."""

@@ -1,0 +1,152 @@
+"""Dynamic fields through mi.traverse, minimum bounds, normals and area."""
+
+import numpy as np
+import pytest
+import drjit as dr
+
+import mitsuba as mi
+from mi_heightfield import tensor
+from mi_heightfield.terrain import fbm
+from mi_heightfield.tessellate import tessellate
+
+from conftest import camera_rays, heightfield, mesh_scene, random_rays
+
+
+def scene_with(field):
+    return mi.load_dict({'type': 'scene', 'field': field})
+
+
+def test_traverse_updates_heights_scale_and_transform():
+    first, second = fbm(40, 30, seed=1), fbm(40, 30, seed=2)
+    scene = scene_with(heightfield(first, leaf='triangles'))
+    (field,) = scene.shapes()
+    params = mi.traverse(scene)
+    assert {'field.data', 'field.scale', 'field.to_world'} <= set(params.keys())
+    to_world = mi.ScalarTransform4f().translate([0, 0, 0.2]).rotate([0, 0, 1], 15)
+    params['field.data'] = tensor(second)
+    params['field.scale'] = mi.Float(1.5)
+    params['field.to_world'] = to_world
+    params.update()
+    ray = camera_rays([1.5, -1.5, 1.2], [0, 0, 0], 128)
+    t = field.trace(ray).t.numpy()
+    t_mesh = mesh_scene(second, 1.5, to_world).ray_intersect_preliminary(ray).t.numpy()
+    assert np.isfinite(t_mesh).mean() > 0.3
+    assert (np.isfinite(t) != np.isfinite(t_mesh)).mean() < 1e-3
+    hit = np.isfinite(t) & np.isfinite(t_mesh)
+    np.testing.assert_allclose(t[hit], t_mesh[hit], rtol=1e-4)
+    np.testing.assert_allclose(scene.bbox().max, field.bbox().max, atol=1e-5)
+
+
+def test_update_to_another_grid_size():
+    scene = scene_with(heightfield(fbm(20, 20, seed=3)))
+    params = mi.traverse(scene)
+    params['field.data'] = tensor(fbm(33, 17, seed=4))
+    params.update()
+    (field,) = scene.shapes()
+    assert (field.mipmap.rows, field.mipmap.cols) == (33, 17)
+
+
+@pytest.mark.parametrize('key, value, message', [
+    ('field.data', np.full((5, 5), np.nan, np.float32), 'NaN or Inf'),
+    ('field.data', np.zeros((1, 5), np.float32), 'at least 2x2'),
+    ('field.scale', 0.0, "'scale' must be finite and non-zero"),
+])
+def test_rejected_update_keeps_the_previous_field(key, value, message):
+    heights = fbm(24, 24, seed=5)
+    scene = scene_with(heightfield(heights))
+    (field,) = scene.shapes()
+    ray = camera_rays([1.5, -1.5, 1.2], [0, 0, 0], 64)
+    before = field.trace(ray).t.numpy()
+    params = mi.traverse(scene)
+    params[key] = tensor(value) if isinstance(value, np.ndarray) else mi.Float(value)
+    with pytest.raises(Exception, match=message):
+        params.update()
+    np.testing.assert_array_equal(field.trace(ray).t.numpy(), before)
+    np.testing.assert_array_equal(field.data.numpy(), heights)
+
+
+@pytest.mark.parametrize('leaf', ['bilinear', 'triangles'])
+def test_minimum_bounds_speed_up_rays_below_and_change_nothing(leaf):
+    heights = fbm(129, 129, seed=6, amplitude=0.4)
+    rng = np.random.default_rng(7)
+    # Rays starting under the surface, heading up and sideways (as refracted rays do).
+    count = 20000
+    origin = np.stack([rng.uniform(-0.9, 0.9, count), rng.uniform(-0.9, 0.9, count),
+                       np.full(count, -0.05)], -1)
+    direction = np.stack([rng.normal(size=count), rng.normal(size=count),
+                          rng.uniform(0.05, 0.6, count)], -1)
+    direction /= np.linalg.norm(direction, axis=1)[:, None]
+    ray = mi.Ray3f(o=mi.Point3f(origin.T.astype(np.float32)),
+                   d=mi.Vector3f(direction.T.astype(np.float32)))
+    field = heightfield(heights, leaf=leaf)
+    plain = field.trace(ray)
+    field.rays_from_below()
+    bounded = field.trace(ray)
+    # Same hits; distances differ only by rounding (the leaf starts from another point).
+    np.testing.assert_array_equal(np.isfinite(plain.t.numpy()), np.isfinite(bounded.t.numpy()))
+    hit = np.isfinite(plain.t.numpy())
+    np.testing.assert_allclose(bounded.t.numpy()[hit], plain.t.numpy()[hit], rtol=1e-5)
+    assert bounded.iterations.numpy().mean() < 0.5 * plain.iterations.numpy().mean()
+    assert not bounded.exhausted.numpy().any()
+    # Reflective rays from above are unaffected.
+    above = camera_rays([1.5, -1.5, 1.2], [0, 0, 0], 64)
+    np.testing.assert_array_equal(heightfield(heights, leaf=leaf).trace(above).t.numpy(),
+                                  field.trace(above).t.numpy())
+
+
+def interaction(field, ray):
+    return field.compute_surface_interaction(ray, field.ray_intersect_preliminary(ray))
+
+
+def test_smooth_normals_are_continuous_and_exact_on_planes():
+    rng = np.random.default_rng(8)
+    gy, gx = np.mgrid[0:12, 0:15]
+    plane = (0.03 * gx - 0.02 * gy).astype(np.float32)
+    ray = random_rays(rng, plane, 1.0, mi.ScalarTransform4f(), 5000)
+    smooth = interaction(heightfield(plane, normals='smooth'), ray)
+    flat = interaction(heightfield(plane, normals='flat'), ray)
+    hit = np.isfinite(smooth.t.numpy())
+    assert hit.mean() > 0.2
+    np.testing.assert_allclose(np.array(smooth.sh_frame.n).T[hit], np.array(flat.n).T[hit],
+                               atol=1e-5)
+    # On curved terrain: unit length, close to the geometric normal, no jump at cell edges.
+    heights = fbm(30, 30, seed=9, amplitude=0.2)
+    field = heightfield(heights, normals='smooth')
+    ray = random_rays(rng, heights, 1.0, mi.ScalarTransform4f(), 20000)
+    si = interaction(field, ray)
+    hit = np.isfinite(si.t.numpy())
+    n_shading = np.array(si.sh_frame.n).T[hit]
+    np.testing.assert_allclose(np.linalg.norm(n_shading, axis=1), 1, atol=1e-5)
+    assert (np.sum(n_shading * np.array(si.n).T[hit], axis=1) > 0.5).all()
+    from mi_heightfield.surface import smooth_normal
+    ix, iy = mi.UInt32(np.arange(3, 20)), mi.UInt32(np.full(17, 11))
+    v = mi.Float(rng.uniform(0, 1, 17))
+    left = smooth_normal(field.mipmap, 1.0, ix, iy, mi.Float(1.0), v)
+    right = smooth_normal(field.mipmap, 1.0, ix + 1, iy, mi.Float(0.0), v)
+    np.testing.assert_allclose(np.array(left), np.array(right), atol=1e-6)
+
+
+def test_flip_normals_and_mirroring_transform():
+    heights = fbm(16, 16, seed=10)
+    ray = camera_rays([1.2, -1.2, 1.5], [0, 0, 0], 64)
+    up = interaction(heightfield(heights), ray)
+    down = interaction(heightfield(heights, flip_normals=True), ray)
+    hit = np.isfinite(up.t.numpy())
+    np.testing.assert_allclose(np.array(down.n).T[hit], -np.array(up.n).T[hit], atol=1e-6)
+    np.testing.assert_allclose(np.array(down.sh_frame.n).T[hit],
+                               -np.array(up.sh_frame.n).T[hit], atol=1e-6)
+    assert (np.array(up.n)[2][hit] > 0).all()
+    mirrored = interaction(heightfield(heights, to_world=mi.ScalarTransform4f().scale([-1, 1, 1])),
+                           ray)
+    both = np.isfinite(mirrored.t.numpy())
+    dots = np.sum(np.array(mirrored.n) * np.array(mirrored.sh_frame.n), axis=0)[both]
+    assert (dots > 0.5).all()
+
+
+def test_surface_area_matches_the_mesh():
+    heights = fbm(21, 34, seed=11)
+    to_world = mi.ScalarTransform4f().rotate([1, 0, 0], 30).scale([2, 1, 3])
+    field = heightfield(heights, scale=0.7, to_world=to_world)
+    mesh = tessellate(heights, 0.7, to_world)
+    assert field.surface_area() == pytest.approx(mesh.surface_area(), rel=1e-5)
+    assert dr.width(field.data.array) == heights.size
