@@ -7,7 +7,9 @@ the LLVM that Dr.Jit loaded, and registers the ``heightfield`` shape plugin.
 from .runtime import VARIANT  # noqa: F401  (first: variant and LLVM check)
 from .shape import HeightField, HeightFieldError, tensor, register
 from .heightmap import HeightMapError
+from . import integrators
 
 register()
+integrators.register()
 
 __all__ = ['HeightField', 'HeightFieldError', 'HeightMapError', 'tensor', 'VARIANT']

@@ -217,8 +217,8 @@ class HeightField(mi.Mesh):
         grid_from_object = np.diag([mip.nx / 2, mip.ny / 2, 1 / scale, 1.0])
         grid_from_object[:2, 3] = [mip.nx / 2, mip.ny / 2]
         self._to_world64 = to_world
-        self._grid_from_world = dr.opaque(
-            mi.Transform4f(grid_from_object @ np.linalg.inv(to_world)))
+        self._grid_from_world64 = grid_from_object @ np.linalg.inv(to_world)
+        self._grid_from_world = dr.opaque(mi.Transform4f(self._grid_from_world64))
         self._to_world = dr.opaque(mi.Transform4f(to_world))
         self._scale = dr.opaque(mi.Float, scale)
         # Geometric normals are cross(dp_du, dp_dv), which a mirroring to_world flips;
@@ -256,6 +256,16 @@ class HeightField(mi.Mesh):
         self.below = True
 
     # -- geometry ---------------------------------------------------------------------
+
+    def is_below(self, point):
+        """Is world-space ``point`` inside the field's footprint and under its highest sample?
+
+        (In grid space, so a negative ``scale`` or a flipping ``to_world`` count as well.)
+        """
+        world = np.append(np.asarray(point, dtype=np.float64), 1.0)
+        x, y, z = (self._grid_from_world64 @ world)[:3]
+        inside = 0 <= x <= self.mipmap.nx and 0 <= y <= self.mipmap.ny
+        return bool(inside and z < self.mipmap.height_range[1])
 
     def object_bbox(self):
         """Object-space bounds: ``[-1, 1]^2`` by the scaled height range."""

@@ -1,0 +1,7 @@
+"""Integrators that see height fields: ``hf_path`` (path tracing) and ``hf_aov``."""
+
+from . import hf_path
+
+
+def register():
+    hf_path.register()
