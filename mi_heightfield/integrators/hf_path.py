@@ -3,7 +3,7 @@ from __future__ import annotations  # Delayed parsing of type annotations
 import drjit as dr
 import mitsuba as mi
 
-from ..scene import SceneGeometry
+from .common import HeightFieldIntegrator
 
 
 def mis_weight(pdf_a, pdf_b):
@@ -12,7 +12,7 @@ def mis_weight(pdf_a, pdf_b):
     return dr.detach(dr.select(pdf_a > 0, a2 / dr.fma(pdf_b, pdf_b, a2), 0), True)
 
 
-class HeightFieldPathIntegrator(mi.SamplingIntegrator):
+class HeightFieldPathIntegrator(HeightFieldIntegrator):
     r"""
     .. _integrator-hf_path:
 
@@ -65,13 +65,7 @@ class HeightFieldPathIntegrator(mi.SamplingIntegrator):
             raise ValueError("hf_path: 'rr_depth' must be > 0")
         self.rr_depth = mi.UInt32(rr_depth)
         self.hide_emitters = props.get('hide_emitters', False)
-        self._geometry = None
 
-    def geometry(self, scene):
-        """The scene's :class:`SceneGeometry`, analysed once per scene."""
-        if self._geometry is None or self._geometry.scene is not scene:
-            self._geometry = SceneGeometry(scene)
-        return self._geometry
 
     @dr.syntax
     def sample(self, scene, sampler, ray, medium=None, active=True):
