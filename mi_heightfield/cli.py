@@ -1,4 +1,4 @@
-"""Command line: ``mi-heightfield trace`` (a shaded preview of a height field)."""
+"""Command line: ``mi-heightfield render`` (scene files) and ``trace`` (a quick preview)."""
 
 import argparse
 import sys
@@ -50,6 +50,51 @@ def trace_command(args):
     print(f"wrote {output}")
 
 
+def _variables(pairs):
+    """``-D name=value`` pairs as keyword arguments for the scene's ``<default>`` values."""
+    result = {}
+    for pair in pairs:
+        name, sep, value = pair.partition('=')
+        if not sep or not name:
+            raise ValueError(f"-D expects name=value, got '{pair}'")
+        result[name] = value
+    return result
+
+
+def render_command(args):
+    import drjit as dr
+    import mitsuba as mi
+    from .loading import load_file
+    from .preview import write_png
+    from .progress import render_in_passes
+    start = time.perf_counter()
+    scene = load_file(args.scene, **_variables(args.define))
+    loaded = time.perf_counter() - start
+    image, timings = render_in_passes(scene, args.spp, args.pass_spp)
+    output = Path(args.output)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    array = np.array(image)
+    names = scene.integrator().aov_names()
+    if output.suffix.lower() == '.png':
+        write_png(output, array[..., :3])
+    else:
+        if names and array.shape[2] == len(names):
+            bitmap = mi.Bitmap(array, mi.Bitmap.PixelFormat.MultiChannel, names)
+        else:
+            bitmap = mi.Bitmap(array)
+        bitmap.write(str(output))
+        if not names:
+            write_png(output.with_suffix('.png'), array[..., :3])
+    dr.sync_thread()
+    total = time.perf_counter() - start
+    print(f"{args.scene}: loaded (with every mipmap) in {loaded:.2f} s, rendered "
+          f"{args.spp} spp in {timings.passes} passes in {timings.render:.2f} s "
+          f"(first pass, with kernel compilation: {timings.first_pass:.2f} s), "
+          f"total {total:.2f} s")
+    print(f"wrote {output}" + ('' if names or output.suffix.lower() == '.png'
+                               else f" and {output.with_suffix('.png')}"))
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(prog='mi-heightfield', description=__doc__)
     commands = parser.add_subparsers(dest='command', required=True)
@@ -64,10 +109,21 @@ def main(argv=None):
     trace.add_argument('--leaf', default='bilinear', choices=['bilinear', 'triangles', 'search'])
     trace.add_argument('--width', type=int, default=800, help='image width in pixels')
     trace.add_argument('-o', '--output', default='figures/dem_preview.png')
+    render = commands.add_parser('render', help='render a Mitsuba scene file with height '
+                                                'fields (built-in integrators are switched '
+                                                'to hf_path / hf_aov)')
+    render.add_argument('scene', help='scene XML file')
+    render.add_argument('-o', '--output', default='render.exr',
+                        help='output image: .exr (also writes a .png beside it) or .png')
+    render.add_argument('--spp', type=int, default=64, help='samples per pixel (default 64)')
+    render.add_argument('--pass-spp', type=int, default=16,
+                        help='samples per pixel in each pass (default 16)')
+    render.add_argument('-D', '--define', action='append', default=[], metavar='NAME=VALUE',
+                        help="set a scene <default> value, e.g. -D resx=320")
     args = parser.parse_args(argv)
     try:
-        trace_command(args)
-    except (ValueError, RuntimeError, OSError) as error:
+        {'trace': trace_command, 'render': render_command}[args.command](args)
+    except Exception as error:  # Mitsuba reports scene errors as plain Exceptions
         print(f"mi-heightfield: {error}", file=sys.stderr)
         return 1
     return 0

@@ -1,0 +1,113 @@
+"""Loading scenes that contain height fields, with integrators that can see them.
+
+Mitsuba 3.9.1's built-in integrators trace Embree only, so a ``heightfield`` rendered by
+them is silently invisible. :func:`load_file` and :func:`load_dict` prevent that: in a
+scene with height fields, Mitsuba's ``path`` becomes ``hf_path`` and ``aov`` becomes
+``hf_aov``, with the same parameters (a scene without an integrator gets ``hf_path``,
+as Mitsuba would give it ``path``), and any other integrator is refused with a message
+that says what to use. The switch is logged. Scenes without height fields load as they
+are.
+"""
+
+import xml.etree.ElementTree as ElementTree
+from pathlib import Path
+
+import mitsuba as mi
+
+from .integrators.common import HeightFieldIntegrator
+from .scene import height_fields
+from .shape import HeightField
+
+EQUIVALENT_INTEGRATORS = {'path': 'hf_path', 'aov': 'hf_aov'}
+OUR_INTEGRATORS = set(EQUIVALENT_INTEGRATORS.values())
+
+
+class IntegratorError(ValueError):
+    """A scene with height fields asks for an integrator that cannot see them."""
+
+
+def equivalent_integrator(kind, has_nested=False):
+    """Our integrator type for Mitsuba's ``kind``, or raise :class:`IntegratorError`."""
+    if kind in OUR_INTEGRATORS:
+        return kind
+    if kind in EQUIVALENT_INTEGRATORS and not has_nested:
+        mi.Log(mi.LogLevel.Warn, f"the scene has height fields, which Mitsuba's '{kind}' "
+               f"integrator cannot see: rendering with '{EQUIVALENT_INTEGRATORS[kind]}' and "
+               f"the same parameters")
+        return EQUIVALENT_INTEGRATORS[kind]
+    raise IntegratorError(
+        f"the scene has height fields, but its integrator '{kind}'"
+        f"{' (with nested integrators)' if has_nested else ''} cannot see them and has no "
+        f"equivalent here; use one of {', '.join(sorted(OUR_INTEGRATORS))} "
+        f"(e.g. <integrator type=\"hf_path\"/>)")
+
+
+def check_integrator(scene):
+    """Raise :class:`IntegratorError` if ``scene`` has height fields its integrator misses."""
+    integrator = scene.integrator()
+    if height_fields(scene) and not isinstance(integrator, HeightFieldIntegrator):
+        raise IntegratorError(
+            f"the scene has height fields, but its integrator ({integrator.class_name()}) "
+            f"cannot see them; use one of {', '.join(sorted(OUR_INTEGRATORS))}")
+    return scene
+
+
+def convert_xml(text):
+    """Scene XML with its integrator replaced as described in the module docstring."""
+    root = ElementTree.fromstring(text)
+    if not any(shape.get('type') == 'heightfield' for shape in root.iter('shape')):
+        return text
+    integrators = root.findall('integrator')
+    if not integrators:
+        ElementTree.SubElement(root, 'integrator', {'type': 'hf_path'})
+    for element in integrators:
+        nested = element.find('integrator') is not None
+        element.set('type', equivalent_integrator(element.get('type'), nested))
+    return ElementTree.tostring(root, encoding='unicode')
+
+
+def load_file(path, **variables):
+    """``mi.load_file`` for scenes with height fields (``variables`` fill ``<default>``s)."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"scene file {path} does not exist")
+    resolver = mi.file_resolver()
+    saved = mi.FileResolver(resolver)
+    resolver.prepend(str(path.resolve().parent))  # relative file names, as mi.load_file
+    try:
+        scene = mi.load_string(convert_xml(path.read_text()), **variables)
+    finally:
+        mi.set_file_resolver(saved)
+    return check_integrator(scene)
+
+
+def _is_integrator(value):
+    if not isinstance(value, dict) or 'type' not in value:
+        return False
+    if value['type'] in OUR_INTEGRATORS:
+        return True
+    try:
+        kind = mi.PluginManager.instance().plugin_type(value['type'])
+    except Exception:  # an unknown or Python-registered plugin: not one of Mitsuba's
+        return False
+    return kind == mi.ObjectType.Integrator
+
+
+def _is_height_field(value):
+    return (isinstance(value, dict) and value.get('type') == 'heightfield') or \
+        isinstance(value, HeightField)
+
+
+def load_dict(scene_dict):
+    """``mi.load_dict`` for scenes with height fields (the dict is not modified)."""
+    scene_dict = dict(scene_dict)
+    if any(_is_height_field(value) for value in scene_dict.values()):
+        keys = [key for key, value in scene_dict.items() if _is_integrator(value)]
+        if not keys:
+            scene_dict['integrator'] = {'type': 'hf_path'}
+        for key in keys:
+            integrator = dict(scene_dict[key])
+            nested = any(_is_integrator(value) for value in integrator.values())
+            integrator['type'] = equivalent_integrator(integrator['type'], nested)
+            scene_dict[key] = integrator
+    return check_integrator(mi.load_dict(scene_dict))
