@@ -47,7 +47,7 @@ def check_integrator(scene):
     integrator = scene.integrator()
     if height_fields(scene) and not isinstance(integrator, HeightFieldIntegrator):
         raise IntegratorError(
-            f"the scene has height fields, but its integrator ({integrator.class_name()}) "
+            f"the scene has height fields, but its integrator ({integrator}) "
             f"cannot see them; use one of {', '.join(sorted(OUR_INTEGRATORS))}")
     return scene
 

@@ -31,9 +31,11 @@ def height_fields(scene):
 
 
 def _positions(objects):
-    """World-space origins of sensors and emitters (those that have one)."""
+    """World-space origins of sensors and of emitters at a finite position."""
     points = []
     for obj in objects:
+        if isinstance(obj, mi.Emitter) and mi.has_flag(obj.flags(), mi.EmitterFlags.Infinite):
+            continue  # environment, directional: light arrives from outside the scene
         shape = obj.get_shape() if hasattr(obj, 'get_shape') else None
         if shape is not None:
             points.append(shape.bbox().center())

@@ -1,0 +1,177 @@
+"""hf_path and hf_aov against Mitsuba's path and aov on meshes, and their specialisation."""
+
+import numpy as np
+import pytest
+import drjit as dr
+
+import mitsuba as mi
+from mi_heightfield import tensor
+from mi_heightfield.integrators.hf_path import HeightFieldPathIntegrator
+from mi_heightfield.loading import IntegratorError, check_integrator, load_dict
+from mi_heightfield.progress import render_in_passes
+from mi_heightfield.scene import height_fields
+from mi_heightfield.terrain import fbm
+from mi_heightfield.tessellate import tessellate
+
+HEIGHTS = fbm(97, 129, seed=21, amplitude=0.3)
+TO_WORLD = mi.ScalarTransform4f().rotate([0, 0, 1], 10).scale([1.2, 0.9, 1])
+VIEWS = {'oblique': ([1.6, -1.9, 1.2], [0, 0, 0.1]),
+         'grazing': ([-1.1, -1.0, 0.38], [1.0, 0.7, 0.2])}
+MATERIAL = {'type': 'diffuse', 'reflectance': {'type': 'rgb', 'value': [0.55, 0.5, 0.4]}}
+
+
+def sensor(view, width=96, height=72, spp=16):
+    origin, target = VIEWS[view]
+    return {'type': 'perspective', 'fov': 45,
+            'to_world': mi.ScalarTransform4f().look_at(origin=origin, target=target, up=[0, 0, 1]),
+            'film': {'type': 'hdrfilm', 'width': width, 'height': height,
+                     'rfilter': {'type': 'box'}},
+            'sampler': {'type': 'independent', 'sample_count': spp}}
+
+
+def field(bsdf=MATERIAL, **params):
+    return {'type': 'heightfield', 'data': tensor(HEIGHTS), 'leaf': 'triangles',
+            'normals': 'flat', 'to_world': TO_WORLD, 'bsdf': bsdf, **params}
+
+
+def mesh(bsdf=MATERIAL):
+    return tessellate(HEIGHTS, 1.0, TO_WORLD, bsdf=mi.load_dict(bsdf))
+
+
+def lights():
+    return {'sun': {'type': 'directional', 'direction': [-0.5, 0.6, -0.6], 'irradiance': 3.0},
+            'sky': {'type': 'constant', 'radiance': 0.3}}
+
+
+@pytest.mark.parametrize('view', sorted(VIEWS))
+def test_aov_matches_mitsuba_aov_on_the_mesh(view):
+    aovs = 'dd.y:depth,nn:sh_normal,gn:geo_normal,uv:uv,pp:position'
+    ours = mi.render(load_dict({'type': 'scene', 'integrator': {'type': 'hf_aov', 'aovs': aovs},
+                                'sensor': sensor(view, spp=1), 'field': field()}), spp=1)
+    theirs = mi.render(mi.load_dict({'type': 'scene', 'integrator': {'type': 'aov', 'aovs': aovs},
+                                     'sensor': sensor(view, spp=1), 'mesh': mesh()}), spp=1)
+    ours, theirs = np.array(ours), np.array(theirs)
+    assert ours.shape == theirs.shape == (72, 96, 12)
+    depth, depth_mesh = ours[..., 0], theirs[..., 0]
+    assert (depth_mesh > 0).mean() > 0.4
+    same_hit = (depth > 0) == (depth_mesh > 0)
+    assert same_hit.mean() >= 0.999
+    both = (depth > 0) & (depth_mesh > 0)
+    relative = np.abs(depth[both] - depth_mesh[both]) / depth_mesh[both]
+    assert (relative < 1e-4).mean() >= 0.999
+    # Normals, uv and position, per pixel, where both hit the same point.
+    close = np.abs(ours - theirs)[both].max(axis=1) < 1e-4
+    assert close.mean() >= 0.999
+
+
+def independent_passes(scene, first_seed, passes=8, spp=32):
+    """Per-pass images with seeds ``first_seed, first_seed + 1, ...``: (passes, H, W, 3)."""
+    return np.stack([np.array(mi.render(scene, spp=spp, seed=first_seed + k))[..., :3]
+                     for k in range(passes)])
+
+
+def assert_agree_within_noise(ours, theirs, tile=8):
+    """Tile means of two independent Monte Carlo estimates differ only by noise."""
+    def tiles(passes):
+        p, h, w, c = passes.shape
+        t = passes[:, :h - h % tile, :w - w % tile].reshape(p, h // tile, tile, w // tile, tile, c)
+        means = t.mean(axis=(2, 4))  # per pass, per tile
+        return means.mean(axis=0), means.std(axis=0, ddof=1) / np.sqrt(p)
+    (mean_a, error_a), (mean_b, error_b) = tiles(ours), tiles(theirs)
+    z = (mean_a - mean_b) / np.sqrt(error_a ** 2 + error_b ** 2 + 1e-12)
+    assert np.abs(z).max() < 5, np.abs(z).max()
+    assert np.abs(z).mean() < 1.0, np.abs(z).mean()
+    overall = ours.mean(axis=(1, 2, 3)), theirs.mean(axis=(1, 2, 3))
+    difference = overall[0].mean() - overall[1].mean()
+    noise = np.sqrt(overall[0].var(ddof=1) / len(ours) + overall[1].var(ddof=1) / len(theirs))
+    assert abs(difference) < 4 * noise + 1e-6
+    return z
+
+
+def test_path_traced_field_matches_the_mesh():
+    common = {'type': 'scene', 'sensor': sensor('oblique'), **lights(),
+              'ball': {'type': 'sphere', 'center': [0.2, 0.1, 0.45], 'radius': 0.12,
+                       'bsdf': {'type': 'roughconductor'}}}
+    ours = load_dict({**common, 'integrator': {'type': 'hf_path', 'max_depth': 4},
+                      'field': field()})
+    theirs = mi.load_dict({**common, 'integrator': {'type': 'path', 'max_depth': 4},
+                           'mesh': mesh()})
+    assert_agree_within_noise(independent_passes(ours, 0), independent_passes(theirs, 1000))
+
+
+def test_refraction_through_a_dielectric_field_matches_the_mesh():
+    water = {'type': 'dielectric', 'int_ior': 1.33}
+    floor = {'type': 'rectangle', 'to_world': mi.ScalarTransform4f().translate([0, 0, -0.4])
+             .scale(3), 'bsdf': {'type': 'diffuse'}}
+    common = {'type': 'scene', 'sensor': sensor('oblique'), **lights(), 'floor': floor}
+    ours = load_dict({**common, 'integrator': {'type': 'hf_path', 'max_depth': 6},
+                      'field': field(water)})
+    (water_field,) = height_fields(ours)
+    theirs = mi.load_dict({**common, 'integrator': {'type': 'path', 'max_depth': 6},
+                           'mesh': mesh(water)})
+    assert_agree_within_noise(independent_passes(ours, 0), independent_passes(theirs, 1000))
+    assert water_field.below and water_field.mipmap.minima is not None
+
+
+def test_hf_path_equals_path_without_height_fields():
+    scene_dict = mi.cornell_box()
+    scene_dict['sensor']['film'].update(width=64, height=64)
+    ours = {**scene_dict, 'integrator': {'type': 'hf_path', 'max_depth': 5}}
+    theirs = {**scene_dict, 'integrator': {'type': 'path', 'max_depth': 5}}
+    assert_agree_within_noise(independent_passes(mi.load_dict(ours), 0),
+                              independent_passes(mi.load_dict(theirs), 1000))
+
+
+def render_kernel(scene):
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        dr.kernel_history_clear()
+        dr.eval(mi.render(scene, spp=1))
+        kernels = [k for k in dr.kernel_history() if k['type'] == dr.KernelType.JIT]
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    return max(kernels, key=lambda k: k['operation_count'])
+
+
+def test_the_kernel_is_specialised_to_the_scene():
+    base = {'type': 'scene', 'integrator': {'type': 'hf_path', 'max_depth': 3},
+            'sensor': sensor('oblique', 16, 12, 1), 'field': field()}
+    plain = load_dict({**base, **lights()})
+    with_embree = load_dict({**base, **lights(), 'ball': {'type': 'sphere', 'radius': 0.1}})
+    no_emitters = load_dict(base)
+    water = load_dict({**base, **lights(), 'field': field({'type': 'dielectric'})})
+    assert plain.integrator().geometry(plain).features.embree is False
+    assert with_embree.integrator().geometry(with_embree).features.embree is True
+    assert no_emitters.integrator().geometry(no_emitters).features.emitters is False
+    kernels = {name: render_kernel(scene) for name, scene in
+               [('plain', plain), ('embree', with_embree), ('dark', no_emitters),
+                ('water', water)]}
+    assert len({k['hash'] for k in kernels.values()}) == 4
+    assert kernels['embree']['operation_count'] > kernels['plain']['operation_count']
+    assert kernels['dark']['operation_count'] < kernels['plain']['operation_count']
+    (reflective,) = height_fields(plain)
+    assert reflective.mipmap.minima is None  # reflective scenes pay nothing for minima
+
+
+def test_built_in_integrators_are_switched_or_refused():
+    base = {'type': 'scene', 'sensor': sensor('oblique', 16, 12, 1), 'field': field()}
+    switched = load_dict({**base, 'integrator': {'type': 'path', 'max_depth': 7}})
+    assert isinstance(switched.integrator(), HeightFieldPathIntegrator)
+    assert switched.integrator().max_depth[0] == 7
+    assert isinstance(load_dict(base).integrator(), HeightFieldPathIntegrator)
+    aov = load_dict({**base, 'integrator': {'type': 'aov', 'aovs': 'd:depth'}})
+    assert aov.integrator().aov_names() == ['d.T']
+    with pytest.raises(IntegratorError, match="'direct' cannot see them"):
+        load_dict({**base, 'integrator': {'type': 'direct'}})
+    with pytest.raises(IntegratorError, match='cannot see them'):
+        check_integrator(mi.load_dict({**base, 'integrator': {'type': 'path'}}))
+
+
+def test_render_in_passes_matches_one_render():
+    scene = load_dict({'type': 'scene', 'sensor': sensor('oblique', 32, 24, 1), **lights(),
+                       'integrator': {'type': 'hf_path', 'max_depth': 3}, 'field': field()})
+    calls = []
+    image, timings = render_in_passes(scene, 40, 16, report=lambda *a: calls.append(a))
+    assert timings.passes == 3 and [c[0] for c in calls] == [16, 32, 40]
+    reference = np.array(mi.render(scene, spp=256))
+    assert abs(np.array(image).mean() - reference.mean()) < 0.02 * reference.mean()
