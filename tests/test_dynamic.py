@@ -150,3 +150,32 @@ def test_surface_area_matches_the_mesh():
     mesh = tessellate(heights, 0.7, to_world)
     assert field.surface_area() == pytest.approx(mesh.surface_area(), rel=1e-5)
     assert dr.width(field.data.array) == heights.size
+
+
+def test_animated_field_reuses_the_render_kernel():
+    """Re-rendering after each height update compiles nothing new (an animation loop)."""
+    from mi_heightfield.loading import load_dict
+    waves = [fbm(48, 48, seed=20 + frame, amplitude=0.1) for frame in range(3)]
+    scene = load_dict({
+        'type': 'scene', 'integrator': {'type': 'hf_path', 'max_depth': 3},
+        'sensor': {'type': 'perspective', 'film': {'type': 'hdrfilm', 'width': 24, 'height': 16},
+                   'to_world': mi.ScalarTransform4f().look_at(origin=[1.5, -1.5, 1.2],
+                                                               target=[0, 0, 0], up=[0, 0, 1])},
+        'sun': {'type': 'directional', 'direction': [-0.4, 0.5, -0.7]},
+        'water': heightfield(waves[0])})
+    params = mi.traverse(scene)
+    dr.eval(mi.render(scene, spp=2))
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        images = []
+        for heights in waves[1:]:
+            params['water.data'] = tensor(heights)
+            params.update()
+            dr.kernel_history_clear()
+            images.append(np.array(mi.render(scene, spp=2)))
+            compiled = [k for k in dr.kernel_history()
+                        if k['type'] == dr.KernelType.JIT and not k['cache_hit']]
+            assert compiled == [], [k['operation_count'] for k in compiled]
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    assert np.abs(images[0] - images[1]).mean() > 1e-4
