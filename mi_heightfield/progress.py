@@ -15,7 +15,9 @@ class RenderTimings:
     render: float      # seconds for all passes
 
 
-def progress_bar(done, total, elapsed, stream=sys.stderr, width=30):
+def progress_bar(done, total, elapsed, stream=None, width=30):
+    """Redraw a one-line progress bar (on standard error unless ``stream`` is given)."""
+    stream = sys.stderr if stream is None else stream
     filled = int(width * done / total)
     stream.write(f"\r[{'#' * filled}{'.' * (width - filled)}] {done}/{total} spp  "
                  f"{elapsed:6.1f} s")

@@ -45,7 +45,7 @@ def random_rays(rng, heights, scale, to_world, count):
     start inside the bounding box, and misses.
     """
     lo, hi = scale * float(heights.min()), scale * float(heights.max())
-    span = max(abs(hi - lo), 1e-6)
+    span = max(abs(hi - lo), 0.05)  # flat fields: no rays below float32 resolution
     target = np.stack([rng.uniform(-1.05, 1.05, count), rng.uniform(-1.05, 1.05, count),
                        rng.uniform(min(lo, hi), max(lo, hi), count)], -1)
     origin = np.stack([rng.uniform(-2, 2, count), rng.uniform(-2, 2, count),

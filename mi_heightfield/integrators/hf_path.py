@@ -7,9 +7,14 @@ from .common import HeightFieldIntegrator
 
 
 def mis_weight(pdf_a, pdf_b):
-    """Power heuristic (exponent 2) weight of a sample drawn with density ``pdf_a``."""
+    """Power heuristic (exponent 2) weight of a sample drawn with density ``pdf_a``.
+
+    Zero where the weight is not finite: densities of ~1e20 (a light sampled from its own
+    surface) square to infinity, and inf / inf must not become a NaN pixel.
+    """
     a2 = dr.square(pdf_a)
-    return dr.detach(dr.select(pdf_a > 0, a2 / dr.fma(pdf_b, pdf_b, a2), 0), True)
+    weight = a2 / dr.fma(pdf_b, pdf_b, a2)
+    return dr.detach(dr.select(dr.isfinite(weight), weight, 0), True)
 
 
 class HeightFieldPathIntegrator(HeightFieldIntegrator):

@@ -1,0 +1,200 @@
+"""Hard cases: spawned rays, far origins, degenerate fields, termination, finite outputs."""
+
+import numpy as np
+import pytest
+import drjit as dr
+
+import mitsuba as mi
+from mi_heightfield import reference
+from mi_heightfield.terrain import fbm
+from mi_heightfield.traversal import iteration_bound
+
+from conftest import camera_rays, heightfield, random_rays, ray_arrays
+
+
+def reference_t(heights, scale, to_world, ray, leaf):
+    o, d, maxt = ray_arrays(ray)
+    grid = reference.grid_from_world(*heights.shape, scale, np.array(to_world.matrix))
+    return reference.intersect(heights, *reference.rays_to_grid(grid, o, d), tmax=maxt,
+                               leaf=leaf)[0]
+
+
+def assert_finite_interaction(field, ray):
+    """No NaN/Inf in t, p, n, uv or the frame of any hit; unit normals."""
+    pi = field.ray_intersect_preliminary(ray)
+    si = field.compute_surface_interaction(ray, pi)
+    hit = np.isfinite(pi.t.numpy())
+    assert not np.isnan(pi.t.numpy()).any()
+    for name in ('p', 'n', 'uv', 'dp_du', 'dp_dv', 'wi'):
+        assert np.isfinite(np.array(getattr(si, name)).T[hit]).all(), name
+    for axis in ('s', 't', 'n'):
+        vectors = np.array(getattr(si.sh_frame, axis)).T[hit]
+        np.testing.assert_allclose(np.linalg.norm(vectors, axis=1), 1, atol=1e-4)
+    np.testing.assert_allclose(np.linalg.norm(np.array(si.n).T[hit], axis=1), 1, atol=1e-4)
+    return hit
+
+
+@pytest.mark.parametrize('leaf', ['bilinear', 'triangles'])
+def test_spawned_rays_neither_self_intersect_nor_skip_the_next_ridge(leaf):
+    heights = fbm(65, 65, seed=30, amplitude=0.5)
+    field = heightfield(heights, leaf=leaf, normals='flat')
+    ray = camera_rays([1.4, -1.4, 1.0], [0, 0, 0.1], 96)
+    si = field.compute_surface_interaction(ray, field.ray_intersect_preliminary(ray))
+    hit = si.is_valid()
+    # Mirror reflection and a random hemisphere direction, spawned as after a bounce.
+    rng = np.random.default_rng(31)
+    for wo_local in (mi.reflect(si.wi),
+                     mi.warp.square_to_cosine_hemisphere(mi.Point2f(rng.uniform(size=(2, dr.width(hit)))))):
+        spawned = si.spawn_ray(si.to_world(wo_local))
+        t = field.trace(spawned, hit).t.numpy()
+        t_ref = reference_t(heights, 1.0, mi.ScalarTransform4f(), spawned, leaf)
+        valid = hit.numpy()
+        # No self-intersection: hits at the origin (t ~ 0) where the reference sees none.
+        near = valid & (t < 1e-3) & ~(t_ref < 2e-3)
+        assert near.sum() == 0, near.sum()
+        # No skipped ridge: the reference hits well beyond the origin, so must we.
+        far = valid & (t_ref > 1e-2) & np.isfinite(t_ref)
+        assert np.isfinite(t[far]).all()
+        assert (np.abs(t[far] - t_ref[far]) <= 1e-4 * t_ref[far] + 1e-5).mean() > 0.999
+
+
+@pytest.mark.parametrize('leaf', ['bilinear', 'triangles'])
+def test_far_origins_and_large_translations(leaf):
+    heights = fbm(33, 33, seed=32, amplitude=0.4)
+    rng = np.random.default_rng(33)
+    for offset in (0.0, 1e4):
+        to_world = mi.ScalarTransform4f().translate([offset, -offset, 0.5 * offset])
+        field = heightfield(heights, leaf=leaf, to_world=to_world)
+        target = np.stack([rng.uniform(-0.9, 0.9, 5000), rng.uniform(-0.9, 0.9, 5000),
+                           rng.uniform(0, 0.4, 5000)], -1) + [offset, -offset, 0.5 * offset]
+        direction = rng.normal(size=(5000, 3))
+        direction[:, 2] = -np.abs(direction[:, 2]) - 0.2
+        direction /= np.linalg.norm(direction, axis=1)[:, None]
+        origin = target - 1e5 * direction  # 1e5 away from the field
+        ray = mi.Ray3f(o=mi.Point3f(origin.T.astype(np.float32)),
+                       d=mi.Vector3f(direction.T.astype(np.float32)))
+        result = field.trace(ray)
+        t, t_ref = result.t.numpy(), reference_t(heights, 1.0, to_world, ray, leaf)
+        assert np.isfinite(t_ref).mean() > 0.3
+        assert (np.isfinite(t) != np.isfinite(t_ref)).mean() < 5e-3  # float32 at 1e5: ~1e-2
+        both = np.isfinite(t) & np.isfinite(t_ref)
+        assert np.percentile(np.abs(t[both] - t_ref[both]) / t_ref[both], 99) < 1e-6
+        assert not result.exhausted.numpy().any()
+        assert_finite_interaction(field, ray)
+
+
+def gy_gx(rows, cols):
+    return np.mgrid[0:rows, 0:cols].astype(np.float32)
+
+
+def degenerate_fields():
+    gy, gx = gy_gx(40, 40)
+    spike = np.zeros((41, 41), np.float32)
+    spike[20, 20] = 1.0
+    return {
+        'flat': (np.full((17, 17), 0.3, np.float32), 1.0),
+        'spike': (spike, 1.0),
+        '2x2': (np.array([[0.0, 0.2], [0.5, 0.1]], np.float32), 1.0),
+        '2xN strip': (fbm(2, 300, seed=34, amplitude=0.3), 1.0),
+        'Nx2 strip': (fbm(300, 2, seed=35, amplitude=0.3), 1.0),
+        'non-square': (fbm(7, 131, seed=36, amplitude=0.3), 1.0),
+        'tiny range': (fbm(33, 33, seed=37, amplitude=1e-6), 1.0),
+        'huge range': (fbm(33, 33, seed=38, amplitude=1e6), 1e-6),
+        'negative': (-1 - fbm(33, 33, seed=39), 1.0),
+        'negative scale': (fbm(33, 33, seed=40), -0.5),
+        'tiny scale': (fbm(33, 33, seed=41) * 1e4, 1e-5),
+        'plane': (0.01 * gx - 0.005 * gy, 1.0),
+    }
+
+
+@pytest.mark.parametrize('name', sorted(degenerate_fields()))
+@pytest.mark.parametrize('leaf', ['bilinear', 'triangles'])
+def test_degenerate_fields(name, leaf):
+    heights, scale = degenerate_fields()[name]
+    rng = np.random.default_rng(len(name))
+    to_world = mi.ScalarTransform4f()
+    field = heightfield(heights, leaf=leaf, scale=scale)
+    ray = random_rays(rng, heights, scale, to_world, 20000)
+    result = field.trace(ray)
+    t, t_ref = result.t.numpy(), reference_t(heights, scale, to_world, ray, leaf)
+    assert np.isfinite(t_ref).mean() > 0.05
+    leaks = np.isfinite(t_ref) & ~np.isfinite(t)
+    assert leaks.mean() < 1e-3, leaks.sum()  # only rays within float32 of an edge
+    both = np.isfinite(t) & np.isfinite(t_ref)
+    assert np.percentile(np.abs(t[both] - t_ref[both]) / t_ref[both], 99) < 1e-4
+    mip = field.mipmap
+    assert result.iterations.numpy().max() <= iteration_bound(mip.nx, mip.ny, mip.top)
+    assert not result.exhausted.numpy().any()
+    assert_finite_interaction(field, ray)
+
+
+def test_a_very_wide_field():
+    """16384 samples across (a 2 x 16384 strip keeps the test small) and 16385 x 3."""
+    for shape in ((2, 16384), (16385, 3)):
+        heights = fbm(*shape, seed=42, amplitude=0.01)
+        field = heightfield(heights, leaf='triangles')
+        ray = random_rays(np.random.default_rng(43), heights, 1.0, mi.ScalarTransform4f(), 4000)
+        result = field.trace(ray)
+        assert not result.exhausted.numpy().any()
+        mip = field.mipmap
+        assert result.iterations.numpy().max() <= iteration_bound(mip.nx, mip.ny, mip.top)
+        assert_finite_interaction(field, ray)
+
+
+@pytest.mark.parametrize('leaf', ['bilinear', 'triangles', 'search'])
+def test_axis_aligned_vertical_and_parallel_rays(leaf):
+    heights = fbm(21, 27, seed=44, amplitude=0.5)
+    field = heightfield(heights, leaf=leaf)
+    rng = np.random.default_rng(45)
+    n = 4000
+    x, y = rng.uniform(-1, 1, n), rng.uniform(-1, 1, n)
+    zeros, ones = np.zeros(n), np.ones(n)
+    cases = {
+        'down': (np.stack([x, y, 2 * ones], -1), np.stack([zeros, zeros, -ones], -1)),
+        'down -0.0': (np.stack([x, y, 2 * ones], -1), np.stack([-zeros, -zeros, -ones], -1)),
+        'up from below': (np.stack([x, y, -ones], -1), np.stack([zeros, zeros, ones], -1)),
+        'parallel above': (np.stack([x, y, ones], -1), np.stack([ones, zeros, zeros], -1)),
+        'parallel through': (np.stack([-1.5 * ones, y, 0.25 * ones], -1),
+                             np.stack([ones, -zeros, zeros], -1)),
+        'dy = 0': (np.stack([-1.5 * ones, y, ones], -1),
+                   np.stack([ones, zeros, -0.4 * ones], -1) / np.hypot(1, 0.4)),
+        'dx = -0.0': (np.stack([x, 1.5 * ones, ones], -1),
+                      np.stack([-zeros, -ones, -0.4 * ones], -1) / np.hypot(1, 0.4)),
+    }
+    for name, (origin, direction) in cases.items():
+        ray = mi.Ray3f(o=mi.Point3f(origin.T.astype(np.float32)),
+                       d=mi.Vector3f(direction.T.astype(np.float32)))
+        result = field.trace(ray)
+        t = result.t.numpy()
+        assert not np.isnan(t).any() and not result.exhausted.numpy().any(), name
+        if leaf != 'search':
+            t_ref = reference_t(heights, 1.0, mi.ScalarTransform4f(), ray, leaf)
+            assert not (np.isfinite(t_ref) & ~np.isfinite(t)).any(), f"{name}: leaks"
+        assert_finite_interaction(field, ray)
+
+
+def test_grazing_rays_over_flat_and_sloped_fields():
+    """1e-6 rad above the surface: no NaN, no leak through, bounded iterations."""
+    rng = np.random.default_rng(46)
+    n = 20000
+    gy, gx = gy_gx(33, 33)
+    for heights in (np.full((33, 33), 0.25, np.float32), (0.25 + 0.004 * gx).astype(np.float32)):
+        field = heightfield(heights)
+        x0, y = -1.0 * np.ones(n), rng.uniform(-0.9, 0.9, n)
+        slope = np.arctan(0.004 * 32 / 2)  # the field's slope along x in object space
+        angle = slope if heights.std() > 0 else 0.0
+        below = -1e-6  # aim 1e-6 rad into the surface, starting just above it
+        direction = np.stack([np.cos(angle + below) * np.ones(n), np.zeros(n),
+                              np.sin(angle + below) * np.ones(n)], -1)
+        origin = np.stack([x0 - 0.5, y, 0.25 + 1e-6 - 0.5 * np.tan(angle) * np.ones(n)], -1)
+        ray = mi.Ray3f(o=mi.Point3f(origin.T.astype(np.float32)),
+                       d=mi.Vector3f(direction.T.astype(np.float32)))
+        result = field.trace(ray)
+        t, t_ref = result.t.numpy(), reference_t(heights, 1.0, mi.ScalarTransform4f(), ray,
+                                                 'bilinear')
+        assert np.isfinite(t_ref).mean() > 0.9
+        assert not (np.isfinite(t_ref) & ~np.isfinite(t)).any(), "leaks"
+        assert not np.isnan(t).any() and not result.exhausted.numpy().any()
+        mip = field.mipmap
+        assert result.iterations.numpy().max() <= iteration_bound(mip.nx, mip.ny, mip.top)
+        assert_finite_interaction(field, ray)
