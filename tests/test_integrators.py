@@ -151,6 +151,15 @@ def test_the_kernel_is_specialised_to_the_scene():
     assert kernels['dark']['operation_count'] < kernels['plain']['operation_count']
     (reflective,) = height_fields(plain)
     assert reflective.mipmap.minima is None  # reflective scenes pay nothing for minima
+    # A camera under the field (looking up at it from below) calls for minima too.
+    under = {**base, 'sensor': {**sensor('oblique', 16, 12, 1), 'to_world':
+             mi.ScalarTransform4f().look_at(origin=[0.1, 0.2, -0.2], target=[0.3, 0.5, 1],
+                                            up=[0, 0, 1])}}
+    under_scene = load_dict(under)
+    (field_above,) = height_fields(under_scene)
+    assert under_scene.integrator().geometry(under_scene).features.fields_below == (0,)
+    assert field_above.below and field_above.mipmap.minima is not None
+    assert np.isfinite(np.array(mi.render(under_scene, spp=1))).all()
 
 
 def test_built_in_integrators_are_switched_or_refused():
