@@ -9,13 +9,15 @@ parameter units; ``s_lo <= s <= s_hi`` is the part of the ray that may report a 
 find the roots of the cell's own surface, wherever the ray is).
 
 The corner heights are ``h00`` at (0, 0), ``h10`` at (1, 0), ``h01`` at (0, 1) and ``h11``
-at (1, 1). A hit must lie inside the cell up to ``slack`` (in cell units, at least
-``CELL_SLACK``; the traversal widens it with the grid's size, see
-:func:`mi_heightfield.traversal.grid_slack`): the slack closes float32 cracks along
-shared cell edges and at the field's border; roots are never restricted to the cell's own
-t-range, so a hit just past an edge is still the same surface point.
+at (1, 1). A hit must lie inside the cell up to ``slack`` (in cell units, see
+:func:`mi_heightfield.traversal.grid_slack`): where float32 stepping visits only one of
+two cells sharing an edge or a corner, the visited one still reports the hit; the field
+thereby overhangs its border by at most the slack. Roots are never restricted to the
+cell's own t-range, so a hit just past an edge is still the same surface point.
 
-Each function returns ``(found, s, u, v)``.
+Each function returns ``(found, s, u, v)``. The exact leaves (attribute ``exact``) are
+written type-generically: the traversal calls them in double precision, with the ray's
+original origin relative to the cell as ``p`` and its absolute ``[tmin, tmax]``.
 """
 
 import drjit as dr
@@ -80,6 +82,9 @@ def intersect_bilinear(p, d, h00, h10, h01, h11, s_lo, s_hi, s_exit, slack):
     return found, s, dr.fma(s, d.x, p.x), dr.fma(s, d.y, p.y)
 
 
+intersect_bilinear.exact = True
+
+
 def intersect_triangles(p, d, h00, h10, h01, h11, s_lo, s_hi, s_exit, slack):
     """The cell as two triangles split along the (0, 0)-(1, 1) diagonal.
 
@@ -107,6 +112,9 @@ def intersect_triangles(p, d, h00, h10, h01, h11, s_lo, s_hi, s_exit, slack):
     # Snap a hit within the slack of the diagonal onto its own triangle, so that the
     # surface interaction evaluates the plane that was intersected.
     return found, s, dr.select(upper, dr.minimum(u, v), u), dr.select(upper, v, dr.minimum(u, v))
+
+
+intersect_triangles.exact = True
 
 
 def search_intersector(linear_steps, binary_steps):

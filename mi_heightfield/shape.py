@@ -218,7 +218,8 @@ class HeightField(mi.Mesh):
         grid_from_object[:2, 3] = [mip.nx / 2, mip.ny / 2]
         self._to_world64 = to_world
         self._grid_from_world64 = grid_from_object @ np.linalg.inv(to_world)
-        self._grid_from_world = dr.opaque(mi.Transform4f(self._grid_from_world64))
+        # Double precision: rays far from the field, or grazing its border, keep their hit.
+        self._grid_from_world = dr.opaque(mi.Transform4d(self._grid_from_world64))
         self._to_world = dr.opaque(mi.Transform4f(to_world))
         self._scale = dr.opaque(mi.Float, scale)
         # Geometric normals are cross(dp_du, dp_dv), which a mirroring to_world flips;
@@ -283,8 +284,8 @@ class HeightField(mi.Mesh):
 
     def trace(self, ray, active=True):
         """Traverse the field with world-space ``ray``: a :class:`TraversalResult`."""
-        o = self._grid_from_world @ mi.Point3f(ray.o)
-        d = self._grid_from_world @ mi.Vector3f(ray.d)
+        o = self._grid_from_world @ mi.Point3d(ray.o)
+        d = self._grid_from_world @ mi.Vector3d(ray.d)
         return traverse(self.mipmap, self._intersect_leaf, o, d, 0.0, ray.maxt, active,
                         below=self.below)
 

@@ -137,6 +137,10 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, below=False):
     if below and mip.minima is None:
         raise ValueError("traverse(below=True) needs the mipmap's minima: call enable_minima()")
     k = GridConstants.of(mip)
+    # The leaf runs in double precision on the ray as given (see exact_leaf_runner); the
+    # traversal itself in float32.
+    o64, d64 = mi.Point3d(o), mi.Vector3d(d)
+    o, d = mi.Point3f(o64), mi.Vector3f(d64)
     d_safe = _safe_direction(d)
     inv = dr.rcp(d_safe)
     t_lo, t_hi = clip_to_grid(o, d, inv, k, mi.Float(tmin), mi.Float(tmax))
@@ -146,7 +150,9 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, below=False):
     t_lo = dr.select(active, t_lo, 0)
     o = dr.fma(d, t_lo, o)
     s_end = dr.select(active, t_hi - t_lo, 0)
-    s_min = mi.Float(tmin) - t_lo
+    # Roots are accepted over the ray's own [tmin, tmax], not the box's: a hit at the very
+    # bottom (or side) of the box may round to just outside it.
+    s_min, s_max = mi.Float(tmin) - t_lo, mi.Float(tmax) - t_lo
     step_x = dr.select(d_safe.x > 0, mi.Int32(1), mi.Int32(-1))
     step_y = dr.select(d_safe.y > 0, mi.Int32(1), mi.Int32(-1))
     descending = d_safe.z < 0
@@ -158,26 +164,40 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, below=False):
         index = dr.gather(mi.UInt32, mip.offsets, mi.UInt32(level), on)
         return index + mi.UInt32(iy * level_width(level, k.nx) + ix)
 
-    def run_leaf(s, s_exit, ix, iy, h00, h10, h01, h11):
-        p = mi.Vector3f(dr.fma(d.x, s, o.x) - mi.Float(ix), dr.fma(d.y, s, o.y) - mi.Float(iy),
-                        dr.fma(d.z, s, o.z))
-        found, s_leaf, u, v = leaf(p, d, h00, h10, h01, h11, s_min - s, s_end - s, s_exit - s,
-                                  k.slack)
-        return found, s + s_leaf, u, v
+    if getattr(leaf, 'exact', False):
+        def run_leaf(s, s_exit, ix, iy, h00, h10, h01, h11):
+            # Solve for the absolute t in float64 from the original origin: the hit point is
+            # then accurate to ~1e-15 cells, wherever the ray started and however grazing
+            # it is (float32 would put it off by up to ~1e-5 cells at the field's border).
+            p = mi.Vector3d(o64.x - mi.Float64(ix), o64.y - mi.Float64(iy), o64.z)
+            corners = [mi.Float64(h) for h in (h00, h10, h01, h11)]
+            found, t, u, v = leaf(p, d64, *corners, mi.Float64(tmin), mi.Float64(tmax), None,
+                                  mi.Float64(k.slack))
+            return found, mi.Float(t), mi.Float(u), mi.Float(v)
+    else:
+        def run_leaf(s, s_exit, ix, iy, h00, h10, h01, h11):
+            p = mi.Vector3f(dr.fma(d.x, s, o.x) - mi.Float(ix),
+                            dr.fma(d.y, s, o.y) - mi.Float(iy), dr.fma(d.z, s, o.z))
+            found, s_leaf, u, v = leaf(p, d, h00, h10, h01, h11, s_min - s, s_max - s,
+                                      s_exit - s, None)
+            return found, t_lo + (s + s_leaf), u, v
 
     def no_leaf(s, s_exit, ix, iy, h00, h10, h01, h11):
         return mi.Bool(False), mi.Float(0), mi.Float(0), mi.Float(0)
 
-    def cond(on, s, level, ix, iy, hit, s_hit, hx, hy, hu, hv, it):
+    def cond(on, s, level, ix, iy, hit, t_hit, hx, hy, hu, hv, it):
         return on & (it < k.bound)
 
-    def body(on, s, level, ix, iy, hit, s_hit, hx, hy, hu, hv, it):
+    def body(on, s, level, ix, iy, hit, t_hit, hx, hy, hu, hv, it):
         size = mi.Int32(1) << level
         x0, y0 = ix << level, iy << level
         x1, y1 = dr.minimum(x0 + size, k.nx), dr.minimum(y0 + size, k.ny)
-        # Exit faces pushed out by the slack: rounding may only lengthen the stretch.
-        sx = (dr.select(step_x > 0, mi.Float(x1) + k.slack, mi.Float(x0) - k.slack) - o.x) * inv.x
-        sy = (dr.select(step_y > 0, mi.Float(y1) + k.slack, mi.Float(y0) - k.slack) - o.y) * inv.y
+        # Exit faces pushed out by the slack: rounding may only lengthen the stretch (and
+        # the choice of the next neighbour stays right for rays along a face).
+        face_x = (mi.Float(dr.select(step_x > 0, x1, x0)) - o.x) * inv.x
+        face_y = (mi.Float(dr.select(step_y > 0, y1, y0)) - o.y) * inv.y
+        sx = dr.fma(k.slack, dr.abs(inv.x), face_x)
+        sy = dr.fma(k.slack, dr.abs(inv.y), face_y)
         s_exit = dr.maximum(dr.minimum(dr.minimum(sx, sy), s_end), s)
 
         at_leaf = level == 0
@@ -198,11 +218,11 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, below=False):
             s_sink = dr.select(~descending & (z_now < bottom), (bottom - o.z) * inv.z, s_sink)
         s_sink = dr.minimum(dr.maximum(s_sink, s), s_exit)
 
-        found, s_leaf, u, v = dr.if_stmt(
+        found, t_leaf, u, v = dr.if_stmt(
             args=(s, s_exit, ix, iy, h00, h10, h01, h11), cond=overlap & at_leaf,
             true_fn=run_leaf, false_fn=no_leaf, label='heightfield_leaf')
         hit |= found
-        s_hit = dr.select(found, s_leaf, s_hit)
+        t_hit = dr.select(found, t_leaf, t_hit)
         hx, hy = dr.select(found, ix, hx), dr.select(found, iy, hy)
         hu, hv = dr.select(found, u, hu), dr.select(found, v, hv)
 
@@ -211,15 +231,21 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, below=False):
         half = size >> 1
         child_level = level - 1
         inv_half = dr.rcp(mi.Float(half))
-        cx = mi.Int32(dr.floor(dr.fma(d.x, s_sink, o.x) * inv_half))
-        cy = mi.Int32(dr.floor(dr.fma(d.y, s_sink, o.y) * inv_half))
+        # Within the slack of a child boundary, take the child the ray is in first: a lane
+        # that starts one child early only steps on, one that starts late would skip a hit.
+        back_x = mi.Float(step_x) * k.slack
+        back_y = mi.Float(step_y) * k.slack
+        cx = mi.Int32(dr.floor((dr.fma(d.x, s_sink, o.x) - back_x) * inv_half))
+        cy = mi.Int32(dr.floor((dr.fma(d.y, s_sink, o.y) - back_y) * inv_half))
         cx = dr.clip(cx, 2 * ix, dr.minimum(2 * ix + 1, level_width(child_level, k.nx) - 1))
         cy = dr.clip(cy, 2 * iy, dr.minimum(2 * iy + 1, level_width(child_level, k.ny) - 1))
 
         # Step: cross the exit face; go one level up when the parent changes.
         step = on & ~found & ~refine
         leave_x = sx <= sy
-        ends = dr.minimum(sx, sy) >= s_end
+        # The ray ends inside this node only if it ends before its true exit: a ray that
+        # leaves the box within the slack of a face still visits the neighbour.
+        ends = dr.minimum(face_x, face_y) >= s_end
         nx_ = ix + dr.select(leave_x, step_x, 0)
         ny_ = iy + dr.select(leave_x, 0, step_y)
         outside = ((nx_ < 0) | (ny_ < 0) | (nx_ >= level_width(level, k.nx))
@@ -232,15 +258,15 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, below=False):
         iy = dr.select(refine, cy, dr.select(step, dr.select(up, ny_ >> 1, ny_), iy))
         level = dr.select(refine, child_level, dr.select(step & up, level + 1, level))
         on &= ~found & ~(step & (ends | outside))
-        return on, s, level, ix, iy, hit, s_hit, hx, hy, hu, hv, it + 1
+        return on, s, level, ix, iy, hit, t_hit, hx, hy, hu, hv, it + 1
 
     zero_i = dr.zeros(mi.Int32, dr.width(active))
     state = (active, mi.Float(0), mi.Int32(k.top) + zero_i, mi.Int32(zero_i), mi.Int32(zero_i),
              mi.Bool(False), mi.Float(dr.inf), mi.Int32(zero_i), mi.Int32(zero_i),
              mi.Float(0), mi.Float(0), mi.UInt32(0))
-    on, _, _, _, _, hit, s_hit, hx, hy, hu, hv, it = dr.while_loop(
+    on, _, _, _, _, hit, t_hit, hx, hy, hu, hv, it = dr.while_loop(
         state=state, cond=cond, body=body, label='heightfield_traversal',
-        labels=('active', 's', 'level', 'ix', 'iy', 'hit', 's_hit', 'hit_x', 'hit_y', 'u', 'v',
+        labels=('active', 's', 'level', 'ix', 'iy', 'hit', 't_hit', 'hit_x', 'hit_y', 'u', 'v',
                 'iterations'))
-    return TraversalResult(hit=hit, t=dr.select(hit, t_lo + s_hit, dr.inf), cell_x=hx,
+    return TraversalResult(hit=hit, t=dr.select(hit, t_hit, dr.inf), cell_x=hx,
                            cell_y=hy, u=hu, v=hv, iterations=it, exhausted=on)

@@ -56,3 +56,14 @@ def random_rays(rng, heights, scale, to_world, count):
     direction /= np.linalg.norm(direction, axis=1)[:, None]
     return mi.Ray3f(o=mi.Point3f(origin.T.astype(np.float32)),
                     d=mi.Vector3f(direction.T.astype(np.float32)))
+
+
+def pytest_addoption(parser):
+    parser.addoption('--long', action='store_true', default=False,
+                     help='run the fuzzing and ray-count tests at 10x their default size')
+
+
+@pytest.fixture
+def scale_factor(request):
+    """1 by default, 10 with ``--long``: multiplies ray counts and fuzzing budgets."""
+    return 10 if request.config.getoption('--long') else 1

@@ -9,7 +9,7 @@ from mi_heightfield.terrain import fbm
 
 from conftest import heightfield, ray_arrays
 
-COUNT = 20000
+COUNT = 50000  # rays per category and leaf: 8 x 2 x 50k = 800k (8M with --long)
 ROWS, COLS = 17, 23
 
 
@@ -24,8 +24,8 @@ def trace_against_reference(heights, origins, directions, leaf):
     return result, result.t.numpy(), t_ref
 
 
-def vertices(rng):
-    c, r = rng.integers(0, COLS, COUNT), rng.integers(0, ROWS, COUNT)
+def vertices(rng, count):
+    c, r = rng.integers(0, COLS, count), rng.integers(0, ROWS, count)
     return -1 + 2 * c / (COLS - 1), -1 + 2 * r / (ROWS - 1)
 
 
@@ -33,39 +33,72 @@ def unit(v):
     return v / np.linalg.norm(v, axis=1)[:, None]
 
 
-def cases(rng):
-    x, y = vertices(rng)
-    z_start = np.full(COUNT, 2.0)
-    slope = rng.uniform(-0.3, 0.0, COUNT)
-    ones, zeros = np.ones(COUNT), np.zeros(COUNT)
-    diagonal = unit(np.stack([ones * (COLS - 1), ones * (ROWS - 1), rng.uniform(-3, 0, COUNT) * 8], -1))
+def surface_point(heights, x, y):
+    """Object-space z of the bilinear surface (= the triangles' on edges) at (x, y)."""
+    gx = np.clip((x + 1) * (COLS - 1) / 2, 0, COLS - 1)
+    gy = np.clip((y + 1) * (ROWS - 1) / 2, 0, ROWS - 1)
+    c0, r0 = np.minimum(gx.astype(int), COLS - 2), np.minimum(gy.astype(int), ROWS - 2)
+    u, v = gx - c0, gy - r0
+    h = heights.astype(np.float64)
+    return (h[r0, c0] * (1 - u) * (1 - v) + h[r0, c0 + 1] * u * (1 - v)
+            + h[r0 + 1, c0] * (1 - u) * v + h[r0 + 1, c0 + 1] * u * v)
+
+
+def towards(rng, heights, x, y):
+    """Rays from random directions above, aimed at the surface point over (x, y)."""
+    count = len(x)
+    target = np.stack([x, y, surface_point(heights, x, y)], -1)
+    direction = unit(np.stack([rng.normal(size=count), rng.normal(size=count),
+                               -rng.uniform(0.05, 1.0, count)], -1))
+    return target - direction * rng.uniform(0.5, 3.0, count)[:, None], direction
+
+
+def cases(rng, heights, count):
+    x, y = vertices(rng, count)
+    z_start = np.full(count, 2.0)
+    slope = rng.uniform(-0.3, 0.0, count)
+    ones, zeros = np.ones(count), np.zeros(count)
+    diagonal = unit(np.stack([ones * (COLS - 1), ones * (ROWS - 1), rng.uniform(-3, 0, count) * 8], -1))
+    # Random points on horizontal / vertical cell edges and on the cells' diagonals.
+    along = rng.uniform(0, 1, count)
+    edge_x = np.where(along < 0.5, x + along * 2 / (COLS - 1), x)
+    edge_y = np.where(along < 0.5, y, y + along * 2 / (ROWS - 1))
+    diag_x, diag_y = x + along * 2 / (COLS - 1), y + along * 2 / (ROWS - 1)
     return {
-        'down through vertices': (np.stack([x, y, z_start], -1), np.tile([0, 0, -1.0], (COUNT, 1))),
-        'down, -0.0 in x and y': (np.stack([x, y, z_start], -1), np.tile([-0.0, -0.0, -1.0], (COUNT, 1))),
-        'up from below': (np.stack([x, y, -z_start], -1), np.tile([0, 0, 1.0], (COUNT, 1))),
-        'along +x on grid lines': (np.stack([np.full(COUNT, -1.5), y, rng.uniform(0.5, 1, COUNT)], -1),
+        'down through vertices': (np.stack([x, y, z_start], -1), np.tile([0, 0, -1.0], (count, 1))),
+        'down, -0.0 in x and y': (np.stack([x, y, z_start], -1), np.tile([-0.0, -0.0, -1.0], (count, 1))),
+        'up from below': (np.stack([x, y, -z_start], -1), np.tile([0, 0, 1.0], (count, 1))),
+        'along +x on grid lines': (np.stack([np.full(count, -1.5), y, rng.uniform(0.5, 1, count)], -1),
                                    unit(np.stack([ones, zeros, slope], -1))),
-        'along -y on grid lines': (np.stack([x, np.full(COUNT, 1.5), rng.uniform(0.5, 1, COUNT)], -1),
+        'along -y on grid lines': (np.stack([x, np.full(count, 1.5), rng.uniform(0.5, 1, count)], -1),
                                    unit(np.stack([-zeros, -ones, slope], -1))),
-        'along cell diagonals': (np.stack([x, y, np.full(COUNT, 0.6)], -1) - 0.5 * diagonal, diagonal),
+        'along cell diagonals': (np.stack([x, y, np.full(count, 0.6)], -1) - 0.5 * diagonal, diagonal),
+        'at vertices, any direction': towards(rng, heights, x, y),
+        'at edges and diagonals, any direction': towards(
+            rng, heights, *np.where(rng.uniform(size=count) < 0.5, [edge_x, edge_y], [diag_x, diag_y])),
     }
 
 
 @pytest.mark.parametrize('leaf', ['bilinear', 'triangles'])
-def test_no_leaks_on_grid_lines_vertices_and_border(leaf):
+def test_no_leaks_on_grid_lines_vertices_and_border(leaf, scale_factor):
     heights = fbm(ROWS, COLS, seed=1, amplitude=0.5)
-    for name, (origins, directions) in cases(np.random.default_rng(0)).items():
+    for name, (origins, directions) in cases(np.random.default_rng(0), heights,
+                                             COUNT * scale_factor).items():
         result, t, t_ref = trace_against_reference(heights, origins, directions, leaf)
         hit_ref = np.isfinite(t_ref)
         assert hit_ref.sum() > 1000, name
         assert not (hit_ref & ~np.isfinite(t)).any(), f"{name}: leaks"
         assert not np.isnan(t).any() and not result.exhausted.numpy().any(), name
-        # The in-cell slack (~2e-5 cells) may turn a ray that skims a convex vertex by
-        # less than that into a hit there: allowed on at most 1 in 2000 of these rays.
+        # A ray that touches or skims a convex vertex or edge (these rays are aimed at them)
+        # may be reported as a hit there: the in-cell slack accepts the neighbouring
+        # patch's root up to ~2e-5 cells past the edge. Nowhere else may we disagree.
         both = hit_ref & np.isfinite(t)
         error = np.abs(np.where(both, t, 0) - np.where(both, t_ref, 0))
         wrong = (~hit_ref & np.isfinite(t)) | (error > 1e-5)
-        assert wrong.mean() <= 5e-4, f"{name}: {wrong.sum()} rays disagree"
+        u, v = result.u.numpy(), result.v.numpy()
+        on_edge = ((np.minimum(np.abs(u), np.abs(1 - u)) < 4e-5)
+                   | (np.minimum(np.abs(v), np.abs(1 - v)) < 4e-5) | (np.abs(u - v) < 4e-5))
+        assert not (wrong & ~on_edge).any(), f"{name}: {(wrong & ~on_edge).sum()} rays disagree"
 
 
 @pytest.mark.parametrize('leaf', ['bilinear', 'triangles'])
@@ -74,11 +107,12 @@ def test_extreme_height_ranges(leaf):
     spike = np.zeros((33, 33), np.float32)
     spike[16, 16] = 1e6
     tiny = fbm(ROWS, COLS, seed=2, amplitude=1e-6)
+    count = 20000
     for heights, top in ((spike, 1e6), (tiny, 1e-6)):
-        target = np.stack([rng.uniform(-0.3, 0.3, COUNT), rng.uniform(-0.3, 0.3, COUNT),
-                           rng.uniform(0, top, COUNT)], -1)
-        origin = np.stack([rng.uniform(-3, 3, COUNT), rng.uniform(-3, 3, COUNT),
-                           rng.uniform(top, 2 * top, COUNT)], -1)
+        target = np.stack([rng.uniform(-0.3, 0.3, count), rng.uniform(-0.3, 0.3, count),
+                           rng.uniform(0, top, count)], -1)
+        origin = np.stack([rng.uniform(-3, 3, count), rng.uniform(-3, 3, count),
+                           rng.uniform(top, 2 * top, count)], -1)
         result, t, t_ref = trace_against_reference(heights, origin, unit(target - origin), leaf)
         hit_ref = np.isfinite(t_ref)
         assert hit_ref.mean() > 0.1
