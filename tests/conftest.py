@@ -1,5 +1,7 @@
 """Shared fixtures: camera rays, fields as shapes, and their Embree meshes."""
 
+import os
+
 import numpy as np
 import pytest
 import drjit as dr
@@ -60,10 +62,19 @@ def random_rays(rng, heights, scale, to_world, count):
 
 def pytest_addoption(parser):
     parser.addoption('--long', action='store_true', default=False,
-                     help='run the fuzzing and ray-count tests at 10x their default size')
+                     help='run the fuzzing, property and ray-count tests at 10x their size')
+
+
+def pytest_configure(config):
+    # Read by test modules at import (collection comes after configuration).
+    os.environ['MI_HEIGHTFIELD_TEST_SCALE'] = '10' if config.getoption('--long') else '1'
+
+
+def long_run_scale():
+    """1 by default, 10 with ``--long``: multiplies ray counts and fuzzing budgets."""
+    return int(os.environ.get('MI_HEIGHTFIELD_TEST_SCALE', '1'))
 
 
 @pytest.fixture
-def scale_factor(request):
-    """1 by default, 10 with ``--long``: multiplies ray counts and fuzzing budgets."""
-    return 10 if request.config.getoption('--long') else 1
+def scale_factor():
+    return long_run_scale()

@@ -1,16 +1,29 @@
 """Property-based tests: random fields, transforms and rays against the float64 reference."""
 
 import numpy as np
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import HealthCheck, example, given, settings, strategies as st
 
 import mitsuba as mi
 from mi_heightfield import reference
 
-from conftest import heightfield, ray_arrays
+from conftest import heightfield, ray_arrays, long_run_scale
 
 RAYS = 256
-SETTINGS = settings(max_examples=40, deadline=None, derandomize=True,
+SETTINGS = settings(max_examples=40 * long_run_scale(), deadline=None, derandomize=True,
                     suppress_health_check=[HealthCheck.too_slow])
+
+# Examples the search found while the test and the traversal were developed (grazing
+# rays past steep single cells, far translations, anisotropic transforms), kept for good.
+REGRESSIONS = [((2, 2, 0, 2.75, 1.0), (0.0, 1.0, 2.0, 0.0)),
+               ((5, 7, 1281, 4.0, 1.0), (5.0, 0.5, 0.5, 33.0)),
+               ((4, 7, 1, 1.0, 1.0), (0.0, 1.0, 0.5, 17.0)),
+               ((7, 7, 67, 4.8125, 1.0), (1.0, 1.5, 1.3125, 4.0))]
+
+
+def with_regressions(test):
+    for field, transform in REGRESSIONS:
+        test = example(field, transform)(test)
+    return test
 
 fields = st.tuples(st.integers(2, 12), st.integers(2, 12), st.integers(0, 2 ** 16),
                    st.floats(0.05, 5.0), st.sampled_from([1.0, -1.0]))
@@ -88,12 +101,14 @@ def check(leaf, field, transform):
 
 
 @SETTINGS
+@with_regressions
 @given(fields, transforms)
 def test_bilinear_leaf_never_leaks(field, transform):
     check('bilinear', field, transform)
 
 
 @SETTINGS
+@with_regressions
 @given(fields, transforms)
 def test_triangles_leaf_never_leaks(field, transform):
     check('triangles', field, transform)

@@ -1,0 +1,121 @@
+"""Bad input through every entry point: a clear error naming the parameter, no abort."""
+
+import numpy as np
+import pytest
+
+import mitsuba as mi
+from mi_heightfield import tensor
+from mi_heightfield.scene import height_fields
+from mi_heightfield.terrain import fbm
+
+from conftest import camera_rays
+
+
+def write_inputs(folder):
+    good = fbm(9, 11, seed=60)
+    mi.Bitmap(good).write(str(folder / 'good.exr'))
+    nan = good.copy()
+    nan[3, 4] = np.nan
+    mi.Bitmap(nan).write(str(folder / 'nan.exr'))
+    mi.Bitmap(np.dstack([good, good, good])).write(str(folder / 'rgb.exr'))
+    np.save(folder / 'strip.npy', np.zeros((1, 9), np.float32))
+    np.save(folder / 'dem.npy', np.array([[1, 2], [-32768, 4]], np.int16))
+    (folder / 'corrupt.exr').write_bytes(b'not an exr file at all')
+    (folder / 'map.tif').write_bytes(b'II*\x00')
+
+
+FILE_CASES = [  # (file name, extra parameters, expected message)
+    ('missing.exr', {}, 'does not exist'),
+    ('corrupt.exr', {}, 'corrupt.exr'),
+    ('map.tif', {}, 'TIFF is not supported'),
+    ('rgb.exr', {}, 'pass channel='),
+    ('strip.npy', {}, 'at least 2x2'),
+    ('nan.exr', {}, 'NaN'),
+    ('dem.npy', {}, 'nodata'),
+    ('dem.npy', {'nodata': -32768.0, 'nodata_fill': 'mean'}, "unknown nodata_fill='mean'"),
+]
+
+DICT_CASES = [  # (parameters, expected message)
+    ({'data': tensor(np.array([[0, 1], [np.inf, 2]], np.float32))}, 'Inf'),
+    ({'data': mi.TensorXf(np.zeros(5, np.float32))}, "shape \\(5,\\)"),
+    ({'data': mi.TensorXf(np.zeros((4, 4, 3), np.float32))}, 'shape \\(4, 4, 3\\)'),
+    ({'data': tensor(fbm(5, 5)), 'scale': 0.0}, "'scale' must be finite and non-zero"),
+    ({'data': tensor(fbm(5, 5)), 'scale': float('nan')}, "'scale' must be finite"),
+    ({'data': tensor(fbm(5, 5)), 'colour': 1}, "unknown parameter 'colour'"),
+    ({'data': tensor(fbm(5, 5)), 'leaf': 'cones'}, "unknown leaf 'cones'"),
+    ({'data': tensor(fbm(5, 5)), 'normals': 'bumpy'}, "unknown normals 'bumpy'"),
+    ({'data': tensor(fbm(5, 5)), 'leaf': 'search', 'search_binary_steps': -1},
+     "'search_binary_steps' >= 0"),
+    ({'data': tensor(fbm(5, 5)), 'filename': 'x.exr'}, "exactly one of 'filename'"),
+    ({}, "exactly one of 'filename'"),
+    ({'data': tensor(fbm(5, 5)), 'light': {'type': 'area'}}, 'nested emitter'),
+]
+
+
+@pytest.mark.parametrize('name, extra, message', FILE_CASES)
+def test_bad_files_through_dict_and_xml(tmp_path, name, extra, message):
+    write_inputs(tmp_path)
+    path = tmp_path / name
+    with pytest.raises(Exception, match=message):
+        mi.load_dict({'type': 'heightfield', 'filename': str(path), **extra})
+    properties = ''.join(
+        f'<{"float" if isinstance(v, float) else "string"} name="{k}" value="{v}"/>'
+        for k, v in extra.items())
+    xml = (f'<scene version="3.0.0"><shape type="heightfield">'
+           f'<string name="filename" value="{name}"/>{properties}</shape></scene>')
+    (tmp_path / 'scene.xml').write_text(xml)
+    with pytest.raises(Exception, match=message):
+        mi.load_file(str(tmp_path / 'scene.xml'))
+
+
+@pytest.mark.parametrize('params, message', DICT_CASES)
+def test_bad_dict_parameters(params, message):
+    with pytest.raises(Exception, match=message):
+        mi.load_dict({'type': 'heightfield', **params})
+
+
+@pytest.mark.parametrize('xml_params, message', [
+    ('<float name="scale" value="0"/>', "'scale' must be finite and non-zero"),
+    ('<string name="leaf" value="cones"/>', "unknown leaf 'cones'"),
+    ('<integer name="colour" value="3"/>', "unknown parameter 'colour'"),
+    ('<string name="normals" value="bumpy"/>', "unknown normals 'bumpy'"),
+])
+def test_bad_xml_parameters(tmp_path, xml_params, message):
+    write_inputs(tmp_path)
+    xml = (f'<scene version="3.0.0"><shape type="heightfield">'
+           f'<string name="filename" value="good.exr"/>{xml_params}</shape></scene>')
+    (tmp_path / 'scene.xml').write_text(xml)
+    with pytest.raises(Exception, match=message):
+        mi.load_file(str(tmp_path / 'scene.xml'))
+
+
+TRAVERSE_CASES = [  # (key, value, expected message)
+    ('data', tensor(np.full((9, 11), np.nan, np.float32)), 'NaN or Inf'),
+    ('data', mi.TensorXf(np.zeros(99, np.float32)), 'at least 2x2'),
+    ('data', tensor(np.zeros((1, 11), np.float32)), 'at least 2x2'),
+    ('scale', mi.Float(0.0), "'scale' must be finite and non-zero"),
+    ('scale', mi.Float(float('inf')), "'scale' must be finite"),
+    ('to_world', mi.ScalarTransform4f().scale([1, 0, 1]), "'to_world' must be finite and invertible"),
+]
+
+
+@pytest.mark.parametrize('key, value, message', TRAVERSE_CASES)
+def test_bad_updates_are_rolled_back_and_the_field_still_renders(key, value, message):
+    heights = fbm(9, 11, seed=61)
+    scene = mi.load_dict({'type': 'scene', 'field': {'type': 'heightfield',
+                                                      'data': tensor(heights)}})
+    (field,) = height_fields(scene)
+    ray = camera_rays([1.5, -1.5, 1.2], [0, 0, 0], 32)
+    before = field.trace(ray).t.numpy()
+    params = mi.traverse(scene)
+    params[f'field.{key}'] = value
+    with pytest.raises(Exception, match=message):
+        params.update()
+    np.testing.assert_array_equal(field.trace(ray).t.numpy(), before)
+    np.testing.assert_array_equal(np.array(field.data), heights)
+    assert float(field.scale[0]) == 1.0
+    # And a good update after a bad one works.
+    params = mi.traverse(scene)
+    params['field.scale'] = mi.Float(2.0)
+    params.update()
+    assert float(field.scale[0]) == 2.0
