@@ -113,9 +113,15 @@ def _safe_direction(d):
 
 
 def clip_to_grid(o, d, inv, k, tmin, tmax):
-    """Parameter range ``[t_lo, t_hi]`` of the ray inside the grid's bounding box."""
-    lo = mi.Vector3f(-k.slack, -k.slack, k.z_lo)
-    hi = mi.Vector3f(mi.Float(k.nx) + k.slack, mi.Float(k.ny) + k.slack, k.z_hi)
+    """Parameter range ``[t_lo, t_hi]`` of the ray inside the grid's bounding box.
+
+    Generic in precision: the traversal calls it in float64, so that a ray from far away
+    enters the box where it really does (float32 would misplace a ray from 1e5 away by
+    ~1e-2 of its length unit).
+    """
+    slack, Float, Vector = type(tmin)(k.slack), type(tmin), type(o)
+    lo = Vector(-slack, -slack, Float(k.z_lo))
+    hi = Vector(Float(k.nx) + slack, Float(k.ny) + slack, Float(k.z_hi))
     t_a, t_b = (lo - o) * inv, (hi - o) * inv
     t_near, t_far = dr.minimum(t_a, t_b), dr.maximum(t_a, t_b)
     t_lo = dr.maximum(dr.max(t_near), tmin)
@@ -137,22 +143,24 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, below=False):
     if below and mip.minima is None:
         raise ValueError("traverse(below=True) needs the mipmap's minima: call enable_minima()")
     k = GridConstants.of(mip)
-    # The leaf runs in double precision on the ray as given (see exact_leaf_runner); the
-    # traversal itself in float32.
+    # The ray enters in double precision, the exact leaves run in double precision on the
+    # ray as given, and the traversal in between in float32.
     o64, d64 = mi.Point3d(o), mi.Vector3d(d)
     o, d = mi.Point3f(o64), mi.Vector3f(d64)
     d_safe = _safe_direction(d)
     inv = dr.rcp(d_safe)
-    t_lo, t_hi = clip_to_grid(o, d, inv, k, mi.Float(tmin), mi.Float(tmax))
-    active = mi.Bool(active) & (t_lo <= t_hi)
+    t_lo64, t_hi64 = clip_to_grid(o64, d64, dr.rcp(mi.Vector3d(d_safe)), k, mi.Float64(tmin),
+                                  mi.Float64(tmax))
+    active = mi.Bool(active) & (t_lo64 <= t_hi64)
     # Restart the ray at its entry into the box: positions stay within the grid's
     # magnitude, whatever the origin's, and s = t - t_lo.
-    t_lo = dr.select(active, t_lo, 0)
-    o = dr.fma(d, t_lo, o)
-    s_end = dr.select(active, t_hi - t_lo, 0)
+    t_lo64 = dr.select(active, t_lo64, 0)
+    t_lo = mi.Float(t_lo64)
+    o = mi.Point3f(dr.fma(d64, t_lo64, o64))
+    s_end = mi.Float(dr.select(active, t_hi64 - t_lo64, 0))
     # Roots are accepted over the ray's own [tmin, tmax], not the box's: a hit at the very
     # bottom (or side) of the box may round to just outside it.
-    s_min, s_max = mi.Float(tmin) - t_lo, mi.Float(tmax) - t_lo
+    s_min, s_max = mi.Float(tmin - t_lo64), mi.Float(tmax - t_lo64)
     step_x = dr.select(d_safe.x > 0, mi.Int32(1), mi.Int32(-1))
     step_y = dr.select(d_safe.y > 0, mi.Int32(1), mi.Int32(-1))
     descending = d_safe.z < 0

@@ -9,7 +9,7 @@ from mi_heightfield.terrain import fbm
 
 from conftest import heightfield, ray_arrays
 
-COUNT = 50000  # rays per category and leaf: 8 x 2 x 50k = 800k (8M with --long)
+COUNT = 70000  # rays per category and leaf: 8 x 2 x 70k = 1.12M (11.2M with --long)
 ROWS, COLS = 17, 23
 
 

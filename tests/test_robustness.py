@@ -76,7 +76,7 @@ def test_far_origins_and_large_translations(leaf):
         result = field.trace(ray)
         t, t_ref = result.t.numpy(), reference_t(heights, 1.0, to_world, ray, leaf)
         assert np.isfinite(t_ref).mean() > 0.3
-        assert (np.isfinite(t) != np.isfinite(t_ref)).mean() < 5e-3  # float32 at 1e5: ~1e-2
+        assert (np.isfinite(t) == np.isfinite(t_ref)).all()  # entry computed in float64
         both = np.isfinite(t) & np.isfinite(t_ref)
         assert np.percentile(np.abs(t[both] - t_ref[both]) / t_ref[both], 99) < 1e-6
         assert not result.exhausted.numpy().any()
