@@ -18,15 +18,17 @@ compared with the node's maximum:
 * at or below it at level 0: the cell's surface is intersected by the leaf; a hit ends
   the lane, otherwise it steps on.
 
-Robustness (cf. the pitfalls listed in the package README): the node is tracked by
-integer coordinates, never re-derived from a floored position after a step; a step
-sets the exit axis exactly and keeps the other; only a refinement floors a position,
-and clamps it to the parent's children. Direction components smaller than ``TINY`` are
-replaced by a signed ``TINY`` before the reciprocal, so ``-0.0`` never produces NaN. The
-skip test has a tolerance of ``2^-20`` of the height range, and node faces, the bounding
-box and the leaves' in-cell tests are widened by :func:`grid_slack`, so float32 rounding
-(of ``s_exit``, or of a ray exactly on the field's border) can only cause extra work,
-never a leak.
+Robustness: the node is tracked by integer coordinates, never re-derived from a floored
+position after a step; a step sets the exit axis exactly and keeps the other; only a
+refinement floors a position, clamps it to the parent's children, and within the slack of
+a child boundary takes the child the ray enters first. Direction components smaller than
+``TINY`` are replaced by a signed ``TINY`` before the reciprocal, so ``-0.0`` never
+produces NaN. The skip test has a tolerance of ``2^-20`` of the height range; node faces,
+the bounding box and the leaves' in-cell tests are widened by :func:`grid_slack`, and a
+ray that leaves the box within the slack of a face still visits the neighbour, so float32
+rounding can only cause extra work, never a leak. The entry into the box and the exact
+leaves are computed in float64 from the ray as given, so neither a far origin nor a
+grazing angle moves a hit.
 
 Every node is processed at most once per ray and the ray crosses at most
 ``ceil(nx / 2^L) + ceil(ny / 2^L) + 1`` nodes of level ``L``, so a lane ends after at most
