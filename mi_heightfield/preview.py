@@ -41,7 +41,22 @@ def camera_rays(sensor):
     return ray
 
 
-def render_preview(shape, sensor, sun=(0.4, -0.5, 0.75), albedo=(0.62, 0.58, 0.5)):
+SUN = (0.4, -0.5, 0.75)
+ALBEDO = (0.62, 0.58, 0.5)
+SKY = (0.55, 0.7, 0.9)
+
+
+def shade(ray, si, hit, sun=SUN, albedo=ALBEDO):
+    """Flat-shaded linear RGB per ray (``(rays, 3)`` NumPy): Lambertian sun on the geometric
+    normal ``si.n`` plus a constant ambient term where ``hit``, the sky colour elsewhere."""
+    light = dr.normalize(mi.Vector3f(sun))
+    facing = dr.select(dr.dot(si.n, ray.d) < 0, si.n, -si.n)
+    brightness = (0.2 + 0.8 * dr.maximum(dr.dot(facing, light), 0)).numpy()[:, None]
+    return np.where(hit.numpy()[:, None], brightness * np.array(albedo),
+                    np.array(SKY)).astype(np.float32)
+
+
+def render_preview(shape, sensor, sun=SUN, albedo=ALBEDO):
     """Trace ``shape`` from ``sensor`` and shade it (see the module docstring)."""
     ray = camera_rays(sensor)
     warm_up = shape.trace(ray)  # compiles the kernel, warms the caches, counts iterations
@@ -52,16 +67,10 @@ def render_preview(shape, sensor, sun=(0.4, -0.5, 0.75), albedo=(0.62, 0.58, 0.5
     dr.sync_thread()
     seconds = time.perf_counter() - start
     si = shape.compute_surface_interaction(ray, pi)
-    light = dr.normalize(mi.Vector3f(sun))
-    facing = dr.select(dr.dot(si.n, ray.d) < 0, si.n, -si.n)
-    shade = 0.2 + 0.8 * dr.maximum(dr.dot(facing, light), 0)
-    hit = dr.isfinite(pi.t)
     width, height = sensor.film().size()
-    sky = np.array([0.55, 0.7, 0.9])
-    shade = np.where(hit.numpy(), shade.numpy(), np.nan).reshape(height, width, 1)
-    image = np.where(np.isnan(shade), sky, shade * np.array(albedo))
+    image = shade(ray, si, dr.isfinite(pi.t), sun, albedo).reshape(height, width, 3)
     iterations = warm_up.iterations.numpy().reshape(height, width)
-    return Preview(image=image.astype(np.float32), depth=pi.t.numpy().reshape(height, width),
+    return Preview(image=image, depth=pi.t.numpy().reshape(height, width),
                    trace_seconds=seconds, iterations=iterations)
 
 

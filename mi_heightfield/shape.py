@@ -34,6 +34,13 @@
    * - ``search_linear_steps``, ``search_binary_steps``
      - integer
      - Steps of the ``search`` leaf (default 8 and 4).
+   * - ``lod_angle``
+     - float
+     - Level of detail, in radians: a mipmap node whose width seen from the ray's origin
+       is below this angle is treated as a solid box instead of being refined (the
+       paper's LOD). Set it to the pixel's angular size (e.g. ``fov / width`` in radians)
+       for sub-pixel error at a fraction of the iterations of distant terrain. Default
+       0: exact.
    * - ``normals``
      - string
      - Shading normals: ``'smooth'`` (default; vertex normals from central differences
@@ -75,7 +82,8 @@ from .traversal import traverse
 
 PLUGIN_NAME = 'heightfield'
 PARAMETERS = ('filename', 'data', 'channel', 'nodata', 'nodata_fill', 'scale', 'to_world',
-              'leaf', 'search_linear_steps', 'search_binary_steps', 'normals', 'flip_normals')
+              'leaf', 'search_linear_steps', 'search_binary_steps', 'lod_angle', 'normals',
+              'flip_normals')
 NORMALS = ('smooth', 'flat')
 
 
@@ -126,6 +134,15 @@ def _checked_scale(value):
     return scale
 
 
+def _checked_lod_angle(value):
+    angle = float(value)
+    if not np.isfinite(angle) or not 0 <= angle < np.pi:
+        raise HeightFieldError(f"heightfield: 'lod_angle' must be an angle in radians in "
+                               f"[0, pi), got {angle} (0 is exact; a pixel's angular size, "
+                               f"fov / width, is a good choice)")
+    return angle
+
+
 def _checked_data(data):
     """Validate a ``data`` tensor given through ``mi.traverse`` (kept on the device)."""
     shape = tuple(data.shape)
@@ -164,6 +181,7 @@ class HeightField(mi.Mesh):
         self._intersect_leaf = leaf_intersector(
             self.leaf, int(props.get('search_linear_steps', 8)),
             int(props.get('search_binary_steps', 4)))
+        self.lod_angle = _checked_lod_angle(props.get('lod_angle', 0.0))
         self.normals = _checked_choice('normals', props.get('normals', 'smooth'), NORMALS)
         self.flip_normals = bool(props.get('flip_normals', False))
         matrix = np.array(props.get('to_world', mi.ScalarTransform4f()).matrix, dtype=np.float64)
@@ -222,6 +240,10 @@ class HeightField(mi.Mesh):
         self._grid_from_world = dr.opaque(mi.Transform4d(self._grid_from_world64))
         self._to_world = dr.opaque(mi.Transform4f(to_world))
         self._scale = dr.opaque(mi.Float, scale)
+        # World-space width of one cell (the longer axis): the level-of-detail test
+        # compares node widths with lod_angle * distance.
+        self._cell_width = max(np.linalg.norm(to_world[:3, 0]) * 2 / mip.nx,
+                               np.linalg.norm(to_world[:3, 1]) * 2 / mip.ny)
         # Geometric normals are cross(dp_du, dp_dv), which a mirroring to_world flips;
         # shading normals (transformed by the inverse transpose) must follow them.
         self._normal_sign = (-1.0 if self.flip_normals else 1.0) * float(np.sign(
@@ -286,8 +308,11 @@ class HeightField(mi.Mesh):
         """Traverse the field with world-space ``ray``: a :class:`TraversalResult`."""
         o = self._grid_from_world @ mi.Point3d(ray.o)
         d = self._grid_from_world @ mi.Vector3d(ray.d)
+        footprint = None
+        if self.lod_angle > 0:  # cells per unit of t that subtend lod_angle
+            footprint = dr.norm(ray.d) * (self.lod_angle / self._cell_width)
         return traverse(self.mipmap, self._intersect_leaf, o, d, 0.0, ray.maxt, active,
-                        below=self.below)
+                        below=self.below, footprint=footprint)
 
     def ray_intersect_preliminary(self, ray, coherent=False, active=True):
         result = self.trace(ray, active)

@@ -18,6 +18,13 @@ compared with the node's maximum:
 * at or below it at level 0: the cell's surface is intersected by the leaf; a hit ends
   the lane, otherwise it steps on.
 
+Level of detail (the paper's LOD, off unless a ``footprint`` is given): a node that the
+ray sinks into is accepted as solid instead of refined when its width ``2^L`` cells is
+below ``footprint * t``, i.e. when it looks smaller than the ray's cone (a pixel's
+footprint). The hit is then where the ray enters the node's top, reported on the cell
+below that point; the error is bounded by the node's size, which the caller chose to be
+sub-pixel.
+
 Robustness: the node is tracked by integer coordinates, never re-derived from a floored
 position after a step; a step sets the exit axis exactly and keeps the other; only a
 refinement floors a position, clamps it to the parent's children, and within the slack of
@@ -131,7 +138,22 @@ def clip_to_grid(o, d, inv, k, tmin, tmax):
     return t_lo, t_hi
 
 
-def traverse(mip, leaf, o, d, tmin, tmax, active=True, below=False):
+def _coarse_hit(coarse, found, t_leaf, u, v, ix, iy, x0, y0, x1, y1, o, d, t_lo, s_sink):
+    """Merge level-of-detail hits into the leaf's result: ``(found, t, u, v, cell_x, cell_y)``.
+
+    A node accepted as solid is hit at ``s_sink``; the reported cell is the one under that
+    point (clamped into the node), ``u, v`` the point's position in it.
+    """
+    gx, gy = dr.fma(d.x, s_sink, o.x), dr.fma(d.y, s_sink, o.y)
+    cx = dr.clip(mi.Int32(dr.floor(gx)), x0, x1 - 1)
+    cy = dr.clip(mi.Int32(dr.floor(gy)), y0, y1 - 1)
+    return (found | coarse, dr.select(coarse, t_lo + s_sink, t_leaf),
+            dr.select(coarse, dr.clip(gx - mi.Float(cx), 0, 1), u),
+            dr.select(coarse, dr.clip(gy - mi.Float(cy), 0, 1), v),
+            dr.select(coarse, cx, ix), dr.select(coarse, cy, iy))
+
+
+def traverse(mip, leaf, o, d, tmin, tmax, active=True, below=False, footprint=None):
     """Nearest hit of grid-space rays ``o + t d``, ``tmin <= t <= tmax``, with the field.
 
     ``leaf`` is one of the intersectors of :mod:`mi_heightfield.leaf`. The traversal
@@ -141,6 +163,10 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, below=False):
     With ``below=True`` (the mipmap must have minima) a node is also skipped when the ray
     passes entirely *under* its minimum, so rays travelling below the surface skip empty
     space as well. Without it such rays are still exact, but refine into every cell.
+
+    ``footprint`` (cells per unit of ``t``, per ray or one value) turns on level of detail
+    (see the module docstring); ``None`` keeps the traversal exact and its kernel free of
+    the test.
     """
     if below and mip.minima is None:
         raise ValueError("traverse(below=True) needs the mipmap's minima: call enable_minima()")
@@ -231,13 +257,16 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, below=False):
         found, t_leaf, u, v = dr.if_stmt(
             args=(s, s_exit, ix, iy, h00, h10, h01, h11), cond=overlap & at_leaf,
             true_fn=run_leaf, false_fn=no_leaf, label='heightfield_leaf')
-        hit |= found
-        t_hit = dr.select(found, t_leaf, t_hit)
-        hx, hy = dr.select(found, ix, hx), dr.select(found, iy, hy)
-        hu, hv = dr.select(found, u, hu), dr.select(found, v, hv)
 
         # Refine: enter the child holding the point where the ray enters the slab.
         refine = overlap & ~at_leaf
+        if footprint is not None:
+            coarse = refine & (mi.Float(size) < footprint * (t_lo + s_sink))
+            found, t_leaf, u, v, ix_hit, iy_hit = _coarse_hit(
+                coarse, found, t_leaf, u, v, ix, iy, x0, y0, x1, y1, o, d, t_lo, s_sink)
+            refine &= ~coarse
+        else:
+            ix_hit, iy_hit = ix, iy
         half = size >> 1
         child_level = level - 1
         inv_half = dr.rcp(mi.Float(half))
@@ -249,6 +278,11 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, below=False):
         cy = mi.Int32(dr.floor((dr.fma(d.y, s_sink, o.y) - back_y) * inv_half))
         cx = dr.clip(cx, 2 * ix, dr.minimum(2 * ix + 1, level_width(child_level, k.nx) - 1))
         cy = dr.clip(cy, 2 * iy, dr.minimum(2 * iy + 1, level_width(child_level, k.ny) - 1))
+
+        hit |= found
+        t_hit = dr.select(found, t_leaf, t_hit)
+        hx, hy = dr.select(found, ix_hit, hx), dr.select(found, iy_hit, hy)
+        hu, hv = dr.select(found, u, hu), dr.select(found, v, hv)
 
         # Step: cross the exit face; go one level up when the parent changes.
         step = on & ~found & ~refine

@@ -1,0 +1,66 @@
+"""Level of detail: nodes narrower than ``lod_angle`` are taken as solid boxes.
+
+The boxes contain the surface, so level of detail may only move a hit *earlier* (into a
+node's top) and turn misses near silhouettes into hits; it never loses a hit. The error
+is bounded by the node's size, and it saves iterations on distant terrain.
+"""
+
+import numpy as np
+import pytest
+
+import mitsuba as mi
+from mi_heightfield.terrain import fbm
+
+from conftest import camera_rays, heightfield
+
+PIXEL = np.radians(45.0) / 256
+
+
+@pytest.fixture(scope='module')
+def terrain():
+    heights = fbm(513, seed=7, amplitude=0.3)
+    rays = camera_rays([1.5, -1.5, 0.6], [0, 0, 0.1], 256)
+    exact = heightfield(heights).trace(rays)
+    return heights, rays, exact
+
+
+def test_lod_never_loses_a_hit_and_only_moves_hits_earlier(terrain):
+    heights, rays, exact = terrain
+    hit, t = exact.hit.numpy(), exact.t.numpy()
+    errors, iterations = [], []
+    for pixels in (1, 4):
+        lod = heightfield(heights, lod_angle=pixels * PIXEL).trace(rays)
+        hit_lod, t_lod = lod.hit.numpy(), lod.t.numpy()
+        assert not np.any(hit & ~hit_lod)
+        assert np.all(t_lod[hit] <= t[hit] * (1 + 1e-5))
+        assert np.all((lod.cell_x.numpy() < 512) & (lod.cell_y.numpy() < 512))
+        errors.append(np.median((t[hit] - t_lod[hit]) / t[hit]))
+        iterations.append(lod.iterations.numpy().mean())
+    # One pixel: depth off by well under a pixel's footprint for most rays; coarser
+    # levels of detail err more and take fewer iterations than the exact traversal.
+    assert errors[0] < 1e-3 < errors[1]
+    assert iterations[1] < iterations[0] <= exact.iterations.numpy().mean()
+
+
+def test_small_lod_angle_is_exact_and_zero_is_the_default(terrain):
+    heights, rays, exact = terrain
+    tiny = heightfield(heights, lod_angle=1e-9).trace(rays)
+    assert np.array_equal(tiny.hit.numpy(), exact.hit.numpy())
+    assert np.allclose(tiny.t.numpy(), exact.t.numpy(), rtol=0, atol=0, equal_nan=True)
+    assert heightfield(heights, lod_angle=0.0).lod_angle == 0.0
+
+
+def test_lod_hits_have_a_surface_interaction(terrain):
+    heights, rays, _ = terrain
+    field = heightfield(heights, lod_angle=4 * PIXEL)
+    pi = field.ray_intersect_preliminary(rays)
+    si = field.compute_surface_interaction(rays, pi)
+    hit = np.isfinite(pi.t.numpy())
+    for vector in (si.p, si.n, si.sh_frame.n):
+        assert np.all(np.isfinite(np.array(vector)[:, hit]))
+
+
+@pytest.mark.parametrize('angle', [-0.1, float('nan'), 4.0])
+def test_bad_lod_angle_is_named(angle):
+    with pytest.raises(Exception, match="'lod_angle' must be an angle"):
+        heightfield(np.zeros((4, 4)), lod_angle=angle)
