@@ -1,16 +1,40 @@
 """The benchmark harness runs (tiny sizes): its numbers are well-formed, not its speed."""
 
-from mi_heightfield.bench import markdown_table, scaling
+import numpy as np
+import pytest
+
+from mi_heightfield.bench import RELIEF, WORKLOADS, markdown_table, pareto, scaling, workload
 
 
-def test_scaling_measure_reports_every_column():
-    row = scaling.measure(32, rays=32, repeats=1)
+@pytest.mark.parametrize('name', WORKLOADS)
+def test_workloads_share_the_relief(name):
+    heights = workload(name, 64)
+    assert heights.shape == (65, 65) and heights.dtype == np.float32
+    assert heights.min() == 0 and abs(heights.max() - RELIEF) < 1e-6
+
+
+def test_scaling_measure_reports_every_column(tmp_path):
+    row = scaling.measure('fbm', 32, rays=32, repeats=1, output=tmp_path)
     assert row['N'] == 32 and row['update_ms'] > 0 and row['mesh_build_s'] > 0
     assert 5.0 < row['mmm_bytes'] < 6.0 < row['mesh_bytes']
+    assert row['mmm_rss'] > 0 and row['mesh_rss'] > 0
     for view in scaling.VIEWS:
-        stats = row[view]
-        assert stats['mmm'] > 0 and stats['embree'] > 0
-        assert 0 < stats['mean'] <= stats['p99'] <= stats['max']
+        assert row['mmm'][view] > 0 and row['embree'][view] > 0
+        counts = row['iterations'][view]
+        assert 0 < counts['mean'] <= counts['p99'] <= counts['max']
+    assert '(mesh not built)' not in scaling.table([row], 32, 1)
+
+
+def test_pareto_errors_rank_the_methods(tmp_path):
+    """On a small field the exact leaves agree with the float64 reference, the coarse
+    search errs most, and more search steps err less."""
+    heights = workload('fbm', 32)
+    rows = {r['label']: r for r in pareto.run('fbm', heights, 'oblique', 64, 4, repeats=1)}
+    exact, triangles = rows['MMM bilinear (exact)'], rows['Embree mesh k=1']
+    assert exact['median'] < 1e-6 and exact['rmse'] == 0 and exact['disagree'] < 0.01
+    assert rows['MMM triangles (exact)']['median'] == pytest.approx(triangles['median'], rel=0.05)
+    assert rows['MMM search 2+1']['median'] > rows['MMM search 16+8']['median']
+    assert rows['Embree mesh k=8']['median'] < rows['Embree mesh k=1']['median']
 
 
 def test_markdown_table():

@@ -26,12 +26,11 @@ import numpy as np
 import drjit as dr
 import mitsuba as mi
 
-from . import FIGURES, markdown_table
+from . import FIGURES, WORKLOADS, markdown_table, workload
 from .scaling import VIEWS, evaluated, median_time
 from ..preview import camera_rays, perspective_sensor, shade
 from ..reference import grid_from_world, intersect, rays_to_grid
 from ..shape import tensor
-from ..terrain import fbm, jacksboro_dem, jacksboro_extent
 from ..tessellate import tessellate
 
 SEARCH_STEPS = ((2, 1), (4, 2), (8, 4), (16, 8))
@@ -126,14 +125,9 @@ def image_rmse(image, reference):
 
 
 def workloads(quick):
-    """(name, heights) pairs: fBm terrain and the real DEM."""
+    """(name, heights) pairs: fBm terrain and the real DEM, at one size."""
     n = 128 if quick else 512
-    dem = jacksboro_dem().astype(np.float64)
-    # The DEM's metres in the units of its 2-unit-wide east-west extent, exaggerated 3x
-    # (over a square footprint).
-    dem = ((dem - dem.min()) * (3 * 2.0 / jacksboro_extent()[0])).astype(np.float32)
-    return [(f'fBm {n}x{n}', fbm(n + 1, seed=n, amplitude=0.3)),
-            (f'DEM {dem.shape[1] - 1}x{dem.shape[0] - 1}', dem)]
+    return [(f'{name} {n}x{n}', workload(name, n)) for name in WORKLOADS]
 
 
 def run(name, heights, view, rays_per_side, stride, repeats):
