@@ -93,8 +93,9 @@ def jacksboro_terrain_extent(rows, cols=None, max_upsampling=4.0):
 
     The distance between the first and last sample of a row and of a column: the tiles
     times the DEM's span, which is one sample spacing less than :func:`jacksboro_extent`
-    (the ground its pixels cover). Mapping the field's ``[-1, 1]^2`` to half these
-    lengths (and heights, which are metres, by the same unit) keeps the real aspect.
+    (the ground its pixels cover): 29.94 km x 31.61 km per tile. Mapping the field's
+    ``[-1, 1]^2`` to half these lengths (and heights, which are metres, by the same unit)
+    keeps the real aspect.
     """
     tiles = jacksboro_tiles(rows, cols, max_upsampling)
     dem_rows, dem_cols = jacksboro_dem().shape
@@ -115,8 +116,9 @@ def jacksboro_terrain(rows, cols=None, detail=DEM_DETAIL, max_upsampling=4.0, se
     reproduces its samples where the grid falls on them (``jacksboro_terrain(344, 403)``
     is the DEM) and, being even about every mirror line, has continuous heights and
     slopes across them (where the DEM's edge is steep, it and its mirror image make a
-    valley or ridge about one DEM sample wide); downsampling widens the kernel in proportion, so that it averages instead of
-    aliasing. Cubic interpolation may overshoot the samples' range by a few metres.
+    valley or ridge about one DEM sample wide); downsampling widens the kernel in
+    proportion, so that it averages instead of aliasing. Cubic interpolation may overshoot
+    the samples' range by a few metres.
 
     Where the grid is finer than the DEM (``u`` output samples per DEM sample, the
     smaller of the two axes' factors, above 1) fBm detail is added: wavelengths shorter
@@ -137,7 +139,8 @@ def jacksboro_terrain(rows, cols=None, detail=DEM_DETAIL, max_upsampling=4.0, se
     dem = jacksboro_dem().astype(np.float32)
     tiles = jacksboro_tiles(rows, cols, max_upsampling)
     across = _resample_rows(dem.T, *_mirrored_taps(cols, dem.shape[1], tiles))
-    heights = _resample_rows(np.ascontiguousarray(across.T), *_mirrored_taps(rows, dem.shape[0], tiles))
+    heights = _resample_rows(np.ascontiguousarray(across.T),
+                             *_mirrored_taps(rows, dem.shape[0], tiles))
     upsampling = min((rows - 1) / (dem.shape[0] - 1), (cols - 1) / (dem.shape[1] - 1)) / tiles
     if detail > 0 and upsampling > 1:
         resolved = np.sqrt(1 - upsampling ** (-2 * (DEM_ROUGHNESS - 1)))
@@ -190,7 +193,8 @@ def _resample_rows(data, index, weight, block_elements=1 << 18):
     out = np.empty((len(index), data.shape[1]), dtype=np.float32)
     step = max(1, block_elements // data.shape[1])
     for start in range(0, len(index), step):
-        block, taps, weights = out[start:start + step], index[start:start + step], weight[start:start + step]
+        rows = slice(start, start + step)
+        block, taps, weights = out[rows], index[rows], weight[rows]
         np.multiply(data[taps[:, 0]], weights[:, 0, None], out=block)
         for k in range(1, taps.shape[1]):
             block += data[taps[:, k]] * weights[:, k, None]

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from mi_heightfield.bench import RELIEF, WORKLOADS, markdown_table, pareto, scaling, workload
+from mi_heightfield.bench import (RELIEF, WORKLOADS, frames, markdown_table, pareto, scaling,
+                                  workload)
 
 
 @pytest.mark.parametrize('name', WORKLOADS)
@@ -39,3 +40,27 @@ def test_pareto_errors_rank_the_methods(tmp_path):
 
 def test_markdown_table():
     assert markdown_table(['a', 'b'], [[1, 2]]) == '| a | b |\n|---|---|\n| 1 | 2 |\n'
+
+
+# Relative RMSE between the height field's and the mesh's frame in the quick run. Same
+# surface and same seeds: measured 0.0005-0.0021. For scale, at these settings (160 x 90,
+# 8 spp) renders with independent seeds differ by 0.20-0.22, and the height field against
+# the mesh differs by 0.11-0.13 when its heights are raised by 1% of their range and by
+# 0.16-0.20 when they are 3% too high: 0.02 is 10x the agreement and 5x below the smallest
+# of those errors.
+FRAME_RMSE = 0.02
+
+
+def test_frames_quick_run_writes_table_and_matching_images(tmp_path):
+    rows = frames.main(quick=True, output=tmp_path)
+    assert [(r['workload'], r['N']) for r in rows] == [
+        ('fbm', 256), ('dem', 256), ('fbm', 512), ('dem', 512)]
+    table = (tmp_path / 'frames.md').read_text()
+    assert table.count('\n| fbm |') == 2 and table.count('\n| dem |') == 2
+    for r in rows:
+        assert (tmp_path / f"frames_{r['workload']}_{r['N']}.png").stat().st_size > 1000
+        for renderer in frames.RENDERERS:
+            m = r[renderer]
+            assert 0 < m['first_pass'] <= m['render'] < m['total'] and m['bytes'] > 0
+        assert r['heightfield']['bytes'] < r['mesh']['bytes']
+        assert r['rmse'] < FRAME_RMSE

@@ -34,7 +34,8 @@ def test_downsampling_keeps_the_mean_height():
 
 
 def test_tiles_and_extent_follow_the_upsampling_limit():
-    assert [terrain.jacksboro_tiles(n + 1) for n in (256, 1024, 2048, 4096, 16384)] == [1, 1, 2, 3, 12]
+    sizes = (256, 1024, 2048, 4096, 16384)
+    assert [terrain.jacksboro_tiles(n + 1) for n in sizes] == [1, 1, 2, 3, 12]
     east_west, north_south = terrain.jacksboro_extent()
     one = terrain.jacksboro_terrain_extent(*DEM.shape)
     assert one == pytest.approx((east_west * 402 / 403, north_south * 343 / 344))

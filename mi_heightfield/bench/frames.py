@@ -1,0 +1,251 @@
+"""Full path-traced terrain frames: the height field against its tessellated mesh.
+
+For fields of N x N cells, fBm (the benchmarks' shared ``workload('fbm', N)``) and the
+real DEM (:func:`terrain.jacksboro_terrain`, in kilometres at its real aspect), one frame
+under Mitsuba's ``sunsky`` emitter is rendered twice in one process: with the
+``heightfield`` shape and ``hf_path``, and with the field tessellated into a mesh
+(:func:`tessellate.tessellate`, the same BSDF) and Mitsuba's ``path`` on Embree. The
+shape uses the ``triangles`` leaf with flat normals, which is the mesh's surface exactly,
+so the two images differ only where paths do. Measured per frame:
+load + build (mipmap build, against tessellation and Embree BVH build), the first render
+pass (which includes compiling the kernels), the whole render, the geometry's bytes, the
+growth of the peak resident memory, and the relative RMSE between the two images.
+Writes ``frames.md`` and ``frames_{fbm,dem}_N.png`` (the height field's images) into
+``output``.
+"""
+
+import ctypes
+import gc
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import drjit as dr
+import mitsuba as mi
+
+from . import FIGURES, markdown_table, workload
+from .scaling import _memory_kib, _reset_peak_memory
+from ..preview import write_png
+from ..progress import render_in_passes
+from ..shape import HeightField, tensor
+from ..terrain import jacksboro_terrain, jacksboro_terrain_extent, jacksboro_tiles
+from ..tessellate import tessellate
+
+MAX_DEPTH = 6
+MATERIAL = {'type': 'diffuse', 'reflectance': {'type': 'rgb', 'value': [0.32, 0.33, 0.22]}}
+# Afternoon sun from the south-west, 30 degrees up, as in scenes/terrain.xml.
+SUN_SKY = {'type': 'sunsky', 'sun_direction': [-0.6124, -0.6124, 0.5], 'turbidity': 3.0,
+           'albedo': {'type': 'rgb', 'value': 0.2}, 'sun_scale': 2.5, 'sky_scale': 2.5}
+# Camera above the south-east corner looking north-west across the field, whose far edge
+# is at the top of the frame; in units of the field's half width. Horizontal field of view
+# in degrees.
+VIEW = ([1.2, -1.4, 0.6], [0.0, 0.1, -0.15])
+FOV = 40
+DEM_EXAGGERATION = 3.0
+
+
+@dataclass
+class Field:
+    """A workload: heights and how they are placed in the world."""
+    heights: np.ndarray      # (N + 1, N + 1) float32
+    scale: float             # object-space z = scale * height
+    to_world: mi.ScalarTransform4f
+    half_width: float        # world units: the larger half-extent, which frames the camera
+
+
+def fbm_field(n):
+    """fBm heights up to 0.3 over ``[-1, 1]^2``, as in the other benchmarks."""
+    return Field(workload('fbm', n), 1.0, mi.ScalarTransform4f(), 1.0)
+
+
+def dem_field(n):
+    """The real DEM at N x N cells in kilometres, true aspect, 3x vertical exaggeration.
+
+    The rows are reversed so that the DEM's northern edge (its row 0) lies at +y.
+    """
+    east_west, north_south = (metres / 2000 for metres in jacksboro_terrain_extent(n + 1))
+    heights = np.ascontiguousarray(jacksboro_terrain(n + 1)[::-1])
+    return Field(heights, DEM_EXAGGERATION / 1000,
+                 mi.ScalarTransform4f().scale([east_west, north_south, 1]),
+                 max(east_west, north_south))
+
+
+WORKLOADS = {'fbm': fbm_field, 'dem': dem_field}
+
+
+def heightfield_shape(field):
+    return mi.load_dict({'type': 'heightfield', 'data': tensor(field.heights),
+                         'scale': field.scale, 'to_world': field.to_world,
+                         'leaf': 'triangles', 'normals': 'flat', 'bsdf': MATERIAL})
+
+
+def mesh_shape(field):
+    return tessellate(field.heights, field.scale, field.to_world, bsdf=mi.load_dict(MATERIAL))
+
+
+def geometry_bytes(shape):
+    """Bytes of ``shape``'s geometry: the mipmap, or the mesh's vertex and index buffers
+    (Embree's BVH is not counted)."""
+    if isinstance(shape, HeightField):
+        return shape.mipmap.nbytes
+    params = mi.traverse(shape)
+    return 4 * sum(dr.width(params[key])
+                   for key in ('vertex_positions', 'vertex_texcoords', 'faces'))
+
+
+# Each way of rendering the field: the shape it builds and the integrator that sees it.
+RENDERERS = {'heightfield': (heightfield_shape, 'hf_path'), 'mesh': (mesh_shape, 'path')}
+
+
+def scene_dict(shape, integrator, field, resolution, spp):
+    origin, target = (field.half_width * np.array(point) for point in VIEW)
+    return {
+        'type': 'scene',
+        'integrator': {'type': integrator, 'max_depth': MAX_DEPTH},
+        'sensor': {'type': 'perspective', 'fov': FOV, 'fov_axis': 'x',
+                   'near_clip': 1e-3 * field.half_width, 'far_clip': 100 * field.half_width,
+                   'to_world': mi.ScalarTransform4f().look_at(origin=origin, target=target,
+                                                              up=[0, 0, 1]),
+                   'film': {'type': 'hdrfilm', 'width': resolution[0], 'height': resolution[1]},
+                   'sampler': {'type': 'independent', 'sample_count': spp}},
+        'sun_sky': SUN_SKY,
+        'terrain': shape,
+    }
+
+
+class PeakMemory:
+    """Growth of the peak resident set size from now on, in bytes (Linux).
+
+    Resets the kernel's high-water mark (``/proc/self/clear_refs``), so that each
+    measurement sees its own peak, not the process's, after returning freed memory (Dr.Jit's
+    cached allocations, then glibc's free heap) to the system, so that reusing it is
+    counted too.
+    """
+
+    def __init__(self):
+        gc.collect()
+        dr.sync_thread()
+        dr.flush_malloc_cache()
+        ctypes.CDLL(None).malloc_trim(0)
+        _reset_peak_memory()
+        self.start = _memory_kib('VmRSS')
+
+    def growth(self):
+        return 1024 * (_memory_kib('VmHWM') - self.start)
+
+
+def render_frame(renderer, field, resolution, spp, pass_spp):
+    """Build and render one frame with ``renderer`` (a key of :data:`RENDERERS`).
+
+    Returns the image (linear RGB, height x width x 3) and the measurements in seconds
+    and bytes.
+    """
+    make_shape, integrator = RENDERERS[renderer]
+    memory = PeakMemory()
+    start = time.perf_counter()
+    shape = make_shape(field)
+    scene = mi.load_dict(scene_dict(shape, integrator, field, resolution, spp))
+    dr.sync_thread()
+    built = time.perf_counter() - start
+    image, timings = render_in_passes(scene, spp, pass_spp)
+    image = np.array(image)[..., :3]
+    return image, {'build': built, 'first_pass': timings.first_pass, 'render': timings.render,
+                   'compile': compile_estimate(timings), 'total': time.perf_counter() - start,
+                   'bytes': geometry_bytes(shape), 'peak_growth': memory.growth()}
+
+
+def compile_estimate(timings):
+    """Seconds the first pass took beyond the mean of the others (at least 0): compiling
+    the kernels (or loading them from Dr.Jit's cache) and other first-use costs. NaN for
+    a single pass."""
+    if timings.passes < 2:
+        return float('nan')
+    later = (timings.render - timings.first_pass) / (timings.passes - 1)
+    return max(0.0, timings.first_pass - later)
+
+
+def relative_rmse(image, reference):
+    """Root-mean-square difference of two images over the mean of ``reference``."""
+    return float(np.sqrt(np.mean(np.square(image - reference))) / np.mean(reference))
+
+
+def measure(name, n, resolution, spp, pass_spp, output):
+    """Render the field ``name`` (a key of :data:`WORKLOADS`) of ``n`` cells both ways;
+    write the height field's image to ``output/frames_<name>_<n>.png`` and return the
+    table row's values."""
+    field = WORKLOADS[name](n)
+    images, row = {}, {'workload': name, 'N': n, 'samples': field.heights.size}
+    for renderer in RENDERERS:
+        images[renderer], row[renderer] = render_frame(renderer, field, resolution, spp,
+                                                       pass_spp)
+    write_png(Path(output) / f'frames_{name}_{n}.png', images['heightfield'])
+    row['rmse'] = relative_rmse(images['heightfield'], images['mesh'])
+    return row
+
+
+def _pair(row, key, unit=1.0, digits=2):
+    return f"{row['heightfield'][key] / unit:.{digits}f} / {row['mesh'][key] / unit:.{digits}f}"
+
+
+def _ratio(row, key):
+    return f"{row['heightfield'][key] / row['mesh'][key]:.2f}x"
+
+
+def table(rows):
+    return markdown_table(
+        ['field', 'N', 'height samples', 'load + build (s) MMM / mesh',
+         'first pass incl. compile (s) MMM / mesh', 'compile est. (s) MMM / mesh',
+         'render (s) MMM / mesh', 'total (s) MMM / mesh', 'total ratio', 'render ratio',
+         'geometry (MB) mipmap / mesh', 'peak RSS growth (MB) MMM / mesh', 'image rel. RMSE'],
+        [[r['workload'], r['N'], f"{r['samples']:,}", _pair(r, 'build'),
+          _pair(r, 'first_pass'), _pair(r, 'compile'), _pair(r, 'render'), _pair(r, 'total'),
+          _ratio(r, 'total'), _ratio(r, 'render'), _pair(r, 'bytes', 1e6, 1),
+          _pair(r, 'peak_growth', 1e6, 0), f"{r['rmse']:.4f}"] for r in rows])
+
+
+def note(sizes, resolution, spp, pass_spp):
+    dem_tiles = ', '.join(f"{jacksboro_tiles(n + 1)}x{jacksboro_tiles(n + 1)} at N={n}"
+                          for n in sizes)
+    return (
+        f"\n{resolution[0]}x{resolution[1]} pixels, {spp} spp in passes of {pass_spp}, path "
+        f"tracing (max depth {MAX_DEPTH}) under Mitsuba's `sunsky`, one diffuse BSDF. MMM: the "
+        f"`heightfield` shape (`triangles` leaf, flat normals) with `hf_path`; mesh: the same "
+        f"triangles from `tessellate` with Mitsuba's `path` on Embree. fBm: heights up to 0.3 "
+        f"over [-1, 1]^2; DEM: `terrain.jacksboro_terrain` (mirrored tiles: {dem_tiles}) in km "
+        f"at its real aspect, 3x vertical exaggeration. Load + build: making the shape "
+        f"(mipmap build; tessellation) and loading the scene (Embree's BVH build). The first "
+        f"pass includes compiling the kernels, or loading them from Dr.Jit's kernel cache; "
+        f"compile est.: the first pass's time beyond the mean of the others; render includes "
+        f"the first pass; total = load + build + render. Geometry: the mipmap's bytes against "
+        f"the mesh's vertex (position, uv) and index buffers, without the BVH. Peak RSS "
+        f"growth: the frame's peak resident memory over the process's before it (the render's "
+        f"wavefront included). Rel. RMSE: the pixel difference of the two images, RMS over the "
+        f"mesh image's mean; both render with the same seeds, so their noise is correlated. "
+        f"All in one process on this 2-core machine.\n")
+
+
+def main(sizes=(1024, 4096), spp=64, resolution=(640, 360), quick=False, output=FIGURES):
+    """Run the benchmark and write ``frames.md`` and the images into ``output``.
+
+    ``sizes`` are N (cells per side) for both workloads, ``resolution`` is
+    ``(width, height)`` in pixels. ``quick=True`` replaces them and ``spp`` by a small run
+    (N = 256 and 512, 8 spp in passes of 4, 160 x 90 pixels). ``output`` is the folder
+    written to. Returns the rows: per workload and N the measurements of both renderers
+    (seconds, bytes) and ``rmse``.
+    """
+    if quick:
+        sizes, spp, resolution = (256, 512), 8, (160, 90)
+    pass_spp = min(4 if quick else 16, spp)
+    output = Path(output)
+    output.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for n in sizes:
+        for name in WORKLOADS:
+            rows.append(measure(name, n, resolution, spp, pass_spp, output))
+            print(f"{name} N={n}: total {_pair(rows[-1], 'total')} s (MMM / mesh)",
+                  flush=True)
+    text = table(rows) + note(sizes, resolution, spp, pass_spp)
+    (output / 'frames.md').write_text(text)
+    print(text)
+    return rows
