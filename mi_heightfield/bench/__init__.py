@@ -36,3 +36,15 @@ def workload(name, n):
     heights -= lo
     heights *= RELIEF / (hi - lo)
     return heights
+
+
+def memory_kib(field):
+    """``VmRSS`` or ``VmHWM`` (peak) of this process in KiB, from ``/proc/self/status``."""
+    with open('/proc/self/status') as status:
+        return next(int(line.split()[1]) for line in status if line.startswith(field + ':'))
+
+
+def reset_peak_memory():
+    """Restart the peak-RSS high-water mark at the current RSS (Linux ``clear_refs``)."""
+    with open('/proc/self/clear_refs', 'w') as refs:
+        refs.write('5')

@@ -1,27 +1,42 @@
-"""``python -m mi_heightfield.bench scenes | scaling``: write figures and tables into figures/."""
+"""``python -m mi_heightfield.bench scenes | scaling | pareto | frames | all [--quick]``.
+
+Every benchmark writes its tables (``*.md``) and plots or images (``*.png``) into
+``figures/``; ``all`` runs them one after the other, ``--quick`` runs each on smaller
+fields and fewer rays (a few minutes in all) to check that the harness works.
+"""
 
 import argparse
+import time
 
 import mi_heightfield  # noqa: F401  (variant, LLVM check, plugins)
 
-from . import scaling, scenes
+from . import frames, pareto, scaling, scenes
+
+BENCHMARKS = ('scenes', 'scaling', 'pareto', 'frames')
+
+
+def run(name, quick):
+    if name == 'scenes':
+        scenes.main(spp=8 if quick else 64)
+    elif name == 'scaling':
+        scaling.main(scaling.QUICK_SIZES if quick else scaling.SIZES, rays=256 if quick else 1024,
+                     repeats=3 if quick else 5)
+    elif name == 'pareto':
+        pareto.main(quick=quick, repeats=3 if quick else 5)
+    else:
+        frames.main(quick=quick)
 
 
 def main():
     parser = argparse.ArgumentParser(prog='python -m mi_heightfield.bench', description=__doc__)
-    commands = parser.add_subparsers(dest='command', required=True)
-    render = commands.add_parser('scenes', help='render the example scenes into figures/')
-    render.add_argument('--spp', type=int, default=64)
-    render.add_argument('--only', nargs='*', default=None, help='scene names (file stems)')
-    scale = commands.add_parser('scaling', help='MMM vs the Embree mesh over field sizes')
-    scale.add_argument('--quick', action='store_true', help='N = 256, 512, 1024 only')
-    scale.add_argument('--rays', type=int, default=1024, help='camera rays per side')
+    parser.add_argument('benchmark', choices=BENCHMARKS + ('all',))
+    parser.add_argument('--quick', action='store_true',
+                        help='small fields, few rays and samples: checks the harness')
     args = parser.parse_args()
-    if args.command == 'scenes':
-        scenes.main(args.spp, args.only)
-    else:
-        sizes = (256, 512, 1024) if args.quick else (256, 512, 1024, 2048, 4096)
-        scaling.main(sizes, args.rays)
+    for name in BENCHMARKS if args.benchmark == 'all' else (args.benchmark,):
+        start = time.perf_counter()
+        run(name, args.quick)
+        print(f"[{name}: {time.perf_counter() - start:.0f} s]", flush=True)
 
 
 if __name__ == '__main__':

@@ -24,8 +24,7 @@ import numpy as np
 import drjit as dr
 import mitsuba as mi
 
-from . import FIGURES, markdown_table, workload
-from .scaling import _memory_kib, _reset_peak_memory
+from . import FIGURES, markdown_table, memory_kib, reset_peak_memory, workload
 from ..preview import write_png
 from ..progress import render_in_passes
 from ..shape import HeightField, tensor
@@ -128,11 +127,11 @@ class PeakMemory:
         dr.sync_thread()
         dr.flush_malloc_cache()
         ctypes.CDLL(None).malloc_trim(0)
-        _reset_peak_memory()
-        self.start = _memory_kib('VmRSS')
+        reset_peak_memory()
+        self.start = memory_kib('VmRSS')
 
     def growth(self):
-        return 1024 * (_memory_kib('VmHWM') - self.start)
+        return 1024 * (memory_kib('VmHWM') - self.start)
 
 
 def render_frame(renderer, field, resolution, spp, pass_spp):

@@ -22,7 +22,7 @@ import numpy as np
 import drjit as dr
 import mitsuba as mi
 
-from . import FIGURES, WORKLOADS, markdown_table, workload
+from . import FIGURES, WORKLOADS, markdown_table, memory_kib, reset_peak_memory, workload
 from ..preview import camera_rays, perspective_sensor, render_preview, write_png
 from ..shape import tensor
 from ..tessellate import tessellate
@@ -50,18 +50,6 @@ def median_time(run, repeats):
 def evaluated(*values):
     dr.eval(*values)
     dr.sync_thread()
-
-
-def _memory_kib(field):
-    """``VmRSS`` or ``VmHWM`` (peak) of this process in KiB, from ``/proc/self/status``."""
-    with open('/proc/self/status') as status:
-        return next(int(line.split()[1]) for line in status if line.startswith(field + ':'))
-
-
-def _reset_peak_memory():
-    """Restart the peak-RSS high-water mark at the current RSS (Linux ``clear_refs``)."""
-    with open('/proc/self/clear_refs', 'w') as refs:
-        refs.write('5')
 
 
 def trace_views(target, rays, repeats):
@@ -99,8 +87,8 @@ def measure(name, n, rays, repeats, output):
     heights = workload(name, n)
     samples = (n + 1) ** 2
     row = {'workload': name, 'N': n}
-    baseline = _memory_kib('VmRSS')
-    _reset_peak_memory()
+    baseline = memory_kib('VmRSS')
+    reset_peak_memory()
     start = time.perf_counter()
     field = mi.load_dict({'type': 'heightfield', 'data': tensor(heights), 'leaf': 'triangles'})
     evaluated(field.mipmap.maxima)
@@ -116,13 +104,13 @@ def measure(name, n, rays, repeats, output):
     if n > MESH_LIMIT:
         preview = render_preview(field, perspective_sensor(*VIEWS['oblique'], 960, 540))
         write_png(output / f'large_{name}_{n}.png', preview.image)
-    row['mmm_rss'] = (_memory_kib('VmHWM') - baseline) * 1024 / samples
+    row['mmm_rss'] = (memory_kib('VmHWM') - baseline) * 1024 / samples
     del field, new_heights
     gc.collect()
     if n > MESH_LIMIT:
         return row
-    baseline = _memory_kib('VmRSS')
-    _reset_peak_memory()
+    baseline = memory_kib('VmRSS')
+    reset_peak_memory()
     start = time.perf_counter()
     scene = mi.load_dict({'type': 'scene', 'mesh': tessellate(heights)})
     evaluated(scene.bbox().min.x)
@@ -130,7 +118,7 @@ def measure(name, n, rays, repeats, output):
     # Mesh data: float32 positions and uv per vertex, three uint32 per triangle.
     row['mesh_bytes'] = (samples * (12 + 8) + 2 * n * n * 12) / samples
     row['embree'] = trace_views(scene, rays, repeats)
-    row['mesh_rss'] = (_memory_kib('VmHWM') - baseline) * 1024 / samples
+    row['mesh_rss'] = (memory_kib('VmHWM') - baseline) * 1024 / samples
     return row
 
 
