@@ -1,8 +1,9 @@
 """``python -m mi_heightfield.bench scenes | scaling | pareto | frames | all [--quick]``.
 
 Every benchmark writes its tables (``*.md``) and plots or images (``*.png``) into
-``figures/``; ``all`` runs them one after the other, ``--quick`` runs each on smaller
-fields and fewer rays (a few minutes in all) to check that the harness works.
+``figures/``; ``all`` runs them one after the other. ``--quick`` runs each on smaller
+fields with fewer rays and samples (a few minutes in all) and writes into
+``figures/quick/``, to check the harness without touching the published figures.
 """
 
 import argparse
@@ -10,21 +11,23 @@ import time
 
 import mi_heightfield  # noqa: F401  (variant, LLVM check, plugins)
 
-from . import frames, pareto, scaling, scenes
+from . import FIGURES, frames, pareto, scaling, scenes
 
 BENCHMARKS = ('scenes', 'scaling', 'pareto', 'frames')
 
 
 def run(name, quick):
+    output = FIGURES / 'quick' if quick else FIGURES
+    output.mkdir(parents=True, exist_ok=True)
     if name == 'scenes':
-        scenes.main(spp=8 if quick else 64)
+        scenes.main(spp=8 if quick else 64, output=output)
     elif name == 'scaling':
         scaling.main(scaling.QUICK_SIZES if quick else scaling.SIZES, rays=256 if quick else 1024,
-                     repeats=3 if quick else 5)
+                     repeats=3 if quick else 5, output=output)
     elif name == 'pareto':
-        pareto.main(quick=quick, repeats=3 if quick else 5)
+        pareto.main(quick=quick, repeats=3 if quick else 5, output=output)
     else:
-        frames.main(quick=quick)
+        frames.main(quick=quick, output=output)
 
 
 def main():

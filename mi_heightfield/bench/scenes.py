@@ -17,7 +17,7 @@ from ..progress import render_in_passes
 from ..scene import height_fields
 
 
-def render_scene(path, spp, pass_spp=16):
+def render_scene(path, spp, output, pass_spp=16):
     start = time.perf_counter()
     scene = load_file(path)
     loaded = time.perf_counter() - start
@@ -25,17 +25,17 @@ def render_scene(path, spp, pass_spp=16):
     dr.sync_thread()
     film = scene.sensors()[0].film().size()
     samples = sum(f.mipmap.rows * f.mipmap.cols for f in height_fields(scene))
-    write_png(FIGURES / f'{path.stem}.png', np.array(image)[..., :3])
+    write_png(output / f'{path.stem}.png', np.array(image)[..., :3])
     return [path.stem, f'{film[0]}x{film[1]}', spp, f'{samples:,}', f'{loaded:.2f}',
             f'{timings.first_pass:.2f}', f'{timings.render:.2f}',
             f'{time.perf_counter() - start:.2f}']
 
 
-def main(spp=64, names=None):
-    FIGURES.mkdir(exist_ok=True)
-    rows = [render_scene(path, spp) for path in sorted(SCENES.glob('*.xml'))
+def main(spp=64, names=None, output=FIGURES):
+    output.mkdir(parents=True, exist_ok=True)
+    rows = [render_scene(path, spp, output) for path in sorted(SCENES.glob('*.xml'))
             if names is None or path.stem in names]
     table = markdown_table(['scene', 'pixels', 'spp', 'height samples', 'load + build (s)',
                             'first pass incl. compile (s)', 'render (s)', 'total (s)'], rows)
-    (FIGURES / 'scenes.md').write_text(table)
+    (output / 'scenes.md').write_text(table)
     print(table)
