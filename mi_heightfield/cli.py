@@ -1,4 +1,5 @@
-"""Command line: ``mi-heightfield render`` (scene files) and ``trace`` (a quick preview)."""
+"""Command line: ``mi-heightfield render`` (scene files), ``validate`` (a scene's height fields
+against their meshes) and ``trace`` (a quick preview)."""
 
 import argparse
 import sys
@@ -95,6 +96,25 @@ def render_command(args):
                                else f" and {output.with_suffix('.png')}"))
 
 
+def validate_command(args):
+    from .validate import validate
+    report = validate(args.scene, _variables(args.define), width=args.width or None,
+                      passes=args.passes, spp=args.spp, subdivision=args.subdivision,
+                      perturb=args.perturb, log=lambda line: print(line, file=sys.stderr))
+    text = report.markdown()
+    print(text, end='')
+    if args.report:
+        Path(args.report).write_text(text)
+        print(f"wrote {args.report}")
+    return 0 if report.passed else 1
+
+
+def _scene_arguments(parser):
+    parser.add_argument('scene', help='scene XML file')
+    parser.add_argument('-D', '--define', action='append', default=[], metavar='NAME=VALUE',
+                        help="set a scene <default> value, e.g. -D resx=320")
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(prog='mi-heightfield', description=__doc__)
     commands = parser.add_subparsers(dest='command', required=True)
@@ -112,21 +132,37 @@ def main(argv=None):
     render = commands.add_parser('render', help='render a Mitsuba scene file with height '
                                                 'fields (built-in integrators are switched '
                                                 'to hf_path / hf_aov)')
-    render.add_argument('scene', help='scene XML file')
+    _scene_arguments(render)
     render.add_argument('-o', '--output', default='render.exr',
                         help='output image: .exr (also writes a .png beside it) or .png')
     render.add_argument('--spp', type=int, default=64, help='samples per pixel (default 64)')
     render.add_argument('--pass-spp', type=int, default=16,
                         help='samples per pixel in each pass (default 16)')
-    render.add_argument('-D', '--define', action='append', default=[], metavar='NAME=VALUE',
-                        help="set a scene <default> value, e.g. -D resx=320")
+    validate = commands.add_parser(
+        'validate', help="check a scene's height fields against their tessellated meshes "
+                         "rendered by Mitsuba (exit code 0: PASS, 1: FAIL or an error)")
+    _scene_arguments(validate)
+    validate.add_argument('--width', type=int, default=160,
+                          help="film width in pixels, the height following the scene's "
+                               "aspect ratio (default 160; 0: the scene's own size)")
+    validate.add_argument('--spp', type=int, default=8,
+                          help='samples per pixel of each path-traced pass (default 8)')
+    validate.add_argument('--passes', type=int, default=16,
+                          help='independent path-traced passes per side (default 16)')
+    validate.add_argument('--subdivision', type=int, default=8,
+                          help='k of the k x k mesh the bilinear leaf is compared with '
+                               '(default 8)')
+    validate.add_argument('--perturb', type=float, default=0.0, metavar='E',
+                          help="scale the fields' heights by 1 + E, the meshes keeping the "
+                               "true ones, to see what the check detects (default 0)")
+    validate.add_argument('--report', metavar='FILE.md', help='also write the report there')
     args = parser.parse_args(argv)
+    commands = {'trace': trace_command, 'render': render_command, 'validate': validate_command}
     try:
-        {'trace': trace_command, 'render': render_command}[args.command](args)
+        return commands[args.command](args) or 0
     except Exception as error:  # Mitsuba reports scene errors as plain Exceptions
         print(f"mi-heightfield: {error}", file=sys.stderr)
         return 1
-    return 0
 
 
 if __name__ == '__main__':

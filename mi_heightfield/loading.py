@@ -10,6 +10,7 @@ are.
 """
 
 import xml.etree.ElementTree as ElementTree
+from contextlib import contextmanager
 from pathlib import Path
 
 import mitsuba as mi
@@ -66,18 +67,32 @@ def convert_xml(text):
     return ElementTree.tostring(root, encoding='unicode')
 
 
-def load_file(path, **variables):
-    """``mi.load_file`` for scenes with height fields (``variables`` fill ``<default>``s)."""
+def existing_scene_file(path):
+    """``path`` as a ``Path``, or ``FileNotFoundError`` naming it."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"scene file {path} does not exist")
+    return path
+
+
+@contextmanager
+def relative_to(path):
+    """Resolve relative file names from the folder of scene file ``path``, as
+    ``mi.load_file`` does, while parsing and instantiating it."""
     resolver = mi.file_resolver()
     saved = mi.FileResolver(resolver)
-    resolver.prepend(str(path.resolve().parent))  # relative file names, as mi.load_file
+    resolver.prepend(str(Path(path).resolve().parent))
     try:
-        scene = mi.load_string(convert_xml(path.read_text()), **variables)
+        yield
     finally:
         mi.set_file_resolver(saved)
+
+
+def load_file(path, **variables):
+    """``mi.load_file`` for scenes with height fields (``variables`` fill ``<default>``s)."""
+    path = existing_scene_file(path)
+    with relative_to(path):
+        scene = mi.load_string(convert_xml(path.read_text()), **variables)
     return check_integrator(scene)
 
 

@@ -6,6 +6,9 @@ along the diagonal from ``(r, c)`` to ``(r+1, c+1)``. With ``k = 1`` the mesh is
 surface of the ``triangles`` leaf; as ``k`` grows it converges to the ``bilinear`` leaf.
 Vertices are in world space (``to_world`` applied in float64 before rounding to
 float32), with texture coordinates ``uv = ((x + 1) / 2, (y + 1) / 2)`` as on the shape.
+``normals='smooth'`` gives the mesh the shape's smooth shading normals as vertex normals
+(computed here in float64, independently of the shape's kernels), and ``flip_normals``
+flips them and the faces' normals as the shape's parameter of the same name does.
 """
 
 import numpy as np
@@ -41,10 +44,49 @@ def grid_triangles(rows, cols):
     return np.stack([np.stack([v00, v10, v11], 1), np.stack([v00, v11, v01], 1)], 1).reshape(-1, 3)
 
 
-def tessellate(heights, scale=1.0, to_world=None, subdivision=1, bsdf=None, name='heightfield_mesh'):
-    """A ``mi.Mesh`` of the field ``heights`` (rows, cols) in world space."""
+def _unit(vectors):
+    return vectors / np.linalg.norm(vectors, axis=-1, keepdims=True)
+
+
+def sample_normals(heights, scale):
+    """Object-space unit normals at the samples, as the shape's ``vertex_normal``.
+
+    Central differences of the heights (one-sided at the border), so the normal at sample
+    ``(r, c)`` is ``(-dz/dx, -dz/dy, 1)`` normalised, with ``dx = 2 / (cols - 1)`` and
+    ``dy = 2 / (rows - 1)`` between samples: shape (rows, cols, 3), float64.
+    """
+    h = np.asarray(heights, dtype=np.float64)
+    rows, cols = h.shape
+    dz_dx = scale * np.gradient(h, axis=1) * (cols - 1) / 2
+    dz_dy = scale * np.gradient(h, axis=0) * (rows - 1) / 2
+    return _unit(np.stack([-dz_dx, -dz_dy, np.ones_like(h)], -1))
+
+
+def smooth_normals(heights, scale, matrix, subdivision):
+    """World-space vertex normals of the subdivided mesh: the shape's smooth normals.
+
+    The shape interpolates the samples' normals bilinearly and normalises; here the same
+    is evaluated at every vertex, then mapped to world space by the inverse transpose of
+    ``matrix`` and turned with its determinant's sign, as the geometric normal turns.
+    """
+    samples = sample_normals(heights, scale)
+    local = _unit(np.stack([bilinear_samples(samples[..., axis], subdivision)
+                            for axis in range(3)], -1)).reshape(-1, 3)
+    linear = matrix[:3, :3]
+    return np.sign(np.linalg.det(linear)) * _unit(local @ np.linalg.inv(linear))
+
+
+def tessellate(heights, scale=1.0, to_world=None, subdivision=1, bsdf=None,
+               name='heightfield_mesh', normals='flat', flip_normals=False):
+    """A ``mi.Mesh`` of the field ``heights`` (rows, cols) in world space.
+
+    ``normals`` is ``'flat'`` (no vertex normals: shading by the faces' normals) or
+    ``'smooth'`` (the shape's smooth normals as vertex normals).
+    """
     if subdivision < 1:
         raise ValueError(f"subdivision must be >= 1, got {subdivision}")
+    if normals not in ('flat', 'smooth'):
+        raise ValueError(f"normals must be 'flat' or 'smooth', got '{normals}'")
     z = scale * bilinear_samples(heights, subdivision)
     rows, cols = z.shape
     u, v = np.meshgrid(np.linspace(0, 1, cols), np.linspace(0, 1, rows))
@@ -54,12 +96,18 @@ def tessellate(heights, scale=1.0, to_world=None, subdivision=1, bsdf=None, name
     world = (points @ matrix.T)[:, :3]
     faces = grid_triangles(rows, cols)
     props = mi.Properties()
+    props['flip_normals'] = bool(flip_normals)
     if bsdf is not None:
         props['bsdf'] = bsdf
-    mesh = mi.Mesh(name, rows * cols, len(faces), props, has_vertex_texcoords=True)
+    smooth = normals == 'smooth'
+    mesh = mi.Mesh(name, rows * cols, len(faces), props, has_vertex_normals=smooth,
+                   has_vertex_texcoords=True)
     params = mi.traverse(mesh)
     params['vertex_positions'] = mi.Float(world.astype(np.float32).ravel())
     params['vertex_texcoords'] = mi.Float(np.stack([u, v], -1).astype(np.float32).ravel())
     params['faces'] = mi.UInt32(faces.astype(np.uint32).ravel())
+    if smooth:
+        params['vertex_normals'] = mi.Float(
+            smooth_normals(heights, scale, matrix, subdivision).astype(np.float32).ravel())
     params.update()
     return mesh

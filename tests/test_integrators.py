@@ -6,6 +6,7 @@ import drjit as dr
 
 import mitsuba as mi
 from mi_heightfield import tensor
+from mi_heightfield.agreement import noise_agreement
 from mi_heightfield.integrators.hf_path import HeightFieldPathIntegrator
 from mi_heightfield.loading import IntegratorError, check_integrator, load_dict
 from mi_heightfield.progress import render_in_passes
@@ -70,22 +71,10 @@ def independent_passes(scene, first_seed, passes=8, spp=32):
                      for k in range(passes)])
 
 
-def assert_agree_within_noise(ours, theirs, tile=8):
+def assert_agree_within_noise(ours, theirs):
     """Tile means of two independent Monte Carlo estimates differ only by noise."""
-    def tiles(passes):
-        p, h, w, c = passes.shape
-        t = passes[:, :h - h % tile, :w - w % tile].reshape(p, h // tile, tile, w // tile, tile, c)
-        means = t.mean(axis=(2, 4))  # per pass, per tile
-        return means.mean(axis=0), means.std(axis=0, ddof=1) / np.sqrt(p)
-    (mean_a, error_a), (mean_b, error_b) = tiles(ours), tiles(theirs)
-    z = (mean_a - mean_b) / np.sqrt(error_a ** 2 + error_b ** 2 + 1e-12)
-    assert np.abs(z).max() < 5, np.abs(z).max()
-    assert np.abs(z).mean() < 1.0, np.abs(z).mean()
-    overall = ours.mean(axis=(1, 2, 3)), theirs.mean(axis=(1, 2, 3))
-    difference = overall[0].mean() - overall[1].mean()
-    noise = np.sqrt(overall[0].var(ddof=1) / len(ours) + overall[1].var(ddof=1) / len(theirs))
-    assert abs(difference) < 4 * noise + 1e-6
-    return z
+    agreement = noise_agreement(ours, theirs)
+    assert agreement.within_noise(), agreement
 
 
 def test_path_traced_field_matches_the_mesh():

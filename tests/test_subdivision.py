@@ -1,8 +1,12 @@
-"""The exact bilinear leaf is the limit of ever finer tessellations of the same field."""
+"""The exact bilinear leaf, and its smooth normals, are the limit of ever finer tessellations
+of the same field."""
 
 import numpy as np
+import drjit as dr
 
+import mitsuba as mi
 from mi_heightfield.terrain import fbm
+from mi_heightfield.tessellate import smooth_normals, tessellate
 
 from conftest import camera_rays, heightfield, mesh_scene
 
@@ -24,3 +28,44 @@ def test_bilinear_error_shrinks_with_mesh_subdivision():
     for coarse, fine in zip(p90s, p90s[1:]):
         assert fine < coarse / 2, p90s
     assert medians[-1] < medians[0] / 20
+
+
+MIRRORED = mi.ScalarTransform4f().rotate([0, 0, 1], 30).scale([1.5, -0.8, 0.6])
+
+
+def test_mesh_vertex_normals_are_the_fields_smooth_normals():
+    """tessellate's NumPy normals at every vertex of a 3 x 3 subdivision equal the shape's
+    smooth shading normals evaluated there by its own kernels (mirroring transform)."""
+    heights, scale, k = fbm(17, 23, seed=5, amplitude=0.4), 0.7, 3
+    field = heightfield(heights, scale=scale, to_world=MIRRORED)
+    rows, cols = (np.array(heights.shape) - 1) * k + 1
+    gy, gx = (a.ravel() / k for a in np.meshgrid(np.arange(rows), np.arange(cols),
+                                                  indexing='ij'))
+    ix = np.minimum(gx.astype(int), heights.shape[1] - 2)
+    iy = np.minimum(gy.astype(int), heights.shape[0] - 2)
+    pi = dr.zeros(mi.PreliminaryIntersection3f, gx.size)
+    pi.t = mi.Float(np.ones(gx.size, np.float32))
+    pi.prim_index = mi.UInt32((iy * (heights.shape[1] - 1) + ix).astype(np.uint32))
+    pi.prim_uv = mi.Point2f((gx - ix).astype(np.float32), (gy - iy).astype(np.float32))
+    ray = mi.Ray3f(mi.Point3f(0, 0, 5), mi.Vector3f(0, 0, -1))
+    ours = np.array(field.compute_surface_interaction(ray, pi).sh_frame.n).T
+    matrix = np.array(MIRRORED.matrix, dtype=np.float64)
+    np.testing.assert_allclose(smooth_normals(heights, scale, matrix, k), ours, atol=2e-6)
+
+
+def test_smooth_flipped_field_matches_its_fine_mesh():
+    """Shading and geometric normals of a flipped, mirrored field against its k = 16 mesh."""
+    heights = fbm(17, 23, seed=5, amplitude=0.4)
+    field = heightfield(heights, to_world=MIRRORED, flip_normals=True)
+    mesh = mi.load_dict({'type': 'scene', 'mesh': tessellate(
+        heights, 1.0, MIRRORED, 16, normals='smooth', flip_normals=True)})
+    ray = camera_rays([1.2, -1.4, 1.3], [0, 0, 0], 64)
+    ours = field.compute_surface_interaction(ray, field.ray_intersect_preliminary(ray))
+    theirs = mesh.ray_intersect(ray)
+    hit = np.isfinite(ours.t.numpy()) & np.isfinite(theirs.t.numpy())
+    assert hit.mean() > 0.5
+    def normals(si):
+        return np.array(si.n).T[hit], np.array(si.sh_frame.n).T[hit]
+    (n, sh), (n_mesh, sh_mesh) = normals(ours), normals(theirs)
+    assert np.median(np.abs(sh - sh_mesh).max(1)) < 1e-4
+    assert (np.sum(n * n_mesh, 1) > 0.99).all()

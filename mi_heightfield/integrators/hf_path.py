@@ -29,7 +29,8 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
      * - max_depth
        - |int|
        - Longest path depth in the output image (-1 means no limit). 1 renders only
-         directly visible emitters, 2 direct illumination, and so on. (Default: 6)
+         directly visible emitters, 2 direct illumination, and so on. (Default: -1, as
+         Mitsuba's ``path``)
 
      * - rr_depth
        - |int|
@@ -61,7 +62,7 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
 
     def __init__(self, props=mi.Properties()):
         super().__init__(props)
-        max_depth = props.get('max_depth', 6)
+        max_depth = props.get('max_depth', -1)  # as Mitsuba's path: no limit
         if max_depth < 0 and max_depth != -1:
             raise ValueError("hf_path: 'max_depth' must be -1 (unlimited) or >= 0")
         self.max_depth = mi.UInt32(max_depth if max_depth != -1 else 0xffffffff)
