@@ -82,7 +82,6 @@ class MaxMipmap:
             offsets.append(total)
         # offsets[L] is where level L starts in `maxima` (levels 1..K; entry 0 is unused).
         self.level_offsets = offsets[:self.top + 1]
-        self.offsets = mi.UInt32(self.level_offsets)
         self.update(heights)
 
     def update(self, heights):
@@ -139,9 +138,9 @@ class MaxMipmap:
 
     @property
     def nbytes(self):
-        """Bytes held on the device: heights, all stored levels and the offset table."""
+        """Bytes held on the device: the heights and every stored level."""
         stored = dr.width(self.maxima) + (0 if self.minima is None else dr.width(self.minima))
-        return 4 * (self.rows * self.cols + stored + len(self.level_offsets))
+        return 4 * (self.rows * self.cols + stored)
 
     @property
     def bytes_per_sample(self):

@@ -11,8 +11,17 @@ Importing this module (``import mi_heightfield`` does it first):
   kernels use and abort the whole process ("LLVM ERROR: Cannot select ...
   fmaximum"); we measured this with Debian's LLVM 14, 15 and 16, and LLVM 19
   works. Asking for the version does not compile anything, so the check turns
-  that abort into a readable error.
+  that abort into a readable error;
+* makes LLVM emit the CPU's gather instructions on AVX2 machines whose tuning model says
+  gathers are slow (every AMD Zen, Intel before Skylake): LLVM then replaces each
+  ``llvm.masked.gather`` by eight scalar loads behind eight data-dependent branches,
+  and the traversal, which gathers six times per step, spends most of its time
+  mispredicting them (see :func:`use_hardware_gathers`).
 """
+
+import ctypes
+import os
+from pathlib import Path
 
 import drjit as dr
 import mitsuba as mi
@@ -71,4 +80,47 @@ def select_variant():
     return variant
 
 
+GATHERS_ENV = 'MI_HEIGHTFIELD_GATHERS'
+_SET_TARGET = '_Z19jit_llvm_set_targetPKcS0_j'  # jit_llvm_set_target(cpu, features, width)
+_TARGET_CPU = '_Z19jit_llvm_target_cpuv'
+_TARGET_FEATURES = '_Z24jit_llvm_target_featuresv'
+_VECTOR_WIDTH = '_Z21jit_llvm_vector_widthv'
+
+
+def _drjit_core():
+    return ctypes.CDLL(str(Path(dr.__file__).parent / 'libdrjit-core.so'))
+
+
+def llvm_target():
+    """``(cpu, features, vector width)`` Dr.Jit compiles its LLVM kernels for."""
+    core = _drjit_core()
+    cpu, features, width = (getattr(core, name) for name in
+                            (_TARGET_CPU, _TARGET_FEATURES, _VECTOR_WIDTH))
+    cpu.restype = features.restype = ctypes.c_char_p
+    width.restype = ctypes.c_uint32
+    return cpu().decode(), features().decode(), width()
+
+
+def use_hardware_gathers():
+    """Add LLVM's ``fast-gather`` tuning to Dr.Jit's target on AVX2 CPUs without AVX-512.
+
+    Measured on an AMD EPYC (Zen) with 1024^2 primary rays: the traversal runs 10% faster
+    at 1024^2 cells and 50% faster at 4096^2, where gathers miss the cache and their
+    branches mispredict most. It only changes instruction selection, never results;
+    AVX-512 machines use gathers already. ``MI_HEIGHTFIELD_GATHERS=emulated`` keeps
+    LLVM's choice. Returns whether the target was changed. Uses Dr.Jit's C API
+    (``jit_llvm_set_target``), which its Python bindings do not expose.
+    """
+    if os.environ.get(GATHERS_ENV, 'hardware') == 'emulated':
+        return False
+    cpu, features, width = llvm_target()
+    enabled = set(features.split(','))
+    if '+avx2' not in enabled or '+avx512f' in enabled or '+fast-gather' in enabled:
+        return False
+    getattr(_drjit_core(), _SET_TARGET)(cpu.encode(), (features + ',+fast-gather').encode(),
+                                        ctypes.c_uint32(width))
+    return True
+
+
 VARIANT = select_variant()
+HARDWARE_GATHERS = VARIANT.startswith('llvm_') and use_hardware_gathers()

@@ -96,6 +96,7 @@ class GridConstants:
     ny: mi.Int32
     cols: mi.Int32
     top: mi.Int32
+    top_offset: mi.Int32  # where the top level starts in the maxima
     z_lo: mi.Float
     z_hi: mi.Float
     tolerance: mi.Float
@@ -110,6 +111,7 @@ class GridConstants:
         return GridConstants(
             nx=dr.opaque(mi.Int32, mip.nx), ny=dr.opaque(mi.Int32, mip.ny),
             cols=dr.opaque(mi.Int32, mip.cols), top=dr.opaque(mi.Int32, mip.top),
+            top_offset=dr.opaque(mi.Int32, mip.level_offsets[mip.top]),
             z_lo=dr.opaque(mi.Float, lo - tolerance), z_hi=dr.opaque(mi.Float, hi + tolerance),
             tolerance=dr.opaque(mi.Float, tolerance),
             slack=dr.opaque(mi.Float, grid_slack(mip.nx, mip.ny)),
@@ -196,12 +198,12 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, below=False, footprint=No
     def level_width(level, n):
         return (n + (mi.Int32(1) << level) - 1) >> level
 
-    def node_index(level, ix, iy, on):
-        index = dr.gather(mi.UInt32, mip.offsets, mi.UInt32(level), on)
-        return index + mi.UInt32(iy * level_width(level, k.nx) + ix)
+    def level_size(level):
+        return level_width(level, k.nx) * level_width(level, k.ny)
 
     if getattr(leaf, 'exact', False):
-        def run_leaf(s, s_exit, ix, iy, h00, h10, h01, h11):
+        def run_leaf(s, s_exit, ix, iy):
+            h00, h10, h01, h11 = cell_corners(mip.heights, k.cols, ix, iy)
             # Solve for the absolute t in float64 from the original origin: the hit point is
             # then accurate to ~1e-15 cells, wherever the ray started and however grazing
             # it is (float32 would put it off by up to ~1e-5 cells at the field's border).
@@ -211,20 +213,21 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, below=False, footprint=No
                                   mi.Float64(k.slack))
             return found, mi.Float(t), mi.Float(u), mi.Float(v)
     else:
-        def run_leaf(s, s_exit, ix, iy, h00, h10, h01, h11):
+        def run_leaf(s, s_exit, ix, iy):
+            h00, h10, h01, h11 = cell_corners(mip.heights, k.cols, ix, iy)
             p = mi.Vector3f(dr.fma(d.x, s, o.x) - mi.Float(ix),
                             dr.fma(d.y, s, o.y) - mi.Float(iy), dr.fma(d.z, s, o.z))
             found, s_leaf, u, v = leaf(p, d, h00, h10, h01, h11, s_min - s, s_max - s,
                                       s_exit - s, None)
             return found, t_lo + (s + s_leaf), u, v
 
-    def no_leaf(s, s_exit, ix, iy, h00, h10, h01, h11):
+    def no_leaf(s, s_exit, ix, iy):
         return mi.Bool(False), mi.Float(0), mi.Float(0), mi.Float(0)
 
-    def cond(on, s, level, ix, iy, hit, t_hit, hx, hy, hu, hv, it):
+    def cond(on, s, level, offset, ix, iy, hit, t_hit, hx, hy, hu, hv, it):
         return on & (it < k.bound)
 
-    def body(on, s, level, ix, iy, hit, t_hit, hx, hy, hu, hv, it):
+    def body(on, s, level, offset, ix, iy, hit, t_hit, hx, hy, hu, hv, it):
         size = mi.Int32(1) << level
         x0, y0 = ix << level, iy << level
         x1, y1 = dr.minimum(x0 + size, k.nx), dr.minimum(y0 + size, k.ny)
@@ -236,18 +239,19 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, below=False, footprint=No
         sy = dr.fma(k.slack, dr.abs(inv.y), face_y)
         s_exit = dr.maximum(dr.minimum(dr.minimum(sx, sy), s_end), s)
 
+        # A cell (level 0) always goes to the leaf, which gathers its corners itself: the
+        # steps above the cells then gather one value, the node's bound.
         at_leaf = level == 0
-        h00, h10, h01, h11 = cell_corners(mip.heights, k.cols, ix, iy, on & at_leaf)
-        index = node_index(level, ix, iy, on & ~at_leaf)
-        top = dr.select(at_leaf, dr.maximum(dr.maximum(h00, h10), dr.maximum(h01, h11)),
-                        dr.gather(mi.Float, mip.maxima, index, on & ~at_leaf))
+        width_x = level_width(level, k.nx)
+        index = mi.UInt32(offset + iy * width_x + ix)
+        top = dr.select(at_leaf, dr.inf, dr.gather(mi.Float, mip.maxima, index, on & ~at_leaf))
         z_low = dr.fma(d.z, dr.select(descending, s_exit, s), o.z)
         overlap = on & (z_low <= top + k.tolerance)
         z_now = dr.fma(d.z, s, o.z)
         # Where the ray enters the node's [bottom, top] slab (it may start above or below).
         s_sink = dr.select(descending & (z_now > top), (top - o.z) * inv.z, s)
         if below:
-            bottom = dr.select(at_leaf, dr.minimum(dr.minimum(h00, h10), dr.minimum(h01, h11)),
+            bottom = dr.select(at_leaf, -dr.inf,
                                dr.gather(mi.Float, mip.minima, index, on & ~at_leaf))
             z_high = dr.fma(d.z, dr.select(descending, s, s_exit), o.z)
             overlap &= z_high >= bottom - k.tolerance
@@ -255,7 +259,7 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, below=False, footprint=No
         s_sink = dr.minimum(dr.maximum(s_sink, s), s_exit)
 
         found, t_leaf, u, v = dr.if_stmt(
-            args=(s, s_exit, ix, iy, h00, h10, h01, h11), cond=overlap & at_leaf,
+            args=(s, s_exit, ix, iy), cond=overlap & at_leaf,
             true_fn=run_leaf, false_fn=no_leaf, label='heightfield_leaf')
 
         # Refine: enter the child holding the point where the ray enters the slab.
@@ -300,17 +304,23 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, below=False, footprint=No
         s = dr.select(refine, s_sink, dr.select(step, s_exit, s))
         ix = dr.select(refine, cx, dr.select(step, dr.select(up, nx_ >> 1, nx_), ix))
         iy = dr.select(refine, cy, dr.select(step, dr.select(up, ny_ >> 1, ny_), iy))
+        # Where the new level starts in `maxima` (level 0's is virtual: level 1's minus
+        # the cell count), updated instead of looked up.
+        offset = dr.select(refine, offset - level_size(child_level),
+                           dr.select(step & up, offset + width_x * level_width(level, k.ny),
+                                     offset))
         level = dr.select(refine, child_level, dr.select(step & up, level + 1, level))
         on &= ~found & ~(step & (ends | outside))
-        return on, s, level, ix, iy, hit, t_hit, hx, hy, hu, hv, it + 1
+        return on, s, level, offset, ix, iy, hit, t_hit, hx, hy, hu, hv, it + 1
 
     zero_i = dr.zeros(mi.Int32, dr.width(active))
-    state = (active, mi.Float(0), mi.Int32(k.top) + zero_i, mi.Int32(zero_i), mi.Int32(zero_i),
+    state = (active, mi.Float(0), mi.Int32(k.top) + zero_i, mi.Int32(k.top_offset) + zero_i,
+             mi.Int32(zero_i), mi.Int32(zero_i),
              mi.Bool(False), mi.Float(dr.inf), mi.Int32(zero_i), mi.Int32(zero_i),
              mi.Float(0), mi.Float(0), mi.UInt32(0))
-    on, _, _, _, _, hit, t_hit, hx, hy, hu, hv, it = dr.while_loop(
+    on, _, _, _, _, _, hit, t_hit, hx, hy, hu, hv, it = dr.while_loop(
         state=state, cond=cond, body=body, label='heightfield_traversal',
-        labels=('active', 's', 'level', 'ix', 'iy', 'hit', 't_hit', 'hit_x', 'hit_y', 'u', 'v',
+        labels=('active', 's', 'level', 'offset', 'ix', 'iy', 'hit', 't_hit', 'hit_x', 'hit_y', 'u', 'v',
                 'iterations'))
     return TraversalResult(hit=hit, t=dr.select(hit, t_hit, dr.inf), cell_x=hx,
                            cell_y=hy, u=hu, v=hv, iterations=it, exhausted=on)

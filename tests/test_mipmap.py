@@ -53,7 +53,7 @@ def test_update_equals_fresh_build():
 def test_memory_per_sample(n):
     mip = build(fbm(n, seed=n))
     stored = 4 * (n * n + sum(w * h for w, h in mip.shapes[1:]))
-    assert mip.nbytes == stored + 4 * len(mip.level_offsets)
+    assert mip.nbytes == stored
     # heights (4 B) plus about a third of a value per cell for levels >= 1
     assert 5.3 < mip.bytes_per_sample <= 5.34
     assert mip.bytes_per_sample <= 6.0
