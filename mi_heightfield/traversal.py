@@ -224,10 +224,10 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, below=False, footprint=No
     def no_leaf(s, s_exit, ix, iy):
         return mi.Bool(False), mi.Float(0), mi.Float(0), mi.Float(0)
 
-    def cond(on, s, level, offset, ix, iy, hit, t_hit, hx, hy, hu, hv, it):
+    def cond(on, s, level, offset, ix, iy, t_hit, cell, hu, hv, it):
         return on & (it < k.bound)
 
-    def body(on, s, level, offset, ix, iy, hit, t_hit, hx, hy, hu, hv, it):
+    def body(on, s, level, offset, ix, iy, t_hit, cell, hu, hv, it):
         size = mi.Int32(1) << level
         x0, y0 = ix << level, iy << level
         x1, y1 = dr.minimum(x0 + size, k.nx), dr.minimum(y0 + size, k.ny)
@@ -273,19 +273,18 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, below=False, footprint=No
             ix_hit, iy_hit = ix, iy
         half = size >> 1
         child_level = level - 1
-        inv_half = dr.rcp(mi.Float(half))
         # Within the slack of a child boundary, take the child the ray is in first: a lane
         # that starts one child early only steps on, one that starts late would skip a hit.
         back_x = mi.Float(step_x) * k.slack
         back_y = mi.Float(step_y) * k.slack
-        cx = mi.Int32(dr.floor((dr.fma(d.x, s_sink, o.x) - back_x) * inv_half))
-        cy = mi.Int32(dr.floor((dr.fma(d.y, s_sink, o.y) - back_y) * inv_half))
+        # floor(position / half) as an arithmetic shift of the floored position.
+        cx = mi.Int32(dr.floor(dr.fma(d.x, s_sink, o.x) - back_x)) >> child_level
+        cy = mi.Int32(dr.floor(dr.fma(d.y, s_sink, o.y) - back_y)) >> child_level
         cx = dr.clip(cx, 2 * ix, dr.minimum(2 * ix + 1, level_width(child_level, k.nx) - 1))
         cy = dr.clip(cy, 2 * iy, dr.minimum(2 * iy + 1, level_width(child_level, k.ny) - 1))
 
-        hit |= found
         t_hit = dr.select(found, t_leaf, t_hit)
-        hx, hy = dr.select(found, ix_hit, hx), dr.select(found, iy_hit, hy)
+        cell = dr.select(found, iy_hit * k.nx + ix_hit, cell)
         hu, hv = dr.select(found, u, hu), dr.select(found, v, hv)
 
         # Step: cross the exit face; go one level up when the parent changes.
@@ -311,16 +310,19 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, below=False, footprint=No
                                      offset))
         level = dr.select(refine, child_level, dr.select(step & up, level + 1, level))
         on &= ~found & ~(step & (ends | outside))
-        return on, s, level, offset, ix, iy, hit, t_hit, hx, hy, hu, hv, it + 1
+        return on, s, level, offset, ix, iy, t_hit, cell, hu, hv, it + 1
 
     zero_i = dr.zeros(mi.Int32, dr.width(active))
     state = (active, mi.Float(0), mi.Int32(k.top) + zero_i, mi.Int32(k.top_offset) + zero_i,
              mi.Int32(zero_i), mi.Int32(zero_i),
-             mi.Bool(False), mi.Float(dr.inf), mi.Int32(zero_i), mi.Int32(zero_i),
+             mi.Float(dr.inf), mi.Int32(zero_i),
              mi.Float(0), mi.Float(0), mi.UInt32(0))
-    on, _, _, _, _, _, hit, t_hit, hx, hy, hu, hv, it = dr.while_loop(
+    on, _, _, _, _, _, t_hit, cell, hu, hv, it = dr.while_loop(
         state=state, cond=cond, body=body, label='heightfield_traversal',
-        labels=('active', 's', 'level', 'offset', 'ix', 'iy', 'hit', 't_hit', 'hit_x', 'hit_y', 'u', 'v',
+        labels=('active', 's', 'level', 'offset', 'ix', 'iy', 't_hit', 'hit_cell', 'u', 'v',
                 'iterations'))
-    return TraversalResult(hit=hit, t=dr.select(hit, t_hit, dr.inf), cell_x=hx,
-                           cell_y=hy, u=hu, v=hv, iterations=it, exhausted=on)
+    # A hit is the only way t_hit becomes finite; the cell is packed as iy * nx + ix.
+    hit = dr.isfinite(t_hit)
+    cell_y = cell // k.nx
+    return TraversalResult(hit=hit, t=t_hit, cell_x=cell - cell_y * k.nx, cell_y=cell_y,
+                           u=hu, v=hv, iterations=it, exhausted=on)

@@ -44,3 +44,23 @@ def test_old_llvm_gives_an_error_instead_of_an_abort():
     assert 'RuntimeSetupError' in result.stderr
     assert 'apt-get install -y libllvm19' in result.stderr
     assert 'LLVM ERROR' not in result.stderr
+
+
+@pytest.mark.parametrize('choice', ['hardware', 'emulated'])
+def test_hardware_gathers_are_chosen_on_avx2_without_avx512(choice):
+    """The target change happens exactly where LLVM would otherwise emulate gathers, and
+    ``MI_HEIGHTFIELD_GATHERS=emulated`` turns it off."""
+    result = run_python(
+        "import mi_heightfield\n"
+        "from mi_heightfield import runtime\n"
+        "print(runtime.HARDWARE_GATHERS, runtime.llvm_target()[1])",
+        MI_HEIGHTFIELD_GATHERS=choice)
+    assert result.returncode == 0, result.stderr
+    changed, features = result.stdout.split()
+    enabled = set(features.split(','))
+    if choice == 'emulated':
+        assert changed == 'False'
+    else:  # every AVX2 target without AVX-512 ends up with gather instructions
+        avx2_only = '+avx2' in enabled and '+avx512f' not in enabled
+        assert ('+fast-gather' in enabled) == avx2_only or changed == 'False'
+        assert changed == 'False' or '+fast-gather' in enabled
