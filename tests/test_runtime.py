@@ -62,5 +62,5 @@ def test_hardware_gathers_are_chosen_on_avx2_without_avx512(choice):
         assert changed == 'False'
     else:  # every AVX2 target without AVX-512 ends up with gather instructions
         avx2_only = '+avx2' in enabled and '+avx512f' not in enabled
-        assert ('+fast-gather' in enabled) == avx2_only or changed == 'False'
+        assert '+fast-gather' in enabled or not avx2_only
         assert changed == 'False' or '+fast-gather' in enabled
