@@ -30,7 +30,8 @@ def test_pareto_errors_rank_the_methods(tmp_path):
     """On a small field the exact leaves agree with the float64 reference, the coarse
     search errs most, and more search steps err less."""
     heights = workload('fbm', 32)
-    rows = {r['label']: r for r in pareto.run('fbm', heights, 'oblique', 64, 4, repeats=1)}
+    rows = {r['label']: r for r in pareto.run('fbm', heights, 64, 4, repeats=1,
+                                                views=('oblique',))}
     exact, triangles = rows['MMM bilinear (exact)'], rows['Embree mesh k=1']
     assert exact['median'] < 1e-6 and exact['rmse'] == 0 and exact['disagree'] < 0.01
     assert rows['MMM triangles (exact)']['median'] == pytest.approx(triangles['median'], rel=0.05)

@@ -93,30 +93,40 @@ def t_errors(t, reference):
         float(np.percentile(relative, 99))
 
 
-def measure(method, ray, subset, reference, repeats):
-    """Build, time and score one method: a row of results."""
+@dataclass
+class View:
+    """The rays of one camera view, with the subset and float64 reference for errors."""
+    name: str
+    ray: object
+    subset: np.ndarray
+    reference: np.ndarray
+
+
+def build(method):
+    """``(target, seconds)``: the method's shape or mesh scene, built (BVH or mipmap)."""
     start = time.perf_counter()
     target = method.build()
-    is_mesh = isinstance(target, mi.Scene)
-    evaluated(target.bbox().min.x)  # the BVH (or the mipmap) is built by now
-    build = time.perf_counter() - start
+    evaluated(target.bbox().min.x)
+    return target, time.perf_counter() - start
 
+
+def measure(method, target, build_seconds, view, repeats):
+    """Time and score one built method on one view: a row of results."""
     def trace():
-        pi = target.ray_intersect_preliminary(ray)
+        pi = target.ray_intersect_preliminary(view.ray)
         evaluated(pi.t, pi.prim_uv, pi.prim_index)
         return pi
     seconds = median_time(trace, repeats)
     pi = trace()
-    si = (pi.compute_surface_interaction(ray) if is_mesh
-          else target.compute_surface_interaction(ray, pi))
-    t = pi.t.numpy()
-    disagree, median, p99 = t_errors(t[subset], reference)
-    rays = dr.width(ray.o.x)
-    return {'label': method.label, 'family': method.family, 'build_s': build,
-            'mrays': rays / seconds / 1e6, 'mrays_with_build': rays / (seconds + build) / 1e6,
+    si = (pi.compute_surface_interaction(view.ray) if isinstance(target, mi.Scene)
+          else target.compute_surface_interaction(view.ray, pi))
+    disagree, median, p99 = t_errors(pi.t.numpy()[view.subset], view.reference)
+    rays = dr.width(view.ray.o.x)
+    return {'label': method.label, 'family': method.family, 'view': view.name,
+            'build_s': build_seconds, 'mrays': rays / seconds / 1e6,
+            'mrays_with_build': rays / (seconds + build_seconds) / 1e6,
             'disagree': disagree, 'median': median, 'p99': p99,
-            'image': shade(ray, si, dr.isfinite(pi.t))}
-
+            'image': shade(view.ray, si, dr.isfinite(pi.t))}
 
 
 def image_rmse(image, reference):
@@ -130,22 +140,31 @@ def workloads(quick):
     return [(f'{name} {n}x{n}', workload(name, n)) for name in WORKLOADS]
 
 
-def run(name, heights, view, rays_per_side, stride, repeats):
-    origin, target = VIEWS[view]
+def camera_view(heights, name, rays_per_side, stride):
+    origin, target = VIEWS[name]
     ray = camera_rays(perspective_sensor(origin, target, rays_per_side, rays_per_side,
                                          fov=FOV_DEGREES))
     evaluated(ray.o.x)
     subset = reference_subset(ray, rays_per_side, stride)
-    reference = reference_hits(heights, ray, subset)
+    return View(name, ray, subset, reference_hits(heights, ray, subset))
+
+
+def run(name, heights, rays_per_side, stride, repeats, views=tuple(VIEWS)):
+    """Rows for every method and view on one field; each method is built once."""
+    cameras = [camera_view(heights, view, rays_per_side, stride) for view in views]
     rows = []
     for method in methods(heights, rays_per_side):
-        rows.append(measure(method, ray, subset, reference, repeats))
-        print(f"  {name} {view}: {method.label} done", flush=True)
-    exact = rows[0]['image']
-    for row in rows:
-        row['rmse'] = image_rmse(row.pop('image'), exact)
-        row.update(workload=name, view=view)
-    return rows
+        target, seconds = build(method)
+        rows += [measure(method, target, seconds, camera, repeats) for camera in cameras]
+        del target
+        print(f"  {name}: {method.label} done", flush=True)
+    for camera in cameras:
+        chosen = [row for row in rows if row['view'] == camera.name]
+        exact = chosen[0]['image']
+        for row in chosen:
+            row['rmse'] = image_rmse(row.pop('image'), exact)
+            row['workload'] = name
+    return sorted(rows, key=lambda row: row['view'] != views[0])
 
 
 def plot(rows, path):
@@ -181,8 +200,7 @@ def main(quick=False, repeats=5, output=FIGURES):
     rays_per_side, stride = (256, 16) if quick else (1024, 32)
     rows = []
     for name, heights in workloads(quick):
-        for view in VIEWS:
-            rows += run(name, heights, view, rays_per_side, stride, repeats)
+        rows += run(name, heights, rays_per_side, stride, repeats)
     table = markdown_table(
         ['workload', 'view', 'method', 'Mrays/s', 'Mrays/s incl. build (one frame)',
          'build (s)', 'hit/miss disagreement', 'rel. t error median / p99', 'image RMSE'],
