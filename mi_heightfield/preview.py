@@ -30,12 +30,13 @@ def perspective_sensor(origin, target, width, height=None, fov=45.0):
                  'height': width if height is None else height}})
 
 
-def camera_rays(sensor):
-    """One ray through the centre of every pixel of ``sensor``'s film (row-major)."""
+def camera_rays(sensor, offset=(0.5, 0.5)):
+    """One ray through every pixel of ``sensor``'s film (row-major), at ``offset`` within
+    the pixel (its centre by default)."""
     width, height = sensor.film().size()
     index = dr.arange(mi.UInt32, width * height)
     row = index // width
-    pixel = mi.Point2f(mi.Float(index - row * width) + 0.5, mi.Float(row) + 0.5)
+    pixel = mi.Point2f(mi.Float(index - row * width) + offset[0], mi.Float(row) + offset[1])
     ray, _ = sensor.sample_ray(0, 0.5, pixel / mi.ScalarVector2f(width, height), mi.Point2f(0.5))
     dr.make_opaque(ray)
     return ray

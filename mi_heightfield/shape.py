@@ -36,11 +36,12 @@
      - Steps of the ``search`` leaf (default 8 and 4).
    * - ``lod_angle``
      - float
-     - Level of detail, in radians: a mipmap node whose width seen from the ray's origin
-       is below this angle is treated as a solid box instead of being refined (the
-       paper's LOD). Set it to the pixel's angular size (e.g. ``fov / width`` in radians)
-       for sub-pixel error at a fraction of the iterations of distant terrain. Default
-       0: exact.
+     - Level of detail, in radians: a mipmap node whose width and height range, seen from
+       the ray's origin, are both below this angle is treated as a solid box instead of
+       being refined. Set it to the pixel's angular size (e.g. ``fov / width`` in
+       radians) for an image within about a pixel of the exact one at a fraction of the
+       iterations on distant terrain. Builds the minimum mipmap too (6.6 bytes per
+       sample in all). Default 0: exact.
    * - ``normals``
      - string
      - Shading normals: ``'smooth'`` (default; vertex normals from central differences
@@ -189,6 +190,8 @@ class HeightField(mi.Mesh):
         super().__init__(props.id() or PLUGIN_NAME, 3, 1, props)
         self.data = mi.TensorXf(heights)
         self.mipmap = MaxMipmap(self.data.array, *heights.shape)
+        if self.lod_angle > 0:  # the level-of-detail test bounds each node's height range
+            self.mipmap.enable_minima()
         self.below = False
         self._commit(matrix)
 
@@ -244,6 +247,7 @@ class HeightField(mi.Mesh):
         # compares node widths with lod_angle * distance.
         self._cell_width = max(np.linalg.norm(to_world[:3, 0]) * 2 / mip.nx,
                                np.linalg.norm(to_world[:3, 1]) * 2 / mip.ny)
+        self._height_unit = abs(scale) * np.linalg.norm(to_world[:3, 2])  # world per raw unit
         # Geometric normals are cross(dp_du, dp_dv), which a mirroring to_world flips;
         # shading normals (transformed by the inverse transpose) must follow them.
         self._normal_sign = (-1.0 if self.flip_normals else 1.0) * float(np.sign(
@@ -309,8 +313,9 @@ class HeightField(mi.Mesh):
         o = self._grid_from_world @ mi.Point3d(ray.o)
         d = self._grid_from_world @ mi.Vector3d(ray.d)
         footprint = None
-        if self.lod_angle > 0:  # cells per unit of t that subtend lod_angle
-            footprint = dr.norm(ray.d) * (self.lod_angle / self._cell_width)
+        if self.lod_angle > 0:  # cells and raw height units per unit of t within lod_angle
+            angle = dr.norm(ray.d) * self.lod_angle
+            footprint = (angle / self._cell_width, angle / self._height_unit)
         return traverse(self.mipmap, self._intersect_leaf, o, d, 0.0, ray.maxt, active,
                         below=self.below, footprint=footprint)
 

@@ -18,12 +18,15 @@ compared with the node's maximum:
 * at or below it at level 0: the cell's surface is intersected by the leaf; a hit ends
   the lane, otherwise it steps on.
 
-Level of detail (the paper's LOD, off unless a ``footprint`` is given): a node that the
-ray sinks into is accepted as solid instead of refined when its width ``2^L`` cells is
-below ``footprint * t``, i.e. when it looks smaller than the ray's cone (a pixel's
-footprint). The hit is then where the ray enters the node's top, reported on the cell
-below that point; the error is bounded by the node's size, which the caller chose to be
-sub-pixel.
+Level of detail (off unless a ``footprint`` is given): a node that the ray sinks into is
+accepted as solid instead of refined when it looks smaller than the ray's cone (a
+pixel's footprint) in width *and* in height: ``2^L`` cells below ``footprint[0] * t`` and
+its height range (maximum minus minimum) below ``footprint[1] * t``. The paper's LOD
+tests the width alone; a wide flat-topped box over rough ground then swallows rays that
+skim the ground at a grazing angle, and silhouettes grow by many pixels. With both
+bounds the box lies within about a footprint of the surface in every direction, so the
+image moves by about a pixel at most. The hit is where the ray enters the node's top,
+reported on the cell below that point.
 
 Robustness: the node is tracked by integer coordinates, never re-derived from a floored
 position after a step; a step sets the exit axis exactly and keeps the other; only a
@@ -166,12 +169,13 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, below=False, footprint=No
     passes entirely *under* its minimum, so rays travelling below the surface skip empty
     space as well. Without it such rays are still exact, but refine into every cell.
 
-    ``footprint`` (cells per unit of ``t``, per ray or one value) turns on level of detail
-    (see the module docstring); ``None`` keeps the traversal exact and its kernel free of
-    the test.
+    ``footprint``, a pair (cells, raw height units) per unit of ``t``, per ray or one value,
+    turns on level of detail (see the module docstring; it needs the minima too); ``None``
+    keeps the traversal exact and its kernel free of the test.
     """
-    if below and mip.minima is None:
-        raise ValueError("traverse(below=True) needs the mipmap's minima: call enable_minima()")
+    if (below or footprint is not None) and mip.minima is None:
+        raise ValueError("traverse(below=True) and level of detail need the mipmap's minima: "
+                         "call enable_minima()")
     k = GridConstants.of(mip)
     # The ray enters in double precision, the exact leaves run in double precision on the
     # ray as given, and the traversal in between in float32.
@@ -250,9 +254,10 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, below=False, footprint=No
         z_now = dr.fma(d.z, s, o.z)
         # Where the ray enters the node's [bottom, top] slab (it may start above or below).
         s_sink = dr.select(descending & (z_now > top), (top - o.z) * inv.z, s)
-        if below:
+        if below or footprint is not None:
             bottom = dr.select(at_leaf, -dr.inf,
                                dr.gather(mi.Float, mip.minima, index, on & ~at_leaf))
+        if below:
             z_high = dr.fma(d.z, dr.select(descending, s, s_exit), o.z)
             overlap &= z_high >= bottom - k.tolerance
             s_sink = dr.select(~descending & (z_now < bottom), (bottom - o.z) * inv.z, s_sink)
@@ -265,7 +270,12 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, below=False, footprint=No
         # Refine: enter the child holding the point where the ray enters the slab.
         refine = overlap & ~at_leaf
         if footprint is not None:
-            coarse = refine & (mi.Float(size) < footprint * (t_lo + s_sink))
+            # Small enough, and the ray really meets the box there: a ray that passes
+            # under the field (below the node's minimum) must not hit its box.
+            distance = t_lo + s_sink
+            coarse = (refine & (mi.Float(size) < footprint[0] * distance)
+                      & (top - bottom < footprint[1] * distance)
+                      & (dr.fma(d.z, s_sink, o.z) >= bottom - k.tolerance))
             found, t_leaf, u, v, ix_hit, iy_hit = _coarse_hit(
                 coarse, found, t_leaf, u, v, ix, iy, x0, y0, x1, y1, o, d, t_lo, s_sink)
             refine &= ~coarse

@@ -19,6 +19,8 @@ def test_scaling_measure_reports_every_column(tmp_path):
     assert row['N'] == 32 and row['update_ms'] > 0 and row['mesh_build_s'] > 0
     assert 5.0 < row['mmm_bytes'] < 6.0 < row['mesh_bytes']
     assert row['mmm_rss'] > 0 and row['mesh_rss'] > 0
+    assert row['mmm_steady'] <= row['mmm_rss'] and row['mesh_steady'] <= row['mesh_rss']
+    assert row['mmm_process_peak'] * 2 ** 30 > row['mmm_rss'] * 33 ** 2
     for view in scaling.VIEWS:
         assert row['mmm'][view] > 0 and row['embree'][view] > 0
         counts = row['iterations'][view]
@@ -30,10 +32,14 @@ def test_pareto_errors_rank_the_methods(tmp_path):
     """On a small field the exact leaves agree with the float64 reference, the coarse
     search errs most, and more search steps err less."""
     heights = workload('fbm', 32)
-    rows = {r['label']: r for r in pareto.run('fbm', heights, 64, 4, repeats=1,
-                                                views=('oblique',))}
+    cameras = [pareto.camera_view(heights, 'oblique', 64, 4)]
+    rows = {r['label']: r for r in pareto.run('fbm', cameras, pareto.methods(heights, 64), 1)}
     exact, triangles = rows['MMM bilinear (exact)'], rows['Embree mesh k=1']
-    assert exact['median'] < 1e-6 and exact['rmse'] == 0 and exact['disagree'] < 0.01
+    assert exact['median'] < 1e-6 and exact['disagree'] < 0.01
+    # Against the anti-aliased frame the exact leaf errs by its aliasing alone; the
+    # triangles' facets add the error of their normals.
+    assert 0 < exact['rmse'] < rows['MMM triangles (exact)']['rmse']
+    assert rows['Embree mesh k=1']['rmse'] == pytest.approx(rows['MMM triangles (exact)']['rmse'], rel=0.05)
     assert rows['MMM triangles (exact)']['median'] == pytest.approx(triangles['median'], rel=0.05)
     assert rows['MMM search 2+1']['median'] > rows['MMM search 16+8']['median']
     assert rows['Embree mesh k=8']['median'] < rows['Embree mesh k=1']['median']
@@ -65,3 +71,12 @@ def test_frames_quick_run_writes_table_and_matching_images(tmp_path):
             assert 0 < m['first_pass'] <= m['render'] < m['total'] and m['bytes'] > 0
         assert r['heightfield']['bytes'] < r['mesh']['bytes']
         assert r['rmse'] < FRAME_RMSE
+
+
+def test_lod_study_measures_against_the_exact_leaf():
+    rows = {(r['label'], r['view']): r for r in pareto.lod_study(64, 64, repeats=1)}
+    for view in scaling.VIEWS:
+        exact = rows[('MMM bilinear (exact)', view)]
+        assert exact['disagree'] == 0 and exact['median'] == 0 and exact['rmse'] > 0
+        coarse = rows[('MMM bilinear, LOD 4 px', view)]
+        assert coarse['iterations'] <= exact['iterations']

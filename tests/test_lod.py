@@ -64,3 +64,23 @@ def test_lod_hits_have_a_surface_interaction(terrain):
 def test_bad_lod_angle_is_named(angle):
     with pytest.raises(Exception, match="'lod_angle' must be an angle"):
         heightfield(np.zeros((4, 4)), lod_angle=angle)
+
+
+def test_rays_under_the_field_do_not_hit_its_boxes():
+    """A ray that enters the bounding box through a side below the surface (under the
+    sheet) misses the field; level of detail must not count it as hitting a box."""
+    heights = fbm(257, seed=3, amplitude=0.3) + 0.2
+    heights[0, 0] = 0.0  # the box reaches down to 0, the surface elsewhere stays above 0.2
+    count = 512
+    y = np.linspace(-0.5, 0.9, count)
+    origin = np.stack([np.full(count, -1.5), y, np.full(count, 0.1)], -1)
+    rays = mi.Ray3f(o=mi.Point3f(origin.T.astype(np.float32)),
+                    d=mi.Vector3f(np.tile([[1.0], [0.0], [0.0]], count).astype(np.float32)))
+    assert not heightfield(heights).trace(rays).hit.numpy().any()
+    assert not heightfield(heights, lod_angle=0.05).trace(rays).hit.numpy().any()
+
+
+def test_lod_changes_few_pixels_at_one_pixel(terrain):
+    heights, rays, exact = terrain
+    lod = heightfield(heights, lod_angle=PIXEL).trace(rays)
+    assert np.mean(lod.hit.numpy() != exact.hit.numpy()) < 2e-3

@@ -1,5 +1,7 @@
 """Benchmarks and figures: ``python -m mi_heightfield.bench NAME`` writes into ``figures/``."""
 
+import ctypes
+import gc
 from pathlib import Path
 
 import numpy as np
@@ -23,15 +25,16 @@ RELIEF = 0.3  # highest height over the [-1, 1]^2 footprint, in object units
 def workload(name, n):
     """An ``(n + 1) x (n + 1)`` benchmark field with heights in ``[0, RELIEF]``.
 
-    ``'fbm'``: synthetic fBm terrain; ``'dem'``: matplotlib's real DEM resampled (and
-    mirrored into tiles beyond 4x upsampling, with fractal detail) by
-    :func:`mi_heightfield.terrain.jacksboro_terrain`. Both are normalised to the same
-    relief so that the same cameras see comparable views of either.
+    ``'fbm'``: synthetic fBm terrain; ``'dem'``: matplotlib's real DEM resampled to the
+    grid (one tile, with fractal detail below the DEM's resolution) by
+    :func:`mi_heightfield.terrain.jacksboro_terrain`, so every N shows the same ground.
+    Both are normalised to the same relief so that the same cameras see comparable views
+    of either.
     """
     from ..terrain import fbm, jacksboro_terrain
     if name == 'fbm':
         return fbm(n + 1, seed=n, amplitude=RELIEF)
-    heights = jacksboro_terrain(n + 1)
+    heights = jacksboro_terrain(n + 1, max_upsampling=np.inf)
     lo, hi = float(heights.min()), float(heights.max())
     heights -= lo
     heights *= RELIEF / (hi - lo)
@@ -48,3 +51,39 @@ def reset_peak_memory():
     """Restart the peak-RSS high-water mark at the current RSS (Linux ``clear_refs``)."""
     with open('/proc/self/clear_refs', 'w') as refs:
         refs.write('5')
+
+
+def settle_memory():
+    """Return freed memory to the system: Python's garbage, Dr.Jit's cached allocations,
+    then glibc's free heap, so that the resident set size shows what is really held."""
+    import drjit as dr
+    gc.collect()
+    dr.sync_thread()
+    dr.flush_malloc_cache()
+    ctypes.CDLL(None).malloc_trim(0)
+
+
+class MemoryGrowth:
+    """Growth of this process's resident memory from now on, in bytes (Linux).
+
+    Settles the memory (:func:`settle_memory`) and resets the kernel's high-water mark
+    (``/proc/self/clear_refs``), so that each measurement sees its own peak rather than the
+    process's, and reusing freed memory is counted too.
+    """
+
+    def __init__(self):
+        settle_memory()
+        reset_peak_memory()
+        self.start = memory_kib('VmRSS')
+
+    def peak(self):
+        return 1024 * (memory_kib('VmHWM') - self.start)
+
+    def process_peak(self):
+        """The whole process's peak resident memory since the reset, in bytes."""
+        return 1024 * memory_kib('VmHWM')
+
+    def held(self):
+        """What is still resident now, freed memory returned first."""
+        settle_memory()
+        return 1024 * (memory_kib('VmRSS') - self.start)

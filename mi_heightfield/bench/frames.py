@@ -14,8 +14,6 @@ Writes ``frames.md`` and ``frames_{fbm,dem}_N.png`` (the height field's images) 
 ``output``.
 """
 
-import ctypes
-import gc
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,7 +22,7 @@ import numpy as np
 import drjit as dr
 import mitsuba as mi
 
-from . import FIGURES, markdown_table, memory_kib, reset_peak_memory, workload
+from . import FIGURES, MemoryGrowth, markdown_table, workload
 from ..preview import write_png
 from ..progress import render_in_passes
 from ..shape import HeightField, tensor
@@ -113,27 +111,6 @@ def scene_dict(shape, integrator, field, resolution, spp):
     }
 
 
-class PeakMemory:
-    """Growth of the peak resident set size from now on, in bytes (Linux).
-
-    Resets the kernel's high-water mark (``/proc/self/clear_refs``), so that each
-    measurement sees its own peak, not the process's, after returning freed memory (Dr.Jit's
-    cached allocations, then glibc's free heap) to the system, so that reusing it is
-    counted too.
-    """
-
-    def __init__(self):
-        gc.collect()
-        dr.sync_thread()
-        dr.flush_malloc_cache()
-        ctypes.CDLL(None).malloc_trim(0)
-        reset_peak_memory()
-        self.start = memory_kib('VmRSS')
-
-    def growth(self):
-        return 1024 * (memory_kib('VmHWM') - self.start)
-
-
 def render_frame(renderer, field, resolution, spp, pass_spp):
     """Build and render one frame with ``renderer`` (a key of :data:`RENDERERS`).
 
@@ -141,7 +118,7 @@ def render_frame(renderer, field, resolution, spp, pass_spp):
     and bytes.
     """
     make_shape, integrator = RENDERERS[renderer]
-    memory = PeakMemory()
+    memory = MemoryGrowth()
     start = time.perf_counter()
     shape = make_shape(field)
     scene = mi.load_dict(scene_dict(shape, integrator, field, resolution, spp))
@@ -151,7 +128,7 @@ def render_frame(renderer, field, resolution, spp, pass_spp):
     image = np.array(image)[..., :3]
     return image, {'build': built, 'first_pass': timings.first_pass, 'render': timings.render,
                    'compile': compile_estimate(timings), 'total': time.perf_counter() - start,
-                   'bytes': geometry_bytes(shape), 'peak_growth': memory.growth()}
+                   'bytes': geometry_bytes(shape), 'peak_growth': memory.peak()}
 
 
 def compile_estimate(timings):

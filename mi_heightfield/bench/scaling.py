@@ -12,7 +12,6 @@ process. Above :data:`MESH_LIMIT` cells per side only the mipmap is measured.
 Writes ``figures/scaling.md`` and ``figures/scaling.png``.
 """
 
-import gc
 import json
 import subprocess
 import sys
@@ -22,7 +21,7 @@ import numpy as np
 import drjit as dr
 import mitsuba as mi
 
-from . import FIGURES, WORKLOADS, markdown_table, memory_kib, reset_peak_memory, workload
+from . import FIGURES, WORKLOADS, MemoryGrowth, markdown_table, workload
 from ..preview import camera_rays, perspective_sensor, render_preview, write_png
 from ..shape import tensor
 from ..tessellate import tessellate
@@ -34,17 +33,23 @@ MESH_LIMIT = 4096
 before Embree's BVH, and its build would take about 2 minutes (4x the 4096 one)."""
 SIZES = (256, 512, 1024, 2048, 4096, 8192, 16384)
 QUICK_SIZES = (256, 512, 1024)
+PREVIEW_SIZES = (16384,)  # sizes also rendered to an image, the proof that they fit
+
+
+def timed_runs(run, repeats):
+    """``(first, median)``: wall time of a first ``run()`` (compiling its kernels, or
+    loading them from Dr.Jit's cache) and the median of ``repeats`` calls after it."""
+    times = []
+    for _ in range(repeats + 1):
+        start = time.perf_counter()
+        run()
+        times.append(time.perf_counter() - start)
+    return times[0], float(np.median(times[1:]))
 
 
 def median_time(run, repeats):
     """Median wall time of ``run()`` over ``repeats`` calls, after one warm-up call."""
-    run()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        run()
-        times.append(time.perf_counter() - start)
-    return float(np.median(times))
+    return timed_runs(run, repeats)[1]
 
 
 def evaluated(*values):
@@ -53,8 +58,9 @@ def evaluated(*values):
 
 
 def trace_views(target, rays, repeats):
-    """Mrays/s of ``target.ray_intersect_preliminary`` for every view."""
-    speeds = {}
+    """Mrays/s of ``target.ray_intersect_preliminary`` for every view, and the seconds its
+    first call took beyond the median (kernel compilation or cache load, per view)."""
+    speeds, first_calls = {}, {}
     for view, (origin, look_at) in VIEWS.items():
         ray = camera_rays(perspective_sensor(origin, look_at, rays, rays))
         evaluated(ray.o.x)
@@ -62,8 +68,10 @@ def trace_views(target, rays, repeats):
         def trace():
             pi = target.ray_intersect_preliminary(ray)
             evaluated(pi.t, pi.prim_uv, pi.prim_index)
-        speeds[view] = rays * rays / median_time(trace, repeats) / 1e6
-    return speeds
+        first, median = timed_runs(trace, repeats)
+        speeds[view] = rays * rays / median / 1e6
+        first_calls[view] = first - median
+    return speeds, first_calls
 
 
 def iteration_counts(field, rays):
@@ -80,45 +88,45 @@ def iteration_counts(field, rays):
 def measure(name, n, rays, repeats, output):
     """Every number of one (workload, N) row, the mipmap's and then the mesh's.
 
-    Above :data:`MESH_LIMIT` a shaded oblique view of the field is also written to
+    At :data:`PREVIEW_SIZES` a shaded oblique view of the field is also written to
     ``output/large_<name>_<N>.png`` (the proof that it renders, within the peak memory
     reported).
     """
     heights = workload(name, n)
     samples = (n + 1) ** 2
     row = {'workload': name, 'N': n}
-    baseline = memory_kib('VmRSS')
-    reset_peak_memory()
+    memory = MemoryGrowth()
     start = time.perf_counter()
     field = mi.load_dict({'type': 'heightfield', 'data': tensor(heights), 'leaf': 'triangles'})
     evaluated(field.mipmap.maxima)
     row['mmm_build_s'] = time.perf_counter() - start
+    row['mmm_bytes'] = field.mipmap.bytes_per_sample
+    row['mmm'], row['mmm_compile'] = trace_views(field, rays, repeats)
+    row['iterations'] = iteration_counts(field, rays)
+    if n in PREVIEW_SIZES:
+        preview = render_preview(field, perspective_sensor(*VIEWS['oblique'], 960, 540))
+        write_png(output / f'large_{name}_{n}.png', preview.image)
+    row['mmm_rss'] = memory.peak() / samples
+    row['mmm_process_peak'] = memory.process_peak() / 2 ** 30
+    row['mmm_steady'] = memory.held() / samples
     new_heights = mi.Float(heights.ravel() * 0.9)
     evaluated(new_heights)
     row['update_ms'] = 1e3 * median_time(lambda: (field.mipmap.update(new_heights),
                                                   evaluated(field.mipmap.maxima)), repeats)
-    field.mipmap.update(mi.Float(heights.ravel()))
-    row['mmm_bytes'] = field.mipmap.bytes_per_sample
-    row['mmm'] = trace_views(field, rays, repeats)
-    row['iterations'] = iteration_counts(field, rays)
-    if n > MESH_LIMIT:
-        preview = render_preview(field, perspective_sensor(*VIEWS['oblique'], 960, 540))
-        write_png(output / f'large_{name}_{n}.png', preview.image)
-    row['mmm_rss'] = (memory_kib('VmHWM') - baseline) * 1024 / samples
     del field, new_heights
-    gc.collect()
     if n > MESH_LIMIT:
         return row
-    baseline = memory_kib('VmRSS')
-    reset_peak_memory()
+    memory = MemoryGrowth()
     start = time.perf_counter()
     scene = mi.load_dict({'type': 'scene', 'mesh': tessellate(heights)})
     evaluated(scene.bbox().min.x)
     row['mesh_build_s'] = time.perf_counter() - start
     # Mesh data: float32 positions and uv per vertex, three uint32 per triangle.
     row['mesh_bytes'] = (samples * (12 + 8) + 2 * n * n * 12) / samples
-    row['embree'] = trace_views(scene, rays, repeats)
-    row['mesh_rss'] = (memory_kib('VmHWM') - baseline) * 1024 / samples
+    row['embree'], row['embree_compile'] = trace_views(scene, rays, repeats)
+    row['mesh_rss'] = memory.peak() / samples
+    row['mesh_process_peak'] = memory.process_peak() / 2 ** 30
+    row['mesh_steady'] = memory.held() / samples
     return row
 
 
@@ -140,25 +148,38 @@ def _ratio(row, view):
 def table(rows, rays, repeats):
     def mesh(row, key, form):
         return form.format(row[key]) if key in row else '-'
+
+    def first_call(row, key):  # the slower view's
+        return f"{max(row[key].values()):.2f}" if key in row else '-'
     body = [[r['workload'], r['N'], f"{r['update_ms']:.1f}", f"{r['mmm_build_s']:.2f}",
              mesh(r, 'mesh_build_s', '{:.2f}'),
              f"{r['mesh_build_s'] / (r['update_ms'] / 1e3):.0f}x" if 'mesh_build_s' in r else '-',
-             f"{r['mmm_bytes']:.2f} / {r['mmm_rss']:.1f}",
-             f"{mesh(r, 'mesh_bytes', '{:.1f}')} / {mesh(r, 'mesh_rss', '{:.1f}')}"]
+             f"{r['mmm_bytes']:.2f} / {r['mmm_steady']:.1f} / {r['mmm_rss']:.1f}",
+             f"{mesh(r, 'mesh_bytes', '{:.1f}')} / {mesh(r, 'mesh_steady', '{:.1f}')} / "
+             f"{mesh(r, 'mesh_rss', '{:.1f}')}"]
             + [_ratio(r, view) for view in VIEWS]
             + ["{mean:.1f} / {p99:.0f} / {max}".format(**r['iterations'][view]) for view in VIEWS]
+            + [f"{first_call(r, 'mmm_compile')} / {first_call(r, 'embree_compile')}",
+               f"{r['mmm_process_peak']:.2f} / {mesh(r, 'mesh_process_peak', '{:.2f}')}"]
             for r in rows]
     header = ['workload', 'N', 'MMM update (ms)', 'MMM load + build (s)',
-              'mesh + BVH build (s)', 'update vs mesh build', 'MMM B/sample data / peak RSS',
-              'mesh B/sample data / peak RSS', 'oblique Mrays/s MMM / Embree',
+              'mesh + BVH build (s)', 'update vs mesh build',
+              'MMM B/sample: data / RSS after / peak RSS',
+              'mesh B/sample: data / RSS after / peak RSS', 'oblique Mrays/s MMM / Embree',
               'grazing Mrays/s MMM / Embree', 'iterations oblique mean / p99 / max',
-              'iterations grazing mean / p99 / max']
+              'iterations grazing mean / p99 / max', 'first call extra (s) MMM / Embree',
+              'process peak RSS (GiB) MMM / mesh']
     note = (f"\n{rays}x{rays} primary rays, heights up to 0.3 over [-1, 1]^2, `triangles` "
-            f"leaf against Embree on the same triangles; median of {repeats} after a warm-up; "
-            f"each N in its own process, MMM and mesh in the same one. Peak RSS is the "
-            f"growth of the process's resident memory while building and tracing, per "
-            f"height sample; it includes the rays' and results' buffers and the compiled "
-            f"kernels, a constant that dominates at small N. The mesh is not built above N = {MESH_LIMIT}.\n")
+            f"leaf against Embree on the same triangles; median of {repeats} after a first "
+            f"call, whose extra time (kernel compilation, or loading it from Dr.Jit's cache) "
+            f"is in its own column; each N in its own process, MMM and mesh in the same one. "
+            f"Memory per height sample: the data (mipmap; mesh vertices, uv and indices "
+            f"without the BVH), the growth of the process's resident memory once built and "
+            f"traced (freed memory returned first), and its peak growth while loading (the "
+            f"input array's copies) and tracing; both include the rays' and results' buffers "
+            f"and the kernels, a constant that dominates at small N. Process peak RSS: the "
+            f"whole process's while building and tracing, the input array included. The mesh "
+            f"is not built above N = {MESH_LIMIT}.\n")
     return markdown_table(header, body) + note
 
 
