@@ -15,8 +15,9 @@ compared with the node's maximum:
   policy the paper found best; going up only then also saves iterations);
 * at or below it, above level 0: the lane refines to the child that contains the ray
   at the point where it sinks below the node's maximum;
-* at or below it at level 0: the cell's surface is intersected by the leaf; a hit ends
-  the lane, otherwise it steps on.
+* at level 0 the cell's surface is intersected by the leaf, which fetches the four
+  corner heights itself (a cell's maximum is not stored); a hit ends the lane, otherwise
+  it steps on.
 
 Level of detail (off unless a ``footprint`` is given): a node that the ray sinks into is
 accepted as solid instead of refined when it looks smaller than the ray's cone (a
