@@ -14,14 +14,19 @@ What is stored, and why:
 * ``heights``: the samples themselves, float32, row-major (``rows * cols`` values).
 * ``maxima``: the maxima of levels ``1 .. K`` one after the other, float32, level ``L``
   row-major at ``offsets[L]``.
-* ``minima`` (only after :meth:`MaxMipmap.enable_minima`): the minima, same layout, for
-  rays that travel below the surface.
+* ``minima``: the minima of levels ``MIN_LEVEL = 2 .. K``, same layout, level ``L`` at
+  ``offsets[L] - offsets[2]``. With them a ray that travels *under* the surface skips
+  empty space too: a camera outside the field sees many rays pass beside its border
+  below the surface, and without minima each of those refines into every cell it
+  crosses (at 4096^2 they were the p99 of 951 iterations, 53 with minima).
 
-The level-0 maxima (one per cell) are *not* stored: the traversal fetches a cell's four
-corner heights anyway to intersect the patch, and their maximum is the cell's bound.
-Levels ``>= 1`` add about a third of a value per cell, so the whole structure takes
-about ``4 + 4/3 = 5.33`` bytes per sample (``bytes_per_sample``), against 8 if the
-level-0 maxima were stored as well.
+Neither level-0 bounds (one per cell) nor level-1 minima are stored: the traversal
+fetches a cell's four corner heights anyway to intersect the patch, and levels 0 and 1
+are too small for a minimum to save more than a step or two. Levels ``>= 1`` of the
+maxima add about a third of a value per cell and levels ``>= 2`` of the minima a
+twelfth, so the whole structure takes about ``4 + 4/3 + 1/3 = 5.67`` bytes per sample
+(``bytes_per_sample``), against 9.33 for every bound at every level. Both are built in
+the same passes, from the same gathers.
 
 Heights are kept in the units they were given (the shape's ``scale`` is applied to the
 ray instead), so changing the scale needs no rebuild. ``update()`` rebuilds in place
@@ -52,18 +57,25 @@ def _node_coordinates(width, height):
     return index - j * width, j
 
 
-def _reduce_over(reduce, source, source_width, xs, ys):
-    """``reduce`` (max or min) of ``source[y * source_width + x]`` over all ``xs`` x ``ys``."""
-    result = None
+MIN_LEVEL = 2  # lowest level whose minima are stored
+
+
+def _bounds_over(maxima, minima, source_width, xs, ys):
+    """Max of ``maxima`` and min of ``minima`` at ``[y * source_width + x]`` over all
+    ``xs`` x ``ys`` (one gather per position when both are the same array)."""
+    high = low = None
     for y in ys:
         for x in xs:
-            value = dr.gather(mi.Float, source, y * source_width + x)
-            result = value if result is None else reduce(result, value)
-    return result
+            index = y * source_width + x
+            top = dr.gather(mi.Float, maxima, index)
+            bottom = top if minima is maxima else dr.gather(mi.Float, minima, index)
+            high = top if high is None else dr.maximum(high, top)
+            low = bottom if low is None else dr.minimum(low, bottom)
+    return high, low
 
 
 class MaxMipmap:
-    """Maximum (and on demand minimum) mipmap over a ``rows x cols`` height grid.
+    """Maximum and minimum mipmap over a ``rows x cols`` height grid.
 
     ``heights`` is a flat ``mi.Float`` of ``rows * cols`` finite samples (row-major,
     validated by the caller, see :mod:`mi_heightfield.heightmap`).
@@ -82,6 +94,8 @@ class MaxMipmap:
             offsets.append(total)
         # offsets[L] is where level L starts in `maxima` (levels 1..K; entry 0 is unused).
         self.level_offsets = offsets[:self.top + 1]
+        # Where level L starts in `minima`: offsets[L] - minima_shift (L >= MIN_LEVEL).
+        self.minima_shift = offsets[MIN_LEVEL] if self.top >= MIN_LEVEL else 0
         self.update(heights)
 
     def update(self, heights):
@@ -92,67 +106,61 @@ class MaxMipmap:
                              f"samples, got {dr.width(heights)}")
         self.heights = heights
         dr.eval(self.heights)
-        self.maxima = self._build_levels(dr.maximum)
-        if self.minima is not None:
-            self.minima = self._build_levels(dr.minimum)
+        self.maxima, self.minima = self._build_levels()
         # (lowest, highest) sample: the z extent of the field's bounding box.
         self.height_range = (float(dr.min(self.heights)[0]), float(dr.max(self.heights)[0]))
 
-    minima = None
-
-    def enable_minima(self):
-        """Also build (and keep up to date) a minimum mipmap, in the same layout.
-
-        Only rays that travel *below* the surface (refraction into water, a camera under
-        it) need minimum bounds to skip empty space; reflective scenes never pay for them.
-        Doubles the levels' share of the memory: about 6.7 bytes per sample in total.
-        """
-        if self.minima is None:
-            self.minima = self._build_levels(dr.minimum)
-
-    def _build_levels(self, reduce):
-        """All levels >= 1 of the ``reduce`` (max or min) mipmap in one flat array."""
+    def _build_levels(self):
+        """``(maxima, minima)``: levels >= 1 of the maxima and >= MIN_LEVEL of the minima,
+        each in one flat array (see the module docstring), built level by level."""
         if self.top == 0:
-            return dr.zeros(mi.Float, 1)  # a single cell: nothing above level 0
-        levels = []
+            return dr.zeros(mi.Float, 1), dr.zeros(mi.Float, 1)  # a single cell
         width, height = self.shapes[1]
         i, j = _node_coordinates(width, height)
         # Level-1 node (i, j) covers cells 2i..2i+1, i.e. samples 2i..2i+2 (clipped).
         xs = [dr.minimum(2 * i + k, self.nx) for k in range(3)]
         ys = [dr.minimum(2 * j + k, self.ny) for k in range(3)]
-        level = _reduce_over(reduce, self.heights, self.cols, xs, ys)
+        level = _bounds_over(self.heights, self.heights, self.cols, xs, ys)
         dr.eval(level)
-        levels.append(level)
+        levels = [level]
         for below in range(1, self.top):
             below_width, below_height = self.shapes[below]
             width, height = self.shapes[below + 1]
             i, j = _node_coordinates(width, height)
             xs = [2 * i, dr.minimum(2 * i + 1, below_width - 1)]
             ys = [2 * j, dr.minimum(2 * j + 1, below_height - 1)]
-            level = _reduce_over(reduce, levels[-1], below_width, xs, ys)
+            level = _bounds_over(*levels[-1], below_width, xs, ys)
             dr.eval(level)
             levels.append(level)
-        result = dr.concat(levels) if len(levels) > 1 else levels[0]
-        dr.eval(result)
-        return result
+        maxima = dr.concat([high for high, _ in levels]) if len(levels) > 1 else levels[0][0]
+        stored = [low for _, low in levels[MIN_LEVEL - 1:]]
+        minima = (dr.concat(stored) if len(stored) > 1 else
+                  stored[0] if stored else dr.zeros(mi.Float, 1))
+        dr.eval(maxima, minima)
+        return maxima, minima
 
     @property
     def nbytes(self):
         """Bytes held on the device: the heights and every stored level."""
-        stored = dr.width(self.maxima) + (0 if self.minima is None else dr.width(self.minima))
-        return 4 * (self.rows * self.cols + stored)
+        return 4 * (self.rows * self.cols + dr.width(self.maxima) + dr.width(self.minima))
 
     @property
     def bytes_per_sample(self):
         return self.nbytes / (self.rows * self.cols)
 
     def level(self, index, minimum=False):
-        """Level ``index`` of the max (or min) mipmap as a NumPy ``(height, width)`` array."""
+        """Level ``index`` of the max (or min) mipmap as a NumPy ``(height, width)`` array.
+
+        Level 0 is computed from the heights; minima exist from ``MIN_LEVEL`` up."""
         width, height = self.shapes[index]
         if index == 0:
             h = self.heights.numpy().reshape(self.rows, self.cols)
             reduce = np.minimum if minimum else np.maximum
             return reduce.reduce([h[:-1, :-1], h[:-1, 1:], h[1:, :-1], h[1:, 1:]])
+        if minimum:
+            if index < MIN_LEVEL:
+                raise ValueError(f"minima are stored from level {MIN_LEVEL} up, not {index}")
+            start = self.level_offsets[index] - self.minima_shift
+            return self.minima.numpy()[start:start + width * height].reshape(height, width)
         start = self.level_offsets[index]
-        levels = self.minima if minimum else self.maxima
-        return levels.numpy()[start:start + width * height].reshape(height, width)
+        return self.maxima.numpy()[start:start + width * height].reshape(height, width)

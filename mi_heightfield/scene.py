@@ -10,15 +10,11 @@ Specialisation: the traced kernel only contains what the scene calls for. The de
 made once per scene when the geometry is built, are (see :class:`SceneFeatures`):
 
 * ``embree``: query Embree only if the scene has shapes other than height fields;
-* ``emitters``: sample emitters (next-event estimation) only if the scene has any;
-* ``fields_below``: height fields that rays can reach from below (a transmissive BSDF on
-  the field, a sensor or emitter under it) get minimum bounds; the others do not build
-  or read them (:meth:`mi_heightfield.shape.HeightField.rays_from_below`).
+* ``emitters``: sample emitters (next-event estimation) only if the scene has any.
 """
 
 from dataclasses import dataclass
 
-import numpy as np
 import drjit as dr
 import mitsuba as mi
 
@@ -30,43 +26,16 @@ def height_fields(scene):
     return [shape for shape in scene.shapes() if isinstance(shape, HeightField)]
 
 
-def _positions(objects):
-    """World-space origins of sensors and of emitters at a finite position."""
-    points = []
-    for obj in objects:
-        if isinstance(obj, mi.Emitter) and mi.has_flag(obj.flags(), mi.EmitterFlags.Infinite):
-            continue  # environment, directional: light arrives from outside the scene
-        shape = obj.get_shape() if hasattr(obj, 'get_shape') else None
-        if shape is not None:
-            points.append(shape.bbox().center())
-            continue
-        params = mi.traverse(obj)
-        for key in ('to_world', 'position'):
-            if key in params:
-                value = params[key]
-                points.append(value.translation() if hasattr(value, 'translation') else value)
-    return [np.array(p, dtype=np.float64).ravel()[:3] for p in points]
-
-
-def _transmissive(field):
-    return mi.has_flag(field.bsdf().flags(), mi.BSDFFlags.Transmission)
-
-
 @dataclass(frozen=True)
 class SceneFeatures:
     """What the traced kernels of a scene need (see the module docstring)."""
     embree: bool
     emitters: bool
-    fields_below: tuple
 
     @staticmethod
     def of(scene):
-        fields = height_fields(scene)
-        points = _positions(list(scene.sensors()) + list(scene.emitters()))
-        below = tuple(i for i, field in enumerate(fields)
-                      if _transmissive(field) or any(field.is_below(p) for p in points))
-        return SceneFeatures(embree=len(scene.shapes()) > len(fields),
-                             emitters=len(scene.emitters()) > 0, fields_below=below)
+        return SceneFeatures(embree=len(scene.shapes()) > len(height_fields(scene)),
+                             emitters=len(scene.emitters()) > 0)
 
 
 class SceneGeometry:
@@ -76,8 +45,6 @@ class SceneGeometry:
         self.scene = scene
         self.fields = height_fields(scene)
         self.features = SceneFeatures.of(scene)
-        for index in self.features.fields_below:
-            self.fields[index].rays_from_below()
 
     def ray_intersect(self, ray, active=True):
         """Merged ``mi.SurfaceInteraction3f`` of the nearest hit (``t = inf`` on a miss)."""

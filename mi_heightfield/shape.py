@@ -40,8 +40,7 @@
        the ray's origin, are both below this angle is treated as a solid box instead of
        being refined. Set it to the pixel's angular size (e.g. ``fov / width`` in
        radians) for an image within about a pixel of the exact one at a fraction of the
-       iterations on distant terrain. Builds the minimum mipmap too (6.6 bytes per
-       sample in all). Default 0: exact.
+       iterations on distant terrain. Default 0: exact.
    * - ``normals``
      - string
      - Shading normals: ``'smooth'`` (default; vertex normals from central differences
@@ -190,9 +189,6 @@ class HeightField(mi.Mesh):
         super().__init__(props.id() or PLUGIN_NAME, 3, 1, props)
         self.data = mi.TensorXf(heights)
         self.mipmap = MaxMipmap(self.data.array, *heights.shape)
-        if self.lod_angle > 0:  # the level-of-detail test bounds each node's height range
-            self.mipmap.enable_minima()
-        self.below = False
         self._commit(matrix)
 
     # -- parameters and updates ---------------------------------------------------------
@@ -225,10 +221,7 @@ class HeightField(mi.Mesh):
         if shape == (self.mipmap.rows, self.mipmap.cols):
             self.mipmap.update(self.data.array)
         else:
-            keep_minima = self.mipmap.minima is not None
             self.mipmap = MaxMipmap(self.data.array, *shape)
-            if keep_minima:
-                self.mipmap.enable_minima()
         self._commit(matrix)
 
     def _commit(self, to_world):
@@ -273,26 +266,7 @@ class HeightField(mi.Mesh):
         params['faces'] = mi.UInt32([0, 1, 2])
         params.update()
 
-    def rays_from_below(self):
-        """Build minimum bounds, so rays under the surface skip empty space too.
-
-        Called by the scene analysis when rays can travel below the field (a transmissive
-        BSDF on it, a sensor or emitter under it); reflective scenes never pay for it.
-        """
-        self.mipmap.enable_minima()
-        self.below = True
-
     # -- geometry ---------------------------------------------------------------------
-
-    def is_below(self, point):
-        """Is world-space ``point`` inside the field's footprint and under its highest sample?
-
-        (In grid space, so a negative ``scale`` or a flipping ``to_world`` count as well.)
-        """
-        world = np.append(np.asarray(point, dtype=np.float64), 1.0)
-        x, y, z = (self._grid_from_world64 @ world)[:3]
-        inside = 0 <= x <= self.mipmap.nx and 0 <= y <= self.mipmap.ny
-        return bool(inside and z < self.mipmap.height_range[1])
 
     def object_bbox(self):
         """Object-space bounds: ``[-1, 1]^2`` by the scaled height range."""
@@ -317,7 +291,7 @@ class HeightField(mi.Mesh):
             angle = dr.norm(ray.d) * self.lod_angle
             footprint = (angle / self._cell_width, angle / self._height_unit)
         return traverse(self.mipmap, self._intersect_leaf, o, d, 0.0, ray.maxt, active,
-                        below=self.below, footprint=footprint)
+                        footprint=footprint)
 
     def ray_intersect_preliminary(self, ray, coherent=False, active=True):
         result = self.trace(ray, active)

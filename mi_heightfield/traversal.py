@@ -10,7 +10,8 @@ the ray currently is inside it. One iteration looks at the ray's stretch ``[s, s
 inside the node; the lowest z of that stretch (an end point, the ray is straight) is
 compared with the node's maximum:
 
-* above the maximum: the node is skipped. The lane steps to the neighbour across the
+* above the maximum (or, from level ``MIN_LEVEL`` up, below the minimum): the node is
+  skipped. The lane steps to the neighbour across the
   exit face, and goes *one level up* when that neighbour has a different parent (the
   policy the paper found best; going up only then also saves iterations);
 * at or below it, above level 0: the lane refines to the child that contains the ray
@@ -22,7 +23,8 @@ compared with the node's maximum:
 Level of detail (off unless a ``footprint`` is given): a node that the ray sinks into is
 accepted as solid instead of refined when it looks smaller than the ray's cone (a
 pixel's footprint) in width *and* in height: ``2^L`` cells below ``footprint[0] * t`` and
-its height range (maximum minus minimum) below ``footprint[1] * t``. The paper's LOD
+its height range (maximum minus minimum, so from ``MIN_LEVEL`` up) below
+``footprint[1] * t``. The paper's LOD
 tests the width alone; a wide flat-topped box over rough ground then swallows rays that
 skim the ground at a grazing angle, and silhouettes grow by many pixels. With both
 bounds the box lies within about a footprint of the surface in every direction, so the
@@ -53,6 +55,7 @@ import drjit as dr
 import mitsuba as mi
 
 from .leaf import CELL_SLACK
+from .mipmap import MIN_LEVEL
 from .surface import cell_corners
 
 TINY = 1e-20
@@ -101,6 +104,7 @@ class GridConstants:
     cols: mi.Int32
     top: mi.Int32
     top_offset: mi.Int32  # where the top level starts in the maxima
+    minima_shift: mi.Int32  # a level's start in the minima, relative to the maxima
     z_lo: mi.Float
     z_hi: mi.Float
     tolerance: mi.Float
@@ -116,6 +120,7 @@ class GridConstants:
             nx=dr.opaque(mi.Int32, mip.nx), ny=dr.opaque(mi.Int32, mip.ny),
             cols=dr.opaque(mi.Int32, mip.cols), top=dr.opaque(mi.Int32, mip.top),
             top_offset=dr.opaque(mi.Int32, mip.level_offsets[mip.top]),
+            minima_shift=dr.opaque(mi.Int32, mip.minima_shift),
             z_lo=dr.opaque(mi.Float, lo - tolerance), z_hi=dr.opaque(mi.Float, hi + tolerance),
             tolerance=dr.opaque(mi.Float, tolerance),
             slack=dr.opaque(mi.Float, grid_slack(mip.nx, mip.ny)),
@@ -159,24 +164,21 @@ def _coarse_hit(coarse, found, t_leaf, u, v, ix, iy, x0, y0, x1, y1, o, d, t_lo,
             dr.select(coarse, cx, ix), dr.select(coarse, cy, iy))
 
 
-def traverse(mip, leaf, o, d, tmin, tmax, active=True, below=False, footprint=None):
+def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None):
     """Nearest hit of grid-space rays ``o + t d``, ``tmin <= t <= tmax``, with the field.
 
     ``leaf`` is one of the intersectors of :mod:`mi_heightfield.leaf`. The traversal
     visits cells front to back, so the first hit found is the nearest one and the lane
     stops there: the same call serves closest-hit queries and shadow tests.
 
-    With ``below=True`` (the mipmap must have minima) a node is also skipped when the ray
-    passes entirely *under* its minimum, so rays travelling below the surface skip empty
-    space as well. Without it such rays are still exact, but refine into every cell.
+    From level ``MIN_LEVEL`` up a node is also skipped when the ray passes entirely
+    *under* its minimum, so rays travelling below the surface (beside the field's border,
+    through water, from a camera underneath) skip empty space as well.
 
     ``footprint``, a pair (cells, raw height units) per unit of ``t``, per ray or one value,
-    turns on level of detail (see the module docstring; it needs the minima too); ``None``
-    keeps the traversal exact and its kernel free of the test.
+    turns on level of detail (see the module docstring); ``None`` keeps the traversal
+    exact and its kernel free of the test.
     """
-    if (below or footprint is not None) and mip.minima is None:
-        raise ValueError("traverse(below=True) and level of detail need the mipmap's minima: "
-                         "call enable_minima()")
     k = GridConstants.of(mip)
     # The ray enters in double precision, the exact leaves run in double precision on the
     # ray as given, and the traversal in between in float32.
@@ -255,13 +257,13 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, below=False, footprint=No
         z_now = dr.fma(d.z, s, o.z)
         # Where the ray enters the node's [bottom, top] slab (it may start above or below).
         s_sink = dr.select(descending & (z_now > top), (top - o.z) * inv.z, s)
-        if below or footprint is not None:
-            bottom = dr.select(at_leaf, -dr.inf,
-                               dr.gather(mi.Float, mip.minima, index, on & ~at_leaf))
-        if below:
-            z_high = dr.fma(d.z, dr.select(descending, s, s_exit), o.z)
-            overlap &= z_high >= bottom - k.tolerance
-            s_sink = dr.select(~descending & (z_now < bottom), (bottom - o.z) * inv.z, s_sink)
+        has_minimum = level >= MIN_LEVEL
+        bottom = dr.select(has_minimum, dr.gather(mi.Float, mip.minima,
+                                                  index - mi.UInt32(k.minima_shift),
+                                                  on & has_minimum), -dr.inf)
+        z_high = dr.fma(d.z, dr.select(descending, s, s_exit), o.z)
+        overlap &= z_high >= bottom - k.tolerance
+        s_sink = dr.select(~descending & (z_now < bottom), (bottom - o.z) * inv.z, s_sink)
         s_sink = dr.minimum(dr.maximum(s_sink, s), s_exit)
 
         found, t_leaf, u, v = dr.if_stmt(
@@ -282,7 +284,6 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, below=False, footprint=No
             refine &= ~coarse
         else:
             ix_hit, iy_hit = ix, iy
-        half = size >> 1
         child_level = level - 1
         # Within the slack of a child boundary, take the child the ray is in first: a lane
         # that starts one child early only steps on, one that starts late would skip a hit.

@@ -79,9 +79,11 @@ def test_minimum_bounds_speed_up_rays_below_and_change_nothing(leaf):
     ray = mi.Ray3f(o=mi.Point3f(origin.T.astype(np.float32)),
                    d=mi.Vector3f(direction.T.astype(np.float32)))
     field = heightfield(heights, leaf=leaf)
-    plain = field.trace(ray)
-    field.rays_from_below()
     bounded = field.trace(ray)
+    minima = field.mipmap.minima  # the same kernel with minima that bound nothing
+    field.mipmap.minima = dr.full(mi.Float, -np.inf, dr.width(minima))
+    plain = field.trace(ray)
+    field.mipmap.minima = minima
     # Same hits; distances differ only by rounding (the leaf starts from another point).
     np.testing.assert_array_equal(np.isfinite(plain.t.numpy()), np.isfinite(bounded.t.numpy()))
     hit = np.isfinite(plain.t.numpy())

@@ -10,7 +10,6 @@ from mi_heightfield.agreement import noise_agreement
 from mi_heightfield.integrators.hf_path import HeightFieldPathIntegrator
 from mi_heightfield.loading import IntegratorError, check_integrator, load_dict
 from mi_heightfield.progress import render_in_passes
-from mi_heightfield.scene import height_fields
 from mi_heightfield.terrain import fbm
 from mi_heightfield.tessellate import tessellate
 
@@ -95,11 +94,9 @@ def test_refraction_through_a_dielectric_field_matches_the_mesh():
     common = {'type': 'scene', 'sensor': sensor('oblique'), **lights(), 'floor': floor}
     ours = load_dict({**common, 'integrator': {'type': 'hf_path', 'max_depth': 6},
                       'field': field(water)})
-    (water_field,) = height_fields(ours)
     theirs = mi.load_dict({**common, 'integrator': {'type': 'path', 'max_depth': 6},
                            'mesh': mesh(water)})
     assert_agree_within_noise(independent_passes(ours, 0), independent_passes(theirs, 1000))
-    assert water_field.below and water_field.mipmap.minima is not None
 
 
 def test_hf_path_equals_path_without_height_fields():
@@ -138,17 +135,11 @@ def test_the_kernel_is_specialised_to_the_scene():
     assert len({k['hash'] for k in kernels.values()}) == 4
     assert kernels['embree']['operation_count'] > kernels['plain']['operation_count']
     assert kernels['dark']['operation_count'] < kernels['plain']['operation_count']
-    (reflective,) = height_fields(plain)
-    assert reflective.mipmap.minima is None  # reflective scenes pay nothing for minima
-    # A camera under the field (looking up at it from below) calls for minima too.
+    # A camera under the field, looking up at it from below.
     under = {**base, 'sensor': {**sensor('oblique', 16, 12, 1), 'to_world':
              mi.ScalarTransform4f().look_at(origin=[0.1, 0.2, -0.2], target=[0.3, 0.5, 1],
                                             up=[0, 0, 1])}}
-    under_scene = load_dict(under)
-    (field_above,) = height_fields(under_scene)
-    assert under_scene.integrator().geometry(under_scene).features.fields_below == (0,)
-    assert field_above.below and field_above.mipmap.minima is not None
-    assert np.isfinite(np.array(mi.render(under_scene, spp=1))).all()
+    assert np.isfinite(np.array(mi.render(load_dict(under), spp=1))).all()
 
 
 def test_built_in_integrators_are_switched_or_refused():

@@ -5,7 +5,7 @@ import pytest
 import drjit as dr
 
 import mitsuba as mi
-from mi_heightfield.mipmap import MaxMipmap, top_level
+from mi_heightfield.mipmap import MIN_LEVEL, MaxMipmap, top_level
 from mi_heightfield.reference import mipmap_levels
 from mi_heightfield.terrain import fbm
 
@@ -27,20 +27,18 @@ def test_every_level_matches_reference(shape):
     assert mip.top == top_level(shape[1] - 1, shape[0] - 1)
     for level, expected in enumerate(reference):
         np.testing.assert_array_equal(mip.level(level), expected.astype(np.float32))
-    assert mip.minima is None  # built only on demand
-    mip.enable_minima()
-    for level, expected in enumerate(mipmap_levels(heights, minimum=True)):
+    minima = mipmap_levels(heights, minimum=True)
+    for level, expected in enumerate(minima[MIN_LEVEL:], MIN_LEVEL):
         np.testing.assert_array_equal(mip.level(level, minimum=True), expected.astype(np.float32))
+    assert dr.width(mip.minima) == max(1, sum(m.size for m in minima[MIN_LEVEL:]))
     assert mip.height_range == (float(heights.min()), float(heights.max()))
 
 
 def test_update_equals_fresh_build():
     first, second = fbm(77, 50, seed=1), fbm(77, 50, seed=2) * 3 - 1
     mip = build(first)
-    mip.enable_minima()
     mip.update(mi.Float(second.ravel()))
     fresh = build(second)
-    fresh.enable_minima()
     np.testing.assert_array_equal(mip.maxima.numpy(), fresh.maxima.numpy())
     np.testing.assert_array_equal(mip.minima.numpy(), fresh.minima.numpy())
     np.testing.assert_array_equal(mip.heights.numpy(), fresh.heights.numpy())
@@ -52,10 +50,12 @@ def test_update_equals_fresh_build():
 @pytest.mark.parametrize('n', [257, 1025])
 def test_memory_per_sample(n):
     mip = build(fbm(n, seed=n))
-    stored = 4 * (n * n + sum(w * h for w, h in mip.shapes[1:]))
+    stored = 4 * (n * n + sum(w * h for w, h in mip.shapes[1:])
+                  + sum(w * h for w, h in mip.shapes[MIN_LEVEL:]))
     assert mip.nbytes == stored
-    # heights (4 B) plus about a third of a value per cell for levels >= 1
-    assert 5.3 < mip.bytes_per_sample <= 5.34
+    # heights (4 B), a third of a value per cell for the maxima of levels >= 1 and a
+    # twelfth for the minima of levels >= 2
+    assert 5.64 < mip.bytes_per_sample <= 5.68
     assert mip.bytes_per_sample <= 6.0
 
 
