@@ -18,7 +18,7 @@ What is stored, and why:
   ``offsets[L] - offsets[2]``. With them a ray that travels *under* the surface skips
   empty space too: a camera outside the field sees many rays pass beside its border
   below the surface, and without minima each of those refines into every cell it
-  crosses (at 4096^2 they were the p99 of 951 iterations, 53 with minima).
+  crosses (at 4096^2 they were the p99 of 951 iterations, 54 with minima).
 
 Neither level-0 bounds (one per cell) nor level-1 minima are stored: the traversal
 fetches a cell's four corner heights anyway to intersect the patch, and levels 0 and 1
