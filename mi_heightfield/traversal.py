@@ -249,7 +249,7 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None):
         # A cell (level 0) always goes to the leaf, which gathers its corners itself: the
         # steps above the cells then gather one value, the node's bound.
         at_leaf = level == 0
-        width_x = level_width(level, k.nx)
+        width_x, width_y = level_width(level, k.nx), level_width(level, k.ny)
         index = mi.UInt32(offset + iy * width_x + ix)
         top = dr.select(at_leaf, dr.inf, dr.gather(mi.Float, mip.maxima, index, on & ~at_leaf))
         z_low = dr.fma(d.z, dr.select(descending, s_exit, s), o.z)
@@ -307,8 +307,7 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None):
         ends = dr.minimum(face_x, face_y) >= s_end
         nx_ = ix + dr.select(leave_x, step_x, 0)
         ny_ = iy + dr.select(leave_x, 0, step_y)
-        outside = ((nx_ < 0) | (ny_ < 0) | (nx_ >= level_width(level, k.nx))
-                   | (ny_ >= level_width(level, k.ny)))
+        outside = (nx_ < 0) | (ny_ < 0) | (nx_ >= width_x) | (ny_ >= width_y)
         up = ((nx_ >> 1) != (ix >> 1)) | ((ny_ >> 1) != (iy >> 1))
         up &= level < k.top
 
@@ -318,8 +317,7 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None):
         # Where the new level starts in `maxima` (level 0's is virtual: level 1's minus
         # the cell count), updated instead of looked up.
         offset = dr.select(refine, offset - level_size(child_level),
-                           dr.select(step & up, offset + width_x * level_width(level, k.ny),
-                                     offset))
+                           dr.select(step & up, offset + width_x * width_y, offset))
         level = dr.select(refine, child_level, dr.select(step & up, level + 1, level))
         on &= ~found & ~(step & (ends | outside))
         return on, s, level, offset, ix, iy, t_hit, cell, hu, hv, it + 1
