@@ -104,9 +104,8 @@ def llvm_target():
 def use_hardware_gathers():
     """Add LLVM's ``fast-gather`` tuning to Dr.Jit's target on AVX2 CPUs without AVX-512.
 
-    Measured on an AMD EPYC (Zen) with 1024^2 primary rays: the traversal runs 10% faster
-    at 1024^2 cells and 50% faster at 4096^2, where gathers miss the cache and their
-    branches mispredict most. It only changes instruction selection, never results;
+    Measured on an AMD EPYC (Zen), 1024^2 primary rays over 1024^2 cells, A/B in one
+    process: the traversal runs 13% (oblique view) and 9% (grazing) faster. It only changes instruction selection, never results;
     AVX-512 machines use gathers already. ``MI_HEIGHTFIELD_GATHERS=emulated`` keeps
     LLVM's choice. Returns whether the target was changed. Uses Dr.Jit's C API
     (``jit_llvm_set_target``), which its Python bindings do not expose.
