@@ -1,10 +1,12 @@
-"""Synthetic and sample terrain: fBm noise and the DEM that ships with matplotlib.
+"""Synthetic and sample terrain: fBm noise and a real DEM shipped with the package.
 
 Used by the tests, benchmarks and example scenes, so every one of them sees the same
 fields for the same arguments. :func:`jacksboro_terrain` makes the real DEM into a
 workload of any size: resampled, mirrored into tiles and given fractal detail below its
 own resolution.
 """
+
+from pathlib import Path
 
 import numpy as np
 
@@ -34,13 +36,18 @@ def fbm(rows, cols=None, amplitude=0.3, roughness=1.8, seed=0, cutoff=0.0):
     return (h * (amplitude / h.max())).astype(np.float32)
 
 
+DEM_FILE = Path(__file__).resolve().parent / 'data' / 'jacksboro_fault_dem.npz'
+"""The Jacksboro fault DEM of matplotlib's sample data (``jacksboro_fault_dem.npz``, byte
+for byte the same arrays), shipped in the package so that the default example needs
+nothing beyond the package's own dependencies."""
+
+
 def _jacksboro():
-    from matplotlib import cbook
-    return cbook.get_sample_data('jacksboro_fault_dem.npz')
+    return np.load(DEM_FILE)
 
 
 def jacksboro_dem():
-    """matplotlib's sample DEM: int16 elevations in metres, shape (344, 403), 236..1076.
+    """The Jacksboro fault DEM: int16 elevations in metres, shape (344, 403), 236..1076.
 
     3 arc-seconds per pixel in both directions, which is about 92 m north-south but
     74 m east-west: its pixels are not square, see :func:`jacksboro_extent`.

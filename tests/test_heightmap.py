@@ -6,9 +6,9 @@ import mitsuba as mi
 mi.set_variant('llvm_ad_rgb')
 
 import OpenEXR  # noqa: E402
-from matplotlib import cbook  # noqa: E402
 
 from mi_heightfield import heightmap  # noqa: E402
+from mi_heightfield.terrain import jacksboro_dem  # noqa: E402
 from mi_heightfield.heightmap import (  # noqa: E402
     MAX_SAMPLES, MIN_SAMPLES, HeightMapError, as_height_grid, load_height_file)
 
@@ -129,8 +129,7 @@ def test_unsupported_extension(tmp_path):
 # --- arrays ------------------------------------------------------------------
 
 def test_real_dem_unchanged():
-    data = cbook.get_sample_data('jacksboro_fault_dem.npz')  # an NpzFile in matplotlib >= 3.8
-    dem = (data if hasattr(data, 'files') else np.load(data))['elevation']
+    dem = jacksboro_dem()
     assert dem.dtype == np.int16 and dem.shape == (344, 403)
     before = dem.copy()
     grid = as_height_grid(dem)

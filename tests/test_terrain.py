@@ -9,6 +9,16 @@ from mi_heightfield.terrain import jacksboro_dem, jacksboro_terrain
 DEM = jacksboro_dem()
 
 
+def test_shipped_dem_is_matplotlibs_sample_data():
+    from matplotlib import cbook
+    data = cbook.get_sample_data('jacksboro_fault_dem.npz')  # an NpzFile in matplotlib >= 3.8
+    data = data if hasattr(data, 'files') else np.load(data)
+    shipped = np.load(terrain.DEM_FILE)
+    assert sorted(shipped.files) == sorted(data.files)
+    for key in data.files:
+        assert shipped[key].dtype == data[key].dtype and np.array_equal(shipped[key], data[key])
+
+
 def test_the_dem_size_reproduces_the_dem():
     heights = jacksboro_terrain(*DEM.shape)
     assert heights.dtype == np.float32 and np.array_equal(heights, DEM)
