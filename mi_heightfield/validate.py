@@ -10,8 +10,16 @@ comparisons:
   same surface, so they agree to float precision.
 * ``bilinear``: the fields with the ``bilinear`` leaf and their own ``normals`` against
   meshes of the bilinear surface subdivided k x k per cell (k = 8 by default), carrying the
-  fields' smooth normals as vertex normals where the fields use them. They agree to the
-  mesh's interpolation error, which falls like 1/k^2 (about 1e-5 relative in depth at k = 8).
+  shading normals the fields use as vertex normals: the smooth normals, or for
+  ``normals='flat'`` the patches' own normals (exact, see
+  :mod:`mi_heightfield.tessellate`). They agree to the mesh's interpolation error, which
+  falls like 1/k^2 (about 1e-5 relative in depth at k = 8).
+
+Both comparisons trace the fields exactly (``lod_angle = 0``): the ``search`` leaf and level
+of detail are approximations by design, whose errors the benchmarks measure
+(:mod:`mi_heightfield.bench`); every other parameter of a field (``normals``,
+``flip_normals``, ``scale`` of either sign, ``to_world`` including mirrors) is kept, and its
+mesh is made with the same.
 
 Everything else is the scene as its file describes it (sensors, emitters, other shapes,
 the BSDFs, the path tracer's parameters; :mod:`mi_heightfield.variants`), except that the
@@ -128,7 +136,8 @@ class Setup:
         return f"{self.leaf} vs mesh k = {self.subdivision}"
 
     def field_params(self):
-        return {'leaf': self.leaf, **({'normals': 'flat'} if self.flat_normals else {})}
+        return {'leaf': self.leaf, 'lod_angle': 0.0,
+                **({'normals': 'flat'} if self.flat_normals else {})}
 
 
 def setups(subdivision=8):
@@ -143,15 +152,18 @@ class FieldGeometry:
     heights: np.ndarray        # (rows, cols) float32, as the field holds them
     scale: float
     to_world: mi.ScalarTransform4f
-    normals: str
+    normals: str               # the mesh's (tessellate's): the shading normals of the field
     flip_normals: bool
     bsdf: mi.BSDF
 
     @staticmethod
     def of(field):
         mip = field.mipmap
+        normals = field.normals
+        if normals == 'flat':  # the normals of the surface the leaf intersects
+            normals = 'flat' if field.leaf == 'triangles' else 'bilinear'
         return FieldGeometry(mip.heights.numpy().reshape(mip.rows, mip.cols),
-                             float(field.scale[0]), field.to_world, field.normals,
+                             float(field.scale[0]), field.to_world, normals,
                              field.flip_normals, field.bsdf())
 
     def mesh(self, subdivision):
@@ -320,8 +332,8 @@ class Report:
         perturbed = (f"; field heights scaled by {1 + self.perturb:g} (meshes: true heights)"
                      if self.perturb else "")
         return (f"Validation of `{self.scene}`: {self.size[0]} x {self.size[1]} pixels, AOVs "
-                f"at 1 spp, path tracing {self.passes} passes x {self.spp} spp per side"
-                f"{perturbed}.\n\n"
+                f"at 1 spp, path tracing {self.passes} passes x {self.spp} spp per side, "
+                f"fields traced exactly (each comparison's leaf, lod_angle 0){perturbed}.\n\n"
                 + markdown_table(['', *[c.setup.title for c in self.comparisons]], rows)
                 + f"\n**{self.verdict()}**\n")
 

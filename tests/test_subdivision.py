@@ -69,3 +69,26 @@ def test_smooth_flipped_field_matches_its_fine_mesh():
     (n, sh), (n_mesh, sh_mesh) = normals(ours), normals(theirs)
     assert np.median(np.abs(sh - sh_mesh).max(1)) < 1e-4
     assert (np.sum(n * n_mesh, 1) > 0.99).all()
+
+
+def test_bilinear_mesh_normals_are_the_patches_own_at_any_subdivision():
+    """normals='bilinear': a flat-normal bilinear field's shading normal, exactly, even on
+    the k = 1 mesh. Vertical rays meet both surfaces at the same (x, y) (MIRRORED keeps z
+    apart from x and y), where the patch's normal is the same on both."""
+    heights = fbm(17, 23, seed=5, amplitude=0.4)
+    field = heightfield(heights, scale=0.7, to_world=MIRRORED, normals='flat',
+                        flip_normals=True)
+    rng = np.random.default_rng(3)
+    xy = rng.uniform(-1, 1, (2, 4096)) * 0.98
+    matrix = np.array(MIRRORED.matrix, dtype=np.float64)
+    origins = matrix[:3, :2] @ xy + np.array([[0], [0], [5]])
+    ray = mi.Ray3f(mi.Point3f(origins.astype(np.float32)), mi.Vector3f(0, 0, -1))
+    ours = field.compute_surface_interaction(ray, field.ray_intersect_preliminary(ray))
+    expected = np.array(ours.sh_frame.n).T
+    for k in (1, 3):
+        mesh = mi.load_dict({'type': 'scene', 'mesh': tessellate(
+            heights, 0.7, MIRRORED, k, normals='bilinear', flip_normals=True)})
+        theirs = np.array(mesh.ray_intersect(ray).sh_frame.n).T
+        np.testing.assert_allclose(theirs, expected, atol=1e-6)
+    faces = np.array(mesh.ray_intersect(ray).n).T  # the k = 3 facets: first order only
+    assert np.abs(faces - expected).max() > 1e-3

@@ -1,16 +1,102 @@
-"""mi-heightfield validate: a correct scene passes, a wrong field fails, bad input is named."""
+"""mi-heightfield validate: a correct scene passes, whatever its fields' parameters, a wrong
+field fails, bad input is named."""
 
+import itertools
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from mi_heightfield import cli
+from mi_heightfield.terrain import fbm
 from mi_heightfield.validate import validate
 from mi_heightfield.variants import NoHeightFieldError
 
 ROOM = Path(__file__).resolve().parents[1] / 'scenes' / 'room.xml'
 # Tiny and quick: 48 x 36 pixels, 8 passes of 4 spp per side.
 SMALL = ['--width', '48', '--passes', '8', '--spp', '4']
+
+FIELD_SCENE = """<scene version="3.0.0">
+    <integrator type="path"><integer name="max_depth" value="3"/></integrator>
+    <sensor type="perspective">
+        <float name="fov" value="40"/>
+        <transform name="to_world"><lookat origin="1.8,-2.2,1.6" target="0,0,0" up="0,0,1"/></transform>
+        <film type="hdrfilm"><integer name="width" value="64"/><integer name="height" value="48"/></film>
+    </sensor>
+    <emitter type="constant"><rgb name="radiance" value="0.5"/></emitter>
+    <emitter type="directional"><vector name="direction" value="-0.5,0.6,-0.6"/></emitter>
+    <shape type="heightfield">
+        <string name="filename" value="heights.npy"/>
+        {parameters}
+        <bsdf type="diffuse"/>
+    </shape>
+</scene>"""
+# A rotation with a mirror (det < 0) and unequal axes.
+MIRROR = ('<transform name="to_world"><rotate z="1" angle="30"/>'
+          '<scale x="1.2" y="-0.8" z="0.7"/></transform>')
+
+
+def field_scene(tmp_path, normals='smooth', flip_normals=False, mirror=False, scale=1.0,
+                leaf='bilinear', lod_angle=0.0):
+    """A scene file with one rough 17 x 21 field given these parameters."""
+    np.save(tmp_path / 'heights.npy', fbm(17, 21, seed=1))
+    parameters = (f'<string name="normals" value="{normals}"/>'
+                  f'<boolean name="flip_normals" value="{str(flip_normals).lower()}"/>'
+                  f'<float name="scale" value="{scale}"/><string name="leaf" value="{leaf}"/>'
+                  f'<float name="lod_angle" value="{lod_angle}"/>' + (MIRROR if mirror else ''))
+    path = tmp_path / 'field.xml'
+    path.write_text(FIELD_SCENE.format(parameters=parameters))
+    return path
+
+
+def assert_passes(path):
+    report = validate(path, width=48, passes=8, spp=4)
+    assert report.passed, report.verdict()
+    for comparison in report.comparisons:
+        assert comparison.surface.pixels > 500 and comparison.surface.hit_agreement == 1.0
+    return report
+
+
+def test_flat_normals_pass_tightly(tmp_path):
+    """The k = 8 mesh of a field with flat normals carries the patches' own normals: the
+    shading normals agree to the mesh's second-order error, not its facets' first-order one
+    (6e-3 rad median)."""
+    _, bilinear = assert_passes(field_scene(tmp_path, normals='flat')).comparisons
+    assert bilinear.surface.shading_normal.median < 1e-4
+    assert bilinear.surface.geometric_normal.median > 1e-3  # the facets' own normals
+
+
+# (normals, flip_normals, mirror, scale, leaf, lod_angle): every parameter off its default
+# somewhere; the leaf and level of detail of the file give way to each comparison's exact one.
+REPRESENTATIVE = [('flat', True, True, -1.0, 'search', 0.2),
+                  ('smooth', True, False, 1.0, 'triangles', 0.0),
+                  ('smooth', False, True, -0.6, 'bilinear', 0.2)]
+EVERY = [(normals, flip, mirror, scale, leaf, lod)
+         for (normals, flip, mirror, scale), leaf, lod in zip(
+             itertools.product(('smooth', 'flat'), (False, True), (False, True), (1.0, -0.7)),
+             itertools.cycle(('bilinear', 'triangles', 'search')), itertools.cycle((0.0, 0.2)))]
+
+
+@pytest.mark.parametrize('normals, flip_normals, mirror, scale, leaf, lod_angle', REPRESENTATIVE)
+def test_correct_fields_pass_whatever_their_parameters(tmp_path, normals, flip_normals, mirror,
+                                                       scale, leaf, lod_angle):
+    assert_passes(field_scene(tmp_path, normals, flip_normals, mirror, scale, leaf, lod_angle))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize('normals, flip_normals, mirror, scale, leaf, lod_angle', EVERY)
+def test_every_combination_of_field_parameters_passes(tmp_path, normals, flip_normals, mirror,
+                                                      scale, leaf, lod_angle):
+    assert_passes(field_scene(tmp_path, normals, flip_normals, mirror, scale, leaf, lod_angle))
+
+
+def test_a_perturbed_field_with_flat_normals_and_a_mirror_fails(tmp_path, capsys):
+    path = field_scene(tmp_path, normals='flat', flip_normals=True, mirror=True, scale=-1.0)
+    assert cli.main(['validate', str(path), *SMALL, '--perturb', '0.01']) == 1
+    (verdict,) = [line for line in capsys.readouterr().out.splitlines()
+                  if line.startswith('**')]
+    assert verdict.startswith('**FAIL: triangles vs mesh k = 1: ') and 'depth p99' in verdict
+    assert 'bilinear vs mesh k = 8: ' in verdict
 
 
 def test_the_example_room_passes(tmp_path):
