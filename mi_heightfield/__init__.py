@@ -8,11 +8,12 @@ the LLVM that Dr.Jit loaded, and registers the ``heightfield`` shape plugin and 
 from .runtime import VARIANT  # noqa: F401  (first: variant and LLVM check)
 from .shape import HeightField, HeightFieldError, tensor, register
 from .heightmap import HeightMapError
+from .geotiff import GeoReference, georeference
 from . import integrators
 from .loading import load_dict, load_file
 
 register()
 integrators.register()
 
-__all__ = ['HeightField', 'HeightFieldError', 'HeightMapError', 'load_dict', 'load_file',
-           'tensor', 'VARIANT']
+__all__ = ['GeoReference', 'HeightField', 'HeightFieldError', 'HeightMapError', 'georeference',
+           'load_dict', 'load_file', 'tensor', 'VARIANT']

@@ -14,14 +14,23 @@ Conventions
 * Integer inputs are converted to ``float32``. Magnitudes above 2**24 lose
   precision in that conversion (``float32`` has a 24-bit significand).
 * No-data: NaN, +Inf and -Inf samples are always invalid, and so are samples
-  equal to ``nodata`` when it is given. Without ``nodata``, the conventional
-  sentinels -32768 (int16), 65535 (uint16) and float values <= -1e38
-  (e.g. GDAL's -3.4028235e38) are rejected, because silently treating them
-  as heights would create deep pits; pass ``nodata=<sentinel>`` to declare
-  them. Invalid samples are handled by ``nodata_fill``: ``'error'``
-  (default) raises, ``'min'`` replaces them with the lowest valid height,
-  ``'nearest'`` with the height of the nearest valid sample (4-neighbour
-  distance). An input without any valid sample is always an error.
+  equal to ``nodata`` when it is given (a GeoTIFF's GDAL no-data tag gives it
+  unless the caller does). Without ``nodata``, conventional sentinels are
+  refused, because silently treating them as heights would dig pits as deep as
+  the sentinel (tens of kilometres): -32768 in int16 and 65535 in uint16
+  rasters, values <= -1e38 (GDAL's float -3.4028235e38) in any, and -99999,
+  -32768, -32767 and -9999 in any raster where they lie farther below all
+  other samples than those samples' whole range (a DEM of 310..850 m holding
+  -9999: voids; bathymetry down to -11000 m holding -9999: a real depth). The
+  error names the value: pass ``nodata=<value>`` to declare it missing, or
+  ``nodata_fill='keep'`` if such values are real heights. Invalid samples are
+  handled by ``nodata_fill``: ``'error'`` (default) raises, ``'min'``
+  replaces them with the lowest valid height, ``'nearest'`` with the height of
+  the nearest valid sample (4-neighbour distance), and ``'keep'`` takes every
+  finite sample as a height: no sentinel is looked for and a file's no-data tag
+  is ignored (NaN and Inf, which have no height, are still refused; with an
+  explicit ``nodata`` it is a contradiction, refused too). An input without any
+  valid sample is always an error.
 """
 
 import numbers
@@ -38,11 +47,15 @@ MAX_SAMPLES = 2**31 - 1  # total rows*cols: samples are addressed with 32-bit in
 
 # float32 heights + their min/max mipmap (~6 B) plus the float32 copy made here.
 _BYTES_PER_SAMPLE = 6 + 4
-_NODATA_FILLS = ('error', 'min', 'nearest')
+_NODATA_FILLS = ('error', 'min', 'nearest', 'keep')
+#: Sentinels refused wherever they occur (see the module docstring): the integer types' own
+#: and, for floats, everything at or below _FLOAT_SENTINEL.
 _INT_SENTINELS = {np.dtype(np.int16): -32768, np.dtype(np.uint16): 65535}
 _FLOAT_SENTINEL = -1e38
+#: Sentinels refused where they lie far below the other samples.
+_FAR_SENTINELS = (-99999.0, -32768.0, -32767.0, -9999.0)
 _REMEDY = "pass nodata_fill='min' or 'nearest' to fill them, or clean the data"
-_SUPPORTED = ('.exr', '.png', '.pfm', '.npy')
+_SUPPORTED = ('.exr', '.png', '.pfm', '.npy', '.tif', '.tiff')
 
 # (destination, source) slice pairs: every sample may take its value from the
 # sample above, below, left and right of it (in this priority order).
@@ -73,17 +86,16 @@ def load_height_file(path, *, channel=None, nodata=None, nodata_fill='error'):
       ``'R'``, ``'G'``, ``'B'``, ``'A'``.
     * ``.pfm``: portable float map, read with ``mitsuba.Bitmap``.
     * ``.npy``: NumPy array file, read without pickle support.
+    * ``.tif``, ``.tiff``: (Geo)TIFF of any sample type, tiled or in strips, with
+      any compression and predictor GDAL writes (:mod:`mi_heightfield.geotiff`; needs
+      the optional extra ``geotiff``). Rows as stored; bands are named ``'1'``,
+      ``'2'``, ... A GDAL no-data tag is the ``nodata`` value unless one is given.
 
     ``nodata`` and ``nodata_fill`` are passed to :func:`as_height_grid`.
     Returns a C-contiguous ``float32`` array of shape ``(rows, cols)``.
     """
     path = Path(path)
     suffix = path.suffix.lower()
-    if suffix in ('.tif', '.tiff'):
-        raise HeightMapError(
-            f"{path}: TIFF is not supported (mitsuba.Bitmap cannot read it); "
-            "convert it to EXR or .npy first, e.g. with GDAL or "
-            "np.save(path, array)")
     if suffix not in _SUPPORTED:
         raise HeightMapError(
             f"{path}: unsupported file extension {suffix or '(none)'!r}; "
@@ -96,31 +108,39 @@ def load_height_file(path, *, channel=None, nodata=None, nodata_fill='error'):
             "slice the .npy array yourself and use as_height_grid")
 
     try:
-        channels = _read_channels(path, suffix)
+        channels, file_nodata = _read_channels(path, suffix)
+    except ImportError as exc:  # an optional reader is not installed
+        raise HeightMapError(f"{path}: {exc}") from None
     except Exception as exc:
         raise HeightMapError(
             f"cannot read {path}: {exc}; the file may be corrupt or not a "
             f"valid {suffix} file") from exc
+    source = str(path)
+    if nodata is None and file_nodata is not None and nodata_fill != 'keep':
+        nodata, source = file_nodata, f"{path} (GDAL no-data tag {file_nodata!r})"
     return as_height_grid(_pick_channel(channels, channel, path),
-                          nodata=nodata, nodata_fill=nodata_fill,
-                          source=str(path))
+                          nodata=nodata, nodata_fill=nodata_fill, source=source)
 
 
 def _read_channels(path, suffix):
-    """Return ``{channel name: 2-D array}`` (or the bare array for .npy)."""
+    """``({channel name: 2-D array}, or the bare array for .npy; the file's no-data
+    value or None)``."""
     if suffix == '.npy':
-        return np.load(path, allow_pickle=False)
+        return np.load(path, allow_pickle=False), None
+    if suffix in ('.tif', '.tiff'):
+        from .geotiff import read_geotiff
+        return read_geotiff(path)
     if suffix == '.exr':
         import OpenEXR
         with OpenEXR.File(str(path), separate_channels=True) as exr:
-            return {name: ch.pixels for name, ch in exr.channels().items()}
+            return {name: ch.pixels for name, ch in exr.channels().items()}, None
     import mitsuba as mi
     bitmap = mi.Bitmap(str(path))
     pixels = np.array(bitmap)
     names = [field.name for field in bitmap.struct_()]
     if pixels.ndim == 2:
-        return {names[0]: pixels}
-    return {name: pixels[..., i] for i, name in enumerate(names)}
+        return {names[0]: pixels}, None
+    return {name: pixels[..., i] for i, name in enumerate(names)}, None
 
 
 def _pick_channel(channels, channel, path):
@@ -162,6 +182,11 @@ def as_height_grid(values, *, nodata=None, nodata_fill='error', source='data'):
                                or not isinstance(nodata, numbers.Real)):
         raise HeightMapError(
             f"{source}: nodata must be a real number or None, got {nodata!r}")
+    if nodata is not None and nodata_fill == 'keep':
+        raise HeightMapError(
+            f"{source}: nodata={nodata!r} declares samples missing, nodata_fill='keep' "
+            "takes every sample as a height; drop nodata, or fill them with "
+            "nodata_fill='min' or 'nearest'")
 
     # Check the shape before converting, so huge lazy arrays never allocate.
     shape = getattr(values, 'shape', None)
@@ -179,7 +204,8 @@ def as_height_grid(values, *, nodata=None, nodata_fill='error', source='data'):
         heights = np.array(arr, dtype=np.float32, order='C', copy=True)
 
     if nodata is None:
-        _reject_sentinels(arr, source)
+        if nodata_fill != 'keep':
+            _reject_sentinels(arr, source)
         invalid = ~np.isfinite(heights)
     else:
         invalid = ~np.isfinite(heights) | (arr == nodata)
@@ -241,30 +267,49 @@ def _check_shape(shape, source):
         f"needed) is too large: {reason}; downsample or tile the height map")
 
 
-def _reject_sentinels(arr, source):
-    """Raise if ``arr`` holds a conventional no-data sentinel value."""
+def _sentinel(arr):
+    """``(value, samples equal to it, why it is a sentinel)`` for the conventional no-data
+    value ``arr`` holds (see the module docstring), or None."""
     if arr.dtype in _INT_SENTINELS:
         value = _INT_SENTINELS[arr.dtype]
         hits = arr == value
-        what = f"{value}, the conventional {arr.dtype} no-data value"
-    elif arr.dtype.kind == 'f' and arr.dtype.itemsize >= 4:
-        hits = np.isfinite(arr) & (arr <= _FLOAT_SENTINEL)
-        value = arr[hits][0].item() if hits.any() else None
-        what = (f"{value!r}; values <= {_FLOAT_SENTINEL:g} are a conventional "
-                "float no-data value")
-    else:
-        return
-    count = int(np.count_nonzero(hits))
-    if count:
+        if hits.any():
+            return value, hits, f"the conventional {arr.dtype} no-data value"
+    limits = np.finfo if arr.dtype.kind == 'f' else np.iinfo  # initial values of min, max
+    top, bottom = limits(arr.dtype).max, limits(arr.dtype).min
+    finite = np.isfinite(arr)
+    lowest = np.min(arr, where=finite, initial=top).item()
+    if lowest <= _FLOAT_SENTINEL:
+        return (lowest, finite & (arr <= _FLOAT_SENTINEL),
+                f"values <= {_FLOAT_SENTINEL:g} are a conventional float no-data value")
+    if lowest > max(_FAR_SENTINELS):
+        return None
+    others = finite & ~np.isin(arr, _FAR_SENTINELS)
+    if not others.any():
+        return None
+    low = np.min(arr, where=others, initial=top).item()
+    high = np.max(arr, where=others, initial=bottom).item()
+    for value in _FAR_SENTINELS:
+        if low - value > high - low and (hits := arr == value).any():
+            return (arr.dtype.type(value).item(), hits, f"a conventional no-data value, far below the other "
+                    f"samples ({low:g} .. {high:g})")
+    return None
+
+
+def _reject_sentinels(arr, source):
+    """Raise if ``arr`` holds a conventional no-data sentinel value."""
+    found = _sentinel(arr)
+    if found is not None:
+        value, hits, why = found
         raise HeightMapError(
-            f"{source}: {count} samples equal {what}; pass nodata={value!r} "
-            f"together with nodata_fill='min' or 'nearest' to fill them "
-            "(or clean the data)")
+            f"{source}: {np.count_nonzero(hits)} samples equal {value!r}, {why}; pass "
+            f"nodata={value!r} together with nodata_fill='min' or 'nearest' to fill them, "
+            f"or nodata_fill='keep' if they are real heights (or clean the data)")
 
 
 def _fill_invalid(heights, invalid, nodata, nodata_fill, source):
     """Apply the ``nodata_fill`` policy to ``heights`` in place."""
-    if nodata_fill == 'error':
+    if nodata_fill in ('error', 'keep'):  # 'keep': NaN and Inf have no height to keep
         row, col = np.unravel_index(np.argmax(invalid), invalid.shape)
         raise HeightMapError(
             f"{source}: {np.count_nonzero(invalid)} invalid samples "

@@ -8,7 +8,8 @@
      - Description
    * - ``filename``
      - string
-     - Height map file: float EXR, 8/16-bit PNG (raw integer codes), PFM or ``.npy``.
+     - Height map file: float EXR, 8/16-bit PNG (raw integer codes), PFM, ``.npy``, or
+       GeoTIFF (``.tif``, ``.tiff``; needs the extra ``geotiff``), rows as stored.
        Exactly one of ``filename`` and ``data``.
    * - ``data``
      - tensor
@@ -18,14 +19,28 @@
      - Channel to read from a multi-channel file (e.g. ``'R'``, ``'Y'``). Default: none.
    * - ``nodata``, ``nodata_fill``
      - float, string
-     - Sample value that marks missing data, and what to do with missing samples:
-       ``'error'`` (default), ``'min'`` or ``'nearest'``.
+     - Sample value that marks missing data (default: a GeoTIFF's no-data tag), and what
+       to do with missing samples (NaN, Inf, ``nodata``): ``'error'`` (default), ``'min'``
+       (the lowest valid height) or ``'nearest'`` (the nearest valid sample's). Without
+       ``nodata``, conventional sentinels (int16 -32768, uint16 65535, <= -1e38, and
+       -99999, -32768, -32767, -9999 far below the other samples) are refused;
+       ``nodata_fill='keep'`` takes them, and every finite sample, as real heights
+       (see :mod:`mi_heightfield.heightmap`).
    * - ``scale``
      - float
      - Height multiplier: object-space ``z = scale * height``. Default: 1. Not zero.
    * - ``to_world``
      - transform
-     - Object-to-world transform. Default: identity.
+     - Object-to-world transform. Default: identity. With ``georeference``, applied after
+       it (e.g. a scale by 0.001 for kilometres); ``mi.traverse`` shows the product.
+   * - ``georeference``
+     - boolean
+     - Place a GeoTIFF on its ground: object space maps to x east, y north in the CRS's
+       units (metres for degrees) from the raster's centre, so the field spans its true
+       size, and ``z = scale * height`` (``scale`` is then the vertical exaggeration for
+       heights in the ground's units). North-up rows need a mirror, whose downward normals
+       the field flips by itself; ``flip_normals`` keeps its meaning (see
+       :mod:`mi_heightfield.geotiff`). Default: false.
    * - ``leaf``
      - string
      - Level-0 intersector: ``'bilinear'`` (exact bilinear patches, default),
@@ -76,14 +91,15 @@ import drjit as dr
 import mitsuba as mi
 
 from . import heightmap, leaf as leaves
+from .geotiff import georeference
 from .mipmap import MaxMipmap
 from .surface import object_geometry, smooth_normal
 from .traversal import traverse
 
 PLUGIN_NAME = 'heightfield'
 PARAMETERS = ('filename', 'data', 'channel', 'nodata', 'nodata_fill', 'scale', 'to_world',
-              'leaf', 'search_linear_steps', 'search_binary_steps', 'lod_angle', 'normals',
-              'flip_normals')
+              'georeference', 'leaf', 'search_linear_steps', 'search_binary_steps',
+              'lod_angle', 'normals', 'flip_normals')
 NORMALS = ('smooth', 'flat')
 
 
@@ -100,10 +116,27 @@ def _read_heights(props):
     options = dict(nodata=props.get('nodata', None),
                    nodata_fill=props.get('nodata_fill', 'error'))
     if has_file:
-        resolved = mi.file_resolver().resolve(props['filename'])
-        return heightmap.load_height_file(str(resolved), channel=props.get('channel', None),
+        return heightmap.load_height_file(_filename(props), channel=props.get('channel', None),
                                           **options)
     return heightmap.as_height_grid(props['data'], source="heightfield 'data'", **options)
+
+
+def _filename(props):
+    return str(mi.file_resolver().resolve(props['filename']))
+
+
+def _placement(props):
+    """``(to_world as a float64 matrix, flip_normals)``, the GeoTIFF's georeference applied
+    first if ``georeference`` is set."""
+    matrix = np.array(props.get('to_world', mi.ScalarTransform4f()).matrix, dtype=np.float64)
+    flip_normals = bool(props.get('flip_normals', False))
+    if not props.get('georeference', False):
+        return matrix, flip_normals
+    if 'filename' not in props or not props['filename'].lower().endswith(('.tif', '.tiff')):
+        raise HeightFieldError("heightfield: 'georeference' places a GeoTIFF on its ground; "
+                               "give a .tif 'filename', or place other data with 'to_world'")
+    ground = georeference(_filename(props))
+    return matrix @ ground.matrix, flip_normals != ground.flip_normals
 
 
 def _check_parameters(props):
@@ -183,8 +216,7 @@ class HeightField(mi.Mesh):
             int(props.get('search_binary_steps', 4)))
         self.lod_angle = _checked_lod_angle(props.get('lod_angle', 0.0))
         self.normals = _checked_choice('normals', props.get('normals', 'smooth'), NORMALS)
-        self.flip_normals = bool(props.get('flip_normals', False))
-        matrix = np.array(props.get('to_world', mi.ScalarTransform4f()).matrix, dtype=np.float64)
+        matrix, self.flip_normals = _placement(props)
         self.to_world = mi.ScalarTransform4f(matrix.astype(np.float32))
         super().__init__(props.id() or PLUGIN_NAME, 3, 1, props)
         self.data = mi.TensorXf(heights)

@@ -10,6 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .geotiff import degree_lengths
+
 
 def fbm(rows, cols=None, amplitude=0.3, roughness=1.8, seed=0, cutoff=0.0):
     """Fractional Brownian motion heights in ``[0, amplitude]``, shape ``(rows, cols)``.
@@ -59,14 +61,12 @@ def jacksboro_extent():
     """Ground size ``(east_west, north_south)`` in metres of :func:`jacksboro_dem`.
 
     From the file's own spacing (``dx``, ``dy`` in degrees) and latitude, with the
-    spherical-Earth lengths of a degree (111.32 km of longitude at the equator, scaled
-    by the cosine of the latitude; 110.57 km of latitude).
+    spherical-Earth lengths of a degree (:func:`mi_heightfield.geotiff.degree_lengths`).
     """
     data = _jacksboro()
     rows, cols = data['elevation'].shape
-    latitude = np.radians(0.5 * (float(data['ymin']) + float(data['ymax'])))
-    return (cols * float(data['dx']) * 111320.0 * np.cos(latitude),
-            rows * float(data['dy']) * 110574.0)
+    east, north = degree_lengths(0.5 * (float(data['ymin']) + float(data['ymax'])))
+    return cols * float(data['dx']) * east, rows * float(data['dy']) * north
 
 
 DEM_ROUGHNESS = 1.8

@@ -27,7 +27,7 @@ def write_inputs(folder):
 FILE_CASES = [  # (file name, extra parameters, expected message)
     ('missing.exr', {}, 'does not exist'),
     ('corrupt.exr', {}, 'corrupt.exr'),
-    ('map.tif', {}, 'TIFF is not supported'),
+    ('map.tif', {}, 'cannot read .*map.tif'),
     ('rgb.exr', {}, 'pass channel='),
     ('strip.npy', {}, 'at least 2x2'),
     ('nan.exr', {}, 'NaN'),

@@ -1,3 +1,5 @@
+import re
+
 import numpy as np
 import pytest
 
@@ -7,7 +9,7 @@ mi.set_variant('llvm_ad_rgb')
 
 import OpenEXR  # noqa: E402
 
-from mi_heightfield import heightmap  # noqa: E402
+from mi_heightfield import heightmap, tensor  # noqa: E402
 from mi_heightfield.terrain import jacksboro_dem  # noqa: E402
 from mi_heightfield.heightmap import (  # noqa: E402
     MAX_SAMPLES, MIN_SAMPLES, HeightMapError, as_height_grid, load_height_file)
@@ -100,7 +102,8 @@ def test_missing_file(tmp_path):
         load_height_file(tmp_path / 'nope.exr')
 
 
-@pytest.mark.parametrize('name', ['bad.exr', 'bad.png', 'bad.npy', 'bad.pfm'])
+@pytest.mark.parametrize('name', ['bad.exr', 'bad.png', 'bad.npy', 'bad.pfm', 'bad.tif',
+                                  'bad.TIFF'])
 def test_corrupt_file(tmp_path, name):
     (tmp_path / name).write_bytes(b'\x00garbage, not an image\xff' * 20)
     with pytest.raises(HeightMapError, match=rf'cannot read .*{name}: .+corrupt'):
@@ -111,13 +114,6 @@ def test_npy_pickle_is_refused(tmp_path):
     np.save(tmp_path / 'obj.npy', np.array([[{}, {}], [{}, {}]], dtype=object))
     with pytest.raises(HeightMapError, match=r'cannot read .*obj\.npy'):
         load_height_file(tmp_path / 'obj.npy')
-
-
-@pytest.mark.parametrize('name', ['dem.tif', 'dem.TIFF'])
-def test_tiff_is_unsupported(tmp_path, name):
-    (tmp_path / name).write_bytes(b'II*\x00')
-    with pytest.raises(HeightMapError, match=rf'{name}: TIFF is not supported.*EXR or \.npy'):
-        load_height_file(tmp_path / name)
 
 
 def test_unsupported_extension(tmp_path):
@@ -234,6 +230,51 @@ def test_int16_sentinel_message():
         as_height_grid(dem)
 
 
+@pytest.mark.parametrize('dtype, sentinel', [
+    (np.float32, -32768), (np.float32, -9999), (np.float64, -99999), (np.int16, -9999)])
+def test_sentinels_far_below_the_others_are_voids(dtype, sentinel):
+    """A DEM of 236..1076 m with a few sentinels: refused as an int16 raster's -32768 is,
+    unless they are declared (nodata) or said to be real (nodata_fill='keep')."""
+    dem = jacksboro_dem().astype(dtype)
+    dem[100, 200:203] = sentinel
+    value = dem[100, 200].item()
+    with pytest.raises(HeightMapError, match=(
+            rf"dem: 3 samples equal {re.escape(repr(value))}, a conventional no-data value, "
+            rf"far below the other samples \(236 \.\. 1076\); pass nodata={re.escape(repr(value))}"
+            r" together with nodata_fill='min' or 'nearest' to fill them, or "
+            r"nodata_fill='keep' if they are real heights")):
+        as_height_grid(dem, source='dem')
+    assert as_height_grid(dem, nodata_fill='keep')[100, 200] == np.float32(value)
+    filled = as_height_grid(dem, nodata=value, nodata_fill='nearest')
+    np.testing.assert_array_equal(filled[100, 200:203], dem[99, 200:203])
+
+
+def test_sentinel_values_within_the_range_are_heights():
+    """Bathymetry down to -11000 m: -9999 is a depth; a field of nothing but -9999 too."""
+    depths = np.linspace(-11000, 8800, 40 * 50, dtype=np.float32).reshape(40, 50)
+    depths[3, 4] = -9999
+    np.testing.assert_array_equal(as_height_grid(depths), depths)
+    np.testing.assert_array_equal(as_height_grid(np.full((3, 3), -9999.0)), -9999)
+
+
+def test_sentinels_in_a_data_tensor():
+    dem = jacksboro_dem().astype(np.float32)
+    dem[0, 0] = -9999
+    with pytest.raises(Exception, match=r"heightfield 'data': 1 samples equal -9999\.0, .*"
+                                        r"pass nodata=-9999\.0 .*nodata_fill='keep'"):
+        mi.load_dict({'type': 'heightfield', 'data': tensor(dem)})
+    field = mi.load_dict({'type': 'heightfield', 'data': tensor(dem), 'nodata_fill': 'keep'})
+    assert mi.traverse(field)['data'].numpy().min() == -9999
+
+
+def test_keep_refuses_non_finite_and_nodata():
+    with pytest.raises(HeightMapError, match=r"1 invalid samples \(NaN/Inf\).*nodata_fill='min'"):
+        as_height_grid(np.array([[1, np.nan], [2, 3]]), nodata_fill='keep')
+    with pytest.raises(HeightMapError, match=r"nodata=0 declares samples missing, "
+                                             r"nodata_fill='keep' takes every sample"):
+        as_height_grid(np.zeros((2, 2)), nodata=0, nodata_fill='keep')
+
+
 HOLES = np.array([[1, np.nan, np.nan, 4, 5],
                   [1, np.nan, np.nan, 4, 5],
                   [2, 2, np.nan, 3, -7]])
@@ -275,7 +316,7 @@ def test_all_invalid(fill):
 
 def test_unknown_nodata_fill():
     with pytest.raises(HeightMapError, match=r"m: unknown nodata_fill='mean'; valid values are "
-                       r"'error', 'min', 'nearest'"):
+                       r"'error', 'min', 'nearest', 'keep'"):
         as_height_grid(np.zeros((2, 2)), nodata_fill='mean', source='m')
 
 

@@ -1,0 +1,175 @@
+"""GeoTIFF height maps (SRTM, Copernicus DEM, USGS 3DEP, lidar DEMs): samples, no-data tag and
+georeferencing.
+
+Reader: ``tifffile`` with ``imagecodecs`` (the optional extra ``geotiff``:
+``pip install 'mi-heightfield[geotiff]'``), chosen over ``rasterio`` (GDAL) by measuring
+both on Python 3.11, x86-64 Linux:
+
+==============================  ==========================  ==========================
+                                tifffile + imagecodecs      rasterio (bundles GDAL)
+==============================  ==========================  ==========================
+files written by GDAL 3.6       19 of 19                    19 of 19
+decoded exactly
+wheels                          0.2 + 26.5 MB               35.9 MB + 0.5 MB of deps
+installed                       82 MB                       110 MB
+import and read the two test    +30 ms                      +100 ms
+files, beyond numpy's import
+read 4096^2 float32, deflate,   0.50 s                      0.26 s
+predictor 3, tiled
+==============================  ==========================  ==========================
+
+The 19 files: float32 with no compression, LZW, deflate, ZSTD, LZMA, PackBits, LERC,
+LERC + deflate, LERC + ZSTD; LZW, deflate and ZSTD with the floating-point predictor (3),
+tiled; int16 LZW, deflate and ZSTD with the horizontal predictor (2), tiled; a
+cloud-optimised GeoTIFF (COG, with overviews), a BigTIFF, and the two files of
+``tests/data``. ``tifffile`` alone (0.2 MB) decodes only 6 of them: LZW, ZSTD and both
+predictors need ``imagecodecs``, so the extra holds both. Both readers decode everything a
+DEM comes in; the pair is the smaller and quicker to import, and brings no second copy of
+GDAL, PROJ and libtiff into a process that already holds Mitsuba's libraries. What
+``rasterio`` would add, the interpretation of coordinate reference systems, this module
+needs only for the grid's geotransform and units, which ``tifffile`` decodes from the
+GeoKeys. (``tifffile`` fails to parse GDAL's float no-data tag ``-3.4028234663852886e+38``
+as float32 and reports 0; the tag is read here as the text it is.)
+
+Georeferencing (:func:`georeference`): the field's object space ``[-1, 1]^2`` spans the
+raster's sample centres, and a north-up GeoTIFF stores its northern row first, so row 0
+lies at object ``y = -1`` but must lie north. The transform maps object space to *ground
+coordinates*: x east and y north, in the CRS's units (metres for geographic CRSs, whose
+degrees are converted with the lengths of a degree at the raster's centre), relative to
+the raster's centre (so world coordinates stay small, as float32 rendering needs), z = the
+height times ``scale``. For a north-up file that is a mirror (y scaled by a negative
+factor), which turns the geometric normal down, so the field flips its normals back:
+:attr:`GeoReference.flip_normals`. The shape's ``georeference`` parameter does both.
+"""
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from .heightmap import HeightMapError
+
+EXTRA = "pip install 'mi-heightfield[geotiff]'"
+#: GeoTIFF's ``GTRasterTypeGeoKey``: sample values stand for the pixel's area (the
+#: raster point of a sample is its pixel's centre), or for a point at its corner.
+PIXEL_IS_AREA, PIXEL_IS_POINT = 1, 2
+MODEL_PROJECTED, MODEL_GEOGRAPHIC = 1, 2
+#: EPSG codes of GeoTIFF's ``ProjLinearUnitsGeoKey``.
+LINEAR_UNITS = {9001: 'metre', 9002: 'foot', 9003: 'US survey foot'}
+_NODATA_TAG = 42113  # GDAL_NODATA: the no-data value as ASCII text
+
+
+def degree_lengths(latitude):
+    """Metres per degree of longitude and of latitude at ``latitude`` (degrees).
+
+    Spherical Earth: 111,320 m per degree of longitude at the equator, scaled by the
+    cosine of the latitude, and 110,574 m per degree of latitude; within 0.5% of the
+    WGS 84 ellipsoid's lengths up to 60 degrees of latitude.
+    """
+    return 111320.0 * np.cos(np.radians(latitude)), 110574.0
+
+
+def _not_about_the_nodata_tag(record):
+    """tifffile logs an error for a float no-data tag it cannot cast (GDAL's
+    -3.4028234663852886e+38, see the module docstring); :func:`read_geotiff` reads it."""
+    return 'GDAL_NODATA' not in record.getMessage()
+
+
+def _tifffile():
+    """The ``tifffile`` module, with ``imagecodecs`` present (LZW and the predictors)."""
+    try:
+        import imagecodecs  # noqa: F401  (tifffile decodes LZW, ZSTD, predictors with it)
+        import tifffile
+    except ImportError as error:
+        raise ImportError(f"reading GeoTIFF needs the optional packages tifffile and "
+                          f"imagecodecs ({error}); install them with {EXTRA}") from None
+    log = logging.getLogger('tifffile')
+    if _not_about_the_nodata_tag not in log.filters:
+        log.addFilter(_not_about_the_nodata_tag)
+    return tifffile
+
+
+def read_geotiff(path):
+    """``({band name: (rows, cols) array}, no-data value or None)`` of a (Geo)TIFF file.
+
+    Bands are named ``'1'``, ``'2'``, ... as GDAL numbers them; rows as stored. The no-data
+    value is the file's ``GDAL_NODATA`` tag, if it has one.
+    """
+    with _tifffile().TiffFile(str(path)) as tif:
+        page = tif.pages[0]  # the full-resolution image (a COG's overviews follow it)
+        pixels = page.asarray()
+        tag = page.tags.get(_NODATA_TAG)
+    if page.axes == 'YX':
+        bands = [pixels]
+    elif page.axes in ('YXS', 'SYX'):  # samples per pixel: interleaved or planar
+        bands = list(np.moveaxis(pixels, page.axes.index('S'), 0))
+    else:
+        raise ValueError(f"unsupported TIFF layout {page.axes!r}: expected one image of "
+                         f"rows x columns, with one or more bands")
+    nodata = None if tag is None else float(str(tag.value).strip('\x00 '))
+    return {str(i + 1): band for i, band in enumerate(bands)}, nodata
+
+
+@dataclass(frozen=True)
+class GeoReference:
+    """Where a GeoTIFF's field lies on the ground (see the module docstring)."""
+    matrix: np.ndarray   # 4 x 4, float64: object space -> ground coordinates
+    flip_normals: bool   # the matrix mirrors, so a field must flip its normals to face up
+    units: str           # of the ground coordinates (metres for a geographic CRS)
+    centre: tuple        # CRS coordinates (x, y) of the ground's origin, the raster's centre
+    size: tuple          # ground (east-west, north-south) between the outer sample centres
+    crs: str             # the CRS as the file names it (EPSG code or citation)
+
+    @property
+    def to_world(self):
+        """:attr:`matrix` as a ``mi.ScalarTransform4f``."""
+        import mitsuba as mi
+        return mi.ScalarTransform4f(self.matrix.astype(np.float32))
+
+
+def _geotransform(metadata, path):
+    """``(x0, y0, dx, dy)``: the CRS coordinates of raster point (0, 0) and the steps per
+    column and per row, from the ModelTransformation or ModelPixelScale/Tiepoint tags."""
+    if 'ModelTransformation' in metadata:
+        m = np.asarray(metadata['ModelTransformation'], np.float64).reshape(4, 4)
+        if m[0, 1] or m[1, 0]:
+            raise HeightMapError(
+                f"{path}: the raster is rotated or sheared in its CRS; georeference supports "
+                f"grids aligned with the CRS's axes: warp it first, e.g. gdalwarp -t_srs "
+                f"<its CRS> in.tif out.tif")
+        return m[0, 3], m[1, 3], m[0, 0], m[1, 1]
+    if 'ModelPixelScale' not in metadata or 'ModelTiepoint' not in metadata:
+        raise HeightMapError(f"{path} has no georeferencing (ModelPixelScale and ModelTiepoint "
+                             f"or ModelTransformation tags); place it with to_world instead "
+                             f"of georeference")
+    sx, sy = metadata['ModelPixelScale'][:2]
+    i, j, _, x, y = metadata['ModelTiepoint'][:5]
+    return x - i * sx, y + j * sy, sx, -sy  # ModelPixelScale's y is positive when north-up
+
+
+def georeference(path):
+    """The :class:`GeoReference` of the GeoTIFF ``path`` (see the module docstring)."""
+    with _tifffile().TiffFile(str(path)) as tif:
+        metadata = tif.geotiff_metadata
+        rows, cols = tif.pages[0].shape[:2]
+    if not metadata:
+        raise HeightMapError(f"{path} has no GeoTIFF keys; place it with to_world instead of "
+                             f"georeference")
+    x0, y0, dx, dy = _geotransform(metadata, path)
+    offset = 0.0 if int(metadata.get('GTRasterTypeGeoKey', PIXEL_IS_AREA)) == PIXEL_IS_POINT \
+        else 0.5
+    centre = (x0 + dx * (offset + (cols - 1) / 2), y0 + dy * (offset + (rows - 1) / 2))
+    if int(metadata.get('GTModelTypeGeoKey', MODEL_PROJECTED)) == MODEL_GEOGRAPHIC:
+        east, north = degree_lengths(centre[1])
+        dx, dy, units = dx * east, dy * north, 'metre'
+        crs = f"EPSG:{int(metadata.get('GeographicTypeGeoKey', 0))} (degrees, here in metres)"
+    else:
+        code = metadata.get('ProjLinearUnitsGeoKey')
+        units = LINEAR_UNITS.get(int(code), str(code)) if code is not None else 'CRS units'
+        crs = (f"EPSG:{int(metadata['ProjectedCSTypeGeoKey'])}"
+               if 'ProjectedCSTypeGeoKey' in metadata else metadata.get('GTCitationGeoKey', '?'))
+    half_x, half_y = dx * (cols - 1) / 2, dy * (rows - 1) / 2
+    return GeoReference(matrix=np.diag([half_x, half_y, 1.0, 1.0]),
+                        flip_normals=bool(half_x * half_y < 0), units=units,
+                        centre=tuple(map(float, centre)),
+                        size=(2 * abs(float(half_x)), 2 * abs(float(half_y))), crs=crs)

@@ -1,0 +1,152 @@
+"""GeoTIFF height maps: real files written by GDAL, their no-data tags, georeferencing, and the
+error when the optional reader is missing.
+
+The two files in ``tests/data`` were made with GDAL 3.6 by ``python3 tests/geotiff_data.py``
+(the GDAL commands and what the files hold are in that script's docstring): a tiled LZW
+int16 crop of the Jacksboro DEM with a no-data tag (EPSG:4326) and the same crop / 3 as
+float32, deflate with the floating-point predictor (UTM zone 16N). Reading them needs no
+GDAL.
+"""
+
+import re
+import sys
+
+import numpy as np
+import pytest
+
+import mitsuba as mi
+from mi_heightfield.geotiff import degree_lengths, georeference
+from mi_heightfield.heightmap import HeightMapError, as_height_grid, load_height_file
+from mi_heightfield.scene import height_fields
+
+from geotiff_data import (DEGREES_PER_PIXEL, FLOAT32_FILE, FLOAT32_NODATA, INT16_FILE,
+                          INT16_NODATA, corners, float32_heights, int16_heights, voids)
+
+FILES = [(INT16_FILE, int16_heights, INT16_NODATA), (FLOAT32_FILE, float32_heights,
+                                                       FLOAT32_NODATA)]
+VOID_COUNT = 8
+#: From gdalinfo of the float32 file: its pixel size in metres and its centre.
+UTM_PIXEL = (76.476537561035784, 89.451970963005436)
+UTM_CENTRE = ((746223.224 + 750505.910) / 2, (4054907.743 + 4051329.664) / 2)
+
+
+@pytest.mark.parametrize('path, heights, nodata', FILES)
+def test_the_no_data_tag_needs_a_fill_policy(path, heights, nodata):
+    with pytest.raises(HeightMapError, match=rf"{re.escape(path.name)} \(GDAL no-data tag "
+                       rf"{re.escape(repr(float(nodata)))}\): "
+                       rf"{VOID_COUNT} invalid samples .*first at \(row, col\) = \(0, 55\); "
+                       r"pass nodata_fill='min' or 'nearest'"):
+        load_height_file(path)
+
+
+@pytest.mark.parametrize('path, heights, nodata', FILES)
+def test_samples_rows_as_stored_voids_filled(path, heights, nodata):
+    expected = heights()
+    grid = load_height_file(path, nodata_fill='nearest')
+    np.testing.assert_array_equal(grid[~voids()], expected[~voids()])
+    np.testing.assert_array_equal(grid, as_height_grid(expected, nodata=nodata,
+                                                       nodata_fill='nearest'))
+
+
+def test_keep_ignores_the_tag():
+    kept = load_height_file(INT16_FILE, nodata_fill='keep')
+    np.testing.assert_array_equal(kept, int16_heights())
+    assert (kept[voids()] == INT16_NODATA).all()
+
+
+def scene_xml(folder, path, parameters):
+    xml = folder / 'scene.xml'
+    xml.write_text(f'<scene version="3.0.0"><shape type="heightfield" id="dem">'
+                   f'<string name="filename" value="{path}"/>{parameters}</shape></scene>')
+    return xml
+
+
+@pytest.mark.parametrize('path, heights, nodata', FILES)
+def test_through_load_dict_and_xml(tmp_path, path, heights, nodata):
+    expected = load_height_file(path, nodata_fill='min')
+    field = mi.load_dict({'type': 'heightfield', 'filename': str(path), 'nodata_fill': 'min'})
+    np.testing.assert_array_equal(mi.traverse(field)['data'].numpy(), expected)
+    scene = mi.load_file(str(scene_xml(tmp_path, path,
+                                       '<string name="nodata_fill" value="min"/>')))
+    np.testing.assert_array_equal(mi.traverse(scene)['dem.data'].numpy(), expected)
+    with pytest.raises(Exception, match=r"invalid samples .*nodata_fill='min' or 'nearest'"):
+        mi.load_file(str(scene_xml(tmp_path, path, '')))
+
+
+def test_geographic_raster_in_metres():
+    ground = georeference(INT16_FILE)
+    west, north, east, south = corners()
+    latitude = (north + south) / 2
+    east_m, north_m = degree_lengths(latitude)
+    assert ground.centre == pytest.approx(((west + east) / 2, latitude), abs=1e-12)
+    assert ground.size == pytest.approx((55 * DEGREES_PER_PIXEL * east_m,
+                                         39 * DEGREES_PER_PIXEL * north_m), rel=1e-12)
+    assert ground.units == 'metre' and ground.crs.startswith('EPSG:4326')
+    assert ground.flip_normals  # north-up: row 0 at +y is a mirror
+
+
+def test_projected_raster_in_its_units():
+    ground = georeference(FLOAT32_FILE)
+    assert ground.size == pytest.approx((55 * UTM_PIXEL[0], 39 * UTM_PIXEL[1]), rel=1e-12)
+    assert ground.centre == pytest.approx(UTM_CENTRE, abs=1e-3)
+    assert ground.units == 'metre' and ground.crs == 'EPSG:32616'
+    np.testing.assert_allclose(np.array(ground.to_world.matrix), np.diag(
+        [ground.size[0] / 2, -ground.size[1] / 2, 1, 1]), rtol=1e-7)
+
+
+@pytest.mark.parametrize('path, heights, nodata', FILES)
+def test_georeferenced_field_north_up_normals_up(path, heights, nodata):
+    """Vertical rays at samples of a georeferenced field (2x exaggerated, in kilometres)
+    meet their heights where the map puts them: row 0 north, column 0 west, normals up."""
+    ground, exaggeration = georeference(path), 2.0
+    field = mi.load_dict({'type': 'heightfield', 'filename': str(path), 'nodata_fill': 'min',
+                          'georeference': True, 'scale': exaggeration,
+                          'to_world': mi.ScalarTransform4f().scale(1e-3)})
+    grid = load_height_file(path, nodata_fill='min')
+    rows, cols = grid.shape
+    r, c = np.meshgrid([0, 7, 20, rows - 1], [0, 9, 30, cols - 1], indexing='ij')
+    x = (-ground.size[0] / 2 + c * ground.size[0] / (cols - 1)) * 1e-3
+    y = (ground.size[1] / 2 - r * ground.size[1] / (rows - 1)) * 1e-3
+    count = x.size
+    ray = mi.Ray3f(mi.Point3f(x.ravel(), y.ravel(), np.full(count, 10.0)),
+                   mi.Vector3f(np.zeros(count), np.zeros(count), -np.ones(count)))
+    si = field.compute_surface_interaction(ray, field.ray_intersect_preliminary(ray))
+    np.testing.assert_allclose(10.0 - si.t.numpy(), exaggeration * 1e-3 * grid[r, c].ravel(),
+                               rtol=1e-5)
+    assert (si.n.z.numpy() > 0).all() and (si.sh_frame.n.z.numpy() > 0).all()
+
+
+def test_georeference_needs_a_geotiff(tmp_path):
+    import tifffile
+    with pytest.raises(Exception, match="'georeference' places a GeoTIFF"):
+        mi.load_dict({'type': 'heightfield', 'data': mi.TensorXf(np.zeros((2, 2), np.float32)),
+                      'georeference': True})
+    plain = tmp_path / 'plain.tif'
+    tifffile.imwrite(plain, np.arange(12, dtype=np.float32).reshape(3, 4))
+    with pytest.raises(Exception, match=r'plain\.tif has no GeoTIFF keys; place it with '
+                                        r'to_world'):
+        mi.load_dict({'type': 'heightfield', 'filename': str(plain), 'georeference': True})
+    np.testing.assert_array_equal(load_height_file(plain), np.arange(12).reshape(3, 4))
+
+
+def test_bands_are_channels(tmp_path):
+    import tifffile
+    bands = np.arange(24, dtype=np.uint8).reshape(2, 4, 3)
+    tifffile.imwrite(tmp_path / 'rgb.tif', bands)
+    with pytest.raises(HeightMapError, match=r"has 3 channels \(1, 2, 3\); pass channel="):
+        load_height_file(tmp_path / 'rgb.tif')
+    np.testing.assert_array_equal(load_height_file(tmp_path / 'rgb.tif', channel='2'),
+                                  bands[..., 1])
+
+
+@pytest.mark.parametrize('missing', ['tifffile', 'imagecodecs'])
+def test_missing_reader_names_the_extra(monkeypatch, missing):
+    monkeypatch.setitem(sys.modules, missing, None)  # import raises ImportError
+    message = (rf"{INT16_FILE.name}: reading GeoTIFF needs the optional packages tifffile "
+               rf"and imagecodecs .*install them with pip install 'mi-heightfield\[geotiff\]'")
+    with pytest.raises(HeightMapError, match=message):
+        load_height_file(INT16_FILE)
+    with pytest.raises(Exception, match=message):
+        mi.load_dict({'type': 'heightfield', 'filename': str(INT16_FILE)})
+    with pytest.raises(ImportError, match=r"pip install 'mi-heightfield\[geotiff\]'"):
+        georeference(INT16_FILE)
