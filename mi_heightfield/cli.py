@@ -9,12 +9,27 @@ from pathlib import Path
 import numpy as np
 
 
+def _georeferenced(path):
+    """Whether the file ``path`` is a GeoTIFF that can be placed on its ground (else says
+    why not on standard error)."""
+    from .geotiff import georeference
+    from .heightmap import HeightMapError
+    if not path.lower().endswith(('.tif', '.tiff')):
+        return False
+    try:
+        georeference(path)
+    except HeightMapError as error:
+        print(f"mi-heightfield: {error}; previewing it over [-1, 1]^2", file=sys.stderr)
+        return False
+    return True
+
+
 def _field_dict(args):
     """The ``heightfield`` dict for ``--input`` (a file, or ``dem`` for the sample DEM)."""
     from . import tensor
     from .terrain import jacksboro_dem, jacksboro_extent
     import mitsuba as mi
-    params = {'type': 'heightfield', 'leaf': args.leaf}
+    params = {'type': 'heightfield', 'leaf': args.leaf, 'nodata_fill': args.nodata_fill}
     if args.input == 'dem':
         # x spans 2 object units over the DEM's east-west extent; heights in metres.
         east_west, north_south = jacksboro_extent()
@@ -24,6 +39,7 @@ def _field_dict(args):
     else:
         params['filename'] = args.input
         params['scale'] = args.scale * args.exaggeration
+        params['georeference'] = _georeferenced(args.input)
     return params
 
 
@@ -121,9 +137,15 @@ def main(argv=None):
     trace = commands.add_parser('trace', help='trace a height field from an oblique camera '
                                               'and write a shaded PNG')
     trace.add_argument('--input', default='dem',
-                       help="height map file (EXR, PNG, PFM, NPY) or 'dem' for matplotlib's "
-                            "sample DEM (default)")
+                       help="height map file (EXR, PNG, PFM, NPY, GeoTIFF: placed on its "
+                            "ground, true relief times the exaggeration) or 'dem' for "
+                            "matplotlib's sample DEM (default)")
     trace.add_argument('--scale', type=float, default=1.0, help='height scale for a file')
+    trace.add_argument('--nodata-fill', default='error',
+                       choices=['error', 'min', 'nearest', 'keep'],
+                       help="missing samples (NaN, a no-data tag or sentinel): refuse them "
+                            "(default), fill them with the lowest or the nearest valid "
+                            "height, or keep sentinels as real heights")
     trace.add_argument('--exaggeration', type=float, default=3.0,
                        help='vertical exaggeration (default 3)')
     trace.add_argument('--leaf', default='bilinear', choices=['bilinear', 'triangles', 'search'])
@@ -161,8 +183,17 @@ def main(argv=None):
     try:
         return commands[args.command](args) or 0
     except Exception as error:  # Mitsuba reports scene errors as plain Exceptions
-        print(f"mi-heightfield: {error}", file=sys.stderr)
+        print(f"mi-heightfield: {_message(error)}", file=sys.stderr)
         return 1
+
+
+def _message(error):
+    """What went wrong: Mitsuba wraps a plugin's exception, traceback included, into its
+    own; the plugin's message is the traceback's last line."""
+    text = str(error)
+    if 'Traceback (most recent call last)' in text:
+        return text.strip().splitlines()[-1]
+    return text
 
 
 if __name__ == '__main__':

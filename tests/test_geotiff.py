@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 import mitsuba as mi
+from mi_heightfield import cli
 from mi_heightfield.geotiff import degree_lengths, georeference
 from mi_heightfield.heightmap import HeightMapError, as_height_grid, load_height_file
 from mi_heightfield.scene import height_fields
@@ -150,3 +151,13 @@ def test_missing_reader_names_the_extra(monkeypatch, missing):
         mi.load_dict({'type': 'heightfield', 'filename': str(INT16_FILE)})
     with pytest.raises(ImportError, match=r"pip install 'mi-heightfield\[geotiff\]'"):
         georeference(INT16_FILE)
+
+
+def test_trace_command_previews_a_geotiff(tmp_path, capsys):
+    output = tmp_path / 'dem.png'
+    arguments = ['trace', '--input', str(INT16_FILE), '--width', '64', '-o', str(output)]
+    assert cli.main(arguments) == 1
+    assert capsys.readouterr().err.startswith(
+        f"mi-heightfield: HeightMapError: {INT16_FILE} (GDAL no-data tag -32768.0): 8 invalid")
+    assert cli.main([*arguments, '--nodata-fill', 'nearest']) == 0 and output.exists()
+    assert "HeightField[40x56 samples, scale=3.0" in capsys.readouterr().out
