@@ -71,7 +71,7 @@ def test_render_command_writes_exr_and_png(scene_file, tmp_path, capsys):
     assert image.shape[:2] == (36, 48) and np.isfinite(image).all() and image.mean() > 0.01
     printed = capsys.readouterr()
     assert 'rendered 8 spp in 2 passes' in printed.out
-    assert '8/8 spp' in printed.err
+    assert '8/8 spp [' in printed.err and 'spp/s]' in printed.err  # tqdm: time, ETA, rate
 
 
 def test_render_command_reports_errors(tmp_path, capsys):
