@@ -11,7 +11,7 @@ both on Python 3.11, x86-64 Linux:
 files written by GDAL 3.6       19 of 19                    19 of 19
 decoded exactly
 wheels                          0.2 + 26.5 MB               35.9 MB + 0.5 MB of deps
-installed                       82 MB                       110 MB
+installed                       81 MiB                      110 MiB
 import and read the two test    +30 ms                      +100 ms
 files, beyond numpy's import
 read 4096^2 float32, deflate,   0.50 s                      0.26 s
