@@ -291,8 +291,8 @@ def _sentinel(arr):
     high = np.max(arr, where=others, initial=bottom).item()
     for value in _FAR_SENTINELS:
         if low - value > high - low and (hits := arr == value).any():
-            return (arr.dtype.type(value).item(), hits, f"a conventional no-data value, far below the other "
-                    f"samples ({low:g} .. {high:g})")
+            return (arr.dtype.type(value).item(), hits, f"a conventional no-data value, far "
+                    f"below the other samples ({low:g} .. {high:g})")
     return None
 
 

@@ -18,7 +18,6 @@ import mitsuba as mi
 from mi_heightfield import cli
 from mi_heightfield.geotiff import degree_lengths, georeference
 from mi_heightfield.heightmap import HeightMapError, as_height_grid, load_height_file
-from mi_heightfield.scene import height_fields
 
 from geotiff_data import (DEGREES_PER_PIXEL, FLOAT32_FILE, FLOAT32_NODATA, INT16_FILE,
                           INT16_NODATA, corners, float32_heights, int16_heights, voids)
