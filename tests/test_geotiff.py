@@ -160,3 +160,39 @@ def test_trace_command_previews_a_geotiff(tmp_path, capsys):
         f"mi-heightfield: HeightMapError: {INT16_FILE} (GDAL no-data tag -32768.0): 8 invalid")
     assert cli.main([*arguments, '--nodata-fill', 'nearest']) == 0 and output.exists()
     assert "HeightField[40x56 samples, scale=3.0" in capsys.readouterr().out
+
+
+def write_geotiff(path, geokeys, **tags):
+    """A 5 x 7 float32 GeoTIFF with these GeoKeys ({key: short value}) and model tags
+    (pixel_scale, tiepoint, transformation: tuples of doubles), written by tifffile."""
+    import tifffile
+    directory = [1, 1, 0, len(geokeys)]
+    for key, value in sorted(geokeys.items()):
+        directory += [key, 0, 1, value]
+    codes = {'pixel_scale': 33550, 'tiepoint': 33922, 'transformation': 34264}
+    extratags = [(34735, 'H', len(directory), directory, True)]
+    extratags += [(codes[name], 'd', len(value), value, True) for name, value in tags.items()]
+    tifffile.imwrite(path, np.arange(35, dtype=np.float32).reshape(5, 7), extratags=extratags)
+
+
+# GTModelTypeGeoKey projected, GTRasterTypeGeoKey point, UTM 16N, metres.
+POINT_KEYS = {1024: 1, 1025: 2, 3072: 32616, 3076: 9001}
+
+
+def test_pixel_is_point_and_model_transformation(tmp_path):
+    """PixelIsPoint: the tie point is a sample, not a pixel's corner; a ModelTransformation
+    without rotation says the same as pixel scale and tie point; with one, it is refused."""
+    write_geotiff(tmp_path / 'point.tif', POINT_KEYS, pixel_scale=(10.0, 20.0, 0.0),
+                  tiepoint=(0.0, 0.0, 0.0, 1000.0, 5000.0, 0.0))
+    ground = georeference(tmp_path / 'point.tif')
+    assert ground.centre == (1000.0 + 3 * 10.0, 5000.0 - 2 * 20.0)
+    assert ground.size == (60.0, 80.0) and ground.units == 'metre' and ground.flip_normals
+    write_geotiff(tmp_path / 'matrix.tif', POINT_KEYS, transformation=(
+        10.0, 0, 0, 1000.0, 0, -20.0, 0, 5000.0, 0, 0, 0, 0, 0, 0, 0, 1))
+    same = georeference(tmp_path / 'matrix.tif')
+    assert (same.centre, same.size, same.flip_normals) == (ground.centre, ground.size, True)
+    np.testing.assert_array_equal(same.matrix, ground.matrix)
+    write_geotiff(tmp_path / 'rotated.tif', POINT_KEYS, transformation=(
+        10.0, 1.0, 0, 1000.0, 1.0, -20.0, 0, 5000.0, 0, 0, 0, 0, 0, 0, 0, 1))
+    with pytest.raises(HeightMapError, match=r'rotated\.tif: the raster is rotated or sheared'):
+        georeference(tmp_path / 'rotated.tif')
