@@ -17,7 +17,12 @@ cell's own t-range, so a hit just past an edge is still the same surface point.
 
 Each function returns ``(found, s, u, v)``. The exact leaves (attribute ``exact``) are
 written type-generically: the traversal calls them in double precision, with the ray's
-original origin relative to the cell as ``p`` and its absolute ``[tmin, tmax]``.
+original origin relative to the cell as ``p`` and its absolute ``[tmin, tmax]``. They
+also carry ``gap(p, d, corners, s)``, the ray's height over their surface at ``s``, and
+``gap_extremum(p, d, corners)``, the one ``s`` besides the ends of an interval where the
+gap can be extreme (it is quadratic for the patch, piecewise linear with one kink for
+the triangles): three float32 values that tell most cells the ray cannot hit before the
+double-precision solve runs (see :func:`mi_heightfield.traversal.traverse`).
 """
 
 import drjit as dr
@@ -82,7 +87,23 @@ def intersect_bilinear(p, d, h00, h10, h01, h11, s_lo, s_hi, s_exit, slack):
     return found, s, dr.fma(s, d.x, p.x), dr.fma(s, d.y, p.y)
 
 
+def bilinear_gap(p, d, corners, s):
+    """``z(s) - h(u(s), v(s))``: the ray's height over the bilinear patch at ``s``."""
+    coefficients = bilinear_coefficients(*corners)
+    return dr.fma(s, d.z, p.z) - bilinear_height(coefficients, dr.fma(s, d.x, p.x),
+                                                 dr.fma(s, d.y, p.y))
+
+
+def bilinear_gap_extremum(p, d, corners):
+    """Where :func:`bilinear_gap`, a quadratic in ``s``, has its extremum (may be inf/NaN)."""
+    _, B, C, D = bilinear_coefficients(*corners)
+    slope0 = d.z - B * d.x - C * d.y - D * dr.fma(p.x, d.y, p.y * d.x)
+    return slope0 / (2 * D * d.x * d.y)
+
+
 intersect_bilinear.exact = True
+intersect_bilinear.gap = bilinear_gap
+intersect_bilinear.gap_extremum = bilinear_gap_extremum
 
 
 def intersect_triangles(p, d, h00, h10, h01, h11, s_lo, s_hi, s_exit, slack):
@@ -114,7 +135,25 @@ def intersect_triangles(p, d, h00, h10, h01, h11, s_lo, s_hi, s_exit, slack):
     return found, s, dr.select(upper, dr.minimum(u, v), u), dr.select(upper, v, dr.minimum(u, v))
 
 
+def triangles_gap(p, d, corners, s):
+    """``z(s)`` minus the height of the cell's triangle under the ray at ``s``."""
+    h00, h10, h01, h11 = corners
+    u, v = dr.fma(s, d.x, p.x), dr.fma(s, d.y, p.y)
+    lower = v <= u
+    slope_u = dr.select(lower, h10 - h00, h11 - h01)
+    slope_v = dr.select(lower, h11 - h10, h01 - h00)
+    return dr.fma(s, d.z, p.z) - dr.fma(slope_v, v, dr.fma(slope_u, u, h00))
+
+
+def triangles_gap_extremum(p, d, corners):
+    """Where the ray crosses the diagonal ``u = v``: :func:`triangles_gap` is piecewise
+    linear in ``s`` with its only kink there (may be inf/NaN)."""
+    return (p.y - p.x) / (d.x - d.y)
+
+
 intersect_triangles.exact = True
+intersect_triangles.gap = triangles_gap
+intersect_triangles.gap_extremum = triangles_gap_extremum
 
 
 def search_intersector(linear_steps, binary_steps):

@@ -101,6 +101,31 @@ def llvm_target():
     return cpu().decode(), features().decode(), width()
 
 
+TARGET_ENV = 'MI_HEIGHTFIELD_TARGET'
+AVX2_CPU = 'znver3'  # the AVX2 machine the benchmarks name: AMD Zen, 8 lanes, 16 registers
+
+
+def _set_target(cpu, features, width):
+    getattr(_drjit_core(), _SET_TARGET)(cpu.encode(), features.encode(), ctypes.c_uint32(width))
+
+
+def emulate_avx2():
+    """Compile for an AVX2 CPU without AVX-512 on a machine that has it (``MI_HEIGHTFIELD_TARGET=avx2``).
+
+    The kernels then run 8 lanes wide with 16 vector registers and AMD Zen's tuning
+    model, as on the AVX2 machines the package must be fast on, so that register
+    pressure and instruction selection can be measured on an AVX-512 machine. (Gathers
+    and the memory system remain the host's.) Returns whether the target was changed.
+    """
+    if os.environ.get(TARGET_ENV, 'native') != 'avx2':
+        return False
+    _, features, _ = llvm_target()
+    narrowed = [('-' + f[1:]) if f[1:].startswith(('avx512', 'evex512', 'avx10', 'amx'))
+                else f for f in features.split(',')]
+    _set_target(AVX2_CPU, ','.join(narrowed), 8)
+    return True
+
+
 def use_hardware_gathers():
     """Add LLVM's ``fast-gather`` tuning to Dr.Jit's target on AVX2 CPUs without AVX-512.
 
@@ -116,10 +141,10 @@ def use_hardware_gathers():
     enabled = set(features.split(','))
     if '+avx2' not in enabled or '+avx512f' in enabled or '+fast-gather' in enabled:
         return False
-    getattr(_drjit_core(), _SET_TARGET)(cpu.encode(), (features + ',+fast-gather').encode(),
-                                        ctypes.c_uint32(width))
+    _set_target(cpu, features + ',+fast-gather', width)
     return True
 
 
 VARIANT = select_variant()
+EMULATED_AVX2 = VARIANT.startswith('llvm_') and emulate_avx2()
 HARDWARE_GATHERS = VARIANT.startswith('llvm_') and use_hardware_gathers()

@@ -314,8 +314,11 @@ class HeightField(mi.Mesh):
 
     # -- ray queries (signatures of mi.Shape) -------------------------------------------
 
-    def trace(self, ray, active=True):
-        """Traverse the field with world-space ``ray``: a :class:`TraversalResult`."""
+    def trace(self, ray, active=True, any_hit=False):
+        """Traverse the field with world-space ``ray``: a :class:`TraversalResult`.
+
+        ``any_hit`` runs the shadow-ray kernel, which only finds out whether the ray is
+        blocked (see :func:`mi_heightfield.traversal.traverse`)."""
         o = self._grid_from_world @ mi.Point3d(ray.o)
         d = self._grid_from_world @ mi.Vector3d(ray.d)
         footprint = None
@@ -323,7 +326,7 @@ class HeightField(mi.Mesh):
             angle = dr.norm(ray.d) * self.lod_angle
             footprint = (angle / self._cell_width, angle / self._height_unit)
         return traverse(self.mipmap, self._intersect_leaf, o, d, 0.0, ray.maxt, active,
-                        footprint=footprint)
+                        footprint=footprint, any_hit=any_hit)
 
     def ray_intersect_preliminary(self, ray, coherent=False, active=True):
         result = self.trace(ray, active)
@@ -335,7 +338,7 @@ class HeightField(mi.Mesh):
         return pi
 
     def ray_test(self, ray, coherent=False, active=True):
-        return self.trace(ray, active).hit
+        return self.trace(ray, active, any_hit=True).hit
 
     def compute_surface_interaction(self, ray, pi, ray_flags=mi.RayFlags.All,
                                     recursion_depth=0, active=True):

@@ -20,6 +20,23 @@ compared with the node's maximum:
   corner heights itself (a cell's maximum is not stored); a hit ends the lane, otherwise
   it steps on.
 
+Where a lane starts: a ray whose origin lies inside the field's box (a bounce or shadow
+ray from a surface point, a ray under water) starts in its origin's cell at level 0,
+and the one-level-up stepping climbs only as high as the ray's clearance allows; a ray
+from outside starts at the root, where it enters the box. Starting from the root, a
+surface ray spent its first ``K`` iterations (10 at 1024^2) descending to the cell it
+started in; measured on bounce and shadow rays from the DEM at 1024^2, the start in the
+cell takes 10 iterations off every such ray and 1.0-1.2x its time (the descent's
+iterations are the cheap ones: few gathers, all of them to the same top nodes).
+
+The exact leaves are screened in float32 first (:func:`screen_cell`): the double-precision
+solve runs only in lanes whose ray may cross the cell's surface, and is skipped by a
+packet in which no lane needs it. A creeping ray's cells are mostly clear misses, so the
+``bilinear`` leaf, whose solve (a square root, two roots with a Newton step each, in
+float64) is the dearest part of an iteration, traces bounce and low-sun shadow rays
+1.3-1.45x as fast at 1024^2; the ``triangles`` leaf's solve is cheap, and gains about
+nothing.
+
 Level of detail (off unless a ``footprint`` is given): a node that the ray sinks into is
 accepted as solid instead of refined when it looks smaller than the ray's cone (a
 pixel's footprint) in width *and* in height: ``2^L`` cells below ``footprint[0] * t`` and
@@ -149,6 +166,61 @@ def clip_to_grid(o, d, inv, k, tmin, tmax):
     return t_lo, t_hi
 
 
+@dataclass
+class _NodeStep:
+    """What one traversal iteration found at its node, and how the lane moves on."""
+    found: mi.Bool     # the leaf (or level of detail) hit the surface here
+    t: mi.Float        # the hit's t, cell and (u, v) where found
+    u: mi.Float
+    v: mi.Float
+    cell_x: mi.Int32
+    cell_y: mi.Int32
+    advance: object    # found -> the next (on, s, level, offset, ix, iy)
+
+
+def _start_cell(o, step_x, step_y, k):
+    """The cell holding grid point ``o``; within the slack of an edge, the one the ray
+    is in first (as a refinement chooses a child)."""
+    x = dr.clip(mi.Int32(dr.floor(o.x - mi.Float(step_x) * k.slack)), 0, k.nx - 1)
+    y = dr.clip(mi.Int32(dr.floor(o.y - mi.Float(step_y) * k.slack)), 0, k.ny - 1)
+    return x, y
+
+
+SCREEN_REACH = 2.0 ** -16  # relative widening of the screened ray interval
+SCREEN_MARGIN = 16  # the screen's height margin, in units of the skip tolerance
+
+
+def screen_cell(leaf, o, d, inv, ix, iy, corners, s_lo, s_hi, k):
+    """False where the float32 ray ``o + s d`` surely misses cell ``(ix, iy)``'s surface.
+
+    The double-precision leaf accepts roots within ``[s_lo, s_hi]`` and up to ``k.slack``
+    outside the cell. Here the ray's interval through the cell widened by twice the slack
+    (and through the box's z slab) is clipped to ``[s_lo, s_hi]``, and the leaf's gap
+    (the ray's height over the surface) is evaluated at both ends and at its one interior
+    extremum: where all three lie above a margin, or all below minus the margin, the
+    continuous gap has no root there. The margin covers float32 rounding of positions
+    (up to the slack times the cell's height range, also the gap between the two
+    triangles' planes within the slack of the diagonal) and of the heights (16 times the
+    skip tolerance), so a cell is only screened out where the exact leaf finds nothing.
+    """
+    h00, h10, h01, h11 = corners
+    p = mi.Vector3f(o.x - mi.Float(ix), o.y - mi.Float(iy), o.z)
+    reach = 2 * k.slack
+    lo, hi = mi.Vector3f(-reach, -reach, k.z_lo), mi.Vector3f(1 + reach, 1 + reach, k.z_hi)
+    t_a, t_b = (lo - p) * inv, (hi - p) * inv
+    s_a = dr.maximum(dr.max(dr.minimum(t_a, t_b)), s_lo)
+    s_b = dr.minimum(dr.min(dr.maximum(t_a, t_b)), s_hi)
+    s_c = leaf.gap_extremum(p, d, corners)
+    s_c = dr.select(dr.isfinite(s_c), dr.clip(s_c, s_a, s_b), s_a)
+    gaps = [leaf.gap(p, d, corners, s) for s in (s_a, s_b, s_c)]
+    low = dr.minimum(dr.minimum(h00, h10), dr.minimum(h01, h11))
+    high = dr.maximum(dr.maximum(h00, h10), dr.maximum(h01, h11))
+    margin = dr.fma(8 * k.slack, high - low, SCREEN_MARGIN * k.tolerance)
+    above = (gaps[0] > margin) & (gaps[1] > margin) & (gaps[2] > margin)
+    below = (gaps[0] < -margin) & (gaps[1] < -margin) & (gaps[2] < -margin)
+    return (s_a <= s_b) & ~above & ~below
+
+
 def _coarse_hit(coarse, found, t_leaf, u, v, ix, iy, x0, y0, x1, y1, o, d, t_lo, s_sink):
     """Merge level-of-detail hits into the leaf's result: ``(found, t, u, v, cell_x, cell_y)``.
 
@@ -164,7 +236,7 @@ def _coarse_hit(coarse, found, t_leaf, u, v, ix, iy, x0, y0, x1, y1, o, d, t_lo,
             dr.select(coarse, cx, ix), dr.select(coarse, cy, iy))
 
 
-def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None):
+def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=False):
     """Nearest hit of grid-space rays ``o + t d``, ``tmin <= t <= tmax``, with the field.
 
     ``leaf`` is one of the intersectors of :mod:`mi_heightfield.leaf`. The traversal
@@ -178,6 +250,11 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None):
     ``footprint``, a pair (cells, raw height units) per unit of ``t``, per ray or one value,
     turns on level of detail (see the module docstring); ``None`` keeps the traversal
     exact and its kernel free of the test.
+
+    ``any_hit=True`` asks only whether the ray is blocked (shadow rays): the loop then
+    carries no hit distance, cell or ``(u, v)``, and marks a blocked lane by an infinite
+    ``s``. The result's ``t`` is then 0 where blocked and inf elsewhere, its cell and
+    ``(u, v)`` are zero.
     """
     k = GridConstants.of(mip)
     # The ray enters in double precision, the exact leaves run in double precision on the
@@ -198,6 +275,10 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None):
     # Roots are accepted over the ray's own [tmin, tmax], not the box's: a hit at the very
     # bottom (or side) of the box may round to just outside it.
     s_min, s_max = mi.Float(tmin - t_lo64), mi.Float(tmax - t_lo64)
+    # The float32 screening of a cell considers the ray a little beyond [tmin, tmax] and
+    # the grid's box (see screen_cell).
+    s_lo_screen = dr.maximum(s_min, 0) - SCREEN_REACH * (1 + dr.abs(s_min))
+    s_hi_screen = dr.minimum(s_max, s_end) + SCREEN_REACH * (1 + dr.abs(s_end))
     step_x = dr.select(d_safe.x > 0, mi.Int32(1), mi.Int32(-1))
     step_y = dr.select(d_safe.y > 0, mi.Int32(1), mi.Int32(-1))
     descending = d_safe.z < 0
@@ -209,8 +290,7 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None):
         return level_width(level, k.nx) * level_width(level, k.ny)
 
     if getattr(leaf, 'exact', False):
-        def run_leaf(s, s_exit, ix, iy):
-            h00, h10, h01, h11 = cell_corners(mip.heights, k.cols, ix, iy)
+        def solve_leaf(ix, iy, h00, h10, h01, h11):
             # Solve for the absolute t in float64 from the original origin: the hit point is
             # then accurate to ~1e-15 cells, wherever the ray started and however grazing
             # it is (float32 would put it off by up to ~1e-5 cells at the field's border).
@@ -219,6 +299,15 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None):
             found, t, u, v = leaf(p, d64, *corners, mi.Float64(tmin), mi.Float64(tmax), None,
                                   mi.Float64(k.slack))
             return found, mi.Float(t), mi.Float(u), mi.Float(v)
+
+        def no_solve(ix, iy, h00, h10, h01, h11):
+            return mi.Bool(False), mi.Float(0), mi.Float(0), mi.Float(0)
+
+        def run_leaf(s, s_exit, ix, iy):
+            corners = cell_corners(mip.heights, k.cols, ix, iy)
+            maybe = screen_cell(leaf, o, d, inv, ix, iy, corners, s_lo_screen, s_hi_screen, k)
+            return dr.if_stmt(args=(ix, iy, *corners), cond=maybe, true_fn=solve_leaf,
+                              false_fn=no_solve, label='heightfield_leaf_solve')
     else:
         def run_leaf(s, s_exit, ix, iy):
             h00, h10, h01, h11 = cell_corners(mip.heights, k.cols, ix, iy)
@@ -231,10 +320,8 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None):
     def no_leaf(s, s_exit, ix, iy):
         return mi.Bool(False), mi.Float(0), mi.Float(0), mi.Float(0)
 
-    def cond(on, s, level, offset, ix, iy, t_hit, cell, hu, hv, it):
-        return on & (it < k.bound)
-
-    def body(on, s, level, offset, ix, iy, t_hit, cell, hu, hv, it):
+    def step_node(on, s, level, offset, ix, iy):
+        """One iteration's look at node ``(level, ix, iy)``: a :class:`_NodeStep`."""
         size = mi.Int32(1) << level
         x0, y0 = ix << level, iy << level
         x1, y1 = dr.minimum(x0 + size, k.nx), dr.minimum(y0 + size, k.ny)
@@ -295,12 +382,7 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None):
         cx = dr.clip(cx, 2 * ix, dr.minimum(2 * ix + 1, level_width(child_level, k.nx) - 1))
         cy = dr.clip(cy, 2 * iy, dr.minimum(2 * iy + 1, level_width(child_level, k.ny) - 1))
 
-        t_hit = dr.select(found, t_leaf, t_hit)
-        cell = dr.select(found, iy_hit * k.nx + ix_hit, cell)
-        hu, hv = dr.select(found, u, hu), dr.select(found, v, hv)
-
         # Step: cross the exit face; go one level up when the parent changes.
-        step = on & ~found & ~refine
         leave_x = sx <= sy
         # The ray ends inside this node only if it ends before its true exit: a ray that
         # leaves the box within the slack of a face still visits the neighbour.
@@ -311,24 +393,62 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None):
         up = ((nx_ >> 1) != (ix >> 1)) | ((ny_ >> 1) != (iy >> 1))
         up &= level < k.top
 
-        s = dr.select(refine, s_sink, dr.select(step, s_exit, s))
-        ix = dr.select(refine, cx, dr.select(step, dr.select(up, nx_ >> 1, nx_), ix))
-        iy = dr.select(refine, cy, dr.select(step, dr.select(up, ny_ >> 1, ny_), iy))
-        # Where the new level starts in `maxima` (level 0's is virtual: level 1's minus
-        # the cell count), updated instead of looked up.
-        offset = dr.select(refine, offset - level_size(child_level),
-                           dr.select(step & up, offset + width_x * width_y, offset))
-        level = dr.select(refine, child_level, dr.select(step & up, level + 1, level))
-        on &= ~found & ~(step & (ends | outside))
-        return on, s, level, offset, ix, iy, t_hit, cell, hu, hv, it + 1
+
+        def advance(found):
+            """The lane's next node ``(on, s, level, offset, ix, iy)``; ``found`` ends it."""
+            step = on & ~found & ~refine
+            next_s = dr.select(refine, s_sink, dr.select(step, s_exit, s))
+            next_x = dr.select(refine, cx, dr.select(step, dr.select(up, nx_ >> 1, nx_), ix))
+            next_y = dr.select(refine, cy, dr.select(step, dr.select(up, ny_ >> 1, ny_), iy))
+            # Where the new level starts in `maxima` (level 0's is virtual: level 1's minus
+            # the cell count), updated instead of looked up.
+            next_offset = dr.select(refine, offset - level_size(child_level),
+                                    dr.select(step & up, offset + width_x * width_y, offset))
+            next_level = dr.select(refine, child_level,
+                                   dr.select(step & up, level + 1, level))
+            return (on & ~found & ~(step & (ends | outside)), next_s, next_level, next_offset,
+                    next_x, next_y)
+
+        return _NodeStep(found=found, t=t_leaf, u=u, v=v, cell_x=ix_hit, cell_y=iy_hit,
+                         advance=advance)
+
 
     zero_i = dr.zeros(mi.Int32, dr.width(active))
-    state = (active, mi.Float(0), mi.Int32(k.top) + zero_i, mi.Int32(k.top_offset) + zero_i,
-             mi.Int32(zero_i), mi.Int32(zero_i),
-             mi.Float(dr.inf), mi.Int32(zero_i),
+    # A ray that starts inside the box (bounces, shadow rays) starts in its origin's cell
+    # rather than descending from the root; stepping then climbs only as far as it needs.
+    start_x, start_y = _start_cell(o, step_x, step_y, k)
+    inside = t_lo64 <= mi.Float64(tmin)
+    start = (dr.select(inside, 0, k.top + zero_i),
+             dr.select(inside, -(k.nx * k.ny), k.top_offset + zero_i),
+             dr.select(inside, start_x, 0), dr.select(inside, start_y, 0))
+    if any_hit:
+        def any_hit_body(on, s, level, offset, ix, iy, it):
+            step = step_node(on, s, level, offset, ix, iy)
+            on, s, level, offset, ix, iy = step.advance(step.found)
+            return on, dr.select(step.found, dr.inf, s), level, offset, ix, iy, it + 1
+
+        state = (active, mi.Float(0), *start, mi.UInt32(0))
+        on, s_last, _, _, _, _, it = dr.while_loop(
+            state=state, cond=lambda on, *rest: on & (rest[-1] < k.bound), body=any_hit_body,
+            label='heightfield_any_hit',
+            labels=('active', 's', 'level', 'offset', 'ix', 'iy', 'iterations'))
+        blocked = dr.isinf(s_last)
+        return TraversalResult(hit=blocked, t=dr.select(blocked, 0, dr.inf), cell_x=zero_i,
+                               cell_y=zero_i, u=mi.Float(0), v=mi.Float(0), iterations=it,
+                               exhausted=on)
+
+    def nearest_body(on, s, level, offset, ix, iy, t_hit, cell, hu, hv, it):
+        step = step_node(on, s, level, offset, ix, iy)
+        t_hit = dr.select(step.found, step.t, t_hit)
+        cell = dr.select(step.found, step.cell_y * k.nx + step.cell_x, cell)
+        hu, hv = dr.select(step.found, step.u, hu), dr.select(step.found, step.v, hv)
+        return (*step.advance(step.found), t_hit, cell, hu, hv, it + 1)
+
+    state = (active, mi.Float(0), *start, mi.Float(dr.inf), mi.Int32(zero_i),
              mi.Float(0), mi.Float(0), mi.UInt32(0))
     on, _, _, _, _, _, t_hit, cell, hu, hv, it = dr.while_loop(
-        state=state, cond=cond, body=body, label='heightfield_traversal',
+        state=state, cond=lambda on, *rest: on & (rest[-1] < k.bound), body=nearest_body,
+        label='heightfield_traversal',
         labels=('active', 's', 'level', 'offset', 'ix', 'iy', 't_hit', 'hit_cell', 'u', 'v',
                 'iterations'))
     # A hit is the only way t_hit becomes finite; the cell is packed as iy * nx + ix.

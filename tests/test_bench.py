@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from mi_heightfield.bench import (RELIEF, WORKLOADS, frames, markdown_table, pareto, scaling,
-                                  workload)
+                                  secondary, workload)
 
 
 @pytest.mark.parametrize('name', WORKLOADS)
@@ -26,6 +26,21 @@ def test_scaling_measure_reports_every_column(tmp_path):
         counts = row['iterations'][view]
         assert 0 < counts['mean'] <= counts['p99'] <= counts['max']
     assert '(mesh not built)' not in scaling.table([row], 32, 1)
+
+
+def test_secondary_rays_are_measured_per_kind():
+    """Every kind of ray is measured on both sides; the shadow rays go the more often
+    unblocked the higher the sun, and both sides agree on hit or miss."""
+    rows = secondary.measure('dem', 64, rays=64, repeats=1)
+    kinds = [r['kind'] for r in rows]
+    assert kinds == ['primary', 'bounce'] + [f'shadow {e}°' for e in secondary.SUN_ELEVATIONS]
+    for row in rows:
+        assert row['mmm'] > 0 and row['embree'] > 0 and row['packet_ns'] > 0
+        assert 0 < row['mean'] <= row['packet'] <= row['max'] and row['agreement'] > 0.99
+    blocked = [r['hit_fraction'] for r in rows[2:]]
+    assert blocked == sorted(blocked, reverse=True) and blocked[0] > blocked[-1]
+    text = secondary.table(rows, 64, 1)
+    assert 'shadow 15°' in text and 'lanes' in text
 
 
 def test_pareto_errors_rank_the_methods(tmp_path):

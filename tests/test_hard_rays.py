@@ -99,6 +99,66 @@ def test_no_leaks_on_grid_lines_vertices_and_border(leaf, scale_factor):
         on_edge = ((np.minimum(np.abs(u), np.abs(1 - u)) < 4e-5)
                    | (np.minimum(np.abs(v), np.abs(1 - v)) < 4e-5) | (np.abs(u - v) < 4e-5))
         assert not (wrong & ~on_edge).any(), f"{name}: {(wrong & ~on_edge).sum()} rays disagree"
+        assert_any_hit_agrees(heights, origins, directions, leaf, np.isfinite(t), name)
+
+
+def assert_any_hit_agrees(heights, origins, directions, leaf, hit, name):
+    """The shadow-ray kernel (``ray_test``) blocks exactly the rays the nearest-hit one hits."""
+    shape = heightfield(heights, leaf=leaf)
+    ray = mi.Ray3f(o=mi.Point3f(np.asarray(origins, np.float32).T),
+                   d=mi.Vector3f(np.asarray(directions, np.float32).T))
+    blocked = shape.ray_test(ray).numpy()
+    assert np.array_equal(blocked, hit), f"{name}: any-hit differs on {(blocked != hit).sum()} rays"
+
+
+def surface_starts(rng, heights, count):
+    """Rays that start on the surface (just above it, as Mitsuba's ``spawn_ray`` puts them)
+    at vertices, on cell edges, on cell diagonals and on the field's border, going up in
+    any direction (shadow and bounce rays), and rays that start just under the surface in
+    any direction (refraction into the ground or water)."""
+    x, y = vertices(rng, count)
+    along = rng.uniform(0, 1, count)
+    points = {
+        'vertices': (x, y),
+        'cell edges': (np.where(along < 0.5, np.clip(x + along * 2 / (COLS - 1), -1, 1), x),
+                       np.where(along < 0.5, y, np.clip(y + along * 2 / (ROWS - 1), -1, 1))),
+        'cell diagonals': (np.clip(x + along * 2 / (COLS - 1), -1, 1),
+                           np.clip(y + along * 2 / (ROWS - 1), -1, 1)),
+        'the border': (np.where(along < 0.5, np.sign(x + 1e-9), x),
+                       np.where(along < 0.5, y, np.sign(y + 1e-9))),
+    }
+    up = unit(np.stack([rng.normal(size=count), rng.normal(size=count),
+                        rng.uniform(0.02, 1.0, count)], -1))
+    anywhere = unit(rng.normal(size=(count, 3)))
+    for where, (px, py) in points.items():
+        z = surface_point(heights, px, py)
+        yield f'up from {where}', np.stack([px, py, z + 1e-4], -1), up
+        yield f'from under {where}', np.stack([px, py, z - 1e-3], -1), anywhere
+
+
+@pytest.mark.parametrize('leaf', ['bilinear', 'triangles'])
+def test_rays_starting_on_and_under_the_surface(leaf, scale_factor):
+    """Rays from inside the box start in their origin's cell, not at the root: they must
+    agree with the reference as rays from outside do, and any-hit with nearest-hit."""
+    heights = fbm(ROWS, COLS, seed=4, amplitude=0.5)
+    rng = np.random.default_rng(5)
+    for name, origins, directions in surface_starts(rng, heights, 20000 * scale_factor):
+        result, t, t_ref = trace_against_reference(heights, origins, directions, leaf)
+        hit, hit_ref = np.isfinite(t), np.isfinite(t_ref)
+        assert hit_ref.sum() > 500 and not result.exhausted.numpy().any(), name
+        assert not np.isnan(t).any(), name
+        # Only rays that touch the surface within the slack may differ: at their own
+        # origin, or where they skim an edge or vertex.
+        touching = (np.where(hit_ref, t_ref, np.inf) < 2e-3) | (np.where(hit, t, np.inf) < 2e-3)
+        u, v = result.u.numpy(), result.v.numpy()
+        on_edge = hit & ((np.minimum(np.abs(u), np.abs(1 - u)) < 4e-5)
+                         | (np.minimum(np.abs(v), np.abs(1 - v)) < 4e-5) | (np.abs(u - v) < 4e-5))
+        both = hit & hit_ref
+        error = np.abs(np.where(both, t, 0) - np.where(both, t_ref, 0))
+        wrong = (hit != hit_ref) | (error > 1e-5)
+        assert not (wrong & ~touching & ~on_edge).any(), \
+            f"{name}: {(wrong & ~touching & ~on_edge).sum()} rays disagree"
+        assert_any_hit_agrees(heights, origins, directions, leaf, hit, name)
 
 
 @pytest.mark.parametrize('leaf', ['bilinear', 'triangles'])

@@ -64,3 +64,25 @@ def test_hardware_gathers_are_chosen_on_avx2_without_avx512(choice):
         avx2_only = '+avx2' in enabled and '+avx512f' not in enabled
         assert '+fast-gather' in enabled or not avx2_only
         assert changed == 'False' or '+fast-gather' in enabled
+
+
+def test_an_avx2_target_can_be_emulated_and_traces_the_same():
+    """``MI_HEIGHTFIELD_TARGET=avx2`` compiles 8 lanes wide without AVX-512 (with hardware
+    gathers), and the traversal finds the same hits as on the native target."""
+    code = ("import mi_heightfield, numpy as np, mitsuba as mi\n"
+            "from mi_heightfield import runtime, tensor\n"
+            "from mi_heightfield.terrain import fbm\n"
+            "field = mi.load_dict({'type': 'heightfield', 'data': tensor(fbm(65, seed=3))})\n"
+            "rng = np.random.default_rng(0)\n"
+            "o = np.stack([rng.uniform(-1, 1, 4096), rng.uniform(-1, 1, 4096), np.full(4096, 1.0)])\n"
+            "d = np.stack([rng.normal(size=4096) * 0.3, rng.normal(size=4096) * 0.3, -np.ones(4096)])\n"
+            "t = field.trace(mi.Ray3f(mi.Point3f(o.astype(np.float32)),"
+            " mi.Vector3f((d / np.linalg.norm(d, axis=0)).astype(np.float32)))).t.numpy()\n"
+            "cpu, features, width = runtime.llvm_target()\n"
+            "print(runtime.EMULATED_AVX2, width, '+avx512f' in features.split(','),"
+            " '+fast-gather' in features.split(','), repr(t.tobytes().hex()))")
+    native, emulated = run_python(code), run_python(code, MI_HEIGHTFIELD_TARGET='avx2')
+    assert native.returncode == 0 and emulated.returncode == 0, native.stderr + emulated.stderr
+    changed, width, avx512, gathers, hits = emulated.stdout.split()
+    assert (changed, width, avx512, gathers) == ('True', '8', 'False', 'True')
+    assert hits == native.stdout.split()[-1]

@@ -1,4 +1,4 @@
-"""``python -m mi_heightfield.bench scenes | scaling | pareto | frames | all [--quick]``.
+"""``python -m mi_heightfield.bench scenes | scaling | secondary | pareto | frames | all [--quick]``.
 
 Every benchmark writes its tables (``*.md``) and plots or images (``*.png``) into
 ``figures/``; ``all`` runs them one after the other. ``--quick`` runs each on smaller
@@ -11,9 +11,9 @@ import time
 
 import mi_heightfield  # noqa: F401  (variant, LLVM check, plugins)
 
-from . import FIGURES, frames, pareto, scaling, scenes
+from . import FIGURES, frames, pareto, scaling, scenes, secondary
 
-BENCHMARKS = ('scenes', 'scaling', 'pareto', 'frames')
+BENCHMARKS = ('scenes', 'scaling', 'secondary', 'pareto', 'frames')
 
 
 def run(name, quick):
@@ -24,6 +24,9 @@ def run(name, quick):
     elif name == 'scaling':
         scaling.main(scaling.QUICK_SIZES if quick else scaling.SIZES, rays=256 if quick else 1024,
                      repeats=3 if quick else 5, output=output)
+    elif name == 'secondary':
+        secondary.main(secondary.QUICK_SIZES if quick else secondary.SIZES,
+                       rays=256 if quick else 1024, repeats=3 if quick else 5, output=output)
     elif name == 'pareto':
         pareto.main(quick=quick, repeats=3 if quick else 5, output=output)
     else:

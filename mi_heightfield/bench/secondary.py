@@ -1,0 +1,233 @@
+"""Rays that start on the surface: bounce and shadow rays, the height field against Embree.
+
+A path-traced frame traces far more rays from surface points than from the camera: one
+bounce and one shadow ray per vertex of every path. This benchmark measures exactly
+those rays. For fBm and real-DEM fields of N x N cells (the benchmarks' shared
+:func:`mi_heightfield.bench.workload`), the oblique camera of the scaling benchmark shoots
+one ray per pixel at the field tessellated into a mesh; Embree's hits are the surface
+points. From each point Mitsuba's ``spawn_ray`` starts
+
+* a **bounce** ray, cosine-distributed about the geometric normal (closest hit), and
+* a **shadow** ray towards a sun from the south-west at 15, 30 and 60 degrees above the
+  horizon (any hit, unbounded),
+
+and the same rays are traced by the ``heightfield`` shape (``triangles`` leaf: the mesh's
+own surface) and by Embree on the mesh, in one process. Reported per case: Mrays/s of
+both and their ratio, the height field's mean, p99 and maximum iterations, and how often
+the two agree on hit or miss (rays that graze a ridge may differ by rounding).
+Writes ``figures/secondary.md`` and ``figures/secondary.png``.
+"""
+
+import json
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+import drjit as dr
+import mitsuba as mi
+
+from . import FIGURES, WORKLOADS, markdown_table, workload
+from .. import runtime
+from .scaling import VIEWS, evaluated
+from ..preview import camera_rays, perspective_sensor
+from ..shape import tensor
+from ..tessellate import tessellate
+
+SIZES = (512, 1024, 2048, 4096)
+QUICK_SIZES = (256, 512)
+SUN_ELEVATIONS = (15, 30, 60)  # degrees above the horizon
+SUN_AZIMUTH = np.radians(225)   # the sun stands in the south-west, as in the frames
+SEED = 7
+
+
+def sun_direction(elevation_degrees):
+    """Unit vector towards a sun ``elevation_degrees`` up, in the south-west (z up)."""
+    e = np.radians(elevation_degrees)
+    return [float(np.cos(e) * np.cos(SUN_AZIMUTH)), float(np.cos(e) * np.sin(SUN_AZIMUTH)),
+            float(np.sin(e))]
+
+
+def surface_points(scene, rays):
+    """Embree's hits of the oblique camera's ``rays x rays`` pixels on ``scene``'s mesh,
+    and the camera rays that found them."""
+    ray = camera_rays(perspective_sensor(*VIEWS['oblique'], rays, rays))
+    si = scene.ray_intersect(ray)
+    index = mi.UInt32(np.flatnonzero(si.is_valid().numpy()).astype(np.uint32))
+    si, ray = dr.gather(mi.SurfaceInteraction3f, si, index), dr.gather(mi.Ray3f, ray, index)
+    dr.eval(si, ray)
+    return si, ray
+
+
+def cosine_directions(si, seed=SEED):
+    """World directions cosine-distributed about each point's geometric normal."""
+    rng = np.random.default_rng(seed)
+    sample = mi.Point2f(*rng.random((2, dr.width(si.t)), dtype=np.float32))
+    return mi.Frame3f(si.n).to_world(mi.warp.square_to_cosine_hemisphere(sample))
+
+
+def ray_sets(si, camera_ray):
+    """``{kind: (ray, any_hit)}``: the camera rays that found the surface points, the
+    bounce rays and one shadow set per sun elevation."""
+    sets = {'primary': (camera_ray, False),
+            'bounce': (si.spawn_ray(cosine_directions(si)), False)}
+    for elevation in SUN_ELEVATIONS:
+        direction = mi.Vector3f(sun_direction(elevation))
+        sets[f'shadow {elevation}°'] = (si.spawn_ray(direction + 0 * si.p), True)
+    for ray, _ in sets.values():
+        dr.make_opaque(ray)
+    return sets
+
+
+def _query(target, ray, any_hit):
+    """A call that traces ``ray`` on ``target`` (any hit or closest hit) and waits for it."""
+    def run():
+        if any_hit:
+            evaluated(target.ray_test(ray))
+        else:
+            pi = target.ray_intersect_preliminary(ray)
+            evaluated(pi.t, pi.prim_uv, pi.prim_index)
+    return run
+
+
+def paired_throughput(targets, ray, any_hit, repeats):
+    """Mrays/s of each of ``targets`` on ``ray``: the median of ``repeats`` timed calls
+    after a first one, the targets taking turns in every round, so that a change in the
+    machine's load over the run affects them alike."""
+    runs = [_query(target, ray, any_hit) for target in targets]
+    times = [[] for _ in runs]
+    for round_ in range(repeats + 1):
+        for run, spent in zip(runs, times):
+            start = time.perf_counter()
+            run()
+            if round_:
+                spent.append(time.perf_counter() - start)
+    return [dr.width(ray.o) / float(np.median(spent)) / 1e6 for spent in times]
+
+
+def hits(query, ray, any_hit):
+    if any_hit:
+        return query.ray_test(ray).numpy()
+    return np.isfinite(query.ray_intersect_preliminary(ray).t.numpy())
+
+
+def packet_iterations(iterations):
+    """Mean over SIMD packets (consecutive rays, the CPU's vector width) of the most
+    iterations a lane of the packet takes: a packet loops until its last lane is done,
+    so this, not the mean, is what a wavefront's time follows."""
+    width = runtime.llvm_target()[2]
+    whole = len(iterations) // width * width
+    return float(iterations[:whole].reshape(-1, width).max(axis=1).mean())
+
+
+def cpu_description():
+    """The CPU's model name (``lscpu``), and the LLVM target and vector width the
+    kernels are compiled for (an emulated AVX2 target says so)."""
+    model = next((line.split(':', 1)[1].strip() for line in open('/proc/cpuinfo')
+                  if line.startswith('model name')), 'unknown CPU')
+    cpu, _, width = runtime.llvm_target()
+    emulated = ' (AVX2 emulated: MI_HEIGHTFIELD_TARGET=avx2)' if runtime.EMULATED_AVX2 else ''
+    return f"{model}, {os.cpu_count()} cores; kernels for LLVM target {cpu}, {width} lanes{emulated}"
+
+
+def measure(name, n, rays, repeats):
+    """Every row of one (workload, N): each ray kind on the field and on the mesh."""
+    heights = workload(name, n)
+    field = mi.load_dict({'type': 'heightfield', 'data': tensor(heights), 'leaf': 'triangles',
+                          'normals': 'flat'})
+    scene = mi.load_dict({'type': 'scene', 'mesh': tessellate(heights)})
+    rows = []
+    for kind, (ray, any_hit) in ray_sets(*surface_points(scene, rays)).items():
+        iterations = field.trace(ray, any_hit=any_hit).iterations.numpy()
+        rows.append({
+            'workload': name, 'N': n, 'kind': kind, 'rays': dr.width(ray.o),
+            **dict(zip(('mmm', 'embree'), paired_throughput((field, scene), ray, any_hit,
+                                                            repeats))),
+            'mean': float(iterations.mean()), 'p99': float(np.percentile(iterations, 99)),
+            'max': int(iterations.max()), 'packet': packet_iterations(iterations),
+            'hit_fraction': float(hits(scene, ray, any_hit).mean()),
+            'agreement': float((hits(field, ray, any_hit) == hits(scene, ray, any_hit)).mean())})
+    for row in rows:  # one core's seconds per packet iteration, from the median time
+        packets = row['rays'] / runtime.llvm_target()[2]
+        row['packet_ns'] = 1e3 * os.cpu_count() / row['mmm'] * row['rays'] / (
+            packets * row['packet'])
+    return rows
+
+
+def measure_in_subprocess(name, n, rays, repeats):
+    """:func:`measure` in a fresh Python process (its own memory and caches)."""
+    printed = subprocess.run(
+        [sys.executable, '-m', 'mi_heightfield.bench.secondary', name, str(n), str(rays),
+         str(repeats)], check=True, capture_output=True, text=True).stdout
+    return json.loads(printed.strip().splitlines()[-1])
+
+
+def table(rows, rays, repeats):
+    body = [[r['workload'], r['N'], r['kind'], f"{r['rays']:,}",
+             f"{r['mmm']:.2f} / {r['embree']:.2f}", f"{r['mmm'] / r['embree']:.2f}x",
+             f"{r['mean']:.1f} / {r['p99']:.0f} / {r['max']}", f"{r['packet']:.1f}",
+             f"{r['packet_ns']:.0f}", f"{r['hit_fraction']:.1%}",
+             f"{r['agreement']:.4%}"] for r in rows]
+    header = ['workload', 'N', 'rays', 'count', 'Mrays/s MMM / Embree', 'ratio',
+              'iterations mean / p99 / max', 'packet iterations', 'ns per packet iteration',
+              'blocked or hit', 'hit/miss agreement']
+    note = (f"\nCPU: {cpu_description()}. Primary: the camera rays that found the "
+            f"surface points. Packet iterations: the mean over SIMD packets of their "
+            f"slowest lane's iterations (what a packet's time follows); ns per packet "
+            f"iteration: one core's time per loop iteration of a packet.\n"
+            f"Rays from Embree's hits of the oblique camera's {rays}x{rays} pixels on the "
+            f"tessellated field, started with Mitsuba's `spawn_ray`: bounce rays cosine-"
+            f"distributed about the normal (closest hit), shadow rays towards a south-west "
+            f"sun at the given elevation (any hit). MMM: the `heightfield` shape, `triangles` "
+            f"leaf; Embree: the same triangles as a mesh; median of {repeats} after a first "
+            f"call; each N in its own process, both in the same one.\n")
+    return markdown_table(header, body) + note
+
+
+def plot(rows, path):
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    kinds = list(dict.fromkeys(r['kind'] for r in rows))
+    figure, (ratio, steps) = plt.subplots(1, 2, figsize=(11, 4.2))
+    for kind, colour in zip(kinds, plt.cm.viridis(np.linspace(0, 0.9, len(kinds)))):
+        for name, style in zip(WORKLOADS, ('-', '--')):
+            chosen = [r for r in rows if r['kind'] == kind and r['workload'] == name]
+            sizes = [r['N'] for r in chosen]
+            ratio.plot(sizes, [r['mmm'] / r['embree'] for r in chosen], 'o' + style,
+                       color=colour, label=f'{kind}, {name}')
+            steps.plot(sizes, [r['mean'] for r in chosen], 'o' + style, color=colour,
+                       label=f'{kind}, {name}')
+    ratio.axhline(1.0, color='grey', lw=0.8)
+    ratio.axhline(1.5, color='grey', lw=0.8, ls=':')
+    ratio.set_ylabel('throughput MMM / Embree')
+    steps.set_ylabel('mean traversal iterations per ray')
+    for axis in (ratio, steps):
+        axis.set_xscale('log', base=2)
+        axis.set_xlabel('N (cells per side)')
+        axis.legend(fontsize=6, ncol=2)
+        axis.grid(alpha=0.3)
+    figure.tight_layout()
+    figure.savefig(path, dpi=120)
+
+
+def main(sizes=SIZES, rays=1024, repeats=5, output=FIGURES):
+    output.mkdir(exist_ok=True)
+    rows = []
+    for name in WORKLOADS:
+        for n in sizes:
+            rows += measure_in_subprocess(name, n, rays, repeats)
+            print(f"{name} N={n} done", flush=True)
+    text = table(rows, rays, repeats)
+    (output / 'secondary.md').write_text(text)
+    (output / 'secondary.json').write_text(json.dumps(rows, indent=1))
+    plot(rows, output / 'secondary.png')
+    print(text)
+    return rows
+
+
+if __name__ == '__main__':
+    import mi_heightfield  # noqa: F401  (variant, LLVM check, plugins)
+    workload_name, size, ray_count, runs = sys.argv[1:5]
+    print(json.dumps(measure(workload_name, int(size), int(ray_count), int(runs))))
