@@ -2,6 +2,9 @@
 
 import ctypes
 import gc
+import json
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -87,3 +90,45 @@ class MemoryGrowth:
         """What is still resident now, freed memory returned first."""
         settle_memory()
         return 1024 * (memory_kib('VmRSS') - self.start)
+
+
+def measure_in_subprocess(module, *args):
+    """Run ``python -m module *args`` in a fresh process (its own peak memory, caches and
+    kernels) and return the JSON value it prints last."""
+    printed = subprocess.run([sys.executable, '-m', module, *map(str, args)], check=True,
+                             capture_output=True, text=True).stdout
+    return json.loads(printed.strip().splitlines()[-1])
+
+
+def measure_every_size(module, sizes, *args):
+    """:func:`measure_in_subprocess` of ``module`` for every workload and N of ``sizes``, in
+    that order (each result as it prints), with a line of progress after each."""
+    results = []
+    for name in WORKLOADS:
+        for n in sizes:
+            results.append(measure_in_subprocess(module, name, n, *args))
+            print(f"{name} N={n} done", flush=True)
+    return results
+
+
+def write_results(output, stem, text, rows):
+    """Write a benchmark's table (``stem.md``) and its raw rows (``stem.json``)."""
+    (output / f'{stem}.md').write_text(text)
+    (output / f'{stem}.json').write_text(json.dumps(rows, indent=1))
+
+
+def pyplot():
+    """matplotlib's ``pyplot`` drawing into files (the Agg backend)."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def size_axes(*axes):
+    """Format plots over the field size: log2 axis of N, legend and grid."""
+    for axis in axes:
+        axis.set_xscale('log', base=2)
+        axis.set_xlabel('N (cells per side)')
+        axis.legend(fontsize=6, ncol=2)
+        axis.grid(alpha=0.3)

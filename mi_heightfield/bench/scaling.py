@@ -13,7 +13,6 @@ Writes ``figures/scaling.md`` and ``figures/scaling.png``.
 """
 
 import json
-import subprocess
 import sys
 import time
 
@@ -21,7 +20,8 @@ import numpy as np
 import drjit as dr
 import mitsuba as mi
 
-from . import FIGURES, WORKLOADS, MemoryGrowth, markdown_table, workload
+from . import (FIGURES, WORKLOADS, MemoryGrowth, markdown_table, measure_every_size,
+               pyplot, size_axes, workload, write_results)
 from ..preview import camera_rays, perspective_sensor, render_preview, write_png
 from ..shape import tensor
 from ..tessellate import tessellate
@@ -130,14 +130,6 @@ def measure(name, n, rays, repeats, output):
     return row
 
 
-def measure_in_subprocess(name, n, rays, repeats, output):
-    """:func:`measure` in a fresh Python process (its own peak memory, its own caches)."""
-    printed = subprocess.run(
-        [sys.executable, '-m', 'mi_heightfield.bench.scaling', name, str(n), str(rays),
-         str(repeats), str(output)], check=True, capture_output=True, text=True).stdout
-    return json.loads(printed.strip().splitlines()[-1])
-
-
 def _ratio(row, view):
     if 'embree' not in row:
         return f"{row['mmm'][view]:.1f} / - (mesh not built)"
@@ -184,9 +176,7 @@ def table(rows, rays, repeats):
 
 
 def plot(rows, path):
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     figure, (speed, steps) = plt.subplots(1, 2, figsize=(11, 4.2))
     for name, colour in zip(WORKLOADS, ('tab:blue', 'tab:orange')):
         chosen = [r for r in rows if r['workload'] == name]
@@ -200,11 +190,7 @@ def plot(rows, path):
                        'o' + style, color=colour, label=f'mean {name} {view}')
             steps.plot([r['N'] for r in chosen], [r['iterations'][view]['p99'] for r in chosen],
                        '^' + style, color=colour, mfc='none', label=f'p99 {name} {view}')
-    for axis in (speed, steps):
-        axis.set_xscale('log', base=2)
-        axis.set_xlabel('N (cells per side)')
-        axis.legend(fontsize=6, ncol=2)
-        axis.grid(alpha=0.3)
+    size_axes(speed, steps)
     speed.set_ylabel('primary rays (Mrays/s)')
     steps.set_ylabel('traversal iterations per ray')
     steps.set_yscale('log')
@@ -214,14 +200,9 @@ def plot(rows, path):
 
 def main(sizes=SIZES, rays=1024, repeats=5, output=FIGURES):
     output.mkdir(exist_ok=True)
-    rows = []
-    for name in WORKLOADS:
-        for n in sizes:
-            rows.append(measure_in_subprocess(name, n, rays, repeats, output))
-            print(f"{name} N={n} done", flush=True)
+    rows = measure_every_size(__name__, sizes, rays, repeats, output)
     text = table(rows, rays, repeats)
-    (output / 'scaling.md').write_text(text)
-    (output / 'scaling.json').write_text(json.dumps(rows, indent=1))
+    write_results(output, 'scaling', text, rows)
     plot(rows, output / 'scaling.png')
     print(text)
     return rows

@@ -15,12 +15,12 @@ and the same rays are traced by the ``heightfield`` shape (``triangles`` leaf: t
 own surface) and by Embree on the mesh, in one process. Reported per case: Mrays/s of
 both and their ratio, the height field's mean, p99 and maximum iterations, and how often
 the two agree on hit or miss (rays that graze a ridge may differ by rounding).
-Writes ``figures/secondary.md`` and ``figures/secondary.png``.
+Writes ``figures/secondary.md`` and ``figures/secondary.png`` (``secondary_avx2.*`` when
+the kernels are compiled for AVX2 on an AVX-512 machine, ``MI_HEIGHTFIELD_TARGET=avx2``).
 """
 
 import json
 import os
-import subprocess
 import sys
 import time
 
@@ -28,7 +28,8 @@ import numpy as np
 import drjit as dr
 import mitsuba as mi
 
-from . import FIGURES, WORKLOADS, markdown_table, workload
+from . import (FIGURES, WORKLOADS, markdown_table, measure_every_size, pyplot, size_axes,
+               workload, write_results)
 from .. import runtime
 from .scaling import VIEWS, evaluated
 from ..preview import camera_rays, perspective_sensor
@@ -155,14 +156,6 @@ def measure(name, n, rays, repeats):
     return rows
 
 
-def measure_in_subprocess(name, n, rays, repeats):
-    """:func:`measure` in a fresh Python process (its own memory and caches)."""
-    printed = subprocess.run(
-        [sys.executable, '-m', 'mi_heightfield.bench.secondary', name, str(n), str(rays),
-         str(repeats)], check=True, capture_output=True, text=True).stdout
-    return json.loads(printed.strip().splitlines()[-1])
-
-
 def table(rows, rays, repeats):
     body = [[r['workload'], r['N'], r['kind'], f"{r['rays']:,}",
              f"{r['mmm']:.2f} / {r['embree']:.2f}", f"{r['mmm'] / r['embree']:.2f}x",
@@ -186,9 +179,7 @@ def table(rows, rays, repeats):
 
 
 def plot(rows, path):
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     kinds = list(dict.fromkeys(r['kind'] for r in rows))
     figure, (ratio, steps) = plt.subplots(1, 2, figsize=(11, 4.2))
     for kind, colour in zip(kinds, plt.cm.viridis(np.linspace(0, 0.9, len(kinds)))):
@@ -203,26 +194,18 @@ def plot(rows, path):
     ratio.axhline(1.5, color='grey', lw=0.8, ls=':')
     ratio.set_ylabel('throughput MMM / Embree')
     steps.set_ylabel('mean traversal iterations per ray')
-    for axis in (ratio, steps):
-        axis.set_xscale('log', base=2)
-        axis.set_xlabel('N (cells per side)')
-        axis.legend(fontsize=6, ncol=2)
-        axis.grid(alpha=0.3)
+    size_axes(ratio, steps)
     figure.tight_layout()
     figure.savefig(path, dpi=120)
 
 
 def main(sizes=SIZES, rays=1024, repeats=5, output=FIGURES):
     output.mkdir(exist_ok=True)
-    rows = []
-    for name in WORKLOADS:
-        for n in sizes:
-            rows += measure_in_subprocess(name, n, rays, repeats)
-            print(f"{name} N={n} done", flush=True)
+    rows = [row for rows in measure_every_size(__name__, sizes, rays, repeats) for row in rows]
     text = table(rows, rays, repeats)
-    (output / 'secondary.md').write_text(text)
-    (output / 'secondary.json').write_text(json.dumps(rows, indent=1))
-    plot(rows, output / 'secondary.png')
+    stem = 'secondary_avx2' if runtime.EMULATED_AVX2 else 'secondary'
+    write_results(output, stem, text, rows)
+    plot(rows, output / f'{stem}.png')
     print(text)
     return rows
 
