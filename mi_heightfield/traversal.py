@@ -159,10 +159,15 @@ def clip_to_grid(o, d, inv, k, tmin, tmax):
     slack, Float, Vector = type(tmin)(k.slack), type(tmin), type(o)
     lo = Vector(-slack, -slack, Float(k.z_lo))
     hi = Vector(Float(k.nx) + slack, Float(k.ny) + slack, Float(k.z_hi))
+    return box_interval(lo, hi, o, inv, tmin, tmax)
+
+
+def box_interval(lo, hi, o, inv, t_min, t_max):
+    """``[t_lo, t_hi]``: the part of ``[t_min, t_max]`` where the ray ``o + t d`` (``inv =
+    1 / d``) is inside the box ``[lo, hi]`` (empty where ``t_lo > t_hi``)."""
     t_a, t_b = (lo - o) * inv, (hi - o) * inv
-    t_near, t_far = dr.minimum(t_a, t_b), dr.maximum(t_a, t_b)
-    t_lo = dr.maximum(dr.max(t_near), tmin)
-    t_hi = dr.minimum(dr.min(t_far), tmax)
+    t_lo = dr.maximum(dr.max(dr.minimum(t_a, t_b)), t_min)
+    t_hi = dr.minimum(dr.min(dr.maximum(t_a, t_b)), t_max)
     return t_lo, t_hi
 
 
@@ -175,7 +180,7 @@ class _NodeStep:
     v: mi.Float
     cell_x: mi.Int32
     cell_y: mi.Int32
-    advance: object    # found -> the next (on, s, level, offset, ix, iy)
+    following: tuple   # the lane's next (on, s, level, offset, ix, iy)
 
 
 def _start_cell(o, step_x, step_y, k):
@@ -207,9 +212,7 @@ def screen_cell(leaf, o, d, inv, ix, iy, corners, s_lo, s_hi, k):
     p = mi.Vector3f(o.x - mi.Float(ix), o.y - mi.Float(iy), o.z)
     reach = 2 * k.slack
     lo, hi = mi.Vector3f(-reach, -reach, k.z_lo), mi.Vector3f(1 + reach, 1 + reach, k.z_hi)
-    t_a, t_b = (lo - p) * inv, (hi - p) * inv
-    s_a = dr.maximum(dr.max(dr.minimum(t_a, t_b)), s_lo)
-    s_b = dr.minimum(dr.min(dr.maximum(t_a, t_b)), s_hi)
+    s_a, s_b = box_interval(lo, hi, p, inv, s_lo, s_hi)
     s_c = leaf.gap_extremum(p, d, corners)
     s_c = dr.select(dr.isfinite(s_c), dr.clip(s_c, s_a, s_b), s_a)
     gaps = [leaf.gap(p, d, corners, s) for s in (s_a, s_b, s_c)]
@@ -219,6 +222,11 @@ def screen_cell(leaf, o, d, inv, ix, iy, corners, s_lo, s_hi, k):
     above = (gaps[0] > margin) & (gaps[1] > margin) & (gaps[2] > margin)
     below = (gaps[0] < -margin) & (gaps[1] < -margin) & (gaps[2] < -margin)
     return (s_a <= s_b) & ~above & ~below
+
+
+def _no_hit(*_):
+    """``(found, t, u, v)`` of a branch that intersects nothing."""
+    return mi.Bool(False), mi.Float(0), mi.Float(0), mi.Float(0)
 
 
 def _coarse_hit(coarse, found, t_leaf, u, v, ix, iy, x0, y0, x1, y1, o, d, t_lo, s_sink):
@@ -300,14 +308,11 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
                                   mi.Float64(k.slack))
             return found, mi.Float(t), mi.Float(u), mi.Float(v)
 
-        def no_solve(ix, iy, h00, h10, h01, h11):
-            return mi.Bool(False), mi.Float(0), mi.Float(0), mi.Float(0)
-
         def run_leaf(s, s_exit, ix, iy):
             corners = cell_corners(mip.heights, k.cols, ix, iy)
             maybe = screen_cell(leaf, o, d, inv, ix, iy, corners, s_lo_screen, s_hi_screen, k)
             return dr.if_stmt(args=(ix, iy, *corners), cond=maybe, true_fn=solve_leaf,
-                              false_fn=no_solve, label='heightfield_leaf_solve')
+                              false_fn=_no_hit, label='heightfield_leaf_solve')
     else:
         def run_leaf(s, s_exit, ix, iy):
             h00, h10, h01, h11 = cell_corners(mip.heights, k.cols, ix, iy)
@@ -316,9 +321,6 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
             found, s_leaf, u, v = leaf(p, d, h00, h10, h01, h11, s_min - s, s_max - s,
                                       s_exit - s, None)
             return found, t_lo + (s + s_leaf), u, v
-
-    def no_leaf(s, s_exit, ix, iy):
-        return mi.Bool(False), mi.Float(0), mi.Float(0), mi.Float(0)
 
     def step_node(on, s, level, offset, ix, iy):
         """One iteration's look at node ``(level, ix, iy)``: a :class:`_NodeStep`."""
@@ -355,7 +357,7 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
 
         found, t_leaf, u, v = dr.if_stmt(
             args=(s, s_exit, ix, iy), cond=overlap & at_leaf,
-            true_fn=run_leaf, false_fn=no_leaf, label='heightfield_leaf')
+            true_fn=run_leaf, false_fn=_no_hit, label='heightfield_leaf')
 
         # Refine: enter the child holding the point where the ray enters the slab.
         refine = overlap & ~at_leaf
@@ -394,24 +396,20 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
         up &= level < k.top
 
 
-        def advance(found):
-            """The lane's next node ``(on, s, level, offset, ix, iy)``; ``found`` ends it."""
-            step = on & ~found & ~refine
-            next_s = dr.select(refine, s_sink, dr.select(step, s_exit, s))
-            next_x = dr.select(refine, cx, dr.select(step, dr.select(up, nx_ >> 1, nx_), ix))
-            next_y = dr.select(refine, cy, dr.select(step, dr.select(up, ny_ >> 1, ny_), iy))
-            # Where the new level starts in `maxima` (level 0's is virtual: level 1's minus
-            # the cell count), updated instead of looked up.
-            next_offset = dr.select(refine, offset - level_size(child_level),
-                                    dr.select(step & up, offset + width_x * width_y, offset))
-            next_level = dr.select(refine, child_level,
-                                   dr.select(step & up, level + 1, level))
-            return (on & ~found & ~(step & (ends | outside)), next_s, next_level, next_offset,
-                    next_x, next_y)
-
+        # The lane's next node; a hit ends it.
+        step = on & ~found & ~refine
+        next_s = dr.select(refine, s_sink, dr.select(step, s_exit, s))
+        next_x = dr.select(refine, cx, dr.select(step, dr.select(up, nx_ >> 1, nx_), ix))
+        next_y = dr.select(refine, cy, dr.select(step, dr.select(up, ny_ >> 1, ny_), iy))
+        # Where the new level starts in `maxima` (level 0's is virtual: level 1's minus
+        # the cell count), updated instead of looked up.
+        next_offset = dr.select(refine, offset - level_size(child_level),
+                                dr.select(step & up, offset + width_x * width_y, offset))
+        next_level = dr.select(refine, child_level, dr.select(step & up, level + 1, level))
+        following = (on & ~found & ~(step & (ends | outside)), next_s, next_level, next_offset,
+                     next_x, next_y)
         return _NodeStep(found=found, t=t_leaf, u=u, v=v, cell_x=ix_hit, cell_y=iy_hit,
-                         advance=advance)
-
+                         following=following)
 
     zero_i = dr.zeros(mi.Int32, dr.width(active))
     # A ray that starts inside the box (bounces, shadow rays) starts in its origin's cell
@@ -421,15 +419,18 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
     start = (dr.select(inside, 0, k.top + zero_i),
              dr.select(inside, -(k.nx * k.ny), k.top_offset + zero_i),
              dr.select(inside, start_x, 0), dr.select(inside, start_y, 0))
+    def within_bound(on, *state):  # the iteration count is the last state variable
+        return on & (state[-1] < k.bound)
+
     if any_hit:
         def any_hit_body(on, s, level, offset, ix, iy, it):
             step = step_node(on, s, level, offset, ix, iy)
-            on, s, level, offset, ix, iy = step.advance(step.found)
+            on, s, level, offset, ix, iy = step.following
             return on, dr.select(step.found, dr.inf, s), level, offset, ix, iy, it + 1
 
         state = (active, mi.Float(0), *start, mi.UInt32(0))
         on, s_last, _, _, _, _, it = dr.while_loop(
-            state=state, cond=lambda on, *rest: on & (rest[-1] < k.bound), body=any_hit_body,
+            state=state, cond=within_bound, body=any_hit_body,
             label='heightfield_any_hit',
             labels=('active', 's', 'level', 'offset', 'ix', 'iy', 'iterations'))
         blocked = dr.isinf(s_last)
@@ -442,12 +443,12 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
         t_hit = dr.select(step.found, step.t, t_hit)
         cell = dr.select(step.found, step.cell_y * k.nx + step.cell_x, cell)
         hu, hv = dr.select(step.found, step.u, hu), dr.select(step.found, step.v, hv)
-        return (*step.advance(step.found), t_hit, cell, hu, hv, it + 1)
+        return (*step.following, t_hit, cell, hu, hv, it + 1)
 
     state = (active, mi.Float(0), *start, mi.Float(dr.inf), mi.Int32(zero_i),
              mi.Float(0), mi.Float(0), mi.UInt32(0))
     on, _, _, _, _, _, t_hit, cell, hu, hv, it = dr.while_loop(
-        state=state, cond=lambda on, *rest: on & (rest[-1] < k.bound), body=nearest_body,
+        state=state, cond=within_bound, body=nearest_body,
         label='heightfield_traversal',
         labels=('active', 's', 'level', 'offset', 'ix', 'iy', 't_hit', 'hit_cell', 'u', 'v',
                 'iterations'))

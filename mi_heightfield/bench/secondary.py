@@ -113,6 +113,12 @@ def hits(query, ray, any_hit):
     return np.isfinite(query.ray_intersect_preliminary(ray).t.numpy())
 
 
+def hit_statistics(field_hits, mesh_hits):
+    """How often the mesh is hit (or blocks), and how often both sides agree."""
+    return {'hit_fraction': float(mesh_hits.mean()),
+            'agreement': float((field_hits == mesh_hits).mean())}
+
+
 def packet_iterations(iterations):
     """Mean over SIMD packets (consecutive rays, the CPU's vector width) of the most
     iterations a lane of the packet takes: a packet loops until its last lane is done,
@@ -147,8 +153,7 @@ def measure(name, n, rays, repeats):
                                                             repeats))),
             'mean': float(iterations.mean()), 'p99': float(np.percentile(iterations, 99)),
             'max': int(iterations.max()), 'packet': packet_iterations(iterations),
-            'hit_fraction': float(hits(scene, ray, any_hit).mean()),
-            'agreement': float((hits(field, ray, any_hit) == hits(scene, ray, any_hit)).mean())})
+            **hit_statistics(hits(field, ray, any_hit), hits(scene, ray, any_hit))})
     for row in rows:  # one core's seconds per packet iteration, from the median time
         packets = row['rays'] / runtime.llvm_target()[2]
         row['packet_ns'] = 1e3 * os.cpu_count() / row['mmm'] * row['rays'] / (
