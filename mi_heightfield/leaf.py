@@ -28,6 +28,8 @@ double-precision solve runs (see :func:`mi_heightfield.traversal.traverse`).
 import drjit as dr
 import mitsuba as mi
 
+from .minmax import fast_min
+
 LEAVES = ('bilinear', 'triangles', 'search')
 CELL_SLACK = 1e-5
 
@@ -132,7 +134,8 @@ def intersect_triangles(p, d, h00, h10, h01, h11, s_lo, s_hi, s_exit, slack):
     u, v = dr.fma(s, d.x, p.x), dr.fma(s, d.y, p.y)
     # Snap a hit within the slack of the diagonal onto its own triangle, so that the
     # surface interaction evaluates the plane that was intersected.
-    return found, s, dr.select(upper, dr.minimum(u, v), u), dr.select(upper, v, dr.minimum(u, v))
+    snapped = fast_min(u, v)
+    return found, s, dr.select(upper, snapped, u), dr.select(upper, v, snapped)
 
 
 def triangles_gap(p, d, corners, s):

@@ -72,6 +72,7 @@ import drjit as dr
 import mitsuba as mi
 
 from .leaf import CELL_SLACK
+from .minmax import fast_clip, fast_max, fast_min
 from .mipmap import MIN_LEVEL
 from .surface import cell_corners
 
@@ -166,8 +167,9 @@ def box_interval(lo, hi, o, inv, t_min, t_max):
     """``[t_lo, t_hi]``: the part of ``[t_min, t_max]`` where the ray ``o + t d`` (``inv =
     1 / d``) is inside the box ``[lo, hi]`` (empty where ``t_lo > t_hi``)."""
     t_a, t_b = (lo - o) * inv, (hi - o) * inv
-    t_lo = dr.maximum(dr.max(dr.minimum(t_a, t_b)), t_min)
-    t_hi = dr.minimum(dr.min(dr.maximum(t_a, t_b)), t_max)
+    near, far = fast_min(t_a, t_b), fast_max(t_a, t_b)
+    t_lo = fast_max(fast_max(fast_max(near.x, near.y), near.z), t_min)
+    t_hi = fast_min(fast_min(fast_min(far.x, far.y), far.z), t_max)
     return t_lo, t_hi
 
 
@@ -214,10 +216,10 @@ def screen_cell(leaf, o, d, inv, ix, iy, corners, s_lo, s_hi, k):
     lo, hi = mi.Vector3f(-reach, -reach, k.z_lo), mi.Vector3f(1 + reach, 1 + reach, k.z_hi)
     s_a, s_b = box_interval(lo, hi, p, inv, s_lo, s_hi)
     s_c = leaf.gap_extremum(p, d, corners)
-    s_c = dr.select(dr.isfinite(s_c), dr.clip(s_c, s_a, s_b), s_a)
+    s_c = dr.select(dr.isfinite(s_c), fast_clip(s_c, s_a, s_b), s_a)
     gaps = [leaf.gap(p, d, corners, s) for s in (s_a, s_b, s_c)]
-    low = dr.minimum(dr.minimum(h00, h10), dr.minimum(h01, h11))
-    high = dr.maximum(dr.maximum(h00, h10), dr.maximum(h01, h11))
+    low = fast_min(fast_min(h00, h10), fast_min(h01, h11))
+    high = fast_max(fast_max(h00, h10), fast_max(h01, h11))
     margin = dr.fma(8 * k.slack, high - low, SCREEN_MARGIN * k.tolerance)
     above = (gaps[0] > margin) & (gaps[1] > margin) & (gaps[2] > margin)
     below = (gaps[0] < -margin) & (gaps[1] < -margin) & (gaps[2] < -margin)
@@ -333,7 +335,7 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
         face_y = (mi.Float(dr.select(step_y > 0, y1, y0)) - o.y) * inv.y
         sx = dr.fma(k.slack, dr.abs(inv.x), face_x)
         sy = dr.fma(k.slack, dr.abs(inv.y), face_y)
-        s_exit = dr.maximum(dr.minimum(dr.minimum(sx, sy), s_end), s)
+        s_exit = fast_max(fast_min(fast_min(sx, sy), s_end), s)
 
         # A cell (level 0) always goes to the leaf, which gathers its corners itself: the
         # steps above the cells then gather one value, the node's bound.
@@ -353,7 +355,7 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
         z_high = dr.fma(d.z, dr.select(descending, s, s_exit), o.z)
         overlap &= z_high >= bottom - k.tolerance
         s_sink = dr.select(~descending & (z_now < bottom), (bottom - o.z) * inv.z, s_sink)
-        s_sink = dr.minimum(dr.maximum(s_sink, s), s_exit)
+        s_sink = fast_clip(s_sink, s, s_exit)
 
         found, t_leaf, u, v = dr.if_stmt(
             args=(s, s_exit, ix, iy), cond=overlap & at_leaf,
@@ -388,7 +390,7 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
         leave_x = sx <= sy
         # The ray ends inside this node only if it ends before its true exit: a ray that
         # leaves the box within the slack of a face still visits the neighbour.
-        ends = dr.minimum(face_x, face_y) >= s_end
+        ends = fast_min(face_x, face_y) >= s_end
         nx_ = ix + dr.select(leave_x, step_x, 0)
         ny_ = iy + dr.select(leave_x, 0, step_y)
         outside = (nx_ < 0) | (ny_ < 0) | (nx_ >= width_x) | (ny_ >= width_y)
