@@ -165,11 +165,13 @@ def clip_to_grid(o, d, inv, k, tmin, tmax):
 
 def box_interval(lo, hi, o, inv, t_min, t_max):
     """``[t_lo, t_hi]``: the part of ``[t_min, t_max]`` where the ray ``o + t d`` (``inv =
-    1 / d``) is inside the box ``[lo, hi]`` (empty where ``t_lo > t_hi``)."""
-    t_a, t_b = (lo - o) * inv, (hi - o) * inv
-    near, far = fast_min(t_a, t_b), fast_max(t_a, t_b)
-    t_lo = fast_max(fast_max(fast_max(near.x, near.y), near.z), t_min)
-    t_hi = fast_min(fast_min(fast_min(far.x, far.y), far.z), t_max)
+    1 / d``) is inside the box ``[lo, hi]`` (empty where ``t_lo > t_hi``); the box has as
+    many axes as ``lo`` (a rectangle is a slab in z)."""
+    t_lo, t_hi = t_min, t_max
+    for axis in range(len(lo)):
+        t_a, t_b = (lo[axis] - o[axis]) * inv[axis], (hi[axis] - o[axis]) * inv[axis]
+        t_lo = fast_max(fast_min(t_a, t_b), t_lo)
+        t_hi = fast_min(fast_max(t_a, t_b), t_hi)
     return t_lo, t_hi
 
 
@@ -201,8 +203,8 @@ def screen_cell(leaf, o, d, inv, ix, iy, corners, s_lo, s_hi, k):
     """False where the float32 ray ``o + s d`` surely misses cell ``(ix, iy)``'s surface.
 
     The double-precision leaf accepts roots within ``[s_lo, s_hi]`` and up to ``k.slack``
-    outside the cell. Here the ray's interval through the cell widened by twice the slack
-    (and through the box's z slab) is clipped to ``[s_lo, s_hi]``, and the leaf's gap
+    outside the cell. Here the ray's interval over the cell's rectangle widened by twice
+    the slack is clipped to ``[s_lo, s_hi]``, and the leaf's gap
     (the ray's height over the surface) is evaluated at both ends and at its one interior
     extremum: where all three lie above a margin, or all below minus the margin, the
     continuous gap has no root there. The margin covers float32 rounding of positions
@@ -213,8 +215,7 @@ def screen_cell(leaf, o, d, inv, ix, iy, corners, s_lo, s_hi, k):
     h00, h10, h01, h11 = corners
     p = mi.Vector3f(o.x - mi.Float(ix), o.y - mi.Float(iy), o.z)
     reach = 2 * k.slack
-    lo, hi = mi.Vector3f(-reach, -reach, k.z_lo), mi.Vector3f(1 + reach, 1 + reach, k.z_hi)
-    s_a, s_b = box_interval(lo, hi, p, inv, s_lo, s_hi)
+    s_a, s_b = box_interval((-reach, -reach), (1 + reach, 1 + reach), p, inv, s_lo, s_hi)
     s_c = leaf.gap_extremum(p, d, corners)
     s_c = dr.select(dr.isfinite(s_c), fast_clip(s_c, s_a, s_b), s_a)
     gaps = [leaf.gap(p, d, corners, s) for s in (s_a, s_b, s_c)]
