@@ -80,36 +80,21 @@ def _variables(pairs):
 
 def render_command(args):
     import drjit as dr
-    import mitsuba as mi
+    from .images import write_image
     from .loading import load_file
-    from .preview import write_png
     from .progress import render_in_passes
     start = time.perf_counter()
     scene = load_file(args.scene, **_variables(args.define))
     loaded = time.perf_counter() - start
     image, timings = render_in_passes(scene, args.spp, args.pass_spp)
-    output = Path(args.output)
-    output.parent.mkdir(parents=True, exist_ok=True)
-    array = np.array(image)
-    names = scene.integrator().aov_names()
-    if output.suffix.lower() == '.png':
-        write_png(output, array[..., :3])
-    else:
-        if names and array.shape[2] == len(names):
-            bitmap = mi.Bitmap(array, mi.Bitmap.PixelFormat.MultiChannel, names)
-        else:
-            bitmap = mi.Bitmap(array)
-        bitmap.write(str(output))
-        if not names:
-            write_png(output.with_suffix('.png'), array[..., :3])
+    written = write_image(args.output, np.array(image), scene.integrator().aov_names())
     dr.sync_thread()
     total = time.perf_counter() - start
     print(f"{args.scene}: loaded (with every mipmap) in {loaded:.2f} s, rendered "
           f"{args.spp} spp in {timings.passes} passes in {timings.render:.2f} s "
           f"(first pass, with kernel compilation: {timings.first_pass:.2f} s), "
           f"total {total:.2f} s")
-    print(f"wrote {output}" + ('' if names or output.suffix.lower() == '.png'
-                               else f" and {output.with_suffix('.png')}"))
+    print(f"wrote {' and '.join(map(str, written))}")
 
 
 def validate_command(args):

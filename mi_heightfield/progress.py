@@ -24,13 +24,14 @@ class RenderTimings:
 
 
 class ProgressBar:
-    """A ``report`` for :func:`render_in_passes`: a tqdm bar of ``total`` spp, shown from
-    its creation (so the first pass's compilation shows as elapsed time) until the last
-    sample. ``**options`` go to ``tqdm`` (e.g. ``file=``, ``disable=True``)."""
+    """A ``report`` for :func:`render_in_passes`: a tqdm bar of ``total`` spp (or passes,
+    frames: ``unit``), shown from its creation (so the first pass's compilation shows as
+    elapsed time) until the last one. ``**options`` go to ``tqdm`` (e.g. ``file=``,
+    ``disable=True``)."""
 
-    def __init__(self, total, **options):
-        self.bar = tqdm(total=total, unit='spp', bar_format='{l_bar}{bar}| {n_fmt}/{total_fmt} '
-                        'spp [{elapsed}<{remaining}, {rate_fmt}]', **options)
+    def __init__(self, total, unit='spp', **options):
+        self.bar = tqdm(total=total, unit=unit, bar_format='{l_bar}{bar}| {n_fmt}/{total_fmt} '
+                        f'{unit} [{{elapsed}}<{{remaining}}, {{rate_fmt}}]', **options)
 
     def __call__(self, done, total, elapsed):
         self.bar.update(done - self.bar.n)
@@ -38,27 +39,53 @@ class ProgressBar:
             self.bar.close()
 
 
+def pass_plan(spp, pass_spp):
+    """The passes of a render of ``spp`` samples per pixel: ``(seed, spp)`` pairs, seeds
+    0, 1, ... and ``pass_spp`` samples each (the last pass takes the rest)."""
+    if spp < 1 or pass_spp < 1:
+        raise ValueError(f"spp and pass_spp must be >= 1, got {spp} and {pass_spp}")
+    return [(seed, min(pass_spp, spp - start))
+            for seed, start in enumerate(range(0, spp, pass_spp))]
+
+
+class PassSum:
+    """The spp-weighted sum of passes, added in seed order.
+
+    Every way of rendering in passes (one process, a cluster, a resumed render) adds its
+    passes through this one expression, so that equal passes in equal order give the same
+    bits."""
+
+    def __init__(self, total=None, spp=0):
+        self.total, self.spp = total, spp
+
+    def add(self, image, spp):
+        """Add a pass of ``spp`` samples per pixel (its mean ``image``, a tensor)."""
+        weighted = image * spp
+        self.total = weighted if self.total is None else self.total + weighted
+        dr.eval(self.total)
+        dr.sync_thread()
+        self.spp += spp
+
+    def mean(self):
+        return self.total / self.spp
+
+
 def render_in_passes(scene, spp, pass_spp=16, report=None):
     """Render ``spp`` samples per pixel as passes of ``pass_spp``; their spp-weighted mean.
 
-    Each pass has its own seed, so the result has the noise of one ``spp`` render; the
-    kernel compiled for the first pass is reused by the others. ``report(done, spp,
-    elapsed seconds)`` is called after every pass; by default a :class:`ProgressBar`.
+    Each pass has its own seed (:func:`pass_plan`), so the result has the noise of one
+    ``spp`` render; the kernel compiled for the first pass is reused by the others.
+    ``report(done, spp, elapsed seconds)`` is called after every pass; by default a
+    :class:`ProgressBar`.
     """
-    if spp < 1 or pass_spp < 1:
-        raise ValueError(f"spp and pass_spp must be >= 1, got {spp} and {pass_spp}")
+    plan = pass_plan(spp, pass_spp)
     report = ProgressBar(spp) if report is None else report
-    total, done, seed = None, 0, 0
+    passes = PassSum()
     start = time.perf_counter()
     first = None
-    while done < spp:
-        count = min(pass_spp, spp - done)
-        image = mi.render(scene, spp=count, seed=seed) * count
-        total = image if total is None else total + image
-        dr.eval(total)
-        dr.sync_thread()
-        done, seed = done + count, seed + 1
+    for seed, count in plan:
+        passes.add(mi.render(scene, spp=count, seed=seed), count)
         first = first if first is not None else time.perf_counter() - start
-        report(done, spp, time.perf_counter() - start)
-    return total / spp, RenderTimings(passes=seed, first_pass=first,
-                                      render=time.perf_counter() - start)
+        report(passes.spp, spp, time.perf_counter() - start)
+    return passes.mean(), RenderTimings(passes=len(plan), first_pass=first,
+                                        render=time.perf_counter() - start)

@@ -1,0 +1,36 @@
+"""Writing rendered images: EXR (every channel, AOVs by name) or PNG (sRGB, 8 bits)."""
+
+from pathlib import Path
+
+import numpy as np
+import mitsuba as mi
+
+from .files import atomic_path
+from .preview import write_png
+
+
+def write_image(output, array, channels=(), preview=True):
+    """Write ``array`` (height, width, channels), rendered by an integrator whose AOV
+    channel names are ``channels`` (empty for plain RGB), to ``output`` atomically.
+
+    ``.png``: its first three channels. Otherwise (``.exr``): every channel, named after the
+    AOVs if there are as many names as channels; an RGB image also gets a ``.png`` beside it
+    if ``preview``. Returns the paths written.
+    """
+    output = Path(output)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    array = np.ascontiguousarray(array, dtype=np.float32)
+    with atomic_path(output) as temporary:
+        if output.suffix.lower() == '.png':
+            write_png(temporary, array[..., :3])
+            return [output]
+        if channels and array.shape[2] == len(channels):
+            bitmap = mi.Bitmap(array, mi.Bitmap.PixelFormat.MultiChannel, list(channels))
+        else:
+            bitmap = mi.Bitmap(array)
+        bitmap.write(str(temporary))
+    if channels or not preview:
+        return [output]
+    with atomic_path(output.with_suffix('.png')) as temporary:
+        write_png(temporary, array[..., :3])
+    return [output, output.with_suffix('.png')]
