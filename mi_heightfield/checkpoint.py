@@ -1,0 +1,123 @@
+"""The state of a render in passes that arrive in any order, saved so it can be resumed.
+
+A cluster finishes passes out of order, and may finish one twice (Dask reruns the tasks of
+a worker that died, and a rerun can race its original). :class:`PassCollector` adds each
+seed once, in seed order, through :class:`~mi_heightfield.progress.PassSum`, so the sum
+has the bits of the one-process render; passes that arrive before their turn wait in
+memory. :func:`save` writes all of it (the ordered sum, the waiting passes, the channel
+names) atomically to one ``.npz`` file, so an interrupted render loses only the passes in
+flight; :func:`load` restores it, refusing a checkpoint of another render.
+"""
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import mitsuba as mi
+
+from .files import atomic_path
+from .progress import PassSum, pass_plan
+
+
+@dataclass(frozen=True)
+class RenderArguments:
+    """What a render's passes depend on: a checkpoint resumes only the same render."""
+    scene: str
+    defines: tuple
+    spp: int
+    pass_spp: int
+
+    def plan(self):
+        return pass_plan(self.spp, self.pass_spp)
+
+    def describe(self):
+        defines = ''.join(f' -D {name}={value}' for name, value in self.defines)
+        return f"{self.scene}{defines} --spp {self.spp} --pass-spp {self.pass_spp}"
+
+
+class PassCollector:
+    """The finished passes of the render ``arguments`` (see the module docstring)."""
+
+    def __init__(self, arguments, channels=()):
+        self.arguments, self.channels = arguments, tuple(channels)
+        self.spp_of = dict(arguments.plan())
+        self.sum = PassSum()
+        self.summed = 0    # seeds 0 .. summed - 1 are in the sum
+        self.waiting = {}  # seed -> its image (NumPy), arrived before its turn
+
+    def add(self, seed, image, channels=()):
+        """Add the pass ``seed`` (its mean image); False if it was already added."""
+        if seed < self.summed or seed in self.waiting:
+            return False
+        if seed not in self.spp_of:
+            raise ValueError(f"seed {seed} is not a pass of {self.arguments.describe()}")
+        self.channels = tuple(channels) or self.channels
+        self.waiting[seed] = np.asarray(image, dtype=np.float32)
+        while self.summed in self.waiting:
+            self.sum.add(mi.TensorXf(self.waiting.pop(self.summed)), self.spp_of[self.summed])
+            self.summed += 1
+        return True
+
+    @property
+    def seeds(self):
+        """The seeds added, in order."""
+        return list(range(self.summed)) + sorted(self.waiting)
+
+    @property
+    def spp(self):
+        """Samples per pixel added."""
+        return sum(self.spp_of[seed] for seed in self.seeds)
+
+    def missing(self):
+        """The ``(seed, spp)`` passes still to render."""
+        done = set(self.seeds)
+        return [(seed, spp) for seed, spp in self.arguments.plan() if seed not in done]
+
+    @property
+    def complete(self):
+        return self.summed == len(self.spp_of)
+
+    def mean(self):
+        """The image: the spp-weighted mean of every pass (once :attr:`complete`)."""
+        return self.sum.mean()
+
+
+def checkpoint_path(output):
+    """Where the checkpoint of a render into ``output`` is kept: beside it."""
+    output = Path(output)
+    return output.with_name(output.name + '.checkpoint.npz')
+
+
+def save(collector, path):
+    """Write ``collector``'s state to ``path`` atomically."""
+    arrays = {'waiting_seeds': np.array(sorted(collector.waiting), dtype=np.int64)}
+    if collector.sum.total is not None:
+        arrays['total'] = np.array(collector.sum.total)
+    for seed, image in collector.waiting.items():
+        arrays[f'waiting_{seed}'] = image
+    header = {'arguments': asdict(collector.arguments), 'summed': collector.summed,
+              'summed_spp': collector.sum.spp, 'channels': list(collector.channels)}
+    with atomic_path(path) as temporary:
+        np.savez(temporary, header=np.array(json.dumps(header)), **arrays)
+
+
+def load(path, arguments):
+    """The :class:`PassCollector` saved at ``path``, which must be of the render
+    ``arguments`` (else ``ValueError`` saying whose it is)."""
+    with np.load(path) as saved:
+        header = json.loads(str(saved['header']))
+        stored = header['arguments']
+        stored = RenderArguments(stored['scene'], tuple(map(tuple, stored['defines'])),
+                                 stored['spp'], stored['pass_spp'])
+        if stored != arguments:
+            raise ValueError(f"the checkpoint {path} is of another render "
+                             f"({stored.describe()}, not {arguments.describe()}); remove it "
+                             f"or render with its arguments")
+        collector = PassCollector(arguments, header['channels'])
+        if 'total' in saved:
+            collector.sum = PassSum(mi.TensorXf(saved['total']), header['summed_spp'])
+        collector.summed = header['summed']
+        collector.waiting = {int(seed): saved[f'waiting_{seed}']
+                             for seed in saved['waiting_seeds']}
+    return collector

@@ -1,0 +1,169 @@
+"""Rendering on a Dask cluster: the passes of one image, or the frames of a sequence
+(:func:`mi_heightfield.frames.render_frames`), spread over the cluster's workers.
+
+Dask schedules, reruns the tasks of workers that die and carries the results; this module
+adds what rendering needs on top. :func:`connect` opens a client of a new local cluster or
+of a running one. :func:`map_unordered` runs tasks and yields their results as they
+finish, without ever waiting for a cluster that has lost its workers, and stops at the
+first task that fails with that task's own error. :func:`render` renders an image in
+passes, each ``(seed, spp)`` pass one task, on workers that load the scene from its file
+(:mod:`mi_heightfield.worker`); the client adds the passes in seed order and saves a
+checkpoint after each (:mod:`mi_heightfield.checkpoint`), so the image has the bits of the
+one-process ``render_in_passes`` and an interrupted render can be resumed.
+
+Only this module imports ``distributed`` (the optional extra ``distributed``); rendering
+in one process never imports it.
+"""
+
+import logging
+import os
+import time
+import uuid
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+import distributed
+
+from . import checkpoint, worker
+from .loading import existing_scene_file
+from .progress import ProgressBar
+
+POLL_SECONDS = 1.0        # how often a wait checks that the cluster still has workers
+WORKERLESS_SECONDS = 60   # a cluster without workers for this long ends the wait
+
+
+class DrJitThreads(distributed.WorkerPlugin):
+    """Each worker's Dr.Jit thread pool: ``count`` threads, so that the processes of a
+    local cluster share the machine's cores instead of each starting one per core."""
+
+    def __init__(self, count):
+        self.count = count
+
+    def setup(self, worker):
+        import drjit as dr
+        dr.set_thread_count(self.count)
+
+
+@contextmanager
+def connect(workers=None, scheduler=None, connect_timeout=10.0):
+    """A Dask client, closed when the block ends: of a new local cluster of ``workers``
+    processes (one task at a time each, the machine's cores shared between their Dr.Jit
+    thread pools; shut down at the end), or of the running cluster whose scheduler is at
+    ``scheduler`` (e.g. ``tcp://10.0.0.1:8786``), which must answer and have a worker
+    within ``connect_timeout`` seconds. Errors name the argument at fault as the command
+    line spells it."""
+    if (workers is None) == (scheduler is None):
+        raise ValueError("give one of --workers and --scheduler")
+    if scheduler is None:
+        if workers < 1:
+            raise ValueError(f"--workers must be at least 1, got {workers}")
+        with distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                      dashboard_address=None,
+                                      silence_logs=logging.ERROR) as cluster, \
+                distributed.Client(cluster) as client:
+            client.register_plugin(DrJitThreads(max(1, (os.cpu_count() or 1) // workers)))
+            yield client
+        return
+    try:
+        client = distributed.Client(scheduler, timeout=connect_timeout)
+    except (OSError, TimeoutError, ValueError) as error:
+        raise ConnectionError(f"--scheduler {scheduler}: no Dask scheduler answered within "
+                              f"{connect_timeout:g} s (--connect-timeout): {error}") from None
+    with client:
+        try:
+            client.wait_for_workers(1, timeout=connect_timeout)
+        except TimeoutError:
+            raise ConnectionError(f"--scheduler {scheduler}: the cluster has no workers "
+                                  f"(start them with 'dask worker {scheduler}')") from None
+        yield client
+
+
+def map_unordered(client, function, tasks):
+    """Run ``function(*args)`` on the cluster for each ``(key, args)`` of ``tasks`` and
+    yield ``(key, result)`` as each finishes (earlier tasks first in the queue).
+
+    A task that raises stops the iteration with its exception, as raised on the worker.
+    A cluster left without workers for :data:`WORKERLESS_SECONDS` stops it with
+    ``RuntimeError``. However the iteration ends, the tasks still running are cancelled.
+    """
+    token = uuid.uuid4().hex[:8]
+    futures = {client.submit(function, *args, key=f'{function.__name__}-{key}-{token}',
+                             priority=-index, pure=False): key
+               for index, (key, args) in enumerate(tasks)}
+    pending, workerless_since = set(futures), None
+    try:
+        while pending:
+            try:
+                done, pending = distributed.wait(pending, timeout=POLL_SECONDS,
+                                                 return_when='FIRST_COMPLETED')
+            except TimeoutError:
+                done = set()
+            for future in done:
+                yield futures[future], _result(future)
+            if client.nthreads():
+                workerless_since = None
+            elif workerless_since is None:
+                workerless_since = time.monotonic()
+            elif time.monotonic() - workerless_since > WORKERLESS_SECONDS:
+                raise RuntimeError(f"the Dask cluster has had no workers for "
+                                   f"{WORKERLESS_SECONDS} s; {len(pending)} tasks not done")
+    finally:
+        client.cancel(list(pending))
+
+
+def _result(future):
+    """The result of the finished ``future``, its task's exception raised here, or a
+    ``RuntimeError`` if Dask gave up on it (cancelled, e.g. the scheduler was lost)."""
+    if future.status == 'error':
+        raise future.exception()
+    if future.status != 'finished':
+        raise RuntimeError(f"task {future.key} was {future.status} by the Dask cluster")
+    return future.result()
+
+
+@dataclass
+class ClusterRender:
+    """The image of :func:`render` and where it came from."""
+    image: object        # mi.TensorXf (height, width, channels)
+    channels: tuple      # the integrator's AOV channel names (empty for plain RGB)
+    rendered: dict       # seed -> the id of the worker process that rendered it, this run
+    resumed: list        # seeds taken from the checkpoint
+    seconds: float
+
+
+def render(client, scene, spp, pass_spp=16, defines=(), checkpoint_file=None, resume=False,
+           report=None):
+    """Render the scene file ``scene`` (``defines``: its ``<default>`` values as
+    ``(name, value)`` pairs or a dict) with ``spp`` samples per pixel in passes of
+    ``pass_spp`` on the Dask cluster of ``client``; the image equals the one
+    :func:`~mi_heightfield.progress.render_in_passes` renders in one process (bit for
+    bit where that is itself deterministic, e.g. with a ``box`` film filter).
+
+    The scene file must be readable at the same path on every worker. With
+    ``checkpoint_file``, the state is saved there after every pass; ``resume`` continues
+    from it if it exists (it is kept: remove it once the image is safe).
+    ``report(passes done, passes, elapsed seconds)`` is called after every pass; by
+    default a :class:`~mi_heightfield.progress.ProgressBar` of passes.
+    """
+    defines = tuple(sorted(dict(defines).items()))
+    arguments = checkpoint.RenderArguments(str(existing_scene_file(scene).resolve()),
+                                           defines, spp, pass_spp)
+    if resume and checkpoint_file and Path(checkpoint_file).exists():
+        collector = checkpoint.load(checkpoint_file, arguments)
+    else:
+        collector = checkpoint.PassCollector(arguments)
+    total = len(arguments.plan())
+    report = ProgressBar(total, unit='pass') if report is None else report
+    resumed, rendered, start = collector.seeds, {}, time.perf_counter()
+    report(len(resumed), total, 0.0)
+    tasks = [(seed, (arguments.scene, defines, seed, count))
+             for seed, count in collector.missing()]
+    for seed, (image, channels, pid) in map_unordered(client, worker.render_pass, tasks):
+        if collector.add(seed, image, channels):
+            rendered[seed] = pid
+            if checkpoint_file:
+                checkpoint.save(collector, checkpoint_file)
+        report(len(collector.seeds), total, time.perf_counter() - start)
+    return ClusterRender(collector.mean(), collector.channels, rendered, resumed,
+                         time.perf_counter() - start)

@@ -1,0 +1,81 @@
+"""What each process of a render does with its share of the work: passes and frames.
+
+The functions here run on Dask workers (:mod:`mi_heightfield.distributed`) and, for frame
+sequences, in the one process that renders them without a cluster. A scene is loaded from
+its file by the process that renders it, once: the client ships a file name and ``-D``
+values, never the scene. Loaded scenes are kept in this module, one per (file, values,
+purpose), for the life of the process, so the kernels compiled by a process's first pass
+or frame are reused by every later one. A frame sequence changes its scene's heights, so it
+keeps a scene of its own, apart from the one that renders passes of the unchanged file.
+"""
+
+import os
+from pathlib import Path
+
+import numpy as np
+import mitsuba as mi
+
+from .heightmap import as_height_grid, load_height_file
+from .loading import load_file
+from .progress import render_in_passes
+from .scene import height_fields
+from .shape import tensor
+
+_SCENES = {}   # (path, defines, purpose) -> scene
+LOADS = []     # the keys loaded by this process, in order (one each: see the tests)
+
+
+def scene(path, defines, purpose='passes'):
+    """The scene of file ``path`` with ``<default>`` values ``defines`` (a tuple of
+    ``(name, value)`` pairs), loaded by this process on first use."""
+    key = (str(path), tuple(defines), purpose)
+    if key not in _SCENES:
+        _SCENES[key] = load_file(path, **dict(defines))
+        LOADS.append(key)
+    return _SCENES[key]
+
+
+def channel_names(loaded):
+    """The AOV channel names of ``loaded``'s integrator (empty for plain RGB)."""
+    return tuple(loaded.integrator().aov_names())
+
+
+def render_pass(path, defines, seed, spp):
+    """One pass: the mean of ``spp`` samples per pixel with ``seed``, as a float32 array,
+    with the scene's channel names and this process's id (which worker rendered it)."""
+    loaded = scene(path, defines)
+    image = mi.render(loaded, spp=spp, seed=seed)
+    return np.array(image), channel_names(loaded), os.getpid()
+
+
+def field_key(loaded, field):
+    """The ``mi.traverse`` key of the heights of the height field with id ``field`` (None:
+    the scene's only height field), or ``ValueError`` listing the fields."""
+    ids = [shape.id() for shape in height_fields(loaded)]
+    if field is None and len(ids) == 1:
+        return f'{ids[0]}.data'
+    if field in ids:
+        return f'{field}.data'
+    wanted = 'has several' if field is None else f"has no height field with id '{field}'"
+    raise ValueError(f"the scene {wanted}: choose one by id ({', '.join(ids) or 'none'})")
+
+
+def frame_heights(heights, frame):
+    """The height grid of ``frame``: ``heights`` is a height map file or a callable from
+    the frame number to an array (validated as a file's samples are)."""
+    if callable(heights):
+        return as_height_grid(heights(frame), source=f'heights({frame})')
+    return load_height_file(Path(heights))
+
+
+def render_frame(path, defines, field, frame, heights, spp, pass_spp):
+    """Frame ``frame`` of a sequence: the scene's field ``field`` given the heights of
+    :func:`frame_heights` through ``mi.traverse`` (the mipmap rebuilt in place, no kernel
+    compiled), rendered in passes as ``mi-heightfield render`` does. Returns the image
+    and the channel names."""
+    loaded = scene(path, defines, purpose='frames')
+    params = mi.traverse(loaded)
+    params[field_key(loaded, field)] = tensor(frame_heights(heights, frame))
+    params.update()
+    image, _ = render_in_passes(loaded, spp, pass_spp, report=lambda *progress: None)
+    return np.array(image), channel_names(loaded)
