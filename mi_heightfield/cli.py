@@ -1,9 +1,11 @@
-"""Command line: ``mi-heightfield render`` (scene files), ``validate`` (a scene's height fields
-against their meshes) and ``trace`` (a quick preview)."""
+"""Command line: ``mi-heightfield render`` (scene files, in this process or on a Dask
+cluster), ``frames`` (frame sequences of a dynamic field), ``validate`` (a scene's height
+fields against their meshes) and ``trace`` (a quick preview)."""
 
 import argparse
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -79,6 +81,11 @@ def _variables(pairs):
 
 
 def render_command(args):
+    if args.workers is not None or args.scheduler is not None:
+        return cluster_render_command(args)
+    if args.resume:
+        raise ValueError("--resume continues a render on a Dask cluster (--workers or "
+                         "--scheduler), the only renders that keep a checkpoint")
     import drjit as dr
     from .images import write_image
     from .loading import load_file
@@ -95,6 +102,68 @@ def render_command(args):
           f"(first pass, with kernel compilation: {timings.first_pass:.2f} s), "
           f"total {total:.2f} s")
     print(f"wrote {' and '.join(map(str, written))}")
+
+
+@contextmanager
+def _cluster(args):
+    """The Dask client of ``--workers`` or ``--scheduler`` (None without either: this
+    process renders, and ``distributed`` is not imported)."""
+    if args.workers is None and args.scheduler is None:
+        yield None
+        return
+    from .distributed import connect
+    with connect(args.workers, args.scheduler, args.connect_timeout) as client:
+        yield client
+
+
+def cluster_render_command(args):
+    """``render`` with ``--workers`` or ``--scheduler``: the passes on a Dask cluster, a
+    checkpoint beside the output until the image is written."""
+    from .checkpoint import checkpoint_path
+    from .distributed import render
+    from .images import write_image
+    from .loading import existing_scene_file
+    from .progress import pass_plan
+    existing_scene_file(args.scene)
+    pass_plan(args.spp, args.pass_spp)  # bad counts fail before a cluster starts
+    saved = checkpoint_path(args.output)
+    start = time.perf_counter()
+    try:
+        with _cluster(args) as client:
+            workers = len(client.nthreads())
+            result = render(client, args.scene, args.spp, args.pass_spp,
+                            _variables(args.define), saved, args.resume)
+    except KeyboardInterrupt:
+        print(f"mi-heightfield: interrupted; the passes done are kept in {saved}: add "
+              f"--resume to continue", file=sys.stderr)
+        return 130
+    written = write_image(args.output, np.array(result.image), result.channels)
+    saved.unlink(missing_ok=True)
+    resumed = f", {len(result.resumed)} resumed from {saved}" if result.resumed else ''
+    print(f"{args.scene}: rendered {args.spp} spp in {len(result.rendered)} passes on "
+          f"{workers} Dask workers in {result.seconds:.2f} s{resumed}, total "
+          f"{time.perf_counter() - start:.2f} s (with the cluster's start-up)")
+    print(f"wrote {' and '.join(map(str, written))}")
+
+
+def frames_command(args):
+    from .frames import height_files, render_frames
+    from .loading import existing_scene_file
+    existing_scene_file(args.scene)
+    heights = height_files(args.heights)
+    start = time.perf_counter()
+    try:
+        with _cluster(args) as client:
+            paths = render_frames(args.scene, heights, args.output, spp=args.spp,
+                                  pass_spp=args.pass_spp, field=args.field,
+                                  defines=_variables(args.define), client=client,
+                                  resume=args.resume)
+    except KeyboardInterrupt:
+        print("mi-heightfield: interrupted; the frame files written are complete: add "
+              "--resume to render only the others", file=sys.stderr)
+        return 130
+    print(f"{args.scene}: {len(paths)} frames of {args.spp} spp in "
+          f"{time.perf_counter() - start:.2f} s: {paths[0]} .. {paths[-1]}")
 
 
 def validate_command(args):
@@ -114,6 +183,34 @@ def _scene_arguments(parser):
     parser.add_argument('scene', help='scene XML file')
     parser.add_argument('-D', '--define', action='append', default=[], metavar='NAME=VALUE',
                         help="set a scene <default> value, e.g. -D resx=320")
+
+
+def _sample_arguments(parser, spp):
+    parser.add_argument('--spp', type=int, default=spp,
+                        help=f'samples per pixel (default {spp})')
+    parser.add_argument('--pass-spp', type=int, default=16,
+                        help='samples per pixel in each pass (default 16)')
+
+
+def _worker_count(text):
+    count = int(text)
+    if count < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {count}")
+    return count
+
+
+def _cluster_arguments(parser, resume):
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument('--workers', type=_worker_count, metavar='N',
+                       help='render on a new local Dask cluster of N worker processes')
+    where.add_argument('--scheduler', metavar='ADDRESS',
+                       help='render on the running Dask cluster of this scheduler, e.g. '
+                            'tcp://10.0.0.1:8786 (every worker must see the scene files at '
+                            'the same paths)')
+    parser.add_argument('--connect-timeout', type=float, default=10.0, metavar='SECONDS',
+                        help='how long to wait for the scheduler and a first worker '
+                             '(default 10)')
+    parser.add_argument('--resume', action='store_true', help=resume)
 
 
 def main(argv=None):
@@ -142,9 +239,23 @@ def main(argv=None):
     _scene_arguments(render)
     render.add_argument('-o', '--output', default='render.exr',
                         help='output image: .exr (also writes a .png beside it) or .png')
-    render.add_argument('--spp', type=int, default=64, help='samples per pixel (default 64)')
-    render.add_argument('--pass-spp', type=int, default=16,
-                        help='samples per pixel in each pass (default 16)')
+    _sample_arguments(render, spp=64)
+    _cluster_arguments(render, resume='continue from the checkpoint that a cluster render '
+                                      'keeps beside the output (OUTPUT.checkpoint.npz)')
+    frames = commands.add_parser('frames', help='render a frame sequence of a dynamic field: '
+                                                'one height map file per frame')
+    _scene_arguments(frames)
+    frames.add_argument('--heights', required=True, metavar='PATTERN',
+                        help="height map files, one per frame in sorted order, e.g. "
+                             "'maps/*.exr' (quoted: the pattern is expanded here)")
+    frames.add_argument('--field', metavar='ID',
+                        help="id of the height field to animate (not needed if the scene "
+                             "has only one)")
+    frames.add_argument('-o', '--output', default='frames/frame_{:04d}.exr',
+                        help="output files, a pattern with a field for the frame number "
+                             "(default frames/frame_{:04d}.exr; .png for PNG)")
+    _sample_arguments(frames, spp=16)
+    _cluster_arguments(frames, resume='skip the frames whose file exists')
     validate = commands.add_parser(
         'validate', help="check a scene's height fields against their tessellated meshes "
                          "rendered by Mitsuba (exit code 0: PASS, 1: FAIL or an error)")
@@ -164,7 +275,8 @@ def main(argv=None):
                                "true ones, to see what the check detects (default 0)")
     validate.add_argument('--report', metavar='FILE.md', help='also write the report there')
     args = parser.parse_args(argv)
-    commands = {'trace': trace_command, 'render': render_command, 'validate': validate_command}
+    commands = {'trace': trace_command, 'render': render_command, 'frames': frames_command,
+                'validate': validate_command}
     try:
         return commands[args.command](args) or 0
     except Exception as error:  # Mitsuba reports scene errors as plain Exceptions

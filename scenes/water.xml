@@ -53,8 +53,8 @@
         <float name="sky_scale" value="6"/>
     </emitter>
 
-    <!-- Water surface. -->
-    <shape type="heightfield">
+    <!-- Water surface (id: mi.traverse keys water.data, ...; mi-heightfield frames --field). -->
+    <shape type="heightfield" id="water">
         <string name="filename" value="waves.exr"/>
         <float name="scale" value="1"/>
         <transform name="to_world">
@@ -67,7 +67,7 @@
     </shape>
 
     <!-- Sea floor, below the lowest wave trough everywhere. -->
-    <shape type="heightfield">
+    <shape type="heightfield" id="seafloor">
         <string name="filename" value="seafloor.exr"/>
         <float name="scale" value="1"/>
         <transform name="to_world">
