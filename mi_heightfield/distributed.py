@@ -59,7 +59,7 @@ def connect(workers=None, scheduler=None, connect_timeout=10.0):
         if workers < 1:
             raise ValueError(f"--workers must be at least 1, got {workers}")
         with distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                      dashboard_address=None,
+                                      scheduler_kwargs={'dashboard': False},
                                       silence_logs=logging.ERROR) as cluster, \
                 distributed.Client(cluster) as client:
             client.register_plugin(DrJitThreads(max(1, (os.cpu_count() or 1) // workers)))
@@ -100,7 +100,10 @@ def map_unordered(client, function, tasks):
             except TimeoutError:
                 done = set()
             for future in done:
-                yield futures[future], _result(future)
+                if future.status == 'lost':  # its worker died after finishing it: Dask
+                    pending.add(future)      # computes it again
+                else:
+                    yield futures[future], _result(future)
             if client.nthreads():
                 workerless_since = None
             elif workerless_since is None:

@@ -1,0 +1,248 @@
+"""Rendering on a Dask cluster: the same bits as one process, no lost or doubled passes,
+resumable renders, frame sequences, and clear errors (one local cluster of 2 workers)."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import mitsuba as mi
+from mi_heightfield import cli, worker
+from mi_heightfield.frames import frame_path, render_frames
+from mi_heightfield.checkpoint import PassCollector, RenderArguments, checkpoint_path, load, save
+from mi_heightfield.loading import load_file
+from mi_heightfield.progress import render_in_passes
+from mi_heightfield.terrain import fbm
+
+distributed = pytest.importorskip('mi_heightfield.distributed')
+
+SCENE = """<scene version="3.0.0">
+    <default name="resx" value="40"/>
+    <integrator type="hf_path"><integer name="max_depth" value="4"/></integrator>
+    <sensor type="perspective">
+        <transform name="to_world"><lookat origin="1.6,-1.9,1.2" target="0,0,0" up="0,0,1"/></transform>
+        <film type="hdrfilm"><integer name="width" value="$resx"/><integer name="height" value="30"/>
+            <rfilter type="{rfilter}"/></film>
+        <sampler type="independent"/>
+    </sensor>
+    <emitter type="directional"><vector name="direction" value="-0.5,0.6,-0.6"/></emitter>
+    <emitter type="constant"><rgb name="radiance" value="0.2"/></emitter>
+    <shape type="heightfield" id="terrain">
+        <string name="filename" value="{heights}"/>
+        <float name="scale" value="0.5"/>
+        <bsdf type="diffuse"/>
+    </shape>
+</scene>"""
+
+
+def quiet(*progress):
+    """A ``report`` that shows nothing."""
+
+
+@pytest.fixture(scope='module')
+def scenes(tmp_path_factory):
+    """Scene files: ``box`` and ``gaussian`` films, and ``broken`` (its heights missing)."""
+    folder = tmp_path_factory.mktemp('scenes')
+    mi.Bitmap(fbm(33, 41, seed=1)).write(str(folder / 'terrain.exr'))
+    files = {}
+    for name, rfilter, heights in [('box', 'box', 'terrain.exr'),
+                                   ('gaussian', 'gaussian', 'terrain.exr'),
+                                   ('broken', 'box', 'missing_heights.exr')]:
+        files[name] = folder / f'{name}.xml'
+        files[name].write_text(SCENE.format(rfilter=rfilter, heights=heights))
+    return files
+
+
+@pytest.fixture(scope='module')
+def client():
+    with distributed.connect(workers=2) as client:
+        yield client
+
+
+def one_process(scene, spp, pass_spp, **defines):
+    image, _ = render_in_passes(load_file(scene, **defines), spp, pass_spp, report=quiet)
+    return np.array(image)
+
+
+def test_cluster_render_has_the_bits_of_one_process(client, scenes):
+    result = distributed.render(client, scenes['box'], 30, 4, report=quiet)
+    assert np.array_equal(np.array(result.image), one_process(scenes['box'], 30, 4))
+    assert sorted(result.rendered) == list(range(8)) and result.resumed == []
+    assert len(set(result.rendered.values())) == 2  # both workers rendered passes
+    for loads in client.run(lambda: worker.LOADS).values():
+        assert len(loads) == len(set(loads)) == 1  # each worker loaded the scene once
+
+
+def test_gaussian_film_agrees_to_float_rounding(client, scenes):
+    """The gaussian filter's scatter-adds make two processes differ by float rounding (here
+    up to 2.5e-7 relative)."""
+    result = distributed.render(client, scenes['gaussian'], 16, 4, {'resx': '32'}, report=quiet)
+    reference = one_process(scenes['gaussian'], 16, 4, resx='32')
+    assert reference.shape == (30, 32, 3) and reference.mean() > 0.05
+    np.testing.assert_allclose(np.array(result.image), reference, rtol=1e-6, atol=1e-7)
+
+
+def test_killed_worker_loses_no_pass_and_doubles_none(client, scenes):
+    """A worker process killed while it renders: its passes are rerun elsewhere with their
+    seeds, and the image keeps its bits."""
+    pids = client.run(os.getpid)
+    killed, lost = [], []
+
+    def kill_a_busy_worker(done, total, elapsed):
+        if done and not killed:
+            address, keys = next((address, keys) for address, keys in
+                                 client.processing().items() if keys)
+            os.kill(pids[address], signal.SIGKILL)
+            killed.append(pids[address])
+            lost.extend(int(key.split('-')[1]) for key in keys)
+
+    result = distributed.render(client, scenes['box'], 96, 8, {'resx': '160'},
+                                report=kill_a_busy_worker)
+    assert np.array_equal(np.array(result.image), one_process(scenes['box'], 96, 8, resx='160'))
+    assert sorted(result.rendered) == list(range(12))  # each seed once
+    assert lost and all(result.rendered[seed] != killed[0] for seed in lost)
+    assert killed[0] not in client.run(os.getpid).values()
+    client.wait_for_workers(2, timeout=60)  # the nanny restarts the worker
+
+
+class Interrupted(Exception):
+    """Stands for whatever stops a render: a crash, Ctrl-C, the machine going down."""
+
+
+def test_interrupted_render_resumes_to_the_same_bits(client, scenes, tmp_path):
+    saved = checkpoint_path(tmp_path / 'out.exr')
+
+    def interrupt_after_three(done, total, elapsed):
+        if done >= 3:
+            raise Interrupted
+
+    with pytest.raises(Interrupted):
+        distributed.render(client, scenes['box'], 40, 4, checkpoint_file=saved,
+                           report=interrupt_after_three)
+    arguments = RenderArguments(str(scenes['box'].resolve()), (), 40, 4)
+    kept = load(saved, arguments).seeds
+    assert len(kept) >= 3
+    with pytest.raises(ValueError, match='is of another render'):
+        distributed.render(client, scenes['box'], 48, 4, checkpoint_file=saved, resume=True)
+    result = distributed.render(client, scenes['box'], 40, 4, checkpoint_file=saved,
+                                resume=True, report=quiet)
+    assert result.resumed == kept and sorted(result.rendered) == sorted(set(range(10)) - set(kept))
+    assert np.array_equal(np.array(result.image), one_process(scenes['box'], 40, 4))
+
+
+def test_passes_add_in_seed_order_whatever_order_they_arrive_in(scenes, tmp_path):
+    arguments = RenderArguments(str(scenes['box']), (), 10, 3)  # passes of 3, 3, 3, 1 spp
+    rng = np.random.default_rng(3)
+    images = {seed: rng.random((2, 3, 3), dtype=np.float32) for seed in range(4)}
+    in_order, shuffled = PassCollector(arguments), PassCollector(arguments)
+    for seed in range(4):
+        in_order.add(seed, images[seed])
+    assert shuffled.add(2, images[2]) and shuffled.add(3, images[3])
+    assert not shuffled.add(3, images[3])  # a rerun's duplicate
+    save(shuffled, tmp_path / 'state.npz')
+    restored = load(tmp_path / 'state.npz', arguments)
+    assert restored.seeds == [2, 3] and restored.spp == 4 and restored.missing() == [(0, 3), (1, 3)]
+    for seed in (1, 0):
+        restored.add(seed, images[seed])
+    assert restored.complete and not restored.add(0, images[0])
+    assert np.array_equal(np.array(restored.mean()), np.array(in_order.mean()))
+    expected = sum(images[seed] * spp for seed, spp in arguments.plan()) / 10
+    np.testing.assert_allclose(np.array(in_order.mean()), expected, rtol=1e-6)
+
+
+def test_a_scene_that_fails_on_a_worker_stops_the_render_with_its_error(client, scenes):
+    with pytest.raises(Exception, match='missing_heights.exr'):
+        distributed.render(client, scenes['broken'], 64, 4, report=quiet)
+
+
+def waves(frame):
+    """The heights of an animation's frame (module level: Dask pickles it by reference)."""
+    return fbm(33, 41, seed=10 + frame, amplitude=0.3)
+
+
+def test_frames_on_the_cluster_are_the_frames_of_one_process(client, scenes, tmp_path):
+    frames = {}
+    for where, cluster in [('local', None), ('cluster', client)]:
+        frames[where] = render_frames(scenes['box'], waves, str(tmp_path / where / 'f{:02d}.exr'),
+                                      frames=4, spp=4, pass_spp=2, client=cluster, report=quiet)
+        assert [path.name for path in frames[where]] == [f'f{i:02d}.exr' for i in range(4)]
+    local, cluster = ([np.array(mi.Bitmap(str(path))) for path in frames[where]]
+                      for where in ('local', 'cluster'))
+    for one, other in zip(local, cluster):
+        assert np.array_equal(one, other)
+    assert np.abs(local[0] - local[1]).mean() > 1e-3  # the field moved
+
+
+def test_frames_command_renders_height_files_and_resumes(scenes, tmp_path, capsys):
+    for frame in range(3):
+        mi.Bitmap(waves(frame)).write(str(tmp_path / f'heights_{frame}.exr'))
+    output = str(tmp_path / 'out' / 'frame_{:03d}.png')
+    arguments = ['frames', str(scenes['box']), '--heights', str(tmp_path / 'heights_*.exr'),
+                 '-o', output, '--spp', '2']
+    assert cli.main(arguments) == 0
+    assert 'frame_000.png .. ' in capsys.readouterr().out
+    first = [frame_path(output, frame) for frame in range(3)]
+    assert all(path.exists() for path in first)
+    first[1].unlink()
+    stamps = [first[0].stat().st_mtime_ns, first[2].stat().st_mtime_ns]
+    assert cli.main(arguments + ['--resume']) == 0
+    assert first[1].exists() and [first[0].stat().st_mtime_ns, first[2].stat().st_mtime_ns] == stamps
+    assert cli.main(arguments[:-2] + ['--heights', str(tmp_path / 'none_*.exr')]) == 1
+    assert "--heights" in capsys.readouterr().err
+
+
+def test_frame_field_is_chosen_by_id(scenes):
+    two_fields = load_file(scenes['box'])
+    assert worker.field_key(two_fields, None) == 'terrain.data'
+    with pytest.raises(ValueError, match="no height field with id 'sea'.*terrain"):
+        worker.field_key(two_fields, 'sea')
+    with pytest.raises(ValueError, match='-o out.exr: every frame'):
+        frame_path('out.exr', 0)
+
+
+def test_render_command_on_local_workers_writes_the_one_process_image(scenes, tmp_path, capsys):
+    arguments = ['render', str(scenes['box']), '--spp', '12', '--pass-spp', '4']
+    assert cli.main(arguments + ['-o', str(tmp_path / 'one.exr')]) == 0
+    assert cli.main(arguments + ['-o', str(tmp_path / 'two.exr'), '--workers', '2']) == 0
+    assert 'rendered 12 spp in 3 passes on 2 Dask workers' in capsys.readouterr().out
+    one, two = (np.array(mi.Bitmap(str(tmp_path / name))) for name in ('one.exr', 'two.exr'))
+    assert np.array_equal(one, two)
+    assert not checkpoint_path(tmp_path / 'two.exr').exists()  # removed once written
+
+
+@pytest.mark.parametrize('options, message', [
+    (['--workers', '0'], 'argument --workers: must be at least 1, got 0'),
+    (['--workers', '2', '--scheduler', 'tcp://127.0.0.1:1'], 'not allowed with argument'),
+])
+def test_bad_cluster_options_are_refused_by_name(scenes, options, message, capsys):
+    with pytest.raises(SystemExit):
+        cli.main(['render', str(scenes['box'])] + options)
+    assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize('scene, options, message', [
+    ('box', ['--scheduler', 'tcp://127.0.0.1:1', '--connect-timeout', '0.5'],
+     '--scheduler tcp://127.0.0.1:1: no Dask scheduler answered within 0.5 s'),
+    ('absent', ['--workers', '2'], 'absent.xml does not exist'),
+    ('box', ['--resume'], '--resume continues a render on a Dask cluster'),
+    ('broken', ['--workers', '1'], 'missing_heights.exr'),
+])
+def test_cluster_render_errors_name_their_cause(scenes, tmp_path, scene, options, message,
+                                                capsys):
+    path = scenes.get(scene, tmp_path / f'{scene}.xml')
+    assert cli.main(['render', str(path), '-o', str(tmp_path / 'out.exr')] + options) == 1
+    assert message in capsys.readouterr().err
+
+
+def test_rendering_in_one_process_imports_no_dask(scenes, tmp_path):
+    script = ("import sys; from mi_heightfield import cli; "
+              f"code = cli.main(['render', {str(scenes['box'])!r}, '--spp', '2', "
+              f"'-o', {str(tmp_path / 'out.png')!r}]); "
+              "print(code, 'distributed' in sys.modules, 'dask' in sys.modules)")
+    printed = subprocess.run([sys.executable, '-c', script], capture_output=True, text=True,
+                             check=True).stdout
+    assert printed.split()[-3:] == ['0', 'False', 'False']
