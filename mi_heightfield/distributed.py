@@ -59,7 +59,7 @@ def connect(workers=None, scheduler=None, connect_timeout=10.0):
         if workers < 1:
             raise ValueError(f"--workers must be at least 1, got {workers}")
         with distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                      scheduler_kwargs={'dashboard': False},
+                                      dashboard_address=':0',  # any free port
                                       silence_logs=logging.ERROR) as cluster, \
                 distributed.Client(cluster) as client:
             client.register_plugin(DrJitThreads(max(1, (os.cpu_count() or 1) // workers)))
