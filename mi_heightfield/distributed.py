@@ -26,7 +26,6 @@ from pathlib import Path
 import distributed
 
 from . import checkpoint, worker
-from .loading import existing_scene_file
 from .progress import ProgressBar
 
 POLL_SECONDS = 1.0        # how often a wait checks that the cluster still has workers
@@ -46,13 +45,13 @@ class DrJitThreads(distributed.WorkerPlugin):
 
 
 @contextmanager
-def connect(workers=None, scheduler=None, connect_timeout=10.0):
+def connect(workers=None, scheduler=None, connect_timeout=10.0, threads=None):
     """A Dask client, closed when the block ends: of a new local cluster of ``workers``
-    processes (one task at a time each, the machine's cores shared between their Dr.Jit
-    thread pools; shut down at the end), or of the running cluster whose scheduler is at
-    ``scheduler`` (e.g. ``tcp://10.0.0.1:8786``), which must answer and have a worker
-    within ``connect_timeout`` seconds. Errors name the argument at fault as the command
-    line spells it."""
+    processes (one task at a time each, with ``threads`` Dr.Jit threads: by default the
+    machine's cores shared between them; shut down at the end), or of the running cluster
+    whose scheduler is at ``scheduler`` (e.g. ``tcp://10.0.0.1:8786``), which must answer
+    and have a worker within ``connect_timeout`` seconds. Errors name the argument at
+    fault as the command line spells it."""
     if (workers is None) == (scheduler is None):
         raise ValueError("give one of --workers and --scheduler")
     if scheduler is None:
@@ -62,7 +61,8 @@ def connect(workers=None, scheduler=None, connect_timeout=10.0):
                                       dashboard_address=':0',  # any free port
                                       silence_logs=logging.ERROR) as cluster, \
                 distributed.Client(cluster) as client:
-            client.register_plugin(DrJitThreads(max(1, (os.cpu_count() or 1) // workers)))
+            threads = threads or max(1, (os.cpu_count() or 1) // workers)
+            client.register_plugin(DrJitThreads(threads))
             yield client
         return
     try:
@@ -149,9 +149,8 @@ def render(client, scene, spp, pass_spp=16, defines=(), checkpoint_file=None, re
     ``report(passes done, passes, elapsed seconds)`` is called after every pass; by
     default a :class:`~mi_heightfield.progress.ProgressBar` of passes.
     """
-    defines = tuple(sorted(dict(defines).items()))
-    arguments = checkpoint.RenderArguments(str(existing_scene_file(scene).resolve()),
-                                           defines, spp, pass_spp)
+    path, defines = worker.scene_source(scene, defines)
+    arguments = checkpoint.RenderArguments(path, defines, spp, pass_spp)
     if resume and checkpoint_file and Path(checkpoint_file).exists():
         collector = checkpoint.load(checkpoint_file, arguments)
     else:
@@ -160,7 +159,7 @@ def render(client, scene, spp, pass_spp=16, defines=(), checkpoint_file=None, re
     report = ProgressBar(total, unit='pass') if report is None else report
     resumed, rendered, start = collector.seeds, {}, time.perf_counter()
     report(len(resumed), total, 0.0)
-    tasks = [(seed, (arguments.scene, defines, seed, count))
+    tasks = [(seed, (path, defines, seed, count))
              for seed, count in collector.missing()]
     for seed, (image, channels, pid) in map_unordered(client, worker.render_pass, tasks):
         if collector.add(seed, image, channels):

@@ -16,7 +16,6 @@ from pathlib import Path
 
 from . import worker
 from .images import write_image
-from .loading import existing_scene_file
 from .progress import ProgressBar
 
 
@@ -58,8 +57,7 @@ def render_frames(scene, heights, output, frames=None, spp=16, pass_spp=16, fiel
     frames, elapsed seconds)`` after every frame; by default a
     :class:`~mi_heightfield.progress.ProgressBar` of frames.
     """
-    path = str(existing_scene_file(scene).resolve())
-    defines = tuple(sorted(dict(defines).items()))
+    path, defines = worker.scene_source(scene, defines)
     if callable(heights):
         if frames is None or frames < 1:
             raise ValueError(f"frames must be >= 1 with a callable of heights, got {frames}")

@@ -16,13 +16,19 @@ import numpy as np
 import mitsuba as mi
 
 from .heightmap import as_height_grid, load_height_file
-from .loading import load_file
+from .loading import existing_scene_file, load_file
 from .progress import render_in_passes
 from .scene import height_fields
 from .shape import tensor
 
 _SCENES = {}   # (path, defines, purpose) -> scene
 LOADS = []     # the keys loaded by this process, in order (one each: see the tests)
+
+
+def scene_source(path, defines=()):
+    """How a task names a scene: its file's absolute path (``FileNotFoundError`` if it
+    does not exist) and its ``<default>`` values (a dict or pairs) as sorted pairs."""
+    return str(existing_scene_file(path).resolve()), tuple(sorted(dict(defines).items()))
 
 
 def scene(path, defines, purpose='passes'):

@@ -53,7 +53,8 @@
         <float name="sky_scale" value="6"/>
     </emitter>
 
-    <!-- Water surface (id: mi.traverse keys water.data, ...; mi-heightfield frames --field). -->
+    <!-- Water surface (its id names it in mi.traverse keys, e.g. water.data, and to the
+         frames command). -->
     <shape type="heightfield" id="water">
         <string name="filename" value="waves.exr"/>
         <float name="scale" value="1"/>
