@@ -86,7 +86,8 @@ def defines(resolution):
 
 
 def worker_costs(path, scene_defines, passes):
-    """On a worker: seconds to load the scene, its first pass and its mean steady pass."""
+    """On a worker: seconds to load the scene, its first pass and its steady pass (the
+    fastest of ``passes`` more: the least disturbed by other processes)."""
     import drjit as dr
     import mitsuba as mi
     start = time.perf_counter()
@@ -98,7 +99,7 @@ def worker_costs(path, scene_defines, passes):
         dr.eval(mi.render(scene, spp=PASS_SPP, seed=seed))
         dr.sync_thread()
         seconds.append(time.perf_counter() - begin)
-    return {'load': loaded - start, 'first': seconds[0], 'steady': float(np.mean(seconds[1:]))}
+    return {'load': loaded - start, 'first': seconds[0], 'steady': min(seconds[1:])}
 
 
 def on_every_worker(client, function, *args):
