@@ -246,3 +246,23 @@ def test_rendering_in_one_process_imports_no_dask(scenes, tmp_path):
     printed = subprocess.run([sys.executable, '-c', script], capture_output=True, text=True,
                              check=True).stdout
     assert printed.split()[-3:] == ['0', 'False', 'False']
+
+
+def test_benchmark_harness_measures_each_worker(client, scenes):
+    """The distributed benchmark's per-worker costs are well-formed (not their values)."""
+    from mi_heightfield.bench import distributed as bench
+    path, defines = worker.scene_source(scenes['box'], {'resx': '24'})
+    costs = bench.on_every_worker(client, bench.worker_costs, path, defines, 2)
+    assert len(costs) == 2
+    assert all(cost['load'] > 0 and cost['first'] > 0 and cost['steady'] > 0 for cost in costs)
+
+
+def test_water_waves_start_from_the_scene_and_move():
+    from mi_heightfield.bench import SCENES
+    from mi_heightfield.bench.distributed import WaterWaves
+    from mi_heightfield.heightmap import load_height_file
+    waves, still = WaterWaves(), load_height_file(SCENES / 'waves.exr')
+    np.testing.assert_allclose(waves(0), still, atol=1e-5)
+    later = waves(24)  # one second on
+    assert later.shape == still.shape and later.dtype == np.float32
+    assert np.abs(later - still).mean() > 0.2 * np.abs(still - still.mean()).mean()
