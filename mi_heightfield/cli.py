@@ -127,6 +127,9 @@ def cluster_render_command(args):
     existing_scene_file(args.scene)
     pass_plan(args.spp, args.pass_spp)  # bad counts fail before a cluster starts
     saved = checkpoint_path(args.output)
+    if saved.exists() and not args.resume:
+        raise FileExistsError(f"{saved} holds the passes of an interrupted render: add "
+                              f"--resume to continue it, or remove it to start again")
     start = time.perf_counter()
     try:
         with _cluster(args) as client:

@@ -5,8 +5,10 @@ sequences, in the one process that renders them without a cluster. A scene is lo
 its file by the process that renders it, once: the client ships a file name and ``-D``
 values, never the scene. Loaded scenes are kept in this module, one per (file, values,
 purpose), for the life of the process, so the kernels compiled by a process's first pass
-or frame are reused by every later one. A frame sequence changes its scene's heights, so it
-keeps a scene of its own, apart from the one that renders passes of the unchanged file.
+or frame are reused by every later one; a scene file modified since is loaded again (the
+files it refers to, height maps and textures, are not watched: restart the workers after
+changing them). A frame sequence changes a field's heights, so each animated field keeps a
+scene of its own, apart from the one that renders passes of the unchanged file.
 """
 
 import os
@@ -21,8 +23,8 @@ from .progress import render_in_passes
 from .scene import height_fields
 from .shape import tensor
 
-_SCENES = {}   # (path, defines, purpose) -> scene
-LOADS = []     # the keys loaded by this process, in order (one each: see the tests)
+_SCENES = {}   # (path, defines, purpose) -> (the file's modification time, scene)
+LOADS = []     # the keys this process loaded, in order (a key twice: a scene loaded twice)
 
 
 def scene_source(path, defines=()):
@@ -33,12 +35,14 @@ def scene_source(path, defines=()):
 
 def scene(path, defines, purpose='passes'):
     """The scene of file ``path`` with ``<default>`` values ``defines`` (a tuple of
-    ``(name, value)`` pairs), loaded by this process on first use."""
+    ``(name, value)`` pairs), loaded by this process on first use or when the file has
+    changed since."""
     key = (str(path), tuple(defines), purpose)
-    if key not in _SCENES:
-        _SCENES[key] = load_file(path, **dict(defines))
+    modified = existing_scene_file(path).stat().st_mtime_ns
+    if key not in _SCENES or _SCENES[key][0] != modified:
+        _SCENES[key] = (modified, load_file(path, **dict(defines)))
         LOADS.append(key)
-    return _SCENES[key]
+    return _SCENES[key][1]
 
 
 def channel_names(loaded):
@@ -79,7 +83,7 @@ def render_frame(path, defines, field, frame, heights, spp, pass_spp):
     :func:`frame_heights` through ``mi.traverse`` (the mipmap rebuilt in place, no kernel
     compiled), rendered in passes as ``mi-heightfield render`` does. Returns the image
     and the channel names."""
-    loaded = scene(path, defines, purpose='frames')
+    loaded = scene(path, defines, purpose=('frames', field))
     params = mi.traverse(loaded)
     params[field_key(loaded, field)] = tensor(frame_heights(heights, frame))
     params.update()

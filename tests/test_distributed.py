@@ -190,7 +190,8 @@ def test_frames_command_renders_height_files_and_resumes(scenes, tmp_path, capsy
     first[1].unlink()
     stamps = [first[0].stat().st_mtime_ns, first[2].stat().st_mtime_ns]
     assert cli.main(arguments + ['--resume']) == 0
-    assert first[1].exists() and [first[0].stat().st_mtime_ns, first[2].stat().st_mtime_ns] == stamps
+    assert first[1].exists()
+    assert [first[0].stat().st_mtime_ns, first[2].stat().st_mtime_ns] == stamps
     assert cli.main(arguments[:-2] + ['--heights', str(tmp_path / 'none_*.exr')]) == 1
     assert "--heights" in capsys.readouterr().err
 
@@ -236,6 +237,23 @@ def test_cluster_render_errors_name_their_cause(scenes, tmp_path, scene, options
     path = scenes.get(scene, tmp_path / f'{scene}.xml')
     assert cli.main(['render', str(path), '-o', str(tmp_path / 'out.exr')] + options) == 1
     assert message in capsys.readouterr().err
+
+
+def test_a_checkpoint_is_never_overwritten_without_resume(scenes, tmp_path, capsys):
+    checkpoint_path(tmp_path / 'out.exr').write_bytes(b'')
+    assert cli.main(['render', str(scenes['box']), '-o', str(tmp_path / 'out.exr'),
+                     '--workers', '1']) == 1
+    assert 'add --resume to continue it' in capsys.readouterr().err
+
+
+def test_an_edited_scene_file_is_loaded_again(scenes, tmp_path):
+    path = tmp_path / 'scene.xml'
+    heights = str(scenes['box'].parent / 'terrain.exr')
+    path.write_text(scenes['box'].read_text().replace('terrain.exr', heights))
+    first = worker.scene(str(path), ())
+    assert worker.scene(str(path), ()) is first
+    os.utime(path, ns=(path.stat().st_atime_ns, path.stat().st_mtime_ns + 10**9))
+    assert worker.scene(str(path), ()) is not first
 
 
 def test_rendering_in_one_process_imports_no_dask(scenes, tmp_path):

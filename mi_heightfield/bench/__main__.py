@@ -1,5 +1,5 @@
-"""``python -m mi_heightfield.bench scenes | scaling | secondary | pareto | frames | distributed | all
-[--quick]``.
+"""``python -m mi_heightfield.bench NAME [--quick]``: NAME is scenes, scaling, secondary, pareto,
+frames, distributed or all.
 
 Every benchmark writes its tables (``*.md``) and plots or images (``*.png``) into
 ``figures/``; ``all`` runs them one after the other. ``--quick`` runs each on smaller
