@@ -12,6 +12,31 @@ from mi_heightfield import preview, tensor
 from mi_heightfield.tessellate import tessellate
 
 
+TERRAIN_SCENE = """<scene version="3.0.0">
+    <default name="spp" value="4"/>
+    <default name="resx" value="48"/>
+    <integrator type="{integrator}"><integer name="max_depth" value="3"/></integrator>
+    <sensor type="perspective">
+        <transform name="to_world"><lookat origin="1.6,-1.9,1.2" target="0,0,0" up="0,0,1"/></transform>
+        <film type="hdrfilm"><integer name="width" value="$resx"/><integer name="height" value="36"/>
+            <rfilter type="{rfilter}"/></film>
+        <sampler type="independent"><integer name="sample_count" value="$spp"/></sampler>
+    </sensor>
+    <emitter type="directional"><vector name="direction" value="-0.5,0.6,-0.6"/></emitter>
+    <shape type="heightfield" id="terrain">
+        <string name="filename" value="{heights}"/>
+        <float name="scale" value="0.5"/>
+        <bsdf type="diffuse"/>
+    </shape>
+</scene>"""
+
+
+def terrain_scene_xml(integrator='hf_path', rfilter='gaussian', heights='terrain.exr'):
+    """A small scene file's XML: a sunlit height field (the file ``heights``, relative to
+    the scene's folder) seen by a 48 x 36 film (``-D resx=...``) with filter ``rfilter``."""
+    return TERRAIN_SCENE.format(integrator=integrator, rfilter=rfilter, heights=heights)
+
+
 def camera_rays(origin, target, width, height=None, fov=45.0):
     """Primary rays through pixel centres of a perspective camera (z up)."""
     return preview.camera_rays(preview.perspective_sensor(origin, target, width, height, fov))

@@ -9,28 +9,14 @@ from mi_heightfield.loading import IntegratorError, load_file
 from mi_heightfield.scene import height_fields
 from mi_heightfield.terrain import fbm
 
-SCENE = """<scene version="3.0.0">
-    <default name="spp" value="4"/>
-    <integrator type="{integrator}"><integer name="max_depth" value="3"/></integrator>
-    <sensor type="perspective">
-        <transform name="to_world"><lookat origin="1.6,-1.9,1.2" target="0,0,0" up="0,0,1"/></transform>
-        <film type="hdrfilm"><integer name="width" value="48"/><integer name="height" value="36"/></film>
-        <sampler type="independent"><integer name="sample_count" value="$spp"/></sampler>
-    </sensor>
-    <emitter type="directional"><vector name="direction" value="-0.5,0.6,-0.6"/></emitter>
-    <shape type="heightfield" id="terrain">
-        <string name="filename" value="terrain.exr"/>
-        <float name="scale" value="0.5"/>
-        <bsdf type="diffuse"/>
-    </shape>
-</scene>"""
+from conftest import terrain_scene_xml
 
 
 @pytest.fixture
 def scene_file(tmp_path):
     mi.Bitmap(fbm(33, 41, seed=1)).write(str(tmp_path / 'terrain.exr'))
     path = tmp_path / 'scene.xml'
-    path.write_text(SCENE.format(integrator='path'))
+    path.write_text(terrain_scene_xml('path'))
     return path
 
 
@@ -57,7 +43,7 @@ def test_xml_round_trip_with_traverse_updates(scene_file, tmp_path):
 
 
 def test_unsupported_integrator_in_xml_is_refused(tmp_path, scene_file):
-    scene_file.write_text(SCENE.format(integrator='direct'))
+    scene_file.write_text(terrain_scene_xml('direct'))
     with pytest.raises(IntegratorError, match="'direct' cannot see them"):
         load_file(scene_file)
 

@@ -1,7 +1,6 @@
 """Rendering on a Dask cluster: the same bits as one process, no lost or doubled passes,
 resumable renders, frame sequences, and clear errors (one local cluster of 2 workers)."""
 
-import json
 import os
 import signal
 import subprocess
@@ -12,31 +11,15 @@ import pytest
 
 import mitsuba as mi
 from mi_heightfield import cli, worker
-from mi_heightfield.frames import frame_path, render_frames
 from mi_heightfield.checkpoint import PassCollector, RenderArguments, checkpoint_path, load, save
+from mi_heightfield.frames import frame_path, render_frames
 from mi_heightfield.loading import load_file
 from mi_heightfield.progress import render_in_passes
 from mi_heightfield.terrain import fbm
 
-distributed = pytest.importorskip('mi_heightfield.distributed')
+from conftest import terrain_scene_xml
 
-SCENE = """<scene version="3.0.0">
-    <default name="resx" value="40"/>
-    <integrator type="hf_path"><integer name="max_depth" value="4"/></integrator>
-    <sensor type="perspective">
-        <transform name="to_world"><lookat origin="1.6,-1.9,1.2" target="0,0,0" up="0,0,1"/></transform>
-        <film type="hdrfilm"><integer name="width" value="$resx"/><integer name="height" value="30"/>
-            <rfilter type="{rfilter}"/></film>
-        <sampler type="independent"/>
-    </sensor>
-    <emitter type="directional"><vector name="direction" value="-0.5,0.6,-0.6"/></emitter>
-    <emitter type="constant"><rgb name="radiance" value="0.2"/></emitter>
-    <shape type="heightfield" id="terrain">
-        <string name="filename" value="{heights}"/>
-        <float name="scale" value="0.5"/>
-        <bsdf type="diffuse"/>
-    </shape>
-</scene>"""
+distributed = pytest.importorskip('mi_heightfield.distributed')
 
 
 def quiet(*progress):
@@ -53,7 +36,7 @@ def scenes(tmp_path_factory):
                                    ('gaussian', 'gaussian', 'terrain.exr'),
                                    ('broken', 'box', 'missing_heights.exr')]:
         files[name] = folder / f'{name}.xml'
-        files[name].write_text(SCENE.format(rfilter=rfilter, heights=heights))
+        files[name].write_text(terrain_scene_xml(rfilter=rfilter, heights=heights))
     return files
 
 
@@ -82,7 +65,7 @@ def test_gaussian_film_agrees_to_float_rounding(client, scenes):
     up to 2.5e-7 relative)."""
     result = distributed.render(client, scenes['gaussian'], 16, 4, {'resx': '32'}, report=quiet)
     reference = one_process(scenes['gaussian'], 16, 4, resx='32')
-    assert reference.shape == (30, 32, 3) and reference.mean() > 0.05
+    assert reference.shape == (36, 32, 3) and reference.mean() > 0.05
     np.testing.assert_allclose(np.array(result.image), reference, rtol=1e-6, atol=1e-7)
 
 
