@@ -66,8 +66,10 @@ def field_key(loaded, field):
         return f'{ids[0]}.data'
     if field in ids:
         return f'{field}.data'
-    wanted = 'has several' if field is None else f"has no height field with id '{field}'"
-    raise ValueError(f"the scene {wanted}: choose one by id ({', '.join(ids) or 'none'})")
+    wanted = ('has several height fields' if field is None
+              else f"has no height field with id '{field}'")
+    raise ValueError(f"the scene {wanted}: choose one by its id (--field): "
+                     f"{', '.join(ids) or 'none'}")
 
 
 def frame_heights(heights, frame):
