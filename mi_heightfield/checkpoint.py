@@ -98,6 +98,7 @@ def save(collector, path):
         arrays[f'waiting_{seed}'] = image
     header = {'arguments': asdict(collector.arguments), 'summed': collector.summed,
               'summed_spp': collector.sum.spp, 'channels': list(collector.channels)}
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as temporary:
         np.savez(temporary, header=np.array(json.dumps(header)), **arrays)
 

@@ -126,8 +126,8 @@ def test_passes_add_in_seed_order_whatever_order_they_arrive_in(scenes, tmp_path
         in_order.add(seed, images[seed])
     assert shuffled.add(2, images[2]) and shuffled.add(3, images[3])
     assert not shuffled.add(3, images[3])  # a rerun's duplicate
-    save(shuffled, tmp_path / 'state.npz')
-    restored = load(tmp_path / 'state.npz', arguments)
+    save(shuffled, tmp_path / 'new' / 'state.npz')  # its folder made
+    restored = load(tmp_path / 'new' / 'state.npz', arguments)
     assert restored.seeds == [2, 3] and restored.spp == 4 and restored.missing() == [(0, 3), (1, 3)]
     for seed in (1, 0):
         restored.add(seed, images[seed])
