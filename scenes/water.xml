@@ -53,8 +53,9 @@
         <float name="sky_scale" value="6"/>
     </emitter>
 
-    <!-- Water surface. -->
-    <shape type="heightfield">
+    <!-- Water surface (its id names it in mi.traverse keys, e.g. water.data, and to the
+         frames command). -->
+    <shape type="heightfield" id="water">
         <string name="filename" value="waves.exr"/>
         <float name="scale" value="1"/>
         <transform name="to_world">
@@ -67,7 +68,7 @@
     </shape>
 
     <!-- Sea floor, below the lowest wave trough everywhere. -->
-    <shape type="heightfield">
+    <shape type="heightfield" id="seafloor">
         <string name="filename" value="seafloor.exr"/>
         <float name="scale" value="1"/>
         <transform name="to_world">
