@@ -2,7 +2,7 @@
 
 Importing the package selects a JIT variant (``llvm_ad_rgb`` unless one is set), checks
 the LLVM that Dr.Jit loaded, and registers the ``heightfield`` shape plugin and the
-``hf_path`` and ``hf_aov`` integrators.
+``hf_path``, ``hf_volpath`` and ``hf_aov`` integrators.
 """
 
 from .runtime import VARIANT  # noqa: F401  (first: variant and LLVM check)

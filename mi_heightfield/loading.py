@@ -2,8 +2,8 @@
 
 Mitsuba 3.9.1's built-in integrators trace Embree only, so a ``heightfield`` rendered by
 them is silently invisible. :func:`load_file` and :func:`load_dict` prevent that: in a
-scene with height fields, Mitsuba's ``path`` becomes ``hf_path`` and ``aov`` becomes
-``hf_aov``, with the same parameters (a scene without an integrator gets ``hf_path``,
+scene with height fields, Mitsuba's ``path`` becomes ``hf_path``, ``volpath`` becomes
+``hf_volpath`` and ``aov`` becomes ``hf_aov``, with the same parameters (a scene without an integrator gets ``hf_path``,
 as Mitsuba would give it ``path``), and any other integrator is refused with a message
 that says what to use. The switch is logged. Scenes without height fields load as they
 are.
@@ -19,7 +19,7 @@ from .integrators.common import HeightFieldIntegrator
 from .scene import height_fields
 from .shape import HeightField
 
-EQUIVALENT_INTEGRATORS = {'path': 'hf_path', 'aov': 'hf_aov'}
+EQUIVALENT_INTEGRATORS = {'path': 'hf_path', 'volpath': 'hf_volpath', 'aov': 'hf_aov'}
 OUR_INTEGRATORS = set(EQUIVALENT_INTEGRATORS.values())
 
 

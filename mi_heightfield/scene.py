@@ -10,7 +10,11 @@ Specialisation: the traced kernel only contains what the scene calls for. The de
 made once per scene when the geometry is built, are (see :class:`SceneFeatures`):
 
 * ``embree``: query Embree only if the scene has shapes other than height fields;
-* ``emitters``: sample emitters (next-event estimation) only if the scene has any.
+* ``emitters``: sample emitters (next-event estimation) only if the scene has any;
+* ``media``: trace participating media (``hf_volpath``) only if a shape or a sensor has
+  one; without, ``hf_volpath`` traces exactly the kernel of ``hf_path``;
+* ``heterogeneous_media``: sample null collisions (delta and ratio tracking) only if a
+  medium is not homogeneous; homogeneous media get analytic transmittance.
 """
 
 from dataclasses import dataclass
@@ -26,16 +30,36 @@ def height_fields(scene):
     return [shape for shape in scene.shapes() if isinstance(shape, HeightField)]
 
 
+def scene_media(scene):
+    """Every participating medium of ``scene`` with where it is: a list of
+    ``(place, medium)``, ``place`` such as ``"shape 'water' (interior)"`` or ``"sensor"``."""
+    media = []
+    for shape in scene.shapes():
+        for side, medium in (('interior', shape.interior_medium()),
+                             ('exterior', shape.exterior_medium())):
+            if medium is not None:
+                media.append((f"shape '{shape.id()}' ({side})", medium))
+    for sensor in scene.sensors():
+        if sensor.get_medium() is not None:
+            media.append((f"sensor '{sensor.id()}'", sensor.get_medium()))
+    return media
+
+
 @dataclass(frozen=True)
 class SceneFeatures:
     """What the traced kernels of a scene need (see the module docstring)."""
     embree: bool
     emitters: bool
+    media: bool = False
+    heterogeneous_media: bool = False
 
     @staticmethod
     def of(scene):
+        media = [medium for _, medium in scene_media(scene)]
         return SceneFeatures(embree=len(scene.shapes()) > len(height_fields(scene)),
-                             emitters=len(scene.emitters()) > 0)
+                             emitters=len(scene.emitters()) > 0, media=bool(media),
+                             heterogeneous_media=any(not medium.is_homogeneous()
+                                                     for medium in media))
 
 
 class SceneGeometry:

@@ -66,6 +66,13 @@
    * - (nested) ``bsdf``
      - BSDF
      - The surface's BSDF. Default: diffuse.
+   * - (nested) ``interior``, ``exterior``
+     - medium
+     - Participating media on either side of the surface, as on Mitsuba's shapes:
+       ``interior`` is the side the geometric normal points away from (below the surface,
+       ``-z`` in object space, unless ``flip_normals``), ``exterior`` the side it points
+       to. ``si.target_medium(d)`` picks between them by the sign of ``dot(d, si.n)``, as
+       on a mesh with the same normals. Rendered by ``hf_volpath``. Default: none.
 
 Object space, fixed so that textures, meshes and fields line up: sample ``(r, c)`` of a
 ``rows x cols`` array lies at ``x = -1 + 2 c / (cols - 1)``, ``y = -1 + 2 r / (rows - 1)``,
@@ -78,9 +85,14 @@ Mitsuba 3.9.1 cannot subclass ``mi.Shape`` from Python, so the plugin is a ``mi.
 whose only triangle is degenerate (invisible to Embree, but spanning the field's bounding
 box so the scene's bounds are right). It offers ``ray_intersect_preliminary`` and
 ``ray_test`` with the signatures of ``mi.Shape``; the package's integrators call them.
+Media need nothing of their own: the base constructor takes the nested ``interior`` and
+``exterior`` media from ``props`` as it does for every Mitsuba shape, so
+``interior_medium()``, ``exterior_medium()``, ``is_medium_transition()`` and
+``si.target_medium`` of the field's surface interactions work unchanged.
 
 ``mi.traverse`` exposes ``data`` (the heights as a ``mi.TensorXf``), ``scale`` and
-``to_world`` (and the BSDF's parameters). Changing them and calling ``params.update()``
+``to_world`` (and the parameters of the BSDF and of the media, under ``interior_medium``
+and ``exterior_medium`` as on Mitsuba's shapes). Changing them and calling ``params.update()``
 validates the new values and rebuilds the mipmap in place (a few milliseconds, the
 traversal kernel is not recompiled for the same grid size); a rejected update raises and
 leaves the previous field in place.
@@ -101,6 +113,8 @@ PARAMETERS = ('filename', 'data', 'channel', 'nodata', 'nodata_fill', 'scale', '
               'georeference', 'leaf', 'search_linear_steps', 'search_binary_steps',
               'lod_angle', 'normals', 'flip_normals')
 NORMALS = ('smooth', 'flat')
+#: Names of the nested media, as on Mitsuba's shapes.
+MEDIA = ('interior', 'exterior')
 
 
 class HeightFieldError(ValueError):
@@ -141,14 +155,22 @@ def _placement(props):
 
 def _check_parameters(props):
     for key in props.keys():
-        if isinstance(props[key], mi.Emitter):
+        value = props[key]
+        if isinstance(value, mi.Emitter):
             raise HeightFieldError(
                 "heightfield: a nested emitter (area light) is not supported on a height field; "
                 "light the field with another shape's area light or an environment emitter")
-        if key not in PARAMETERS and not isinstance(props[key], mi.BSDF):
+        if isinstance(value, mi.Medium):
+            if key not in MEDIA:
+                raise HeightFieldError(
+                    f"heightfield: a nested medium must be named 'interior' (the side the "
+                    f"normal points away from: below, unless flip_normals) or 'exterior', "
+                    f"got '{key}'")
+        elif key not in PARAMETERS and not isinstance(value, mi.BSDF):
             raise HeightFieldError(
                 f"heightfield: unknown parameter '{key}'; the parameters are "
-                f"{', '.join(PARAMETERS)} and a nested bsdf")
+                f"{', '.join(PARAMETERS)}, a nested bsdf and nested media "
+                f"{' and '.join(MEDIA)}")
 
 
 def _checked_choice(name, value, choices):
@@ -235,6 +257,10 @@ class HeightField(mi.Mesh):
         callback.put('scale', self.scale, mi.ParamFlags.NonDifferentiable)
         callback.put('to_world', self.to_world, mi.ParamFlags.NonDifferentiable)
         callback.put('bsdf', self.bsdf(), mi.ParamFlags.Differentiable)
+        for name, medium in (('interior_medium', self.interior_medium()),
+                             ('exterior_medium', self.exterior_medium())):
+            if medium is not None:
+                callback.put(name, medium, mi.ParamFlags.Differentiable)
 
     def parameters_changed(self, keys=()):
         """Validate and apply new ``data`` / ``scale`` / ``to_world``; roll back on error."""

@@ -23,7 +23,8 @@ kernels:
   (``(k + 1)^2`` per cell instead of about ``k^2``).
 
 ``flip_normals`` flips the vertex and face normals as the shape's parameter of the same
-name does.
+name does. ``interior`` and ``exterior`` media are attached as on the shape, so the
+mesh's ``si.target_medium`` is the field's.
 """
 
 import numpy as np
@@ -125,10 +126,13 @@ def _cell_vertices(rows, cols, subdivision):
 
 
 def tessellate(heights, scale=1.0, to_world=None, subdivision=1, bsdf=None,
-               name='heightfield_mesh', normals='flat', flip_normals=False):
+               name='heightfield_mesh', normals='flat', flip_normals=False, interior=None,
+               exterior=None):
     """A ``mi.Mesh`` of the field ``heights`` (rows, cols) in world space.
 
-    ``normals``: ``'flat'``, ``'smooth'`` or ``'bilinear'`` (see the module docstring).
+    ``normals``: ``'flat'``, ``'smooth'`` or ``'bilinear'`` (see the module docstring);
+    ``bsdf``, ``interior`` and ``exterior``: the mesh's BSDF and media (``mi.BSDF``,
+    ``mi.Medium`` objects, or ``None``).
     """
     if subdivision < 1:
         raise ValueError(f"subdivision must be >= 1, got {subdivision}")
@@ -149,8 +153,9 @@ def tessellate(heights, scale=1.0, to_world=None, subdivision=1, bsdf=None,
     world = (points @ matrix.T)[:, :3]
     props = mi.Properties()
     props['flip_normals'] = bool(flip_normals)
-    if bsdf is not None:
-        props['bsdf'] = bsdf
+    for key, value in (('bsdf', bsdf), ('interior', interior), ('exterior', exterior)):
+        if value is not None:
+            props[key] = value
     mesh = mi.Mesh(name, len(world), len(faces), props, has_vertex_normals=normals != 'flat',
                    has_vertex_texcoords=True)
     params = mi.traverse(mesh)

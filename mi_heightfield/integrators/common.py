@@ -16,4 +16,8 @@ class HeightFieldIntegrator(mi.SamplingIntegrator):
         """The :class:`SceneGeometry` of ``scene``, analysed once per scene."""
         if self._geometry is None or self._geometry.scene is not scene:
             self._geometry = SceneGeometry(scene)
+            self.prepare(self._geometry)
         return self._geometry
+
+    def prepare(self, geometry):
+        """Called once when the integrator first sees a scene (``geometry`` of it)."""

@@ -4,17 +4,9 @@ import drjit as dr
 import mitsuba as mi
 
 from .common import HeightFieldIntegrator
-
-
-def mis_weight(pdf_a, pdf_b):
-    """Power heuristic (exponent 2) weight of a sample drawn with density ``pdf_a``.
-
-    Zero where the weight is not finite: densities of ~1e20 (a light sampled from its own
-    surface) square to infinity, and inf / inf must not become a NaN pixel.
-    """
-    a2 = dr.square(pdf_a)
-    weight = a2 / dr.fma(pdf_b, pdf_b, a2)
-    return dr.detach(dr.select(dr.isfinite(weight), weight, 0), True)
+from .sampling import (emission_weight, next_event_weight, russian_roulette,
+                       sample_emitter)
+from ..scene import scene_media
 
 
 class HeightFieldPathIntegrator(HeightFieldIntegrator):
@@ -49,8 +41,11 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
     computes.
 
     The kernel is specialised for the scene: without shapes other than height fields it
-    never queries Embree, without emitters it skips emitter sampling, and height fields
-    only build minimum bounds when rays can reach them from below.
+    never queries Embree, and without emitters it skips emitter sampling.
+
+    Participating media (on shapes, height fields or the sensor) are ignored, as by
+    Mitsuba's ``path``; the first time the integrator sees such a scene it logs a warning
+    naming them and ``hf_volpath``, which renders them.
 
     .. tabs::
 
@@ -60,18 +55,30 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
             'max_depth': 8
     """
 
+    #: The plugin's name, in messages.
+    name = 'hf_path'
+
     def __init__(self, props=mi.Properties()):
         super().__init__(props)
         max_depth = props.get('max_depth', -1)  # as Mitsuba's path: no limit
         if max_depth < 0 and max_depth != -1:
-            raise ValueError("hf_path: 'max_depth' must be -1 (unlimited) or >= 0")
+            raise ValueError(f"{self.name}: 'max_depth' must be -1 (unlimited) or >= 0")
         self.max_depth = mi.UInt32(max_depth if max_depth != -1 else 0xffffffff)
         rr_depth = props.get('rr_depth', 5)
         if rr_depth <= 0:
-            raise ValueError("hf_path: 'rr_depth' must be > 0")
+            raise ValueError(f"{self.name}: 'rr_depth' must be > 0")
         self.rr_depth = mi.UInt32(rr_depth)
         self.hide_emitters = props.get('hide_emitters', False)
 
+    def prepare(self, geometry):
+        """Warn once per scene that participating media are ignored (see the class
+        docstring)."""
+        media = scene_media(geometry.scene)
+        if media:
+            mi.Log(mi.LogLevel.Warn,
+                   f"{self.name} ignores participating media, but the scene has "
+                   f"{', '.join(place for place, _ in media)}: they render as if absent (as "
+                   f"with Mitsuba's 'path'); use 'hf_volpath' (Mitsuba's 'volpath') for them")
 
     @dr.syntax
     def sample(self, scene, sampler, ray, medium=None, active=True):
@@ -101,23 +108,19 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
             if dr.hint(self.hide_emitters, mode='scalar'):
                 active_next &= ~((depth == 0) & ~si.is_valid())
             if dr.hint(sample_emitters, mode='scalar'):
-                ds = mi.DirectionSample3f(scene, si=si, ref=si_prev)
-                mis = mis_weight(bsdf_pdf_prev,
-                                 scene.pdf_emitter_direction(si_prev, ds, ~bsdf_delta_prev))
-                L += β * mis * ds.emitter.eval(si, active_next)
+                mis = emission_weight(scene, si, si_prev, bsdf_pdf_prev, bsdf_delta_prev)
+                L += β * mis * si.emitter(scene).eval(si, active_next)
 
             # ---------------------- Emitter sampling ----------------------
             active_next &= (depth + 1 < self.max_depth) & si.is_valid()
             valid_ray |= active & si.is_valid() & ~mi.has_flag(bsdf.flags(), mi.BSDFFlags.Null)
             if dr.hint(sample_emitters, mode='scalar'):
                 active_em = active_next & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
-                ds, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(), False,
-                                                               active_em)
-                active_em &= ds.pdf != 0.0
+                ds, em_weight, active_em = sample_emitter(scene, si, sampler, active_em)
                 active_em &= ~geometry.ray_test(si.spawn_ray_to(ds.p), active_em)
                 wo = si.to_local(ds.d)
                 bsdf_value_em, bsdf_pdf_em = bsdf.eval_pdf(bsdf_ctx, si, wo, active_em)
-                mis_em = dr.select(ds.delta, 1, mis_weight(ds.pdf, bsdf_pdf_em))
+                mis_em = next_event_weight(ds, bsdf_pdf_em)
                 L += dr.select(active_em, β * mis_em * bsdf_value_em * em_weight, 0)
 
             # ----------------------- BSDF sampling -----------------------
@@ -132,14 +135,9 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
 
             # -------------------- Stopping criterion ---------------------
             depth[si.is_valid()] += 1
-            β_max = dr.max(mi.unpolarized_spectrum(β))
-            active_next &= β_max != 0
-            rr_prob = dr.minimum(β_max * dr.square(η), 0.95)
-            rr_active = depth >= self.rr_depth
-            β[rr_active] *= dr.rcp(rr_prob)
-            rr_continue = sampler.next_1d() < rr_prob
-            active_next &= ~rr_active | rr_continue
-            active = active_next
+            active_next &= dr.any(mi.unpolarized_spectrum(β) != 0)
+            β, survives = russian_roulette(β, η, sampler, depth >= self.rr_depth)
+            active = active_next & survives
 
         return L, valid_ray, []
 
@@ -147,7 +145,7 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
         return []
 
     def to_string(self):
-        return (f"HeightFieldPathIntegrator[max_depth={self.max_depth[0]}, "
+        return (f"{type(self).__name__}[max_depth={self.max_depth[0]}, "
                 f"rr_depth={self.rr_depth[0]}, hide_emitters={self.hide_emitters}]")
 
 

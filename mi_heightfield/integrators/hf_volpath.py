@@ -1,0 +1,212 @@
+from __future__ import annotations  # Delayed parsing of type annotations
+
+import drjit as dr
+import mitsuba as mi
+
+from .hf_path import HeightFieldPathIntegrator
+from .media import MAX_NULL_EVENTS, free_flight_channel, index_spectrum, transmittance
+from .sampling import emission_weight, next_event_weight, russian_roulette, sample_emitter
+
+
+class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
+    r"""
+    .. _integrator-hf_volpath:
+
+    Volumetric path tracer that sees height fields (:monosp:`hf_volpath`)
+    ----------------------------------------------------------------------
+
+    .. pluginparameters::
+
+     * - max_depth
+       - |int|
+       - Longest path depth in the output image (-1 means no limit): surface and medium
+         scattering events count, null events (index-matched boundaries, null
+         collisions) do not. (Default: -1, as Mitsuba's ``volpath``)
+
+     * - rr_depth
+       - |int|
+       - Depth from which Russian roulette may stop paths. (Default: 5)
+
+     * - hide_emitters
+       - |bool|
+       - Hide directly visible emitters. (Default: |false|)
+
+    Volumetric path tracing following Mitsuba's ``volpath``: free-flight distances are
+    sampled in the current medium with one colour channel per path (spectrally varying
+    extinction is weighted by the ratio of transmittance to that channel's density); a
+    medium scattering event samples the phase function, a surface event the BSDF, and
+    both estimate direct light by next-event estimation with the power heuristic
+    (:mod:`~mi_heightfield.integrators.sampling`, shared with ``hf_path``). Shadow rays
+    accumulate the transmittance of every medium and index-matched surface they cross
+    (:func:`~mi_heightfield.integrators.media.transmittance`). The path's medium starts
+    as the sensor's and changes where a path crosses a shape with media
+    (``si.target_medium``), height fields included: a ``heightfield``'s ``interior``
+    lies on the side its normal points away from (below it, unless ``flip_normals``).
+
+    Every ray, shadow rays included, is intersected with Mitsuba's scene *and* with
+    every ``heightfield`` (:class:`mi_heightfield.scene.SceneGeometry`).
+
+    Only what the scene calls for is compiled: without media this is ``hf_path``'s
+    kernel exactly (same samples, same image); null collisions (delta and ratio
+    tracking) only if a medium is heterogeneous, homogeneous media get analytic
+    transmittance along shadow rays; emitter sampling only if the scene has emitters.
+    A path is stopped after ``MAX_NULL_EVENTS`` null events in a row, a guard against
+    rays that cannot move on.
+
+    .. tabs::
+
+        .. code-tab:: python
+
+            'type': 'hf_volpath',
+            'max_depth': 16
+    """
+
+    name = 'hf_volpath'
+
+    def prepare(self, geometry):
+        """Media are rendered: nothing to warn about."""
+
+    def sample(self, scene, sampler, ray, medium=None, active=True):
+        geometry = self.geometry(scene)
+        if not geometry.features.media or self.max_depth[0] == 0:
+            return super().sample(scene, sampler, ray, medium, active)
+        return self.sample_media(scene, geometry, sampler, ray, medium, active)
+
+    @dr.syntax
+    def sample_media(self, scene, geometry, sampler, ray, medium, active):
+        """:meth:`sample` of a scene with media (``geometry``: its
+        :class:`~mi_heightfield.scene.SceneGeometry`; ``medium``: the sensor's or ``None``)."""
+        # Plain booleans: a dataclass would become loop state of the symbolic loops.
+        heterogeneous = geometry.features.heterogeneous_media
+        sample_lights = geometry.features.emitters
+        bsdf_ctx = mi.BSDFContext()
+        phase_ctx = mi.PhaseFunctionContext(sampler)
+
+        ray = mi.Ray3f(ray)
+        active = mi.Bool(active)
+        medium = dr.zeros(mi.MediumPtr) if medium is None else mi.MediumPtr(medium)
+        channel = free_flight_channel(sampler, active)
+        depth = mi.UInt32(0)
+        null_events = mi.UInt32(0)  # in a row, since the last scattering event
+        L = mi.Spectrum(0)
+        β = mi.Spectrum(1)
+        η = mi.Float(1)
+        si = dr.zeros(mi.SurfaceInteraction3f)
+        needs_intersection = mi.Bool(True)
+        prev = dr.zeros(mi.Interaction3f)  # the last scattering event
+        prev_pdf = mi.Float(1.0)           # its sampled direction's density
+        specular_chain = active & (not self.hide_emitters)
+        valid_ray = mi.Bool((not self.hide_emitters) and scene.environment() is not None)
+
+        while dr.hint(active, label="hf_volpath"):
+            # ------------------- Russian roulette, depth -------------------
+            active &= dr.any(mi.unpolarized_spectrum(β) != 0)
+            β, survives = russian_roulette(β, η, sampler, depth > self.rr_depth, active)
+            active &= survives & (depth < self.max_depth) & (null_events < MAX_NULL_EVENTS)
+
+            # ---------------------- Free flight in the medium ----------------------
+            in_medium = active & (medium != None)  # noqa: E711 (a pointer array)
+            on_surface = active & ~in_medium
+            mei = medium.sample_interaction(ray, sampler.next_1d(in_medium), channel, in_medium)
+            ray.maxt[in_medium & medium.is_homogeneous() & mei.is_valid()] = mei.t
+            intersect = active & needs_intersection
+            si[intersect] = geometry.ray_intersect(ray, intersect)
+            needs_intersection &= ~intersect
+            mei.t[in_medium & (si.t < mei.t)] = dr.inf
+
+            spectral = in_medium & medium.has_spectral_extinction()
+            tr, free_flight_pdf = medium.transmittance_eval_pdf(mei, si, spectral)
+            tr_pdf = index_spectrum(free_flight_pdf, channel)
+            β[spectral] *= dr.select(tr_pdf > 0, tr / tr_pdf, 0)
+            escaped = in_medium & ~mei.is_valid()
+            in_medium &= mei.is_valid()
+
+            scatter = mi.Bool(in_medium)
+            if dr.hint(heterogeneous, mode='scalar'):
+                # Delta tracking: a collision is real with probability sigma_t / majorant.
+                real = index_spectrum(mei.sigma_t, channel) / \
+                    index_spectrum(mei.combined_extinction, channel)
+                null = in_medium & (sampler.next_1d(in_medium) >= real)
+                scatter &= ~null
+                β[null & spectral] *= mei.sigma_n * \
+                    index_spectrum(mei.combined_extinction, channel) / \
+                    index_spectrum(mei.sigma_n, channel)
+                ray.o[null] = mei.p
+                si.t[null] = si.t - mei.t
+
+            depth[scatter] += 1
+            prev[scatter] = mei
+            active &= depth < self.max_depth
+            scatter &= active
+            β[scatter & spectral] *= mei.sigma_s * \
+                index_spectrum(mei.combined_extinction, channel) / \
+                index_spectrum(mei.sigma_t, channel)
+            β[scatter & ~spectral] *= mei.sigma_s / mei.sigma_t
+            phase = mei.medium.phase_function()
+            phase[~scatter] = dr.zeros(mi.PhaseFunctionPtr)
+            sample_emitters = scatter & mei.medium.use_emitter_sampling()
+            valid_ray |= scatter
+            specular_chain &= ~scatter
+            specular_chain |= scatter & ~sample_emitters
+
+            # --------------- Surfaces: emission found by scattering ---------------
+            on_surface |= escaped
+            if dr.hint(sample_lights, mode='scalar'):
+                emitting = on_surface & ~((depth == 0) & self.hide_emitters)
+                mis = emission_weight(scene, si, prev, prev_pdf, specular_chain | (depth == 0),
+                                      emitting)
+                L[emitting] += β * mis * si.emitter(scene).eval(si, emitting)
+            on_surface &= si.is_valid()
+            bsdf = si.bsdf(ray)
+
+            # ------------- Emitter sampling from the medium or the surface -------------
+            if dr.hint(sample_lights, mode='scalar'):
+                from_surface = on_surface & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth) & \
+                    (depth + 1 < self.max_depth)
+                ref = dr.select(from_surface, mi.Interaction3f(si), mi.Interaction3f(mei))
+                ds, em_weight, active_em = sample_emitter(scene, ref, sampler,
+                                                          from_surface | sample_emitters)
+                em_weight *= transmittance(geometry, heterogeneous, ref, si, from_surface, ds,
+                                           medium, channel, sampler, active_em)
+                bsdf_value, bsdf_pdf = bsdf.eval_pdf(bsdf_ctx, si, si.to_local(ds.d),
+                                                     active_em & from_surface)
+                phase_value, phase_pdf = phase.eval_pdf(phase_ctx, mei, ds.d,
+                                                        active_em & ~from_surface)
+                value = dr.select(from_surface, bsdf_value, phase_value)
+                mis_em = next_event_weight(ds, dr.select(from_surface, bsdf_pdf, phase_pdf))
+                L += dr.select(active_em, β * mis_em * value * em_weight, 0)
+
+            # ------------------------- Phase function sampling -------------------------
+            wo, phase_weight, phase_pdf = phase.sample(phase_ctx, mei, sampler.next_1d(scatter),
+                                                       sampler.next_2d(scatter), scatter)
+            scatter &= phase_pdf > 0
+            β[scatter] *= phase_weight
+            ray[scatter] = mei.spawn_ray(wo)
+            needs_intersection |= scatter
+            prev_pdf[scatter] = phase_pdf
+
+            # ------------------------------ BSDF sampling ------------------------------
+            bs, bsdf_weight = bsdf.sample(bsdf_ctx, si, sampler.next_1d(on_surface),
+                                          sampler.next_2d(on_surface), on_surface)
+            β[on_surface] *= bsdf_weight
+            η[on_surface] *= bs.eta
+            ray[on_surface] = si.spawn_ray(si.to_world(bs.wo))
+            needs_intersection |= on_surface
+            real_surface = on_surface & ~mi.has_flag(bs.sampled_type, mi.BSDFFlags.Null)
+            depth[real_surface] += 1
+            prev[real_surface] = si
+            prev_pdf[real_surface] = bs.pdf
+            valid_ray |= real_surface
+            specular_chain |= real_surface & mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta)
+            specular_chain &= ~(on_surface & mi.has_flag(bs.sampled_type, mi.BSDFFlags.Smooth))
+            crossing = on_surface & si.is_medium_transition()
+            medium[crossing] = si.target_medium(ray.d)
+
+            null_events = dr.select(scatter | real_surface, 0, null_events + 1)
+            active &= on_surface | in_medium
+
+        return L, valid_ray, []
+
+
+def register():
+    mi.register_integrator('hf_volpath', lambda props: HeightFieldVolPathIntegrator(props))

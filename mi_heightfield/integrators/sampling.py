@@ -1,0 +1,65 @@
+"""Monte Carlo building blocks shared by ``hf_path`` and ``hf_volpath``.
+
+Both integrators combine two strategies for every scattering event (a surface's BSDF or a
+medium's phase function): sampling a direction from the event itself, and sampling a
+point on an emitter (next-event estimation). Their estimates are weighted by multiple
+importance sampling with the power heuristic, as in Mitsuba's ``path`` and ``volpath``;
+paths are stopped by Russian roulette on their throughput. Visibility (a shadow-ray test,
+or transmittance through media) is the caller's.
+"""
+
+import drjit as dr
+import mitsuba as mi
+
+
+def mis_weight(pdf_a, pdf_b):
+    """Power heuristic (exponent 2) weight of a sample drawn with density ``pdf_a``.
+
+    Zero where the weight is not finite: densities of ~1e20 (a light sampled from its own
+    surface) square to infinity, and inf / inf must not become a NaN pixel.
+    """
+    a2 = dr.square(pdf_a)
+    weight = a2 / dr.fma(pdf_b, pdf_b, a2)
+    return dr.detach(dr.select(dr.isfinite(weight), weight, 0), True)
+
+
+def emission_weight(scene, si, prev, prev_pdf, prev_specular, active=True):
+    """MIS weight of the emission that direction sampling at ``prev`` found at ``si``.
+
+    ``prev`` is the last scattering event (an ``mi.Interaction3f``: surface or medium),
+    ``prev_pdf`` the solid-angle density of the direction it sampled; ``prev_specular``
+    marks events (camera rays, delta lobes) that next-event estimation cannot produce, whose
+    emission counts fully (weight 1).
+    """
+    ds = mi.DirectionSample3f(scene, si=si, ref=prev)
+    emitter_pdf = scene.pdf_emitter_direction(prev, ds, mi.Bool(active) & ~prev_specular)
+    return mis_weight(prev_pdf, emitter_pdf)
+
+
+def sample_emitter(scene, ref, sampler, active):
+    """A direction from ``ref`` to a sampled emitter point, visibility not tested.
+
+    Returns ``(ds, weight, active)``: the direction sample, the emitter's radiance divided
+    by the sample's density, and ``active`` restricted to samples of non-zero density.
+    """
+    ds, weight = scene.sample_emitter_direction(ref, sampler.next_2d(active), False, active)
+    return ds, weight, mi.Bool(active) & (ds.pdf != 0.0)
+
+
+def next_event_weight(ds, scatter_pdf):
+    """MIS weight of an emitter sample ``ds`` against the scattering event's density
+    ``scatter_pdf`` of the same direction (1 for delta emitters, which only it finds)."""
+    return dr.select(ds.delta, 1.0, mis_weight(ds.pdf, scatter_pdf))
+
+
+def russian_roulette(throughput, eta, sampler, perform, active=True):
+    """Stop paths with probability ``1 - q``, ``q = min(max(throughput) eta^2, 0.95)``,
+    where ``perform`` is set; the survivors' throughput is divided by ``q``.
+
+    ``eta^2`` accounts for the radiance scaling of refraction, so a path inside glass or
+    water is not stopped for a throughput that only the interface scaled. Returns
+    ``(throughput, survives)``.
+    """
+    q = dr.minimum(dr.max(mi.unpolarized_spectrum(throughput)) * dr.square(eta), 0.95)
+    survives = ~perform | (sampler.next_1d(active) < q)
+    return dr.select(perform, throughput * dr.rcp(q), throughput), survives
