@@ -49,6 +49,10 @@ DICT_CASES = [  # (parameters, expected message)
     ({'data': tensor(fbm(5, 5)), 'filename': 'x.exr'}, "exactly one of 'filename'"),
     ({}, "exactly one of 'filename'"),
     ({'data': tensor(fbm(5, 5)), 'light': {'type': 'area'}}, 'nested emitter'),
+    ({'data': tensor(fbm(5, 5)), 'water': {'type': 'homogeneous'}},
+     "nested medium must be named 'interior' .* or 'exterior', got 'water'"),
+    ({'data': tensor(fbm(5, 5)), 'texture': {'type': 'bitmap', 'data': np.ones((2, 2, 1))}},
+     "unknown parameter 'texture'"),
 ]
 
 

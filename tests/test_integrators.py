@@ -108,11 +108,12 @@ def test_hf_path_equals_path_without_height_fields():
                               independent_passes(mi.load_dict(theirs), 1000))
 
 
-def render_kernel(scene):
+def render_kernel(scene, integrator=None):
+    """The largest kernel of a 1-spp render (the scene's integrator, or ``integrator``)."""
     dr.set_flag(dr.JitFlag.KernelHistory, True)
     try:
         dr.kernel_history_clear()
-        dr.eval(mi.render(scene, spp=1))
+        dr.eval(mi.render(scene, integrator=integrator, spp=1))
         kernels = [k for k in dr.kernel_history() if k['type'] == dr.KernelType.JIT]
     finally:
         dr.set_flag(dr.JitFlag.KernelHistory, False)
