@@ -2,8 +2,9 @@
 
 Every ``heightfield`` of the scene is checked against the same field tessellated into a
 Mitsuba mesh (:func:`mi_heightfield.tessellate.tessellate`, carrying the field's own BSDF
-object) and rendered by Mitsuba's own ``aov`` and ``path`` integrators on Embree, in two
-comparisons:
+object and media) and rendered by Mitsuba's own ``aov`` and ``path`` integrators on Embree
+(``volpath`` where the scene has participating media: on its fields, other shapes or
+sensors; our side then renders with ``hf_volpath``), in two comparisons:
 
 * ``triangles``: the fields with the ``triangles`` leaf and flat normals against meshes of
   the same two triangles per cell (k = 1, shaded by their faces' normals). Both are the
@@ -79,7 +80,7 @@ from .agreement import (NORMAL_TOLERANCE, NoiseAgreement, SurfaceAgreement, nois
                         surface_agreement)
 from .bench import markdown_table
 from .loading import EQUIVALENT_INTEGRATORS
-from .scene import height_fields
+from .scene import height_fields, scene_media
 from .tessellate import tessellate
 from .variants import SceneVariants
 
@@ -90,8 +91,12 @@ AOVS = 'dd:depth,ng:geo_normal,nn:sh_normal,uv:uv,id:shape_index'
 #: mesh (a cell, or a k-th of one): far wider than float32 rounding, a fraction of a percent
 #: of the pixels.
 CREASE_WIDTH = 1e-3
-MITSUBA_INTEGRATORS = ('aov', 'path')
-OUR_INTEGRATORS = tuple(EQUIVALENT_INTEGRATORS[kind] for kind in MITSUBA_INTEGRATORS)
+#: Mitsuba's integrators for the AOV frame and the path-traced passes: ``path``, or
+#: ``volpath`` in a scene with participating media (on its fields, shapes or sensors).
+MITSUBA_INTEGRATORS = {False: ('aov', 'path'), True: ('aov', 'volpath')}
+#: Ours, by the same key.
+OUR_INTEGRATORS = {media: tuple(EQUIVALENT_INTEGRATORS[kind] for kind in kinds)
+                   for media, kinds in MITSUBA_INTEGRATORS.items()}
 
 
 @dataclass(frozen=True)
@@ -155,6 +160,8 @@ class FieldGeometry:
     normals: str               # the mesh's (tessellate's): the shading normals of the field
     flip_normals: bool
     bsdf: mi.BSDF
+    interior: Optional[mi.Medium]  # the field's media, the same objects on the mesh
+    exterior: Optional[mi.Medium]
 
     @staticmethod
     def of(field):
@@ -164,11 +171,13 @@ class FieldGeometry:
             normals = 'flat' if field.leaf == 'triangles' else 'bilinear'
         return FieldGeometry(mip.heights.numpy().reshape(mip.rows, mip.cols),
                              float(field.scale[0]), field.to_world, normals,
-                             field.flip_normals, field.bsdf())
+                             field.flip_normals, field.bsdf(), field.interior_medium(),
+                             field.exterior_medium())
 
     def mesh(self, subdivision):
         return tessellate(self.heights, self.scale, self.to_world, subdivision, bsdf=self.bsdf,
-                          normals=self.normals, flip_normals=self.flip_normals)
+                          normals=self.normals, flip_normals=self.flip_normals,
+                          interior=self.interior, exterior=self.exterior)
 
 
 @dataclass(frozen=True)
@@ -251,6 +260,7 @@ class _Renderer:
     def __init__(self, variants, passes, spp, log):
         self.variants, self.passes, self.spp, self.log = variants, passes, spp, log
         self.size = None  # (width, height) of the frames rendered
+        self.media = False  # the scene has participating media: volpath and hf_volpath
 
     def integrators(self, kinds):
         aov, path = kinds
@@ -279,10 +289,12 @@ class _Renderer:
         by_id = {field.id(): field for field in height_fields(scene)}
         fields = [by_id[key] for key in self.variants.field_ids]
         loaded = time.perf_counter() - start
+        self.media = bool(scene_media(scene))
         geometry = [FieldGeometry.of(field) for field in fields]
         if perturb:
             _scale_heights(scene, fields, 1 + perturb)
-        rendered = self.render(f"fields, leaf '{setup.leaf}'", scene, fields, OUR_INTEGRATORS,
+        rendered = self.render(f"fields, leaf '{setup.leaf}'", scene, fields,
+                               OUR_INTEGRATORS[self.media],
                                0, loaded, sum(field.mipmap.nbytes for field in fields))
         return rendered, geometry
 
@@ -291,7 +303,7 @@ class _Renderer:
         meshes = [part.mesh(setup.subdivision) for part in geometry]
         scene = self.variants.load_meshes(dict(zip(self.variants.field_ids, meshes)))
         return self.render(f"meshes, k = {setup.subdivision}", scene, meshes,
-                           MITSUBA_INTEGRATORS, self.passes, time.perf_counter() - start,
+                           MITSUBA_INTEGRATORS[self.media], self.passes, time.perf_counter() - start,
                            sum(_mesh_bytes(mesh) for mesh in meshes))
 
     def compare(self, setup, perturb):
@@ -314,6 +326,7 @@ class Report:
     spp: int
     perturb: float
     comparisons: tuple
+    path_tracers: tuple = ('path', 'hf_path')  # Mitsuba's and ours: volpath in media
 
     @property
     def passed(self):
@@ -332,7 +345,8 @@ class Report:
         perturbed = (f"; field heights scaled by {1 + self.perturb:g} (meshes: true heights)"
                      if self.perturb else "")
         return (f"Validation of `{self.scene}`: {self.size[0]} x {self.size[1]} pixels, AOVs "
-                f"at 1 spp, path tracing {self.passes} passes x {self.spp} spp per side, "
+                f"at 1 spp, path tracing ({' / '.join(f'`{kind}`' for kind in self.path_tracers)}) "
+                f"{self.passes} passes x {self.spp} spp per side, "
                 f"fields traced exactly (each comparison's leaf, lod_angle 0){perturbed}.\n\n"
                 + markdown_table(['', *[c.setup.title for c in self.comparisons]], rows)
                 + f"\n**{self.verdict()}**\n")
@@ -385,4 +399,5 @@ def validate(path, variables=None, width=160, passes=16, spp=8, subdivision=8, p
     variants = SceneVariants(path, width, **(variables or {}))
     renderer = _Renderer(variants, passes, spp, log or (lambda line: None))
     comparisons = tuple(renderer.compare(setup, perturb) for setup in setups(subdivision))
-    return Report(str(path), renderer.size, passes, spp, perturb, comparisons)
+    return Report(str(path), renderer.size, passes, spp, perturb, comparisons,
+                  (MITSUBA_INTEGRATORS[renderer.media][1], OUR_INTEGRATORS[renderer.media][1]))

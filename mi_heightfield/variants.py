@@ -27,7 +27,8 @@ from .shape import PLUGIN_NAME
 #: hdrfilm's width and height when the file gives none.
 FILM_DEFAULT_SIZE = (768, 576)
 #: The integrators whose parameters :attr:`SceneVariants.path_parameters` takes over.
-PATH_TRACERS = ('path', EQUIVALENT_INTEGRATORS['path'])
+PATH_TRACERS = ('path', 'volpath', EQUIVALENT_INTEGRATORS['path'],
+                EQUIVALENT_INTEGRATORS['volpath'])
 
 
 class NoHeightFieldError(ValueError):
@@ -52,7 +53,7 @@ def _is_field(node):
 
 
 def _path_parameters(state):
-    """The parameters of the scene's integrator if it is ``path`` or ``hf_path`` (the two
+    """The parameters of the scene's integrator if it is ``path``, ``volpath`` or ours (all
     take the same), else none (the path tracers' defaults)."""
     for _, node in _children(state, state.root, mi.ObjectType.Integrator):
         if node.props.plugin_name() in PATH_TRACERS:

@@ -1,4 +1,4 @@
-"""``python -m mi_heightfield.bench scenes | scaling | secondary | pareto | frames | all [--quick]``.
+"""``python -m mi_heightfield.bench scenes | scaling | secondary | pareto | frames | media | all [--quick]``.
 
 Every benchmark writes its tables (``*.md``) and plots or images (``*.png``) into
 ``figures/``; ``all`` runs them one after the other. ``--quick`` runs each on smaller
@@ -11,9 +11,9 @@ import time
 
 import mi_heightfield  # noqa: F401  (variant, LLVM check, plugins)
 
-from . import FIGURES, frames, pareto, scaling, scenes, secondary
+from . import FIGURES, frames, media, pareto, scaling, scenes, secondary
 
-BENCHMARKS = ('scenes', 'scaling', 'secondary', 'pareto', 'frames')
+BENCHMARKS = ('scenes', 'scaling', 'secondary', 'pareto', 'frames', 'media')
 
 
 def run(name, quick):
@@ -29,8 +29,10 @@ def run(name, quick):
                        rays=256 if quick else 1024, repeats=3 if quick else 5, output=output)
     elif name == 'pareto':
         pareto.main(quick=quick, repeats=3 if quick else 5, output=output)
-    else:
+    elif name == 'frames':
         frames.main(quick=quick, output=output)
+    else:
+        media.main(spp=4 if quick else 32, output=output)
 
 
 def main():
