@@ -12,19 +12,18 @@ from mi_heightfield.terrain import fbm
 from mi_heightfield.validate import validate
 from mi_heightfield.variants import NoHeightFieldError
 
-from test_volpath import basin
-
 ROOM = Path(__file__).resolve().parents[1] / 'scenes' / 'room.xml'
 # Tiny and quick: 48 x 36 pixels, 8 passes of 4 spp per side.
 SMALL = ['--width', '48', '--passes', '8', '--spp', '4']
 
-FIELD_SCENE = """<scene version="3.0.0">
-    <integrator type="path"><integer name="max_depth" value="3"/></integrator>
-    <sensor type="perspective">
+SENSOR = """<sensor type="perspective">
         <float name="fov" value="40"/>
         <transform name="to_world"><lookat origin="1.8,-2.2,1.6" target="0,0,0" up="0,0,1"/></transform>
         <film type="hdrfilm"><integer name="width" value="64"/><integer name="height" value="48"/></film>
-    </sensor>
+    </sensor>"""
+FIELD_SCENE = """<scene version="3.0.0">
+    <integrator type="path"><integer name="max_depth" value="3"/></integrator>
+    """ + SENSOR + """
     <emitter type="constant"><rgb name="radiance" value="0.5"/></emitter>
     <emitter type="directional"><vector name="direction" value="-0.5,0.6,-0.6"/></emitter>
     <shape type="heightfield">
@@ -146,11 +145,7 @@ def test_scene_without_height_fields(tmp_path, capsys):
 
 WATER_SCENE = """<scene version="3.0.0">
     <integrator type="volpath"><integer name="max_depth" value="5"/></integrator>
-    <sensor type="perspective">
-        <float name="fov" value="40"/>
-        <transform name="to_world"><lookat origin="1.8,-2.2,1.6" target="0,0,0" up="0,0,1"/></transform>
-        <film type="hdrfilm"><integer name="width" value="64"/><integer name="height" value="48"/></film>
-    </sensor>
+    """ + SENSOR + """
     <emitter type="constant"><rgb name="radiance" value="0.5"/></emitter>
     <shape type="heightfield" id="waves">
         <string name="filename" value="waves.npy"/>
@@ -168,11 +163,11 @@ WATER_SCENE = """<scene version="3.0.0">
 
 
 def test_fields_carrying_media_pass_with_volpath(tmp_path):
-    """Water as the interior of a wave field over a basin floor: validated with volpath
-    and hf_volpath, the meshes carrying the same medium."""
+    """Water as the interior of a wave field over a floor: validated with volpath and
+    hf_volpath, the meshes carrying the same medium."""
     terrain = fbm(17, 21, seed=1, amplitude=0.3)
     np.save(tmp_path / 'waves.npy', 0.2 * terrain + 0.1)
-    np.save(tmp_path / 'floor.npy', basin(terrain))
+    np.save(tmp_path / 'floor.npy', terrain - 0.3)
     path = tmp_path / 'water.xml'
     path.write_text(WATER_SCENE)
     report = assert_passes(path)
