@@ -153,7 +153,7 @@ def main(argv=None):
     trace.add_argument('-o', '--output', default='figures/dem_preview.png')
     render = commands.add_parser('render', help='render a Mitsuba scene file with height '
                                                 'fields (built-in integrators are switched '
-                                                'to hf_path / hf_aov)')
+                                                'to hf_path / hf_volpath / hf_aov)')
     _scene_arguments(render)
     render.add_argument('-o', '--output', default='render.exr',
                         help='output image: .exr (also writes a .png beside it) or .png')

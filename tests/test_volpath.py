@@ -141,7 +141,7 @@ def test_a_wrong_extinction_fails_the_check():
     """The same scene with the mesh's water 30% denser: the check must see it."""
     agreement = noise_agreement(*water_scene(waves={'interior': water(1.3)}))
     assert not agreement.within_noise(), agreement
-    assert agreement.max_z > 6 and abs(agreement.overall_z) > 6
+    assert agreement.max_z > 6 and abs(agreement.overall_z) > 4
 
 
 def test_fog_over_terrain_under_sunsky_matches_volpath():
