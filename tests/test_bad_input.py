@@ -51,7 +51,7 @@ DICT_CASES = [  # (parameters, expected message)
     ({'data': tensor(fbm(5, 5)), 'light': {'type': 'area'}}, 'nested emitter'),
     ({'data': tensor(fbm(5, 5)), 'water': {'type': 'homogeneous'}},
      "nested medium must be named 'interior' .* or 'exterior', got 'water'"),
-    ({'data': tensor(fbm(5, 5)), 'texture': {'type': 'bitmap', 'data': np.ones((2, 2, 1))}},
+    ({'data': tensor(fbm(5, 5)), 'texture': {'type': 'checkerboard'}},
      "unknown parameter 'texture'"),
 ]
 
