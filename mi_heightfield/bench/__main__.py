@@ -1,5 +1,5 @@
 """``python -m mi_heightfield.bench NAME [--quick]``: NAME is scenes, scaling, secondary, pareto,
-frames, distributed or all.
+frames, distributed, media or all.
 
 Every benchmark writes its tables (``*.md``) and plots or images (``*.png``) into
 ``figures/``; ``all`` runs them one after the other. ``--quick`` runs each on smaller
@@ -12,9 +12,9 @@ import time
 
 import mi_heightfield  # noqa: F401  (variant, LLVM check, plugins)
 
-from . import FIGURES, distributed, frames, pareto, scaling, scenes, secondary
+from . import FIGURES, distributed, frames, media, pareto, scaling, scenes, secondary
 
-BENCHMARKS = ('scenes', 'scaling', 'secondary', 'pareto', 'frames', 'distributed')
+BENCHMARKS = ('scenes', 'scaling', 'secondary', 'pareto', 'frames', 'distributed', 'media')
 
 
 def run(name, quick):
@@ -32,8 +32,10 @@ def run(name, quick):
         pareto.main(quick=quick, repeats=3 if quick else 5, output=output)
     elif name == 'frames':
         frames.main(quick=quick, output=output)
-    else:
+    elif name == 'distributed':
         distributed.main(quick=quick, output=output)
+    else:
+        media.main(spp=4 if quick else 32, output=output)
 
 
 def main():
