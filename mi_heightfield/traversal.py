@@ -294,11 +294,11 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
     step_y = dr.select(d_safe.y > 0, mi.Int32(1), mi.Int32(-1))
     descending = d_safe.z < 0
 
-    def level_width(level, n):
-        return (n + (mi.Int32(1) << level) - 1) >> level
+    # The last node index along x and y at a level: ceil(n / 2^level) - 1 in one shift.
+    last_x, last_y = k.nx - 1, k.ny - 1
 
     def level_size(level):
-        return level_width(level, k.nx) * level_width(level, k.ny)
+        return ((last_x >> level) + 1) * ((last_y >> level) + 1)
 
     if getattr(leaf, 'exact', False):
         def solve_leaf(ix, iy, h00, h10, h01, h11):
@@ -341,7 +341,7 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
         # A cell (level 0) always goes to the leaf, which gathers its corners itself: the
         # steps above the cells then gather one value, the node's bound.
         at_leaf = level == 0
-        width_x, width_y = level_width(level, k.nx), level_width(level, k.ny)
+        width_x, width_y = (last_x >> level) + 1, (last_y >> level) + 1
         index = mi.UInt32(offset + iy * width_x + ix)
         top = dr.select(at_leaf, dr.inf, dr.gather(mi.Float, mip.maxima, index, on & ~at_leaf))
         z_low = dr.fma(d.z, dr.select(descending, s_exit, s), o.z)
@@ -384,8 +384,8 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
         # floor(position / half) as an arithmetic shift of the floored position.
         cx = mi.Int32(dr.floor(dr.fma(d.x, s_sink, o.x) - back_x)) >> child_level
         cy = mi.Int32(dr.floor(dr.fma(d.y, s_sink, o.y) - back_y)) >> child_level
-        cx = dr.clip(cx, 2 * ix, dr.minimum(2 * ix + 1, level_width(child_level, k.nx) - 1))
-        cy = dr.clip(cy, 2 * iy, dr.minimum(2 * iy + 1, level_width(child_level, k.ny) - 1))
+        cx = dr.clip(cx, 2 * ix, dr.minimum(2 * ix + 1, last_x >> child_level))
+        cy = dr.clip(cy, 2 * iy, dr.minimum(2 * iy + 1, last_y >> child_level))
 
         # Step: cross the exit face; go one level up when the parent changes.
         leave_x = sx <= sy
