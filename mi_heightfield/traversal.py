@@ -5,15 +5,21 @@ Rays are given in *grid space*: ``x`` in ``[0, nx]`` and ``y`` in ``[0, ny]`` ar
 :mod:`mi_heightfield.mipmap`). The grid transform is affine, so the ray parameter ``t``
 is the same as in world space.
 
-Each lane holds one node ``(level, ix, iy)`` of the quadtree and the parameter ``s`` where
-the ray currently is inside it. One iteration looks at the ray's stretch ``[s, s_exit]``
-inside the node; the lowest z of that stretch (an end point, the ray is straight) is
+Each lane holds one node ``(level, ix, iy)`` of the mipmap and the parameter ``s`` where
+the ray currently is inside it. The traversal visits every second level (0, 2, 4, ... and
+the top, see :data:`LEVELS_PER_STEP`): a node has 4 x 4 children (2 x 2 below an odd top).
+A low ray that creeps over the ground then climbs and refines half as often as in the
+paper's quadtree, whose "one level up when the parent changes" makes such a ray go up every
+second cell and straight back down: shadow rays towards a sun 15° up take 43 instead of 72
+packet iterations on the 1024² DEM, 1.5x (1024²) to 2.6x (4096²) their speed.
+
+One iteration looks at the ray's stretch ``[s, s_exit]`` inside the node; the lowest z of that stretch (an end point, the ray is straight) is
 compared with the node's maximum:
 
 * above the maximum (or, from level ``MIN_LEVEL`` up, below the minimum): the node is
   skipped. The lane steps to the neighbour across the
-  exit face, and goes *one level up* when that neighbour has a different parent (the
-  policy the paper found best; going up only then also saves iterations);
+  exit face, and goes *up to the parent's level* when that neighbour has a different
+  parent (the policy the paper found best; going up only then also saves iterations);
 * at or below it, above level 0: the lane refines to the child that contains the ray
   at the point where it sinks below the node's maximum;
 * at level 0 the cell's surface is intersected by the leaf, which fetches the four
@@ -22,7 +28,7 @@ compared with the node's maximum:
 
 Where a lane starts: a ray whose origin lies inside the field's box (a bounce or shadow
 ray from a surface point, a ray under water) starts in its origin's cell at level 0,
-and the one-level-up stepping climbs only as high as the ray's clearance allows; a ray
+and the stepping climbs only as high as the ray's clearance allows; a ray
 from outside starts at the root, where it enters the box. Starting from the root, a
 surface ray spent its first ``K`` iterations (10 at 1024^2) descending to the cell it
 started in; measured on bounce and shadow rays from the DEM at 1024^2, the start in the
@@ -77,6 +83,11 @@ from .mipmap import MIN_LEVEL
 from .surface import cell_corners
 
 TINY = 1e-20
+# Mipmap levels one node step spans: nodes of 4 x 4 children. Measured on the 1024² DEM
+# (packet iterations, shadow rays at 15° / 30° / 60° and bounce rays): 1 level (the
+# paper's 2 x 2) 71.9 / 46.3 / 23.0 / 39.0, 2 levels 43.3 / 37.1 / 24.8 / 42.4, 3 levels
+# (8 x 8) 54.0 / 46.1 / 30.7; the hits are the same bits for all three.
+LEVELS_PER_STEP = 2
 SKIP_TOLERANCE = 2.0 ** -20
 
 
@@ -376,18 +387,21 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
             refine &= ~coarse
         else:
             ix_hit, iy_hit = ix, iy
-        child_level = level - 1
+        # The child level: the next visited level down (levels 0, 2, 4, ... and the top).
+        child_level = dr.maximum(level - 1, 0) // LEVELS_PER_STEP * LEVELS_PER_STEP
+        down = level - child_level
         # Within the slack of a child boundary, take the child the ray is in first: a lane
         # that starts one child early only steps on, one that starts late would skip a hit.
         back_x = mi.Float(step_x) * k.slack
         back_y = mi.Float(step_y) * k.slack
-        # floor(position / half) as an arithmetic shift of the floored position.
+        # floor(position / child width) as an arithmetic shift of the floored position.
         cx = mi.Int32(dr.floor(dr.fma(d.x, s_sink, o.x) - back_x)) >> child_level
         cy = mi.Int32(dr.floor(dr.fma(d.y, s_sink, o.y) - back_y)) >> child_level
-        cx = dr.clip(cx, 2 * ix, dr.minimum(2 * ix + 1, last_x >> child_level))
-        cy = dr.clip(cy, 2 * iy, dr.minimum(2 * iy + 1, last_y >> child_level))
+        children = (mi.Int32(1) << down) - 1  # the last child index within the node
+        cx = dr.clip(cx, ix << down, dr.minimum((ix << down) + children, last_x >> child_level))
+        cy = dr.clip(cy, iy << down, dr.minimum((iy << down) + children, last_y >> child_level))
 
-        # Step: cross the exit face; go one level up when the parent changes.
+        # Step: cross the exit face; go up to the parent's level when the parent changes.
         leave_x = sx <= sy
         # The ray ends inside this node only if it ends before its true exit: a ray that
         # leaves the box within the slack of a face still visits the neighbour.
@@ -395,20 +409,31 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
         nx_ = ix + dr.select(leave_x, step_x, 0)
         ny_ = iy + dr.select(leave_x, 0, step_y)
         outside = (nx_ < 0) | (ny_ < 0) | (nx_ >= width_x) | (ny_ >= width_y)
-        up = ((nx_ >> 1) != (ix >> 1)) | ((ny_ >> 1) != (iy >> 1))
+        up_shift = dr.minimum(level + LEVELS_PER_STEP, k.top) - level
+        up = ((nx_ >> up_shift) != (ix >> up_shift)) | ((ny_ >> up_shift) != (iy >> up_shift))
         up &= level < k.top
 
 
         # The lane's next node; a hit ends it.
         step = on & ~found & ~refine
-        next_s = dr.select(refine, s_sink, dr.select(step, s_exit, s))
-        next_x = dr.select(refine, cx, dr.select(step, dr.select(up, nx_ >> 1, nx_), ix))
-        next_y = dr.select(refine, cy, dr.select(step, dr.select(up, ny_ >> 1, ny_), iy))
+        # The neighbour's stretch starts where the ray crosses the face, not at the
+        # exit pushed out by the slack: its bounds then also hold at the crossing itself
+        # (a ray that leaves a cell exactly through the lowest vertex of the next node
+        # would otherwise pass under that node's minimum).
+        s_cross = fast_max(dr.select(leave_x, face_x, face_y), s)
+        next_s = dr.select(refine, s_sink, dr.select(step, s_cross, s))
+        next_x = dr.select(refine, cx, dr.select(step, dr.select(up, nx_ >> up_shift, nx_), ix))
+        next_y = dr.select(refine, cy, dr.select(step, dr.select(up, ny_ >> up_shift, ny_), iy))
         # Where the new level starts in `maxima` (level 0's is virtual: level 1's minus
         # the cell count), updated instead of looked up.
-        next_offset = dr.select(refine, offset - level_size(child_level),
-                                dr.select(step & up, offset + width_x * width_y, offset))
-        next_level = dr.select(refine, child_level, dr.select(step & up, level + 1, level))
+        down_offset = level_size(child_level)
+        up_offset = width_x * width_y
+        for j in range(1, LEVELS_PER_STEP):
+            down_offset += dr.select(down > j, level_size(child_level + j), 0)
+            up_offset += dr.select(up_shift > j, level_size(level + j), 0)
+        next_offset = dr.select(refine, offset - down_offset,
+                                dr.select(step & up, offset + up_offset, offset))
+        next_level = dr.select(refine, child_level, dr.select(step & up, level + up_shift, level))
         following = (on & ~found & ~(step & (ends | outside)), next_s, next_level, next_offset,
                      next_x, next_y)
         return _NodeStep(found=found, t=t_leaf, u=u, v=v, cell_x=ix_hit, cell_y=iy_hit,
