@@ -100,8 +100,10 @@ def interior_pixels(labels, depth):
         for dx in range(3):
             near_labels = labels[dy:h - 2 + dy, dx:w - 2 + dx]
             near_depth = depth[dy:h - 2 + dy, dx:w - 2 + dx]
-            ratio = np.maximum(near_depth, centre_depth) / np.maximum(
-                np.minimum(near_depth, centre_depth), np.finfo(np.float32).tiny)
+            # A near-zero depth beside a far one overflows to inf: an edge, as intended.
+            with np.errstate(over='ignore'):
+                ratio = np.maximum(near_depth, centre_depth) / np.maximum(
+                    np.minimum(near_depth, centre_depth), np.finfo(np.float32).tiny)
             inner[1:-1, 1:-1] &= (near_labels == centre_labels) & (ratio <= EDGE_DEPTH_RATIO)
     return inner
 
