@@ -110,7 +110,8 @@ def _set_target(cpu, features, width):
 
 
 def emulate_avx2():
-    """Compile for an AVX2 CPU without AVX-512 on a machine that has it (``MI_HEIGHTFIELD_TARGET=avx2``).
+    """Compile for an AVX2 CPU without AVX-512 on a machine that has it
+    (``MI_HEIGHTFIELD_TARGET=avx2``).
 
     The kernels then run 8 lanes wide with 16 vector registers and AMD Zen's tuning
     model, as on the AVX2 machines the package must be fast on, so that register
@@ -130,8 +131,8 @@ def use_hardware_gathers():
     """Add LLVM's ``fast-gather`` tuning to Dr.Jit's target on AVX2 CPUs without AVX-512.
 
     Measured on an AMD EPYC (Zen), 1024^2 primary rays over 1024^2 cells, A/B in one
-    process: the traversal runs 13% (oblique view) and 9% (grazing) faster. It only changes instruction selection, never results;
-    AVX-512 machines use gathers already. ``MI_HEIGHTFIELD_GATHERS=emulated`` keeps
+    process: the traversal runs 13% (oblique view) and 9% (grazing) faster. It only
+    changes instruction selection, never results; AVX-512 machines use gathers already. ``MI_HEIGHTFIELD_GATHERS=emulated`` keeps
     LLVM's choice. Returns whether the target was changed. Uses Dr.Jit's C API
     (``jit_llvm_set_target``), which its Python bindings do not expose.
     """

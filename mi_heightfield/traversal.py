@@ -13,8 +13,8 @@ paper's quadtree, whose "one level up when the parent changes" makes such a ray 
 second cell and straight back down: shadow rays towards a sun 15° up take 43 instead of 72
 packet iterations on the 1024² DEM, 1.5x (1024²) to 2.6x (4096²) their speed.
 
-One iteration looks at the ray's stretch ``[s, s_exit]`` inside the node; the lowest z of that stretch (an end point, the ray is straight) is
-compared with the node's maximum:
+One iteration looks at the ray's stretch ``[s, s_exit]`` inside the node; the lowest z of
+that stretch (an end point, the ray is straight) is compared with the node's maximum:
 
 * above the maximum (or, from level ``MIN_LEVEL`` up, below the minimum): the node is
   skipped. The lane steps to the neighbour across the
@@ -198,11 +198,12 @@ class _NodeStep:
     following: tuple   # the lane's next (on, s, level, offset, ix, iy)
 
 
-def _start_cell(o, step_x, step_y, k):
+def _start_cell(o, back_x, back_y, k):
     """The cell holding grid point ``o``; within the slack of an edge, the one the ray
-    is in first (as a refinement chooses a child)."""
-    x = dr.clip(mi.Int32(dr.floor(o.x - mi.Float(step_x) * k.slack)), 0, k.nx - 1)
-    y = dr.clip(mi.Int32(dr.floor(o.y - mi.Float(step_y) * k.slack)), 0, k.ny - 1)
+    is in first (as a refinement chooses a child: ``back`` is the slack against the
+    ray's direction)."""
+    x = dr.clip(mi.Int32(dr.floor(o.x - back_x)), 0, k.nx - 1)
+    y = dr.clip(mi.Int32(dr.floor(o.y - back_y)), 0, k.ny - 1)
     return x, y
 
 
@@ -304,6 +305,10 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
     step_x = dr.select(d_safe.x > 0, mi.Int32(1), mi.Int32(-1))
     step_y = dr.select(d_safe.y > 0, mi.Int32(1), mi.Int32(-1))
     descending = d_safe.z < 0
+    # The slack against the ray's direction: where a position lies within it of a cell
+    # or child boundary, the cell the ray is in first is taken.
+    back_x = mi.Float(step_x) * k.slack
+    back_y = mi.Float(step_y) * k.slack
 
     # The last node index along x and y at a level: ceil(n / 2^level) - 1 in one shift.
     last_x, last_y = k.nx - 1, k.ny - 1
@@ -392,8 +397,6 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
         down = level - child_level
         # Within the slack of a child boundary, take the child the ray is in first: a lane
         # that starts one child early only steps on, one that starts late would skip a hit.
-        back_x = mi.Float(step_x) * k.slack
-        back_y = mi.Float(step_y) * k.slack
         # floor(position / child width) as an arithmetic shift of the floored position.
         cx = mi.Int32(dr.floor(dr.fma(d.x, s_sink, o.x) - back_x)) >> child_level
         cy = mi.Int32(dr.floor(dr.fma(d.y, s_sink, o.y) - back_y)) >> child_level
@@ -412,7 +415,6 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
         up_shift = dr.minimum(level + LEVELS_PER_STEP, k.top) - level
         up = ((nx_ >> up_shift) != (ix >> up_shift)) | ((ny_ >> up_shift) != (iy >> up_shift))
         up &= level < k.top
-
 
         # The lane's next node; a hit ends it.
         step = on & ~found & ~refine
@@ -442,7 +444,7 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
     zero_i = dr.zeros(mi.Int32, dr.width(active))
     # A ray that starts inside the box (bounces, shadow rays) starts in its origin's cell
     # rather than descending from the root; stepping then climbs only as far as it needs.
-    start_x, start_y = _start_cell(o, step_x, step_y, k)
+    start_x, start_y = _start_cell(o, back_x, back_y, k)
     inside = t_lo64 <= mi.Float64(tmin)
     start = (dr.select(inside, 0, k.top + zero_i),
              dr.select(inside, -(k.nx * k.ny), k.top_offset + zero_i),

@@ -4,7 +4,8 @@ import drjit as dr
 import mitsuba as mi
 
 from .hf_path import HeightFieldPathIntegrator
-from .media import MAX_NULL_EVENTS, free_flight_channel, index_spectrum, transmittance
+from .media import (MAX_NULL_EVENTS, free_flight_channel, index_spectrum, medium_at,
+                    transmittance)
 from .sampling import emission_weight, next_event_weight, russian_roulette, sample_emitter
 
 
@@ -199,8 +200,7 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
             valid_ray |= real_surface
             specular_chain |= real_surface & mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta)
             specular_chain &= ~(on_surface & mi.has_flag(bs.sampled_type, mi.BSDFFlags.Smooth))
-            crossing = on_surface & si.is_medium_transition()
-            medium[crossing] = si.target_medium(ray.d)
+            medium = medium_at(si, on_surface, medium, ray.d)
 
             null_events = dr.select(scatter | real_surface, 0, null_events + 1)
             active &= on_surface | in_medium
