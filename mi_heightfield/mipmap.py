@@ -12,21 +12,23 @@ non-square and non-power-of-two grids need no padding or resampling.
 What is stored, and why:
 
 * ``heights``: the samples themselves, float32, row-major (``rows * cols`` values).
-* ``maxima``: the maxima of levels ``1 .. K`` one after the other, float32, level ``L``
-  row-major at ``offsets[L]``.
-* ``minima``: the minima of levels ``MIN_LEVEL = 2 .. K``, same layout, level ``L`` at
+* ``maxima``: the maxima of the *stored levels* (:func:`stored_levels`: ``2, 4, 6, ...``
+  and the top ``K``) one after the other, float32, level ``L`` row-major at
+  ``offsets[L]``. The traversal visits exactly these (its nodes have 4 x 4 children,
+  :data:`LEVELS_PER_STEP`), so the odd levels below the top are built but not kept.
+* ``minima``: the minima of the same levels, same layout, level ``L`` at
   ``offsets[L] - offsets[2]``. With them a ray that travels *under* the surface skips
   empty space too: a camera outside the field sees many rays pass beside its border
   below the surface, and without minima each of those refines into every cell it
   crosses (at 4096^2 they were the p99 of 951 iterations, 54 with minima).
 
-Neither level-0 bounds (one per cell) nor level-1 minima are stored: the traversal
-fetches a cell's four corner heights anyway to intersect the patch, and levels 0 and 1
-are too small for a minimum to save more than a step or two. Levels ``>= 1`` of the
-maxima add about a third of a value per cell and levels ``>= 2`` of the minima a
-twelfth, so the whole structure takes about ``4 + 4/3 + 1/3 = 5.67`` bytes per sample
-(``bytes_per_sample``), against 9.33 for every bound at every level. Both are built in
-the same passes, from the same gathers.
+No level-0 bounds (one per cell) are stored: the traversal fetches a cell's four corner
+heights anyway to intersect the patch. Levels ``2, 4, ...`` add ``1/16 + 1/256 + ... =
+1/15`` of a value per cell for the maxima and as much for the minima, so the whole
+structure takes about ``4 + 8/15 = 4.53`` bytes per sample (``bytes_per_sample``),
+against 5.67 for the maxima of every level ``>= 1`` and the minima of every level ``>=
+2``, and 9.33 for every bound at every level. Both are built in the same passes, from
+the same gathers.
 
 Heights are kept in the units they were given (the shape's ``scale`` is applied to the
 ray instead), so changing the scale needs no rebuild. ``update()`` rebuilds in place
@@ -43,6 +45,20 @@ def level_shape(nx, ny, level):
     """Number of nodes ``(width, height)`` of ``level`` for a grid of ``nx x ny`` cells."""
     size = 1 << level
     return (nx + size - 1) // size, (ny + size - 1) // size
+
+
+# Mipmap levels one traversal step spans: nodes of 4 x 4 children (see
+# mi_heightfield.traversal), so only every second level is stored. Measured on the 1024²
+# DEM (packet iterations, shadow rays at 15° / 30° / 60° and bounce rays): 1 level (the
+# paper's 2 x 2) 71.9 / 46.3 / 23.0 / 39.0, 2 levels 43.3 / 37.1 / 24.8 / 42.4, 3 levels
+# (8 x 8) 54.0 / 46.1 / 30.7; the hits are the same bits for all three.
+LEVELS_PER_STEP = 2
+
+
+def stored_levels(top):
+    """The levels above the cells that the traversal visits, and so the mipmap stores:
+    every ``LEVELS_PER_STEP``-th one and the top (the root, which may be odd)."""
+    return list(range(LEVELS_PER_STEP, top, LEVELS_PER_STEP)) + ([top] if top > 0 else [])
 
 
 def top_level(nx, ny):
@@ -88,14 +104,18 @@ class MaxMipmap:
         self.nx, self.ny = self.cols - 1, self.rows - 1
         self.top = top_level(self.nx, self.ny)
         self.shapes = [level_shape(self.nx, self.ny, level) for level in range(self.top + 1)]
-        offsets, total = [0, 0], 0
-        for width, height in self.shapes[1:]:
+        self.stored = stored_levels(self.top)
+        # level_offsets[L]: where stored level L starts in `maxima`; level 0's start is
+        # virtual (the first stored level's minus the cell count), so that the
+        # traversal steps between levels by adding and subtracting level sizes.
+        self.level_offsets, total = {0: -(self.nx * self.ny)}, 0
+        for level in self.stored:
+            self.level_offsets[level] = total
+            width, height = self.shapes[level]
             total += width * height
-            offsets.append(total)
-        # offsets[L] is where level L starts in `maxima` (levels 1..K; entry 0 is unused).
-        self.level_offsets = offsets[:self.top + 1]
-        # Where level L starts in `minima`: offsets[L] - minima_shift (L >= MIN_LEVEL).
-        self.minima_shift = offsets[MIN_LEVEL] if self.top >= MIN_LEVEL else 0
+        # Where level L starts in `minima`: level_offsets[L] - minima_shift (L >= MIN_LEVEL).
+        self.minima_levels = [level for level in self.stored if level >= MIN_LEVEL]
+        self.minima_shift = self.level_offsets[self.minima_levels[0]] if self.minima_levels else 0
         self.update(heights)
 
     def update(self, heights):
@@ -111,8 +131,9 @@ class MaxMipmap:
         self.height_range = (float(dr.min(self.heights)[0]), float(dr.max(self.heights)[0]))
 
     def _build_levels(self):
-        """``(maxima, minima)``: levels >= 1 of the maxima and >= MIN_LEVEL of the minima,
-        each in one flat array (see the module docstring), built level by level."""
+        """``(maxima, minima)`` of the stored levels, each in one flat array (see the
+        module docstring), built level by level (each from the one below, the odd ones as
+        temporaries)."""
         if self.top == 0:
             return dr.zeros(mi.Float, 1), dr.zeros(mi.Float, 1)  # a single cell
         width, height = self.shapes[1]
@@ -132,10 +153,10 @@ class MaxMipmap:
             level = _bounds_over(*levels[-1], below_width, xs, ys)
             dr.eval(level)
             levels.append(level)
-        maxima = dr.concat([high for high, _ in levels]) if len(levels) > 1 else levels[0][0]
-        stored = [low for _, low in levels[MIN_LEVEL - 1:]]
-        minima = (dr.concat(stored) if len(stored) > 1 else
-                  stored[0] if stored else dr.zeros(mi.Float, 1))
+        highs = [levels[level - 1][0] for level in self.stored]
+        lows = [levels[level - 1][1] for level in self.minima_levels]
+        maxima = dr.concat(highs) if len(highs) > 1 else highs[0]
+        minima = dr.concat(lows) if len(lows) > 1 else lows[0] if lows else dr.zeros(mi.Float, 1)
         dr.eval(maxima, minima)
         return maxima, minima
 
@@ -151,8 +172,12 @@ class MaxMipmap:
     def level(self, index, minimum=False):
         """Level ``index`` of the max (or min) mipmap as a NumPy ``(height, width)`` array.
 
-        Level 0 is computed from the heights; minima exist from ``MIN_LEVEL`` up."""
+        Level 0 is computed from the heights; the others exist where they are stored
+        (:func:`stored_levels`), minima from ``MIN_LEVEL`` up."""
         width, height = self.shapes[index]
+        if index and index not in self.stored:
+            raise ValueError(f"level {index} is not stored (the stored levels are "
+                             f"{self.stored})")
         if index == 0:
             h = self.heights.numpy().reshape(self.rows, self.cols)
             reduce = np.minimum if minimum else np.maximum

@@ -7,9 +7,9 @@ is the same as in world space.
 
 Each lane holds one node ``(level, ix, iy)`` of the mipmap and the parameter ``s`` where
 the ray currently is inside it. The traversal visits every second level (0, 2, 4, ... and
-the top, see :data:`LEVELS_PER_STEP`): a node has 4 x 4 children (2 x 2 below an odd top).
-A low ray that creeps over the ground then climbs and refines half as often as in the
-paper's quadtree, whose "one level up when the parent changes" makes such a ray go up every
+the top, the levels the mipmap stores, see :data:`mi_heightfield.mipmap.LEVELS_PER_STEP`):
+a node has 4 x 4 children (2 x 2 below an odd top). A low ray that creeps over the
+ground then climbs and refines half as often as in the paper's quadtree, whose "one level up when the parent changes" makes such a ray go up every
 second cell and straight back down: shadow rays towards a sun 15° up take 43 instead of 72
 packet iterations on the 1024² DEM, 1.5x (1024²) to 2.6x (4096²) their speed.
 
@@ -79,15 +79,10 @@ import mitsuba as mi
 
 from .leaf import CELL_SLACK
 from .minmax import fast_clip, fast_max, fast_min
-from .mipmap import MIN_LEVEL
+from .mipmap import LEVELS_PER_STEP, MIN_LEVEL
 from .surface import cell_corners
 
 TINY = 1e-20
-# Mipmap levels one node step spans: nodes of 4 x 4 children. Measured on the 1024² DEM
-# (packet iterations, shadow rays at 15° / 30° / 60° and bounce rays): 1 level (the
-# paper's 2 x 2) 71.9 / 46.3 / 23.0 / 39.0, 2 levels 43.3 / 37.1 / 24.8 / 42.4, 3 levels
-# (8 x 8) 54.0 / 46.1 / 30.7; the hits are the same bits for all three.
-LEVELS_PER_STEP = 2
 SKIP_TOLERANCE = 2.0 ** -20
 
 
@@ -133,6 +128,7 @@ class GridConstants:
     cols: mi.Int32
     top: mi.Int32
     top_offset: mi.Int32  # where the top level starts in the maxima
+    cell_offset: mi.Int32  # level 0's (virtual) start
     minima_shift: mi.Int32  # a level's start in the minima, relative to the maxima
     z_lo: mi.Float
     z_hi: mi.Float
@@ -149,6 +145,7 @@ class GridConstants:
             nx=dr.opaque(mi.Int32, mip.nx), ny=dr.opaque(mi.Int32, mip.ny),
             cols=dr.opaque(mi.Int32, mip.cols), top=dr.opaque(mi.Int32, mip.top),
             top_offset=dr.opaque(mi.Int32, mip.level_offsets[mip.top]),
+            cell_offset=dr.opaque(mi.Int32, mip.level_offsets[0]),
             minima_shift=dr.opaque(mi.Int32, mip.minima_shift),
             z_lo=dr.opaque(mi.Float, lo - tolerance), z_hi=dr.opaque(mi.Float, hi + tolerance),
             tolerance=dr.opaque(mi.Float, tolerance),
@@ -426,15 +423,11 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
         next_s = dr.select(refine, s_sink, dr.select(step, s_cross, s))
         next_x = dr.select(refine, cx, dr.select(step, dr.select(up, nx_ >> up_shift, nx_), ix))
         next_y = dr.select(refine, cy, dr.select(step, dr.select(up, ny_ >> up_shift, ny_), iy))
-        # Where the new level starts in `maxima` (level 0's is virtual: level 1's minus
-        # the cell count), updated instead of looked up.
-        down_offset = level_size(child_level)
-        up_offset = width_x * width_y
-        for j in range(1, LEVELS_PER_STEP):
-            down_offset += dr.select(down > j, level_size(child_level + j), 0)
-            up_offset += dr.select(up_shift > j, level_size(level + j), 0)
-        next_offset = dr.select(refine, offset - down_offset,
-                                dr.select(step & up, offset + up_offset, offset))
+        # Where the new level starts in `maxima`, updated instead of looked up: the stored
+        # levels follow each other (level 0's start is virtual, the first stored level's
+        # minus the cell count).
+        next_offset = dr.select(refine, offset - level_size(child_level),
+                                dr.select(step & up, offset + width_x * width_y, offset))
         next_level = dr.select(refine, child_level, dr.select(step & up, level + up_shift, level))
         following = (on & ~found & ~(step & (ends | outside)), next_s, next_level, next_offset,
                      next_x, next_y)
@@ -447,7 +440,7 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
     start_x, start_y = _start_cell(o, back_x, back_y, k)
     inside = t_lo64 <= mi.Float64(tmin)
     start = (dr.select(inside, 0, k.top + zero_i),
-             dr.select(inside, -(k.nx * k.ny), k.top_offset + zero_i),
+             dr.select(inside, k.cell_offset, k.top_offset) + zero_i,
              dr.select(inside, start_x, 0), dr.select(inside, start_y, 0))
     def within_bound(on, *state):  # the iteration count is the last state variable
         return on & (state[-1] < k.bound)

@@ -5,7 +5,7 @@ import pytest
 import drjit as dr
 
 import mitsuba as mi
-from mi_heightfield.mipmap import MIN_LEVEL, MaxMipmap, top_level
+from mi_heightfield.mipmap import MaxMipmap, stored_levels, top_level
 from mi_heightfield.reference import mipmap_levels
 from mi_heightfield.terrain import fbm
 
@@ -25,12 +25,17 @@ def test_every_level_matches_reference(shape):
     reference = mipmap_levels(heights)
     assert mip.top + 1 == len(reference)
     assert mip.top == top_level(shape[1] - 1, shape[0] - 1)
-    for level, expected in enumerate(reference):
-        np.testing.assert_array_equal(mip.level(level), expected.astype(np.float32))
+    assert mip.stored == stored_levels(mip.top)
+    for level in [0] + mip.stored:
+        np.testing.assert_array_equal(mip.level(level), reference[level].astype(np.float32))
+    for level in set(range(1, mip.top)) - set(mip.stored):
+        with pytest.raises(ValueError, match='not stored'):
+            mip.level(level)
     minima = mipmap_levels(heights, minimum=True)
-    for level, expected in enumerate(minima[MIN_LEVEL:], MIN_LEVEL):
-        np.testing.assert_array_equal(mip.level(level, minimum=True), expected.astype(np.float32))
-    assert dr.width(mip.minima) == max(1, sum(m.size for m in minima[MIN_LEVEL:]))
+    for level in mip.minima_levels:
+        np.testing.assert_array_equal(mip.level(level, minimum=True),
+                                      minima[level].astype(np.float32))
+    assert dr.width(mip.minima) == max(1, sum(minima[level].size for level in mip.minima_levels))
     assert mip.height_range == (float(heights.min()), float(heights.max()))
 
 
@@ -50,12 +55,11 @@ def test_update_equals_fresh_build():
 @pytest.mark.parametrize('n', [257, 1025])
 def test_memory_per_sample(n):
     mip = build(fbm(n, seed=n))
-    stored = 4 * (n * n + sum(w * h for w, h in mip.shapes[1:])
-                  + sum(w * h for w, h in mip.shapes[MIN_LEVEL:]))
+    stored = 4 * (n * n + 2 * sum(w * h for w, h in (mip.shapes[level] for level in mip.stored)))
     assert mip.nbytes == stored
-    # heights (4 B), a third of a value per cell for the maxima of levels >= 1 and a
-    # twelfth for the minima of levels >= 2
-    assert 5.64 < mip.bytes_per_sample <= 5.68
+    # heights (4 B) and 1/16 + 1/256 + ... = 1/15 of a value per cell for the maxima of
+    # levels 2, 4, ... (and the top), as much for their minima
+    assert 4.5 < mip.bytes_per_sample <= 4.56
     assert mip.bytes_per_sample <= 6.0
 
 
