@@ -51,6 +51,7 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
     kernel exactly (same samples, same image); null collisions (delta and ratio
     tracking) only if a medium is heterogeneous, homogeneous media get analytic
     transmittance along shadow rays; emitter sampling only if the scene has emitters.
+    An emitter sample that the BSDF or phase function gives no value is not traced.
     A path is stopped after ``MAX_NULL_EVENTS`` null events in a row, a guard against
     rays that cannot move on.
 
@@ -167,13 +168,16 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
                 ref = dr.select(from_surface, mi.Interaction3f(si), mi.Interaction3f(mei))
                 ds, em_weight, active_em = sample_emitter(scene, ref, sampler,
                                                           from_surface | sample_emitters)
-                em_weight *= transmittance(geometry, heterogeneous, ref, si, from_surface, ds,
-                                           medium, channel, sampler, active_em)
                 bsdf_value, bsdf_pdf = bsdf.eval_pdf(bsdf_ctx, si, si.to_local(ds.d),
                                                      active_em & from_surface)
                 phase_value, phase_pdf = phase.eval_pdf(phase_ctx, mei, ds.d,
                                                         active_em & ~from_surface)
                 value = dr.select(from_surface, bsdf_value, phase_value)
+                # A sample with no value (a light behind an opaque surface) contributes
+                # nothing, so its transmittance is not traced.
+                active_em &= dr.any(mi.unpolarized_spectrum(value * em_weight) != 0)
+                em_weight *= transmittance(geometry, heterogeneous, ref, si, from_surface, ds,
+                                           medium, channel, sampler, active_em)
                 mis_em = next_event_weight(ds, dr.select(from_surface, bsdf_pdf, phase_pdf))
                 L += dr.select(active_em, β * mis_em * value * em_weight, 0)
 
