@@ -19,7 +19,15 @@ that stretch (an end point, the ray is straight) is compared with the node's max
 * above the maximum (or, from level ``MIN_LEVEL`` up, below the minimum): the node is
   skipped. The lane steps to the neighbour across the
   exit face, and goes *up to the parent's level* when that neighbour has a different
-  parent (the policy the paper found best; going up only then also saves iterations);
+  parent (the policy the paper found best; going up only then also saves iterations),
+  or when a rising ray crosses into the neighbour above the parent's maximum: it stays
+  above the parent, whose other children it then need not visit. The parent's maximum
+  is the node's own bound, carried from the refinement that entered the children (and
+  fetched once for the start cell), so climbing costs no gather; after going up it is
+  unknown until the next refinement. Measured against going up only when the parent
+  changes (same hits, packet iterations and speed): shadow rays at 15° / 30° / 60° on
+  the 1024² DEM 38.9 → 36.8 / 33.6 → 30.6 / 22.6 → 18.8 iterations, 1.01 / 1.03 / 1.12x
+  (1.06 / 1.16 / 1.33x on the 512² fBm), bounce rays 0.94-1.09x, camera rays 0.96x;
 * at or below it, above level 0: the lane refines to the child that contains the ray
   at the point where it sinks below the node's maximum;
 * at level 0 the cell's surface is intersected by the leaf, which fetches the four
@@ -192,7 +200,7 @@ class _NodeStep:
     v: mi.Float
     cell_x: mi.Int32
     cell_y: mi.Int32
-    following: tuple   # the lane's next (on, s, level, offset, ix, iy)
+    following: tuple   # the lane's next (on, s, level, offset, ix, iy, parent_top)
 
 
 def _start_cell(o, back_x, back_y, k):
@@ -338,7 +346,7 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
                                       s_exit - s, None)
             return found, t_lo + (s + s_leaf), u, v
 
-    def step_node(on, s, level, offset, ix, iy):
+    def step_node(on, s, level, offset, ix, iy, parent_top):
         """One iteration's look at node ``(level, ix, iy)``: a :class:`_NodeStep`."""
         size = mi.Int32(1) << level
         x0, y0 = ix << level, iy << level
@@ -420,6 +428,10 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
         # (a ray that leaves a cell exactly through the lowest vertex of the next node
         # would otherwise pass under that node's minimum).
         s_cross = fast_max(dr.select(leave_x, face_x, face_y), s)
+        # Climb as soon as a rising ray clears the parent where it crosses into the next
+        # child: it stays above the parent, whose other children it need not visit.
+        up |= (step & ~descending & (level < k.top)
+               & (dr.fma(d.z, s_cross, o.z) > parent_top + k.tolerance))
         next_s = dr.select(refine, s_sink, dr.select(step, s_cross, s))
         next_x = dr.select(refine, cx, dr.select(step, dr.select(up, nx_ >> up_shift, nx_), ix))
         next_y = dr.select(refine, cy, dr.select(step, dr.select(up, ny_ >> up_shift, ny_), iy))
@@ -429,8 +441,11 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
         next_offset = dr.select(refine, offset - level_size(child_level),
                                 dr.select(step & up, offset + width_x * width_y, offset))
         next_level = dr.select(refine, child_level, dr.select(step & up, level + up_shift, level))
+        # The parent's maximum is known after a refinement (this node's) and stays while
+        # the lane steps among its children; after going up it is unknown.
+        next_parent_top = dr.select(refine, top, dr.select(step & up, dr.inf, parent_top))
         following = (on & ~found & ~(step & (ends | outside)), next_s, next_level, next_offset,
-                     next_x, next_y)
+                     next_x, next_y, next_parent_top)
         return _NodeStep(found=found, t=t_leaf, u=u, v=v, cell_x=ix_hit, cell_y=iy_hit,
                          following=following)
 
@@ -442,27 +457,34 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
     start = (dr.select(inside, 0, k.top + zero_i),
              dr.select(inside, k.cell_offset, k.top_offset) + zero_i,
              dr.select(inside, start_x, 0), dr.select(inside, start_y, 0))
+    # The start cell's parent's maximum, for climbing: the parent is a node of the first
+    # stored level, which begins `maxima`. A ray from the root has no parent.
+    first = dr.minimum(k.top, LEVELS_PER_STEP)
+    has_parent = active & inside & (k.top > 0)
+    start_parent = dr.gather(mi.Float, mip.maxima, mi.UInt32(
+        (start_y >> first) * ((last_x >> first) + 1) + (start_x >> first)), has_parent)
+    start = start + (dr.select(has_parent, start_parent, dr.inf),)
     def within_bound(on, *state):  # the iteration count is the last state variable
         return on & (state[-1] < k.bound)
 
     if any_hit:
-        def any_hit_body(on, s, level, offset, ix, iy, it):
-            step = step_node(on, s, level, offset, ix, iy)
-            on, s, level, offset, ix, iy = step.following
-            return on, dr.select(step.found, dr.inf, s), level, offset, ix, iy, it + 1
+        def any_hit_body(on, s, level, offset, ix, iy, parent_top, it):
+            step = step_node(on, s, level, offset, ix, iy, parent_top)
+            on, s, level, offset, ix, iy, parent_top = step.following
+            return on, dr.select(step.found, dr.inf, s), level, offset, ix, iy, parent_top, it + 1
 
         state = (active, mi.Float(0), *start, mi.UInt32(0))
-        on, s_last, _, _, _, _, it = dr.while_loop(
+        on, s_last, _, _, _, _, _, it = dr.while_loop(
             state=state, cond=within_bound, body=any_hit_body,
             label='heightfield_any_hit',
-            labels=('active', 's', 'level', 'offset', 'ix', 'iy', 'iterations'))
+            labels=('active', 's', 'level', 'offset', 'ix', 'iy', 'parent_top', 'iterations'))
         blocked = dr.isinf(s_last)
         return TraversalResult(hit=blocked, t=dr.select(blocked, 0, dr.inf), cell_x=zero_i,
                                cell_y=zero_i, u=mi.Float(0), v=mi.Float(0), iterations=it,
                                exhausted=on)
 
-    def nearest_body(on, s, level, offset, ix, iy, t_hit, cell, hu, hv, it):
-        step = step_node(on, s, level, offset, ix, iy)
+    def nearest_body(on, s, level, offset, ix, iy, parent_top, t_hit, cell, hu, hv, it):
+        step = step_node(on, s, level, offset, ix, iy, parent_top)
         t_hit = dr.select(step.found, step.t, t_hit)
         cell = dr.select(step.found, step.cell_y * k.nx + step.cell_x, cell)
         hu, hv = dr.select(step.found, step.u, hu), dr.select(step.found, step.v, hv)
@@ -470,10 +492,10 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
 
     state = (active, mi.Float(0), *start, mi.Float(dr.inf), mi.Int32(zero_i),
              mi.Float(0), mi.Float(0), mi.UInt32(0))
-    on, _, _, _, _, _, t_hit, cell, hu, hv, it = dr.while_loop(
+    on, _, _, _, _, _, _, t_hit, cell, hu, hv, it = dr.while_loop(
         state=state, cond=within_bound, body=nearest_body,
         label='heightfield_traversal',
-        labels=('active', 's', 'level', 'offset', 'ix', 'iy', 't_hit', 'hit_cell', 'u', 'v',
+        labels=('active', 's', 'level', 'offset', 'ix', 'iy', 'parent_top', 't_hit', 'hit_cell', 'u', 'v',
                 'iterations'))
     # A hit is the only way t_hit becomes finite; the cell is packed as iy * nx + ix.
     hit = dr.isfinite(t_hit)

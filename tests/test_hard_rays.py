@@ -1,5 +1,7 @@
 """Rays that break naive traversals: along grid lines, through vertices, on the border."""
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -115,7 +117,8 @@ def surface_starts(rng, heights, count):
     """Rays that start on the surface (just above it, as Mitsuba's ``spawn_ray`` puts them)
     at vertices, on cell edges, on cell diagonals and on the field's border, going up in
     any direction (shadow and bounce rays), and rays that start just under the surface in
-    any direction (refraction into the ground or water)."""
+    any direction (refraction into the ground or water): ``(name, origins, directions,
+    fewest reference hits)``."""
     x, y = vertices(rng, count)
     along = rng.uniform(0, 1, count)
     points = {
@@ -132,8 +135,35 @@ def surface_starts(rng, heights, count):
     anywhere = unit(rng.normal(size=(count, 3)))
     for where, (px, py) in points.items():
         z = surface_point(heights, px, py)
-        yield f'up from {where}', np.stack([px, py, z + 1e-4], -1), up
-        yield f'from under {where}', np.stack([px, py, z - 1e-3], -1), anywhere
+        yield f'up from {where}', np.stack([px, py, z + 1e-4], -1), up, 500
+        yield f'from under {where}', np.stack([px, py, z - 1e-3], -1), anywhere, 500
+
+
+def climbing_starts(rng, heights, count):
+    """Rays that rise from the surface of a cell and cross into the next cell of the same
+    4 x 4 node exactly at, just above or just below that node's maximum: where the
+    traversal climbs to the node instead of visiting its other cells (a ray only just
+    below must not climb, one only just above must not be lost)."""
+    c, r = rng.integers(0, COLS - 1, count), rng.integers(0, ROWS - 1, count)
+    # The 4 x 4 node (level 2) holding the cell, and its maximum over its samples.
+    node_max = np.array([heights[4 * (j // 4):4 * (j // 4) + 5, 4 * (i // 4):4 * (i // 4) + 5].max()
+                         for i, j in zip(c, r)], np.float64)
+    # Cross the cell's +x face if it stays in the node, else its -x face.
+    forward = (c % 4 != 3) & (c + 1 < COLS - 1)
+    face = np.where(forward, c + 1, c)
+    u, v = rng.uniform(0.05, 0.95, count), rng.uniform(0, 1, count)
+    start = np.stack([c + u, r + v], -1)
+    to_world = lambda g: np.stack([-1 + 2 * g[:, 0] / (COLS - 1), -1 + 2 * g[:, 1] / (ROWS - 1)], -1)
+    origin_xy = to_world(start)
+    z = surface_point(heights, origin_xy[:, 0], origin_xy[:, 1]) + 1e-4
+    cross = to_world(np.stack([face.astype(np.float64), r + rng.uniform(0, 1, count)], -1))
+    for label, offset in (('at', 0.0), ('just above', 1e-6), ('just below', -1e-6)):
+        target = np.stack([cross[:, 0], cross[:, 1], node_max + offset], -1)
+        origin = np.stack([origin_xy[:, 0], origin_xy[:, 1], z], -1)
+        rising = target[:, 2] > z
+        # Most of them rise on into the sky: what counts is that none is lost or invented.
+        yield (f'crossing into a sibling {label} the node maximum', origin[rising],
+               unit(target - origin)[rising], 50)
 
 
 @pytest.mark.parametrize('leaf', ['bilinear', 'triangles'])
@@ -142,10 +172,12 @@ def test_rays_starting_on_and_under_the_surface(leaf, scale_factor):
     agree with the reference as rays from outside do, and any-hit with nearest-hit."""
     heights = fbm(ROWS, COLS, seed=4, amplitude=0.5)
     rng = np.random.default_rng(5)
-    for name, origins, directions in surface_starts(rng, heights, 20000 * scale_factor):
+    for name, origins, directions, least_hits in itertools.chain(
+            surface_starts(rng, heights, 20000 * scale_factor),
+            climbing_starts(rng, heights, 20000 * scale_factor)):
         result, t, t_ref = trace_against_reference(heights, origins, directions, leaf)
         hit, hit_ref = np.isfinite(t), np.isfinite(t_ref)
-        assert hit_ref.sum() > 500 and not result.exhausted.numpy().any(), name
+        assert hit_ref.sum() > least_hits and not result.exhausted.numpy().any(), name
         assert not np.isnan(t).any(), name
         # Only rays that touch the surface within the slack may differ: at their own
         # origin, or where they skim an edge or vertex.

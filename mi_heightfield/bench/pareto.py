@@ -119,8 +119,8 @@ def build(method):
 
 def measure(method, target, build_seconds, view, repeats):
     """Time and score one built method on one view: a row of results."""
-    def trace():
-        pi = target.ray_intersect_preliminary(view.ray)
+    def trace():  # camera rays: coherent, as Mitsuba's integrators trace them
+        pi = target.ray_intersect_preliminary(view.ray, True)
         evaluated(pi.t, pi.prim_uv, pi.prim_index)
         return pi
     seconds = median_time(trace, repeats)
@@ -271,7 +271,9 @@ def main(quick=False, repeats=5, output=FIGURES):
             f"bilinear reference; image RMSE (relative to the mean) of a flat-shaded frame "
             f"(one ray per pixel centre) against the converged frame (the exact bilinear "
             f"leaf, {CONVERGED_SAMPLES}x{CONVERGED_SAMPLES} rays per pixel); median of "
-            f"{repeats} after a warm-up, all in one process.\n")
+            f"{repeats} after a warm-up, all in one process; every method is told the rays "
+            f"are coherent (Embree's meshes use it, as Mitsuba's integrators do for camera "
+            f"rays).\n")
     lod_note = (f"\nLevel of detail on fBm {lod_size}x{lod_size}, where a cell is smaller than "
                 f"a pixel: errors on every ray against the exact bilinear leaf (itself within "
                 f"1e-7 of the float64 reference above); otherwise as above.\n")

@@ -65,8 +65,8 @@ def trace_views(target, rays, repeats):
         ray = camera_rays(perspective_sensor(origin, look_at, rays, rays))
         evaluated(ray.o.x)
 
-        def trace():
-            pi = target.ray_intersect_preliminary(ray)
+        def trace():  # camera rays: coherent, as Mitsuba's integrators trace them
+            pi = target.ray_intersect_preliminary(ray, True)
             evaluated(pi.t, pi.prim_uv, pi.prim_index)
         first, median = timed_runs(trace, repeats)
         speeds[view] = rays * rays / median / 1e6
@@ -162,7 +162,8 @@ def table(rows, rays, repeats):
               'iterations grazing mean / p99 / max', 'first call extra (s) MMM / Embree',
               'process peak RSS (GiB) MMM / mesh']
     note = (f"\n{rays}x{rays} primary rays, heights up to 0.3 over [-1, 1]^2, `triangles` "
-            f"leaf against Embree on the same triangles; median of {repeats} after a first "
+            f"leaf against Embree on the same triangles, told they are coherent (as Mitsuba's "
+            f"integrators trace camera rays); median of {repeats} after a first "
             f"call, whose extra time (kernel compilation, or loading it from Dr.Jit's cache) "
             f"is in its own column; each N in its own process, MMM and mesh in the same one. "
             f"Memory per height sample: the data (mipmap; mesh vertices, uv and indices "

@@ -81,22 +81,29 @@ def ray_sets(si, camera_ray):
     return sets
 
 
-def _query(target, ray, any_hit):
+def coherent(kind):
+    """Whether Embree is told the rays of ``kind`` are coherent: camera rays are, as
+    Mitsuba's integrators trace them (up to 1.7x faster on a grazing view); rays from
+    surface points are not."""
+    return kind == 'primary'
+
+
+def _query(target, ray, any_hit, coherent_rays):
     """A call that traces ``ray`` on ``target`` (any hit or closest hit) and waits for it."""
     def run():
         if any_hit:
-            evaluated(target.ray_test(ray))
+            evaluated(target.ray_test(ray, coherent_rays))
         else:
-            pi = target.ray_intersect_preliminary(ray)
+            pi = target.ray_intersect_preliminary(ray, coherent_rays)
             evaluated(pi.t, pi.prim_uv, pi.prim_index)
     return run
 
 
-def paired_throughput(targets, ray, any_hit, repeats):
+def paired_throughput(targets, ray, any_hit, repeats, coherent_rays=False):
     """Mrays/s of each of ``targets`` on ``ray``: the median of ``repeats`` timed calls
     after a first one, the targets taking turns in every round, so that a change in the
     machine's load over the run affects them alike."""
-    runs = [_query(target, ray, any_hit) for target in targets]
+    runs = [_query(target, ray, any_hit, coherent_rays) for target in targets]
     times = [[] for _ in runs]
     for round_ in range(repeats + 1):
         for run, spent in zip(runs, times):
@@ -150,7 +157,7 @@ def measure(name, n, rays, repeats):
         rows.append({
             'workload': name, 'N': n, 'kind': kind, 'rays': dr.width(ray.o),
             **dict(zip(('mmm', 'embree'), paired_throughput((field, scene), ray, any_hit,
-                                                            repeats))),
+                                                            repeats, coherent(kind)))),
             'mean': float(iterations.mean()), 'p99': float(np.percentile(iterations, 99)),
             'max': int(iterations.max()), 'packet': packet_iterations(iterations),
             **hit_statistics(hits(field, ray, any_hit), hits(scene, ray, any_hit))})
@@ -178,7 +185,8 @@ def table(rows, rays, repeats):
             f"tessellated field, started with Mitsuba's `spawn_ray`: bounce rays cosine-"
             f"distributed about the normal (closest hit), shadow rays towards a south-west "
             f"sun at the given elevation (any hit). MMM: the `heightfield` shape, `triangles` "
-            f"leaf; Embree: the same triangles as a mesh; median of {repeats} after a first "
+            f"leaf; Embree: the same triangles as a mesh, the camera rays traced as coherent "
+            f"(as Mitsuba's integrators do), the others not; median of {repeats} after a first "
             f"call; each N in its own process, both in the same one.\n")
     return markdown_table(header, body) + note
 
