@@ -340,11 +340,12 @@ class HeightField(mi.Mesh):
 
     # -- ray queries (signatures of mi.Shape) -------------------------------------------
 
-    def trace(self, ray, active=True, any_hit=False):
+    def trace(self, ray, active=True, any_hit=False, counters=None):
         """Traverse the field with world-space ``ray``: a :class:`TraversalResult`.
 
         ``any_hit`` runs the shadow-ray kernel, which only finds out whether the ray is
-        blocked (see :func:`mi_heightfield.traversal.traverse`)."""
+        blocked; ``counters`` collects a profile (see
+        :func:`mi_heightfield.traversal.traverse`)."""
         o = self._grid_from_world @ mi.Point3d(ray.o)
         d = self._grid_from_world @ mi.Vector3d(ray.d)
         footprint = None
@@ -352,7 +353,7 @@ class HeightField(mi.Mesh):
             angle = dr.norm(ray.d) * self.lod_angle
             footprint = (angle / self._cell_width, angle / self._height_unit)
         return traverse(self.mipmap, self._intersect_leaf, o, d, 0.0, ray.maxt, active,
-                        footprint=footprint, any_hit=any_hit)
+                        footprint=footprint, any_hit=any_hit, counters=counters)
 
     def ray_intersect_preliminary(self, ray, coherent=False, active=True):
         result = self.trace(ray, active)

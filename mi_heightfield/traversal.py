@@ -264,7 +264,8 @@ def _coarse_hit(coarse, found, t_leaf, u, v, ix, iy, x0, y0, x1, y1, o, d, t_lo,
             dr.select(coarse, cx, ix), dr.select(coarse, cy, iy))
 
 
-def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=False):
+def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=False,
+             counters=None):
     """Nearest hit of grid-space rays ``o + t d``, ``tmin <= t <= tmax``, with the field.
 
     ``leaf`` is one of the intersectors of :mod:`mi_heightfield.leaf`. The traversal
@@ -283,6 +284,9 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
     carries no hit distance, cell or ``(u, v)``, and marks a blocked lane by an infinite
     ``s``. The result's ``t`` is then 0 where blocked and inf elsewhere, its cell and
     ``(u, v)`` are zero.
+
+    ``counters``, a :class:`mi_heightfield.counters.TraversalCounters`, is filled with what
+    every iteration did (a profile; ``None`` keeps the counting out of the kernel).
     """
     k = GridConstants.of(mip)
     # The ray enters in double precision, the exact leaves run in double precision on the
@@ -335,6 +339,8 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
         def run_leaf(s, s_exit, ix, iy):
             corners = cell_corners(mip.heights, k.cols, ix, iy)
             maybe = screen_cell(leaf, o, d, inv, ix, iy, corners, s_lo_screen, s_hi_screen, k)
+            if counters is not None:
+                counters.solve(maybe)
             return dr.if_stmt(args=(ix, iy, *corners), cond=maybe, true_fn=solve_leaf,
                               false_fn=_no_hit, label='heightfield_leaf_solve')
     else:
@@ -379,6 +385,8 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
         s_sink = dr.select(~descending & (z_now < bottom), (bottom - o.z) * inv.z, s_sink)
         s_sink = fast_clip(s_sink, s, s_exit)
 
+        if counters is not None:
+            counters.cell_visit(overlap & at_leaf)
         found, t_leaf, u, v = dr.if_stmt(
             args=(s, s_exit, ix, iy), cond=overlap & at_leaf,
             true_fn=run_leaf, false_fn=_no_hit, label='heightfield_leaf')
@@ -430,8 +438,12 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
         s_cross = fast_max(dr.select(leave_x, face_x, face_y), s)
         # Climb as soon as a rising ray clears the parent where it crosses into the next
         # child: it stays above the parent, whose other children it need not visit.
-        up |= (step & ~descending & (level < k.top)
-               & (dr.fma(d.z, s_cross, o.z) > parent_top + k.tolerance))
+        clears = (step & ~descending & (level < k.top)
+                  & (dr.fma(d.z, s_cross, o.z) > parent_top + k.tolerance))
+        if counters is not None:  # the indices of counters.OUTCOMES
+            counters.outcome(on, level, dr.select(at_leaf, dr.select(found, 0, 1), dr.select(
+                refine, 2, dr.select(up, 3, dr.select(clears, 4, 5)))))
+        up |= clears
         next_s = dr.select(refine, s_sink, dr.select(step, s_cross, s))
         next_x = dr.select(refine, cx, dr.select(step, dr.select(up, nx_ >> up_shift, nx_), ix))
         next_y = dr.select(refine, cy, dr.select(step, dr.select(up, ny_ >> up_shift, ny_), iy))
@@ -469,6 +481,8 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
 
     if any_hit:
         def any_hit_body(on, s, level, offset, ix, iy, parent_top, it):
+            if counters is not None:
+                counters.begin_iteration(on, it)
             step = step_node(on, s, level, offset, ix, iy, parent_top)
             on, s, level, offset, ix, iy, parent_top = step.following
             return on, dr.select(step.found, dr.inf, s), level, offset, ix, iy, parent_top, it + 1
@@ -484,6 +498,8 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
                                exhausted=on)
 
     def nearest_body(on, s, level, offset, ix, iy, parent_top, t_hit, cell, hu, hv, it):
+        if counters is not None:
+            counters.begin_iteration(on, it)
         step = step_node(on, s, level, offset, ix, iy, parent_top)
         t_hit = dr.select(step.found, step.t, t_hit)
         cell = dr.select(step.found, step.cell_y * k.nx + step.cell_x, cell)

@@ -3,8 +3,14 @@
 import numpy as np
 import pytest
 
-from mi_heightfield.bench import (RELIEF, WORKLOADS, frames, markdown_table, pareto, scaling,
-                                  secondary, workload)
+import mitsuba as mi
+
+from mi_heightfield.bench import (RELIEF, WORKLOADS, frames, markdown_table, pareto, profile,
+                                  scaling, secondary, workload)
+from mi_heightfield.counters import OUTCOMES
+from mi_heightfield.tessellate import tessellate
+
+from conftest import heightfield
 
 
 @pytest.mark.parametrize('name', WORKLOADS)
@@ -41,6 +47,39 @@ def test_secondary_rays_are_measured_per_kind():
     assert blocked == sorted(blocked, reverse=True) and blocked[0] > blocked[-1]
     text = secondary.table(rows, 64, 1)
     assert 'shadow 15°' in text and 'lanes' in text
+
+
+def test_secondary_timed_calls_trace_every_ray():
+    """The calls the benchmark times answer for every ray what the untimed queries do,
+    on the field and on the mesh (a call that traced nothing would look fast)."""
+    heights = workload('dem', 64)
+    field = heightfield(heights, leaf='triangles')
+    scene = mi.load_dict({'type': 'scene', 'mesh': tessellate(heights)})
+    sets = secondary.ray_sets(*secondary.surface_points(scene, 64))
+    for kind, (ray, any_hit) in sets.items():
+        for target in (field, scene):
+            timed = secondary.timed_query(target, ray, any_hit, secondary.coherent(kind))()
+            expected = secondary.hits(target, ray, any_hit)
+            assert np.array_equal(timed.numpy(), expected), (kind, type(target).__name__)
+            assert expected.any(), kind
+
+
+def test_profile_accounts_for_every_iteration():
+    """The profile's outcomes add up to the iterations each ray took; camera rays descend
+    (refine) and never climb, rising shadow rays climb; packets run at least as many
+    iterations as their mean lane, and a branch no more often than they iterate."""
+    rows = profile.measure('dem', 128, rays=128)
+    for row in rows:
+        total = sum(row[outcome] for outcome in OUTCOMES if not outcome.startswith('cell'))
+        total += row['cell hits'] + row['cell misses']
+        assert abs(total - row['iterations']) < 1e-6 * row['iterations'], row['kind']
+        assert row['packet_iterations'] >= row['iterations']
+        assert 0 < row['solve_share'] <= row['cell_share'] <= 1
+        assert 1 <= row['solve_lanes'] <= row['cell_lanes'] <= 16
+    by_kind = {row['kind']: row for row in rows}
+    assert by_kind['primary']['refine'] > 1 and by_kind['primary']['climb'] == 0
+    assert by_kind['shadow 30°']['climb'] > 0
+    assert 'refine / sibling / up / climb' in profile.table(rows, 128)
 
 
 def test_pareto_errors_rank_the_methods(tmp_path):

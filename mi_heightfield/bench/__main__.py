@@ -1,5 +1,5 @@
-"""``python -m mi_heightfield.bench NAME [--quick]``: NAME is scenes, scaling, secondary, pareto,
-frames, distributed, media or all.
+"""``python -m mi_heightfield.bench NAME [--quick]``: NAME is scenes, scaling, secondary,
+profile, pareto, frames, distributed, media or all.
 
 Every benchmark writes its tables (``*.md``) and plots or images (``*.png``) into
 ``figures/``; ``all`` runs them one after the other. ``--quick`` runs each on smaller
@@ -12,9 +12,10 @@ import time
 
 import mi_heightfield  # noqa: F401  (variant, LLVM check, plugins)
 
-from . import FIGURES, distributed, frames, media, pareto, scaling, scenes, secondary
+from . import FIGURES, distributed, frames, media, pareto, profile, scaling, scenes, secondary
 
-BENCHMARKS = ('scenes', 'scaling', 'secondary', 'pareto', 'frames', 'distributed', 'media')
+BENCHMARKS = ('scenes', 'scaling', 'secondary', 'profile', 'pareto', 'frames', 'distributed',
+              'media')
 
 
 def run(name, quick):
@@ -28,6 +29,9 @@ def run(name, quick):
     elif name == 'secondary':
         secondary.main(secondary.QUICK_SIZES if quick else secondary.SIZES,
                        rays=256 if quick else 1024, repeats=3 if quick else 5, output=output)
+    elif name == 'profile':
+        profile.main(profile.QUICK_SIZES if quick else profile.SIZES, rays=256 if quick else 1024,
+                     output=output)
     elif name == 'pareto':
         pareto.main(quick=quick, repeats=3 if quick else 5, output=output)
     elif name == 'frames':

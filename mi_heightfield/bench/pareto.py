@@ -120,7 +120,7 @@ def build(method):
 def measure(method, target, build_seconds, view, repeats):
     """Time and score one built method on one view: a row of results."""
     def trace():  # camera rays: coherent, as Mitsuba's integrators trace them
-        pi = target.ray_intersect_preliminary(view.ray, True)
+        pi = target.ray_intersect_preliminary(view.ray, coherent=True)
         evaluated(pi.t, pi.prim_uv, pi.prim_index)
         return pi
     seconds = median_time(trace, repeats)

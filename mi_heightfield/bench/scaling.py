@@ -66,7 +66,7 @@ def trace_views(target, rays, repeats):
         evaluated(ray.o.x)
 
         def trace():  # camera rays: coherent, as Mitsuba's integrators trace them
-            pi = target.ray_intersect_preliminary(ray, True)
+            pi = target.ray_intersect_preliminary(ray, coherent=True)
             evaluated(pi.t, pi.prim_uv, pi.prim_index)
         first, median = timed_runs(trace, repeats)
         speeds[view] = rays * rays / median / 1e6

@@ -88,14 +88,17 @@ def coherent(kind):
     return kind == 'primary'
 
 
-def _query(target, ray, any_hit, coherent_rays):
-    """A call that traces ``ray`` on ``target`` (any hit or closest hit) and waits for it."""
+def timed_query(target, ray, any_hit, coherent_rays=False):
+    """A call that traces ``ray`` on ``target`` (any hit or closest hit), waits for it and
+    returns whether each ray hit (or was blocked)."""
     def run():
         if any_hit:
-            evaluated(target.ray_test(ray, coherent_rays))
-        else:
-            pi = target.ray_intersect_preliminary(ray, coherent_rays)
-            evaluated(pi.t, pi.prim_uv, pi.prim_index)
+            blocked = target.ray_test(ray, coherent=coherent_rays)
+            evaluated(blocked)
+            return blocked
+        pi = target.ray_intersect_preliminary(ray, coherent=coherent_rays)
+        evaluated(pi.t, pi.prim_uv, pi.prim_index)
+        return dr.isfinite(pi.t)
     return run
 
 
@@ -103,7 +106,7 @@ def paired_throughput(targets, ray, any_hit, repeats, coherent_rays=False):
     """Mrays/s of each of ``targets`` on ``ray``: the median of ``repeats`` timed calls
     after a first one, the targets taking turns in every round, so that a change in the
     machine's load over the run affects them alike."""
-    runs = [_query(target, ray, any_hit, coherent_rays) for target in targets]
+    runs = [timed_query(target, ray, any_hit, coherent_rays) for target in targets]
     times = [[] for _ in runs]
     for round_ in range(repeats + 1):
         for run, spent in zip(runs, times):
