@@ -12,7 +12,8 @@ and render never carry it. Two kinds of counts:
   done and runs a branch (the cell visit, the float64 solve) when any of its lanes needs
   it, so its time follows how many of its iterations ran each branch, not the lanes' sums.
   The lanes of each event are counted per packet and iteration in a table of ``packets x
-  MAX_ITERATIONS`` entries, for the first ``PROFILED_PACKETS`` packets.
+  MAX_ITERATIONS`` entries, for ``PROFILED_PACKETS`` packets evenly spread over the rays
+  (neighbouring pixels' rays form a packet, and the image's rows differ).
 """
 
 from dataclasses import dataclass
@@ -34,21 +35,24 @@ class TraversalCounters:
     width: int           # lanes per packet (the kernels' vector width)
     rays: int
     outcomes: mi.UInt32  # [level * len(OUTCOMES) + outcome]: lane iterations
-    packets: mi.UInt32   # [(packet * MAX_ITERATIONS + iteration) * 3 + event]: lanes
+    packets: mi.UInt32   # [(profiled packet * MAX_ITERATIONS + iteration) * 3 + event]: lanes
+    stride: int          # every stride-th packet is profiled
 
     @staticmethod
     def new(levels, width, rays):
-        packets = min(PROFILED_PACKETS, -(-rays // width))
+        packets = -(-rays // width)
+        stride = -(-packets // PROFILED_PACKETS)
         return TraversalCounters(
             levels, width, rays, dr.zeros(mi.UInt32, levels * len(OUTCOMES)),
-            dr.zeros(mi.UInt32, packets * MAX_ITERATIONS * len(PACKET_EVENTS)))
+            dr.zeros(mi.UInt32, -(-packets // stride) * MAX_ITERATIONS * len(PACKET_EVENTS)),
+            stride)
 
     def begin_iteration(self, on, iteration):
         """Called first in every loop iteration: ``on`` lanes run iteration ``iteration``."""
         packet = dr.arange(mi.UInt32, dr.width(on)) // self.width
-        self._counted = packet < dr.width(self.packets) // (MAX_ITERATIONS * len(PACKET_EVENTS))
-        self._slot = (packet * MAX_ITERATIONS + dr.minimum(iteration, MAX_ITERATIONS - 1)) * \
-            len(PACKET_EVENTS)
+        self._counted = packet % self.stride == 0
+        self._slot = ((packet // self.stride) * MAX_ITERATIONS
+                      + dr.minimum(iteration, MAX_ITERATIONS - 1)) * len(PACKET_EVENTS)
         self._packet_event(0, on)
 
     def _packet_event(self, event, lanes):

@@ -75,9 +75,9 @@ def table(rows, rays):
             f"pixels); `triangles` leaf. Per ray: iterations above the cells by what they did "
             f"(refine: the descent into a child; sibling: a step within the parent; up: the "
             f"parent changes; climb: a rising ray cleared the parent), and cell visits. Per "
-            f"packet of {width} lanes (the first 4096 packets): its iterations, the share of "
-            f"them that ran the cell branch and the float64 solve, and the mean number of "
-            f"lanes that needed it there.\n")
+            f"packet of {width} lanes (4096 packets spread over the rays): its iterations, the "
+            f"share of them that ran the cell branch and the float64 solve, and the mean "
+            f"number of lanes that needed it there.\n")
     return markdown_table(header, body) + note
 
 
