@@ -22,14 +22,11 @@ import json
 import sys
 
 import drjit as dr
-import mitsuba as mi
 
-from . import FIGURES, markdown_table, measure_every_size, workload, write_results
+from . import FIGURES, markdown_table, measure_every_size, write_results
 from .. import runtime
 from ..counters import OUTCOMES, TraversalCounters
-from ..shape import tensor
-from ..tessellate import tessellate
-from .secondary import cpu_description, ray_sets, surface_points
+from .secondary import cpu_description, field_and_rays
 
 SIZES = (1024, 4096)
 QUICK_SIZES = (256,)
@@ -37,12 +34,9 @@ QUICK_SIZES = (256,)
 
 def measure(name, n, rays):
     """One row per ray kind for the field ``name`` of ``n`` cells."""
-    heights = workload(name, n)
-    field = mi.load_dict({'type': 'heightfield', 'data': tensor(heights), 'leaf': 'triangles',
-                          'normals': 'flat'})
-    scene = mi.load_dict({'type': 'scene', 'mesh': tessellate(heights)})
+    field, _, sets = field_and_rays(name, n, rays)
     rows = []
-    for kind, (ray, any_hit) in ray_sets(*surface_points(scene, rays)).items():
+    for kind, (ray, any_hit) in sets.items():
         counters = TraversalCounters.new(field.mipmap.top + 1, runtime.llvm_target()[2],
                                          dr.width(ray.o))
         result = field.trace(ray, any_hit=any_hit, counters=counters)

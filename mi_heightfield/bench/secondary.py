@@ -148,14 +148,22 @@ def cpu_description():
     return f"{model}, {os.cpu_count()} cores; kernels for LLVM target {cpu}, {width} lanes{emulated}"
 
 
-def measure(name, n, rays, repeats):
-    """Every row of one (workload, N): each ray kind on the field and on the mesh."""
+def field_and_rays(name, n, rays):
+    """The benchmark field ``name`` of ``n`` cells as a ``heightfield`` (``triangles``
+    leaf, flat normals) and as a mesh scene, and the ray sets of :func:`ray_sets` from the
+    mesh's hits of the oblique camera's ``rays x rays`` pixels."""
     heights = workload(name, n)
     field = mi.load_dict({'type': 'heightfield', 'data': tensor(heights), 'leaf': 'triangles',
                           'normals': 'flat'})
     scene = mi.load_dict({'type': 'scene', 'mesh': tessellate(heights)})
+    return field, scene, ray_sets(*surface_points(scene, rays))
+
+
+def measure(name, n, rays, repeats):
+    """Every row of one (workload, N): each ray kind on the field and on the mesh."""
+    field, scene, sets = field_and_rays(name, n, rays)
     rows = []
-    for kind, (ray, any_hit) in ray_sets(*surface_points(scene, rays)).items():
+    for kind, (ray, any_hit) in sets.items():
         iterations = field.trace(ray, any_hit=any_hit).iterations.numpy()
         rows.append({
             'workload': name, 'N': n, 'kind': kind, 'rays': dr.width(ray.o),
