@@ -424,10 +424,12 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
         ends = fast_min(face_x, face_y) >= s_end
         nx_ = ix + dr.select(leave_x, step_x, 0)
         ny_ = iy + dr.select(leave_x, 0, step_y)
-        outside = (nx_ < 0) | (ny_ < 0) | (nx_ >= width_x) | (ny_ >= width_y)
+        # Off the grid on the crossed axis (a negative index wraps to a large unsigned one).
+        outside = (mi.UInt32(dr.select(leave_x, nx_, ny_))
+                   >= mi.UInt32(dr.select(leave_x, width_x, width_y)))
         up_shift = dr.minimum(level + LEVELS_PER_STEP, k.top) - level
-        up = ((nx_ >> up_shift) != (ix >> up_shift)) | ((ny_ >> up_shift) != (iy >> up_shift))
-        up &= level < k.top
+        # The parent changes where the crossed index changes above the child bits.
+        up = ((dr.select(leave_x, nx_ ^ ix, ny_ ^ iy) >> up_shift) != 0) & (level < k.top)
 
         # The lane's next node; a hit ends it.
         step = on & ~found & ~refine
