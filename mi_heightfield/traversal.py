@@ -8,10 +8,11 @@ is the same as in world space.
 Each lane holds one node ``(level, ix, iy)`` of the mipmap and the parameter ``s`` where
 the ray currently is inside it. The traversal visits every second level (0, 2, 4, ... and
 the top, the levels the mipmap stores, see :data:`mi_heightfield.mipmap.LEVELS_PER_STEP`):
-a node has 4 x 4 children (2 x 2 below an odd top). A low ray that creeps over the
-ground then climbs and refines half as often as in the paper's quadtree, whose "one level up when the parent changes" makes such a ray go up every
-second cell and straight back down: shadow rays towards a sun 15° up take 43 instead of 72
-packet iterations on the 1024² DEM, 1.5x (1024²) to 2.6x (4096²) their speed.
+a node has 4 x 4 children (2 x 2 below an odd top). A low ray that creeps over the ground
+then climbs and refines half as often as in the paper's quadtree, whose "one level up
+when the parent changes" makes such a ray go up every second cell and straight back
+down: shadow rays towards a sun 15° up take 43 instead of 72 packet iterations on the
+1024² DEM, 1.5x (1024²) to 2.6x (4096²) their speed.
 
 One iteration looks at the ray's stretch ``[s, s_exit]`` inside the node; the lowest z of
 that stretch (an end point, the ray is straight) is compared with the node's maximum:
@@ -468,16 +469,17 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
     # rather than descending from the root; stepping then climbs only as far as it needs.
     start_x, start_y = _start_cell(o, back_x, back_y, k)
     inside = t_lo64 <= mi.Float64(tmin)
-    start = (dr.select(inside, 0, k.top + zero_i),
-             dr.select(inside, k.cell_offset, k.top_offset) + zero_i,
-             dr.select(inside, start_x, 0), dr.select(inside, start_y, 0))
     # The start cell's parent's maximum, for climbing: the parent is a node of the first
     # stored level, which begins `maxima`. A ray from the root has no parent.
     first = dr.minimum(k.top, LEVELS_PER_STEP)
     has_parent = active & inside & (k.top > 0)
     start_parent = dr.gather(mi.Float, mip.maxima, mi.UInt32(
         (start_y >> first) * ((last_x >> first) + 1) + (start_x >> first)), has_parent)
-    start = start + (dr.select(has_parent, start_parent, dr.inf),)
+    start = (dr.select(inside, 0, k.top + zero_i),
+             dr.select(inside, k.cell_offset, k.top_offset) + zero_i,
+             dr.select(inside, start_x, 0), dr.select(inside, start_y, 0),
+             dr.select(has_parent, start_parent, dr.inf))
+
     def within_bound(on, *state):  # the iteration count is the last state variable
         return on & (state[-1] < k.bound)
 
@@ -513,8 +515,8 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
     on, _, _, _, _, _, _, t_hit, cell, hu, hv, it = dr.while_loop(
         state=state, cond=within_bound, body=nearest_body,
         label='heightfield_traversal',
-        labels=('active', 's', 'level', 'offset', 'ix', 'iy', 'parent_top', 't_hit', 'hit_cell', 'u', 'v',
-                'iterations'))
+        labels=('active', 's', 'level', 'offset', 'ix', 'iy', 'parent_top', 't_hit',
+                'hit_cell', 'u', 'v', 'iterations'))
     # A hit is the only way t_hit becomes finite; the cell is packed as iy * nx + ix.
     hit = dr.isfinite(t_hit)
     cell_y = cell // k.nx
