@@ -93,8 +93,12 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
         L = mi.Spectrum(0)
         β = mi.Spectrum(1)
         η = mi.Float(1)
-        si = dr.zeros(mi.SurfaceInteraction3f)
-        needs_intersection = mi.Bool(True)
+        # The camera rays are intersected before the loop, where Embree can be told they
+        # are coherent (as in hf_path); the loop intersects a ray again only after a
+        # scattering or null event has spawned a new one. The nearest hit does not depend
+        # on the free-flight distance, so shortening the ray to it first changes nothing.
+        si = geometry.ray_intersect(ray, active, coherent=True)
+        needs_intersection = mi.Bool(False)
         prev = dr.zeros(mi.Interaction3f)  # the last scattering event
         prev_pdf = mi.Float(1.0)           # its sampled direction's density
         specular_chain = active & (not self.hide_emitters)
