@@ -21,6 +21,27 @@ def markdown_table(header, rows):
     return '\n'.join(lines) + '\n'
 
 
+def target_stem(stem):
+    """A figure's file stem for the kernels' target: ``stem`` natively, ``stem_avx2`` when
+    they are compiled for AVX2 on an AVX-512 CPU (``MI_HEIGHTFIELD_TARGET=avx2``)."""
+    from .. import runtime
+    return f'{stem}_avx2' if runtime.EMULATED_AVX2 else stem
+
+
+def prose(template, **values):
+    """Markdown prose from a triple-quoted ``template``: ``values`` filled in, each
+    paragraph's lines joined into one (paragraphs are separated by blank lines)."""
+    paragraphs = template.format(**values).strip().split('\n\n')
+    return '\n'.join(' '.join(paragraph.split()) for paragraph in paragraphs) + '\n'
+
+
+def embree_method(repeats):
+    """How the ray benchmarks time the height field against Embree, for their notes."""
+    return (f"Embree traces the same triangles as a mesh, camera rays told they are coherent "
+            f"(as Mitsuba's integrators trace them); median of {repeats} timed calls after a "
+            f"first one; each N in its own process, the field and the mesh in the same one")
+
+
 WORKLOADS = ('fbm', 'dem')
 RELIEF = 0.3  # highest height over the [-1, 1]^2 footprint, in object units
 

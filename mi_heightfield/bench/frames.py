@@ -11,7 +11,7 @@ load + build (mipmap build, against tessellation and Embree BVH build), the firs
 pass (which includes compiling the kernels), the whole render, the geometry's bytes, the
 growth of the peak resident memory, and the relative RMSE between the two images.
 Writes ``frames.md`` and ``frames_{fbm,dem}_N.png`` (the height field's images) into
-``output``.
+``output`` (``frames_avx2*`` when the kernels are compiled for AVX2 on an AVX-512 CPU).
 """
 
 import time
@@ -22,8 +22,9 @@ import numpy as np
 import drjit as dr
 import mitsuba as mi
 
-from . import FIGURES, MemoryGrowth, markdown_table, workload
+from . import FIGURES, MemoryGrowth, markdown_table, target_stem, workload
 from ..preview import write_png
+from .secondary import cpu_description
 from ..progress import render_in_passes
 from ..shape import HeightField, tensor
 from ..terrain import jacksboro_terrain, jacksboro_terrain_extent, jacksboro_tiles
@@ -155,7 +156,7 @@ def measure(name, n, resolution, spp, pass_spp, output):
     for renderer in RENDERERS:
         images[renderer], row[renderer] = render_frame(renderer, field, resolution, spp,
                                                        pass_spp)
-    write_png(Path(output) / f'frames_{name}_{n}.png', images['heightfield'])
+    write_png(Path(output) / f"{target_stem('frames')}_{name}_{n}.png", images['heightfield'])
     row['rmse'] = relative_rmse(images['heightfield'], images['mesh'])
     return row
 
@@ -198,7 +199,7 @@ def note(sizes, resolution, spp, pass_spp):
         f"growth: the frame's peak resident memory over the process's before it (the render's "
         f"wavefront included). Rel. RMSE: the pixel difference of the two images, RMS over the "
         f"mesh image's mean; both render with the same seeds, so their noise is correlated. "
-        f"All in one process on this 2-core machine.\n")
+        f"All in one process. CPU: {cpu_description()}.\n")
 
 
 def main(sizes=(1024, 4096), spp=64, resolution=(640, 360), quick=False, output=FIGURES):
@@ -222,6 +223,6 @@ def main(sizes=(1024, 4096), spp=64, resolution=(640, 360), quick=False, output=
             print(f"{name} N={n}: total {_pair(rows[-1], 'total')} s (MMM / mesh)",
                   flush=True)
     text = table(rows) + note(sizes, resolution, spp, pass_spp)
-    (output / 'frames.md').write_text(text)
+    (output / f"{target_stem('frames')}.md").write_text(text)
     print(text)
     return rows

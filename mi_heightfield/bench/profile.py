@@ -23,7 +23,7 @@ import sys
 
 import drjit as dr
 
-from . import FIGURES, markdown_table, measure_every_size, write_results
+from . import FIGURES, markdown_table, measure_every_size, target_stem, write_results
 from .. import runtime
 from ..counters import OUTCOMES, TraversalCounters
 from .secondary import cpu_description, field_and_rays
@@ -79,7 +79,7 @@ def main(sizes=SIZES, rays=1024, output=FIGURES):
     output.mkdir(exist_ok=True)
     rows = [row for rows in measure_every_size(__name__, sizes, rays) for row in rows]
     text = table(rows, rays)
-    write_results(output, 'profile_avx2' if runtime.EMULATED_AVX2 else 'profile', text, rows)
+    write_results(output, target_stem('profile'), text, rows)
     print(text)
     return rows
 

@@ -20,8 +20,8 @@ import numpy as np
 import drjit as dr
 import mitsuba as mi
 
-from . import (FIGURES, WORKLOADS, MemoryGrowth, markdown_table, measure_every_size,
-               pyplot, size_axes, workload, write_results)
+from . import (FIGURES, WORKLOADS, MemoryGrowth, embree_method, markdown_table,
+               measure_every_size, prose, pyplot, size_axes, workload, write_results)
 from ..preview import camera_rays, perspective_sensor, render_preview, write_png
 from ..shape import tensor
 from ..tessellate import tessellate
@@ -29,6 +29,17 @@ from ..tessellate import tessellate
 VIEWS = {'oblique': ([1.5, -1.5, 1.1], [0, 0, 0.1]),
          'grazing': ([-0.95, -0.95, 0.36], [1.0, 0.6, 0.22])}
 MESH_LIMIT = 4096
+
+NOTE = """
+{rays}x{rays} primary rays, heights up to 0.3 over [-1, 1]^2, `triangles` leaf. {method};
+the first call's extra time (kernel compilation, or loading it from Dr.Jit's cache) is in
+its own column. Memory per height sample: the data (mipmap; mesh vertices, uv and indices
+without the BVH), the growth of the process's resident memory once built and traced (freed
+memory returned first), and its peak growth while loading (the input array's copies) and
+tracing; both include the rays' and results' buffers and the kernels, a constant that
+dominates at small N. Process peak RSS: the whole process's while building and tracing,
+the input array included. The mesh is not built above N = {mesh_limit}.
+"""
 """Largest N traced as a mesh: at 8192 the mesh alone (vertices, uv, indices) is 2.9 GB
 before Embree's BVH, and its build would take about 2 minutes (4x the 4096 one)."""
 SIZES = (256, 512, 1024, 2048, 4096, 8192, 16384)
@@ -161,19 +172,8 @@ def table(rows, rays, repeats):
               'grazing Mrays/s MMM / Embree', 'iterations oblique mean / p99 / max',
               'iterations grazing mean / p99 / max', 'first call extra (s) MMM / Embree',
               'process peak RSS (GiB) MMM / mesh']
-    note = (f"\n{rays}x{rays} primary rays, heights up to 0.3 over [-1, 1]^2, `triangles` "
-            f"leaf against Embree on the same triangles, told they are coherent (as Mitsuba's "
-            f"integrators trace camera rays); median of {repeats} after a first "
-            f"call, whose extra time (kernel compilation, or loading it from Dr.Jit's cache) "
-            f"is in its own column; each N in its own process, MMM and mesh in the same one. "
-            f"Memory per height sample: the data (mipmap; mesh vertices, uv and indices "
-            f"without the BVH), the growth of the process's resident memory once built and "
-            f"traced (freed memory returned first), and its peak growth while loading (the "
-            f"input array's copies) and tracing; both include the rays' and results' buffers "
-            f"and the kernels, a constant that dominates at small N. Process peak RSS: the "
-            f"whole process's while building and tracing, the input array included. The mesh "
-            f"is not built above N = {MESH_LIMIT}.\n")
-    return markdown_table(header, body) + note
+    note = prose(NOTE, rays=rays, method=embree_method(repeats), mesh_limit=MESH_LIMIT)
+    return markdown_table(header, body) + '\n' + note
 
 
 def plot(rows, path):

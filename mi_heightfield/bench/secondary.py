@@ -28,8 +28,8 @@ import numpy as np
 import drjit as dr
 import mitsuba as mi
 
-from . import (FIGURES, WORKLOADS, markdown_table, measure_every_size, pyplot, size_axes,
-               workload, write_results)
+from . import (FIGURES, WORKLOADS, embree_method, markdown_table, measure_every_size,
+               prose, pyplot, size_axes, target_stem, workload, write_results)
 from .. import runtime
 from .scaling import VIEWS, evaluated
 from ..preview import camera_rays, perspective_sensor
@@ -41,6 +41,17 @@ QUICK_SIZES = (256, 512)
 SUN_ELEVATIONS = (15, 30, 60)  # degrees above the horizon
 SUN_AZIMUTH = np.radians(225)   # the sun stands in the south-west, as in the frames
 SEED = 7
+
+NOTE = """
+CPU: {cpu}. Primary: the camera rays that found the surface points. Packet iterations: the
+mean over SIMD packets of their slowest lane's iterations (what a packet's time follows);
+ns per packet iteration: one core's time per loop iteration of a packet.
+
+Rays from Embree's hits of the oblique camera's {rays}x{rays} pixels on the tessellated
+field, started with Mitsuba's `spawn_ray`: bounce rays cosine-distributed about the normal
+(closest hit), shadow rays towards a south-west sun at the given elevation (any hit). MMM:
+the `heightfield` shape, `triangles` leaf. {method}.
+"""
 
 
 def sun_direction(elevation_degrees):
@@ -188,18 +199,8 @@ def table(rows, rays, repeats):
     header = ['workload', 'N', 'rays', 'count', 'Mrays/s MMM / Embree', 'ratio',
               'iterations mean / p99 / max', 'packet iterations', 'ns per packet iteration',
               'blocked or hit', 'hit/miss agreement']
-    note = (f"\nCPU: {cpu_description()}. Primary: the camera rays that found the "
-            f"surface points. Packet iterations: the mean over SIMD packets of their "
-            f"slowest lane's iterations (what a packet's time follows); ns per packet "
-            f"iteration: one core's time per loop iteration of a packet.\n"
-            f"Rays from Embree's hits of the oblique camera's {rays}x{rays} pixels on the "
-            f"tessellated field, started with Mitsuba's `spawn_ray`: bounce rays cosine-"
-            f"distributed about the normal (closest hit), shadow rays towards a south-west "
-            f"sun at the given elevation (any hit). MMM: the `heightfield` shape, `triangles` "
-            f"leaf; Embree: the same triangles as a mesh, the camera rays traced as coherent "
-            f"(as Mitsuba's integrators do), the others not; median of {repeats} after a first "
-            f"call; each N in its own process, both in the same one.\n")
-    return markdown_table(header, body) + note
+    note = prose(NOTE, cpu=cpu_description(), rays=rays, method=embree_method(repeats))
+    return markdown_table(header, body) + '\n' + note
 
 
 def plot(rows, path):
@@ -227,7 +228,7 @@ def main(sizes=SIZES, rays=1024, repeats=5, output=FIGURES):
     output.mkdir(exist_ok=True)
     rows = [row for rows in measure_every_size(__name__, sizes, rays, repeats) for row in rows]
     text = table(rows, rays, repeats)
-    stem = 'secondary_avx2' if runtime.EMULATED_AVX2 else 'secondary'
+    stem = target_stem('secondary')
     write_results(output, stem, text, rows)
     plot(rows, output / f'{stem}.png')
     print(text)
