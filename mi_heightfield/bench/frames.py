@@ -11,7 +11,8 @@ load + build (mipmap build, against tessellation and Embree BVH build), the firs
 pass (which includes compiling the kernels), the whole render, the geometry's bytes, the
 growth of the peak resident memory, and the relative RMSE between the two images.
 Writes ``frames.md`` and ``frames_{fbm,dem}_N.png`` (the height field's images) into
-``output`` (``frames_avx2*`` when the kernels are compiled for AVX2 on an AVX-512 CPU).
+``output`` (only ``frames_avx2.md`` when the kernels are compiled for AVX2 on an AVX-512
+CPU).
 """
 
 import time
@@ -23,6 +24,7 @@ import drjit as dr
 import mitsuba as mi
 
 from . import FIGURES, MemoryGrowth, markdown_table, target_stem, workload
+from .. import runtime
 from ..preview import write_png
 from .secondary import cpu_description
 from ..progress import render_in_passes
@@ -156,7 +158,8 @@ def measure(name, n, resolution, spp, pass_spp, output):
     for renderer in RENDERERS:
         images[renderer], row[renderer] = render_frame(renderer, field, resolution, spp,
                                                        pass_spp)
-    write_png(Path(output) / f"{target_stem('frames')}_{name}_{n}.png", images['heightfield'])
+    if not runtime.EMULATED_AVX2:  # the same image as the native target's
+        write_png(Path(output) / f'frames_{name}_{n}.png', images['heightfield'])
     row['rmse'] = relative_rmse(images['heightfield'], images['mesh'])
     return row
 
