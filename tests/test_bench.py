@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+import drjit as dr
 import mitsuba as mi
 
 from mi_heightfield.bench import (RELIEF, WORKLOADS, frames, markdown_table, pareto, profile,
@@ -62,6 +63,32 @@ def test_secondary_timed_calls_trace_every_ray():
             expected = secondary.hits(target, ray, any_hit)
             assert np.array_equal(timed.numpy(), expected), (kind, type(target).__name__)
             assert expected.any(), kind
+
+
+def test_timed_calls_with_inactive_lanes_trace_only_the_active_rays():
+    """The sparse-packet measurement's calls answer for the active rays as the full query
+    does and report nothing for the others, on the field and on the mesh."""
+    heights = workload('dem', 64)
+    field = heightfield(heights, leaf='triangles')
+    scene = mi.load_dict({'type': 'scene', 'mesh': tessellate(heights)})
+    ray, _ = secondary.ray_sets(*secondary.surface_points(scene, 64))['bounce']
+    chosen = np.random.default_rng(3).random(dr.width(ray.o)) < 0.4
+    for target in (field, scene):
+        timed = secondary.timed_query(target, ray, False, active=mi.Bool(chosen))().numpy()
+        expected = secondary.hits(target, ray, False)
+        assert np.array_equal(timed[chosen], expected[chosen]) and not timed[~chosen].any()
+        assert expected[chosen].any()
+
+
+def test_occupancy_rows_thin_out_the_packets():
+    """Each further bounce traces a smaller share of the lanes (the bounce rays' hit
+    fraction to the power of the bounce), and both sides trace them."""
+    rows = secondary.measure_occupancy('dem', 64, rays=64, repeats=1, vertices=3)
+    assert [r['bounce'] for r in rows] == [1, 2, 3] and rows[0]['active'] == 1.0
+    shares = [r['active'] for r in rows]
+    assert shares == sorted(shares, reverse=True) and shares[-1] < 0.5
+    assert all(r['mmm'] > 0 and r['embree'] > 0 and r['packet'] > 0 for r in rows)
+    assert 'lanes active' in secondary.occupancy_table(rows)
 
 
 def test_profile_accounts_for_every_iteration():

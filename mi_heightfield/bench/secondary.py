@@ -14,8 +14,9 @@ points. From each point Mitsuba's ``spawn_ray`` starts
 and the same rays are traced by the ``heightfield`` shape (``triangles`` leaf: the mesh's
 own surface) and by Embree on the mesh, in one process. Reported per case: Mrays/s of
 both and their ratio, the height field's mean, p99 and maximum iterations, and how often
-the two agree on hit or miss (rays that graze a ridge may differ by rounding).
-Writes ``figures/secondary.md`` and ``figures/secondary.png`` (``secondary_avx2.*`` when
+the two agree on hit or miss (rays that graze a ridge may differ by rounding). A second
+table traces the bounce rays with only a share of the lanes active, as the paths alive
+after a few bounces (:func:`measure_occupancy`). Writes ``figures/secondary.md`` and ``figures/secondary.png`` (``secondary_avx2.*`` when
 the kernels are compiled for AVX2 on an AVX-512 machine, ``MI_HEIGHTFIELD_TARGET=avx2``).
 """
 
@@ -29,7 +30,8 @@ import drjit as dr
 import mitsuba as mi
 
 from . import (FIGURES, WORKLOADS, embree_method, markdown_table, measure_every_size,
-               prose, pyplot, size_axes, target_stem, workload, write_results)
+               measure_in_subprocess, prose, pyplot, size_axes, target_stem, workload,
+               write_results)
 from .. import runtime
 from .scaling import VIEWS, evaluated
 from ..preview import camera_rays, perspective_sensor
@@ -41,6 +43,18 @@ QUICK_SIZES = (256, 512)
 SUN_ELEVATIONS = (15, 30, 60)  # degrees above the horizon
 SUN_AZIMUTH = np.radians(225)   # the sun stands in the south-west, as in the frames
 SEED = 7
+
+# Bounces traced by the occupancy measurement (measure_occupancy), and its field size.
+OCCUPANCY_VERTICES = 4
+OCCUPANCY_N = 1024
+
+OCCUPANCY_NOTE = """
+Sparse packets: the bounce rays above, of which only a random share of the lanes is
+traced, as the paths still alive at the given bounce of a path tracer (the share is the
+bounce rays' hit fraction to the power of the bounce's number minus one: every path that
+escapes ends). Mrays/s count the active rays only; packet iterations are the mean over
+packets of their slowest active lane's (0 where none is active).
+"""
 
 NOTE = """
 CPU: {cpu}. Primary: the camera rays that found the surface points. Packet iterations: the
@@ -99,25 +113,27 @@ def coherent(kind):
     return kind == 'primary'
 
 
-def timed_query(target, ray, any_hit, coherent_rays=False):
-    """A call that traces ``ray`` on ``target`` (any hit or closest hit), waits for it and
-    returns whether each ray hit (or was blocked)."""
+def timed_query(target, ray, any_hit, coherent_rays=False, active=True):
+    """A call that traces ``ray`` on ``target`` (any hit or closest hit) where ``active``,
+    waits for it and returns whether each ray hit (or was blocked)."""
     def run():
         if any_hit:
-            blocked = target.ray_test(ray, coherent=coherent_rays)
+            blocked = target.ray_test(ray, coherent=coherent_rays, active=active)
             evaluated(blocked)
             return blocked
-        pi = target.ray_intersect_preliminary(ray, coherent=coherent_rays)
+        pi = target.ray_intersect_preliminary(ray, coherent=coherent_rays, active=active)
         evaluated(pi.t, pi.prim_uv, pi.prim_index)
         return dr.isfinite(pi.t)
     return run
 
 
-def paired_throughput(targets, ray, any_hit, repeats, coherent_rays=False):
-    """Mrays/s of each of ``targets`` on ``ray``: the median of ``repeats`` timed calls
-    after a first one, the targets taking turns in every round, so that a change in the
-    machine's load over the run affects them alike."""
-    runs = [timed_query(target, ray, any_hit, coherent_rays) for target in targets]
+def paired_throughput(targets, ray, any_hit, repeats, coherent_rays=False, active=None):
+    """Mrays/s of each of ``targets`` on ``ray`` (on its ``active`` rays, if given): the
+    median of ``repeats`` timed calls after a first one, the targets taking turns in every
+    round, so that a change in the machine's load over the run affects them alike."""
+    traced = dr.width(ray.o) if active is None else int(dr.count(active)[0])
+    active = True if active is None else active
+    runs = [timed_query(target, ray, any_hit, coherent_rays, active) for target in targets]
     times = [[] for _ in runs]
     for round_ in range(repeats + 1):
         for run, spent in zip(runs, times):
@@ -125,7 +141,7 @@ def paired_throughput(targets, ray, any_hit, repeats, coherent_rays=False):
             run()
             if round_:
                 spent.append(time.perf_counter() - start)
-    return [dr.width(ray.o) / float(np.median(spent)) / 1e6 for spent in times]
+    return [traced / float(np.median(spent)) / 1e6 for spent in times]
 
 
 def hits(query, ray, any_hit):
@@ -190,6 +206,41 @@ def measure(name, n, rays, repeats):
     return rows
 
 
+def measure_occupancy(name, n, rays, repeats, vertices=OCCUPANCY_VERTICES):
+    """Bounce rays of which only the paths still alive are traced: at the ``k``-th
+    bounce, a random share ``hit^k`` of the lanes (``hit``: the bounce rays' hit fraction,
+    as if every path that escapes ended there), for ``k`` in ``range(vertices)``.
+
+    In a path-traced frame the rays of one bounce are traced by one SIMD packet per group
+    of lanes, alive or not. Embree's time follows the rays it is given; the traversal's
+    follows its packets' slowest lane, so the sparser the packets, the less it gains.
+    """
+    field, scene, sets = field_and_rays(name, n, rays)
+    ray, _ = sets['bounce']
+    hit = float(hits(scene, ray, False).mean())
+    rng = np.random.default_rng(SEED)
+    rows = []
+    for vertex in range(vertices):
+        share = hit ** vertex
+        active = mi.Bool(rng.random(dr.width(ray.o)) < share)
+        dr.make_opaque(active)
+        iterations = field.trace(ray, active).iterations.numpy()
+        mmm, embree = paired_throughput((field, scene), ray, False, repeats, active=active)
+        rows.append({'workload': name, 'N': n, 'bounce': vertex + 1,
+                     'active': float(active.numpy().mean()), 'mmm': mmm, 'embree': embree,
+                     'packet': packet_iterations(iterations)})
+    return rows
+
+
+def occupancy_table(rows):
+    body = [[r['workload'], r['N'], r['bounce'], f"{r['active']:.1%}",
+             f"{r['mmm']:.2f} / {r['embree']:.2f}", f"{r['mmm'] / r['embree']:.2f}x",
+             f"{r['packet']:.1f}"] for r in rows]
+    header = ['workload', 'N', 'bounce', 'lanes active', 'Mrays/s of active rays MMM / Embree',
+              'ratio', 'packet iterations']
+    return markdown_table(header, body) + '\n' + prose(OCCUPANCY_NOTE)
+
+
 def table(rows, rays, repeats):
     body = [[r['workload'], r['N'], r['kind'], f"{r['rays']:,}",
              f"{r['mmm']:.2f} / {r['embree']:.2f}", f"{r['mmm'] / r['embree']:.2f}x",
@@ -227,9 +278,12 @@ def plot(rows, path):
 def main(sizes=SIZES, rays=1024, repeats=5, output=FIGURES):
     output.mkdir(exist_ok=True)
     rows = [row for rows in measure_every_size(__name__, sizes, rays, repeats) for row in rows]
-    text = table(rows, rays, repeats)
+    occupancy_n = min(sizes, key=lambda n: abs(n - OCCUPANCY_N))
+    occupancy = [row for name in WORKLOADS for row in measure_in_subprocess(
+        __name__, name, occupancy_n, rays, repeats, 'occupancy')]
+    text = table(rows, rays, repeats) + '\n' + occupancy_table(occupancy)
     stem = target_stem('secondary')
-    write_results(output, stem, text, rows)
+    write_results(output, stem, text, {'rays': rows, 'occupancy': occupancy})
     plot(rows, output / f'{stem}.png')
     print(text)
     return rows
@@ -238,4 +292,5 @@ def main(sizes=SIZES, rays=1024, repeats=5, output=FIGURES):
 if __name__ == '__main__':
     import mi_heightfield  # noqa: F401  (variant, LLVM check, plugins)
     workload_name, size, ray_count, runs = sys.argv[1:5]
-    print(json.dumps(measure(workload_name, int(size), int(ray_count), int(runs))))
+    measurement = measure_occupancy if sys.argv[5:] == ['occupancy'] else measure
+    print(json.dumps(measurement(workload_name, int(size), int(ray_count), int(runs))))
