@@ -144,7 +144,9 @@ def test_frames_quick_run_writes_table_and_matching_images(tmp_path):
     assert [(r['workload'], r['N']) for r in rows] == [
         ('fbm', 256), ('dem', 256), ('fbm', 512), ('dem', 512)]
     table = (tmp_path / 'frames.md').read_text()
-    assert table.count('\n| fbm |') == 2 and table.count('\n| dem |') == 2
+    # One row per frame, and the first-vertex rays of the smallest N's frames.
+    assert table.count('\n| fbm |') == 2 + 3 and table.count('\n| dem |') == 2 + 3
+    assert '\n| dem | 256 | shadow (sunsky sample) |' in table
     for r in rows:
         assert (tmp_path / f"frames_{r['workload']}_{r['N']}.png").stat().st_size > 1000
         for renderer in frames.RENDERERS:
@@ -152,6 +154,16 @@ def test_frames_quick_run_writes_table_and_matching_images(tmp_path):
             assert 0 < m['first_pass'] <= m['render'] < m['total'] and m['bytes'] > 0
         assert r['heightfield']['bytes'] < r['mesh']['bytes']
         assert r['rmse'] < FRAME_RMSE
+
+
+def test_frame_rays_are_the_first_vertex_of_the_frame():
+    """A camera ray per sample of every pixel, and a bounce and a shadow ray from each
+    camera ray's hit, traced on both sides."""
+    rows = frames.measure_frame_rays('fbm', 64, (32, 18), 4, repeats=1)
+    assert [r['kind'] for r in rows] == ['camera', 'bounce', 'shadow (sunsky sample)']
+    assert rows[0]['rays'] == 32 * 18 * 4
+    assert 0 < rows[1]['rays'] == rows[2]['rays'] <= rows[0]['rays']
+    assert all(r['mmm'] > 0 and r['embree'] > 0 and r['packet'] > 0 for r in rows)
 
 
 def test_lod_study_measures_against_the_exact_leaf():

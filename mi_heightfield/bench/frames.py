@@ -26,7 +26,8 @@ import mitsuba as mi
 from . import FIGURES, MemoryGrowth, markdown_table, target_stem, workload
 from .. import runtime
 from ..preview import write_png
-from .secondary import cpu_description
+from .secondary import (SEED, cosine_directions, cpu_description, packet_iterations,
+                        paired_throughput)
 from ..progress import render_in_passes
 from ..shape import HeightField, tensor
 from ..terrain import jacksboro_terrain, jacksboro_terrain_extent, jacksboro_tiles
@@ -164,6 +165,63 @@ def measure(name, n, resolution, spp, pass_spp, output):
     return row
 
 
+def first_vertex_rays(scene, spp, seed=SEED):
+    """The rays of a frame's first path vertex, for ``scene`` (the mesh's):
+    ``{kind: (ray, any_hit, coherent)}``.
+
+    Camera rays, ``spp`` per pixel in Mitsuba's order (a pixel's samples side by side), and
+    from their hits on the mesh a cosine-distributed bounce ray and a shadow ray towards a
+    point sampled on the ``sunsky`` emitter (sun or sky).
+    """
+    sensor = scene.sensors()[0]
+    width, height = sensor.film().size()
+    rng = np.random.default_rng(seed)
+    pixel = np.repeat(np.arange(width * height), spp)
+    jitter = rng.random((2, pixel.size), dtype=np.float32)
+    position = mi.Point2f((pixel % width + jitter[0]) / width,
+                          (pixel // width + jitter[1]) / height)
+    camera, _ = sensor.sample_ray(0, 0.5, position, mi.Point2f(0.5))
+    si = scene.ray_intersect(camera, mi.RayFlags.All, True)
+    index = mi.UInt32(np.flatnonzero(si.is_valid().numpy()).astype(np.uint32))
+    si = dr.gather(mi.SurfaceInteraction3f, si, index)
+    sample = mi.Point2f(*rng.random((2, dr.width(si.t)), dtype=np.float32))
+    ds, _ = scene.emitters()[0].sample_direction(si, sample)
+    sets = {'camera': (camera, False, True),
+            'bounce': (si.spawn_ray(cosine_directions(si, seed)), False, False),
+            'shadow (sunsky sample)': (si.spawn_ray_to(ds.p), True, False)}
+    for ray, _, _ in sets.values():
+        dr.make_opaque(ray)
+    return sets
+
+
+def measure_frame_rays(name, n, resolution, spp, repeats=5):
+    """The frame's first-vertex rays (:func:`first_vertex_rays`) traced alone, by the field
+    and by Embree on the mesh, in one process: rows of Mrays/s and packet iterations."""
+    field = WORKLOADS[name](n)
+    shape = heightfield_shape(field)
+    scene = mi.load_dict(scene_dict(mesh_shape(field), 'path', field, resolution, spp))
+    rows = []
+    for kind, (ray, any_hit, coherent) in first_vertex_rays(scene, spp).items():
+        iterations = shape.trace(ray, any_hit=any_hit).iterations.numpy()
+        mmm, embree = paired_throughput((shape, scene), ray, any_hit, repeats, coherent)
+        rows.append({'workload': name, 'N': n, 'kind': kind, 'rays': dr.width(ray.o),
+                     'mmm': mmm, 'embree': embree, 'packet': packet_iterations(iterations)})
+    return rows
+
+
+def frame_rays_table(rows):
+    body = [[r['workload'], r['N'], r['kind'], f"{r['rays']:,}",
+             f"{r['mmm']:.2f} / {r['embree']:.2f}", f"{r['mmm'] / r['embree']:.2f}x",
+             f"{r['packet']:.1f}"] for r in rows]
+    return markdown_table(['field', 'N', 'rays', 'count', 'Mrays/s MMM / Embree', 'ratio',
+                           'packet iterations'], body) + (
+        "\nThe frame's first-vertex rays traced alone (full packets): its camera rays, "
+        "the spp of a pixel side by side (Embree told they are coherent), and from their "
+        "hits on the mesh a cosine bounce and a shadow ray towards a `sunsky` sample. Later "
+        "vertices trace packets in which only the paths still alive are active (see "
+        "`secondary.md`, sparse packets).\n")
+
+
 def _pair(row, key, unit=1.0, digits=2):
     return f"{row['heightfield'][key] / unit:.{digits}f} / {row['mesh'][key] / unit:.{digits}f}"
 
@@ -225,7 +283,10 @@ def main(sizes=(1024, 4096), spp=64, resolution=(640, 360), quick=False, output=
             rows.append(measure(name, n, resolution, spp, pass_spp, output))
             print(f"{name} N={n}: total {_pair(rows[-1], 'total')} s (MMM / mesh)",
                   flush=True)
-    text = table(rows) + note(sizes, resolution, spp, pass_spp)
+    ray_rows = [row for name in WORKLOADS
+                for row in measure_frame_rays(name, sizes[0], resolution, pass_spp)]
+    text = (table(rows) + note(sizes, resolution, spp, pass_spp) + '\n'
+            + frame_rays_table(ray_rows))
     (output / f"{target_stem('frames')}.md").write_text(text)
     print(text)
     return rows
