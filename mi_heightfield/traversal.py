@@ -470,11 +470,13 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
     start_x, start_y = _start_cell(o, back_x, back_y, k)
     inside = t_lo64 <= mi.Float64(tmin)
     # The start cell's parent's maximum, for climbing: the parent is a node of the first
-    # stored level, which begins `maxima`. A ray from the root has no parent.
+    # stored level, which follows the (virtual) cells as every stored level follows the
+    # one below (the rule a step up applies). A ray from the root has no parent.
     first = dr.minimum(k.top, LEVELS_PER_STEP)
     has_parent = active & inside & (k.top > 0)
     start_parent = dr.gather(mi.Float, mip.maxima, mi.UInt32(
-        (start_y >> first) * ((last_x >> first) + 1) + (start_x >> first)), has_parent)
+        k.cell_offset + level_size(0) + (start_y >> first) * ((last_x >> first) + 1)
+        + (start_x >> first)), has_parent)
     start = (dr.select(inside, 0, k.top + zero_i),
              dr.select(inside, k.cell_offset, k.top_offset) + zero_i,
              dr.select(inside, start_x, 0), dr.select(inside, start_y, 0),
