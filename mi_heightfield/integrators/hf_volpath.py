@@ -51,7 +51,9 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
     kernel exactly (same samples, same image); null collisions (delta and ratio
     tracking) only if a medium is heterogeneous, homogeneous media get analytic
     transmittance along shadow rays; emitter sampling only if the scene has emitters.
-    An emitter sample that the BSDF or phase function gives no value is not traced.
+    An emitter sample that the BSDF or phase function gives no value is not traced. As
+    in ``hf_path``, the camera rays are intersected before the loop, where Embree can be
+    told they are coherent.
     A path is stopped after ``MAX_NULL_EVENTS`` null events in a row, a guard against
     rays that cannot move on.
 
