@@ -152,6 +152,7 @@ def test_frames_quick_run_writes_table_and_matching_images(tmp_path):
         for renderer in frames.RENDERERS:
             m = r[renderer]
             assert 0 < m['first_pass'] <= m['render'] < m['total'] and m['bytes'] > 0
+            assert 0 < m['paired_pass'] < m['render']
         assert r['heightfield']['bytes'] < r['mesh']['bytes']
         assert r['rmse'] < FRAME_RMSE
 

@@ -34,6 +34,10 @@ from ..terrain import jacksboro_terrain, jacksboro_terrain_extent, jacksboro_til
 from ..tessellate import tessellate
 
 MAX_DEPTH = 6
+# Passes per side of the paired measurement (paired_pass_seconds), and their first seed
+# (other than the frames').
+PAIRED_PASSES = 3
+PAIRED_SEED = 1000
 MATERIAL = {'type': 'diffuse', 'reflectance': {'type': 'rgb', 'value': [0.32, 0.33, 0.22]}}
 # Afternoon sun from the south-west, 30 degrees up, as in scenes/terrain.xml.
 SUN_SKY = {'type': 'sunsky', 'sun_direction': [-0.6124, -0.6124, 0.5], 'turbidity': 3.0,
@@ -118,8 +122,8 @@ def scene_dict(shape, integrator, field, resolution, spp):
 def render_frame(renderer, field, resolution, spp, pass_spp):
     """Build and render one frame with ``renderer`` (a key of :data:`RENDERERS`).
 
-    Returns the image (linear RGB, height x width x 3) and the measurements in seconds
-    and bytes.
+    Returns the image (linear RGB, height x width x 3), the measurements in seconds
+    and bytes, and the scene (for :func:`paired_pass_seconds`).
     """
     make_shape, integrator = RENDERERS[renderer]
     memory = MemoryGrowth()
@@ -132,7 +136,21 @@ def render_frame(renderer, field, resolution, spp, pass_spp):
     image = np.array(image)[..., :3]
     return image, {'build': built, 'first_pass': timings.first_pass, 'render': timings.render,
                    'compile': compile_estimate(timings), 'total': time.perf_counter() - start,
-                   'bytes': geometry_bytes(shape), 'peak_growth': memory.peak()}
+                   'bytes': geometry_bytes(shape), 'peak_growth': memory.peak()}, scene
+
+
+def paired_pass_seconds(scenes, pass_spp, passes=PAIRED_PASSES):
+    """Median seconds of one ``pass_spp`` pass of each of ``scenes`` (kernels compiled),
+    the scenes taking turns pass by pass, so that a change in the machine's load affects
+    them alike; a frame rendered one after the other varies by 10-15% in its ratio."""
+    spent = [[] for _ in scenes]
+    for round_ in range(passes):
+        for scene, seconds in zip(scenes, spent):
+            start = time.perf_counter()
+            dr.eval(mi.render(scene, spp=pass_spp, seed=PAIRED_SEED + round_))
+            dr.sync_thread()
+            seconds.append(time.perf_counter() - start)
+    return [float(np.median(seconds)) for seconds in spent]
 
 
 def compile_estimate(timings):
@@ -155,10 +173,12 @@ def measure(name, n, resolution, spp, pass_spp, output):
     write the height field's image to ``output/frames_<name>_<n>.png`` and return the
     table row's values."""
     field = WORKLOADS[name](n)
-    images, row = {}, {'workload': name, 'N': n, 'samples': field.heights.size}
+    images, scenes, row = {}, {}, {'workload': name, 'N': n, 'samples': field.heights.size}
     for renderer in RENDERERS:
-        images[renderer], row[renderer] = render_frame(renderer, field, resolution, spp,
-                                                       pass_spp)
+        images[renderer], row[renderer], scenes[renderer] = render_frame(
+            renderer, field, resolution, spp, pass_spp)
+    for renderer, seconds in zip(RENDERERS, paired_pass_seconds(scenes.values(), pass_spp)):
+        row[renderer]['paired_pass'] = seconds
     if not runtime.EMULATED_AVX2:  # the same image as the native target's
         write_png(Path(output) / f'frames_{name}_{n}.png', images['heightfield'])
     row['rmse'] = relative_rmse(images['heightfield'], images['mesh'])
@@ -235,10 +255,12 @@ def table(rows):
         ['field', 'N', 'height samples', 'load + build (s) MMM / mesh',
          'first pass incl. compile (s) MMM / mesh', 'compile est. (s) MMM / mesh',
          'render (s) MMM / mesh', 'total (s) MMM / mesh', 'total ratio', 'render ratio',
+         'paired pass (s) MMM / mesh', 'paired pass ratio',
          'geometry (MB) mipmap / mesh', 'peak RSS growth (MB) MMM / mesh', 'image rel. RMSE'],
         [[r['workload'], r['N'], f"{r['samples']:,}", _pair(r, 'build'),
           _pair(r, 'first_pass'), _pair(r, 'compile'), _pair(r, 'render'), _pair(r, 'total'),
-          _ratio(r, 'total'), _ratio(r, 'render'), _pair(r, 'bytes', 1e6, 1),
+          _ratio(r, 'total'), _ratio(r, 'render'), _pair(r, 'paired_pass'),
+          _ratio(r, 'paired_pass'), _pair(r, 'bytes', 1e6, 1),
           _pair(r, 'peak_growth', 1e6, 0), f"{r['rmse']:.4f}"] for r in rows])
 
 
@@ -255,7 +277,10 @@ def note(sizes, resolution, spp, pass_spp):
         f"(mipmap build; tessellation) and loading the scene (Embree's BVH build). The first "
         f"pass includes compiling the kernels, or loading them from Dr.Jit's kernel cache; "
         f"compile est.: the first pass's time beyond the mean of the others; render includes "
-        f"the first pass; total = load + build + render. Geometry: the mipmap's bytes against "
+        f"the first pass; total = load + build + render. Paired pass: the median of "
+        f"{PAIRED_PASSES} more passes per side after the frames, the two sides taking turns "
+        f"pass by pass (the ratio least affected by the machine's load). Geometry: the "
+        f"mipmap's bytes against "
         f"the mesh's vertex (position, uv) and index buffers, without the BVH. Peak RSS "
         f"growth: the frame's peak resident memory over the process's before it (the render's "
         f"wavefront included). Rel. RMSE: the pixel difference of the two images, RMS over the "
