@@ -9,9 +9,6 @@ import mitsuba as mi
 from mi_heightfield.bench import (RELIEF, WORKLOADS, frames, markdown_table, pareto, profile,
                                   scaling, secondary, workload)
 from mi_heightfield.counters import OUTCOMES
-from mi_heightfield.tessellate import tessellate
-
-from conftest import heightfield
 
 
 @pytest.mark.parametrize('name', WORKLOADS)
@@ -50,13 +47,16 @@ def test_secondary_rays_are_measured_per_kind():
     assert 'shadow 15°' in text and 'lanes' in text
 
 
-def test_secondary_timed_calls_trace_every_ray():
+@pytest.fixture(scope='module')
+def dem_rays():
+    """The secondary benchmark's field, mesh and ray sets for the 64² DEM."""
+    return secondary.field_and_rays('dem', 64, 64)
+
+
+def test_secondary_timed_calls_trace_every_ray(dem_rays):
     """The calls the benchmark times answer for every ray what the untimed queries do,
     on the field and on the mesh (a call that traced nothing would look fast)."""
-    heights = workload('dem', 64)
-    field = heightfield(heights, leaf='triangles')
-    scene = mi.load_dict({'type': 'scene', 'mesh': tessellate(heights)})
-    sets = secondary.ray_sets(*secondary.surface_points(scene, 64))
+    field, scene, sets = dem_rays
     for kind, (ray, any_hit) in sets.items():
         for target in (field, scene):
             timed = secondary.timed_query(target, ray, any_hit, secondary.coherent(kind))()
@@ -65,13 +65,11 @@ def test_secondary_timed_calls_trace_every_ray():
             assert expected.any(), kind
 
 
-def test_timed_calls_with_inactive_lanes_trace_only_the_active_rays():
+def test_timed_calls_with_inactive_lanes_trace_only_the_active_rays(dem_rays):
     """The sparse-packet measurement's calls answer for the active rays as the full query
     does and report nothing for the others, on the field and on the mesh."""
-    heights = workload('dem', 64)
-    field = heightfield(heights, leaf='triangles')
-    scene = mi.load_dict({'type': 'scene', 'mesh': tessellate(heights)})
-    ray, _ = secondary.ray_sets(*secondary.surface_points(scene, 64))['bounce']
+    field, scene, sets = dem_rays
+    ray, _ = sets['bounce']
     chosen = np.random.default_rng(3).random(dr.width(ray.o)) < 0.4
     for target in (field, scene):
         timed = secondary.timed_query(target, ray, False, active=mi.Bool(chosen))().numpy()
