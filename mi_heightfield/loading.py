@@ -118,7 +118,9 @@ def load_dict(scene_dict):
     scene_dict = dict(scene_dict)
     if any(_is_height_field(value) for value in scene_dict.values()):
         keys = [key for key, value in scene_dict.items() if _is_integrator(value)]
-        if not keys:
+        if not keys and 'integrator' not in scene_dict:
+            # (an integrator registered from Python, e.g. a subclass of ours, is kept;
+            # check_integrator refuses it below if it cannot see height fields)
             scene_dict['integrator'] = {'type': 'hf_path'}
         for key in keys:
             integrator = dict(scene_dict[key])

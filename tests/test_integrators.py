@@ -157,6 +157,22 @@ def test_built_in_integrators_are_switched_or_refused():
         check_integrator(mi.load_dict({**base, 'integrator': {'type': 'path'}}))
 
 
+class DeeperPath(HeightFieldPathIntegrator):
+    """A user's own integrator built on ``hf_path``, registered from Python."""
+
+
+mi.register_integrator('deeper_path', lambda props: DeeperPath(props))
+
+
+def test_integrators_registered_from_python_are_kept():
+    base = {'type': 'scene', 'sensor': sensor('oblique', 16, 12, 1), 'field': field()}
+    kept = load_dict({**base, 'integrator': {'type': 'deeper_path', 'max_depth': 3}})
+    assert isinstance(kept.integrator(), DeeperPath)
+    assert kept.integrator().max_depth[0] == 3
+    instance = mi.load_dict({'type': 'hf_path', 'max_depth': 2})
+    assert load_dict({**base, 'integrator': instance}).integrator() is instance
+
+
 def test_render_in_passes_matches_one_render():
     scene = load_dict({'type': 'scene', 'sensor': sensor('oblique', 32, 24, 1), **lights(),
                        'integrator': {'type': 'hf_path', 'max_depth': 3}, 'field': field()})

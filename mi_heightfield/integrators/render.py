@@ -1,0 +1,145 @@
+"""The integrators' ``render()``: Mitsuba's JIT-variant ``SamplingIntegrator.render``, with
+samples put into the film without coalescing.
+
+Mitsuba 3.9.1 renders a sampling integrator's image as one wavefront of ``pixels x spp``
+samples (in passes when ``samples_per_pass`` asks for them, or when the wavefront would
+exceed 2^32 samples), with a pixel's samples side by side, and splats every sample into
+one image block. It turns on the block's *coalescing* when there are at least 4 spp: each
+sample then writes the ``(2n + 1)^2`` pixels around its own (25 for the default Gaussian
+filter, radius 2), a fixed pattern that lets the CUDA backend merge a warp's writes. On the
+LLVM backend it only makes more writes than the plain splat, which touches the
+``ceil(2 r)^2`` pixels (16) the filter can reach: in a 640x360, 16-spp pass of the
+``frames`` benchmark's 1024² fBm terrain, the plain splat makes ``hf_path`` 1.09-1.12x
+faster than Mitsuba's own render loop calling the same ``sample()``, with the same samples
+(the image differs by float rounding of the sums, at most 5e-7).
+
+This is that render loop, with the same samples in the same order (pixel position,
+aperture, time; see :func:`render_pass`), the same channels (RGB, alpha where the film
+has one, the weight, then the integrator's AOVs) and the same passes, and the plain
+splat.
+"""
+
+import drjit as dr
+import mitsuba as mi
+
+#: The largest wavefront of one pass (Mitsuba's limit: 32-bit sample indices).
+WAVEFRONT_LIMIT = 0xffffffff
+
+
+def pass_layout(pixels, spp, samples_per_pass=None):
+    """``(spp per pass, passes)`` for ``pixels`` (film pixels, border included) at ``spp``
+    samples per pixel: ``samples_per_pass`` (``None``: all in one pass) must divide
+    ``spp``; where a pass would exceed 2^32 samples, the largest divisor of ``spp`` that
+    fits. (Mitsuba 3.9.1 divides the pass by the excess instead and drops the remainder:
+    3 passes of 42 for 128 spp of 8192² pixels, where this renders 4 of 32.)"""
+    per_pass = spp if samples_per_pass is None else min(samples_per_pass, spp)
+    if per_pass < 1 or spp % per_pass != 0:
+        raise ValueError(f"render(): the sample count ({spp}) must be a multiple of "
+                         f"'samples_per_pass' ({samples_per_pass})")
+    if pixels > WAVEFRONT_LIMIT:
+        raise ValueError(f"render(): a film of {pixels} pixels is too large for one "
+                         f"wavefront of at most 2^32 samples; render it in crops")
+    if pixels * per_pass > WAVEFRONT_LIMIT:
+        per_pass = next(d for d in range(WAVEFRONT_LIMIT // pixels, 0, -1) if spp % d == 0)
+        mi.Log(mi.LogLevel.Warn, f"render(): {pixels * spp} samples exceed the 2^32 of one "
+                                 f"wavefront; rendering {spp // per_pass} passes")
+    return per_pass, spp // per_pass
+
+
+def pixel_positions(film, size, spp):
+    """Integer film position of each sample of a wavefront of ``size`` pixels (the crop
+    window, plus the filter's border where the film samples it) and ``spp`` samples each,
+    the samples of a pixel side by side."""
+    index = dr.arange(mi.UInt32, int(size[0]) * int(size[1]) * spp)
+    index = index >> dr.opaque(mi.UInt32, dr.log2i(spp)) if spp & (spp - 1) == 0 \
+        else index // dr.opaque(mi.UInt32, spp)
+    row = index // size[0]
+    position = mi.Vector2i(mi.Int32(index - row * size[0]), mi.Int32(row))
+    if film.sample_border():
+        position -= film.rfilter().border_size()
+    return position + mi.Vector2i(film.crop_offset())
+
+
+def sample_channels(film, block, spectrum, valid, wavelengths, aovs):
+    """The values a sample puts into the film's block: RGB, alpha (where the film has an
+    alpha channel), the weight 1, then the AOVs; a film with its own sample format
+    (``FilmFlags.Special``) converts the spectrum itself."""
+    alpha = dr.select(valid, mi.Float(1), mi.Float(0))
+    if mi.has_flag(film.flags(), mi.FilmFlags.Special):
+        return film.prepare_sample(spectrum, wavelengths, block.channel_count(), 1.0, alpha,
+                                   valid)
+    rgb = spectrum
+    if mi.is_spectral:
+        rgb = mi.spectrum_to_srgb(spectrum, wavelengths)
+    elif mi.is_monochromatic:
+        rgb = mi.Color3f(spectrum.x)
+    alpha_channel = [alpha] if mi.has_flag(film.flags(), mi.FilmFlags.Alpha) else []
+    return [rgb.x, rgb.y, rgb.z, *alpha_channel, mi.Float(1), *aovs]
+
+
+def render_pass(integrator, scene, sensor, sampler, block, position, spp):
+    """Trace one wavefront and splat it into ``block``: per sample, a position in its pixel,
+    an aperture sample (thin lenses), a time (an open shutter) and, in spectral variants,
+    a wavelength, in that order (Mitsuba's), then ``integrator.sample``."""
+    film = sensor.film()
+    scale = dr.rcp(mi.ScalarVector2f(film.crop_size()))
+    offset = -mi.ScalarVector2f(film.crop_offset()) * scale
+    sample_position = mi.Vector2f(position) + sampler.next_2d()
+    aperture = sampler.next_2d() if sensor.needs_aperture_sample() else mi.Point2f(0.5)
+    time = mi.Float(sensor.shutter_open())
+    if sensor.shutter_open_time() > 0:
+        time += sampler.next_1d() * sensor.shutter_open_time()
+    wavelength = sampler.next_1d() if mi.is_spectral else mi.Float(0)
+    ray, weight = sensor.sample_ray_differential(time, wavelength,
+                                                 dr.fma(sample_position, scale, offset),
+                                                 aperture)
+    if ray.has_differentials:
+        ray.scale_differential(spp ** -0.5)
+    spectrum, valid, aovs = integrator.sample(scene, sampler, ray, sensor.get_medium(), True)
+    channels = sample_channels(film, block, mi.unpolarized_spectrum(weight * spectrum), valid,
+                               ray.wavelengths, aovs)
+    # With the box filter the sample lands in its pixel exactly (as in Mitsuba).
+    block.put(mi.Vector2f(position) if film.rfilter().is_box_filter() else sample_position,
+              channels)
+
+
+def render(integrator, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True,
+           samples_per_pass=None):
+    """``mi.SamplingIntegrator.render`` for ``integrator`` (see the module docstring):
+    the developed image (a tensor), or an empty tensor with ``develop=False`` (the film
+    keeps the samples)."""
+    if isinstance(sensor, int):
+        sensor = scene.sensors()[sensor]
+    film = sensor.film()
+    size = film.crop_size()
+    if film.sample_border():
+        size += 2 * film.rfilter().border_size()
+    sampler = sensor.sampler().fork()
+    spp = spp or sampler.sample_count()
+    per_pass, passes = pass_layout(int(size[0]) * int(size[1]), spp, samples_per_pass)
+    evaluate = evaluate or passes > 1
+    film.prepare(integrator.aov_names())
+    sampler.set_sample_count(spp)
+    sampler.set_samples_per_wavefront(per_pass)
+    sampler.seed(seed, int(size[0]) * int(size[1]) * per_pass)
+    block = film.create_block()
+    block.set_offset(film.crop_offset())
+    block.set_coalesce(False)
+    position = pixel_positions(film, size, per_pass)
+    for index in range(passes):
+        render_pass(integrator, scene, sensor, sampler, block, position, spp)
+        if index + 1 < passes:
+            sampler.advance()
+            sampler.schedule_state()
+            dr.eval(block.tensor())
+    film.put_block(block)
+    image = mi.TensorXf()
+    if develop:
+        image = film.develop()
+        dr.schedule(image)
+    else:
+        film.schedule_storage()
+    if evaluate:
+        dr.eval()
+        dr.sync_thread()
+    return image
