@@ -9,7 +9,9 @@ shape uses the ``triangles`` leaf with flat normals, which is the mesh's surface
 so the two images differ only where paths do. Measured per frame:
 load + build (mipmap build, against tessellation and Embree BVH build), the first render
 pass (which includes compiling the kernels), the whole render, the geometry's bytes, the
-growth of the peak resident memory, and the relative RMSE between the two images.
+growth of the peak resident memory, and the relative RMSE between the two images. The
+paired passes also render the mesh with ``hf_path``, whose render loop is the package's
+(:mod:`mi_heightfield.integrators.render`): the height field's gain over the mesh alone.
 Writes ``frames.md`` and ``frames_{fbm,dem}_N.png`` (the height field's images) into
 ``output`` (only ``frames_avx2.md`` when the kernels are compiled for AVX2 on an AVX-512
 CPU).
@@ -177,8 +179,14 @@ def measure(name, n, resolution, spp, pass_spp, output):
     for renderer in RENDERERS:
         images[renderer], row[renderer], scenes[renderer] = render_frame(
             renderer, field, resolution, spp, pass_spp)
-    for renderer, seconds in zip(RENDERERS, paired_pass_seconds(scenes.values(), pass_spp)):
-        row[renderer]['paired_pass'] = seconds
+    # The mesh rendered by hf_path as well: what the render loop gains on any geometry,
+    # apart from what the height field gains over the mesh.
+    mesh = scenes['mesh'].shapes()[0]
+    scenes['mesh_hf_path'] = mi.load_dict(scene_dict(mesh, 'hf_path', field, resolution, spp))
+    seconds = paired_pass_seconds(scenes.values(), pass_spp)
+    for renderer, pass_seconds in zip(RENDERERS, seconds):
+        row[renderer]['paired_pass'] = pass_seconds
+    row['mesh_hf_path'] = {'paired_pass': seconds[-1]}
     if not runtime.EMULATED_AVX2:  # the same image as the native target's
         write_png(Path(output) / f'frames_{name}_{n}.png', images['heightfield'])
     row['rmse'] = relative_rmse(images['heightfield'], images['mesh'])
@@ -256,11 +264,14 @@ def table(rows):
          'first pass incl. compile (s) MMM / mesh', 'compile est. (s) MMM / mesh',
          'render (s) MMM / mesh', 'total (s) MMM / mesh', 'total ratio', 'render ratio',
          'paired pass (s) MMM / mesh', 'paired pass ratio',
+         'mesh with hf_path: paired pass (s)', 'MMM / it',
          'geometry (MB) mipmap / mesh', 'peak RSS growth (MB) MMM / mesh', 'image rel. RMSE'],
         [[r['workload'], r['N'], f"{r['samples']:,}", _pair(r, 'build'),
           _pair(r, 'first_pass'), _pair(r, 'compile'), _pair(r, 'render'), _pair(r, 'total'),
           _ratio(r, 'total'), _ratio(r, 'render'), _pair(r, 'paired_pass'),
-          _ratio(r, 'paired_pass'), _pair(r, 'bytes', 1e6, 1),
+          _ratio(r, 'paired_pass'), f"{r['mesh_hf_path']['paired_pass']:.2f}",
+          f"{r['heightfield']['paired_pass'] / r['mesh_hf_path']['paired_pass']:.2f}x",
+          _pair(r, 'bytes', 1e6, 1),
           _pair(r, 'peak_growth', 1e6, 0), f"{r['rmse']:.4f}"] for r in rows])
 
 
@@ -279,7 +290,9 @@ def note(sizes, resolution, spp, pass_spp):
         f"compile est.: the first pass's time beyond the mean of the others; render includes "
         f"the first pass; total = load + build + render. Paired pass: the median of "
         f"{PAIRED_PASSES} more passes per side after the frames, the two sides taking turns "
-        f"pass by pass (the ratio least affected by the machine's load). Geometry: the "
+        f"pass by pass (the ratio least affected by the machine's load); the mesh with "
+        f"`hf_path` takes its turns too (the package's render loop on the same mesh: "
+        f"what the height field gains beyond it). Geometry: the "
         f"mipmap's bytes against "
         f"the mesh's vertex (position, uv) and index buffers, without the BVH. Peak RSS "
         f"growth: the frame's peak resident memory over the process's before it (the render's "
