@@ -519,8 +519,10 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
         label='heightfield_traversal',
         labels=('active', 's', 'level', 'offset', 'ix', 'iy', 'parent_top', 't_hit',
                 'hit_cell', 'u', 'v', 'iterations'))
-    # A hit is the only way t_hit becomes finite; the cell is packed as iy * nx + ix.
+    # A hit is the only way t_hit becomes finite; the cell is packed as iy * nx + ix. It is
+    # unpacked in float64 (exact below 2^31 cells): an integer division by the opaque nx
+    # traps (SIGFPE) in lanes where it reads 0, as masked lanes of a Dr.Jit call do.
     hit = dr.isfinite(t_hit)
-    cell_y = cell // k.nx
+    cell_y = mi.Int32(dr.floor((mi.Float64(cell) + 0.5) / mi.Float64(k.nx)))
     return TraversalResult(hit=hit, t=t_hit, cell_x=cell - cell_y * k.nx, cell_y=cell_y,
                            u=hu, v=hv, iterations=it, exhausted=on)

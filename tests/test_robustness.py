@@ -198,3 +198,29 @@ def test_grazing_rays_over_flat_and_sloped_fields():
         mip = field.mipmap
         assert result.iterations.numpy().max() <= iteration_bound(mip.nx, mip.ny, mip.top)
         assert_finite_interaction(field, ray)
+
+
+def test_queries_inside_a_dr_jit_call():
+    """The traversal and the hit's surface run inside a Dr.Jit call (``dr.switch``), where
+    masked-off lanes read zeros: no trap (an integer division by the grid width used to
+    raise SIGFPE there), and the same hits as a direct query."""
+    heights = fbm(65, 49, seed=8, amplitude=0.3)
+    field = heightfield(heights, leaf='triangles')
+    ray = random_rays(np.random.default_rng(9), heights, 1.0, mi.ScalarTransform4f(), 4000)
+    direct = field.ray_intersect_preliminary(ray)
+
+    def query(o, d, maxt, active):
+        pi = field.ray_intersect_preliminary(mi.Ray3f(o, d, maxt), active=active)
+        return pi.t, pi.prim_index, field.ray_test(mi.Ray3f(o, d, maxt), active=active)
+
+    # Every second lane calls the query, the others nothing (their outputs are zero).
+    calls = mi.UInt32(dr.arange(mi.UInt32, dr.width(ray.o)) & 1)
+    t, cell, blocked = dr.switch(calls, [lambda *args: (mi.Float(0), mi.UInt32(0),
+                                                         mi.Bool(False)), query],
+                                 ray.o, ray.d, ray.maxt, mi.Bool(True))
+    odd = (np.arange(dr.width(ray.o)) & 1) == 1
+    hit = np.isfinite(direct.t.numpy()) & odd
+    assert hit.sum() > 500
+    np.testing.assert_array_equal(t.numpy()[odd], direct.t.numpy()[odd])
+    np.testing.assert_array_equal(cell.numpy()[hit], direct.prim_index.numpy()[hit])
+    np.testing.assert_array_equal(blocked.numpy()[odd], np.isfinite(direct.t.numpy())[odd])
