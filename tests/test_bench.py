@@ -154,7 +154,7 @@ def test_frames_quick_run_writes_table_and_matching_images(tmp_path):
         assert 0 < r['mesh_hf_path']['paired_pass'] < r['mesh']['render']
         assert r['heightfield']['bytes'] < r['mesh']['bytes']
         assert r['rmse'] < FRAME_RMSE
-    assert '| mesh with hf_path: paired pass (s) | MMM / it |' in table
+    assert '| mesh with hf_path: paired pass (s) | MMM / mesh with hf_path |' in table
 
 
 def test_frame_rays_are_the_first_vertex_of_the_frame():

@@ -38,7 +38,7 @@ from ..tessellate import tessellate
 MAX_DEPTH = 6
 # Passes per side of the paired measurement (paired_pass_seconds), and their first seed
 # (other than the frames').
-PAIRED_PASSES = 3
+PAIRED_PASSES = 5
 PAIRED_SEED = 1000
 MATERIAL = {'type': 'diffuse', 'reflectance': {'type': 'rgb', 'value': [0.32, 0.33, 0.22]}}
 # Afternoon sun from the south-west, 30 degrees up, as in scenes/terrain.xml.
@@ -264,7 +264,7 @@ def table(rows):
          'first pass incl. compile (s) MMM / mesh', 'compile est. (s) MMM / mesh',
          'render (s) MMM / mesh', 'total (s) MMM / mesh', 'total ratio', 'render ratio',
          'paired pass (s) MMM / mesh', 'paired pass ratio',
-         'mesh with hf_path: paired pass (s)', 'MMM / it',
+         'mesh with hf_path: paired pass (s)', 'MMM / mesh with hf_path',
          'geometry (MB) mipmap / mesh', 'peak RSS growth (MB) MMM / mesh', 'image rel. RMSE'],
         [[r['workload'], r['N'], f"{r['samples']:,}", _pair(r, 'build'),
           _pair(r, 'first_pass'), _pair(r, 'compile'), _pair(r, 'render'), _pair(r, 'total'),
