@@ -9,9 +9,9 @@ sample then writes the ``(2n + 1)^2`` pixels around its own (25 for the default 
 filter, radius 2), a fixed pattern that lets the CUDA backend merge a warp's writes. On the
 LLVM backend it only makes more writes than the plain splat, which touches the
 ``ceil(2 r)^2`` pixels (16) the filter can reach: in a 640x360, 16-spp pass of the
-``frames`` benchmark's 1024² fBm terrain, the plain splat makes ``hf_path`` 1.09-1.12x
-faster than Mitsuba's own render loop calling the same ``sample()``, with the same samples
-(the image differs by float rounding of the sums, at most 5e-7).
+``frames`` benchmark's 1024² terrains (fBm and DEM), the plain splat makes ``hf_path``
+1.07-1.10x faster than Mitsuba's own render loop calling the same ``sample()``, with the
+same samples (the image differs by float rounding of the sums, at most 5e-7).
 
 This is that render loop, with the same samples in the same order (pixel position,
 aperture, time; see :func:`render_pass`), the same channels (RGB, alpha where the film
