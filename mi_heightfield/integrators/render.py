@@ -60,27 +60,19 @@ def pixel_positions(film, size, spp):
     return position + mi.Vector2i(film.crop_offset())
 
 
-def sample_channels(film, block, spectrum, valid, wavelengths, aovs):
+def sample_channels(film, rgb, valid, aovs):
     """The values a sample puts into the film's block: RGB, alpha (where the film has an
-    alpha channel), the weight 1, then the AOVs; a film with its own sample format
-    (``FilmFlags.Special``) converts the spectrum itself."""
-    alpha = dr.select(valid, mi.Float(1), mi.Float(0))
-    if mi.has_flag(film.flags(), mi.FilmFlags.Special):
-        return film.prepare_sample(spectrum, wavelengths, block.channel_count(), 1.0, alpha,
-                                   valid)
-    rgb = spectrum
-    if mi.is_spectral:
-        rgb = mi.spectrum_to_srgb(spectrum, wavelengths)
-    elif mi.is_monochromatic:
-        rgb = mi.Color3f(spectrum.x)
-    alpha_channel = [alpha] if mi.has_flag(film.flags(), mi.FilmFlags.Alpha) else []
-    return [rgb.x, rgb.y, rgb.z, *alpha_channel, mi.Float(1), *aovs]
+    alpha channel), the weight 1, then the AOVs (the package runs in an RGB variant, so
+    there is neither a spectrum to convert nor a film with its own sample format)."""
+    alpha = [dr.select(valid, mi.Float(1), mi.Float(0))] \
+        if mi.has_flag(film.flags(), mi.FilmFlags.Alpha) else []
+    return [rgb.x, rgb.y, rgb.z, *alpha, mi.Float(1), *aovs]
 
 
 def render_pass(integrator, scene, sensor, sampler, block, position, spp):
     """Trace one wavefront and splat it into ``block``: per sample, a position in its pixel,
-    an aperture sample (thin lenses), a time (an open shutter) and, in spectral variants,
-    a wavelength, in that order (Mitsuba's), then ``integrator.sample``."""
+    an aperture sample (thin lenses) and a time (an open shutter), in that order (Mitsuba's),
+    then ``integrator.sample``."""
     film = sensor.film()
     scale = dr.rcp(mi.ScalarVector2f(film.crop_size()))
     offset = -mi.ScalarVector2f(film.crop_offset()) * scale
@@ -89,15 +81,13 @@ def render_pass(integrator, scene, sensor, sampler, block, position, spp):
     time = mi.Float(sensor.shutter_open())
     if sensor.shutter_open_time() > 0:
         time += sampler.next_1d() * sensor.shutter_open_time()
-    wavelength = sampler.next_1d() if mi.is_spectral else mi.Float(0)
-    ray, weight = sensor.sample_ray_differential(time, wavelength,
+    ray, weight = sensor.sample_ray_differential(time, 0.0,
                                                  dr.fma(sample_position, scale, offset),
                                                  aperture)
     if ray.has_differentials:
         ray.scale_differential(spp ** -0.5)
     spectrum, valid, aovs = integrator.sample(scene, sampler, ray, sensor.get_medium(), True)
-    channels = sample_channels(film, block, mi.unpolarized_spectrum(weight * spectrum), valid,
-                               ray.wavelengths, aovs)
+    channels = sample_channels(film, weight * spectrum, valid, aovs)
     # With the box filter the sample lands in its pixel exactly (as in Mitsuba).
     block.put(mi.Vector2f(position) if film.rfilter().is_box_filter() else sample_position,
               channels)
