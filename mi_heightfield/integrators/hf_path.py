@@ -46,7 +46,9 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
     gives no value (a light below an opaque surface's horizon) traces none: the same
     image as ``path``, which traces them all, and frames 4-11% faster on terrain. As in
     ``path``, the camera rays are intersected before the loop, where Embree can be told they
-    are coherent (1.11x faster frames of a terrain mesh).
+    are coherent (1.11x faster frames of a terrain mesh). The image is rendered by the
+    package's render loop (:mod:`mi_heightfield.integrators.render`): Mitsuba's, with the
+    same samples, but splatting them without coalescing, 1.07-1.10x faster on this backend.
 
     Participating media (on shapes, height fields or the sensor) are ignored, as by
     Mitsuba's ``path``; the first time the integrator sees such a scene it logs a warning
