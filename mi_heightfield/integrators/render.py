@@ -50,7 +50,7 @@ def pixel_positions(film, size, spp):
     """Integer film position of each sample of a wavefront of ``size`` pixels (the crop
     window, plus the filter's border where the film samples it) and ``spp`` samples each,
     the samples of a pixel side by side."""
-    index = dr.arange(mi.UInt32, int(size[0]) * int(size[1]) * spp)
+    index = dr.arange(mi.UInt32, dr.prod(size) * spp)
     index = index >> dr.opaque(mi.UInt32, dr.log2i(spp)) if spp & (spp - 1) == 0 \
         else index // dr.opaque(mi.UInt32, spp)
     row = index // size[0]
@@ -104,14 +104,15 @@ def render(integrator, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=Tr
     size = film.crop_size()
     if film.sample_border():
         size += 2 * film.rfilter().border_size()
+    pixels = dr.prod(size)
     sampler = sensor.sampler().fork()
     spp = spp or sampler.sample_count()
-    per_pass, passes = pass_layout(int(size[0]) * int(size[1]), spp, samples_per_pass)
+    per_pass, passes = pass_layout(pixels, spp, samples_per_pass)
     evaluate = evaluate or passes > 1
     film.prepare(integrator.aov_names())
     sampler.set_sample_count(spp)
     sampler.set_samples_per_wavefront(per_pass)
-    sampler.seed(seed, int(size[0]) * int(size[1]) * per_pass)
+    sampler.seed(seed, pixels * per_pass)
     block = film.create_block()
     block.set_offset(film.crop_offset())
     block.set_coalesce(False)
