@@ -25,7 +25,7 @@ import numpy as np
 import drjit as dr
 import mitsuba as mi
 
-from . import FIGURES, MemoryGrowth, markdown_table, target_stem, workload
+from . import FIGURES, MemoryGrowth, markdown_table, prose, target_stem, workload
 from .. import runtime
 from ..preview import write_png
 from .secondary import (SEED, cosine_directions, cpu_description, packet_iterations,
@@ -50,6 +50,32 @@ SUN_SKY = {'type': 'sunsky', 'sun_direction': [-0.6124, -0.6124, 0.5], 'turbidit
 VIEW = ([1.2, -1.4, 0.6], [0.0, 0.1, -0.15])
 FOV = 40
 DEM_EXAGGERATION = 3.0
+
+NOTE = """
+{width}x{height} pixels, {spp} spp in passes of {pass_spp}, path tracing (max depth {depth})
+under Mitsuba's `sunsky`, one diffuse BSDF. MMM: the `heightfield` shape (`triangles` leaf,
+flat normals) with `hf_path`; mesh: the same triangles from `tessellate` with Mitsuba's
+`path` on Embree. fBm: heights up to 0.3 over [-1, 1]^2; DEM: `terrain.jacksboro_terrain`
+(mirrored tiles: {dem_tiles}) in km at its real aspect, 3x vertical exaggeration. Load +
+build: making the shape (mipmap build; tessellation) and loading the scene (Embree's BVH
+build). The first pass includes compiling the kernels, or loading them from Dr.Jit's kernel
+cache; compile est.: the first pass's time beyond the mean of the others; render includes
+the first pass; total = load + build + render. Paired pass: the median of {passes} more
+passes per side after the frames, the two sides taking turns pass by pass (the ratio least
+affected by the machine's load); the mesh with `hf_path` takes its turns too (the package's
+render loop on the same mesh: what the height field gains beyond it). Geometry: the
+mipmap's bytes against the mesh's vertex (position, uv) and index buffers, without the BVH.
+Peak RSS growth: the frame's peak resident memory over the process's before it (the
+render's wavefront included). Rel. RMSE: the pixel difference of the two images, RMS over
+the mesh image's mean; both render with the same seeds, so their noise is correlated. All
+in one process. CPU: {cpu}.
+"""
+FRAME_RAYS_NOTE = """
+The frame's first-vertex rays traced alone (full packets): its camera rays, the spp of a
+pixel side by side (Embree told they are coherent), and from their hits on the mesh a cosine
+bounce and a shadow ray towards a `sunsky` sample. Later vertices trace packets in which only
+the paths still alive are active (see `secondary.md`, sparse packets).
+"""
 
 
 @dataclass
@@ -242,12 +268,7 @@ def frame_rays_table(rows):
              f"{r['mmm']:.2f} / {r['embree']:.2f}", f"{r['mmm'] / r['embree']:.2f}x",
              f"{r['packet']:.1f}"] for r in rows]
     return markdown_table(['field', 'N', 'rays', 'count', 'Mrays/s MMM / Embree', 'ratio',
-                           'packet iterations'], body) + (
-        "\nThe frame's first-vertex rays traced alone (full packets): its camera rays, "
-        "the spp of a pixel side by side (Embree told they are coherent), and from their "
-        "hits on the mesh a cosine bounce and a shadow ray towards a `sunsky` sample. Later "
-        "vertices trace packets in which only the paths still alive are active (see "
-        "`secondary.md`, sparse packets).\n")
+                           'packet iterations'], body) + '\n' + prose(FRAME_RAYS_NOTE)
 
 
 def _pair(row, key, unit=1.0, digits=2):
@@ -278,27 +299,9 @@ def table(rows):
 def note(sizes, resolution, spp, pass_spp):
     dem_tiles = ', '.join(f"{jacksboro_tiles(n + 1)}x{jacksboro_tiles(n + 1)} at N={n}"
                           for n in sizes)
-    return (
-        f"\n{resolution[0]}x{resolution[1]} pixels, {spp} spp in passes of {pass_spp}, path "
-        f"tracing (max depth {MAX_DEPTH}) under Mitsuba's `sunsky`, one diffuse BSDF. MMM: the "
-        f"`heightfield` shape (`triangles` leaf, flat normals) with `hf_path`; mesh: the same "
-        f"triangles from `tessellate` with Mitsuba's `path` on Embree. fBm: heights up to 0.3 "
-        f"over [-1, 1]^2; DEM: `terrain.jacksboro_terrain` (mirrored tiles: {dem_tiles}) in km "
-        f"at its real aspect, 3x vertical exaggeration. Load + build: making the shape "
-        f"(mipmap build; tessellation) and loading the scene (Embree's BVH build). The first "
-        f"pass includes compiling the kernels, or loading them from Dr.Jit's kernel cache; "
-        f"compile est.: the first pass's time beyond the mean of the others; render includes "
-        f"the first pass; total = load + build + render. Paired pass: the median of "
-        f"{PAIRED_PASSES} more passes per side after the frames, the two sides taking turns "
-        f"pass by pass (the ratio least affected by the machine's load); the mesh with "
-        f"`hf_path` takes its turns too (the package's render loop on the same mesh: "
-        f"what the height field gains beyond it). Geometry: the "
-        f"mipmap's bytes against "
-        f"the mesh's vertex (position, uv) and index buffers, without the BVH. Peak RSS "
-        f"growth: the frame's peak resident memory over the process's before it (the render's "
-        f"wavefront included). Rel. RMSE: the pixel difference of the two images, RMS over the "
-        f"mesh image's mean; both render with the same seeds, so their noise is correlated. "
-        f"All in one process. CPU: {cpu_description()}.\n")
+    return '\n' + prose(NOTE, width=resolution[0], height=resolution[1], spp=spp,
+                        pass_spp=pass_spp, depth=MAX_DEPTH, dem_tiles=dem_tiles,
+                        passes=PAIRED_PASSES, cpu=cpu_description())
 
 
 def main(sizes=(1024, 4096), spp=64, resolution=(640, 360), quick=False, output=FIGURES):

@@ -23,13 +23,21 @@ import sys
 
 import drjit as dr
 
-from . import FIGURES, markdown_table, measure_every_size, target_stem, write_results
+from . import FIGURES, markdown_table, measure_every_size, prose, target_stem, write_results
 from .. import runtime
 from ..counters import OUTCOMES, TraversalCounters
 from .secondary import cpu_description, field_and_rays
 
 SIZES = (1024, 4096)
 QUICK_SIZES = (256,)
+NOTE = """
+CPU: {cpu}. The rays of `secondary.md` ({rays}x{rays} camera pixels); `triangles` leaf. Per
+ray: iterations above the cells by what they did (refine: the descent into a child; sibling:
+a step within the parent; up: the parent changes; climb: a rising ray cleared the parent),
+and cell visits. Per packet of {width} lanes (4096 packets spread over the rays): its
+iterations, the share of them that ran the cell branch and the float64 solve, and the mean
+number of lanes that needed it there.
+"""
 
 
 def measure(name, n, rays):
@@ -65,13 +73,7 @@ def table(rows, rays):
               'cells solved in float64', 'packet iterations', 'packet iterations with a cell',
               'with a float64 solve']
     width = runtime.llvm_target()[2]
-    note = (f"\nCPU: {cpu_description()}. The rays of `secondary.md` ({rays}x{rays} camera "
-            f"pixels); `triangles` leaf. Per ray: iterations above the cells by what they did "
-            f"(refine: the descent into a child; sibling: a step within the parent; up: the "
-            f"parent changes; climb: a rising ray cleared the parent), and cell visits. Per "
-            f"packet of {width} lanes (4096 packets spread over the rays): its iterations, the "
-            f"share of them that ran the cell branch and the float64 solve, and the mean "
-            f"number of lanes that needed it there.\n")
+    note = '\n' + prose(NOTE, cpu=cpu_description(), rays=rays, width=width)
     return markdown_table(header, body) + note
 
 
