@@ -155,6 +155,20 @@ def test_frames_quick_run_writes_table_and_matching_images(tmp_path):
         assert r['heightfield']['bytes'] < r['mesh']['bytes']
         assert r['rmse'] < FRAME_RMSE
     assert '| mesh with hf_path: paired pass (s) | MMM / mesh with hf_path |' in table
+    # The low-sun frames: one row per (N, elevation), each with three positive timings.
+    for n, elevation in frames.LOW_SUN_QUICK:
+        line = next(line for line in table.splitlines()
+                    if line.startswith(f'| {n} | {elevation:.0f}° |'))
+        seconds = [float(x) for cell in line.split('|')[3:6:2] for x in cell.split('/')]
+        assert len(seconds) == 3 and min(seconds) > 0
+
+
+def test_sun_elevation_is_the_sunsky_direction_angle():
+    for elevation in (17.0, 30.0, 60.0):
+        direction = np.array(frames.sun_sky(elevation)['sun_direction'])
+        assert np.linalg.norm(direction) == pytest.approx(1.0)
+        assert np.degrees(np.arcsin(direction[2])) == pytest.approx(elevation)
+        assert direction[0] == pytest.approx(direction[1]) and direction[0] < 0  # south-west
 
 
 def test_frame_rays_are_the_first_vertex_of_the_frame():

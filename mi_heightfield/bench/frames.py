@@ -12,7 +12,8 @@ pass (which includes compiling the kernels), the whole render, the geometry's by
 growth of the peak resident memory, and the relative RMSE between the two images. The
 paired passes also render the mesh with ``hf_path``, whose render loop is the package's
 (:mod:`mi_heightfield.integrators.render`): the height field's gain over the mesh alone.
-Writes ``frames.md`` and ``frames_{fbm,dem}_N.png`` (the height field's images) into
+Low-sun frames of the DEM (:data:`LOW_SUN`: a sun 24 and 17 degrees up, where shadow rays
+creep along the ground) are timed in paired passes only. Writes ``frames.md`` and ``frames_{fbm,dem}_N.png`` (the height field's images) into
 ``output`` (only ``frames_avx2.md`` when the kernels are compiled for AVX2 on an AVX-512
 CPU).
 """
@@ -42,8 +43,22 @@ PAIRED_PASSES = 5
 PAIRED_SEED = 1000
 MATERIAL = {'type': 'diffuse', 'reflectance': {'type': 'rgb', 'value': [0.32, 0.33, 0.22]}}
 # Afternoon sun from the south-west, 30 degrees up, as in scenes/terrain.xml.
-SUN_SKY = {'type': 'sunsky', 'sun_direction': [-0.6124, -0.6124, 0.5], 'turbidity': 3.0,
-           'albedo': {'type': 'rgb', 'value': 0.2}, 'sun_scale': 2.5, 'sky_scale': 2.5}
+SUN_ELEVATION = 30.0
+# The low-sun frames (low_sun_table): the DEM at N cells under a sun this many degrees up,
+# smaller and one vertex shorter than the main frames; a low sun makes the shadow rays creep.
+LOW_SUN = ((1024, 24.0), (2048, 17.0))
+LOW_SUN_QUICK = ((256, 24.0), (512, 17.0))
+LOW_SUN_RESOLUTION, LOW_SUN_DEPTH = (480, 270), 5
+
+
+def sun_sky(elevation=SUN_ELEVATION):
+    """Mitsuba's ``sunsky`` with the sun in the south-west, ``elevation`` degrees up."""
+    azimuth, elevation = np.radians(225.0), np.radians(elevation)
+    direction = [np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth),
+                 np.sin(elevation)]
+    return {'type': 'sunsky', 'sun_direction': [float(c) for c in direction],
+            'turbidity': 3.0, 'albedo': {'type': 'rgb', 'value': 0.2}, 'sun_scale': 2.5,
+            'sky_scale': 2.5}
 # Camera above the south-east corner looking north-west across the field, whose far edge
 # is at the top of the frame; in units of the field's half width. Horizontal field of view
 # in degrees.
@@ -75,6 +90,13 @@ The frame's first-vertex rays traced alone (full packets): its camera rays, the 
 pixel side by side (Embree told they are coherent), and from their hits on the mesh a cosine
 bounce and a shadow ray towards a `sunsky` sample. Later vertices trace packets in which only
 the paths still alive are active (see `secondary.md`, sparse packets).
+"""
+
+LOW_SUN_NOTE = """
+Low sun: the DEM (as above) under the sun from the south-west at the given elevation, where
+shadow rays creep along the ground; {width}x{height} pixels, path tracing with max depth
+{depth}; the median of {passes} passes of {spp} spp per side, the three taking turns pass by
+pass after one untimed pass each.
 """
 
 
@@ -131,18 +153,19 @@ def geometry_bytes(shape):
 RENDERERS = {'heightfield': (heightfield_shape, 'hf_path'), 'mesh': (mesh_shape, 'path')}
 
 
-def scene_dict(shape, integrator, field, resolution, spp):
+def scene_dict(shape, integrator, field, resolution, spp, elevation=SUN_ELEVATION,
+               max_depth=MAX_DEPTH):
     origin, target = (field.half_width * np.array(point) for point in VIEW)
     return {
         'type': 'scene',
-        'integrator': {'type': integrator, 'max_depth': MAX_DEPTH},
+        'integrator': {'type': integrator, 'max_depth': max_depth},
         'sensor': {'type': 'perspective', 'fov': FOV, 'fov_axis': 'x',
                    'near_clip': 1e-3 * field.half_width, 'far_clip': 100 * field.half_width,
                    'to_world': mi.ScalarTransform4f().look_at(origin=origin, target=target,
                                                               up=[0, 0, 1]),
                    'film': {'type': 'hdrfilm', 'width': resolution[0], 'height': resolution[1]},
                    'sampler': {'type': 'independent', 'sample_count': spp}},
-        'sun_sky': SUN_SKY,
+        'sun_sky': sun_sky(elevation),
         'terrain': shape,
     }
 
@@ -271,6 +294,34 @@ def frame_rays_table(rows):
                            'packet iterations'], body) + '\n' + prose(FRAME_RAYS_NOTE)
 
 
+def measure_low_sun(n, elevation, resolution=LOW_SUN_RESOLUTION, pass_spp=16):
+    """Paired-pass seconds of the DEM at ``n`` cells under a sun ``elevation`` degrees up:
+    the height field with ``hf_path``, the mesh with ``path`` and the mesh with ``hf_path``
+    (the frames' cameras and material, :data:`LOW_SUN_DEPTH` vertices)."""
+    field = dem_field(n)
+    mesh = mesh_shape(field)
+    scenes = [mi.load_dict(scene_dict(shape, integrator, field, resolution, pass_spp,
+                                      elevation, LOW_SUN_DEPTH))
+              for shape, integrator in ((heightfield_shape(field), 'hf_path'), (mesh, 'path'),
+                                        (mesh, 'hf_path'))]
+    for scene in scenes:  # compile (or load) the kernels before the timed passes
+        dr.eval(mi.render(scene, spp=pass_spp, seed=PAIRED_SEED))
+    heightfield, mesh_path, mesh_hf_path = paired_pass_seconds(scenes, pass_spp)
+    return {'N': n, 'elevation': elevation, 'heightfield': heightfield, 'mesh': mesh_path,
+            'mesh_hf_path': mesh_hf_path}
+
+
+def low_sun_table(rows, resolution, pass_spp):
+    body = [[r['N'], f"{r['elevation']:.0f}°", f"{r['heightfield']:.2f} / {r['mesh']:.2f}",
+             f"{r['heightfield'] / r['mesh']:.2f}x", f"{r['mesh_hf_path']:.2f}",
+             f"{r['heightfield'] / r['mesh_hf_path']:.2f}x"] for r in rows]
+    header = ['DEM N', 'sun', 'paired pass (s) MMM / mesh', 'ratio',
+              'mesh with hf_path (s)', 'MMM / mesh with hf_path']
+    return markdown_table(header, body) + '\n' + prose(
+        LOW_SUN_NOTE, width=resolution[0], height=resolution[1], spp=pass_spp,
+        depth=LOW_SUN_DEPTH, passes=PAIRED_PASSES)
+
+
 def _pair(row, key, unit=1.0, digits=2):
     return f"{row['heightfield'][key] / unit:.{digits}f} / {row['mesh'][key] / unit:.{digits}f}"
 
@@ -309,7 +360,8 @@ def main(sizes=(1024, 4096), spp=64, resolution=(640, 360), quick=False, output=
 
     ``sizes`` are N (cells per side) for both workloads, ``resolution`` is
     ``(width, height)`` in pixels. ``quick=True`` replaces them and ``spp`` by a small run
-    (N = 256 and 512, 8 spp in passes of 4, 160 x 90 pixels). ``output`` is the folder
+    (N = 256 and 512, 8 spp in passes of 4, 160 x 90 pixels; the low-sun frames at the
+    same N and resolution). ``output`` is the folder
     written to. Returns the rows: per workload and N the measurements of both renderers
     (seconds, bytes) and ``rmse``.
     """
@@ -326,8 +378,12 @@ def main(sizes=(1024, 4096), spp=64, resolution=(640, 360), quick=False, output=
                   flush=True)
     ray_rows = [row for name in WORKLOADS
                 for row in measure_frame_rays(name, sizes[0], resolution, pass_spp)]
+    low_resolution = resolution if quick else LOW_SUN_RESOLUTION
+    low_sun_rows = [measure_low_sun(n, elevation, low_resolution, pass_spp)
+                    for n, elevation in (LOW_SUN_QUICK if quick else LOW_SUN)]
     text = (table(rows) + note(sizes, resolution, spp, pass_spp) + '\n'
-            + frame_rays_table(ray_rows))
+            + frame_rays_table(ray_rows) + '\n'
+            + low_sun_table(low_sun_rows, low_resolution, pass_spp))
     (output / f"{target_stem('frames')}.md").write_text(text)
     print(text)
     return rows
