@@ -13,9 +13,9 @@ growth of the peak resident memory, and the relative RMSE between the two images
 paired passes also render the mesh with ``hf_path``, whose render loop is the package's
 (:mod:`mi_heightfield.integrators.render`): the height field's gain over the mesh alone.
 Low-sun frames of the DEM (:data:`LOW_SUN`: a sun 24 and 17 degrees up, where shadow rays
-creep along the ground) are timed in paired passes only. Writes ``frames.md`` and ``frames_{fbm,dem}_N.png`` (the height field's images) into
-``output`` (only ``frames_avx2.md`` when the kernels are compiled for AVX2 on an AVX-512
-CPU).
+creep along the ground) are timed in paired passes only. Writes ``frames.md`` and
+``frames_{fbm,dem}_N.png`` (the height field's images) into ``output`` (only
+``frames_avx2.md`` when the kernels are compiled for AVX2 on an AVX-512 CPU).
 """
 
 import time
@@ -49,16 +49,6 @@ SUN_ELEVATION = 30.0
 LOW_SUN = ((1024, 24.0), (2048, 17.0))
 LOW_SUN_QUICK = ((256, 24.0), (512, 17.0))
 LOW_SUN_RESOLUTION, LOW_SUN_DEPTH = (480, 270), 5
-
-
-def sun_sky(elevation=SUN_ELEVATION):
-    """Mitsuba's ``sunsky`` with the sun in the south-west, ``elevation`` degrees up."""
-    azimuth, elevation = np.radians(225.0), np.radians(elevation)
-    direction = [np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth),
-                 np.sin(elevation)]
-    return {'type': 'sunsky', 'sun_direction': [float(c) for c in direction],
-            'turbidity': 3.0, 'albedo': {'type': 'rgb', 'value': 0.2}, 'sun_scale': 2.5,
-            'sky_scale': 2.5}
 # Camera above the south-east corner looking north-west across the field, whose far edge
 # is at the top of the frame; in units of the field's half width. Horizontal field of view
 # in degrees.
@@ -98,6 +88,16 @@ shadow rays creep along the ground; {width}x{height} pixels, path tracing with m
 {depth}; the median of {passes} passes of {spp} spp per side, the three taking turns pass by
 pass after one untimed pass each.
 """
+
+
+def sun_sky(elevation=SUN_ELEVATION):
+    """Mitsuba's ``sunsky`` with the sun in the south-west, ``elevation`` degrees up."""
+    azimuth, elevation = np.radians(225.0), np.radians(elevation)
+    direction = [np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth),
+                 np.sin(elevation)]
+    return {'type': 'sunsky', 'sun_direction': [float(c) for c in direction],
+            'turbidity': 3.0, 'albedo': {'type': 'rgb', 'value': 0.2}, 'sun_scale': 2.5,
+            'sky_scale': 2.5}
 
 
 @dataclass
