@@ -306,15 +306,14 @@ def measure_low_sun(n, elevation, resolution=LOW_SUN_RESOLUTION, pass_spp=16):
                                         (mesh, 'hf_path'))]
     for scene in scenes:  # compile (or load) the kernels before the timed passes
         dr.eval(mi.render(scene, spp=pass_spp, seed=PAIRED_SEED))
-    heightfield, mesh_path, mesh_hf_path = paired_pass_seconds(scenes, pass_spp)
-    return {'N': n, 'elevation': elevation, 'heightfield': heightfield, 'mesh': mesh_path,
-            'mesh_hf_path': mesh_hf_path}
+    seconds = paired_pass_seconds(scenes, pass_spp)
+    return {'N': n, 'elevation': elevation,
+            **{renderer: {'paired_pass': pass_seconds} for renderer, pass_seconds
+               in zip(('heightfield', 'mesh', 'mesh_hf_path'), seconds)}}
 
 
 def low_sun_table(rows, resolution, pass_spp):
-    body = [[r['N'], f"{r['elevation']:.0f}°", f"{r['heightfield']:.2f} / {r['mesh']:.2f}",
-             f"{r['heightfield'] / r['mesh']:.2f}x", f"{r['mesh_hf_path']:.2f}",
-             f"{r['heightfield'] / r['mesh_hf_path']:.2f}x"] for r in rows]
+    body = [[r['N'], f"{r['elevation']:.0f}°", *_paired_columns(r)] for r in rows]
     header = ['DEM N', 'sun', 'paired pass (s) MMM / mesh', 'ratio',
               'mesh with hf_path (s)', 'MMM / mesh with hf_path']
     return markdown_table(header, body) + '\n' + prose(
@@ -330,6 +329,14 @@ def _ratio(row, key):
     return f"{row['heightfield'][key] / row['mesh'][key]:.2f}x"
 
 
+def _paired_columns(row):
+    """The paired-pass cells of a row: seconds and ratio against the mesh with ``path``,
+    then against the mesh with ``hf_path``."""
+    mesh_hf_path = row['mesh_hf_path']['paired_pass']
+    return [_pair(row, 'paired_pass'), _ratio(row, 'paired_pass'), f"{mesh_hf_path:.2f}",
+            f"{row['heightfield']['paired_pass'] / mesh_hf_path:.2f}x"]
+
+
 def table(rows):
     return markdown_table(
         ['field', 'N', 'height samples', 'load + build (s) MMM / mesh',
@@ -340,9 +347,7 @@ def table(rows):
          'geometry (MB) mipmap / mesh', 'peak RSS growth (MB) MMM / mesh', 'image rel. RMSE'],
         [[r['workload'], r['N'], f"{r['samples']:,}", _pair(r, 'build'),
           _pair(r, 'first_pass'), _pair(r, 'compile'), _pair(r, 'render'), _pair(r, 'total'),
-          _ratio(r, 'total'), _ratio(r, 'render'), _pair(r, 'paired_pass'),
-          _ratio(r, 'paired_pass'), f"{r['mesh_hf_path']['paired_pass']:.2f}",
-          f"{r['heightfield']['paired_pass'] / r['mesh_hf_path']['paired_pass']:.2f}x",
+          _ratio(r, 'total'), _ratio(r, 'render'), *_paired_columns(r),
           _pair(r, 'bytes', 1e6, 1),
           _pair(r, 'peak_growth', 1e6, 0), f"{r['rmse']:.4f}"] for r in rows])
 
