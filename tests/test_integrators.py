@@ -7,6 +7,7 @@ import drjit as dr
 import mitsuba as mi
 from mi_heightfield import tensor
 from mi_heightfield.agreement import noise_agreement
+from mi_heightfield.integrators.compaction import PackedSampler
 from mi_heightfield.integrators.hf_path import HeightFieldPathIntegrator
 from mi_heightfield.loading import IntegratorError, check_integrator, load_dict
 from mi_heightfield.progress import render_in_passes
@@ -106,6 +107,51 @@ def test_hf_path_equals_path_without_height_fields():
     theirs = {**scene_dict, 'integrator': {'type': 'path', 'max_depth': 5}}
     assert_agree_within_noise(independent_passes(mi.load_dict(ours), 0),
                               independent_passes(mi.load_dict(theirs), 1000))
+
+
+def test_packed_sampler_keeps_each_lanes_stream():
+    """Narrowed to some lanes, the independent sampler draws what those lanes would have
+    drawn; widened back, every lane goes on with its own stream."""
+    packed, reference = (mi.load_dict({'type': 'independent'}) for _ in range(2))
+    for s in (packed, reference):
+        s.seed(7, 64)
+        s.next_2d()
+    lanes = mi.UInt32([1, 4, 5, 33, 63])
+    narrowed = PackedSampler(packed, 64)
+    assert narrowed.packable()
+    narrowed.pack(lanes)
+    chosen = dr.zeros(mi.Bool, 64)
+    dr.scatter(chosen, True, lanes)
+    for _ in range(3):
+        expected = dr.gather(mi.Point2f, reference.next_2d(chosen), lanes)
+        assert np.array_equal(np.array(packed.next_2d()), np.array(expected))
+    narrowed.unpack()
+    assert np.array_equal(np.array(packed.next_1d()), np.array(reference.next_1d()))
+
+
+@pytest.mark.parametrize('sampler', ['stratified', 'multijitter', 'orthogonal', 'ldsampler'])
+def test_samplers_tied_to_lane_positions_are_not_packed(sampler):
+    """Samplers whose samples depend on a lane's place in the wavefront stay as they are."""
+    instance = mi.load_dict({'type': sampler, 'sample_count': 4})
+    instance.seed(7, 64)
+    assert not PackedSampler(instance, 64).packable()
+
+
+@pytest.mark.parametrize('sampler', ['independent', 'stratified'])
+def test_packed_paths_render_the_image_of_one_loop(sampler):
+    """hf_path traces the paths still alive after the first bounce packed into a dense
+    wavefront: the same samples, so the same image, pass after pass, as one loop over
+    every path (an Embree shape and emitter sampling included); with a sampler that
+    cannot be packed, one loop."""
+    scene = {'type': 'scene', 'sensor': sensor('oblique', 48, 36, 16), **lights(),
+             'field': field(), 'ball': {'type': 'sphere', 'center': [0.2, 0.1, 0.45],
+                                        'radius': 0.12, 'bsdf': {'type': 'roughconductor'}}}
+    scene['sensor']['sampler']['type'] = sampler
+    images = [np.array(mi.render(load_dict({**scene, 'integrator': {
+        'type': 'hf_path', 'max_depth': 6, 'compaction': compaction,
+        'samples_per_pass': 4}}), spp=16, seed=3)) for compaction in (True, False)]
+    assert images[0].mean() > 0.05
+    assert np.abs(images[0] - images[1]).max() < 1e-5 * images[1].max() + 1e-6
 
 
 def render_kernel(scene, integrator=None):

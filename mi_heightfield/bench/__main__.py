@@ -1,5 +1,5 @@
 """``python -m mi_heightfield.bench NAME [--quick]``: NAME is scenes, scaling, secondary,
-profile, pareto, frames, distributed, media or all.
+profile, pareto, frames, depths, distributed, media or all.
 
 Every benchmark writes its tables (``*.md``) and plots or images (``*.png``) into
 ``figures/``; ``all`` runs them one after the other. ``--quick`` runs each on smaller
@@ -12,10 +12,11 @@ import time
 
 import mi_heightfield  # noqa: F401  (variant, LLVM check, plugins)
 
-from . import FIGURES, distributed, frames, media, pareto, profile, scaling, scenes, secondary
+from . import (FIGURES, depths, distributed, frames, media, pareto, profile, scaling, scenes,
+               secondary)
 
-BENCHMARKS = ('scenes', 'scaling', 'secondary', 'profile', 'pareto', 'frames', 'distributed',
-              'media')
+BENCHMARKS = ('scenes', 'scaling', 'secondary', 'profile', 'pareto', 'frames', 'depths',
+              'distributed', 'media')
 
 
 def run(name, quick):
@@ -36,6 +37,8 @@ def run(name, quick):
         pareto.main(quick=quick, repeats=3 if quick else 5, output=output)
     elif name == 'frames':
         frames.main(quick=quick, output=output)
+    elif name == 'depths':
+        depths.main(quick=quick, output=output)
     elif name == 'distributed':
         distributed.main(quick=quick, output=output)
     else:

@@ -1,12 +1,48 @@
 from __future__ import annotations  # Delayed parsing of type annotations
 
+from dataclasses import dataclass
+
 import drjit as dr
 import mitsuba as mi
 
 from .common import HeightFieldIntegrator
+from .compaction import PackedSampler, pack
 from .sampling import (emission_weight, next_event_weight, russian_roulette,
                        sample_emitter)
 from ..scene import scene_media
+
+
+@dataclass
+class PathState:
+    """What a path carries from one vertex to the next (one entry per lane)."""
+    radiance: mi.Spectrum        # the radiance the path has gathered
+    throughput: mi.Spectrum      # its throughput (BSDF weights, Russian roulette)
+    eta: mi.Float                # product of the relative indices of refraction crossed
+    depth: mi.UInt32             # surface interactions so far
+    previous: mi.Interaction3f   # the last scattering event (MIS of emission found later)
+    previous_pdf: mi.Float       # the density of the direction sampled there
+    previous_delta: mi.Bool      # that direction was not sampled from a density (camera, delta lobe)
+    valid: mi.Bool               # the sample saw something (the film's alpha)
+
+    @staticmethod
+    def start(width, valid):
+        """The state of ``width`` camera paths; ``valid``: a visible environment counts
+        as something seen."""
+        return PathState(radiance=dr.zeros(mi.Spectrum, width),
+                         throughput=dr.full(mi.Spectrum, 1, width),
+                         eta=dr.full(mi.Float, 1, width), depth=dr.zeros(mi.UInt32, width),
+                         previous=dr.zeros(mi.Interaction3f, width),
+                         previous_pdf=dr.full(mi.Float, 1, width),
+                         previous_delta=dr.full(mi.Bool, True, width),
+                         valid=dr.full(mi.Bool, valid, width))
+
+    @staticmethod
+    def event(si):
+        """The scattering event at ``si``, as the MIS of a later emission needs it."""
+        event = dr.zeros(mi.Interaction3f, dr.width(si.t))
+        event.t, event.time, event.wavelengths = si.t, si.time, si.wavelengths
+        event.p, event.n = si.p, si.n
+        return event
 
 
 class HeightFieldPathIntegrator(HeightFieldIntegrator):
@@ -32,6 +68,11 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
        - |bool|
        - Hide directly visible environment emitters. (Default: |false|)
 
+     * - compaction
+       - |bool|
+       - Trace the paths still alive after the first bounce packed into a dense
+         wavefront, as described below. (Default: |true|)
+
     Unidirectional path tracing with next-event estimation, multiple importance sampling
     (power heuristic) and Russian roulette, following Mitsuba's ``path`` integrator,
     except that every ray is intersected with Mitsuba's scene *and* with every
@@ -49,6 +90,16 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
     are coherent (1.11x faster frames of a terrain mesh). The image is rendered by the
     package's render loop (:mod:`mi_heightfield.integrators.render`): Mitsuba's, with the
     same samples, but splatting them without coalescing, 1.07-1.10x faster on this backend.
+
+    After the first bounce most paths of a terrain frame have ended (their bounce rays
+    escaped to the sky), and one symbolic loop over all of them would trace the rest in
+    SIMD packets with most lanes idle, each as slow as its slowest active lane. So the
+    camera rays and the first bounce run in one kernel, then the paths still alive are
+    packed into a dense wavefront, their random streams with them
+    (:mod:`~mi_heightfield.integrators.compaction`), and traced on in a second: the same
+    samples, so the same image as one loop, 1.2-1.3x faster terrain frames. Samplers
+    other than ``independent`` tie a lane's samples to its place in the wavefront; with
+    them, and with ``compaction`` off, the paths are traced in one loop.
 
     Participating media (on shapes, height fields or the sensor) are ignored, as by
     Mitsuba's ``path``; the first time the integrator sees such a scene it logs a warning
@@ -76,6 +127,7 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
             raise ValueError(f"{self.name}: 'rr_depth' must be > 0")
         self.rr_depth = mi.UInt32(rr_depth)
         self.hide_emitters = props.get('hide_emitters', False)
+        self.compaction = props.get('compaction', True)
 
     def prepare(self, geometry):
         """Warn once per scene that participating media are ignored (see the class
@@ -87,72 +139,112 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
                    f"{', '.join(place for place, _ in media)}: they render as if absent (as "
                    f"with Mitsuba's 'path'); use 'hf_volpath' (Mitsuba's 'volpath') for them")
 
-    @dr.syntax
     def sample(self, scene, sampler, ray, medium=None, active=True):
-        if dr.hint(self.max_depth[0] == 0, mode='scalar'):
+        if self.max_depth[0] == 0:
             return mi.Spectrum(0), mi.Bool(False), []
         geometry = self.geometry(scene)
-        sample_emitters = geometry.features.emitters
-        bsdf_ctx = mi.BSDFContext()
-
         ray = mi.Ray3f(ray)
-        depth = mi.UInt32(0)
-        L = mi.Spectrum(0)
-        β = mi.Spectrum(1)
-        η = mi.Float(1)
         active = mi.Bool(active)
-        si_prev = dr.zeros(mi.SurfaceInteraction3f)
-        bsdf_pdf_prev = mi.Float(1.0)
-        bsdf_delta_prev = mi.Bool(True)
-        valid_ray = mi.Bool((not self.hide_emitters) and scene.environment() is not None)
-        # The camera rays are intersected before the loop, where Embree can be told they
-        # are coherent; the loop intersects each next ray at its end.
+        width = dr.width(ray.o)
+        path = PathState.start(width,
+                               (not self.hide_emitters) and scene.environment() is not None)
+        # The camera rays are intersected first, where Embree can be told they are coherent.
         si = geometry.ray_intersect(ray, active, coherent=True)
+        scatters = self._emission(scene, geometry, si, path, active)
+        packed_sampler = PackedSampler(sampler, width)
+        if not (self.compaction and packed_sampler.packable()):
+            return (*self._trace(scene, geometry, sampler, si, path, scatters), [])
+        # The first bounce, while the packets are full; then the paths still alive are
+        # packed (their sampler streams with them) and traced on.
+        ray, active = self._scatter(scene, geometry, sampler, si, path, scatters)
+        si = geometry.ray_intersect(ray, active)
+        scatters = self._emission(scene, geometry, si, path, active)
+        sampler.schedule_state()
+        dr.eval(si, path, scatters)
+        alive = dr.compress(scatters)
+        if dr.width(alive) == 0:
+            return path.radiance, path.valid, []
+        if dr.width(alive) == 1:
+            # Dr.Jit compiles a one-lane wavefront as scalars, a kernel of its own; the
+            # lane twice (same state and stream, the same result written twice) does not.
+            alive = dr.gather(mi.UInt32, alive, dr.zeros(mi.UInt32, 2))
+            dr.eval(alive)
+        packed_sampler.pack(alive)
+        radiance, valid = self._trace(scene, geometry, sampler, pack(si, alive),
+                                      pack(path, alive), dr.full(mi.Bool, True,
+                                                                  dr.width(alive)))
+        packed_sampler.unpack()
+        full_radiance, full_valid = mi.Spectrum(path.radiance), mi.Bool(path.valid)
+        dr.scatter(full_radiance, radiance, alive)
+        dr.scatter(full_valid, valid, alive)
+        # The packed paths' kernel (a wavefront of another width) runs here, so that
+        # what follows reads its results and the sampler's streams written back.
+        sampler.schedule_state()
+        dr.eval(full_radiance, full_valid)
+        return full_radiance, full_valid, []
 
-        while dr.hint(active, label="hf_path"):
-            bsdf = si.bsdf(ray)
-            active_next = mi.Bool(active)
-
-            # ---------------------- Direct emission ----------------------
-            if dr.hint(self.hide_emitters, mode='scalar'):
-                active_next &= ~((depth == 0) & ~si.is_valid())
-            if dr.hint(sample_emitters, mode='scalar'):
-                mis = emission_weight(scene, si, si_prev, bsdf_pdf_prev, bsdf_delta_prev)
-                L += β * mis * si.emitter(scene).eval(si, active_next)
-
-            # ---------------------- Emitter sampling ----------------------
-            active_next &= (depth + 1 < self.max_depth) & si.is_valid()
-            valid_ray |= active & si.is_valid() & ~mi.has_flag(bsdf.flags(), mi.BSDFFlags.Null)
-            if dr.hint(sample_emitters, mode='scalar'):
-                active_em = active_next & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
-                ds, em_weight, active_em = sample_emitter(scene, si, sampler, active_em)
-                wo = si.to_local(ds.d)
-                bsdf_value_em, bsdf_pdf_em = bsdf.eval_pdf(bsdf_ctx, si, wo, active_em)
-                # A sample the BSDF gives no value (a light behind an opaque surface)
-                # contributes nothing, so it needs no shadow ray.
-                active_em &= dr.any(mi.unpolarized_spectrum(bsdf_value_em * em_weight) != 0)
-                active_em &= ~geometry.ray_test(si.spawn_ray_to(ds.p), active_em)
-                mis_em = next_event_weight(ds, bsdf_pdf_em)
-                L += dr.select(active_em, β * mis_em * bsdf_value_em * em_weight, 0)
-
-            # ----------------------- BSDF sampling -----------------------
-            bsdf_sample, bsdf_weight = bsdf.sample(bsdf_ctx, si, sampler.next_1d(),
-                                                   sampler.next_2d(), active_next)
-            ray = si.spawn_ray(si.to_world(bsdf_sample.wo))
-            η *= bsdf_sample.eta
-            β *= bsdf_weight
-            si_prev = si
-            bsdf_pdf_prev = bsdf_sample.pdf
-            bsdf_delta_prev = mi.has_flag(bsdf_sample.sampled_type, mi.BSDFFlags.Delta)
-
-            # -------------------- Stopping criterion ---------------------
-            depth[si.is_valid()] += 1
-            active_next &= dr.any(mi.unpolarized_spectrum(β) != 0)
-            β, survives = russian_roulette(β, η, sampler, depth >= self.rr_depth)
-            active = active_next & survives
+    def _trace(self, scene, geometry, sampler, si, path, scatters):
+        """The rest of the paths from their hits ``si``, where ``scatters``, in one
+        symbolic loop: their ``(radiance, valid)``."""
+        def vertex(scatters, si, path, sampler):
+            ray, active = self._scatter(scene, geometry, sampler, si, path, scatters)
             si = geometry.ray_intersect(ray, active)
+            return self._emission(scene, geometry, si, path, active), si, path, sampler
 
-        return L, valid_ray, []
+        _, _, path, _ = dr.while_loop(state=(scatters, si, path, sampler),
+                                      cond=lambda scatters, *_: scatters, body=vertex,
+                                      label='hf_path')
+        return path.radiance, path.valid
+
+    def _emission(self, scene, geometry, si, path, active):
+        """Add the emission the path found at ``si`` (with its MIS weight); returns where
+        the path scatters on from there."""
+        scatters = mi.Bool(active)
+        if self.hide_emitters:
+            scatters &= ~((path.depth == 0) & ~si.is_valid())
+        if geometry.features.emitters:
+            mis = emission_weight(scene, si, path.previous, path.previous_pdf,
+                                  path.previous_delta)
+            emitted = si.emitter(scene).eval(si, scatters)
+            path.radiance += dr.select(active, path.throughput * mis * emitted, 0)
+        path.valid |= active & si.is_valid() & ~mi.has_flag(si.bsdf().flags(),
+                                                             mi.BSDFFlags.Null)
+        return scatters & (path.depth + 1 < self.max_depth) & si.is_valid()
+
+    def _scatter(self, scene, geometry, sampler, si, path, scatters):
+        """Next-event estimation at ``si`` and the next direction from its BSDF, then
+        Russian roulette: ``(next ray, active)``."""
+        bsdf_ctx = mi.BSDFContext()
+        bsdf = si.bsdf()
+        if geometry.features.emitters:
+            active_em = scatters & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
+            ds, em_weight, active_em = sample_emitter(scene, si, sampler, active_em)
+            wo = si.to_local(ds.d)
+            bsdf_value_em, bsdf_pdf_em = bsdf.eval_pdf(bsdf_ctx, si, wo, active_em)
+            # A sample the BSDF gives no value (a light behind an opaque surface)
+            # contributes nothing, so it needs no shadow ray.
+            active_em &= dr.any(mi.unpolarized_spectrum(bsdf_value_em * em_weight) != 0)
+            active_em &= ~geometry.ray_test(si.spawn_ray_to(ds.p), active_em)
+            mis_em = next_event_weight(ds, bsdf_pdf_em)
+            path.radiance += dr.select(active_em,
+                                       path.throughput * mis_em * bsdf_value_em * em_weight, 0)
+
+        # Only a vertex that scatters draws numbers, so that a lane's stream does not
+        # depend on whether its paths were traced packed (hf_path's kernels) or not.
+        live = mi.Bool(scatters)
+        bsdf_sample, bsdf_weight = bsdf.sample(bsdf_ctx, si, sampler.next_1d(live),
+                                               sampler.next_2d(live), live)
+        ray = si.spawn_ray(si.to_world(bsdf_sample.wo))
+        path.eta *= bsdf_sample.eta
+        path.previous = PathState.event(si)
+        path.previous_pdf = bsdf_sample.pdf
+        path.previous_delta = mi.has_flag(bsdf_sample.sampled_type, mi.BSDFFlags.Delta)
+        path.depth = dr.select(si.is_valid(), path.depth + 1, path.depth)
+        throughput = path.throughput * bsdf_weight
+        scatters &= dr.any(mi.unpolarized_spectrum(throughput) != 0)
+        path.throughput, survives = russian_roulette(throughput, path.eta, sampler,
+                                                     path.depth >= self.rr_depth, live)
+        return ray, scatters & survives
 
     def aov_names(self):
         return []

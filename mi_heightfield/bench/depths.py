@@ -1,0 +1,128 @@
+"""Where a path-traced frame's time goes: the ``frames`` benchmark's frame by path depth.
+
+The frame of :mod:`mi_heightfield.bench.frames` (same camera, ``sunsky``, material, pixels)
+is rendered with the maximum path depth at 1 (camera rays and what they see directly), 2
+(and the first vertex's shadow and bounce rays) and the frames' own depth, each time by the
+height field with ``hf_path``, the mesh with Mitsuba's ``path`` and the mesh with
+``hf_path``, plus the sky alone (the scene without terrain, whose rays all miss). At each
+depth the scenes take turns pass by pass (:func:`frames.paired_pass_seconds`).
+
+Differences between depths, on the two sides that share the render loop (``hf_path``),
+give what each stage of a path costs each kind of geometry: the camera rays and their hits
+(depth 1 less the sky alone), the first vertex (depth 2 less depth 1) and the later
+vertices, whose packets hold only the paths still alive (full depth less depth 2). Writes
+``depths.md`` (``depths_avx2.md`` for kernels compiled for AVX2 on an AVX-512 CPU).
+"""
+
+from pathlib import Path
+
+import drjit as dr
+import mitsuba as mi
+
+from . import FIGURES, markdown_table, prose, target_stem
+from .frames import (MAX_DEPTH, PAIRED_PASSES, PAIRED_SEED, WORKLOADS, heightfield_shape,
+                     mesh_shape, paired_pass_seconds, scene_dict)
+from .secondary import cpu_description
+
+DEPTHS = (1, 2, MAX_DEPTH)
+# (renderer, geometry, integrator) at every depth; the sky alone is rendered once per field.
+SIDES = (('heightfield', 'field', 'hf_path'), ('mesh', 'mesh', 'path'),
+         ('mesh_hf_path', 'mesh', 'hf_path'))
+
+NOTE = """
+The `frames` benchmark's frame ({width}x{height} pixels, passes of {spp} spp, `sunsky`,
+CPU: {cpu}) rendered with the maximum path depth at 1, 2 and {depth}: the median of {passes}
+passes per side, the sides (and, at depth 1, the sky alone: the scene without terrain) taking
+turns pass by pass after one untimed pass each.
+"""
+
+STAGES_NOTE = """
+Stages, from the differences between the depths of the two sides rendered by `hf_path`
+(the same render loop): the sky alone (camera, sampler, sky and film without geometry); the
+camera rays and their hits (depth 1 less the sky alone); the first vertex: its shadow ray,
+bounce ray and shading (depth 2 less depth 1); the later vertices (depth {depth} less depth
+2), traced in packets that hold only the paths still alive.
+"""
+
+STAGES = ('the sky alone', 'camera rays and their hits', 'first vertex', 'later vertices')
+
+
+def field_scene(shape, integrator, field, resolution, spp, depth):
+    """The frame's scene with ``shape`` (``None``: without terrain) at ``depth``."""
+    scene = scene_dict(shape, integrator, field, resolution, spp, max_depth=depth)
+    if shape is None:
+        del scene['terrain']
+    return mi.load_dict(scene)
+
+
+def measure(name, n, resolution, pass_spp):
+    """Paired-pass seconds of field ``name`` at ``n`` cells per depth and side:
+    ``{'workload', 'N', 'sky', 'passes': {depth: {renderer: seconds}}}``."""
+    field = WORKLOADS[name](n)
+    shapes = {'field': heightfield_shape(field), 'mesh': mesh_shape(field)}
+    row = {'workload': name, 'N': n, 'passes': {}}
+    for depth in DEPTHS:
+        scenes = [field_scene(shapes[geometry], integrator, field, resolution, pass_spp, depth)
+                  for _, geometry, integrator in SIDES]
+        if depth == DEPTHS[0]:
+            scenes.append(field_scene(None, 'hf_path', field, resolution, pass_spp, depth))
+        for scene in scenes:  # compile (or load) the kernels before the timed passes
+            dr.eval(mi.render(scene, spp=pass_spp, seed=PAIRED_SEED))
+        seconds = paired_pass_seconds(scenes, pass_spp)
+        row['passes'][depth] = dict(zip((renderer for renderer, _, _ in SIDES), seconds))
+        if depth == DEPTHS[0]:
+            row['sky'] = seconds[-1]
+    return row
+
+
+def stages(row, renderer):
+    """Seconds of each of :data:`STAGES` for ``renderer`` (an ``hf_path`` side)."""
+    passes = [row['passes'][depth][renderer] for depth in DEPTHS]
+    return [row['sky'], passes[0] - row['sky'], passes[1] - passes[0], passes[2] - passes[1]]
+
+
+def depth_table(rows):
+    body = []
+    for r in rows:
+        for depth in DEPTHS:
+            p = r['passes'][depth]
+            body.append([r['workload'], r['N'], depth,
+                         f"{p['heightfield']:.3f} / {p['mesh']:.3f}",
+                         f"{p['heightfield'] / p['mesh']:.2f}x", f"{p['mesh_hf_path']:.3f}",
+                         f"{p['heightfield'] / p['mesh_hf_path']:.2f}x"])
+    return markdown_table(['field', 'N', 'max depth', 'pass (s) MMM / mesh', 'ratio',
+                           'mesh with hf_path (s)', 'MMM / mesh with hf_path'], body)
+
+
+def stage_table(rows):
+    body = []
+    for r in rows:
+        full = r['passes'][DEPTHS[-1]]['heightfield']
+        for stage, mmm, mesh in zip(STAGES, stages(r, 'heightfield'),
+                                    stages(r, 'mesh_hf_path')):
+            body.append([r['workload'], r['N'], stage, f"{mmm:.3f} / {mesh:.3f}",
+                         f"{mmm - mesh:+.3f}", f"{mmm / full:.0%}"])
+    return markdown_table(['field', 'N', 'stage', 's per pass: MMM / mesh (both hf_path)',
+                           'MMM - mesh (s)', "share of MMM's pass"], body)
+
+
+def main(n=1024, resolution=(640, 360), pass_spp=16, quick=False, output=FIGURES):
+    """Run the benchmark for both fields at ``n`` cells and write ``depths.md`` into
+    ``output``; ``quick=True`` renders N = 256 at 160x90 pixels in passes of 4 spp.
+    Returns the rows of :func:`measure`."""
+    if quick:
+        n, resolution, pass_spp = 256, (160, 90), 4
+    output = Path(output)
+    output.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for name in WORKLOADS:
+        rows.append(measure(name, n, resolution, pass_spp))
+        print(f"{name} N={n}: {rows[-1]['passes']}", flush=True)
+    text = (depth_table(rows) + '\n'
+            + prose(NOTE, width=resolution[0], height=resolution[1], spp=pass_spp,
+                    depth=MAX_DEPTH, passes=PAIRED_PASSES, cpu=cpu_description())
+            + '\n' + stage_table(rows) + '\n' + prose(STAGES_NOTE, depth=MAX_DEPTH))
+    (output / f"{target_stem('depths')}.md").write_text(text)
+    print(text)
+    return rows
+
