@@ -6,8 +6,8 @@ import pytest
 import drjit as dr
 import mitsuba as mi
 
-from mi_heightfield.bench import (RELIEF, WORKLOADS, frames, markdown_table, pareto, profile,
-                                  scaling, secondary, workload)
+from mi_heightfield.bench import (RELIEF, WORKLOADS, depths, frames, markdown_table, pareto,
+                                  profile, scaling, secondary, workload)
 from mi_heightfield.counters import OUTCOMES
 
 
@@ -161,6 +161,24 @@ def test_frames_quick_run_writes_table_and_matching_images(tmp_path):
                     if line.startswith(f'| {n} | {elevation:.0f}° |'))
         seconds = [float(x) for cell in line.split('|')[3:6:2] for x in cell.split('/')]
         assert len(seconds) == 3 and min(seconds) > 0
+
+
+def test_depths_quick_run_splits_each_frame_into_its_stages(tmp_path):
+    rows = depths.main(quick=True, output=tmp_path)
+    table = (tmp_path / 'depths.md').read_text()
+    assert [r['workload'] for r in rows] == list(frames.WORKLOADS)
+    for r in rows:
+        assert sorted(r['passes']) == sorted(depths.DEPTHS)
+        for depth in depths.DEPTHS:
+            assert all(r['passes'][depth][side] > 0 for side, _, _ in depths.SIDES)
+            assert f"| {r['workload']} | {r['N']} | {depth} |" in table
+        # The stages add up to the full-depth pass of either hf_path side.
+        for side in ('heightfield', 'mesh_hf_path'):
+            assert sum(depths.stages(r, side)) == pytest.approx(
+                r['passes'][depths.DEPTHS[-1]][side])
+        assert r['sky'] > 0
+    for stage in depths.STAGES:
+        assert f"| {stage} |" in table
 
 
 def test_sun_elevation_is_the_sunsky_direction_angle():

@@ -60,6 +60,21 @@ def _assign(sampler, arrays):
     dr.detail.update_indices(sampler, dr.detail.collect_indices(arrays))
 
 
+def alive_lanes(alive):
+    """The lanes where the evaluated mask ``alive`` is set, ``None`` where it is nowhere.
+
+    Dr.Jit compiles a one-lane wavefront as scalars, a kernel of its own; one lane is
+    therefore kept twice (the same state and stream, the same result written twice).
+    """
+    lanes = dr.compress(alive)
+    if dr.width(lanes) == 0:
+        return None
+    if dr.width(lanes) == 1:
+        lanes = dr.gather(mi.UInt32, lanes, dr.zeros(mi.UInt32, 2))
+        dr.eval(lanes)
+    return lanes
+
+
 def pack(values, index):
     """``values`` (a PyTree of arrays or Mitsuba structs) at the lanes ``index``."""
     return dr.gather(type(values), values, index)
