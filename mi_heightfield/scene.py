@@ -75,21 +75,44 @@ class SceneGeometry:
 
         ``coherent`` (a Python bool) tells Embree the rays are coherent, as for camera rays:
         it then traces them as packets (1.7x faster on a grazing view of a terrain mesh)."""
+        return self.surface_interaction(ray, self.ray_intersect_preliminary(ray, active,
+                                                                            coherent))
+
+    def ray_intersect_preliminary(self, ray, active=True, coherent=False):
+        """The nearest hit as a ``mi.PreliminaryIntersection3f`` (of Embree's shape or of a
+        height field, its ``shape``; ``t = inf`` on a miss): what a path needs to keep of
+        a hit to compute its :meth:`surface_interaction` later."""
         active = mi.Bool(active)
         if self.features.embree:
-            si = self.scene.ray_intersect(ray, mi.RayFlags.All, coherent, active)
+            pi = self.scene.ray_intersect_preliminary(ray, coherent, active)
+        else:
+            pi = dr.zeros(mi.PreliminaryIntersection3f, dr.width(ray.o))
+            pi.t = mi.Float(dr.inf)
+        nearest = dr.select(active & pi.is_valid(), pi.t, ray.maxt)
+        for field in self.fields:
+            hit = field.ray_intersect_preliminary(mi.Ray3f(ray, nearest), active=active)
+            closer = active & dr.isfinite(hit.t) & (hit.t < nearest)
+            pi = dr.select(closer, hit, pi)
+            nearest = dr.select(closer, hit.t, nearest)
+        return pi
+
+    def surface_interaction(self, ray, pi):
+        """``mi.SurfaceInteraction3f`` of the hits ``pi`` (:meth:`ray_intersect_preliminary`
+        of ``ray``): Mitsuba's for Embree's shapes, the height field's for its own."""
+        on_field = [pi.shape == mi.ShapePtr(field) for field in self.fields]
+        elsewhere = pi.is_valid()
+        for mask in on_field:
+            elsewhere &= ~mask
+        if self.features.embree:
+            si = pi.compute_surface_interaction(ray, mi.RayFlags.All, elsewhere)
         else:
             si = dr.zeros(mi.SurfaceInteraction3f, dr.width(ray.o))
             si.t = mi.Float(dr.inf)
             si.wi = -ray.d
             si.time = ray.time
             si.wavelengths = ray.wavelengths
-        nearest = dr.select(active & si.is_valid(), si.t, ray.maxt)
-        for field in self.fields:
-            pi = field.ray_intersect_preliminary(mi.Ray3f(ray, nearest), active=active)
-            closer = active & dr.isfinite(pi.t) & (pi.t < nearest)
-            si = dr.select(closer, field.compute_surface_interaction(ray, pi, active=closer), si)
-            nearest = dr.select(closer, pi.t, nearest)
+        for field, mask in zip(self.fields, on_field):
+            si = dr.select(mask, field.compute_surface_interaction(ray, pi, active=mask), si)
         return si
 
     def ray_test(self, ray, active=True):

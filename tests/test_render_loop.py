@@ -109,6 +109,11 @@ def test_pass_layout_divides_like_mitsuba():
     # More than 2^32 samples in one wavefront: the largest pass that fits and divides spp.
     assert pass_layout(8192 * 8192, 128) == (32, 4)
     assert pass_layout(8192 * 8192, 96) == (48, 2)
+    # An integrator's own bound on a pass, unless the passes are given.
+    assert pass_layout(1920 * 1080, 64, wavefront=1 << 23) == (4, 16)
+    assert pass_layout(1920 * 1080, 64, 32, wavefront=1 << 23) == (32, 2)
+    assert pass_layout(8192 * 8192, 3, wavefront=1 << 23) == (1, 3)
+    assert pass_layout(640 * 360, 16, wavefront=1 << 23) == (16, 1)
     with pytest.raises(ValueError, match='too large'):
         pass_layout(2 ** 33, 1)
     with pytest.raises(ValueError, match="multiple of 'samples_per_pass'"):

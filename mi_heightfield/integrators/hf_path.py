@@ -119,6 +119,10 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
     #: the first, terrain frames render 1.2-1.3x faster; after the second as well, another
     #: 1.02-1.1x (fBm and DEM 1024²); after a third too, nothing more.
     PACKINGS = 2
+    #: With ``compaction``, the packed paths keep about 200 bytes per sample of a pass
+    #: (ray, hit record, path state; 0.76 GB for 640x360 pixels at 16 spp): a pass holds
+    #: at most 2^23 samples (1.7 GB), more samples render in passes.
+    PACKED_WAVEFRONT = 1 << 23
 
     def __init__(self, props=mi.Properties()):
         super().__init__(props)
@@ -132,6 +136,10 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
         self.rr_depth = mi.UInt32(rr_depth)
         self.hide_emitters = props.get('hide_emitters', False)
         self.compaction = props.get('compaction', True)
+
+    @property
+    def wavefront(self):
+        return self.PACKED_WAVEFRONT if self.compaction else super().wavefront
 
     def prepare(self, geometry):
         """Warn once per scene that participating media are ignored (see the class
@@ -164,10 +172,13 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
         radiance = valid = None
         for _ in range(self.PACKINGS):
             ray, active = self._scatter(scene, geometry, sampler, si, path, scatters)
-            si = geometry.ray_intersect(ray, active)
-            scatters = self._emission(scene, geometry, si, path, active)
+            hit = geometry.ray_intersect_preliminary(ray, active)
+            scatters = self._emission(scene, geometry, geometry.surface_interaction(ray, hit),
+                                      path, active)
+            # A path keeps its ray and hit record, not the surface interaction (a third
+            # of the memory), which its packed lane computes again.
             sampler.schedule_state()
-            dr.eval(si, path, scatters)
+            dr.eval(ray, hit, path, scatters)
             lanes = alive_lanes(scatters)
             if lanes is None:
                 radiance, valid = path.radiance, path.valid
@@ -175,7 +186,8 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
             packed_sampler = PackedSampler(sampler, dr.width(scatters))
             packed_sampler.pack(lanes)
             levels.append((packed_sampler, lanes, path.radiance, path.valid))
-            si, path = pack(si, lanes), pack(path, lanes)
+            ray, path = pack(ray, lanes), pack(path, lanes)
+            si = geometry.surface_interaction(ray, pack(hit, lanes))
             scatters = dr.full(mi.Bool, True, dr.width(lanes))
         if radiance is None:
             radiance, valid = self._trace(scene, geometry, sampler, si, path, scatters)

@@ -26,12 +26,16 @@ import mitsuba as mi
 WAVEFRONT_LIMIT = 0xffffffff
 
 
-def pass_layout(pixels, spp, samples_per_pass=None):
+def pass_layout(pixels, spp, samples_per_pass=None, wavefront=WAVEFRONT_LIMIT):
     """``(spp per pass, passes)`` for ``pixels`` (film pixels, border included) at ``spp``
     samples per pixel: ``samples_per_pass`` (``None``: all in one pass) must divide
     ``spp``; where a pass would exceed 2^32 samples, the largest divisor of ``spp`` that
     fits. (Mitsuba 3.9.1 divides the pass by the excess instead and drops the remainder:
-    3 passes of 42 for 128 spp of 8192² pixels, where this renders 4 of 32.)"""
+    3 passes of 42 for 128 spp of 8192² pixels, where this renders 4 of 32.)
+
+    ``wavefront`` is the integrator's own bound on a pass's samples (memory it keeps per
+    sample, see ``hf_path``), applied the same way where ``samples_per_pass`` is not
+    given; a pass holds at least one sample per pixel."""
     per_pass = spp if samples_per_pass is None else min(samples_per_pass, spp)
     if per_pass < 1 or spp % per_pass != 0:
         raise ValueError(f"render(): the sample count ({spp}) must be a multiple of "
@@ -40,10 +44,19 @@ def pass_layout(pixels, spp, samples_per_pass=None):
         raise ValueError(f"render(): a film of {pixels} pixels is too large for one "
                          f"wavefront of at most 2^32 samples; render it in crops")
     if pixels * per_pass > WAVEFRONT_LIMIT:
-        per_pass = next(d for d in range(WAVEFRONT_LIMIT // pixels, 0, -1) if spp % d == 0)
+        per_pass = _largest_divisor(spp, WAVEFRONT_LIMIT // pixels)
         mi.Log(mi.LogLevel.Warn, f"render(): {pixels * spp} samples exceed the 2^32 of one "
                                  f"wavefront; rendering {spp // per_pass} passes")
+    elif samples_per_pass is None and pixels * per_pass > wavefront:
+        per_pass = _largest_divisor(spp, max(wavefront // pixels, 1))
+        mi.Log(mi.LogLevel.Info, f"render(): {spp // per_pass} passes of {per_pass} spp, "
+                                 f"at most {wavefront} samples per pass")
     return per_pass, spp // per_pass
+
+
+def _largest_divisor(spp, bound):
+    """The largest divisor of ``spp`` that is at most ``bound`` (>= 1)."""
+    return next(d for d in range(min(bound, spp), 0, -1) if spp % d == 0)
 
 
 def pixel_positions(film, size, spp):
@@ -107,7 +120,7 @@ def render(integrator, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=Tr
     pixels = dr.prod(size)
     sampler = sensor.sampler().fork()
     spp = spp or sampler.sample_count()
-    per_pass, passes = pass_layout(pixels, spp, samples_per_pass)
+    per_pass, passes = pass_layout(pixels, spp, samples_per_pass, integrator.wavefront)
     evaluate = evaluate or passes > 1
     film.prepare(integrator.aov_names())
     sampler.set_sample_count(spp)
