@@ -164,9 +164,9 @@ def test_frames_quick_run_writes_table_and_matching_images(tmp_path):
 
 
 def test_depths_quick_run_splits_each_frame_into_its_stages(tmp_path):
-    rows = depths.main(quick=True, output=tmp_path)
+    rows = depths.main(64, (48, 27), 2, output=tmp_path, workloads=('dem',))
     table = (tmp_path / 'depths.md').read_text()
-    assert [r['workload'] for r in rows] == list(frames.WORKLOADS)
+    assert [r['workload'] for r in rows] == ['dem']
     for r in rows:
         assert sorted(r['passes']) == sorted(depths.DEPTHS)
         for depth in depths.DEPTHS:

@@ -106,16 +106,17 @@ def stage_table(rows):
                            'MMM - mesh (s)', "share of MMM's pass"], body)
 
 
-def main(n=1024, resolution=(640, 360), pass_spp=16, quick=False, output=FIGURES):
-    """Run the benchmark for both fields at ``n`` cells and write ``depths.md`` into
-    ``output``; ``quick=True`` renders N = 256 at 160x90 pixels in passes of 4 spp.
-    Returns the rows of :func:`measure`."""
+def main(n=1024, resolution=(640, 360), pass_spp=16, quick=False, output=FIGURES,
+         workloads=tuple(WORKLOADS)):
+    """Run the benchmark for ``workloads`` (both fields) at ``n`` cells and write
+    ``depths.md`` into ``output``; ``quick=True`` renders N = 256 at 160x90 pixels in
+    passes of 4 spp. Returns the rows of :func:`measure`."""
     if quick:
         n, resolution, pass_spp = 256, (160, 90), 4
     output = Path(output)
     output.mkdir(parents=True, exist_ok=True)
     rows = []
-    for name in WORKLOADS:
+    for name in workloads:
         rows.append(measure(name, n, resolution, pass_spp))
         print(f"{name} N={n}: {rows[-1]['passes']}", flush=True)
     text = (depth_table(rows) + '\n'
