@@ -32,6 +32,11 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
        - |bool|
        - Hide directly visible emitters. (Default: |false|)
 
+     * - compaction
+       - |bool|
+       - As ``hf_path``'s (packing the paths alive after the first bounces), in scenes
+         without media. (Default: |true|)
+
     Volumetric path tracing following Mitsuba's ``volpath``: free-flight distances are
     sampled in the current medium with one colour channel per path (spectrally varying
     extinction is weighted by the ratio of transmittance to that channel's density); a
