@@ -154,9 +154,14 @@ def test_surface_area_matches_the_mesh():
     assert dr.width(field.data.array) == heights.size
 
 
-def test_animated_field_reuses_the_render_kernel():
-    """Re-rendering after each height update compiles nothing new (an animation loop)."""
+@pytest.mark.parametrize('packed', [False, True])
+def test_animated_field_reuses_the_render_kernel(packed, monkeypatch):
+    """Re-rendering after each height update compiles nothing new (an animation loop),
+    also when hf_path packs its paths (1 to 3 of them survive here, from frame to frame)."""
+    from mi_heightfield.integrators.hf_path import HeightFieldPathIntegrator
     from mi_heightfield.loading import load_dict
+    if packed:
+        monkeypatch.setattr(HeightFieldPathIntegrator, 'PACK_FROM', 1)
     waves = [fbm(48, 48, seed=20 + frame, amplitude=0.1) for frame in range(3)]
     scene = load_dict({
         'type': 'scene', 'integrator': {'type': 'hf_path', 'max_depth': 3},

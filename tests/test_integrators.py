@@ -138,7 +138,7 @@ def test_samplers_tied_to_lane_positions_are_not_packed(sampler):
 
 
 @pytest.mark.parametrize('sampler', ['independent', 'stratified'])
-def test_packed_paths_render_the_image_of_one_loop(sampler):
+def test_packed_paths_render_the_image_of_one_loop(sampler, monkeypatch):
     """hf_path traces the paths still alive after the first bounce packed into a dense
     wavefront: the same samples, so the same image, pass after pass, as one loop over
     every path (an Embree shape and emitter sampling included); with a sampler that
@@ -147,6 +147,7 @@ def test_packed_paths_render_the_image_of_one_loop(sampler):
              'field': field(), 'ball': {'type': 'sphere', 'center': [0.2, 0.1, 0.45],
                                         'radius': 0.12, 'bsdf': {'type': 'roughconductor'}}}
     scene['sensor']['sampler']['type'] = sampler
+    monkeypatch.setattr(HeightFieldPathIntegrator, 'PACK_FROM', 1)  # pack this small pass
     images = [np.array(mi.render(load_dict({**scene, 'integrator': {
         'type': 'hf_path', 'max_depth': 6, 'compaction': compaction,
         'samples_per_pass': 4}}), spp=16, seed=3)) for compaction in (True, False)]

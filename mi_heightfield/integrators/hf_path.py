@@ -99,7 +99,8 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
     (:mod:`~mi_heightfield.integrators.compaction`), and traced on in a second: the same
     samples, so the same image as one loop, 1.2-1.3x faster terrain frames. Samplers
     other than ``independent`` tie a lane's samples to its place in the wavefront; with
-    them, and with ``compaction`` off, the paths are traced in one loop.
+    them, with ``compaction`` off and for passes of fewer than ``PACK_FROM`` samples, the
+    paths are traced in one loop.
 
     Participating media (on shapes, height fields or the sensor) are ignored, as by
     Mitsuba's ``path``; the first time the integrator sees such a scene it logs a warning
@@ -123,6 +124,10 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
     #: (ray, hit record, path state; 0.76 GB for 640x360 pixels at 16 spp): a pass holds
     #: at most 2^23 samples (1.7 GB), more samples render in passes.
     PACKED_WAVEFRONT = 1 << 23
+    #: Smaller passes are traced in one loop: there the packing's extra kernels cost more
+    #: than they save (fBm 256², packed against one loop: 0.78x for 160x90 pixels at 4 spp,
+    #: 0.98x for 320x180 at 4, 1.16x for 320x180 at 16).
+    PACK_FROM = 1 << 18
 
     def __init__(self, props=mi.Properties()):
         super().__init__(props)
@@ -163,7 +168,8 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
         # The camera rays are intersected first, where Embree can be told they are coherent.
         si = geometry.ray_intersect(ray, active, coherent=True)
         scatters = self._emission(scene, geometry, si, path, active)
-        if not (self.compaction and PackedSampler(sampler, width).packable()):
+        if not (self.compaction and width >= self.PACK_FROM
+                and PackedSampler(sampler, width).packable()):
             return (*self._trace(scene, geometry, sampler, si, path, scatters), [])
         # The first bounce while the packets are full; then, after each of the first
         # PACKINGS bounces, the paths still alive are packed densely (their sampler
