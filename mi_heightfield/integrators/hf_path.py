@@ -21,7 +21,7 @@ class PathState:
     depth: mi.UInt32             # surface interactions so far
     previous: mi.Interaction3f   # the last scattering event (MIS of emission found later)
     previous_pdf: mi.Float       # the density of the direction sampled there
-    previous_delta: mi.Bool      # that direction was not sampled from a density (camera, delta lobe)
+    previous_delta: mi.Bool      # that direction had no density (camera ray, delta lobe)
     valid: mi.Bool               # the sample saw something (the film's alpha)
 
     @staticmethod
