@@ -14,6 +14,7 @@ import mitsuba as mi
 from mi_heightfield import load_dict, load_file, tensor
 from mi_heightfield.agreement import noise_agreement
 from mi_heightfield.integrators.hf_volpath import HeightFieldVolPathIntegrator
+from mi_heightfield.integrators.render import WAVEFRONT_LIMIT
 from mi_heightfield.scene import SceneFeatures
 from mi_heightfield.terrain import fbm
 from mi_heightfield.tessellate import tessellate
@@ -200,6 +201,24 @@ def test_without_media_hf_volpath_renders_what_hf_path_renders():
                               spp=16, seed=3))
     assert volumetric.mean() > 0.05
     np.testing.assert_array_equal(volumetric, path)
+
+
+def test_passes_are_bounded_only_where_paths_are_packed():
+    """A pass of packed paths keeps state per sample, so ``hf_path`` bounds it
+    (``PACKED_WAVEFRONT`` samples); paths traced in one loop (media in ``hf_volpath``,
+    ``compaction`` off, a sampler that cannot be packed) are bounded by the render loop
+    alone."""
+    independent, stratified = (mi.load_dict({'type': kind, 'sample_count': 4})
+                               for kind in ('independent', 'stratified'))
+    plain, foggy = scene_of(), scene_of(fog())
+    volpath = foggy.integrator()
+    unpacked = mi.load_dict({'type': 'hf_path', 'compaction': False})
+    packed = HeightFieldVolPathIntegrator.PACKED_WAVEFRONT
+    assert volpath.wavefront(plain, independent) == packed
+    assert volpath.wavefront(foggy, independent) == WAVEFRONT_LIMIT
+    assert plain.integrator().wavefront(plain, stratified) == WAVEFRONT_LIMIT
+    assert unpacked.wavefront(plain, independent) == WAVEFRONT_LIMIT
+    assert packed < WAVEFRONT_LIMIT
 
 
 def test_the_kernel_compiles_only_what_the_media_call_for():

@@ -22,9 +22,11 @@ class HeightFieldIntegrator(mi.SamplingIntegrator):
                              f"(or -1: all samples in one pass), got {samples_per_pass}")
         self.samples_per_pass = None if samples_per_pass == -1 else samples_per_pass
 
-    #: The most samples one pass may hold (:func:`.render.pass_layout`): the render
-    #: loop's limit, lower for an integrator that keeps state per sample.
-    wavefront = render_loop.WAVEFRONT_LIMIT
+    def wavefront(self, scene, sampler):
+        """The most samples one pass of ``scene`` drawn from ``sampler`` may hold
+        (:func:`.render.pass_layout`): the render loop's limit, lower where the
+        integrator keeps state per sample."""
+        return render_loop.WAVEFRONT_LIMIT
 
     def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
         return render_loop.render(self, scene, sensor, seed, spp, develop, evaluate,

@@ -142,9 +142,12 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
         self.hide_emitters = props.get('hide_emitters', False)
         self.compaction = props.get('compaction', True)
 
-    @property
-    def wavefront(self):
-        return self.PACKED_WAVEFRONT if self.compaction else super().wavefront
+    def wavefront(self, scene, sampler):
+        """A pass of packed paths holds at most ``PACKED_WAVEFRONT`` samples (their
+        memory); paths traced in one loop keep no state per sample."""
+        if self.compaction and sampler.class_name() in PackedSampler.PACKABLE:
+            return self.PACKED_WAVEFRONT
+        return super().wavefront(scene, sampler)
 
     def prepare(self, geometry):
         """Warn once per scene that participating media are ignored (see the class

@@ -3,6 +3,7 @@ from __future__ import annotations  # Delayed parsing of type annotations
 import drjit as dr
 import mitsuba as mi
 
+from .common import HeightFieldIntegrator
 from .hf_path import HeightFieldPathIntegrator
 from .media import (MAX_NULL_EVENTS, free_flight_channel, index_spectrum, medium_at,
                     transmittance)
@@ -74,6 +75,13 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
 
     def prepare(self, geometry):
         """Media are rendered: nothing to warn about."""
+
+    def wavefront(self, scene, sampler):
+        """Paths through media are traced in one loop (not packed), which keeps no state
+        per sample: their passes are bounded only by the render loop."""
+        if self.geometry(scene).features.media:
+            return HeightFieldIntegrator.wavefront(self, scene, sampler)
+        return super().wavefront(scene, sampler)
 
     def sample(self, scene, sampler, ray, medium=None, active=True):
         geometry = self.geometry(scene)

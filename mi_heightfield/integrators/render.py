@@ -120,7 +120,8 @@ def render(integrator, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=Tr
     pixels = dr.prod(size)
     sampler = sensor.sampler().fork()
     spp = spp or sampler.sample_count()
-    per_pass, passes = pass_layout(pixels, spp, samples_per_pass, integrator.wavefront)
+    per_pass, passes = pass_layout(pixels, spp, samples_per_pass,
+                                   integrator.wavefront(scene, sampler))
     evaluate = evaluate or passes > 1
     film.prepare(integrator.aov_names())
     sampler.set_sample_count(spp)
