@@ -47,28 +47,39 @@ bounce ray and shading (depth 2 less depth 1); the later vertices (depth {depth}
 STAGES = ('the sky alone', 'camera rays and their hits', 'first vertex', 'later vertices')
 
 
-def field_scene(shape, integrator, field, resolution, spp, depth):
-    """The frame's scene with ``shape`` (``None``: without terrain) at ``depth``."""
-    scene = scene_dict(shape, integrator, field, resolution, spp, max_depth=depth)
+def field_scene(shape, field, resolution, spp):
+    """The frame's scene with ``shape`` (``None``: without terrain), rendered by the
+    integrators of :func:`integrator_at`."""
+    scene = scene_dict(shape, 'hf_path', field, resolution, spp)
     if shape is None:
         del scene['terrain']
     return mi.load_dict(scene)
 
 
+def integrator_at(name, depth):
+    """Integrator ``name`` (``path`` or ``hf_path``) with the maximum path depth ``depth``."""
+    return mi.load_dict({'type': name, 'max_depth': depth})
+
+
 def measure(name, n, resolution, pass_spp):
     """Paired-pass seconds of field ``name`` at ``n`` cells per depth and side:
-    ``{'workload', 'N', 'sky', 'passes': {depth: {renderer: seconds}}}``."""
+    ``{'workload', 'N', 'sky', 'passes': {depth: {renderer: seconds}}}``. Each geometry's
+    scene is loaded once (the mesh's BVH built once) and rendered by every side's
+    integrator at every depth."""
     field = WORKLOADS[name](n)
-    shapes = {'field': heightfield_shape(field), 'mesh': mesh_shape(field)}
+    scenes = {'field': field_scene(heightfield_shape(field), field, resolution, pass_spp),
+              'mesh': field_scene(mesh_shape(field), field, resolution, pass_spp)}
+    sky = field_scene(None, field, resolution, pass_spp)
     row = {'workload': name, 'N': n, 'passes': {}}
     for depth in DEPTHS:
-        scenes = [field_scene(shapes[geometry], integrator, field, resolution, pass_spp, depth)
-                  for _, geometry, integrator in SIDES]
+        sides = [(scenes[geometry], integrator_at(integrator, depth))
+                 for _, geometry, integrator in SIDES]
         if depth == DEPTHS[0]:
-            scenes.append(field_scene(None, 'hf_path', field, resolution, pass_spp, depth))
-        for scene in scenes:  # compile (or load) the kernels before the timed passes
-            dr.eval(mi.render(scene, spp=pass_spp, seed=PAIRED_SEED))
-        seconds = paired_pass_seconds(scenes, pass_spp)
+            sides.append((sky, integrator_at('hf_path', depth)))
+        for scene, integrator in sides:  # compile (or load) the kernels before timing
+            dr.eval(mi.render(scene, integrator=integrator, spp=pass_spp, seed=PAIRED_SEED))
+        seconds = paired_pass_seconds([scene for scene, _ in sides], pass_spp,
+                                      integrators=[integrator for _, integrator in sides])
         row['passes'][depth] = dict(zip((renderer for renderer, _, _ in SIDES), seconds))
         if depth == DEPTHS[0]:
             row['sky'] = seconds[-1]

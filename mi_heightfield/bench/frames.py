@@ -190,15 +190,19 @@ def render_frame(renderer, field, resolution, spp, pass_spp):
                    'bytes': geometry_bytes(shape), 'peak_growth': memory.peak()}, scene
 
 
-def paired_pass_seconds(scenes, pass_spp, passes=PAIRED_PASSES):
+def paired_pass_seconds(scenes, pass_spp, passes=PAIRED_PASSES, integrators=None):
     """Median seconds of one ``pass_spp`` pass of each of ``scenes`` (kernels compiled),
     the scenes taking turns pass by pass, so that a change in the machine's load affects
-    them alike; a frame rendered one after the other varies by 10-15% in its ratio."""
+    them alike; a frame rendered one after the other varies by 10-15% in its ratio.
+    ``integrators`` (one per scene) replace the scenes' own."""
+    scenes = list(scenes)
+    integrators = integrators or [None] * len(scenes)
     spent = [[] for _ in scenes]
     for round_ in range(passes):
-        for scene, seconds in zip(scenes, spent):
+        for scene, integrator, seconds in zip(scenes, integrators, spent):
             start = time.perf_counter()
-            dr.eval(mi.render(scene, spp=pass_spp, seed=PAIRED_SEED + round_))
+            dr.eval(mi.render(scene, integrator=integrator, spp=pass_spp,
+                              seed=PAIRED_SEED + round_))
             dr.sync_thread()
             seconds.append(time.perf_counter() - start)
     return [float(np.median(seconds)) for seconds in spent]
