@@ -50,7 +50,11 @@ packet in which no lane needs it. A creeping ray's cells are mostly clear misses
 ``bilinear`` leaf, whose solve (a square root, two roots with a Newton step each, in
 float64) is the dearest part of an iteration, traces bounce and low-sun shadow rays
 1.3-1.45x as fast at 1024^2; the ``triangles`` leaf's solve is cheap, and gains about
-nothing.
+nothing. A shadow ray needs no solve where the float32 gap shows that it surely crosses
+the cell's surface (:func:`sure_crossing`): then it is blocked, whatever the root. On the
+1024^2 DEM's shadow rays at 15 / 30 / 60 degrees that makes the ``bilinear`` leaf 1.22 /
+1.19 / 1.07x as fast and the ``triangles`` leaf 1.10 / 1.07 / 1.04x (1.03 / 1.02 / 1.00x
+on the AVX2 target): most solves of a blocked ray are in the cell where it crosses.
 
 Level of detail (off unless a ``footprint`` is given): a node that the ray sinks into is
 accepted as solid instead of refined when it looks smaller than the ray's cone (a
@@ -230,19 +234,46 @@ def screen_cell(leaf, o, d, inv, ix, iy, corners, s_lo, s_hi, k):
     triangles' planes within the slack of the diagonal) and of the heights (16 times the
     skip tolerance), so a cell is only screened out where the exact leaf finds nothing.
     """
-    h00, h10, h01, h11 = corners
     p = mi.Vector3f(o.x - mi.Float(ix), o.y - mi.Float(iy), o.z)
     reach = 2 * k.slack
     s_a, s_b = box_interval((-reach, -reach), (1 + reach, 1 + reach), p, inv, s_lo, s_hi)
     s_c = leaf.gap_extremum(p, d, corners)
     s_c = dr.select(dr.isfinite(s_c), fast_clip(s_c, s_a, s_b), s_a)
     gaps = [leaf.gap(p, d, corners, s) for s in (s_a, s_b, s_c)]
-    low = fast_min(fast_min(h00, h10), fast_min(h01, h11))
-    high = fast_max(fast_max(h00, h10), fast_max(h01, h11))
-    margin = dr.fma(8 * k.slack, high - low, SCREEN_MARGIN * k.tolerance)
+    margin = screen_margin(corners, k)
     above = (gaps[0] > margin) & (gaps[1] > margin) & (gaps[2] > margin)
     below = (gaps[0] < -margin) & (gaps[1] < -margin) & (gaps[2] < -margin)
     return (s_a <= s_b) & ~above & ~below
+
+
+def sure_crossing(leaf, o, d, inv, ix, iy, corners, s_lo, s_hi, k):
+    """True where the float32 ray ``o + s d`` surely crosses cell ``(ix, iy)``'s surface at
+    some ``s`` strictly inside ``[s_lo, s_hi]``.
+
+    The counterpart of :func:`screen_cell`, for shadow rays: the gap (the ray's height over
+    the surface) is evaluated where the ray enters and leaves the cell's rectangle shrunk
+    by twice the slack, within ``[s_lo, s_hi]`` (which the caller shrinks inside the ray's
+    ``[tmin, tmax]``); above the screen's margin at one end and below minus it at the other,
+    the continuous gap of the true ray has a root in between, inside the cell and the ray's
+    range (the margin covers float32 rounding as in :func:`screen_cell`, the inset the
+    rounding of positions). The double-precision leaf would find a root there as well, so
+    the ray is blocked without it.
+    """
+    p = mi.Vector3f(o.x - mi.Float(ix), o.y - mi.Float(iy), o.z)
+    inset = 2 * k.slack
+    s_a, s_b = box_interval((inset, inset), (1 - inset, 1 - inset), p, inv, s_lo, s_hi)
+    gap_a, gap_b = (leaf.gap(p, d, corners, s) for s in (s_a, s_b))
+    margin = screen_margin(corners, k)
+    return (s_a < s_b) & (((gap_a > margin) & (gap_b < -margin))
+                          | ((gap_a < -margin) & (gap_b > margin)))
+
+
+def screen_margin(corners, k):
+    """The float32 gap's error bound over a cell (see :func:`screen_cell`)."""
+    h00, h10, h01, h11 = corners
+    low = fast_min(fast_min(h00, h10), fast_min(h01, h11))
+    high = fast_max(fast_max(h00, h10), fast_max(h01, h11))
+    return dr.fma(8 * k.slack, high - low, SCREEN_MARGIN * k.tolerance)
 
 
 def _no_hit(*_):
@@ -282,9 +313,10 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
     exact and its kernel free of the test.
 
     ``any_hit=True`` asks only whether the ray is blocked (shadow rays): the loop then
-    carries no hit distance, cell or ``(u, v)``, and marks a blocked lane by an infinite
-    ``s``. The result's ``t`` is then 0 where blocked and inf elsewhere, its cell and
-    ``(u, v)`` are zero.
+    carries no hit distance, cell or ``(u, v)``, marks a blocked lane by an infinite
+    ``s``, and skips the exact leaves' solve where the ray surely crosses the cell's
+    surface (:func:`sure_crossing`). The result's ``t`` is then 0 where blocked and inf
+    elsewhere, its cell and ``(u, v)`` are zero.
 
     ``counters``, a :class:`mi_heightfield.counters.TraversalCounters`, is filled with what
     every iteration did (a profile; ``None`` keeps the counting out of the kernel).
@@ -312,6 +344,11 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
     # the grid's box (see screen_cell).
     s_lo_screen = dr.maximum(s_min, 0) - SCREEN_REACH * (1 + dr.abs(s_min))
     s_hi_screen = dr.minimum(s_max, s_end) + SCREEN_REACH * (1 + dr.abs(s_end))
+    # A sure crossing (shadow rays) must lie as surely inside the ray's range (and the
+    # box, which bounds it where tmax is infinite) as the screen's interval lies outside.
+    s_hi_near = dr.minimum(s_max, s_end)
+    s_lo_inside = dr.maximum(s_min, 0) + SCREEN_REACH * (1 + dr.abs(s_min))
+    s_hi_inside = s_hi_near - SCREEN_REACH * (1 + dr.abs(s_hi_near))
     step_x = dr.select(d_safe.x > 0, mi.Int32(1), mi.Int32(-1))
     step_y = dr.select(d_safe.y > 0, mi.Int32(1), mi.Int32(-1))
     descending = d_safe.z < 0
@@ -337,12 +374,24 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
                                   mi.Float64(k.slack))
             return found, mi.Float(t), mi.Float(u), mi.Float(v)
 
+        def solve_unless_crossing(ix, iy, *corners):
+            # A shadow ray that surely crosses the surface here is blocked without a solve.
+            crossed = sure_crossing(leaf, o, d, inv, ix, iy, corners, s_lo_inside,
+                                    s_hi_inside, k)
+            if counters is not None:
+                counters.solve(~crossed)
+            found, t, u, v = dr.if_stmt(args=(ix, iy, *corners), cond=~crossed,
+                                        true_fn=solve_leaf, false_fn=_no_hit,
+                                        label='heightfield_leaf_exact')
+            return found | crossed, t, u, v
+
         def run_leaf(s, s_exit, ix, iy):
             corners = cell_corners(mip.heights, k.cols, ix, iy)
             maybe = screen_cell(leaf, o, d, inv, ix, iy, corners, s_lo_screen, s_hi_screen, k)
-            if counters is not None:
+            if counters is not None and not any_hit:
                 counters.solve(maybe)
-            return dr.if_stmt(args=(ix, iy, *corners), cond=maybe, true_fn=solve_leaf,
+            return dr.if_stmt(args=(ix, iy, *corners), cond=maybe,
+                              true_fn=solve_unless_crossing if any_hit else solve_leaf,
                               false_fn=_no_hit, label='heightfield_leaf_solve')
     else:
         def run_leaf(s, s_exit, ix, iy):

@@ -194,6 +194,44 @@ def test_rays_starting_on_and_under_the_surface(leaf, scale_factor):
 
 
 @pytest.mark.parametrize('leaf', ['bilinear', 'triangles'])
+def test_shadow_rays_ending_at_their_crossing(leaf, scale_factor):
+    """Shadow rays that end just before or just after the point where they first cross
+    the surface, at vertices, on cell edges and inside cells. A shadow ray that surely
+    crosses a cell's surface is blocked without the exact solve; a crossing beyond the
+    ray's end, or past the cell, must never count."""
+    heights = fbm(ROWS, COLS, seed=6, amplitude=0.5)
+    shape = heightfield(heights, leaf=leaf)
+    rng = np.random.default_rng(7)
+    count = 20000 * scale_factor
+    x, y = vertices(rng, count)
+    along = rng.uniform(0, 1, count)
+    # Where the rays cross, and how many of them must cross away from every edge.
+    points = {'vertices': (x, y, 0),
+              'cell edges': (np.clip(x + along * 2 / (COLS - 1), -1, 1), y, 0),
+              'cell interiors': (np.clip(x + along * 2 / (COLS - 1), -1, 1),
+                                 np.clip(y + rng.uniform(0, 1, count) * 2 / (ROWS - 1), -1, 1),
+                                 count // 2)}
+    for where, (px, py, inside) in points.items():
+        origins, directions = towards(rng, heights, px, py)
+        ray = mi.Ray3f(o=mi.Point3f(np.asarray(origins, np.float32).T),
+                       d=mi.Vector3f(np.asarray(directions, np.float32).T))
+        result = shape.trace(ray)
+        t, u, v = result.t.numpy(), result.u.numpy(), result.v.numpy()
+        hit = np.isfinite(t)
+        assert hit.mean() > 0.9, where
+        # Within the slack of a cell's edge two cells' roots may both count, a hair apart.
+        on_edge = ((np.minimum(np.abs(u), np.abs(1 - u)) < 4e-5)
+                   | (np.minimum(np.abs(v), np.abs(1 - v)) < 4e-5) | (np.abs(u - v) < 4e-5))
+        for factor, judged in ((1 - 1e-3, hit | ~hit), (1 - 1e-6, ~on_edge),
+                               (1 + 1e-6, ~on_edge), (1 + 1e-3, hit | ~hit)):
+            ray.maxt = mi.Float(np.where(hit, t * factor, 10.0).astype(np.float32))
+            blocked = shape.ray_test(ray).numpy()
+            wrong = judged & (blocked != (hit & (factor > 1)))
+            assert judged.sum() >= inside and not wrong.any(), \
+                f"{where}, maxt = {factor} t: {wrong.sum()} rays differ"
+
+
+@pytest.mark.parametrize('leaf', ['bilinear', 'triangles'])
 def test_extreme_height_ranges(leaf):
     rng = np.random.default_rng(3)
     spike = np.zeros((33, 33), np.float32)
