@@ -73,8 +73,10 @@ refinement floors a position, clamps it to the parent's children, and within the
 a child boundary takes the child the ray enters first. Direction components smaller than
 ``TINY`` are replaced by a signed ``TINY`` before the reciprocal, so ``-0.0`` never
 produces NaN. The skip test has a tolerance of ``2^-20`` of the height range; node faces,
-the bounding box and the leaves' in-cell tests are widened by :func:`grid_slack`, and a
-ray that leaves the box within the slack of a face still visits the neighbour, so float32
+the bounding box and the leaves' in-cell tests are widened by :func:`grid_slack`, a
+ray that leaves the box within the slack of a face still visits the neighbour, and one
+that crosses a node's two exit faces within the slack of each other, the nearer one on
+the field's border, goes on across the other (a ray aimed at a border vertex), so float32
 rounding can only cause extra work, never a leak. The entry into the box and the exact
 leaves are computed in float64 from the ray as given, so neither a far origin nor a
 grazing angle moves a hit.
@@ -468,15 +470,21 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
         cy = dr.clip(cy, iy << down, dr.minimum((iy << down) + children, last_y >> child_level))
 
         # Step: cross the exit face; go up to the parent's level when the parent changes.
-        leave_x = sx <= sy
+        # The neighbours off the grid (a negative index wraps to a large unsigned one).
+        off_x = mi.UInt32(ix + step_x) >= mi.UInt32(width_x)
+        off_y = mi.UInt32(iy + step_y) >= mi.UInt32(width_y)
+        # Within the slack of the node's corner the two faces may be crossed in either
+        # order: where the nearer one leads off the grid, the ray goes on across the other,
+        # into a node that may hold a root within the slack of that corner (a ray aimed
+        # at a vertex on the field's border).
+        at_corner = (face_y <= sx) & (face_x <= sy)
+        leave_x = dr.select(at_corner & (off_x != off_y), off_y, sx <= sy)
         # The ray ends inside this node only if it ends before its true exit: a ray that
         # leaves the box within the slack of a face still visits the neighbour.
         ends = fast_min(face_x, face_y) >= s_end
         nx_ = ix + dr.select(leave_x, step_x, 0)
         ny_ = iy + dr.select(leave_x, 0, step_y)
-        # Off the grid on the crossed axis (a negative index wraps to a large unsigned one).
-        outside = (mi.UInt32(dr.select(leave_x, nx_, ny_))
-                   >= mi.UInt32(dr.select(leave_x, width_x, width_y)))
+        outside = dr.select(leave_x, off_x, off_y)
         up_shift = dr.minimum(level + LEVELS_PER_STEP, k.top) - level
         # The parent changes where the crossed index changes above the child bits.
         up = ((dr.select(leave_x, nx_ ^ ix, ny_ ^ iy) >> up_shift) != 0) & (level < k.top)
