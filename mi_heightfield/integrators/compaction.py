@@ -96,9 +96,15 @@ class PackedSampler:
         self.full = None
         self.index = None
 
+    @classmethod
+    def packs_kind(cls, sampler):
+        """Whether ``sampler`` is of a kind whose streams can be packed (its state decides
+        the rest: :meth:`packable`)."""
+        return sampler.class_name() in cls.PACKABLE
+
     def packable(self):
         """Whether the sampler's streams can be packed (see the module docstring)."""
-        if self.sampler.class_name() not in self.PACKABLE:
+        if not self.packs_kind(self.sampler):
             return False
         state = _state_arrays(self.sampler)
         return state is not None and all(dr.width(a) == self.width for a in state)

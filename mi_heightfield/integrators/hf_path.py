@@ -145,7 +145,7 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
     def wavefront(self, scene, sampler):
         """A pass of packed paths holds at most ``PACKED_WAVEFRONT`` samples (their
         memory); paths traced in one loop keep no state per sample."""
-        if self.compaction and sampler.class_name() in PackedSampler.PACKABLE:
+        if self.compaction and PackedSampler.packs_kind(sampler):
             return self.PACKED_WAVEFRONT
         return super().wavefront(scene, sampler)
 
