@@ -50,11 +50,17 @@ packet in which no lane needs it. A creeping ray's cells are mostly clear misses
 ``bilinear`` leaf, whose solve (a square root, two roots with a Newton step each, in
 float64) is the dearest part of an iteration, traces bounce and low-sun shadow rays
 1.3-1.45x as fast at 1024^2; the ``triangles`` leaf's solve is cheap, and gains about
-nothing. A shadow ray needs no solve where the float32 gap shows that it surely crosses
-the cell's surface (:func:`sure_crossing`): then it is blocked, whatever the root. On the
-1024^2 DEM's shadow rays at 15 / 30 / 60 degrees that makes the ``bilinear`` leaf 1.22 /
-1.19 / 1.07x as fast and the ``triangles`` leaf 1.10 / 1.07 / 1.04x (1.03 / 1.02 / 1.00x
-on the AVX2 target): most solves of a blocked ray are in the cell where it crosses.
+nothing. Where the float32 gap shows that the ray surely crosses the cell's surface
+(:func:`sure_crossing`), the loop needs no solve either: a shadow ray is blocked, whatever
+the root, and a nearest-hit ray, which visits cells front to back, has its hit in this
+cell; it ends, and is solved after the loop with the other such lanes, in full packets
+(the same call on the same cell, so the same bits). On the 1024^2 DEM's shadow rays at
+15 / 30 / 60 degrees that makes the ``bilinear`` leaf 1.22 / 1.19 / 1.07x as fast and the
+``triangles`` leaf 1.10 / 1.07 / 1.04x (1.03 / 1.02 / 1.00x on the AVX2 target): most
+solves of a blocked ray are in the cell where it crosses. Camera rays, whose packets ran
+the solve in 30% of their iterations (almost only in the hit cell), now run it in 1-2%:
+``bilinear`` 1.18x as fast (1.11x on the AVX2 target), ``triangles`` 1.08x (1.00x),
+bounce rays 1.10x and 1.01-1.04x (1.02x and 0.96-1.00x).
 
 Level of detail (off unless a ``footprint`` is given): a node that the ray sinks into is
 accepted as solid instead of refined when it looks smaller than the ray's cone (a
@@ -252,14 +258,15 @@ def sure_crossing(leaf, o, d, inv, ix, iy, corners, s_lo, s_hi, k):
     """True where the float32 ray ``o + s d`` surely crosses cell ``(ix, iy)``'s surface at
     some ``s`` strictly inside ``[s_lo, s_hi]``.
 
-    The counterpart of :func:`screen_cell`, for shadow rays: the gap (the ray's height over
+    The counterpart of :func:`screen_cell`: the gap (the ray's height over
     the surface) is evaluated where the ray enters and leaves the cell's rectangle shrunk
     by twice the slack, within ``[s_lo, s_hi]`` (which the caller shrinks inside the ray's
     ``[tmin, tmax]``); above the screen's margin at one end and below minus it at the other,
     the continuous gap of the true ray has a root in between, inside the cell and the ray's
     range (the margin covers float32 rounding as in :func:`screen_cell`, the inset the
     rounding of positions). The double-precision leaf would find a root there as well, so
-    the ray is blocked without it.
+    a shadow ray is blocked without it, and a nearest-hit ray's solve can wait until the
+    loop is done.
     """
     p = mi.Vector3f(o.x - mi.Float(ix), o.y - mi.Float(iy), o.z)
     inset = 2 * k.slack
@@ -314,11 +321,14 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
     turns on level of detail (see the module docstring); ``None`` keeps the traversal
     exact and its kernel free of the test.
 
+    Where a ray surely crosses a cell's surface (:func:`sure_crossing`), the exact leaves'
+    solve is left out of the loop: the lane ends there, marked by ``t = -inf``, and is
+    solved after it.
+
     ``any_hit=True`` asks only whether the ray is blocked (shadow rays): the loop then
     carries no hit distance, cell or ``(u, v)``, marks a blocked lane by an infinite
-    ``s``, and skips the exact leaves' solve where the ray surely crosses the cell's
-    surface (:func:`sure_crossing`). The result's ``t`` is then 0 where blocked and inf
-    elsewhere, its cell and ``(u, v)`` are zero.
+    ``s``, and a sure crossing blocks it without any solve. The result's ``t`` is then 0
+    where blocked and inf elsewhere, its cell and ``(u, v)`` are zero.
 
     ``counters``, a :class:`mi_heightfield.counters.TraversalCounters`, is filled with what
     every iteration did (a profile; ``None`` keeps the counting out of the kernel).
@@ -346,7 +356,7 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
     # the grid's box (see screen_cell).
     s_lo_screen = dr.maximum(s_min, 0) - SCREEN_REACH * (1 + dr.abs(s_min))
     s_hi_screen = dr.minimum(s_max, s_end) + SCREEN_REACH * (1 + dr.abs(s_end))
-    # A sure crossing (shadow rays) must lie as surely inside the ray's range (and the
+    # A sure crossing must lie as surely inside the ray's range (and the
     # box, which bounds it where tmax is infinite) as the screen's interval lies outside.
     s_hi_near = dr.minimum(s_max, s_end)
     s_lo_inside = dr.maximum(s_min, 0) + SCREEN_REACH * (1 + dr.abs(s_min))
@@ -377,7 +387,9 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
             return found, mi.Float(t), mi.Float(u), mi.Float(v)
 
         def solve_unless_crossing(ix, iy, *corners):
-            # A shadow ray that surely crosses the surface here is blocked without a solve.
+            # A ray that surely crosses the surface here has its hit in this cell: a
+            # shadow ray is blocked, a nearest-hit ray ends and is solved after the loop
+            # (marked by t = -inf).
             crossed = sure_crossing(leaf, o, d, inv, ix, iy, corners, s_lo_inside,
                                     s_hi_inside, k)
             if counters is not None:
@@ -385,15 +397,13 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
             found, t, u, v = dr.if_stmt(args=(ix, iy, *corners), cond=~crossed,
                                         true_fn=solve_leaf, false_fn=_no_hit,
                                         label='heightfield_leaf_exact')
-            return found | crossed, t, u, v
+            return found | crossed, dr.select(crossed, -dr.inf, t), u, v
 
         def run_leaf(s, s_exit, ix, iy):
             corners = cell_corners(mip.heights, k.cols, ix, iy)
             maybe = screen_cell(leaf, o, d, inv, ix, iy, corners, s_lo_screen, s_hi_screen, k)
-            if counters is not None and not any_hit:
-                counters.solve(maybe)
             return dr.if_stmt(args=(ix, iy, *corners), cond=maybe,
-                              true_fn=solve_unless_crossing if any_hit else solve_leaf,
+                              true_fn=solve_unless_crossing,
                               false_fn=_no_hit, label='heightfield_leaf_solve')
     else:
         def run_leaf(s, s_exit, ix, iy):
@@ -579,7 +589,15 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
     # A hit is the only way t_hit becomes finite; the cell is packed as iy * nx + ix. It is
     # unpacked in float64 (exact below 2^31 cells): an integer division by the opaque nx
     # traps (SIGFPE) in lanes where it reads 0, as masked lanes of a Dr.Jit call do.
-    hit = dr.isfinite(t_hit)
     cell_y = mi.Int32(dr.floor((mi.Float64(cell) + 0.5) / mi.Float64(k.nx)))
-    return TraversalResult(hit=hit, t=t_hit, cell_x=cell - cell_y * k.nx, cell_y=cell_y,
+    cell_x = cell - cell_y * k.nx
+    if getattr(leaf, 'exact', False):
+        # The lanes that ended at a sure crossing, solved together after the loop.
+        deferred = t_hit == -dr.inf
+        found, t, u, v = solve_leaf(cell_x, cell_y,
+                                    *cell_corners(mip.heights, k.cols, cell_x, cell_y, deferred))
+        t_hit = dr.select(deferred, dr.select(found, t, dr.inf), t_hit)
+        hu, hv = dr.select(deferred, u, hu), dr.select(deferred, v, hv)
+    hit = dr.isfinite(t_hit)
+    return TraversalResult(hit=hit, t=t_hit, cell_x=cell_x, cell_y=cell_y,
                            u=hu, v=hv, iterations=it, exhausted=on)

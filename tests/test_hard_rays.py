@@ -194,11 +194,12 @@ def test_rays_starting_on_and_under_the_surface(leaf, scale_factor):
 
 
 @pytest.mark.parametrize('leaf', ['bilinear', 'triangles'])
-def test_shadow_rays_ending_at_their_crossing(leaf, scale_factor):
-    """Shadow rays that end just before or just after the point where they first cross
-    the surface, at vertices, on cell edges and inside cells. A shadow ray that surely
-    crosses a cell's surface is blocked without the exact solve; a crossing beyond the
-    ray's end, or past the cell, must never count."""
+def test_rays_ending_at_their_crossing(leaf, scale_factor):
+    """Shadow and nearest-hit rays that end just before or just after the point where they
+    first cross the surface, at vertices, on cell edges and inside cells. A ray that
+    surely crosses a cell's surface is blocked without the exact solve, or solved after
+    the loop; a crossing beyond the ray's end, or past the cell, must never count, and
+    one before it must keep its distance."""
     heights = fbm(ROWS, COLS, seed=6, amplitude=0.5)
     shape = heightfield(heights, leaf=leaf)
     rng = np.random.default_rng(7)
@@ -226,9 +227,13 @@ def test_shadow_rays_ending_at_their_crossing(leaf, scale_factor):
                                (1 + 1e-6, ~on_edge), (1 + 1e-3, hit | ~hit)):
             ray.maxt = mi.Float(np.where(hit, t * factor, 10.0).astype(np.float32))
             blocked = shape.ray_test(ray).numpy()
-            wrong = judged & (blocked != (hit & (factor > 1)))
+            nearest = shape.trace(ray).t.numpy()
+            expected = hit & (factor > 1)
+            wrong = judged & ((blocked != expected) | (np.isfinite(nearest) != expected))
             assert judged.sum() >= inside and not wrong.any(), \
                 f"{where}, maxt = {factor} t: {wrong.sum()} rays differ"
+            kept = judged & expected
+            assert np.array_equal(nearest[kept], t[kept]), f"{where}, maxt = {factor} t"
 
 
 @pytest.mark.parametrize('leaf', ['bilinear', 'triangles'])
