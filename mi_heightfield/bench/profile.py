@@ -8,7 +8,8 @@ every ray did at its node, and what every SIMD packet ran:
 * per ray: the descent (refinements), the steps among siblings, up because the parent
   changes, the climbs of rising rays that cleared the parent (the levels above the cells
   together), and the cell visits, hits and misses, with the share of them that went on to
-  the float64 solve;
+  the float64 solve inside the loop (a ray that surely crosses a cell's surface is solved
+  after it, or not at all if it is a shadow ray);
 * per packet: its iterations (the slowest lane's), and how many of them ran the cell
   branch (four corner gathers and the float32 screen) and the float64 solve, with the
   mean number of lanes that needed each. A branch costs a packet its time whenever any
@@ -36,7 +37,9 @@ ray: iterations above the cells by what they did (refine: the descent into a chi
 a step within the parent; up: the parent changes; climb: a rising ray cleared the parent),
 and cell visits. Per packet of {width} lanes (4096 packets spread over the rays): its
 iterations, the share of them that ran the cell branch and the float64 solve, and the mean
-number of lanes that needed it there.
+number of lanes that needed it there. The solves counted are those inside the loop: a ray
+that surely crosses a cell's surface ends there without one (shadow rays) or is solved after
+the loop (the others).
 """
 
 
