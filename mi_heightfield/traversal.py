@@ -586,9 +586,10 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
         label='heightfield_traversal',
         labels=('active', 's', 'level', 'offset', 'ix', 'iy', 'parent_top', 't_hit',
                 'hit_cell', 'u', 'v', 'iterations'))
-    # A hit is the only way t_hit becomes finite; the cell is packed as iy * nx + ix. It is
-    # unpacked in float64 (exact below 2^31 cells): an integer division by the opaque nx
-    # traps (SIGFPE) in lanes where it reads 0, as masked lanes of a Dr.Jit call do.
+    # A hit is the only way t_hit becomes finite (-inf: a sure crossing, solved below);
+    # the cell is packed as iy * nx + ix. It is unpacked in float64 (exact below 2^31
+    # cells): an integer division by the opaque nx traps (SIGFPE) in lanes where it reads
+    # 0, as masked lanes of a Dr.Jit call do.
     cell_y = mi.Int32(dr.floor((mi.Float64(cell) + 0.5) / mi.Float64(k.nx)))
     cell_x = cell - cell_y * k.nx
     if getattr(leaf, 'exact', False):
