@@ -352,14 +352,13 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
     # Roots are accepted over the ray's own [tmin, tmax], not the box's: a hit at the very
     # bottom (or side) of the box may round to just outside it.
     s_min, s_max = mi.Float(tmin - t_lo64), mi.Float(tmax - t_lo64)
-    # The float32 screening of a cell considers the ray a little beyond [tmin, tmax] and
-    # the grid's box (see screen_cell).
-    s_lo_screen = dr.maximum(s_min, 0) - SCREEN_REACH * (1 + dr.abs(s_min))
-    s_hi_screen = dr.minimum(s_max, s_end) + SCREEN_REACH * (1 + dr.abs(s_end))
-    # A sure crossing must lie as surely inside the ray's range (and the
-    # box, which bounds it where tmax is infinite) as the screen's interval lies outside.
-    s_hi_near = dr.minimum(s_max, s_end)
-    s_lo_inside = dr.maximum(s_min, 0) + SCREEN_REACH * (1 + dr.abs(s_min))
+    # The ray's range inside the box. The float32 screening of a cell considers the ray a
+    # little beyond it (see screen_cell); a sure crossing must lie as surely inside it
+    # (the box bounds it where tmax is infinite) as the screen's interval lies outside.
+    s_lo_near, s_hi_near = dr.maximum(s_min, 0), dr.minimum(s_max, s_end)
+    s_lo_screen = s_lo_near - SCREEN_REACH * (1 + dr.abs(s_min))
+    s_hi_screen = s_hi_near + SCREEN_REACH * (1 + dr.abs(s_end))
+    s_lo_inside = s_lo_near + SCREEN_REACH * (1 + dr.abs(s_min))
     s_hi_inside = s_hi_near - SCREEN_REACH * (1 + dr.abs(s_hi_near))
     step_x = dr.select(d_safe.x > 0, mi.Int32(1), mi.Int32(-1))
     step_y = dr.select(d_safe.y > 0, mi.Int32(1), mi.Int32(-1))
@@ -375,7 +374,8 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
     def level_size(level):
         return ((last_x >> level) + 1) * ((last_y >> level) + 1)
 
-    if getattr(leaf, 'exact', False):
+    exact = getattr(leaf, 'exact', False)
+    if exact:
         def solve_leaf(ix, iy, h00, h10, h01, h11):
             # Solve for the absolute t in float64 from the original origin: the hit point is
             # then accurate to ~1e-15 cells, wherever the ray started and however grazing
@@ -592,7 +592,7 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
     # 0, as masked lanes of a Dr.Jit call do.
     cell_y = mi.Int32(dr.floor((mi.Float64(cell) + 0.5) / mi.Float64(k.nx)))
     cell_x = cell - cell_y * k.nx
-    if getattr(leaf, 'exact', False):
+    if exact:
         # The lanes that ended at a sure crossing, solved together after the loop.
         deferred = t_hit == -dr.inf
         found, t, u, v = solve_leaf(cell_x, cell_y,
