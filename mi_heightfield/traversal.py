@@ -277,6 +277,57 @@ def sure_crossing(leaf, o, d, inv, ix, iy, corners, s_lo, s_hi, k):
                           | ((gap_a < -margin) & (gap_b > margin)))
 
 
+def crossing_between_ends(leaf, mip, o, d, inv, s_lo, s_hi, active, k):
+    """True where the float32 ray ``o + s d`` surely crosses the surface at some ``s``
+    strictly inside ``[s_lo, s_hi]``, told from two of its points before any traversal
+    (the any-hit kernel's early out).
+
+    The first point is where the ray, within ``[s_lo, s_hi]``, enters the field's rectangle
+    shrunk by twice the slack; its gap (height over its cell's surface) beyond the screen's
+    margin says on which side of the surface the ray starts. A ray that starts surely under
+    the surface and rises, still inside the rectangle, to the screen's margin above the
+    field's box has crossed the surface in between; so has one that starts surely above it
+    and sinks below the box. One that starts under the surface and leaves the rectangle
+    surely above its surface there has crossed it too (the gap, continuous along the ray,
+    changes sign; its end cell is fetched only in packets that hold such a ray). Mitsuba's
+    ``spawn_ray`` starts a shadow ray under the surface where its direction points into it
+    (a slope facing away from the light): such rays travel under the ground until they
+    come out, and are blocked here without a step.
+    """
+    inset = 2 * k.slack
+    s_a, s_b = box_interval((inset, inset), (mi.Float(k.nx) - inset, mi.Float(k.ny) - inset),
+                            o, inv, s_lo, s_hi)
+    inside = active & (s_a < s_b)
+
+    def gap_at(s, fetch):
+        point = mi.Point3f(dr.fma(d.x, s, o.x), dr.fma(d.y, s, o.y), dr.fma(d.z, s, o.z))
+        ix = dr.clip(mi.Int32(dr.floor(point.x)), 0, k.nx - 1)
+        iy = dr.clip(mi.Int32(dr.floor(point.y)), 0, k.ny - 1)
+        corners = cell_corners(mip.heights, k.cols, ix, iy, fetch)
+        cell_point = mi.Vector3f(point.x - mi.Float(ix), point.y - mi.Float(iy), point.z)
+        return leaf.gap(cell_point, d, corners, mi.Float(0)), screen_margin(corners, k)
+
+    gap_a, margin_a = gap_at(s_a, inside)
+    under = inside & (gap_a < -margin_a)
+    over = inside & (gap_a > margin_a)
+    # Where the ray is the margin beyond the box (above it rising, below it sinking).
+    rising = d.z > 0
+    beyond = SCREEN_MARGIN * k.tolerance
+    level = dr.select(rising, k.z_hi + 2 * beyond, k.z_lo - 2 * beyond)
+    s_c = (level - o.z) * inv.z
+    leaves_box = (s_c > s_a) & (s_c < s_b)
+    crossed = leaves_box & ((under & rising) | (over & ~rising))
+
+    def above_at_end(s_b, fetch):
+        gap_b, margin_b = gap_at(s_b, fetch)
+        return fetch & (gap_b > margin_b)
+
+    ends_open = under & ~crossed & dr.isfinite(s_b)
+    return crossed | dr.if_stmt(args=(s_b, ends_open), cond=ends_open, true_fn=above_at_end,
+                                false_fn=lambda *_: mi.Bool(False),
+                                label='heightfield_crossing_between_ends')
+
+
 def screen_margin(corners, k):
     """The float32 gap's error bound over a cell (see :func:`screen_cell`)."""
     h00, h10, h01, h11 = corners
@@ -553,6 +604,12 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
         return on & (state[-1] < k.bound)
 
     if any_hit:
+        # Rays whose ends alone show a crossing are blocked without entering the loop.
+        crossed = mi.Bool(False)
+        if exact:
+            crossed = crossing_between_ends(leaf, mip, o, d, inv, s_lo_inside,
+                                            s_max - SCREEN_REACH * (1 + dr.abs(s_max)), active, k)
+
         def any_hit_body(on, s, level, offset, ix, iy, parent_top, it):
             if counters is not None:
                 counters.begin_iteration(on, it)
@@ -560,12 +617,12 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
             on, s, level, offset, ix, iy, parent_top = step.following
             return on, dr.select(step.found, dr.inf, s), level, offset, ix, iy, parent_top, it + 1
 
-        state = (active, mi.Float(0), *start, mi.UInt32(0))
+        state = (active & ~crossed, mi.Float(0), *start, mi.UInt32(0))
         on, s_last, _, _, _, _, _, it = dr.while_loop(
             state=state, cond=within_bound, body=any_hit_body,
             label='heightfield_any_hit',
             labels=('active', 's', 'level', 'offset', 'ix', 'iy', 'parent_top', 'iterations'))
-        blocked = dr.isinf(s_last)
+        blocked = dr.isinf(s_last) | crossed
         return TraversalResult(hit=blocked, t=dr.select(blocked, 0, dr.inf), cell_x=zero_i,
                                cell_y=zero_i, u=mi.Float(0), v=mi.Float(0), iterations=it,
                                exhausted=on)

@@ -55,6 +55,18 @@ def towards(rng, heights, x, y):
     return target - direction * rng.uniform(0.5, 3.0, count)[:, None], direction
 
 
+def from_under(rng, heights, x, y, offset=-1e-2):
+    """Rays from under the surface point over (x, y) (0.01 below: far enough that a root
+    within the slack of an edge is the same to 1e-3 of the distance), rising in random
+    directions: where they come out of the ground is their first crossing. A positive
+    ``offset`` starts them above the surface instead."""
+    count = len(x)
+    origin = np.stack([x, y, surface_point(heights, x, y) + offset], -1)
+    direction = unit(np.stack([rng.normal(size=count), rng.normal(size=count),
+                               rng.uniform(0.2, 2.0, count)], -1))
+    return origin, direction
+
+
 def cases(rng, heights, count):
     x, y = vertices(rng, count)
     z_start = np.full(count, 2.0)
@@ -196,10 +208,11 @@ def test_rays_starting_on_and_under_the_surface(leaf, scale_factor):
 @pytest.mark.parametrize('leaf', ['bilinear', 'triangles'])
 def test_rays_ending_at_their_crossing(leaf, scale_factor):
     """Shadow and nearest-hit rays that end just before or just after the point where they
-    first cross the surface, at vertices, on cell edges and inside cells. A ray that
-    surely crosses a cell's surface is blocked without the exact solve, or solved after
-    the loop; a crossing beyond the ray's end, or past the cell, must never count, and
-    one before it must keep its distance."""
+    first cross the surface, at vertices, on cell edges and inside cells, coming from above
+    or out of the ground. A ray that surely crosses a cell's surface is blocked without the
+    exact solve, or solved after the loop, and a shadow ray from under the surface that
+    comes out of it is blocked before the loop; a crossing beyond the ray's end, or past
+    the cell, must never count, and one before it must keep its distance."""
     heights = fbm(ROWS, COLS, seed=6, amplitude=0.5)
     shape = heightfield(heights, leaf=leaf)
     rng = np.random.default_rng(7)
@@ -212,14 +225,16 @@ def test_rays_ending_at_their_crossing(leaf, scale_factor):
               'cell interiors': (np.clip(x + along * 2 / (COLS - 1), -1, 1),
                                  np.clip(y + rng.uniform(0, 1, count) * 2 / (ROWS - 1), -1, 1),
                                  count // 2)}
-    for where, (px, py, inside) in points.items():
-        origins, directions = towards(rng, heights, px, py)
+    for (where, (px, py, inside)), (side, rays) in itertools.product(
+            points.items(), (('from above', towards), ('from under', from_under))):
+        origins, directions = rays(rng, heights, px, py)
+        where = f'{where}, {side}'
         ray = mi.Ray3f(o=mi.Point3f(np.asarray(origins, np.float32).T),
                        d=mi.Vector3f(np.asarray(directions, np.float32).T))
         result = shape.trace(ray)
         t, u, v = result.t.numpy(), result.u.numpy(), result.v.numpy()
         hit = np.isfinite(t)
-        assert hit.mean() > 0.9, where
+        assert hit.mean() > 0.8, where
         # Within the slack of a cell's edge two cells' roots may both count, a hair apart.
         on_edge = ((np.minimum(np.abs(u), np.abs(1 - u)) < 4e-5)
                    | (np.minimum(np.abs(v), np.abs(1 - v)) < 4e-5) | (np.abs(u - v) < 4e-5))
@@ -234,6 +249,39 @@ def test_rays_ending_at_their_crossing(leaf, scale_factor):
                 f"{where}, maxt = {factor} t: {wrong.sum()} rays differ"
             kept = judged & expected
             assert np.array_equal(nearest[kept], t[kept]), f"{where}, maxt = {factor} t"
+
+
+@pytest.mark.parametrize('leaf', ['bilinear', 'triangles'])
+def test_shadow_rays_out_of_the_ground(leaf, scale_factor):
+    """A shadow ray that starts under the surface and, inside the field, rises above its
+    highest point or leaves it above the surface has crossed the surface: it is blocked
+    before the loop, with no iteration. Rays that start above the surface, and rays from
+    under it that never come out, are traced; all agree with the nearest-hit kernel."""
+    heights = fbm(ROWS, COLS, seed=8, amplitude=0.5)
+    shape = heightfield(heights, leaf=leaf)
+    rng = np.random.default_rng(9)
+    count = 20000 * scale_factor
+    x, y = vertices(rng, count)  # where both leaves' surfaces are the samples
+    for name, offset in (('from under', -1e-2), ('from above', 1e-2)):
+        origins, directions = from_under(rng, heights, x, y, offset)
+        ray = mi.Ray3f(o=mi.Point3f(origins.astype(np.float32).T),
+                       d=mi.Vector3f(directions.astype(np.float32).T))
+        result = shape.trace(ray, any_hit=True)
+        blocked, iterations = result.hit.numpy(), result.iterations.numpy()
+        assert_any_hit_agrees(heights, origins, directions, leaf,
+                              np.isfinite(shape.trace(ray).t.numpy()), name)
+        # Blocked with no iteration: judged before the loop (rays that miss the box take
+        # none either).
+        early = blocked & (iterations == 0)
+        if name == 'from above':
+            assert not early.any(), name
+            continue
+        # Where each ray is 0.01 above the field's highest sample: over the field or not.
+        t_top = (heights.max() + 0.01 - origins[:, 2]) / directions[:, 2]
+        over_field = (np.abs(origins[:, :2] + t_top[:, None] * directions[:, :2]) < 0.99).all(1)
+        assert over_field.mean() > 0.2 and not blocked.all()
+        assert early[over_field].all(), "rays out over the field traced"
+        assert (early & ~over_field).sum() > 100, "no ray judged where it leaves the field"
 
 
 @pytest.mark.parametrize('leaf', ['bilinear', 'triangles'])
