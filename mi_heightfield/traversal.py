@@ -62,6 +62,18 @@ the solve in 30% of their iterations (almost only in the hit cell), now run it i
 ``bilinear`` 1.18x as fast (1.11x on the AVX2 target), ``triangles`` 1.08x (1.00x),
 bounce rays 1.10x and 1.01-1.04x (1.02x and 0.96-1.00x).
 
+A shadow ray may be judged before the loop from two of its points
+(:func:`crossing_between_ends`): one that starts surely under the surface and, inside the
+field, rises above its highest sample or leaves it surely above its surface has crossed
+it. Mitsuba's ``spawn_ray`` starts a shadow ray under the surface where it points into a
+slope facing away from the light (41% / 31% / 8% of the rays towards a sun 15 / 30 / 60
+degrees up on the 1024^2 DEM); such a ray travels under the ground, cell by cell, until it
+comes out (15 iterations on average). Those are blocked without a step: 1.26 / 1.18 / 1.02x
+the speed on the DEM, 1.17 / 1.05 / 0.97x on fBm (AVX2 target 1.30 / 1.15 / 0.98x and
+1.18 / 1.04 / 0.94x). ``hf_path`` traces no such ray (its BSDF is zero there), so its
+frames gain nothing (0.99-1.00x); rays from a sea floor under a water surface do
+(``water.xml`` 1.03x).
+
 Level of detail (off unless a ``footprint`` is given): a node that the ray sinks into is
 accepted as solid instead of refined when it looks smaller than the ray's cone (a
 pixel's footprint) in width *and* in height: ``2^L`` cells below ``footprint[0] * t`` and
