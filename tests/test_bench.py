@@ -47,6 +47,18 @@ def test_secondary_rays_are_measured_per_kind():
     assert 'shadow 15°' in text and 'lanes' in text
 
 
+def test_lit_side_shadow_rays_are_those_facing_the_sun():
+    """The lit side's shadow rays are the share of the surface points that face the sun,
+    more of them the higher the sun, each measured on both sides."""
+    rows = secondary.measure_lit_side('dem', 64, rays=64, repeats=1)
+    assert [r['kind'] for r in rows] == [f'shadow {e}°' for e in secondary.SUN_ELEVATIONS]
+    shares = [r['lit'] for r in rows]
+    assert 0 < shares[0] < shares[-1] < 1 and shares == sorted(shares)
+    for row in rows:
+        assert row['mmm'] > 0 and row['embree'] > 0 and row['packet'] > 0
+    assert 'facing the sun' in secondary.lit_side_table(rows)
+
+
 @pytest.fixture(scope='module')
 def dem_rays():
     """The secondary benchmark's field, mesh and ray sets for the 64² DEM."""

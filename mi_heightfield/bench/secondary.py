@@ -16,7 +16,8 @@ own surface) and by Embree on the mesh, in one process. Reported per case: Mrays
 both and their ratio, the height field's mean, p99 and maximum iterations, and how often
 the two agree on hit or miss (rays that graze a ridge may differ by rounding). A second
 table traces the bounce rays with only a share of the lanes active, as the paths alive
-after a few bounces (:func:`measure_occupancy`). Writes ``figures/secondary.md`` and
+after a few bounces (:func:`measure_occupancy`); a third, the shadow rays from the points
+that face the sun alone, the ones ``hf_path`` traces (:func:`measure_lit_side`). Writes ``figures/secondary.md`` and
 ``figures/secondary.png`` (``secondary_avx2.*`` when the kernels are compiled for AVX2 on
 an AVX-512 machine, ``MI_HEIGHTFIELD_TARGET=avx2``).
 """
@@ -55,6 +56,13 @@ traced, as the paths still alive at the given bounce of a path tracer (the share
 bounce rays' hit fraction to the power of the bounce's number minus one: every path that
 escapes ends). Mrays/s count the active rays only; packet iterations are the mean over
 packets of their slowest active lane's (0 where none is active).
+"""
+
+LIT_SIDE_NOTE = """
+Lit side: the shadow rays of the first table from the points whose geometric normal faces
+the sun, traced on their own (in the order of their pixels). The others point into the
+surface, and `spawn_ray` starts them just under it; Mitsuba's `path` traces them, `hf_path`
+does not (its BSDF is zero there).
 """
 
 NOTE = """
@@ -176,14 +184,19 @@ def cpu_description():
     return f"{model}, {os.cpu_count()} cores; kernels for LLVM target {cpu}, {width} lanes{emulated}"
 
 
-def field_and_rays(name, n, rays):
+def field_and_mesh(name, n):
     """The benchmark field ``name`` of ``n`` cells as a ``heightfield`` (``triangles``
-    leaf, flat normals) and as a mesh scene, and the ray sets of :func:`ray_sets` from the
-    mesh's hits of the oblique camera's ``rays x rays`` pixels."""
+    leaf, flat normals) and as a mesh scene."""
     heights = workload(name, n)
     field = mi.load_dict({'type': 'heightfield', 'data': tensor(heights), 'leaf': 'triangles',
                           'normals': 'flat'})
-    scene = mi.load_dict({'type': 'scene', 'mesh': tessellate(heights)})
+    return field, mi.load_dict({'type': 'scene', 'mesh': tessellate(heights)})
+
+
+def field_and_rays(name, n, rays):
+    """:func:`field_and_mesh`, and the ray sets of :func:`ray_sets` from the mesh's hits
+    of the oblique camera's ``rays x rays`` pixels."""
+    field, scene = field_and_mesh(name, n)
     return field, scene, ray_sets(*surface_points(scene, rays))
 
 
@@ -233,6 +246,37 @@ def measure_occupancy(name, n, rays, repeats, vertices=OCCUPANCY_VERTICES):
     return rows
 
 
+def measure_lit_side(name, n, rays, repeats):
+    """The shadow rays of :func:`ray_sets` from the surface points whose geometric normal
+    faces the sun (``n . sun > 0``): the shadow rays a path tracer that skips directions
+    under the surface traces. Per sun elevation: their share, both sides' Mrays/s on them
+    alone and the height field's packet iterations."""
+    field, scene = field_and_mesh(name, n)
+    si, camera_ray = surface_points(scene, rays)
+    sets = ray_sets(si, camera_ray)
+    normals = np.asarray(si.n.numpy()).T  # one row per surface point
+    rows = []
+    for elevation in SUN_ELEVATIONS:
+        kind = f'shadow {elevation}°'
+        lit = np.flatnonzero(normals @ np.array(sun_direction(elevation)) > 0)
+        ray = dr.gather(mi.Ray3f, sets[kind][0], mi.UInt32(lit.astype(np.uint32)))
+        dr.make_opaque(ray)
+        iterations = field.trace(ray, any_hit=True).iterations.numpy()
+        mmm, embree = paired_throughput((field, scene), ray, True, repeats)
+        rows.append({'workload': name, 'N': n, 'kind': kind, 'lit': len(lit) / dr.width(si.t),
+                     'mmm': mmm, 'embree': embree, 'packet': packet_iterations(iterations)})
+    return rows
+
+
+def lit_side_table(rows):
+    body = [[r['workload'], r['N'], r['kind'], f"{r['lit']:.1%}",
+             f"{r['mmm']:.2f} / {r['embree']:.2f}", f"{r['mmm'] / r['embree']:.2f}x",
+             f"{r['packet']:.1f}"] for r in rows]
+    header = ['workload', 'N', 'rays', 'facing the sun', 'Mrays/s MMM / Embree', 'ratio',
+              'packet iterations']
+    return markdown_table(header, body) + '\n' + prose(LIT_SIDE_NOTE)
+
+
 def occupancy_table(rows):
     body = [[r['workload'], r['N'], r['bounce'], f"{r['active']:.1%}",
              f"{r['mmm']:.2f} / {r['embree']:.2f}", f"{r['mmm'] / r['embree']:.2f}x",
@@ -280,11 +324,13 @@ def main(sizes=SIZES, rays=1024, repeats=5, output=FIGURES):
     output.mkdir(exist_ok=True)
     rows = [row for rows in measure_every_size(__name__, sizes, rays, repeats) for row in rows]
     occupancy_n = min(sizes, key=lambda n: abs(n - OCCUPANCY_N))
-    occupancy = [row for name in WORKLOADS for row in measure_in_subprocess(
-        __name__, name, occupancy_n, rays, repeats, 'occupancy')]
-    text = table(rows, rays, repeats) + '\n' + occupancy_table(occupancy)
+    occupancy, lit_side = ([row for name in WORKLOADS for row in measure_in_subprocess(
+        __name__, name, occupancy_n, rays, repeats, part)] for part in ('occupancy', 'lit'))
+    text = (table(rows, rays, repeats) + '\n' + occupancy_table(occupancy) + '\n'
+            + lit_side_table(lit_side))
     stem = target_stem('secondary')
-    write_results(output, stem, text, {'rays': rows, 'occupancy': occupancy})
+    write_results(output, stem, text, {'rays': rows, 'occupancy': occupancy,
+                                       'lit_side': lit_side})
     plot(rows, output / f'{stem}.png')
     print(text)
     return rows
@@ -293,5 +339,6 @@ def main(sizes=SIZES, rays=1024, repeats=5, output=FIGURES):
 if __name__ == '__main__':
     import mi_heightfield  # noqa: F401  (variant, LLVM check, plugins)
     workload_name, size, ray_count, runs = sys.argv[1:5]
-    measurement = measure_occupancy if sys.argv[5:] == ['occupancy'] else measure
+    measurement = {'occupancy': measure_occupancy, 'lit': measure_lit_side}.get(
+        (sys.argv[5:] or [None])[0], measure)
     print(json.dumps(measurement(workload_name, int(size), int(ray_count), int(runs))))
