@@ -390,7 +390,8 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
 
     ``any_hit=True`` asks only whether the ray is blocked (shadow rays): the loop then
     carries no hit distance, cell or ``(u, v)``, marks a blocked lane by an infinite
-    ``s``, and a sure crossing blocks it without any solve. The result's ``t`` is then 0
+    ``s``, and a sure crossing blocks it without any solve; a ray whose two ends show that
+    it crosses the surface (:func:`crossing_between_ends`) does not enter the loop. The result's ``t`` is then 0
     where blocked and inf elsewhere, its cell and ``(u, v)`` are zero.
 
     ``counters``, a :class:`mi_heightfield.counters.TraversalCounters`, is filled with what
@@ -616,11 +617,15 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
         return on & (state[-1] < k.bound)
 
     if any_hit:
-        # Rays whose ends alone show a crossing are blocked without entering the loop.
+        # Rays whose ends alone show a crossing are blocked without entering the loop. Their
+        # far point may lie beyond the box (above its top), so it is sought over the ray's
+        # own range, shrunk as for a sure crossing (an unbounded one stays unbounded).
         crossed = mi.Bool(False)
         if exact:
-            crossed = crossing_between_ends(leaf, mip, o, d, inv, s_lo_inside,
-                                            s_max - SCREEN_REACH * (1 + dr.abs(s_max)), active, k)
+            s_ray_end = dr.select(dr.isinf(s_max), s_max,
+                                  s_max - SCREEN_REACH * (1 + dr.abs(s_max)))
+            crossed = crossing_between_ends(leaf, mip, o, d, inv, s_lo_inside, s_ray_end,
+                                            active, k)
 
         def any_hit_body(on, s, level, offset, ix, iy, parent_top, it):
             if counters is not None:

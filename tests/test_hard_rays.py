@@ -282,6 +282,11 @@ def test_shadow_rays_out_of_the_ground(leaf, scale_factor):
         assert over_field.mean() > 0.2 and not blocked.all()
         assert early[over_field].all(), "rays out over the field traced"
         assert (early & ~over_field).sum() > 100, "no ray judged where it leaves the field"
+        # Unbounded rays (tmax = inf, not Mitsuba's largest float) are judged alike.
+        ray.maxt = mi.Float(np.full(count, np.inf, np.float32))
+        unbounded = shape.trace(ray, any_hit=True)
+        assert np.array_equal(unbounded.hit.numpy(), blocked)
+        assert np.array_equal(unbounded.iterations.numpy() == 0, iterations == 0)
 
 
 @pytest.mark.parametrize('leaf', ['bilinear', 'triangles'])
