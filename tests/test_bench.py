@@ -202,12 +202,13 @@ def test_sun_elevation_is_the_sunsky_direction_angle():
 
 
 def test_frame_rays_are_the_first_vertex_of_the_frame():
-    """A camera ray per sample of every pixel, and a bounce and a shadow ray from each
-    camera ray's hit, traced on both sides."""
+    """A camera ray per sample of every pixel, a bounce ray from each camera ray's hit and
+    a shadow ray from those whose emitter sample lies above the tangent plane (as `hf_path`
+    traces them), traced on both sides."""
     rows = frames.measure_frame_rays('fbm', 64, (32, 18), 4, repeats=1)
     assert [r['kind'] for r in rows] == ['camera', 'bounce', 'shadow (sunsky sample)']
     assert rows[0]['rays'] == 32 * 18 * 4
-    assert 0 < rows[1]['rays'] == rows[2]['rays'] <= rows[0]['rays']
+    assert 0 < rows[2]['rays'] < rows[1]['rays'] <= rows[0]['rays']
     assert all(r['mmm'] > 0 and r['embree'] > 0 and r['packet'] > 0 for r in rows)
 
 

@@ -78,8 +78,9 @@ in one process. CPU: {cpu}.
 FRAME_RAYS_NOTE = """
 The frame's first-vertex rays traced alone (full packets): its camera rays, the spp of a
 pixel side by side (Embree told they are coherent), and from their hits on the mesh a cosine
-bounce and a shadow ray towards a `sunsky` sample. Later vertices trace packets in which only
-the paths still alive are active (see `secondary.md`, sparse packets).
+bounce and a shadow ray towards a `sunsky` sample where it lies above the surface's tangent
+plane (the shadow rays `hf_path` traces). Later vertices trace packets in which only the
+paths still alive are active (see `secondary.md`, sparse packets).
 """
 
 LOW_SUN_NOTE = """
@@ -252,7 +253,8 @@ def first_vertex_rays(scene, spp, seed=SEED):
 
     Camera rays, ``spp`` per pixel in Mitsuba's order (a pixel's samples side by side), and
     from their hits on the mesh a cosine-distributed bounce ray and a shadow ray towards a
-    point sampled on the ``sunsky`` emitter (sun or sky).
+    point sampled on the ``sunsky`` emitter (sun or sky), where that point lies above the
+    surface's tangent plane: ``hf_path`` traces no other (the diffuse BSDF is zero there).
     """
     sensor = scene.sensors()[0]
     width, height = sensor.film().size()
@@ -267,9 +269,12 @@ def first_vertex_rays(scene, spp, seed=SEED):
     si = dr.gather(mi.SurfaceInteraction3f, si, index)
     sample = mi.Point2f(*rng.random((2, dr.width(si.t)), dtype=np.float32))
     ds, _ = scene.emitters()[0].sample_direction(si, sample)
+    lit = mi.UInt32(np.flatnonzero(dr.dot(si.sh_frame.n, ds.d).numpy() > 0).astype(np.uint32))
+    shadow = dr.gather(mi.SurfaceInteraction3f, si, lit).spawn_ray_to(
+        dr.gather(mi.Point3f, ds.p, lit))
     sets = {'camera': (camera, False, True),
             'bounce': (si.spawn_ray(cosine_directions(si, seed)), False, False),
-            'shadow (sunsky sample)': (si.spawn_ray_to(ds.p), True, False)}
+            'shadow (sunsky sample)': (shadow, True, False)}
     for ray, _, _ in sets.values():
         dr.make_opaque(ray)
     return sets
