@@ -29,8 +29,7 @@ import mitsuba as mi
 from . import FIGURES, MemoryGrowth, markdown_table, prose, target_stem, workload
 from .. import runtime
 from ..preview import write_png
-from .secondary import (SEED, cosine_directions, cpu_description, packet_iterations,
-                        paired_throughput)
+from .secondary import SEED, cosine_directions, cpu_description, ratio_cells, throughput_row
 from ..progress import render_in_passes
 from ..shape import HeightField, tensor
 from ..terrain import jacksboro_terrain, jacksboro_terrain_extent, jacksboro_tiles
@@ -288,17 +287,13 @@ def measure_frame_rays(name, n, resolution, spp, repeats=5):
     scene = mi.load_dict(scene_dict(mesh_shape(field), 'path', field, resolution, spp))
     rows = []
     for kind, (ray, any_hit, coherent) in first_vertex_rays(scene, spp).items():
-        iterations = shape.trace(ray, any_hit=any_hit).iterations.numpy()
-        mmm, embree = paired_throughput((shape, scene), ray, any_hit, repeats, coherent)
-        rows.append({'workload': name, 'N': n, 'kind': kind, 'rays': dr.width(ray.o),
-                     'mmm': mmm, 'embree': embree, 'packet': packet_iterations(iterations)})
+        rows.append(throughput_row(shape, scene, ray, any_hit, repeats, coherent,
+                                   workload=name, N=n, kind=kind, rays=dr.width(ray.o)))
     return rows
 
 
 def frame_rays_table(rows):
-    body = [[r['workload'], r['N'], r['kind'], f"{r['rays']:,}",
-             f"{r['mmm']:.2f} / {r['embree']:.2f}", f"{r['mmm'] / r['embree']:.2f}x",
-             f"{r['packet']:.1f}"] for r in rows]
+    body = [[r['workload'], r['N'], r['kind'], f"{r['rays']:,}", *ratio_cells(r)] for r in rows]
     return markdown_table(['field', 'N', 'rays', 'count', 'Mrays/s MMM / Embree', 'ratio',
                            'packet iterations'], body) + '\n' + prose(FRAME_RAYS_NOTE)
 

@@ -153,6 +153,20 @@ def paired_throughput(targets, ray, any_hit, repeats, coherent_rays=False, activ
     return [traced / float(np.median(spent)) / 1e6 for spent in times]
 
 
+def throughput_row(field, scene, ray, any_hit, repeats, coherent_rays=False, **labels):
+    """``labels`` with both sides' Mrays/s on ``ray`` (:func:`paired_throughput`) and the
+    field's packet iterations: one row of the tables that compare a ray set alone."""
+    iterations = field.trace(ray, any_hit=any_hit).iterations.numpy()
+    mmm, embree = paired_throughput((field, scene), ray, any_hit, repeats, coherent_rays)
+    return {**labels, 'mmm': mmm, 'embree': embree, 'packet': packet_iterations(iterations)}
+
+
+def ratio_cells(row):
+    """A row's table cells: both sides' Mrays/s, their ratio and the packet iterations."""
+    return [f"{row['mmm']:.2f} / {row['embree']:.2f}", f"{row['mmm'] / row['embree']:.2f}x",
+            f"{row['packet']:.1f}"]
+
+
 def hits(query, ray, any_hit):
     if any_hit:
         return query.ray_test(ray).numpy()
@@ -261,26 +275,22 @@ def measure_lit_side(name, n, rays, repeats):
         lit = np.flatnonzero(normals @ np.array(sun_direction(elevation)) > 0)
         ray = dr.gather(mi.Ray3f, sets[kind][0], mi.UInt32(lit.astype(np.uint32)))
         dr.make_opaque(ray)
-        iterations = field.trace(ray, any_hit=True).iterations.numpy()
-        mmm, embree = paired_throughput((field, scene), ray, True, repeats)
-        rows.append({'workload': name, 'N': n, 'kind': kind, 'lit': len(lit) / dr.width(si.t),
-                     'mmm': mmm, 'embree': embree, 'packet': packet_iterations(iterations)})
+        rows.append(throughput_row(field, scene, ray, True, repeats, workload=name, N=n,
+                                   kind=kind, lit=len(lit) / dr.width(si.t)))
     return rows
 
 
 def lit_side_table(rows):
-    body = [[r['workload'], r['N'], r['kind'], f"{r['lit']:.1%}",
-             f"{r['mmm']:.2f} / {r['embree']:.2f}", f"{r['mmm'] / r['embree']:.2f}x",
-             f"{r['packet']:.1f}"] for r in rows]
+    body = [[r['workload'], r['N'], r['kind'], f"{r['lit']:.1%}", *ratio_cells(r)]
+            for r in rows]
     header = ['workload', 'N', 'rays', 'facing the sun', 'Mrays/s MMM / Embree', 'ratio',
               'packet iterations']
     return markdown_table(header, body) + '\n' + prose(LIT_SIDE_NOTE)
 
 
 def occupancy_table(rows):
-    body = [[r['workload'], r['N'], r['bounce'], f"{r['active']:.1%}",
-             f"{r['mmm']:.2f} / {r['embree']:.2f}", f"{r['mmm'] / r['embree']:.2f}x",
-             f"{r['packet']:.1f}"] for r in rows]
+    body = [[r['workload'], r['N'], r['bounce'], f"{r['active']:.1%}", *ratio_cells(r)]
+            for r in rows]
     header = ['workload', 'N', 'bounce', 'lanes active', 'Mrays/s of active rays MMM / Embree',
               'ratio', 'packet iterations']
     return markdown_table(header, body) + '\n' + prose(OCCUPANCY_NOTE)
