@@ -313,8 +313,7 @@ def crossing_between_ends(leaf, mip, o, d, inv, s_lo, s_hi, active, k):
 
     def gap_at(s, fetch):
         point = mi.Point3f(dr.fma(d.x, s, o.x), dr.fma(d.y, s, o.y), dr.fma(d.z, s, o.z))
-        ix = dr.clip(mi.Int32(dr.floor(point.x)), 0, k.nx - 1)
-        iy = dr.clip(mi.Int32(dr.floor(point.y)), 0, k.ny - 1)
+        ix, iy = _start_cell(point, 0, 0, k)
         corners = cell_corners(mip.heights, k.cols, ix, iy, fetch)
         cell_point = mi.Vector3f(point.x - mi.Float(ix), point.y - mi.Float(iy), point.z)
         return leaf.gap(cell_point, d, corners, mi.Float(0)), screen_margin(corners, k)
@@ -391,8 +390,9 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
     ``any_hit=True`` asks only whether the ray is blocked (shadow rays): the loop then
     carries no hit distance, cell or ``(u, v)``, marks a blocked lane by an infinite
     ``s``, and a sure crossing blocks it without any solve; a ray whose two ends show that
-    it crosses the surface (:func:`crossing_between_ends`) does not enter the loop. The result's ``t`` is then 0
-    where blocked and inf elsewhere, its cell and ``(u, v)`` are zero.
+    it crosses the surface (:func:`crossing_between_ends`) does not enter the loop. The
+    result's ``t`` is then 0 where blocked and inf elsewhere, its cell and ``(u, v)`` are
+    zero.
 
     ``counters``, a :class:`mi_heightfield.counters.TraversalCounters`, is filled with what
     every iteration did (a profile; ``None`` keeps the counting out of the kernel).
