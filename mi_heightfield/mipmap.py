@@ -11,9 +11,10 @@ non-square and non-power-of-two grids need no padding or resampling.
 
 What is stored, and why:
 
-* ``heights``: the samples themselves, float32, row-major (``rows * cols`` values).
+* ``samples``: the heights themselves, float32, in tiles (:func:`tiled_index`).
+  ``heights`` is their row-major view, computed when read.
 * ``maxima``: the maxima of the *stored levels* (:func:`stored_levels`: ``2, 4, 6, ...``
-  and the top ``K``) one after the other, float32, level ``L`` row-major at
+  and the top ``K``) one after the other, float32, level ``L`` in tiles at
   ``offsets[L]``. The traversal visits exactly these (its nodes have 4 x 4 children,
   :data:`LEVELS_PER_STEP`), so the odd levels below the top are built but not kept.
 * ``minima``: the minima of the same levels, same layout, level ``L`` at
@@ -22,10 +23,22 @@ What is stored, and why:
   below the surface, and without minima each of those refines into every cell it
   crosses (at 4096^2 they were the p99 of 951 iterations, 54 with minima).
 
+Every grid (the samples and each stored level) is kept in tiles of ``TILE x TILE`` values
+(:data:`TILE_SHIFT`), the tiles row-major and the values row-major inside a tile, padded
+to whole tiles. A ray moves to neighbouring cells and nodes in every direction, and in
+row-major order each step along y (and the second row of a cell's four corners) is a
+row away, another cache line; in tiles the neighbours mostly share the lines of a tile.
+Measured in one process against the row-major layout, on the same rays and with the same
+hits (bounce, camera and shadow rays, AVX-512): 1.25-1.37x (fBm) and 1.1-1.3x (DEM) at
+4096^2, where the samples (64 MiB) do not fit in the caches, 1.01-1.06x at 1024^2, and
+0.98-1.02x at 512^2; tiles of 8 x 8 against 4 x 4, 16 x 16 and 32 x 32 values at 4096^2:
+1.02-1.12x, 0.97-1.04x and 1.04-1.06x.
+
 No level-0 bounds (one per cell) are stored: the traversal fetches a cell's four corner
 heights anyway to intersect the patch. Levels ``2, 4, ...`` add ``1/16 + 1/256 + ... =
 1/15`` of a value per cell for the maxima and as much for the minima, so the whole
-structure takes about ``4 + 8/15 = 4.53`` bytes per sample (``bytes_per_sample``),
+structure takes about ``4 + 8/15 = 4.53`` bytes per sample (``bytes_per_sample``; the
+padding to whole tiles adds a little to small grids),
 against 5.67 for the maxima of every level ``>= 1`` and the minima of every level ``>=
 2``, and 9.33 for every bound at every level. Both are built in the same passes, from
 the same gathers.
@@ -75,6 +88,49 @@ def _node_coordinates(width, height):
 
 MIN_LEVEL = 2  # lowest level whose minima are stored
 
+# Grids are stored in tiles of 2^TILE_SHIFT x 2^TILE_SHIFT values (8 x 8: 256 bytes, four
+# cache lines); see the module docstring.
+TILE_SHIFT = 3
+TILE = 1 << TILE_SHIFT
+
+
+def tiles_across(count):
+    """Tiles that hold ``count`` values along one axis (a Python or Dr.Jit integer)."""
+    return ((count - 1) >> TILE_SHIFT) + 1
+
+
+def tiled_size(width, height):
+    """Values a ``width x height`` grid takes in whole tiles."""
+    return tiles_across(width) * tiles_across(height) << (2 * TILE_SHIFT)
+
+
+def tile_row(y, tiles_x):
+    """The part of :func:`tiled_index` that depends on the row ``y`` alone."""
+    return (y >> TILE_SHIFT) * (tiles_x << (2 * TILE_SHIFT)) + ((y & (TILE - 1)) << TILE_SHIFT)
+
+
+def tile_column(x):
+    """The part of :func:`tiled_index` that depends on the column ``x`` alone."""
+    return ((x >> TILE_SHIFT) << (2 * TILE_SHIFT)) + (x & (TILE - 1))
+
+
+def tiled_index(x, y, tiles_x):
+    """Where value ``(x, y)`` (column, row) of a grid ``tiles_x`` tiles wide is stored:
+    the tiles row-major, the values row-major inside a tile. Works on Dr.Jit integers and
+    NumPy arrays alike."""
+    return tile_row(y, tiles_x) + tile_column(x)
+
+
+def _tiled(values, width, height):
+    """The row-major ``width x height`` grid ``values`` in tiles (padding reads 0)."""
+    index = dr.arange(mi.UInt32, tiled_size(width, height))
+    within = index & (TILE * TILE - 1)
+    tile = index >> (2 * TILE_SHIFT)
+    tile_y = tile // tiles_across(width)
+    x = (tile - tile_y * tiles_across(width)) * TILE + (within & (TILE - 1))
+    y = tile_y * TILE + (within >> TILE_SHIFT)
+    return dr.gather(mi.Float, values, y * width + x, (x < width) & (y < height))
+
 
 def _bounds_over(maxima, minima, source_width, xs, ys):
     """Max of ``maxima`` and min of ``minima`` at ``[y * source_width + x]`` over all
@@ -94,7 +150,8 @@ class MaxMipmap:
     """Maximum and minimum mipmap over a ``rows x cols`` height grid.
 
     ``heights`` is a flat ``mi.Float`` of ``rows * cols`` finite samples (row-major,
-    validated by the caller, see :mod:`mi_heightfield.heightmap`).
+    validated by the caller, see :mod:`mi_heightfield.heightmap`); it is not kept (the
+    mipmap holds the samples in tiles).
     """
 
     def __init__(self, heights, rows, cols):
@@ -102,17 +159,17 @@ class MaxMipmap:
             raise ValueError(f"a height field needs at least 2x2 samples, got {rows}x{cols}")
         self.rows, self.cols = int(rows), int(cols)
         self.nx, self.ny = self.cols - 1, self.rows - 1
+        self.sample_tiles = tiles_across(self.cols)  # tiles per row of samples
         self.top = top_level(self.nx, self.ny)
         self.shapes = [level_shape(self.nx, self.ny, level) for level in range(self.top + 1)]
         self.stored = stored_levels(self.top)
         # level_offsets[L]: where stored level L starts in `maxima`; level 0's start is
-        # virtual (the first stored level's minus the cell count), so that the
-        # traversal steps between levels by adding and subtracting level sizes.
-        self.level_offsets, total = {0: -(self.nx * self.ny)}, 0
+        # virtual (the first stored level's minus the cells' tiled size), so that the
+        # traversal steps between levels by adding and subtracting tiled level sizes.
+        self.level_offsets, total = {0: -tiled_size(*self.shapes[0])}, 0
         for level in self.stored:
             self.level_offsets[level] = total
-            width, height = self.shapes[level]
-            total += width * height
+            total += tiled_size(*self.shapes[level])
         # Where level L starts in `minima`: level_offsets[L] - minima_shift (L >= MIN_LEVEL).
         self.minima_levels = [level for level in self.stored if level >= MIN_LEVEL]
         self.minima_shift = self.level_offsets[self.minima_levels[0]] if self.minima_levels else 0
@@ -124,16 +181,26 @@ class MaxMipmap:
         if dr.width(heights) != self.rows * self.cols:
             raise ValueError(f"update() needs {self.rows}x{self.cols} = {self.rows * self.cols} "
                              f"samples, got {dr.width(heights)}")
-        self.heights = heights
-        dr.eval(self.heights)
-        self.maxima, self.minima = self._build_levels()
+        dr.eval(heights)
+        self.samples = _tiled(heights, self.cols, self.rows)
+        dr.schedule(self.samples)  # evaluated with the first level's kernel
+        self.maxima, self.minima = self._build_levels(heights)
         # (lowest, highest) sample: the z extent of the field's bounding box.
-        self.height_range = (float(dr.min(self.heights)[0]), float(dr.max(self.heights)[0]))
+        self.height_range = (float(dr.min(heights)[0]), float(dr.max(heights)[0]))
 
-    def _build_levels(self):
+    @property
+    def heights(self):
+        """The samples row-major (``rows * cols`` values), gathered from the tiles when
+        evaluated (an unevaluated view holds no memory)."""
+        index = dr.arange(mi.UInt32, self.rows * self.cols)
+        row = index // self.cols
+        return dr.gather(mi.Float, self.samples,
+                         tiled_index(index - row * self.cols, row, self.sample_tiles))
+
+    def _build_levels(self, heights):
         """``(maxima, minima)`` of the stored levels, each in one flat array (see the
-        module docstring), built level by level (each from the one below, the odd ones as
-        temporaries)."""
+        module docstring), built level by level from the row-major ``heights`` (each
+        level row-major from the one below, the odd ones as temporaries), then tiled."""
         if self.top == 0:
             return dr.zeros(mi.Float, 1), dr.zeros(mi.Float, 1)  # a single cell
         width, height = self.shapes[1]
@@ -141,7 +208,7 @@ class MaxMipmap:
         # Level-1 node (i, j) covers cells 2i..2i+1, i.e. samples 2i..2i+2 (clipped).
         xs = [dr.minimum(2 * i + k, self.nx) for k in range(3)]
         ys = [dr.minimum(2 * j + k, self.ny) for k in range(3)]
-        level = _bounds_over(self.heights, self.heights, self.cols, xs, ys)
+        level = _bounds_over(heights, heights, self.cols, xs, ys)
         dr.eval(level)
         levels = [level]
         for below in range(1, self.top):
@@ -153,8 +220,8 @@ class MaxMipmap:
             level = _bounds_over(*levels[-1], below_width, xs, ys)
             dr.eval(level)
             levels.append(level)
-        highs = [levels[level - 1][0] for level in self.stored]
-        lows = [levels[level - 1][1] for level in self.minima_levels]
+        highs = [_tiled(levels[level - 1][0], *self.shapes[level]) for level in self.stored]
+        lows = [_tiled(levels[level - 1][1], *self.shapes[level]) for level in self.minima_levels]
         maxima = dr.concat(highs) if len(highs) > 1 else highs[0]
         minima = dr.concat(lows) if len(lows) > 1 else lows[0] if lows else dr.zeros(mi.Float, 1)
         dr.eval(maxima, minima)
@@ -162,8 +229,8 @@ class MaxMipmap:
 
     @property
     def nbytes(self):
-        """Bytes held on the device: the heights and every stored level."""
-        return 4 * (self.rows * self.cols + dr.width(self.maxima) + dr.width(self.minima))
+        """Bytes held on the device: the samples and every stored level (in tiles)."""
+        return 4 * (dr.width(self.samples) + dr.width(self.maxima) + dr.width(self.minima))
 
     @property
     def bytes_per_sample(self):
@@ -182,10 +249,9 @@ class MaxMipmap:
             h = self.heights.numpy().reshape(self.rows, self.cols)
             reduce = np.minimum if minimum else np.maximum
             return reduce.reduce([h[:-1, :-1], h[:-1, 1:], h[1:, :-1], h[1:, 1:]])
-        if minimum:
-            if index < MIN_LEVEL:
-                raise ValueError(f"minima are stored from level {MIN_LEVEL} up, not {index}")
-            start = self.level_offsets[index] - self.minima_shift
-            return self.minima.numpy()[start:start + width * height].reshape(height, width)
-        start = self.level_offsets[index]
-        return self.maxima.numpy()[start:start + width * height].reshape(height, width)
+        if minimum and index < MIN_LEVEL:
+            raise ValueError(f"minima are stored from level {MIN_LEVEL} up, not {index}")
+        values, start = ((self.minima, self.level_offsets[index] - self.minima_shift) if minimum
+                         else (self.maxima, self.level_offsets[index]))
+        y, x = np.mgrid[:height, :width]
+        return values.numpy()[start + tiled_index(x, y, tiles_across(width))]

@@ -95,7 +95,10 @@ Media need nothing of their own: the base constructor takes the nested ``interio
 and ``exterior_medium`` as on Mitsuba's shapes). Changing them and calling ``params.update()``
 validates the new values and rebuilds the mipmap in place (a few milliseconds, the
 traversal kernel is not recompiled for the same grid size); a rejected update raises and
-leaves the previous field in place.
+leaves the previous field in place. The mipmap holds the heights in tiles
+(:mod:`mi_heightfield.mipmap`); ``data`` is their row-major view, computed when it is
+read, so the field keeps one copy of its heights (a ``data`` that has been read holds a
+row-major copy until the next update).
 """
 
 import numpy as np
@@ -105,7 +108,7 @@ import mitsuba as mi
 from . import heightmap, leaf as leaves
 from .geotiff import georeference
 from .mipmap import MaxMipmap
-from .surface import object_geometry, smooth_normal
+from .surface import object_geometry, sample_height, smooth_normal
 from .traversal import traverse
 
 PLUGIN_NAME = 'heightfield'
@@ -241,8 +244,8 @@ class HeightField(mi.Mesh):
         matrix, self.flip_normals = _placement(props)
         self.to_world = mi.ScalarTransform4f(matrix.astype(np.float32))
         super().__init__(props.id() or PLUGIN_NAME, 3, 1, props)
-        self.data = mi.TensorXf(heights)
-        self.mipmap = MaxMipmap(self.data.array, *heights.shape)
+        self.mipmap = MaxMipmap(mi.Float(heights.ravel()), *heights.shape)
+        self.data = self._data_view()
         self._commit(matrix)
 
     # -- parameters and updates ---------------------------------------------------------
@@ -280,7 +283,14 @@ class HeightField(mi.Mesh):
             self.mipmap.update(self.data.array)
         else:
             self.mipmap = MaxMipmap(self.data.array, *shape)
+        # In place: the SceneParameters of mi.traverse hold this very object.
+        mi.set_property(self.data, self._data_view())
         self._commit(matrix)
+
+    def _data_view(self):
+        """``data`` as the mipmap's heights, row-major, unevaluated (no memory held)."""
+        mip = self.mipmap
+        return mi.TensorXf(mip.heights, (mip.rows, mip.cols))
 
     def _commit(self, to_world):
         """Derive everything the kernels read from the current parameters."""
@@ -308,8 +318,7 @@ class HeightField(mi.Mesh):
     def _roll_back(self):
         """Restore the parameters of the last accepted update (the mipmap still holds them;
         ``mi.traverse`` may have changed the exposed objects in place)."""
-        mip = self.mipmap
-        self.data = mi.TensorXf(mip.heights, (mip.rows, mip.cols))
+        mi.set_property(self.data, self._data_view())
         self.scale = mi.Float(float(self._scale[0]))
         self.to_world = mi.ScalarTransform4f(self._to_world64.astype(np.float32))
 
@@ -416,7 +425,7 @@ class HeightField(mi.Mesh):
 
         def corner(dx, dy):
             gx, gy = mi.Float(ix + dx), mi.Float(iy + dy)
-            h = dr.gather(mi.Float, mip.heights, (iy + dy) * mip.cols + ix + dx)
+            h = sample_height(mip, iy + dy, ix + dx)
             return self._to_world @ mi.Point3f(2 * gx / mip.nx - 1, 2 * gy / mip.ny - 1,
                                                self._scale * h)
         p00, p10, p01, p11 = corner(0, 0), corner(1, 0), corner(0, 1), corner(1, 1)

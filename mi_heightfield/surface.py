@@ -11,14 +11,17 @@ import drjit as dr
 import mitsuba as mi
 
 from .leaf import bilinear_coefficients, bilinear_height
+from .mipmap import tile_column, tile_row, tiled_index
 
 
-def cell_corners(heights, cols, ix, iy, active=True):
-    """Corner heights ``(h00, h10, h01, h11)`` of cell ``(ix, iy)`` of a ``cols``-wide grid."""
-    cols = mi.UInt32(cols)
-    base = mi.UInt32(iy) * cols + mi.UInt32(ix)
-    return tuple(dr.gather(mi.Float, heights, base + offset, active)
-                 for offset in (mi.UInt32(0), mi.UInt32(1), cols, cols + 1))
+def cell_corners(samples, sample_tiles, ix, iy, active=True):
+    """Corner heights ``(h00, h10, h01, h11)`` of cell ``(ix, iy)`` from a mipmap's tiled
+    ``samples``, ``sample_tiles`` tiles per row (see :mod:`mi_heightfield.mipmap`)."""
+    ix, iy = mi.UInt32(ix), mi.UInt32(iy)
+    x0, x1 = tile_column(ix), tile_column(ix + 1)
+    y0, y1 = tile_row(iy, mi.UInt32(sample_tiles)), tile_row(iy + 1, mi.UInt32(sample_tiles))
+    return tuple(dr.gather(mi.Float, samples, y + x, active)
+                 for y, x in ((y0, x0), (y0, x1), (y1, x0), (y1, x1)))
 
 
 def height_and_slopes(leaf, corners, u, v):
@@ -37,8 +40,8 @@ def height_and_slopes(leaf, corners, u, v):
 def object_geometry(mip, leaf, scale, ix, iy, u, v, active=True):
     """Object-space ``(p, dp_dU, dp_dV, UV)`` of the hit (see the module docstring)."""
     u, v = dr.clip(u, 0, 1), dr.clip(v, 0, 1)
-    h, slope_u, slope_v = height_and_slopes(leaf, cell_corners(mip.heights, mip.cols, ix, iy, active),
-                                               u, v)
+    corners = cell_corners(mip.samples, mip.sample_tiles, ix, iy, active)
+    h, slope_u, slope_v = height_and_slopes(leaf, corners, u, v)
     uv = mi.Point2f((mi.Float(ix) + u) / mip.nx, (mi.Float(iy) + v) / mip.ny)
     p = mi.Point3f(2 * uv.x - 1, 2 * uv.y - 1, scale * h)
     dp_du = mi.Vector3f(2, 0, scale * slope_u * mip.nx)
@@ -46,8 +49,10 @@ def object_geometry(mip, leaf, scale, ix, iy, u, v, active=True):
     return p, dp_du, dp_dv, uv
 
 
-def _sample(mip, r, c, active):
-    return dr.gather(mi.Float, mip.heights, mi.UInt32(r) * mip.cols + mi.UInt32(c), active)
+def sample_height(mip, r, c, active=True):
+    """Raw height of sample ``(r, c)`` (row, column) of the mipmap's grid."""
+    return dr.gather(mi.Float, mip.samples, tiled_index(mi.UInt32(c), mi.UInt32(r),
+                                                        mip.sample_tiles), active)
 
 
 def vertex_normal(mip, scale, r, c, active=True):
@@ -58,8 +63,10 @@ def vertex_normal(mip, scale, r, c, active=True):
     """
     c0, c1 = dr.maximum(c - 1, 0), dr.minimum(c + 1, mip.nx)
     r0, r1 = dr.maximum(r - 1, 0), dr.minimum(r + 1, mip.ny)
-    slope_x = (_sample(mip, r, c1, active) - _sample(mip, r, c0, active)) / mi.Float(c1 - c0)
-    slope_y = (_sample(mip, r1, c, active) - _sample(mip, r0, c, active)) / mi.Float(r1 - r0)
+    def height(r, c):
+        return sample_height(mip, r, c, active)
+    slope_x = (height(r, c1) - height(r, c0)) / mi.Float(c1 - c0)
+    slope_y = (height(r1, c) - height(r0, c)) / mi.Float(r1 - r0)
     return dr.normalize(mi.Vector3f(-scale * slope_x * (mip.nx / 2),
                                     -scale * slope_y * (mip.ny / 2), 1))
 

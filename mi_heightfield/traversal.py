@@ -112,7 +112,7 @@ import mitsuba as mi
 
 from .leaf import CELL_SLACK
 from .minmax import fast_clip, fast_max, fast_min
-from .mipmap import LEVELS_PER_STEP, MIN_LEVEL
+from .mipmap import LEVELS_PER_STEP, MIN_LEVEL, TILE_SHIFT, tiled_index
 from .surface import cell_corners
 
 TINY = 1e-20
@@ -158,7 +158,7 @@ class GridConstants:
     """The mipmap's sizes and bounds as opaque values (one kernel for every field size)."""
     nx: mi.Int32
     ny: mi.Int32
-    cols: mi.Int32
+    sample_tiles: mi.Int32  # tiles per row of samples
     top: mi.Int32
     top_offset: mi.Int32  # where the top level starts in the maxima
     cell_offset: mi.Int32  # level 0's (virtual) start
@@ -176,7 +176,8 @@ class GridConstants:
         tolerance = SKIP_TOLERANCE * span
         return GridConstants(
             nx=dr.opaque(mi.Int32, mip.nx), ny=dr.opaque(mi.Int32, mip.ny),
-            cols=dr.opaque(mi.Int32, mip.cols), top=dr.opaque(mi.Int32, mip.top),
+            sample_tiles=dr.opaque(mi.Int32, mip.sample_tiles),
+            top=dr.opaque(mi.Int32, mip.top),
             top_offset=dr.opaque(mi.Int32, mip.level_offsets[mip.top]),
             cell_offset=dr.opaque(mi.Int32, mip.level_offsets[0]),
             minima_shift=dr.opaque(mi.Int32, mip.minima_shift),
@@ -314,7 +315,7 @@ def crossing_between_ends(leaf, mip, o, d, inv, s_lo, s_hi, active, k):
     def gap_at(s, fetch):
         point = mi.Point3f(dr.fma(d.x, s, o.x), dr.fma(d.y, s, o.y), dr.fma(d.z, s, o.z))
         ix, iy = _start_cell(point, 0, 0, k)
-        corners = cell_corners(mip.heights, k.cols, ix, iy, fetch)
+        corners = cell_corners(mip.samples, k.sample_tiles, ix, iy, fetch)
         cell_point = mi.Vector3f(point.x - mi.Float(ix), point.y - mi.Float(iy), point.z)
         return leaf.gap(cell_point, d, corners, mi.Float(0)), screen_margin(corners, k)
 
@@ -436,7 +437,13 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
     last_x, last_y = k.nx - 1, k.ny - 1
 
     def level_size(level):
-        return ((last_x >> level) + 1) * ((last_y >> level) + 1)
+        # The level's values in whole tiles (see mi_heightfield.mipmap).
+        return ((last_x >> (level + TILE_SHIFT)) + 1) * ((last_y >> (level + TILE_SHIFT)) + 1) \
+            << (2 * TILE_SHIFT)
+
+    def node_index(ix, iy, level):
+        # Where node (ix, iy) of a stored level lies relative to the level's start.
+        return tiled_index(ix, iy, (last_x >> (level + TILE_SHIFT)) + 1)
 
     exact = getattr(leaf, 'exact', False)
     if exact:
@@ -464,14 +471,14 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
             return found | crossed, dr.select(crossed, -dr.inf, t), u, v
 
         def run_leaf(s, s_exit, ix, iy):
-            corners = cell_corners(mip.heights, k.cols, ix, iy)
+            corners = cell_corners(mip.samples, k.sample_tiles, ix, iy)
             maybe = screen_cell(leaf, o, d, inv, ix, iy, corners, s_lo_screen, s_hi_screen, k)
             return dr.if_stmt(args=(ix, iy, *corners), cond=maybe,
                               true_fn=solve_unless_crossing,
                               false_fn=_no_hit, label='heightfield_leaf_solve')
     else:
         def run_leaf(s, s_exit, ix, iy):
-            h00, h10, h01, h11 = cell_corners(mip.heights, k.cols, ix, iy)
+            h00, h10, h01, h11 = cell_corners(mip.samples, k.sample_tiles, ix, iy)
             p = mi.Vector3f(dr.fma(d.x, s, o.x) - mi.Float(ix),
                             dr.fma(d.y, s, o.y) - mi.Float(iy), dr.fma(d.z, s, o.z))
             found, s_leaf, u, v = leaf(p, d, h00, h10, h01, h11, s_min - s, s_max - s,
@@ -495,7 +502,7 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
         # steps above the cells then gather one value, the node's bound.
         at_leaf = level == 0
         width_x, width_y = (last_x >> level) + 1, (last_y >> level) + 1
-        index = mi.UInt32(offset + iy * width_x + ix)
+        index = mi.UInt32(offset + node_index(ix, iy, level))
         top = dr.select(at_leaf, dr.inf, dr.gather(mi.Float, mip.maxima, index, on & ~at_leaf))
         z_low = dr.fma(d.z, dr.select(descending, s_exit, s), o.z)
         overlap = on & (z_low <= top + k.tolerance)
@@ -582,10 +589,10 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
         next_x = dr.select(refine, cx, dr.select(step, dr.select(up, nx_ >> up_shift, nx_), ix))
         next_y = dr.select(refine, cy, dr.select(step, dr.select(up, ny_ >> up_shift, ny_), iy))
         # Where the new level starts in `maxima`, updated instead of looked up: the stored
-        # levels follow each other (level 0's start is virtual, the first stored level's
-        # minus the cell count).
+        # levels follow each other, each in whole tiles (level 0's start is virtual, the
+        # first stored level's minus the cells' tiled size).
         next_offset = dr.select(refine, offset - level_size(child_level),
-                                dr.select(step & up, offset + width_x * width_y, offset))
+                                dr.select(step & up, offset + level_size(level), offset))
         next_level = dr.select(refine, child_level, dr.select(step & up, level + up_shift, level))
         # The parent's maximum is known after a refinement (this node's) and stays while
         # the lane steps among its children; after going up it is unknown.
@@ -606,8 +613,8 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
     first = dr.minimum(k.top, LEVELS_PER_STEP)
     has_parent = active & inside & (k.top > 0)
     start_parent = dr.gather(mi.Float, mip.maxima, mi.UInt32(
-        k.cell_offset + level_size(0) + (start_y >> first) * ((last_x >> first) + 1)
-        + (start_x >> first)), has_parent)
+        k.cell_offset + level_size(0) + node_index(start_x >> first, start_y >> first, first)),
+        has_parent)
     start = (dr.select(inside, 0, k.top + zero_i),
              dr.select(inside, k.cell_offset, k.top_offset) + zero_i,
              dr.select(inside, start_x, 0), dr.select(inside, start_y, 0),
@@ -670,7 +677,7 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
         # The lanes that ended at a sure crossing, solved together after the loop.
         deferred = t_hit == -dr.inf
         found, t, u, v = solve_leaf(cell_x, cell_y,
-                                    *cell_corners(mip.heights, k.cols, cell_x, cell_y, deferred))
+                                    *cell_corners(mip.samples, k.sample_tiles, cell_x, cell_y, deferred))
         t_hit = dr.select(deferred, dr.select(found, t, dr.inf), t_hit)
         hu, hv = dr.select(deferred, u, hu), dr.select(deferred, v, hv)
     hit = dr.isfinite(t_hit)

@@ -21,7 +21,9 @@ def test_workloads_share_the_relief(name):
 def test_scaling_measure_reports_every_column(tmp_path):
     row = scaling.measure('fbm', 32, rays=32, repeats=1, output=tmp_path)
     assert row['N'] == 32 and row['update_ms'] > 0 and row['mesh_build_s'] > 0
-    assert 4.0 < row['mmm_bytes'] < 6.0 < row['mesh_bytes']
+    # 33 x 33 samples padded to whole tiles of 8 x 8 (40 x 40) take more than the 4.5-4.7
+    # bytes per sample of large fields (test_mipmap)
+    assert 4.0 < row['mmm_bytes'] < 8.0 < row['mesh_bytes']
     assert row['mmm_rss'] > 0 and row['mesh_rss'] > 0
     assert row['mmm_steady'] <= row['mmm_rss'] and row['mesh_steady'] <= row['mesh_rss']
     assert row['mmm_process_peak'] * 2 ** 30 > row['mmm_rss'] * 33 ** 2

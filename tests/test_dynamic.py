@@ -63,6 +63,30 @@ def test_rejected_update_keeps_the_previous_field(key, value, message):
         params.update()
     np.testing.assert_array_equal(field.trace(ray).t.numpy(), before)
     np.testing.assert_array_equal(field.data.numpy(), heights)
+    # The rolled-back 'data' is still the object the parameters hold: updates go on.
+    second = fbm(24, 24, seed=15)
+    params['field.data'] = tensor(second)
+    params['field.scale'] = mi.Float(1.0)
+    params.update()
+    np.testing.assert_array_equal(field.mipmap.heights.numpy(), second.ravel())
+
+
+def test_the_field_keeps_one_copy_of_its_heights():
+    """The mipmap holds the heights in tiles; 'data' is a row-major view of them that
+    holds no memory until it is read, after the build and after every update."""
+    first, second = fbm(45, 38, seed=16), fbm(45, 38, seed=17)
+    scene = scene_with(heightfield(first))
+    (field,) = scene.shapes()
+    assert field.data.array.state == dr.VarState.Unevaluated
+    params = mi.traverse(scene)
+    np.testing.assert_array_equal(params['field.data'].numpy(), first)
+    params['field.data'] = tensor(second)
+    params.update()
+    assert field.data.array.state == dr.VarState.Unevaluated
+    assert params['field.data'] is field.data
+    np.testing.assert_array_equal(params['field.data'].numpy(), second)
+    np.testing.assert_array_equal(field.mipmap.level(0), np.maximum.reduce(
+        [second[:-1, :-1], second[:-1, 1:], second[1:, :-1], second[1:, 1:]]))
 
 
 @pytest.mark.parametrize('leaf', ['bilinear', 'triangles'])

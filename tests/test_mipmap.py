@@ -5,7 +5,8 @@ import pytest
 import drjit as dr
 
 import mitsuba as mi
-from mi_heightfield.mipmap import MaxMipmap, stored_levels, top_level
+from mi_heightfield.mipmap import (MaxMipmap, stored_levels, tiled_index, tiled_size,
+                                   tiles_across, top_level)
 from mi_heightfield.reference import mipmap_levels
 from mi_heightfield.terrain import fbm
 
@@ -35,8 +36,23 @@ def test_every_level_matches_reference(shape):
     for level in mip.minima_levels:
         np.testing.assert_array_equal(mip.level(level, minimum=True),
                                       minima[level].astype(np.float32))
-    assert dr.width(mip.minima) == max(1, sum(minima[level].size for level in mip.minima_levels))
+    assert dr.width(mip.minima) == max(1, sum(tiled_size(*mip.shapes[level])
+                                              for level in mip.minima_levels))
     assert mip.height_range == (float(heights.min()), float(heights.max()))
+
+
+@pytest.mark.parametrize('width, height', [(1, 1), (8, 8), (9, 17), (403, 344)])
+def test_tiles_hold_every_value_once(width, height):
+    y, x = np.mgrid[:height, :width]
+    index = tiled_index(x, y, tiles_across(width))
+    assert len(np.unique(index)) == width * height
+    assert 0 <= index.min() and index.max() < tiled_size(width, height)
+    # A cell's four corners: in one tile of 8 x 8 samples unless on a tile's last row or
+    # column (the layout's point: neighbours share cache lines).
+    same_tile = index[:-1, :-1] >> 6 == index[1:, 1:] >> 6
+    np.testing.assert_array_equal(same_tile, (x[:-1, :-1] % 8 < 7) & (y[:-1, :-1] % 8 < 7))
+    heights = fbm(height + 1, width + 1, seed=width)
+    np.testing.assert_array_equal(build(heights).heights.numpy(), heights.ravel())
 
 
 def test_update_equals_fresh_build():
@@ -55,11 +71,13 @@ def test_update_equals_fresh_build():
 @pytest.mark.parametrize('n', [257, 1025])
 def test_memory_per_sample(n):
     mip = build(fbm(n, seed=n))
-    stored = 4 * (n * n + 2 * sum(w * h for w, h in (mip.shapes[level] for level in mip.stored)))
+    stored = 4 * (tiled_size(n, n) + 2 * sum(tiled_size(*mip.shapes[level])
+                                             for level in mip.stored))
     assert mip.nbytes == stored
     # heights (4 B) and 1/16 + 1/256 + ... = 1/15 of a value per cell for the maxima of
-    # levels 2, 4, ... (and the top), as much for their minima
-    assert 4.5 < mip.bytes_per_sample <= 4.56
+    # levels 2, 4, ... (and the top), as much for their minima, all padded to whole tiles
+    # of 8 x 8 (257 samples take 264 across)
+    assert 4.5 < mip.bytes_per_sample <= 4.56 * tiled_size(n, n) / (n * n)
     assert mip.bytes_per_sample <= 6.0
 
 
