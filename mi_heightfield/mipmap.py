@@ -28,11 +28,13 @@ Every grid (the samples and each stored level) is kept in tiles of ``TILE x TILE
 to whole tiles. A ray moves to neighbouring cells and nodes in every direction, and in
 row-major order each step along y (and the second row of a cell's four corners) is a
 row away, another cache line; in tiles the neighbours mostly share the lines of a tile.
-Measured in one process against the row-major layout, on the same rays and with the same
-hits (bounce, camera and shadow rays, AVX-512): 1.25-1.37x (fBm) and 1.1-1.3x (DEM) at
-4096^2, where the samples (64 MiB) do not fit in the caches, 1.01-1.06x at 1024^2, and
-0.98-1.02x at 512^2; tiles of 8 x 8 against 4 x 4, 16 x 16 and 32 x 32 values at 4096^2:
-1.02-1.12x, 0.97-1.04x and 1.04-1.06x.
+Measured in one process against the row-major layout, on the same rays with the same hits
+and iterations (camera, bounce and shadow rays, AVX-512): 1.21-1.36x (fBm) and 1.19-1.31x
+(DEM) at 4096^2, where the samples (64 MiB) do not fit in the caches, 1.01-1.03x at
+1024^2 and 0.97-0.99x at 512^2, where everything does and the index arithmetic costs a
+few instructions per step. With the samples alone tiled, 8 x 8 tiles ran 1.02-1.12x as
+fast as 4 x 4 (one cache line) at 4096^2, 16 x 16 and 32 x 32 at 0.97-1.04x and
+0.95-1.02x of 8 x 8; the stored levels' tiles added 1.01-1.08x.
 
 No level-0 bounds (one per cell) are stored: the traversal fetches a cell's four corner
 heights anyway to intersect the patch. Levels ``2, 4, ...`` add ``1/16 + 1/256 + ... =
