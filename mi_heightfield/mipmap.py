@@ -7,7 +7,8 @@ Grid terms used throughout the package: a field of ``rows x cols`` height sample
 ``(i, j)`` of level ``L`` covers cells ``[i 2^L, (i+1) 2^L) x [j 2^L, (j+1) 2^L)``
 clipped to the grid, so level ``L`` has ``ceil(nx / 2^L) x ceil(ny / 2^L)`` nodes and the
 top level ``K = ceil(log2(max(nx, ny)))`` is a single root. Any ``rows x cols`` works:
-non-square and non-power-of-two grids need no padding or resampling.
+non-square and non-power-of-two grids need no resampling (their storage is padded to
+whole tiles, below).
 
 What is stored, and why:
 
