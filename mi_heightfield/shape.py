@@ -97,8 +97,8 @@ validates the new values and rebuilds the mipmap in place (a few milliseconds, t
 traversal kernel is not recompiled for the same grid size); a rejected update raises and
 leaves the previous field in place. The mipmap holds the heights in tiles
 (:mod:`mi_heightfield.mipmap`); ``data`` is their row-major view, computed when it is
-read, so the field keeps one copy of its heights (a ``data`` that has been read holds a
-row-major copy until the next update).
+read, so the field keeps one copy of its heights (a ``data`` that has been evaluated holds
+a row-major copy until the next update or render, see :meth:`HeightField.release_data_copy`).
 """
 
 import numpy as np
@@ -245,7 +245,8 @@ class HeightField(mi.Mesh):
         self.to_world = mi.ScalarTransform4f(matrix.astype(np.float32))
         super().__init__(props.id() or PLUGIN_NAME, 3, 1, props)
         self.mipmap = MaxMipmap(mi.Float(heights.ravel()), *heights.shape)
-        self.data = self._data_view()
+        self.data = mi.TensorXf()
+        self._view_data()
         self._commit(matrix)
 
     # -- parameters and updates ---------------------------------------------------------
@@ -283,14 +284,25 @@ class HeightField(mi.Mesh):
             self.mipmap.update(self.data.array)
         else:
             self.mipmap = MaxMipmap(self.data.array, *shape)
-        # In place: the SceneParameters of mi.traverse hold this very object.
-        mi.set_property(self.data, self._data_view())
+        self._view_data()
         self._commit(matrix)
 
-    def _data_view(self):
-        """``data`` as the mipmap's heights, row-major, unevaluated (no memory held)."""
+    def _view_data(self):
+        """Make ``data`` the mipmap's heights, row-major and unevaluated (no memory held).
+        In place: the ``SceneParameters`` of ``mi.traverse`` hold this very object."""
         mip = self.mipmap
-        return mi.TensorXf(mip.heights, (mip.rows, mip.cols))
+        mi.set_property(self.data, mi.TensorXf(mip.heights, (mip.rows, mip.cols)))
+        self._data_index = self.data.array.index
+
+    def release_data_copy(self):
+        """Drop the row-major copy of the heights that evaluating ``data`` made, unless
+        ``data`` has been given new heights since (they wait for ``params.update()``).
+        ``SceneParameters.update`` evaluates every parameter it holds, so without this a
+        field that was not updated would keep a second copy; the integrators call it
+        before they render."""
+        array = self.data.array
+        if array.index == self._data_index and array.state != dr.VarState.Unevaluated:
+            self._view_data()
 
     def _commit(self, to_world):
         """Derive everything the kernels read from the current parameters."""
@@ -318,7 +330,7 @@ class HeightField(mi.Mesh):
     def _roll_back(self):
         """Restore the parameters of the last accepted update (the mipmap still holds them;
         ``mi.traverse`` may have changed the exposed objects in place)."""
-        mi.set_property(self.data, self._data_view())
+        self._view_data()
         self.scale = mi.Float(float(self._scale[0]))
         self.to_world = mi.ScalarTransform4f(self._to_world64.astype(np.float32))
 

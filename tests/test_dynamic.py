@@ -89,6 +89,29 @@ def test_the_field_keeps_one_copy_of_its_heights():
         [second[:-1, :-1], second[:-1, 1:], second[1:, :-1], second[1:, 1:]]))
 
 
+def test_a_render_drops_the_copies_an_update_evaluated():
+    """SceneParameters.update evaluates every parameter it holds: the field that was not
+    updated then holds row-major heights, until the next render drops them; heights set
+    but not yet applied by an update are kept."""
+    heights = fbm(29, 31, seed=18)
+    scene = mi.load_dict({'type': 'scene', 'integrator': {'type': 'hf_path', 'max_depth': 2},
+                          'sensor': {'type': 'perspective',
+                                     'film': {'type': 'hdrfilm', 'width': 8, 'height': 8}},
+                          'still': heightfield(heights), 'moving': heightfield(heights)})
+    still, moving = sorted(scene.shapes(), key=lambda shape: shape.id() != 'still')
+    params = mi.traverse(scene)
+    params['moving.data'] = tensor(heights * 2)
+    params.update()
+    assert still.data.array.state == dr.VarState.Evaluated
+    params['moving.data'] = tensor(heights * 3)  # not applied yet
+    mi.render(scene, spp=1)
+    assert still.data.array.state == dr.VarState.Unevaluated
+    assert moving.data.array.state == dr.VarState.Evaluated
+    np.testing.assert_array_equal(params['still.data'].numpy(), heights)
+    params.update()
+    np.testing.assert_array_equal(moving.mipmap.heights.numpy(), 3 * heights.ravel())
+
+
 @pytest.mark.parametrize('leaf', ['bilinear', 'triangles'])
 def test_minimum_bounds_speed_up_rays_below_and_change_nothing(leaf):
     heights = fbm(129, 129, seed=6, amplitude=0.4)

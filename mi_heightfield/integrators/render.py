@@ -16,11 +16,15 @@ same samples (the image differs by float rounding of the sums, at most 5e-7).
 This is that render loop, with the same samples in the same order (pixel position,
 aperture, time; see :func:`render_pass`), the same channels (RGB, alpha where the film
 has one, the weight, then the integrator's AOVs) and the same passes, and the plain
-splat.
+splat. Before it renders, every height field drops the row-major copy of its heights that
+a ``SceneParameters.update`` may have evaluated
+(:meth:`mi_heightfield.shape.HeightField.release_data_copy`).
 """
 
 import drjit as dr
 import mitsuba as mi
+
+from ..scene import height_fields
 
 #: The largest wavefront of one pass (Mitsuba's limit: 32-bit sample indices).
 WAVEFRONT_LIMIT = 0xffffffff
@@ -113,6 +117,8 @@ def render(integrator, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=Tr
     keeps the samples)."""
     if isinstance(sensor, int):
         sensor = scene.sensors()[sensor]
+    for field in height_fields(scene):
+        field.release_data_copy()
     film = sensor.film()
     size = film.crop_size()
     if film.sample_border():
