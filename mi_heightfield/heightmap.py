@@ -39,11 +39,14 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ['HeightMapError', 'load_height_file', 'as_height_grid',
+from .mipmap import TILE, tiled_size
+
+__all__ = ['HeightMapError', 'load_height_file', 'as_height_grid', 'checked_grid_shape',
            'MIN_SAMPLES', 'MAX_SAMPLES']
 
 MIN_SAMPLES = 2          # per axis: one cell needs 2x2 samples
-MAX_SAMPLES = 2**31 - 1  # total rows*cols: samples are addressed with 32-bit indices
+MAX_SAMPLES = 2**31 - 1  # samples as stored (rows x cols padded to whole tiles, see
+                         # mi_heightfield.mipmap): addressed with 32-bit indices
 
 # float32 heights + their min/max mipmap (~6 B) plus the float32 copy made here.
 _BYTES_PER_SAMPLE = 6 + 4
@@ -193,7 +196,7 @@ def as_height_grid(values, *, nodata=None, nodata_fill='error', source='data'):
     if not isinstance(shape, tuple):
         values = _to_numpy(values, source)
         shape = values.shape
-    rows, cols = _check_shape(shape, source)
+    rows, cols = checked_grid_shape(shape, source)
     arr = _to_numpy(values, source)
     if arr.dtype.kind not in 'iuf':
         raise HeightMapError(
@@ -236,8 +239,10 @@ def _to_numpy(values, source):
             f"array ({exc}); pass a 2-D array, tensor or nested list") from exc
 
 
-def _check_shape(shape, source):
-    """Return ``(rows, cols)`` or raise for bad or oversized shapes."""
+def checked_grid_shape(shape, source):
+    """Return ``(rows, cols)`` or raise for bad or oversized shapes (beyond 32-bit indices
+    once padded to the mipmap's tiles, or beyond the machine's memory); ``source`` names
+    the input in the message."""
     shape = tuple(int(n) for n in shape)
     if not (len(shape) == 2 or (len(shape) == 3 and shape[2] == 1)):
         raise HeightMapError(
@@ -251,15 +256,17 @@ def _check_shape(shape, source):
             f"{MIN_SAMPLES}x{MIN_SAMPLES} samples (one cell) are needed")
 
     samples = rows * cols
-    gib = samples * _BYTES_PER_SAMPLE / 2**30
-    if samples > MAX_SAMPLES:
-        reason = f"more than MAX_SAMPLES = {MAX_SAMPLES} (32-bit indexing)"
+    stored = tiled_size(cols, rows)  # the samples padded to the mipmap's whole tiles
+    gib = stored * _BYTES_PER_SAMPLE / 2**30
+    if stored > MAX_SAMPLES:
+        reason = (f"more than MAX_SAMPLES = {MAX_SAMPLES} (32-bit indexing; {stored} "
+                  f"stored in whole tiles of {TILE} x {TILE})")
     else:
         try:
             memory = os.sysconf('SC_PAGE_SIZE') * os.sysconf('SC_PHYS_PAGES')
         except (AttributeError, ValueError, OSError):
             memory = None
-        if memory is None or samples * _BYTES_PER_SAMPLE <= memory:
+        if memory is None or stored * _BYTES_PER_SAMPLE <= memory:
             return rows, cols
         reason = f"more than the {memory / 2**30:.1f} GiB of physical memory"
     raise HeightMapError(

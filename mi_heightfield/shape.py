@@ -207,6 +207,7 @@ def _checked_data(data):
     if len(shape) != 2 or min(shape) < heightmap.MIN_SAMPLES:
         raise HeightFieldError(f"heightfield: 'data' must be a 2-D tensor of at least 2x2 "
                                f"heights, got shape {shape}")
+    heightmap.checked_grid_shape(shape, "heightfield 'data'")
     if not dr.all(dr.isfinite(data.array))[0]:
         raise HeightFieldError("heightfield: 'data' contains NaN or Inf heights; fill them "
                                "first (mi_heightfield.heightmap.as_height_grid(..., "

@@ -193,6 +193,15 @@ def test_absurd_size_never_allocates():
     assert MAX_SAMPLES == 2**31 - 1
 
 
+def test_a_thin_grid_is_measured_as_stored():
+    """2 x (2^30 - 1) samples are fewer than MAX_SAMPLES, but in whole tiles of 8 x 8 they
+    would take 8 x 2^30 values, past 32-bit indices."""
+    thin = np.broadcast_to(np.float32(0), (2, 2**30 - 1))
+    with pytest.raises(HeightMapError, match=r'2 x 1073741823 = 2147483646 samples .*'
+                       r'MAX_SAMPLES.*8589934592 stored in whole tiles of 8 x 8'):
+        as_height_grid(thin)
+
+
 def test_more_than_physical_memory(monkeypatch):
     monkeypatch.setattr(heightmap.os, 'sysconf', lambda name: 1024)  # 1 MiB "machine"
     lazy = np.broadcast_to(np.float32(0), (1000, 1000))
