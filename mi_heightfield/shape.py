@@ -204,10 +204,10 @@ def _checked_lod_angle(value):
 def _checked_data(data):
     """Validate a ``data`` tensor given through ``mi.traverse`` (kept on the device)."""
     shape = tuple(data.shape)
-    if len(shape) != 2 or min(shape) < heightmap.MIN_SAMPLES:
+    if len(shape) != 2:
         raise HeightFieldError(f"heightfield: 'data' must be a 2-D tensor of at least 2x2 "
                                f"heights, got shape {shape}")
-    heightmap.checked_grid_shape(shape, "heightfield 'data'")
+    heightmap.checked_grid_shape(shape, "heightfield 'data'")  # its size (2x2 up, memory)
     if not dr.all(dr.isfinite(data.array))[0]:
         raise HeightFieldError("heightfield: 'data' contains NaN or Inf heights; fill them "
                                "first (mi_heightfield.heightmap.as_height_grid(..., "

@@ -17,9 +17,9 @@ from .mipmap import tile_column, tile_row, tiled_index
 def cell_corners(samples, sample_tiles, ix, iy, active=True):
     """Corner heights ``(h00, h10, h01, h11)`` of cell ``(ix, iy)`` from a mipmap's tiled
     ``samples``, ``sample_tiles`` tiles per row (see :mod:`mi_heightfield.mipmap`)."""
-    ix, iy = mi.UInt32(ix), mi.UInt32(iy)
+    ix, iy, sample_tiles = mi.UInt32(ix), mi.UInt32(iy), mi.UInt32(sample_tiles)
     x0, x1 = tile_column(ix), tile_column(ix + 1)
-    y0, y1 = tile_row(iy, mi.UInt32(sample_tiles)), tile_row(iy + 1, mi.UInt32(sample_tiles))
+    y0, y1 = tile_row(iy, sample_tiles), tile_row(iy + 1, sample_tiles)
     return tuple(dr.gather(mi.Float, samples, y + x, active)
                  for y, x in ((y0, x0), (y0, x1), (y1, x0), (y1, x1)))
 

@@ -112,7 +112,7 @@ import mitsuba as mi
 
 from .leaf import CELL_SLACK
 from .minmax import fast_clip, fast_max, fast_min
-from .mipmap import LEVELS_PER_STEP, MIN_LEVEL, TILE_SHIFT, tiled_index
+from .mipmap import LEVELS_PER_STEP, MIN_LEVEL, tiled_index, tiled_size, tiles_across
 from .surface import cell_corners
 
 TINY = 1e-20
@@ -436,14 +436,16 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
     # The last node index along x and y at a level: ceil(n / 2^level) - 1 in one shift.
     last_x, last_y = k.nx - 1, k.ny - 1
 
+    def level_widths(level):
+        return (last_x >> level) + 1, (last_y >> level) + 1
+
     def level_size(level):
         # The level's values in whole tiles (see mi_heightfield.mipmap).
-        return ((last_x >> (level + TILE_SHIFT)) + 1) * ((last_y >> (level + TILE_SHIFT)) + 1) \
-            << (2 * TILE_SHIFT)
+        return tiled_size(*level_widths(level))
 
-    def node_index(ix, iy, level):
-        # Where node (ix, iy) of a stored level lies relative to the level's start.
-        return tiled_index(ix, iy, (last_x >> (level + TILE_SHIFT)) + 1)
+    def node_index(ix, iy, width):
+        # Where node (ix, iy) of a stored level ``width`` nodes wide lies from its start.
+        return tiled_index(ix, iy, tiles_across(width))
 
     exact = getattr(leaf, 'exact', False)
     if exact:
@@ -501,8 +503,8 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
         # A cell (level 0) always goes to the leaf, which gathers its corners itself: the
         # steps above the cells then gather one value, the node's bound.
         at_leaf = level == 0
-        width_x, width_y = (last_x >> level) + 1, (last_y >> level) + 1
-        index = mi.UInt32(offset + node_index(ix, iy, level))
+        width_x, width_y = level_widths(level)
+        index = mi.UInt32(offset + node_index(ix, iy, width_x))
         top = dr.select(at_leaf, dr.inf, dr.gather(mi.Float, mip.maxima, index, on & ~at_leaf))
         z_low = dr.fma(d.z, dr.select(descending, s_exit, s), o.z)
         overlap = on & (z_low <= top + k.tolerance)
@@ -592,7 +594,7 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
         # levels follow each other, each in whole tiles (level 0's start is virtual, the
         # first stored level's minus the cells' tiled size).
         next_offset = dr.select(refine, offset - level_size(child_level),
-                                dr.select(step & up, offset + level_size(level), offset))
+                                dr.select(step & up, offset + tiled_size(width_x, width_y), offset))
         next_level = dr.select(refine, child_level, dr.select(step & up, level + up_shift, level))
         # The parent's maximum is known after a refinement (this node's) and stays while
         # the lane steps among its children; after going up it is unknown.
@@ -613,7 +615,8 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
     first = dr.minimum(k.top, LEVELS_PER_STEP)
     has_parent = active & inside & (k.top > 0)
     start_parent = dr.gather(mi.Float, mip.maxima, mi.UInt32(
-        k.cell_offset + level_size(0) + node_index(start_x >> first, start_y >> first, first)),
+        k.cell_offset + level_size(0) + node_index(start_x >> first, start_y >> first,
+                                                    level_widths(first)[0])),
         has_parent)
     start = (dr.select(inside, 0, k.top + zero_i),
              dr.select(inside, k.cell_offset, k.top_offset) + zero_i,
@@ -676,8 +679,8 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
     if exact:
         # The lanes that ended at a sure crossing, solved together after the loop.
         deferred = t_hit == -dr.inf
-        found, t, u, v = solve_leaf(cell_x, cell_y,
-                                    *cell_corners(mip.samples, k.sample_tiles, cell_x, cell_y, deferred))
+        corners = cell_corners(mip.samples, k.sample_tiles, cell_x, cell_y, deferred)
+        found, t, u, v = solve_leaf(cell_x, cell_y, *corners)
         t_hit = dr.select(deferred, dr.select(found, t, dr.inf), t_hit)
         hu, hv = dr.select(deferred, u, hu), dr.select(deferred, v, hv)
     hit = dr.isfinite(t_hit)
