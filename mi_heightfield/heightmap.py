@@ -163,7 +163,7 @@ def _pick_channel(channels, channel, path):
     return channels[channel]
 
 
-def as_height_grid(values, *, nodata=None, nodata_fill='error', source='data'):
+def as_height_grid(values, *, nodata=None, nodata_fill='error', source='data', copy=True):
     """Validate ``values`` and return them as a height grid.
 
     ``values`` may be a NumPy array, anything convertible with
@@ -175,7 +175,10 @@ def as_height_grid(values, *, nodata=None, nodata_fill='error', source='data'):
     and the no-data policy). ``source`` names the input in error messages.
 
     Returns a new C-contiguous ``float32`` array of shape ``(rows, cols)``;
-    the caller's array is never modified.
+    the caller's array is never modified. With ``copy=False`` a grid that is already
+    C-contiguous ``float32`` and needs no filling is returned as is (a view of the
+    caller's memory): the shape builds its mipmap from it, which copies the heights into
+    tiles anyway, and a 16384^2 grid's copy would be another 1 GiB.
     """
     if nodata_fill not in _NODATA_FILLS:
         raise HeightMapError(
@@ -203,8 +206,9 @@ def as_height_grid(values, *, nodata=None, nodata_fill='error', source='data'):
             f"{source}: unsupported dtype {arr.dtype}; heights must be "
             "integer or floating point numbers")
     arr = arr.reshape(rows, cols)
+    as_is = not copy and arr.dtype == np.float32 and arr.flags.c_contiguous
     with np.errstate(over='ignore'):
-        heights = np.array(arr, dtype=np.float32, order='C', copy=True)
+        heights = arr if as_is else np.array(arr, dtype=np.float32, order='C', copy=True)
 
     if nodata is None:
         if nodata_fill != 'keep':
@@ -217,6 +221,8 @@ def as_height_grid(values, *, nodata=None, nodata_fill='error', source='data'):
             f"{source}: all {invalid.size} samples are invalid "
             f"({_invalid_kinds(nodata)}); there is no height data to use")
     if invalid.any():
+        if as_is:  # filled in a copy: the caller's array is never modified
+            heights = heights.copy()
         _fill_invalid(heights, invalid, nodata, nodata_fill, source)
     return heights
 

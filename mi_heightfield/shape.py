@@ -135,7 +135,9 @@ def _read_heights(props):
     if has_file:
         return heightmap.load_height_file(_filename(props), channel=props.get('channel', None),
                                           **options)
-    return heightmap.as_height_grid(props['data'], source="heightfield 'data'", **options)
+    # Not copied where it is a valid float32 grid: the mipmap copies it into its tiles.
+    return heightmap.as_height_grid(props['data'], source="heightfield 'data'", copy=False,
+                                    **options)
 
 
 def _filename(props):

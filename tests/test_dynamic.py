@@ -89,6 +89,19 @@ def test_the_field_keeps_one_copy_of_its_heights():
         [second[:-1, :-1], second[:-1, 1:], second[1:, :-1], second[1:, 1:]]))
 
 
+def test_the_field_does_not_alias_the_array_it_was_built_from():
+    """A valid float32 'data' is not copied before the build (the tiles are the copy):
+    writing into the caller's tensor afterwards changes nothing in the field."""
+    heights = fbm(33, 40, seed=18)
+    data = tensor(heights.copy())  # a tensor made from a NumPy array may share its memory
+    field = mi.load_dict({'type': 'heightfield', 'data': data})
+    dr.scatter(data.array, mi.Float(7.0), mi.UInt32(np.arange(0, heights.size, 5)))
+    dr.eval(data.array)
+    assert data.numpy().max() == 7.0
+    np.testing.assert_array_equal(field.mipmap.heights.numpy().reshape(heights.shape), heights)
+    assert field.mipmap.height_range == (float(heights.min()), float(heights.max()))
+
+
 def test_a_render_drops_the_copies_an_update_evaluated():
     """SceneParameters.update evaluates every parameter it holds: the field that was not
     updated then holds row-major heights, until the next render drops them; heights set

@@ -154,6 +154,21 @@ def test_inputs_lists_tensors_and_copies():
     assert not np.shares_memory(as_height_grid(same), same)
 
 
+def test_copy_false_keeps_a_valid_float32_grid_and_copies_the_rest():
+    valid = RNG.uniform(0, 1, (5, 7)).astype(np.float32)
+    assert np.shares_memory(as_height_grid(valid, copy=False), valid)
+    for other in (valid.astype(np.float64), np.asfortranarray(valid), valid[:, ::2]):
+        grid = as_height_grid(other, copy=False)
+        _check_grid(grid, other.astype(np.float32))
+        assert not np.shares_memory(grid, other)
+    holes = valid.copy()
+    holes[2, 3] = np.nan
+    before = holes.copy()
+    grid = as_height_grid(holes, nodata_fill='nearest', copy=False)
+    assert not np.shares_memory(grid, holes) and np.isfinite(grid).all()
+    np.testing.assert_array_equal(holes, before)  # NaN where it was: the fill is a copy's
+
+
 @pytest.mark.parametrize('values, shape', [
     (np.zeros(5), r'\(5,\)'),
     (np.zeros((3, 4, 3)), r'\(3, 4, 3\)'),
