@@ -5,6 +5,7 @@ import gc
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -35,11 +36,26 @@ def prose(template, **values):
     return '\n'.join(' '.join(paragraph.split()) for paragraph in paragraphs) + '\n'
 
 
+def times_in_turns(runs, repeats):
+    """Wall times of ``repeats + 1`` rounds that call each of ``runs`` once, in turn: per
+    run, ``(first, median of the others)`` in seconds. The first round compiles the kernels
+    (or loads them from Dr.Jit's cache); taking turns makes a change in the machine's speed
+    during the rounds affect every run alike, so their ratios hold."""
+    times = [[] for _ in runs]
+    for _ in range(repeats + 1):
+        for run, taken in zip(runs, times):
+            start = time.perf_counter()
+            run()
+            taken.append(time.perf_counter() - start)
+    return [(taken[0], float(np.median(taken[1:]))) for taken in times]
+
+
 def embree_method(repeats):
     """How the ray benchmarks time the height field against Embree, for their notes."""
     return (f"Embree traces the same triangles as a mesh, camera rays told they are coherent "
             f"(as Mitsuba's integrators trace them); median of {repeats} timed calls after a "
-            f"first one; each N in its own process, the field and the mesh in the same one")
+            f"first one, the field and the mesh taking turns call by call; each N in its own "
+            f"process, the field and the mesh in the same one")
 
 
 WORKLOADS = ('fbm', 'dem')

@@ -7,8 +7,9 @@ for an oblique and a grazing view (1024 x 1024 rays unless ``--rays`` says other
 and iterations per ray. Every timing is the median of ``repeats`` runs after a warm-up
 run, with ``dr.eval`` and ``dr.sync_thread`` around the timed region; kernel compilation
 is in the warm-up only. Each N runs in a fresh process (so that peak memory is its own),
-the mipmap first, then the mesh on the same rays: every ratio is measured in that one
-process. Above :data:`MESH_LIMIT` cells per side only the mipmap is measured.
+the mipmap first, then the mesh on the same rays; then the two are traced again in turns,
+round by round, for the ratios: every ratio is measured in that one process, by calls that
+alternate. Above :data:`MESH_LIMIT` cells per side only the mipmap is measured.
 Writes ``figures/scaling.md`` and ``figures/scaling.png``.
 """
 
@@ -21,7 +22,8 @@ import drjit as dr
 import mitsuba as mi
 
 from . import (FIGURES, WORKLOADS, MemoryGrowth, embree_method, markdown_table,
-               measure_every_size, prose, pyplot, size_axes, workload, write_results)
+               measure_every_size, prose, pyplot, size_axes, times_in_turns, workload,
+               write_results)
 from ..preview import camera_rays, perspective_sensor, render_preview, write_png
 from ..shape import tensor
 from ..tessellate import tessellate
@@ -47,20 +49,9 @@ QUICK_SIZES = (256, 512, 1024)
 PREVIEW_SIZES = (16384,)  # sizes also rendered to an image, the proof that they fit
 
 
-def timed_runs(run, repeats):
-    """``(first, median)``: wall time of a first ``run()`` (compiling its kernels, or
-    loading them from Dr.Jit's cache) and the median of ``repeats`` calls after it."""
-    times = []
-    for _ in range(repeats + 1):
-        start = time.perf_counter()
-        run()
-        times.append(time.perf_counter() - start)
-    return times[0], float(np.median(times[1:]))
-
-
 def median_time(run, repeats):
     """Median wall time of ``run()`` over ``repeats`` calls, after one warm-up call."""
-    return timed_runs(run, repeats)[1]
+    return times_in_turns([run], repeats)[0][1]
 
 
 def evaluated(*values):
@@ -68,21 +59,26 @@ def evaluated(*values):
     dr.sync_thread()
 
 
-def trace_views(target, rays, repeats):
-    """Mrays/s of ``target.ray_intersect_preliminary`` for every view, and the seconds its
-    first call took beyond the median (kernel compilation or cache load, per view)."""
-    speeds, first_calls = {}, {}
+def trace_views(targets, rays, repeats):
+    """Per target, Mrays/s of ``target.ray_intersect_preliminary`` for every view, and the
+    seconds its first call took beyond the median (kernel compilation or cache load, per
+    view): ``[(speeds, first_calls), ...]``. The targets take turns in every timed round,
+    so that a change in the machine's speed during the run affects them alike."""
+    results = [({}, {}) for _ in targets]
     for view, (origin, look_at) in VIEWS.items():
         ray = camera_rays(perspective_sensor(origin, look_at, rays, rays))
         evaluated(ray.o.x)
 
-        def trace():  # camera rays: coherent, as Mitsuba's integrators trace them
-            pi = target.ray_intersect_preliminary(ray, coherent=True)
-            evaluated(pi.t, pi.prim_uv, pi.prim_index)
-        first, median = timed_runs(trace, repeats)
-        speeds[view] = rays * rays / median / 1e6
-        first_calls[view] = first - median
-    return speeds, first_calls
+        def tracer(target):
+            def trace():  # camera rays: coherent, as Mitsuba's integrators trace them
+                pi = target.ray_intersect_preliminary(ray, coherent=True)
+                evaluated(pi.t, pi.prim_uv, pi.prim_index)
+            return trace
+        timings = times_in_turns([tracer(target) for target in targets], repeats)
+        for (speeds, first_calls), (first, median) in zip(results, timings):
+            speeds[view] = rays * rays / median / 1e6
+            first_calls[view] = first - median
+    return results
 
 
 def iteration_counts(field, rays):
@@ -112,7 +108,7 @@ def measure(name, n, rays, repeats, output):
     evaluated(field.mipmap.maxima)
     row['mmm_build_s'] = time.perf_counter() - start
     row['mmm_bytes'] = field.mipmap.bytes_per_sample
-    row['mmm'], row['mmm_compile'] = trace_views(field, rays, repeats)
+    (row['mmm'], row['mmm_compile']), = trace_views([field], rays, repeats)
     row['iterations'] = iteration_counts(field, rays)
     if n in PREVIEW_SIZES:
         preview = render_preview(field, perspective_sensor(*VIEWS['oblique'], 960, 540))
@@ -134,10 +130,14 @@ def measure(name, n, rays, repeats, output):
     row['mesh_build_s'] = time.perf_counter() - start
     # Mesh data: float32 positions and uv per vertex, three uint32 per triangle.
     row['mesh_bytes'] = (samples * (12 + 8) + 2 * n * n * 12) / samples
-    row['embree'], row['embree_compile'] = trace_views(scene, rays, repeats)
+    (row['embree'], row['embree_compile']), = trace_views([scene], rays, repeats)
     row['mesh_rss'] = memory.peak() / samples
     row['mesh_process_peak'] = memory.process_peak() / 2 ** 30
     row['mesh_steady'] = memory.held() / samples
+    # The ratios: the field (built again, its memory measured above) and the mesh traced
+    # in turns, round by round.
+    field = mi.load_dict({'type': 'heightfield', 'data': tensor(heights), 'leaf': 'triangles'})
+    (row['mmm'], _), (row['embree'], _) = trace_views([field, scene], rays, repeats)
     return row
 
 

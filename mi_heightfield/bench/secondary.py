@@ -25,15 +25,14 @@ kernels are compiled for AVX2 on an AVX-512 machine, ``MI_HEIGHTFIELD_TARGET=avx
 import json
 import os
 import sys
-import time
 
 import numpy as np
 import drjit as dr
 import mitsuba as mi
 
 from . import (FIGURES, WORKLOADS, embree_method, markdown_table, measure_every_size,
-               measure_in_subprocess, prose, pyplot, size_axes, target_stem, workload,
-               write_results)
+               measure_in_subprocess, prose, pyplot, size_axes, target_stem, times_in_turns,
+               workload, write_results)
 from .. import runtime
 from .scaling import VIEWS, evaluated
 from ..preview import camera_rays, perspective_sensor
@@ -143,14 +142,7 @@ def paired_throughput(targets, ray, any_hit, repeats, coherent_rays=False, activ
     traced = dr.width(ray.o) if active is None else int(dr.count(active)[0])
     active = True if active is None else active
     runs = [timed_query(target, ray, any_hit, coherent_rays, active) for target in targets]
-    times = [[] for _ in runs]
-    for round_ in range(repeats + 1):
-        for run, spent in zip(runs, times):
-            start = time.perf_counter()
-            run()
-            if round_:
-                spent.append(time.perf_counter() - start)
-    return [traced / float(np.median(spent)) / 1e6 for spent in times]
+    return [traced / median / 1e6 for _, median in times_in_turns(runs, repeats)]
 
 
 def throughput_row(field, scene, ray, any_hit, repeats, coherent_rays=False, **labels):
