@@ -19,8 +19,8 @@ What is stored, and why:
   ``offsets[L]``. The traversal visits exactly these (its nodes have 4 x 4 children,
   :data:`LEVELS_PER_STEP`). Level 2 is built from the samples directly (5 x 5 of them per
   node), the levels above it each from the one below, the odd ones as temporaries: level 1
-  is never built, which keeps a 16384^2 build's peak 0.5 GiB lower (2.3 GiB of growth
-  instead of 2.8, its update's 0.3 instead of 0.8) at the same speed.
+  is never built (at 16384^2 its maxima and minima would be 0.5 GiB of temporaries, and
+  an update's peak 0.8 GiB instead of 0.3), and the build is as fast.
 * ``minima``: the minima of the same levels, same layout, level ``L`` at
   ``offsets[L] - offsets[2]``. With them a ray that travels *under* the surface skips
   empty space too: a camera outside the field sees many rays pass beside its border
