@@ -48,7 +48,7 @@ MIN_SAMPLES = 2          # per axis: one cell needs 2x2 samples
 MAX_SAMPLES = 2**31 - 1  # samples as stored (rows x cols padded to whole tiles, see
                          # mi_heightfield.mipmap): addressed with 32-bit indices
 
-# float32 heights + their min/max mipmap (~6 B) plus the float32 copy made here.
+# float32 heights + their min/max mipmap (~6 B) plus the float32 copy validation may make.
 _BYTES_PER_SAMPLE = 6 + 4
 _NODATA_FILLS = ('error', 'min', 'nearest', 'keep')
 #: Sentinels refused wherever they occur (see the module docstring): the integer types' own

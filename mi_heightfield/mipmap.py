@@ -144,8 +144,9 @@ def _bounds_over(maxima, minima, index, xs, ys):
     high = low = None
     for y in ys:
         for x in xs:
-            top = dr.gather(mi.Float, maxima, index(x, y))
-            bottom = top if minima is maxima else dr.gather(mi.Float, minima, index(x, y))
+            position = index(x, y)
+            top = dr.gather(mi.Float, maxima, position)
+            bottom = top if minima is maxima else dr.gather(mi.Float, minima, position)
             high = top if high is None else dr.maximum(high, top)
             low = bottom if low is None else dr.minimum(low, bottom)
     return high, low
