@@ -6,8 +6,9 @@ import pytest
 import drjit as dr
 import mitsuba as mi
 
+from mi_heightfield import runtime
 from mi_heightfield.bench import (RELIEF, WORKLOADS, depths, frames, markdown_table, pareto,
-                                  profile, scaling, secondary, workload)
+                                  profile, scaling, secondary, target_stem, workload)
 from mi_heightfield.counters import OUTCOMES
 
 
@@ -136,6 +137,16 @@ def test_pareto_errors_rank_the_methods(tmp_path):
     assert rows['MMM triangles (exact)']['median'] == pytest.approx(triangles['median'], rel=0.05)
     assert rows['MMM search 2+1']['median'] > rows['MMM search 16+8']['median']
     assert rows['Embree mesh k=8']['median'] < rows['Embree mesh k=1']['median']
+
+
+@pytest.mark.parametrize('features, stem', [('+avx2,+avx512f,+fma', 'secondary'),
+                                            ('+avx2,-avx512f,+fma', 'secondary_avx2'),
+                                            ('+avx2,+fma', 'secondary_avx2')])
+def test_figures_are_named_by_the_kernels_instruction_set(monkeypatch, features, stem):
+    # AVX2 kernels, native (an AMD Zen) or compiled for AVX2 on an AVX-512 CPU, write their
+    # own figures beside the AVX-512 ones rather than over them.
+    monkeypatch.setattr(runtime, 'llvm_target', lambda: ('any', features, 8))
+    assert target_stem('secondary') == stem
 
 
 def test_markdown_table():

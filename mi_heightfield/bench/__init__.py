@@ -23,10 +23,12 @@ def markdown_table(header, rows):
 
 
 def target_stem(stem):
-    """A figure's file stem for the kernels' target: ``stem`` natively, ``stem_avx2`` when
-    they are compiled for AVX2 on an AVX-512 CPU (``MI_HEIGHTFIELD_TARGET=avx2``)."""
+    """A figure's file stem for the kernels' instruction set: ``stem`` for AVX-512,
+    ``stem_avx2`` for AVX2 kernels (8 lanes, 16 registers), on an AVX2 CPU or compiled for
+    AVX2 on an AVX-512 one (``MI_HEIGHTFIELD_TARGET=avx2``)."""
     from .. import runtime
-    return f'{stem}_avx2' if runtime.EMULATED_AVX2 else stem
+    _, features, _ = runtime.llvm_target()
+    return stem if '+avx512f' in features.split(',') else f'{stem}_avx2'
 
 
 def prose(template, **values):

@@ -11,7 +11,7 @@ Differences between depths, on the two sides that share the render loop (``hf_pa
 give what each stage of a path costs each kind of geometry: the camera rays and their hits
 (depth 1 less the sky alone), the first vertex (depth 2 less depth 1) and the later
 vertices, whose packets hold only the paths still alive (full depth less depth 2). Writes
-``depths.md`` (``depths_avx2.md`` for kernels compiled for AVX2 on an AVX-512 CPU).
+``depths.md`` (``depths_avx2.md`` for AVX2 kernels, see :func:`target_stem`).
 """
 
 from pathlib import Path

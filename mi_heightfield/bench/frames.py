@@ -15,7 +15,7 @@ paired passes also render the mesh with ``hf_path``, whose render loop is the pa
 Low-sun frames of the DEM (:data:`LOW_SUN`: a sun 24 and 17 degrees up, where shadow rays
 creep along the ground) are timed in paired passes only. Writes ``frames.md`` and
 ``frames_{fbm,dem}_N.png`` (the height field's images) into ``output`` (only
-``frames_avx2.md`` when the kernels are compiled for AVX2 on an AVX-512 CPU).
+``frames_avx2.md`` for AVX2 kernels, see :func:`target_stem`).
 """
 
 import time

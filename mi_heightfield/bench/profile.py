@@ -16,7 +16,7 @@ every ray did at its node, and what every SIMD packet ran:
   lane takes it, so this says where the time goes; the instructions of each part (the
   step, the cell, the solve, counted in the compiled kernels) are quoted in the README.
 
-Writes ``figures/profile.md`` (``profile_avx2.md`` for the AVX2 target on an AVX-512 CPU).
+Writes ``figures/profile.md`` (``profile_avx2.md`` for AVX2 kernels).
 """
 
 import json

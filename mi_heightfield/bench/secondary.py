@@ -18,8 +18,8 @@ the two agree on hit or miss (rays that graze a ridge may differ by rounding). A
 table traces the bounce rays with only a share of the lanes active, as the paths alive
 after a few bounces (:func:`measure_occupancy`); a third, the shadow rays from the points
 that face the sun alone, the ones ``hf_path`` traces (:func:`measure_lit_side`). Writes
-``figures/secondary.md`` and ``figures/secondary.png`` (``secondary_avx2.*`` when the
-kernels are compiled for AVX2 on an AVX-512 machine, ``MI_HEIGHTFIELD_TARGET=avx2``).
+``figures/secondary.md`` and ``figures/secondary.png`` (``secondary_avx2.*`` for AVX2
+kernels, see :func:`target_stem`).
 """
 
 import json
