@@ -166,7 +166,7 @@ def test_frames_quick_run_writes_table_and_matching_images(tmp_path):
     rows = frames.main(quick=True, output=tmp_path)
     assert [(r['workload'], r['N']) for r in rows] == [
         ('fbm', 256), ('dem', 256), ('fbm', 512), ('dem', 512)]
-    table = (tmp_path / 'frames.md').read_text()
+    table = (tmp_path / f"{target_stem('frames')}.md").read_text()
     # One row per frame, and the first-vertex rays of the smallest N's frames.
     assert table.count('\n| fbm |') == 2 + 3 and table.count('\n| dem |') == 2 + 3
     assert '\n| dem | 256 | shadow (sunsky sample) |' in table
@@ -192,7 +192,7 @@ def test_frames_quick_run_writes_table_and_matching_images(tmp_path):
 
 def test_depths_quick_run_splits_each_frame_into_its_stages(tmp_path):
     rows = depths.main(64, (48, 27), 2, output=tmp_path, workloads=('dem',))
-    table = (tmp_path / 'depths.md').read_text()
+    table = (tmp_path / f"{target_stem('depths')}.md").read_text()
     assert [r['workload'] for r in rows] == ['dem']
     for r in rows:
         assert sorted(r['passes']) == sorted(depths.DEPTHS)
