@@ -217,7 +217,9 @@ def test_surface_area_matches_the_mesh():
 @pytest.mark.parametrize('packed', [False, True])
 def test_animated_field_reuses_the_render_kernel(packed, monkeypatch):
     """Re-rendering after each height update compiles nothing new (an animation loop),
-    also when hf_path packs its paths (1 to 3 of them survive here, from frame to frame)."""
+    also when hf_path packs its paths (10 to 17 of them survive here, from frame to frame:
+    never one, whose wavefront is widened by a small kernel of its own, see
+    ``compaction.alive_lanes``)."""
     from mi_heightfield.integrators.hf_path import HeightFieldPathIntegrator
     from mi_heightfield.loading import load_dict
     if packed:
@@ -225,7 +227,7 @@ def test_animated_field_reuses_the_render_kernel(packed, monkeypatch):
     waves = [fbm(48, 48, seed=20 + frame, amplitude=0.1) for frame in range(3)]
     scene = load_dict({
         'type': 'scene', 'integrator': {'type': 'hf_path', 'max_depth': 3},
-        'sensor': {'type': 'perspective', 'film': {'type': 'hdrfilm', 'width': 24, 'height': 16},
+        'sensor': {'type': 'perspective', 'film': {'type': 'hdrfilm', 'width': 48, 'height': 32},
                    'to_world': mi.ScalarTransform4f().look_at(origin=[1.5, -1.5, 1.2],
                                                                target=[0, 0, 0], up=[0, 0, 1])},
         'sun': {'type': 'directional', 'direction': [-0.4, 0.5, -0.7]},
