@@ -13,9 +13,10 @@ growth of the peak resident memory, and the relative RMSE between the two images
 paired passes also render the mesh with ``hf_path``, whose render loop is the package's
 (:mod:`mi_heightfield.integrators.render`): the height field's gain over the mesh alone.
 Low-sun frames of the DEM (:data:`LOW_SUN`: a sun 24 and 17 degrees up, where shadow rays
-creep along the ground) are timed in paired passes only. Writes ``frames.md`` and
-``frames_{fbm,dem}_N.png`` (the height field's images) into ``output`` (only
-``frames_avx2.md`` for AVX2 kernels, see :func:`target_stem`).
+creep along the ground) are timed in paired passes only. Writes ``frames.md``
+(``frames_avx2.md`` for AVX2 kernels, see :func:`target_stem`) and
+``frames_{fbm,dem}_N.png`` (the height field's images; not for the AVX2 target emulated on
+an AVX-512 CPU, whose images are the same) into ``output``.
 """
 
 import time
