@@ -92,6 +92,12 @@ def iteration_counts(field, rays):
     return counts
 
 
+def benchmark_field(heights):
+    """The ``heightfield`` of ``heights`` that the mesh is compared with (``triangles``
+    leaf: the mesh's own surface)."""
+    return mi.load_dict({'type': 'heightfield', 'data': tensor(heights), 'leaf': 'triangles'})
+
+
 def measure(name, n, rays, repeats, output):
     """Every number of one (workload, N) row, the mipmap's and then the mesh's.
 
@@ -104,7 +110,7 @@ def measure(name, n, rays, repeats, output):
     row = {'workload': name, 'N': n}
     memory = MemoryGrowth()
     start = time.perf_counter()
-    field = mi.load_dict({'type': 'heightfield', 'data': tensor(heights), 'leaf': 'triangles'})
+    field = benchmark_field(heights)
     evaluated(field.mipmap.maxima)
     row['mmm_build_s'] = time.perf_counter() - start
     row['mmm_bytes'] = field.mipmap.bytes_per_sample
@@ -136,7 +142,7 @@ def measure(name, n, rays, repeats, output):
     row['mesh_steady'] = memory.held() / samples
     # The ratios: the field (built again, its memory measured above) and the mesh traced
     # in turns, round by round.
-    field = mi.load_dict({'type': 'heightfield', 'data': tensor(heights), 'leaf': 'triangles'})
+    field = benchmark_field(heights)
     (row['mmm'], _), (row['embree'], _) = trace_views([field, scene], rays, repeats)
     return row
 
