@@ -149,6 +149,14 @@ def test_figures_are_named_by_the_kernels_instruction_set(monkeypatch, features,
     assert target_stem('secondary') == stem
 
 
+def test_scaling_run_names_its_figures_by_the_instruction_set(monkeypatch, tmp_path):
+    # The parent process names the files (each N is measured in a child of its own).
+    monkeypatch.setattr(runtime, 'llvm_target', lambda: ('any', '+avx2,+fma', 8))
+    scaling.main(sizes=(32,), rays=32, repeats=1, output=tmp_path)
+    assert sorted(path.name for path in tmp_path.glob('scaling*')) == [
+        'scaling_avx2.json', 'scaling_avx2.md', 'scaling_avx2.png']
+
+
 def test_markdown_table():
     assert markdown_table(['a', 'b'], [[1, 2]]) == '| a | b |\n|---|---|\n| 1 | 2 |\n'
 

@@ -19,7 +19,8 @@ One process (``render_in_passes``, all cores) is the reference. The animation: `
 frames of the water surface moving as deep-water waves (:class:`WaterWaves`), one frame
 per task, measured from the start (load and compilation, and the cluster's start-up,
 included; kernel cache filled) in one process and on the local 2-worker cluster. Writes
-``distributed.md`` and ``distributed.json``.
+``distributed.md`` and ``distributed.json`` (``distributed_avx2.*`` for AVX2 kernels, see
+:func:`mi_heightfield.bench.target_stem`).
 """
 
 import functools
@@ -32,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import FIGURES, SCENES, markdown_table, write_results
+from . import FIGURES, SCENES, markdown_table, target_stem, write_results
 from .. import worker
 from ..distributed import connect, render
 from ..frames import render_frames
@@ -218,5 +219,5 @@ def main(quick=False, output=FIGURES):
     results['one_process'] = measure_one_process(resolution, passes)
     results['clusters'] = measure_clusters(resolution, passes, steady)
     text = table(results)
-    write_results(output, 'distributed', text, results)
+    write_results(output, target_stem('distributed'), text, results)
     print(text)

@@ -7,7 +7,8 @@ sea floor) is rendered twice in one process: as the file says, its fields traced
 tessellated into a mesh (k = 1, two triangles per cell, carrying the field's BSDF and
 media objects) rendered by Mitsuba's ``volpath`` on Embree. Per side: load and build
 (mipmaps, against tessellation and BVH), the first pass (with kernel compilation) and
-the whole render. Writes ``water_volume.png`` (the fields' image) and ``media.md``.
+the whole render. Writes ``water_volume.png`` (the fields' image) and ``media.md``
+(``media_avx2.md`` for AVX2 kernels, see :func:`mi_heightfield.bench.target_stem`).
 """
 
 import time
@@ -15,7 +16,7 @@ import time
 import numpy as np
 import drjit as dr
 
-from . import FIGURES, SCENES, markdown_table
+from . import FIGURES, SCENES, markdown_table, target_stem
 from ..loading import load_file
 from ..preview import write_png
 from ..progress import render_in_passes
@@ -51,5 +52,5 @@ def main(spp=32, output=FIGURES, path=SCENE):
     mesh_row, _ = _timed_render('meshes (k = 1), volpath', meshes, spp)
     table = markdown_table(['side', 'pixels', 'spp', 'load + build (s)',
                             'first pass incl. compile (s)', 'render (s)'], [row, mesh_row])
-    (output / 'media.md').write_text(table)
+    (output / f"{target_stem('media')}.md").write_text(table)
     print(table)

@@ -21,7 +21,8 @@ the floor every method shares. Timings: warm-up, then the median of ``repeats`` 
 Level of detail only prunes nodes narrower than a pixel, which a 512^2 field seen by
 1024^2 rays hardly has; :func:`lod_study` measures it again on a 4096^2 field, against
 the exact leaf on every ray. Writes ``figures/pareto.md``, ``figures/pareto.png`` and
-``figures/lod.md``.
+``figures/lod.md`` (``pareto_avx2.*`` and ``lod_avx2.md`` for AVX2 kernels, see
+:func:`mi_heightfield.bench.target_stem`).
 """
 
 import json
@@ -32,7 +33,7 @@ import numpy as np
 import drjit as dr
 import mitsuba as mi
 
-from . import FIGURES, WORKLOADS, markdown_table, workload
+from . import FIGURES, WORKLOADS, markdown_table, target_stem, workload
 from .scaling import VIEWS, evaluated, median_time
 from ..preview import camera_rays, perspective_sensor, shade
 from ..reference import grid_from_world, intersect, rays_to_grid
@@ -277,9 +278,10 @@ def main(quick=False, repeats=5, output=FIGURES):
     lod_note = (f"\nLevel of detail on fBm {lod_size}x{lod_size}, where a cell is smaller than "
                 f"a pixel: errors on every ray against the exact bilinear leaf (itself within "
                 f"1e-7 of the float64 reference above); otherwise as above.\n")
-    (output / 'pareto.md').write_text(table(rows) + note)
-    (output / 'lod.md').write_text(table(lod_rows) + lod_note)
-    (output / 'pareto.json').write_text(json.dumps(rows + lod_rows, indent=1))
-    plot(rows, output / 'pareto.png')
+    stem = target_stem('pareto')
+    (output / f'{stem}.md').write_text(table(rows) + note)
+    (output / f"{target_stem('lod')}.md").write_text(table(lod_rows) + lod_note)
+    (output / f'{stem}.json').write_text(json.dumps(rows + lod_rows, indent=1))
+    plot(rows, output / f'{stem}.png')
     print(table(rows) + note + table(lod_rows) + lod_note)
     return rows + lod_rows

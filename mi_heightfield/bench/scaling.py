@@ -10,7 +10,8 @@ is in the warm-up only. Each N runs in a fresh process (so that peak memory is i
 the mipmap first, then the mesh on the same rays; then the two are traced again in turns,
 round by round, for the ratios: every ratio is measured in that one process, by calls that
 alternate. Above :data:`MESH_LIMIT` cells per side only the mipmap is measured.
-Writes ``figures/scaling.md`` and ``figures/scaling.png``.
+Writes ``figures/scaling.md`` and ``figures/scaling.png`` (``scaling_avx2.*`` for AVX2
+kernels, see :func:`mi_heightfield.bench.target_stem`).
 """
 
 import json
@@ -22,8 +23,8 @@ import drjit as dr
 import mitsuba as mi
 
 from . import (FIGURES, WORKLOADS, MemoryGrowth, embree_method, markdown_table,
-               measure_every_size, prose, pyplot, size_axes, times_in_turns, workload,
-               write_results)
+               measure_every_size, prose, pyplot, size_axes, target_stem, times_in_turns,
+               workload, write_results)
 from ..preview import camera_rays, perspective_sensor, render_preview, write_png
 from ..shape import tensor
 from ..tessellate import tessellate
@@ -209,8 +210,9 @@ def main(sizes=SIZES, rays=1024, repeats=5, output=FIGURES):
     output.mkdir(exist_ok=True)
     rows = measure_every_size(__name__, sizes, rays, repeats, output)
     text = table(rows, rays, repeats)
-    write_results(output, 'scaling', text, rows)
-    plot(rows, output / 'scaling.png')
+    stem = target_stem('scaling')
+    write_results(output, stem, text, rows)
+    plot(rows, output / f'{stem}.png')
     print(text)
     return rows
 

@@ -2,7 +2,8 @@
 
 Each scene is rendered from a fresh Python state as a user would: load (including every
 mipmap build), the first pass (including tracing and compiling the kernel) and the rest
-of the samples, all measured in this process. The table goes to ``figures/scenes.md``.
+of the samples, all measured in this process. The table goes to ``figures/scenes.md``
+(``scenes_avx2.md`` for AVX2 kernels, see :func:`mi_heightfield.bench.target_stem`).
 """
 
 import time
@@ -10,7 +11,7 @@ import time
 import numpy as np
 import drjit as dr
 
-from . import FIGURES, SCENES, markdown_table
+from . import FIGURES, SCENES, markdown_table, target_stem
 from ..loading import load_file
 from ..preview import write_png
 from ..progress import render_in_passes
@@ -37,5 +38,5 @@ def main(spp=64, names=None, output=FIGURES):
             if names is None or path.stem in names]
     table = markdown_table(['scene', 'pixels', 'spp', 'height samples', 'load + build (s)',
                             'first pass incl. compile (s)', 'render (s)', 'total (s)'], rows)
-    (output / 'scenes.md').write_text(table)
+    (output / f"{target_stem('scenes')}.md").write_text(table)
     print(table)
