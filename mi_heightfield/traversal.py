@@ -42,7 +42,17 @@ from outside starts at the root, where it enters the box. Starting from the root
 surface ray spent its first ``K`` iterations (10 at 1024^2) descending to the cell it
 started in; measured on bounce and shadow rays from the DEM at 1024^2, the start in the
 cell takes 10 iterations off every such ray and 1.0-1.2x its time (the descent's
-iterations are the cheap ones: few gathers, all of them to the same top nodes).
+iterations are the cheap ones: few gathers, all of them to the same top nodes). A ray
+from a point in the air above its cell's parent (a camera inside the box, lower than the
+highest peaks) starts at the root after all: from its cell it would walk cell by cell
+until the parent changes (a sinking ray never clears its parent, a rising one climbs
+only one level so, after which the grandparent's maximum is unknown), while from the
+root it refines straight into the coarsest node it is not above. Camera rays of a low
+view over the 1024^2 fields (the camera 0.2-0.26 high in a box 0.3 high) then take
+15.0-18.6 instead of 22.5-23.9 iterations on the DEM, 1.43-1.48x as fast, and 1.02-1.30x
+on fBm, with the same hits; surface rays keep their iterations to 0.1. Finding that node
+before the loop instead (a climb over the origin's ancestors, one gather each) saves
+another 1-3 iterations per ray, but no time (0.95-1.03x).
 
 The exact leaves are screened in float32 first (:func:`screen_cell`): the double-precision
 solve runs only in lanes whose ray may cross the cell's surface, and is skipped by a
@@ -618,6 +628,13 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
         k.cell_offset + level_size(0) + node_index(start_x >> first, start_y >> first,
                                                     level_widths(first)[0])),
         has_parent)
+    # A ray that starts in the air above that parent (from a camera, or an object, inside
+    # the field's box) would walk from cell to cell until the parent changes (a sinking
+    # ray never clears its parent, and a rising one climbs only one level that way); from
+    # the root it refines straight into the coarsest node it is not above.
+    in_air = has_parent & (o.z > start_parent + k.tolerance)
+    inside &= ~in_air
+    has_parent &= ~in_air
     start = (dr.select(inside, 0, k.top + zero_i),
              dr.select(inside, k.cell_offset, k.top_offset) + zero_i,
              dr.select(inside, start_x, 0), dr.select(inside, start_y, 0),

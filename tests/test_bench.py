@@ -237,7 +237,7 @@ def test_frame_rays_are_the_first_vertex_of_the_frame():
 
 def test_lod_study_measures_against_the_exact_leaf():
     rows = {(r['label'], r['view']): r for r in pareto.lod_study(64, 64, repeats=1)}
-    for view in scaling.VIEWS:
+    for view in pareto.VIEWS:
         exact = rows[('MMM bilinear (exact)', view)]
         assert exact['disagree'] == 0 and exact['median'] == 0 and exact['rmse'] > 0
         coarse = rows[('MMM bilinear, LOD 4 px', view)]

@@ -151,15 +151,39 @@ def surface_starts(rng, heights, count):
         yield f'from under {where}', np.stack([px, py, z - 1e-3], -1), anywhere, 500
 
 
+def parent_maxima(heights, c, r):
+    """The maximum over its samples of the 4 x 4 node (level 2) holding cell ``(c, r)``."""
+    return np.array([heights[4 * (j // 4):4 * (j // 4) + 5, 4 * (i // 4):4 * (i // 4) + 5].max()
+                     for i, j in zip(c, r)], np.float64)
+
+
+def air_starts(rng, heights, count):
+    """Rays from a point inside the box, in the air over a cell, at, just above, just
+    below and well above the maximum of the cell's 4 x 4 node: above it a lane starts at
+    the root, at or below it in its cell (a camera inside the box). Most descend, a fifth
+    rise; some directions lie in a grid plane."""
+    c, r = rng.integers(0, COLS - 1, count), rng.integers(0, ROWS - 1, count)
+    node_max = parent_maxima(heights, c, r)
+    x = -1 + 2 * (c + rng.uniform(0, 1, count)) / (COLS - 1)
+    y = -1 + 2 * (r + rng.uniform(0, 1, count)) / (ROWS - 1)
+    direction = np.stack([rng.normal(size=count), rng.normal(size=count),
+                          rng.uniform(0.02, 1.0, count) * np.where(
+                              rng.uniform(size=count) < 0.2, 1, -1)], -1)
+    direction[rng.uniform(size=count) < 0.25, rng.integers(0, 2)] = 0
+    direction = unit(direction)
+    high = node_max + 0.5 * (heights.max() - node_max)
+    for label, z in (('at', node_max), ('just above', node_max + 1e-6),
+                     ('just below', node_max - 1e-6), ('well above', high)):
+        yield f'from the air {label} the node maximum', np.stack([x, y, z], -1), direction, 500
+
+
 def climbing_starts(rng, heights, count):
     """Rays that rise from the surface of a cell and cross into the next cell of the same
     4 x 4 node exactly at, just above or just below that node's maximum: where the
     traversal climbs to the node instead of visiting its other cells (a ray only just
     below must not climb, one only just above must not be lost)."""
     c, r = rng.integers(0, COLS - 1, count), rng.integers(0, ROWS - 1, count)
-    # The 4 x 4 node (level 2) holding the cell, and its maximum over its samples.
-    node_max = np.array([heights[4 * (j // 4):4 * (j // 4) + 5, 4 * (i // 4):4 * (i // 4) + 5].max()
-                         for i, j in zip(c, r)], np.float64)
+    node_max = parent_maxima(heights, c, r)
     # Cross the cell's +x face if it stays in the node, else its -x face.
     forward = (c % 4 != 3) & (c + 1 < COLS - 1)
     face = np.where(forward, c + 1, c)
@@ -180,13 +204,15 @@ def climbing_starts(rng, heights, count):
 
 @pytest.mark.parametrize('leaf', ['bilinear', 'triangles'])
 def test_rays_starting_on_and_under_the_surface(leaf, scale_factor):
-    """Rays from inside the box start in their origin's cell, not at the root: they must
-    agree with the reference as rays from outside do, and any-hit with nearest-hit."""
+    """Rays from inside the box start in their origin's cell (or, descending from the air
+    above the cell's node, at the root): they must agree with the reference as rays from
+    outside do, and any-hit with nearest-hit."""
     heights = fbm(ROWS, COLS, seed=4, amplitude=0.5)
     rng = np.random.default_rng(5)
     for name, origins, directions, least_hits in itertools.chain(
             surface_starts(rng, heights, 20000 * scale_factor),
-            climbing_starts(rng, heights, 20000 * scale_factor)):
+            climbing_starts(rng, heights, 20000 * scale_factor),
+            air_starts(rng, heights, 20000 * scale_factor)):
         result, t, t_ref = trace_against_reference(heights, origins, directions, leaf)
         hit, hit_ref = np.isfinite(t), np.isfinite(t_ref)
         assert hit_ref.sum() > least_hits and not result.exhausted.numpy().any(), name

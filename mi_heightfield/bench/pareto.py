@@ -34,7 +34,8 @@ import drjit as dr
 import mitsuba as mi
 
 from . import FIGURES, WORKLOADS, markdown_table, target_stem, workload
-from .scaling import VIEWS, evaluated, median_time
+from . import scaling
+from .scaling import evaluated, median_time
 from ..preview import camera_rays, perspective_sensor, shade
 from ..reference import grid_from_world, intersect, rays_to_grid
 from ..shape import tensor
@@ -44,6 +45,9 @@ SEARCH_STEPS = ((2, 1), (4, 2), (8, 4), (16, 8))
 LOD_PIXELS = (0.5, 1, 2, 4)
 SUBDIVISIONS = (1, 2, 4, 8)
 FOV_DEGREES = 45.0
+#: The scaling benchmark's two views from above the box (what accuracy costs does not
+#: depend on where a ray starts).
+VIEWS = {name: scaling.VIEWS[name] for name in ('oblique', 'grazing')}
 
 
 @dataclass

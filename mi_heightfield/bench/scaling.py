@@ -3,8 +3,9 @@
 For fBm and real-DEM fields of N x N cells (:func:`mi_heightfield.bench.workload`):
 mipmap build and update time against tessellation plus Embree BVH build, bytes per
 sample of both (data, and the process's peak resident memory), primary-ray throughput
-for an oblique and a grazing view (1024 x 1024 rays unless ``--rays`` says otherwise)
-and iterations per ray. Every timing is the median of ``repeats`` runs after a warm-up
+for an oblique and a grazing view from above the field's box and a low view from inside
+it, below its highest peaks (1024 x 1024 rays unless ``--rays`` says otherwise), and
+iterations per ray. Every timing is the median of ``repeats`` runs after a warm-up
 run, with ``dr.eval`` and ``dr.sync_thread`` around the timed region; kernel compilation
 is in the warm-up only. Each N runs in a fresh process (so that peak memory is its own),
 the mipmap first, then the mesh on the same rays; then the two are traced again in turns,
@@ -29,8 +30,12 @@ from ..preview import camera_rays, perspective_sensor, render_preview, write_png
 from ..shape import tensor
 from ..tessellate import tessellate
 
+#: Cameras ``(origin, target)`` in world space, over heights up to 0.3 on [-1, 1]^2: the
+#: oblique and grazing views look from above the field's box, the low one from inside it
+#: (0.26 high, over a corner no higher than 0.21 in either workload).
 VIEWS = {'oblique': ([1.5, -1.5, 1.1], [0, 0, 0.1]),
-         'grazing': ([-0.95, -0.95, 0.36], [1.0, 0.6, 0.22])}
+         'grazing': ([-0.95, -0.95, 0.36], [1.0, 0.6, 0.22]),
+         'low': ([-0.95, -0.95, 0.26], [1.0, 0.6, 0.12])}
 MESH_LIMIT = 4096
 
 NOTE = """
@@ -172,13 +177,13 @@ def table(rows, rays, repeats):
             + [f"{first_call(r, 'mmm_compile')} / {first_call(r, 'embree_compile')}",
                f"{r['mmm_process_peak']:.2f} / {mesh(r, 'mesh_process_peak', '{:.2f}')}"]
             for r in rows]
-    header = ['workload', 'N', 'MMM update (ms)', 'MMM load + build (s)',
+    header = (['workload', 'N', 'MMM update (ms)', 'MMM load + build (s)',
               'mesh + BVH build (s)', 'update vs mesh build',
               'MMM B/sample: data / RSS after / peak RSS',
-              'mesh B/sample: data / RSS after / peak RSS', 'oblique Mrays/s MMM / Embree',
-              'grazing Mrays/s MMM / Embree', 'iterations oblique mean / p99 / max',
-              'iterations grazing mean / p99 / max', 'first call extra (s) MMM / Embree',
-              'process peak RSS (GiB) MMM / mesh']
+              'mesh B/sample: data / RSS after / peak RSS']
+              + [f'{view} Mrays/s MMM / Embree' for view in VIEWS]
+              + [f'iterations {view} mean / p99 / max' for view in VIEWS]
+              + ['first call extra (s) MMM / Embree', 'process peak RSS (GiB) MMM / mesh'])
     note = prose(NOTE, rays=rays, method=embree_method(repeats), mesh_limit=MESH_LIMIT)
     return markdown_table(header, body) + '\n' + note
 
@@ -189,7 +194,7 @@ def plot(rows, path):
     for name, colour in zip(WORKLOADS, ('tab:blue', 'tab:orange')):
         chosen = [r for r in rows if r['workload'] == name]
         meshed = [r for r in chosen if 'embree' in r]
-        for view, style in (('oblique', '-'), ('grazing', '--')):
+        for view, style in zip(VIEWS, ('-', '--', ':')):
             speed.plot([r['N'] for r in chosen], [r['mmm'][view] for r in chosen], 'o' + style,
                        color=colour, label=f'MMM {name} {view}')
             speed.plot([r['N'] for r in meshed], [r['embree'][view] for r in meshed],
