@@ -169,7 +169,8 @@ def air_starts(rng, heights, count):
     direction = np.stack([rng.normal(size=count), rng.normal(size=count),
                           rng.uniform(0.02, 1.0, count) * np.where(
                               rng.uniform(size=count) < 0.2, 1, -1)], -1)
-    direction[rng.uniform(size=count) < 0.25, rng.integers(0, 2)] = 0
+    planar = rng.uniform(size=count) < 0.25  # in the plane x = const or y = const
+    direction[planar, rng.integers(0, 2, planar.sum())] = 0
     direction = unit(direction)
     high = node_max + 0.5 * (heights.max() - node_max)
     for label, z in (('at', node_max), ('just above', node_max + 1e-6),
@@ -204,9 +205,9 @@ def climbing_starts(rng, heights, count):
 
 @pytest.mark.parametrize('leaf', ['bilinear', 'triangles'])
 def test_rays_starting_on_and_under_the_surface(leaf, scale_factor):
-    """Rays from inside the box start in their origin's cell (or, descending from the air
-    above the cell's node, at the root): they must agree with the reference as rays from
-    outside do, and any-hit with nearest-hit."""
+    """Rays from inside the box start in their origin's cell (or, from the air above the
+    cell's node, at the root): they must agree with the reference as rays from outside do,
+    and any-hit with nearest-hit."""
     heights = fbm(ROWS, COLS, seed=4, amplitude=0.5)
     rng = np.random.default_rng(5)
     for name, origins, directions, least_hits in itertools.chain(

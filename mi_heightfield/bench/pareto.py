@@ -34,8 +34,7 @@ import drjit as dr
 import mitsuba as mi
 
 from . import FIGURES, WORKLOADS, markdown_table, target_stem, workload
-from . import scaling
-from .scaling import evaluated, median_time
+from .scaling import VIEWS as SCALING_VIEWS, evaluated, median_time
 from ..preview import camera_rays, perspective_sensor, shade
 from ..reference import grid_from_world, intersect, rays_to_grid
 from ..shape import tensor
@@ -47,7 +46,7 @@ SUBDIVISIONS = (1, 2, 4, 8)
 FOV_DEGREES = 45.0
 #: The scaling benchmark's two views from above the box (what accuracy costs does not
 #: depend on where a ray starts).
-VIEWS = {name: scaling.VIEWS[name] for name in ('oblique', 'grazing')}
+VIEWS = {name: SCALING_VIEWS[name] for name in ('oblique', 'grazing')}
 
 
 @dataclass

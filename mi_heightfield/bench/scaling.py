@@ -178,9 +178,9 @@ def table(rows, rays, repeats):
                f"{r['mmm_process_peak']:.2f} / {mesh(r, 'mesh_process_peak', '{:.2f}')}"]
             for r in rows]
     header = (['workload', 'N', 'MMM update (ms)', 'MMM load + build (s)',
-              'mesh + BVH build (s)', 'update vs mesh build',
-              'MMM B/sample: data / RSS after / peak RSS',
-              'mesh B/sample: data / RSS after / peak RSS']
+               'mesh + BVH build (s)', 'update vs mesh build',
+               'MMM B/sample: data / RSS after / peak RSS',
+               'mesh B/sample: data / RSS after / peak RSS']
               + [f'{view} Mrays/s MMM / Embree' for view in VIEWS]
               + [f'iterations {view} mean / p99 / max' for view in VIEWS]
               + ['first call extra (s) MMM / Embree', 'process peak RSS (GiB) MMM / mesh'])
