@@ -57,6 +57,8 @@ _INT_SENTINELS = {np.dtype(np.int16): -32768, np.dtype(np.uint16): 65535}
 _FLOAT_SENTINEL = -1e38
 #: Sentinels refused where they lie far below the other samples.
 _FAR_SENTINELS = (-99999.0, -32768.0, -32767.0, -9999.0)
+#: Samples per block of the scans for invalid samples and sentinels (masks of 1 MiB).
+_SCAN_BLOCK = 1 << 20
 _REMEDY = "pass nodata_fill='min' or 'nearest' to fill them, or clean the data"
 _SUPPORTED = ('.exr', '.png', '.pfm', '.npy', '.tif', '.tiff')
 
@@ -210,21 +212,35 @@ def as_height_grid(values, *, nodata=None, nodata_fill='error', source='data', c
     with np.errstate(over='ignore'):
         heights = arr if as_is else np.array(arr, dtype=np.float32, order='C', copy=True)
 
-    if nodata is None:
-        if nodata_fill != 'keep':
-            _reject_sentinels(arr, source)
-        invalid = ~np.isfinite(heights)
-    else:
-        invalid = ~np.isfinite(heights) | (arr == nodata)
+    if nodata is None and nodata_fill != 'keep':
+        _reject_sentinels(arr, source)
+    if not _any_invalid(heights, arr, nodata):
+        return heights
+    invalid = ~np.isfinite(heights)
+    if nodata is not None:
+        invalid |= arr == nodata
     if invalid.all():
         raise HeightMapError(
             f"{source}: all {invalid.size} samples are invalid "
             f"({_invalid_kinds(nodata)}); there is no height data to use")
-    if invalid.any():
-        if as_is:  # filled in a copy: the caller's array is never modified
-            heights = heights.copy()
-        _fill_invalid(heights, invalid, nodata, nodata_fill, source)
+    if as_is:  # filled in a copy: the caller's array is never modified
+        heights = heights.copy()
+    _fill_invalid(heights, invalid, nodata, nodata_fill, source)
     return heights
+
+
+def _any_invalid(heights, arr, nodata):
+    """Whether any sample is NaN or Inf in ``heights`` or equals ``nodata`` in ``arr``,
+    tested in blocks of rows: a mask of the whole grid would be another byte per sample
+    (0.25 GiB at 16384^2) on every load of valid data."""
+    rows = max(1, _SCAN_BLOCK // heights.shape[1])
+    for start in range(0, heights.shape[0], rows):
+        block = np.s_[start:start + rows]
+        if not np.isfinite(heights[block]).all():
+            return True
+        if nodata is not None and (arr[block] == nodata).any():
+            return True
+    return False
 
 
 def _invalid_kinds(nodata):
@@ -283,20 +299,26 @@ def checked_grid_shape(shape, source):
 def _sentinel(arr):
     """``(value, samples equal to it, why it is a sentinel)`` for the conventional no-data
     value ``arr`` holds (see the module docstring), or None."""
+    floating = arr.dtype.kind == 'f'
+    # Reductions first, masks only where a sentinel may be: a mask of the whole grid is a
+    # byte per sample (0.25 GiB at 16384^2).
     if arr.dtype in _INT_SENTINELS:
-        value = _INT_SENTINELS[arr.dtype]
-        hits = arr == value
-        if hits.any():
-            return value, hits, f"the conventional {arr.dtype} no-data value"
-    limits = np.finfo if arr.dtype.kind == 'f' else np.iinfo  # initial values of min, max
+        value = _INT_SENTINELS[arr.dtype]  # the type's lowest or highest value
+        if arr.min() <= value <= arr.max():
+            return value, arr == value, f"the conventional {arr.dtype} no-data value"
+    limits = np.finfo if floating else np.iinfo  # initial values of min, max
     top, bottom = limits(arr.dtype).max, limits(arr.dtype).min
+    # The lowest finite sample: fmin passes over NaN, and only a -Inf needs the mask.
+    lowest = np.fmin.reduce(arr, axis=None) if floating else arr.min()
+    if np.isnan(lowest) or lowest == -np.inf:
+        lowest = np.min(arr, where=np.isfinite(arr), initial=top)
+    lowest = lowest.item()
+    if lowest > max(_FAR_SENTINELS):
+        return None
     finite = np.isfinite(arr)
-    lowest = np.min(arr, where=finite, initial=top).item()
     if lowest <= _FLOAT_SENTINEL:
         return (lowest, finite & (arr <= _FLOAT_SENTINEL),
                 f"values <= {_FLOAT_SENTINEL:g} are a conventional float no-data value")
-    if lowest > max(_FAR_SENTINELS):
-        return None
     others = finite & ~np.isin(arr, _FAR_SENTINELS)
     if not others.any():
         return None

@@ -1,4 +1,5 @@
 import re
+import tracemalloc
 
 import numpy as np
 import pytest
@@ -167,6 +168,36 @@ def test_copy_false_keeps_a_valid_float32_grid_and_copies_the_rest():
     grid = as_height_grid(holes, nodata_fill='nearest', copy=False)
     assert not np.shares_memory(grid, holes) and np.isfinite(grid).all()
     np.testing.assert_array_equal(holes, before)  # NaN where it was: the fill is a copy's
+
+
+def test_valid_grids_load_without_a_mask_of_the_whole_grid():
+    """A valid grid's scan for invalid samples and sentinels allocates blocks, not a byte
+    per sample (before: one, 4 MiB here); the result is the float32 grid (a view where no
+    copy is needed)."""
+    heights = RNG.uniform(100, 900, (2049, 2049)).astype(np.float32)
+    for values, result_bytes in ((heights, 0), (heights.astype(np.int16), heights.nbytes)):
+        tracemalloc.start()
+        try:
+            grid = as_height_grid(values, copy=False)
+            peak = tracemalloc.get_traced_memory()[1]
+        finally:
+            tracemalloc.stop()
+        _check_grid(grid, values.astype(np.float32))
+        assert peak - result_bytes < heights.size // 2, (values.dtype, peak)
+
+
+@pytest.mark.parametrize('bad', [np.nan, np.inf, -np.inf, -9999.0])
+def test_an_invalid_sample_in_the_last_block_is_found(bad):
+    """Invalid samples and sentinels are found wherever they are, in the blocks after the
+    first as well (the grid spans several blocks of the scan)."""
+    heights = RNG.uniform(100, 900, (1100, 1100)).astype(np.float32)
+    assert heights.size > heightmap._SCAN_BLOCK
+    heights[-1, -1] = bad
+    with pytest.raises(HeightMapError, match=r'\b1 (invalid )?samples?\b'):
+        as_height_grid(heights)
+    filled = as_height_grid(heights, nodata=-9999.0 if bad == -9999.0 else None,
+                            nodata_fill='nearest')
+    assert filled[-1, -1] == heights[-2, -1]  # from the sample above, the first neighbour
 
 
 @pytest.mark.parametrize('values, shape', [
