@@ -171,9 +171,9 @@ def test_copy_false_keeps_a_valid_float32_grid_and_copies_the_rest():
 
 
 def test_valid_grids_load_without_a_mask_of_the_whole_grid():
-    """A valid grid's scan for invalid samples and sentinels allocates blocks, not a byte
-    per sample (before: one, 4 MiB here); the result is the float32 grid (a view where no
-    copy is needed)."""
+    """A valid grid's scan for invalid samples and sentinels allocates blocks, not a mask of
+    a byte per sample (4 MiB here); the result is the float32 grid (a view where no copy is
+    needed)."""
     heights = RNG.uniform(100, 900, (2049, 2049)).astype(np.float32)
     for values, result_bytes in ((heights, 0), (heights.astype(np.int16), heights.nbytes)):
         tracemalloc.start()
