@@ -60,7 +60,8 @@ packet in which no lane needs it. A creeping ray's cells are mostly clear misses
 ``bilinear`` leaf, whose solve (a square root, two roots with a Newton step each, in
 float64) is the dearest part of an iteration, traces bounce and low-sun shadow rays
 1.3-1.45x as fast at 1024^2; the ``triangles`` leaf's solve is cheap, and gained 0-4% on
-AVX-512, but 1.16-1.25x on an AVX2 CPU (AMD Zen 3, with the sure crossings below). Where the float32 gap shows that the ray surely crosses the cell's surface
+AVX-512, but 1.16-1.25x on an AVX2 CPU (AMD Zen 3, with the sure crossings below). Where
+the float32 gap shows that the ray surely crosses the cell's surface
 (:func:`sure_crossing`), the loop needs no solve either: a shadow ray is blocked, whatever
 the root, and a nearest-hit ray, which visits cells front to back, has its hit in this
 cell; it ends, and is solved after the loop with the other such lanes, in full packets

@@ -29,7 +29,7 @@ from . import FIGURES, SCENES, markdown_table, target_stem
 from .frames import paired_pass_seconds
 from ..loading import load_file
 from ..preview import write_png
-from ..progress import render_in_passes
+from ..progress import pass_plan, render_in_passes
 from ..scene import height_fields
 from ..validate import FieldGeometry
 from ..variants import SceneVariants
@@ -72,7 +72,7 @@ def main(spp=32, output=FIGURES, path=SCENE, passes=PAIRED_PASSES):
         return variants.load_meshes({key: part.mesh(1) for key, part in fields.items()})
     mesh_row, _, mesh = _timed_render('meshes (k = 1), volpath', meshes, spp)
     rows = [row, triangles_row, mesh_row]
-    pass_spp = min(spp, PASS_SPP)  # as render_in_passes splits the renders
+    pass_spp = pass_plan(spp, PASS_SPP)[0][1]  # the renders' first pass
     paired = paired_pass_seconds([fields, triangles, mesh], pass_spp, passes,
                                  integrators=[None, hf_volpath, None])
     for side, seconds in zip(rows, paired):
