@@ -65,7 +65,8 @@ def trace_command(args):
     print(f"{shape}\nvariant {runtime.VARIANT}; loaded and built in {loaded * 1e3:.1f} ms")
     print(f"{rays} primary rays in {preview.trace_seconds * 1e3:.1f} ms "
           f"({rays / preview.trace_seconds / 1e6:.2f} Mrays/s), {hit.mean():.1%} hit; "
-          f"iterations per ray mean {preview.iterations.mean():.1f}, max {preview.iterations.max()}")
+          f"iterations per ray mean {preview.iterations.mean():.1f}, "
+          f"max {preview.iterations.max()}")
     print(f"wrote {output}")
 
 

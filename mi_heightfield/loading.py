@@ -5,8 +5,8 @@ them is silently invisible. :func:`load_file` and :func:`load_dict` prevent that
 scene with height fields, Mitsuba's ``path`` becomes ``hf_path``, ``volpath`` becomes
 ``hf_volpath`` and ``aov`` becomes ``hf_aov``, with the same parameters (a scene without
 an integrator gets ``hf_path``, as Mitsuba would give it ``path``), and any other
-integrator is refused with a message that says what to use. The switch is logged. Scenes without height fields load as they
-are.
+integrator is refused with a message that says what to use. The switch is logged. Scenes
+without height fields load as they are.
 """
 
 import xml.etree.ElementTree as ElementTree

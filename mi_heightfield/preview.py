@@ -78,4 +78,5 @@ def render_preview(shape, sensor, sun=SUN, albedo=ALBEDO):
 def write_png(path, image):
     """Write linear RGB ``image`` as an sRGB 8-bit PNG."""
     bitmap = mi.Bitmap(np.ascontiguousarray(image, dtype=np.float32), mi.Bitmap.PixelFormat.RGB)
-    bitmap.convert(mi.Bitmap.PixelFormat.RGB, mi.Struct.Type.UInt8, srgb_gamma=True).write(str(path))
+    srgb = bitmap.convert(mi.Bitmap.PixelFormat.RGB, mi.Struct.Type.UInt8, srgb_gamma=True)
+    srgb.write(str(path))

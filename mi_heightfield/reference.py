@@ -67,7 +67,8 @@ def _bilinear_roots(p, d, h00, h10, h01, h11):
     """Both roots in ``s`` of the ray ``p + s d`` against each bilinear patch."""
     B, C, D = h10 - h00, h01 - h00, h00 - h10 - h01 + h11
     a = D * d[..., 0] * d[..., 1]
-    b = B * d[..., 0] + C * d[..., 1] + D * (p[..., 0] * d[..., 1] + p[..., 1] * d[..., 0]) - d[..., 2]
+    b = (B * d[..., 0] + C * d[..., 1] + D * (p[..., 0] * d[..., 1] + p[..., 1] * d[..., 0])
+         - d[..., 2])
     c = h00 + B * p[..., 0] + C * p[..., 1] + D * p[..., 0] * p[..., 1] - p[..., 2]
     disc = b * b - 4 * a * c
     root = np.sqrt(np.maximum(disc, 0))

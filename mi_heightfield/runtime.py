@@ -132,9 +132,10 @@ def use_hardware_gathers():
 
     Measured on an AMD EPYC (Zen), 1024^2 primary rays over 1024^2 cells, A/B in one
     process: the traversal runs 13% (oblique view) and 9% (grazing) faster. It only
-    changes instruction selection, never results; AVX-512 machines use gathers already. ``MI_HEIGHTFIELD_GATHERS=emulated`` keeps
-    LLVM's choice. Returns whether the target was changed. Uses Dr.Jit's C API
-    (``jit_llvm_set_target``), which its Python bindings do not expose.
+    changes instruction selection, never results; AVX-512 machines use gathers already.
+    ``MI_HEIGHTFIELD_GATHERS=emulated`` keeps LLVM's choice. Returns whether the target was
+    changed. Uses Dr.Jit's C API (``jit_llvm_set_target``), which its Python bindings do not
+    expose.
     """
     if os.environ.get(GATHERS_ENV, 'hardware') == 'emulated':
         return False

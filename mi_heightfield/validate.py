@@ -303,7 +303,8 @@ class _Renderer:
         meshes = [part.mesh(setup.subdivision) for part in geometry]
         scene = self.variants.load_meshes(dict(zip(self.variants.field_ids, meshes)))
         return self.render(f"meshes, k = {setup.subdivision}", scene, meshes,
-                           MITSUBA_INTEGRATORS[self.media], self.passes, time.perf_counter() - start,
+                           MITSUBA_INTEGRATORS[self.media], self.passes,
+                           time.perf_counter() - start,
                            sum(_mesh_bytes(mesh) for mesh in meshes))
 
     def compare(self, setup, perturb):

@@ -16,7 +16,8 @@ disagreement rate and the relative error of ``t`` (median and p99 over rays both
 The image error is the RMSE, relative to the mean, of a flat-shaded frame (one ray per
 pixel centre, geometric normals) against the converged frame: the exact bilinear leaf
 averaged over 4 x 4 rays per pixel. The exact leaf's own error is then its aliasing,
-the floor every method shares. Timings: warm-up, then the median of ``repeats`` runs, all in one process.
+the floor every method shares. Timings: warm-up, then the median of ``repeats`` runs, all
+in one process.
 
 Level of detail only prunes nodes narrower than a pixel, which a 512^2 field seen by
 1024^2 rays hardly has; :func:`lod_study` measures it again on a 4096^2 field, against

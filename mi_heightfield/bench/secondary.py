@@ -187,7 +187,8 @@ def cpu_description():
                   if line.startswith('model name')), 'unknown CPU')
     cpu, _, width = runtime.llvm_target()
     emulated = ' (AVX2 emulated: MI_HEIGHTFIELD_TARGET=avx2)' if runtime.EMULATED_AVX2 else ''
-    return f"{model}, {os.cpu_count()} cores; kernels for LLVM target {cpu}, {width} lanes{emulated}"
+    return (f"{model}, {os.cpu_count()} cores; kernels for LLVM target {cpu}, "
+            f"{width} lanes{emulated}")
 
 
 def field_and_mesh(name, n):
