@@ -10,10 +10,10 @@ field's BSDF and media objects) rendered by Mitsuba's ``volpath`` on Embree; all
 with the file's film (its Gaussian pixel filter: a box filter would splat each sample on
 fewer pixels, and make a side cheaper). The second against the third compares the same
 surfaces; the first against the second is the cost of the exact bilinear patches and
-smooth normals. Per side: load and build (mipmaps, against
-tessellation and BVH), the first pass (with kernel compilation), the whole render, and
-the median of :data:`PAIRED_PASSES` more passes with the sides taking turns pass by pass
-(the ratios least affected by the machine's changes of speed, see
+smooth normals. Per side: load and build (mipmaps, against tessellation and BVH), the
+first pass (with kernel compilation), the whole render, and the median of
+:data:`PAIRED_PASSES` more passes with the sides taking turns pass by pass (the ratios
+least affected by the machine's changes of speed, see
 :func:`mi_heightfield.bench.frames.paired_pass_seconds`). Writes ``water_volume.png``
 (the fields' image) and ``media.md`` (``media_avx2.md`` for AVX2 kernels, see
 :func:`mi_heightfield.bench.target_stem`).
