@@ -4,7 +4,6 @@ import os
 
 import numpy as np
 import pytest
-import drjit as dr
 
 import mi_heightfield  # noqa: F401  (selects the variant, registers the plugin)
 import mitsuba as mi

@@ -99,7 +99,8 @@ TRAVERSE_CASES = [  # (key, value, expected message)
     ('data', tensor(np.zeros((1, 11), np.float32)), 'at least 2x2'),
     ('scale', mi.Float(0.0), "'scale' must be finite and non-zero"),
     ('scale', mi.Float(float('inf')), "'scale' must be finite"),
-    ('to_world', mi.ScalarTransform4f().scale([1, 0, 1]), "'to_world' must be finite and invertible"),
+    ('to_world', mi.ScalarTransform4f().scale([1, 0, 1]),
+     "'to_world' must be finite and invertible"),
 ]
 
 

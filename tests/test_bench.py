@@ -133,7 +133,8 @@ def test_pareto_errors_rank_the_methods(tmp_path):
     # Against the anti-aliased frame the exact leaf errs by its aliasing alone; the
     # triangles' facets add the error of their normals.
     assert 0 < exact['rmse'] < rows['MMM triangles (exact)']['rmse']
-    assert rows['Embree mesh k=1']['rmse'] == pytest.approx(rows['MMM triangles (exact)']['rmse'], rel=0.05)
+    assert rows['Embree mesh k=1']['rmse'] == pytest.approx(
+        rows['MMM triangles (exact)']['rmse'], rel=0.05)
     assert rows['MMM triangles (exact)']['median'] == pytest.approx(triangles['median'], rel=0.05)
     assert rows['MMM search 2+1']['median'] > rows['MMM search 16+8']['median']
     assert rows['Embree mesh k=8']['median'] < rows['Embree mesh k=1']['median']

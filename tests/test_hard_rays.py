@@ -72,24 +72,31 @@ def cases(rng, heights, count):
     z_start = np.full(count, 2.0)
     slope = rng.uniform(-0.3, 0.0, count)
     ones, zeros = np.ones(count), np.zeros(count)
-    diagonal = unit(np.stack([ones * (COLS - 1), ones * (ROWS - 1), rng.uniform(-3, 0, count) * 8], -1))
+    diagonal = unit(np.stack([ones * (COLS - 1), ones * (ROWS - 1),
+                              rng.uniform(-3, 0, count) * 8], -1))
     # Random points on horizontal / vertical cell edges and on the cells' diagonals.
     along = rng.uniform(0, 1, count)
     edge_x = np.where(along < 0.5, x + along * 2 / (COLS - 1), x)
     edge_y = np.where(along < 0.5, y, y + along * 2 / (ROWS - 1))
     diag_x, diag_y = x + along * 2 / (COLS - 1), y + along * 2 / (ROWS - 1)
+    def straight(direction):
+        return np.tile(direction, (count, 1))
     return {
-        'down through vertices': (np.stack([x, y, z_start], -1), np.tile([0, 0, -1.0], (count, 1))),
-        'down, -0.0 in x and y': (np.stack([x, y, z_start], -1), np.tile([-0.0, -0.0, -1.0], (count, 1))),
-        'up from below': (np.stack([x, y, -z_start], -1), np.tile([0, 0, 1.0], (count, 1))),
-        'along +x on grid lines': (np.stack([np.full(count, -1.5), y, rng.uniform(0.5, 1, count)], -1),
-                                   unit(np.stack([ones, zeros, slope], -1))),
-        'along -y on grid lines': (np.stack([x, np.full(count, 1.5), rng.uniform(0.5, 1, count)], -1),
-                                   unit(np.stack([-zeros, -ones, slope], -1))),
-        'along cell diagonals': (np.stack([x, y, np.full(count, 0.6)], -1) - 0.5 * diagonal, diagonal),
+        'down through vertices': (np.stack([x, y, z_start], -1), straight([0, 0, -1.0])),
+        'down, -0.0 in x and y': (np.stack([x, y, z_start], -1), straight([-0.0, -0.0, -1.0])),
+        'up from below': (np.stack([x, y, -z_start], -1), straight([0, 0, 1.0])),
+        'along +x on grid lines': (
+            np.stack([np.full(count, -1.5), y, rng.uniform(0.5, 1, count)], -1),
+            unit(np.stack([ones, zeros, slope], -1))),
+        'along -y on grid lines': (
+            np.stack([x, np.full(count, 1.5), rng.uniform(0.5, 1, count)], -1),
+            unit(np.stack([-zeros, -ones, slope], -1))),
+        'along cell diagonals': (np.stack([x, y, np.full(count, 0.6)], -1) - 0.5 * diagonal,
+                                 diagonal),
         'at vertices, any direction': towards(rng, heights, x, y),
         'at edges and diagonals, any direction': towards(
-            rng, heights, *np.where(rng.uniform(size=count) < 0.5, [edge_x, edge_y], [diag_x, diag_y])),
+            rng, heights,
+            *np.where(rng.uniform(size=count) < 0.5, [edge_x, edge_y], [diag_x, diag_y])),
     }
 
 
@@ -190,7 +197,8 @@ def climbing_starts(rng, heights, count):
     face = np.where(forward, c + 1, c)
     u, v = rng.uniform(0.05, 0.95, count), rng.uniform(0, 1, count)
     start = np.stack([c + u, r + v], -1)
-    to_world = lambda g: np.stack([-1 + 2 * g[:, 0] / (COLS - 1), -1 + 2 * g[:, 1] / (ROWS - 1)], -1)
+    def to_world(g):
+        return np.stack([-1 + 2 * g[:, 0] / (COLS - 1), -1 + 2 * g[:, 1] / (ROWS - 1)], -1)
     origin_xy = to_world(start)
     z = surface_point(heights, origin_xy[:, 0], origin_xy[:, 1]) + 1e-4
     cross = to_world(np.stack([face.astype(np.float64), r + rng.uniform(0, 1, count)], -1))

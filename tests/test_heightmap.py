@@ -281,7 +281,8 @@ def test_sentinels_need_nodata(dtype, sentinel):
 def test_int16_sentinel_message():
     dem = np.full((4, 4), 100, np.int16)
     dem[0, :3] = -32768
-    with pytest.raises(HeightMapError, match=r'3 samples equal -32768.*int16.*nodata=-32768.*nodata_fill'):
+    with pytest.raises(HeightMapError,
+                       match=r'3 samples equal -32768.*int16.*nodata=-32768.*nodata_fill'):
         as_height_grid(dem)
 
 

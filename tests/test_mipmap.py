@@ -12,7 +12,8 @@ from mi_heightfield.terrain import fbm
 
 from conftest import camera_rays, heightfield
 
-SHAPES = [(2, 2), (2, 3), (3, 2), (2, 9), (3, 5), (17, 33), (64, 65), (100, 37), (129, 129), (344, 403)]
+SHAPES = [(2, 2), (2, 3), (3, 2), (2, 9), (3, 5), (17, 33), (64, 65), (100, 37), (129, 129),
+          (344, 403)]
 
 
 def build(heights):

@@ -63,7 +63,8 @@ def surface_rays(rng, heights, scale, to_world, leaf):
     normal = np.stack([-slope_x, -slope_y, np.ones(RAYS)], -1) @ grid_from_world[:3, :3]
     normal /= np.linalg.norm(normal, axis=1)[:, None]
     # A random direction within 80 degrees of the normal, arriving from its side.
-    tilt, turn = np.arccos(rng.uniform(np.cos(np.radians(80)), 1, RAYS)), rng.uniform(0, 2 * np.pi, RAYS)
+    tilt = np.arccos(rng.uniform(np.cos(np.radians(80)), 1, RAYS))
+    turn = rng.uniform(0, 2 * np.pi, RAYS)
     helper = np.where(np.abs(normal[:, :1]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]])
     t1 = np.cross(normal, helper)
     t1 /= np.linalg.norm(t1, axis=1)[:, None]

@@ -43,8 +43,8 @@ def test_spawned_rays_neither_self_intersect_nor_skip_the_next_ridge(leaf):
     hit = si.is_valid()
     # Mirror reflection and a random hemisphere direction, spawned as after a bounce.
     rng = np.random.default_rng(31)
-    for wo_local in (mi.reflect(si.wi),
-                     mi.warp.square_to_cosine_hemisphere(mi.Point2f(rng.uniform(size=(2, dr.width(hit)))))):
+    cosine = mi.Point2f(rng.uniform(size=(2, dr.width(hit))))
+    for wo_local in (mi.reflect(si.wi), mi.warp.square_to_cosine_hemisphere(cosine)):
         spawned = si.spawn_ray(si.to_world(wo_local))
         t = field.trace(spawned, hit).t.numpy()
         t_ref = reference_t(heights, 1.0, mi.ScalarTransform4f(), spawned, leaf)

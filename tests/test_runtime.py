@@ -33,7 +33,8 @@ def test_scalar_variant_is_refused_with_a_remedy():
     assert "mi.set_variant('llvm_ad_rgb')" in result.stderr
 
 
-OLD_LLVMS = sorted(path for pattern in ('/usr/lib/*/libLLVM-1[456].so*', '/usr/lib/llvm-1[456]/lib/libLLVM*.so*')
+OLD_LLVMS = sorted(path for pattern in ('/usr/lib/*/libLLVM-1[456].so*',
+                                         '/usr/lib/llvm-1[456]/lib/libLLVM*.so*')
                    for path in glob.glob(pattern))
 
 
