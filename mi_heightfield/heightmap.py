@@ -300,19 +300,19 @@ def _sentinel(arr):
     """``(value, samples equal to it, why it is a sentinel)`` for the conventional no-data
     value ``arr`` holds (see the module docstring), or None."""
     floating = arr.dtype.kind == 'f'
-    # Reductions first, masks only where a sentinel may be: a mask of the whole grid is a
-    # byte per sample (0.25 GiB at 16384^2).
-    if arr.dtype in _INT_SENTINELS:
-        value = _INT_SENTINELS[arr.dtype]  # the type's lowest or highest value
-        if arr.min() <= value <= arr.max():
-            return value, arr == value, f"the conventional {arr.dtype} no-data value"
     limits = np.finfo if floating else np.iinfo  # initial values of min, max
     top, bottom = limits(arr.dtype).max, limits(arr.dtype).min
-    # The lowest finite sample: fmin passes over NaN, and only a -Inf needs the mask.
+    # Reductions first, masks only where a sentinel may be: a mask of the whole grid is a
+    # byte per sample (0.25 GiB at 16384^2). The lowest finite sample: fmin passes over
+    # NaN, and only a -Inf needs the mask.
     lowest = np.fmin.reduce(arr, axis=None) if floating else arr.min()
     if np.isnan(lowest) or lowest == -np.inf:
         lowest = np.min(arr, where=np.isfinite(arr), initial=top)
     lowest = lowest.item()
+    if arr.dtype in _INT_SENTINELS:
+        value = _INT_SENTINELS[arr.dtype]  # the type's lowest (int16) or highest (uint16)
+        if value == (lowest if value == bottom else arr.max()):
+            return value, arr == value, f"the conventional {arr.dtype} no-data value"
     if lowest > max(_FAR_SENTINELS):
         return None
     finite = np.isfinite(arr)

@@ -50,8 +50,8 @@ def test_surface_interaction_matches_embree_mesh():
     hit = np.isfinite(ours.t.numpy()) & np.isfinite(embree.t.numpy())
     assert hit.mean() > 0.5
     def difference(field):
-        difference = np.array(getattr(ours, field)) - np.array(getattr(embree, field))
-        return np.abs(difference).T[hit].max(1)
+        delta = np.array(getattr(ours, field)) - np.array(getattr(embree, field))
+        return np.abs(delta).T[hit].max(1)
     for field, tolerance in [('p', 2e-5), ('uv', 1e-5)]:
         assert difference(field).max() < tolerance, field
     # Normals and tangents jump across cell edges: a hit on an edge (to float32
