@@ -203,14 +203,19 @@ def run(name, cameras, candidates, repeats):
     return sorted(rows, key=lambda row: row['view'] != cameras[0].name)
 
 
+def exact_cameras(heights, rays_per_side):
+    """Every view with the exact bilinear leaf's distance on each of its rays as the
+    reference; the field it takes is freed on return, before anything is timed."""
+    exact = mi.load_dict({'type': 'heightfield', 'data': tensor(heights)})
+    return [camera_view(heights, view, rays_per_side, 1,
+                        reference=lambda ray: exact.trace(ray).t.numpy()) for view in VIEWS]
+
+
 def lod_study(n, rays_per_side, repeats):
     """Level of detail where it matters, on an fBm field of ``n`` cells whose cells are
     smaller than a pixel: errors against the exact bilinear leaf on every ray."""
     heights = workload('fbm', n)
-    exact = mi.load_dict({'type': 'heightfield', 'data': tensor(heights)})
-    cameras = [camera_view(heights, view, rays_per_side, 1,
-                           reference=lambda ray: exact.trace(ray).t.numpy()) for view in VIEWS]
-    del exact
+    cameras = exact_cameras(heights, rays_per_side)
     candidates = [m for m in methods(heights, rays_per_side)
                   if m.family == 'MMM LOD' or m.label == 'MMM bilinear (exact)']
     return run(f'fbm {n}x{n}', cameras, candidates, repeats)
@@ -227,11 +232,11 @@ def plot(rows, path):
     panels = sorted({(r['workload'], r['view']) for r in rows})
     figure, axes = plt.subplots(2, len(panels), figsize=(4.2 * len(panels), 7.5), squeeze=False)
     markers = {'MMM exact': 'o', 'MMM search': '^', 'MMM LOD': 'D', 'Embree mesh': 's'}
-    for column, (workload, view) in enumerate(panels):
+    for column, panel in enumerate(panels):
         for axis, error in zip(axes[:, column], ERROR_FLOOR):
             for family, marker in markers.items():
                 chosen = [r for r in rows if r['family'] == family
-                          and (r['workload'], r['view']) == (workload, view)]
+                          and (r['workload'], r['view']) == panel]
                 errors = [max(r[error], ERROR_FLOOR[error]) for r in chosen]
                 axis.plot([r['mrays'] for r in chosen], errors, marker, label=family)
                 if family == 'Embree mesh':
@@ -240,7 +245,7 @@ def plot(rows, path):
             axis.set_xscale('log')
             axis.set_yscale('log')
             axis.set_xlabel('primary rays (Mrays/s)')
-            axis.set_title(f'{workload}, {view}', fontsize=9)
+            axis.set_title(', '.join(panel), fontsize=9)
             axis.grid(alpha=0.3)
     axes[0][0].set_ylabel('median relative t error vs float64 bilinear')
     axes[1][0].set_ylabel('image RMSE vs converged frame')

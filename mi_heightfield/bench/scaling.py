@@ -104,6 +104,14 @@ def benchmark_field(heights):
     return mi.load_dict({'type': 'heightfield', 'data': tensor(heights), 'leaf': 'triangles'})
 
 
+def update_ms(field, heights, repeats):
+    """Milliseconds a rebuild of ``field``'s mipmap from new heights takes (the median)."""
+    new_heights = mi.Float(heights.ravel() * 0.9)
+    evaluated(new_heights)
+    return 1e3 * median_time(lambda: (field.mipmap.update(new_heights),
+                                      evaluated(field.mipmap.maxima)), repeats)
+
+
 def measure(name, n, rays, repeats, output):
     """Every number of one (workload, N) row, the mipmap's and then the mesh's.
 
@@ -128,11 +136,8 @@ def measure(name, n, rays, repeats, output):
     row['mmm_rss'] = memory.peak() / samples
     row['mmm_process_peak'] = memory.process_peak() / 2 ** 30
     row['mmm_steady'] = memory.held() / samples
-    new_heights = mi.Float(heights.ravel() * 0.9)
-    evaluated(new_heights)
-    row['update_ms'] = 1e3 * median_time(lambda: (field.mipmap.update(new_heights),
-                                                  evaluated(field.mipmap.maxima)), repeats)
-    del field, new_heights
+    row['update_ms'] = update_ms(field, heights, repeats)
+    del field
     if n > MESH_LIMIT:
         return row
     memory = MemoryGrowth()
