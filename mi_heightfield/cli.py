@@ -3,6 +3,8 @@ cluster), ``frames`` (frame sequences of a dynamic field), ``validate`` (a scene
 fields against their meshes) and ``trace`` (a quick preview)."""
 
 import argparse
+import math
+import os
 import sys
 import time
 from contextlib import contextmanager
@@ -10,17 +12,22 @@ from pathlib import Path
 
 import numpy as np
 
+#: The image files ``mi_heightfield.images.write_image`` writes, by suffix.
+IMAGE_SUFFIXES = ('.exr', '.png')
+#: Samples per pixel of a cluster render without ``--spp`` (the client does not load the
+#: scene, so it cannot read the scene's own sample count).
+CLUSTER_SPP = 64
+
 
 def _georeferenced(path):
     """Whether the file ``path`` is a GeoTIFF that can be placed on its ground (else says
     why not on standard error)."""
-    from .geotiff import georeference
-    from .heightmap import HeightMapError
+    from .geotiff import GeoReferenceError, georeference
     if not path.lower().endswith(('.tif', '.tiff')):
         return False
     try:
         georeference(path)
-    except HeightMapError as error:
+    except GeoReferenceError as error:  # readable, but not placed on a ground
         print(f"mi-heightfield: {error}; previewing it over [-1, 1]^2", file=sys.stderr)
         return False
     return True
@@ -81,7 +88,34 @@ def _variables(pairs):
     return result
 
 
+def _check_output(path, option, suffixes=()):
+    """Refuse the output file ``path`` (given as ``option``) before the work that ends by
+    writing it: a suffix not among ``suffixes`` (any if empty), or a folder that cannot be
+    made or written in (missing folders are made when the file is written)."""
+    path = Path(path).absolute()
+    if suffixes and path.suffix.lower() not in suffixes:
+        kind = f"a '{path.suffix}' file" if path.suffix else 'a file without a suffix'
+        raise ValueError(f"{option}: cannot write {kind}; name it "
+                         f"{' or '.join(f'*{suffix}' for suffix in suffixes)}")
+    if path.is_dir():
+        raise ValueError(f"{option}: {path} is a folder; name a file in it")
+    folder = next(folder for folder in path.parents if folder.exists())
+    if not folder.is_dir():
+        raise ValueError(f"{option}: {folder} is a file, not a folder; choose another path")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise ValueError(f"{option}: the folder {folder} is not writable; choose another")
+
+
+def _sample_count(scene, path):
+    """The sample count of the sampler of ``scene``'s first sensor, the one rendered."""
+    sensors = scene.sensors()
+    if not sensors:
+        raise ValueError(f"{path} has no <sensor> to render from; add one")
+    return sensors[0].sampler().sample_count()
+
+
 def render_command(args):
+    _check_output(args.output, f'-o {args.output}', IMAGE_SUFFIXES)
     if args.workers is not None or args.scheduler is not None:
         return cluster_render_command(args)
     if args.resume:
@@ -94,12 +128,13 @@ def render_command(args):
     start = time.perf_counter()
     scene = load_file(args.scene, **_variables(args.define))
     loaded = time.perf_counter() - start
-    image, timings = render_in_passes(scene, args.spp, args.pass_spp)
+    spp = _sample_count(scene, args.scene) if args.spp is None else args.spp
+    image, timings = render_in_passes(scene, spp, args.pass_spp)
     written = write_image(args.output, np.array(image), scene.integrator().aov_names())
     dr.sync_thread()
     total = time.perf_counter() - start
     print(f"{args.scene}: loaded (with every mipmap) in {loaded:.2f} s, rendered "
-          f"{args.spp} spp in {timings.passes} passes in {timings.render:.2f} s "
+          f"{spp} spp in {timings.passes} passes in {timings.render:.2f} s "
           f"(first pass, with kernel compilation: {timings.first_pass:.2f} s), "
           f"total {total:.2f} s")
     print(f"wrote {' and '.join(map(str, written))}")
@@ -124,9 +159,8 @@ def cluster_render_command(args):
     from .distributed import render
     from .images import write_image
     from .loading import existing_scene_file
-    from .progress import pass_plan
     existing_scene_file(args.scene)
-    pass_plan(args.spp, args.pass_spp)  # bad counts fail before a cluster starts
+    spp = CLUSTER_SPP if args.spp is None else args.spp
     saved = checkpoint_path(args.output)
     if saved.exists() and not args.resume:
         raise FileExistsError(f"{saved} holds the passes of an interrupted render: add "
@@ -135,7 +169,7 @@ def cluster_render_command(args):
     try:
         with _cluster(args) as client:
             workers = len(client.nthreads())
-            result = render(client, args.scene, args.spp, args.pass_spp,
+            result = render(client, args.scene, spp, args.pass_spp,
                             _variables(args.define), saved, args.resume)
     except KeyboardInterrupt:
         print(f"mi-heightfield: interrupted; the passes done are kept in {saved}: add "
@@ -144,16 +178,17 @@ def cluster_render_command(args):
     written = write_image(args.output, np.array(result.image), result.channels)
     saved.unlink(missing_ok=True)
     resumed = f", {len(result.resumed)} resumed from {saved}" if result.resumed else ''
-    print(f"{args.scene}: rendered {args.spp} spp in {len(result.rendered)} passes on "
+    print(f"{args.scene}: rendered {spp} spp in {len(result.rendered)} passes on "
           f"{workers} Dask workers in {result.seconds:.2f} s{resumed}, total "
           f"{time.perf_counter() - start:.2f} s (with the cluster's start-up)")
     print(f"wrote {' and '.join(map(str, written))}")
 
 
 def frames_command(args):
-    from .frames import height_files, render_frames
+    from .frames import frame_path, height_files, render_frames
     from .loading import existing_scene_file
     existing_scene_file(args.scene)
+    _check_output(frame_path(args.output, 0), f'-o {args.output}', IMAGE_SUFFIXES)
     heights = height_files(args.heights)
     start = time.perf_counter()
     try:
@@ -172,12 +207,15 @@ def frames_command(args):
 
 def validate_command(args):
     from .validate import validate
+    if args.report:
+        _check_output(args.report, f'--report {args.report}')
     report = validate(args.scene, _variables(args.define), width=args.width or None,
                       passes=args.passes, spp=args.spp, subdivision=args.subdivision,
                       perturb=args.perturb, log=lambda line: print(line, file=sys.stderr))
     text = report.markdown()
     print(text, end='')
     if args.report:
+        Path(args.report).parent.mkdir(parents=True, exist_ok=True)
         Path(args.report).write_text(text)
         print(f"wrote {args.report}")
     return 0 if report.passed else 1
@@ -189,29 +227,45 @@ def _scene_arguments(parser):
                         help="set a scene <default> value, e.g. -D resx=320")
 
 
-def _sample_arguments(parser, spp):
-    parser.add_argument('--spp', type=int, default=spp,
-                        help=f'samples per pixel (default {spp})')
-    parser.add_argument('--pass-spp', type=int, default=16,
+def _checked(convert, accept, requirement):
+    """An argparse type: ``convert(text)``, refused with a message saying it must be
+    ``requirement`` unless ``accept`` takes it."""
+    def checked(text):
+        value = convert(text)
+        if not accept(value):
+            raise argparse.ArgumentTypeError(f"must be {requirement}, got {text}")
+        return value
+    checked.__name__ = convert.__name__  # argparse: "invalid int value: 'x'"
+    return checked
+
+
+_count = _checked(int, lambda count: count >= 1, 'at least 1')
+_seconds = _checked(float, lambda seconds: math.isfinite(seconds) and seconds > 0,
+                    'a finite number of seconds above 0')
+_factor = _checked(float, lambda factor: math.isfinite(factor) and factor != 0,
+                   'finite and non-zero (0 would flatten the relief)')
+_image_width = _checked(int, lambda width: width >= 2, 'at least 2')  # a 2 x 1 film or more
+_film_width = _checked(int, lambda width: width >= 0, "0 (the scene's own size) or more")
+_perturbation = _checked(float, lambda e: math.isfinite(e) and e != -1,
+                         'finite and not -1 (a factor 1 + E of 0 would flatten the fields)')
+
+
+def _sample_arguments(parser, spp, default):
+    parser.add_argument('--spp', type=_count, default=spp,
+                        help=f'samples per pixel (default: {default})')
+    parser.add_argument('--pass-spp', type=_count, default=16,
                         help='samples per pixel in each pass (default 16)')
-
-
-def _worker_count(text):
-    count = int(text)
-    if count < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {count}")
-    return count
 
 
 def _cluster_arguments(parser, resume):
     where = parser.add_mutually_exclusive_group()
-    where.add_argument('--workers', type=_worker_count, metavar='N',
+    where.add_argument('--workers', type=_count, metavar='N',
                        help='render on a new local Dask cluster of N worker processes')
     where.add_argument('--scheduler', metavar='ADDRESS',
                        help='render on the running Dask cluster of this scheduler, e.g. '
                             'tcp://10.0.0.1:8786 (every worker must see the scene files at '
                             'the same paths)')
-    parser.add_argument('--connect-timeout', type=float, default=10.0, metavar='SECONDS',
+    parser.add_argument('--connect-timeout', type=_seconds, default=10.0, metavar='SECONDS',
                         help='how long to wait for the scheduler and a first worker '
                              '(default 10)')
     parser.add_argument('--resume', action='store_true', help=resume)
@@ -226,16 +280,17 @@ def main(argv=None):
                        help="height map file (EXR, PNG, PFM, NPY, GeoTIFF: placed on its "
                             "ground, true relief times the exaggeration) or 'dem' for "
                             "matplotlib's sample DEM (default)")
-    trace.add_argument('--scale', type=float, default=1.0, help='height scale for a file')
+    trace.add_argument('--scale', type=_factor, default=1.0, help='height scale for a file')
     trace.add_argument('--nodata-fill', default='error',
                        choices=['error', 'min', 'nearest', 'keep'],
                        help="missing samples (NaN, a no-data tag or sentinel): refuse them "
                             "(default), fill them with the lowest or the nearest valid "
                             "height, or keep sentinels as real heights")
-    trace.add_argument('--exaggeration', type=float, default=3.0,
+    trace.add_argument('--exaggeration', type=_factor, default=3.0,
                        help='vertical exaggeration (default 3)')
     trace.add_argument('--leaf', default='bilinear', choices=['bilinear', 'triangles', 'search'])
-    trace.add_argument('--width', type=int, default=800, help='image width in pixels')
+    trace.add_argument('--width', type=_image_width, default=800,
+                       help='image width in pixels (the height is 3/4 of it; at least 2)')
     trace.add_argument('-o', '--output', default='figures/dem_preview.png')
     render = commands.add_parser('render', help='render a Mitsuba scene file with height '
                                                 'fields (built-in integrators are switched '
@@ -243,7 +298,9 @@ def main(argv=None):
     _scene_arguments(render)
     render.add_argument('-o', '--output', default='render.exr',
                         help='output image: .exr (also writes a .png beside it) or .png')
-    _sample_arguments(render, spp=64)
+    _sample_arguments(render, None, f"the scene's sampler's sample_count; {CLUSTER_SPP} with "
+                                    f"--workers or --scheduler, whose client does not load "
+                                    f"the scene")
     _cluster_arguments(render, resume='continue from the checkpoint that a cluster render '
                                       'keeps beside the output (OUTPUT.checkpoint.npz)')
     frames = commands.add_parser('frames', help='render a frame sequence of a dynamic field: '
@@ -258,13 +315,13 @@ def main(argv=None):
     frames.add_argument('-o', '--output', default='frames/frame_{:04d}.exr',
                         help="output files, a pattern with a field for the frame number "
                              "(default frames/frame_{:04d}.exr; .png for PNG)")
-    _sample_arguments(frames, spp=16)
+    _sample_arguments(frames, 16, '16')
     _cluster_arguments(frames, resume='skip the frames whose file exists')
     validate = commands.add_parser(
         'validate', help="check a scene's height fields against their tessellated meshes "
                          "rendered by Mitsuba (exit code 0: PASS, 1: FAIL or an error)")
     _scene_arguments(validate)
-    validate.add_argument('--width', type=int, default=160,
+    validate.add_argument('--width', type=_film_width, default=160,
                           help="film width in pixels, the height following the scene's "
                                "aspect ratio (default 160; 0: the scene's own size)")
     validate.add_argument('--spp', type=int, default=8,
@@ -274,7 +331,7 @@ def main(argv=None):
     validate.add_argument('--subdivision', type=int, default=8,
                           help='k of the k x k mesh the bilinear leaf is compared with '
                                '(default 8)')
-    validate.add_argument('--perturb', type=float, default=0.0, metavar='E',
+    validate.add_argument('--perturb', type=_perturbation, default=0.0, metavar='E',
                           help="scale the fields' heights by 1 + E, the meshes keeping the "
                                "true ones, to see what the check detects (default 0)")
     validate.add_argument('--report', metavar='FILE.md', help='also write the report there')

@@ -43,10 +43,12 @@ factor), which turns the geometric normal down, so the field flips its normals b
 """
 
 import logging
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
 
+from .files import file_problem, unreadable
 from .heightmap import HeightMapError
 
 EXTRA = "pip install 'mi-heightfield[geotiff]'"
@@ -57,6 +59,11 @@ MODEL_PROJECTED, MODEL_GEOGRAPHIC = 1, 2
 #: EPSG codes of GeoTIFF's ``ProjLinearUnitsGeoKey``.
 LINEAR_UNITS = {9001: 'metre', 9002: 'foot', 9003: 'US survey foot'}
 _NODATA_TAG = 42113  # GDAL_NODATA: the no-data value as ASCII text
+
+
+class GeoReferenceError(HeightMapError):
+    """A readable GeoTIFF that :func:`georeference` cannot place on its ground (no
+    georeferencing, or a grid not aligned with its CRS's axes); ``to_world`` still can."""
 
 
 def degree_lengths(latitude):
@@ -89,23 +96,40 @@ def _tifffile():
     return tifffile
 
 
+def _image_page(tif, path):
+    """The page of ``tif`` (the file ``path``) holding its image: the first, followed by a
+    COG's overviews and masks. A file holding several images, as pages (a stack) or as the
+    slices of a 3-D page, is refused: a height map is one 2-D image, and the first of
+    several would be a wrong field, read without a word."""
+    pages = sum(1 for page in tif.pages if not (page.is_reduced or page.is_mask))
+    page = tif.pages[0]
+    if pages > 1:
+        found, select = f"{pages} images (TIFF pages)", ", key=<its index>)"
+    elif page.imagedepth > 1:
+        found, select = f"a 3-D image of {page.imagedepth} slices", ")[<its index>]"
+    else:
+        return page
+    raise HeightMapError(
+        f"{path} holds {found}; a height map is a single 2-D image (of one or more bands, "
+        f"chosen with channel): write the one holding the heights to a file of its own, e.g. "
+        f"tifffile.imwrite('heights.tif', tifffile.imread('{path}'{select})")
+
+
 def read_geotiff(path):
     """``({band name: (rows, cols) array}, no-data value or None)`` of a (Geo)TIFF file.
 
     Bands are named ``'1'``, ``'2'``, ... as GDAL numbers them; rows as stored. The no-data
-    value is the file's ``GDAL_NODATA`` tag, if it has one.
+    value is the file's ``GDAL_NODATA`` tag, if it has one. A file of several images (a
+    stack) is refused.
     """
     with _tifffile().TiffFile(str(path)) as tif:
-        page = tif.pages[0]  # the full-resolution image (a COG's overviews follow it)
+        page = _image_page(tif, path)
         pixels = page.asarray()
         tag = page.tags.get(_NODATA_TAG)
-    if page.axes == 'YX':
-        bands = [pixels]
-    elif page.axes in ('YXS', 'SYX'):  # samples per pixel: interleaved or planar
+    if 'S' in page.axes:  # samples per pixel, interleaved (YXS) or planar (SYX): bands
         bands = list(np.moveaxis(pixels, page.axes.index('S'), 0))
     else:
-        raise ValueError(f"unsupported TIFF layout {page.axes!r}: expected one image of "
-                         f"rows x columns, with one or more bands")
+        bands = [pixels]
     nodata = None if tag is None else float(str(tag.value).strip('\x00 '))
     return {str(i + 1): band for i, band in enumerate(bands)}, nodata
 
@@ -133,28 +157,50 @@ def _geotransform(metadata, path):
     if 'ModelTransformation' in metadata:
         m = np.asarray(metadata['ModelTransformation'], np.float64).reshape(4, 4)
         if m[0, 1] or m[1, 0]:
-            raise HeightMapError(
+            raise GeoReferenceError(
                 f"{path}: the raster is rotated or sheared in its CRS; georeference supports "
                 f"grids aligned with the CRS's axes: warp it first, e.g. gdalwarp -t_srs "
                 f"<its CRS> in.tif out.tif")
         return m[0, 3], m[1, 3], m[0, 0], m[1, 1]
     if 'ModelPixelScale' not in metadata or 'ModelTiepoint' not in metadata:
-        raise HeightMapError(f"{path} has no georeferencing (ModelPixelScale and ModelTiepoint "
-                             f"or ModelTransformation tags); place it with to_world instead "
-                             f"of georeference")
+        raise GeoReferenceError(f"{path} has no georeferencing (ModelPixelScale and "
+                                f"ModelTiepoint or ModelTransformation tags); place it with "
+                                f"to_world instead of georeference")
     sx, sy = metadata['ModelPixelScale'][:2]
     i, j, _, x, y = metadata['ModelTiepoint'][:5]
     return x - i * sx, y + j * sy, sx, -sy  # ModelPixelScale's y is positive when north-up
 
 
+@contextmanager
+def _opened(path):
+    """The file ``path`` open with tifffile. A file that is missing, a directory, not a TIFF
+    or corrupt raises the :class:`HeightMapError` that loading it as a height map raises."""
+    problem = file_problem(path)
+    if problem:
+        raise HeightMapError(problem)
+    tifffile = _tifffile()
+    try:
+        with tifffile.TiffFile(str(path)) as tif:
+            yield tif
+    except HeightMapError:
+        raise
+    except Exception as error:  # tifffile's TiffFileError, or struct.error, IndexError, ...
+        raise HeightMapError(unreadable(path, error)) from error
+
+
 def georeference(path):
-    """The :class:`GeoReference` of the GeoTIFF ``path`` (see the module docstring)."""
-    with _tifffile().TiffFile(str(path)) as tif:
+    """The :class:`GeoReference` of the GeoTIFF ``path`` (see the module docstring).
+
+    Raises :class:`GeoReferenceError` if the file cannot be placed on its ground, and
+    :class:`HeightMapError` if it cannot be read as a height map.
+    """
+    with _opened(path) as tif:
+        page = _image_page(tif, path)
+        rows, cols = page.imagelength, page.imagewidth
         metadata = tif.geotiff_metadata
-        rows, cols = tif.pages[0].shape[:2]
     if not metadata:
-        raise HeightMapError(f"{path} has no GeoTIFF keys; place it with to_world instead of "
-                             f"georeference")
+        raise GeoReferenceError(f"{path} has no GeoTIFF keys; place it with to_world instead "
+                                f"of georeference")
     x0, y0, dx, dy = _geotransform(metadata, path)
     offset = 0.0 if int(metadata.get('GTRasterTypeGeoKey', PIXEL_IS_AREA)) == PIXEL_IS_POINT \
         else 0.5

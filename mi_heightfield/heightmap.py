@@ -39,9 +39,11 @@ from pathlib import Path
 
 import numpy as np
 
+from .files import file_problem, unreadable
 from .mipmap import TILE, tiled_size
 
 __all__ = ['HeightMapError', 'load_height_file', 'as_height_grid', 'checked_grid_shape',
+           'may_hold_sentinel', 'reject_sentinels',
            'MIN_SAMPLES', 'MAX_SAMPLES']
 
 MIN_SAMPLES = 2          # per axis: one cell needs 2x2 samples
@@ -105,8 +107,9 @@ def load_height_file(path, *, channel=None, nodata=None, nodata_fill='error'):
         raise HeightMapError(
             f"{path}: unsupported file extension {suffix or '(none)'!r}; "
             f"supported are {', '.join(_SUPPORTED)}")
-    if not path.is_file():
-        raise HeightMapError(f"{path} does not exist; check the path")
+    problem = file_problem(path)
+    if problem:
+        raise HeightMapError(problem)
     if suffix == '.npy' and channel is not None:
         raise HeightMapError(
             f"{path}: channel={channel!r} only applies to image files; "
@@ -116,10 +119,10 @@ def load_height_file(path, *, channel=None, nodata=None, nodata_fill='error'):
         channels, file_nodata = _read_channels(path, suffix)
     except ImportError as exc:  # an optional reader is not installed
         raise HeightMapError(f"{path}: {exc}") from None
+    except HeightMapError:  # a readable file the readers refuse, with their reason
+        raise
     except Exception as exc:
-        raise HeightMapError(
-            f"cannot read {path}: {exc}; the file may be corrupt or not a "
-            f"valid {suffix} file") from exc
+        raise HeightMapError(unreadable(path, exc)) from exc
     source = str(path)
     if nodata is None and file_nodata is not None and nodata_fill != 'keep':
         nodata, source = file_nodata, f"{path} (GDAL no-data tag {file_nodata!r})"
@@ -213,12 +216,14 @@ def as_height_grid(values, *, nodata=None, nodata_fill='error', source='data', c
         heights = arr if as_is else np.array(arr, dtype=np.float32, order='C', copy=True)
 
     if nodata is None and nodata_fill != 'keep':
-        _reject_sentinels(arr, source)
+        reject_sentinels(arr, source)
     if not _any_invalid(heights, arr, nodata):
         return heights
     invalid = ~np.isfinite(heights)
-    if nodata is not None:
-        invalid |= arr == nodata
+    missing = None if nodata is None else arr == nodata
+    _reject_overflow(invalid, arr, missing, source)
+    if missing is not None:
+        invalid |= missing
     if invalid.all():
         raise HeightMapError(
             f"{source}: all {invalid.size} samples are invalid "
@@ -241,6 +246,22 @@ def _any_invalid(heights, arr, nodata):
         if nodata is not None and (arr[block] == nodata).any():
             return True
     return False
+
+
+def _reject_overflow(invalid, arr, missing, source):
+    """Raise where finite input values (other than the ``missing`` ones) became infinite
+    as float32 heights."""
+    if arr.dtype.itemsize <= 4 and arr.dtype.kind == 'f':
+        return
+    overflow = invalid & np.isfinite(arr)
+    if missing is not None:
+        overflow &= ~missing
+    if overflow.any():
+        raise HeightMapError(
+            f"{source}: {np.count_nonzero(overflow)} samples (e.g. "
+            f"{arr[overflow].flat[0]:g}) lie beyond float32's range "
+            f"(±{np.finfo(np.float32).max:.3g}), in which heights are kept; divide the "
+            f"heights by a power of ten and give the shape that factor as 'scale'")
 
 
 def _invalid_kinds(nodata):
@@ -331,7 +352,14 @@ def _sentinel(arr):
     return None
 
 
-def _reject_sentinels(arr, source):
+def may_hold_sentinel(largest):
+    """Whether float heights whose largest magnitude is ``largest`` can hold one of the
+    float sentinels :func:`reject_sentinels` refuses (all lie at -9999 or below): a test
+    that spares most grids the scan."""
+    return largest >= min(abs(value) for value in _FAR_SENTINELS)
+
+
+def reject_sentinels(arr, source):
     """Raise if ``arr`` holds a conventional no-data sentinel value."""
     found = _sentinel(arr)
     if found is not None:

@@ -5,10 +5,12 @@ them is silently invisible. :func:`load_file` and :func:`load_dict` prevent that
 scene with height fields, Mitsuba's ``path`` becomes ``hf_path``, ``volpath`` becomes
 ``hf_volpath`` and ``aov`` becomes ``hf_aov``, with the same parameters (a scene without
 an integrator gets ``hf_path``, as Mitsuba would give it ``path``), and any other
-integrator is refused with a message that says what to use. The switch is logged. Scenes
-without height fields load as they are.
+integrator is refused with a message that says what to use. The switch is logged, the
+choice of ``hf_path`` for a scene without an integrator too. Scenes without height fields
+load as they are.
 """
 
+import re
 import xml.etree.ElementTree as ElementTree
 from contextlib import contextmanager
 from pathlib import Path
@@ -27,6 +29,10 @@ class IntegratorError(ValueError):
     """A scene with height fields asks for an integrator that cannot see them."""
 
 
+class SceneFileError(ValueError):
+    """A scene file that is not Mitsuba scene XML (not text, or not well-formed XML)."""
+
+
 def equivalent_integrator(kind, has_nested=False):
     """Our integrator type for Mitsuba's ``kind``, or raise :class:`IntegratorError`."""
     if kind in OUR_INTEGRATORS:
@@ -43,6 +49,14 @@ def equivalent_integrator(kind, has_nested=False):
         f"(e.g. <integrator type=\"hf_path\"/>)")
 
 
+def default_integrator():
+    """Our integrator type for a scene with height fields and no integrator (where Mitsuba
+    would use its ``path``, which cannot see them), logged as a replacement is."""
+    mi.Log(mi.LogLevel.Warn, "the scene has height fields and no integrator: rendering with "
+           "'hf_path' (Mitsuba's default 'path' cannot see them)")
+    return 'hf_path'
+
+
 def check_integrator(scene):
     """Raise :class:`IntegratorError` if ``scene`` has height fields its integrator misses."""
     integrator = scene.integrator()
@@ -53,17 +67,40 @@ def check_integrator(scene):
     return scene
 
 
-def convert_xml(text):
-    """Scene XML with its integrator replaced as described in the module docstring."""
+def _substituted(value, variables):
+    """``value`` with each ``$name`` replaced by ``variables[name]`` as Mitsuba's parser
+    does it (longer names first, ``\\$`` left alone)."""
+    for name in sorted(variables, key=len, reverse=True):
+        value = re.sub(rf'(?<!\\)\${re.escape(name)}', lambda _: str(variables[name]), value)
+    return value
+
+
+def _scene_variables(root, variables):
+    """The values of the ``$name``s of the scene XML ``root``: ``variables``, else the
+    scene's ``<default>``s."""
+    defaults = {element.get('name'): element.get('value', '')
+                for element in root.iter('default') if element.get('name')}
+    return {**defaults, **variables}
+
+
+def convert_xml(text, variables=None):
+    """Scene XML with its integrator replaced as described in the module docstring.
+
+    ``variables`` (``-D`` values, as for :func:`load_file`) and the scene's ``<default>``s
+    resolve a ``$name`` in an integrator's type; a type naming an undefined parameter is
+    left for Mitsuba's parser to report."""
     root = ElementTree.fromstring(text)
     if not any(shape.get('type') == 'heightfield' for shape in root.iter('shape')):
         return text
     integrators = root.findall('integrator')
     if not integrators:
-        ElementTree.SubElement(root, 'integrator', {'type': 'hf_path'})
+        ElementTree.SubElement(root, 'integrator', {'type': default_integrator()})
+    values = _scene_variables(root, variables or {})
     for element in integrators:
-        nested = element.find('integrator') is not None
-        element.set('type', equivalent_integrator(element.get('type'), nested))
+        kind = _substituted(element.get('type', ''), values)
+        if '$' not in kind:
+            nested = element.find('integrator') is not None
+            element.set('type', equivalent_integrator(kind, nested))
     return ElementTree.tostring(root, encoding='unicode')
 
 
@@ -88,11 +125,33 @@ def relative_to(path):
         mi.set_file_resolver(saved)
 
 
+def converted_scene_file(path, variables):
+    """The XML of scene file ``path`` converted by :func:`convert_xml`, and the
+    ``variables`` to load it with: not those that only the replaced integrator types used,
+    which Mitsuba's parser would refuse as unused (one the file never used is kept, for
+    the parser to report). :class:`SceneFileError` names the file if it is not XML, with
+    the line and column where the XML parser stopped."""
+    fault = f"scene file {path} is not a Mitsuba scene XML file"
+    try:
+        text = path.read_text(encoding='utf-8')
+        converted = convert_xml(text, variables)
+    except UnicodeDecodeError:
+        raise SceneFileError(f"{fault}: it is not UTF-8 text; give the scene's .xml file") \
+            from None
+    except ElementTree.ParseError as error:
+        raise SceneFileError(f"{fault}: not well-formed XML ({error}); correct it there, "
+                             f"e.g. close every element") from None
+    kept = {name: value for name, value in variables.items()
+            if f'${name}' in converted or f'${name}' not in text}
+    return converted, kept
+
+
 def load_file(path, **variables):
     """``mi.load_file`` for scenes with height fields (``variables`` fill ``<default>``s)."""
     path = existing_scene_file(path)
+    text, variables = converted_scene_file(path, variables)
     with relative_to(path):
-        scene = mi.load_string(convert_xml(path.read_text()), **variables)
+        scene = mi.load_string(text, **variables)
     return check_integrator(scene)
 
 
@@ -121,7 +180,7 @@ def load_dict(scene_dict):
         if not keys and 'integrator' not in scene_dict:
             # (an integrator registered from Python, e.g. a subclass of ours, is kept;
             # check_integrator refuses it below if it cannot see height fields)
-            scene_dict['integrator'] = {'type': 'hf_path'}
+            scene_dict['integrator'] = {'type': default_integrator()}
         for key in keys:
             integrator = dict(scene_dict[key])
             nested = any(_is_integrator(value) for value in integrator.values())

@@ -9,7 +9,7 @@ lowers to a single ``vminps`` / ``vmaxps`` instead.
 
 The difference is only in corner cases: where an operand is NaN these return the
 *second* one, and -0 and +0 count as equal. The traversal never feeds them NaN (ray
-directions have no zero components, see :data:`mi_heightfield.traversal.TINY`, and all
+directions have no zero components, see :data:`mi_heightfield.traversal.TINY_FLOOR`, and all
 other operands are finite or +-inf). Integers need none of this (``dr.minimum`` of
 ``Int32`` is already one ``vpminsd``).
 """

@@ -101,6 +101,8 @@ read, so the field keeps one copy of its heights (a ``data`` that has been evalu
 a row-major copy until the next update or render, see :meth:`HeightField.release_data_copy`).
 """
 
+import numbers
+
 import numpy as np
 import drjit as dr
 import mitsuba as mi
@@ -130,6 +132,9 @@ def _read_heights(props):
     if has_file == has_data:
         raise HeightFieldError("heightfield: give exactly one of 'filename' (a height map file) "
                                "and 'data' (a 2-D mi.TensorXf of heights)")
+    if has_data and 'channel' in props:
+        raise HeightFieldError("heightfield: 'channel' picks a channel of a 'filename'; 'data' "
+                               "is one grid of heights already (pass the channel's values)")
     options = dict(nodata=props.get('nodata', None),
                    nodata_fill=props.get('nodata_fill', 'error'))
     if has_file:
@@ -185,13 +190,70 @@ def _checked_choice(name, value, choices):
     return value
 
 
+#: The largest object-space height, ``|scale * height|``: beyond it the float32 surface
+#: geometry (the cross product of the tangents, for the normal) would overflow.
+HEIGHT_LIMIT = 2.0 ** 60
+#: The search leaf's steps are unrolled into its kernel: bounds that keep it compilable.
+MAX_SEARCH_STEPS = {'search_linear_steps': 256, 'search_binary_steps': 32}
+
+
+def _real(props, name, default):
+    """Parameter ``name`` as a float; a clear error for strings, colours, booleans."""
+    value = props.get(name, default)
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise HeightFieldError(f"heightfield: '{name}' must be a number (a <float>), got "
+                               f"{value!r}")
+    return float(value)
+
+
+def _search_steps(props, name, default, least):
+    """A ``search`` leaf's step count: an integer in ``[least, MAX_SEARCH_STEPS]``."""
+    value, most = props.get(name, default), MAX_SEARCH_STEPS[name]
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) \
+            or not least <= value <= most:
+        raise HeightFieldError(f"heightfield: '{name}' must be an integer from {least} to "
+                               f"{most}, got {value!r}")
+    return int(value)
+
+
 def _checked_scale(value):
+    """``value`` as the height scale: finite and non-zero in float32, as the kernels
+    use it."""
     scale = float(value)
     if not np.isfinite(scale) or scale == 0:
         raise HeightFieldError(f"heightfield: 'scale' must be finite and non-zero, got "
                                f"{scale} (a zero scale would flatten the field; use a "
                                f"tiny value such as 1e-6 for an almost flat one)")
+    if not np.finfo(np.float32).tiny <= abs(scale) <= HEIGHT_LIMIT:
+        raise HeightFieldError(f"heightfield: 'scale' = {scale:g} is outside float32's "
+                               f"usable range ({np.finfo(np.float32).tiny:.3g} .. "
+                               f"{HEIGHT_LIMIT:.3g} in magnitude); rescale the heights "
+                               f"instead")
     return scale
+
+
+def _checked_height_range(largest, scale):
+    """Refuse heights whose object-space magnitude ``|scale| * largest`` exceeds
+    :data:`HEIGHT_LIMIT`."""
+    if largest * abs(scale) > HEIGHT_LIMIT:
+        raise HeightFieldError(f"heightfield: heights times 'scale' reach "
+                               f"{largest * abs(scale):.3g}, beyond {HEIGHT_LIMIT:.3g}, where "
+                               f"the float32 surface geometry overflows; rescale the heights "
+                               f"or 'scale'")
+
+
+def _checked_to_world(matrix):
+    """``matrix`` (float64 4x4) if it is finite and its linear part invertible (a
+    condition below 2^40); a field cannot be placed by a singular map."""
+    if not np.isfinite(matrix).all():
+        raise HeightFieldError("heightfield: 'to_world' must be finite, got NaN or Inf "
+                               "entries")
+    spread = np.linalg.svd(matrix[:3, :3], compute_uv=False)
+    if not spread[-1] > spread[0] * 2.0 ** -40:
+        raise HeightFieldError(f"heightfield: 'to_world' must be invertible; its linear "
+                               f"part's singular values are {', '.join(f'{v:.3g}' for v in spread)}"
+                               f" (a zero scale flattens the field: use 'scale' for heights)")
+    return matrix
 
 
 def _checked_lod_angle(value):
@@ -203,17 +265,26 @@ def _checked_lod_angle(value):
     return angle
 
 
-def _checked_data(data):
-    """Validate a ``data`` tensor given through ``mi.traverse`` (kept on the device)."""
+def _checked_data(data, scale, keep_sentinels):
+    """Validate a ``data`` tensor given through ``mi.traverse`` (kept on the device) as a
+    load validates heights: finite, within :data:`HEIGHT_LIMIT` once scaled, and without
+    the conventional no-data sentinels unless the field was loaded with
+    ``nodata_fill='keep'``."""
     shape = tuple(data.shape)
     if len(shape) != 2:
         raise HeightFieldError(f"heightfield: 'data' must be a 2-D tensor of at least 2x2 "
                                f"heights, got shape {shape}")
     heightmap.checked_grid_shape(shape, "heightfield 'data'")  # its size (2x2 up, memory)
-    if not dr.all(dr.isfinite(data.array))[0]:
+    # One reduction: the largest magnitude, infinite where a sample is NaN or Inf.
+    values = data.array
+    largest = dr.max(dr.select(dr.isfinite(values), dr.abs(values), dr.inf))[0]
+    if not np.isfinite(largest):
         raise HeightFieldError("heightfield: 'data' contains NaN or Inf heights; fill them "
                                "first (mi_heightfield.heightmap.as_height_grid(..., "
                                "nodata_fill='nearest'))")
+    _checked_height_range(largest, scale)
+    if not keep_sentinels and heightmap.may_hold_sentinel(largest):
+        heightmap.reject_sentinels(data.numpy(), "heightfield 'data'")
     return shape
 
 
@@ -224,11 +295,7 @@ def leaf_intersector(name, linear_steps=8, binary_steps=4):
         return leaves.intersect_bilinear
     if name == 'triangles':
         return leaves.intersect_triangles
-    try:
-        return leaves.search_intersector(linear_steps, binary_steps)
-    except ValueError as error:
-        raise HeightFieldError(f"heightfield: 'search_linear_steps' must be >= 1 and "
-                               f"'search_binary_steps' >= 0 ({error})") from None
+    return leaves.search_intersector(linear_steps, binary_steps)  # steps checked by the caller
 
 
 class HeightField(mi.Mesh):
@@ -237,17 +304,20 @@ class HeightField(mi.Mesh):
     def __init__(self, props):
         _check_parameters(props)
         heights = _read_heights(props)
-        self.scale = mi.Float(_checked_scale(props.get('scale', 1.0)))
+        self.scale = mi.Float(_checked_scale(_real(props, 'scale', 1.0)))
+        self._keep_sentinels = props.get('nodata_fill', 'error') == 'keep'
         self.leaf = props.get('leaf', 'bilinear')
         self._intersect_leaf = leaf_intersector(
-            self.leaf, int(props.get('search_linear_steps', 8)),
-            int(props.get('search_binary_steps', 4)))
-        self.lod_angle = _checked_lod_angle(props.get('lod_angle', 0.0))
+            self.leaf, _search_steps(props, 'search_linear_steps', 8, 1),
+            _search_steps(props, 'search_binary_steps', 4, 0))
+        self.lod_angle = _checked_lod_angle(_real(props, 'lod_angle', 0.0))
         self.normals = _checked_choice('normals', props.get('normals', 'smooth'), NORMALS)
         matrix, self.flip_normals = _placement(props)
+        _checked_to_world(matrix)
         self.to_world = mi.ScalarTransform4f(matrix.astype(np.float32))
         super().__init__(props.id() or PLUGIN_NAME, 3, 1, props)
         self.mipmap = MaxMipmap(mi.Float(heights.ravel()), *heights.shape)
+        _checked_height_range(max(map(abs, self.mipmap.height_range)), self.scale[0])
         self.data = mi.TensorXf()
         self._view_data()
         self._commit(matrix)
@@ -275,11 +345,12 @@ class HeightField(mi.Mesh):
             super().parameters_changed(keys)
             return
         try:
-            shape = _checked_data(self.data)
-            _checked_scale(self.scale[0])
-            matrix = np.array(self.to_world.matrix, dtype=np.float64)
-            if not np.isfinite(matrix).all() or abs(np.linalg.det(matrix[:3, :3])) < 1e-30:
-                raise HeightFieldError("heightfield: 'to_world' must be finite and invertible")
+            if dr.width(self.scale) != 1:
+                raise HeightFieldError(f"heightfield: 'scale' must hold one value, got "
+                                       f"{dr.width(self.scale)}")
+            scale = _checked_scale(self.scale[0])
+            shape = _checked_data(self.data, scale, self._keep_sentinels)
+            matrix = _checked_to_world(np.array(self.to_world.matrix, dtype=np.float64))
         except (HeightFieldError, ValueError):
             self._roll_back()
             raise
@@ -331,11 +402,12 @@ class HeightField(mi.Mesh):
         self._set_bbox_triangle(self.bbox())
 
     def _roll_back(self):
-        """Restore the parameters of the last accepted update (the mipmap still holds them;
-        ``mi.traverse`` may have changed the exposed objects in place)."""
+        """Restore the parameters of the last accepted update (the mipmap still holds them),
+        in place: the ``SceneParameters`` of ``mi.traverse`` hold these very objects, and a
+        later update through them must reach the field."""
         self._view_data()
-        self.scale = mi.Float(float(self._scale[0]))
-        self.to_world = mi.ScalarTransform4f(self._to_world64.astype(np.float32))
+        mi.set_property(self.scale, mi.Float(float(self._scale[0])))
+        mi.set_property(self.to_world, mi.ScalarTransform4f(self._to_world64.astype(np.float32)))
 
     def _set_bbox_triangle(self, box):
         """Make the single (degenerate) triangle span ``box``: right scene bounds, no hits."""

@@ -99,9 +99,11 @@ reported on the cell below that point.
 Robustness: the node is tracked by integer coordinates, never re-derived from a floored
 position after a step; a step sets the exit axis exactly and keeps the other; only a
 refinement floors a position, clamps it to the parent's children, and within the slack of
-a child boundary takes the child the ray enters first. Direction components smaller than
-``TINY`` are replaced by a signed ``TINY`` before the reciprocal, so ``-0.0`` never
-produces NaN. The skip test has a tolerance of ``2^-20`` of the height range; node faces,
+a child boundary takes the child the ray enters first. Direction components too small to
+move the ray by a fraction of the slack across the whole box (``TINY_RELATIVE``, at least
+the smallest normal float, ``TINY_FLOOR``) are replaced by that signed amount before the
+reciprocal, so ``-0.0`` never produces NaN, nor a huge height range a step through a face
+the ray never reaches. The skip test has a tolerance of ``2^-20`` of the height range; node faces,
 the bounding box and the leaves' in-cell tests are widened by :func:`grid_slack`, a
 ray that leaves the box within the slack of a face still visits the neighbour, and one
 that crosses a node's two exit faces within the slack of each other, the nearer one on
@@ -126,7 +128,12 @@ from .minmax import fast_clip, fast_max, fast_min
 from .mipmap import LEVELS_PER_STEP, MIN_LEVEL, tiled_index, tiled_size, tiles_across
 from .surface import cell_corners
 
-TINY = 1e-20
+#: A direction component below this fraction of the ray's largest one, times the slack
+#: over the box's extent, is replaced by it: across the whole box the ray then drifts by
+#: at most 2^-20 of the slack, whatever the height range.
+TINY_RELATIVE = 2.0 ** -20
+#: The least replacement: the smallest normal float32, whose reciprocal is finite.
+TINY_FLOOR = 2.0 ** -126
 SKIP_TOLERANCE = 2.0 ** -20
 
 
@@ -178,6 +185,7 @@ class GridConstants:
     z_hi: mi.Float
     tolerance: mi.Float
     slack: mi.Float
+    tiny: mi.Float64  # the least direction component per unit of the largest
     bound: mi.UInt32
 
     @staticmethod
@@ -185,6 +193,8 @@ class GridConstants:
         lo, hi = mip.height_range
         span = max(abs(lo), abs(hi), hi - lo, 1e-30)
         tolerance = SKIP_TOLERANCE * span
+        slack = grid_slack(mip.nx, mip.ny)
+        extent = mip.nx + mip.ny + (hi - lo) + 2 * tolerance  # at least the box's diagonal
         return GridConstants(
             nx=dr.opaque(mi.Int32, mip.nx), ny=dr.opaque(mi.Int32, mip.ny),
             sample_tiles=dr.opaque(mi.Int32, mip.sample_tiles),
@@ -194,13 +204,17 @@ class GridConstants:
             minima_shift=dr.opaque(mi.Int32, mip.minima_shift),
             z_lo=dr.opaque(mi.Float, lo - tolerance), z_hi=dr.opaque(mi.Float, hi + tolerance),
             tolerance=dr.opaque(mi.Float, tolerance),
-            slack=dr.opaque(mi.Float, grid_slack(mip.nx, mip.ny)),
+            slack=dr.opaque(mi.Float, slack),
+            tiny=dr.opaque(mi.Float64, TINY_RELATIVE * slack / extent),
             bound=dr.opaque(mi.UInt32, iteration_bound(mip.nx, mip.ny, mip.top)))
 
 
-def _safe_direction(d):
-    """``d`` with components of magnitude below ``TINY`` replaced by a signed ``TINY``."""
-    return mi.Vector3f([dr.select(dr.abs(c) < TINY, dr.copysign(TINY, c), c) for c in d])
+def _safe_direction(d, k):
+    """Float64 ``d`` with its components too small for a reciprocal (see
+    :data:`TINY_RELATIVE`) replaced by the signed least one."""
+    largest = fast_max(fast_max(dr.abs(d.x), dr.abs(d.y)), dr.abs(d.z))
+    tiny = fast_max(largest * k.tiny, TINY_FLOOR)
+    return mi.Vector3d([dr.select(dr.abs(c) < tiny, dr.copysign(tiny, c), c) for c in d])
 
 
 def clip_to_grid(o, d, inv, k, tmin, tmax):
@@ -414,9 +428,13 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
     # ray as given, and the traversal in between in float32.
     o64, d64 = mi.Point3d(o), mi.Vector3d(d)
     o, d = mi.Point3f(o64), mi.Vector3f(d64)
-    d_safe = _safe_direction(d)
+    d_safe64 = _safe_direction(d64, k)
+    d_safe = mi.Vector3f(d_safe64)
     inv = dr.rcp(d_safe)
-    t_lo64, t_hi64 = clip_to_grid(o64, d64, dr.rcp(mi.Vector3d(d_safe)), k, mi.Float64(tmin),
+    # The entry and exit from the float64 direction: where z is scaled far more than x and
+    # y (a tiny height scale), the float32 direction's rounding would misplace the entry by
+    # more than the box's whole height.
+    t_lo64, t_hi64 = clip_to_grid(o64, d64, dr.rcp(d_safe64), k, mi.Float64(tmin),
                                   mi.Float64(tmax))
     active = mi.Bool(active) & (t_lo64 <= t_hi64)
     # Restart the ray at its entry into the box: positions stay within the grid's

@@ -1,6 +1,7 @@
 """Shared fixtures: camera rays, fields as shapes, and their Embree meshes."""
 
 import os
+from contextlib import contextmanager
 
 import numpy as np
 import pytest
@@ -102,3 +103,30 @@ def long_run_scale():
 @pytest.fixture
 def scale_factor():
     return long_run_scale()
+
+
+class _Warnings(mi.Appender):
+    """Collects the warnings Mitsuba's logger writes."""
+
+    def __init__(self):
+        super().__init__()
+        self.texts = []
+
+    def append(self, level, text):
+        if level == mi.LogLevel.Warn:
+            self.texts.append(text)
+
+    def log_progress(self, *args):
+        pass
+
+
+@contextmanager
+def logged_warnings():
+    """The texts of the warnings Mitsuba logs inside the block (a list, filled as they
+    come)."""
+    warnings = _Warnings()
+    mi.logger().add_appender(warnings)
+    try:
+        yield warnings.texts
+    finally:
+        mi.logger().remove_appender(warnings)

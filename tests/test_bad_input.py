@@ -20,6 +20,7 @@ def write_inputs(folder):
     mi.Bitmap(np.dstack([good, good, good])).write(str(folder / 'rgb.exr'))
     np.save(folder / 'strip.npy', np.zeros((1, 9), np.float32))
     np.save(folder / 'dem.npy', np.array([[1, 2], [-32768, 4]], np.int16))
+    np.save(folder / 'vast.npy', np.array([[1, 2], [3e300, 4]]))
     (folder / 'corrupt.exr').write_bytes(b'not an exr file at all')
     (folder / 'map.tif').write_bytes(b'II*\x00')
 
@@ -32,6 +33,7 @@ FILE_CASES = [  # (file name, extra parameters, expected message)
     ('strip.npy', {}, 'at least 2x2'),
     ('nan.exr', {}, 'NaN'),
     ('dem.npy', {}, 'nodata'),
+    ('vast.npy', {}, "1 samples \\(e.g. 3e\\+300\\) lie beyond float32's range"),
     ('dem.npy', {'nodata': -32768.0, 'nodata_fill': 'mean'}, "unknown nodata_fill='mean'"),
 ]
 
@@ -45,7 +47,21 @@ DICT_CASES = [  # (parameters, expected message)
     ({'data': tensor(fbm(5, 5)), 'leaf': 'cones'}, "unknown leaf 'cones'"),
     ({'data': tensor(fbm(5, 5)), 'normals': 'bumpy'}, "unknown normals 'bumpy'"),
     ({'data': tensor(fbm(5, 5)), 'leaf': 'search', 'search_binary_steps': -1},
-     "'search_binary_steps' >= 0"),
+     "'search_binary_steps' must be an integer from 0 to 32, got -1"),
+    ({'data': tensor(fbm(5, 5)), 'leaf': 'search', 'search_linear_steps': 10 ** 9},
+     "'search_linear_steps' must be an integer from 1 to 256"),
+    ({'data': tensor(fbm(5, 5)), 'search_linear_steps': 2.7},
+     "'search_linear_steps' must be an integer"),
+    ({'data': tensor(fbm(5, 5)), 'scale': 'two'}, "'scale' must be a number"),
+    ({'data': tensor(fbm(5, 5)), 'lod_angle': 'x'}, "'lod_angle' must be a number"),
+    ({'data': tensor(fbm(5, 5)), 'scale': 1e-50}, "'scale' = 1e-50 is outside float32"),
+    ({'data': tensor(fbm(5, 5)), 'scale': 1e38}, "'scale' = 1e\\+38 is outside float32"),
+    ({'data': tensor(fbm(5, 5) * 1e30)}, "heights times 'scale' reach "),
+    ({'data': tensor(fbm(5, 5)), 'channel': 'R'}, "'channel' picks a channel of a 'filename'"),
+    ({'data': tensor(fbm(5, 5)), 'to_world': mi.ScalarTransform4f().translate([np.nan, 0, 0])},
+     "'to_world' must be finite"),
+    ({'data': tensor(fbm(5, 5)), 'to_world': mi.ScalarTransform4f().scale([1, 0, 1])},
+     "'to_world' must be invertible"),
     ({'data': tensor(fbm(5, 5)), 'filename': 'x.exr'}, "exactly one of 'filename'"),
     ({}, "exactly one of 'filename'"),
     ({'data': tensor(fbm(5, 5)), 'light': {'type': 'area'}}, 'nested emitter'),
@@ -83,6 +99,9 @@ def test_bad_dict_parameters(params, message):
     ('<string name="leaf" value="cones"/>', "unknown leaf 'cones'"),
     ('<integer name="colour" value="3"/>', "unknown parameter 'colour'"),
     ('<string name="normals" value="bumpy"/>', "unknown normals 'bumpy'"),
+    ('<string name="scale" value="two"/>', "'scale' must be a number"),
+    ('<rgb name="scale" value="1, 2, 3"/>', "'scale' must be a number"),
+    ('<float name="search_linear_steps" value="2.5"/>', "'search_linear_steps' must be an integer"),
 ])
 def test_bad_xml_parameters(tmp_path, xml_params, message):
     write_inputs(tmp_path)
@@ -99,8 +118,11 @@ TRAVERSE_CASES = [  # (key, value, expected message)
     ('data', tensor(np.zeros((1, 11), np.float32)), 'at least 2x2'),
     ('scale', mi.Float(0.0), "'scale' must be finite and non-zero"),
     ('scale', mi.Float(float('inf')), "'scale' must be finite"),
-    ('to_world', mi.ScalarTransform4f().scale([1, 0, 1]),
-     "'to_world' must be finite and invertible"),
+    ('to_world', mi.ScalarTransform4f().scale([1, 0, 1]), "'to_world' must be invertible"),
+    ('data', tensor(fbm(9, 11, seed=62) * 1e20), "heights times 'scale' reach"),
+    ('scale', mi.Float(1e-40), "outside float32's usable range"),
+    ('scale', mi.Float(), "'scale' must hold one value, got 0"),
+    ('scale', mi.Float([3.0, -1.0]), "'scale' must hold one value, got 2"),
 ]
 
 

@@ -1,15 +1,18 @@
 """Scene XML round trip and the command line."""
 
+import re
+
 import numpy as np
 import pytest
 
 import mitsuba as mi
-from mi_heightfield import cli, tensor
-from mi_heightfield.loading import IntegratorError, load_file
+from mi_heightfield import cli, frames, loading, tensor, validate
+from mi_heightfield.integrators.common import HeightFieldIntegrator
+from mi_heightfield.loading import IntegratorError, SceneFileError, load_dict, load_file
 from mi_heightfield.scene import height_fields
 from mi_heightfield.terrain import fbm
 
-from conftest import terrain_scene_xml
+from conftest import logged_warnings, terrain_scene_xml
 
 
 @pytest.fixture
@@ -72,3 +75,123 @@ def test_trace_command_on_a_file(tmp_path, capsys):
     assert cli.main(['trace', '--input', str(heights), '--width', '64', '-o', str(output)]) == 0
     assert output.exists()
     assert 'Mrays/s' in capsys.readouterr().out
+
+
+INTEGRATOR_VARIABLE = '<default name="integ" value="path"/>'
+
+
+@pytest.mark.parametrize('variables', [{}, {'integ': 'path'}, {'integ': 'hf_path'},
+                                       {'integ': 'volpath'}])
+def test_an_integrator_type_given_by_a_variable_is_switched(scene_file, variables):
+    scene_file.write_text(terrain_scene_xml('$integ').replace(
+        '<scene version="3.0.0">', f'<scene version="3.0.0">{INTEGRATOR_VARIABLE}'))
+    assert isinstance(load_file(scene_file, **variables).integrator(), HeightFieldIntegrator)
+
+
+def test_an_integrator_type_given_by_a_variable_is_refused_by_its_value(scene_file):
+    scene_file.write_text(terrain_scene_xml('$integ').replace(
+        '<scene version="3.0.0">', f'<scene version="3.0.0">{INTEGRATOR_VARIABLE}'))
+    with pytest.raises(IntegratorError, match="'direct' cannot see them"):
+        load_file(scene_file, integ='direct')
+
+
+def test_malformed_scene_xml_is_refused_naming_the_file(scene_file, capsys):
+    scene_file.write_text(terrain_scene_xml().replace('</scene>', ''))
+    message = re.escape(str(scene_file)) + r'.*not well-formed XML.*line \d+, column \d+'
+    with pytest.raises(SceneFileError, match=message):
+        load_file(scene_file)
+    assert cli.main(['render', str(scene_file)]) == 1
+    assert re.search(message, capsys.readouterr().err)
+
+
+def test_a_binary_file_given_as_the_scene_is_refused(tmp_path, capsys):
+    heights = tmp_path / 'heights.npy'
+    np.save(heights, fbm(8, 8, seed=1))
+    assert cli.main(['render', str(heights)]) == 1
+    assert f'{heights} is not a Mitsuba scene XML file' in capsys.readouterr().err
+
+
+@pytest.mark.parametrize('arguments, message', [
+    (['trace', '--width', '0'], 'argument --width: must be at least 2, got 0'),
+    (['trace', '--width', '1'], 'argument --width: must be at least 2, got 1'),
+    (['trace', '--width', '-8'], 'argument --width: must be at least 2, got -8'),
+    (['trace', '--exaggeration', '0'], 'argument --exaggeration: must be finite and non-zero'),
+    (['render', 'scene.xml', '--connect-timeout', '-1', '--scheduler', 'tcp://127.0.0.1:1'],
+     'argument --connect-timeout: must be a finite number of seconds above 0, got -1'),
+    (['render', 'scene.xml', '--connect-timeout', 'nan', '--workers', '1'],
+     'argument --connect-timeout: must be a finite number of seconds above 0, got nan'),
+    (['render', 'scene.xml', '--spp', '0'], 'argument --spp: must be at least 1, got 0'),
+    (['validate', 'scene.xml', '--perturb', '-1'], 'argument --perturb: must be finite and '
+                                                   'not -1'),
+    (['validate', 'scene.xml', '--perturb', 'nan'], 'argument --perturb: must be finite'),
+    (['validate', 'scene.xml', '--width', '-3'], 'argument --width: must be 0'),
+])
+def test_bad_options_are_refused_by_name(arguments, message, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(arguments)
+    printed = capsys.readouterr().err
+    assert exit_info.value.code == 2 and message in printed and "'scale'" not in printed
+
+
+def _unreachable(*args, **kwargs):
+    raise AssertionError('the work started before its output was checked')
+
+
+@pytest.mark.parametrize('output, message', [
+    ('out.txt', "cannot write a '.txt' file; name it *.exr or *.png"),
+    ('out', 'cannot write a file without a suffix'),
+    ('file/out.exr', 'file is a file, not a folder'),
+])
+def test_render_output_is_checked_before_loading(scene_file, monkeypatch, capsys, output,
+                                                 message):
+    (scene_file.parent / 'file').write_text('')
+    monkeypatch.setattr(loading, 'load_file', _unreachable)
+    assert cli.main(['render', str(scene_file), '-o', str(scene_file.parent / output)]) == 1
+    assert message in capsys.readouterr().err
+
+
+def test_frames_output_is_checked_before_rendering(scene_file, monkeypatch, capsys):
+    monkeypatch.setattr(frames, 'render_frames', _unreachable)
+    assert cli.main(['frames', str(scene_file), '--heights', str(scene_file.parent / '*.exr'),
+                     '-o', str(scene_file.parent / 'f_{:02d}.txt')]) == 1
+    assert "cannot write a '.txt' file" in capsys.readouterr().err
+
+
+class _Report:
+    passed = True
+
+    def markdown(self):
+        return 'report\n'
+
+
+def test_validate_report_is_checked_before_validating(scene_file, monkeypatch, capsys):
+    (scene_file.parent / 'file').write_text('')
+    monkeypatch.setattr(validate, 'validate', _unreachable)
+    report = scene_file.parent / 'file' / 'report.md'
+    assert cli.main(['validate', str(scene_file), '--report', str(report)]) == 1
+    assert f"--report {report}: {report.parent} is a file, not a folder" in \
+        capsys.readouterr().err
+    # A missing folder is made, as render's -o makes it.
+    monkeypatch.setattr(validate, 'validate', lambda *args, **kwargs: _Report())
+    report = scene_file.parent / 'new' / 'report.md'
+    assert cli.main(['validate', str(scene_file), '--report', str(report)]) == 0
+    assert report.read_text() == 'report\n'
+
+
+def test_a_scene_without_an_integrator_gets_hf_path_and_says_so(scene_file):
+    xml = terrain_scene_xml()
+    scene_file.write_text(xml[:xml.index('<integrator')] + xml[xml.index('<sensor'):])
+    with logged_warnings() as warnings:
+        from_xml = load_file(scene_file)
+        from_dict = load_dict({'type': 'scene', 'terrain': {'type': 'heightfield',
+                                                            'data': tensor(fbm(9, 9, seed=1))}})
+    for scene in (from_xml, from_dict):
+        assert isinstance(scene.integrator(), HeightFieldIntegrator)
+    assert len(warnings) == 2 and all("no integrator: rendering with 'hf_path'" in text
+                                      for text in warnings)
+
+
+def test_render_takes_the_scenes_sample_count_without_spp(scene_file, tmp_path, capsys):
+    assert cli.main(['render', str(scene_file), '-o', str(tmp_path / 'out.png'),
+                     '--pass-spp', '1', '-D', 'spp=2']) == 0
+    assert 'rendered 2 spp in 2 passes' in capsys.readouterr().out

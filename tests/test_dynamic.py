@@ -49,7 +49,8 @@ def test_update_to_another_grid_size():
 @pytest.mark.parametrize('key, value, message', [
     ('field.data', np.full((5, 5), np.nan, np.float32), 'NaN or Inf'),
     ('field.data', np.zeros((1, 5), np.float32), 'at least 2x2'),
-    ('field.scale', 0.0, "'scale' must be finite and non-zero"),
+    ('field.scale', mi.Float(0.0), "'scale' must be finite and non-zero"),
+    ('field.to_world', mi.ScalarTransform4f().translate([np.nan, 0, 0]), 'must be finite'),
 ])
 def test_rejected_update_keeps_the_previous_field(key, value, message):
     heights = fbm(24, 24, seed=5)
@@ -58,17 +59,21 @@ def test_rejected_update_keeps_the_previous_field(key, value, message):
     ray = camera_rays([1.5, -1.5, 1.2], [0, 0, 0], 64)
     before = field.trace(ray).t.numpy()
     params = mi.traverse(scene)
-    params[key] = tensor(value) if isinstance(value, np.ndarray) else mi.Float(value)
+    params[key] = tensor(value) if isinstance(value, np.ndarray) else value
     with pytest.raises(Exception, match=message):
         params.update()
     np.testing.assert_array_equal(field.trace(ray).t.numpy(), before)
     np.testing.assert_array_equal(field.data.numpy(), heights)
-    # The rolled-back 'data' is still the object the parameters hold: updates go on.
+    # The rolled-back parameters are still the objects `params` holds: updates go on.
     second = fbm(24, 24, seed=15)
     params['field.data'] = tensor(second)
-    params['field.scale'] = mi.Float(1.0)
+    params['field.scale'] = mi.Float(2.0)
+    params['field.to_world'] = mi.ScalarTransform4f().translate([5, 0, 0])
     params.update()
     np.testing.assert_array_equal(field.mipmap.heights.numpy(), second.ravel())
+    assert field.scale[0] == 2.0
+    box = field.bbox()
+    assert (box.min.x, box.max.x, box.max.z) == (4, 6, pytest.approx(2 * second.max()))
 
 
 def test_the_field_keeps_one_copy_of_its_heights():

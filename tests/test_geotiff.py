@@ -1,5 +1,6 @@
-"""GeoTIFF height maps: real files written by GDAL, their no-data tags, georeferencing, and the
-error when the optional reader is missing.
+"""GeoTIFF height maps: real files written by GDAL, their no-data tags, georeferencing, the
+error when the optional reader is missing, and files written by tifffile that are refused
+(stacks of images) or cannot be read (missing, directories, not TIFFs).
 
 The two files in ``tests/data`` were made with GDAL 3.6 by ``python3 tests/geotiff_data.py``
 (the GDAL commands and what the files hold are in that script's docstring): a tiled LZW
@@ -8,6 +9,7 @@ float32, deflate with the floating-point predictor (UTM zone 16N). Reading them 
 GDAL.
 """
 
+import os
 import re
 import sys
 
@@ -16,7 +18,8 @@ import pytest
 
 import mitsuba as mi
 from mi_heightfield import cli
-from mi_heightfield.geotiff import degree_lengths, georeference
+from mi_heightfield.files import file_problem
+from mi_heightfield.geotiff import GeoReferenceError, degree_lengths, georeference
 from mi_heightfield.heightmap import HeightMapError, as_height_grid, load_height_file
 
 from geotiff_data import (DEGREES_PER_PIXEL, FLOAT32_FILE, FLOAT32_NODATA, INT16_FILE,
@@ -126,6 +129,8 @@ def test_georeference_needs_a_geotiff(tmp_path):
     with pytest.raises(Exception, match=r'plain\.tif has no GeoTIFF keys; place it with '
                                         r'to_world'):
         mi.load_dict({'type': 'heightfield', 'filename': str(plain), 'georeference': True})
+    with pytest.raises(GeoReferenceError, match='no GeoTIFF keys'):
+        georeference(plain)
     np.testing.assert_array_equal(load_height_file(plain), np.arange(12).reshape(3, 4))
 
 
@@ -162,9 +167,10 @@ def test_trace_command_previews_a_geotiff(tmp_path, capsys):
     assert "HeightField[40x56 samples, scale=3.0" in capsys.readouterr().out
 
 
-def write_geotiff(path, geokeys, **tags):
-    """A 5 x 7 float32 GeoTIFF with these GeoKeys ({key: short value}) and model tags
-    (pixel_scale, tiepoint, transformation: tuples of doubles), written by tifffile."""
+def write_geotiff(path, geokeys, pixels=None, **tags):
+    """A GeoTIFF of ``pixels`` (bands x rows x columns are stored planar; default: 5 x 7
+    float32) with these GeoKeys ({key: short value}) and model tags (pixel_scale, tiepoint,
+    transformation: tuples of doubles), written by tifffile."""
     import tifffile
     directory = [1, 1, 0, len(geokeys)]
     for key, value in sorted(geokeys.items()):
@@ -172,7 +178,10 @@ def write_geotiff(path, geokeys, **tags):
     codes = {'pixel_scale': 33550, 'tiepoint': 33922, 'transformation': 34264}
     extratags = [(34735, 'H', len(directory), directory, True)]
     extratags += [(codes[name], 'd', len(value), value, True) for name, value in tags.items()]
-    tifffile.imwrite(path, np.arange(35, dtype=np.float32).reshape(5, 7), extratags=extratags)
+    if pixels is None:
+        pixels = np.arange(35, dtype=np.float32).reshape(5, 7)
+    tifffile.imwrite(path, pixels, extratags=extratags, photometric='minisblack',
+                     planarconfig='separate')
 
 
 # GTModelTypeGeoKey projected, GTRasterTypeGeoKey point, UTM 16N, metres.
@@ -194,5 +203,139 @@ def test_pixel_is_point_and_model_transformation(tmp_path):
     np.testing.assert_array_equal(same.matrix, ground.matrix)
     write_geotiff(tmp_path / 'rotated.tif', POINT_KEYS, transformation=(
         10.0, 1.0, 0, 1000.0, 1.0, -20.0, 0, 5000.0, 0, 0, 0, 0, 0, 0, 0, 1))
-    with pytest.raises(HeightMapError, match=r'rotated\.tif: the raster is rotated or sheared'):
+    with pytest.raises(GeoReferenceError, match=r'rotated\.tif: the raster is rotated or '
+                                                r'sheared'):
         georeference(tmp_path / 'rotated.tif')
+
+
+def test_georeferenced_bands_stored_planar(tmp_path):
+    """A 3-band raster stored band after band (bands x rows x columns) is georeferenced by
+    its rows and columns, and its bands are channels."""
+    bands = np.arange(3 * 5 * 7, dtype=np.float32).reshape(3, 5, 7)
+    write_geotiff(tmp_path / 'planar.tif', POINT_KEYS, pixels=bands,
+                  pixel_scale=(10.0, 20.0, 0.0), tiepoint=(0.0, 0.0, 0.0, 1000.0, 5000.0, 0.0))
+    assert georeference(tmp_path / 'planar.tif').size == (60.0, 80.0)
+    np.testing.assert_array_equal(load_height_file(tmp_path / 'planar.tif', channel='3'),
+                                  bands[2])
+
+
+STACK = np.stack([np.full((9, 11), height, np.float32) for height in (1, 2, 3)])
+
+
+def write_imagej_stack(path):
+    import tifffile
+    tifffile.imwrite(path, STACK, imagej=True)
+
+
+def write_appended_pages(path):
+    import tifffile
+    for index, page in enumerate(STACK):
+        tifffile.imwrite(path, page, append=index > 0)
+
+
+def write_volume(path):
+    """A 3-D image in one page (tiles of 3 x 16 x 16 samples)."""
+    import tifffile
+    tifffile.imwrite(path, np.zeros((3, 16, 32), np.float32), tile=(3, 16, 16),
+                     photometric='minisblack')
+
+
+@pytest.mark.parametrize('write, found, select', [
+    (write_imagej_stack, r'3 images \(TIFF pages\)', ', key=<its index>'),
+    (write_appended_pages, r'3 images \(TIFF pages\)', ', key=<its index>'),
+    (write_volume, 'a 3-D image of 3 slices', r'\)\[<its index>\]')],
+    ids=['imagej', 'pages', 'volume'])
+def test_several_images_are_refused(tmp_path, write, found, select):
+    """A stack is not read as the field of its first image."""
+    path = tmp_path / 'stack.tif'
+    write(path)
+    message = (rf"{re.escape(str(path))} holds {found}; a height map is a single 2-D image "
+               rf".*write the one holding the heights to a file of its own, e\.g\. "
+               rf".*tifffile\.imread\('{re.escape(str(path))}'{select}")
+    with pytest.raises(HeightMapError, match=message):
+        load_height_file(path)
+    with pytest.raises(HeightMapError, match=message):
+        georeference(path)
+
+
+def test_a_refused_stack_is_not_called_corrupt(tmp_path):
+    write_appended_pages(tmp_path / 'stack.tif')
+    with pytest.raises(HeightMapError) as error:
+        load_height_file(tmp_path / 'stack.tif')
+    assert str(error.value).startswith(f"{tmp_path / 'stack.tif'} holds 3 images")
+    assert 'corrupt' not in str(error.value)
+
+
+def test_overviews_and_masks_are_not_images(tmp_path):
+    """A COG's reduced-resolution copies and a transparency mask follow its image."""
+    import tifffile
+    path = tmp_path / 'cog.tif'
+    tifffile.imwrite(path, STACK[1])
+    tifffile.imwrite(path, STACK[2, ::2, ::2], append=True, subfiletype=1)  # reduced image
+    tifffile.imwrite(path, np.ones((9, 11), bool), append=True, subfiletype=4,
+                     photometric='mask')
+    np.testing.assert_array_equal(load_height_file(path), STACK[1])
+
+
+def write_text(path):
+    path.write_text('hello\n')
+
+
+def write_truncated(path):
+    path.write_bytes(INT16_FILE.read_bytes()[:8])
+
+
+@pytest.mark.parametrize('write', [None, write_text, write_truncated],
+                         ids=['missing', 'text', 'truncated'])
+def test_unreadable_georeference_names_the_file(tmp_path, write):
+    """georeference reports a missing file, or one that is not a TIFF, as loading it as a
+    height map does."""
+    path = tmp_path / 'x.tif'
+    if write:
+        write(path)
+    with pytest.raises(HeightMapError) as loading:
+        load_height_file(path)
+    with pytest.raises(HeightMapError) as error:
+        georeference(path)
+    assert str(error.value) == str(loading.value)
+    assert str(path) in str(error.value) and not isinstance(error.value, GeoReferenceError)
+
+
+def test_trace_names_an_input_that_is_not_a_tiff(tmp_path, capsys):
+    text = tmp_path / 'text.tif'
+    write_text(text)
+    assert cli.main(['trace', '--input', str(text), '-o', str(tmp_path / 'out.png')]) == 1
+    assert re.fullmatch(rf"mi-heightfield: (HeightMapError: )?cannot read {re.escape(str(text))}"
+                        rf": not a TIFF file.*; the file may be corrupt or not a valid \.tif "
+                        rf"file", capsys.readouterr().err.splitlines()[-1])
+
+
+def test_trace_reports_an_unreadable_input_once(tmp_path, capsys):
+    text = tmp_path / 'text.tif'
+    write_text(text)
+    assert cli.main(['trace', '--input', str(text), '-o', str(tmp_path / 'out.png')]) == 1
+    assert len(capsys.readouterr().err.splitlines()) == 1
+
+
+def test_a_directory_or_a_pipe_is_not_a_file(tmp_path):
+    """Named as what it is; a pipe is not opened (reading it would wait for a writer)."""
+    folder, pipe = tmp_path / 'dir.tif', tmp_path / 'pipe.tif'
+    folder.mkdir()
+    os.mkfifo(pipe)
+    for path, what in [(folder, 'a directory, not a file'),
+                       (pipe, r'not a regular file \(a pipe, socket or device\)')]:
+        with pytest.raises(HeightMapError, match=rf"{re.escape(str(path))} is {what}; check "
+                                                 rf"the path"):
+            georeference(path)
+    assert file_problem(tmp_path / 'missing.tif').endswith('does not exist; check the path')
+    assert file_problem(INT16_FILE) is None
+
+
+def test_a_directory_is_not_a_height_map(tmp_path):
+    folder = tmp_path / 'dir.exr'
+    folder.mkdir()
+    message = re.escape(f"{folder} is a directory, not a file; check the path")
+    with pytest.raises(HeightMapError, match=message):
+        load_height_file(folder)
+    with pytest.raises(Exception, match=message):
+        mi.load_dict({'type': 'heightfield', 'filename': str(folder)})

@@ -228,3 +228,111 @@ def test_render_in_passes_matches_one_render():
     assert timings.passes == 3 and [c[0] for c in calls] == [16, 32, 40]
     reference = np.array(mi.render(scene, spp=256))
     assert abs(np.array(image).mean() - reference.mean()) < 0.02 * reference.mean()
+
+
+def integrator_xml(plugin, parameters):
+    """An ``<integrator>`` scene-file element of type ``plugin`` holding ``parameters``."""
+    return f'<integrator version="3.0.0" type="{plugin}">{parameters}</integrator>'
+
+
+#: hf_aov needs its AOVs; the other parameters are the same for the three integrators.
+REQUIRED = {'hf_path': '', 'hf_volpath': '', 'hf_aov': '<string name="aovs" value="d:depth"/>'}
+
+
+@pytest.mark.parametrize('plugin, name', [('hf_path', 'compaction'),
+                                          ('hf_volpath', 'compaction'),
+                                          ('hf_path', 'hide_emitters'),
+                                          ('hf_volpath', 'hide_emitters'),
+                                          ('hf_aov', 'hide_emitters')])
+def test_boolean_parameters_must_be_booleans(plugin, name):
+    """A boolean given as a string, or as an integer, is refused, naming the parameter;
+    given as a boolean it is read."""
+    for value in ('false', 'true'):
+        xml = integrator_xml(plugin, REQUIRED[plugin] + f'<boolean name="{name}" value="{value}"/>')
+        assert getattr(mi.load_string(xml), name) is (value == 'true')
+        xml = integrator_xml(plugin, REQUIRED[plugin] + f'<string name="{name}" value="{value}"/>')
+        with pytest.raises(RuntimeError, match=f"{plugin}: '{name}' must be a boolean; write "
+                                               f"<boolean .*got the string '{value}'"):
+            mi.load_string(xml)
+    aovs = {'aovs': 'd:depth'} if plugin == 'hf_aov' else {}
+    assert getattr(mi.load_dict({'type': plugin, **aovs, name: False}), name) is False
+    for value, kind in [('false', 'string'), (0, 'integer')]:
+        with pytest.raises(RuntimeError, match=f"'{name}' must be a boolean.*a Python bool in "
+                                               f"a dict \\(got the {kind} {value!r}\\)"):
+            mi.load_dict({'type': plugin, **aovs, name: value})
+
+
+@pytest.mark.parametrize('plugin', ['hf_path', 'hf_volpath'])
+def test_depths_must_be_integers(plugin):
+    """``max_depth`` and ``rr_depth`` given as a string or a float are refused, naming
+    the parameter, its range and how to write it."""
+    for name, kind, value in [('max_depth', 'string', '3'), ('max_depth', 'float', '3.5'),
+                              ('rr_depth', 'string', '5'), ('rr_depth', 'float', '5.0')]:
+        xml = integrator_xml(plugin, f'<{kind} name="{name}" value="{value}"/>')
+        with pytest.raises(RuntimeError, match=f"{plugin}: '{name}' must be an integer from "
+                                               f"-?1 to 429496729[45].*write <integer "
+                                               f"name=\"{name}\".*got the {kind}"):
+            mi.load_string(xml)
+    for value in (3.5, 3.0, True, '3'):
+        with pytest.raises(RuntimeError, match="'max_depth' must be an integer from -1 to "
+                                               "4294967294 \\(-1: no limit\\); write"):
+            mi.load_dict({'type': plugin, 'max_depth': value})
+
+
+@pytest.mark.parametrize('plugin', ['hf_path', 'hf_volpath'])
+def test_depths_must_lie_in_their_range(plugin):
+    """``max_depth`` is -1 (no limit) or 0 .. 2^32-2 (a UInt32, whose largest value means
+    no limit), ``rr_depth`` 1 .. 2^32-1; the ends are kept, values beyond them refused."""
+    def load(**parameters):
+        xml = integrator_xml(plugin, ''.join(f'<integer name="{name}" value="{value}"/>'
+                                             for name, value in parameters.items()))
+        return mi.load_string(xml)
+
+    assert load(max_depth=-1).max_depth[0] == 0xffffffff
+    assert load(max_depth=0).max_depth[0] == 0
+    assert load(max_depth=0xfffffffe).max_depth[0] == 0xfffffffe
+    assert load(rr_depth=1).rr_depth[0] == 1
+    assert load(rr_depth=0xffffffff).rr_depth[0] == 0xffffffff
+    assert mi.load_dict({'type': plugin}).max_depth[0] == 0xffffffff
+    assert mi.load_dict({'type': plugin}).rr_depth[0] == 5
+    assert mi.load_dict({'type': plugin, 'max_depth': 3, 'rr_depth': 2}).rr_depth[0] == 2
+    unlimited = 'from -1 to 4294967294 \\(-1: no limit\\)'
+    for name, value, accepted in [('max_depth', -2, unlimited),
+                                  ('max_depth', 0xffffffff, unlimited),
+                                  ('rr_depth', 0, 'from 1 to 4294967295'),
+                                  ('rr_depth', 5000000000, 'from 1 to 4294967295')]:
+        with pytest.raises(RuntimeError, match=f"{plugin}: '{name}' must be an integer "
+                                               f"{accepted}, got {value}"):
+            load(**{name: value})
+        with pytest.raises(RuntimeError, match=f"'{name}' must be an integer {accepted}"):
+            mi.load_dict({'type': plugin, name: value})
+
+
+@pytest.mark.parametrize('plugin', sorted(REQUIRED))
+def test_samples_per_pass_must_be_a_positive_integer(plugin):
+    """``samples_per_pass`` is an integer from 1 to 2^32-1 (left out: all samples in one
+    pass); another type or value is refused before Mitsuba's constructor reads it."""
+    def load(parameter):
+        return mi.load_string(integrator_xml(plugin, REQUIRED[plugin] + parameter))
+
+    assert load('').samples_per_pass is None
+    assert load('<integer name="samples_per_pass" value="4"/>').samples_per_pass == 4
+    for parameter, error in [
+            ('<integer name="samples_per_pass" value="0"/>', ', got 0'),
+            ('<integer name="samples_per_pass" value="-1"/>', ', got -1'),
+            ('<integer name="samples_per_pass" value="4294967296"/>', ', got 4294967296'),
+            ('<float name="samples_per_pass" value="4"/>', '; write <integer .*got the float'),
+            ('<string name="samples_per_pass" value="4"/>', '; write <integer .*got the string')]:
+        with pytest.raises(RuntimeError, match=f"{plugin}: 'samples_per_pass' must be an "
+                                               f"integer from 1 to 4294967295 \\(leave it "
+                                               f"out: all in one pass\\){error}"):
+            load(parameter)
+
+
+def test_aovs_must_be_a_string():
+    with pytest.raises(RuntimeError, match="hf_aov: 'aovs' must be a string; write <string "
+                                           "name=\"aovs\".*got the integer 3"):
+        mi.load_string(integrator_xml('hf_aov', '<integer name="aovs" value="3"/>'))
+    with pytest.raises(RuntimeError, match="'aovs' must be a string.*got a value of type "
+                                           "Vector"):
+        mi.load_dict({'type': 'hf_aov', 'aovs': [1, 2, 3]})

@@ -83,6 +83,40 @@ def test_far_origins_and_large_translations(leaf):
         assert_finite_interaction(field, ray)
 
 
+@pytest.mark.parametrize('heights, scale', [
+    (np.random.default_rng(44).random((9, 11), np.float32), 1e-8),  # 1e-8 high, 2 wide
+    (fbm(33, 33, seed=45, amplitude=1e17), 1.0),                    # 1e17 high
+])
+@pytest.mark.parametrize('leaf', ['bilinear', 'triangles'])
+def test_very_unequal_axes_seen_from_afar(heights, scale, leaf):
+    """Rays from 1 to 1000 field widths (or heights) above, vertical and slanted, at fields
+    far flatter or far higher than they are wide: the box entry and the direction's reciprocal
+    stay exact enough for the float32 stepping (the entry once missed the box, and a
+    vertical ray once crossed a cell face it never reaches)."""
+    rng = np.random.default_rng(46)
+    count = 6000
+    high = scale * float(heights.max())
+    target = np.stack([rng.uniform(-0.9, 0.9, count), rng.uniform(-0.9, 0.9, count),
+                       np.full(count, scale * float(heights.min()))], -1)
+    reach = max(high, 1.0) * 10.0 ** rng.uniform(0, 3, count)
+    tilt = rng.choice([0.0, 1e-3, 0.3], count)
+    aside = tilt * np.minimum(reach, 100)  # a float32 origin far aside would miss anything
+    origin = target + np.stack([aside, -0.5 * aside, reach], -1)
+    direction = target - origin
+    direction /= np.linalg.norm(direction, axis=1)[:, None]
+    ray = mi.Ray3f(o=mi.Point3f(origin.T.astype(np.float32)),
+                   d=mi.Vector3f(direction.T.astype(np.float32)))
+    field = heightfield(heights, leaf=leaf, scale=scale)
+    t = field.trace(ray).t.numpy()
+    t_ref = reference_t(heights, scale, mi.ScalarTransform4f(), ray, leaf)
+    hit = np.isfinite(t_ref)
+    assert hit.mean() > 0.8
+    assert (np.isfinite(t) != hit).sum() <= 2  # touches within the slack of an edge
+    both = hit & np.isfinite(t)
+    np.testing.assert_allclose(t[both], t_ref[both], rtol=1e-5)
+    np.testing.assert_array_equal(field.ray_test(ray).numpy(), np.isfinite(t))
+
+
 def gy_gx(rows, cols):
     return np.mgrid[0:rows, 0:cols].astype(np.float32)
 

@@ -109,7 +109,8 @@ def test_real_dem_loads_and_traces():
     ({'scale': 0.0}, "'scale' must be finite and non-zero"),
     ({'scale': float('nan')}, "'scale' must be finite"),
     ({'leaf': 'cones'}, "unknown leaf 'cones'"),
-    ({'leaf': 'search', 'search_linear_steps': 0}, "'search_linear_steps' must be >= 1"),
+    ({'leaf': 'search', 'search_linear_steps': 0},
+     "'search_linear_steps' must be an integer from 1 to 256, got 0"),
     ({'filename': 'x.exr'}, "exactly one of 'filename'"),
 ])
 def test_bad_parameters_are_named(params, message):

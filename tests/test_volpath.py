@@ -19,6 +19,7 @@ from mi_heightfield.scene import SceneFeatures
 from mi_heightfield.terrain import fbm
 from mi_heightfield.tessellate import tessellate
 
+from conftest import logged_warnings
 from test_integrators import independent_passes, render_kernel
 
 TERRAIN = fbm(33, 33, seed=3, amplitude=0.3)   # heights 0 .. 0.3 over [-1, 1]^2
@@ -275,36 +276,17 @@ def test_target_medium_is_the_meshes(flip_normals, mirror):
     assert (downwards == dr.reinterpret_array(mi.UInt32, expected).numpy()[0]).all()
 
 
-class _Capture(mi.Appender):
-    """Collects the warnings Mitsuba's logger writes."""
-
-    def __init__(self):
-        super().__init__()
-        self.warnings = []
-
-    def append(self, level, text):
-        if level == mi.LogLevel.Warn:
-            self.warnings.append(text)
-
-    def log_progress(self, *args):
-        pass
-
-
 def test_hf_path_warns_once_that_it_ignores_media():
     scene = scene_of(fog())
     path = mi.load_dict({'type': 'hf_path', 'max_depth': 3})
-    capture = _Capture()
-    mi.logger().add_appender(capture)
-    try:
+    with logged_warnings() as warnings:
         for seed in range(3):
             mi.render(scene, integrator=path, spp=1, seed=seed)
         mi.render(scene, spp=1)  # hf_volpath renders them: no warning
-    finally:
-        mi.logger().remove_appender(capture)
-    assert len(capture.warnings) == 1
-    assert "hf_path ignores participating media" in capture.warnings[0]
-    assert "shape 'terrain' (exterior)" in capture.warnings[0]
-    assert "hf_volpath" in capture.warnings[0]
+    assert len(warnings) == 1
+    assert "hf_path ignores participating media" in warnings[0]
+    assert "shape 'terrain' (exterior)" in warnings[0]
+    assert "hf_volpath" in warnings[0]
 
 
 def test_volpath_is_switched_to_hf_volpath(tmp_path):

@@ -3,7 +3,7 @@ from __future__ import annotations  # Delayed parsing of type annotations
 import drjit as dr
 import mitsuba as mi
 
-from .common import HeightFieldIntegrator
+from .common import HeightFieldIntegrator, string_parameter
 
 #: AOV type -> channel suffixes, as in Mitsuba's ``aov`` integrator.
 AOV_CHANNELS = {
@@ -79,9 +79,11 @@ class HeightFieldAOVIntegrator(HeightFieldIntegrator):
             'aovs': 'dd.y:depth,nn:sh_normal,uv:uv'
     """
 
+    name = 'hf_aov'
+
     def __init__(self, props=mi.Properties()):
         super().__init__(props)
-        self.aovs = parse_aovs(props.get('aovs', ''))
+        self.aovs = parse_aovs(string_parameter(props, self.name, 'aovs', ''))
 
 
     def sample(self, scene, sampler, ray, medium=None, active=True):

@@ -5,7 +5,7 @@ from dataclasses import dataclass
 import drjit as dr
 import mitsuba as mi
 
-from .common import HeightFieldIntegrator
+from .common import UINT32_MAX, HeightFieldIntegrator, bool_parameter, integer_parameter
 from .compaction import PackedSampler, alive_lanes, pack
 from .sampling import (emission_weight, next_event_weight, russian_roulette,
                        sample_emitter)
@@ -70,8 +70,8 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
 
      * - compaction
        - |bool|
-       - Trace the paths still alive after the first bounce packed into a dense
-         wavefront, as described below. (Default: |true|)
+       - Trace the paths still alive after the first and the second bounce packed into
+         dense wavefronts, as described below. (Default: |true|)
 
     Unidirectional path tracing with next-event estimation, multiple importance sampling
     (power heuristic) and Russian roulette, following Mitsuba's ``path`` integrator,
@@ -96,8 +96,9 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
     SIMD packets with most lanes idle, each as slow as its slowest active lane. So the
     camera rays and the first bounce run in one kernel, then the paths still alive are
     packed into a dense wavefront, their random streams with them
-    (:mod:`~mi_heightfield.integrators.compaction`), and traced on in a second: the same
-    samples, so the same image as one loop, 1.2-1.3x faster terrain frames. Samplers
+    (:mod:`~mi_heightfield.integrators.compaction`), and traced on in a second, packed
+    again after the second bounce for the rest: the same samples, so the same image as one
+    loop, 1.2-1.3x faster terrain frames. Samplers
     other than ``independent`` tie a lane's samples to its place in the wavefront; with
     them, with ``compaction`` off and for passes of fewer than ``PACK_FROM`` samples, the
     paths are traced in one loop.
@@ -131,16 +132,13 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
 
     def __init__(self, props=mi.Properties()):
         super().__init__(props)
-        max_depth = props.get('max_depth', -1)  # as Mitsuba's path: no limit
-        if max_depth < 0 and max_depth != -1:
-            raise ValueError(f"{self.name}: 'max_depth' must be -1 (unlimited) or >= 0")
-        self.max_depth = mi.UInt32(max_depth if max_depth != -1 else 0xffffffff)
-        rr_depth = props.get('rr_depth', 5)
-        if rr_depth <= 0:
-            raise ValueError(f"{self.name}: 'rr_depth' must be > 0")
-        self.rr_depth = mi.UInt32(rr_depth)
-        self.hide_emitters = props.get('hide_emitters', False)
-        self.compaction = props.get('compaction', True)
+        # -1 (the default, as Mitsuba's path): no limit, stored as the largest UInt32
+        max_depth = integer_parameter(props, self.name, 'max_depth', -1, -1, UINT32_MAX - 1,
+                                      '-1: no limit')
+        self.max_depth = mi.UInt32(max_depth if max_depth != -1 else UINT32_MAX)
+        self.rr_depth = mi.UInt32(integer_parameter(props, self.name, 'rr_depth', 5, 1,
+                                                    UINT32_MAX))
+        self.compaction = bool_parameter(props, self.name, 'compaction', True)
 
     def wavefront(self, scene, sampler):
         """A pass of packed paths holds at most ``PACKED_WAVEFRONT`` samples (their
