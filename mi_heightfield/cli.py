@@ -56,6 +56,7 @@ def trace_command(args):
     import mitsuba as mi
     from . import runtime
     from .preview import perspective_sensor, render_preview, write_png
+    _check_output(args.output, f'-o {args.output}', ('.png',))  # an 8-bit sRGB preview
     start = time.perf_counter()
     shape = mi.load_dict(_field_dict(args))
     loaded = time.perf_counter() - start

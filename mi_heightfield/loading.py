@@ -172,8 +172,20 @@ def _is_height_field(value):
         isinstance(value, HeightField)
 
 
+def _refuse_none(scene_dict, where=()):
+    """Raise naming the first key of ``scene_dict`` (nested dicts included) whose value is
+    ``None``: Mitsuba 3.9.1's ``load_dict`` crashes the process on one."""
+    for key, value in scene_dict.items():
+        if value is None:
+            raise ValueError(f"scene dict: '{'.'.join((*where, key))}' is None; leave the key "
+                             f"out for its default")
+        if isinstance(value, dict):
+            _refuse_none(value, (*where, key))
+
+
 def load_dict(scene_dict):
     """``mi.load_dict`` for scenes with height fields (the dict is not modified)."""
+    _refuse_none(scene_dict)
     scene_dict = dict(scene_dict)
     if any(_is_height_field(value) for value in scene_dict.values()):
         keys = [key for key, value in scene_dict.items() if _is_integrator(value)]

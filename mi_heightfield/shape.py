@@ -526,7 +526,12 @@ class HeightField(mi.Mesh):
 
 
 def tensor(array):
-    """A NumPy (rows, cols) array as the ``mi.TensorXf`` that ``data`` expects."""
+    """A NumPy (rows, cols) array of integer or float heights as the ``mi.TensorXf`` that
+    ``data`` expects (booleans, complex numbers and objects are refused, as in files)."""
+    array = np.asarray(array)
+    if array.dtype.kind not in 'iuf':
+        raise HeightFieldError(f"tensor: heights must be integer or float numbers, got an "
+                               f"array of {array.dtype}")
     return mi.TensorXf(np.ascontiguousarray(array, dtype=np.float32))
 
 

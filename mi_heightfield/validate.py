@@ -87,6 +87,9 @@ from .variants import SceneVariants
 #: The AOV frame's channels: depth (0), geometric normal (1:4), shading normal (4:7), uv
 #: (7:9) and the hit shape's registry index (9), in the syntax of Mitsuba's and our ``aov``.
 AOVS = 'dd:depth,ng:geo_normal,nn:sh_normal,uv:uv,id:shape_index'
+#: Side of the pixel tiles in which the path-traced passes are compared (z-scores of the
+#: tiles' means): the film must hold at least one.
+NOISE_TILE = 8
 #: Half-width of the creases left out of the normals' statistics, in units of a quad of the
 #: mesh (a cell, or a k-th of one): far wider than float32 rounding, a fraction of a percent
 #: of the pixels.
@@ -315,7 +318,7 @@ class _Renderer:
                    crease_pixels(mesh_images, grids, setup.subdivision))
         return Comparison(setup, field_side, mesh_side,
                           surface_agreement(field_images, mesh_images, creases),
-                          noise_agreement(field_passes, mesh_passes))
+                          noise_agreement(field_passes, mesh_passes, NOISE_TILE))
 
 
 @dataclass(frozen=True)
@@ -398,6 +401,11 @@ def validate(path, variables=None, width=160, passes=16, spp=8, subdivision=8, p
         raise ValueError(f"validate needs passes >= 2, spp >= 1 and subdivision >= 1, got "
                          f"{passes}, {spp} and {subdivision}")
     variants = SceneVariants(path, width, **(variables or {}))
+    for size in variants.film_sizes:
+        if min(size) < NOISE_TILE:
+            raise ValueError(f"validate compares the passes in tiles of {NOISE_TILE} x "
+                             f"{NOISE_TILE} pixels, but the film of {path} renders "
+                             f"{size[0]} x {size[1]}; give a larger width (--width)")
     renderer = _Renderer(variants, passes, spp, log or (lambda line: None))
     comparisons = tuple(renderer.compare(setup, perturb) for setup in setups(subdivision))
     return Report(str(path), renderer.size, passes, spp, perturb, comparisons,

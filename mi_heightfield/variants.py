@@ -68,8 +68,9 @@ class SceneVariants:
     ``box_filter``: give the films a box pixel filter (``False`` keeps the file's, for
     renders timed against the file's own); ``variables``: values of the file's
     ``<default>``s, as strings (``-D name=value``).
-    :attr:`field_ids` are the ids of its height fields, in the file's order, and
-    :attr:`path_parameters` those of its path tracer.
+    :attr:`field_ids` are the ids of its height fields, in the file's order,
+    :attr:`path_parameters` those of its path tracer, and :attr:`film_sizes` the
+    ``(width, height)`` of its films as rendered.
     """
 
     def __init__(self, path, width=None, box_filter=True, **variables):
@@ -77,6 +78,7 @@ class SceneVariants:
         self.width = width
         self.box_filter = box_filter
         self.variables = variables
+        self.film_sizes = []
         _, state = self._parse()
         self.field_ids = [node.props.id() for node in state.nodes if _is_field(node)]
         if not self.field_ids:
@@ -104,11 +106,12 @@ class SceneVariants:
     def _edit_film(self, state, film):
         """Resize ``film`` to ``self.width`` and give it a box filter (if ``box_filter``)."""
         props = film.props
+        width, height = (props.get(key, default) for key, default in
+                         zip(('width', 'height'), FILM_DEFAULT_SIZE))
         if self.width is not None:
-            width, height = (props.get(key, default) for key, default in
-                             zip(('width', 'height'), FILM_DEFAULT_SIZE))
             props['width'] = int(self.width)
             props['height'] = max(1, round(self.width * height / width))
+        self.film_sizes.append((props.get('width', width), props.get('height', height)))
         if not self.box_filter:
             return
         for key, _ in _children(state, film, mi.ObjectType.ReconstructionFilter):

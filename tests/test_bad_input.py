@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import mitsuba as mi
-from mi_heightfield import tensor
+from mi_heightfield import load_dict, tensor
 from mi_heightfield.scene import height_fields
 from mi_heightfield.terrain import fbm
 
@@ -146,3 +146,19 @@ def test_bad_updates_are_rolled_back_and_the_field_still_renders(key, value, mes
     params['field.scale'] = mi.Float(2.0)
     params.update()
     assert float(field.scale[0]) == 2.0
+
+
+@pytest.mark.parametrize('array', [np.zeros((3, 3), bool), np.zeros((3, 3), complex),
+                                   np.full((3, 3), 'x', object)])
+def test_tensor_takes_only_numbers(array):
+    with pytest.raises(ValueError, match=f"heights must be integer or float numbers, got an "
+                                         f"array of {array.dtype}"):
+        tensor(array)
+
+
+def test_a_none_value_in_a_scene_dict_is_named_not_a_crash():
+    """Mitsuba's own load_dict crashes the process on a None value; ours names it."""
+    scene = {'type': 'scene', 'terrain': {'type': 'heightfield', 'data': tensor(fbm(5, 5)),
+                                          'normals': None}}
+    with pytest.raises(ValueError, match="'terrain.normals' is None; leave the key out"):
+        load_dict(scene)

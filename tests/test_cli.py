@@ -157,6 +157,12 @@ def test_frames_output_is_checked_before_rendering(scene_file, monkeypatch, caps
     assert "cannot write a '.txt' file" in capsys.readouterr().err
 
 
+def test_a_preview_is_a_png(tmp_path, capsys):
+    assert cli.main(['trace', '--width', '8', '-o', str(tmp_path / 'preview.exr')]) == 1
+    assert "-o " in (err := capsys.readouterr().err) and "name it *.png" in err
+    assert not (tmp_path / 'preview.exr').exists()
+
+
 class _Report:
     passed = True
 

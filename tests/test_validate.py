@@ -188,3 +188,11 @@ def test_scene_variants_keep_the_files_pixel_filter_only_when_asked(box_filter, 
         film = scene.sensors()[0].film()
         assert film.size()[0] == 64
         assert expected in str(film.rfilter()).lower()
+
+
+def test_a_film_smaller_than_a_noise_tile_is_refused_before_rendering():
+    """The passes are compared in 8 x 8 tiles: a 9 x 7 film (terrain's 4:3 at width 9)
+    holds none, and is refused naming the width before anything renders."""
+    with pytest.raises(ValueError, match=r"tiles of 8 x 8 pixels, .* renders 9 x 7; give a "
+                                         r"larger width \(--width\)"):
+        validate(SCENES / 'terrain.xml', width=9)
