@@ -441,7 +441,13 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
     # magnitude, whatever the origin's, and s = t - t_lo.
     t_lo64 = dr.select(active, t_lo64, 0)
     t_lo = mi.Float(t_lo64)
-    o = mi.Point3f(dr.fma(d64, t_lo64, o64))
+    # Clamped into the box: the float64 entry point is off by rounding in the origin's
+    # magnitude (1e-15 of it), which may exceed a flat field's slab (heights all 0: a box
+    # 2e-36 high) and leave the float32 ray above or below it.
+    entry = dr.fma(d64, t_lo64, o64)
+    o = mi.Point3f(dr.clip(mi.Float(entry.x), -k.slack, mi.Float(k.nx) + k.slack),
+                   dr.clip(mi.Float(entry.y), -k.slack, mi.Float(k.ny) + k.slack),
+                   dr.clip(mi.Float(entry.z), k.z_lo, k.z_hi))
     s_end = mi.Float(dr.select(active, t_hi64 - t_lo64, 0))
     # Roots are accepted over the ray's own [tmin, tmax], not the box's: a hit at the very
     # bottom (or side) of the box may round to just outside it.

@@ -127,6 +127,8 @@ def degenerate_fields():
     spike[20, 20] = 1.0
     return {
         'flat': (np.full((17, 17), 0.3, np.float32), 1.0),
+        'flat at zero': (np.zeros((17, 17), np.float32), 1.0),
+        'flat at 1e-20': (np.full((17, 17), 1e-20, np.float32), 1.0),
         'spike': (spike, 1.0),
         '2x2': (np.array([[0.0, 0.2], [0.5, 0.1]], np.float32), 1.0),
         '2xN strip': (fbm(2, 300, seed=34, amplitude=0.3), 1.0),
