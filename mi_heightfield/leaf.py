@@ -182,7 +182,14 @@ def search_intersector(linear_steps, binary_steps):
         start = dr.maximum(s_lo, 0)
         end = dr.minimum(s_hi, s_exit)
         step = (end - start) / linear_steps
-        above = gap(start) < 0
+        # A start on the surface (within float32 rounding of the heights and the ray's
+        # height) counts as above it: a ray that goes on below has crossed it there. The
+        # traversal starts a cell where the ray enters its parent's height range, which for
+        # an exactly flat field is the surface itself.
+        entry_gap = gap(start)
+        rounding = dr.fma(2.0 ** -22, dr.abs(h00) + dr.abs(h10) + dr.abs(h01) + dr.abs(h11)
+                          + dr.abs(dr.fma(start, d.z, p.z)), 2.0 ** -100)
+        above = (entry_gap < 0) | (dr.abs(entry_gap) <= rounding)
         found = mi.Bool(False)
         lower, upper = mi.Float(start), mi.Float(start)
         for k in range(1, linear_steps + 1):

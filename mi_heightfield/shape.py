@@ -45,8 +45,7 @@
      - string
      - Level-0 intersector: ``'bilinear'`` (exact bilinear patches, default),
        ``'triangles'`` (two triangles per cell, as the tessellated mesh) or ``'search'``
-       (linear + binary search, approximate: it misses crossings it cannot bracket, e.g. an
-       exactly flat field's).
+       (linear + binary search, approximate).
    * - ``search_linear_steps``, ``search_binary_steps``
      - integer
      - Steps of the ``search`` leaf (default 8 and 4).

@@ -225,8 +225,13 @@ def clip_to_grid(o, d, inv, k, tmin, tmax):
     ~1e-2 of its length unit).
     """
     slack, Float, Vector = type(tmin)(k.slack), type(tmin), type(o)
-    lo = Vector(-slack, -slack, Float(k.z_lo))
-    hi = Vector(Float(k.nx) + slack, Float(k.ny) + slack, Float(k.z_hi))
+    z_lo, z_hi = Float(k.z_lo), Float(k.z_hi)
+    # The box's height widened by the rounding of the entry's o.z + t d.z (2^-52 of the
+    # magnitudes involved): a flat field's box (heights all 0: 2e-36 high) is thinner than
+    # that, and a ray's stretch inside it would have no length for a search to sample.
+    blur = (2 * dr.abs(o.z) + dr.abs(z_lo) + dr.abs(z_hi)) * 2.0 ** -50
+    lo = Vector(-slack, -slack, z_lo - blur)
+    hi = Vector(Float(k.nx) + slack, Float(k.ny) + slack, z_hi + blur)
     return box_interval(lo, hi, o, inv, tmin, tmax)
 
 

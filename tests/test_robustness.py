@@ -117,6 +117,27 @@ def test_very_unequal_axes_seen_from_afar(heights, scale, leaf):
     np.testing.assert_array_equal(field.ray_test(ray).numpy(), np.isfinite(t))
 
 
+@pytest.mark.parametrize('height', [0.0, 1e-20, 0.3])
+def test_the_search_leaf_finds_a_flat_field(height):
+    """A flat field's surface is where a ray enters its cells' height range, so the
+    search starts on it, and its box is thinner than the entry's rounding: every ray
+    aimed at the plane hits it, where it lies."""
+    rng = np.random.default_rng(47)
+    count = 4000
+    field = heightfield(np.full((9, 9), height, np.float32), leaf='search')
+    origin = np.stack([rng.uniform(-2, 2, count), rng.uniform(-2, 2, count),
+                       rng.uniform(0.5, 5, count)], -1)
+    target = np.stack([rng.uniform(-0.9, 0.9, count), rng.uniform(-0.9, 0.9, count),
+                       np.full(count, height)], -1)
+    direction = (target - origin) / np.linalg.norm(target - origin, axis=1)[:, None]
+    ray = mi.Ray3f(o=mi.Point3f(origin.T.astype(np.float32)),
+                   d=mi.Vector3f(direction.T.astype(np.float32)))
+    o, d, _ = ray_arrays(ray)
+    np.testing.assert_allclose(field.trace(ray).t.numpy(), (height - o[:, 2]) / d[:, 2],
+                               rtol=1e-5)
+    assert field.ray_test(ray).numpy().all()
+
+
 def gy_gx(rows, cols):
     return np.mgrid[0:rows, 0:cols].astype(np.float32)
 
