@@ -49,7 +49,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .files import file_problem, unreadable
-from .heightmap import HeightMapError
+from .heightmap import HeightMapError, checked_grid_shape
 
 EXTRA = "pip install 'mi-heightfield[geotiff]'"
 #: GeoTIFF's ``GTRasterTypeGeoKey``: sample values stand for the pixel's area (the
@@ -58,6 +58,9 @@ PIXEL_IS_AREA, PIXEL_IS_POINT = 1, 2
 MODEL_PROJECTED, MODEL_GEOGRAPHIC = 1, 2
 #: EPSG codes of GeoTIFF's ``ProjLinearUnitsGeoKey``.
 LINEAR_UNITS = {9001: 'metre', 9002: 'foot', 9003: 'US survey foot'}
+#: WGS 84's semi-major axis (m) and squared eccentricity.
+WGS84_A = 6378137.0
+WGS84_E2 = (2 - 1 / 298.257223563) / 298.257223563
 _NODATA_TAG = 42113  # GDAL_NODATA: the no-data value as ASCII text
 
 
@@ -67,13 +70,14 @@ class GeoReferenceError(HeightMapError):
 
 
 def degree_lengths(latitude):
-    """Metres per degree of longitude and of latitude at ``latitude`` (degrees).
-
-    Spherical Earth: 111,320 m per degree of longitude at the equator, scaled by the
-    cosine of the latitude, and 110,574 m per degree of latitude; within 0.5% of the
-    WGS 84 ellipsoid's lengths up to 60 degrees of latitude.
-    """
-    return 111320.0 * np.cos(np.radians(latitude)), 110574.0
+    """Metres per degree of longitude and of latitude at ``latitude`` (degrees), on the
+    WGS 84 ellipsoid: a degree of its parallel and of its meridian there (a sphere's
+    lengths are off by up to 0.9% north-south at high latitudes)."""
+    phi = np.radians(latitude)
+    w = 1 - WGS84_E2 * np.sin(phi) ** 2
+    radian = np.pi / 180
+    return (float(radian * WGS84_A * np.cos(phi) / np.sqrt(w)),
+            float(radian * WGS84_A * (1 - WGS84_E2) / w ** 1.5))
 
 
 def _not_about_the_nodata_tag(record):
@@ -115,21 +119,34 @@ def _image_page(tif, path):
         f"tifffile.imwrite('heights.tif', tifffile.imread('{path}'{select})")
 
 
+def _valid_mask(tif, page):
+    """Where the image ``page`` of ``tif`` holds valid samples by its internal mask (the
+    first mask page of its size; GDAL writes it after the image), or None without one."""
+    for other in tif.pages:
+        if other.is_mask and other.shape[:2] == (page.imagelength, page.imagewidth):
+            return other.asarray() != 0
+    return None
+
+
 def read_geotiff(path):
     """``({band name: (rows, cols) array}, no-data value or None)`` of a (Geo)TIFF file.
 
     Bands are named ``'1'``, ``'2'``, ... as GDAL numbers them; rows as stored. The no-data
-    value is the file's ``GDAL_NODATA`` tag, if it has one. A file of several images (a
-    stack) is refused.
+    value is the file's ``GDAL_NODATA`` tag, if it has one. The samples that the file's
+    internal mask (GDAL's per-dataset mask, a page of its own) marks invalid read as NaN:
+    missing, like no-data. A file of several images (a stack) is refused.
     """
     with _tifffile().TiffFile(str(path)) as tif:
         page = _image_page(tif, path)
         pixels = page.asarray()
         tag = page.tags.get(_NODATA_TAG)
+        valid = _valid_mask(tif, page)
     if 'S' in page.axes:  # samples per pixel, interleaved (YXS) or planar (SYX): bands
         bands = list(np.moveaxis(pixels, page.axes.index('S'), 0))
     else:
         bands = [pixels]
+    if valid is not None and not valid.all():
+        bands = [np.where(valid, band.astype(np.float64), np.nan) for band in bands]
     nodata = None if tag is None else float(str(tag.value).strip('\x00 '))
     return {str(i + 1): band for i, band in enumerate(bands)}, nodata
 
@@ -196,7 +213,7 @@ def georeference(path):
     """
     with _opened(path) as tif:
         page = _image_page(tif, path)
-        rows, cols = page.imagelength, page.imagewidth
+        rows, cols = checked_grid_shape((page.imagelength, page.imagewidth), str(path))
         metadata = tif.geotiff_metadata
     if not metadata:
         raise GeoReferenceError(f"{path} has no GeoTIFF keys; place it with to_world instead "

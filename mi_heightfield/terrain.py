@@ -60,8 +60,8 @@ def jacksboro_dem():
 def jacksboro_extent():
     """Ground size ``(east_west, north_south)`` in metres of :func:`jacksboro_dem`.
 
-    From the file's own spacing (``dx``, ``dy`` in degrees) and latitude, with the
-    spherical-Earth lengths of a degree (:func:`mi_heightfield.geotiff.degree_lengths`).
+    From the file's own spacing (``dx``, ``dy`` in degrees) and latitude, with the WGS 84
+    lengths of a degree there (:func:`mi_heightfield.geotiff.degree_lengths`).
     """
     data = _jacksboro()
     rows, cols = data['elevation'].shape

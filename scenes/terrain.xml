@@ -5,8 +5,8 @@
      hemisphere is black).
 
      Units: world units are kilometres, x = east, y = north, z = up. The field spans
-     30.0 km (east-west) x 31.7 km (north-south), from terrain.jacksboro_extent(): the
-     to_world half-extents are 15.0087 and 15.8489 km. The y half-extent is negative
+     30.1 km (east-west) x 31.8 km (north-south), from terrain.jacksboro_extent(): the
+     to_world half-extents are 15.0265 and 15.9057 km. The y half-extent is negative
      because sample row 0 of the DEM is its northern edge while the field puts row 0 at
      object y = -1: the mirror puts it at +y (north), so the map is not reversed, and
      flip_normals turns the normals, which the mirror points down, up again.
@@ -56,7 +56,7 @@
         <float name="scale" value="0.003"/>
         <boolean name="flip_normals" value="true"/>
         <transform name="to_world">
-            <scale x="15.0087" y="-15.8489" z="1"/>
+            <scale x="15.0265" y="-15.9057" z="1"/>
         </transform>
         <bsdf type="diffuse">
             <rgb name="reflectance" value="0.32, 0.33, 0.22"/>

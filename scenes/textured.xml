@@ -52,7 +52,7 @@
         <float name="scale" value="0.003"/>
         <boolean name="flip_normals" value="true"/>
         <transform name="to_world">
-            <scale x="15.0087" y="-15.8489" z="1"/>
+            <scale x="15.0265" y="-15.9057" z="1"/>
         </transform>
         <bsdf type="diffuse">
             <texture type="bitmap" name="reflectance">

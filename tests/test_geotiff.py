@@ -339,3 +339,38 @@ def test_a_directory_is_not_a_height_map(tmp_path):
         load_height_file(folder)
     with pytest.raises(Exception, match=message):
         mi.load_dict({'type': 'heightfield', 'filename': str(folder)})
+
+
+@pytest.mark.parametrize('latitude, east, north', [
+    (0, 111319.49, 110574.28), (45, 78846.84, 111131.78), (60, 55800.00, 111412.29),
+    (75, 28902.01, 111618.38)])
+def test_degree_lengths_are_the_ellipsoids(latitude, east, north):
+    """WGS 84's lengths of a degree (the usual tables; a sphere's are up to 0.9% off)."""
+    assert degree_lengths(latitude) == pytest.approx((east, north), abs=0.01)
+
+
+def test_a_raster_of_one_row_is_placed_on_no_ground(tmp_path):
+    """georeference refuses what a field cannot be, as loading does (it placed a 1 x 500
+    raster as a ground 0 m high)."""
+    import tifffile
+    path = tmp_path / 'row.tif'
+    tifffile.imwrite(path, np.zeros((1, 500), np.float32))
+    with pytest.raises(HeightMapError, match=r'row.tif: got 1 x 500 samples; at least 2x2'):
+        georeference(path)
+
+
+def test_samples_outside_an_internal_mask_are_missing(tmp_path):
+    """GDAL's per-dataset mask (a 1-bit page after the image) marks samples invalid: they
+    are missing like no-data (they were read as heights, 0 here)."""
+    import tifffile
+    path = tmp_path / 'masked.tif'
+    heights = (np.arange(20 * 30).reshape(20, 30) % 97 + 300).astype(np.int16)
+    valid = np.ones(heights.shape, bool)
+    valid[3:5, 10:14] = False
+    tifffile.imwrite(path, np.where(valid, heights, 0).astype(np.int16))
+    tifffile.imwrite(path, valid, append=True, subfiletype=4)
+    with pytest.raises(HeightMapError, match=r"masked.tif: 8 invalid samples .* \(3, 10\)"):
+        load_height_file(path)
+    filled = load_height_file(path, nodata_fill='nearest')
+    np.testing.assert_array_equal(filled[valid], heights[valid].astype(np.float32))
+    assert set(np.unique(filled[~valid])) <= set(heights[valid].astype(np.float32))
