@@ -9,24 +9,33 @@ names) atomically to one ``.npz`` file, so an interrupted render loses only the 
 flight; :func:`load` restores it, refusing a checkpoint of another render.
 """
 
+import hashlib
 import json
+import zipfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import mitsuba as mi
 
-from .files import atomic_path
+from .files import atomic_path, unreadable
 from .progress import PassSum, pass_plan
 
 
 @dataclass(frozen=True)
 class RenderArguments:
-    """What a render's passes depend on: a checkpoint resumes only the same render."""
+    """What a render's passes depend on: a checkpoint resumes only the same render (the
+    same scene file, by its path and its content's digest, :func:`scene_digest`)."""
     scene: str
     defines: tuple
     spp: int
     pass_spp: int
+    digest: str = ''
+
+    @staticmethod
+    def of(scene, defines, spp, pass_spp):
+        """The arguments of a render of the scene file ``scene`` as it is now."""
+        return RenderArguments(scene, defines, spp, pass_spp, scene_digest(scene))
 
     def plan(self):
         return pass_plan(self.spp, self.pass_spp)
@@ -34,6 +43,12 @@ class RenderArguments:
     def describe(self):
         defines = ''.join(f' -D {name}={value}' for name, value in self.defines)
         return f"{self.scene}{defines} --spp {self.spp} --pass-spp {self.pass_spp}"
+
+
+def scene_digest(scene):
+    """SHA-256 of the scene file ``scene``'s bytes: a file edited between an interrupted
+    render and its resumption is another scene (the files it names are not read)."""
+    return hashlib.sha256(Path(scene).read_bytes()).hexdigest()
 
 
 class PassCollector:
@@ -105,20 +120,37 @@ def save(collector, path):
 
 def load(path, arguments):
     """The :class:`PassCollector` saved at ``path``, which must be of the render
-    ``arguments`` (else ``ValueError`` saying whose it is)."""
-    with np.load(path) as saved:
-        header = json.loads(str(saved['header']))
-        stored = header['arguments']
-        stored = RenderArguments(stored['scene'], tuple(map(tuple, stored['defines'])),
-                                 stored['spp'], stored['pass_spp'])
-        if stored != arguments:
-            raise ValueError(f"the checkpoint {path} is of another render "
-                             f"({stored.describe()}, not {arguments.describe()}); remove it "
-                             f"or render with its arguments")
-        collector = PassCollector(arguments, header['channels'])
-        if 'total' in saved:
-            collector.sum = PassSum(mi.TensorXf(saved['total']), header['summed_spp'])
-        collector.summed = header['summed']
-        collector.waiting = {int(seed): saved[f'waiting_{seed}']
-                             for seed in saved['waiting_seeds']}
+    ``arguments`` (else ``ValueError`` saying whose it is) and whole (else ``ValueError``
+    naming the file)."""
+    try:
+        with np.load(path) as saved:
+            header = json.loads(str(saved['header']))
+            stored = RenderArguments(**{**header['arguments'], 'defines': tuple(
+                map(tuple, header['arguments']['defines']))})
+            if stored != arguments:
+                raise ValueError(f"the checkpoint {path} is of another render "
+                                 f"({_differences(stored, arguments)}); remove it or render "
+                                 f"with its arguments")
+            collector = PassCollector(arguments, header['channels'])
+            if header['summed'] and 'total' not in saved:
+                raise KeyError("'total' (the sum of its passes)")
+            if 'total' in saved:
+                collector.sum = PassSum(mi.TensorXf(saved['total']), header['summed_spp'])
+            collector.summed = header['summed']
+            collector.waiting = {int(seed): saved[f'waiting_{seed}']
+                                 for seed in saved['waiting_seeds']}
+    except ValueError as error:
+        if str(error).startswith('the checkpoint '):
+            raise
+        raise ValueError(unreadable(path, error) + "; remove it to start again") from None
+    except (OSError, KeyError, TypeError, EOFError, zipfile.BadZipFile) as error:
+        raise ValueError(unreadable(path, error) + "; remove it to start again") from None
     return collector
+
+
+def _differences(stored, arguments):
+    """What the render ``arguments`` change from the checkpoint's ``stored`` ones."""
+    if (stored.scene, stored.defines, stored.spp, stored.pass_spp) == \
+            (arguments.scene, arguments.defines, arguments.spp, arguments.pass_spp):
+        return f"{stored.scene} as it was: the file has changed since"
+    return f"{stored.describe()}, not {arguments.describe()}"

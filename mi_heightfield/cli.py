@@ -157,7 +157,7 @@ def cluster_render_command(args):
     """``render`` with ``--workers`` or ``--scheduler``: the passes on a Dask cluster, a
     checkpoint beside the output until the image is written."""
     from .checkpoint import checkpoint_path
-    from .distributed import render
+    from .distributed import SchedulerLost, render
     from .images import write_image
     from .loading import existing_scene_file
     existing_scene_file(args.scene)
@@ -176,6 +176,10 @@ def cluster_render_command(args):
         print(f"mi-heightfield: interrupted; the passes done are kept in {saved}: add "
               f"--resume to continue", file=sys.stderr)
         return 130
+    except SchedulerLost as error:
+        print(f"mi-heightfield: {error}; the passes done are kept in {saved}: add --resume "
+              f"to continue once the cluster is back", file=sys.stderr)
+        return 1
     written = write_image(args.output, np.array(result.image), result.channels)
     saved.unlink(missing_ok=True)
     resumed = f", {len(result.resumed)} resumed from {saved}" if result.resumed else ''

@@ -19,6 +19,7 @@ import logging
 import os
 import time
 import uuid
+from concurrent.futures import CancelledError
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +28,10 @@ import distributed
 
 from . import checkpoint, worker
 from .progress import ProgressBar
+
+class SchedulerLost(ConnectionError):
+    """The client's connection to the Dask scheduler closed while tasks were running."""
+
 
 POLL_SECONDS = 1.0        # how often a wait checks that the cluster still has workers
 WORKERLESS_SECONDS = 60   # a cluster without workers for this long ends the wait
@@ -86,6 +91,10 @@ def map_unordered(client, function, tasks):
     A task that raises stops the iteration with its exception, as raised on the worker.
     A cluster left without workers for :data:`WORKERLESS_SECONDS` stops it with
     ``RuntimeError``. However the iteration ends, the tasks still running are cancelled.
+    A result is released on the cluster once it has been fetched, so finished tasks hold
+    no worker memory and a worker that dies later loses nothing to compute again; one
+    whose worker dies before it is fetched is waited for in the loop (Dask computes it
+    again), never in a call that could outlast the cluster.
     """
     token = uuid.uuid4().hex[:8]
     futures = {client.submit(function, *args, key=f'{function.__name__}-{key}-{token}',
@@ -99,11 +108,15 @@ def map_unordered(client, function, tasks):
                                                  return_when='FIRST_COMPLETED')
             except TimeoutError:
                 done = set()
+            except (OSError, CancelledError) as error:
+                raise SchedulerLost(f"the Dask scheduler was lost ({error})") from None
             for future in done:
-                if future.status == 'lost':  # its worker died after finishing it: Dask
-                    pending.add(future)      # computes it again
-                else:
-                    yield futures[future], _result(future)
+                result = _result(future)
+                if result is _LOST:  # its worker died after finishing it: Dask computes
+                    pending.add(future)  # it again
+                    continue
+                future.release()
+                yield futures.pop(future), result
             if client.nthreads():
                 workerless_since = None
             elif workerless_since is None:
@@ -115,14 +128,25 @@ def map_unordered(client, function, tasks):
         client.cancel(list(pending))
 
 
+_LOST = object()  # a finished task's result that its worker took with it
+
+
 def _result(future):
-    """The result of the finished ``future``, its task's exception raised here, or a
-    ``RuntimeError`` if Dask gave up on it (cancelled, e.g. the scheduler was lost)."""
+    """The result of the finished ``future``, its task's exception raised here, a
+    ``RuntimeError`` if Dask gave up on it (cancelled, e.g. the scheduler was lost), or
+    ``_LOST`` if it cannot be fetched within :data:`POLL_SECONDS` (its worker died)."""
+    if future.status == 'lost':
+        return _LOST
     if future.status == 'error':
         raise future.exception()
     if future.status != 'finished':
         raise RuntimeError(f"task {future.key} was {future.status} by the Dask cluster")
-    return future.result()
+    try:
+        return future.result(timeout=POLL_SECONDS)
+    except TimeoutError:
+        return _LOST
+    except (OSError, CancelledError) as error:  # the connection to the scheduler closed
+        raise SchedulerLost(f"the Dask scheduler was lost ({error})") from None
 
 
 @dataclass
@@ -150,7 +174,7 @@ def render(client, scene, spp, pass_spp=16, defines=(), checkpoint_file=None, re
     default a :class:`~mi_heightfield.progress.ProgressBar` of passes.
     """
     path, defines = worker.scene_source(scene, defines)
-    arguments = checkpoint.RenderArguments(path, defines, spp, pass_spp)
+    arguments = checkpoint.RenderArguments.of(path, defines, spp, pass_spp)
     if resume and checkpoint_file and Path(checkpoint_file).exists():
         collector = checkpoint.load(checkpoint_file, arguments)
     else:

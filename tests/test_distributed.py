@@ -1,6 +1,7 @@
 """Rendering on a Dask cluster: the same bits as one process, no lost or doubled passes,
 resumable renders, frame sequences, and clear errors (one local cluster of 2 workers)."""
 
+import asyncio
 import os
 import signal
 import subprocess
@@ -20,6 +21,7 @@ from mi_heightfield.terrain import fbm
 from conftest import terrain_scene_xml
 
 distributed = pytest.importorskip('mi_heightfield.distributed')
+CommClosedError = pytest.importorskip('distributed.comm').CommClosedError
 
 
 def quiet(*progress):
@@ -106,7 +108,7 @@ def test_interrupted_render_resumes_to_the_same_bits(client, scenes, tmp_path):
     with pytest.raises(Interrupted):
         distributed.render(client, scenes['box'], 40, 4, checkpoint_file=saved,
                            report=interrupt_after_three)
-    arguments = RenderArguments(str(scenes['box'].resolve()), (), 40, 4)
+    arguments = RenderArguments.of(str(scenes['box'].resolve()), (), 40, 4)
     kept = load(saved, arguments).seeds
     assert len(kept) >= 3
     with pytest.raises(ValueError, match='is of another render'):
@@ -267,3 +269,70 @@ def test_water_waves_start_from_the_scene_and_move():
     later = waves(24)  # one second on
     assert later.shape == still.shape and later.dtype == np.float32
     assert np.abs(later - still).mean() > 0.2 * np.abs(still - still.mean()).mean()
+
+
+def test_results_are_released_as_they_are_fetched(client):
+    """A fetched result holds no memory on the cluster (a worker dying later would make
+    Dask compute it again), the others until fetched."""
+    def held():  # the tasks whose results the client keeps (released asynchronously)
+        client.sync(asyncio.sleep, 0.05)
+        return sum(str(name).startswith('abs-') for name in client.futures)
+
+    fetched = []
+    for key, value in distributed.map_unordered(client, abs, [(i, (-i,)) for i in range(6)]):
+        fetched.append((key, value))
+        assert held() == 6 - len(fetched)
+    assert sorted(fetched) == [(i, i) for i in range(6)]
+
+
+class _FinishedFuture:
+    """A finished task whose result cannot be fetched: ``error`` is what fetching raises."""
+    status, key = 'finished', 'render_pass-0'
+
+    def __init__(self, error):
+        self.error = error
+
+    def result(self, timeout):
+        raise self.error
+
+
+def test_a_lost_result_is_waited_for_and_a_lost_scheduler_named():
+    assert distributed._result(_FinishedFuture(TimeoutError())) is distributed._LOST
+    with pytest.raises(distributed.SchedulerLost, match='the Dask scheduler was lost'):
+        distributed._result(_FinishedFuture(CommClosedError('Stream is closed')))
+
+
+def interrupted_render(client, scene, saved):
+    def interrupt_after_two(done, total, elapsed):
+        if done >= 2:
+            raise Interrupted
+    with pytest.raises(Interrupted):
+        distributed.render(client, scene, 40, 4, checkpoint_file=saved,
+                           report=interrupt_after_two)
+
+
+def test_an_edited_scene_file_is_not_resumed(client, scenes, tmp_path):
+    scene = tmp_path / 'scene.xml'
+    scene.write_text(scenes['box'].read_text())
+    (tmp_path / 'terrain.exr').write_bytes((scenes['box'].parent / 'terrain.exr').read_bytes())
+    saved = tmp_path / 'out.exr.checkpoint.npz'
+    interrupted_render(client, scene, saved)
+    scene.write_text(scene.read_text().replace('value="0.5"', 'value="0.7"'))
+    with pytest.raises(ValueError, match='as it was: the file has changed since'):
+        distributed.render(client, scene, 40, 4, checkpoint_file=saved, resume=True)
+
+
+@pytest.mark.parametrize('damage', ['truncated', 'text', 'empty', 'no sum'])
+def test_a_damaged_checkpoint_is_named(client, scenes, tmp_path, damage):
+    saved = tmp_path / 'out.exr.checkpoint.npz'
+    interrupted_render(client, scenes['box'], saved)
+    whole = saved.read_bytes()
+    if damage == 'no sum':
+        with np.load(saved) as arrays:
+            kept = {name: arrays[name] for name in arrays.files if name != 'total'}
+        np.savez(saved, **kept)
+    else:
+        saved.write_bytes({'truncated': whole[:len(whole) // 2], 'text': b'hello',
+                           'empty': b''}[damage])
+    with pytest.raises(ValueError, match=rf'cannot read {saved}: .*; remove it to start again'):
+        distributed.render(client, scenes['box'], 40, 4, checkpoint_file=saved, resume=True)
