@@ -325,7 +325,10 @@ def test_an_edited_scene_file_is_not_resumed(client, scenes, tmp_path):
 @pytest.mark.parametrize('damage', ['truncated', 'text', 'empty', 'no sum'])
 def test_a_damaged_checkpoint_is_named(client, scenes, tmp_path, damage):
     saved = tmp_path / 'out.exr.checkpoint.npz'
-    interrupted_render(client, scenes['box'], saved)
+    collector = PassCollector(RenderArguments.of(str(scenes['box'].resolve()), (), 40, 4))
+    for seed in (0, 1):  # two passes in the sum
+        collector.add(seed, np.full((36, 48, 3), seed, np.float32))
+    save(collector, saved)
     whole = saved.read_bytes()
     if damage == 'no sum':
         with np.load(saved) as arrays:
