@@ -122,30 +122,40 @@ def load(path, arguments):
     """The :class:`PassCollector` saved at ``path``, which must be of the render
     ``arguments`` (else ``ValueError`` saying whose it is) and whole (else ``ValueError``
     naming the file)."""
+    stored, header, arrays = _read(path)
+    if stored != arguments:
+        raise ValueError(f"the checkpoint {path} is of another render "
+                         f"({_differences(stored, arguments)}); remove it or render with "
+                         f"its arguments")
+    collector = PassCollector(arguments, header['channels'])
+    if 'total' in arrays:
+        collector.sum = PassSum(mi.TensorXf(arrays['total']), header['summed_spp'])
+    collector.summed = header['summed']
+    collector.waiting = {int(seed): arrays[f'waiting_{seed}']
+                         for seed in arrays['waiting_seeds']}
+    return collector
+
+
+def _read(path):
+    """``(its RenderArguments, header, {name: array})`` of the checkpoint file ``path``,
+    holding every entry a checkpoint needs (the sum whenever passes were summed, each
+    waiting pass); a ``ValueError`` naming the file if it cannot be read so."""
     try:
         with np.load(path) as saved:
-            header = json.loads(str(saved['header']))
-            stored = RenderArguments(**{**header['arguments'], 'defines': tuple(
-                map(tuple, header['arguments']['defines']))})
-            if stored != arguments:
-                raise ValueError(f"the checkpoint {path} is of another render "
-                                 f"({_differences(stored, arguments)}); remove it or render "
-                                 f"with its arguments")
-            collector = PassCollector(arguments, header['channels'])
-            if header['summed'] and 'total' not in saved:
-                raise KeyError("'total' (the sum of its passes)")
-            if 'total' in saved:
-                collector.sum = PassSum(mi.TensorXf(saved['total']), header['summed_spp'])
-            collector.summed = header['summed']
-            collector.waiting = {int(seed): saved[f'waiting_{seed}']
-                                 for seed in saved['waiting_seeds']}
-    except ValueError as error:
-        if str(error).startswith('the checkpoint '):
-            raise
+            arrays = {name: saved[name] for name in saved.files}
+        header = json.loads(str(arrays.pop('header')))
+        stored = RenderArguments(**{**header['arguments'], 'defines': tuple(
+            map(tuple, header['arguments']['defines']))})
+        needed = [f'waiting_{seed}' for seed in arrays['waiting_seeds']]
+        if header.get('summed'):
+            needed.append('total')
+        missing = [key for key in ('channels', 'summed', 'summed_spp') if key not in header]
+        missing += [name for name in needed if name not in arrays]
+        if missing:
+            raise KeyError(', '.join(missing))
+    except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile) as error:
         raise ValueError(unreadable(path, error) + "; remove it to start again") from None
-    except (OSError, KeyError, TypeError, EOFError, zipfile.BadZipFile) as error:
-        raise ValueError(unreadable(path, error) + "; remove it to start again") from None
-    return collector
+    return stored, header, arrays
 
 
 def _differences(stored, arguments):

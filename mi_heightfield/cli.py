@@ -12,8 +12,6 @@ from pathlib import Path
 
 import numpy as np
 
-#: The image files ``mi_heightfield.images.write_image`` writes, by suffix.
-IMAGE_SUFFIXES = ('.exr', '.png')
 #: Samples per pixel of a cluster render without ``--spp`` (the client does not load the
 #: scene, so it cannot read the scene's own sample count).
 CLUSTER_SPP = 64
@@ -116,6 +114,7 @@ def _sample_count(scene, path):
 
 
 def render_command(args):
+    from .images import IMAGE_SUFFIXES, write_image
     _check_output(args.output, f'-o {args.output}', IMAGE_SUFFIXES)
     if args.workers is not None or args.scheduler is not None:
         return cluster_render_command(args)
@@ -123,7 +122,6 @@ def render_command(args):
         raise ValueError("--resume continues a render on a Dask cluster (--workers or "
                          "--scheduler), the only renders that keep a checkpoint")
     import drjit as dr
-    from .images import write_image
     from .loading import load_file
     from .progress import render_in_passes
     start = time.perf_counter()
@@ -191,6 +189,7 @@ def cluster_render_command(args):
 
 def frames_command(args):
     from .frames import frame_path, height_files, render_frames
+    from .images import IMAGE_SUFFIXES
     from .loading import existing_scene_file
     existing_scene_file(args.scene)
     _check_output(frame_path(args.output, 0), f'-o {args.output}', IMAGE_SUFFIXES)

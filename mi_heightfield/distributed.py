@@ -29,6 +29,7 @@ import distributed
 from . import checkpoint, worker
 from .progress import ProgressBar
 
+
 class SchedulerLost(ConnectionError):
     """The client's connection to the Dask scheduler closed while tasks were running."""
 

@@ -251,7 +251,7 @@ def _any_invalid(heights, arr, nodata):
 def _reject_overflow(invalid, arr, missing, source):
     """Raise where finite input values (other than the ``missing`` ones) became infinite
     as float32 heights."""
-    if arr.dtype.itemsize <= 4 and arr.dtype.kind == 'f':
+    if arr.dtype.kind != 'f' or arr.dtype.itemsize <= 4:  # only wider floats overflow it
         return
     overflow = invalid & np.isfinite(arr)
     if missing is not None:

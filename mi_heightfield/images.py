@@ -8,6 +8,9 @@ import mitsuba as mi
 from .files import atomic_path
 from .preview import write_png
 
+#: The files :func:`write_image` writes, by suffix.
+IMAGE_SUFFIXES = ('.exr', '.png')
+
 
 def write_image(output, array, channels=(), preview=True):
     """Write ``array`` (height, width, channels), rendered by an integrator whose AOV

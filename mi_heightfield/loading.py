@@ -17,6 +17,7 @@ from pathlib import Path
 
 import mitsuba as mi
 
+from .files import file_problem
 from .integrators.common import HeightFieldIntegrator
 from .scene import height_fields
 from .shape import HeightField
@@ -105,10 +106,12 @@ def convert_xml(text, variables=None):
 
 
 def existing_scene_file(path):
-    """``path`` as a ``Path``, or ``FileNotFoundError`` naming it."""
+    """``path`` as a ``Path``, or ``FileNotFoundError`` naming it and what is wrong
+    (missing, a directory, ...: :func:`mi_heightfield.files.file_problem`)."""
     path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"scene file {path} does not exist")
+    problem = file_problem(path)
+    if problem:
+        raise FileNotFoundError(f"scene file {problem}")
     return path
 
 
