@@ -140,13 +140,17 @@ def test_pareto_errors_rank_the_methods(tmp_path):
     assert rows['Embree mesh k=8']['median'] < rows['Embree mesh k=1']['median']
 
 
-@pytest.mark.parametrize('features, stem', [('+avx2,+avx512f,+fma', 'secondary'),
-                                            ('+avx2,-avx512f,+fma', 'secondary_avx2'),
-                                            ('+avx2,+fma', 'secondary_avx2')])
-def test_figures_are_named_by_the_kernels_instruction_set(monkeypatch, features, stem):
+@pytest.mark.parametrize('cpu, features, stem', [
+    ('rocketlake', '+avx2,+avx512f,+fma', 'secondary'),
+    ('znver5', '+avx2,+avx512f,+fma', 'secondary_znver5'),
+    ('znver3', '+avx2,-avx512f,+fma', 'secondary_avx2'),
+    ('znver5', '+avx2,-avx512f,+fma', 'secondary_avx2'),
+    ('haswell', '+avx2,+fma', 'secondary_avx2')])
+def test_figures_are_named_by_the_kernels_instruction_set(monkeypatch, cpu, features, stem):
     # AVX2 kernels, native (an AMD Zen) or compiled for AVX2 on an AVX-512 CPU, write their
-    # own figures beside the AVX-512 ones rather than over them.
-    monkeypatch.setattr(runtime, 'llvm_target', lambda: ('any', features, 8))
+    # own figures beside the AVX-512 ones rather than over them; so do AVX-512 kernels on
+    # AMD Zen, whose ratios to Embree differ from Intel's.
+    monkeypatch.setattr(runtime, 'llvm_target', lambda: (cpu, features, 8))
     assert target_stem('secondary') == stem
 
 

@@ -23,12 +23,16 @@ def markdown_table(header, rows):
 
 
 def target_stem(stem):
-    """A figure's file stem for the kernels' instruction set: ``stem`` for AVX-512,
-    ``stem_avx2`` for AVX2 kernels (8 lanes, 16 registers), on an AVX2 CPU or compiled for
-    AVX2 on an AVX-512 one (``MI_HEIGHTFIELD_TARGET=avx2``)."""
+    """A figure's file stem for the kernels' instruction set and the CPU family they run on:
+    ``stem`` for AVX-512 kernels on Intel, ``stem_avx2`` for AVX2 kernels (8 lanes, 16
+    registers; on an AVX2 CPU or compiled for AVX2 on an AVX-512 one,
+    ``MI_HEIGHTFIELD_TARGET=avx2``), and ``stem_znverK`` (the LLVM target's name) for
+    AVX-512 kernels on AMD Zen, whose Embree and memory system differ from Intel's."""
     from .. import runtime
-    _, features, _ = runtime.llvm_target()
-    return stem if '+avx512f' in features.split(',') else f'{stem}_avx2'
+    cpu, features, _ = runtime.llvm_target()
+    if '+avx512f' not in features.split(','):
+        return f'{stem}_avx2'
+    return f'{stem}_{cpu}' if cpu.startswith('znver') else stem
 
 
 def prose(template, **values):
