@@ -104,6 +104,13 @@ def checkpoint_path(output):
     return output.with_name(output.name + '.checkpoint.npz')
 
 
+def lock_path(output):
+    """The lock a cluster render into ``output`` holds while it runs (beside it), so that a
+    second render into the same file cannot share, and spoil, its checkpoint."""
+    output = Path(output)
+    return output.with_name(output.name + '.lock')
+
+
 def save(collector, path):
     """Write ``collector``'s state to ``path`` atomically."""
     arrays = {'waiting_seeds': np.array(sorted(collector.waiting), dtype=np.int64)}

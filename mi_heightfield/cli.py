@@ -154,11 +154,21 @@ def _cluster(args):
 def cluster_render_command(args):
     """``render`` with ``--workers`` or ``--scheduler``: the passes on a Dask cluster, a
     checkpoint beside the output until the image is written."""
+    from .checkpoint import lock_path
+    from .files import exclusive_lock
+    from .loading import existing_scene_file
+    existing_scene_file(args.scene)
+    lock = lock_path(args.output)
+    with exclusive_lock(lock, busy=f"another render is writing {args.output} (it holds "
+                                   f"{lock}); wait for it to end, or give another -o"):
+        return _cluster_render(args)
+
+
+def _cluster_render(args):
+    """:func:`cluster_render_command` once it holds the output's lock."""
     from .checkpoint import checkpoint_path
     from .distributed import SchedulerLost, render
     from .images import write_image
-    from .loading import existing_scene_file
-    existing_scene_file(args.scene)
     spp = CLUSTER_SPP if args.spp is None else args.spp
     saved = checkpoint_path(args.output)
     if saved.exists() and not args.resume:
@@ -351,11 +361,12 @@ def main(argv=None):
 
 def _message(error):
     """What went wrong: Mitsuba wraps a plugin's exception, traceback included, into its
-    own; the plugin's message is the traceback's last line."""
+    own; the plugin's message is the traceback's last line. Notes added to the exception
+    (where it was raised) follow in parentheses."""
     text = str(error)
     if 'Traceback (most recent call last)' in text:
-        return text.strip().splitlines()[-1]
-    return text
+        text = text.strip().splitlines()[-1]
+    return ''.join([text] + [f" ({note})" for note in getattr(error, '__notes__', ())])
 
 
 if __name__ == '__main__':

@@ -130,6 +130,10 @@ def map_unordered(client, function, tasks):
 
 
 _LOST = object()  # a finished task's result that its worker took with it
+#: Added to the exception of a task that failed: where it was raised, and what such a
+#: process needs that the client's may have (a file missing there is the usual cause).
+WORKER_NOTE = ("raised on a Dask worker, which reads the scene file and every file it names "
+               "at the paths the client gives")
 
 
 def _result(future):
@@ -139,7 +143,9 @@ def _result(future):
     if future.status == 'lost':
         return _LOST
     if future.status == 'error':
-        raise future.exception()
+        error = future.exception()
+        error.add_note(WORKER_NOTE)
+        raise error
     if future.status != 'finished':
         raise RuntimeError(f"task {future.key} was {future.status} by the Dask cluster")
     try:

@@ -1,7 +1,9 @@
 """Files replaced atomically: a reader (or a resumed render) sees the old file or the new
-one, never a half-written one, whatever interrupts the writer; and the messages that say why
-a file cannot be read, worded alike by every reader."""
+one, never a half-written one, whatever interrupts the writer; files one process at a time
+may write (a lock the system releases when its holder ends, however it ends); and the
+messages that say why a file cannot be read, worded alike by every reader."""
 
+import fcntl
 import os
 from contextlib import contextmanager
 from pathlib import Path
@@ -19,6 +21,38 @@ def atomic_path(path):
         os.replace(temporary, path)
     finally:
         temporary.unlink(missing_ok=True)
+
+
+class InUse(RuntimeError):
+    """Another process holds the lock a writer asked for."""
+
+
+@contextmanager
+def exclusive_lock(path, busy):
+    """Hold an exclusive lock on the file ``path`` (created if missing) for the block, and
+    remove the file at its end; raise :class:`InUse` with the message ``busy`` at once if
+    another process holds it.
+    A lock file left by a process that was killed is no obstacle: the lock (``flock``) ends
+    with the process, and the file is taken over."""
+    path = Path(path)
+    while True:
+        descriptor = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(descriptor)
+            raise InUse(busy) from None
+        try:  # the holder before may have removed the file after this one opened it
+            if os.path.samestat(os.fstat(descriptor), os.stat(path)):
+                break
+        except FileNotFoundError:
+            pass
+        os.close(descriptor)
+    try:
+        yield path
+    finally:
+        path.unlink(missing_ok=True)
+        os.close(descriptor)
 
 
 def file_problem(path):

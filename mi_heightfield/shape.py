@@ -101,7 +101,6 @@ read, so the field keeps one copy of its heights (a ``data`` that has been evalu
 a row-major copy until the next update or render, see :meth:`HeightField.release_data_copy`).
 """
 
-import numbers
 
 import numpy as np
 import drjit as dr
@@ -110,6 +109,8 @@ import mitsuba as mi
 from . import heightmap, leaf as leaves
 from .geotiff import georeference
 from .mipmap import MaxMipmap
+from .parameters import (bool_parameter, integer_parameter, real_parameter, string_parameter,
+                         transform_parameter)
 from .surface import object_geometry, sample_height, smooth_normal
 from .traversal import traverse
 
@@ -135,10 +136,9 @@ def _read_heights(props):
     if has_data and 'channel' in props:
         raise HeightFieldError("heightfield: 'channel' picks a channel of a 'filename'; 'data' "
                                "is one grid of heights already (pass the channel's values)")
-    options = dict(nodata=props.get('nodata', None),
-                   nodata_fill=props.get('nodata_fill', 'error'))
+    options = dict(nodata=_real(props, 'nodata', None), nodata_fill=_nodata_fill(props))
     if has_file:
-        return heightmap.load_height_file(_filename(props), channel=props.get('channel', None),
+        return heightmap.load_height_file(_filename(props), channel=_string(props, 'channel', None),
                                           **options)
     # Not copied where it is a valid float32 grid: the mipmap copies it into its tiles.
     return heightmap.as_height_grid(props['data'], source="heightfield 'data'", copy=False,
@@ -146,17 +146,23 @@ def _read_heights(props):
 
 
 def _filename(props):
-    return str(mi.file_resolver().resolve(props['filename']))
+    return str(mi.file_resolver().resolve(_string(props, 'filename', None)))
+
+
+def _nodata_fill(props):
+    return _string(props, 'nodata_fill', 'error')
 
 
 def _placement(props):
     """``(to_world as a float64 matrix, flip_normals)``, the GeoTIFF's georeference applied
     first if ``georeference`` is set."""
-    matrix = np.array(props.get('to_world', mi.ScalarTransform4f()).matrix, dtype=np.float64)
-    flip_normals = bool(props.get('flip_normals', False))
-    if not props.get('georeference', False):
+    to_world = transform_parameter(props, PLUGIN_NAME, 'to_world', mi.ScalarTransform4f(),
+                                   HeightFieldError)
+    matrix = np.array(to_world.matrix, dtype=np.float64)
+    flip_normals = _bool(props, 'flip_normals', False)
+    if not _bool(props, 'georeference', False):
         return matrix, flip_normals
-    if 'filename' not in props or not props['filename'].lower().endswith(('.tif', '.tiff')):
+    if 'filename' not in props or not _filename(props).lower().endswith(('.tif', '.tiff')):
         raise HeightFieldError("heightfield: 'georeference' places a GeoTIFF on its ground; "
                                "give a .tif 'filename', or place other data with 'to_world'")
     ground = georeference(_filename(props))
@@ -198,22 +204,21 @@ MAX_SEARCH_STEPS = {'search_linear_steps': 256, 'search_binary_steps': 32}
 
 
 def _real(props, name, default):
-    """Parameter ``name`` as a float; a clear error for strings, colours, booleans."""
-    value = props.get(name, default)
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise HeightFieldError(f"heightfield: '{name}' must be a number (a <float>), got "
-                               f"{value!r}")
-    return float(value)
+    return real_parameter(props, PLUGIN_NAME, name, default, HeightFieldError)
+
+
+def _string(props, name, default):
+    return string_parameter(props, PLUGIN_NAME, name, default, HeightFieldError)
+
+
+def _bool(props, name, default):
+    return bool_parameter(props, PLUGIN_NAME, name, default, HeightFieldError)
 
 
 def _search_steps(props, name, default, least):
     """A ``search`` leaf's step count: an integer in ``[least, MAX_SEARCH_STEPS]``."""
-    value, most = props.get(name, default), MAX_SEARCH_STEPS[name]
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) \
-            or not least <= value <= most:
-        raise HeightFieldError(f"heightfield: '{name}' must be an integer from {least} to "
-                               f"{most}, got {value!r}")
-    return int(value)
+    return integer_parameter(props, PLUGIN_NAME, name, default, least, MAX_SEARCH_STEPS[name],
+                             error=HeightFieldError)
 
 
 def _checked_scale(value):
@@ -305,13 +310,13 @@ class HeightField(mi.Mesh):
         _check_parameters(props)
         heights = _read_heights(props)
         self.scale = mi.Float(_checked_scale(_real(props, 'scale', 1.0)))
-        self._keep_sentinels = props.get('nodata_fill', 'error') == 'keep'
-        self.leaf = props.get('leaf', 'bilinear')
+        self._keep_sentinels = _nodata_fill(props) == 'keep'
+        self.leaf = _string(props, 'leaf', 'bilinear')
         self._intersect_leaf = leaf_intersector(
             self.leaf, _search_steps(props, 'search_linear_steps', 8, 1),
             _search_steps(props, 'search_binary_steps', 4, 0))
         self.lod_angle = _checked_lod_angle(_real(props, 'lod_angle', 0.0))
-        self.normals = _checked_choice('normals', props.get('normals', 'smooth'), NORMALS)
+        self.normals = _checked_choice('normals', _string(props, 'normals', 'smooth'), NORMALS)
         matrix, self.flip_normals = _placement(props)
         _checked_to_world(matrix)
         self.to_world = mi.ScalarTransform4f(matrix.astype(np.float32))

@@ -69,6 +69,19 @@ DICT_CASES = [  # (parameters, expected message)
      "nested medium must be named 'interior' .* or 'exterior', got 'water'"),
     ({'data': tensor(fbm(5, 5)), 'texture': {'type': 'checkerboard'}},
      "unknown parameter 'texture'"),
+    # Mitsuba's property types, as Mitsuba's own plugins hold them (a string 'false' was
+    # read as true; a number as file name reached the file resolver)
+    ({'data': tensor(fbm(5, 5)), 'flip_normals': 'false'},
+     "'flip_normals' must be a boolean; write <boolean name=\"flip_normals\" value=.*"
+     "a Python bool in a dict \\(got the string 'false'\\)"),
+    ({'data': tensor(fbm(5, 5)), 'georeference': 'false'}, "'georeference' must be a boolean"),
+    ({'filename': 3}, "'filename' must be a string.*got the integer 3"),
+    ({'data': tensor(fbm(5, 5)), 'leaf': 2}, "'leaf' must be a string"),
+    ({'data': tensor(fbm(5, 5)), 'normals': True}, "'normals' must be a string"),
+    ({'data': tensor(fbm(5, 5)), 'nodata': 'none'}, "'nodata' must be a number"),
+    ({'data': tensor(fbm(5, 5)), 'nodata_fill': 0}, "'nodata_fill' must be a string"),
+    ({'data': tensor(fbm(5, 5)), 'to_world': [1, 0, 0]},
+     "'to_world' must be a transform; write <transform name=\"to_world\">"),
 ]
 
 
@@ -102,6 +115,10 @@ def test_bad_dict_parameters(params, message):
     ('<string name="scale" value="two"/>', "'scale' must be a number"),
     ('<rgb name="scale" value="1, 2, 3"/>', "'scale' must be a number"),
     ('<float name="search_linear_steps" value="2.5"/>', "'search_linear_steps' must be an integer"),
+    ('<string name="flip_normals" value="false"/>', "'flip_normals' must be a boolean"),
+    ('<integer name="georeference" value="0"/>', "'georeference' must be a boolean"),
+    ('<float name="leaf" value="1"/>', "'leaf' must be a string.*got the float 1.0"),
+    ('<string name="to_world" value="2"/>', "'to_world' must be a transform"),
 ])
 def test_bad_xml_parameters(tmp_path, xml_params, message):
     write_inputs(tmp_path)
@@ -110,6 +127,18 @@ def test_bad_xml_parameters(tmp_path, xml_params, message):
     (tmp_path / 'scene.xml').write_text(xml)
     with pytest.raises(Exception, match=message):
         mi.load_file(str(tmp_path / 'scene.xml'))
+
+
+def test_numbers_may_be_written_as_integers(tmp_path):
+    # As in Mitsuba's plugins, an <integer> is a number: a scale of 2, a no-data value of -1.
+    write_inputs(tmp_path)
+    xml = ('<scene version="3.0.0"><shape type="heightfield">'
+           '<string name="filename" value="good.exr"/><integer name="scale" value="2"/>'
+           '<integer name="nodata" value="-1"/><integer name="lod_angle" value="0"/>'
+           '</shape></scene>')
+    (tmp_path / 'scene.xml').write_text(xml)
+    field, = height_fields(mi.load_file(str(tmp_path / 'scene.xml')))
+    assert field.scale[0] == 2.0
 
 
 TRAVERSE_CASES = [  # (key, value, expected message)

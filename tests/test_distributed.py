@@ -12,7 +12,9 @@ import pytest
 
 import mitsuba as mi
 from mi_heightfield import cli, worker
-from mi_heightfield.checkpoint import PassCollector, RenderArguments, checkpoint_path, load, save
+from mi_heightfield.checkpoint import (PassCollector, RenderArguments, checkpoint_path, load,
+                                       lock_path, save)
+from mi_heightfield.files import InUse, exclusive_lock
 from mi_heightfield.frames import frame_path, render_frames
 from mi_heightfield.loading import load_file
 from mi_heightfield.progress import render_in_passes
@@ -140,8 +142,9 @@ def test_passes_add_in_seed_order_whatever_order_they_arrive_in(scenes, tmp_path
 
 
 def test_a_scene_that_fails_on_a_worker_stops_the_render_with_its_error(client, scenes):
-    with pytest.raises(Exception, match='missing_heights.exr'):
+    with pytest.raises(Exception, match='missing_heights.exr') as failure:
         distributed.render(client, scenes['broken'], 64, 4, report=quiet)
+    assert failure.value.__notes__ == [distributed.WORKER_NOTE]  # says where it was raised
 
 
 def waves(frame):
@@ -215,7 +218,8 @@ def test_bad_cluster_options_are_refused_by_name(scenes, options, message, capsy
      '--scheduler tcp://127.0.0.1:1: no Dask scheduler answered within 0.5 s'),
     ('absent', ['--workers', '2'], 'absent.xml does not exist'),
     ('box', ['--resume'], '--resume continues a render on a Dask cluster'),
-    ('broken', ['--workers', '1'], 'missing_heights.exr'),
+    ('broken', ['--workers', '1'], 'missing_heights.exr does not exist; check the path '
+     '(raised on a Dask worker, which reads the scene file'),
 ])
 def test_cluster_render_errors_name_their_cause(scenes, tmp_path, scene, options, message,
                                                 capsys):
@@ -229,6 +233,37 @@ def test_a_checkpoint_is_never_overwritten_without_resume(scenes, tmp_path, caps
     assert cli.main(['render', str(scenes['box']), '-o', str(tmp_path / 'out.exr'),
                      '--workers', '1']) == 1
     assert 'add --resume to continue it' in capsys.readouterr().err
+
+
+def test_a_second_render_into_the_same_output_is_refused(scenes, tmp_path, capsys):
+    # It would share the first one's checkpoint: each saving its own passes over the other's.
+    output = tmp_path / 'out.exr'
+    with exclusive_lock(lock_path(output), busy='held'):
+        assert cli.main(['render', str(scenes['box']), '-o', str(output), '--workers', '1']) == 1
+    assert (f"another render is writing {output} (it holds {lock_path(output)}); wait for it "
+            f"to end, or give another -o") in capsys.readouterr().err
+    assert not output.exists() and not checkpoint_path(output).exists()
+
+
+def test_a_lock_ends_with_its_holder_however_it_ends(tmp_path):
+    lock = tmp_path / 'out.exr.lock'
+    holder = subprocess.Popen(
+        [sys.executable, '-c', f"from mi_heightfield.files import exclusive_lock\n"
+                               f"with exclusive_lock({str(lock)!r}, busy=''):\n"
+                               f"    print('held', flush=True); input()"],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline() == 'held\n'
+    with pytest.raises(InUse, match='busy'):
+        with exclusive_lock(lock, busy='busy'):
+            pass
+    holder.kill()  # no clean-up: the file stays, its lock goes with the process
+    holder.wait()
+    assert lock.exists()
+    with exclusive_lock(lock, busy='busy'):
+        with pytest.raises(InUse):  # one holder at a time, also within a process
+            with exclusive_lock(lock, busy='busy'):
+                pass
+    assert not lock.exists()
 
 
 def test_an_edited_scene_file_is_loaded_again(scenes, tmp_path):

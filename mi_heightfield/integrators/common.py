@@ -1,64 +1,11 @@
-"""What the package's integrators share: the scene's merged geometry, built once, the
-render loop (:mod:`.render`) and the readers of their parameters."""
+"""What the package's integrators share: the scene's merged geometry, built once, and the
+render loop (:mod:`.render`)."""
 
 import mitsuba as mi
 
 from . import render as render_loop
+from ..parameters import UINT32_MAX, bool_parameter, integer_parameter
 from ..scene import SceneGeometry
-
-#: The largest ``UInt32``: the bound of depths and sample counts.
-UINT32_MAX = 0xffffffff
-
-#: Mitsuba's property types of scalar parameters: (their XML tag, their Python type).
-PARAMETER_TYPES = {
-    mi.Properties.Type.Bool: ('boolean', 'bool'),
-    mi.Properties.Type.Float: ('float', 'float'),
-    mi.Properties.Type.Integer: ('integer', 'int'),
-    mi.Properties.Type.String: ('string', 'str'),
-}
-
-
-def described(props, name):
-    """Parameter ``name`` of ``props`` in words: its type, and its value if a scalar."""
-    kind = props.type(name)
-    if kind in PARAMETER_TYPES:
-        return f"the {PARAMETER_TYPES[kind][0]} {props.get(name)!r}"
-    return f"a value of type {kind.name}"
-
-
-def typed_parameter(props, plugin, name, kind, default, accepted):
-    """Parameter ``name`` of ``props`` (``default`` if absent), which must have the property
-    type ``kind`` (``mi.Properties.Type``); else a ``TypeError`` naming ``plugin``,
-    ``name``, what is ``accepted`` and how to write it."""
-    if name not in props:
-        return default
-    if props.type(name) != kind:
-        tag, python_type = PARAMETER_TYPES[kind]
-        raise TypeError(f"{plugin}: '{name}' must be {accepted}; write <{tag} name=\"{name}\" "
-                        f"value=\"...\"/> in a scene file, a Python {python_type} in a dict "
-                        f"(got {described(props, name)})")
-    return props.get(name)
-
-
-def bool_parameter(props, plugin, name, default):
-    """The boolean parameter ``name`` of ``props`` (``default`` if absent)."""
-    return typed_parameter(props, plugin, name, mi.Properties.Type.Bool, default, 'a boolean')
-
-
-def string_parameter(props, plugin, name, default):
-    """The string parameter ``name`` of ``props`` (``default`` if absent)."""
-    return typed_parameter(props, plugin, name, mi.Properties.Type.String, default, 'a string')
-
-
-def integer_parameter(props, plugin, name, default, low, high, note=''):
-    """The integer parameter ``name`` of ``props`` (``default`` if absent), which must lie
-    in ``[low, high]``, else a ``ValueError``; ``note``, if any, tells what special values
-    mean (in parentheses after the range)."""
-    accepted = f"an integer from {low} to {high}" + (f" ({note})" if note else '')
-    value = typed_parameter(props, plugin, name, mi.Properties.Type.Integer, default, accepted)
-    if value is not None and not low <= value <= high:
-        raise ValueError(f"{plugin}: '{name}' must be {accepted}, got {value}")
-    return value
 
 
 class HeightFieldIntegrator(mi.SamplingIntegrator):

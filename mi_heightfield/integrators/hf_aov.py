@@ -3,7 +3,8 @@ from __future__ import annotations  # Delayed parsing of type annotations
 import drjit as dr
 import mitsuba as mi
 
-from .common import HeightFieldIntegrator, string_parameter
+from .common import HeightFieldIntegrator
+from ..parameters import string_parameter
 
 #: AOV type -> channel suffixes, as in Mitsuba's ``aov`` integrator.
 AOV_CHANNELS = {

@@ -5,10 +5,11 @@ from dataclasses import dataclass
 import drjit as dr
 import mitsuba as mi
 
-from .common import UINT32_MAX, HeightFieldIntegrator, bool_parameter, integer_parameter
+from .common import HeightFieldIntegrator
 from .compaction import PackedSampler, alive_lanes, pack
 from .sampling import (emission_weight, next_event_weight, russian_roulette,
                        sample_emitter)
+from ..parameters import UINT32_MAX, bool_parameter, integer_parameter
 from ..scene import scene_media
 
 
