@@ -156,8 +156,8 @@ def cluster_render_command(args):
     checkpoint beside the output until the image is written."""
     from .checkpoint import lock_path
     from .files import exclusive_lock
-    from .loading import existing_scene_file
-    existing_scene_file(args.scene)
+    from .loading import readable_scene_file
+    readable_scene_file(args.scene, _variables(args.define))
     lock = lock_path(args.output)
     with exclusive_lock(lock, busy=f"another render is writing {args.output} (it holds "
                                    f"{lock}); wait for it to end, or give another -o"):
@@ -200,8 +200,8 @@ def _cluster_render(args):
 def frames_command(args):
     from .frames import frame_path, height_files, render_frames
     from .images import IMAGE_SUFFIXES
-    from .loading import existing_scene_file
-    existing_scene_file(args.scene)
+    from .loading import readable_scene_file
+    readable_scene_file(args.scene, _variables(args.define))
     _check_output(frame_path(args.output, 0), f'-o {args.output}', IMAGE_SUFFIXES)
     heights = height_files(args.heights)
     start = time.perf_counter()

@@ -149,6 +149,16 @@ def converted_scene_file(path, variables):
     return converted, kept
 
 
+def readable_scene_file(path, variables=()):
+    """``path`` as a ``Path`` once checked as a scene file without loading it: it exists
+    and is XML (the errors of :func:`existing_scene_file` and
+    :func:`converted_scene_file`, ``variables`` the ``<default>`` values). A cluster's
+    client checks the file so before any worker starts."""
+    path = existing_scene_file(path)
+    converted_scene_file(path, dict(variables))
+    return path
+
+
 def load_file(path, **variables):
     """``mi.load_file`` for scenes with height fields (``variables`` fill ``<default>``s)."""
     path = existing_scene_file(path)

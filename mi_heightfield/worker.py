@@ -18,7 +18,7 @@ import numpy as np
 import mitsuba as mi
 
 from .heightmap import as_height_grid, load_height_file
-from .loading import existing_scene_file, load_file
+from .loading import existing_scene_file, load_file, readable_scene_file
 from .progress import render_in_passes
 from .scene import height_fields
 from .shape import tensor
@@ -28,9 +28,12 @@ LOADS = []     # the keys this process loaded, in order (a key twice: a scene lo
 
 
 def scene_source(path, defines=()):
-    """How a task names a scene: its file's absolute path (``FileNotFoundError`` if it
-    does not exist) and its ``<default>`` values (a dict or pairs) as sorted pairs."""
-    return str(existing_scene_file(path).resolve()), tuple(sorted(dict(defines).items()))
+    """How a task names a scene: its file's absolute path (checked by
+    :func:`~mi_heightfield.loading.readable_scene_file`: missing or not XML, it is refused
+    here rather than on every worker) and its ``<default>`` values (a dict or pairs) as
+    sorted pairs."""
+    defines = tuple(sorted(dict(defines).items()))
+    return str(readable_scene_file(path, defines).resolve()), defines
 
 
 def scene(path, defines, purpose='passes'):

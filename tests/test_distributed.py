@@ -235,6 +235,23 @@ def test_a_checkpoint_is_never_overwritten_without_resume(scenes, tmp_path, caps
     assert 'add --resume to continue it' in capsys.readouterr().err
 
 
+def test_a_malformed_scene_file_is_refused_before_a_cluster_starts(tmp_path, monkeypatch,
+                                                                  capsys):
+    path = tmp_path / 'malformed.xml'
+    path.write_text('<scene version="3.0.0"><shape type="heightfield">')
+    monkeypatch.setattr(distributed, 'connect', lambda *_, **__: pytest.fail('cluster started'))
+    heights = tmp_path / 'heights_0.exr'
+    mi.Bitmap(waves(0)).write(str(heights))
+    for command in (['render', str(path), '-o', str(tmp_path / 'out.exr')],
+                    ['frames', str(path), '--heights', str(heights),
+                     '-o', str(tmp_path / 'frame_{:03d}.png')]):
+        assert cli.main(command + ['--workers', '1']) == 1
+        assert (f"scene file {path} is not a Mitsuba scene XML file: not well-formed XML"
+                in capsys.readouterr().err)
+    with pytest.raises(Exception, match='not well-formed XML'):  # the library's way too
+        distributed.render(None, path, 4, 4)
+
+
 def test_a_second_render_into_the_same_output_is_refused(scenes, tmp_path, capsys):
     # It would share the first one's checkpoint: each saving its own passes over the other's.
     output = tmp_path / 'out.exr'
