@@ -58,6 +58,8 @@ PIXEL_IS_AREA, PIXEL_IS_POINT = 1, 2
 MODEL_PROJECTED, MODEL_GEOGRAPHIC = 1, 2
 #: EPSG codes of GeoTIFF's ``ProjLinearUnitsGeoKey``.
 LINEAR_UNITS = {9001: 'metre', 9002: 'foot', 9003: 'US survey foot'}
+#: GeoTIFF's code for a CRS or a unit the file defines itself instead of naming its EPSG code.
+USER_DEFINED = 32767
 #: WGS 84's semi-major axis (m) and squared eccentricity.
 WGS84_A = 6378137.0
 WGS84_E2 = (2 - 1 / 298.257223563) / 298.257223563
@@ -205,6 +207,28 @@ def _opened(path):
         raise HeightMapError(unreadable(path, error)) from error
 
 
+def _crs_name(metadata, code_key, citation_key):
+    """The CRS as the GeoKeys name it: ``EPSG:code``, or, for a CRS the file defines itself
+    (no code, or GeoTIFF's user-defined one), its citation."""
+    code = metadata.get(code_key)
+    if code is not None and int(code) != USER_DEFINED:
+        return f"EPSG:{int(code)}"
+    citation = metadata.get(citation_key) or metadata.get('GTCitationGeoKey')
+    return f"a user-defined CRS ({citation})" if citation else "a user-defined CRS"
+
+
+def _linear_units(metadata):
+    """The projected CRS's unit of length, in words: a named EPSG unit, a user-defined one
+    by its length in metres, or the CRS's own (its code's definition) without the key."""
+    code = metadata.get('ProjLinearUnitsGeoKey')
+    if code is None:
+        return "the CRS's units"
+    if int(code) == USER_DEFINED:
+        size = metadata.get('ProjLinearUnitSizeGeoKey')
+        return f"a user-defined unit of {float(size):g} m" if size else "a user-defined unit"
+    return LINEAR_UNITS.get(int(code), f"EPSG unit {int(code)}")
+
+
 def georeference(path):
     """The :class:`GeoReference` of the GeoTIFF ``path`` (see the module docstring).
 
@@ -225,12 +249,11 @@ def georeference(path):
     if int(metadata.get('GTModelTypeGeoKey', MODEL_PROJECTED)) == MODEL_GEOGRAPHIC:
         east, north = degree_lengths(centre[1])
         dx, dy, units = dx * east, dy * north, 'metre'
-        crs = f"EPSG:{int(metadata.get('GeographicTypeGeoKey', 0))} (degrees, here in metres)"
+        crs = (_crs_name(metadata, 'GeographicTypeGeoKey', 'GeogCitationGeoKey')
+               + " (degrees, here in metres)")
     else:
-        code = metadata.get('ProjLinearUnitsGeoKey')
-        units = LINEAR_UNITS.get(int(code), str(code)) if code is not None else 'CRS units'
-        crs = (f"EPSG:{int(metadata['ProjectedCSTypeGeoKey'])}"
-               if 'ProjectedCSTypeGeoKey' in metadata else metadata.get('GTCitationGeoKey', '?'))
+        units = _linear_units(metadata)
+        crs = _crs_name(metadata, 'ProjectedCSTypeGeoKey', 'PCSCitationGeoKey')
     half_x, half_y = dx * (cols - 1) / 2, dy * (rows - 1) / 2
     return GeoReference(matrix=np.diag([half_x, half_y, 1.0, 1.0]),
                         flip_normals=bool(half_x * half_y < 0), units=units,

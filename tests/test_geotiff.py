@@ -169,14 +169,26 @@ def test_trace_command_previews_a_geotiff(tmp_path, capsys):
 
 def write_geotiff(path, geokeys, pixels=None, **tags):
     """A GeoTIFF of ``pixels`` (bands x rows x columns are stored planar; default: 5 x 7
-    float32) with these GeoKeys ({key: short value}) and model tags (pixel_scale, tiepoint,
-    transformation: tuples of doubles), written by tifffile."""
+    float32) with these GeoKeys ({key: value}: an int is a short, a float a double, a str
+    ASCII) and model tags (pixel_scale, tiepoint, transformation: tuples of doubles),
+    written by tifffile."""
     import tifffile
-    directory = [1, 1, 0, len(geokeys)]
+    directory, doubles, ascii = [1, 1, 0, len(geokeys)], [], ''
     for key, value in sorted(geokeys.items()):
-        directory += [key, 0, 1, value]
+        if isinstance(value, str):  # GeoAsciiParamsTag: '|'-terminated strings
+            directory += [key, 34737, len(value) + 1, len(ascii)]
+            ascii += value + '|'
+        elif isinstance(value, float):  # GeoDoubleParamsTag
+            directory += [key, 34736, 1, len(doubles)]
+            doubles.append(value)
+        else:
+            directory += [key, 0, 1, value]
     codes = {'pixel_scale': 33550, 'tiepoint': 33922, 'transformation': 34264}
     extratags = [(34735, 'H', len(directory), directory, True)]
+    if doubles:
+        extratags.append((34736, 'd', len(doubles), doubles, True))
+    if ascii:
+        extratags.append((34737, 's', 0, ascii, True))
     extratags += [(codes[name], 'd', len(value), value, True) for name, value in tags.items()]
     if pixels is None:
         pixels = np.arange(35, dtype=np.float32).reshape(5, 7)
@@ -206,6 +218,32 @@ def test_pixel_is_point_and_model_transformation(tmp_path):
     with pytest.raises(GeoReferenceError, match=r'rotated\.tif: the raster is rotated or '
                                                 r'sheared'):
         georeference(tmp_path / 'rotated.tif')
+
+
+@pytest.mark.parametrize('geokeys, crs, units', [
+    ({3072: 32616, 3076: 9001}, 'EPSG:32616', 'metre'),
+    ({3072: 32616}, 'EPSG:32616', "the CRS's units"),  # no unit key: the code's own
+    ({3072: 32616, 3076: 9002}, 'EPSG:32616', 'foot'),
+    ({3072: 32767, 3073: 'Local grid', 3076: 32767, 3077: 0.25},
+     'a user-defined CRS (Local grid)', 'a user-defined unit of 0.25 m'),
+    ({1026: 'Survey grid', 3076: 9001}, 'a user-defined CRS (Survey grid)', 'metre'),
+    ({3072: 32767}, 'a user-defined CRS', "the CRS's units"),
+])
+def test_the_crs_and_its_units_are_named_as_the_file_gives_them(tmp_path, geokeys, crs, units):
+    # GTModelTypeGeoKey projected, GTRasterTypeGeoKey point; the keys that name the CRS.
+    write_geotiff(tmp_path / 'crs.tif', {1024: 1, 1025: 2, **geokeys},
+                  pixel_scale=(10.0, 20.0, 0.0), tiepoint=(0.0, 0.0, 0.0, 1000.0, 5000.0, 0.0))
+    ground = georeference(tmp_path / 'crs.tif')
+    assert (ground.crs, ground.units, ground.size) == (crs, units, (60.0, 80.0))
+
+
+def test_a_user_defined_geographic_crs_is_named_by_its_citation(tmp_path):
+    write_geotiff(tmp_path / 'geographic.tif', {1024: 2, 1025: 1, 2048: 32767,
+                                                2049: 'Custom datum'},
+                  pixel_scale=(0.01, 0.01, 0.0), tiepoint=(0.0, 0.0, 0.0, 10.0, 45.0, 0.0))
+    ground = georeference(tmp_path / 'geographic.tif')
+    assert ground.crs == 'a user-defined CRS (Custom datum) (degrees, here in metres)'
+    assert ground.units == 'metre'
 
 
 def test_georeferenced_bands_stored_planar(tmp_path):
