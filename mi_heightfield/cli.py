@@ -354,9 +354,22 @@ def main(argv=None):
                 'validate': validate_command}
     try:
         return commands[args.command](args) or 0
-    except Exception as error:  # Mitsuba reports scene errors as plain Exceptions
+    except (KeyboardInterrupt, Exception) as error:  # Mitsuba's scene errors are Exceptions
+        if _interrupted(error):  # Ctrl-C: no traceback (cluster renders say what they kept)
+            print("mi-heightfield: interrupted", file=sys.stderr)
+            return 130
         print(f"mi-heightfield: {_message(error)}", file=sys.stderr)
         return 1
+
+
+def _interrupted(error):
+    """Whether ``error`` stands for a Ctrl-C: Dr.Jit re-raises a ``KeyboardInterrupt`` in a
+    kernel's Python callback (``mi.render``'s) as a ``RuntimeError`` caused by it."""
+    while error is not None:
+        if isinstance(error, KeyboardInterrupt):
+            return True
+        error = error.__cause__ or error.__context__
+    return False
 
 
 def _message(error):

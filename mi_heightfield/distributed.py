@@ -16,7 +16,10 @@ in one process never imports it.
 """
 
 import logging
+import itertools
 import os
+import signal
+import threading
 import time
 import uuid
 from concurrent.futures import CancelledError
@@ -27,7 +30,7 @@ from pathlib import Path
 import distributed
 
 from . import checkpoint, worker
-from .progress import ProgressBar
+from .progress import reporting
 
 
 class SchedulerLost(ConnectionError):
@@ -35,6 +38,10 @@ class SchedulerLost(ConnectionError):
 
 
 POLL_SECONDS = 1.0        # how often a wait checks that the cluster still has workers
+#: Tasks kept on the cluster per worker thread (running or queued behind it); the others
+#: wait in the client, so that a render of thousands of passes neither makes every wait
+#: scan them all nor leaves them to cancel when it stops.
+QUEUED_PER_THREAD = 2
 WORKERLESS_SECONDS = 60   # a cluster without workers for this long ends the wait
 
 
@@ -51,10 +58,59 @@ class DrJitThreads(distributed.WorkerPlugin):
 
 
 @contextmanager
+def _interrupts_ignored():
+    """SIGINT ignored in this process for the block, so that the processes it starts inherit
+    the ignored signal: a terminal's Ctrl-C reaches the whole foreground process group, and
+    a local cluster's workers would each print a traceback for it, while this process, the
+    client, handles it (it keeps the checkpoint and shuts the workers down). Outside the
+    main thread, which alone may set handlers, nothing changes."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    handler = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, handler)
+
+
+#: The loggers a local cluster's teardown writes to when tasks are cut short.
+TEARDOWN_LOGGERS = ('distributed', 'asyncio')
+
+
+def _teardown_loggers():
+    """:data:`TEARDOWN_LOGGERS` and every child logger they have so far."""
+    names = set(TEARDOWN_LOGGERS) | {name for name in logging.Logger.manager.loggerDict
+                                     if name.split('.')[0] in TEARDOWN_LOGGERS}
+    return [logging.getLogger(name) for name in sorted(names)]
+
+
+@contextmanager
+def _teardown_logs():
+    """The loggers' levels restored at the block's end, after :func:`_silence_teardown`
+    may have raised them."""
+    levels = [(logger, logger.level) for logger in _teardown_loggers()]
+    try:
+        yield
+    finally:
+        for logger, level in levels:
+            logger.setLevel(level)
+
+
+def _silence_teardown():
+    """Silence the teardown's loggers: a local cluster shut down in the middle of its work
+    (Ctrl-C, a task's error) makes its scheduler log tracebacks about the tasks and
+    connections cut short, which say nothing the error itself does not."""
+    for logger in _teardown_loggers():
+        logger.setLevel(logging.CRITICAL + 1)
+
+
+@contextmanager
 def connect(workers=None, scheduler=None, connect_timeout=10.0, threads=None):
     """A Dask client, closed when the block ends: of a new local cluster of ``workers``
     processes (one task at a time each, with ``threads`` Dr.Jit threads: by default the
-    machine's cores shared between them; shut down at the end), or of the running cluster
+    machine's cores shared between them; shut down at the end; they ignore Ctrl-C, which
+    the client handles), or of the running cluster
     whose scheduler is at ``scheduler`` (e.g. ``tcp://10.0.0.1:8786``), which must answer
     and have a worker within ``connect_timeout`` seconds. Errors name the argument at
     fault as the command line spells it."""
@@ -63,13 +119,20 @@ def connect(workers=None, scheduler=None, connect_timeout=10.0, threads=None):
     if scheduler is None:
         if workers < 1:
             raise ValueError(f"--workers must be at least 1, got {workers}")
-        with distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                      dashboard_address=':0',  # any free port
-                                      silence_logs=logging.ERROR) as cluster, \
-                distributed.Client(cluster) as client:
+        # The workers start with Ctrl-C ignored (one that dies and is started again later
+        # gets it as any process does).
+        with _interrupts_ignored():
+            cluster = distributed.LocalCluster(n_workers=workers, threads_per_worker=1,
+                                               processes=True, dashboard_address=':0',
+                                               silence_logs=logging.ERROR)
+        with _teardown_logs(), cluster, distributed.Client(cluster) as client:
             threads = threads or max(1, (os.cpu_count() or 1) // workers)
             client.register_plugin(DrJitThreads(threads))
-            yield client
+            try:
+                yield client
+            except BaseException:
+                _silence_teardown()
+                raise
         return
     try:
         client = distributed.Client(scheduler, timeout=connect_timeout)
@@ -95,18 +158,29 @@ def map_unordered(client, function, tasks):
     A result is released on the cluster once it has been fetched, so finished tasks hold
     no worker memory and a worker that dies later loses nothing to compute again; one
     whose worker dies before it is fetched is waited for in the loop (Dask computes it
-    again), never in a call that could outlast the cluster.
+    again), never in a call that could outlast the cluster. At most
+    :data:`QUEUED_PER_THREAD` tasks per worker thread are on the cluster at a time (its
+    threads counted anew as tasks finish, so workers that join get work); the others are
+    submitted as those finish.
     """
     token = uuid.uuid4().hex[:8]
-    futures = {client.submit(function, *args, key=f'{function.__name__}-{key}-{token}',
-                             priority=-index, pure=False): key
-               for index, (key, args) in enumerate(tasks)}
-    pending, workerless_since = set(futures), None
+    waiting = iter(enumerate(tasks))
+    futures = {}  # submitted, not yet yielded: future -> key
+
+    def submit():
+        # Enough tasks on the cluster to keep its threads busy, as many as it has now.
+        room = QUEUED_PER_THREAD * max(1, sum(client.nthreads().values())) - len(futures)
+        for index, (key, args) in itertools.islice(waiting, max(0, room)):
+            futures[client.submit(function, *args, key=f'{function.__name__}-{key}-{token}',
+                                  priority=-index, pure=False)] = key
+
+    submit()
+    workerless_since = None
     try:
-        while pending:
+        while futures:
             try:
-                done, pending = distributed.wait(pending, timeout=POLL_SECONDS,
-                                                 return_when='FIRST_COMPLETED')
+                done, _ = distributed.wait(list(futures), timeout=POLL_SECONDS,
+                                           return_when='FIRST_COMPLETED')
             except TimeoutError:
                 done = set()
             except (OSError, CancelledError) as error:
@@ -114,19 +188,19 @@ def map_unordered(client, function, tasks):
             for future in done:
                 result = _result(future)
                 if result is _LOST:  # its worker died after finishing it: Dask computes
-                    pending.add(future)  # it again
-                    continue
+                    continue         # it again, and it is waited for again
                 future.release()
                 yield futures.pop(future), result
+            submit()
             if client.nthreads():
                 workerless_since = None
             elif workerless_since is None:
                 workerless_since = time.monotonic()
             elif time.monotonic() - workerless_since > WORKERLESS_SECONDS:
                 raise RuntimeError(f"the Dask cluster has had no workers for "
-                                   f"{WORKERLESS_SECONDS} s; {len(pending)} tasks not done")
+                                   f"{WORKERLESS_SECONDS} s; {len(futures)} tasks not done")
     finally:
-        client.cancel(list(pending))
+        client.cancel(list(futures))
 
 
 _LOST = object()  # a finished task's result that its worker took with it
@@ -187,16 +261,16 @@ def render(client, scene, spp, pass_spp=16, defines=(), checkpoint_file=None, re
     else:
         collector = checkpoint.PassCollector(arguments)
     total = len(arguments.plan())
-    report = ProgressBar(total, unit='pass') if report is None else report
     resumed, rendered, start = collector.seeds, {}, time.perf_counter()
-    report(len(resumed), total, 0.0)
     tasks = [(seed, (path, defines, seed, count))
              for seed, count in collector.missing()]
-    for seed, (image, channels, pid) in map_unordered(client, worker.render_pass, tasks):
-        if collector.add(seed, image, channels):
-            rendered[seed] = pid
-            if checkpoint_file:
-                checkpoint.save(collector, checkpoint_file)
-        report(len(collector.seeds), total, time.perf_counter() - start)
+    with reporting(report, total, 'pass') as report:
+        report(len(resumed), total, 0.0)
+        for seed, (image, channels, pid) in map_unordered(client, worker.render_pass, tasks):
+            if collector.add(seed, image, channels):
+                rendered[seed] = pid
+                if checkpoint_file:
+                    checkpoint.save(collector, checkpoint_file)
+            report(len(collector.seeds), total, time.perf_counter() - start)
     return ClusterRender(collector.mean(), collector.channels, rendered, resumed,
                          time.perf_counter() - start)

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from . import worker
 from .images import write_image
-from .progress import ProgressBar
+from .progress import reporting
 
 
 def height_files(pattern):
@@ -66,9 +66,7 @@ def render_frames(scene, heights, output, frames=None, spp=16, pass_spp=16, fiel
         sources = [str(Path(file).resolve()) for file in heights]
     paths = [frame_path(output, frame) for frame in range(len(sources))]
     todo = [frame for frame, file in enumerate(paths) if not (resume and file.exists())]
-    report = ProgressBar(len(paths), unit='frame') if report is None else report
     done, start = len(paths) - len(todo), time.perf_counter()
-    report(done, len(paths), 0.0)
     tasks = [(frame, (path, defines, field, frame, sources[frame], spp, pass_spp))
              for frame in todo]
     if client is None:
@@ -76,8 +74,10 @@ def render_frames(scene, heights, output, frames=None, spp=16, pass_spp=16, fiel
     else:
         from .distributed import map_unordered
         finished = map_unordered(client, worker.render_frame, tasks)
-    for frame, (image, channels) in finished:
-        write_image(paths[frame], image, channels, preview=False)
-        done += 1
-        report(done, len(paths), time.perf_counter() - start)
+    with reporting(report, len(paths), 'frame') as report:
+        report(done, len(paths), 0.0)
+        for frame, (image, channels) in finished:
+            write_image(paths[frame], image, channels, preview=False)
+            done += 1
+            report(done, len(paths), time.perf_counter() - start)
     return paths

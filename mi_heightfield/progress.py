@@ -9,6 +9,7 @@ second pass on (tqdm weighs recent passes most).
 """
 
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import drjit as dr
@@ -36,7 +37,26 @@ class ProgressBar:
     def __call__(self, done, total, elapsed):
         self.bar.update(done - self.bar.n)
         if done == total:
-            self.bar.close()
+            self.close()
+
+    def close(self):
+        """End the bar (again: no effect)."""
+        self.bar.close()
+
+
+@contextmanager
+def reporting(report, total, unit):
+    """``report``, or if it is None a :class:`ProgressBar` of ``total`` ``unit`` that the
+    block's end closes however it ends, so that an interrupted render's message follows
+    the bar instead of being overwritten by it."""
+    if report is not None:
+        yield report
+        return
+    bar = ProgressBar(total, unit=unit)
+    try:
+        yield bar
+    finally:
+        bar.close()
 
 
 def pass_plan(spp, pass_spp):
@@ -79,13 +99,13 @@ def render_in_passes(scene, spp, pass_spp=16, report=None, integrator=None):
     :class:`ProgressBar`. ``integrator`` replaces the scene's (as in ``mi.render``).
     """
     plan = pass_plan(spp, pass_spp)
-    report = ProgressBar(spp) if report is None else report
     passes = PassSum()
     start = time.perf_counter()
     first = None
-    for seed, count in plan:
-        passes.add(mi.render(scene, spp=count, seed=seed, integrator=integrator), count)
-        first = first if first is not None else time.perf_counter() - start
-        report(passes.spp, spp, time.perf_counter() - start)
+    with reporting(report, spp, 'spp') as report:
+        for seed, count in plan:
+            passes.add(mi.render(scene, spp=count, seed=seed, integrator=integrator), count)
+            first = first if first is not None else time.perf_counter() - start
+            report(passes.spp, spp, time.perf_counter() - start)
     return passes.mean(), RenderTimings(passes=len(plan), first_pass=first,
                                         render=time.perf_counter() - start)

@@ -1,6 +1,10 @@
 """Shared fixtures: camera rays, fields as shapes, and their Embree meshes."""
 
 import os
+import signal
+import subprocess
+import sys
+import time
 from contextlib import contextmanager
 
 import numpy as np
@@ -130,3 +134,29 @@ def logged_warnings():
         yield warnings.texts
     finally:
         mi.logger().remove_appender(warnings)
+
+
+def interrupted_command(arguments, ready, folder, timeout=120):
+    """Run ``mi-heightfield arguments`` in a process group of its own, send the group
+    SIGINT, as a terminal's Ctrl-C does, once ``ready(its stderr so far)`` holds, and
+    return its exit code and what it printed to stderr. SIGINT is restored to its default in the child: a test
+    run started in the background (as by a CI script) has it ignored, and its children
+    would inherit that."""
+    stderr = folder / 'stderr.txt'
+    with open(stderr, 'w') as errors:
+        process = subprocess.Popen(
+            [sys.executable, '-m', 'mi_heightfield.cli', *arguments], stdout=subprocess.DEVNULL,
+            stderr=errors, start_new_session=True,
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        deadline = time.monotonic() + timeout
+        while (not ready(stderr.read_text()) and process.poll() is None
+               and time.monotonic() < deadline):
+            time.sleep(0.05)
+        assert process.poll() is None, f"ended before the interrupt: {stderr.read_text()}"
+        os.killpg(process.pid, signal.SIGINT)
+        code = process.wait(timeout=timeout)
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+    return code, stderr.read_text()

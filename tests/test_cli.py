@@ -12,7 +12,7 @@ from mi_heightfield.loading import IntegratorError, SceneFileError, load_dict, l
 from mi_heightfield.scene import height_fields
 from mi_heightfield.terrain import fbm
 
-from conftest import logged_warnings, terrain_scene_xml
+from conftest import interrupted_command, logged_warnings, terrain_scene_xml
 
 
 @pytest.fixture
@@ -201,3 +201,14 @@ def test_render_takes_the_scenes_sample_count_without_spp(scene_file, tmp_path, 
     assert cli.main(['render', str(scene_file), '-o', str(tmp_path / 'out.png'),
                      '--pass-spp', '1', '-D', 'spp=2']) == 0
     assert 'rendered 2 spp in 2 passes' in capsys.readouterr().out
+
+
+def test_ctrl_c_ends_a_render_with_a_line_not_a_traceback(scene_file, tmp_path):
+    # Inside mi.render, Dr.Jit hands the KeyboardInterrupt on as a RuntimeError.
+    code, errors = interrupted_command(
+        ['render', str(scene_file), '--spp', '1000000', '--pass-spp', '1',
+         '-o', str(tmp_path / 'out.exr')], lambda errors: re.search(r' [1-9]\d*/1000000', errors),
+        tmp_path)
+    assert code == 130
+    assert errors.rstrip().endswith('mi-heightfield: interrupted')
+    assert 'Traceback' not in errors and not (tmp_path / 'out.exr').exists()

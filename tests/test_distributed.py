@@ -20,7 +20,7 @@ from mi_heightfield.loading import load_file
 from mi_heightfield.progress import render_in_passes
 from mi_heightfield.terrain import fbm
 
-from conftest import terrain_scene_xml
+from conftest import interrupted_command, terrain_scene_xml
 
 distributed = pytest.importorskip('mi_heightfield.distributed')
 CommClosedError = pytest.importorskip('distributed.comm').CommClosedError
@@ -262,6 +262,21 @@ def test_a_second_render_into_the_same_output_is_refused(scenes, tmp_path, capsy
     assert not output.exists() and not checkpoint_path(output).exists()
 
 
+def test_ctrl_c_stops_a_cluster_render_quietly_and_keeps_its_passes(scenes, tmp_path):
+    # The terminal sends SIGINT to the whole foreground group, workers included: they
+    # ignore it (each printed a traceback), the client keeps the checkpoint and says so.
+    output = tmp_path / 'out.exr'
+    code, errors = interrupted_command(
+        ['render', str(scenes['box']), '--workers', '2', '--spp', '2000', '--pass-spp', '1',
+         '-o', str(output)], lambda _: checkpoint_path(output).exists(), tmp_path)
+    assert code == 130 and 'Traceback' not in errors
+    assert errors.rstrip().endswith(f"mi-heightfield: interrupted; the passes done are kept in "
+                                    f"{checkpoint_path(output)}: add --resume to continue")
+    arguments = RenderArguments.of(*worker.scene_source(scenes['box']), 2000, 1)
+    assert load(checkpoint_path(output), arguments).spp >= 1  # its passes, to resume from
+    assert not lock_path(output).exists()
+
+
 def test_a_lock_ends_with_its_holder_however_it_ends(tmp_path):
     lock = tmp_path / 'out.exr.lock'
     holder = subprocess.Popen(
@@ -323,18 +338,21 @@ def test_water_waves_start_from_the_scene_and_move():
     assert np.abs(later - still).mean() > 0.2 * np.abs(still - still.mean()).mean()
 
 
-def test_results_are_released_as_they_are_fetched(client):
+def test_results_are_released_as_they_are_fetched_and_few_tasks_queued(client):
     """A fetched result holds no memory on the cluster (a worker dying later would make
-    Dask compute it again), the others until fetched."""
-    def held():  # the tasks whose results the client keeps (released asynchronously)
+    Dask compute it again), and the cluster holds at most QUEUED_PER_THREAD tasks per
+    worker thread: the others wait in the client (thousands of passes made every wait
+    scan them all: 2000 passes of 1 spp took 56 s on 2 workers, now 16 s)."""
+    def held():  # the tasks the client has on the cluster (released asynchronously)
         client.sync(asyncio.sleep, 0.05)
         return sum(str(name).startswith('abs-') for name in client.futures)
 
+    most = distributed.QUEUED_PER_THREAD * sum(client.nthreads().values())
     fetched = []
-    for key, value in distributed.map_unordered(client, abs, [(i, (-i,)) for i in range(6)]):
+    for key, value in distributed.map_unordered(client, abs, [(i, (-i,)) for i in range(24)]):
         fetched.append((key, value))
-        assert held() == 6 - len(fetched)
-    assert sorted(fetched) == [(i, i) for i in range(6)]
+        assert held() <= min(most - 1, 24 - len(fetched))  # this one released already
+    assert sorted(fetched) == [(i, i) for i in range(24)] and held() == 0
 
 
 class _FinishedFuture:
