@@ -15,8 +15,8 @@ Only this module imports ``distributed`` (the optional extra ``distributed``); r
 in one process never imports it.
 """
 
-import logging
 import itertools
+import logging
 import os
 import signal
 import threading

@@ -101,7 +101,6 @@ read, so the field keeps one copy of its heights (a ``data`` that has been evalu
 a row-major copy until the next update or render, see :meth:`HeightField.release_data_copy`).
 """
 
-
 import numpy as np
 import drjit as dr
 import mitsuba as mi
@@ -157,7 +156,7 @@ def _placement(props):
     """``(to_world as a float64 matrix, flip_normals)``, the GeoTIFF's georeference applied
     first if ``georeference`` is set."""
     to_world = transform_parameter(props, PLUGIN_NAME, 'to_world', mi.ScalarTransform4f(),
-                                   HeightFieldError)
+                                   error=HeightFieldError)
     matrix = np.array(to_world.matrix, dtype=np.float64)
     flip_normals = _bool(props, 'flip_normals', False)
     if not _bool(props, 'georeference', False):
@@ -204,15 +203,15 @@ MAX_SEARCH_STEPS = {'search_linear_steps': 256, 'search_binary_steps': 32}
 
 
 def _real(props, name, default):
-    return real_parameter(props, PLUGIN_NAME, name, default, HeightFieldError)
+    return real_parameter(props, PLUGIN_NAME, name, default, error=HeightFieldError)
 
 
 def _string(props, name, default):
-    return string_parameter(props, PLUGIN_NAME, name, default, HeightFieldError)
+    return string_parameter(props, PLUGIN_NAME, name, default, error=HeightFieldError)
 
 
 def _bool(props, name, default):
-    return bool_parameter(props, PLUGIN_NAME, name, default, HeightFieldError)
+    return bool_parameter(props, PLUGIN_NAME, name, default, error=HeightFieldError)
 
 
 def _search_steps(props, name, default, least):
