@@ -19,7 +19,7 @@ import mitsuba as mi
 
 from .files import file_problem
 from .integrators.common import HeightFieldIntegrator
-from .scene import height_fields
+from .scene import check_no_instanced_fields, height_fields
 from .shape import HeightField
 
 EQUIVALENT_INTEGRATORS = {'path': 'hf_path', 'volpath': 'hf_volpath', 'aov': 'hf_aov'}
@@ -59,7 +59,9 @@ def default_integrator():
 
 
 def check_integrator(scene):
-    """Raise :class:`IntegratorError` if ``scene`` has height fields its integrator misses."""
+    """Raise :class:`IntegratorError` if ``scene`` has height fields its integrator misses,
+    :class:`~mi_heightfield.scene.ShapeGroupError` if one is inside a shapegroup."""
+    check_no_instanced_fields(scene)
     integrator = scene.integrator()
     if height_fields(scene) and not isinstance(integrator, HeightFieldIntegrator):
         raise IntegratorError(

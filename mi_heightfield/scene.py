@@ -30,6 +30,28 @@ def height_fields(scene):
     return [shape for shape in scene.shapes() if isinstance(shape, HeightField)]
 
 
+class ShapeGroupError(ValueError):
+    """A height field inside a ``shapegroup``, which the package cannot trace."""
+
+
+def check_no_instanced_fields(scene):
+    """Raise :class:`ShapeGroupError` naming the height fields of ``scene`` that sit in a
+    ``shapegroup``: its parameters reach them, but they are not among its shapes. Mitsuba
+    traces a shapegroup's shapes, through its ``instance`` shapes, with Embree alone, which
+    cannot see a height field, so such a field would be silently invisible."""
+    direct = {id(shape) for shape in height_fields(scene)}
+    nodes = {id(node): node for _, _, node, _ in mi.traverse(scene).properties.values()}
+    grouped = [node for key, node in nodes.items()
+               if isinstance(node, HeightField) and key not in direct]
+    if grouped:
+        names = ', '.join(f"'{field.id()}'" for field in grouped)
+        raise ShapeGroupError(
+            f"heightfield {names} is inside a shapegroup: Mitsuba traces a shapegroup's "
+            f"instances with Embree alone, which cannot see a height field, so it would be "
+            f"invisible; put the field in the scene itself instead, one heightfield per "
+            f"placement, each with its own to_world")
+
+
 def scene_media(scene):
     """Every participating medium of ``scene`` with where it is: a list of
     ``(place, medium)``, ``place`` such as ``"shape 'water' (interior)"`` or ``"sensor"``."""
@@ -66,6 +88,7 @@ class SceneGeometry:
     """Nearest-hit and any-hit queries over Embree's shapes and the height fields."""
 
     def __init__(self, scene):
+        check_no_instanced_fields(scene)
         self.scene = scene
         self.fields = height_fields(scene)
         self.features = SceneFeatures.of(scene)

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 import mitsuba as mi
-from mi_heightfield import load_dict, tensor
-from mi_heightfield.scene import height_fields
+from mi_heightfield import load_dict, load_file, tensor
+from mi_heightfield.scene import ShapeGroupError, height_fields
 from mi_heightfield.terrain import fbm
 
 from conftest import camera_rays
@@ -139,6 +139,29 @@ def test_numbers_may_be_written_as_integers(tmp_path):
     (tmp_path / 'scene.xml').write_text(xml)
     field, = height_fields(mi.load_file(str(tmp_path / 'scene.xml')))
     assert field.scale[0] == 2.0
+
+
+def test_a_height_field_in_a_shapegroup_is_refused_not_left_invisible(tmp_path):
+    # Mitsuba traces a shapegroup's instances with Embree alone: the field rendered nothing.
+    message = "heightfield 'field' is inside a shapegroup: Mitsuba traces"
+    scene = {'type': 'scene', 'integrator': {'type': 'hf_path'},
+             'sensor': {'type': 'perspective', 'film': {'type': 'hdrfilm', 'width': 8,
+                                                        'height': 8}},
+             'group': {'type': 'shapegroup',
+                       'field': {'type': 'heightfield', 'data': tensor(fbm(9, 9))}},
+             'inst': {'type': 'instance', 'shapegroup': {'type': 'ref', 'id': 'group'}}}
+    with pytest.raises(ShapeGroupError, match=message):
+        load_dict(scene)
+    with pytest.raises(Exception) as failure:  # Mitsuba's own loader: the integrator refuses
+        mi.render(mi.load_dict(scene), spp=1)
+    assert isinstance(failure.value.__cause__, ShapeGroupError)  # (Dr.Jit wraps it)
+    write_inputs(tmp_path)
+    (tmp_path / 'scene.xml').write_text(
+        '<scene version="3.0.0"><shape type="shapegroup" id="group">'
+        '<shape type="heightfield" id="field"><string name="filename" value="good.exr"/>'
+        '</shape></shape><shape type="instance"><ref id="group"/></shape></scene>')
+    with pytest.raises(ShapeGroupError, match=message):
+        load_file(tmp_path / 'scene.xml')
 
 
 TRAVERSE_CASES = [  # (key, value, expected message)
