@@ -190,8 +190,9 @@ def map_unordered(client, function, tasks):
                 if result is _LOST:  # its worker died after finishing it: Dask computes
                     continue         # it again, and it is waited for again
                 future.release()
-                yield futures.pop(future), result
-            submit()
+                key = futures.pop(future)
+                submit()  # before the caller's work on the result (a checkpoint, say)
+                yield key, result
             if client.nthreads():
                 workerless_since = None
             elif workerless_since is None:

@@ -80,9 +80,11 @@ def test_killed_worker_loses_no_pass_and_doubles_none(client, scenes):
     killed, lost = [], []
 
     def kill_a_busy_worker(done, total, elapsed):
-        if done and not killed:
-            address, keys = next((address, keys) for address, keys in
-                                 client.processing().items() if keys)
+        # The first time after a pass that a worker is busy (the client keeps only a few
+        # passes on the cluster, which fast passes may all have finished).
+        busy = [(address, keys) for address, keys in client.processing().items() if keys]
+        if done and busy and not killed:
+            address, keys = busy[0]
             os.kill(pids[address], signal.SIGKILL)
             killed.append(pids[address])
             lost.extend(int(key.split('-')[1]) for key in keys)
@@ -342,7 +344,7 @@ def test_results_are_released_as_they_are_fetched_and_few_tasks_queued(client):
     """A fetched result holds no memory on the cluster (a worker dying later would make
     Dask compute it again), and the cluster holds at most QUEUED_PER_THREAD tasks per
     worker thread: the others wait in the client (thousands of passes made every wait
-    scan them all: 2000 passes of 1 spp took 56 s on 2 workers, now 16 s)."""
+    scan them all: 2000 passes of 1 spp took 56 s on 2 workers, now 16-18 s)."""
     def held():  # the tasks the client has on the cluster (released asynchronously)
         client.sync(asyncio.sleep, 0.05)
         return sum(str(name).startswith('abs-') for name in client.futures)
@@ -351,7 +353,7 @@ def test_results_are_released_as_they_are_fetched_and_few_tasks_queued(client):
     fetched = []
     for key, value in distributed.map_unordered(client, abs, [(i, (-i,)) for i in range(24)]):
         fetched.append((key, value))
-        assert held() <= min(most - 1, 24 - len(fetched))  # this one released already
+        assert held() <= min(most, 24 - len(fetched))  # this one released, one more sent
     assert sorted(fetched) == [(i, i) for i in range(24)] and held() == 0
 
 

@@ -1,5 +1,10 @@
 """hf_path and hf_aov against Mitsuba's path and aov on meshes, and their specialisation."""
 
+import json
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 import drjit as dr
@@ -336,3 +341,20 @@ def test_aovs_must_be_a_string():
     with pytest.raises(RuntimeError, match="'aovs' must be a string.*got a value of type "
                                            "Vector"):
         mi.load_dict({'type': 'hf_aov', 'aovs': [1, 2, 3]})
+
+
+@pytest.mark.parametrize('variant', [('llvm_ad_spectral',), ('llvm_ad_mono',),
+                                     ('llvm_ad_spectral', 'specfilm')])
+def test_spectral_and_monochrome_variants_render_what_path_renders(variant):
+    # The render loop converts a sample as Mitsuba's does (sRGB from the wavelengths, a
+    # film's own sample format); it had put a Spectrum's .x into the film and failed.
+    script = Path(__file__).with_name('variants_check.py')
+    printed = subprocess.run([sys.executable, str(script), *variant], capture_output=True,
+                             text=True, timeout=600, check=True).stdout
+    result = json.loads(printed[printed.rindex('{"difference"'):])  # after Mitsuba's log
+    assert result['difference'] <= 1e-6 * result['largest']  # the same samples
+    assert all(np.isfinite(mean) and mean > 0 for mean in result['means'].values())
+    if 'specfilm' in variant:
+        assert "SpecFilm has its own sample format and holds no AOVs" in result['aov_error']
+    else:
+        assert result['aov_error'] is None and result['means']['hf_aov'] > 0

@@ -14,9 +14,10 @@ LLVM backend it only makes more writes than the plain splat, which touches the
 same samples (the image differs by float rounding of the sums, at most 5e-7).
 
 This is that render loop, with the same samples in the same order (pixel position,
-aperture, time; see :func:`render_pass`), the same channels (RGB, alpha where the film
-has one, the weight, then the integrator's AOVs) and the same passes, and the plain
-splat. Before it renders, every height field drops the row-major copy of its heights that
+aperture, time, wavelength; see :func:`render_pass`), the same channels (RGB, alpha where
+the film has one, the weight, then the integrator's AOVs; in spectral variants the sample's
+sRGB, in monochrome ones its one value three times, and a film with its own sample format,
+such as ``specfilm``, fills them itself) and the same passes, and the plain splat. Before it renders, every height field drops the row-major copy of its heights that
 a ``SceneParameters.update`` may have evaluated
 (:meth:`mi_heightfield.shape.HeightField.release_data_copy`).
 """
@@ -77,19 +78,34 @@ def pixel_positions(film, size, spp):
     return position + mi.Vector2i(film.crop_offset())
 
 
-def sample_channels(film, rgb, valid, aovs):
-    """The values a sample puts into the film's block: RGB, alpha (where the film has an
-    alpha channel), the weight 1, then the AOVs (the package runs in an RGB variant, so
-    there is neither a spectrum to convert nor a film with its own sample format)."""
-    alpha = [dr.select(valid, mi.Float(1), mi.Float(0))] \
-        if mi.has_flag(film.flags(), mi.FilmFlags.Alpha) else []
+def sample_channels(film, block, spectrum, wavelengths, valid, aovs):
+    """The values a sample of radiance ``spectrum`` (at ``wavelengths``, in spectral
+    variants) puts into the film's ``block``: RGB (the unpolarized spectrum's, as sRGB in
+    spectral variants), alpha (where the film has an alpha channel), the weight 1, then the
+    AOVs; or, for a film with its own sample format (``FilmFlags.Special``, e.g. a
+    ``specfilm``), the channels it prepares, as Mitsuba's render loops do."""
+    alpha = dr.select(valid, mi.Float(1), mi.Float(0))
+    if mi.has_flag(film.flags(), mi.FilmFlags.Special):
+        if aovs:
+            raise ValueError(f"{str(film).split('[')[0]} has its own sample format and "
+                             f"holds no AOVs; render AOVs into an 'hdrfilm'")
+        return film.prepare_sample(spectrum, wavelengths, block.channel_count(),
+                                   weight=mi.Float(1), alpha=alpha)
+    value = mi.unpolarized_spectrum(spectrum)
+    if mi.is_spectral:
+        rgb = mi.spectrum_to_srgb(value, wavelengths)
+    elif mi.is_monochromatic:
+        rgb = mi.Color3f(value.x)
+    else:
+        rgb = value
+    alpha = [alpha] if mi.has_flag(film.flags(), mi.FilmFlags.Alpha) else []
     return [rgb.x, rgb.y, rgb.z, *alpha, mi.Float(1), *aovs]
 
 
 def render_pass(integrator, scene, sensor, sampler, block, position, spp):
     """Trace one wavefront and splat it into ``block``: per sample, a position in its pixel,
-    an aperture sample (thin lenses) and a time (an open shutter), in that order (Mitsuba's),
-    then ``integrator.sample``."""
+    an aperture sample (thin lenses), a time (an open shutter) and a wavelength sample
+    (spectral variants), in that order (Mitsuba's), then ``integrator.sample``."""
     film = sensor.film()
     scale = dr.rcp(mi.ScalarVector2f(film.crop_size()))
     offset = -mi.ScalarVector2f(film.crop_offset()) * scale
@@ -98,13 +114,14 @@ def render_pass(integrator, scene, sensor, sampler, block, position, spp):
     time = mi.Float(sensor.shutter_open())
     if sensor.shutter_open_time() > 0:
         time += sampler.next_1d() * sensor.shutter_open_time()
-    ray, weight = sensor.sample_ray_differential(time, 0.0,
+    wavelength_sample = sampler.next_1d() if mi.is_spectral else mi.Float(0)
+    ray, weight = sensor.sample_ray_differential(time, wavelength_sample,
                                                  dr.fma(sample_position, scale, offset),
                                                  aperture)
     if ray.has_differentials:
         ray.scale_differential(spp ** -0.5)
     spectrum, valid, aovs = integrator.sample(scene, sampler, ray, sensor.get_medium(), True)
-    channels = sample_channels(film, weight * spectrum, valid, aovs)
+    channels = sample_channels(film, block, weight * spectrum, ray.wavelengths, valid, aovs)
     # With the box filter the sample lands in its pixel exactly (as in Mitsuba).
     block.put(mi.Vector2f(position) if film.rfilter().is_box_filter() else sample_position,
               channels)

@@ -1,0 +1,53 @@
+"""Run by ``test_integrators.py`` in a process of its own (a Mitsuba variant is chosen
+once per process): ``python3 tests/variants_check.py VARIANT [specfilm]``.
+
+Renders a terrain mesh with Mitsuba's ``path`` and with ``hf_path`` (the same samples, so
+the same image up to float rounding), and a height field with each of the package's
+integrators; prints one JSON line: the largest difference of the two mesh images and
+their largest value, each height-field image's mean, and the error ``hf_aov`` raises
+with a film that holds no AOVs."""
+
+import json
+import sys
+
+import mitsuba as mi
+
+mi.set_variant(sys.argv[1])
+
+import numpy as np  # noqa: E402
+import mi_heightfield  # noqa: E402
+from mi_heightfield.terrain import fbm  # noqa: E402
+from mi_heightfield.tessellate import tessellate  # noqa: E402
+
+FILM = {'type': 'hdrfilm', 'width': 24, 'height': 16, 'rfilter': {'type': 'box'}}
+if 'specfilm' in sys.argv[2:]:
+    FILM = {'type': 'specfilm', 'width': 24, 'height': 16, 'rfilter': {'type': 'box'},
+            'band': {'type': 'regular', 'wavelength_min': 400, 'wavelength_max': 700,
+                     'values': '1, 1'}}
+
+
+def scene(integrator, geometry):
+    return {'type': 'scene', 'integrator': integrator, 'geometry': geometry,
+            'sensor': {'type': 'perspective', 'film': FILM, 'to_world':
+                       mi.ScalarTransform4f().look_at([0, -3, 2], [0, 0, 0], [0, 0, 1])},
+            'sky': {'type': 'constant'},
+            'sun': {'type': 'directional', 'direction': [1, 1, -1], 'irradiance': 3.0}}
+
+
+heights = fbm(17, 17, seed=4)
+mesh = [np.array(mi.render(mi.load_dict(scene({'type': name, 'max_depth': 4},
+                                              tessellate(heights))), spp=16, seed=3))
+        for name in ('path', 'hf_path')]
+field = {'type': 'heightfield', 'data': mi_heightfield.tensor(heights)}
+means = {name: float(np.array(mi.render(mi_heightfield.load_dict(scene(
+    {'type': name, 'max_depth': 4}, field)), spp=16)).mean())
+    for name in ('hf_path', 'hf_volpath')}
+try:
+    aov = np.array(mi.render(mi_heightfield.load_dict(scene(
+        {'type': 'hf_aov', 'aovs': 'dd.y:depth'}, field)), spp=4))
+    aov_error, means['hf_aov'] = None, float(aov.mean())
+except Exception as error:
+    aov_error = str(error.__cause__ or error)
+print(json.dumps({'difference': float(np.abs(mesh[0] - mesh[1]).max()),
+                  'largest': float(np.abs(mesh[0]).max()), 'means': means,
+                  'aov_error': aov_error}))
