@@ -2,7 +2,9 @@
 
 Importing this module (``import mi_heightfield`` does it first):
 
-* selects ``llvm_ad_rgb`` when no Mitsuba variant has been set yet;
+* selects ``llvm_ad_rgb`` when no Mitsuba variant has been set yet, or the variant that
+  ``MI_HEIGHTFIELD_VARIANT`` names (so that the command line and the processes of a local
+  Dask cluster, which inherit the environment, render e.g. spectrally);
 * accepts any JIT variant (``llvm_*`` or ``cuda_*``), because the traversal is a
   Dr.Jit kernel; scalar variants are refused, since they would trace one ray at a
   time in Python;
@@ -27,6 +29,7 @@ import drjit as dr
 import mitsuba as mi
 
 DEFAULT_VARIANT = 'llvm_ad_rgb'
+VARIANT_ENV = 'MI_HEIGHTFIELD_VARIANT'
 MIN_LLVM_VERSION = (17, 0, 0)
 LLVM_REMEDY = ("Install a newer LLVM (Debian 12: 'apt-get install -y libllvm19') or point "
                "DRJIT_LIBLLVM_PATH to a libLLVM.so of version 17 or newer, then restart Python.")
@@ -64,19 +67,27 @@ def loaded_llvm_version():
 
 
 def select_variant():
-    """Select the default variant if none is set, validate it, and return its name."""
+    """Select the variant if none is set (``MI_HEIGHTFIELD_VARIANT``, else the default),
+    validate it, and return its name."""
     variant = mi.variant()
-    if variant is None:
-        if DEFAULT_VARIANT not in mi.variants():
+    chosen = variant is None
+    if chosen and VARIANT_ENV in os.environ:
+        variant = os.environ[VARIANT_ENV]
+        jit_variants = [name for name in mi.variants() if name.startswith(('llvm_', 'cuda_'))]
+        if variant not in jit_variants:
+            raise RuntimeSetupError(f"{VARIANT_ENV}={variant} is not a JIT variant of this "
+                                    f"Mitsuba build; choose one of {', '.join(jit_variants)}")
+    elif chosen:
+        variant = DEFAULT_VARIANT
+        if variant not in mi.variants():
             raise RuntimeSetupError(
                 f"This Mitsuba build has no '{DEFAULT_VARIANT}' variant (available: "
                 f"{', '.join(mi.variants())}); select an llvm_* or cuda_* variant first.")
-        check_llvm(loaded_llvm_version())
-        mi.set_variant(DEFAULT_VARIANT)
-        return DEFAULT_VARIANT
     check_variant(variant)
     if variant.startswith('llvm_'):
         check_llvm(loaded_llvm_version())
+    if chosen:
+        mi.set_variant(variant)
     return variant
 
 

@@ -26,6 +26,19 @@ def test_an_existing_jit_variant_is_kept():
     assert result.stdout.strip() == 'llvm_ad_spectral'
 
 
+def test_the_environment_names_the_variant_and_a_wrong_one_is_refused():
+    # The command line and a local Dask cluster's workers (which inherit it) render with it.
+    result = run_python("import mi_heightfield, mitsuba as mi; print(mi.variant())",
+                        MI_HEIGHTFIELD_VARIANT='llvm_ad_spectral')
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == 'llvm_ad_spectral'
+    for wrong in ('scalar_rgb', 'llvm_ad_rbg'):
+        result = run_python("import mi_heightfield", MI_HEIGHTFIELD_VARIANT=wrong)
+        assert result.returncode == 1
+        assert (f"MI_HEIGHTFIELD_VARIANT={wrong} is not a JIT variant of this Mitsuba build; "
+                f"choose one of llvm_ad_rgb") in result.stderr
+
+
 def test_scalar_variant_is_refused_with_a_remedy():
     result = run_python("import mitsuba as mi; mi.set_variant('scalar_rgb'); import mi_heightfield")
     assert result.returncode == 1
