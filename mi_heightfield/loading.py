@@ -64,9 +64,12 @@ def check_integrator(scene):
     check_no_instanced_fields(scene)
     integrator = scene.integrator()
     if height_fields(scene) and not isinstance(integrator, HeightFieldIntegrator):
+        name = str(integrator).split('[')[0].strip()  # its class, not its whole dump
         raise IntegratorError(
-            f"the scene has height fields, but its integrator ({integrator}) "
-            f"cannot see them; use one of {', '.join(sorted(OUR_INTEGRATORS))}")
+            f"the scene has height fields, but its integrator ({name}) cannot see them; "
+            f"use one of {', '.join(sorted(OUR_INTEGRATORS))} (mi_heightfield.load_file and "
+            f"load_dict switch Mitsuba's {', '.join(sorted(EQUIVALENT_INTEGRATORS))} to them "
+            f"by themselves)")
     return scene
 
 
@@ -118,37 +121,80 @@ def existing_scene_file(path):
 
 
 @contextmanager
-def relative_to(path):
+def relative_to(path, included=()):
     """Resolve relative file names from the folder of scene file ``path``, as
-    ``mi.load_file`` does, while parsing and instantiating it."""
+    ``mi.load_file`` does, then from the ``included`` folders (those of the files it
+    includes), while parsing and instantiating it."""
     resolver = mi.file_resolver()
     saved = mi.FileResolver(resolver)
-    resolver.prepend(str(Path(path).resolve().parent))
+    for folder in reversed([Path(path).resolve().parent, *included]):
+        resolver.prepend(str(folder))
     try:
         yield
     finally:
         mi.set_file_resolver(saved)
 
 
-def converted_scene_file(path, variables):
-    """The XML of scene file ``path`` converted by :func:`convert_xml`, and the
-    ``variables`` to load it with: not those that only the replaced integrator types used,
-    which Mitsuba's parser would refuse as unused (one the file never used is kept, for
-    the parser to report). :class:`SceneFileError` names the file if it is not XML, with
-    the line and column where the XML parser stopped."""
+def _parsed_scene_file(path):
+    """The XML root of scene file ``path``; :class:`SceneFileError` names the file if it is
+    not XML, with the line and column where the XML parser stopped."""
     fault = f"scene file {path} is not a Mitsuba scene XML file"
     try:
-        text = path.read_text(encoding='utf-8')
-        converted = convert_xml(text, variables)
+        return ElementTree.fromstring(path.read_text(encoding='utf-8'))
     except UnicodeDecodeError:
         raise SceneFileError(f"{fault}: it is not UTF-8 text; give the scene's .xml file") \
             from None
     except ElementTree.ParseError as error:
         raise SceneFileError(f"{fault}: not well-formed XML ({error}); correct it there, "
                              f"e.g. close every element") from None
+
+
+def _inline_includes(root, path, values, trail=()):
+    """Replace every ``<include filename="..."/>`` in ``root`` (of scene file ``path``) by
+    what the file it names holds (a ``<scene>``'s children, or its one object), recursively,
+    as Mitsuba's parser includes them, so that the integrators and height fields of
+    included files are seen; ``values`` resolve a ``$name`` in a file name. A name is
+    looked up beside the including file, then by Mitsuba's file resolver. Returns the
+    folders of the files included, in order."""
+    trail = (*trail, path.resolve())
+    folders = []
+    for parent in list(root.iter()):
+        for index, element in reversed(list(enumerate(parent))):
+            if element.tag != 'include':
+                continue
+            name = _substituted(element.get('filename', ''), values)
+            included = path.parent / name
+            if not included.is_file():
+                included = Path(str(mi.file_resolver().resolve(name)))
+            problem = file_problem(included)
+            if problem:
+                raise SceneFileError(f"scene file {path}: <include filename=\"{name}\"/>: "
+                                     f"{problem}")
+            if included.resolve() in trail:
+                raise SceneFileError(f"scene file {path} includes {included}, which includes "
+                                     f"it in turn: remove one of the <include>s")
+            content = _parsed_scene_file(included)
+            folders += [included.parent, *_inline_includes(content, included, values, trail)]
+            parent.remove(element)
+            for offset, child in enumerate(list(content) if content.tag == 'scene'
+                                           else [content]):
+                parent.insert(index + offset, child)
+    return folders
+
+
+def converted_scene_file(path, variables):
+    """The XML of scene file ``path`` with its includes inlined (:func:`_inline_includes`)
+    and converted by :func:`convert_xml`, the ``variables`` to load it with (not those that
+    only the replaced integrator types used, which Mitsuba's parser would refuse as unused;
+    one the file never used is kept, for the parser to report) and the folders of the files
+    it included. :class:`SceneFileError` names a file that is not XML."""
+    root = _parsed_scene_file(path)
+    included = _inline_includes(root, path, _scene_variables(root, variables))
+    text = ElementTree.tostring(root, encoding='unicode')
+    converted = convert_xml(text, variables)
     kept = {name: value for name, value in variables.items()
             if f'${name}' in converted or f'${name}' not in text}
-    return converted, kept
+    return converted, kept, included
 
 
 def readable_scene_file(path, variables=()):
@@ -164,8 +210,8 @@ def readable_scene_file(path, variables=()):
 def load_file(path, **variables):
     """``mi.load_file`` for scenes with height fields (``variables`` fill ``<default>``s)."""
     path = existing_scene_file(path)
-    text, variables = converted_scene_file(path, variables)
-    with relative_to(path):
+    text, variables, included = converted_scene_file(path, variables)
+    with relative_to(path, included):
         scene = mi.load_string(text, **variables)
     return check_integrator(scene)
 

@@ -8,7 +8,8 @@ import pytest
 import mitsuba as mi
 from mi_heightfield import cli, frames, loading, tensor, validate
 from mi_heightfield.integrators.common import HeightFieldIntegrator
-from mi_heightfield.loading import IntegratorError, SceneFileError, load_dict, load_file
+from mi_heightfield.loading import (IntegratorError, SceneFileError, check_integrator,
+                                    load_dict, load_file)
 from mi_heightfield.scene import height_fields
 from mi_heightfield.terrain import fbm
 
@@ -212,3 +213,48 @@ def test_ctrl_c_ends_a_render_with_a_line_not_a_traceback(scene_file, tmp_path):
     assert code == 130
     assert errors.rstrip().endswith('mi-heightfield: interrupted')
     assert 'Traceback' not in errors and not (tmp_path / 'out.exr').exists()
+
+
+def test_included_files_are_seen_as_mitsuba_includes_them(tmp_path):
+    # Their integrators are switched and their height fields found (the loader had added
+    # hf_path beside an included path: "Only one integrator can be specified per scene").
+    (tmp_path / 'parts').mkdir()
+    mi.Bitmap(fbm(9, 11, seed=3)).write(str(tmp_path / 'parts' / 'heights.exr'))
+    (tmp_path / 'parts' / 'field.xml').write_text(  # a file name relative to its own folder
+        '<scene version="3.0.0"><shape type="heightfield" id="ground">'
+        '<string name="filename" value="heights.exr"/></shape></scene>')
+    (tmp_path / 'parts' / 'ground.xml').write_text(
+        '<scene version="3.0.0"><include filename="field.xml"/></scene>')
+    (tmp_path / 'integrator.xml').write_text(
+        '<scene version="3.0.0"><integrator type="$kind"><integer name="max_depth" '
+        'value="5"/></integrator></scene>')
+    main = tmp_path / 'main.xml'
+    body = ('<default name="kind" value="path"/><include filename="parts/ground.xml"/>'
+            '<sensor type="perspective"><film type="hdrfilm"><integer name="width" '
+            'value="8"/><integer name="height" value="8"/></film></sensor>')
+    main.write_text(f'<scene version="3.0.0">{body}<include filename="integrator.xml"/>'
+                    f'</scene>')
+    scene = load_file(main)
+    assert [field.id() for field in height_fields(scene)] == ['ground']
+    assert isinstance(scene.integrator(), HeightFieldIntegrator)
+    assert scene.integrator().max_depth[0] == 5
+    main.write_text(f'<scene version="3.0.0">{body}</scene>')  # no integrator anywhere
+    assert isinstance(load_file(main).integrator(), HeightFieldIntegrator)
+    (tmp_path / 'integrator.xml').write_text(
+        '<scene version="3.0.0"><include filename="main.xml"/></scene>')
+    main.write_text(f'<scene version="3.0.0">{body}<include filename="integrator.xml"/>'
+                    f'</scene>')
+    with pytest.raises(SceneFileError, match='which includes it in turn'):
+        load_file(main)
+    main.write_text(f'<scene version="3.0.0">{body}<include filename="absent.xml"/></scene>')
+    with pytest.raises(SceneFileError, match='<include filename="absent.xml"/>: .*absent.xml '
+                                             'does not exist'):
+        load_file(main)
+
+
+def test_an_integrator_mitsuba_loaded_is_named_in_one_line(scene_file):
+    with pytest.raises(IntegratorError) as refused:
+        check_integrator(mi.load_file(str(scene_file)))
+    assert '\n' not in str(refused.value)
+    assert ("its integrator (PathIntegrator) cannot see them; use one of hf_aov, hf_path, "
+            "hf_volpath (mi_heightfield.load_file and load_dict switch" in str(refused.value))
