@@ -19,13 +19,15 @@ import numpy as np
 import mitsuba as mi
 
 from .files import atomic_path, unreadable
+from .loading import scene_files
 from .progress import PassSum, pass_plan
 
 
 @dataclass(frozen=True)
 class RenderArguments:
     """What a render's passes depend on: a checkpoint resumes only the same render (the
-    same scene file, by its path and its content's digest, :func:`scene_digest`)."""
+    same scene file, by its path and the digest of its and its includes' content,
+    :func:`scene_digest`)."""
     scene: str
     defines: tuple
     spp: int
@@ -35,7 +37,7 @@ class RenderArguments:
     @staticmethod
     def of(scene, defines, spp, pass_spp):
         """The arguments of a render of the scene file ``scene`` as it is now."""
-        return RenderArguments(scene, defines, spp, pass_spp, scene_digest(scene))
+        return RenderArguments(scene, defines, spp, pass_spp, scene_digest(scene, defines))
 
     def plan(self):
         return pass_plan(self.spp, self.pass_spp)
@@ -45,10 +47,15 @@ class RenderArguments:
         return f"{self.scene}{defines} --spp {self.spp} --pass-spp {self.pass_spp}"
 
 
-def scene_digest(scene):
-    """SHA-256 of the scene file ``scene``'s bytes: a file edited between an interrupted
-    render and its resumption is another scene (the files it names are not read)."""
-    return hashlib.sha256(Path(scene).read_bytes()).hexdigest()
+def scene_digest(scene, defines=()):
+    """SHA-256 of the bytes of the scene file ``scene`` and of the files it includes
+    (``defines`` may name them): a description edited between an interrupted render and
+    its resumption is another scene (the height maps and other files it names are not
+    read)."""
+    digest = hashlib.sha256()
+    for path in scene_files(scene, defines):
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
 
 
 class PassCollector:

@@ -155,9 +155,9 @@ def _inline_includes(root, path, values, trail=()):
     as Mitsuba's parser includes them, so that the integrators and height fields of
     included files are seen; ``values`` resolve a ``$name`` in a file name. A name is
     looked up beside the including file, then by Mitsuba's file resolver. Returns the
-    folders of the files included, in order."""
+    files included, in order."""
     trail = (*trail, path.resolve())
-    folders = []
+    files = []
     for parent in list(root.iter()):
         for index, element in reversed(list(enumerate(parent))):
             if element.tag != 'include':
@@ -174,20 +174,20 @@ def _inline_includes(root, path, values, trail=()):
                 raise SceneFileError(f"scene file {path} includes {included}, which includes "
                                      f"it in turn: remove one of the <include>s")
             content = _parsed_scene_file(included)
-            folders += [included.parent, *_inline_includes(content, included, values, trail)]
+            files += [included, *_inline_includes(content, included, values, trail)]
             parent.remove(element)
             for offset, child in enumerate(list(content) if content.tag == 'scene'
                                            else [content]):
                 parent.insert(index + offset, child)
-    return folders
+    return files
 
 
 def converted_scene_file(path, variables):
     """The XML of scene file ``path`` with its includes inlined (:func:`_inline_includes`)
     and converted by :func:`convert_xml`, the ``variables`` to load it with (not those that
     only the replaced integrator types used, which Mitsuba's parser would refuse as unused;
-    one the file never used is kept, for the parser to report) and the folders of the files
-    it included. :class:`SceneFileError` names a file that is not XML."""
+    one the file never used is kept, for the parser to report) and the files it includes.
+    :class:`SceneFileError` names a file that is not XML."""
     root = _parsed_scene_file(path)
     included = _inline_includes(root, path, _scene_variables(root, variables))
     text = ElementTree.tostring(root, encoding='unicode')
@@ -195,6 +195,13 @@ def converted_scene_file(path, variables):
     kept = {name: value for name, value in variables.items()
             if f'${name}' in converted or f'${name}' not in text}
     return converted, kept, included
+
+
+def scene_files(path, variables=()):
+    """Scene file ``path`` and every file it includes (:func:`_inline_includes`;
+    ``variables`` the ``<default>`` values): what a scene's description is read from."""
+    path = existing_scene_file(path)
+    return [path, *converted_scene_file(path, dict(variables))[2]]
 
 
 def readable_scene_file(path, variables=()):
@@ -211,7 +218,7 @@ def load_file(path, **variables):
     """``mi.load_file`` for scenes with height fields (``variables`` fill ``<default>``s)."""
     path = existing_scene_file(path)
     text, variables, included = converted_scene_file(path, variables)
-    with relative_to(path, included):
+    with relative_to(path, [file.parent for file in included]):
         scene = mi.load_string(text, **variables)
     return check_integrator(scene)
 

@@ -5,9 +5,9 @@ sequences, in the one process that renders them without a cluster. A scene is lo
 its file by the process that renders it, once: the client ships a file name and ``-D``
 values, never the scene. Loaded scenes are kept in this module, one per (file, values,
 purpose), for the life of the process, so the kernels compiled by a process's first pass
-or frame are reused by every later one; a scene file modified since is loaded again (the
-files it refers to, height maps and textures, are not watched: restart the workers after
-changing them). A frame sequence changes a field's heights, so each animated field keeps a
+or frame are reused by every later one; a scene file modified since, or one it includes, is
+loaded again (the files it refers to, height maps and textures, are not watched: restart
+the workers after changing them). A frame sequence changes a field's heights, so each animated field keeps a
 scene of its own, apart from the one that renders passes of the unchanged file.
 """
 
@@ -18,12 +18,12 @@ import numpy as np
 import mitsuba as mi
 
 from .heightmap import as_height_grid, load_height_file
-from .loading import existing_scene_file, load_file, readable_scene_file
+from .loading import load_file, readable_scene_file, scene_files
 from .progress import render_in_passes
 from .scene import height_fields
 from .shape import tensor
 
-_SCENES = {}   # (path, defines, purpose) -> (the file's modification time, scene)
+_SCENES = {}   # (path, defines, purpose) -> (its files' modification times, scene)
 LOADS = []     # the keys this process loaded, in order (a key twice: a scene loaded twice)
 
 
@@ -38,10 +38,10 @@ def scene_source(path, defines=()):
 
 def scene(path, defines, purpose='passes'):
     """The scene of file ``path`` with ``<default>`` values ``defines`` (a tuple of
-    ``(name, value)`` pairs), loaded by this process on first use or when the file has
-    changed since."""
+    ``(name, value)`` pairs), loaded by this process on first use or when the file, or one
+    it includes, has changed since."""
     key = (str(path), tuple(defines), purpose)
-    modified = existing_scene_file(path).stat().st_mtime_ns
+    modified = tuple(file.stat().st_mtime_ns for file in scene_files(path, defines))
     if key not in _SCENES or _SCENES[key][0] != modified:
         _SCENES[key] = (modified, load_file(path, **dict(defines)))
         LOADS.append(key)

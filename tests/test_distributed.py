@@ -392,6 +392,17 @@ def test_an_edited_scene_file_is_not_resumed(client, scenes, tmp_path):
     scene.write_text(scene.read_text().replace('value="0.5"', 'value="0.7"'))
     with pytest.raises(ValueError, match='as it was: the file has changed since'):
         distributed.render(client, scene, 40, 4, checkpoint_file=saved, resume=True)
+    # A file the scene includes is part of it too.
+    (tmp_path / 'light.xml').write_text('<scene version="3.0.0"><emitter type="constant">'
+                                        '<rgb name="radiance" value="0.5"/></emitter></scene>')
+    scene.write_text(scenes['box'].read_text().replace(
+        '</scene>', '<include filename="light.xml"/></scene>'))
+    saved.unlink()
+    interrupted_render(client, scene, saved)
+    (tmp_path / 'light.xml').write_text((tmp_path / 'light.xml').read_text().replace(
+        'value="0.5"', 'value="2"'))
+    with pytest.raises(ValueError, match='as it was: the file has changed since'):
+        distributed.render(client, scene, 40, 4, checkpoint_file=saved, resume=True)
 
 
 @pytest.mark.parametrize('damage', ['truncated', 'text', 'empty', 'no sum'])
