@@ -340,8 +340,15 @@ class Report:
         """``PASS`` or ``FAIL`` with what failed."""
         if self.passed:
             return "PASS: every comparison is within its limits"
-        return "FAIL: " + "; ".join(f"{c.setup.title}: {', '.join(c.failures)}"
+        text = "FAIL: " + "; ".join(f"{c.setup.title}: {', '.join(c.failures)}"
                                     for c in self.comparisons if c.failures)
+        exact, coarse = self.comparisons
+        if not exact.failures and coarse.failures:
+            k = coarse.setup.subdivision
+            text += (f" (the exact comparison passed, so heights and placement agree; a mesh "
+                     f"of k = {k} may be the less accurate side on a rough field, its error "
+                     f"falling 4x per doubling of k: compare with --subdivision {2 * k})")
+        return text
 
     def markdown(self):
         """The report as Markdown: settings, one column per comparison, the verdict."""

@@ -128,7 +128,21 @@ def test_heights_off_by_three_percent_fail(tmp_path, capsys):
     (verdict,) = [line for line in printed.splitlines() if line.startswith('**')]
     assert verdict.startswith('**FAIL: triangles vs mesh k = 1: ') and 'depth p99' in verdict
     assert 'bilinear vs mesh k = 8: ' in verdict
+    assert 'the exact comparison passed' not in verdict  # no hint at a finer mesh then
     assert 'heights scaled by 1.03' in report_file.read_text()
+
+
+def test_a_mesh_too_coarse_for_a_rough_field_is_told_apart(tmp_path):
+    # Heights 6x a rough 17 x 21 field: the k = 8 mesh's own error misses the bilinear limit
+    # (depth p99 4e-4), the exact comparison passes, and k = 16 passes.
+    path = field_scene(tmp_path, scale=6.0)
+    coarse = validate(path, width=48, passes=8, spp=4)
+    assert not coarse.passed and not coarse.comparisons[0].failures
+    assert coarse.verdict().endswith("(the exact comparison passed, so heights and placement "
+                                     "agree; a mesh of k = 8 may be the less accurate side on "
+                                     "a rough field, its error falling 4x per doubling of k: "
+                                     "compare with --subdivision 16)")
+    assert validate(path, width=48, passes=8, spp=4, subdivision=16).passed
 
 
 def test_missing_scene_file(tmp_path, capsys):
