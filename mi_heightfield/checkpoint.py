@@ -61,19 +61,29 @@ def scene_digest(scene, defines=()):
 class PassCollector:
     """The finished passes of the render ``arguments`` (see the module docstring)."""
 
-    def __init__(self, arguments, channels=()):
+    def __init__(self, arguments, channels=(), variant=None):
         self.arguments, self.channels = arguments, tuple(channels)
+        self.variant = variant  # the Mitsuba variant of the passes (None: none yet)
         self.spp_of = dict(arguments.plan())
         self.sum = PassSum()
         self.summed = 0    # seeds 0 .. summed - 1 are in the sum
         self.waiting = {}  # seed -> its image (NumPy), arrived before its turn
 
-    def add(self, seed, image, channels=()):
-        """Add the pass ``seed`` (its mean image); False if it was already added."""
+    def add(self, seed, image, channels=(), variant=None):
+        """Add the pass ``seed`` (its mean image, rendered in the Mitsuba ``variant``); False
+        if it was already added. Passes of different variants (workers started with
+        different ``MI_HEIGHTFIELD_VARIANT``s, a resume in another one) do not mix: a
+        spectral and an RGB image have the same shape, and would average silently."""
         if seed < self.summed or seed in self.waiting:
             return False
         if seed not in self.spp_of:
             raise ValueError(f"seed {seed} is not a pass of {self.arguments.describe()}")
+        if variant is not None and self.variant not in (None, variant):
+            raise ValueError(f"pass {seed} of {self.arguments.describe()} was rendered in the "
+                             f"variant {variant}, the passes before it in {self.variant}: give "
+                             f"every worker (and a resumed render) the same "
+                             f"MI_HEIGHTFIELD_VARIANT")
+        self.variant = variant or self.variant
         self.channels = tuple(channels) or self.channels
         self.waiting[seed] = np.asarray(image, dtype=np.float32)
         while self.summed in self.waiting:
@@ -126,7 +136,8 @@ def save(collector, path):
     for seed, image in collector.waiting.items():
         arrays[f'waiting_{seed}'] = image
     header = {'arguments': asdict(collector.arguments), 'summed': collector.summed,
-              'summed_spp': collector.sum.spp, 'channels': list(collector.channels)}
+              'summed_spp': collector.sum.spp, 'channels': list(collector.channels),
+              'variant': collector.variant}
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as temporary:
         np.savez(temporary, header=np.array(json.dumps(header)), **arrays)
@@ -141,7 +152,7 @@ def load(path, arguments):
         raise ValueError(f"the checkpoint {path} is of another render "
                          f"({_differences(stored, arguments)}); remove it or render with "
                          f"its arguments")
-    collector = PassCollector(arguments, header['channels'])
+    collector = PassCollector(arguments, header['channels'], header.get('variant'))
     if 'total' in arrays:
         collector.sum = PassSum(mi.TensorXf(arrays['total']), header['summed_spp'])
     collector.summed = header['summed']

@@ -267,8 +267,9 @@ def render(client, scene, spp, pass_spp=16, defines=(), checkpoint_file=None, re
              for seed, count in collector.missing()]
     with reporting(report, total, 'pass') as report:
         report(len(resumed), total, 0.0)
-        for seed, (image, channels, pid) in map_unordered(client, worker.render_pass, tasks):
-            if collector.add(seed, image, channels):
+        for seed, (image, channels, variant, pid) in map_unordered(client, worker.render_pass,
+                                                                   tasks):
+            if collector.add(seed, image, channels, variant):
                 rendered[seed] = pid
                 if checkpoint_file:
                     checkpoint.save(collector, checkpoint_file)

@@ -55,10 +55,11 @@ def channel_names(loaded):
 
 def render_pass(path, defines, seed, spp):
     """One pass: the mean of ``spp`` samples per pixel with ``seed``, as a float32 array,
-    with the scene's channel names and this process's id (which worker rendered it)."""
+    with the scene's channel names, the Mitsuba variant it was rendered in and this
+    process's id (which worker rendered it)."""
     loaded = scene(path, defines)
     image = mi.render(loaded, spp=spp, seed=seed)
-    return np.array(image), channel_names(loaded), os.getpid()
+    return np.array(image), channel_names(loaded), mi.variant(), os.getpid()
 
 
 def field_key(loaded, field):

@@ -123,6 +123,28 @@ def test_interrupted_render_resumes_to_the_same_bits(client, scenes, tmp_path):
     assert np.array_equal(np.array(result.image), one_process(scenes['box'], 40, 4))
 
 
+def test_passes_of_another_variant_do_not_mix(client, scenes, tmp_path):
+    # A spectral and an RGB pass have the same shape: workers started with different
+    # MI_HEIGHTFIELD_VARIANTs, or a resume in another one, would have averaged them.
+    arguments = RenderArguments(str(scenes['box']), (), 10, 3)
+    image = np.zeros((2, 3, 3), np.float32)
+    collector = PassCollector(arguments)
+    assert collector.add(0, image, variant='llvm_ad_spectral')
+    save(collector, tmp_path / 'state.npz')
+    restored = load(tmp_path / 'state.npz', arguments)
+    for kept in (collector, restored):
+        with pytest.raises(ValueError, match="pass 1 of .* was rendered in the variant "
+                                             "llvm_ad_rgb, the passes before it in "
+                                             "llvm_ad_spectral: give every worker .* the same "
+                                             "MI_HEIGHTFIELD_VARIANT"):
+            kept.add(1, image, variant='llvm_ad_rgb')
+    assert restored.add(1, image, variant='llvm_ad_spectral')
+    # The workers say which variant they render in (the cluster's: the client's here).
+    path, defines = worker.scene_source(scenes['box'])
+    _, _, variant, _ = client.submit(worker.render_pass, path, defines, 0, 1).result()
+    assert variant == mi.variant()
+
+
 def test_passes_add_in_seed_order_whatever_order_they_arrive_in(scenes, tmp_path):
     arguments = RenderArguments(str(scenes['box']), (), 10, 3)  # passes of 3, 3, 3, 1 spp
     rng = np.random.default_rng(3)
