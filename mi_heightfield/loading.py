@@ -175,11 +175,22 @@ def _inline_includes(root, path, values, trail=()):
                                      f"it in turn: remove one of the <include>s")
             content = _parsed_scene_file(included)
             files += [included, *_inline_includes(content, included, values, trail)]
+            _anchor_file_names(content, included.parent)
             parent.remove(element)
             for offset, child in enumerate(list(content) if content.tag == 'scene'
                                            else [content]):
                 parent.insert(index + offset, child)
     return files
+
+
+def _anchor_file_names(root, folder):
+    """Make the ``<string name="filename">`` values under ``root`` that name a file in
+    ``folder`` absolute: Mitsuba looks a name in an included file up beside that file
+    first, which the included content, once inlined, would no longer be."""
+    for element in root.iter('string'):
+        name = element.get('value', '')
+        if element.get('name') == 'filename' and '$' not in name and (folder / name).is_file():
+            element.set('value', str((folder / name).resolve()))
 
 
 def converted_scene_file(path, variables):

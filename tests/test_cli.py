@@ -234,8 +234,10 @@ def test_included_files_are_seen_as_mitsuba_includes_them(tmp_path):
             'value="8"/><integer name="height" value="8"/></film></sensor>')
     main.write_text(f'<scene version="3.0.0">{body}<include filename="integrator.xml"/>'
                     f'</scene>')
+    mi.Bitmap(fbm(5, 5, seed=3)).write(str(tmp_path / 'heights.exr'))  # not the one meant
     scene = load_file(main)
     assert [field.id() for field in height_fields(scene)] == ['ground']
+    assert height_fields(scene)[0].mipmap.rows == 9  # the file beside the including one
     assert isinstance(scene.integrator(), HeightFieldIntegrator)
     assert scene.integrator().max_depth[0] == 5
     main.write_text(f'<scene version="3.0.0">{body}</scene>')  # no integrator anywhere
