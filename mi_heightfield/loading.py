@@ -193,14 +193,20 @@ def _anchor_file_names(root, folder):
             element.set('value', str((folder / name).resolve()))
 
 
-def converted_scene_file(path, variables):
-    """The XML of scene file ``path`` with its includes inlined (:func:`_inline_includes`)
-    and converted by :func:`convert_xml`, the ``variables`` to load it with (not those that
-    only the replaced integrator types used, which Mitsuba's parser would refuse as unused;
-    one the file never used is kept, for the parser to report) and the files it includes.
-    :class:`SceneFileError` names a file that is not XML."""
+def _inlined_scene_file(path, variables):
+    """``(XML root, files included)`` of scene file ``path`` with its includes inlined
+    (:func:`_inline_includes`; ``variables`` and the file's ``<default>``s resolve their
+    names). :class:`SceneFileError` names a file that is not XML."""
     root = _parsed_scene_file(path)
-    included = _inline_includes(root, path, _scene_variables(root, variables))
+    return root, _inline_includes(root, path, _scene_variables(root, variables))
+
+
+def converted_scene_file(path, variables):
+    """The XML of scene file ``path`` with its includes inlined and converted by
+    :func:`convert_xml`, the ``variables`` to load it with (not those that only the replaced
+    integrator types used, which Mitsuba's parser would refuse as unused; one the file never
+    used is kept, for the parser to report) and the files it includes."""
+    root, included = _inlined_scene_file(path, variables)
     text = ElementTree.tostring(root, encoding='unicode')
     converted = convert_xml(text, variables)
     kept = {name: value for name, value in variables.items()
@@ -212,7 +218,7 @@ def scene_files(path, variables=()):
     """Scene file ``path`` and every file it includes (:func:`_inline_includes`;
     ``variables`` the ``<default>`` values): what a scene's description is read from."""
     path = existing_scene_file(path)
-    return [path, *converted_scene_file(path, dict(variables))[2]]
+    return [path, *_inlined_scene_file(path, dict(variables))[1]]
 
 
 def readable_scene_file(path, variables=()):

@@ -7,8 +7,9 @@ values, never the scene. Loaded scenes are kept in this module, one per (file, v
 purpose), for the life of the process, so the kernels compiled by a process's first pass
 or frame are reused by every later one; a scene file modified since, or one it includes, is
 loaded again (the files it refers to, height maps and textures, are not watched: restart
-the workers after changing them). A frame sequence changes a field's heights, so each animated field keeps a
-scene of its own, apart from the one that renders passes of the unchanged file.
+the workers after changing them). A frame sequence changes a field's heights, so each
+animated field keeps a scene of its own, apart from the one that renders passes of the
+unchanged file.
 """
 
 import os
@@ -23,7 +24,7 @@ from .progress import render_in_passes
 from .scene import height_fields
 from .shape import tensor
 
-_SCENES = {}   # (path, defines, purpose) -> (its files' modification times, scene)
+_SCENES = {}   # (path, defines, purpose) -> (its files, their modification times, scene)
 LOADS = []     # the keys this process loaded, in order (a key twice: a scene loaded twice)
 
 
@@ -41,11 +42,20 @@ def scene(path, defines, purpose='passes'):
     ``(name, value)`` pairs), loaded by this process on first use or when the file, or one
     it includes, has changed since."""
     key = (str(path), tuple(defines), purpose)
-    modified = tuple(file.stat().st_mtime_ns for file in scene_files(path, defines))
-    if key not in _SCENES or _SCENES[key][0] != modified:
-        _SCENES[key] = (modified, load_file(path, **dict(defines)))
-        LOADS.append(key)
-    return _SCENES[key][1]
+    if key in _SCENES:  # the files it was loaded from, checked without parsing them again
+        files, modified, loaded = _SCENES[key]
+        if _modification_times(files) == modified:
+            return loaded
+    files = scene_files(path, defines)  # an edit that adds an include changes the first
+    modified = _modification_times(files)
+    _SCENES[key] = (files, modified, load_file(path, **dict(defines)))
+    LOADS.append(key)
+    return _SCENES[key][2]
+
+
+def _modification_times(files):
+    """The files' modification times (None for one that is gone)."""
+    return tuple(file.stat().st_mtime_ns if file.exists() else None for file in files)
 
 
 def channel_names(loaded):

@@ -139,9 +139,9 @@ def logged_warnings():
 def interrupted_command(arguments, ready, folder, timeout=120):
     """Run ``mi-heightfield arguments`` in a process group of its own, send the group
     SIGINT, as a terminal's Ctrl-C does, once ``ready(its stderr so far)`` holds, and
-    return its exit code and what it printed to stderr. SIGINT is restored to its default in the child: a test
-    run started in the background (as by a CI script) has it ignored, and its children
-    would inherit that."""
+    return its exit code and what it printed to stderr. SIGINT is restored to its default
+    in the child: a test run started in the background (as by a CI script) has it ignored,
+    and its children would inherit that."""
     stderr = folder / 'stderr.txt'
     with open(stderr, 'w') as errors:
         process = subprocess.Popen(

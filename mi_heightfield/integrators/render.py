@@ -17,8 +17,9 @@ This is that render loop, with the same samples in the same order (pixel positio
 aperture, time, wavelength; see :func:`render_pass`), the same channels (RGB, alpha where
 the film has one, the weight, then the integrator's AOVs; in spectral variants the sample's
 sRGB, in monochrome ones its one value three times, and a film with its own sample format,
-such as ``specfilm``, fills them itself) and the same passes, and the plain splat. Before it renders, every height field drops the row-major copy of its heights that
-a ``SceneParameters.update`` may have evaluated
+such as ``specfilm``, fills them itself) and the same passes, and the plain splat. Before
+it renders, every height field drops the row-major copy of its heights that a
+``SceneParameters.update`` may have evaluated
 (:meth:`mi_heightfield.shape.HeightField.release_data_copy`).
 """
 
