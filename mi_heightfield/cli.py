@@ -177,12 +177,12 @@ def _cluster_render(args):
     start = time.perf_counter()
     try:
         with _cluster(args) as client:
-            workers = len(client.nthreads())
             result = render(client, args.scene, spp, args.pass_spp,
                             _variables(args.define), saved, args.resume)
     except KeyboardInterrupt:
-        print(f"mi-heightfield: interrupted; the passes done are kept in {saved}: add "
-              f"--resume to continue", file=sys.stderr)
+        kept = (f"the passes done are kept in {saved}: add --resume to continue"
+                if saved.exists() else "no pass was done")
+        print(f"mi-heightfield: interrupted; {kept}", file=sys.stderr)
         return 130
     except SchedulerLost as error:
         print(f"mi-heightfield: {error}; the passes done are kept in {saved}: add --resume "
@@ -191,6 +191,8 @@ def _cluster_render(args):
     written = write_image(args.output, np.array(result.image), result.channels)
     saved.unlink(missing_ok=True)
     resumed = f", {len(result.resumed)} resumed from {saved}" if result.resumed else ''
+    # The workers that rendered, counted by process: a cluster's workers may come and go.
+    workers = len(set(result.rendered.values()))
     print(f"{args.scene}: rendered {spp} spp in {len(result.rendered)} passes on "
           f"{workers} Dask workers in {result.seconds:.2f} s{resumed}, total "
           f"{time.perf_counter() - start:.2f} s (with the cluster's start-up)")

@@ -17,17 +17,20 @@ in one process never imports it.
 
 import itertools
 import logging
+import multiprocessing.forkserver
 import os
 import signal
 import threading
 import time
 import uuid
 from concurrent.futures import CancelledError
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
+import dask
 import distributed
+import distributed.utils
 
 from . import checkpoint, worker
 from .progress import reporting
@@ -58,20 +61,29 @@ class DrJitThreads(distributed.WorkerPlugin):
 
 
 @contextmanager
-def _interrupts_ignored():
-    """SIGINT ignored in this process for the block, so that the processes it starts inherit
-    the ignored signal: a terminal's Ctrl-C reaches the whole foreground process group, and
-    a local cluster's workers would each print a traceback for it, while this process, the
-    client, handles it (it keeps the checkpoint and shuts the workers down). Outside the
-    main thread, which alone may set handlers, nothing changes."""
-    if threading.current_thread() is not threading.main_thread():
+def _workers_ignoring_interrupts():
+    """Worker processes started in the block ignore SIGINT, and this process does not.
+
+    A terminal's Ctrl-C reaches the whole foreground process group, and a local cluster's
+    workers would each print a traceback for it, while this process, the client, handles it
+    (it keeps the checkpoint and shuts the workers down). The workers are forked from
+    Python's fork server (Dask's ``forkserver`` method), which is started here with SIGINT
+    ignored: a child keeps that disposition across ``exec`` and the server hands it to every
+    process it forks, so a worker that a nanny starts again later ignores Ctrl-C too, and the
+    client can be interrupted while its cluster starts (with SIGINT ignored in the client
+    until the workers were up, a Ctrl-C then was lost; now only one within the milliseconds
+    the server takes to start is). Outside the main thread, which alone may set handlers,
+    the server starts with the process's own disposition.
+    """
+    with dask.config.set({'distributed.worker.multiprocessing-method': 'forkserver'}):
+        distributed.utils.get_mp_context()  # Dask's imports preloaded in the server
+        if threading.current_thread() is threading.main_thread():
+            handler = signal.signal(signal.SIGINT, signal.SIG_IGN)
+            try:
+                multiprocessing.forkserver.ensure_running()
+            finally:
+                signal.signal(signal.SIGINT, handler)
         yield
-        return
-    handler = signal.signal(signal.SIGINT, signal.SIG_IGN)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, handler)
 
 
 #: The loggers a local cluster's teardown writes to when tasks are cut short.
@@ -106,6 +118,52 @@ def _silence_teardown():
 
 
 @contextmanager
+def _interrupts_held():
+    """A Ctrl-C in the block raised as ``KeyboardInterrupt`` at its end, not inside it.
+
+    A local cluster interrupted while it starts tears down its half-started workers and
+    nannies with a page of tracebacks (a nanny's worker forked after its queues closed, a
+    spec's assertion on a worker still starting); held back for the second or so that
+    starting takes, the interrupt stops a cluster that is up, quietly. Where Python's own
+    handler is not in place (SIGINT ignored in a background job, a handler of the
+    application's) or outside the main thread, nothing changes.
+    """
+    if (threading.current_thread() is not threading.main_thread()
+            or signal.getsignal(signal.SIGINT) is not signal.default_int_handler):
+        yield
+        return
+    received = []
+    signal.signal(signal.SIGINT, lambda *_: received.append(True))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    if received:
+        raise KeyboardInterrupt
+
+
+@contextmanager
+def _local_cluster(workers, threads):
+    """A client of a new local cluster of ``workers`` processes (see :func:`connect`), both
+    closed when the block ends, quietly if it ends by an exception (Ctrl-C included)."""
+    with ExitStack() as stack:
+        stack.enter_context(_workers_ignoring_interrupts())
+        stack.enter_context(_teardown_logs())
+        try:
+            with _interrupts_held():
+                cluster = stack.enter_context(distributed.LocalCluster(
+                    n_workers=workers, threads_per_worker=1, processes=True,
+                    dashboard_address=':0', silence_logs=logging.ERROR))
+                client = stack.enter_context(distributed.Client(cluster))
+            client.register_plugin(DrJitThreads(threads or max(1, (os.cpu_count() or 1)
+                                                                // workers)))
+            yield client
+        except BaseException:
+            _silence_teardown()
+            raise
+
+
+@contextmanager
 def connect(workers=None, scheduler=None, connect_timeout=10.0, threads=None):
     """A Dask client, closed when the block ends: of a new local cluster of ``workers``
     processes (one task at a time each, with ``threads`` Dr.Jit threads: by default the
@@ -119,20 +177,8 @@ def connect(workers=None, scheduler=None, connect_timeout=10.0, threads=None):
     if scheduler is None:
         if workers < 1:
             raise ValueError(f"--workers must be at least 1, got {workers}")
-        # The workers start with Ctrl-C ignored (one that dies and is started again later
-        # gets it as any process does).
-        with _interrupts_ignored():
-            cluster = distributed.LocalCluster(n_workers=workers, threads_per_worker=1,
-                                               processes=True, dashboard_address=':0',
-                                               silence_logs=logging.ERROR)
-        with _teardown_logs(), cluster, distributed.Client(cluster) as client:
-            threads = threads or max(1, (os.cpu_count() or 1) // workers)
-            client.register_plugin(DrJitThreads(threads))
-            try:
-                yield client
-            except BaseException:
-                _silence_teardown()
-                raise
+        with _local_cluster(workers, threads) as client:
+            yield client
         return
     try:
         client = distributed.Client(scheduler, timeout=connect_timeout)

@@ -138,7 +138,8 @@ def logged_warnings():
 
 def interrupted_command(arguments, ready, folder, timeout=120):
     """Run ``mi-heightfield arguments`` in a process group of its own, send the group
-    SIGINT, as a terminal's Ctrl-C does, once ``ready(its stderr so far)`` holds, and
+    SIGINT, as a terminal's Ctrl-C does, once ``ready(its stderr so far, its process id)``
+    holds, and
     return its exit code and what it printed to stderr. SIGINT is restored to its default
     in the child: a test run started in the background (as by a CI script) has it ignored,
     and its children would inherit that."""
@@ -150,7 +151,7 @@ def interrupted_command(arguments, ready, folder, timeout=120):
             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + timeout
-        while (not ready(stderr.read_text()) and process.poll() is None
+        while (not ready(stderr.read_text(), process.pid) and process.poll() is None
                and time.monotonic() < deadline):
             time.sleep(0.05)
         assert process.poll() is None, f"ended before the interrupt: {stderr.read_text()}"

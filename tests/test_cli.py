@@ -208,7 +208,7 @@ def test_ctrl_c_ends_a_render_with_a_line_not_a_traceback(scene_file, tmp_path):
     # Inside mi.render, Dr.Jit hands the KeyboardInterrupt on as a RuntimeError.
     code, errors = interrupted_command(
         ['render', str(scene_file), '--spp', '1000000', '--pass-spp', '1',
-         '-o', str(tmp_path / 'out.exr')], lambda errors: re.search(r' [1-9]\d*/1000000', errors),
+         '-o', str(tmp_path / 'out.exr')], lambda errors, _: re.search(r' [1-9]\d*/1000000', errors),
         tmp_path)
     assert code == 130
     assert errors.rstrip().endswith('mi-heightfield: interrupted')

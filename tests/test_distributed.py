@@ -3,11 +3,15 @@ resumable renders, frame sequences, and clear errors (one local cluster of 2 wor
 
 import asyncio
 import os
+import re
 import signal
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import numpy as np
+import psutil
 import pytest
 
 import mitsuba as mi
@@ -221,7 +225,9 @@ def test_render_command_on_local_workers_writes_the_one_process_image(scenes, tm
     arguments = ['render', str(scenes['box']), '--spp', '12', '--pass-spp', '4']
     assert cli.main(arguments + ['-o', str(tmp_path / 'one.exr')]) == 0
     assert cli.main(arguments + ['-o', str(tmp_path / 'two.exr'), '--workers', '2']) == 0
-    assert 'rendered 12 spp in 3 passes on 2 Dask workers' in capsys.readouterr().out
+    # The workers counted are those that rendered a pass (Dask may give one worker all three).
+    assert re.search(r'rendered 12 spp in 3 passes on (1 Dask worker|2 Dask workers) in',
+                     capsys.readouterr().out)
     one, two = (np.array(mi.Bitmap(str(tmp_path / name))) for name in ('one.exr', 'two.exr'))
     assert np.array_equal(one, two)
     assert not checkpoint_path(tmp_path / 'two.exr').exists()  # removed once written
@@ -292,13 +298,45 @@ def test_ctrl_c_stops_a_cluster_render_quietly_and_keeps_its_passes(scenes, tmp_
     output = tmp_path / 'out.exr'
     code, errors = interrupted_command(
         ['render', str(scenes['box']), '--workers', '2', '--spp', '2000', '--pass-spp', '1',
-         '-o', str(output)], lambda _: checkpoint_path(output).exists(), tmp_path)
+         '-o', str(output)], lambda *_: checkpoint_path(output).exists(), tmp_path)
     assert code == 130 and 'Traceback' not in errors
     assert errors.rstrip().endswith(f"mi-heightfield: interrupted; the passes done are kept in "
                                     f"{checkpoint_path(output)}: add --resume to continue")
     arguments = RenderArguments.of(*worker.scene_source(scenes['box']), 2000, 1)
     assert load(checkpoint_path(output), arguments).spp >= 1  # its passes, to resume from
     assert not lock_path(output).exists()
+
+
+def test_ctrl_c_while_the_cluster_starts_stops_it_quietly(scenes, tmp_path):
+    # Held back until the cluster is up (SIGINT had been ignored by the client while it
+    # started, and the interrupt lost; let through, the half-started cluster's teardown
+    # printed a page of tracebacks). The first child is Python's fork server, the next ones
+    # the workers it forks.
+    output = tmp_path / 'out.exr'
+    code, errors = interrupted_command(
+        ['render', str(scenes['box']), '--workers', '2', '-o', str(output)],
+        lambda _, pid: len(psutil.Process(pid).children(recursive=True)) >= 2, tmp_path)
+    assert code == 130 and 'Traceback' not in errors
+    assert errors.rstrip().endswith("mi-heightfield: interrupted; no pass was done")
+    assert not checkpoint_path(output).exists() and not lock_path(output).exists()
+
+
+def test_a_restarted_worker_ignores_ctrl_c_too(client):
+    # Forked by the fork server, which started with SIGINT ignored, as every worker is.
+    def ignores_sigint(pid):  # the process's mask of ignored signals, in hexadecimal
+        ignored = Path(f'/proc/{pid}/status').read_text().split('SigIgn:')[1].split()[0]
+        return bool(int(ignored, 16) & (1 << (signal.SIGINT - 1)))
+    before = client.run(os.getpid)
+    os.kill(next(iter(before.values())), signal.SIGKILL)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        now = client.run(os.getpid, on_error='ignore')  # without the one just killed
+        if len(now) == len(before) and set(now.values()) != set(before.values()):
+            break
+        time.sleep(0.2)
+    new = set(now.values()) - set(before.values())
+    assert new and all(ignores_sigint(pid) for pid in now.values())
+    assert not ignores_sigint(os.getpid())  # the client handles Ctrl-C itself
 
 
 def test_a_lock_ends_with_its_holder_however_it_ends(tmp_path):
