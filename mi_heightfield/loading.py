@@ -19,6 +19,7 @@ import mitsuba as mi
 
 from .files import file_problem
 from .integrators.common import HeightFieldIntegrator
+from .legacy_xml import CURRENT_SYNTAX, file_version, upgrade_to_current_syntax
 from .scene import check_no_instanced_fields, height_fields
 from .shape import HeightField
 
@@ -154,8 +155,9 @@ def _inline_includes(root, path, values, trail=()):
     what the file it names holds (a ``<scene>``'s children, or its one object), recursively,
     as Mitsuba's parser includes them, so that the integrators and height fields of
     included files are seen; ``values`` resolve a ``$name`` in a file name. A name is
-    looked up beside the including file, then by Mitsuba's file resolver. Returns the
-    files included, in order."""
+    looked up beside the including file, then by Mitsuba's file resolver. A file older than
+    version 2.0 is upgraded first (:mod:`mi_heightfield.legacy_xml`), since the inlined
+    content is read with the top file's version. Returns the files included, in order."""
     trail = (*trail, path.resolve())
     files = []
     for parent in list(root.iter()):
@@ -174,6 +176,13 @@ def _inline_includes(root, path, values, trail=()):
                 raise SceneFileError(f"scene file {path} includes {included}, which includes "
                                      f"it in turn: remove one of the <include>s")
             content = _parsed_scene_file(included)
+            if 'version' not in content.attrib:  # as Mitsuba's parser refuses it
+                raise SceneFileError(f"scene file {included}, included by {path}: its root "
+                                     f"<{content.tag}> has no version attribute; add one, "
+                                     f"e.g. <{content.tag} version=\"3.0.0\">")
+            version = file_version(content)
+            if version is not None and version < CURRENT_SYNTAX:  # before its own includes
+                upgrade_to_current_syntax(content)
             files += [included, *_inline_includes(content, included, values, trail)]
             _anchor_file_names(content, included.parent)
             parent.remove(element)

@@ -8,6 +8,7 @@ import pytest
 import mitsuba as mi
 from mi_heightfield import cli, frames, loading, tensor, validate
 from mi_heightfield.integrators.common import HeightFieldIntegrator
+from mi_heightfield.legacy_xml import underscore_case
 from mi_heightfield.loading import (IntegratorError, SceneFileError, check_integrator,
                                     load_dict, load_file)
 from mi_heightfield.scene import height_fields
@@ -252,6 +253,43 @@ def test_included_files_are_seen_as_mitsuba_includes_them(tmp_path):
     with pytest.raises(SceneFileError, match='<include filename="absent.xml"/>: .*absent.xml '
                                              'does not exist'):
         load_file(main)
+
+
+def test_an_included_file_of_mitsuba_0_6_is_upgraded_as_mitsuba_upgrades_it(tmp_path):
+    # Inlined, its content would be read with the top file's version: maxDepth unknown.
+    old = ('<scene version="0.6.0"><integrator type="path"><integer name="maxDepth" value="3"/>'
+           '</integrator><shape type="{shape}" id="ground"><transform name="toWorld">'
+           '<translate z="0.5"/></transform><bsdf type="diffuse"><texture type="checkerboard" '
+           'name="diffuseReflectance"><float name="uscale" value="4"/><float name="voffset" '
+           'value="0.25"/></texture></bsdf>{extra}</shape></scene>')
+    mi.Bitmap(fbm(9, 9, seed=3)).write(str(tmp_path / 'heights.exr'))
+    main = tmp_path / 'main.xml'
+    main.write_text('<scene version="3.0.0"><include filename="old.xml"/></scene>')
+    (tmp_path / 'old.xml').write_text(old.format(shape='rectangle', extra=''))
+    mesh_scene = mi.load_file(str(main))  # Mitsuba's own upgrade, without a height field
+    (tmp_path / 'old.xml').write_text(old.format(
+        shape='heightfield', extra='<string name="filename" value="heights.exr"/>'))
+    scene = load_file(main)
+    assert 'max_depth = 3' in str(mesh_scene.integrator())
+    assert isinstance(scene.integrator(), HeightFieldIntegrator)
+    assert scene.integrator().max_depth[0] == 3
+    to_uv = [np.array(mi.traverse(each)['ground.bsdf.reflectance.to_uv'].matrix)
+             for each in (mesh_scene, scene)]
+    assert np.allclose(to_uv[0], to_uv[1])
+    assert np.allclose(to_uv[1][:2, :2], [[4, 0], [0, 1]]) and to_uv[1][1, 2] == 0.25
+    assert mesh_scene.shapes()[0].bbox().max.z == pytest.approx(0.5)
+    assert mi.traverse(scene)['ground.to_world'].translation().z == pytest.approx(0.5)
+    (tmp_path / 'old.xml').write_text('<scene><shape type="sphere"/></scene>')
+    with pytest.raises(SceneFileError, match='old.xml, included by .*main.xml: its root '
+                                             '<scene> has no version attribute'):
+        load_file(main)
+
+
+def test_camel_case_names_are_converted_as_mitsuba_converts_them():
+    assert [underscore_case(name) for name in
+            ('maxDepth', 'toWorld', 'sampleIOR', 'intIOR', 'max_depth', 'a2B', 'fooBarBaz',
+             'HDRfilm')] == ['max_depth', 'to_world', 'sample_ior', 'int_ior', 'max_depth',
+                             'a2B', 'foo_bar_baz', 'HDRfilm']
 
 
 def test_an_integrator_mitsuba_loaded_is_named_in_one_line(scene_file):
