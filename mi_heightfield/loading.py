@@ -193,13 +193,21 @@ def _inline_includes(root, path, values, trail=()):
 
 
 def _anchor_file_names(root, folder):
-    """Make the ``<string name="filename">`` values under ``root`` that name a file in
-    ``folder`` absolute: Mitsuba looks a name in an included file up beside that file
-    first, which the included content, once inlined, would no longer be."""
-    for element in root.iter('string'):
-        name = element.get('value', '')
-        if element.get('name') == 'filename' and '$' not in name and (folder / name).is_file():
-            element.set('value', str((folder / name).resolve()))
+    """Make the file names under ``root`` that name a file in ``folder`` absolute: Mitsuba
+    looks a name in an included file up beside that file first, which the included
+    content, once inlined, would no longer be. File names are the ``<string
+    name="filename">`` values (every plugin that reads a file) and the ``filename`` of a
+    ``<spectrum>`` read from a file."""
+    for element in root.iter():
+        if element.tag == 'string' and element.get('name') == 'filename':
+            attribute = 'value'
+        elif element.tag == 'spectrum' and 'filename' in element.attrib:
+            attribute = 'filename'
+        else:
+            continue
+        name = element.get(attribute)
+        if '$' not in name and (folder / name).is_file():
+            element.set(attribute, str((folder / name).resolve()))
 
 
 def _inlined_scene_file(path, variables):

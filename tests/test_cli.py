@@ -223,7 +223,10 @@ def test_included_files_are_seen_as_mitsuba_includes_them(tmp_path):
     mi.Bitmap(fbm(9, 11, seed=3)).write(str(tmp_path / 'parts' / 'heights.exr'))
     (tmp_path / 'parts' / 'field.xml').write_text(  # a file name relative to its own folder
         '<scene version="3.0.0"><shape type="heightfield" id="ground">'
-        '<string name="filename" value="heights.exr"/></shape></scene>')
+        '<string name="filename" value="heights.exr"/><bsdf type="diffuse"><spectrum '
+        'name="reflectance" filename="albedo.spd"/></bsdf></shape></scene>')
+    (tmp_path / 'parts' / 'albedo.spd').write_text(''.join(  # a spectrum file beside it
+        f'{wavelength} 0.5\n' for wavelength in range(360, 840, 40)))
     (tmp_path / 'parts' / 'ground.xml').write_text(
         '<scene version="3.0.0"><include filename="field.xml"/></scene>')
     (tmp_path / 'integrator.xml').write_text(
@@ -235,10 +238,12 @@ def test_included_files_are_seen_as_mitsuba_includes_them(tmp_path):
             'value="8"/><integer name="height" value="8"/></film></sensor>')
     main.write_text(f'<scene version="3.0.0">{body}<include filename="integrator.xml"/>'
                     f'</scene>')
-    mi.Bitmap(fbm(5, 5, seed=3)).write(str(tmp_path / 'heights.exr'))  # not the one meant
+    mi.Bitmap(fbm(5, 5, seed=3)).write(str(tmp_path / 'heights.exr'))  # not the ones meant
+    (tmp_path / 'albedo.spd').write_text('360 0.9\n830 0.9\n')
     scene = load_file(main)
     assert [field.id() for field in height_fields(scene)] == ['ground']
-    assert height_fields(scene)[0].mipmap.rows == 9  # the file beside the including one
+    assert height_fields(scene)[0].mipmap.rows == 9  # the files beside the including one
+    assert np.allclose(mi.traverse(scene)['ground.bsdf.reflectance.value'], 0.5, atol=0.02)
     assert isinstance(scene.integrator(), HeightFieldIntegrator)
     assert scene.integrator().max_depth[0] == 5
     main.write_text(f'<scene version="3.0.0">{body}</scene>')  # no integrator anywhere
