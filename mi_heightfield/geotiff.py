@@ -136,10 +136,13 @@ def read_geotiff(path):
     Bands are named ``'1'``, ``'2'``, ... as GDAL numbers them; rows as stored. The no-data
     value is the file's ``GDAL_NODATA`` tag, if it has one. The samples that the file's
     internal mask (GDAL's per-dataset mask, a page of its own) marks invalid read as NaN:
-    missing, like no-data. A file of several images (a stack) is refused.
+    missing, like no-data. A file of several images (a stack) is refused, and so is a raster
+    too large for a field, by the size its header declares: before decoding, since a small
+    compressed file may declare gigabytes of samples.
     """
     with _tifffile().TiffFile(str(path)) as tif:
         page = _image_page(tif, path)
+        checked_grid_shape((page.imagelength, page.imagewidth), str(path))
         pixels = page.asarray()
         tag = page.tags.get(_NODATA_TAG)
         valid = _valid_mask(tif, page)

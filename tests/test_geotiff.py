@@ -412,3 +412,23 @@ def test_samples_outside_an_internal_mask_are_missing(tmp_path):
     filled = load_height_file(path, nodata_fill='nearest')
     np.testing.assert_array_equal(filled[valid], heights[valid].astype(np.float32))
     assert set(np.unique(filled[~valid])) <= set(heights[valid].astype(np.float32))
+
+
+def test_a_raster_too_large_is_refused_before_it_is_decoded(tmp_path, monkeypatch):
+    """A 1 kB file whose header declares 50000 x 50000 samples (decoding them took 38 s and
+    10 GB before the refusal)."""
+    import tifffile
+    path = tmp_path / 'huge.tif'
+    tifffile.imwrite(path, np.zeros((16, 16), np.float32), tile=(16, 16))
+    with tifffile.TiffFile(path, mode='r+b') as tif:
+        tif.pages[0].tags['ImageWidth'].overwrite(50000)
+        tif.pages[0].tags['ImageLength'].overwrite(50000)
+
+    def decode(*args, **kwargs):
+        raise AssertionError("the samples were decoded")
+    monkeypatch.setattr(tifffile.TiffPage, 'asarray', decode)
+    message = r'huge\.tif: 50000 x 50000 = 2500000000 samples .* is too large'
+    with pytest.raises(HeightMapError, match=message):
+        load_height_file(path)
+    with pytest.raises(Exception, match=message):
+        mi.load_dict({'type': 'heightfield', 'filename': str(path)})
