@@ -40,6 +40,13 @@ the raster's centre (so world coordinates stay small, as float32 rendering needs
 height times ``scale``. For a north-up file that is a mirror (y scaled by a negative
 factor), which turns the geometric normal down, so the field flips its normals back:
 :attr:`GeoReference.flip_normals`. The shape's ``georeference`` parameter does both.
+A geographic CRS's coordinates are read in its angular unit (``GeogAngularUnitsGeoKey``), and
+without a model type key a file naming a geographic CRS and no projected one is geographic
+(as GDAL reads it). A raster spanning more than :data:`FLAT_LATITUDES` of latitude is laid
+flat with a warning in Mitsuba's log. What cannot be placed right is refused with its tag and
+the fix, not passed on as a ground of size 0, Inf or NaN: steps or origins that are not finite
+and non-zero, control points, rotated grids, geocentric or unknown models, rows beyond the
+poles.
 """
 
 import logging
@@ -55,9 +62,22 @@ EXTRA = "pip install 'mi-heightfield[geotiff]'"
 #: GeoTIFF's ``GTRasterTypeGeoKey``: sample values stand for the pixel's area (the
 #: raster point of a sample is its pixel's centre), or for a point at its corner.
 PIXEL_IS_AREA, PIXEL_IS_POINT = 1, 2
-MODEL_PROJECTED, MODEL_GEOGRAPHIC = 1, 2
+#: GeoTIFF's ``GTModelTypeGeoKey``.
+MODEL_PROJECTED, MODEL_GEOGRAPHIC, MODEL_GEOCENTRIC = 1, 2, 3
 #: EPSG codes of GeoTIFF's ``ProjLinearUnitsGeoKey``.
 LINEAR_UNITS = {9001: 'metre', 9002: 'foot', 9003: 'US survey foot'}
+#: EPSG codes of GeoTIFF's ``GeogAngularUnitsGeoKey`` that are multiples of a degree:
+#: (the unit's name, in the plural; degrees per unit). The sexagesimal encodings (9107,
+#: 9108, 9110, 9111, ...: degrees, minutes and seconds packed in one number) are not.
+ANGULAR_UNITS = {9101: ('radians', 180 / np.pi), 9102: ('degrees', 1.0),
+                 9103: ('arc-minutes', 1 / 60), 9104: ('arc-seconds', 1 / 3600),
+                 9105: ('grads', 0.9), 9106: ('gons', 0.9),
+                 9109: ('microradians', 180e-6 / np.pi), 9112: ('centesimal minutes', 0.009),
+                 9113: ('centesimal seconds', 0.00009), 9114: ('mils', 360 / 6400),
+                 9122: ('degrees', 1.0)}
+#: Latitudes (degrees) a geographic raster may span before :func:`georeference`, which
+#: measures it with the lengths of a degree at its centre, warns that its size is off.
+FLAT_LATITUDES = 10.0
 #: GeoTIFF's code for a CRS or a unit the file defines itself instead of naming its EPSG code.
 USER_DEFINED = 32767
 #: WGS 84's semi-major axis (m) and squared eccentricity.
@@ -173,24 +193,65 @@ class GeoReference:
         return mi.ScalarTransform4f(self.matrix.astype(np.float32))
 
 
+def _values(metadata, tag, count, path):
+    """The first ``count`` numbers of the model tag ``tag`` (tifffile gives one number as a
+    float, several as a list)."""
+    values = np.ravel(np.asarray(metadata[tag], np.float64))
+    if values.size < count:
+        raise GeoReferenceError(
+            f"{path}: its {tag} tag holds {values.size} number(s), where georeferencing "
+            f"needs {count}; fix the georeferencing (e.g. gdal_edit.py -a_ullr <west> "
+            f"<north> <east> <south> {path}), or place it with to_world instead of "
+            f"georeference")
+    return values[:count]
+
+
 def _geotransform(metadata, path):
     """``(x0, y0, dx, dy)``: the CRS coordinates of raster point (0, 0) and the steps per
-    column and per row, from the ModelTransformation or ModelPixelScale/Tiepoint tags."""
+    column and per row, from the ModelTransformation or ModelPixelScale/Tiepoint tags,
+    finite and non-zero."""
     if 'ModelTransformation' in metadata:
-        m = np.asarray(metadata['ModelTransformation'], np.float64).reshape(4, 4)
-        if m[0, 1] or m[1, 0]:
-            raise GeoReferenceError(
-                f"{path}: the raster is rotated or sheared in its CRS; georeference supports "
-                f"grids aligned with the CRS's axes: warp it first, e.g. gdalwarp -t_srs "
-                f"<its CRS> in.tif out.tif")
-        return m[0, 3], m[1, 3], m[0, 0], m[1, 1]
-    if 'ModelPixelScale' not in metadata or 'ModelTiepoint' not in metadata:
+        m = _values(metadata, 'ModelTransformation', 16, path).reshape(4, 4)
+        tag, shear = 'ModelTransformation', (m[0, 1], m[1, 0])
+        x0, y0, dx, dy = m[0, 3], m[1, 3], m[0, 0], m[1, 1]
+    elif 'ModelTiepoint' in metadata and 'ModelPixelScale' not in metadata:
+        points = np.size(metadata['ModelTiepoint']) // 6
+        raise GeoReferenceError(
+            f"{path} is georeferenced by {points} control points (ModelTiepoint tags without "
+            f"ModelPixelScale), which georeference does not support: warp it to a north-up "
+            f"grid first, e.g. gdalwarp -t_srs <its CRS> in.tif out.tif, or place it with "
+            f"to_world instead of georeference")
+    elif 'ModelPixelScale' not in metadata or 'ModelTiepoint' not in metadata:
         raise GeoReferenceError(f"{path} has no georeferencing (ModelPixelScale and "
                                 f"ModelTiepoint or ModelTransformation tags); place it with "
                                 f"to_world instead of georeference")
-    sx, sy = metadata['ModelPixelScale'][:2]
-    i, j, _, x, y = metadata['ModelTiepoint'][:5]
-    return x - i * sx, y + j * sy, sx, -sy  # ModelPixelScale's y is positive when north-up
+    else:
+        sx, sy = _values(metadata, 'ModelPixelScale', 2, path)
+        i, j, _, x, y = _values(metadata, 'ModelTiepoint', 5, path)
+        # ModelPixelScale's y is positive when north-up; the first tie point ties the grid.
+        tag, shear = 'ModelPixelScale and ModelTiepoint', (0.0, 0.0)
+        with np.errstate(invalid='ignore'):  # an infinite scale times 0: refused below
+            x0, y0, dx, dy = x - i * sx, y + j * sy, sx, -sy
+    x0, y0, dx, dy = map(float, (x0, y0, dx, dy))
+    if not np.isfinite([x0, y0, dx, dy, *shear]).all():
+        raise _bad_grid(path, tag, "finite", x0, y0, dx, dy)
+    if any(shear):
+        raise GeoReferenceError(
+            f"{path}: the raster is rotated or sheared in its CRS; georeference supports "
+            f"grids aligned with the CRS's axes: warp it first, e.g. gdalwarp -t_srs "
+            f"<its CRS> in.tif out.tif")
+    if not (dx and dy):
+        raise _bad_grid(path, tag, "non-zero", x0, y0, dx, dy)
+    return x0, y0, dx, dy
+
+
+def _bad_grid(path, tag, needed, x0, y0, dx, dy):
+    """The error for a geotransform whose steps or origin are not ``needed``."""
+    return GeoReferenceError(
+        f"{path}: by its {tag}, a pixel is {dx!r} x {dy!r} and the origin "
+        f"({x0!r}, {y0!r}); a grid needs {needed} ones: fix the georeferencing (e.g. "
+        f"gdal_edit.py -a_ullr <west> <north> <east> <south> {path}), or place it with "
+        f"to_world instead of georeference")
 
 
 @contextmanager
@@ -232,6 +293,83 @@ def _linear_units(metadata):
     return LINEAR_UNITS.get(int(code), f"EPSG unit {int(code)}")
 
 
+def _model_type(metadata, path):
+    """GeoTIFF's model type: its ``GTModelTypeGeoKey``, or without one the type its CRS keys
+    imply (geographic for keys of a geographic CRS and none of a projected one, as GDAL
+    reads such files). A geocentric or unknown type is refused."""
+    code = metadata.get('GTModelTypeGeoKey')
+    if code is None:
+        geographic = any(key.startswith('Geog') for key in metadata) and not any(
+            key.startswith(('Proj', 'PCS')) for key in metadata)
+        return MODEL_GEOGRAPHIC if geographic else MODEL_PROJECTED
+    if int(code) == MODEL_GEOCENTRIC:
+        raise GeoReferenceError(
+            f"{path}: its CRS is geocentric (GTModelTypeGeoKey 3: x, y and z from the Earth's "
+            f"centre), not a map a height grid can lie on; reproject it to a projected CRS, "
+            f"e.g. gdalwarp -t_srs EPSG:<its UTM zone> in.tif out.tif")
+    if int(code) not in (MODEL_PROJECTED, MODEL_GEOGRAPHIC):
+        raise GeoReferenceError(
+            f"{path}: unknown GTModelTypeGeoKey {int(code)} (GeoTIFF defines 1 projected, "
+            f"2 geographic, 3 geocentric); set its CRS (e.g. gdal_edit.py -a_srs EPSG:<code> "
+            f"{path}), or place it with to_world instead of georeference")
+    return int(code)
+
+
+def _raster_offset(metadata, path):
+    """Raster coordinates of sample (0, 0): 0.5 (the centre of its pixel) for PixelIsArea,
+    GeoTIFF's default, 0 for PixelIsPoint; any other ``GTRasterTypeGeoKey`` is refused."""
+    code = int(metadata.get('GTRasterTypeGeoKey', PIXEL_IS_AREA))
+    if code not in (PIXEL_IS_AREA, PIXEL_IS_POINT):
+        raise GeoReferenceError(
+            f"{path}: unknown GTRasterTypeGeoKey {code} (GeoTIFF defines 1 PixelIsArea, "
+            f"2 PixelIsPoint); fix it (e.g. gdal_edit.py -mo AREA_OR_POINT=Area {path}), or "
+            f"place it with to_world instead of georeference")
+    return 0.0 if code == PIXEL_IS_POINT else 0.5
+
+
+def _angular_unit(metadata, path):
+    """``(name, degrees per unit)`` of a geographic CRS's coordinates, by its
+    ``GeogAngularUnitsGeoKey`` (degrees without it); a unit that is no multiple of the
+    degree is refused, not read as degrees."""
+    code = metadata.get('GeogAngularUnitsGeoKey')
+    if code is None:
+        return ANGULAR_UNITS[9102]
+    if int(code) in ANGULAR_UNITS:
+        return ANGULAR_UNITS[int(code)]
+    size = metadata.get('GeogAngularUnitSizeGeoKey')  # radians per user-defined unit
+    if int(code) == USER_DEFINED and size is not None and np.isfinite(size) and size > 0:
+        return f"units of {float(size):g} rad", float(size) * 180 / np.pi
+    unit = "a user-defined one without a valid size" if int(code) == USER_DEFINED \
+        else f"EPSG unit {int(code)}"
+    raise GeoReferenceError(
+        f"{path}: its angular unit (GeogAngularUnitsGeoKey) is {unit}, which georeference "
+        f"does not convert (it takes {', '.join(sorted({n for n, _ in ANGULAR_UNITS.values()}))}"
+        f"); reproject it, e.g. gdalwarp -t_srs EPSG:4326 in.tif out.tif, or place it with "
+        f"to_world instead of georeference")
+
+
+def _checked_latitudes(north, south, crs, path):
+    """Refuse a geographic raster whose outer sample rows lie at ``north`` and ``south``
+    (degrees) beyond the poles, and warn through Mitsuba's log when it spans more than
+    :data:`FLAT_LATITUDES`: measured at its centre, its east-west size is off at its
+    edges."""
+    if max(abs(north), abs(south)) > 90:
+        raise GeoReferenceError(
+            f"{path}: its rows lie at latitudes {south:g} to {north:g} degrees in {crs}, "
+            f"beyond the poles: its georeferencing is wrong (e.g. a projected CRS's "
+            f"coordinates labelled geographic); fix it with gdal_edit.py -a_srs or -a_ullr, "
+            f"or place it with to_world instead of georeference")
+    if abs(north - south) > FLAT_LATITUDES:
+        import mitsuba as mi
+        centre = degree_lengths((north + south) / 2)[0]
+        off = max(abs(degree_lengths(edge)[0] / centre - 1) for edge in (north, south))
+        mi.Log(mi.LogLevel.Warn,
+               f"{path}: georeference lays a raster spanning {abs(north - south):.3g} "
+               f"degrees of latitude flat with the lengths of a degree at its centre; its "
+               f"east-west size is {off:.0%} off at its edges: for true sizes, reproject it, "
+               f"e.g. gdalwarp -t_srs EPSG:<its UTM zone> in.tif out.tif")
+
+
 def georeference(path):
     """The :class:`GeoReference` of the GeoTIFF ``path`` (see the module docstring).
 
@@ -246,14 +384,16 @@ def georeference(path):
         raise GeoReferenceError(f"{path} has no GeoTIFF keys; place it with to_world instead "
                                 f"of georeference")
     x0, y0, dx, dy = _geotransform(metadata, path)
-    offset = 0.0 if int(metadata.get('GTRasterTypeGeoKey', PIXEL_IS_AREA)) == PIXEL_IS_POINT \
-        else 0.5
+    offset = _raster_offset(metadata, path)
     centre = (x0 + dx * (offset + (cols - 1) / 2), y0 + dy * (offset + (rows - 1) / 2))
-    if int(metadata.get('GTModelTypeGeoKey', MODEL_PROJECTED)) == MODEL_GEOGRAPHIC:
-        east, north = degree_lengths(centre[1])
-        dx, dy, units = dx * east, dy * north, 'metre'
-        crs = (_crs_name(metadata, 'GeographicTypeGeoKey', 'GeogCitationGeoKey')
-               + " (degrees, here in metres)")
+    if _model_type(metadata, path) == MODEL_GEOGRAPHIC:
+        name, degrees = _angular_unit(metadata, path)
+        crs = _crs_name(metadata, 'GeographicTypeGeoKey', 'GeogCitationGeoKey')
+        first, last = (degrees * (y0 + dy * (offset + row)) for row in (0, rows - 1))
+        _checked_latitudes(first, last, crs, path)
+        east, north = degree_lengths(degrees * centre[1])
+        dx, dy, units = dx * degrees * east, dy * degrees * north, 'metre'
+        crs += f" ({name}, here in metres)"
     else:
         units = _linear_units(metadata)
         crs = _crs_name(metadata, 'ProjectedCSTypeGeoKey', 'PCSCitationGeoKey')

@@ -22,6 +22,7 @@ from mi_heightfield.files import file_problem
 from mi_heightfield.geotiff import GeoReferenceError, degree_lengths, georeference
 from mi_heightfield.heightmap import HeightMapError, as_height_grid, load_height_file
 
+from conftest import logged_warnings
 from geotiff_data import (DEGREES_PER_PIXEL, FLOAT32_FILE, FLOAT32_NODATA, INT16_FILE,
                           INT16_NODATA, corners, float32_heights, int16_heights, voids)
 
@@ -432,3 +433,96 @@ def test_a_raster_too_large_is_refused_before_it_is_decoded(tmp_path, monkeypatc
         load_height_file(path)
     with pytest.raises(Exception, match=message):
         mi.load_dict({'type': 'heightfield', 'filename': str(path)})
+
+
+UTM_KEYS = {1024: 1, 1025: 1, 3072: 32616, 3076: 9001}
+GEOGRAPHIC_KEYS = {1024: 2, 1025: 1, 2048: 4326}
+TIE = (0.0, 0.0, 0.0, 500000.0, 4000000.0, 0.0)
+
+
+@pytest.mark.parametrize('tags, message', [
+    ({'pixel_scale': (0.0, 30.0, 0.0), 'tiepoint': TIE},
+     r'by its ModelPixelScale and ModelTiepoint, a pixel is 0\.0 x -30\.0 .*needs non-zero'),
+    ({'pixel_scale': (np.inf, 30.0, 0.0), 'tiepoint': TIE}, r'by its .*a pixel is inf x .*finite'),
+    ({'transformation': (np.nan, 0, 0, 5e5, 0, -30.0, 0, 4e6, 0, 0, 1, 0, 0, 0, 0, 1)},
+     r'by its ModelTransformation, a pixel is nan x -30\.0 .*needs finite'),
+    ({'pixel_scale': (30.0,), 'tiepoint': TIE},
+     r'its ModelPixelScale tag holds 1 number\(s\), where georeferencing needs 2'),
+    ({'tiepoint': TIE + (20.0, 10.0, 0.0, 500600.0, 3999700.0, 0.0)},
+     r'is georeferenced by 2 control points .*not support: warp it to a north-up grid'),
+], ids=['zero', 'inf', 'nan-matrix', 'one-scale', 'control-points'])
+def test_a_broken_geotransform_is_refused_naming_the_tags(tmp_path, tags, message):
+    """Not a ground of size 0, inf or NaN blamed later on to_world, nor a bare TypeError."""
+    path = tmp_path / 'broken.tif'
+    write_geotiff(path, UTM_KEYS, **tags)
+    with pytest.raises(GeoReferenceError, match=rf'{re.escape(str(path))}:? {message}'):
+        georeference(path)
+    with pytest.raises(Exception, match=message):
+        mi.load_dict({'type': 'heightfield', 'filename': str(path), 'georeference': True})
+
+
+def geographic_ground(path, keys, unit=1.0, north=40.0, step=1 / 3600, rows=5):
+    """The GeoReference of a ``rows`` x 7 raster of ``step`` degrees from 105 W, ``north``,
+    written in the angular unit of ``unit`` degrees."""
+    write_geotiff(path, keys, pixels=np.zeros((rows, 7), np.float32),
+                  pixel_scale=(step / unit, step / unit, 0.0),
+                  tiepoint=(0.0, 0.0, 0.0, -105.0 / unit, north / unit, 0.0))
+    return georeference(path)
+
+
+@pytest.mark.parametrize('code, unit, name', [
+    (9101, 180 / np.pi, 'radians'), (9104, 1 / 3600, 'arc-seconds'), (9105, 0.9, 'grads')])
+def test_angular_units_are_converted(tmp_path, code, unit, name):
+    degrees = geographic_ground(tmp_path / 'degrees.tif', GEOGRAPHIC_KEYS)
+    other = geographic_ground(tmp_path / 'other.tif', {**GEOGRAPHIC_KEYS, 2054: code}, unit)
+    assert other.size == pytest.approx(degrees.size, rel=1e-9)
+    assert other.centre == pytest.approx(tuple(c / unit for c in degrees.centre), rel=1e-12)
+    assert other.crs == f'EPSG:4326 ({name}, here in metres)'
+
+
+def test_an_angular_unit_that_is_not_a_multiple_of_degrees_is_refused(tmp_path):
+    with pytest.raises(GeoReferenceError, match=r'its angular unit \(GeogAngularUnitsGeoKey\) '
+                       r'is EPSG unit 9110, which georeference does not convert .*gdalwarp'):
+        geographic_ground(tmp_path / 'dms.tif', {**GEOGRAPHIC_KEYS, 2054: 9110})
+
+
+def test_without_a_model_type_a_geographic_crs_is_geographic(tmp_path):
+    """As GDAL reads it: degrees, not metres, with a geographic CRS and no projected one."""
+    typed = geographic_ground(tmp_path / 'typed.tif', GEOGRAPHIC_KEYS)
+    untyped = geographic_ground(tmp_path / 'untyped.tif', {1025: 1, 2048: 4326})
+    assert (untyped.size, untyped.crs) == (typed.size, typed.crs)
+    assert typed.size[0] > 100  # metres, not 0.0017 "metres"
+    projected = geographic_ground(tmp_path / 'projected.tif', {1025: 1, 2048: 4326, 3072: 32616})
+    assert projected.crs == 'EPSG:32616' and projected.size[0] == pytest.approx(6 / 3600)
+
+
+@pytest.mark.parametrize('keys, message', [
+    ({1024: 3, 1025: 1}, r"its CRS is geocentric \(GTModelTypeGeoKey 3.*gdalwarp -t_srs"),
+    ({1024: 9, 1025: 1}, r"unknown GTModelTypeGeoKey 9 \(GeoTIFF defines 1 projected"),
+    ({**UTM_KEYS, 1025: 9}, r"unknown GTRasterTypeGeoKey 9 \(GeoTIFF defines 1 PixelIsArea"),
+])
+def test_unknown_or_geocentric_models_are_refused(tmp_path, keys, message):
+    write_geotiff(tmp_path / 'model.tif', keys, pixel_scale=(30.0, 30.0, 0.0), tiepoint=TIE)
+    with pytest.raises(GeoReferenceError, match=message):
+        georeference(tmp_path / 'model.tif')
+
+
+def test_latitudes_beyond_the_poles_are_refused(tmp_path):
+    with pytest.raises(GeoReferenceError, match=r"rows lie at latitudes 119\.99.* to 120 "
+                                                r"degrees in EPSG:4326, beyond the poles"):
+        geographic_ground(tmp_path / 'north.tif', GEOGRAPHIC_KEYS, north=120.0)
+    assert geographic_ground(tmp_path / 'pole.tif', GEOGRAPHIC_KEYS, north=90.0).size[1] > 0
+
+
+def test_a_raster_spanning_many_latitudes_is_flattened_with_a_warning(tmp_path):
+    """Measured at its centre: 0 to 40 degrees north spans 20 degrees either side."""
+    with logged_warnings() as warnings:
+        geographic_ground(tmp_path / 'small.tif', GEOGRAPHIC_KEYS, step=2.0, rows=6)
+    assert warnings == []
+    with logged_warnings() as warnings:
+        geographic_ground(tmp_path / 'large.tif', GEOGRAPHIC_KEYS, step=8.0, rows=6)
+    lengths = [degree_lengths(latitude)[0] for latitude in (36.0, 16.0, -4.0)]
+    off = max(abs(lengths[0] / lengths[1] - 1), abs(lengths[2] / lengths[1] - 1))
+    assert len(warnings) == 1 and re.search(
+        rf"large\.tif: georeference lays a raster spanning 40 degrees of latitude flat .*"
+        rf"east-west size is {off:.0%} off at its edges: .*reproject it", warnings[0])
