@@ -123,12 +123,13 @@ def _tifffile():
 
 
 def _image_page(tif, path):
-    """The page of ``tif`` (the file ``path``) holding its image: the first, followed by a
-    COG's overviews and masks. A file holding several images, as pages (a stack) or as the
-    slices of a 3-D page, is refused: a height map is one 2-D image, and the first of
-    several would be a wrong field, read without a word."""
-    pages = sum(1 for page in tif.pages if not (page.is_reduced or page.is_mask))
-    page = tif.pages[0]
+    """The page of ``tif`` (the file ``path``) holding its image: the first at full
+    resolution, which a thumbnail may precede and a COG's overviews and masks follow. A file
+    holding several images, as pages (a stack) or as the slices of a 3-D page, is refused: a
+    height map is one 2-D image, and the first of several would be a wrong field, read
+    without a word."""
+    images = [page for page in tif.pages if not (page.is_reduced or page.is_mask)]
+    pages, page = len(images), (images or tif.pages)[0]
     if pages > 1:
         found, select = f"{pages} images (TIFF pages)", ", key=<its index>)"
     elif page.imagedepth > 1:
@@ -379,7 +380,7 @@ def georeference(path):
     with _opened(path) as tif:
         page = _image_page(tif, path)
         rows, cols = checked_grid_shape((page.imagelength, page.imagewidth), str(path))
-        metadata = tif.geotiff_metadata
+        metadata = page.geotiff_tags
     if not metadata:
         raise GeoReferenceError(f"{path} has no GeoTIFF keys; place it with to_world instead "
                                 f"of georeference")

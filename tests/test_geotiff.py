@@ -526,3 +526,21 @@ def test_a_raster_spanning_many_latitudes_is_flattened_with_a_warning(tmp_path):
     assert len(warnings) == 1 and re.search(
         rf"large\.tif: georeference lays a raster spanning 40 degrees of latitude flat .*"
         rf"east-west size is {off:.0%} off at its edges: .*reproject it", warnings[0])
+
+
+def test_a_thumbnail_before_the_image_is_not_the_image(tmp_path):
+    """A reduced-resolution first page (NewSubfileType bit 0) is skipped, and the full
+    image's georeferencing is read."""
+    import tifffile
+    path = tmp_path / 'thumbnail.tif'
+    heights = np.arange(12 * 16, dtype=np.float32).reshape(12, 16)
+    tifffile.imwrite(path, heights[::4, ::4], subfiletype=1)
+    write_geotiff(tmp_path / 'image.tif', UTM_KEYS, pixels=heights,
+                  pixel_scale=(30.0, 30.0, 0.0), tiepoint=TIE)
+    with tifffile.TiffFile(tmp_path / 'image.tif') as image:
+        page = image.pages[0]
+        tifffile.imwrite(path, heights, append=True, photometric='minisblack', extratags=[
+            (tag.code, tag.dtype, tag.count, tag.value, True) for tag in page.tags.values()
+            if tag.code in (33550, 33922, 34735)])
+    np.testing.assert_array_equal(load_height_file(path), heights)
+    assert georeference(path).size == (15 * 30.0, 11 * 30.0)
