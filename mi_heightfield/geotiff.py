@@ -152,10 +152,12 @@ def _valid_mask(tif, page):
 
 
 def read_geotiff(path):
-    """``({band name: (rows, cols) array}, no-data value or None)`` of a (Geo)TIFF file.
+    """``({band name: (rows, cols) array}, no-data tag or None)`` of a (Geo)TIFF file.
 
     Bands are named ``'1'``, ``'2'``, ... as GDAL numbers them; rows as stored. The no-data
-    value is the file's ``GDAL_NODATA`` tag, if it has one. The samples that the file's
+    tag is the text of the file's ``GDAL_NODATA`` tag, if it has one (a number, as GDAL
+    writes it; read as one only where it is used, so that a file with a broken tag still
+    loads with an explicit ``nodata``). The samples that the file's
     internal mask (GDAL's per-dataset mask, a page of its own) marks invalid read as NaN:
     missing, like no-data. A file of several images (a stack) is refused, and so is a raster
     too large for a field, by the size its header declares: before decoding, since a small
@@ -173,7 +175,7 @@ def read_geotiff(path):
         bands = [pixels]
     if valid is not None and not valid.all():
         bands = [np.where(valid, band.astype(np.float64), np.nan) for band in bands]
-    nodata = None if tag is None else float(str(tag.value).strip('\x00 '))
+    nodata = None if tag is None else str(tag.value).strip('\x00 ')
     return {str(i + 1): band for i, band in enumerate(bands)}, nodata
 
 

@@ -96,7 +96,8 @@ def load_height_file(path, *, channel=None, nodata=None, nodata_fill='error'):
     * ``.tif``, ``.tiff``: (Geo)TIFF of any sample type, tiled or in strips, with
       any compression and predictor GDAL writes (:mod:`mi_heightfield.geotiff`; needs
       the optional extra ``geotiff``). Rows as stored; bands are named ``'1'``,
-      ``'2'``, ... A GDAL no-data tag is the ``nodata`` value unless one is given.
+      ``'2'``, ... A GDAL no-data tag is the ``nodata`` value unless one is given (a
+      tag that is not a number is refused then).
 
     ``nodata`` and ``nodata_fill`` are passed to :func:`as_height_grid`.
     Returns a C-contiguous ``float32`` array of shape ``(rows, cols)``.
@@ -125,14 +126,15 @@ def load_height_file(path, *, channel=None, nodata=None, nodata_fill='error'):
         raise HeightMapError(unreadable(path, exc)) from exc
     source = str(path)
     if nodata is None and file_nodata is not None and nodata_fill != 'keep':
-        nodata, source = file_nodata, f"{path} (GDAL no-data tag {file_nodata!r})"
+        nodata = _tag_value(file_nodata, path)
+        source = f"{path} (GDAL no-data tag {nodata!r})"
     return as_height_grid(_pick_channel(channels, channel, path),
                           nodata=nodata, nodata_fill=nodata_fill, source=source)
 
 
 def _read_channels(path, suffix):
-    """``({channel name: 2-D array}, or the bare array for .npy; the file's no-data
-    value or None)``."""
+    """``({channel name: 2-D array}, or the bare array for .npy; the text of the file's
+    no-data tag or None)``."""
     if suffix == '.npy':
         return np.load(path, allow_pickle=False), None
     if suffix in ('.tif', '.tiff'):
@@ -149,6 +151,19 @@ def _read_channels(path, suffix):
     if pixels.ndim == 2:
         return {names[0]: pixels}, None
     return {name: pixels[..., i] for i, name in enumerate(names)}, None
+
+
+def _tag_value(text, path):
+    """The number a GeoTIFF's no-data tag ``text`` holds; a tag that holds none is refused
+    (GDAL would read it as 0, a height), naming the ways around it."""
+    try:
+        return float(text)
+    except ValueError:
+        raise HeightMapError(
+            f"{path}: its GDAL no-data tag (GDAL_NODATA) is {text!r}, not a number; give the "
+            f"no-data value with nodata=<value> (or nodata_fill='keep' if the file has no "
+            f"voids), or fix the tag: gdal_edit.py -a_nodata <value> {path} "
+            f"(-unsetnodata to remove it)") from None
 
 
 def _pick_channel(channels, channel, path):

@@ -544,3 +544,21 @@ def test_a_thumbnail_before_the_image_is_not_the_image(tmp_path):
             if tag.code in (33550, 33922, 34735)])
     np.testing.assert_array_equal(load_height_file(path), heights)
     assert georeference(path).size == (15 * 30.0, 11 * 30.0)
+
+
+@pytest.mark.parametrize('tag', ['', 'none'])
+def test_a_no_data_tag_that_is_no_number_is_named_unless_nodata_is_given(tmp_path, tag):
+    """The file was impossible to load ("could not convert string to float ... corrupt"),
+    even with an explicit nodata."""
+    import tifffile
+    path = tmp_path / 'tagged.tif'
+    heights = np.arange(20, dtype=np.float32).reshape(4, 5)
+    heights[1, 2] = -9999
+    tifffile.imwrite(path, heights, extratags=[(42113, 's', 0, tag, True)])
+    with pytest.raises(HeightMapError, match=(
+            rf"tagged\.tif: its GDAL no-data tag \(GDAL_NODATA\) is {tag!r}, not a number; "
+            r"give the no-data value with nodata=<value> .*gdal_edit\.py -a_nodata")):
+        load_height_file(path)
+    filled = load_height_file(path, nodata=-9999, nodata_fill='min')
+    assert filled[1, 2] == 0 and filled[0, 0] == 0 and filled.max() == 19
+    assert load_height_file(path, nodata_fill='keep')[1, 2] == -9999
