@@ -138,6 +138,28 @@ class SceneGeometry:
             si = dr.select(mask, field.compute_surface_interaction(ray, pi, active=mask), si)
         return si
 
+    def past_emitters(self, ray, si, active=True):
+        """``(ray, si)`` with ``si``, the nearest hits of ``ray``, moved past the shapes that
+        carry an area emitter: where a hit is on one, the ray is spawned on along its
+        direction from there, until it meets a surface that emits nothing or leaves the
+        scene, as Mitsuba's ``path`` and ``volpath`` skip the emitters a camera ray meets
+        with ``hide_emitters`` (``skip_area_emitters``). Height fields carry no emitter."""
+        if not (self.features.embree and self.features.emitters):
+            return ray, si
+
+        def on_emitter(si, active):
+            return active & si.is_valid() & (si.shape.emitter() != None)  # noqa: E711
+
+        def skip(ray, si, active):
+            ray = dr.select(active, si.spawn_ray(ray.d), ray)
+            si = dr.select(active, self.ray_intersect(ray, active), si)
+            return ray, si, on_emitter(si, active)
+
+        ray, si, _ = dr.while_loop(state=(mi.Ray3f(ray), si, on_emitter(si, active)),
+                                   cond=lambda ray, si, active: active, body=skip,
+                                   label='past_emitters')
+        return ray, si
+
     def ray_test(self, ray, active=True):
         """Does anything (a shape or a height field) block ``ray`` within its ``maxt``?"""
         active = mi.Bool(active)

@@ -153,19 +153,21 @@ def _nodata_fill(props):
 
 
 def _placement(props):
-    """``(to_world as a float64 matrix, flip_normals)``, the GeoTIFF's georeference applied
-    first if ``georeference`` is set."""
+    """``(to_world, ground, flip_normals)``: the ``to_world`` parameter, the map from object
+    space to the GeoTIFF's ground applied before it (identity without ``georeference``),
+    both float64 matrices, and whether the geometric normals are flipped (a north-up
+    ground is a mirror, whose flip the field undoes by itself)."""
     to_world = transform_parameter(props, PLUGIN_NAME, 'to_world', mi.ScalarTransform4f(),
                                    error=HeightFieldError)
     matrix = np.array(to_world.matrix, dtype=np.float64)
     flip_normals = _bool(props, 'flip_normals', False)
     if not _bool(props, 'georeference', False):
-        return matrix, flip_normals
+        return matrix, np.eye(4), flip_normals
     if 'filename' not in props or not _filename(props).lower().endswith(('.tif', '.tiff')):
         raise HeightFieldError("heightfield: 'georeference' places a GeoTIFF on its ground; "
                                "give a .tif 'filename', or place other data with 'to_world'")
     ground = georeference(_filename(props))
-    return matrix @ ground.matrix, flip_normals != ground.flip_normals
+    return matrix, ground.matrix, flip_normals != ground.flip_normals
 
 
 def _check_parameters(props):
@@ -247,11 +249,18 @@ def _checked_height_range(largest, scale):
 
 
 def _checked_to_world(matrix):
-    """``matrix`` (float64 4x4) if it is finite and its linear part invertible (a
+    """``matrix`` (float64 4x4, the whole object-to-world map) if it is finite, also in
+    float32 (the surface geometry's precision), and its linear part invertible (a
     condition below 2^40); a field cannot be placed by a singular map."""
     if not np.isfinite(matrix).all():
         raise HeightFieldError("heightfield: 'to_world' must be finite, got NaN or Inf "
                                "entries")
+    with np.errstate(over='ignore'):
+        if not np.isfinite(matrix.astype(np.float32)).all():
+            raise HeightFieldError(f"heightfield: 'to_world' (after the georeference, if any) "
+                                   f"reaches {np.abs(matrix).max():.3g}, beyond float32's "
+                                   f"range, in which the surface geometry is computed; "
+                                   f"scale the scene down")
     spread = np.linalg.svd(matrix[:3, :3], compute_uv=False)
     if not spread[-1] > spread[0] * 2.0 ** -40:
         raise HeightFieldError(f"heightfield: 'to_world' must be invertible; its linear "
@@ -316,8 +325,8 @@ class HeightField(mi.Mesh):
             _search_steps(props, 'search_binary_steps', 4, 0))
         self.lod_angle = _checked_lod_angle(_real(props, 'lod_angle', 0.0))
         self.normals = _checked_choice('normals', _string(props, 'normals', 'smooth'), NORMALS)
-        matrix, self.flip_normals = _placement(props)
-        _checked_to_world(matrix)
+        matrix, self._ground64, self.flip_normals = _placement(props)
+        _checked_to_world(matrix @ self._ground64)
         self.to_world = mi.ScalarTransform4f(matrix.astype(np.float32))
         super().__init__(props.id() or PLUGIN_NAME, 3, 1, props)
         self.mipmap = MaxMipmap(mi.Float(heights.ravel()), *heights.shape)
@@ -354,7 +363,8 @@ class HeightField(mi.Mesh):
                                        f"{dr.width(self.scale)}")
             scale = _checked_scale(self.scale[0])
             shape = _checked_data(self.data, scale, self._keep_sentinels)
-            matrix = _checked_to_world(np.array(self.to_world.matrix, dtype=np.float64))
+            matrix = np.array(self.to_world.matrix, dtype=np.float64)
+            _checked_to_world(matrix @ self._ground64)
         except (HeightFieldError, ValueError):
             self._roll_back()
             raise
@@ -382,8 +392,11 @@ class HeightField(mi.Mesh):
         if array.index == self._data_index and array.state != dr.VarState.Unevaluated:
             self._view_data()
 
-    def _commit(self, to_world):
-        """Derive everything the kernels read from the current parameters."""
+    def _commit(self, user_to_world):
+        """Derive everything the kernels read from the current parameters (``to_world``'s
+        float64 matrix given)."""
+        self._user_to_world64 = user_to_world
+        to_world = user_to_world @ self._ground64
         mip = self.mipmap
         scale = float(self.scale[0])
         grid_from_object = np.diag([mip.nx / 2, mip.ny / 2, 1 / scale, 1.0])
@@ -411,7 +424,8 @@ class HeightField(mi.Mesh):
         later update through them must reach the field."""
         self._view_data()
         mi.set_property(self.scale, mi.Float(float(self._scale[0])))
-        mi.set_property(self.to_world, mi.ScalarTransform4f(self._to_world64.astype(np.float32)))
+        mi.set_property(self.to_world,
+                        mi.ScalarTransform4f(self._user_to_world64.astype(np.float32)))
 
     def _set_bbox_triangle(self, box):
         """Make the single (degenerate) triangle span ``box``: right scene bounds, no hits."""
@@ -425,6 +439,12 @@ class HeightField(mi.Mesh):
         params.update()
 
     # -- geometry ---------------------------------------------------------------------
+
+    @property
+    def object_to_world(self):
+        """The whole map from object space to the world: the georeference (if any), then
+        ``to_world``."""
+        return mi.ScalarTransform4f(self._to_world64.astype(np.float32))
 
     def object_bbox(self):
         """Object-space bounds: ``[-1, 1]^2`` by the scaled height range."""
@@ -488,7 +508,9 @@ class HeightField(mi.Mesh):
         si.t = dr.select(active, pi.t, dr.inf)
         si.p = self._to_world @ p
         si.dp_du, si.dp_dv = self._to_world @ dp_du, self._to_world @ dp_dv
-        si.n = dr.normalize(dr.cross(si.dp_du, si.dp_dv))
+        # Of the unit tangents: the cross product of the tangents themselves under- or
+        # overflows float32 in a field scaled by 1e-12 or 3e9 (a zero or infinite normal).
+        si.n = dr.normalize(dr.cross(dr.normalize(si.dp_du), dr.normalize(si.dp_dv)))
         if self.flip_normals:
             si.n = -si.n
         shading = si.n

@@ -173,7 +173,7 @@ class FieldGeometry:
         if normals == 'flat':  # the normals of the surface the leaf intersects
             normals = 'flat' if field.leaf == 'triangles' else 'bilinear'
         return FieldGeometry(mip.heights.numpy().reshape(mip.rows, mip.cols),
-                             float(field.scale[0]), field.to_world, normals,
+                             float(field.scale[0]), field.object_to_world, normals,
                              field.flip_normals, field.bsdf(), field.interior_medium(),
                              field.exterior_medium())
 

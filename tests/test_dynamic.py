@@ -1,5 +1,7 @@
 """Dynamic fields through mi.traverse, minimum bounds, normals and area."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import drjit as dr
@@ -35,6 +37,52 @@ def test_traverse_updates_heights_scale_and_transform():
     hit = np.isfinite(t) & np.isfinite(t_mesh)
     np.testing.assert_allclose(t[hit], t_mesh[hit], rtol=1e-4)
     np.testing.assert_allclose(scene.bbox().max, field.bbox().max, atol=1e-5)
+
+
+def test_a_georeferenced_fields_to_world_is_the_one_after_its_georeference():
+    # As in a scene file: an update places the ground as a load with that to_world would
+    # (the traversed to_world had held the georeference's mirror too, and an update without
+    # it turned the normals down).
+    path = str(Path(__file__).parent / 'data' / 'dem_float32_deflate_pred3.tif')
+    field = {'type': 'heightfield', 'filename': path, 'georeference': True,
+             'nodata_fill': 'min'}
+    to_world = mi.ScalarTransform4f().translate([0, 0, -0.2]).scale(1e-3)
+    scene = scene_with(field)
+    params = mi.traverse(scene)
+    assert np.allclose(np.array(params['field.to_world'].matrix), np.eye(4))
+    params['field.to_world'] = to_world
+    params.update()
+    loaded = scene_with({**field, 'to_world': to_world})
+    updated_field, loaded_field = scene.shapes()[0], loaded.shapes()[0]
+    np.testing.assert_allclose(updated_field.bbox().min, loaded_field.bbox().min, rtol=1e-6)
+    np.testing.assert_allclose(updated_field.bbox().max, loaded_field.bbox().max, rtol=1e-6)
+    box = loaded_field.bbox()
+    x, y = np.meshgrid(np.linspace(box.min.x, box.max.x, 9)[1:-1],
+                       np.linspace(box.min.y, box.max.y, 9)[1:-1])
+    rays = mi.Ray3f(mi.Point3f(x.ravel(), y.ravel(), box.max.z + 1), mi.Vector3f(0, 0, -1))
+    for each in (scene, loaded):
+        si = each.shapes()[0].compute_surface_interaction(
+            rays, each.shapes()[0].ray_intersect_preliminary(rays))
+        assert (si.n.z.numpy() > 0).all()  # up, as the georeference promises
+
+
+@pytest.mark.parametrize('size', [1e-12, 3e9])
+def test_normals_stay_unit_vectors_at_any_scale_of_the_scene(size):
+    # The tangents' own cross product under- or overflowed float32 (normals 0 or inf).
+    scene = scene_with(heightfield(fbm(17, 17, seed=4), to_world=mi.ScalarTransform4f()
+                                   .scale(size)))
+    field = scene.shapes()[0]
+    rays = mi.Ray3f(mi.Point3f(0.1 * size, 0.2 * size, 2 * size), mi.Vector3f(0, 0, -1))
+    si = field.compute_surface_interaction(rays, field.ray_intersect_preliminary(rays))
+    assert np.isfinite(si.t.numpy()).all()
+    assert np.linalg.norm(si.n.numpy(), axis=0) == pytest.approx(1, abs=1e-6)
+
+
+def test_a_placement_beyond_float32_is_refused():
+    path = str(Path(__file__).parent / 'data' / 'dem_float32_deflate_pred3.tif')
+    with pytest.raises(Exception, match="'to_world' .* beyond float32's range"):
+        scene_with({'type': 'heightfield', 'filename': path, 'georeference': True,
+                    'nodata_fill': 'min', 'to_world': mi.ScalarTransform4f().scale(1e36)})
 
 
 def test_update_to_another_grid_size():

@@ -105,6 +105,40 @@ def test_refraction_through_a_dielectric_field_matches_the_mesh():
     assert_agree_within_noise(independent_passes(ours, 0), independent_passes(theirs, 1000))
 
 
+def hidden_light_scene(integrator, ground, fog):
+    """The terrain behind a sphere light that the camera sees, a rectangle light above,
+    the sky, ``hide_emitters``; with ``fog``, a cube of fog on the terrain beside it (Mitsuba's
+    ``volpath`` skips an area light only outside media: in one, its camera rays stop at the
+    light's shape, shaded as a diffuse surface)."""
+    scene = {'type': 'scene', 'sensor': sensor('oblique', 48, 36), 'ground': ground,
+             'integrator': {'type': integrator, 'max_depth': 3, 'hide_emitters': True},
+             'sky': {'type': 'constant', 'radiance': 0.3},
+             'bulb': {'type': 'sphere', 'center': [0.5, -0.6, 0.6], 'radius': 0.15,
+                      'emitter': {'type': 'area', 'radiance': {'type': 'rgb', 'value': 3}}},
+             'panel': {'type': 'rectangle', 'emitter': {'type': 'area', 'radiance': 2},
+                       'to_world': mi.ScalarTransform4f().translate([0, 0, 1.5]).scale(0.4)
+                       .rotate([1, 0, 0], 180)}}
+    if fog:
+        scene['fog'] = {'type': 'cube', 'bsdf': {'type': 'null'},
+                        'interior': {'type': 'homogeneous', 'sigma_t': 0.5, 'albedo': 0.5},
+                        'to_world': mi.ScalarTransform4f().translate([-0.4, 0.3, 0.3])
+                        .scale(0.35)}
+    return scene
+
+
+@pytest.mark.parametrize('ours, theirs, fog', [('hf_path', 'path', False),
+                                               ('hf_volpath', 'volpath', True)])
+def test_hidden_area_lights_are_seen_through_as_mitsuba_sees_through_them(ours, theirs, fog):
+    # Mitsuba's camera rays pass through an area light's shape with hide_emitters, to the
+    # terrain behind it (the sphere's pixels had shown its radiance, 3).
+    field_scene = load_dict(hidden_light_scene(ours, field(), fog))
+    mesh_scene = mi.load_dict(hidden_light_scene(theirs, mesh(), fog))
+    passes = [independent_passes(scene, seed)
+              for scene, seed in ((field_scene, 0), (mesh_scene, 1000))]
+    assert passes[0].max() < 3  # no pixel shows the bulb
+    assert_agree_within_noise(*passes)
+
+
 def test_hf_path_equals_path_without_height_fields():
     scene_dict = mi.cornell_box()
     scene_dict['sensor']['film'].update(width=64, height=64)

@@ -186,6 +186,25 @@ def test_a_heterogeneous_medium_matches_volpath():
     assert agreement.within_noise(), agreement
 
 
+def test_a_dense_cloud_needs_more_null_collisions_than_surface_crossings():
+    """A cloud of majorant 4000 per unit, mostly thin (a dense core in one voxel): about
+    2000 null collisions per ray across it. Stopped after 1024 null events, as crossings
+    of null surfaces are, its shadow rays had been dark (6% darker on average)."""
+    peak = 4000.0
+    density = np.full((8, 8, 8, 1), 1 / peak, np.float32)
+    density[4, 4, 4] = 1
+    grid = {'type': 'gridvolume', 'grid': mi.VolumeGrid(density),
+            'to_world': mi.ScalarTransform4f().translate([-0.5, -0.5, 0.1]).scale([1, 1, 0.5])}
+    cloud = mi.load_dict({'type': 'heterogeneous', 'scale': peak, 'albedo': 0.8,
+                          'sigma_t': grid})
+    box = {'type': 'cube', 'bsdf': NULL, 'interior': cloud,
+           'to_world': mi.ScalarTransform4f().translate([0, 0, 0.35]).scale([0.5, 0.5, 0.25])}
+    common = {'type': 'scene', 'sensor': sensor(ABOVE, 24, 16), **lights(), 'box': box}
+    agreement = noise_agreement(*render_pair(common, {'terrain': (TERRAIN, DIFFUSE, {})},
+                                             max_depth=2))
+    assert agreement.within_noise(), agreement
+
+
 def scene_of(medium=None, **extra):
     """A small scene: terrain under sun and sky, ``medium`` (if any) as its exterior."""
     media = {} if medium is None else {'exterior': medium}

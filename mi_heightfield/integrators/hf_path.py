@@ -67,7 +67,9 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
 
      * - hide_emitters
        - |bool|
-       - Hide directly visible environment emitters. (Default: |false|)
+       - Hide directly visible emitters: the environment is not seen, and camera rays
+         pass through the shapes of area lights, as in Mitsuba's ``path``. (Default:
+         |false|)
 
      * - compaction
        - |bool|
@@ -169,6 +171,8 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
                                (not self.hide_emitters) and scene.environment() is not None)
         # The camera rays are intersected first, where Embree can be told they are coherent.
         si = geometry.ray_intersect(ray, active, coherent=True)
+        if self.hide_emitters:  # the camera sees through the shapes of area lights
+            _, si = geometry.past_emitters(ray, si, active)
         scatters = self._emission(scene, geometry, si, path, active)
         if not (self.compaction and width >= self.PACK_FROM
                 and PackedSampler(sampler, width).packable()):

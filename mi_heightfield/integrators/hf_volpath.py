@@ -5,8 +5,8 @@ import mitsuba as mi
 
 from .common import HeightFieldIntegrator
 from .hf_path import HeightFieldPathIntegrator
-from .media import (MAX_NULL_EVENTS, free_flight_channel, index_spectrum, medium_at,
-                    transmittance)
+from .media import (MAX_NULL_COLLISIONS, MAX_NULL_CROSSINGS, free_flight_channel,
+                    index_spectrum, medium_at, transmittance)
 from .sampling import emission_weight, next_event_weight, russian_roulette, sample_emitter
 
 
@@ -60,8 +60,10 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
     An emitter sample that the BSDF or phase function gives no value is not traced. As
     in ``hf_path``, the camera rays are intersected before the loop, where Embree can be
     told they are coherent.
-    A path is stopped after ``MAX_NULL_EVENTS`` null events in a row, a guard against
-    rays that cannot move on.
+    A path is stopped after ``MAX_NULL_CROSSINGS`` crossings of null surfaces or
+    ``MAX_NULL_COLLISIONS`` null collisions in a row, guards against rays that cannot move
+    on (see :mod:`.media`). With ``hide_emitters`` the camera rays pass through the shapes
+    of area lights, as in Mitsuba's ``volpath``.
 
     .. tabs::
 
@@ -104,7 +106,7 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
         medium = dr.zeros(mi.MediumPtr) if medium is None else mi.MediumPtr(medium)
         channel = free_flight_channel(sampler, active)
         depth = mi.UInt32(0)
-        null_events = mi.UInt32(0)  # in a row, since the last scattering event
+        crossings, collisions = mi.UInt32(0), mi.UInt32(0)  # null events in a row
         L = mi.Spectrum(0)
         β = mi.Spectrum(1)
         η = mi.Float(1)
@@ -123,7 +125,8 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
             # ------------------- Russian roulette, depth -------------------
             active &= dr.any(mi.unpolarized_spectrum(β) != 0)
             β, survives = russian_roulette(β, η, sampler, depth > self.rr_depth, active)
-            active &= survives & (depth < self.max_depth) & (null_events < MAX_NULL_EVENTS)
+            active &= survives & (depth < self.max_depth) & (crossings < MAX_NULL_CROSSINGS) \
+                & (collisions < MAX_NULL_COLLISIONS)
 
             # ---------------------- Free flight in the medium ----------------------
             in_medium = active & (medium != None)  # noqa: E711 (a pointer array)
@@ -143,6 +146,7 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
             in_medium &= mei.is_valid()
 
             scatter = mi.Bool(in_medium)
+            null = mi.Bool(False)
             if dr.hint(heterogeneous, mode='scalar'):
                 # Delta tracking: a collision is real with probability sigma_t / majorant.
                 real = index_spectrum(mei.sigma_t, channel) / \
@@ -172,6 +176,8 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
 
             # --------------- Surfaces: emission found by scattering ---------------
             on_surface |= escaped
+            if self.hide_emitters:  # the camera sees through the shapes of area lights
+                ray, si = geometry.past_emitters(ray, si, on_surface & (depth == 0))
             if dr.hint(sample_lights, mode='scalar'):
                 emitting = on_surface & ~((depth == 0) & self.hide_emitters)
                 mis = emission_weight(scene, si, prev, prev_pdf, specular_chain | (depth == 0),
@@ -225,7 +231,9 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
             specular_chain &= ~(on_surface & mi.has_flag(bs.sampled_type, mi.BSDFFlags.Smooth))
             medium = medium_at(si, on_surface, medium, ray.d)
 
-            null_events = dr.select(scatter | real_surface, 0, null_events + 1)
+            real_event = scatter | real_surface
+            crossings = dr.select(real_event, 0, crossings + mi.UInt32(on_surface))
+            collisions = dr.select(real_event, 0, collisions + mi.UInt32(null))
             active &= on_surface | in_medium
 
         return L, valid_ray, []

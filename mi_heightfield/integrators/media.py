@@ -17,12 +17,17 @@ media contribute their transmittance analytically, ``exp(-sigma_t d)`` over each
 import drjit as dr
 import mitsuba as mi
 
-#: Null events (null collisions in heterogeneous media, crossings of null surfaces) after
-#: which a path or a shadow ray is stopped. A guard against rays that cannot move on (a
-#: spawned ray that meets the same surface again, far from the origin in float32); real
-#: scenes need a few per segment, a heterogeneous medium of majorant sigma over a length
-#: l about sigma * l.
-MAX_NULL_EVENTS = 1024
+#: Crossings of null surfaces (index-matched boundaries) in a row after which a path or a
+#: shadow ray is stopped: a guard against rays that cannot move on (a spawned ray that
+#: meets the same surface again, far from the origin in float32); real scenes need a few.
+MAX_NULL_CROSSINGS = 1024
+#: Null collisions in heterogeneous media in a row after which a path or a shadow ray is
+#: stopped: a guard against steps too short to move a ray in float32 (a majorant of 1e8
+#: per unit far from the origin). A medium of majorant sigma takes about sigma * l of them
+#: over a length l, 2000 through a cloud of majorant 2000 one unit deep: stopping such rays
+#: after 1024, as both kinds of null event once were, darkened dense clouds (by 6% on
+#: average, 56% behind their cores); the guard costs no bias below sigma * l of about 10^5.
+MAX_NULL_COLLISIONS = 1 << 20
 
 
 def index_spectrum(spectrum, channel):
@@ -67,7 +72,7 @@ def transmittance(geometry, heterogeneous, ref, si_ref, on_surface, ds, medium, 
     medium = medium_at(si_ref, on_surface, medium, ray.d)
     travelled = mi.Float(0)
     result = mi.Spectrum(1)
-    null_events = mi.UInt32(0)
+    crossings, collisions = mi.UInt32(0), mi.UInt32(0)  # null events in a row
     active = mi.Bool(active)
     si = dr.zeros(mi.SurfaceInteraction3f)
     needs_intersection = mi.Bool(True)
@@ -114,8 +119,10 @@ def transmittance(geometry, heterogeneous, ref, si_ref, on_surface, ds, medium, 
         medium = medium_at(si, at_surface, medium, ray.d)
         needs_intersection = ended
         active &= (at_surface | collided) & dr.any(mi.unpolarized_spectrum(result) != 0)
-        null_events[active] += 1
-        result[active & (null_events >= MAX_NULL_EVENTS)] = 0
-        active &= null_events < MAX_NULL_EVENTS
+        crossings[active & at_surface] += 1
+        collisions[active & collided] += 1
+        stuck = active & ((crossings >= MAX_NULL_CROSSINGS) | (collisions >= MAX_NULL_COLLISIONS))
+        result[stuck] = 0
+        active &= ~stuck
 
     return result
