@@ -15,15 +15,18 @@ Conventions
   precision in that conversion (``float32`` has a 24-bit significand).
 * No-data: NaN, +Inf and -Inf samples are always invalid, and so are samples
   equal to ``nodata`` when it is given (a GeoTIFF's GDAL no-data tag gives it
-  unless the caller does). Without ``nodata``, conventional sentinels are
-  refused, because silently treating them as heights would dig pits as deep as
-  the sentinel (tens of kilometres): -32768 in int16 and 65535 in uint16
-  rasters, values <= -1e38 (GDAL's float -3.4028235e38) in any, and -99999,
-  -32768, -32767 and -9999 in any raster where they lie farther below all
-  other samples than those samples' whole range (a DEM of 310..850 m holding
-  -9999: voids; bathymetry down to -11000 m holding -9999: a real depth). The
-  error names the value: pass ``nodata=<value>`` to declare it missing, or
-  ``nodata_fill='keep'`` if such values are real heights. Invalid samples are
+  unless the caller does: an explicit value overrides the tag, as in GDAL).
+  Conventional sentinels other than ``nodata`` are refused, because silently
+  treating them as heights would dig pits as deep as the sentinel (tens of
+  kilometres): -32768 in int16 and 65535 in uint16 rasters, values <= -1e38
+  (GDAL's float -3.4028235e38) in any, and -99999, -32768, -32767 and -9999 in
+  any raster where they lie farther below all other samples than those
+  samples' whole range (a DEM of 310..850 m holding -9999: voids; bathymetry
+  down to -11000 m holding -9999: a real depth). The error names the value:
+  pass ``nodata=<value>`` to declare it missing, or ``nodata_fill='keep'`` if
+  such values are real heights; a second sentinel beside a declared ``nodata``
+  (a file tagged -32768 loaded with ``nodata=-9999``) is refused too, since
+  only one value can be declared. Invalid samples are
   handled by ``nodata_fill``: ``'error'`` (default) raises, ``'min'``
   replaces them with the lowest valid height, ``'nearest'`` with the height of
   the nearest valid sample (4-neighbour distance), and ``'keep'`` takes every
@@ -128,6 +131,8 @@ def load_height_file(path, *, channel=None, nodata=None, nodata_fill='error'):
     if nodata is None and file_nodata is not None and nodata_fill != 'keep':
         nodata = _tag_value(file_nodata, path)
         source = f"{path} (GDAL no-data tag {nodata!r})"
+    elif nodata is not None and file_nodata is not None:  # as GDAL's -srcnodata overrides it
+        source = f"{path} (nodata={nodata!r}, not its GDAL no-data tag {file_nodata})"
     return as_height_grid(_pick_channel(channels, channel, path),
                           nodata=nodata, nodata_fill=nodata_fill, source=source)
 
@@ -230,8 +235,8 @@ def as_height_grid(values, *, nodata=None, nodata_fill='error', source='data', c
     with np.errstate(over='ignore'):
         heights = arr if as_is else np.array(arr, dtype=np.float32, order='C', copy=True)
 
-    if nodata is None and nodata_fill != 'keep':
-        reject_sentinels(arr, source)
+    if nodata_fill != 'keep':
+        reject_sentinels(arr, source, nodata)
     if not _any_invalid(heights, arr, nodata):
         return heights
     invalid = ~np.isfinite(heights)
@@ -332,9 +337,10 @@ def checked_grid_shape(shape, source):
         f"needed) is too large: {reason}; downsample or tile the height map")
 
 
-def _sentinel(arr):
+def _sentinel(arr, nodata=None):
     """``(value, samples equal to it, why it is a sentinel)`` for the conventional no-data
-    value ``arr`` holds (see the module docstring), or None."""
+    value ``arr`` holds (see the module docstring) besides the declared ``nodata``, or
+    None."""
     floating = arr.dtype.kind == 'f'
     limits = np.finfo if floating else np.iinfo  # initial values of min, max
     top, bottom = limits(arr.dtype).max, limits(arr.dtype).min
@@ -347,21 +353,21 @@ def _sentinel(arr):
     lowest = lowest.item()
     if arr.dtype in _INT_SENTINELS:
         value = _INT_SENTINELS[arr.dtype]  # the type's lowest (int16) or highest (uint16)
-        if value == (lowest if value == bottom else arr.max()):
+        if value != nodata and value == (lowest if value == bottom else arr.max()):
             return value, arr == value, f"the conventional {arr.dtype} no-data value"
-    if lowest > max(_FAR_SENTINELS):
+    if lowest > max(_FAR_SENTINELS):  # also without the declared samples
         return None
-    finite = np.isfinite(arr)
-    if lowest <= _FLOAT_SENTINEL:
-        return (lowest, finite & (arr <= _FLOAT_SENTINEL),
+    usable = np.isfinite(arr) if nodata is None else np.isfinite(arr) & (arr != nodata)
+    if lowest <= _FLOAT_SENTINEL and (hits := usable & (arr <= _FLOAT_SENTINEL)).any():
+        return (np.min(arr, where=hits, initial=top).item(), hits,
                 f"values <= {_FLOAT_SENTINEL:g} are a conventional float no-data value")
-    others = finite & ~np.isin(arr, _FAR_SENTINELS)
+    others = usable & ~np.isin(arr, _FAR_SENTINELS)
     if not others.any():
         return None
     low = np.min(arr, where=others, initial=top).item()
     high = np.max(arr, where=others, initial=bottom).item()
     for value in _FAR_SENTINELS:
-        if low - value > high - low and (hits := arr == value).any():
+        if value != nodata and low - value > high - low and (hits := arr == value).any():
             return (arr.dtype.type(value).item(), hits, f"a conventional no-data value, far "
                     f"below the other samples ({low:g} .. {high:g})")
     return None
@@ -374,15 +380,22 @@ def may_hold_sentinel(largest):
     return largest >= min(abs(value) for value in _FAR_SENTINELS)
 
 
-def reject_sentinels(arr, source):
-    """Raise if ``arr`` holds a conventional no-data sentinel value."""
-    found = _sentinel(arr)
-    if found is not None:
-        value, hits, why = found
-        raise HeightMapError(
-            f"{source}: {np.count_nonzero(hits)} samples equal {value!r}, {why}; pass "
-            f"nodata={value!r} together with nodata_fill='min' or 'nearest' to fill them, "
-            f"or nodata_fill='keep' if they are real heights (or clean the data)")
+def reject_sentinels(arr, source, nodata=None):
+    """Raise if ``arr`` holds a conventional no-data sentinel value other than the declared
+    ``nodata``: one no-data value is declared, so a second is a pit nobody asked for."""
+    found = _sentinel(arr, nodata)
+    if found is None:
+        return
+    value, hits, why = found
+    if nodata is None:
+        fix = (f"pass nodata={value!r} together with nodata_fill='min' or 'nearest' to fill "
+               f"them, or nodata_fill='keep' if they are real heights (or clean the data)")
+    else:
+        fix = (f"only samples equal to nodata={nodata!r} are declared missing: pass "
+               f"nodata={value!r} instead if these are the voids, or replace one of the two "
+               f"values in the data first (e.g. with numpy.where)")
+    raise HeightMapError(f"{source}: {np.count_nonzero(hits)} samples equal {value!r}, {why}; "
+                         f"{fix}")
 
 
 def _fill_invalid(heights, invalid, nodata, nodata_fill, source):

@@ -58,6 +58,19 @@ def test_keep_ignores_the_tag():
     assert (kept[voids()] == INT16_NODATA).all()
 
 
+def test_an_explicit_nodata_overrides_the_tag_not_the_sentinel_check():
+    """As GDAL's -srcnodata: the file's tag is not used, and its -32768 voids are refused,
+    not taken as pits 32 km deep."""
+    with pytest.raises(HeightMapError, match=re.escape(
+            f"{INT16_FILE} (nodata=-9999.0, not its GDAL no-data tag -32768): 8 samples "
+            f"equal -32768, the conventional int16 no-data value; only samples equal to "
+            f"nodata=-9999.0 are declared missing: pass nodata=-32768 instead")):
+        load_height_file(INT16_FILE, nodata=-9999.0, nodata_fill='nearest')
+    np.testing.assert_array_equal(load_height_file(INT16_FILE, nodata=-32768.0,
+                                                   nodata_fill='nearest'),
+                                  load_height_file(INT16_FILE, nodata_fill='nearest'))
+
+
 def scene_xml(folder, path, parameters):
     xml = folder / 'scene.xml'
     xml.write_text(f'<scene version="3.0.0"><shape type="heightfield" id="dem">'

@@ -305,6 +305,24 @@ def test_sentinels_far_below_the_others_are_voids(dtype, sentinel):
     np.testing.assert_array_equal(filled[100, 200:203], dem[99, 200:203])
 
 
+@pytest.mark.parametrize('dtype, sentinel, nodata', [
+    (np.int16, -32768, -9999), (np.float32, -3.4028235e38, -9999),
+    (np.float32, -9999, -3.4028234663852886e38)])
+def test_a_second_sentinel_beside_nodata_is_refused(dtype, sentinel, nodata):
+    """A declared nodata covers its own value only; another conventional one is still a pit
+    (an explicit nodata turned the check off)."""
+    dem = jacksboro_dem().astype(dtype)
+    dem[7, 9:11] = sentinel
+    value = dem[7, 9].item()
+    with pytest.raises(HeightMapError, match=(
+            rf"dem: 2 samples equal {re.escape(repr(value))}, .*; only samples equal to "
+            rf"nodata={re.escape(repr(nodata))} are declared missing: pass "
+            rf"nodata={re.escape(repr(value))} instead")):
+        as_height_grid(dem, nodata=nodata, nodata_fill='nearest', source='dem')
+    filled = as_height_grid(dem, nodata=value, nodata_fill='nearest')
+    np.testing.assert_array_equal(filled[7, 9:11], dem[6, 9:11])
+
+
 def test_sentinel_values_within_the_range_are_heights():
     """Bathymetry down to -11000 m: -9999 is a depth; a field of nothing but -9999 too."""
     depths = np.linspace(-11000, 8800, 40 * 50, dtype=np.float32).reshape(40, 50)
