@@ -18,7 +18,8 @@ Conventions
   unless the caller does: an explicit value overrides the tag, as in GDAL).
   Conventional sentinels other than ``nodata`` are refused, because silently
   treating them as heights would dig pits as deep as the sentinel (tens of
-  kilometres): -32768 in int16 and 65535 in uint16 rasters, values <= -1e38
+  kilometres): -32768 in int16 and 65535 in uint16 rasters (not in PNG images,
+  where 65535 is white, the top of the range), values <= -1e38
   (GDAL's float -3.4028235e38) in any, and -99999, -32768, -32767 and -9999 in
   any raster where they lie farther below all other samples than those
   samples' whole range (a DEM of 310..850 m holding -9999: voids; bathymetry
@@ -91,7 +92,9 @@ def load_height_file(path, *, channel=None, nodata=None, nodata_fill='error'):
       files pass its name, e.g. ``channel='Y'``, ``'R'`` or ``'Z'``.
     * ``.png``: 8-bit or 16-bit PNG, read with ``mitsuba.Bitmap``. The raw
       integer codes (0..255 or 0..65535) are used as heights, NOT normalised
-      to [0, 1]; scale the result yourself if the codes encode metres.
+      to [0, 1]; scale the result yourself if the codes encode metres. The top code is
+      white, a height like any other: uint16's no-data value 65535 is one in a raster
+      (GeoTIFF, ``.npy``), not in an image.
       Grayscale files need no ``channel``; RGB/RGBA files need one of
       ``'R'``, ``'G'``, ``'B'``, ``'A'``.
     * ``.pfm``: portable float map, read with ``mitsuba.Bitmap``.
@@ -152,6 +155,8 @@ def _read_channels(path, suffix):
     import mitsuba as mi
     bitmap = mi.Bitmap(str(path))
     pixels = np.array(bitmap)
+    if suffix == '.png':  # image codes, exact in float32: 65535 is white, not uint16's no-data
+        pixels = pixels.astype(np.float32)
     names = [field.name for field in bitmap.struct_()]
     if pixels.ndim == 2:
         return {names[0]: pixels}, None

@@ -61,11 +61,17 @@ def test_exr_float16_and_mitsuba_writer(tmp_path):
 
 @pytest.mark.parametrize('dtype', [np.uint8, np.uint16])
 def test_png_raw_integer_codes(tmp_path, dtype):
-    top = 255 if dtype is np.uint8 else 65534  # 65535 is the uint16 no-data sentinel
+    """The full range: in a PNG, 65535 is white, the top, not uint16's no-data value."""
+    top = np.iinfo(dtype).max
     codes = RNG.integers(0, top, (5, 7), endpoint=True).astype(dtype)
     codes[0, 0], codes[-1, -1] = 0, top
     mi.Bitmap(codes).write(str(tmp_path / 'h.png'))
     _check_grid(load_height_file(tmp_path / 'h.png'), codes.astype(np.float32))
+    np.save(tmp_path / 'h.npy', codes)  # a raw raster, where uint16's 65535 is a void
+    if dtype is np.uint16:
+        with pytest.raises(HeightMapError, match=r'h\.npy: 1 samples equal 65535, the '
+                                                 r'conventional uint16 no-data value'):
+            load_height_file(tmp_path / 'h.npy')
 
 
 def test_png_rgb_needs_channel(tmp_path):
