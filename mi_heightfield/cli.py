@@ -37,6 +37,10 @@ def _field_dict(args):
     from .terrain import jacksboro_dem, jacksboro_extent
     import mitsuba as mi
     params = {'type': 'heightfield', 'leaf': args.leaf, 'nodata_fill': args.nodata_fill}
+    if args.nodata is not None:
+        params['nodata'] = args.nodata
+    if args.channel is not None:
+        params['channel'] = args.channel
     if args.input == 'dem':
         # x spans 2 object units over the DEM's east-west extent; heights in metres.
         east_west, north_south = jacksboro_extent()
@@ -45,9 +49,30 @@ def _field_dict(args):
         params['to_world'] = mi.ScalarTransform4f().scale([1, north_south / east_west, 1])
     else:
         params['filename'] = args.input
-        params['scale'] = args.scale * args.exaggeration
         params['georeference'] = _georeferenced(args.input)
+        params['scale'] = (1.0 if args.scale is None else args.scale) * args.exaggeration
     return params
+
+
+#: The relief, times the exaggeration, that ``trace`` gives a height map of no known units
+#: (an image's 0..255 or 0..65535) without ``--scale``: a tenth of the field's half-width.
+AUTO_RELIEF = 0.1
+
+
+def _auto_scale(shape, args):
+    """Give ``shape`` (of a height map without units: not georeferenced, no ``--scale``)
+    a relief of ``AUTO_RELIEF`` times the exaggeration, so that its preview shows it rather
+    than a field of needles; returns the scale chosen, or ``None`` where none is."""
+    import mitsuba as mi
+    lo, hi = shape.mipmap.height_range
+    if (args.input == 'dem' or args.scale is not None or _georeferenced(args.input)
+            or hi <= lo):
+        return None
+    scale = AUTO_RELIEF / (hi - lo) * args.exaggeration
+    params = mi.traverse(shape)
+    params['scale'] = mi.Float(scale)
+    params.update()
+    return scale
 
 
 def trace_command(args):
@@ -57,6 +82,7 @@ def trace_command(args):
     _check_output(args.output, f'-o {args.output}', ('.png',))  # an 8-bit sRGB preview
     start = time.perf_counter()
     shape = mi.load_dict(_field_dict(args))
+    scale = _auto_scale(shape, args)
     loaded = time.perf_counter() - start
     box = shape.bbox()
     centre, extent = box.center(), max(box.extents())
@@ -69,6 +95,9 @@ def trace_command(args):
     rays = preview.depth.size
     hit = np.isfinite(preview.depth)
     print(f"{shape}\nvariant {runtime.VARIANT}; loaded and built in {loaded * 1e3:.1f} ms")
+    if scale is not None:
+        print(f"heights of no known unit scaled by {scale:.4g} (a relief of "
+              f"{AUTO_RELIEF * args.exaggeration:g} of the half-width); give --scale for another")
     print(f"{rays} primary rays in {preview.trace_seconds * 1e3:.1f} ms "
           f"({rays / preview.trace_seconds / 1e6:.2f} Mrays/s), {hit.mean():.1%} hit; "
           f"iterations per ray mean {preview.iterations.mean():.1f}, "
@@ -288,15 +317,26 @@ def _cluster_arguments(parser, resume):
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(prog='mi-heightfield', description=__doc__)
+    # No abbreviations: --nodata must not be taken for --nodata-fill.
+    parser = argparse.ArgumentParser(prog='mi-heightfield', description=__doc__,
+                                     allow_abbrev=False)
     commands = parser.add_subparsers(dest='command', required=True)
-    trace = commands.add_parser('trace', help='trace a height field from an oblique camera '
-                                              'and write a shaded PNG')
+    trace = commands.add_parser('trace', allow_abbrev=False,
+                                help='trace a height field from an oblique camera and write '
+                                     'a shaded PNG')
     trace.add_argument('--input', default='dem',
                        help="height map file (EXR, PNG, PFM, NPY, GeoTIFF: placed on its "
                             "ground, true relief times the exaggeration) or 'dem' for "
                             "matplotlib's sample DEM (default)")
-    trace.add_argument('--scale', type=_factor, default=1.0, help='height scale for a file')
+    trace.add_argument('--scale', type=_factor,
+                       help="height scale for a file (default: a GeoTIFF's true relief; "
+                            "other files a relief of a tenth of the field's half-width, "
+                            "times the exaggeration)")
+    trace.add_argument('--channel', help="the channel of a file of several (e.g. G, or a "
+                                         "GeoTIFF's band number)")
+    trace.add_argument('--nodata', type=float, metavar='VALUE',
+                       help="the samples that are missing (beside the file's own no-data "
+                            "tag, NaN and Inf)")
     trace.add_argument('--nodata-fill', default='error',
                        choices=['error', 'min', 'nearest', 'keep'],
                        help="missing samples (NaN, a no-data tag or sentinel): refuse them "
@@ -308,9 +348,10 @@ def main(argv=None):
     trace.add_argument('--width', type=_image_width, default=800,
                        help='image width in pixels (the height is 3/4 of it; at least 2)')
     trace.add_argument('-o', '--output', default='figures/dem_preview.png')
-    render = commands.add_parser('render', help='render a Mitsuba scene file with height '
-                                                'fields (built-in integrators are switched '
-                                                'to hf_path / hf_volpath / hf_aov)')
+    render = commands.add_parser('render', allow_abbrev=False,
+                                 help='render a Mitsuba scene file with height fields '
+                                      '(built-in integrators are switched to hf_path / '
+                                      'hf_volpath / hf_aov)')
     _scene_arguments(render)
     render.add_argument('-o', '--output', default='render.exr',
                         help='output image: .exr (also writes a .png beside it) or .png')
@@ -319,8 +360,9 @@ def main(argv=None):
                                     f"the scene")
     _cluster_arguments(render, resume='continue from the checkpoint that a cluster render '
                                       'keeps beside the output (OUTPUT.checkpoint.npz)')
-    frames = commands.add_parser('frames', help='render a frame sequence of a dynamic field: '
-                                                'one height map file per frame')
+    frames = commands.add_parser('frames', allow_abbrev=False,
+                                 help='render a frame sequence of a dynamic field: one height '
+                                      'map file per frame')
     _scene_arguments(frames)
     frames.add_argument('--heights', required=True, metavar='PATTERN',
                         help="height map files, one per frame in sorted order, e.g. "
@@ -334,8 +376,9 @@ def main(argv=None):
     _sample_arguments(frames, 16, '16')
     _cluster_arguments(frames, resume='skip the frames whose file exists')
     validate = commands.add_parser(
-        'validate', help="check a scene's height fields against their tessellated meshes "
-                         "rendered by Mitsuba (exit code 0: PASS, 1: FAIL or an error)")
+        'validate', allow_abbrev=False,
+        help="check a scene's height fields against their tessellated meshes rendered by "
+             "Mitsuba (exit code 0: PASS, 1: FAIL or an error)")
     _scene_arguments(validate)
     validate.add_argument('--width', type=_film_width, default=160,
                           help="film width in pixels, the height following the scene's "

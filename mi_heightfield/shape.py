@@ -102,6 +102,8 @@ a row-major copy until the next update or render, see :meth:`HeightField.release
 """
 
 import numpy as np
+from dataclasses import dataclass
+
 import drjit as dr
 import mitsuba as mi
 
@@ -135,13 +137,35 @@ def _read_heights(props):
     if has_data and 'channel' in props:
         raise HeightFieldError("heightfield: 'channel' picks a channel of a 'filename'; 'data' "
                                "is one grid of heights already (pass the channel's values)")
-    options = dict(nodata=_real(props, 'nodata', None), nodata_fill=_nodata_fill(props))
+    reading = HeightReading.of(props)
     if has_file:
-        return heightmap.load_height_file(_filename(props), channel=_string(props, 'channel', None),
-                                          **options)
+        return reading.load(_filename(props))
     # Not copied where it is a valid float32 grid: the mipmap copies it into its tiles.
-    return heightmap.as_height_grid(props['data'], source="heightfield 'data'", copy=False,
-                                    **options)
+    return reading.grid(props['data'], source="heightfield 'data'", copy=False)
+
+
+@dataclass(frozen=True)
+class HeightReading:
+    """How a field reads heights (its ``channel``, ``nodata`` and ``nodata_fill``): its own
+    at load, and any that replace them later in the same way (the frames of a sequence)."""
+    channel: object = None
+    nodata: object = None
+    nodata_fill: str = 'error'
+
+    @staticmethod
+    def of(props):
+        return HeightReading(_string(props, 'channel', None), _real(props, 'nodata', None),
+                             _nodata_fill(props))
+
+    def load(self, path):
+        """The validated height grid of the height map file ``path``."""
+        return heightmap.load_height_file(str(path), channel=self.channel, nodata=self.nodata,
+                                          nodata_fill=self.nodata_fill)
+
+    def grid(self, values, source, copy=True):
+        """``values`` (an array of heights, ``source`` naming it) as a validated grid."""
+        return heightmap.as_height_grid(values, source=source, copy=copy, nodata=self.nodata,
+                                        nodata_fill=self.nodata_fill)
 
 
 def _filename(props):
@@ -317,6 +341,7 @@ class HeightField(mi.Mesh):
     def __init__(self, props):
         _check_parameters(props)
         heights = _read_heights(props)
+        self.reading = HeightReading.of(props)
         self.scale = mi.Float(_checked_scale(_real(props, 'scale', 1.0)))
         self._keep_sentinels = _nodata_fill(props) == 'keep'
         self.leaf = _string(props, 'leaf', 'bilinear')

@@ -18,7 +18,6 @@ from pathlib import Path
 import numpy as np
 import mitsuba as mi
 
-from .heightmap import as_height_grid, load_height_file
 from .loading import load_file, readable_scene_file, scene_files
 from .progress import render_in_passes
 from .scene import height_fields
@@ -86,12 +85,13 @@ def field_key(loaded, field):
                      f"{', '.join(ids) or 'none'}")
 
 
-def frame_heights(heights, frame):
+def frame_heights(heights, frame, reading):
     """The height grid of ``frame``: ``heights`` is a height map file or a callable from
-    the frame number to an array (validated as a file's samples are)."""
+    the frame number to an array, read as the field reads its own heights (``reading``, a
+    :class:`~mi_heightfield.shape.HeightReading`: its channel and no-data handling)."""
     if callable(heights):
-        return as_height_grid(heights(frame), source=f'heights({frame})')
-    return load_height_file(Path(heights))
+        return reading.grid(heights(frame), source=f'heights({frame})')
+    return reading.load(Path(heights))
 
 
 def render_frame(path, defines, field, frame, heights, spp, pass_spp):
@@ -101,7 +101,9 @@ def render_frame(path, defines, field, frame, heights, spp, pass_spp):
     and the channel names."""
     loaded = scene(path, defines, purpose=('frames', field))
     params = mi.traverse(loaded)
-    params[field_key(loaded, field)] = tensor(frame_heights(heights, frame))
+    key = field_key(loaded, field)
+    shape, = (shape for shape in height_fields(loaded) if f'{shape.id()}.data' == key)
+    params[key] = tensor(frame_heights(heights, frame, shape.reading))
     params.update()
     image, _ = render_in_passes(loaded, spp, pass_spp, report=lambda *progress: None)
     return np.array(image), channel_names(loaded)

@@ -79,6 +79,35 @@ def test_trace_command_on_a_file(tmp_path, capsys):
     assert 'Mrays/s' in capsys.readouterr().out
 
 
+def test_trace_reads_a_channel_and_no_data_and_scales_unitless_heights(tmp_path, capsys):
+    # The options its errors ask for ("pass channel=<name>", "pass nodata=..."), and a
+    # relief an image's 0..255 heights over [-1, 1]^2 could show (it had been 0.2% hits).
+    heights = (fbm(20, 30, seed=3) * 255).astype(np.float32)
+    heights[3, 4] = -1  # a void
+    image = tmp_path / 'h.exr'
+    mi.Bitmap(np.stack([np.zeros_like(heights), heights], axis=-1),
+              mi.Bitmap.PixelFormat.MultiChannel, ['B', 'G']).write(str(image))
+    output = str(tmp_path / 'preview.png')
+    assert cli.main(['trace', '--input', str(image), '--width', '64', '-o', output]) == 1
+    assert 'pass channel=' in capsys.readouterr().err
+    arguments = ['trace', '--input', str(image), '--width', '64', '-o', output,
+                 '--channel', 'G', '--nodata', '-1', '--nodata-fill', 'nearest']
+    assert cli.main(arguments) == 0
+    out = capsys.readouterr().out
+    scale = 0.3 / (heights.max() - heights[heights >= 0].min())
+    assert f'heights of no known unit scaled by {scale:.4g}' in out
+    assert float(re.search(r'([\d.]+)% hit', out).group(1)) > 50
+    assert cli.main(arguments + ['--scale', '1']) == 0
+    assert 'no known unit' not in capsys.readouterr().out
+
+
+def test_options_are_not_abbreviated(capsys):
+    # '--nodata 1' had been read as '--nodata-fill 1'.
+    with pytest.raises(SystemExit):
+        cli.main(['trace', '--nodata-f', 'nearest'])
+    assert 'unrecognized arguments: --nodata-f' in capsys.readouterr().err
+
+
 INTEGRATOR_VARIABLE = '<default name="integ" value="path"/>'
 
 

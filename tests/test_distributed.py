@@ -20,8 +20,10 @@ from mi_heightfield.checkpoint import (PassCollector, RenderArguments, checkpoin
                                        lock_path, save)
 from mi_heightfield.files import InUse, exclusive_lock
 from mi_heightfield.frames import frame_path, render_frames
+from mi_heightfield.heightmap import load_height_file
 from mi_heightfield.loading import load_file
 from mi_heightfield.progress import render_in_passes
+from mi_heightfield.scene import height_fields
 from mi_heightfield.terrain import fbm
 
 from conftest import interrupted_command, terrain_scene_xml
@@ -210,6 +212,30 @@ def test_frames_command_renders_height_files_and_resumes(scenes, tmp_path, capsy
     assert [first[0].stat().st_mtime_ns, first[2].stat().st_mtime_ns] == stamps
     assert cli.main(arguments[:-2] + ['--heights', str(tmp_path / 'none_*.exr')]) == 1
     assert "--heights" in capsys.readouterr().err
+
+
+def test_frames_are_read_as_the_field_reads_its_heights(tmp_path, capsys):
+    # Its channel and no-data settings (frames had been read with none: "pass channel=").
+    def frame_file(frame):
+        heights = waves(frame)
+        heights[5, 7] = -5  # a void
+        channels = np.stack([np.zeros_like(heights), heights], axis=-1)
+        path = tmp_path / f'heights_{frame}.exr'
+        mi.Bitmap(channels, mi.Bitmap.PixelFormat.MultiChannel, ['B', 'G']).write(str(path))
+        return path
+    files = [frame_file(frame) for frame in range(2)]
+    scene = tmp_path / 'scene.xml'
+    scene.write_text(terrain_scene_xml(heights=files[0].name).replace(
+        f'<string name="filename" value="{files[0].name}"/>',
+        f'<string name="filename" value="{files[0].name}"/><string name="channel" value="G"/>'
+        f'<float name="nodata" value="-5"/><string name="nodata_fill" value="nearest"/>'))
+    (shape,) = height_fields(load_file(scene))
+    expected = load_height_file(files[1], channel='G', nodata=-5, nodata_fill='nearest')
+    assert np.array_equal(worker.frame_heights(str(files[1]), 1, shape.reading), expected)
+    assert expected.min() > -1  # the void filled
+    output = str(tmp_path / 'out' / 'frame_{:03d}.png')
+    assert cli.main(['frames', str(scene), '--heights', str(tmp_path / 'heights_*.exr'),
+                     '-o', output, '--spp', '1']) == 0, capsys.readouterr().err
 
 
 def test_frame_field_is_chosen_by_id(scenes):
