@@ -152,14 +152,14 @@ def _valid_mask(tif, page):
 
 
 def read_geotiff(path):
-    """``({band name: (rows, cols) array}, no-data tag or None)`` of a (Geo)TIFF file.
+    """``({band name: (rows, cols) array}, no-data tag or None, mask of valid samples or
+    None)`` of a (Geo)TIFF file.
 
     Bands are named ``'1'``, ``'2'``, ... as GDAL numbers them; rows as stored. The no-data
     tag is the text of the file's ``GDAL_NODATA`` tag, if it has one (a number, as GDAL
     writes it; read as one only where it is used, so that a file with a broken tag still
-    loads with an explicit ``nodata``). The samples that the file's
-    internal mask (GDAL's per-dataset mask, a page of its own) marks invalid read as NaN:
-    missing, like no-data. A file of several images (a stack) is refused, and so is a raster
+    loads with an explicit ``nodata``). The mask is the file's internal one (GDAL's
+    per-dataset mask, a page of its own), if it marks any sample invalid. A file of several images (a stack) is refused, and so is a raster
     too large for a field, by the size its header declares: before decoding, since a small
     compressed file may declare gigabytes of samples.
     """
@@ -173,10 +173,9 @@ def read_geotiff(path):
         bands = list(np.moveaxis(pixels, page.axes.index('S'), 0))
     else:
         bands = [pixels]
-    if valid is not None and not valid.all():
-        bands = [np.where(valid, band.astype(np.float64), np.nan) for band in bands]
     nodata = None if tag is None else str(tag.value).strip('\x00 ')
-    return {str(i + 1): band for i, band in enumerate(bands)}, nodata
+    valid = None if valid is None or valid.all() else valid
+    return {str(i + 1): band for i, band in enumerate(bands)}, nodata, valid
 
 
 @dataclass(frozen=True)

@@ -32,7 +32,7 @@ Conventions
   replaces them with the lowest valid height, ``'nearest'`` with the height of
   the nearest valid sample (4-neighbour distance), and ``'keep'`` takes every
   finite sample as a height: no sentinel is looked for and a file's no-data tag
-  is ignored (NaN and Inf, which have no height, are still refused; with an
+  and internal mask are ignored (NaN and Inf, which have no height, are still refused; with an
   explicit ``nodata`` it is a contradiction, refused too). An input without any
   valid sample is always an error.
 """
@@ -103,7 +103,8 @@ def load_height_file(path, *, channel=None, nodata=None, nodata_fill='error'):
       any compression and predictor GDAL writes (:mod:`mi_heightfield.geotiff`; needs
       the optional extra ``geotiff``). Rows as stored; bands are named ``'1'``,
       ``'2'``, ... A GDAL no-data tag is the ``nodata`` value unless one is given (a
-      tag that is not a number is refused then).
+      tag that is not a number is refused then), and the samples the file's internal
+      mask marks invalid are missing (both are ignored with ``nodata_fill='keep'``).
 
     ``nodata`` and ``nodata_fill`` are passed to :func:`as_height_grid`.
     Returns a C-contiguous ``float32`` array of shape ``(rows, cols)``.
@@ -123,7 +124,7 @@ def load_height_file(path, *, channel=None, nodata=None, nodata_fill='error'):
             "slice the .npy array yourself and use as_height_grid")
 
     try:
-        channels, file_nodata = _read_channels(path, suffix)
+        channels, file_nodata, valid = _read_channels(path, suffix)
     except ImportError as exc:  # an optional reader is not installed
         raise HeightMapError(f"{path}: {exc}") from None
     except HeightMapError:  # a readable file the readers refuse, with their reason
@@ -136,22 +137,23 @@ def load_height_file(path, *, channel=None, nodata=None, nodata_fill='error'):
         source = f"{path} (GDAL no-data tag {nodata!r})"
     elif nodata is not None and file_nodata is not None:  # as GDAL's -srcnodata overrides it
         source = f"{path} (nodata={nodata!r}, not its GDAL no-data tag {file_nodata})"
-    return as_height_grid(_pick_channel(channels, channel, path),
-                          nodata=nodata, nodata_fill=nodata_fill, source=source)
+    return as_height_grid(_pick_channel(channels, channel, path), nodata=nodata,
+                          nodata_fill=nodata_fill, source=source,
+                          valid=None if nodata_fill == 'keep' else valid)
 
 
 def _read_channels(path, suffix):
     """``({channel name: 2-D array}, or the bare array for .npy; the text of the file's
-    no-data tag or None)``."""
+    no-data tag or None; its mask of valid samples or None)``."""
     if suffix == '.npy':
-        return np.load(path, allow_pickle=False), None
+        return np.load(path, allow_pickle=False), None, None
     if suffix in ('.tif', '.tiff'):
         from .geotiff import read_geotiff
         return read_geotiff(path)
     if suffix == '.exr':
         import OpenEXR
         with OpenEXR.File(str(path), separate_channels=True) as exr:
-            return {name: ch.pixels for name, ch in exr.channels().items()}, None
+            return {name: ch.pixels for name, ch in exr.channels().items()}, None, None
     import mitsuba as mi
     bitmap = mi.Bitmap(str(path))
     pixels = np.array(bitmap)
@@ -159,8 +161,8 @@ def _read_channels(path, suffix):
         pixels = pixels.astype(np.float32)
     names = [field.name for field in bitmap.struct_()]
     if pixels.ndim == 2:
-        return {names[0]: pixels}, None
-    return {name: pixels[..., i] for i, name in enumerate(names)}, None
+        return {names[0]: pixels}, None, None
+    return {name: pixels[..., i] for i, name in enumerate(names)}, None, None
 
 
 def _tag_value(text, path):
@@ -193,7 +195,8 @@ def _pick_channel(channels, channel, path):
     return channels[channel]
 
 
-def as_height_grid(values, *, nodata=None, nodata_fill='error', source='data', copy=True):
+def as_height_grid(values, *, nodata=None, nodata_fill='error', source='data', copy=True,
+                   valid=None):
     """Validate ``values`` and return them as a height grid.
 
     ``values`` may be a NumPy array, anything convertible with
@@ -203,6 +206,8 @@ def as_height_grid(values, *, nodata=None, nodata_fill='error', source='data', c
     least 2 samples per axis. Integer and float dtypes are accepted; heights
     are kept as given (see the module docstring for units, axis convention
     and the no-data policy). ``source`` names the input in error messages.
+    ``valid``, a boolean ``(rows, cols)`` array or None, is the data's own mask (a GeoTIFF's
+    internal one): the samples it marks False are missing, whatever their values.
 
     Returns a new C-contiguous ``float32`` array of shape ``(rows, cols)``;
     the caller's array is never modified. With ``copy=False`` a grid that is already
@@ -210,20 +215,7 @@ def as_height_grid(values, *, nodata=None, nodata_fill='error', source='data', c
     caller's memory): the shape builds its mipmap from it, which copies the heights into
     tiles anyway, and a 16384^2 grid's copy would be another 1 GiB.
     """
-    if nodata_fill not in _NODATA_FILLS:
-        raise HeightMapError(
-            f"{source}: unknown nodata_fill={nodata_fill!r}; valid values are "
-            f"{', '.join(map(repr, _NODATA_FILLS))}")
-    if nodata is not None and (isinstance(nodata, bool)
-                               or not isinstance(nodata, numbers.Real)):
-        raise HeightMapError(
-            f"{source}: nodata must be a real number or None, got {nodata!r}")
-    if nodata is not None and nodata_fill == 'keep':
-        raise HeightMapError(
-            f"{source}: nodata={nodata!r} declares samples missing, nodata_fill='keep' "
-            "takes every sample as a height; drop nodata, or fill them with "
-            "nodata_fill='min' or 'nearest'")
-
+    _check_options(nodata, nodata_fill, valid, source)
     # Check the shape before converting, so huge lazy arrays never allocate.
     shape = getattr(values, 'shape', None)
     if not isinstance(shape, tuple):
@@ -236,27 +228,61 @@ def as_height_grid(values, *, nodata=None, nodata_fill='error', source='data', c
             f"{source}: unsupported dtype {arr.dtype}; heights must be "
             "integer or floating point numbers")
     arr = arr.reshape(rows, cols)
+    if valid is not None and np.shape(valid) != (rows, cols):
+        raise HeightMapError(f"{source}: valid has shape {np.shape(valid)}, the heights "
+                             f"{(rows, cols)}; pass a mask of the heights' shape")
     as_is = not copy and arr.dtype == np.float32 and arr.flags.c_contiguous
     with np.errstate(over='ignore'):
         heights = arr if as_is else np.array(arr, dtype=np.float32, order='C', copy=True)
 
     if nodata_fill != 'keep':
-        reject_sentinels(arr, source, nodata)
-    if not _any_invalid(heights, arr, nodata):
+        reject_sentinels(arr, source, nodata, valid)
+    masked = None if valid is None or np.all(valid) else ~np.asarray(valid, bool)
+    if masked is None and not _any_invalid(heights, arr, nodata):
         return heights
-    invalid = ~np.isfinite(heights)
-    missing = None if nodata is None else arr == nodata
-    _reject_overflow(invalid, arr, missing, source)
-    if missing is not None:
-        invalid |= missing
+    invalid, kinds = _invalid_samples(heights, arr, nodata, masked, source)
     if invalid.all():
         raise HeightMapError(
-            f"{source}: all {invalid.size} samples are invalid "
-            f"({_invalid_kinds(nodata)}); there is no height data to use")
+            f"{source}: all {invalid.size} samples are invalid ({kinds}); there is no "
+            f"height data to use")
     if as_is:  # filled in a copy: the caller's array is never modified
         heights = heights.copy()
-    _fill_invalid(heights, invalid, nodata, nodata_fill, source)
+    _fill_invalid(heights, invalid, kinds, nodata_fill, source)
     return heights
+
+
+def _check_options(nodata, nodata_fill, valid, source):
+    """Refuse an unknown ``nodata_fill``, a ``nodata`` that is no number, and samples
+    declared missing (``nodata``, ``valid``) with ``nodata_fill='keep'``."""
+    if nodata_fill not in _NODATA_FILLS:
+        raise HeightMapError(
+            f"{source}: unknown nodata_fill={nodata_fill!r}; valid values are "
+            f"{', '.join(map(repr, _NODATA_FILLS))}")
+    if nodata is not None and (isinstance(nodata, bool)
+                               or not isinstance(nodata, numbers.Real)):
+        raise HeightMapError(
+            f"{source}: nodata must be a real number or None, got {nodata!r}")
+    declared = f"nodata={nodata!r}" if nodata is not None else \
+        "valid" if valid is not None else None
+    if declared and nodata_fill == 'keep':
+        raise HeightMapError(
+            f"{source}: {declared} declares samples missing, nodata_fill='keep' "
+            f"takes every sample as a height; drop {declared.split('=')[0]}, or fill them "
+            f"with nodata_fill='min' or 'nearest'")
+
+
+def _invalid_samples(heights, arr, nodata, masked, source):
+    """``(mask of the invalid samples, what made them invalid in words)``: NaN or Inf in
+    ``heights``, equal to ``nodata`` in ``arr``, or ``masked``. Finite values of ``arr``
+    that only became infinite as float32 heights are refused."""
+    nonfinite = ~np.isfinite(heights)
+    missing = None if nodata is None else arr == nodata
+    declared = missing if masked is None else masked if missing is None else missing | masked
+    _reject_overflow(nonfinite, arr, declared, source)
+    kinds = [('NaN/Inf', nonfinite), (f'nodata={nodata!r}', missing),
+             ("masked out by the file's internal mask", masked)]
+    words = ' and '.join(kind for kind, where in kinds if where is not None and where.any())
+    return (nonfinite if declared is None else nonfinite | declared), words
 
 
 def _any_invalid(heights, arr, nodata):
@@ -273,12 +299,12 @@ def _any_invalid(heights, arr, nodata):
     return False
 
 
-def _reject_overflow(invalid, arr, missing, source):
+def _reject_overflow(nonfinite, arr, missing, source):
     """Raise where finite input values (other than the ``missing`` ones) became infinite
     as float32 heights."""
     if arr.dtype.kind != 'f' or arr.dtype.itemsize <= 4:  # only wider floats overflow it
         return
-    overflow = invalid & np.isfinite(arr)
+    overflow = nonfinite & np.isfinite(arr)
     if missing is not None:
         overflow &= ~missing
     if overflow.any():
@@ -287,10 +313,6 @@ def _reject_overflow(invalid, arr, missing, source):
             f"{arr[overflow].flat[0]:g}) lie beyond float32's range "
             f"(±{np.finfo(np.float32).max:.3g}), in which heights are kept; divide the "
             f"heights by a power of ten and give the shape that factor as 'scale'")
-
-
-def _invalid_kinds(nodata):
-    return 'NaN/Inf' if nodata is None else f'NaN/Inf or nodata={nodata!r}'
 
 
 def _to_numpy(values, source):
@@ -342,10 +364,10 @@ def checked_grid_shape(shape, source):
         f"needed) is too large: {reason}; downsample or tile the height map")
 
 
-def _sentinel(arr, nodata=None):
+def _sentinel(arr, nodata=None, valid=None):
     """``(value, samples equal to it, why it is a sentinel)`` for the conventional no-data
-    value ``arr`` holds (see the module docstring) besides the declared ``nodata``, or
-    None."""
+    value ``arr`` holds (see the module docstring) besides the samples declared missing
+    (equal to ``nodata``, or False in the mask ``valid``), or None."""
     floating = arr.dtype.kind == 'f'
     limits = np.finfo if floating else np.iinfo  # initial values of min, max
     top, bottom = limits(arr.dtype).max, limits(arr.dtype).min
@@ -359,10 +381,14 @@ def _sentinel(arr, nodata=None):
     if arr.dtype in _INT_SENTINELS:
         value = _INT_SENTINELS[arr.dtype]  # the type's lowest (int16) or highest (uint16)
         if value != nodata and value == (lowest if value == bottom else arr.max()):
-            return value, arr == value, f"the conventional {arr.dtype} no-data value"
+            hits = arr == value if valid is None else (arr == value) & valid
+            if hits.any():
+                return value, hits, f"the conventional {arr.dtype} no-data value"
     if lowest > max(_FAR_SENTINELS):  # also without the declared samples
         return None
-    usable = np.isfinite(arr) if nodata is None else np.isfinite(arr) & (arr != nodata)
+    usable = np.isfinite(arr) if valid is None else np.isfinite(arr) & valid
+    if nodata is not None:
+        usable &= arr != nodata
     if lowest <= _FLOAT_SENTINEL and (hits := usable & (arr <= _FLOAT_SENTINEL)).any():
         return (np.min(arr, where=hits, initial=top).item(), hits,
                 f"values <= {_FLOAT_SENTINEL:g} are a conventional float no-data value")
@@ -372,7 +398,7 @@ def _sentinel(arr, nodata=None):
     low = np.min(arr, where=others, initial=top).item()
     high = np.max(arr, where=others, initial=bottom).item()
     for value in _FAR_SENTINELS:
-        if value != nodata and low - value > high - low and (hits := arr == value).any():
+        if low - value > high - low and (hits := usable & (arr == value)).any():
             return (arr.dtype.type(value).item(), hits, f"a conventional no-data value, far "
                     f"below the other samples ({low:g} .. {high:g})")
     return None
@@ -385,10 +411,11 @@ def may_hold_sentinel(largest):
     return largest >= min(abs(value) for value in _FAR_SENTINELS)
 
 
-def reject_sentinels(arr, source, nodata=None):
+def reject_sentinels(arr, source, nodata=None, valid=None):
     """Raise if ``arr`` holds a conventional no-data sentinel value other than the declared
-    ``nodata``: one no-data value is declared, so a second is a pit nobody asked for."""
-    found = _sentinel(arr, nodata)
+    ``nodata`` (one no-data value is declared, so a second is a pit nobody asked for) where
+    the mask ``valid`` (if any) holds."""
+    found = _sentinel(arr, nodata, valid)
     if found is None:
         return
     value, hits, why = found
@@ -403,13 +430,14 @@ def reject_sentinels(arr, source, nodata=None):
                          f"{fix}")
 
 
-def _fill_invalid(heights, invalid, nodata, nodata_fill, source):
-    """Apply the ``nodata_fill`` policy to ``heights`` in place."""
+def _fill_invalid(heights, invalid, kinds, nodata_fill, source):
+    """Apply the ``nodata_fill`` policy to ``heights`` in place; ``kinds`` says what made
+    the ``invalid`` samples invalid."""
     if nodata_fill in ('error', 'keep'):  # 'keep': NaN and Inf have no height to keep
         row, col = np.unravel_index(np.argmax(invalid), invalid.shape)
         raise HeightMapError(
             f"{source}: {np.count_nonzero(invalid)} invalid samples "
-            f"({_invalid_kinds(nodata)}), first at (row, col) = ({row}, {col}); {_REMEDY}")
+            f"({kinds}), first at (row, col) = ({row}, {col}); {_REMEDY}")
     if nodata_fill == 'min':
         heights[invalid] = heights[~invalid].min()
         return

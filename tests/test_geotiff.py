@@ -413,19 +413,25 @@ def test_a_raster_of_one_row_is_placed_on_no_ground(tmp_path):
 
 def test_samples_outside_an_internal_mask_are_missing(tmp_path):
     """GDAL's per-dataset mask (a 1-bit page after the image) marks samples invalid: they
-    are missing like no-data (they were read as heights, 0 here)."""
+    are missing like no-data (they were read as heights, 0 here), named as masked (they were
+    called NaN/Inf), whatever they hold (an int16 sentinel under the mask is no sentinel)."""
     import tifffile
     path = tmp_path / 'masked.tif'
     heights = (np.arange(20 * 30).reshape(20, 30) % 97 + 300).astype(np.int16)
     valid = np.ones(heights.shape, bool)
     valid[3:5, 10:14] = False
-    tifffile.imwrite(path, np.where(valid, heights, 0).astype(np.int16))
+    stored = np.where(valid, heights, 0).astype(np.int16)
+    stored[4, 13] = -32768
+    tifffile.imwrite(path, stored)
     tifffile.imwrite(path, valid, append=True, subfiletype=4)
-    with pytest.raises(HeightMapError, match=r"masked.tif: 8 invalid samples .* \(3, 10\)"):
+    with pytest.raises(HeightMapError, match=r"masked.tif: 8 invalid samples \(masked out by "
+                                             r"the file's internal mask\), first at \(row, "
+                                             r"col\) = \(3, 10\)"):
         load_height_file(path)
     filled = load_height_file(path, nodata_fill='nearest')
     np.testing.assert_array_equal(filled[valid], heights[valid].astype(np.float32))
     assert set(np.unique(filled[~valid])) <= set(heights[valid].astype(np.float32))
+    np.testing.assert_array_equal(load_height_file(path, nodata_fill='keep'), stored)
 
 
 def test_a_raster_too_large_is_refused_before_it_is_decoded(tmp_path, monkeypatch):

@@ -386,6 +386,22 @@ def test_fill_nearest_large_hole_and_nodata():
     assert np.count_nonzero(values == -9999) == 30 * 41 - 2  # caller's array untouched
 
 
+def test_a_mask_declares_samples_missing_whatever_they_hold():
+    values = np.array([[1, -32768, 3], [4, 5, 6]], np.int16)
+    valid = values != -32768
+    with pytest.raises(HeightMapError, match=r"m: 1 invalid samples \(masked out by the "
+                                             r"file's internal mask\), first at .* \(0, 1\)"):
+        as_height_grid(values, valid=valid, source='m')
+    _check_grid(as_height_grid(values, valid=valid, nodata_fill='min'),
+                np.array([[1, 1, 3], [4, 5, 6]], np.float32))
+    with pytest.raises(HeightMapError, match=r"valid declares samples missing, "
+                                             r"nodata_fill='keep' takes every sample"):
+        as_height_grid(values, valid=valid, nodata_fill='keep')
+    with pytest.raises(HeightMapError, match=r"valid has shape \(3, 2\), the heights "
+                                             r"\(2, 3\)"):
+        as_height_grid(values, valid=valid.T)
+
+
 @pytest.mark.parametrize('fill', ['error', 'min', 'nearest'])
 def test_all_invalid(fill):
     with pytest.raises(HeightMapError, match=r'void: all 6 samples are invalid'):
