@@ -67,6 +67,7 @@ the side was rendered (``getrusage``: a running peak, so its growth is what a si
 taken, so the meshes keep the true heights: a way to see what the check detects.
 """
 
+import os
 import resource
 import time
 from dataclasses import dataclass
@@ -396,6 +397,30 @@ _ROWS = (
 )
 
 
+#: Peak memory per triangle of a field's mesh, tessellated and loaded with its BVH (measured:
+#: 129 bytes with flat normals, 171 with the bilinear patches' vertices, 257^2 at k = 8).
+MESH_BYTES_PER_TRIANGLE = 200
+
+
+def _check_mesh_memory(variants, subdivision):
+    """Refuse a ``subdivision`` whose meshes would not fit in half the machine's memory
+    (``--subdivision`` named, with the largest k that fits): a 4096^2 field at k = 8 has 2.1
+    billion triangles, and NumPy's allocation error named neither the option nor the fix."""
+    scene = variants.load_fields()
+    cells = sum((field.mipmap.rows - 1) * (field.mipmap.cols - 1)
+                for field in height_fields(scene))
+    budget = os.sysconf('SC_PAGE_SIZE') * os.sysconf('SC_PHYS_PAGES') / 2
+    needed = 2 * cells * subdivision ** 2 * MESH_BYTES_PER_TRIANGLE
+    if needed > budget:
+        fits = int(np.sqrt(budget / (2 * cells * MESH_BYTES_PER_TRIANGLE)))
+        hint = (f"give --subdivision {fits} or less" if fits >= 1 else
+                "the fields' own triangles do not fit either: validate a cropped copy")
+        raise ValueError(f"--subdivision {subdivision}: the meshes of the fields ({cells:,} "
+                         f"cells) would have {2 * cells * subdivision ** 2:,} triangles, about "
+                         f"{needed / 2 ** 30:.0f} GiB, beyond half of this machine's "
+                         f"{2 * budget / 2 ** 30:.0f} GiB; {hint}")
+
+
 def validate(path, variables=None, width=160, passes=16, spp=8, subdivision=8, perturb=0.0,
              log=None):
     """Validate the height fields of scene file ``path`` (see the module docstring).
@@ -413,6 +438,7 @@ def validate(path, variables=None, width=160, passes=16, spp=8, subdivision=8, p
             raise ValueError(f"validate compares the passes in tiles of {NOISE_TILE} x "
                              f"{NOISE_TILE} pixels, but the film of {path} renders "
                              f"{size[0]} x {size[1]}; give a larger width (--width)")
+    _check_mesh_memory(variants, subdivision)
     renderer = _Renderer(variants, passes, spp, log or (lambda line: None))
     comparisons = tuple(renderer.compare(setup, perturb) for setup in setups(subdivision))
     return Report(str(path), renderer.size, passes, spp, perturb, comparisons,

@@ -2,12 +2,14 @@
 field fails, bad input is named."""
 
 import itertools
+import re
 from pathlib import Path
 
 import mitsuba as mi
 import numpy as np
 import pytest
 
+import mi_heightfield.validate
 from mi_heightfield import cli
 from mi_heightfield.terrain import fbm
 from mi_heightfield.validate import validate
@@ -210,3 +212,16 @@ def test_a_film_smaller_than_a_noise_tile_is_refused_before_rendering():
     with pytest.raises(ValueError, match=r"tiles of 8 x 8 pixels, .* renders 9 x 7; give a "
                                          r"larger width \(--width\)"):
         validate(SCENES / 'terrain.xml', width=9)
+
+
+def test_a_subdivision_whose_meshes_cannot_fit_is_refused_before_rendering(monkeypatch,
+                                                                            capsys):
+    # NumPy's "Unable to allocate 373. TiB" had named neither the option nor the fix.
+    monkeypatch.setattr(mi_heightfield.validate.mi, 'render', None)  # nothing may render
+    assert cli.main(['validate', str(SCENES / 'terrain.xml'), '--subdivision', '100000']) == 1
+    message = capsys.readouterr().err
+    assert re.search(r"--subdivision 100000: the meshes of the fields \([\d,]+ cells\) would "
+                     r"have [\d,]+ triangles, about \d+ GiB, beyond half of this machine's "
+                     r"\d+ GiB; give --subdivision \d+ or less", message), message
+    fits = int(re.search(r'give --subdivision (\d+) or less', message).group(1))
+    assert 8 <= fits < 100000
