@@ -68,15 +68,6 @@ _SCAN_BLOCK = 1 << 20
 _REMEDY = "pass nodata_fill='min' or 'nearest' to fill them, or clean the data"
 _SUPPORTED = ('.exr', '.png', '.pfm', '.npy', '.tif', '.tiff')
 
-# (destination, source) slice pairs: every sample may take its value from the
-# sample above, below, left and right of it (in this priority order).
-_NEIGHBOURS = (
-    (np.s_[1:, :], np.s_[:-1, :]),
-    (np.s_[:-1, :], np.s_[1:, :]),
-    (np.s_[:, 1:], np.s_[:, :-1]),
-    (np.s_[:, :-1], np.s_[:, 1:]),
-)
-
 
 class HeightMapError(ValueError):
     """Raised for every problem with a height map file or array."""
@@ -440,15 +431,76 @@ def _fill_invalid(heights, invalid, kinds, nodata_fill, source):
             f"({kinds}), first at (row, col) = ({row}, {col}); {_REMEDY}")
     if nodata_fill == 'min':
         heights[invalid] = heights[~invalid].min()
-        return
-    # 'nearest': grow the valid region by one 4-neighbour step per pass. Each
-    # pass only reads samples valid before it, so values spread by distance.
-    # Terminates because at least one sample is valid and the grid is connected.
-    valid = ~invalid
-    while not valid.all():
-        grown = valid.copy()
-        for dst, src in _NEIGHBOURS:
-            take = ~grown[dst] & valid[src]
-            heights[dst][take] = heights[src][take]
-            grown[dst] |= take
-        valid = grown
+    else:
+        _fill_nearest(heights, invalid)
+
+
+def _fill_nearest(heights, invalid):
+    """Give the ``invalid`` samples of ``heights`` (in place) the height of the nearest
+    valid sample: the fewest 4-neighbour steps away (|dr| + |dc|). Of several as near, the
+    one a growth of the valid region by one step per pass brings, taking from the neighbour
+    above, then below, left, right: the topmost of those above the sample, else the
+    bottommost of those below, else the left one in its row.
+
+    Exact and separable, in O(rows x cols): the nearest valid sample in each row
+    (:func:`_nearest_columns`), then the best of those rows down each column that has
+    invalid samples (:func:`_nearest_rows`), in blocks of about ``_SCAN_BLOCK`` samples
+    (4 bytes per sample beyond them). The growth took a pass per step of the widest void;
+    measured on x86-64, one core:
+
+    ==============================  ===========  =========
+    invalid samples                 growth       this
+    ==============================  ===========  =========
+    all but a corner, 513^2         0.22 s       0.02 s
+    all but a corner, 2049^2        15 s         0.31 s
+    all but a corner, 3601^2        (~90 s)      0.86 s
+    half, at random, 2049^2         0.09 s       0.24 s
+    ==============================  ===========  =========
+    """
+    rows, cols = heights.shape
+    nearest = _nearest_columns(~invalid)
+    columns = np.flatnonzero(invalid.any(axis=0))
+    width = max(1, _SCAN_BLOCK // rows)
+    for start in range(0, columns.size, width):
+        block = columns[start:start + width]
+        source = _nearest_rows(nearest[:, block], block, rows + cols)
+        r, c = np.nonzero(invalid[:, block])
+        heights[r, block[c]] = heights[source[r, c], nearest[source[r, c], block[c]]]
+
+
+def _nearest_columns(valid):
+    """The column of the valid sample nearest to each sample in its row (the left one of
+    two as near), or -1 in a row without one."""
+    rows, cols = valid.shape
+    index = np.arange(cols, dtype=np.int32)
+    nearest = np.empty(valid.shape, np.int32)
+    height = max(1, _SCAN_BLOCK // cols)
+    for start in range(0, rows, height):
+        block = valid[start:start + height]
+        left = np.maximum.accumulate(np.where(block, index, -1), axis=1)  # -1: none
+        right = np.minimum.accumulate(np.where(block, index, cols)[:, ::-1], axis=1)[:, ::-1]
+        nearer_right = (right < cols) & ((left < 0) | (right - index < index - left))
+        nearest[start:start + height] = np.where(nearer_right, right, left)
+    return nearest
+
+
+def _nearest_rows(nearest, columns, far):
+    """For the ``columns`` whose nearest valid samples by row are ``nearest``
+    (:func:`_nearest_columns`), the row r' of each sample's nearest valid sample: the least
+    ``|r - r'| + |c - nearest[r', c]|``, the topmost r' above r of those as near, else the
+    bottommost below, else r. ``far`` exceeds every distance. Both are running minima
+    (above r and below it) of keys that hold the distance and, in their low bits, the row
+    that breaks ties (int32 where they fit: half the memory traffic)."""
+    rows = nearest.shape[0]
+    bits = (rows - 1).bit_length()
+    low = (1 << bits) - 1
+    dtype = np.int32 if (far + rows) << bits < 2**31 else np.int64
+    r = np.arange(rows, dtype=dtype)[:, None]
+    across = np.where(nearest < 0, far, np.abs(nearest - columns)).astype(dtype)
+    up = np.minimum.accumulate(((across - r) << bits) | r, axis=0)
+    down = np.minimum.accumulate((((across + r) << bits) | (low - r))[::-1], axis=0)[::-1]
+    up_row, up_cost = up & low, (up >> bits) + r
+    down_row, down_cost = low - (down & low), (down >> bits) - r
+    above = (up_row < r) & (up_cost <= down_cost)
+    below = ~above & (down_row > r) & (down_cost <= up_cost)
+    return np.where(above, up_row, np.where(below, down_row, r))

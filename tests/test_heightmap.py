@@ -402,6 +402,35 @@ def test_a_mask_declares_samples_missing_whatever_they_hold():
         as_height_grid(values, valid=valid.T)
 
 
+def _grown(values):
+    """'nearest' by its definition: the valid region grown by one 4-neighbour step per pass,
+    each new sample taking the neighbour above, else below, left, right."""
+    heights, valid = values.copy(), np.isfinite(values)
+    neighbours = ((np.s_[1:, :], np.s_[:-1, :]), (np.s_[:-1, :], np.s_[1:, :]),
+                  (np.s_[:, 1:], np.s_[:, :-1]), (np.s_[:, :-1], np.s_[:, 1:]))
+    while not valid.all():
+        grown = valid.copy()
+        for dst, src in neighbours:
+            take = ~grown[dst] & valid[src]
+            heights[dst][take] = heights[src][take]
+            grown[dst] |= take
+        valid = grown
+    return heights.astype(np.float32)
+
+
+@pytest.mark.parametrize('block', [1 << 20, 7])
+def test_fill_nearest_is_the_growth_by_steps(monkeypatch, block):
+    """Random voids, sparse to nearly total, in whole-grid and in tiny blocks."""
+    monkeypatch.setattr(heightmap, '_SCAN_BLOCK', block)
+    rng = np.random.default_rng(5)
+    for density in np.repeat((0.02, 0.1, 0.5, 0.9), 10):
+        rows, cols = rng.integers(2, 30, 2)
+        values = rng.integers(0, 1000, (rows, cols)).astype(np.float64)
+        values[rng.random((rows, cols)) > density] = np.nan
+        values.flat[rng.integers(values.size)] = 3.0
+        _check_grid(as_height_grid(values, nodata_fill='nearest'), _grown(values))
+
+
 @pytest.mark.parametrize('fill', ['error', 'min', 'nearest'])
 def test_all_invalid(fill):
     with pytest.raises(HeightMapError, match=r'void: all 6 samples are invalid'):
