@@ -23,12 +23,16 @@ def write_inputs(folder):
     np.save(folder / 'vast.npy', np.array([[1, 2], [3e300, 4]]))
     (folder / 'corrupt.exr').write_bytes(b'not an exr file at all')
     (folder / 'map.tif').write_bytes(b'II*\x00')
+    import tifffile
+    tifffile.imwrite(folder / 'tagged.tif', good, extratags=[(42113, 's', 0, 'none', True)])
 
 
 FILE_CASES = [  # (file name, extra parameters, expected message)
     ('missing.exr', {}, 'does not exist'),
     ('corrupt.exr', {}, 'corrupt.exr'),
     ('map.tif', {}, 'cannot read .*map.tif'),
+    ('tagged.tif', {}, "tagged.tif: its GDAL no-data tag \\(GDAL_NODATA\\) is 'none', not a "
+                       "number; give the no-data value with nodata="),
     ('rgb.exr', {}, 'pass channel='),
     ('strip.npy', {}, 'at least 2x2'),
     ('nan.exr', {}, 'NaN'),
