@@ -135,6 +135,9 @@ TINY_RELATIVE = 2.0 ** -20
 #: The least replacement: the smallest normal float32, whose reciprocal is finite.
 TINY_FLOOR = 2.0 ** -126
 SKIP_TOLERANCE = 2.0 ** -20
+#: The least direction component in the float64 entry into the box: its reciprocal is
+#: finite, and it moves a ray by less than 2^-900 over any distance a float64 can hold.
+CLIP_TINY = 2.0 ** -1000
 
 
 def grid_slack(nx, ny):
@@ -438,8 +441,14 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
     inv = dr.rcp(d_safe)
     # The entry and exit from the float64 direction: where z is scaled far more than x and
     # y (a tiny height scale), the float32 direction's rounding would misplace the entry by
-    # more than the box's whole height.
-    t_lo64, t_hi64 = clip_to_grid(o64, d64, dr.rcp(d_safe64), k, mi.Float64(tmin),
+    # more than the box's whole height. Only components below CLIP_TINY are replaced here:
+    # the traversal's replacement is relative to the largest component, and at a height
+    # scale of 1e-13 it moved a vertical ray from 3 world units above the field by 7 cells
+    # before the box (a tenth of the rays missed, all at 1e-15; inside the box it moves by
+    # 1e-13 cells).
+    d_clip64 = mi.Vector3d([dr.select(dr.abs(c) < CLIP_TINY, dr.copysign(CLIP_TINY, c), c)
+                            for c in d64])
+    t_lo64, t_hi64 = clip_to_grid(o64, d64, dr.rcp(d_clip64), k, mi.Float64(tmin),
                                   mi.Float64(tmax))
     active = mi.Bool(active) & (t_lo64 <= t_hi64)
     # Restart the ray at its entry into the box: positions stay within the grid's

@@ -85,6 +85,9 @@ def test_far_origins_and_large_translations(leaf):
 
 @pytest.mark.parametrize('heights, scale', [
     (np.random.default_rng(44).random((9, 11), np.float32), 1e-8),  # 1e-8 high, 2 wide
+    # 1e-15 high: the direction's least components, replaced relative to its largest (z, in
+    # raw units), had moved rays from afar by cells before the box (all missed).
+    (np.random.default_rng(47).random((9, 11), np.float32) + 1, 1e-15),
     (fbm(33, 33, seed=45, amplitude=1e17), 1.0),                    # 1e17 high
 ])
 @pytest.mark.parametrize('leaf', ['bilinear', 'triangles'])
