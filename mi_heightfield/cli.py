@@ -188,6 +188,7 @@ def cluster_render_command(args):
     from .loading import readable_scene_file
     readable_scene_file(args.scene, _variables(args.define))
     lock = lock_path(args.output)
+    lock.parent.mkdir(parents=True, exist_ok=True)  # the output's folder, made as it is
     with exclusive_lock(lock, busy=f"another render is writing {args.output} (it holds "
                                    f"{lock}); wait for it to end, or give another -o"):
         return _cluster_render(args)
@@ -196,7 +197,7 @@ def cluster_render_command(args):
 def _cluster_render(args):
     """:func:`cluster_render_command` once it holds the output's lock."""
     from .checkpoint import checkpoint_path
-    from .distributed import SchedulerLost, render
+    from .distributed import ClusterLost, render
     from .images import write_image
     spp = CLUSTER_SPP if args.spp is None else args.spp
     saved = checkpoint_path(args.output)
@@ -209,13 +210,11 @@ def _cluster_render(args):
             result = render(client, args.scene, spp, args.pass_spp,
                             _variables(args.define), saved, args.resume)
     except KeyboardInterrupt:
-        kept = (f"the passes done are kept in {saved}: add --resume to continue"
-                if saved.exists() else "no pass was done")
-        print(f"mi-heightfield: interrupted; {kept}", file=sys.stderr)
+        print(f"mi-heightfield: interrupted; {_kept(saved)}", file=sys.stderr)
         return 130
-    except SchedulerLost as error:
-        print(f"mi-heightfield: {error}; the passes done are kept in {saved}: add --resume "
-              f"to continue once the cluster is back", file=sys.stderr)
+    except ClusterLost as error:
+        print(f"mi-heightfield: {error}; {_kept(saved, ' once the cluster is back')}",
+              file=sys.stderr)
         return 1
     written = write_image(args.output, np.array(result.image), result.channels)
     saved.unlink(missing_ok=True)
@@ -226,6 +225,13 @@ def _cluster_render(args):
           f"{workers} Dask workers in {result.seconds:.2f} s{resumed}, total "
           f"{time.perf_counter() - start:.2f} s (with the cluster's start-up)")
     print(f"wrote {' and '.join(map(str, written))}")
+
+
+def _kept(saved, when=''):
+    """What an interrupted cluster render kept: the checkpoint ``saved``, if a pass was done."""
+    if saved.exists():
+        return f"the passes done are kept in {saved}: add --resume to continue{when}"
+    return "no pass was done"
 
 
 def frames_command(args):

@@ -19,6 +19,7 @@ import itertools
 import logging
 import multiprocessing.forkserver
 import os
+import re
 import signal
 import threading
 import time
@@ -36,8 +37,16 @@ from . import checkpoint, worker
 from .progress import reporting
 
 
-class SchedulerLost(ConnectionError):
+class ClusterLost(ConnectionError):
+    """The cluster went away while tasks were running: its scheduler, or every worker."""
+
+
+class SchedulerLost(ClusterLost):
     """The client's connection to the Dask scheduler closed while tasks were running."""
+
+
+class WorkersLost(ClusterLost):
+    """The cluster has had no workers for :data:`WORKERLESS_SECONDS`."""
 
 
 POLL_SECONDS = 1.0        # how often a wait checks that the cluster still has workers
@@ -153,7 +162,7 @@ def _local_cluster(workers, threads):
             with _interrupts_held():
                 cluster = stack.enter_context(distributed.LocalCluster(
                     n_workers=workers, threads_per_worker=1, processes=True,
-                    dashboard_address=':0', silence_logs=logging.ERROR))
+                    dashboard_address=':0', silence_logs=logging.CRITICAL))
                 client = stack.enter_context(distributed.Client(cluster))
             client.register_plugin(DrJitThreads(threads or max(1, (os.cpu_count() or 1)
                                                                 // workers)))
@@ -180,18 +189,55 @@ def connect(workers=None, scheduler=None, connect_timeout=10.0, threads=None):
         with _local_cluster(workers, threads) as client:
             yield client
         return
-    try:
-        client = distributed.Client(scheduler, timeout=connect_timeout)
-    except (OSError, TimeoutError, ValueError) as error:
-        raise ConnectionError(f"--scheduler {scheduler}: no Dask scheduler answered within "
-                              f"{connect_timeout:g} s (--connect-timeout): {error}") from None
-    with client:
+    client = _client_of(scheduler, connect_timeout)
+    with _teardown_logs(), client:
         try:
             client.wait_for_workers(1, timeout=connect_timeout)
         except TimeoutError:
             raise ConnectionError(f"--scheduler {scheduler}: the cluster has no workers "
                                   f"(start them with 'dask worker {scheduler}')") from None
-        yield client
+        try:
+            yield client
+        except BaseException:  # a lost scheduler: the client logs its connection's end
+            _silence_teardown()
+            raise
+
+
+#: The protocols of a Dask scheduler's address (``tcp://host:port``, ...).
+SCHEDULER_PROTOCOLS = ('tcp://', 'tls://', 'inproc://', 'ucx://', 'ws://', 'wss://')
+
+
+def _client_of(scheduler, connect_timeout):
+    """A client of the scheduler at ``scheduler``, or ``ConnectionError`` within
+    ``connect_timeout`` seconds. Dask's own timeout covers the connection, not the
+    handshake after it: an address that answers in another protocol (a scheduler's HTTP
+    dashboard, a web server) had kept the command waiting without end. The client is
+    started in a thread of its own, which is left behind if it does not answer."""
+    fault = f"--scheduler {scheduler}"
+    if '://' in scheduler and not scheduler.startswith(SCHEDULER_PROTOCOLS):
+        raise ConnectionError(f"{fault}: not a Dask scheduler's address; give "
+                              f"tcp://HOST:PORT, the address 'dask scheduler' prints")
+    outcome = {}
+
+    def start():
+        try:
+            outcome['client'] = distributed.Client(scheduler, timeout=connect_timeout)
+        except BaseException as error:  # handed to the caller
+            outcome['error'] = error
+
+    starting = threading.Thread(target=start, name='dask-connect', daemon=True)
+    starting.start()
+    starting.join(connect_timeout + POLL_SECONDS)
+    if 'client' in outcome:
+        return outcome['client']
+    error = outcome.get('error')
+    if error is not None and not isinstance(error, (OSError, TimeoutError, ValueError)):
+        raise error
+    reason = f": {error}" if error is not None else (
+        " (something answered there, but not as a Dask scheduler: is it the dashboard's "
+        "port?)")
+    raise ConnectionError(f"{fault}: no Dask scheduler answered within {connect_timeout:g} "
+                          f"s (--connect-timeout){reason}") from None
 
 
 def map_unordered(client, function, tasks):
@@ -200,7 +246,7 @@ def map_unordered(client, function, tasks):
 
     A task that raises stops the iteration with its exception, as raised on the worker.
     A cluster left without workers for :data:`WORKERLESS_SECONDS` stops it with
-    ``RuntimeError``. However the iteration ends, the tasks still running are cancelled.
+    :class:`WorkersLost`, a lost scheduler with :class:`SchedulerLost`. However the iteration ends, the tasks still running are cancelled.
     A result is released on the cluster once it has been fetched, so finished tasks hold
     no worker memory and a worker that dies later loses nothing to compute again; one
     whose worker dies before it is fetched is waited for in the loop (Dask computes it
@@ -210,8 +256,10 @@ def map_unordered(client, function, tasks):
     submitted as those finish.
     """
     token = uuid.uuid4().hex[:8]
+    tasks = list(tasks)
     waiting = iter(enumerate(tasks))
     futures = {}  # submitted, not yet yielded: future -> key
+    yielded = 0
 
     def submit():
         # Enough tasks on the cluster to keep its threads busy, as many as it has now.
@@ -238,23 +286,28 @@ def map_unordered(client, function, tasks):
                 future.release()
                 key = futures.pop(future)
                 submit()  # before the caller's work on the result (a checkpoint, say)
+                yielded += 1
                 yield key, result
             if client.nthreads():
                 workerless_since = None
             elif workerless_since is None:
                 workerless_since = time.monotonic()
             elif time.monotonic() - workerless_since > WORKERLESS_SECONDS:
-                raise RuntimeError(f"the Dask cluster has had no workers for "
-                                   f"{WORKERLESS_SECONDS} s; {len(futures)} tasks not done")
+                raise WorkersLost(f"the Dask cluster has had no workers for "
+                                  f"{WORKERLESS_SECONDS} s; {len(tasks) - yielded} of "
+                                  f"{len(tasks)} tasks not done")
     finally:
         client.cancel(list(futures))
 
 
 _LOST = object()  # a finished task's result that its worker took with it
-#: Added to the exception of a task that failed: where it was raised, and what such a
-#: process needs that the client's may have (a file missing there is the usual cause).
+#: Added to the exception of a task that failed for want of a file: where it was raised,
+#: and what such a process needs that the client's may have.
 WORKER_NOTE = ("raised on a Dask worker, which reads the scene file and every file it names "
                "at the paths the client gives")
+#: What the message of an error for want of a file says (Mitsuba's, the package's, the OS's).
+FILE_PROBLEM = re.compile(r"does not exist|no such file|not found|cannot read|permission denied",
+                          re.IGNORECASE)
 
 
 def _result(future):
@@ -265,7 +318,8 @@ def _result(future):
         return _LOST
     if future.status == 'error':
         error = future.exception()
-        error.add_note(WORKER_NOTE)
+        if FILE_PROBLEM.search(str(error)):
+            error.add_note(WORKER_NOTE)
         raise error
     if future.status != 'finished':
         raise RuntimeError(f"task {future.key} was {future.status} by the Dask cluster")
@@ -309,7 +363,7 @@ def render(client, scene, spp, pass_spp=16, defines=(), checkpoint_file=None, re
         collector = checkpoint.PassCollector(arguments)
     total = len(arguments.plan())
     resumed, rendered, start = collector.seeds, {}, time.perf_counter()
-    tasks = [(seed, (path, defines, seed, count))
+    tasks = [(seed, (path, defines, arguments.digest, seed, count))
              for seed, count in collector.missing()]
     with reporting(report, total, 'pass') as report:
         report(len(resumed), total, 0.0)

@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 from . import worker
+from .checkpoint import scene_digest
 from .images import write_image
 from .progress import reporting
 
@@ -67,7 +68,8 @@ def render_frames(scene, heights, output, frames=None, spp=16, pass_spp=16, fiel
     paths = [frame_path(output, frame) for frame in range(len(sources))]
     todo = [frame for frame, file in enumerate(paths) if not (resume and file.exists())]
     done, start = len(paths) - len(todo), time.perf_counter()
-    tasks = [(frame, (path, defines, field, frame, sources[frame], spp, pass_spp))
+    digest = scene_digest(path, defines)
+    tasks = [(frame, (path, defines, digest, field, frame, sources[frame], spp, pass_spp))
              for frame in todo]
     if client is None:
         finished = ((frame, worker.render_frame(*args)) for frame, args in tasks)

@@ -10,21 +10,37 @@ loaded again (the files it refers to, height maps and textures, are not watched:
 the workers after changing them). A frame sequence changes a field's heights, so each
 animated field keeps a scene of its own, apart from the one that renders passes of the
 unchanged file.
+
+A task carries the digest of the scene's description as the client read it when the
+render started (:func:`~mi_heightfield.checkpoint.scene_digest`): a worker that finds the
+file edited since refuses the task (:class:`SceneChanged`) rather than render the new
+scene into the old one's image. A process renders one task at a time (:data:`RENDERING`):
+its scenes are shared, and a worker with several threads (``dask worker`` starts one per
+core) had rendered two passes into one scene at once, or one frame with another's
+heights (images off by up to 7% on a third of the pixels, different in every run);
+Dr.Jit's own threads use the cores.
 """
 
 import os
+import threading
 from pathlib import Path
 
 import numpy as np
 import mitsuba as mi
 
+from .checkpoint import scene_digest
 from .loading import load_file, readable_scene_file, scene_files
 from .progress import render_in_passes
 from .scene import height_fields
 from .shape import tensor
 
-_SCENES = {}   # (path, defines, purpose) -> (its files, their modification times, scene)
+_SCENES = {}   # (path, defines, purpose) -> (files, modification times, digest, scene)
 LOADS = []     # the keys this process loaded, in order (a key twice: a scene loaded twice)
+RENDERING = threading.Lock()  # held by the task that renders in this process
+
+
+class SceneChanged(RuntimeError):
+    """The scene file, or one it includes, was edited after its render started."""
 
 
 def scene_source(path, defines=()):
@@ -36,20 +52,31 @@ def scene_source(path, defines=()):
     return str(readable_scene_file(path, defines).resolve()), defines
 
 
-def scene(path, defines, purpose='passes'):
+def scene(path, defines, purpose='passes', digest=None):
     """The scene of file ``path`` with ``<default>`` values ``defines`` (a tuple of
     ``(name, value)`` pairs), loaded by this process on first use or when the file, or one
-    it includes, has changed since."""
+    it includes, has changed since. With ``digest`` (the render's), a description whose
+    digest differs is refused (:class:`SceneChanged`)."""
     key = (str(path), tuple(defines), purpose)
     if key in _SCENES:  # the files it was loaded from, checked without parsing them again
-        files, modified, loaded = _SCENES[key]
+        files, modified, loaded_digest, loaded = _SCENES[key]
         if _modification_times(files) == modified:
+            _check_digest(path, digest, loaded_digest)
             return loaded
     files = scene_files(path, defines)  # an edit that adds an include changes the first
     modified = _modification_times(files)
-    _SCENES[key] = (files, modified, load_file(path, **dict(defines)))
+    loaded_digest = scene_digest(path, defines)
+    _check_digest(path, digest, loaded_digest)
+    _SCENES[key] = (files, modified, loaded_digest, load_file(path, **dict(defines)))
     LOADS.append(key)
-    return _SCENES[key][2]
+    return _SCENES[key][3]
+
+
+def _check_digest(path, digest, found):
+    if digest is not None and digest != found:
+        raise SceneChanged(f"scene file {path}, or a file it includes, was edited after the "
+                           f"render started: its passes would mix two scenes; start the "
+                           f"render again")
 
 
 def _modification_times(files):
@@ -62,13 +89,15 @@ def channel_names(loaded):
     return tuple(loaded.integrator().aov_names())
 
 
-def render_pass(path, defines, seed, spp):
-    """One pass: the mean of ``spp`` samples per pixel with ``seed``, as a float32 array,
-    with the scene's channel names, the Mitsuba variant it was rendered in and this
-    process's id (which worker rendered it)."""
-    loaded = scene(path, defines)
-    image = mi.render(loaded, spp=spp, seed=seed)
-    return np.array(image), channel_names(loaded), mi.variant(), os.getpid()
+def render_pass(path, defines, digest, seed, spp):
+    """One pass of the render of the scene whose description had ``digest``: the mean of
+    ``spp`` samples per pixel with ``seed``, as a float32 array, with the scene's channel
+    names, the Mitsuba variant it was rendered in and this process's id (which worker
+    rendered it)."""
+    with RENDERING:
+        loaded = scene(path, defines, digest=digest)
+        image = mi.render(loaded, spp=spp, seed=seed)
+        return np.array(image), channel_names(loaded), mi.variant(), os.getpid()
 
 
 def field_key(loaded, field):
@@ -94,16 +123,17 @@ def frame_heights(heights, frame, reading):
     return reading.load(Path(heights))
 
 
-def render_frame(path, defines, field, frame, heights, spp, pass_spp):
-    """Frame ``frame`` of a sequence: the scene's field ``field`` given the heights of
-    :func:`frame_heights` through ``mi.traverse`` (the mipmap rebuilt in place, no kernel
-    compiled), rendered in passes as ``mi-heightfield render`` does. Returns the image
-    and the channel names."""
-    loaded = scene(path, defines, purpose=('frames', field))
-    params = mi.traverse(loaded)
-    key = field_key(loaded, field)
-    shape, = (shape for shape in height_fields(loaded) if f'{shape.id()}.data' == key)
-    params[key] = tensor(frame_heights(heights, frame, shape.reading))
-    params.update()
-    image, _ = render_in_passes(loaded, spp, pass_spp, report=lambda *progress: None)
-    return np.array(image), channel_names(loaded)
+def render_frame(path, defines, digest, field, frame, heights, spp, pass_spp):
+    """Frame ``frame`` of a sequence of the scene whose description had ``digest``: the
+    scene's field ``field`` given the heights of :func:`frame_heights` through
+    ``mi.traverse`` (the mipmap rebuilt in place, no kernel compiled), rendered in passes
+    as ``mi-heightfield render`` does. Returns the image and the channel names."""
+    with RENDERING:
+        loaded = scene(path, defines, purpose=('frames', field), digest=digest)
+        params = mi.traverse(loaded)
+        key = field_key(loaded, field)
+        shape, = (shape for shape in height_fields(loaded) if f'{shape.id()}.data' == key)
+        params[key] = tensor(frame_heights(heights, frame, shape.reading))
+        params.update()
+        image, _ = render_in_passes(loaded, spp, pass_spp, report=lambda *progress: None)
+        return np.array(image), channel_names(loaded)

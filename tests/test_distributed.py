@@ -7,6 +7,7 @@ import re
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -17,7 +18,7 @@ import pytest
 import mitsuba as mi
 from mi_heightfield import cli, worker
 from mi_heightfield.checkpoint import (PassCollector, RenderArguments, checkpoint_path, load,
-                                       lock_path, save)
+                                       lock_path, save, scene_digest)
 from mi_heightfield.files import InUse, exclusive_lock
 from mi_heightfield.frames import frame_path, render_frames
 from mi_heightfield.heightmap import load_height_file
@@ -30,6 +31,7 @@ from conftest import interrupted_command, terrain_scene_xml
 
 distributed = pytest.importorskip('mi_heightfield.distributed')
 CommClosedError = pytest.importorskip('distributed.comm').CommClosedError
+dask_distributed = pytest.importorskip('distributed')
 
 
 def quiet(*progress):
@@ -147,7 +149,7 @@ def test_passes_of_another_variant_do_not_mix(client, scenes, tmp_path):
     assert restored.add(1, image, variant='llvm_ad_spectral')
     # The workers say which variant they render in (the cluster's: the client's here).
     path, defines = worker.scene_source(scenes['box'])
-    _, _, variant, _ = client.submit(worker.render_pass, path, defines, 0, 1).result()
+    _, _, variant, _ = client.submit(worker.render_pass, path, defines, None, 0, 1).result()
     assert variant == mi.variant()
 
 
@@ -508,3 +510,70 @@ def test_a_damaged_checkpoint_is_named(client, scenes, tmp_path, damage):
                            'empty': b''}[damage])
     with pytest.raises(ValueError, match=rf'cannot read {saved}: .*; remove it to start again'):
         distributed.render(client, scenes['box'], 40, 4, checkpoint_file=saved, resume=True)
+
+
+def test_a_worker_of_several_threads_renders_the_one_process_image(scenes):
+    # Plain 'dask worker' starts a thread per core; two passes at once in one scene had
+    # given another image in every run.
+    with dask_distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=True,
+                                       dashboard_address=':0') as cluster, \
+            dask_distributed.Client(cluster) as threads:
+        assert list(threads.nthreads().values()) == [2]
+        result = distributed.render(threads, scenes['box'], 16, 2, report=quiet)
+    assert np.array_equal(np.array(result.image), np.array(one_process(scenes['box'], 16, 2)))
+
+
+def test_a_scene_edited_after_its_render_started_is_refused(scenes, tmp_path):
+    path = tmp_path / 'scene.xml'
+    path.write_text(scenes['box'].read_text().replace(
+        'terrain.exr', str(scenes['box'].parent / 'terrain.exr')))
+    source = worker.scene_source(path)
+    digest = scene_digest(*source)
+    worker.render_pass(*source, digest, 0, 1)
+    path.write_text(path.read_text().replace('<scene version="3.0.0">',
+                                             '<scene version="3.0.0"><!-- edited -->'))
+    with pytest.raises(worker.SceneChanged, match=f'scene file {path}, or a file it includes, '
+                                                  f'was edited after the render started'):
+        worker.render_pass(*source, digest, 1, 1)
+    worker.render_pass(*source, scene_digest(*source), 1, 1)  # a render started now
+
+
+def test_a_cluster_render_makes_its_output_folder(scenes, tmp_path):
+    output = tmp_path / 'new' / 'sub' / 'out.exr'
+    assert cli.main(['render', str(scenes['box']), '--spp', '2', '--pass-spp', '1',
+                     '-o', str(output), '--workers', '1']) == 0
+    assert output.exists()
+
+
+def test_an_address_that_answers_another_protocol_times_out(tmp_path):
+    # A scheduler's HTTP dashboard, say: Dask's timeout covers the connection, not the
+    # handshake, and the command had waited without end.
+    import http.server
+    class Quiet(http.server.SimpleHTTPRequestHandler):
+        def log_message(self, *args):
+            pass
+
+    server = http.server.ThreadingHTTPServer(('127.0.0.1', 0), Quiet)
+    server.daemon_threads = True  # its handler waits for a request line Dask never sends
+    serving = threading.Thread(target=server.serve_forever, daemon=True)
+    serving.start()
+    address = f'tcp://127.0.0.1:{server.server_address[1]}'
+    start = time.monotonic()
+    try:
+        with pytest.raises(ConnectionError, match=f'--scheduler {address}: no Dask scheduler '
+                                                  f'answered within 1 s.*not as a Dask'):
+            with distributed.connect(scheduler=address, connect_timeout=1.0):
+                pass
+    finally:
+        server.shutdown()
+    assert time.monotonic() - start < 10
+    with pytest.raises(ConnectionError, match='not a Dask scheduler.s address; give tcp://'):
+        with distributed.connect(scheduler='http://127.0.0.1:8787'):
+            pass
+
+
+def test_errors_unrelated_to_files_get_no_note_about_them(client, scenes, tmp_path):
+    with pytest.raises(ValueError, match="has no height field with id 'sea'") as failure:
+        render_frames(scenes['box'], waves, str(tmp_path / 'f{:02d}.exr'), frames=1, spp=1,
+                      pass_spp=1, field='sea', client=client, report=quiet)
+    assert not getattr(failure.value, '__notes__', [])

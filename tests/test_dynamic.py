@@ -301,3 +301,11 @@ def test_animated_field_reuses_the_render_kernel(packed, monkeypatch):
     finally:
         dr.set_flag(dr.JitFlag.KernelHistory, False)
     assert np.abs(images[0] - images[1]).mean() > 1e-4
+
+
+def test_tensor_refuses_heights_beyond_float32():
+    # They had become inf silently, then reported as voids or filled.
+    with pytest.raises(ValueError, match=r"tensor: 1 heights \(e.g. 1e\+39\) lie beyond "
+                                         r"float32's range"):
+        tensor(np.array([[1e39, 1.0], [2.0, 3.0]]))
+    assert np.isinf(np.array(tensor(np.array([[np.inf, 1.0], [2.0, 3.0]])))).sum() == 1
