@@ -185,8 +185,9 @@ def cluster_render_command(args):
     checkpoint beside the output until the image is written."""
     from .checkpoint import lock_path
     from .files import exclusive_lock
-    from .loading import readable_scene_file
-    readable_scene_file(args.scene, _variables(args.define))
+    from .loading import readable_scene_file, switches_unlogged
+    with switches_unlogged():  # the render logs it, once
+        readable_scene_file(args.scene, _variables(args.define))
     lock = lock_path(args.output)
     lock.parent.mkdir(parents=True, exist_ok=True)  # the output's folder, made as it is
     with exclusive_lock(lock, busy=f"another render is writing {args.output} (it holds "
@@ -237,8 +238,9 @@ def _kept(saved, when=''):
 def frames_command(args):
     from .frames import frame_path, height_files, render_frames
     from .images import IMAGE_SUFFIXES
-    from .loading import readable_scene_file
-    readable_scene_file(args.scene, _variables(args.define))
+    from .loading import readable_scene_file, switches_unlogged
+    with switches_unlogged():  # the render logs it, once
+        readable_scene_file(args.scene, _variables(args.define))
     _check_output(frame_path(args.output, 0), f'-o {args.output}', IMAGE_SUFFIXES)
     heights = height_files(args.heights)
     start = time.perf_counter()

@@ -35,14 +35,34 @@ class SceneFileError(ValueError):
     """A scene file that is not Mitsuba scene XML (not text, or not well-formed XML)."""
 
 
+_switches_logged = [True]  # whether the switch of an integrator is logged (see below)
+
+
+@contextmanager
+def switches_unlogged():
+    """Load scenes in the block without logging the switch of their integrators: a cluster's
+    workers load the scene file the client has checked and logged already (with two
+    workers a render had logged it three times)."""
+    _switches_logged.append(False)
+    try:
+        yield
+    finally:
+        _switches_logged.pop()
+
+
+def _log_switch(message):
+    if _switches_logged[-1]:
+        mi.Log(mi.LogLevel.Warn, message)
+
+
 def equivalent_integrator(kind, has_nested=False):
     """Our integrator type for Mitsuba's ``kind``, or raise :class:`IntegratorError`."""
     if kind in OUR_INTEGRATORS:
         return kind
     if kind in EQUIVALENT_INTEGRATORS and not has_nested:
-        mi.Log(mi.LogLevel.Warn, f"the scene has height fields, which Mitsuba's '{kind}' "
-               f"integrator cannot see: rendering with '{EQUIVALENT_INTEGRATORS[kind]}' and "
-               f"the same parameters")
+        _log_switch(f"the scene has height fields, which Mitsuba's '{kind}' integrator cannot "
+                    f"see: rendering with '{EQUIVALENT_INTEGRATORS[kind]}' and the same "
+                    f"parameters")
         return EQUIVALENT_INTEGRATORS[kind]
     raise IntegratorError(
         f"the scene has height fields, but its integrator '{kind}'"
@@ -54,8 +74,8 @@ def equivalent_integrator(kind, has_nested=False):
 def default_integrator():
     """Our integrator type for a scene with height fields and no integrator (where Mitsuba
     would use its ``path``, which cannot see them), logged as a replacement is."""
-    mi.Log(mi.LogLevel.Warn, "the scene has height fields and no integrator: rendering with "
-           "'hf_path' (Mitsuba's default 'path' cannot see them)")
+    _log_switch("the scene has height fields and no integrator: rendering with 'hf_path' "
+                "(Mitsuba's default 'path' cannot see them)")
     return 'hf_path'
 
 

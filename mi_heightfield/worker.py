@@ -29,7 +29,7 @@ import numpy as np
 import mitsuba as mi
 
 from .checkpoint import scene_digest
-from .loading import load_file, readable_scene_file, scene_files
+from .loading import load_file, readable_scene_file, scene_files, switches_unlogged
 from .progress import render_in_passes
 from .scene import height_fields
 from .shape import tensor
@@ -67,7 +67,9 @@ def scene(path, defines, purpose='passes', digest=None):
     modified = _modification_times(files)
     loaded_digest = scene_digest(path, defines)
     _check_digest(path, digest, loaded_digest)
-    _SCENES[key] = (files, modified, loaded_digest, load_file(path, **dict(defines)))
+    with switches_unlogged():  # logged by the client's scene_source
+        loaded = load_file(path, **dict(defines))
+    _SCENES[key] = (files, modified, loaded_digest, loaded)
     LOADS.append(key)
     return _SCENES[key][3]
 

@@ -577,3 +577,16 @@ def test_errors_unrelated_to_files_get_no_note_about_them(client, scenes, tmp_pa
         render_frames(scenes['box'], waves, str(tmp_path / 'f{:02d}.exr'), frames=1, spp=1,
                       pass_spp=1, field='sea', client=client, report=quiet)
     assert not getattr(failure.value, '__notes__', [])
+
+
+def test_a_cluster_render_logs_the_integrator_switch_once(scenes, tmp_path):
+    # The client's check, its render and every worker's load had each logged it.
+    path = tmp_path / 'path.xml'
+    path.write_text(scenes['box'].read_text().replace('type="hf_path"', 'type="path"').replace(
+        'terrain.exr', str(scenes['box'].parent / 'terrain.exr')))
+    result = subprocess.run([sys.executable, '-m', 'mi_heightfield.cli', 'render', str(path),
+                             '--workers', '2', '--spp', '2', '--pass-spp', '1',
+                             '-o', str(tmp_path / 'out.exr')], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    assert (result.stdout + result.stderr).count("which Mitsuba's 'path' integrator cannot "
+                                                 "see") == 1
