@@ -292,14 +292,20 @@ def test_int16_sentinel_message():
         as_height_grid(dem)
 
 
+def dem_with_sentinels(dtype, sentinel, row, columns):
+    """The sample DEM as ``dtype`` with ``sentinel`` at ``row``, ``columns``, and the
+    sentinel's value in that type."""
+    dem = jacksboro_dem().astype(dtype)
+    dem[row, columns] = sentinel
+    return dem, dem[row, columns][0].item()
+
+
 @pytest.mark.parametrize('dtype, sentinel', [
     (np.float32, -32768), (np.float32, -9999), (np.float64, -99999), (np.int16, -9999)])
 def test_sentinels_far_below_the_others_are_voids(dtype, sentinel):
     """A DEM of 236..1076 m with a few sentinels: refused as an int16 raster's -32768 is,
     unless they are declared (nodata) or said to be real (nodata_fill='keep')."""
-    dem = jacksboro_dem().astype(dtype)
-    dem[100, 200:203] = sentinel
-    value = dem[100, 200].item()
+    dem, value = dem_with_sentinels(dtype, sentinel, 100, slice(200, 203))
     with pytest.raises(HeightMapError, match=(
             rf"dem: 3 samples equal {re.escape(repr(value))}, a conventional no-data value, "
             rf"far below the other samples \(236 \.\. 1076\); pass nodata={re.escape(repr(value))}"
@@ -317,9 +323,7 @@ def test_sentinels_far_below_the_others_are_voids(dtype, sentinel):
 def test_a_second_sentinel_beside_nodata_is_refused(dtype, sentinel, nodata):
     """A declared nodata covers its own value only; another conventional one is still a pit
     (an explicit nodata turned the check off)."""
-    dem = jacksboro_dem().astype(dtype)
-    dem[7, 9:11] = sentinel
-    value = dem[7, 9].item()
+    dem, value = dem_with_sentinels(dtype, sentinel, 7, slice(9, 11))
     with pytest.raises(HeightMapError, match=(
             rf"dem: 2 samples equal {re.escape(repr(value))}, .*; only samples equal to "
             rf"nodata={re.escape(repr(nodata))} are declared missing: pass "
