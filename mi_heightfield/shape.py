@@ -103,6 +103,7 @@ a row-major copy until the next update or render, see :meth:`HeightField.release
 
 import numpy as np
 from dataclasses import dataclass
+from pathlib import Path
 
 import drjit as dr
 import mitsuba as mi
@@ -169,7 +170,19 @@ class HeightReading:
 
 
 def _filename(props):
-    return str(mi.file_resolver().resolve(_string(props, 'filename', None)))
+    """The ``filename`` as Mitsuba's file resolver finds it. A relative name it finds in none
+    of its folders is refused naming them (the scene file's folder, the working directory
+    where the process started, ...): "maps/h.npy does not exist" alone did not say where it
+    had been looked for, which on a cluster's worker is another machine's folders."""
+    name = _string(props, 'filename', None)
+    resolver = mi.file_resolver()
+    found = str(resolver.resolve(name))
+    if not Path(name).is_absolute() and not Path(found).exists():
+        folders = ', '.join(str(resolver[index]) for index in range(len(resolver)))
+        raise HeightFieldError(f"heightfield: 'filename' {name} is in none of the folders "
+                               f"of Mitsuba's file resolver ({folders}); give a path "
+                               f"relative to the scene file, or an absolute one")
+    return found
 
 
 def _nodata_fill(props):

@@ -28,7 +28,10 @@ def write_inputs(folder):
 
 
 FILE_CASES = [  # (file name, extra parameters, expected message)
-    ('missing.exr', {}, 'does not exist'),
+    # By its absolute path (the dict): does not exist; by its name relative to the scene
+    # (XML): in none of the resolver's folders, which are named.
+    ('missing.exr', {}, r"does not exist|'filename' missing.exr is in none of the folders "
+                        r"of Mitsuba's file resolver \(/.*\); give a path relative"),
     ('corrupt.exr', {}, 'corrupt.exr'),
     ('map.tif', {}, 'cannot read .*map.tif'),
     ('tagged.tif', {}, "tagged.tif: its GDAL no-data tag \\(GDAL_NODATA\\) is 'none', not a "
