@@ -16,7 +16,8 @@ def write_image(output, array, channels=(), preview=True):
     """Write ``array`` (height, width, channels), rendered by an integrator whose AOV
     channel names are ``channels`` (empty for plain RGB), to ``output`` atomically.
 
-    ``.png``: its first three channels. Otherwise (``.exr``): every channel, named after the
+    ``.png``: its first three channels (a monochrome image's one, as grey). Otherwise
+    (``.exr``): every channel, named after the
     AOVs if there are as many names as channels; an RGB image also gets a ``.png`` beside it
     if ``preview``. Returns the paths written.
     """
@@ -25,7 +26,7 @@ def write_image(output, array, channels=(), preview=True):
     array = np.ascontiguousarray(array, dtype=np.float32)
     with atomic_path(output) as temporary:
         if output.suffix.lower() == '.png':
-            write_png(temporary, array[..., :3])
+            write_png(temporary, _colour(array))
             return [output]
         if channels and array.shape[2] == len(channels):
             bitmap = mi.Bitmap(array, mi.Bitmap.PixelFormat.MultiChannel, list(channels))
@@ -35,5 +36,13 @@ def write_image(output, array, channels=(), preview=True):
     if channels or not preview:
         return [output]
     with atomic_path(output.with_suffix('.png')) as temporary:
-        write_png(temporary, array[..., :3])
+        write_png(temporary, _colour(array))
     return [output, output.with_suffix('.png')]
+
+
+def _colour(array):
+    """The RGB of an image for a PNG: its first three channels, or, from a monochrome
+    variant (luminance, and alpha if the film has it), its first channel as grey."""
+    if array.shape[2] < 3:
+        return np.repeat(array[..., :1], 3, axis=2)
+    return array[..., :3]

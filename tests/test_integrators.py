@@ -388,6 +388,9 @@ def test_spectral_and_monochrome_variants_render_what_path_renders(variant):
     result = json.loads(printed[printed.rindex('{"difference"'):])  # after Mitsuba's log
     assert result['difference'] <= 1e-6 * result['largest']  # the same samples
     assert all(np.isfinite(mean) and mean > 0 for mean in result['means'].values())
+    # The PNG beside the EXR is grey where the image has one channel (it had failed).
+    assert result['written'] == ['.exr', '.png']
+    assert result['preview'][0][2] == 3 and result['preview'][1] > 0
     if 'specfilm' in variant:
         assert "SpecFilm has its own sample format and holds no AOVs" in result['aov_error']
     else:

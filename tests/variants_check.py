@@ -4,11 +4,14 @@ once per process): ``python3 tests/variants_check.py VARIANT [specfilm]``.
 Renders a terrain mesh with Mitsuba's ``path`` and with ``hf_path`` (the same samples, so
 the same image up to float rounding), and a height field with each of the package's
 integrators; prints one JSON line: the largest difference of the two mesh images and
-their largest value, each height-field image's mean, and the error ``hf_aov`` raises
-with a film that holds no AOVs."""
+their largest value, each height-field image's mean, the error ``hf_aov`` raises
+with a film that holds no AOVs, and the files the command line's writer makes of the image
+with the shape and mean of its PNG preview."""
 
 import json
 import sys
+import tempfile
+from pathlib import Path
 
 import mitsuba as mi
 
@@ -16,6 +19,7 @@ mi.set_variant(sys.argv[1])
 
 import numpy as np  # noqa: E402
 import mi_heightfield  # noqa: E402
+from mi_heightfield.images import write_image  # noqa: E402
 from mi_heightfield.terrain import fbm  # noqa: E402
 from mi_heightfield.tessellate import tessellate  # noqa: E402
 
@@ -48,6 +52,10 @@ try:
     aov_error, means['hf_aov'] = None, float(aov.mean())
 except Exception as error:
     aov_error = str(error.__cause__ or error)
+with tempfile.TemporaryDirectory() as folder:  # as the command line writes its image
+    written = write_image(Path(folder) / 'out.exr', mesh[1])
+    preview = np.array(mi.Bitmap(str(written[-1])))
 print(json.dumps({'difference': float(np.abs(mesh[0] - mesh[1]).max()),
                   'largest': float(np.abs(mesh[0]).max()), 'means': means,
-                  'aov_error': aov_error}))
+                  'aov_error': aov_error, 'written': [path.suffix for path in written],
+                  'preview': [list(preview.shape), float(preview.mean())]}))
