@@ -7,12 +7,15 @@ Two kinds of comparison, both on NumPy images of shape (height, width, ...):
   between normals, over the pixels where both renders see it.
 * :func:`noise_agreement` compares two path-traced estimates of the same image, each given
   as independent passes (different seeds): per tile of pixels, the difference of the two
-  means in units of its standard error estimated from the passes' spread (a z-score). Two
-  unbiased renders of the same scene give z-scores of a standard normal variable (mean
-  |z| about 0.8); a real difference makes them grow with the number of samples.
+  means in units of its standard error estimated from the passes' spread (Student's t,
+  reported as the normal z of the same probability). Two unbiased renders of the same
+  scene give z-scores of a standard normal variable (mean |z| about 0.8) however few
+  their passes; a real difference makes them grow with the number of samples.
 """
 
+import math
 from dataclasses import dataclass
+from statistics import NormalDist
 
 import numpy as np
 
@@ -59,11 +62,60 @@ def _tile_means(passes, tile):
 
 
 def _z(means_a, means_b):
-    """z-score of the difference of the means over axis 0 (the passes) of two samples."""
+    """z-score of the difference of the means over axis 0 (the passes) of two samples.
+
+    The difference over its standard error estimated from the passes is Student's t
+    (Welch's, with the Welch-Satterthwaite degrees of freedom), not normal: with 4 passes
+    a side, a correct render exceeded |t| = 5 in some tile of every other validation. It
+    is returned as the normal z that is as unlikely (:func:`normal_equivalent`), so that the
+    limits mean the same whatever the number of passes."""
     def mean_and_variance(means):
         return means.mean(axis=0), means.var(axis=0, ddof=1) / len(means)
     (mean_a, var_a), (mean_b, var_b) = mean_and_variance(means_a), mean_and_variance(means_b)
-    return (mean_a - mean_b) / np.sqrt(var_a + var_b + _VARIANCE_FLOOR)
+    t = (mean_a - mean_b) / np.sqrt(var_a + var_b + _VARIANCE_FLOOR)
+    spread = (var_a + var_b) ** 2
+    shares = var_a ** 2 / (len(means_a) - 1) + var_b ** 2 / (len(means_b) - 1)
+    with np.errstate(invalid='ignore', divide='ignore'):
+        dof = np.where(shares > 0, spread / shares, len(means_a) + len(means_b) - 2)
+    return np.sign(t) * normal_equivalent(np.abs(t), dof)
+
+
+def normal_equivalent(t, dof):
+    """The |z| of a standard normal variable whose two-sided tail probability is that of
+    |t| for Student's t with ``dof`` degrees of freedom (arrays, broadcast together)."""
+    t, dof = np.broadcast_arrays(np.asarray(t, np.float64), np.asarray(dof, np.float64))
+    tail = _regularized_beta(dof / (dof + t * t), dof / 2, 0.5)  # P(|T| > t)
+    normal = NormalDist()
+    z = [-normal.inv_cdf(p / 2) if p > 0 else np.inf for p in np.clip(tail, 0, 1).ravel()]
+    return np.array(z).reshape(t.shape)
+
+
+def _regularized_beta(x, a, b):
+    """The regularized incomplete beta function I_x(a, b), elementwise, by its continued
+    fraction (modified Lentz), on the side of its symmetry where that converges fast."""
+    x, a, b = np.broadcast_arrays(*(np.asarray(v, np.float64) for v in (x, a, b)))
+    flip = x > (a + 1) / (a + b + 2)
+    x, a, b = np.where(flip, 1 - x, x), np.where(flip, b, a), np.where(flip, a, b)
+    with np.errstate(divide='ignore'):
+        log_front = (_log_gamma(a + b) - _log_gamma(a) - _log_gamma(b)
+                     + a * np.log(x) + b * np.log1p(-x))
+    tiny = 1e-300
+    c, d = np.ones_like(x), 1 - (a + b) * x / (a + 1)
+    d = 1 / np.where(np.abs(d) < tiny, tiny, d)
+    fraction = d.copy()
+    for m in range(1, 301):
+        for numerator in (m * (b - m) * x / ((a + 2 * m - 1) * (a + 2 * m)),
+                          -(a + m) * (a + b + m) * x / ((a + 2 * m) * (a + 2 * m + 1))):
+            d = 1 + numerator * d
+            d = 1 / np.where(np.abs(d) < tiny, tiny, d)
+            c = 1 + numerator / c
+            c = np.where(np.abs(c) < tiny, tiny, c)
+            fraction *= c * d
+    value = np.exp(log_front) * fraction / a
+    return np.where(flip, 1 - value, value)
+
+
+_log_gamma = np.vectorize(math.lgamma, otypes=[np.float64])
 
 
 def noise_agreement(ours, theirs, tile=8):

@@ -51,11 +51,14 @@ path traced, 8 x 8-pixel tiles            max |z| < 5, mean |z| < 1, overall |z|
 
 and the verdict is PASS if both comparisons pass. The bilinear limits sit a factor of 4 to
 10 above what the example scenes measure at k = 8 (depth p99 1e-5 to 2e-5, median shading
-angle 1e-4 to 2e-4 rad), errors that fall 4x per halving of the mesh. With the default 16
-passes the z-scores have about 30 degrees of freedom (the noise is estimated from the
-passes' spread), so a correct field exceeds max |z| = 5 somewhere among the ~1,000 tile
-channels of a 160 x 120 frame in about 1 to 4 validations out of 100; with 8 passes it
-would be 1 in 9 to 1 in 3. The seeds are fixed, so a run repeats exactly.
+angle 1e-4 to 2e-4 rad), errors that fall 4x per halving of the mesh. The noise is
+estimated from the passes' spread, so a tile's difference over it is Student's t with few
+degrees of freedom (about 30 with the default 16 passes, 6 with 4); it is reported as the
+normal z that is as unlikely (:func:`mi_heightfield.agreement.normal_equivalent`), so a
+correct field exceeds max |z| = 5 somewhere among the ~1,000 tile channels of a 160 x 120
+frame in about 1 validation in 1,700, whatever ``passes`` (as raw t it had been 1 to 4 in
+100 with 16 passes, and every other one with 4: ``--passes 4`` failed the example room).
+The seeds are fixed, so a run repeats exactly.
 
 Costs are reported per side: load and build time (parsing and instantiating the scene,
 which builds every mipmap, or tessellating and Embree's BVH build), render time (the AOV
