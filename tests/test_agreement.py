@@ -1,9 +1,10 @@
 """The image statistics of mi_heightfield.agreement on images with known answers."""
 
 import numpy as np
+import pytest
 
 from mi_heightfield.agreement import (interior_pixels, noise_agreement, normal_angles,
-                                      surface_agreement)
+                                      normal_equivalent, surface_agreement)
 
 
 def test_noise_agreement_tells_noise_from_a_bias():
@@ -51,3 +52,22 @@ def test_surface_agreement_counts_hits_depths_and_edges():
     jump = depth.copy()
     jump[:, 3:] *= 2                          # an occlusion edge between columns 2 and 3
     assert not interior_pixels(labels, jump)[:, 2:4].any()
+
+
+def test_t_scores_are_reported_as_normal_z_of_the_same_probability():
+    # 2.776 is Student's t at a two-sided 5% with 4 degrees of freedom, 1.96 the normal's.
+    np.testing.assert_allclose(normal_equivalent([2.776, 3.0, 0.0], [4, 1e7, 7]),
+                               [1.96, 3.0, 0.0], atol=2e-3)
+    samples = np.abs(np.random.default_rng(3).standard_t(6, 200_000))
+    z = normal_equivalent(samples, 6)
+    assert np.mean(z) == pytest.approx(np.sqrt(2 / np.pi), abs=0.01)  # the normal's mean |z|
+    assert np.mean(z > 3) == pytest.approx(2.7e-3, abs=5e-4)  # the normal's tail
+
+
+def test_few_passes_of_one_scene_agree_within_noise():
+    # As raw t, 4 passes a side exceeded max |z| = 5 among 1,000 tiles every other time.
+    rng = np.random.default_rng(11)
+    failed = sum(not noise_agreement(rng.normal(size=(4, 80, 80, 3)),
+                                     rng.normal(size=(4, 80, 80, 3))).within_noise()
+                 for _ in range(40))
+    assert failed <= 2
