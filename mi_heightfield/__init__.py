@@ -5,7 +5,21 @@ the LLVM that Dr.Jit loaded, and registers the ``heightfield`` shape plugin and 
 ``hf_path``, ``hf_volpath`` and ``hf_aov`` integrators.
 """
 
-from .runtime import VARIANT  # noqa: F401  (first: variant and LLVM check)
+import sys
+from pathlib import Path
+
+try:
+    from .runtime import VARIANT  # noqa: F401  (first: variant and LLVM check)
+except ImportError as error:
+    # runtime.RuntimeSetupError (its module did not load, so by name): the command line
+    # ('mi-heightfield', or 'python -m mi_heightfield.cli', whose argv[0] is '-m' while the
+    # package loads) says what is wrong in one line, as for any other error; a program
+    # that imports the package gets the exception.
+    if (type(error).__name__ == 'RuntimeSetupError'
+            and Path(sys.argv[0]).name in ('mi-heightfield', 'cli.py', '-m')):
+        sys.exit(f"mi-heightfield: {error}")
+    raise
+
 from .shape import HeightField, HeightFieldError, tensor, register
 from .heightmap import HeightMapError
 from .geotiff import GeoReference, georeference

@@ -39,6 +39,17 @@ def test_the_environment_names_the_variant_and_a_wrong_one_is_refused():
                 f"choose one of llvm_ad_rgb") in result.stderr
 
 
+def test_the_command_line_says_a_wrong_variant_in_one_line():
+    # A program that imports the package gets the exception (above), with its traceback.
+    for command in (['mi-heightfield'], [sys.executable, '-m', 'mi_heightfield.cli']):
+        result = subprocess.run([*command, 'trace', '--width', '8'], capture_output=True,
+                                text=True, timeout=300,
+                                env={**os.environ, 'MI_HEIGHTFIELD_VARIANT': 'llvm_ad_rbg'})
+        assert result.returncode == 1 and 'Traceback' not in result.stderr
+        assert result.stderr.startswith("mi-heightfield: MI_HEIGHTFIELD_VARIANT=llvm_ad_rbg is "
+                                        "not a JIT variant")
+
+
 def test_scalar_variant_is_refused_with_a_remedy():
     result = run_python("import mitsuba as mi; mi.set_variant('scalar_rgb'); import mi_heightfield")
     assert result.returncode == 1
