@@ -5,6 +5,7 @@ fields against their meshes) and ``trace`` (a quick preview)."""
 import argparse
 import math
 import os
+import re
 import sys
 import time
 from contextlib import contextmanager
@@ -81,7 +82,13 @@ def trace_command(args):
     from .preview import perspective_sensor, render_preview, write_png
     _check_output(args.output, f'-o {args.output}', ('.png',))  # an 8-bit sRGB preview
     start = time.perf_counter()
-    shape = mi.load_dict(_field_dict(args))
+    try:
+        shape = mi.load_dict(_field_dict(args))
+    except Exception as error:  # the shape's advice names its parameters: say the options
+        if re.search(r"\bnodata|\bchannel=", str(error)):
+            error.add_note("on this command line: --nodata VALUE, --nodata-fill "
+                           "min|nearest|keep, --channel NAME")
+        raise
     scale = _auto_scale(shape, args)
     loaded = time.perf_counter() - start
     box = shape.bbox()
@@ -162,7 +169,7 @@ def render_command(args):
     dr.sync_thread()
     total = time.perf_counter() - start
     print(f"{args.scene}: loaded (with every mipmap) in {loaded:.2f} s, rendered "
-          f"{spp} spp in {timings.passes} passes in {timings.render:.2f} s "
+          f"{spp} spp in {_count_of(timings.passes, 'pass')} in {timings.render:.2f} s "
           f"(first pass, with kernel compilation: {timings.first_pass:.2f} s), "
           f"total {total:.2f} s")
     print(f"wrote {' and '.join(map(str, written))}")
@@ -222,10 +229,16 @@ def _cluster_render(args):
     resumed = f", {len(result.resumed)} resumed from {saved}" if result.resumed else ''
     # The workers that rendered, counted by process: a cluster's workers may come and go.
     workers = len(set(result.rendered.values()))
-    print(f"{args.scene}: rendered {spp} spp in {len(result.rendered)} passes on "
-          f"{workers} Dask workers in {result.seconds:.2f} s{resumed}, total "
+    print(f"{args.scene}: rendered {spp} spp in {_count_of(len(result.rendered), 'pass')} "
+          f"on {_count_of(workers, 'Dask worker')} in {result.seconds:.2f} s{resumed}, total "
           f"{time.perf_counter() - start:.2f} s (with the cluster's start-up)")
     print(f"wrote {' and '.join(map(str, written))}")
+
+
+def _count_of(count, thing):
+    """``count`` things, in the singular for one (``pass`` takes ``es``)."""
+    plural = thing + ('es' if thing.endswith('s') else 's')
+    return f"{count} {thing if count == 1 else plural}"
 
 
 def _kept(saved, when=''):

@@ -306,8 +306,8 @@ _LOST = object()  # a finished task's result that its worker took with it
 WORKER_NOTE = ("raised on a Dask worker, which reads the scene file and every file it names "
                "at the paths the client gives")
 #: What the message of an error for want of a file says (Mitsuba's, the package's, the OS's).
-FILE_PROBLEM = re.compile(r"does not exist|no such file|not found|cannot read|permission denied",
-                          re.IGNORECASE)
+FILE_PROBLEM = re.compile(r"does not exist|no such file|not found|cannot read|permission denied"
+                          r"|in none of the folders", re.IGNORECASE)
 
 
 def _result(future):

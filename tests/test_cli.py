@@ -89,7 +89,8 @@ def test_trace_reads_a_channel_and_no_data_and_scales_unitless_heights(tmp_path,
               mi.Bitmap.PixelFormat.MultiChannel, ['B', 'G']).write(str(image))
     output = str(tmp_path / 'preview.png')
     assert cli.main(['trace', '--input', str(image), '--width', '64', '-o', output]) == 1
-    assert 'pass channel=' in capsys.readouterr().err
+    errors = capsys.readouterr().err
+    assert 'pass channel=' in errors and '(on this command line: --nodata VALUE' in errors
     arguments = ['trace', '--input', str(image), '--width', '64', '-o', output,
                  '--channel', 'G', '--nodata', '-1', '--nodata-fill', 'nearest']
     assert cli.main(arguments) == 0

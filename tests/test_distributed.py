@@ -276,8 +276,9 @@ def test_bad_cluster_options_are_refused_by_name(scenes, options, message, capsy
      '--scheduler tcp://127.0.0.1:1: no Dask scheduler answered within 0.5 s'),
     ('absent', ['--workers', '2'], 'absent.xml does not exist'),
     ('box', ['--resume'], '--resume continues a render on a Dask cluster'),
-    ('broken', ['--workers', '1'], 'missing_heights.exr does not exist; check the path '
-     '(raised on a Dask worker, which reads the scene file'),
+    ('broken', ['--workers', '1'], "'filename' missing_heights.exr is in none of the folders "
+     "of Mitsuba's file resolver"),
+    ('broken', ['--workers', '1'], '(raised on a Dask worker, which reads the scene file'),
 ])
 def test_cluster_render_errors_name_their_cause(scenes, tmp_path, scene, options, message,
                                                 capsys):
