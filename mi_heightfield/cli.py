@@ -60,14 +60,13 @@ def _field_dict(args):
 AUTO_RELIEF = 0.1
 
 
-def _auto_scale(shape, args):
+def _auto_scale(shape, args, georeferenced):
     """Give ``shape`` (of a height map without units: not georeferenced, no ``--scale``)
     a relief of ``AUTO_RELIEF`` times the exaggeration, so that its preview shows it rather
     than a field of needles; returns the scale chosen, or ``None`` where none is."""
     import mitsuba as mi
     lo, hi = shape.mipmap.height_range
-    if (args.input == 'dem' or args.scale is not None or _georeferenced(args.input)
-            or hi <= lo):
+    if args.input == 'dem' or args.scale is not None or georeferenced or hi <= lo:
         return None
     scale = AUTO_RELIEF / (hi - lo) * args.exaggeration
     params = mi.traverse(shape)
@@ -82,14 +81,15 @@ def trace_command(args):
     from .preview import perspective_sensor, render_preview, write_png
     _check_output(args.output, f'-o {args.output}', ('.png',))  # an 8-bit sRGB preview
     start = time.perf_counter()
+    params = _field_dict(args)
     try:
-        shape = mi.load_dict(_field_dict(args))
+        shape = mi.load_dict(params)
     except Exception as error:  # the shape's advice names its parameters: say the options
         if re.search(r"\bnodata|\bchannel=", str(error)):
             error.add_note("on this command line: --nodata VALUE, --nodata-fill "
                            "min|nearest|keep, --channel NAME")
         raise
-    scale = _auto_scale(shape, args)
+    scale = _auto_scale(shape, args, params.get('georeference', False))
     loaded = time.perf_counter() - start
     box = shape.bbox()
     centre, extent = box.center(), max(box.extents())

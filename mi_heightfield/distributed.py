@@ -25,7 +25,7 @@ import threading
 import time
 import uuid
 from concurrent.futures import CancelledError
-from contextlib import ExitStack, contextmanager
+from contextlib import ExitStack, contextmanager, suppress
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -133,7 +133,8 @@ def _interrupts_held():
     A local cluster interrupted while it starts tears down its half-started workers and
     nannies with a page of tracebacks (a nanny's worker forked after its queues closed, a
     spec's assertion on a worker still starting); held back for the second or so that
-    starting takes, the interrupt stops a cluster that is up, quietly. Where Python's own
+    starting takes, the interrupt stops a cluster that is up, quietly. A second Ctrl-C is
+    raised at once (a start-up that hangs). Where Python's own
     handler is not in place (SIGINT ignored in a background job, a handler of the
     application's) or outside the main thread, nothing changes.
     """
@@ -142,7 +143,13 @@ def _interrupts_held():
         yield
         return
     received = []
-    signal.signal(signal.SIGINT, lambda *_: received.append(True))
+
+    def hold(*_):
+        if received:  # a second Ctrl-C: a start-up that hangs can still be left
+            raise KeyboardInterrupt
+        received.append(True)
+
+    signal.signal(signal.SIGINT, hold)
     try:
         yield
     finally:
@@ -196,11 +203,26 @@ def connect(workers=None, scheduler=None, connect_timeout=10.0, threads=None):
         except TimeoutError:
             raise ConnectionError(f"--scheduler {scheduler}: the cluster has no workers "
                                   f"(start them with 'dask worker {scheduler}')") from None
+        _warn_of_threaded_workers(client, scheduler)
         try:
             yield client
         except BaseException:  # a lost scheduler: the client logs its connection's end
             _silence_teardown()
             raise
+
+
+def _warn_of_threaded_workers(client, scheduler):
+    """Log a warning for workers of several threads: a worker process renders one task at a
+    time (:data:`mi_heightfield.worker.RENDERING`), while Dask counts its threads as slots
+    and queues as many tasks there, which then wait while other workers may be idle."""
+    threaded = sorted(f"{address} ({count})" for address, count in client.nthreads().items()
+                      if count > 1)
+    if threaded:
+        logging.getLogger(__name__).warning(
+            f"Dask workers of several threads ({', '.join(threaded)}) render one pass at a "
+            f"time each, while Dask queues one per thread there: start one worker process "
+            f"per machine with one thread ('dask worker {scheduler} --nworkers 1 "
+            f"--nthreads 1'); Dr.Jit's own threads use the cores")
 
 
 #: The protocols of a Dask scheduler's address (``tcp://host:port``, ...).
@@ -212,24 +234,33 @@ def _client_of(scheduler, connect_timeout):
     ``connect_timeout`` seconds. Dask's own timeout covers the connection, not the
     handshake after it: an address that answers in another protocol (a scheduler's HTTP
     dashboard, a web server) had kept the command waiting without end. The client is
-    started in a thread of its own, which is left behind if it does not answer."""
+    started in a thread of its own, which is left behind if it does not answer (and closes
+    the client if it connects after all)."""
     fault = f"--scheduler {scheduler}"
     if '://' in scheduler and not scheduler.startswith(SCHEDULER_PROTOCOLS):
         raise ConnectionError(f"{fault}: not a Dask scheduler's address; give "
                               f"tcp://HOST:PORT, the address 'dask scheduler' prints")
-    outcome = {}
+    outcome, lock = {}, threading.Lock()
 
     def start():
         try:
-            outcome['client'] = distributed.Client(scheduler, timeout=connect_timeout)
+            client = distributed.Client(scheduler, timeout=connect_timeout)
         except BaseException as error:  # handed to the caller
             outcome['error'] = error
+            return
+        with lock:
+            if 'abandoned' in outcome:  # the caller gave up meanwhile
+                client.close()
+            else:
+                outcome['client'] = client
 
     starting = threading.Thread(target=start, name='dask-connect', daemon=True)
     starting.start()
     starting.join(connect_timeout + POLL_SECONDS)
-    if 'client' in outcome:
-        return outcome['client']
+    with lock:
+        if 'client' in outcome:
+            return outcome['client']
+        outcome['abandoned'] = True
     error = outcome.get('error')
     if error is not None and not isinstance(error, (OSError, TimeoutError, ValueError)):
         raise error
@@ -246,7 +277,8 @@ def map_unordered(client, function, tasks):
 
     A task that raises stops the iteration with its exception, as raised on the worker.
     A cluster left without workers for :data:`WORKERLESS_SECONDS` stops it with
-    :class:`WorkersLost`, a lost scheduler with :class:`SchedulerLost`. However the iteration ends, the tasks still running are cancelled.
+    :class:`WorkersLost`, a lost scheduler with :class:`SchedulerLost` (both say how many
+    tasks were left). However the iteration ends, the tasks still running are cancelled.
     A result is released on the cluster once it has been fetched, so finished tasks hold
     no worker memory and a worker that dies later loses nothing to compute again; one
     whose worker dies before it is fetched is waited for in the loop (Dask computes it
@@ -261,6 +293,21 @@ def map_unordered(client, function, tasks):
     futures = {}  # submitted, not yet yielded: future -> key
     yielded = 0
 
+    @contextmanager
+    def scheduler_calls():
+        # Any call to the scheduler (the threads counted, a wait) fails with the socket's
+        # own error once the scheduler is gone: named as such, with the work left.
+        left = f"{len(tasks) - yielded} of {len(tasks)} tasks not done"
+        try:
+            yield
+        except WorkersLost:
+            raise
+        except SchedulerLost as error:  # a result that could not be fetched (_result)
+            raise SchedulerLost(f"{error}; {left}") from None
+        except (OSError, CancelledError) as error:
+            raise SchedulerLost(f"the Dask scheduler was lost ({_reason(error)}); {left}") \
+                from None
+
     def submit():
         # Enough tasks on the cluster to keep its threads busy, as many as it has now.
         room = QUEUED_PER_THREAD * max(1, sum(client.nthreads().values())) - len(futures)
@@ -268,27 +315,30 @@ def map_unordered(client, function, tasks):
             futures[client.submit(function, *args, key=f'{function.__name__}-{key}-{token}',
                                   priority=-index, pure=False)] = key
 
-    submit()
-    workerless_since = None
     try:
+        with scheduler_calls():
+            submit()
+        workerless_since = None
         while futures:
-            try:
-                done, _ = distributed.wait(list(futures), timeout=POLL_SECONDS,
-                                           return_when='FIRST_COMPLETED')
-            except TimeoutError:
-                done = set()
-            except (OSError, CancelledError) as error:
-                raise SchedulerLost(f"the Dask scheduler was lost ({error})") from None
-            for future in done:
-                result = _result(future)
-                if result is _LOST:  # its worker died after finishing it: Dask computes
-                    continue         # it again, and it is waited for again
-                future.release()
-                key = futures.pop(future)
-                submit()  # before the caller's work on the result (a checkpoint, say)
+            with scheduler_calls():
+                try:
+                    done, _ = distributed.wait(list(futures), timeout=POLL_SECONDS,
+                                               return_when='FIRST_COMPLETED')
+                except TimeoutError:
+                    done = set()
+                finished = []
+                for future in done:
+                    result = _result(future)
+                    if result is _LOST:  # its worker died after finishing it: Dask
+                        continue         # computes it again, and it is waited for again
+                    future.release()
+                    finished.append((futures.pop(future), result))
+                submit()  # before the caller's work on the results (a checkpoint, say)
+                has_workers = bool(client.nthreads())
+            for key, result in finished:
                 yielded += 1
                 yield key, result
-            if client.nthreads():
+            if has_workers:
                 workerless_since = None
             elif workerless_since is None:
                 workerless_since = time.monotonic()
@@ -297,7 +347,14 @@ def map_unordered(client, function, tasks):
                                   f"{WORKERLESS_SECONDS} s; {len(tasks) - yielded} of "
                                   f"{len(tasks)} tasks not done")
     finally:
-        client.cancel(list(futures))
+        with suppress(OSError, CancelledError):  # a scheduler gone takes its tasks along
+            client.cancel(list(futures))
+
+
+def _reason(error):
+    """The first line of ``error``'s message (Dask's cancellations list every task)."""
+    lines = str(error).strip().splitlines()
+    return lines[0].rstrip(':') if lines else type(error).__name__
 
 
 _LOST = object()  # a finished task's result that its worker took with it
@@ -306,8 +363,8 @@ _LOST = object()  # a finished task's result that its worker took with it
 WORKER_NOTE = ("raised on a Dask worker, which reads the scene file and every file it names "
                "at the paths the client gives")
 #: What the message of an error for want of a file says (Mitsuba's, the package's, the OS's).
-FILE_PROBLEM = re.compile(r"does not exist|no such file|not found|cannot read|permission denied"
-                          r"|in none of the folders", re.IGNORECASE)
+FILE_PROBLEM = re.compile(r"does not exist|no such file|file not found|cannot read|"
+                          r"permission denied|in none of the folders", re.IGNORECASE)
 
 
 def _result(future):
@@ -328,7 +385,7 @@ def _result(future):
     except TimeoutError:
         return _LOST
     except (OSError, CancelledError) as error:  # the connection to the scheduler closed
-        raise SchedulerLost(f"the Dask scheduler was lost ({error})") from None
+        raise SchedulerLost(f"the Dask scheduler was lost ({_reason(error)})") from None
 
 
 @dataclass

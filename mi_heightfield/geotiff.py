@@ -159,9 +159,10 @@ def read_geotiff(path):
     tag is the text of the file's ``GDAL_NODATA`` tag, if it has one (a number, as GDAL
     writes it; read as one only where it is used, so that a file with a broken tag still
     loads with an explicit ``nodata``). The mask is the file's internal one (GDAL's
-    per-dataset mask, a page of its own), if it marks any sample invalid. A file of several images (a stack) is refused, and so is a raster
-    too large for a field, by the size its header declares: before decoding, since a small
-    compressed file may declare gigabytes of samples.
+    per-dataset mask, a page of its own), if it marks any sample invalid. A file of several
+    images (a stack) is refused, and so is a raster too large for a field, by the size its
+    header declares: before decoding, since a small compressed file may declare gigabytes
+    of samples.
     """
     with _tifffile().TiffFile(str(path)) as tif:
         page = _image_page(tif, path)

@@ -201,7 +201,11 @@ def _inline_includes(root, path, values, trail=()):
                                      f"<{content.tag}> has no version attribute; add one, "
                                      f"e.g. <{content.tag} version=\"3.0.0\">")
             version = file_version(content)
-            if version is not None and version < CURRENT_SYNTAX:  # before its own includes
+            if version is None:  # as Mitsuba's parser refuses it
+                raise SceneFileError(f"scene file {included}, included by {path}: its version "
+                                     f"\"{content.get('version')}\" is not major.minor.patch; "
+                                     f"write e.g. version=\"3.0.0\"")
+            if version < CURRENT_SYNTAX:  # before its own includes
                 upgrade_to_current_syntax(content)
             files += [included, *_inline_includes(content, included, values, trail)]
             _anchor_file_names(content, included.parent)
@@ -225,7 +229,7 @@ def _anchor_file_names(root, folder):
             attribute = 'filename'
         else:
             continue
-        name = element.get(attribute)
+        name = element.get(attribute, '')
         if '$' not in name and (folder / name).is_file():
             element.set(attribute, str((folder / name).resolve()))
 

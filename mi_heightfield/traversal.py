@@ -136,7 +136,7 @@ TINY_RELATIVE = 2.0 ** -20
 TINY_FLOOR = 2.0 ** -126
 SKIP_TOLERANCE = 2.0 ** -20
 #: The least direction component in the float64 entry into the box: its reciprocal is
-#: finite, and it moves a ray by less than 2^-900 over any distance a float64 can hold.
+#: finite, and it moves a ray by less than 2^-900 over any distance below 2^100.
 CLIP_TINY = 2.0 ** -1000
 
 

@@ -264,8 +264,9 @@ def _mesh_bytes(mesh):
 class _Renderer:
     """Renders both sides of the comparisons with the same settings."""
 
-    def __init__(self, variants, passes, spp, log):
+    def __init__(self, variants, passes, spp, log, subdivision):
         self.variants, self.passes, self.spp, self.log = variants, passes, spp, log
+        self.subdivision = subdivision  # the finest mesh's, checked before any render
         self.size = None  # (width, height) of the frames rendered
         self.media = False  # the scene has participating media: volpath and hf_volpath
 
@@ -296,6 +297,7 @@ class _Renderer:
         by_id = {field.id(): field for field in height_fields(scene)}
         fields = [by_id[key] for key in self.variants.field_ids]
         loaded = time.perf_counter() - start
+        _check_mesh_memory(fields, self.subdivision)
         self.media = bool(scene_media(scene))
         geometry = [FieldGeometry.of(field) for field in fields]
         if perturb:
@@ -405,13 +407,12 @@ _ROWS = (
 MESH_BYTES_PER_TRIANGLE = 200
 
 
-def _check_mesh_memory(variants, subdivision):
-    """Refuse a ``subdivision`` whose meshes would not fit in half the machine's memory
-    (``--subdivision`` named, with the largest k that fits): a 4096^2 field at k = 8 has 2.1
-    billion triangles, and NumPy's allocation error named neither the option nor the fix."""
-    scene = variants.load_fields()
-    cells = sum((field.mipmap.rows - 1) * (field.mipmap.cols - 1)
-                for field in height_fields(scene))
+def _check_mesh_memory(fields, subdivision):
+    """Refuse a ``subdivision`` whose meshes of ``fields`` would not fit in half the
+    machine's memory (``--subdivision`` named, with the largest k that fits): a 4096^2 field
+    at k = 8 has 2.1 billion triangles, and NumPy's allocation error named neither the
+    option nor the fix."""
+    cells = sum((field.mipmap.rows - 1) * (field.mipmap.cols - 1) for field in fields)
     budget = os.sysconf('SC_PAGE_SIZE') * os.sysconf('SC_PHYS_PAGES') / 2
     needed = 2 * cells * subdivision ** 2 * MESH_BYTES_PER_TRIANGLE
     if needed > budget:
@@ -441,8 +442,7 @@ def validate(path, variables=None, width=160, passes=16, spp=8, subdivision=8, p
             raise ValueError(f"validate compares the passes in tiles of {NOISE_TILE} x "
                              f"{NOISE_TILE} pixels, but the film of {path} renders "
                              f"{size[0]} x {size[1]}; give a larger width (--width)")
-    _check_mesh_memory(variants, subdivision)
-    renderer = _Renderer(variants, passes, spp, log or (lambda line: None))
+    renderer = _Renderer(variants, passes, spp, log or (lambda line: None), subdivision)
     comparisons = tuple(renderer.compare(setup, perturb) for setup in setups(subdivision))
     return Report(str(path), renderer.size, passes, spp, perturb, comparisons,
                   (MITSUBA_INTEGRATORS[renderer.media][1], OUR_INTEGRATORS[renderer.media][1]))

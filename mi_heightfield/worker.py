@@ -77,8 +77,9 @@ def scene(path, defines, purpose='passes', digest=None):
 def _check_digest(path, digest, found):
     if digest is not None and digest != found:
         raise SceneChanged(f"scene file {path}, or a file it includes, was edited after the "
-                           f"render started: its passes would mix two scenes; start the "
-                           f"render again")
+                           f"render started, or differs from the client's on this worker's "
+                           f"machine: its passes would mix two scenes; start the render "
+                           f"again (with the same file on every machine)")
 
 
 def _modification_times(files):

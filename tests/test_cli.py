@@ -318,6 +318,9 @@ def test_an_included_file_of_mitsuba_0_6_is_upgraded_as_mitsuba_upgrades_it(tmp_
     with pytest.raises(SceneFileError, match='old.xml, included by .*main.xml: its root '
                                              '<scene> has no version attribute'):
         load_file(main)
+    (tmp_path / 'old.xml').write_text('<scene version="3.0"><shape type="sphere"/></scene>')
+    with pytest.raises(SceneFileError, match='its version "3.0" is not major.minor.patch'):
+        load_file(main)  # as Mitsuba refuses it ("Invalid version number")
 
 
 def test_camel_case_names_are_converted_as_mitsuba_converts_them():

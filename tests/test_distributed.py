@@ -2,6 +2,7 @@
 resumable renders, frame sequences, and clear errors (one local cluster of 2 workers)."""
 
 import asyncio
+import contextlib
 import os
 import re
 import signal
@@ -339,33 +340,35 @@ def test_ctrl_c_stops_a_cluster_render_quietly_and_keeps_its_passes(scenes, tmp_
 def test_ctrl_c_while_the_cluster_starts_stops_it_quietly(scenes, tmp_path):
     # Held back until the cluster is up (SIGINT had been ignored by the client while it
     # started, and the interrupt lost; let through, the half-started cluster's teardown
-    # printed a page of tracebacks). The first child is Python's fork server, the next ones
-    # the workers it forks.
+    # printed a page of tracebacks). The first children are Python's fork server and its
+    # resource tracker, the next ones the workers it forks.
     output = tmp_path / 'out.exr'
     code, errors = interrupted_command(
         ['render', str(scenes['box']), '--workers', '2', '-o', str(output)],
-        lambda _, pid: len(psutil.Process(pid).children(recursive=True)) >= 2, tmp_path)
+        lambda _, pid: len(psutil.Process(pid).children(recursive=True)) >= 3, tmp_path)
     assert code == 130 and 'Traceback' not in errors
     assert errors.rstrip().endswith("mi-heightfield: interrupted; no pass was done")
     assert not checkpoint_path(output).exists() and not lock_path(output).exists()
 
 
-def test_a_restarted_worker_ignores_ctrl_c_too(client):
-    # Forked by the fork server, which started with SIGINT ignored, as every worker is.
+def test_a_restarted_worker_ignores_ctrl_c_too():
+    # Forked by the fork server, which started with SIGINT ignored, as every worker is; the
+    # client keeps its own handling (a test run in the background has SIGINT ignored too).
     def ignores_sigint(pid):  # the process's mask of ignored signals, in hexadecimal
         ignored = Path(f'/proc/{pid}/status').read_text().split('SigIgn:')[1].split()[0]
         return bool(int(ignored, 16) & (1 << (signal.SIGINT - 1)))
-    before = client.run(os.getpid)
-    os.kill(next(iter(before.values())), signal.SIGKILL)
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        now = client.run(os.getpid, on_error='ignore')  # without the one just killed
-        if len(now) == len(before) and set(now.values()) != set(before.values()):
-            break
-        time.sleep(0.2)
-    new = set(now.values()) - set(before.values())
-    assert new and all(ignores_sigint(pid) for pid in now.values())
-    assert not ignores_sigint(os.getpid())  # the client handles Ctrl-C itself
+    handling = signal.getsignal(signal.SIGINT)
+    with distributed.connect(workers=1) as client:  # its own: one worker is killed
+        assert signal.getsignal(signal.SIGINT) is handling
+        (first,) = client.run(os.getpid).values()
+        os.kill(first, signal.SIGKILL)
+        deadline = time.monotonic() + 60
+        now = {}
+        while time.monotonic() < deadline and set(now.values()) in (set(), {first}):
+            now = client.run(os.getpid, on_error='ignore')  # without the one just killed
+            time.sleep(0.2)
+        assert now and first not in now.values()
+        assert all(ignores_sigint(pid) for pid in now.values())
 
 
 def test_a_lock_ends_with_its_holder_however_it_ends(tmp_path):
@@ -591,3 +594,44 @@ def test_a_cluster_render_logs_the_integrator_switch_once(scenes, tmp_path):
     assert result.returncode == 0, result.stderr
     assert (result.stdout + result.stderr).count("which Mitsuba's 'path' integrator cannot "
                                                  "see") == 1
+
+
+def test_a_scheduler_killed_mid_render_is_named_with_the_work_left(scenes, tmp_path):
+    # The scheduler's calls (the threads counted) had failed with the socket's own error,
+    # "Connection reset by peer", saying nothing of the checkpoint.
+    def started(arguments, pattern):
+        process = subprocess.Popen(arguments, stderr=subprocess.PIPE, text=True,
+                                   start_new_session=True)
+        for line in process.stderr:
+            match = re.search(pattern, line)
+            if match:
+                return process, match
+        raise AssertionError(f"{arguments[0]} ended: {process.wait()}")
+
+    dask = str(Path(sys.executable).with_name('dask'))
+    scheduler, match = started([dask, 'scheduler', '--host', '127.0.0.1', '--port', '0',
+                                '--dashboard-address', ':0'], r'Scheduler at:\s+(tcp://\S+)')
+    address = match.group(1)
+    worker_process, _ = started([dask, 'worker', address, '--nthreads', '1'],
+                                r'Registered to|Starting established connection')
+    output = tmp_path / 'out.exr'
+    render = subprocess.Popen([sys.executable, '-m', 'mi_heightfield.cli', 'render',
+                               str(scenes['box']), '--scheduler', address, '--spp', '4000',
+                               '--pass-spp', '1', '-o', str(output)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not checkpoint_path(output).exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        scheduler.kill()
+        errors = render.communicate(timeout=120)[1]
+    finally:
+        for process in (render, scheduler, worker_process):
+            if process.poll() is None:
+                process.kill()
+        with contextlib.suppress(ProcessLookupError):  # the nanny's worker process too
+            os.killpg(worker_process.pid, signal.SIGKILL)
+    assert render.returncode == 1
+    assert re.search(r"mi-heightfield: the Dask scheduler was lost \(.*\); \d+ of 4000 tasks "
+                     r"not done; the passes done are kept in .*out\.exr\.checkpoint\.npz: add "
+                     r"--resume to continue once the cluster is back", errors), errors

@@ -107,9 +107,9 @@ def test_refraction_through_a_dielectric_field_matches_the_mesh():
 
 def hidden_light_scene(integrator, ground, fog):
     """The terrain behind a sphere light that the camera sees, a rectangle light above,
-    the sky, ``hide_emitters``; with ``fog``, a cube of fog on the terrain beside it (Mitsuba's
-    ``volpath`` skips an area light only outside media: in one, its camera rays stop at the
-    light's shape, shaded as a diffuse surface)."""
+    the sky, ``hide_emitters``; ``fog`` a cube of fog on the terrain ``'beside'`` the light
+    or ``'around'`` it (where Mitsuba's ``volpath`` skips no area light: its camera rays stop
+    at the light's shape, shaded as its BSDF), or ``None``."""
     scene = {'type': 'scene', 'sensor': sensor('oblique', 48, 36), 'ground': ground,
              'integrator': {'type': integrator, 'max_depth': 3, 'hide_emitters': True},
              'sky': {'type': 'constant', 'radiance': 0.3},
@@ -119,15 +119,16 @@ def hidden_light_scene(integrator, ground, fog):
                        'to_world': mi.ScalarTransform4f().translate([0, 0, 1.5]).scale(0.4)
                        .rotate([1, 0, 0], 180)}}
     if fog:
+        centre, size = {'beside': ([-0.4, 0.3, 0.3], 0.35), 'around': ([0.5, -0.6, 0.6], 0.3)}[fog]
         scene['fog'] = {'type': 'cube', 'bsdf': {'type': 'null'},
                         'interior': {'type': 'homogeneous', 'sigma_t': 0.5, 'albedo': 0.5},
-                        'to_world': mi.ScalarTransform4f().translate([-0.4, 0.3, 0.3])
-                        .scale(0.35)}
+                        'to_world': mi.ScalarTransform4f().translate(centre).scale(size)}
     return scene
 
 
-@pytest.mark.parametrize('ours, theirs, fog', [('hf_path', 'path', False),
-                                               ('hf_volpath', 'volpath', True)])
+@pytest.mark.parametrize('ours, theirs, fog', [('hf_path', 'path', None),
+                                               ('hf_volpath', 'volpath', 'beside'),
+                                               ('hf_volpath', 'volpath', 'around')])
 def test_hidden_area_lights_are_seen_through_as_mitsuba_sees_through_them(ours, theirs, fog):
     # Mitsuba's camera rays pass through an area light's shape with hide_emitters, to the
     # terrain behind it (the sphere's pixels had shown its radiance, 3).

@@ -63,7 +63,8 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
     A path is stopped after ``MAX_NULL_CROSSINGS`` crossings of null surfaces or
     ``MAX_NULL_COLLISIONS`` null collisions in a row, guards against rays that cannot move
     on (see :mod:`.media`). With ``hide_emitters`` the camera rays pass through the shapes
-    of area lights, as in Mitsuba's ``volpath``.
+    of area lights outside media, as in Mitsuba's ``volpath`` (inside a medium they stop at
+    the light's shape, shaded as its BSDF).
 
     .. tabs::
 
@@ -176,8 +177,11 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
 
             # --------------- Surfaces: emission found by scattering ---------------
             on_surface |= escaped
-            if self.hide_emitters:  # the camera sees through the shapes of area lights
-                ray, si = geometry.past_emitters(ray, si, on_surface & (depth == 0))
+            if self.hide_emitters:  # the camera sees through the shapes of area lights,
+                # outside media as Mitsuba's volpath (a skip in one would leave out the
+                # medium between the light and the surface behind it)
+                ray, si = geometry.past_emitters(
+                    ray, si, on_surface & (depth == 0) & (medium == None))  # noqa: E711
             if dr.hint(sample_lights, mode='scalar'):
                 emitting = on_surface & ~((depth == 0) & self.hide_emitters)
                 mis = emission_weight(scene, si, prev, prev_pdf, specular_chain | (depth == 0),
