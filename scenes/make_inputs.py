@@ -64,7 +64,11 @@ def jacksboro_heights():
 
 def jacksboro_colors(heights=None):
     """(rows, cols, 3) uint8 sRGB colours of the DEM: ``terrain`` colormap, hill-shaded."""
-    from matplotlib import colormaps, colors
+    try:
+        from matplotlib import colormaps, colors
+    except ImportError:
+        raise SystemExit("make_inputs.py colours the DEM with matplotlib's 'terrain' colormap: "
+                         "pip install matplotlib") from None
     from mi_heightfield import terrain
     heights = jacksboro_heights() if heights is None else heights
     lo, hi = float(heights.min()), float(heights.max())
