@@ -396,3 +396,4 @@ def test_spectral_and_monochrome_variants_render_what_path_renders(variant):
         assert "SpecFilm has its own sample format and holds no AOVs" in result['aov_error']
     else:
         assert result['aov_error'] is None and result['means']['hf_aov'] > 0
+        assert result['aov_difference'] < 1e-5  # the albedo as Mitsuba converts it

@@ -5,7 +5,8 @@ Renders a terrain mesh with Mitsuba's ``path`` and with ``hf_path`` (the same sa
 the same image up to float rounding), and a height field with each of the package's
 integrators; prints one JSON line: the largest difference of the two mesh images and
 their largest value, each height-field image's mean, the error ``hf_aov`` raises
-with a film that holds no AOVs, and the files the command line's writer makes of the image
+with a film that holds no AOVs (else the largest difference of its albedo from Mitsuba's
+``aov`` on the mesh), and the files the command line's writer makes of the image
 with the shape and mean of its PNG preview."""
 
 import json
@@ -46,10 +47,15 @@ field = {'type': 'heightfield', 'data': mi_heightfield.tensor(heights)}
 means = {name: float(np.array(mi.render(mi_heightfield.load_dict(scene(
     {'type': name, 'max_depth': 4}, field)), spp=16)).mean())
     for name in ('hf_path', 'hf_volpath')}
+aov_difference = None
 try:
+    aovs = 'dd.y:depth,alb:albedo'
     aov = np.array(mi.render(mi_heightfield.load_dict(scene(
-        {'type': 'hf_aov', 'aovs': 'dd.y:depth'}, field)), spp=4))
+        {'type': 'hf_aov', 'aovs': aovs}, field)), spp=1, seed=5))
     aov_error, means['hf_aov'] = None, float(aov.mean())
+    mesh_aov = np.array(mi.render(mi.load_dict(scene({'type': 'aov', 'aovs': aovs},
+                                                     tessellate(heights))), spp=1, seed=5))
+    aov_difference = float(np.abs(aov[..., 1:4] - mesh_aov[..., 1:4]).max())  # the albedo
 except Exception as error:
     aov_error = str(error.__cause__ or error)
 with tempfile.TemporaryDirectory() as folder:  # as the command line writes its image
@@ -57,5 +63,5 @@ with tempfile.TemporaryDirectory() as folder:  # as the command line writes its 
     preview = np.array(mi.Bitmap(str(written[-1])))
 print(json.dumps({'difference': float(np.abs(mesh[0] - mesh[1]).max()),
                   'largest': float(np.abs(mesh[0]).max()), 'means': means,
-                  'aov_error': aov_error, 'written': [path.suffix for path in written],
+                  'aov_error': aov_error, 'aov_difference': aov_difference, 'written': [path.suffix for path in written],
                   'preview': [list(preview.shape), float(preview.mean())]}))

@@ -37,9 +37,17 @@ def parse_aovs(spec):
 
 def aov_values(kind, si, ray):
     """The channels of AOV ``kind`` at ``si`` (zeros where the ray missed)."""
-    if kind == 'albedo':
-        albedo = si.bsdf(ray).eval_diffuse_reflectance(si, si.is_valid())
-        return list(dr.select(si.is_valid(), mi.Color3f(mi.unpolarized_spectrum(albedo)), 0))
+    if kind == 'albedo':  # as sRGB, converted as Mitsuba's aov converts it
+        albedo = mi.unpolarized_spectrum(si.bsdf(ray).eval_diffuse_reflectance(si, si.is_valid()))
+        if mi.is_monochromatic:
+            rgb = mi.Color3f(albedo[0])
+        elif mi.is_spectral:  # over the density the sensor drew the wavelengths with
+            pdf = mi.pdf_rgb_spectrum(si.wavelengths)
+            rgb = mi.spectrum_to_srgb(albedo * dr.select(pdf != 0, dr.rcp(pdf), 0),
+                                      si.wavelengths, si.is_valid())
+        else:
+            rgb = mi.Color3f(albedo)
+        return list(dr.select(si.is_valid(), rgb, 0))
     if kind == 'depth':
         return [dr.select(si.is_valid(), si.t, 0)]
     if kind == 'prim_index':
