@@ -64,11 +64,13 @@ def equivalent_integrator(kind, has_nested=False):
                     f"see: rendering with '{EQUIVALENT_INTEGRATORS[kind]}' and the same "
                     f"parameters")
         return EQUIVALENT_INTEGRATORS[kind]
+    nesting = ("; hf_aov takes no nested integrator: render the image and the AOVs in two "
+               "renders" if has_nested else '')
     raise IntegratorError(
         f"the scene has height fields, but its integrator '{kind}'"
         f"{' (with nested integrators)' if has_nested else ''} cannot see them and has no "
         f"equivalent here; use one of {', '.join(sorted(OUR_INTEGRATORS))} "
-        f"(e.g. <integrator type=\"hf_path\"/>)")
+        f"(e.g. <integrator type=\"hf_path\"/>{nesting})")
 
 
 def default_integrator():

@@ -369,6 +369,13 @@ def test_samples_per_pass_must_be_a_positive_integer(plugin):
             load(parameter)
 
 
+def test_hf_aov_refuses_a_nested_integrator_by_name():
+    # Mitsuba's "unreferenced property" had named neither the cause nor the way out.
+    with pytest.raises(RuntimeError, match="hf_aov: renders AOVs alone and takes no nested "
+                                           "integrator \\(got 'inner'\\); render the image"):
+        mi.load_dict({'type': 'hf_aov', 'aovs': 'dd:depth', 'inner': {'type': 'hf_path'}})
+
+
 def test_aovs_must_be_a_string():
     with pytest.raises(RuntimeError, match="hf_aov: 'aovs' must be a string; write <string "
                                            "name=\"aovs\".*got the integer 3"):

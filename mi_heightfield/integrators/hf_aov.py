@@ -4,7 +4,7 @@ import drjit as dr
 import mitsuba as mi
 
 from .common import HeightFieldIntegrator
-from ..parameters import string_parameter
+from ..parameters import ParameterError, string_parameter
 
 #: AOV type -> channel suffixes, as in Mitsuba's ``aov`` integrator.
 AOV_CHANNELS = {
@@ -93,6 +93,11 @@ class HeightFieldAOVIntegrator(HeightFieldIntegrator):
     def __init__(self, props=mi.Properties()):
         super().__init__(props)
         self.aovs = parse_aovs(string_parameter(props, self.name, 'aovs', ''))
+        nested = [key for key in props.keys() if isinstance(props[key], mi.Integrator)]
+        if nested:  # Mitsuba's aov can nest one; its "unreferenced property" said nothing
+            raise ParameterError(f"{self.name}: renders AOVs alone and takes no nested "
+                                 f"integrator (got '{nested[0]}'); render the image with "
+                                 f"hf_path and the AOVs with hf_aov, in two renders")
 
 
     def sample(self, scene, sampler, ray, medium=None, active=True):
