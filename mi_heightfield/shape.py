@@ -452,8 +452,8 @@ class HeightField(mi.Mesh):
         self._height_unit = abs(scale) * np.linalg.norm(to_world[:3, 2])  # world per raw unit
         # Geometric normals are cross(dp_du, dp_dv), which a mirroring to_world flips;
         # shading normals (transformed by the inverse transpose) must follow them.
-        self._normal_sign = (-1.0 if self.flip_normals else 1.0) * float(np.sign(
-            np.linalg.det(to_world[:3, :3])))
+        self._normal_sign = dr.opaque(mi.Float, (-1.0 if self.flip_normals else 1.0) * float(
+            np.sign(np.linalg.det(to_world[:3, :3]))))
         self._set_bbox_triangle(self.bbox())
 
     def _roll_back(self):
@@ -518,7 +518,8 @@ class HeightField(mi.Mesh):
         pi = dr.zeros(mi.PreliminaryIntersection3f, dr.width(result.t))
         pi.t = result.t
         pi.prim_uv = mi.Point2f(result.u, result.v)
-        pi.prim_index = mi.UInt32(result.cell_y * self.mipmap.nx + result.cell_x)
+        pi.prim_index = mi.UInt32(result.cell_y * dr.opaque(mi.Int32, self.mipmap.nx)
+                                  + result.cell_x)
         pi.shape = dr.select(result.hit, mi.ShapePtr(self), dr.zeros(mi.ShapePtr))
         return pi
 
@@ -536,9 +537,12 @@ class HeightField(mi.Mesh):
         along ``dp_du``, as on Mitsuba's meshes.
         """
         active = mi.Bool(active) & dr.isfinite(pi.t)
-        nx = self.mipmap.nx
-        iy = pi.prim_index // nx
-        ix = pi.prim_index - iy * nx
+        # The cell from its index iy * nx + ix, nx opaque (one kernel for every size) and
+        # divided in float64 (exact below 2^31 cells): an integer division by an opaque
+        # value traps where a masked lane of a Dr.Jit call reads it as 0.
+        nx = dr.opaque(mi.Float64, self.mipmap.nx)
+        iy = mi.UInt32(dr.floor((mi.Float64(pi.prim_index) + 0.5) / nx))
+        ix = pi.prim_index - iy * mi.UInt32(nx)
         u, v = pi.prim_uv.x, pi.prim_uv.y
         p, dp_du, dp_dv, uv = object_geometry(self.mipmap, self.leaf, self._scale, ix, iy, u, v,
                                               active)

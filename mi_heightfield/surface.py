@@ -5,6 +5,10 @@ the leaf intersected (the bilinear patch, or the cell's triangle for the ``trian
 leaf) in object space, where ``x = -1 + 2 gx / nx``, ``y = -1 + 2 gy / ny`` and
 ``z = scale * h``. Derivatives are with respect to the field's texture coordinates
 ``U = gx / nx`` and ``V = gy / ny``, so ``dp_du`` and ``dp_dv`` follow bitmap textures.
+
+The grid's sizes enter the kernels as opaque values (:func:`grid_sizes`), as they do the
+traversal's: a field of another size (a frame of a resized sequence) renders with the
+kernels already compiled.
 """
 
 import drjit as dr
@@ -12,6 +16,14 @@ import mitsuba as mi
 
 from .leaf import bilinear_coefficients, bilinear_height
 from .mipmap import tile_column, tile_row, tiled_index
+
+
+def grid_sizes(mip):
+    """``(nx, ny, sample tiles per row)`` of ``mip`` as opaque Dr.Jit values: floats for
+    the sizes, an unsigned integer for the tiles (literals would compile a kernel per
+    size)."""
+    return (dr.opaque(mi.Float, mip.nx), dr.opaque(mi.Float, mip.ny),
+            dr.opaque(mi.UInt32, mip.sample_tiles))
 
 
 def cell_corners(samples, sample_tiles, ix, iy, active=True):
@@ -40,19 +52,20 @@ def height_and_slopes(leaf, corners, u, v):
 def object_geometry(mip, leaf, scale, ix, iy, u, v, active=True):
     """Object-space ``(p, dp_dU, dp_dV, UV)`` of the hit (see the module docstring)."""
     u, v = dr.clip(u, 0, 1), dr.clip(v, 0, 1)
-    corners = cell_corners(mip.samples, mip.sample_tiles, ix, iy, active)
+    nx, ny, tiles = grid_sizes(mip)
+    corners = cell_corners(mip.samples, tiles, ix, iy, active)
     h, slope_u, slope_v = height_and_slopes(leaf, corners, u, v)
-    uv = mi.Point2f((mi.Float(ix) + u) / mip.nx, (mi.Float(iy) + v) / mip.ny)
+    uv = mi.Point2f((mi.Float(ix) + u) / nx, (mi.Float(iy) + v) / ny)
     p = mi.Point3f(2 * uv.x - 1, 2 * uv.y - 1, scale * h)
-    dp_du = mi.Vector3f(2, 0, scale * slope_u * mip.nx)
-    dp_dv = mi.Vector3f(0, 2, scale * slope_v * mip.ny)
+    dp_du = mi.Vector3f(2, 0, scale * slope_u * nx)
+    dp_dv = mi.Vector3f(0, 2, scale * slope_v * ny)
     return p, dp_du, dp_dv, uv
 
 
 def sample_height(mip, r, c, active=True):
     """Raw height of sample ``(r, c)`` (row, column) of the mipmap's grid."""
     return dr.gather(mi.Float, mip.samples, tiled_index(mi.UInt32(c), mi.UInt32(r),
-                                                        mip.sample_tiles), active)
+                                                        grid_sizes(mip)[2]), active)
 
 
 def vertex_normal(mip, scale, r, c, active=True):
@@ -61,14 +74,14 @@ def vertex_normal(mip, scale, r, c, active=True):
     One-sided differences at the border. ``(-scale dh/dgx nx / 2, -scale dh/dgy ny / 2, 1)``
     is the cross product of the surface's grid-space tangents, scaled to have z = 1.
     """
-    c0, c1 = dr.maximum(c - 1, 0), dr.minimum(c + 1, mip.nx)
-    r0, r1 = dr.maximum(r - 1, 0), dr.minimum(r + 1, mip.ny)
+    nx, ny, _ = grid_sizes(mip)
+    c0, c1 = dr.maximum(c - 1, 0), dr.minimum(c + 1, mi.Int32(nx))
+    r0, r1 = dr.maximum(r - 1, 0), dr.minimum(r + 1, mi.Int32(ny))
     def height(r, c):
         return sample_height(mip, r, c, active)
     slope_x = (height(r, c1) - height(r, c0)) / mi.Float(c1 - c0)
     slope_y = (height(r1, c) - height(r0, c)) / mi.Float(r1 - r0)
-    return dr.normalize(mi.Vector3f(-scale * slope_x * (mip.nx / 2),
-                                    -scale * slope_y * (mip.ny / 2), 1))
+    return dr.normalize(mi.Vector3f(-scale * slope_x * (nx / 2), -scale * slope_y * (ny / 2), 1))
 
 
 def smooth_normal(mip, scale, ix, iy, u, v, active=True):

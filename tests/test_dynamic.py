@@ -309,3 +309,31 @@ def test_tensor_refuses_heights_beyond_float32():
                                          r"float32's range"):
         tensor(np.array([[1e39, 1.0], [2.0, 3.0]]))
     assert np.isinf(np.array(tensor(np.array([[np.inf, 1.0], [2.0, 3.0]])))).sum() == 1
+
+
+@pytest.mark.parametrize('integrator', [{'type': 'hf_path', 'max_depth': 3},
+                                        {'type': 'hf_aov', 'aovs': 'nn:sh_normal,uv:uv'}])
+def test_a_field_of_another_size_renders_with_the_same_kernels(integrator):
+    # The surface interaction's grid sizes had been literals: a kernel per size.
+    from mi_heightfield.loading import load_dict
+    scene = load_dict({
+        'type': 'scene', 'integrator': integrator,
+        'sensor': {'type': 'perspective', 'film': {'type': 'hdrfilm', 'width': 48, 'height': 32},
+                   'to_world': mi.ScalarTransform4f().look_at(origin=[1.5, -1.5, 1.2],
+                                                               target=[0, 0, 0], up=[0, 0, 1])},
+        'sun': {'type': 'directional', 'direction': [-0.4, 0.5, -0.7]},
+        'water': heightfield(fbm(48, 48, seed=20, amplitude=0.1))})
+    params = mi.traverse(scene)
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        launched = []
+        for shape in [(48, 48), (37, 52), (129, 65)]:
+            params['water.data'] = tensor(fbm(*shape, seed=3, amplitude=0.1))
+            params.update()
+            dr.kernel_history_clear()
+            dr.eval(mi.render(scene, spp=2))
+            launched.append(sorted(kernel['hash'] for kernel in dr.kernel_history()
+                                   if kernel['type'] == dr.KernelType.JIT))
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    assert launched[0] and launched[1] == launched[0] and launched[2] == launched[0]
