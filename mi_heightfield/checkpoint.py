@@ -52,8 +52,14 @@ def scene_digest(scene, defines=()):
     (``defines`` may name them): a description edited between an interrupted render and
     its resumption is another scene (the height maps and other files it names are not
     read)."""
+    return files_digest(scene_files(scene, defines))
+
+
+def files_digest(files):
+    """SHA-256 of the bytes of ``files``, in order (:func:`scene_digest` of the files a
+    scene description was read from)."""
     digest = hashlib.sha256()
-    for path in scene_files(scene, defines):
+    for path in files:
         digest.update(path.read_bytes())
     return digest.hexdigest()
 

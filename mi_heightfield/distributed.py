@@ -134,9 +134,9 @@ def _interrupts_held():
     nannies with a page of tracebacks (a nanny's worker forked after its queues closed, a
     spec's assertion on a worker still starting); held back for the second or so that
     starting takes, the interrupt stops a cluster that is up, quietly. A second Ctrl-C is
-    raised at once (a start-up that hangs). Where Python's own
-    handler is not in place (SIGINT ignored in a background job, a handler of the
-    application's) or outside the main thread, nothing changes.
+    raised at once (a start-up that hangs). Where Python's own handler is not in place
+    (SIGINT ignored in a background job, a handler of the application's) or outside the
+    main thread, nothing changes.
     """
     if (threading.current_thread() is not threading.main_thread()
             or signal.getsignal(signal.SIGINT) is not signal.default_int_handler):

@@ -101,10 +101,10 @@ read, so the field keeps one copy of its heights (a ``data`` that has been evalu
 a row-major copy until the next update or render, see :meth:`HeightField.release_data_copy`).
 """
 
-import numpy as np
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import drjit as dr
 import mitsuba as mi
 
@@ -114,7 +114,7 @@ from .mipmap import MaxMipmap
 from .parameters import (bool_parameter, integer_parameter, real_parameter, string_parameter,
                          transform_parameter)
 from .surface import object_geometry, sample_height, smooth_normal
-from .traversal import traverse
+from .traversal import traverse, unpacked_cell
 
 PLUGIN_NAME = 'heightfield'
 PARAMETERS = ('filename', 'data', 'channel', 'nodata', 'nodata_fill', 'scale', 'to_world',
@@ -129,8 +129,9 @@ class HeightFieldError(ValueError):
     """A ``heightfield`` parameter is missing, unknown or invalid."""
 
 
-def _read_heights(props):
-    """The validated (rows, cols) float32 height grid named by ``filename`` or ``data``."""
+def _read_heights(props, reading):
+    """The validated (rows, cols) float32 height grid named by ``filename`` or ``data``,
+    read as ``reading`` (a :class:`HeightReading`) says."""
     has_file, has_data = 'filename' in props, 'data' in props
     if has_file == has_data:
         raise HeightFieldError("heightfield: give exactly one of 'filename' (a height map file) "
@@ -138,7 +139,6 @@ def _read_heights(props):
     if has_data and 'channel' in props:
         raise HeightFieldError("heightfield: 'channel' picks a channel of a 'filename'; 'data' "
                                "is one grid of heights already (pass the channel's values)")
-    reading = HeightReading.of(props)
     if has_file:
         return reading.load(_filename(props))
     # Not copied where it is a valid float32 grid: the mipmap copies it into its tiles.
@@ -156,7 +156,7 @@ class HeightReading:
     @staticmethod
     def of(props):
         return HeightReading(_string(props, 'channel', None), _real(props, 'nodata', None),
-                             _nodata_fill(props))
+                             _string(props, 'nodata_fill', 'error'))
 
     def load(self, path):
         """The validated height grid of the height map file ``path``."""
@@ -185,10 +185,6 @@ def _filename(props):
     return found
 
 
-def _nodata_fill(props):
-    return _string(props, 'nodata_fill', 'error')
-
-
 def _placement(props):
     """``(to_world, ground, flip_normals)``: the ``to_world`` parameter, the map from object
     space to the GeoTIFF's ground applied before it (identity without ``georeference``),
@@ -200,10 +196,11 @@ def _placement(props):
     flip_normals = _bool(props, 'flip_normals', False)
     if not _bool(props, 'georeference', False):
         return matrix, np.eye(4), flip_normals
-    if 'filename' not in props or not _filename(props).lower().endswith(('.tif', '.tiff')):
+    path = _filename(props) if 'filename' in props else ''
+    if not path.lower().endswith(('.tif', '.tiff')):
         raise HeightFieldError("heightfield: 'georeference' places a GeoTIFF on its ground; "
                                "give a .tif 'filename', or place other data with 'to_world'")
-    ground = georeference(_filename(props))
+    ground = georeference(path)
     return matrix, ground.matrix, flip_normals != ground.flip_normals
 
 
@@ -353,10 +350,9 @@ class HeightField(mi.Mesh):
 
     def __init__(self, props):
         _check_parameters(props)
-        heights = _read_heights(props)
         self.reading = HeightReading.of(props)
+        heights = _read_heights(props, self.reading)
         self.scale = mi.Float(_checked_scale(_real(props, 'scale', 1.0)))
-        self._keep_sentinels = _nodata_fill(props) == 'keep'
         self.leaf = _string(props, 'leaf', 'bilinear')
         self._intersect_leaf = leaf_intersector(
             self.leaf, _search_steps(props, 'search_linear_steps', 8, 1),
@@ -400,7 +396,7 @@ class HeightField(mi.Mesh):
                 raise HeightFieldError(f"heightfield: 'scale' must hold one value, got "
                                        f"{dr.width(self.scale)}")
             scale = _checked_scale(self.scale[0])
-            shape = _checked_data(self.data, scale, self._keep_sentinels)
+            shape = _checked_data(self.data, scale, self.reading.nodata_fill == 'keep')
             matrix = np.array(self.to_world.matrix, dtype=np.float64)
             _checked_to_world(matrix @ self._ground64)
         except (HeightFieldError, ValueError):
@@ -537,12 +533,7 @@ class HeightField(mi.Mesh):
         along ``dp_du``, as on Mitsuba's meshes.
         """
         active = mi.Bool(active) & dr.isfinite(pi.t)
-        # The cell from its index iy * nx + ix, nx opaque (one kernel for every size) and
-        # divided in float64 (exact below 2^31 cells): an integer division by an opaque
-        # value traps where a masked lane of a Dr.Jit call reads it as 0.
-        nx = dr.opaque(mi.Float64, self.mipmap.nx)
-        iy = mi.UInt32(dr.floor((mi.Float64(pi.prim_index) + 0.5) / nx))
-        ix = pi.prim_index - iy * mi.UInt32(nx)
+        ix, iy = unpacked_cell(pi.prim_index, dr.opaque(mi.UInt32, self.mipmap.nx))
         u, v = pi.prim_uv.x, pi.prim_uv.y
         p, dp_du, dp_dv, uv = object_geometry(self.mipmap, self.leaf, self._scale, ix, iy, u, v,
                                               active)

@@ -62,23 +62,26 @@ def object_geometry(mip, leaf, scale, ix, iy, u, v, active=True):
     return p, dp_du, dp_dv, uv
 
 
-def sample_height(mip, r, c, active=True):
-    """Raw height of sample ``(r, c)`` (row, column) of the mipmap's grid."""
-    return dr.gather(mi.Float, mip.samples, tiled_index(mi.UInt32(c), mi.UInt32(r),
-                                                        grid_sizes(mip)[2]), active)
+def sample_height(mip, r, c, active=True, sizes=None):
+    """Raw height of sample ``(r, c)`` (row, column) of the mipmap's grid (``sizes``: its
+    :func:`grid_sizes`, where the caller has them already)."""
+    tiles = (sizes or grid_sizes(mip))[2]
+    return dr.gather(mi.Float, mip.samples, tiled_index(mi.UInt32(c), mi.UInt32(r), tiles),
+                     active)
 
 
-def vertex_normal(mip, scale, r, c, active=True):
+def vertex_normal(mip, scale, r, c, active, sizes):
     """Object-space unit normal at sample ``(r, c)`` from central differences of heights.
 
     One-sided differences at the border. ``(-scale dh/dgx nx / 2, -scale dh/dgy ny / 2, 1)``
     is the cross product of the surface's grid-space tangents, scaled to have z = 1.
+    ``sizes``: the mipmap's :func:`grid_sizes`.
     """
-    nx, ny, _ = grid_sizes(mip)
+    nx, ny, _ = sizes
     c0, c1 = dr.maximum(c - 1, 0), dr.minimum(c + 1, mi.Int32(nx))
     r0, r1 = dr.maximum(r - 1, 0), dr.minimum(r + 1, mi.Int32(ny))
     def height(r, c):
-        return sample_height(mip, r, c, active)
+        return sample_height(mip, r, c, active, sizes)
     slope_x = (height(r, c1) - height(r, c0)) / mi.Float(c1 - c0)
     slope_y = (height(r1, c) - height(r0, c)) / mi.Float(r1 - r0)
     return dr.normalize(mi.Vector3f(-scale * slope_x * (nx / 2), -scale * slope_y * (ny / 2), 1))
@@ -88,8 +91,9 @@ def smooth_normal(mip, scale, ix, iy, u, v, active=True):
     """Object-space shading normal: the corners' vertex normals interpolated bilinearly."""
     ix, iy = mi.Int32(ix), mi.Int32(iy)
     u, v = dr.clip(u, 0, 1), dr.clip(v, 0, 1)
-    n00 = vertex_normal(mip, scale, iy, ix, active)
-    n10 = vertex_normal(mip, scale, iy, ix + 1, active)
-    n01 = vertex_normal(mip, scale, iy + 1, ix, active)
-    n11 = vertex_normal(mip, scale, iy + 1, ix + 1, active)
+    sizes = grid_sizes(mip)  # once: each opaque value is a parameter of the kernel
+    n00 = vertex_normal(mip, scale, iy, ix, active, sizes)
+    n10 = vertex_normal(mip, scale, iy, ix + 1, active, sizes)
+    n01 = vertex_normal(mip, scale, iy + 1, ix, active, sizes)
+    n11 = vertex_normal(mip, scale, iy + 1, ix + 1, active, sizes)
     return dr.normalize(dr.lerp(dr.lerp(n00, n10, u), dr.lerp(n01, n11, u), v))

@@ -212,6 +212,16 @@ class GridConstants:
             bound=dr.opaque(mi.UInt32, iteration_bound(mip.nx, mip.ny, mip.top)))
 
 
+def unpacked_cell(index, nx):
+    """``(ix, iy)`` of the cell index ``iy * nx + ix`` (``nx`` opaque, so that one kernel
+    serves every grid size), in the index's own integer type. The division is done in
+    float64 (exact below 2^31 cells): an integer division by an opaque value traps (SIGFPE)
+    in lanes where it reads 0, as masked lanes of a Dr.Jit call do."""
+    kind = type(index)
+    iy = kind(dr.floor((mi.Float64(index) + 0.5) / mi.Float64(nx)))
+    return index - iy * kind(nx), iy
+
+
 def _safe_direction(d, k):
     """Float64 ``d`` with its components too small for a reciprocal (see
     :data:`TINY_RELATIVE`) replaced by the signed least one."""
@@ -726,12 +736,8 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
         label='heightfield_traversal',
         labels=('active', 's', 'level', 'offset', 'ix', 'iy', 'parent_top', 't_hit',
                 'hit_cell', 'u', 'v', 'iterations'))
-    # A hit is the only way t_hit becomes finite (-inf: a sure crossing, solved below);
-    # the cell is packed as iy * nx + ix. It is unpacked in float64 (exact below 2^31
-    # cells): an integer division by the opaque nx traps (SIGFPE) in lanes where it reads
-    # 0, as masked lanes of a Dr.Jit call do.
-    cell_y = mi.Int32(dr.floor((mi.Float64(cell) + 0.5) / mi.Float64(k.nx)))
-    cell_x = cell - cell_y * k.nx
+    # A hit is the only way t_hit becomes finite (-inf: a sure crossing, solved below).
+    cell_x, cell_y = unpacked_cell(cell, k.nx)
     if exact:
         # The lanes that ended at a sure crossing, solved together after the loop.
         deferred = t_hit == -dr.inf

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import mitsuba as mi
 
-from .checkpoint import scene_digest
+from .checkpoint import files_digest
 from .loading import load_file, readable_scene_file, scene_files, switches_unlogged
 from .progress import render_in_passes
 from .scene import height_fields
@@ -65,7 +65,7 @@ def scene(path, defines, purpose='passes', digest=None):
             return loaded
     files = scene_files(path, defines)  # an edit that adds an include changes the first
     modified = _modification_times(files)
-    loaded_digest = scene_digest(path, defines)
+    loaded_digest = files_digest(files)
     _check_digest(path, digest, loaded_digest)
     with switches_unlogged():  # logged by the client's scene_source
         loaded = load_file(path, **dict(defines))
@@ -103,14 +103,15 @@ def render_pass(path, defines, digest, seed, spp):
         return np.array(image), channel_names(loaded), mi.variant(), os.getpid()
 
 
-def field_key(loaded, field):
-    """The ``mi.traverse`` key of the heights of the height field with id ``field`` (None:
-    the scene's only height field), or ``ValueError`` listing the fields."""
-    ids = [shape.id() for shape in height_fields(loaded)]
+def animated_field(loaded, field):
+    """The height field with id ``field`` (None: the scene's only height field), or
+    ``ValueError`` listing the fields."""
+    fields = {shape.id(): shape for shape in height_fields(loaded)}
+    ids = list(fields)
     if field is None and len(ids) == 1:
-        return f'{ids[0]}.data'
-    if field in ids:
-        return f'{field}.data'
+        return fields[ids[0]]
+    if field in fields:
+        return fields[field]
     wanted = ('has several height fields' if field is None
               else f"has no height field with id '{field}'")
     raise ValueError(f"the scene {wanted}: choose one by its id (--field): "
@@ -134,9 +135,8 @@ def render_frame(path, defines, digest, field, frame, heights, spp, pass_spp):
     with RENDERING:
         loaded = scene(path, defines, purpose=('frames', field), digest=digest)
         params = mi.traverse(loaded)
-        key = field_key(loaded, field)
-        shape, = (shape for shape in height_fields(loaded) if f'{shape.id()}.data' == key)
-        params[key] = tensor(frame_heights(heights, frame, shape.reading))
+        shape = animated_field(loaded, field)
+        params[f'{shape.id()}.data'] = tensor(frame_heights(heights, frame, shape.reading))
         params.update()
         image, _ = render_in_passes(loaded, spp, pass_spp, report=lambda *progress: None)
         return np.array(image), channel_names(loaded)

@@ -243,9 +243,9 @@ def test_frames_are_read_as_the_field_reads_its_heights(tmp_path, capsys):
 
 def test_frame_field_is_chosen_by_id(scenes):
     two_fields = load_file(scenes['box'])
-    assert worker.field_key(two_fields, None) == 'terrain.data'
+    assert worker.animated_field(two_fields, None).id() == 'terrain'
     with pytest.raises(ValueError, match="no height field with id 'sea'.*terrain"):
-        worker.field_key(two_fields, 'sea')
+        worker.animated_field(two_fields, 'sea')
     with pytest.raises(ValueError, match='-o out.exr: every frame'):
         frame_path('out.exr', 0)
 
