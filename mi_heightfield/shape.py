@@ -480,6 +480,13 @@ class HeightField(mi.Mesh):
         ``to_world``."""
         return mi.ScalarTransform4f(self._to_world64.astype(np.float32))
 
+    def world_axes(self):
+        """Unit world-space directions of the field's x, y and up (object z) axes, as
+        ``mi.ScalarVector3f``: the frame in which :mod:`mi_heightfield.grouping` groups
+        rays by direction."""
+        return [mi.ScalarVector3f(axis / np.linalg.norm(axis))
+                for axis in self._to_world64[:3, :3].T]
+
     def object_bbox(self):
         """Object-space bounds: ``[-1, 1]^2`` by the scaled height range."""
         lo, hi = sorted(float(self.scale[0]) * h for h in self.mipmap.height_range)
