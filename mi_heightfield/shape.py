@@ -99,6 +99,10 @@ leaves the previous field in place. The mipmap holds the heights in tiles
 (:mod:`mi_heightfield.mipmap`); ``data`` is their row-major view, computed when it is
 read, so the field keeps one copy of its heights (a ``data`` that has been evaluated holds
 a row-major copy until the next update or render, see :meth:`HeightField.release_data_copy`).
+
+Gradients of the BSDF's and the media's parameters work as on any shape; gradients enabled on
+``data`` or ``scale`` are refused (the traversal is not differentiable). ``sample_position``
+and its kin sample the surface itself (see :meth:`HeightField.sample_position`).
 """
 
 from dataclasses import dataclass
@@ -392,6 +396,7 @@ class HeightField(mi.Mesh):
             super().parameters_changed(keys)
             return
         try:
+            self._refuse_gradients()
             if dr.width(self.scale) != 1:
                 raise HeightFieldError(f"heightfield: 'scale' must hold one value, got "
                                        f"{dr.width(self.scale)}")
@@ -409,6 +414,19 @@ class HeightField(mi.Mesh):
         self._view_data()
         self._commit(matrix)
 
+    def _refuse_gradients(self):
+        """Refuse gradients enabled on ``data`` or ``scale``: the mipmap and its traversal
+        are not differentiable, so a render would leave them a gradient of zero (Mitsuba
+        only warns that they are non-differentiable), and an update would drop them."""
+        for name in ('data', 'scale'):
+            if dr.grad_enabled(getattr(self, name)):
+                raise HeightFieldError(
+                    f"heightfield: gradients with respect to '{name}' are not supported (the "
+                    f"maximum-mipmap traversal is not differentiable); call "
+                    f"dr.disable_grad() on it. Gradients of the BSDF's and the media's "
+                    f"parameters work; for the heights, differentiate a tessellated mesh "
+                    f"(mi_heightfield.tessellate.tessellate) instead")
+
     def _view_data(self):
         """Make ``data`` the mipmap's heights, row-major and unevaluated (no memory held).
         In place: the ``SceneParameters`` of ``mi.traverse`` hold this very object."""
@@ -422,6 +440,7 @@ class HeightField(mi.Mesh):
         ``SceneParameters.update`` evaluates every parameter it holds, so without this a
         field that was not updated would keep a second copy; the integrators call it
         before they render."""
+        self._refuse_gradients()
         array = self.data.array
         if array.index == self._data_index and array.state != dr.VarState.Unevaluated:
             self._view_data()
@@ -450,6 +469,7 @@ class HeightField(mi.Mesh):
         # shading normals (transformed by the inverse transpose) must follow them.
         self._normal_sign = dr.opaque(mi.Float, (-1.0 if self.flip_normals else 1.0) * float(
             np.sign(np.linalg.det(to_world[:3, :3]))))
+        self._distribution = None  # of the triangles' areas, rebuilt when sampled
         self._set_bbox_triangle(self.bbox())
 
     def _roll_back(self):
@@ -507,6 +527,7 @@ class HeightField(mi.Mesh):
         ``any_hit`` runs the shadow-ray kernel, which only finds out whether the ray is
         blocked; ``counters`` collects a profile (see
         :func:`mi_heightfield.traversal.traverse`)."""
+        self._refuse_gradients()
         o = self._grid_from_world @ mi.Point3d(ray.o)
         d = self._grid_from_world @ mi.Vector3d(ray.d)
         footprint = None
@@ -529,6 +550,14 @@ class HeightField(mi.Mesh):
     def ray_test(self, ray, coherent=False, active=True):
         return self.trace(ray, active, any_hit=True).hit
 
+    def _geometric_normal(self, dp_du, dp_dv):
+        """The unit geometric normal of world-space tangents ``dp_du``, ``dp_dv`` (flipped
+        by ``flip_normals``). Of the unit tangents: the cross product of the tangents
+        themselves under- or overflows float32 in a field scaled by 1e-12 or 3e9 (a zero
+        or infinite normal)."""
+        n = dr.normalize(dr.cross(dr.normalize(dp_du), dr.normalize(dp_dv)))
+        return -n if self.flip_normals else n
+
     def compute_surface_interaction(self, ray, pi, ray_flags=mi.RayFlags.All,
                                     recursion_depth=0, active=True):
         """World-space surface interaction of a hit found by :meth:`ray_intersect_preliminary`.
@@ -548,11 +577,7 @@ class HeightField(mi.Mesh):
         si.t = dr.select(active, pi.t, dr.inf)
         si.p = self._to_world @ p
         si.dp_du, si.dp_dv = self._to_world @ dp_du, self._to_world @ dp_dv
-        # Of the unit tangents: the cross product of the tangents themselves under- or
-        # overflows float32 in a field scaled by 1e-12 or 3e9 (a zero or infinite normal).
-        si.n = dr.normalize(dr.cross(dr.normalize(si.dp_du), dr.normalize(si.dp_dv)))
-        if self.flip_normals:
-            si.n = -si.n
+        si.n = self._geometric_normal(si.dp_du, si.dp_dv)
         shading = si.n
         if self.normals == 'smooth':
             n_object = smooth_normal(self.mipmap, self._scale, ix, iy, u, v, active)
@@ -568,9 +593,10 @@ class HeightField(mi.Mesh):
         si.wavelengths = ray.wavelengths
         return si
 
-    def surface_area(self):
-        """World-space area of the two triangles of every cell (the bilinear patches' area
-        to second order in the cell size), summed on the device."""
+    def _triangle_areas(self):
+        """World-space areas of the two triangles of every cell, as the tessellated mesh
+        splits it: entry ``2 * cell`` the lower one (``v <= u``), ``2 * cell + 1`` the
+        upper one; ``cell = iy * nx + ix``."""
         mip = self.mipmap
         cell = dr.arange(mi.UInt32, mip.nx * mip.ny)
         iy = cell // mip.nx
@@ -582,8 +608,95 @@ class HeightField(mi.Mesh):
             return self._to_world @ mi.Point3f(2 * gx / mip.nx - 1, 2 * gy / mip.ny - 1,
                                                self._scale * h)
         p00, p10, p01, p11 = corner(0, 0), corner(1, 0), corner(0, 1), corner(1, 1)
-        area = (dr.norm(dr.cross(p10 - p00, p11 - p00)) + dr.norm(dr.cross(p11 - p00, p01 - p00)))
-        return float(dr.sum(0.5 * area)[0])
+        lower = 0.5 * dr.norm(dr.cross(p10 - p00, p11 - p00))
+        upper = 0.5 * dr.norm(dr.cross(p11 - p00, p01 - p00))
+        areas = dr.empty(mi.Float, 2 * mip.nx * mip.ny)
+        dr.scatter(areas, lower, 2 * cell)
+        dr.scatter(areas, upper, 2 * cell + 1)
+        return areas
+
+    def surface_area(self):
+        """World-space area of the two triangles of every cell (the bilinear patches' area
+        to second order in the cell size), summed on the device."""
+        return float(dr.sum(self._triangle_areas())[0])
+
+    # -- position sampling (signatures of mi.Shape) -------------------------------------
+    #
+    # The base mi.Mesh would sample its one degenerate triangle (points on the bounding
+    # box's diagonal, a density of ~1e6), and its sample_direction gave NaN: a point is
+    # sampled on a cell's triangle chosen by area, mapped to the leaf's surface at the same
+    # (u, v), with the density of that map.
+
+    def _position_distribution(self):
+        """The distribution of the triangles (:meth:`_triangle_areas`) by area, built on
+        the first sample after each update (two floats per triangle)."""
+        if self._distribution is None:
+            self._distribution = mi.DiscreteDistribution(self._triangle_areas())
+        return self._distribution
+
+    def _position_sample(self, triangle, ix, iy, u, v, pmf, time, active):
+        """The position sample at in-cell ``(u, v)`` of cell ``(ix, iy)``, whose triangle
+        was chosen with probability ``pmf``: uniform in ``(u, v)`` over the triangle
+        (density 2), divided by the area the surface has per unit of ``(u, v)``."""
+        mip = self.mipmap
+        p, dp_du, dp_dv, uv = object_geometry(mip, self.leaf, self._scale, ix, iy, u, v, active)
+        dp_du, dp_dv = self._to_world @ dp_du, self._to_world @ dp_dv
+        nx, ny = dr.opaque(mi.Float, mip.nx), dr.opaque(mi.Float, mip.ny)
+        jacobian = dr.norm(dr.cross(dp_du, dp_dv)) / (nx * ny)
+        ps = dr.zeros(mi.PositionSample3f, dr.width(triangle))
+        ps.p = self._to_world @ p
+        ps.n = self._geometric_normal(dp_du, dp_dv)
+        ps.uv = uv
+        ps.time = time
+        ps.pdf = dr.select(active & (jacobian > 0), 2 * pmf / jacobian, 0)
+        return ps
+
+    def sample_position(self, time, sample, active=True):
+        """A point of the surface for the 2-D ``sample``: a triangle of a cell by its area,
+        uniformly in ``(u, v)`` over it, on the leaf's surface (for ``triangles``, uniform
+        over the area, as a mesh's); ``pdf`` per unit of world-space area."""
+        triangle, reused, pmf = self._position_distribution().sample_reuse_pmf(sample.x, active)
+        # The reused sample exceeds 1 by the CDF's float32 rounding (by up to 3e-4 in one
+        # sample in 2e4 of a 2624-triangle field): the point fell on the diagonal's end,
+        # where the other triangle's slopes were taken (a density off by up to 3x).
+        reused = dr.minimum(reused, dr.one_minus_epsilon(mi.Float))
+        b = mi.warp.square_to_uniform_triangle(mi.Point2f(reused, sample.y))
+        upper = (triangle & 1) == 1
+        cell = triangle >> 1
+        ix, iy = unpacked_cell(cell, dr.opaque(mi.UInt32, self.mipmap.nx))
+        # Lower triangle (0,0), (1,0), (1,1); upper (0,0), (1,1), (0,1) in (u, v).
+        u = dr.select(upper, b.x, b.x + b.y)
+        v = dr.select(upper, b.x + b.y, b.y)
+        return self._position_sample(triangle, ix, iy, u, v, pmf, time, active)
+
+    def pdf_position(self, ps, active=True):
+        """The density of :meth:`sample_position` at ``ps`` (found from ``ps.uv``)."""
+        mip = self.mipmap
+        nx, ny = dr.opaque(mi.UInt32, mip.nx), dr.opaque(mi.UInt32, mip.ny)
+        gx, gy = ps.uv.x * mi.Float(nx), ps.uv.y * mi.Float(ny)
+        ix = dr.minimum(mi.UInt32(dr.maximum(dr.floor(gx), 0)), nx - 1)
+        iy = dr.minimum(mi.UInt32(dr.maximum(dr.floor(gy), 0)), ny - 1)
+        u, v = gx - mi.Float(ix), gy - mi.Float(iy)
+        triangle = 2 * (iy * nx + ix) + mi.UInt32(v > u)
+        pmf = self._position_distribution().eval_pmf_normalized(triangle, active)
+        return self._position_sample(triangle, ix, iy, u, v, pmf, ps.time, active).pdf
+
+    def sample_direction(self, it, sample, active=True):
+        """A direction from ``it`` towards :meth:`sample_position`'s point, its ``pdf`` per
+        unit solid angle (as ``mi.Shape.sample_direction``)."""
+        ds = mi.DirectionSample3f(self.sample_position(it.time, sample, active))
+        ds.d = ds.p - it.p
+        dist_squared = dr.squared_norm(ds.d)
+        ds.dist = dr.sqrt(dist_squared)
+        ds.d /= ds.dist
+        x = dist_squared / dr.abs_dot(ds.d, ds.n)
+        ds.pdf *= dr.select(dr.isfinite(x), x, 0)
+        return ds
+
+    def pdf_direction(self, it, ds, active=True):
+        """The solid-angle density of :meth:`sample_direction` for ``ds``."""
+        dp = dr.abs_dot(ds.d, ds.n)
+        return self.pdf_position(ds, active) * dr.select(dp != 0, ds.dist * ds.dist / dp, 0)
 
     def to_string(self):
         mip = self.mipmap

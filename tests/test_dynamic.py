@@ -337,3 +337,49 @@ def test_a_field_of_another_size_renders_with_the_same_kernels(integrator):
     finally:
         dr.set_flag(dr.JitFlag.KernelHistory, False)
     assert launched[0] and launched[1] == launched[0] and launched[2] == launched[0]
+
+
+def _differentiable_scene(field):
+    """A 16 x 16 render of ``field`` (or a mesh) under a constant sky, with ``hf_path``."""
+    from mi_heightfield.loading import load_dict
+    return load_dict({
+        'type': 'scene', 'integrator': {'type': 'hf_path', 'max_depth': 3},
+        'sensor': {'type': 'perspective', 'film': {'type': 'hdrfilm', 'width': 16, 'height': 16,
+                                                   'rfilter': {'type': 'box'}},
+                   'to_world': mi.ScalarTransform4f().look_at(origin=[0, -3, 3],
+                                                               target=[0, 0, 0], up=[0, 0, 1])},
+        'sky': {'type': 'constant'}, 'field': field})
+
+
+def _reflectance_gradient(scene, key='field.bsdf.reflectance.value'):
+    params = mi.traverse(scene)
+    dr.enable_grad(params[key])
+    params.update()
+    dr.backward(dr.mean(mi.render(scene, params, spp=4, seed=0), axis=None))
+    return np.array(dr.grad(params[key]))
+
+
+@pytest.mark.parametrize('key', ['data', 'scale'])
+def test_gradients_of_the_heights_are_refused_those_of_the_bsdf_work(key):
+    # Gradients enabled on the heights had come back zero, with Mitsuba's warning only.
+    heights = fbm(17, 17, seed=4, amplitude=0.2)
+    bsdf = {'type': 'diffuse', 'reflectance': {'type': 'rgb', 'value': [0.5, 0.5, 0.5]}}
+    scene = _differentiable_scene(heightfield(heights, leaf='triangles', normals='flat',
+                                              bsdf=bsdf))
+    params = mi.traverse(scene)
+    dr.enable_grad(params[f'field.{key}'])
+    with pytest.raises(ValueError, match=rf"gradients with respect to '{key}' are not "
+                                         r"supported .* dr.disable_grad"):
+        params.update()
+    assert not dr.grad_enabled(params[f'field.{key}'])  # the update was rolled back
+    dr.enable_grad(params[f'field.{key}'])  # and without an update, at the backward render
+    image = mi.render(scene, params, spp=1)
+    with pytest.raises(Exception, match=rf"gradients with respect to '{key}'"):
+        dr.backward(dr.mean(image, axis=None))
+    dr.disable_grad(params[f'field.{key}'])
+    params.update()
+    mesh = tessellate(heights, bsdf=mi.load_dict(bsdf))
+    gradient = _reflectance_gradient(scene)
+    assert (gradient > 0).all()
+    np.testing.assert_allclose(gradient, _reflectance_gradient(_differentiable_scene(mesh)),
+                               rtol=1e-4)

@@ -7,6 +7,7 @@ import drjit as dr
 import mitsuba as mi
 from mi_heightfield import tensor
 from mi_heightfield.terrain import fbm, jacksboro_dem, jacksboro_extent
+from mi_heightfield.tessellate import bilinear_samples, tessellate
 
 from conftest import camera_rays, heightfield, mesh_scene
 
@@ -127,3 +128,72 @@ def test_bad_inputs_are_named(tmp_path):
         heightfield(np.array([[0, 1], [np.nan, 2]], np.float32))
     with pytest.raises(Exception, match="at least 2x2"):
         mi.load_dict({'type': 'heightfield', 'data': tensor(np.zeros((1, 5)))})
+
+
+def _object_heights(heights, scale, leaf, x, y):
+    """Float64 height ``scale * h`` of the leaf's surface at object-space ``(x, y)``."""
+    rows, cols = heights.shape
+    gx, gy = (x + 1) * (cols - 1) / 2, (y + 1) * (rows - 1) / 2
+    c0 = np.clip(np.floor(gx).astype(int), 0, cols - 2)
+    r0 = np.clip(np.floor(gy).astype(int), 0, rows - 2)
+    u, v = gx - c0, gy - r0
+    h = np.asarray(heights, dtype=np.float64)
+    h00, h10, h01, h11 = h[r0, c0], h[r0, c0 + 1], h[r0 + 1, c0], h[r0 + 1, c0 + 1]
+    if leaf == 'triangles':
+        lower = v <= u
+        z = np.where(lower, h00 + (h10 - h00) * u + (h11 - h10) * v,
+                     h00 + (h11 - h01) * u + (h01 - h00) * v)
+    else:
+        z = h00 * (1 - u) * (1 - v) + h10 * u * (1 - v) + h01 * (1 - u) * v + h11 * u * v
+    return scale * z
+
+
+def _fine_area(heights, scale, to_world, subdivision):
+    """Float64 world-space area of the bilinear surface, as triangles ``subdivision`` times
+    finer than the cells (the mesh's own area is summed in float32)."""
+    z = scale * bilinear_samples(heights, subdivision)
+    y, x = np.meshgrid(np.linspace(-1, 1, z.shape[0]), np.linspace(-1, 1, z.shape[1]),
+                       indexing='ij')
+    matrix = np.array(to_world.matrix, dtype=np.float64)
+    p = np.stack([x, y, z], -1) @ matrix[:3, :3].T
+    p00, p10, p01, p11 = p[:-1, :-1], p[:-1, 1:], p[1:, :-1], p[1:, 1:]
+    return 0.5 * (np.linalg.norm(np.cross(p10 - p00, p11 - p00), axis=-1).sum()
+                  + np.linalg.norm(np.cross(p11 - p00, p01 - p00), axis=-1).sum())
+
+
+@pytest.mark.parametrize('leaf', ['triangles', 'bilinear'])
+def test_position_sampling_lies_on_the_surface_with_its_density(leaf):
+    # mi.Mesh's own had sampled the one degenerate triangle (points on the bounding box's
+    # diagonal, a density of ~1e6) and its sample_direction had returned NaN.
+    heights = fbm(17, 23, seed=5)
+    to_world = (mi.ScalarTransform4f().translate([1, 2, 3]).rotate([0, 0, 1], 30)
+                .scale([2, -3, 0.5]))
+    field = heightfield(heights, scale=0.4, to_world=to_world, leaf=leaf)
+    rng = np.random.default_rng(3)
+    count = 100_000
+    sample = mi.Point2f(rng.random(count).astype(np.float32),
+                        rng.random(count).astype(np.float32))
+    ps = field.sample_position(0.0, sample)
+    pdf = ps.pdf.numpy()
+    local = np.linalg.inv(np.array(to_world.matrix, dtype=np.float64)) @ np.vstack(
+        [np.array(ps.p, dtype=np.float64), np.ones(count)])
+    np.testing.assert_allclose(local[2], _object_heights(heights, 0.4, leaf, *local[:2]),
+                               atol=2e-6)
+    np.testing.assert_allclose(np.array(ps.uv), (local[:2] + 1) / 2, atol=1e-6)
+    mismatch = np.abs(field.pdf_position(ps).numpy() / pdf - 1) > 1e-5
+    assert mismatch.mean() < 1e-4  # only where float32 uv fall across a triangle's edge
+    if leaf == 'triangles':  # uniform over the area, as the tessellated mesh's
+        mesh = tessellate(heights, 0.4, to_world)
+        np.testing.assert_allclose(pdf * mesh.surface_area()[0], 1, rtol=1e-5)
+        it = dr.zeros(mi.Interaction3f, count)
+        it.p = mi.Point3f(0.5, 1.0, 8.0)
+        ds = field.sample_direction(it, sample)
+        np.testing.assert_allclose(ds.pdf.numpy(), mesh.pdf_direction(it, ds).numpy(),
+                                   rtol=1e-4)
+        np.testing.assert_allclose(field.pdf_direction(it, ds).numpy(), ds.pdf.numpy(),
+                                   rtol=1e-5)
+    else:  # unbiased: E[1 / pdf] is the patches' area (a finely subdivided mesh's)
+        area = _fine_area(heights, 0.4, to_world, 16)
+        inverse = 1 / pdf.astype(np.float64)
+        spread = np.std(inverse) / np.sqrt(count)
+        assert abs(np.mean(inverse) - area) < 4 * spread + 1e-5 * area
