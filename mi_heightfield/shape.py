@@ -316,11 +316,11 @@ def _checked_lod_angle(value):
     return angle
 
 
-def _checked_data(data, scale, keep_sentinels):
+def _checked_data(data, scale, reading):
     """Validate a ``data`` tensor given through ``mi.traverse`` (kept on the device) as a
     load validates heights: finite, within :data:`HEIGHT_LIMIT` once scaled, and without
-    the conventional no-data sentinels unless the field was loaded with
-    ``nodata_fill='keep'``."""
+    the field's ``nodata`` value or the conventional no-data sentinels unless the field
+    was loaded with ``nodata_fill='keep'`` (``reading``: its :class:`HeightReading`)."""
     shape = tuple(data.shape)
     if len(shape) != 2:
         raise HeightFieldError(f"heightfield: 'data' must be a 2-D tensor of at least 2x2 "
@@ -334,9 +334,27 @@ def _checked_data(data, scale, keep_sentinels):
                                "first (mi_heightfield.heightmap.as_height_grid(..., "
                                "nodata_fill='nearest'))")
     _checked_height_range(largest, scale)
-    if not keep_sentinels and heightmap.may_hold_sentinel(largest):
-        heightmap.reject_sentinels(data.numpy(), "heightfield 'data'")
+    if reading.nodata_fill == 'keep':
+        return shape
+    _reject_nodata(values, reading.nodata, largest)
+    if heightmap.may_hold_sentinel(largest):
+        heightmap.reject_sentinels(data.numpy(), "heightfield 'data'", reading.nodata)
     return shape
+
+
+def _reject_nodata(values, nodata, largest):
+    """Refuse heights ``values`` (largest magnitude ``largest``) that hold the field's
+    ``nodata`` value: an update is not filled, so they would have become real heights
+    (pits at -500, say), where the load had refused or filled them."""
+    if nodata is None or abs(nodata) > largest:
+        return
+    missing = dr.count(values == nodata)[0]
+    if missing:
+        raise HeightFieldError(
+            f"heightfield: 'data' holds {missing} samples equal to the field's 'nodata' "
+            f"({nodata:g}); an update takes heights as they are, so fill them first "
+            f"(mi_heightfield.heightmap.as_height_grid(heights, nodata={nodata:g}, "
+            f"nodata_fill='nearest'))")
 
 
 def leaf_intersector(name, linear_steps=8, binary_steps=4):
@@ -401,7 +419,7 @@ class HeightField(mi.Mesh):
                 raise HeightFieldError(f"heightfield: 'scale' must hold one value, got "
                                        f"{dr.width(self.scale)}")
             scale = _checked_scale(self.scale[0])
-            shape = _checked_data(self.data, scale, self.reading.nodata_fill == 'keep')
+            shape = _checked_data(self.data, scale, self.reading)
             matrix = np.array(self.to_world.matrix, dtype=np.float64)
             _checked_to_world(matrix @ self._ground64)
         except (HeightFieldError, ValueError):

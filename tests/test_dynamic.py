@@ -123,6 +123,26 @@ def test_rejected_update_keeps_the_previous_field(key, value, message):
     box = field.bbox()
     assert (box.min.x, box.max.x, box.max.z) == (4, 6, pytest.approx(2 * second.max()))
 
+@pytest.mark.parametrize('nodata_fill', ['error', 'nearest'])
+def test_an_update_holding_the_fields_nodata_value_is_refused(nodata_fill):
+    # An update is not filled: the load's nodata samples had become pits of -500.
+    heights = fbm(24, 24, seed=5)
+    holes = np.where(np.arange(24)[:, None] + np.arange(24) == 20, -500.0, heights)
+    field = heightfield(heights if nodata_fill == 'error' else holes, nodata=-500.0,
+                        nodata_fill=nodata_fill)
+    before = field.mipmap.heights.numpy()
+    params = mi.traverse(field)
+    params['data'] = tensor(holes)
+    with pytest.raises(ValueError, match=r"'data' holds 21 samples equal to the field's "
+                                         r"'nodata' \(-500\); .* fill them first"):
+        params.update()
+    np.testing.assert_array_equal(field.mipmap.heights.numpy(), before)
+    kept = heightfield(heights, nodata_fill='keep')  # heights as they are, -500 included
+    params = mi.traverse(kept)
+    params['data'] = tensor(holes)
+    params.update()
+    assert kept.mipmap.height_range[0] == -500
+
 
 def test_the_field_keeps_one_copy_of_its_heights():
     """The mipmap holds the heights in tiles; 'data' is a row-major view of them that
