@@ -197,3 +197,23 @@ def test_position_sampling_lies_on_the_surface_with_its_density(leaf):
         inverse = 1 / pdf.astype(np.float64)
         spread = np.std(inverse) / np.sqrt(count)
         assert abs(np.mean(inverse) - area) < 4 * spread + 1e-5 * area
+
+
+def test_a_bitmap_of_the_heights_lines_up_with_the_field_through_to_uv():
+    # README's recipe: texel centres lie at (c + 0.5) / cols, the samples at c / (cols - 1).
+    heights = np.random.default_rng(8).random((9, 13)).astype(np.float32)
+    rows, cols = heights.shape
+    field = heightfield(heights)
+    x, y = np.random.default_rng(9).uniform(-1, 1, (2, 1000)).astype(np.float32)
+    rays = mi.Ray3f(mi.Point3f(x, y, 2.0), mi.Vector3f(0, 0, -1))
+    si = field.compute_surface_interaction(rays, field.ray_intersect_preliminary(rays))
+    assert np.isfinite(si.t.numpy()).all()
+    to_uv = mi.ScalarTransform4f().translate([0.5 / cols, 0.5 / rows, 0]).scale(
+        [(cols - 1) / cols, (rows - 1) / rows, 1])
+
+    def mismatch(transform):
+        texture = mi.load_dict({'type': 'bitmap', 'bitmap': mi.Bitmap(heights), 'raw': True,
+                                'to_uv': transform})
+        return np.abs(texture.eval_1(si).numpy() - si.p.z.numpy()).max()
+    assert mismatch(to_uv) < 1e-5
+    assert mismatch(mi.ScalarTransform4f()) > 0.05  # up to half a texel off without it
