@@ -117,8 +117,9 @@ def convert_xml(text, variables=None):
 
     ``variables`` (``-D`` values, as for :func:`load_file`) and the scene's ``<default>``s
     resolve a ``$name`` in an integrator's type; a type naming an undefined parameter is
-    left for Mitsuba's parser to report."""
-    root = ElementTree.fromstring(text)
+    left for Mitsuba's parser to report. Every element stays on its line of ``text``, so
+    that the lines Mitsuba's errors name are the lines of ``text``."""
+    root = _parsed_xml(text, comments=True)
     if not any(shape.get('type') == 'heightfield' for shape in root.iter('shape')):
         return text
     integrators = root.findall('integrator')
@@ -130,7 +131,32 @@ def convert_xml(text, variables=None):
         if '$' not in kind:
             nested = element.find('integrator') is not None
             element.set('type', equivalent_integrator(kind, nested))
-    return ElementTree.tostring(root, encoding='unicode')
+    return _serialized(root, text)
+
+
+#: What may come before the root element of XML text: white space, the XML declaration,
+#: processing instructions, comments and a document type declaration.
+_PROLOG = re.compile(r'(?:\s+|<\?.*?\?>|<!--.*?-->|<!DOCTYPE[^\[>]*(?:\[.*?\])?\s*>)*', re.S)
+
+
+def _parsed_xml(text, comments=False):
+    """The root element of the XML ``text``. With ``comments``, its comments are kept as
+    comments holding only their line breaks: serialised again, every element stays on its
+    line (and the comments' ``$name``\\s are not taken for uses of the variables)."""
+    parser = ElementTree.XMLParser(target=ElementTree.TreeBuilder(insert_comments=comments))
+    parser.feed(text)
+    root = parser.close()
+    for comment in root.iter(ElementTree.Comment):
+        comment.text = '\n' * comment.text.count('\n')
+    return root
+
+
+def _serialized(root, text):
+    """``root``, parsed from ``text`` with its comments, as XML text whose elements are on
+    the lines of ``text``: ElementTree drops the prolog (the XML declaration, comments
+    before the root), so a line break stands for each of its lines."""
+    return '\n' * _PROLOG.match(text).group().count('\n') + \
+        ElementTree.tostring(root, encoding='unicode')
 
 
 def existing_scene_file(path):
@@ -158,15 +184,23 @@ def relative_to(path, included=()):
         mi.set_file_resolver(saved)
 
 
-def _parsed_scene_file(path):
-    """The XML root of scene file ``path``; :class:`SceneFileError` names the file if it is
-    not XML, with the line and column where the XML parser stopped."""
+def _scene_file_text(path):
+    """The text of scene file ``path``; :class:`SceneFileError` names the file if it is not
+    UTF-8 text."""
+    try:
+        return path.read_text(encoding='utf-8')
+    except UnicodeDecodeError:
+        raise SceneFileError(f"scene file {path} is not a Mitsuba scene XML file: it is not "
+                             f"UTF-8 text; give the scene's .xml file") from None
+
+
+def _parsed_scene_file(path, text=None, comments=False):
+    """The XML root of scene file ``path`` (whose ``text`` may be given; ``comments``: see
+    :func:`_parsed_xml`); :class:`SceneFileError` names the file if it is not XML, with the
+    line and column where the XML parser stopped."""
     fault = f"scene file {path} is not a Mitsuba scene XML file"
     try:
-        return ElementTree.fromstring(path.read_text(encoding='utf-8'))
-    except UnicodeDecodeError:
-        raise SceneFileError(f"{fault}: it is not UTF-8 text; give the scene's .xml file") \
-            from None
+        return _parsed_xml(_scene_file_text(path) if text is None else text, comments)
     except ElementTree.ParseError as error:
         raise SceneFileError(f"{fault}: not well-formed XML ({error}); correct it there, "
                              f"e.g. close every element") from None
@@ -211,11 +245,33 @@ def _inline_includes(root, path, values, trail=()):
                 upgrade_to_current_syntax(content)
             files += [included, *_inline_includes(content, included, values, trail)]
             _anchor_file_names(content, included.parent)
-            parent.remove(element)
-            for offset, child in enumerate(list(content) if content.tag == 'scene'
-                                           else [content]):
-                parent.insert(index + offset, child)
+            _replace_on_its_line(parent, index, list(content) if content.tag == 'scene'
+                                 else [content])
     return files
+
+
+def _replace_on_its_line(parent, index, elements):
+    """Put ``elements`` (what an included file holds) in place of ``parent``'s child
+    ``index`` (its ``<include>``), on that child's line: the line breaks in and between
+    them become spaces, so that every line after it keeps its number (Mitsuba's errors name
+    the top file's lines; an error in an included file names its ``<include>``'s line)."""
+    tail = parent[index].tail
+    del parent[index]
+    for element in elements:
+        for each in element.iter():
+            each.text, each.tail = _on_one_line(each.text), _on_one_line(each.tail)
+    for offset, element in enumerate(elements):
+        parent.insert(index + offset, element)
+    last = index + len(elements) - 1
+    if last >= 0:
+        parent[last].tail = tail
+    else:
+        parent.text = (parent.text or '') + (tail or '')
+
+
+def _on_one_line(text):
+    """The white space ``text`` between elements as a space (other text as it is)."""
+    return ' ' if text and text.isspace() else text
 
 
 def _anchor_file_names(root, folder):
@@ -237,11 +293,14 @@ def _anchor_file_names(root, folder):
 
 
 def _inlined_scene_file(path, variables):
-    """``(XML root, files included)`` of scene file ``path`` with its includes inlined
+    """``(XML text, files included)`` of scene file ``path`` with its includes inlined
     (:func:`_inline_includes`; ``variables`` and the file's ``<default>``s resolve their
-    names). :class:`SceneFileError` names a file that is not XML."""
-    root = _parsed_scene_file(path)
-    return root, _inline_includes(root, path, _scene_variables(root, variables))
+    names), its elements on their lines of the file. :class:`SceneFileError` names a file
+    that is not XML."""
+    text = _scene_file_text(path)
+    root = _parsed_scene_file(path, text, comments=True)
+    included = _inline_includes(root, path, _scene_variables(root, variables))
+    return _serialized(root, text), included
 
 
 def converted_scene_file(path, variables):
@@ -249,8 +308,7 @@ def converted_scene_file(path, variables):
     :func:`convert_xml`, the ``variables`` to load it with (not those that only the replaced
     integrator types used, which Mitsuba's parser would refuse as unused; one the file never
     used is kept, for the parser to report) and the files it includes."""
-    root, included = _inlined_scene_file(path, variables)
-    text = ElementTree.tostring(root, encoding='unicode')
+    text, included = _inlined_scene_file(path, variables)
     converted = convert_xml(text, variables)
     kept = {name: value for name, value in variables.items()
             if f'${name}' in converted or f'${name}' not in text}
@@ -279,8 +337,32 @@ def load_file(path, **variables):
     path = existing_scene_file(path)
     text, variables, included = converted_scene_file(path, variables)
     with relative_to(path, [file.parent for file in included]):
-        scene = mi.load_string(text, **variables)
+        try:
+            scene = mi.load_string(text, **variables)
+        except RuntimeError as error:
+            located = _located(str(error), path)
+            if located == str(error):
+                raise
+            raise RuntimeError(located) from error
     return check_integrator(scene)
+
+
+#: Where Mitsuba's parser says an error is in the text :func:`load_file` gives it.
+_STRING_LOCATION = re.compile(r'\b(Error while loading|At) string \((line (\d+), col \d+)\)')
+
+
+def _located(message, path):
+    """Mitsuba's error ``message`` about the text of scene file ``path`` naming the file
+    where it says "string": the lines are the file's (:func:`_inlined_scene_file`), and an
+    error on the line of an ``<include>`` is in the file it includes."""
+    lines = path.read_text(encoding='utf-8').splitlines()
+
+    def named(match):
+        line = int(match.group(3))
+        if 0 < line <= len(lines) and '<include' in lines[line - 1]:
+            return f"{match.group(1)} {path} (line {line}, in the file its <include> holds)"
+        return f"{match.group(1)} {path} ({match.group(2)})"
+    return _STRING_LOCATION.sub(named, message, count=1)
 
 
 def _is_integrator(value):

@@ -290,6 +290,30 @@ def test_included_files_are_seen_as_mitsuba_includes_them(tmp_path):
         load_file(main)
 
 
+def test_scene_errors_name_the_file_and_its_line(scene_file, tmp_path):
+    # Mitsuba parses the converted text: its errors had named "string" and a line that the
+    # dropped declaration and comments and the inlined files had moved (12 for 11).
+    xml = terrain_scene_xml().replace('<float name="scale" value="0.5"/>',
+                                      '<float name="scale" value="half"/>')
+    sensor_start, sensor_end = xml.index('<sensor'), xml.index('</sensor>') + len('</sensor>')
+    (tmp_path / 'sensor.xml').write_text(
+        f'<scene version="3.0.0">\n<!-- a\ncomment -->\n{xml[sensor_start:sensor_end]}\n'
+        f'</scene>')
+    xml = (f'<?xml version="1.0"?>\n<!-- two\nlines -->\n{xml[:sensor_start]}'
+           f'<include filename="sensor.xml"/>{xml[sensor_end:]}')
+    scene_file.write_text(xml)
+    line = next(number for number, text in enumerate(xml.splitlines(), 1) if 'half' in text)
+    with pytest.raises(RuntimeError, match=re.escape(f'loading {scene_file} (line {line}, col')):
+        load_file(scene_file)
+    (tmp_path / 'sensor.xml').write_text(
+        (tmp_path / 'sensor.xml').read_text().replace('value="$resx"', 'value="wide"'))
+    line = next(number for number, text in enumerate(xml.splitlines(), 1) if '<include' in text)
+    with pytest.raises(RuntimeError, match=re.escape(
+            f'loading {scene_file} (line {line}, in the file its <include> holds): could '
+            f'not parse integer value "wide"')):
+        load_file(scene_file)
+
+
 def test_an_included_file_of_mitsuba_0_6_is_upgraded_as_mitsuba_upgrades_it(tmp_path):
     # Inlined, its content would be read with the top file's version: maxDepth unknown.
     old = ('<scene version="0.6.0"><integrator type="path"><integer name="maxDepth" value="3"/>'
