@@ -275,9 +275,10 @@ def _on_one_line(text):
 
 
 def _anchor_file_names(root, folder):
-    """Make the file names under ``root`` that name a file in ``folder`` absolute: Mitsuba
-    looks a name in an included file up beside that file first, which the included
-    content, once inlined, would no longer be. File names are the ``<string
+    """Make the file names under ``root`` that name a file in ``folder`` absolute: a name in
+    an included file is looked up beside that file first, which the included content, once
+    inlined, would no longer be (Mitsuba 3.9.1's own loader looks it up from the top file's
+    folder only; :mod:`mi_heightfield.variants` does as this). File names are the ``<string
     name="filename">`` values (every plugin that reads a file) and the ``filename`` of a
     ``<spectrum>`` read from a file."""
     for element in root.iter():

@@ -19,6 +19,8 @@ every shape stays a shape of its own. The scene's integrator is instantiated as 
 the caller renders with its own.
 """
 
+from pathlib import Path
+
 import mitsuba as mi
 
 from .loading import EQUIVALENT_INTEGRATORS, existing_scene_file, relative_to
@@ -61,6 +63,20 @@ def _path_parameters(state):
     return {}
 
 
+def _anchor_file_names(state):
+    """Make a node's ``filename`` absolute where it names a file beside the file the node is
+    written in: Mitsuba 3.9.1 looks every name up from the top file's folder, where
+    :func:`mi_heightfield.loading.load_file` (``render``) finds a name in an included file
+    beside that file first, and the variants are the scene it renders."""
+    for node in state.nodes:
+        props = node.props
+        if 'filename' not in props or props.type('filename') != mi.Properties.Type.String:
+            continue
+        beside = Path(str(state.files[node.file_index])).parent / props['filename']
+        if beside.is_file():
+            props['filename'] = str(beside.resolve())
+
+
 class SceneVariants:
     """A scene file, loaded in variants (see the module docstring).
 
@@ -96,6 +112,7 @@ class SceneVariants:
         with relative_to(self.path):
             state = mi.parser.parse_file(config, str(self.path), **self.variables)
         mi.parser.transform_all(config, state)
+        _anchor_file_names(state)
         for index, node in enumerate(state.nodes):
             if _is_field(node) and not node.props.id():
                 node.props.set_id(f'{PLUGIN_NAME}_{index}')

@@ -11,6 +11,7 @@ import pytest
 
 import mi_heightfield.validate
 from mi_heightfield import cli
+from mi_heightfield.scene import height_fields
 from mi_heightfield.terrain import fbm
 from mi_heightfield.validate import validate
 from mi_heightfield.variants import NoHeightFieldError, SceneVariants
@@ -204,6 +205,22 @@ def test_scene_variants_keep_the_files_pixel_filter_only_when_asked(box_filter, 
         film = scene.sensors()[0].film()
         assert film.size()[0] == 64
         assert expected in str(film.rfilter()).lower()
+
+
+def test_a_field_in_an_included_file_reads_the_file_beside_it(tmp_path):
+    """As ``render`` reads the scene (Mitsuba 3.9.1 looks the name up from the top file's
+    folder only: validate had refused a scene that render renders, or read other heights)."""
+    (tmp_path / 'parts').mkdir()
+    np.save(tmp_path / 'parts' / 'heights.npy', fbm(9, 11, seed=3))
+    (tmp_path / 'parts' / 'field.xml').write_text(
+        '<scene version="3.0.0"><shape type="heightfield" id="ground">'
+        '<string name="filename" value="heights.npy"/></shape></scene>')
+    path = tmp_path / 'main.xml'
+    path.write_text(f'<scene version="3.0.0">{SENSOR}<include filename="parts/field.xml"/>'
+                    f'</scene>')
+    np.save(tmp_path / 'heights.npy', fbm(5, 5, seed=3))  # beside the top file: not these
+    (field,) = height_fields(SceneVariants(path).load_fields(leaf='triangles'))
+    assert (field.mipmap.rows, field.mipmap.cols) == (9, 11)
 
 
 def test_a_film_smaller_than_a_noise_tile_is_refused_before_rendering():
