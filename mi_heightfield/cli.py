@@ -43,6 +43,7 @@ def _field_dict(args):
     if args.channel is not None:
         params['channel'] = args.channel
     if args.input == 'dem':
+        _refuse_file_options(args)
         # x spans 2 object units over the DEM's east-west extent; heights in metres.
         east_west, north_south = jacksboro_extent()
         params['data'] = tensor(jacksboro_dem())
@@ -53,6 +54,17 @@ def _field_dict(args):
         params['georeference'] = _georeferenced(args.input)
         params['scale'] = (1.0 if args.scale is None else args.scale) * args.exaggeration
     return params
+
+
+def _refuse_file_options(args):
+    """Refuse the options of a height map file given for the sample DEM, whose heights are
+    metres of one grid (``--scale`` had been ignored, ``--channel`` refused in the shape's
+    words)."""
+    for option, value in (('--scale', args.scale), ('--channel', args.channel)):
+        if value is not None:
+            raise ValueError(f"{option} is for a height map file (--input FILE), not the "
+                             f"sample DEM, whose heights are metres (change its relief with "
+                             f"--exaggeration)")
 
 
 #: The relief, times the exaggeration, that ``trace`` gives a height map of no known units
@@ -141,12 +153,27 @@ def _check_output(path, option, suffixes=()):
         raise ValueError(f"{option}: the folder {folder} is not writable; choose another")
 
 
-def _sample_count(scene, path):
-    """The sample count of the sampler of ``scene``'s first sensor, the one rendered."""
+def _sample_count(scene, path, spp):
+    """``spp``, or if it is None the sample count of the sampler of ``scene``'s first
+    sensor, the one rendered; refuses a scene that cannot render, naming the fix (Mitsuba's
+    and Dr.Jit's messages name neither the file nor the option)."""
+    if scene.integrator() is None:  # a scene without height fields, loaded as it is
+        raise ValueError(f"{path} has no <integrator>; add one, e.g. "
+                         f"<integrator type=\"path\"/>")
     sensors = scene.sensors()
     if not sensors:
         raise ValueError(f"{path} has no <sensor> to render from; add one")
-    return sensors[0].sampler().sample_count()
+    width, height = sensors[0].film().crop_size()
+    if width < 1 or height < 1:
+        raise ValueError(f"{path}: its film renders {width} x {height} pixels; give it a "
+                         f"width and a height of at least 1 (-D for a <default>)")
+    if spp is not None:
+        return spp
+    count = sensors[0].sampler().sample_count()
+    if count < 1:
+        raise ValueError(f"{path}: its sampler's sample_count is {count}; give --spp or a "
+                         f"sample_count of at least 1")
+    return count
 
 
 def render_command(args):
@@ -163,7 +190,7 @@ def render_command(args):
     start = time.perf_counter()
     scene = load_file(args.scene, **_variables(args.define))
     loaded = time.perf_counter() - start
-    spp = _sample_count(scene, args.scene) if args.spp is None else args.spp
+    spp = _sample_count(scene, args.scene, args.spp)
     image, timings = render_in_passes(scene, spp, args.pass_spp)
     written = write_image(args.output, np.array(image), scene.integrator().aov_names())
     dr.sync_thread()
@@ -256,6 +283,8 @@ def frames_command(args):
         readable_scene_file(args.scene, _variables(args.define))
     _check_output(frame_path(args.output, 0), f'-o {args.output}', IMAGE_SUFFIXES)
     heights = height_files(args.heights)
+    kept = sum(frame_path(args.output, frame).exists() for frame in range(len(heights))) \
+        if args.resume else 0
     start = time.perf_counter()
     try:
         with _cluster(args) as client:
@@ -267,8 +296,10 @@ def frames_command(args):
         print("mi-heightfield: interrupted; the frame files written are complete: add "
               "--resume to render only the others", file=sys.stderr)
         return 130
-    print(f"{args.scene}: {len(paths)} frames of {args.spp} spp in "
-          f"{time.perf_counter() - start:.2f} s: {paths[0]} .. {paths[-1]}")
+    rendered = f", {len(paths) - kept} rendered" if kept else ''
+    resumed = f", {kept} kept from before (--resume)" if kept else ''
+    print(f"{args.scene}: {_count_of(len(paths), 'frame')} of {args.spp} spp{rendered} in "
+          f"{time.perf_counter() - start:.2f} s{resumed}: {paths[0]} .. {paths[-1]}")
 
 
 def validate_command(args):
@@ -306,6 +337,7 @@ def _checked(convert, accept, requirement):
 
 
 _count = _checked(int, lambda count: count >= 1, 'at least 1')
+_passes = _checked(int, lambda count: count >= 2, "at least 2 (their spread is the noise)")
 _seconds = _checked(float, lambda seconds: math.isfinite(seconds) and seconds > 0,
                     'a finite number of seconds above 0')
 _factor = _checked(float, lambda factor: math.isfinite(factor) and factor != 0,
@@ -404,11 +436,12 @@ def main(argv=None):
     validate.add_argument('--width', type=_film_width, default=160,
                           help="film width in pixels, the height following the scene's "
                                "aspect ratio (default 160; 0: the scene's own size)")
-    validate.add_argument('--spp', type=int, default=8,
+    validate.add_argument('--spp', type=_count, default=8,
                           help='samples per pixel of each path-traced pass (default 8)')
-    validate.add_argument('--passes', type=int, default=16,
-                          help='independent path-traced passes per side (default 16)')
-    validate.add_argument('--subdivision', type=int, default=8,
+    validate.add_argument('--passes', type=_passes, default=16,
+                          help='independent path-traced passes per side (default 16; at '
+                               'least 2, whose spread is the noise)')
+    validate.add_argument('--subdivision', type=_count, default=8,
                           help='k of the k x k mesh the bilinear leaf is compared with '
                                '(default 8)')
     validate.add_argument('--perturb', type=_perturbation, default=0.0, metavar='E',
@@ -440,8 +473,11 @@ def _interrupted(error):
 
 def _message(error):
     """What went wrong: Mitsuba wraps a plugin's exception, traceback included, into its
-    own; the plugin's message is the traceback's last line. Notes added to the exception
-    (where it was raised) follow in parentheses."""
+    own; the plugin's message is the traceback's last line. Dr.Jit's error in a custom
+    operation (``mi.render``'s) says only "(see above)": its cause is the message. Notes
+    added to the exception (where it was raised) follow in parentheses."""
+    while error.__cause__ is not None and str(error).rstrip().endswith('(see above).'):
+        error = error.__cause__
     text = str(error)
     if 'Traceback (most recent call last)' in text:
         text = text.strip().splitlines()[-1]

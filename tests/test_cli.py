@@ -157,12 +157,69 @@ def test_a_binary_file_given_as_the_scene_is_refused(tmp_path, capsys):
                                                    'not -1'),
     (['validate', 'scene.xml', '--perturb', 'nan'], 'argument --perturb: must be finite'),
     (['validate', 'scene.xml', '--width', '-3'], 'argument --width: must be 0'),
+    # validate's own check had named no option ("validate needs passes >= 2, ...").
+    (['validate', 'scene.xml', '--passes', '1'], 'argument --passes: must be at least 2'),
+    (['validate', 'scene.xml', '--spp', '0'], 'argument --spp: must be at least 1, got 0'),
+    (['validate', 'scene.xml', '--subdivision', '0'], 'argument --subdivision: must be at '
+                                                      'least 1, got 0'),
 ])
 def test_bad_options_are_refused_by_name(arguments, message, capsys):
     with pytest.raises(SystemExit) as exit_info:
         cli.main(arguments)
     printed = capsys.readouterr().err
     assert exit_info.value.code == 2 and message in printed and "'scale'" not in printed
+
+
+@pytest.mark.parametrize('option', [['--scale', '2'], ['--channel', 'G']])
+def test_file_options_are_refused_for_the_sample_dem(tmp_path, capsys, option):
+    # --scale had been ignored, --channel refused in the shape's words ("'data' is one grid").
+    output = tmp_path / 'preview.png'
+    assert cli.main(['trace', '--width', '8', '-o', str(output), *option]) == 1
+    assert (f"{option[0]} is for a height map file (--input FILE), not the sample DEM" in
+            capsys.readouterr().err)
+    assert not output.exists()
+
+
+@pytest.mark.parametrize('defines, message', [
+    (['-D', 'resx=0'], 'its film renders 0 x 36 pixels; give it a width and a height of at '
+                       'least 1'),  # Dr.Jit's "custom differentiable operation (see above)"
+    (['-D', 'spp=0'], "its sampler's sample_count is 0; give --spp"),
+])
+def test_a_scene_that_cannot_render_is_refused_naming_the_fix(scene_file, tmp_path, capsys,
+                                                             defines, message):
+    scene_file.write_text(terrain_scene_xml().replace(  # a fov: Mitsuba's own at width 0
+        '<sensor type="perspective">', '<sensor type="perspective"><float name="fov" '
+                                       'value="40"/>'))  # is "the field of view must be..."
+    output = tmp_path / 'out.exr'
+    assert cli.main(['render', str(scene_file), '-o', str(output), *defines]) == 1
+    assert f'{scene_file}: {message}' in capsys.readouterr().err
+    assert not output.exists()
+
+
+def test_a_scene_without_fields_or_integrator_is_refused_naming_the_fix(tmp_path, capsys):
+    # Mitsuba loads it without an integrator; mi.render's message asks for an argument.
+    scene = tmp_path / 'sphere.xml'
+    scene.write_text(terrain_scene_xml().replace(
+        '<integrator type="hf_path"><integer name="max_depth" value="3"/></integrator>', '')
+        .replace('<shape type="heightfield" id="terrain">', '<shape type="sphere">')
+        .replace('<string name="filename" value="terrain.exr"/>', '')
+        .replace('<float name="scale" value="0.5"/>', ''))
+    assert cli.main(['render', str(scene), '-o', str(tmp_path / 'out.exr')]) == 1
+    assert (f'{scene} has no <integrator>; add one, e.g. <integrator type="path"/>' in
+            capsys.readouterr().err)
+
+
+def test_an_error_that_says_see_above_is_told_by_its_cause():
+    # Dr.Jit's error in mi.render's custom operation names only itself.
+    try:
+        try:
+            raise RuntimeError('jit_var_shr(r0, r357): operands have incompatible sizes!')
+        except RuntimeError as cause:
+            raise RuntimeError('drjit.custom(<mitsuba.python.util._RenderOp>): error while '
+                               'performing a custom differentiable operation. (see above).') \
+                from cause
+    except RuntimeError as error:
+        assert cli._message(error) == 'jit_var_shr(r0, r357): operands have incompatible sizes!'
 
 
 def _unreachable(*args, **kwargs):

@@ -212,6 +212,9 @@ def test_frames_command_renders_height_files_and_resumes(scenes, tmp_path, capsy
     stamps = [first[0].stat().st_mtime_ns, first[2].stat().st_mtime_ns]
     assert cli.main(arguments + ['--resume']) == 0
     assert first[1].exists()
+    # What was rendered (it had said "3 frames of 2 spp" for the one it rendered).
+    assert '3 frames of 2 spp, 1 rendered in ' in (out := capsys.readouterr().out)
+    assert ', 2 kept from before (--resume): ' in out
     assert [first[0].stat().st_mtime_ns, first[2].stat().st_mtime_ns] == stamps
     assert cli.main(arguments[:-2] + ['--heights', str(tmp_path / 'none_*.exr')]) == 1
     assert "--heights" in capsys.readouterr().err
