@@ -386,10 +386,16 @@ def test_aovs_must_be_a_string():
 
 
 @pytest.mark.parametrize('variant', [('llvm_ad_spectral',), ('llvm_ad_mono',),
-                                     ('llvm_ad_spectral', 'specfilm')])
+                                     ('llvm_ad_spectral', 'specfilm'),
+                                     ('llvm_ad_mono_polarized',),
+                                     ('llvm_ad_spectral_polarized', 'specfilm')])
 def test_spectral_and_monochrome_variants_render_what_path_renders(variant):
     # The render loop converts a sample as Mitsuba's does (sRGB from the wavelengths, a
-    # film's own sample format); it had put a Spectrum's .x into the film and failed.
+    # film's own sample format); it had put a Spectrum's .x into the film and failed, and
+    # a polarized spectrum into a specfilm (a TypeError). In polarized variants hf_path
+    # follows the Mueller matrices of a gold mirror's reflections as path does: its
+    # throughput had started as a matrix of ones, not the identity, and its BSDF values
+    # had stayed in their local Stokes frames (3.8% too bright on average, up to 0.23).
     script = Path(__file__).with_name('variants_check.py')
     printed = subprocess.run([sys.executable, str(script), *variant], capture_output=True,
                              text=True, timeout=600, check=True).stdout

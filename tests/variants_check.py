@@ -2,7 +2,7 @@
 once per process): ``python3 tests/variants_check.py VARIANT [specfilm]``.
 
 Renders a terrain mesh with Mitsuba's ``path`` and with ``hf_path`` (the same samples, so
-the same image up to float rounding), and a height field with each of the package's
+the same image up to float rounding; in polarized variants a gold mirror), and a height field with each of the package's
 integrators; prints one JSON line: the largest difference of the two mesh images and
 their largest value, each height-field image's mean, the error ``hf_aov`` raises
 with a film that holds no AOVs (else the largest difference of its albedo from Mitsuba's
@@ -39,11 +39,15 @@ def scene(integrator, geometry):
             'sun': {'type': 'directional', 'direction': [1, 1, -1], 'irradiance': 3.0}}
 
 
+# In polarized variants, a gold mirror: paths of several reflections, each changing the
+# polarization (its samples do not depend on the random numbers a mirror does not draw).
+BSDF = {'type': 'conductor', 'material': 'Au'} if mi.is_polarized else {'type': 'diffuse'}
 heights = fbm(17, 17, seed=4)
 mesh = [np.array(mi.render(mi.load_dict(scene({'type': name, 'max_depth': 4},
-                                              tessellate(heights))), spp=16, seed=3))
+                                              tessellate(heights, bsdf=mi.load_dict(BSDF)))),
+                           spp=16, seed=3))
         for name in ('path', 'hf_path')]
-field = {'type': 'heightfield', 'data': mi_heightfield.tensor(heights)}
+field = {'type': 'heightfield', 'data': mi_heightfield.tensor(heights), 'bsdf': BSDF}
 means = {name: float(np.array(mi.render(mi_heightfield.load_dict(scene(
     {'type': name, 'max_depth': 4}, field)), spp=16)).mean())
     for name in ('hf_path', 'hf_volpath')}
@@ -53,8 +57,9 @@ try:
     aov = np.array(mi.render(mi_heightfield.load_dict(scene(
         {'type': 'hf_aov', 'aovs': aovs}, field)), spp=1, seed=5))
     aov_error, means['hf_aov'] = None, float(aov.mean())
-    mesh_aov = np.array(mi.render(mi.load_dict(scene({'type': 'aov', 'aovs': aovs},
-                                                     tessellate(heights))), spp=1, seed=5))
+    mesh_aov = np.array(mi.render(mi.load_dict(scene(
+        {'type': 'aov', 'aovs': aovs}, tessellate(heights, bsdf=mi.load_dict(BSDF)))), spp=1,
+        seed=5))
     aov_difference = float(np.abs(aov[..., 1:4] - mesh_aov[..., 1:4]).max())  # the albedo
 except Exception as error:
     aov_error = str(error.__cause__ or error)

@@ -30,7 +30,9 @@ class PathState:
         """The state of ``width`` camera paths; ``valid``: a visible environment counts
         as something seen."""
         return PathState(radiance=dr.zeros(mi.Spectrum, width),
-                         throughput=dr.full(mi.Spectrum, 1, width),
+                         # the identity (a Mueller matrix's, in polarized variants,
+                         # where dr.full would fill every entry)
+                         throughput=mi.Spectrum(dr.full(mi.Float, 1, width)),
                          eta=dr.full(mi.Float, 1, width), depth=dr.zeros(mi.UInt32, width),
                          previous=dr.zeros(mi.Interaction3f, width),
                          previous_pdf=dr.full(mi.Float, 1, width),
@@ -281,6 +283,9 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
         ds, em_weight, traced = sample_emitter(scene, si, sampler, traced)
         wo = si.to_local(ds.d)
         bsdf_value_em, bsdf_pdf_em = bsdf.eval_pdf(mi.BSDFContext(), si, wo, traced)
+        # Polarized variants: the BSDF's Mueller matrix from its local Stokes frames into
+        # the world's, as in Mitsuba's path (the identity elsewhere).
+        bsdf_value_em = si.to_world_mueller(bsdf_value_em, -wo, si.wi)
         # A sample the BSDF gives no value (a light behind an opaque surface) contributes
         # nothing, so it needs no shadow ray.
         traced &= dr.any(mi.unpolarized_spectrum(bsdf_value_em * em_weight) != 0)
@@ -297,6 +302,7 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
         live = mi.Bool(scatters)
         bsdf_sample, bsdf_weight = bsdf.sample(mi.BSDFContext(), si, sampler.next_1d(live),
                                                sampler.next_2d(live), live)
+        bsdf_weight = si.to_world_mueller(bsdf_weight, -bsdf_sample.wo, si.wi)
         ray = si.spawn_ray(si.to_world(bsdf_sample.wo))
         path.eta *= bsdf_sample.eta
         path.previous = PathState.event(si)

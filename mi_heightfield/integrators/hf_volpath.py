@@ -197,8 +197,11 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
                 ref = dr.select(from_surface, mi.Interaction3f(si), mi.Interaction3f(mei))
                 ds, em_weight, active_em = sample_emitter(scene, ref, sampler,
                                                           from_surface | sample_emitters)
-                bsdf_value, bsdf_pdf = bsdf.eval_pdf(bsdf_ctx, si, si.to_local(ds.d),
-                                                     active_em & from_surface)
+                wo = si.to_local(ds.d)
+                bsdf_value, bsdf_pdf = bsdf.eval_pdf(bsdf_ctx, si, wo, active_em & from_surface)
+                # Polarized variants: the BSDF's Mueller matrix in the world's Stokes
+                # frames, as in Mitsuba's volpath (the identity elsewhere).
+                bsdf_value = si.to_world_mueller(bsdf_value, -wo, si.wi)
                 phase_value, phase_pdf = phase.eval_pdf(phase_ctx, mei, ds.d,
                                                         active_em & ~from_surface)
                 value = dr.select(from_surface, bsdf_value, phase_value)
@@ -222,7 +225,7 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
             # ------------------------------ BSDF sampling ------------------------------
             bs, bsdf_weight = bsdf.sample(bsdf_ctx, si, sampler.next_1d(on_surface),
                                           sampler.next_2d(on_surface), on_surface)
-            β[on_surface] *= bsdf_weight
+            β[on_surface] *= si.to_world_mueller(bsdf_weight, -bs.wo, si.wi)
             η[on_surface] *= bs.eta
             ray[on_surface] = si.spawn_ray(si.to_world(bs.wo))
             needs_intersection |= on_surface

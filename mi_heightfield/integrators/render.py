@@ -86,13 +86,13 @@ def sample_channels(film, block, spectrum, wavelengths, valid, aovs):
     AOVs; or, for a film with its own sample format (``FilmFlags.Special``, e.g. a
     ``specfilm``), the channels it prepares, as Mitsuba's render loops do."""
     alpha = dr.select(valid, mi.Float(1), mi.Float(0))
+    value = mi.unpolarized_spectrum(spectrum)  # the intensity of a polarized one
     if mi.has_flag(film.flags(), mi.FilmFlags.Special):
         if aovs:
             raise ValueError(f"{str(film).split('[')[0]} has its own sample format and "
                              f"holds no AOVs; render AOVs into an 'hdrfilm'")
-        return film.prepare_sample(spectrum, wavelengths, block.channel_count(),
+        return film.prepare_sample(value, wavelengths, block.channel_count(),
                                    weight=mi.Float(1), alpha=alpha)
-    value = mi.unpolarized_spectrum(spectrum)
     if mi.is_spectral:
         rgb = mi.spectrum_to_srgb(value, wavelengths)
     elif mi.is_monochromatic:
