@@ -35,6 +35,7 @@ def _georeferenced(path):
 def _field_dict(args):
     """The ``heightfield`` dict for ``--input`` (a file, or ``dem`` for the sample DEM)."""
     from . import tensor
+    from .files import file_problem
     from .terrain import jacksboro_dem, jacksboro_extent
     import mitsuba as mi
     params = {'type': 'heightfield', 'leaf': args.leaf, 'nodata_fill': args.nodata_fill}
@@ -50,6 +51,9 @@ def _field_dict(args):
         params['scale'] = 2.0 / east_west * args.exaggeration
         params['to_world'] = mi.ScalarTransform4f().scale([1, north_south / east_west, 1])
     else:
+        problem = file_problem(args.input)  # the shape's words would speak of a scene file
+        if problem:
+            raise ValueError(f"--input {problem}")
         params['filename'] = args.input
         params['georeference'] = _georeferenced(args.input)
         params['scale'] = (1.0 if args.scale is None else args.scale) * args.exaggeration

@@ -229,6 +229,23 @@ def _warn_of_threaded_workers(client, scheduler):
 SCHEDULER_PROTOCOLS = ('tcp://', 'tls://', 'inproc://', 'ucx://', 'ws://', 'wss://')
 
 
+def _check_address(scheduler, fault):
+    """Refuse ``scheduler`` unless it reads as a Dask scheduler's address, before any
+    client is made: Dask would wait the whole timeout for an unknown protocol, and a
+    client that failed on a malformed one ("foo", a host without its port) left the next
+    client of the process without its own timeout."""
+    hint = "give tcp://HOST:PORT, the address 'dask scheduler' prints"
+    if '://' in scheduler and not scheduler.startswith(SCHEDULER_PROTOCOLS):
+        raise ConnectionError(f"{fault}: not a Dask scheduler's address; {hint}")
+    try:
+        protocol, location = distributed.comm.parse_address(scheduler)
+        if protocol in ('tcp', 'tls', 'ws', 'wss'):
+            distributed.comm.parse_host_port(location)
+    except ValueError as error:
+        raise ConnectionError(f"{fault}: not a Dask scheduler's address ({error}); "
+                              f"{hint}") from None
+
+
 def _client_of(scheduler, connect_timeout):
     """A client of the scheduler at ``scheduler``, or ``ConnectionError`` within
     ``connect_timeout`` seconds. Dask's own timeout covers the connection, not the
@@ -237,9 +254,7 @@ def _client_of(scheduler, connect_timeout):
     started in a thread of its own, which is left behind if it does not answer (and closes
     the client if it connects after all)."""
     fault = f"--scheduler {scheduler}"
-    if '://' in scheduler and not scheduler.startswith(SCHEDULER_PROTOCOLS):
-        raise ConnectionError(f"{fault}: not a Dask scheduler's address; give "
-                              f"tcp://HOST:PORT, the address 'dask scheduler' prints")
+    _check_address(scheduler, fault)
     outcome, lock = {}, threading.Lock()
 
     def start():

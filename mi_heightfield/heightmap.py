@@ -101,14 +101,14 @@ def load_height_file(path, *, channel=None, nodata=None, nodata_fill='error'):
     Returns a C-contiguous ``float32`` array of shape ``(rows, cols)``.
     """
     path = Path(path)
+    problem = file_problem(path)  # first: a folder has no extension to be refused for
+    if problem:
+        raise HeightMapError(problem)
     suffix = path.suffix.lower()
     if suffix not in _SUPPORTED:
         raise HeightMapError(
             f"{path}: unsupported file extension {suffix or '(none)'!r}; "
             f"supported are {', '.join(_SUPPORTED)}")
-    problem = file_problem(path)
-    if problem:
-        raise HeightMapError(problem)
     if suffix == '.npy' and channel is not None:
         raise HeightMapError(
             f"{path}: channel={channel!r} only applies to image files; "

@@ -180,6 +180,20 @@ def test_file_options_are_refused_for_the_sample_dem(tmp_path, capsys, option):
     assert not output.exists()
 
 
+@pytest.mark.parametrize('name, message', [('maps', 'is a directory, not a file'),
+                                           ('missing.exr', 'does not exist')])
+def test_a_missing_or_folder_input_is_named_by_the_option(tmp_path, capsys, name, message):
+    # A folder had been refused for its extension '(none)', a missing file with the advice
+    # to give a path relative to the scene file (trace has none).
+    (tmp_path / 'maps').mkdir()
+    output = tmp_path / 'preview.png'
+    assert cli.main(['trace', '--input', str(tmp_path / name), '--width', '8', '-o',
+                     str(output)]) == 1
+    printed = capsys.readouterr().err
+    assert f"--input {tmp_path / name} {message}; check the path" in printed
+    assert 'scene file' not in printed and not output.exists()
+
+
 @pytest.mark.parametrize('defines, message', [
     (['-D', 'resx=0'], 'its film renders 0 x 36 pixels; give it a width and a height of at '
                        'least 1'),  # Dr.Jit's "custom differentiable operation (see above)"

@@ -574,9 +574,11 @@ def test_an_address_that_answers_another_protocol_times_out(tmp_path):
     finally:
         server.shutdown()
     assert time.monotonic() - start < 10
-    with pytest.raises(ConnectionError, match='not a Dask scheduler.s address; give tcp://'):
-        with distributed.connect(scheduler='http://127.0.0.1:8787'):
-            pass
+    for malformed in ('http://127.0.0.1:8787', 'foo', 'tcp://127.0.0.1'):  # no port: not slow
+        with pytest.raises(ConnectionError, match=f'--scheduler {malformed}: not a Dask '
+                                                  f'scheduler.s address.*give tcp://'):
+            with distributed.connect(scheduler=malformed, connect_timeout=5.0):
+                pass
 
 
 def test_errors_unrelated_to_files_get_no_note_about_them(client, scenes, tmp_path):
