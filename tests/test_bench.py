@@ -40,11 +40,16 @@ def test_secondary_rays_are_measured_per_kind():
     unblocked the higher the sun, and both sides agree on hit or miss."""
     rows = secondary.measure('dem', 64, rays=64, repeats=1)
     kinds = [r['kind'] for r in rows]
-    assert kinds == ['primary', 'bounce'] + [f'shadow {e}°' for e in secondary.SUN_ELEVATIONS]
+    assert kinds == (['primary', 'bounce'] + [f'shadow {e}°' for e in secondary.SUN_ELEVATIONS]
+                     + [secondary.GROUPED_BOUNCE])
     for row in rows:
         assert row['mmm'] > 0 and row['embree'] > 0 and row['packet_ns'] > 0
         assert 0 < row['mean'] <= row['packet'] <= row['max'] and row['agreement'] > 0.99
-    blocked = [r['hit_fraction'] for r in rows[2:]]
+    # The grouped bounce rays are the bounce rays, in another order: the same hits.
+    bounce, grouped = rows[1], rows[-1]
+    for key in ('rays', 'mean', 'p99', 'max', 'hit_fraction', 'agreement'):
+        assert grouped[key] == bounce[key]
+    blocked = [r['hit_fraction'] for r in rows[2:-1]]
     assert blocked == sorted(blocked, reverse=True) and blocked[0] > blocked[-1]
     text = secondary.table(rows, 64, 1)
     assert 'shadow 15°' in text and 'lanes' in text
@@ -181,7 +186,7 @@ def test_frames_quick_run_writes_table_and_matching_images(tmp_path):
         ('fbm', 256), ('dem', 256), ('fbm', 512), ('dem', 512)]
     table = (tmp_path / f"{target_stem('frames')}.md").read_text()
     # One row per frame, and the first-vertex rays of the smallest N's frames.
-    assert table.count('\n| fbm |') == 2 + 3 and table.count('\n| dem |') == 2 + 3
+    assert table.count('\n| fbm |') == 2 + 5 and table.count('\n| dem |') == 2 + 5
     assert '\n| dem | 256 | shadow (sunsky sample) |' in table
     for r in rows:
         assert (tmp_path / f"frames_{r['workload']}_{r['N']}.png").stat().st_size > 1000
@@ -234,9 +239,12 @@ def test_frame_rays_are_the_first_vertex_of_the_frame():
     a shadow ray from those whose emitter sample lies above the tangent plane (as `hf_path`
     traces them), traced on both sides."""
     rows = frames.measure_frame_rays('fbm', 64, (32, 18), 4, repeats=1)
-    assert [r['kind'] for r in rows] == ['camera', 'bounce', 'shadow (sunsky sample)']
+    assert [r['kind'] for r in rows] == ['camera', 'bounce', 'bounce, grouped',
+                                         'shadow (sunsky sample)',
+                                         'shadow (sunsky sample), grouped']
     assert rows[0]['rays'] == 32 * 18 * 4
-    assert 0 < rows[2]['rays'] < rows[1]['rays'] <= rows[0]['rays']
+    assert 0 < rows[3]['rays'] < rows[1]['rays'] <= rows[0]['rays']
+    assert rows[2]['rays'] == rows[1]['rays'] and rows[4]['rays'] == rows[3]['rays']
     assert all(r['mmm'] > 0 and r['embree'] > 0 and r['packet'] > 0 for r in rows)
 
 

@@ -30,7 +30,8 @@ import mitsuba as mi
 from . import FIGURES, MemoryGrowth, markdown_table, prose, target_stem, workload
 from .. import runtime
 from ..preview import write_png
-from .secondary import SEED, cosine_directions, cpu_description, ratio_cells, throughput_row
+from .secondary import (SEED, GroupedQueries, cosine_directions, cpu_description,
+                        ratio_cells, throughput_row)
 from ..progress import render_in_passes
 from ..shape import HeightField, tensor
 from ..terrain import jacksboro_terrain, jacksboro_terrain_extent, jacksboro_tiles
@@ -79,8 +80,10 @@ FRAME_RAYS_NOTE = """
 The frame's first-vertex rays traced alone (full packets): its camera rays, the spp of a
 pixel side by side (Embree told they are coherent), and from their hits on the mesh a cosine
 bounce and a shadow ray towards a `sunsky` sample where it lies above the surface's tangent
-plane (the shadow rays `hf_path` traces). Later vertices trace packets in which only the
-paths still alive are active (see `secondary.md`, sparse packets).
+plane (the shadow rays `hf_path` traces). Grouped: the same rays, which the field traces in
+an order grouped by direction, as `hf_path` traces them (the ordering and the scatter back
+timed with them; Embree in their own order, as Mitsuba's `path`). Later vertices trace
+packets in which only the paths still alive are active (see `secondary.md`, sparse packets).
 """
 
 LOW_SUN_NOTE = """
@@ -286,10 +289,14 @@ def measure_frame_rays(name, n, resolution, spp, repeats=5):
     field = WORKLOADS[name](n)
     shape = heightfield_shape(field)
     scene = mi.load_dict(scene_dict(mesh_shape(field), 'path', field, resolution, spp))
+    grouped = GroupedQueries(shape)
     rows = []
     for kind, (ray, any_hit, coherent) in first_vertex_rays(scene, spp).items():
         rows.append(throughput_row(shape, scene, ray, any_hit, repeats, coherent,
                                    workload=name, N=n, kind=kind, rays=dr.width(ray.o)))
+        if not coherent:  # as hf_path traces them: grouped by direction
+            rows.append(throughput_row(grouped, scene, ray, any_hit, repeats, workload=name,
+                                       N=n, kind=f'{kind}, grouped', rays=dr.width(ray.o)))
     return rows
 
 

@@ -35,6 +35,7 @@ from . import (FIGURES, WORKLOADS, embree_method, markdown_table, measure_every_
                workload, write_results)
 from .. import runtime
 from .scaling import VIEWS, evaluated
+from ..grouping import direction_order, in_direction_order
 from ..preview import camera_rays, perspective_sensor
 from ..shape import tensor
 from ..tessellate import tessellate
@@ -44,6 +45,9 @@ QUICK_SIZES = (256, 512)
 SUN_ELEVATIONS = (15, 30, 60)  # degrees above the horizon
 SUN_AZIMUTH = np.radians(225)   # the sun stands in the south-west, as in the frames
 SEED = 7
+#: The bounce rays once more, the field tracing them grouped by direction, as ``hf_path``
+#: traces its first bounces (:class:`GroupedQueries`).
+GROUPED_BOUNCE = 'bounce, grouped'
 
 # Bounces traced by the occupancy measurement (measure_occupancy), and its field size.
 OCCUPANCY_VERTICES = 4
@@ -72,7 +76,11 @@ ns per packet iteration: one core's time per loop iteration of a packet.
 Rays from Embree's hits of the oblique camera's {rays}x{rays} pixels on the tessellated
 field, started with Mitsuba's `spawn_ray`: bounce rays cosine-distributed about the normal
 (closest hit), shadow rays towards a south-west sun at the given elevation (any hit). MMM:
-the `heightfield` shape, `triangles` leaf. {method}.
+the `heightfield` shape, `triangles` leaf. {method}. Bounce, grouped: the same bounce rays,
+which the field traces in an order grouped by direction, as `hf_path` traces the first
+bounces of its paths (the ordering, the gather of the rays and the scatter of the hits back
+into their order timed with it; Embree traces them in their own order, as Mitsuba's `path`
+does); packet iterations in the order traced.
 """
 
 
@@ -119,6 +127,37 @@ def coherent(kind):
     Mitsuba's integrators trace them (up to 1.7x faster on a grazing view); rays from
     surface points are not."""
     return kind == 'primary'
+
+
+class GroupedQueries:
+    """A field's queries as ``hf_path`` traces a wavefront's bounce and shadow rays: in an
+    order grouped by direction (:mod:`mi_heightfield.grouping`), the ordering, the rays'
+    gather and the results' scatter back included (Embree traces the rays in their own
+    order, as Mitsuba's ``path`` does; in that order it is not faster)."""
+
+    def __init__(self, field):
+        self.field = field
+        self.axes = [mi.Vector3f(axis) for axis in field.world_axes()]
+        dr.make_opaque(*self.axes)
+
+    def _grouped(self, query, ray, active):
+        return in_direction_order(lambda r, a: query(r, active=a), ray,
+                                  mi.Bool(active) | dr.zeros(mi.Bool, dr.width(ray.o)),
+                                  self.axes)
+
+    def ray_intersect_preliminary(self, ray, coherent=False, active=True):
+        return self._grouped(self.field.ray_intersect_preliminary, ray, active)
+
+    def ray_test(self, ray, coherent=False, active=True):
+        return self._grouped(self.field.ray_test, ray, active)
+
+    def trace(self, ray, active=True, any_hit=False):
+        """The traversal of the rays in the order the lanes trace them (whose packets'
+        iterations are what the grouping changes)."""
+        active = mi.Bool(active) | dr.zeros(mi.Bool, dr.width(ray.o))
+        order = direction_order(ray.d, active, self.axes)
+        return self.field.trace(dr.gather(mi.Ray3f, ray, order),
+                                dr.gather(mi.Bool, active, order), any_hit=any_hit)
 
 
 def timed_query(target, ray, any_hit, coherent_rays=False, active=True):
@@ -210,16 +249,20 @@ def field_and_rays(name, n, rays):
 def measure(name, n, rays, repeats):
     """Every row of one (workload, N): each ray kind on the field and on the mesh."""
     field, scene, sets = field_and_rays(name, n, rays)
+    grouped = GroupedQueries(field)
+    sides = {kind: field for kind in sets}
+    sets[GROUPED_BOUNCE], sides[GROUPED_BOUNCE] = sets['bounce'], grouped
     rows = []
     for kind, (ray, any_hit) in sets.items():
-        iterations = field.trace(ray, any_hit=any_hit).iterations.numpy()
+        iterations = sides[kind].trace(ray, any_hit=any_hit).iterations.numpy()
         rows.append({
             'workload': name, 'N': n, 'kind': kind, 'rays': dr.width(ray.o),
-            **dict(zip(('mmm', 'embree'), paired_throughput((field, scene), ray, any_hit,
-                                                            repeats, coherent(kind)))),
+            **dict(zip(('mmm', 'embree'), paired_throughput((sides[kind], scene), ray,
+                                                            any_hit, repeats,
+                                                            coherent(kind)))),
             'mean': float(iterations.mean()), 'p99': float(np.percentile(iterations, 99)),
             'max': int(iterations.max()), 'packet': packet_iterations(iterations),
-            **hit_statistics(hits(field, ray, any_hit), hits(scene, ray, any_hit))})
+            **hit_statistics(hits(sides[kind], ray, any_hit), hits(scene, ray, any_hit))})
     for row in rows:  # one core's seconds per packet iteration, from the median time
         packets = row['rays'] / runtime.llvm_target()[2]
         row['packet_ns'] = 1e3 * os.cpu_count() / row['mmm'] * row['rays'] / (
