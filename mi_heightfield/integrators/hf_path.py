@@ -99,12 +99,12 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
     After the first bounce most paths of a terrain frame have ended (their bounce rays
     escaped to the sky), and one symbolic loop over all of them would trace the rest in
     SIMD packets with most lanes idle, each as slow as its slowest active lane. So the
-    camera rays and the first bounce run in one kernel, then the paths still alive are
-    packed into a dense wavefront, their random streams with them
-    (:mod:`~mi_heightfield.integrators.compaction`), and traced on in a second, packed
-    again after the second bounce for the rest: the same samples, so the same image as one
-    loop, 1.2-1.3x faster terrain frames. On those wavefronts the shadow rays and the
-    bounce rays are evaluated first and then traced in an order grouped by direction
+    camera rays and the first bounce run over the whole wavefront, then the paths still
+    alive are packed into a dense one, their random streams with them
+    (:mod:`~mi_heightfield.integrators.compaction`), and traced on, packed again after the
+    second bounce for the rest: the same samples, so the same image as one loop, 1.2-1.3x
+    faster terrain frames. On those two wavefronts the shadow rays and the bounce rays are
+    evaluated first and then traced in an order grouped by direction
     (:mod:`mi_heightfield.grouping`), so that the lanes of a packet travel alike: the same
     answers, 1.05-1.06x faster frames at 1024^2. Samplers
     other than ``independent`` tie a lane's samples to its place in the wavefront; with
