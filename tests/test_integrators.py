@@ -396,6 +396,10 @@ def test_spectral_and_monochrome_variants_render_what_path_renders(variant):
     # follows the Mueller matrices of a gold mirror's reflections as path does: its
     # throughput had started as a matrix of ones, not the identity, and its BSDF values
     # had stayed in their local Stokes frames (3.8% too bright on average, up to 0.23).
+    # hf_volpath renders boxes of homogeneous and heterogeneous media on the terrain as
+    # volpath does on the mesh (in polarized variants it had failed with a TypeError: a
+    # Mueller matrix times an unpolarized spectrum, masked assignments to Mueller
+    # matrices); the check sees the mesh's fog 20% denser (overall z 4.4 to 6.5).
     script = Path(__file__).with_name('variants_check.py')
     printed = subprocess.run([sys.executable, str(script), *variant], capture_output=True,
                              text=True, timeout=600, check=True).stdout
@@ -410,3 +414,6 @@ def test_spectral_and_monochrome_variants_render_what_path_renders(variant):
     else:
         assert result['aov_error'] is None and result['means']['hf_aov'] > 0
         assert result['aov_difference'] < 1e-5  # the albedo as Mitsuba converts it
+    media = result['media']
+    assert media['finite'] and min(media['means']) > 0
+    assert media['failures'] == [], media

@@ -7,7 +7,8 @@ from .common import HeightFieldIntegrator
 from .hf_path import HeightFieldPathIntegrator
 from .media import (MAX_NULL_COLLISIONS, MAX_NULL_CROSSINGS, free_flight_channel,
                     index_spectrum, medium_at, transmittance)
-from .sampling import emission_weight, next_event_weight, russian_roulette, sample_emitter
+from .sampling import (emission_weight, next_event_weight, russian_roulette, sample_emitter,
+                       scaled)
 
 
 class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
@@ -142,7 +143,7 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
             spectral = in_medium & medium.has_spectral_extinction()
             tr, free_flight_pdf = medium.transmittance_eval_pdf(mei, si, spectral)
             tr_pdf = index_spectrum(free_flight_pdf, channel)
-            β[spectral] *= dr.select(tr_pdf > 0, tr / tr_pdf, 0)
+            β = scaled(β, dr.select(tr_pdf > 0, tr / tr_pdf, 0), spectral)
             escaped = in_medium & ~mei.is_valid()
             in_medium &= mei.is_valid()
 
@@ -154,9 +155,8 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
                     index_spectrum(mei.combined_extinction, channel)
                 null = in_medium & (sampler.next_1d(in_medium) >= real)
                 scatter &= ~null
-                β[null & spectral] *= mei.sigma_n * \
-                    index_spectrum(mei.combined_extinction, channel) / \
-                    index_spectrum(mei.sigma_n, channel)
+                β = scaled(β, mei.sigma_n * index_spectrum(mei.combined_extinction, channel) /
+                           index_spectrum(mei.sigma_n, channel), null & spectral)
                 ray.o[null] = mei.p
                 si.t[null] = si.t - mei.t
 
@@ -164,10 +164,9 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
             prev[scatter] = mei
             active &= depth < self.max_depth
             scatter &= active
-            β[scatter & spectral] *= mei.sigma_s * \
-                index_spectrum(mei.combined_extinction, channel) / \
-                index_spectrum(mei.sigma_t, channel)
-            β[scatter & ~spectral] *= mei.sigma_s / mei.sigma_t
+            β = scaled(β, mei.sigma_s * index_spectrum(mei.combined_extinction, channel) /
+                       index_spectrum(mei.sigma_t, channel), scatter & spectral)
+            β = scaled(β, mei.sigma_s / mei.sigma_t, scatter & ~spectral)
             phase = mei.medium.phase_function()
             phase[~scatter] = dr.zeros(mi.PhaseFunctionPtr)
             sample_emitters = scatter & mei.medium.use_emitter_sampling()
@@ -186,7 +185,7 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
                 emitting = on_surface & ~((depth == 0) & self.hide_emitters)
                 mis = emission_weight(scene, si, prev, prev_pdf, specular_chain | (depth == 0),
                                       emitting)
-                L[emitting] += β * mis * si.emitter(scene).eval(si, emitting)
+                L = dr.select(emitting, L + β * mis * si.emitter(scene).eval(si, emitting), L)
             on_surface &= si.is_valid()
             bsdf = si.bsdf(ray)
 
@@ -208,8 +207,10 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
                 # A sample with no value (a light behind an opaque surface) contributes
                 # nothing, so its transmittance is not traced.
                 active_em &= dr.any(mi.unpolarized_spectrum(value * em_weight) != 0)
-                em_weight *= transmittance(geometry, heterogeneous, ref, si, from_surface, ds,
-                                           medium, channel, sampler, active_em)
+                # The transmittance acts on the emitted light first (Mueller matrices in
+                # polarized variants), as in Mitsuba's volpath.
+                em_weight = transmittance(geometry, heterogeneous, ref, si, from_surface, ds,
+                                          medium, channel, sampler, active_em) * em_weight
                 mis_em = next_event_weight(ds, dr.select(from_surface, bsdf_pdf, phase_pdf))
                 L += dr.select(active_em, β * mis_em * value * em_weight, 0)
 
@@ -217,7 +218,7 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
             wo, phase_weight, phase_pdf = phase.sample(phase_ctx, mei, sampler.next_1d(scatter),
                                                        sampler.next_2d(scatter), scatter)
             scatter &= phase_pdf > 0
-            β[scatter] *= phase_weight
+            β = scaled(β, phase_weight, scatter)
             ray[scatter] = mei.spawn_ray(wo)
             needs_intersection |= scatter
             prev_pdf[scatter] = phase_pdf
@@ -225,7 +226,7 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
             # ------------------------------ BSDF sampling ------------------------------
             bs, bsdf_weight = bsdf.sample(bsdf_ctx, si, sampler.next_1d(on_surface),
                                           sampler.next_2d(on_surface), on_surface)
-            β[on_surface] *= si.to_world_mueller(bsdf_weight, -bs.wo, si.wi)
+            β = scaled(β, si.to_world_mueller(bsdf_weight, -bs.wo, si.wi), on_surface)
             η[on_surface] *= bs.eta
             ray[on_surface] = si.spawn_ray(si.to_world(bs.wo))
             needs_intersection |= on_surface

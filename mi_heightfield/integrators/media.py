@@ -17,6 +17,8 @@ media contribute their transmittance analytically, ``exp(-sigma_t d)`` over each
 import drjit as dr
 import mitsuba as mi
 
+from .sampling import scaled
+
 #: Crossings of null surfaces (index-matched boundaries) in a row after which a path or a
 #: shadow ray is stopped: a guard against rays that cannot move on (a spawned ray that
 #: meets the same surface again, far from the origin in float32); real scenes need a few.
@@ -98,23 +100,26 @@ def transmittance(geometry, heterogeneous, ref, si_ref, on_surface, ds, medium, 
             flight = dr.maximum(dr.select(collided, mei.t, segment) - mei.mint, 0)
             tr = dr.exp(-flight * mei.combined_extinction)
             pdf = index_spectrum(dr.select(collided, tr * mei.combined_extinction, tr), channel)
-            result[spectral] *= dr.select(pdf > 0, tr / pdf, 0) * \
-                dr.select(collided, mei.sigma_n, 1)
-            result[collided & ~spectral] *= mei.sigma_n / mei.combined_extinction
+            result = scaled(result, dr.select(pdf > 0, tr / pdf, 0) *
+                            dr.select(collided, mei.sigma_n, 1), spectral)
+            result = scaled(result, mei.sigma_n / mei.combined_extinction, collided & ~spectral)
             ray.o[collided] = mei.p
             si.t[collided] = si.t - mei.t
             travelled[collided] += mei.t
 
         # Homogeneous media: the transmittance of the whole segment, exactly.
         mei.t[homogeneous] = segment
-        result[homogeneous] *= medium.transmittance_eval_pdf(mei, si, homogeneous)[0]
+        result = scaled(result, medium.transmittance_eval_pdf(mei, si, homogeneous)[0],
+                        homogeneous)
 
         # Otherwise the segment ends at a surface, or at the emitter sample.
         ended = active & ~collided
         at_surface = ended & si.is_valid()
         travelled[ended] += segment
         bsdf = si.bsdf(ray)
-        result[at_surface] *= bsdf.eval_null_transmission(si, at_surface)
+        # Polarized variants: in the world's Stokes frames, as in Mitsuba's volpath.
+        result = scaled(result, si.to_world_mueller(bsdf.eval_null_transmission(si, at_surface),
+                                                    si.wi, si.wi), at_surface)
         ray[at_surface] = si.spawn_ray(ray.d)
         medium = medium_at(si, at_surface, medium, ray.d)
         needs_intersection = ended
@@ -122,7 +127,7 @@ def transmittance(geometry, heterogeneous, ref, si_ref, on_surface, ds, medium, 
         crossings[active & at_surface] += 1
         collisions[active & collided] += 1
         stuck = active & ((crossings >= MAX_NULL_CROSSINGS) | (collisions >= MAX_NULL_COLLISIONS))
-        result[stuck] = 0
+        result = dr.select(stuck, 0, result)
         active &= ~stuck
 
     return result

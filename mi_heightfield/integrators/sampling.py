@@ -12,6 +12,19 @@ import drjit as dr
 import mitsuba as mi
 
 
+def scaled(spectrum, factor, mask):
+    """``spectrum`` times ``factor`` where ``mask`` is set, ``spectrum`` elsewhere.
+
+    ``factor``: a float, an unpolarized spectrum (a medium's coefficients or
+    transmittance) or a ``mi.Spectrum``. In unpolarized variants this is what
+    ``spectrum[mask] *= factor`` compiles to; in polarized ones ``spectrum`` is a Mueller
+    matrix, which a masked assignment would index by row, and which Dr.Jit's Python does
+    not multiply by an unpolarized spectrum: the factor is made a ``mi.Spectrum`` (a
+    diagonal matrix) and multiplies from the right, as in Mitsuba's ``volpath``.
+    """
+    return dr.select(mask, spectrum * mi.Spectrum(factor), spectrum)
+
+
 def mis_weight(pdf_a, pdf_b):
     """Power heuristic (exponent 2) weight of a sample drawn with density ``pdf_a``.
 
