@@ -75,7 +75,7 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
 
      * - compaction
        - |bool|
-       - Trace the paths still alive after the first and the second bounce packed into
+       - Trace the paths still alive after each of the first three bounces packed into
          dense wavefronts, as described below. (Default: |true|)
 
     Unidirectional path tracing with next-event estimation, multiple importance sampling
@@ -102,8 +102,9 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
     camera rays and the first bounce run over the whole wavefront, then the paths still
     alive are packed into a dense one, their random streams with them
     (:mod:`~mi_heightfield.integrators.compaction`), and traced on, packed again after the
-    second bounce for the rest: the same samples, so the same image as one loop, 1.2-1.3x
-    faster terrain frames. On those two wavefronts the shadow rays and the bounce rays are
+    second and the third bounce for the rest: the same samples, so the same image as one
+    loop, 1.2-1.3x faster terrain frames. On those wavefronts the shadow rays and the bounce
+    rays are
     evaluated first and then traced in an order grouped by direction
     (:mod:`mi_heightfield.grouping`), so that the lanes of a packet travel alike: the same
     answers, 1.05-1.06x faster frames at 1024^2. Samplers
@@ -127,8 +128,10 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
     name = 'hf_path'
     #: Bounces after which the paths still alive are packed (with ``compaction``): after
     #: the first, terrain frames render 1.2-1.3x faster; after the second as well, another
-    #: 1.02-1.1x (fBm and DEM 1024²); after a third too, nothing more.
-    PACKINGS = 2
+    #: 1.02-1.1x (fBm and DEM 1024²); after a third too, with the rays of every packed
+    #: wavefront grouped by direction, 1.01-1.025x more (fBm and DEM at 1024² and 4096²,
+    #: 0.99x in one of two runs of the 4096² DEM; without the grouping it gained nothing).
+    PACKINGS = 3
     #: With ``compaction``, the packed paths keep about 200 bytes per sample of a pass
     #: (ray, hit record, path state; 0.76 GB for 640x360 pixels at 16 spp): a pass holds
     #: at most 2^23 samples (1.7 GB), more samples render in passes.
