@@ -262,9 +262,10 @@ def _replace_on_its_line(parent, index, elements):
             each.text, each.tail = _on_one_line(each.text), _on_one_line(each.tail)
     for offset, element in enumerate(elements):
         parent.insert(index + offset, element)
-    last = index + len(elements) - 1
-    if last >= 0:
-        parent[last].tail = tail
+    if elements:
+        parent[index + len(elements) - 1].tail = tail
+    elif index > 0:  # an empty file: the line breaks after the <include> follow the sibling
+        parent[index - 1].tail = (parent[index - 1].tail or '') + (tail or '')
     else:
         parent.text = (parent.text or '') + (tail or '')
 
@@ -349,7 +350,8 @@ def load_file(path, **variables):
 
 
 #: Where Mitsuba's parser says an error is in the text :func:`load_file` gives it.
-_STRING_LOCATION = re.compile(r'\b(Error while loading|At) string \((line (\d+), col \d+)\)')
+_STRING_LOCATION = re.compile(
+    r'\b(Error while loading|While loading|At) string \((line (\d+), col \d+)\)')
 
 
 def _located(message, path):

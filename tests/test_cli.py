@@ -385,6 +385,34 @@ def test_scene_errors_name_the_file_and_its_line(scene_file, tmp_path):
         load_file(scene_file)
 
 
+def test_a_plugins_unreferenced_parameter_names_the_file_and_its_line(scene_file):
+    # Mitsuba says "While loading string (line L, col C)" for a parameter no plugin read
+    # (a misspelt name), "Error while loading string ..." for a value it cannot read.
+    xml = terrain_scene_xml().replace(
+        '<bsdf type="diffuse"/>',
+        '<bsdf type="diffuse"><float name="reflectanse" value="0.5"/></bsdf>')
+    scene_file.write_text(xml)
+    line = next(number for number, text in enumerate(xml.splitlines(), 1) if '<bsdf' in text)
+    with pytest.raises(RuntimeError, match=re.escape(f'loading {scene_file} (line {line}, col')):
+        load_file(scene_file)
+
+
+def test_an_include_of_an_empty_scene_keeps_the_lines_after_it(scene_file, tmp_path):
+    (tmp_path / 'empty.xml').write_text('<scene version="3.0.0">\n</scene>\n')
+    xml = terrain_scene_xml().replace('<float name="scale" value="0.5"/>',
+                                      '<float name="scale" value="half"/>')
+    for where in ('<default', '<sensor'):  # the first child, or after a sibling
+        start = xml.index(where)
+        edited = f'{xml[:start]}<include filename="empty.xml"/>\n    {xml[start:]}'
+        scene_file.write_text(edited)
+        line = next(number for number, text in enumerate(edited.splitlines(), 1)
+                    if 'half' in text)
+        text, _ = loading._inlined_scene_file(scene_file, {})
+        assert [number for number, text in enumerate(text.splitlines(), 1)
+                if 'half' in text] == [line]
+        assert text.count('\n') == edited.rstrip().count('\n')
+
+
 def test_an_included_file_of_mitsuba_0_6_is_upgraded_as_mitsuba_upgrades_it(tmp_path):
     # Inlined, its content would be read with the top file's version: maxDepth unknown.
     old = ('<scene version="0.6.0"><integrator type="path"><integer name="maxDepth" value="3"/>'
