@@ -53,8 +53,11 @@ def direction_order(d, active, axes):
     evaluated calls use): 4 ms for the 3.7 M rays of a 640x360 pass of 16 spp, against
     22 ms for a counting sort by atomic increments."""
     across, along, up = axes
-    elevation = mi.UInt32(dr.clip(dr.floor((dr.dot(d, up) + 1) * (ELEVATION_BINS / 2)),
-                                  0, ELEVATION_BINS - 1))
+    elevation = dr.floor((dr.dot(d, up) + 1) * (ELEVATION_BINS / 2))
+    # A NaN direction (0/0, whose plain query misses) goes to bin 0: dr.clip keeps a NaN,
+    # whose bucket would lie beyond the sort's and make it write out of bounds.
+    elevation = mi.UInt32(dr.minimum(dr.select(elevation >= 0, elevation, 0),
+                                     ELEVATION_BINS - 1))
     quadrant = (dr.select(dr.dot(d, across) >= 0, mi.UInt32(1), 0)
                 + dr.select(dr.dot(d, along) >= 0, mi.UInt32(2), 0))
     bucket = dr.select(active, elevation * AZIMUTH_BINS + quadrant,

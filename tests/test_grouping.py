@@ -2,6 +2,12 @@
 permutation by direction bucket within each block, the grouped queries answer exactly
 what the plain ones answer, and the grouping is what makes a packet's rays travel alike."""
 
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
 import numpy as np
 import drjit as dr
 import mitsuba as mi
@@ -43,6 +49,36 @@ def test_direction_order_sorts_each_block_by_bucket_stably_inactive_last():
         expected = start + np.argsort(bucket[start:start + grouping.BLOCK], kind='stable')
         assert np.array_equal(block, expected)
         assert not active[block[-1]]  # the lanes that trace nothing come last
+
+
+def test_rays_of_nan_or_infinite_direction_answer_as_the_plain_queries():
+    # A NaN direction's elevation bin had stayed NaN through dr.clip: its bucket lay far
+    # beyond the sort's, which wrote out of bounds (a segmentation fault), where the plain
+    # query answers a miss. In a process of its own, so that a crash fails only this test.
+    script = textwrap.dedent("""
+        import numpy as np, drjit as dr, mitsuba as mi
+        import mi_heightfield
+        from mi_heightfield import tensor
+        from mi_heightfield.scene import SceneGeometry
+        from mi_heightfield.terrain import fbm
+        geometry = SceneGeometry(mi.load_dict({'type': 'scene', 'field': {
+            'type': 'heightfield', 'data': tensor(fbm(33, 33, seed=1))}}))
+        d = np.tile(np.array([[0.1], [0.2], [-1.0]], np.float32), (1, 64))
+        d[:, 5], d[:, 9], d[:, 11] = np.nan, np.inf, -np.inf
+        ray = mi.Ray3f(mi.Point3f(0, 0, 2), mi.Vector3f(*d))
+        active = dr.full(mi.Bool, True, 64)
+        dr.eval(ray)
+        assert np.array_equal(geometry.ray_test_grouped(ray, active).numpy(),
+                              geometry.ray_test(ray, active).numpy())
+        assert np.array_equal(geometry.ray_intersect_grouped(ray, active).t.numpy(),
+                              geometry.ray_intersect_preliminary(ray, active).t.numpy())
+        """)
+    package = str(Path(grouping.__file__).parents[1])  # this checkout's, not an installed one
+    env = {**os.environ, 'PYTHONPATH': os.pathsep.join(
+        [package, *filter(None, [os.environ.get('PYTHONPATH')])])}
+    done = subprocess.run([sys.executable, '-c', script], capture_output=True, text=True,
+                          timeout=300, env=env)
+    assert done.returncode == 0, done.stderr[-2000:]
 
 
 def scene_with_field_and_sphere():
