@@ -65,10 +65,21 @@ def direction_order(d, active, axes):
     return dr.detail.block_mkperm(bucket, BLOCK, BUCKETS)
 
 
+def field_axes(fields):
+    """The first of ``fields``' unit world-space x, y and up axes (the world's without a
+    field), as opaque ``mi.Vector3f``: the frame of :func:`direction_order`."""
+    axes = (fields[0].world_axes() if fields
+            else [mi.ScalarVector3f(axis) for axis in ((1, 0, 0), (0, 1, 0), (0, 0, 1))])
+    axes = [mi.Vector3f(axis) for axis in axes]
+    dr.make_opaque(*axes)
+    return axes
+
+
 def in_direction_order(trace, ray, active, axes):
     """``trace(ray, active)`` (a Dr.Jit array or Mitsuba struct per ray) of the evaluated
     wavefront ``ray``, traced in :func:`direction_order` and returned in the rays' own
-    order."""
+    order; ``active`` a mask per ray or one value."""
+    active = mi.Bool(active) | dr.zeros(mi.Bool, dr.width(ray.o))
     order = direction_order(ray.d, active, axes)
     traced = trace(dr.gather(mi.Ray3f, ray, order), dr.gather(mi.Bool, active, order))
     result = dr.zeros(type(traced), dr.width(order))

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import drjit as dr
 import mitsuba as mi
 
-from .grouping import in_direction_order
+from .grouping import field_axes, in_direction_order
 from .shape import HeightField
 
 
@@ -125,19 +125,11 @@ class SceneGeometry:
         loops, its rays traced in an order grouped by direction (:mod:`~mi_heightfield.
         grouping`): the same hits, sooner."""
         return in_direction_order(self.ray_intersect_preliminary, ray, active,
-                                  self._grouping_axes())
+                                  field_axes(self.fields))
 
     def ray_test_grouped(self, ray, active):
         """:meth:`ray_test` of an evaluated wavefront, as :meth:`ray_intersect_grouped`."""
-        return in_direction_order(self.ray_test, ray, active, self._grouping_axes())
-
-    def _grouping_axes(self):
-        """The first height field's world axes (the world's without one), opaque."""
-        axes = (self.fields[0].world_axes() if self.fields
-                else [mi.ScalarVector3f(axis) for axis in ((1, 0, 0), (0, 1, 0), (0, 0, 1))])
-        axes = [mi.Vector3f(axis) for axis in axes]
-        dr.make_opaque(*axes)
-        return axes
+        return in_direction_order(self.ray_test, ray, active, field_axes(self.fields))
 
     def surface_interaction(self, ray, pi):
         """``mi.SurfaceInteraction3f`` of the hits ``pi`` (:meth:`ray_intersect_preliminary`

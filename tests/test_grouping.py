@@ -118,6 +118,9 @@ def test_grouped_queries_answer_what_the_plain_ones_answer():
     assert 0.1 < hits.mean() < 0.8 and not hits[~active.numpy()].any()
     blocked = geometry.ray_test_grouped(ray, active).numpy()
     assert np.array_equal(blocked, geometry.ray_test(ray, active).numpy())
+    # One mask for all rays, as the plain queries take it.
+    assert np.array_equal(geometry.ray_test_grouped(ray, True).numpy(),
+                          geometry.ray_test(ray).numpy())
     assert 0.1 < blocked.mean() < 0.8 and not blocked[~active.numpy()].any()
 
 
@@ -135,7 +138,7 @@ def test_grouping_makes_a_packets_rays_travel_alike():
     active = si.is_valid()
     dr.eval(ray, active)
     field = geometry.fields[0]
-    order = grouping.direction_order(ray.d, active, geometry._grouping_axes())
+    order = grouping.direction_order(ray.d, active, grouping.field_axes(geometry.fields))
     iterations = field.trace(ray, active).iterations.numpy()
     packets = iterations.reshape(-1, 16).max(axis=1).mean()
     grouped_packets = iterations[order.numpy()].reshape(-1, 16).max(axis=1).mean()

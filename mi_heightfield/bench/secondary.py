@@ -35,7 +35,7 @@ from . import (FIGURES, WORKLOADS, embree_method, markdown_table, measure_every_
                workload, write_results)
 from .. import runtime
 from .scaling import VIEWS, evaluated
-from ..grouping import direction_order, in_direction_order
+from ..grouping import direction_order, field_axes, in_direction_order
 from ..preview import camera_rays, perspective_sensor
 from ..shape import tensor
 from ..tessellate import tessellate
@@ -137,13 +137,10 @@ class GroupedQueries:
 
     def __init__(self, field):
         self.field = field
-        self.axes = [mi.Vector3f(axis) for axis in field.world_axes()]
-        dr.make_opaque(*self.axes)
+        self.axes = field_axes([field])
 
     def _grouped(self, query, ray, active):
-        return in_direction_order(lambda r, a: query(r, active=a), ray,
-                                  mi.Bool(active) | dr.zeros(mi.Bool, dr.width(ray.o)),
-                                  self.axes)
+        return in_direction_order(lambda r, a: query(r, active=a), ray, active, self.axes)
 
     def ray_intersect_preliminary(self, ray, coherent=False, active=True):
         return self._grouped(self.field.ray_intersect_preliminary, ray, active)
