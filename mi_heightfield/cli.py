@@ -222,14 +222,15 @@ def cluster_render_command(args):
     """``render`` with ``--workers`` or ``--scheduler``: the passes on a Dask cluster, a
     checkpoint beside the output until the image is written."""
     from .checkpoint import lock_path
-    from .files import exclusive_lock
+    from .files import exclusive_lock, folder_for
     from .loading import readable_scene_file, switches_unlogged
     with switches_unlogged():  # the render logs it, once
         readable_scene_file(args.scene, _variables(args.define))
     lock = lock_path(args.output)
-    lock.parent.mkdir(parents=True, exist_ok=True)  # the output's folder, made as it is
-    with exclusive_lock(lock, busy=f"another render is writing {args.output} (it holds "
-                                   f"{lock}); wait for it to end, or give another -o"):
+    # The output's folder, made for the lock, is removed again if the render leaves it empty.
+    with folder_for(lock), exclusive_lock(lock, busy=f"another render is writing "
+                                                     f"{args.output} (it holds {lock}); wait "
+                                                     f"for it to end, or give another -o"):
         return _cluster_render(args)
 
 

@@ -55,6 +55,22 @@ def exclusive_lock(path, busy):
         os.close(descriptor)
 
 
+@contextmanager
+def folder_for(path):
+    """Make the folders ``path`` needs for the block, and remove again those it made that
+    are still empty at its end (a render that failed, say, before it wrote anything)."""
+    missing = [folder for folder in Path(path).parents if not folder.exists()]
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    try:
+        yield
+    finally:
+        for folder in missing:  # the deepest first
+            try:
+                folder.rmdir()
+            except OSError:  # it holds files: the output, a checkpoint
+                break
+
+
 def file_problem(path):
     """Why ``path`` cannot be opened as a file, as a sentence naming it (missing, a directory
     or not a regular file: a pipe or a device, which a reader would wait on), or None."""

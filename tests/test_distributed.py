@@ -552,6 +552,15 @@ def test_a_cluster_render_makes_its_output_folder(scenes, tmp_path):
     assert output.exists()
 
 
+def test_a_cluster_render_that_fails_leaves_no_folder_it_made(scenes, tmp_path):
+    # The folder made for the output's lock had stayed behind, empty.
+    (tmp_path / 'kept').mkdir()
+    output = tmp_path / 'kept' / 'new' / 'sub' / 'out.exr'
+    assert cli.main(['render', str(scenes['box']), '-o', str(output), '--scheduler',
+                     'tcp://127.0.0.1:1', '--connect-timeout', '1']) == 1
+    assert not (tmp_path / 'kept' / 'new').exists() and (tmp_path / 'kept').is_dir()
+
+
 def test_an_address_that_answers_another_protocol_times_out(tmp_path):
     # A scheduler's HTTP dashboard, say: Dask's timeout covers the connection, not the
     # handshake, and the command had waited without end.
