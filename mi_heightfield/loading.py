@@ -12,6 +12,7 @@ load as they are.
 
 import re
 import xml.etree.ElementTree as ElementTree
+import xml.parsers.expat
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -148,7 +149,54 @@ def _parsed_xml(text, comments=False):
     root = parser.close()
     for comment in root.iter(ElementTree.Comment):
         comment.text = '\n' * comment.text.count('\n')
+    _keep_lines(root, _start_lines(text))
     return root
+
+
+def _start_lines(text):
+    """The line of ``text`` on which each element's start tag begins, in document order."""
+    lines = []
+    parser = xml.parsers.expat.ParserCreate()
+    parser.StartElementHandler = lambda *_: lines.append(parser.CurrentLineNumber)
+    parser.Parse(text, True)
+    return lines
+
+
+def _keep_lines(root, lines):
+    """Give the white space before each element of ``root`` the line breaks it lacks to
+    start on its line ``lines`` (:func:`_start_lines`) when serialised: ElementTree writes a
+    start tag on one line, so a tag spread over several lines moved every later element up
+    (a misspelt parameter after a shape whose attributes were on two lines was reported one
+    line early)."""
+    starts = iter(lines)
+    line = next(starts)
+
+    def place(element):
+        nonlocal line
+        line += (element.text or '').count('\n')
+        previous = None
+        for child in element:
+            if isinstance(child.tag, str):  # an element, not a comment
+                missing = next(starts) - line
+                if missing > 0:
+                    if previous is None:
+                        element.text = _with_line_breaks(element.text, missing)
+                    else:
+                        previous.tail = _with_line_breaks(previous.tail, missing)
+                    line += missing
+            place(child)
+            line += (child.tail or '').count('\n')
+            previous = child
+
+    place(root)
+
+
+def _with_line_breaks(space, count):
+    """White space ``space`` with ``count`` more line breaks, before its last line's
+    indentation (so that the element after it keeps its column)."""
+    space = space or ''
+    cut = space.rfind('\n') + 1 if '\n' in space else len(space)
+    return space[:cut] + '\n' * count + space[cut:]
 
 
 def _serialized(root, text):

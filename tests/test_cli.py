@@ -397,6 +397,24 @@ def test_a_plugins_unreferenced_parameter_names_the_file_and_its_line(scene_file
         load_file(scene_file)
 
 
+def test_start_tags_over_several_lines_keep_the_lines_after_them(scene_file):
+    # ElementTree writes a start tag on one line: a tag spread over three lines had moved
+    # every later element up by two, and a misspelt parameter after it was reported there.
+    xml = terrain_scene_xml().replace(
+        '<shape type="heightfield" id="terrain">',
+        '<shape type="heightfield"\n           id="terrain">').replace(
+        '<float name="scale" value="0.5"/>', '<float name="scale"\n               value="0.5"/>')
+    xml = xml.replace('<bsdf type="diffuse"/>',
+                      '<bsdf type="diffuse"><float name="reflectanse" value="0.5"/></bsdf>')
+    scene_file.write_text(xml)
+    line = next(number for number, text in enumerate(xml.splitlines(), 1) if '<bsdf' in text)
+    column = xml.splitlines()[line - 1].index('<bsdf') + 1
+    with pytest.raises(RuntimeError, match=re.escape(f'loading {scene_file} (line {line}, col')):
+        load_file(scene_file)
+    text, _ = loading._inlined_scene_file(scene_file, {})
+    assert text.splitlines()[line - 1].index('<bsdf') + 1 == column  # and its column
+
+
 def test_an_include_of_an_empty_scene_keeps_the_lines_after_it(scene_file, tmp_path):
     (tmp_path / 'empty.xml').write_text('<scene version="3.0.0">\n</scene>\n')
     xml = terrain_scene_xml().replace('<float name="scale" value="0.5"/>',
