@@ -352,8 +352,8 @@ def _reject_nodata(values, nodata, largest):
     if missing:
         raise HeightFieldError(
             f"heightfield: 'data' holds {missing} samples equal to the field's 'nodata' "
-            f"({nodata:g}); an update takes heights as they are, so fill them first "
-            f"(mi_heightfield.heightmap.as_height_grid(heights, nodata={nodata:g}, "
+            f"({nodata:.9g}); an update takes heights as they are, so fill them first "
+            f"(mi_heightfield.heightmap.as_height_grid(heights, nodata={nodata:.9g}, "
             f"nodata_fill='nearest'))")
 
 
