@@ -191,7 +191,8 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
         levels = []  # per packing: the sampler, the lanes kept, their wavefront's results
         radiance = valid = None
         for _ in range(self.PACKINGS):
-            ray, active = self._scatter_wavefront(scene, geometry, sampler, si, path, scatters)
+            ray, active = self._scatter(scene, geometry, sampler, si, path, scatters,
+                                        wavefront=True)
             hit = geometry.ray_intersect_grouped(ray, active)
             scatters = self._emission(scene, geometry, geometry.surface_interaction(ray, hit),
                                       path, active)
@@ -251,31 +252,24 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
                                                              mi.BSDFFlags.Null)
         return scatters & (path.depth + 1 < self.max_depth) & si.is_valid()
 
-    def _scatter(self, scene, geometry, sampler, si, path, scatters):
+    def _scatter(self, scene, geometry, sampler, si, path, scatters, wavefront=False):
         """Next-event estimation at ``si`` and the next direction from its BSDF, then
-        Russian roulette: ``(next ray, active)``."""
-        if geometry.features.emitters:
-            shadow_ray, contribution, traced = self._next_event(scene, sampler, si, path,
-                                                                scatters)
-            unblocked = traced & ~geometry.ray_test(shadow_ray, traced)
-            path.radiance += dr.select(unblocked, contribution, 0)
-        return self._bounce(sampler, si, path, scatters)
-
-    def _scatter_wavefront(self, scene, geometry, sampler, si, path, scatters):
-        """:meth:`_scatter` of a whole wavefront (outside the loop): the shadow rays and
-        the next rays are evaluated first, and the shadow rays traced in an order grouped
-        by direction (:mod:`mi_heightfield.grouping`), as the caller traces the next
-        rays; the same samples and sums, so the same image."""
+        Russian roulette: ``(next ray, active)``. With ``wavefront`` (a whole wavefront,
+        outside the loop) the shadow rays and the next rays are evaluated first, and the
+        shadow rays traced in an order grouped by direction (:mod:`mi_heightfield.
+        grouping`), as the caller traces the next rays: the same samples and sums, so the
+        same image."""
         shadow = None
         if geometry.features.emitters:
             shadow = self._next_event(scene, sampler, si, path, scatters)
         ray, active = self._bounce(sampler, si, path, scatters)
-        sampler.schedule_state()
-        dr.eval(shadow, ray, active, path, scatters)
+        if wavefront:
+            sampler.schedule_state()
+            dr.eval(shadow, ray, active, path, scatters)
         if shadow is not None:
             shadow_ray, contribution, traced = shadow
-            unblocked = traced & ~geometry.ray_test_grouped(shadow_ray, traced)
-            path.radiance += dr.select(unblocked, contribution, 0)
+            test = geometry.ray_test_grouped if wavefront else geometry.ray_test
+            path.radiance += dr.select(traced & ~test(shadow_ray, traced), contribution, 0)
         return ray, active
 
     def _next_event(self, scene, sampler, si, path, scatters):
