@@ -142,14 +142,17 @@ _PROLOG = re.compile(r'(?:\s+|<\?.*?\?>|<!--.*?-->|<!DOCTYPE[^\[>]*(?:\[.*?\])?\
 
 def _parsed_xml(text, comments=False):
     """The root element of the XML ``text``. With ``comments``, its comments are kept as
-    comments holding only their line breaks: serialised again, every element stays on its
-    line (and the comments' ``$name``\\s are not taken for uses of the variables)."""
+    comments holding only their line breaks, and the white space before each element gets
+    the line breaks of its start tag (:func:`_keep_lines`): serialised again, every element
+    stays on its line (and the comments' ``$name``\\s are not taken for uses of the
+    variables). Without, the tree is for reading (an included file's, put on one line)."""
     parser = ElementTree.XMLParser(target=ElementTree.TreeBuilder(insert_comments=comments))
     parser.feed(text)
     root = parser.close()
-    for comment in root.iter(ElementTree.Comment):
-        comment.text = '\n' * comment.text.count('\n')
-    _keep_lines(root, _start_lines(text))
+    if comments:
+        for comment in root.iter(ElementTree.Comment):
+            comment.text = '\n' * comment.text.count('\n')
+        _keep_lines(root, _start_lines(text))
     return root
 
 
