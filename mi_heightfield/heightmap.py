@@ -299,11 +299,16 @@ def _reject_overflow(nonfinite, arr, missing, source):
     if missing is not None:
         overflow &= ~missing
     if overflow.any():
-        raise HeightMapError(
-            f"{source}: {np.count_nonzero(overflow)} samples (e.g. "
-            f"{arr[overflow].flat[0]:g}) lie beyond float32's range "
-            f"(±{np.finfo(np.float32).max:.3g}), in which heights are kept; divide the "
-            f"heights by a power of ten and give the shape that factor as 'scale'")
+        raise HeightMapError(f"{source}: {float32_overflow(arr, overflow, 'samples')}")
+
+
+def float32_overflow(values, overflow, noun):
+    """The sentence for the finite ``values`` at ``overflow`` that became infinite as
+    float32 heights (counted as ``noun``), with the fix."""
+    return (f"{np.count_nonzero(overflow)} {noun} (e.g. {values[overflow].flat[0]:g}) lie "
+            f"beyond float32's range (±{np.finfo(np.float32).max:.3g}), in which heights "
+            f"are kept; divide them by a power of ten and give the shape that factor as "
+            f"'scale'")
 
 
 def _to_numpy(values, source):

@@ -733,11 +733,7 @@ def tensor(array):
         heights = np.ascontiguousarray(array, dtype=np.float32)
     overflow = np.isinf(heights) & np.isfinite(array)
     if overflow.any():  # an infinite height would then be reported as a void, or filled
-        raise HeightFieldError(f"tensor: {np.count_nonzero(overflow)} heights (e.g. "
-                               f"{array[overflow].flat[0]:g}) lie beyond float32's range "
-                               f"(±{np.finfo(np.float32).max:.3g}), in which heights are "
-                               f"kept; divide them by a power of ten and give the shape "
-                               f"that factor as 'scale'")
+        raise HeightFieldError(f"tensor: {heightmap.float32_overflow(array, overflow, 'heights')}")
     return mi.TensorXf(heights)
 
 
