@@ -75,13 +75,20 @@ def field_axes(fields):
     return axes
 
 
+def ordered_rays(ray, active, axes):
+    """``(order, rays, active)``: :func:`direction_order` of the evaluated wavefront
+    ``ray`` and its rays and mask (one per ray, or one value) in that order."""
+    active = mi.Bool(active) | dr.zeros(mi.Bool, dr.width(ray.o))
+    order = direction_order(ray.d, active, axes)
+    return order, dr.gather(mi.Ray3f, ray, order), dr.gather(mi.Bool, active, order)
+
+
 def in_direction_order(trace, ray, active, axes):
     """``trace(ray, active)`` (a Dr.Jit array or Mitsuba struct per ray) of the evaluated
     wavefront ``ray``, traced in :func:`direction_order` and returned in the rays' own
     order; ``active`` a mask per ray or one value."""
-    active = mi.Bool(active) | dr.zeros(mi.Bool, dr.width(ray.o))
-    order = direction_order(ray.d, active, axes)
-    traced = trace(dr.gather(mi.Ray3f, ray, order), dr.gather(mi.Bool, active, order))
+    order, ordered, ordered_active = ordered_rays(ray, active, axes)
+    traced = trace(ordered, ordered_active)
     result = dr.zeros(type(traced), dr.width(order))
     dr.scatter(result, traced, order)
     return result

@@ -35,7 +35,7 @@ from . import (FIGURES, WORKLOADS, embree_method, markdown_table, measure_every_
                workload, write_results)
 from .. import runtime
 from .scaling import VIEWS, evaluated
-from ..grouping import direction_order, field_axes, in_direction_order
+from ..grouping import field_axes, in_direction_order, ordered_rays
 from ..preview import camera_rays, perspective_sensor
 from ..shape import tensor
 from ..tessellate import tessellate
@@ -151,10 +151,8 @@ class GroupedQueries:
     def trace(self, ray, active=True, any_hit=False):
         """The traversal of the rays in the order the lanes trace them (whose packets'
         iterations are what the grouping changes)."""
-        active = mi.Bool(active) | dr.zeros(mi.Bool, dr.width(ray.o))
-        order = direction_order(ray.d, active, self.axes)
-        return self.field.trace(dr.gather(mi.Ray3f, ray, order),
-                                dr.gather(mi.Bool, active, order), any_hit=any_hit)
+        _, ordered, ordered_active = ordered_rays(ray, active, self.axes)
+        return self.field.trace(ordered, ordered_active, any_hit=any_hit)
 
 
 def timed_query(target, ray, any_hit, coherent_rays=False, active=True):
