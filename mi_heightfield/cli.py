@@ -157,6 +157,18 @@ def _check_output(path, option, suffixes=()):
         raise ValueError(f"{option}: the folder {folder} is not writable; choose another")
 
 
+def _check_colour_output(output, scene, variables):
+    """Refuse a PNG ``output`` (``-o``) of the scene file ``scene`` whose integrator
+    renders AOV channels alone (:func:`~mi_heightfield.loading.renders_colours`): an
+    8-bit sRGB picture of a depth or a normal would be clipped to [0, 1], before the
+    render rather than after it."""
+    from .loading import renders_colours
+    if Path(output).suffix.lower() == '.png' and not renders_colours(scene, variables):
+        raise ValueError(f"-o {output}: the scene's integrator renders AOV channels (depths, "
+                         f"normals, ...), not colours for an 8-bit sRGB PNG; name an .exr, "
+                         f"which keeps every channel by name")
+
+
 def _sample_count(scene, path, spp):
     """``spp``, or if it is None the sample count of the sampler of ``scene``'s first
     sensor, the one rendered; refuses a scene that cannot render, naming the fix (Mitsuba's
@@ -183,6 +195,7 @@ def _sample_count(scene, path, spp):
 def render_command(args):
     from .images import IMAGE_SUFFIXES, write_image
     _check_output(args.output, f'-o {args.output}', IMAGE_SUFFIXES)
+    _check_colour_output(args.output, args.scene, _variables(args.define))
     if args.workers is not None or args.scheduler is not None:
         return cluster_render_command(args)
     if args.resume:
@@ -287,6 +300,7 @@ def frames_command(args):
     with switches_unlogged():  # the render logs it, once
         readable_scene_file(args.scene, _variables(args.define))
     _check_output(frame_path(args.output, 0), f'-o {args.output}', IMAGE_SUFFIXES)
+    _check_colour_output(args.output, args.scene, _variables(args.define))
     heights = height_files(args.heights)
     kept = sum(frame_path(args.output, frame).exists() for frame in range(len(heights))) \
         if args.resume else 0

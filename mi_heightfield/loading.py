@@ -385,6 +385,21 @@ def readable_scene_file(path, variables=()):
     return path
 
 
+#: Integrators whose image holds AOV channels alone (Mitsuba's ``aov`` without a nested
+#: integrator, and ``hf_aov``, which takes none).
+AOV_INTEGRATORS = ('aov', 'hf_aov')
+
+
+def renders_colours(path, variables=()):
+    """False where the integrator of scene file ``path`` (``variables`` the ``<default>``
+    values) renders AOV channels alone: depths, normals, positions, ... and no colour, so
+    no picture for an 8-bit sRGB file. Read from the XML, without loading the scene."""
+    text, _, _ = converted_scene_file(existing_scene_file(path), dict(variables))
+    integrator = ElementTree.fromstring(text).find('integrator')
+    return (integrator is None or integrator.get('type') not in AOV_INTEGRATORS
+            or integrator.find('integrator') is not None)
+
+
 def load_file(path, **variables):
     """``mi.load_file`` for scenes with height fields (``variables`` fill ``<default>``s)."""
     path = existing_scene_file(path)

@@ -260,6 +260,25 @@ def test_frames_output_is_checked_before_rendering(scene_file, monkeypatch, caps
     assert "cannot write a '.txt' file" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize('command', ['render', 'frames'])
+@pytest.mark.parametrize('integrator', ['aov', 'hf_aov'])
+def test_a_png_of_aov_channels_alone_is_refused_before_rendering(scene_file, monkeypatch,
+                                                                 capsys, command, integrator):
+    # Depths and normals as 8-bit sRGB would be clipped to [0, 1]: an .exr keeps them.
+    scene_file.write_text(terrain_scene_xml(integrator).replace(
+        '<integer name="max_depth" value="3"/>', '<string name="aovs" value="dd.y:depth"/>'))
+    monkeypatch.setattr(loading, 'load_file', _unreachable)
+    monkeypatch.setattr(frames, 'render_frames', _unreachable)
+    heights = ['--heights', str(scene_file.parent / '*.exr')] if command == 'frames' else []
+    output = scene_file.parent / ('f_{:02d}.png' if command == 'frames' else 'depth.png')
+    assert cli.main([command, str(scene_file), *heights, '-o', str(output)]) == 1
+    assert ("the scene's integrator renders AOV channels (depths, normals, ...), not colours "
+            "for an 8-bit sRGB PNG; name an .exr" in capsys.readouterr().err)
+    assert loading.renders_colours(scene_file.parent / 'scene.xml') is False
+    scene_file.write_text(terrain_scene_xml('path'))
+    assert loading.renders_colours(scene_file) is True
+
+
 def test_a_preview_is_a_png(tmp_path, capsys):
     assert cli.main(['trace', '--width', '8', '-o', str(tmp_path / 'preview.exr')]) == 1
     assert "-o " in (err := capsys.readouterr().err) and "name it *.png" in err
