@@ -375,6 +375,16 @@ def scene_files(path, variables=()):
     return [path, *_inlined_scene_file(path, dict(variables))[1]]
 
 
+def explicit_variables(path, variables):
+    """``variables`` (``-D`` values, a dict) without those equal to the ``<default>`` of the
+    same name in scene file ``path`` (its includes inlined): the same scene told one way, so
+    that a render resumed with ``-D resx=48`` where 48 is the default is the same render."""
+    root = ElementTree.fromstring(_inlined_scene_file(existing_scene_file(path),
+                                                      variables)[0])
+    defaults = _scene_variables(root, {})
+    return {name: value for name, value in variables.items() if defaults.get(name) != value}
+
+
 def readable_scene_file(path, variables=()):
     """``path`` as a ``Path`` once checked as a scene file without loading it: it exists
     and is XML (the errors of :func:`existing_scene_file` and

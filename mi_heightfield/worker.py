@@ -29,7 +29,8 @@ import numpy as np
 import mitsuba as mi
 
 from .checkpoint import files_digest
-from .loading import load_file, readable_scene_file, scene_files, switches_unlogged
+from .loading import (explicit_variables, load_file, readable_scene_file, scene_files,
+                      switches_unlogged)
 from .progress import render_in_passes
 from .scene import height_fields
 from .shape import tensor
@@ -47,9 +48,10 @@ def scene_source(path, defines=()):
     """How a task names a scene: its file's absolute path (checked by
     :func:`~mi_heightfield.loading.readable_scene_file`: missing or not XML, it is refused
     here rather than on every worker) and its ``<default>`` values (a dict or pairs) as
-    sorted pairs."""
-    defines = tuple(sorted(dict(defines).items()))
-    return str(readable_scene_file(path, defines).resolve()), defines
+    sorted pairs, without those equal to the file's own ``<default>``
+    (:func:`~mi_heightfield.loading.explicit_variables`)."""
+    path = readable_scene_file(path, defines).resolve()
+    return str(path), tuple(sorted(explicit_variables(path, dict(defines)).items()))
 
 
 def scene(path, defines, purpose='passes', digest=None):

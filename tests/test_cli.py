@@ -279,6 +279,11 @@ def test_a_png_of_aov_channels_alone_is_refused_before_rendering(scene_file, mon
     assert loading.renders_colours(scene_file) is True
 
 
+def test_defines_equal_to_the_scenes_defaults_are_dropped(scene_file):
+    assert loading.explicit_variables(scene_file, {'resx': '48', 'spp': '8'}) == {'spp': '8'}
+    assert loading.explicit_variables(scene_file, {'resx': '48.0'}) == {'resx': '48.0'}
+
+
 def test_a_preview_is_a_png(tmp_path, capsys):
     assert cli.main(['trace', '--width', '8', '-o', str(tmp_path / 'preview.exr')]) == 1
     assert "-o " in (err := capsys.readouterr().err) and "name it *.png" in err

@@ -126,8 +126,9 @@ def test_interrupted_render_resumes_to_the_same_bits(client, scenes, tmp_path):
     assert len(kept) >= 3
     with pytest.raises(ValueError, match='is of another render'):
         distributed.render(client, scenes['box'], 48, 4, checkpoint_file=saved, resume=True)
-    result = distributed.render(client, scenes['box'], 40, 4, checkpoint_file=saved,
-                                resume=True, report=quiet)
+    # -D resx=48, the scene's own <default>, is the same render told another way.
+    result = distributed.render(client, scenes['box'], 40, 4, {'resx': '48'},
+                                checkpoint_file=saved, resume=True, report=quiet)
     assert result.resumed == kept and sorted(result.rendered) == sorted(set(range(10)) - set(kept))
     assert np.array_equal(np.array(result.image), one_process(scenes['box'], 40, 4))
 
