@@ -84,11 +84,8 @@ class PassCollector:
             return False
         if seed not in self.spp_of:
             raise ValueError(f"seed {seed} is not a pass of {self.arguments.describe()}")
-        if variant is not None and self.variant not in (None, variant):
-            raise ValueError(f"pass {seed} of {self.arguments.describe()} was rendered in the "
-                             f"variant {variant}, the passes before it in {self.variant}: give "
-                             f"every worker (and a resumed render) the same "
-                             f"MI_HEIGHTFIELD_VARIANT")
+        self.check_variant(variant, f"pass {seed} of {self.arguments.describe()} was "
+                                    f"rendered in")
         self.variant = variant or self.variant
         self.channels = tuple(channels) or self.channels
         self.waiting[seed] = np.asarray(image, dtype=np.float32)
@@ -96,6 +93,14 @@ class PassCollector:
             self.sum.add(mi.TensorXf(self.waiting.pop(self.summed)), self.spp_of[self.summed])
             self.summed += 1
         return True
+
+    def check_variant(self, variant, rendered_in):
+        """Refuse passes of the Mitsuba ``variant`` (None: unknown) if those added so far
+        are of another; ``rendered_in`` says whose passes (what was "rendered in" it)."""
+        if variant is not None and self.variant not in (None, variant):
+            raise ValueError(f"{rendered_in} the variant {variant}, the passes before it in "
+                             f"{self.variant}: give every worker (and a resumed render) the "
+                             f"same MI_HEIGHTFIELD_VARIANT")
 
     @property
     def seeds(self):

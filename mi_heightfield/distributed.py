@@ -433,6 +433,10 @@ def render(client, scene, spp, pass_spp=16, defines=(), checkpoint_file=None, re
         collector = checkpoint.load(checkpoint_file, arguments)
     else:
         collector = checkpoint.PassCollector(arguments)
+    # A resumed render's workers are asked their variant before any pass is rendered.
+    for variant in set(client.run(worker.variant).values()) if collector.seeds else ():
+        collector.check_variant(variant, f"the workers resuming {arguments.describe()} "
+                                         f"render in")
     total = len(arguments.plan())
     resumed, rendered, start = collector.seeds, {}, time.perf_counter()
     tasks = [(seed, (path, defines, arguments.digest, seed, count))

@@ -94,6 +94,11 @@ def channel_names(loaded):
     return tuple(loaded.integrator().aov_names())
 
 
+def variant():
+    """The Mitsuba variant this process renders in (set when the package was imported)."""
+    return mi.variant()
+
+
 def render_pass(path, defines, digest, seed, spp):
     """One pass of the render of the scene whose description had ``digest``: the mean of
     ``spp`` samples per pixel with ``seed``, as a float32 array, with the scene's channel
@@ -102,7 +107,7 @@ def render_pass(path, defines, digest, seed, spp):
     with RENDERING:
         loaded = scene(path, defines, digest=digest)
         image = mi.render(loaded, spp=spp, seed=seed)
-        return np.array(image), channel_names(loaded), mi.variant(), os.getpid()
+        return np.array(image), channel_names(loaded), variant(), os.getpid()
 
 
 def animated_field(loaded, field):

@@ -153,6 +153,20 @@ def test_passes_of_another_variant_do_not_mix(client, scenes, tmp_path):
     path, defines = worker.scene_source(scenes['box'])
     _, _, variant, _ = client.submit(worker.render_pass, path, defines, None, 0, 1).result()
     assert variant == mi.variant()
+    # A resume asks the workers before any pass: these render in the client's variant.
+    saved = tmp_path / 'spectral.npz'
+    spectral = PassCollector(RenderArguments.of(path, (), 10, 3))
+    spectral.add(0, image, variant='llvm_ad_spectral')
+    save(spectral, saved)
+
+    def no_pass(*_):
+        raise AssertionError('a pass was rendered before the variants were compared')
+
+    with pytest.raises(ValueError, match=f"the workers resuming .* render in the variant "
+                                         f"{mi.variant()}, the passes before it in "
+                                         f"llvm_ad_spectral"):
+        distributed.render(client, scenes['box'], 10, 3, checkpoint_file=saved, resume=True,
+                           report=no_pass)
 
 
 def test_passes_add_in_seed_order_whatever_order_they_arrive_in(scenes, tmp_path):
