@@ -39,6 +39,7 @@ Conventions
 
 import numbers
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -46,8 +47,8 @@ import numpy as np
 from .files import file_problem, unreadable
 from .mipmap import TILE, tiled_size
 
-__all__ = ['HeightMapError', 'load_height_file', 'as_height_grid', 'checked_grid_shape',
-           'may_hold_sentinel', 'reject_sentinels',
+__all__ = ['HeightMapError', 'HeightFile', 'load_height_file', 'read_height_file',
+           'as_height_grid', 'checked_grid_shape', 'may_hold_sentinel', 'reject_sentinels',
            'MIN_SAMPLES', 'MAX_SAMPLES']
 
 MIN_SAMPLES = 2          # per axis: one cell needs 2x2 samples
@@ -74,7 +75,22 @@ class HeightMapError(ValueError):
 
 
 def load_height_file(path, *, channel=None, nodata=None, nodata_fill='error'):
-    """Read a height map file and validate it with :func:`as_height_grid`.
+    """The validated height grid of a height map file: :func:`read_height_file`'s
+    ``heights``."""
+    return read_height_file(path, channel=channel, nodata=nodata,
+                            nodata_fill=nodata_fill).heights
+
+
+@dataclass(frozen=True)
+class HeightFile:
+    """A height map file's validated grid and the no-data value it was read with."""
+    heights: np.ndarray  # C-contiguous float32, (rows, cols)
+    nodata: object       # the explicit nodata, else the file's no-data tag's, else None
+
+
+def read_height_file(path, *, channel=None, nodata=None, nodata_fill='error'):
+    """Read a height map file and validate it with :func:`as_height_grid`: a
+    :class:`HeightFile`.
 
     Supported formats:
 
@@ -97,8 +113,9 @@ def load_height_file(path, *, channel=None, nodata=None, nodata_fill='error'):
       tag that is not a number is refused then), and the samples the file's internal
       mask marks invalid are missing (both are ignored with ``nodata_fill='keep'``).
 
-    ``nodata`` and ``nodata_fill`` are passed to :func:`as_height_grid`.
-    Returns a C-contiguous ``float32`` array of shape ``(rows, cols)``.
+    ``nodata`` and ``nodata_fill`` are passed to :func:`as_height_grid`; the
+    :class:`HeightFile` keeps the no-data value used (a tag's too), which later heights
+    given for the same field must not hold either.
     """
     path = Path(path)
     problem = file_problem(path)  # first: a folder has no extension to be refused for
@@ -128,9 +145,10 @@ def load_height_file(path, *, channel=None, nodata=None, nodata_fill='error'):
         source = f"{path} (GDAL no-data tag {nodata!r})"
     elif nodata is not None and file_nodata is not None:  # as GDAL's -srcnodata overrides it
         source = f"{path} (nodata={nodata!r}, not its GDAL no-data tag {file_nodata})"
-    return as_height_grid(_pick_channel(channels, channel, path), nodata=nodata,
-                          nodata_fill=nodata_fill, source=source,
-                          valid=None if nodata_fill == 'keep' else valid)
+    heights = as_height_grid(_pick_channel(channels, channel, path), nodata=nodata,
+                             nodata_fill=nodata_fill, source=source,
+                             valid=None if nodata_fill == 'keep' else valid)
+    return HeightFile(heights, nodata)
 
 
 def _read_channels(path, suffix):

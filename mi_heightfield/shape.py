@@ -105,7 +105,7 @@ Gradients of the BSDF's and the media's parameters work as on any shape; gradien
 and its kin sample the surface itself (see :meth:`HeightField.sample_position`).
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -135,7 +135,8 @@ class HeightFieldError(ValueError):
 
 def _read_heights(props, reading):
     """The validated (rows, cols) float32 height grid named by ``filename`` or ``data``,
-    read as ``reading`` (a :class:`HeightReading`) says."""
+    read as ``reading`` (a :class:`HeightReading`) says, and the no-data value it was read
+    with (a GeoTIFF's tag where ``nodata`` is not given): ``(heights, nodata)``."""
     has_file, has_data = 'filename' in props, 'data' in props
     if has_file == has_data:
         raise HeightFieldError("heightfield: give exactly one of 'filename' (a height map file) "
@@ -144,9 +145,10 @@ def _read_heights(props, reading):
         raise HeightFieldError("heightfield: 'channel' picks a channel of a 'filename'; 'data' "
                                "is one grid of heights already (pass the channel's values)")
     if has_file:
-        return reading.load(_filename(props))
+        read = reading.read(_filename(props))
+        return read.heights, read.nodata
     # Not copied where it is a valid float32 grid: the mipmap copies it into its tiles.
-    return reading.grid(props['data'], source="heightfield 'data'", copy=False)
+    return reading.grid(props['data'], source="heightfield 'data'", copy=False), reading.nodata
 
 
 @dataclass(frozen=True)
@@ -162,10 +164,14 @@ class HeightReading:
         return HeightReading(_string(props, 'channel', None), _real(props, 'nodata', None),
                              _string(props, 'nodata_fill', 'error'))
 
+    def read(self, path):
+        """The height map file ``path`` read: a :class:`~mi_heightfield.heightmap.HeightFile`."""
+        return heightmap.read_height_file(str(path), channel=self.channel, nodata=self.nodata,
+                                          nodata_fill=self.nodata_fill)
+
     def load(self, path):
         """The validated height grid of the height map file ``path``."""
-        return heightmap.load_height_file(str(path), channel=self.channel, nodata=self.nodata,
-                                          nodata_fill=self.nodata_fill)
+        return self.read(path).heights
 
     def grid(self, values, source, copy=True):
         """``values`` (an array of heights, ``source`` naming it) as a validated grid."""
@@ -351,8 +357,9 @@ def _reject_nodata(values, nodata, largest):
     missing = dr.count(values == nodata)[0]
     if missing:
         raise HeightFieldError(
-            f"heightfield: 'data' holds {missing} samples equal to the field's 'nodata' "
-            f"({nodata:.9g}); an update takes heights as they are, so fill them first "
+            f"heightfield: 'data' holds {missing} sample{'s' if missing > 1 else ''} equal to "
+            f"the field's 'nodata' ({nodata:.9g}); an update takes heights as they are, so "
+            f"fill them first "
             f"(mi_heightfield.heightmap.as_height_grid(heights, nodata={nodata:.9g}, "
             f"nodata_fill='nearest'))")
 
@@ -373,7 +380,9 @@ class HeightField(mi.Mesh):
     def __init__(self, props):
         _check_parameters(props)
         self.reading = HeightReading.of(props)
-        heights = _read_heights(props, self.reading)
+        heights, nodata = _read_heights(props, self.reading)
+        # Updates are checked against the no-data value of the load, a file's tag included.
+        self._update_reading = replace(self.reading, nodata=nodata)
         self.scale = mi.Float(_checked_scale(_real(props, 'scale', 1.0)))
         self.leaf = _string(props, 'leaf', 'bilinear')
         self._intersect_leaf = leaf_intersector(
@@ -419,7 +428,7 @@ class HeightField(mi.Mesh):
                 raise HeightFieldError(f"heightfield: 'scale' must hold one value, got "
                                        f"{dr.width(self.scale)}")
             scale = _checked_scale(self.scale[0])
-            shape = _checked_data(self.data, scale, self.reading)
+            shape = _checked_data(self.data, scale, self._update_reading)
             matrix = np.array(self.to_world.matrix, dtype=np.float64)
             _checked_to_world(matrix @ self._ground64)
         except (HeightFieldError, ValueError):

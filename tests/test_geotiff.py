@@ -581,3 +581,24 @@ def test_a_no_data_tag_that_is_no_number_is_named_unless_nodata_is_given(tmp_pat
     filled = load_height_file(path, nodata=-9999, nodata_fill='min')
     assert filled[1, 2] == 0 and filled[0, 0] == 0 and filled.max() == 19
     assert load_height_file(path, nodata_fill='keep')[1, 2] == -9999
+
+
+def test_an_update_holding_the_files_no_data_tag_value_is_refused(tmp_path):
+    """The tag is the field's nodata as an explicit one is: an update is not filled, so
+    its -500s would have become pits (-500 is no conventional sentinel to be refused)."""
+    import tifffile
+    path = tmp_path / 'tagged.tif'
+    heights = np.arange(20, dtype=np.float32).reshape(4, 5)
+    heights[1, 2] = -500
+    tifffile.imwrite(path, heights, extratags=[(42113, 's', 0, '-500', True)])
+    field = mi.load_dict({'type': 'heightfield', 'filename': str(path),
+                          'nodata_fill': 'nearest'})
+    assert field.mipmap.height_range[0] == 0  # filled at the load
+    params = mi.traverse(field)
+    params['data'] = mi.TensorXf(heights)
+    with pytest.raises(ValueError, match=r"'data' holds 1 sample equal to the field's "
+                                         r"'nodata' \(-500\)"):
+        params.update()
+    params['data'] = mi.TensorXf(np.maximum(heights, 0))
+    params.update()
+    assert field.mipmap.height_range == (0, 19)
