@@ -125,6 +125,14 @@ def animated_field(loaded, field):
                      f"{', '.join(ids) or 'none'}")
 
 
+def heights_key(params, shape):
+    """The key of ``shape``'s ``data`` in ``params`` (``mi.traverse`` of its scene): its
+    id's, or for a field without an id the name Mitsuba's traversal gives it (a key made
+    of the empty id had raised ``KeyError: '.data'``)."""
+    return next(key for key, (_, _, node, _) in params.properties.items()
+                if node is shape and key.rpartition('.')[2] == 'data')
+
+
 def frame_heights(heights, frame, reading):
     """The height grid of ``frame``: ``heights`` is a height map file or a callable from
     the frame number to an array, read as the field reads its own heights (``reading``, a
@@ -143,7 +151,7 @@ def render_frame(path, defines, digest, field, frame, heights, spp, pass_spp):
         loaded = scene(path, defines, purpose=('frames', field), digest=digest)
         params = mi.traverse(loaded)
         shape = animated_field(loaded, field)
-        params[f'{shape.id()}.data'] = tensor(frame_heights(heights, frame, shape.reading))
+        params[heights_key(params, shape)] = tensor(frame_heights(heights, frame, shape.reading))
         params.update()
         image, _ = render_in_passes(loaded, spp, pass_spp, report=lambda *progress: None)
         return np.array(image), channel_names(loaded)

@@ -284,6 +284,20 @@ def test_defines_equal_to_the_scenes_defaults_are_dropped(scene_file):
     assert loading.explicit_variables(scene_file, {'resx': '48.0'}) == {'resx': '48.0'}
 
 
+def test_frames_animate_the_only_field_of_a_scene_without_ids(scene_file, capsys):
+    # As scenes/terrain.xml: the field has no id (its traverse key is Mitsuba's own name;
+    # the frames command had failed with "mi-heightfield: '.data'").
+    scene_file.write_text(scene_file.read_text().replace(' id="terrain"', ''))
+    folder = scene_file.parent
+    for frame in range(2):
+        mi.Bitmap(fbm(33, 41, seed=10 + frame)).write(str(folder / f'heights_{frame}.exr'))
+    assert cli.main(['frames', str(scene_file), '--heights', str(folder / 'heights_*.exr'),
+                     '-o', str(folder / 'f_{:02d}.exr'), '--spp', '1']) == 0, \
+        capsys.readouterr().err
+    first, second = (np.array(mi.Bitmap(str(folder / f'f_{i:02d}.exr'))) for i in range(2))
+    assert np.abs(first - second).mean() > 1e-3  # each frame has its own heights
+
+
 def test_a_preview_is_a_png(tmp_path, capsys):
     assert cli.main(['trace', '--width', '8', '-o', str(tmp_path / 'preview.exr')]) == 1
     assert "-o " in (err := capsys.readouterr().err) and "name it *.png" in err
