@@ -55,17 +55,23 @@ def check_no_instanced_fields(scene):
 
 def scene_media(scene):
     """Every participating medium of ``scene`` with where it is: a list of
-    ``(place, medium)``, ``place`` such as ``"shape 'water' (interior)"`` or ``"sensor"``."""
+    ``(place, medium)``, ``place`` such as ``"shape 'water' (interior)"``, ``"a shape
+    without an id (exterior)"`` or ``"sensor 'camera'"``."""
     media = []
     for shape in scene.shapes():
         for side, medium in (('interior', shape.interior_medium()),
                              ('exterior', shape.exterior_medium())):
             if medium is not None:
-                media.append((f"shape '{shape.id()}' ({side})", medium))
+                media.append((f"{_named('shape', shape)} ({side})", medium))
     for sensor in scene.sensors():
         if sensor.get_medium() is not None:
-            media.append((f"sensor '{sensor.id()}'", sensor.get_medium()))
+            media.append((_named('sensor', sensor), sensor.get_medium()))
     return media
+
+
+def _named(kind, plugin):
+    """``kind`` and the id of ``plugin``, or that it has none (it had read ``shape ''``)."""
+    return f"{kind} '{plugin.id()}'" if plugin.id() else f"a {kind} without an id"
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ from mi_heightfield import load_dict, load_file, tensor
 from mi_heightfield.agreement import noise_agreement
 from mi_heightfield.integrators.hf_volpath import HeightFieldVolPathIntegrator
 from mi_heightfield.integrators.render import WAVEFRONT_LIMIT
-from mi_heightfield.scene import SceneFeatures
+from mi_heightfield.scene import SceneFeatures, scene_media
 from mi_heightfield.terrain import fbm
 from mi_heightfield.tessellate import tessellate
 
@@ -306,6 +306,17 @@ def test_hf_path_warns_once_that_it_ignores_media():
     assert "hf_path ignores participating media" in warnings[0]
     assert "shape 'terrain' (exterior)" in warnings[0]
     assert "hf_volpath" in warnings[0]
+
+
+def test_media_of_shapes_and_sensors_without_an_id_are_named_so():
+    # An XML shape or sensor without an id has an empty one: the warning had read "shape ''".
+    scene = mi.load_string('''<scene version="3.0.0">
+        <sensor type="perspective"><medium type="homogeneous"/></sensor>
+        <shape type="sphere"><medium type="homogeneous" name="interior"/></shape>
+        <shape type="sphere" id="ball"><medium type="homogeneous" name="exterior"/></shape>
+    </scene>''')
+    assert sorted(place for place, _ in scene_media(scene)) == [
+        'a sensor without an id', 'a shape without an id (interior)', "shape 'ball' (exterior)"]
 
 
 def test_volpath_is_switched_to_hf_volpath(tmp_path):
