@@ -105,6 +105,87 @@ def test_refraction_through_a_dielectric_field_matches_the_mesh():
     assert_agree_within_noise(independent_passes(ours, 0), independent_passes(theirs, 1000))
 
 
+# A coarse field of more columns than rows, under BSDFs that read the surface's
+# parameterisation: textures through its uv, bump and normal maps through dp_du, dp_dv and
+# the shading frame, anisotropic lobes along the tangent.
+PATCHWORK = fbm(25, 33, seed=4, amplitude=0.3)
+BELOW = mi.ScalarTransform4f().look_at(origin=[0.9, -1.2, -0.8], target=[0, 0, 0.1],
+                                       up=[0, 0, 1])
+
+
+def checkerboard(color0, color1, tiles):
+    return {'type': 'checkerboard', 'color0': color0, 'color1': color1,
+            'to_uv': mi.ScalarTransform4f().scale([*tiles, 1])}
+
+
+def raw_bitmap(values):
+    return {'type': 'bitmap', 'bitmap': mi.Bitmap(np.asarray(values, np.float32)), 'raw': True}
+
+
+def tilted_normals(rows, cols):
+    """A normal map's texels: unit normals tilted by waves along u and v, in [0, 1]^3."""
+    v, u = np.mgrid[0:rows, 0:cols]
+    normals = np.stack([0.5 * np.sin(u / 4), 0.4 * np.cos(v / 5), np.ones((rows, cols))], -1)
+    return (normals / np.linalg.norm(normals, axis=-1, keepdims=True) + 1) / 2
+
+
+TINTS = checkerboard({'type': 'rgb', 'value': [0.8, 0.25, 0.1]},
+                     {'type': 'rgb', 'value': [0.1, 0.3, 0.8]}, (4, 6))
+PARAMETERISED = {
+    'bumpmap': {'type': 'bumpmap', 'scale': 0.05,
+                'tex': raw_bitmap(fbm(25, 33, seed=5, amplitude=1, roughness=1.2)),
+                'bsdf': {'type': 'roughconductor', 'alpha': 0.2}},
+    'normalmap': {'type': 'normalmap', 'normalmap': raw_bitmap(tilted_normals(48, 40)),
+                  'bsdf': {'type': 'roughplastic', 'alpha': 0.2}},
+    'anisotropic': {'type': 'roughconductor', 'alpha_u': 0.05, 'alpha_v': 0.4},
+    'twosided': {'type': 'twosided', 'bsdf': {'type': 'roughconductor', 'alpha': 0.1},
+                 'bsdf2': {'type': 'diffuse', 'reflectance': TINTS}},
+    'blendbsdf': {'type': 'blendbsdf', 'weight': checkerboard(0.15, 0.85, (5, 3)),
+                  'bsdf_0': MATERIAL, 'bsdf_1': {'type': 'roughconductor', 'alpha': 0.1}},
+    'plastic': {'type': 'plastic', 'diffuse_reflectance': TINTS},
+    'roughplastic': {'type': 'roughplastic', 'alpha': 0.2, 'diffuse_reflectance': TINTS},
+    'principled': {'type': 'principled', 'base_color': TINTS, 'roughness': 0.3,
+                   'anisotropic': 0.7, 'metallic': 0.5, 'specular': 0.6},
+}
+
+
+def patchwork(bsdf, normals, below=False):
+    """The patchwork field under ``bsdf`` and its mesh, as scenes of ``hf_path`` and
+    ``path``: ``normals='flat'`` the triangles leaf against the mesh of its triangles,
+    ``'smooth'`` the bilinear leaf and its smooth normals against the mesh of 8 x 8
+    triangle pairs per cell carrying them. Seen from above, or from below."""
+    view = sensor('oblique', 40, 30, 16)
+    view['film']['pixel_format'] = 'rgba'
+    if below:
+        view['to_world'] = BELOW
+    common = {'type': 'scene', 'sensor': view, **lights()}
+    shape = {'type': 'heightfield', 'data': tensor(PATCHWORK), 'to_world': TO_WORLD,
+             'bsdf': bsdf, 'normals': normals}
+    if normals == 'flat':
+        shape['leaf'] = 'triangles'
+    mesh = tessellate(PATCHWORK, 1.0, TO_WORLD, subdivision=1 if normals == 'flat' else 8,
+                      normals=normals, bsdf=mi.load_dict(bsdf))
+    return (load_dict({**common, 'integrator': {'type': 'hf_path', 'max_depth': 4},
+                       'field': shape}),
+            mi.load_dict({**common, 'integrator': {'type': 'path', 'max_depth': 4},
+                          'mesh': mesh}))
+
+
+def rgba_passes(scene, first_seed, passes=8, spp=16):
+    return np.stack([np.array(mi.render(scene, spp=spp, seed=first_seed + k))
+                     for k in range(passes)])
+
+
+@pytest.mark.parametrize('name, normals', [
+    *((name, 'flat') for name in PARAMETERISED),
+    ('bumpmap', 'smooth'), ('normalmap', 'smooth'), ('anisotropic', 'smooth')])
+def test_bsdfs_of_the_parameterisation_render_as_on_the_mesh(name, normals):
+    """Each BSDF on the field renders as on its mesh, where the mesh's uv, dp_du, dp_dv
+    and shading frame are Mitsuba's own (the twosided one seen from below, its back)."""
+    field_scene, mesh_scene = patchwork(PARAMETERISED[name], normals, below=name == 'twosided')
+    assert_agree_within_noise(rgba_passes(field_scene, 0), rgba_passes(mesh_scene, 1000))
+
+
 def hidden_light_scene(integrator, ground, fog):
     """The terrain behind a sphere light that the camera sees, a rectangle light above,
     the sky, ``hide_emitters``; ``fog`` a cube of fog on the terrain ``'beside'`` the light
