@@ -149,25 +149,29 @@ PARAMETERISED = {
 }
 
 
-def patchwork(bsdf, normals, below=False):
-    """The patchwork field under ``bsdf`` and its mesh, as scenes of ``hf_path`` and
-    ``path``: ``normals='flat'`` the triangles leaf against the mesh of its triangles,
-    ``'smooth'`` the bilinear leaf and its smooth normals against the mesh of 8 x 8
-    triangle pairs per cell carrying them. Seen from above, or from below."""
-    view = sensor('oblique', 40, 30, 16)
+def patchwork(bsdf, normals, integrators=('hf_path', 'path'), sky=True, below=False,
+              size=(40, 30)):
+    """The patchwork field under ``bsdf`` and its mesh, as scenes of ``integrators``
+    (ours, Mitsuba's): ``normals='flat'`` the triangles leaf against the mesh of its
+    triangles, ``'smooth'`` the bilinear leaf and its smooth normals against the mesh of
+    8 x 8 triangle pairs per cell carrying them. Seen from above, or from below, by a
+    film of ``size`` pixels."""
+    view = sensor('oblique', *size, 16)
     view['film']['pixel_format'] = 'rgba'
     if below:
         view['to_world'] = BELOW
     common = {'type': 'scene', 'sensor': view, **lights()}
+    if not sky:
+        del common['sky']
     shape = {'type': 'heightfield', 'data': tensor(PATCHWORK), 'to_world': TO_WORLD,
              'bsdf': bsdf, 'normals': normals}
     if normals == 'flat':
         shape['leaf'] = 'triangles'
     mesh = tessellate(PATCHWORK, 1.0, TO_WORLD, subdivision=1 if normals == 'flat' else 8,
                       normals=normals, bsdf=mi.load_dict(bsdf))
-    return (load_dict({**common, 'integrator': {'type': 'hf_path', 'max_depth': 4},
-                       'field': shape}),
-            mi.load_dict({**common, 'integrator': {'type': 'path', 'max_depth': 4},
+    ours, theirs = integrators
+    return (load_dict({**common, 'integrator': {'type': ours, 'max_depth': 4}, 'field': shape}),
+            mi.load_dict({**common, 'integrator': {'type': theirs, 'max_depth': 4},
                           'mesh': mesh}))
 
 
@@ -184,6 +188,21 @@ def test_bsdfs_of_the_parameterisation_render_as_on_the_mesh(name, normals):
     and shading frame are Mitsuba's own (the twosided one seen from below, its back)."""
     field_scene, mesh_scene = patchwork(PARAMETERISED[name], normals, below=name == 'twosided')
     assert_agree_within_noise(rgba_passes(field_scene, 0), rgba_passes(mesh_scene, 1000))
+
+
+@pytest.mark.parametrize('ours, theirs', [('hf_path', 'path'), ('hf_volpath', 'volpath')])
+def test_a_mask_under_the_sun_alone_renders_as_on_the_mesh(ours, theirs):
+    """A sample whose path crosses a ``mask``'s transparent part (its null lobe) and
+    escapes has seen nothing: the film's alpha is the opacity, and ``path`` returns no
+    light for it, not even what emitter sampling found at the crossing (``volpath`` keeps
+    that). hf_path had counted no sample on a mask as seen (alpha 0 against 0.26 on
+    average) and kept that light (21% brighter than path, overall z 9); hf_volpath,
+    which renders hf_path's kernel without media, had the alpha 0 too."""
+    mask = {'type': 'mask', 'opacity': checkerboard(0.1, 0.9, (6, 4)), 'bsdf': MATERIAL}
+    field_scene, mesh_scene = patchwork(mask, 'flat', (ours, theirs), sky=False, size=(64, 48))
+    passes = rgba_passes(field_scene, 0), rgba_passes(mesh_scene, 1000)
+    assert passes[1][..., 3].mean() > 0.1
+    assert_agree_within_noise(*passes)
 
 
 def hidden_light_scene(integrator, ground, fog):

@@ -175,8 +175,8 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
         ray = mi.Ray3f(ray)
         active = mi.Bool(active)
         width = dr.width(ray.o)
-        path = PathState.start(width,
-                               (not self.hide_emitters) and scene.environment() is not None)
+        sees_environment = (not self.hide_emitters) and scene.environment() is not None
+        path = PathState.start(width, sees_environment)
         # The camera rays are intersected first, where Embree can be told they are coherent.
         si = geometry.ray_intersect(ray, active, coherent=True)
         if self.hide_emitters:  # the camera sees through the shapes of area lights
@@ -184,7 +184,8 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
         scatters = self._emission(scene, geometry, si, path, active)
         if not (self.compaction and width >= self.PACK_FROM
                 and PackedSampler(sampler, width).packable()):
-            return (*self._trace(scene, geometry, sampler, si, path, scatters), [])
+            return self._result(*self._trace(scene, geometry, sampler, si, path, scatters),
+                                sees_environment)
         # The first bounce while the packets are full; then, after each of the first
         # PACKINGS bounces, the paths still alive are packed densely (their sampler
         # streams with them) and traced on, the rest in one loop.
@@ -222,7 +223,18 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
             # its results and its sampler streams written back.
             sampler.schedule_state()
             dr.eval(radiance, valid)
-        return radiance, valid, []
+        return self._result(radiance, valid, sees_environment)
+
+    @staticmethod
+    def _result(radiance, valid, sees_environment):
+        """What :meth:`sample` returns for paths that gathered ``radiance``: as Mitsuba's
+        ``path``, none where the sample saw nothing (``valid`` false: its path only crossed
+        null lobes, such as a ``mask``'s transparent part), whatever emitter sampling at
+        the crossings added. Where the environment is seen (``sees_environment``) every
+        sample is valid, and the kernel selects nothing."""
+        if sees_environment:
+            return radiance, valid, []
+        return dr.select(valid, radiance, 0), valid, []
 
     def _trace(self, scene, geometry, sampler, si, path, scatters):
         """The rest of the paths from their hits ``si``, where ``scatters``, in one
@@ -248,6 +260,9 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
                                   path.previous_delta)
             emitted = si.emitter(scene).eval(si, scatters)
             path.radiance += dr.select(active, path.throughput * mis * emitted, 0)
+        # A surface without null lobes is something seen, even at the last depth; one
+        # with them, where the path scatters on from it by a lobe of another kind
+        # (:meth:`_bounce`), as in Mitsuba's path.
         path.valid |= active & si.is_valid() & ~mi.has_flag(si.bsdf().flags(),
                                                              mi.BSDFFlags.Null)
         return scatters & (path.depth + 1 < self.max_depth) & si.is_valid()
@@ -300,6 +315,7 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
         bsdf_sample, bsdf_weight = bsdf.sample(mi.BSDFContext(), si, sampler.next_1d(live),
                                                sampler.next_2d(live), live)
         bsdf_weight = si.to_world_mueller(bsdf_weight, -bsdf_sample.wo, si.wi)
+        path.valid |= live & ~mi.has_flag(bsdf_sample.sampled_type, mi.BSDFFlags.Null)
         ray = si.spawn_ray(si.to_world(bsdf_sample.wo))
         path.eta *= bsdf_sample.eta
         path.previous = PathState.event(si)

@@ -55,8 +55,10 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
     every ``heightfield`` (:class:`mi_heightfield.scene.SceneGeometry`).
 
     Only what the scene calls for is compiled: without media this is ``hf_path``'s
-    kernel exactly (same samples, same image); null collisions (delta and ratio
-    tracking) only if a medium is heterogeneous, homogeneous media get analytic
+    kernel exactly (same samples, same image), but for the light of samples that saw
+    nothing (paths that only crossed null lobes, without a visible environment), which
+    ``hf_path`` drops as ``path`` does and ``volpath`` keeps; null collisions (delta and
+    ratio tracking) only if a medium is heterogeneous, homogeneous media get analytic
     transmittance along shadow rays; emitter sampling only if the scene has emitters.
     An emitter sample that the BSDF or phase function gives no value is not traced. As
     in ``hf_path``, the camera rays are intersected before the loop, where Embree can be
@@ -86,6 +88,13 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
         if self.geometry(scene).features.media:
             return HeightFieldIntegrator.wavefront(self, scene, sampler)
         return super().wavefront(scene, sampler)
+
+    @staticmethod
+    def _result(radiance, valid, sees_environment):
+        """As Mitsuba's ``volpath``: the radiance gathered, also where the sample saw
+        nothing (its path only crossed null lobes), where ``hf_path``, as ``path``,
+        returns none."""
+        return radiance, valid, []
 
     def sample(self, scene, sampler, ray, medium=None, active=True):
         geometry = self.geometry(scene)
