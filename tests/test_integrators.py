@@ -70,6 +70,35 @@ def test_aov_matches_mitsuba_aov_on_the_mesh(view):
     assert close.mean() >= 0.999
 
 
+@pytest.mark.parametrize('spp', [1, 4])
+def test_the_other_aov_types_match_mitsubas_aov_on_the_mesh(spp):
+    """albedo (of a texture), dp_du, dp_dv, and duv_dx and duv_dy, from the camera rays'
+    differentials, which the render loop scales by spp^-1/2, per pixel; zeros where rays
+    escape, where aov's uv partials are NaN (and in the pixels such samples reach). At 1
+    spp a pixel's prim_index is its cell, the mesh's triangle index halved, and its
+    shape_index the field's. hf_aov had refused duv_dx and duv_dy."""
+    aovs = 'a:albedo,du:dp_du,dv:dp_dv,x:duv_dx,y:duv_dy,i:prim_index,s:shape_index,d:depth'
+    bsdf = {'type': 'diffuse', 'reflectance': TINTS}
+    ours, theirs = (np.array(mi.render(load(
+        {'type': 'scene', 'integrator': {'type': kind, 'aovs': aovs},
+         'sensor': sensor('oblique', 48, 36, spp), 'shape': shape}), spp=spp, seed=3))
+        for load, kind, shape in [(load_dict, 'hf_aov', field(bsdf)),
+                                  (mi.load_dict, 'aov', mesh(bsdf))])
+    assert ours.shape == theirs.shape == (36, 48, 16)
+    assert np.isfinite(ours).all()
+    hit = (ours[..., -1] > 0) & (theirs[..., -1] > 0)
+    assert hit.mean() > 0.4 and (ours[~hit] == 0).all()
+    finite = hit & np.isfinite(theirs).all(axis=-1)
+    assert finite.sum() > 0.9 * hit.sum()
+    partials = ours[..., 9:13][finite]
+    assert np.abs(partials).min(axis=1).max() > 1e-3  # uv partials, not zeros
+    close = np.abs(ours - theirs)[..., :13][finite].max(axis=1) < 1e-4
+    assert close.mean() >= 0.999
+    if spp == 1:
+        assert np.array_equal(ours[hit, 13], np.floor(theirs[hit, 13] / 2))
+        assert np.unique(ours[hit, 14]).size == 1
+
+
 def independent_passes(scene, first_seed, passes=8, spp=32):
     """Per-pass images with seeds ``first_seed, first_seed + 1, ...``: (passes, H, W, 3)."""
     return np.stack([np.array(mi.render(scene, spp=spp, seed=first_seed + k))[..., :3]

@@ -16,6 +16,8 @@ AOV_CHANNELS = {
     'sh_normal': ('X', 'Y', 'Z'),
     'dp_du': ('X', 'Y', 'Z'),
     'dp_dv': ('X', 'Y', 'Z'),
+    'duv_dx': ('U', 'V'),
+    'duv_dy': ('U', 'V'),
     'prim_index': ('I',),
     'shape_index': ('I',),
 }
@@ -55,7 +57,8 @@ def aov_values(kind, si, ray):
     if kind == 'shape_index':
         return [mi.Float(dr.reinterpret_array(mi.UInt32, si.shape))]
     field = {'position': si.p, 'uv': si.uv, 'geo_normal': si.n, 'sh_normal': si.sh_frame.n,
-             'dp_du': si.dp_du, 'dp_dv': si.dp_dv}[kind]
+             'dp_du': si.dp_du, 'dp_dv': si.dp_dv, 'duv_dx': si.duv_dx,
+             'duv_dy': si.duv_dy}[kind]
     return list(field)
 
 
@@ -72,13 +75,18 @@ class HeightFieldAOVIntegrator(HeightFieldIntegrator):
        - |string|
        - Comma-separated ``<name>:<type>`` pairs, as for Mitsuba's ``aov``: types
          ``albedo``, ``depth``, ``position``, ``uv``, ``geo_normal``, ``sh_normal``,
-         ``dp_du``, ``dp_dv``, ``prim_index``, ``shape_index``.
+         ``dp_du``, ``dp_dv``, ``duv_dx``, ``duv_dy``, ``prim_index``, ``shape_index``.
 
     The first surface seen by each camera ray, over Mitsuba's shapes and every
     ``heightfield``, written with the channel names and conventions of Mitsuba's ``aov``
     integrator (``<name>.T`` for depth, ``.X .Y .Z``, ``.U .V``, ``.I``; zeros where the
     ray escapes, and only the AOV channels in the image), so images compare pixel by pixel
-    with ``aov`` on a tessellated mesh.
+    with ``aov`` on a tessellated mesh. ``duv_dx`` and ``duv_dy`` are the uv's partials
+    over the film, from the camera ray's differentials (scaled by ``spp^-1/2``, as
+    Mitsuba's render loop scales them) and the surface's ``dp_du`` and ``dp_dv``, as
+    ``aov`` computes them. ``sh_normal`` is the surface's shading normal: Mitsuba 3.9.1's
+    ``aov`` reports the BSDF's shading frame, which a ``normalmap`` or ``bumpmap``
+    perturbs, and which its Python bindings do not expose.
 
     .. tabs::
 
@@ -93,6 +101,9 @@ class HeightFieldAOVIntegrator(HeightFieldIntegrator):
     def __init__(self, props=mi.Properties()):
         super().__init__(props)
         self.aovs = parse_aovs(string_parameter(props, self.name, 'aovs', ''))
+        #: Some AOV needs the uv's partials over the film (zeros where rays escape, as
+        #: every AOV: Mitsuba's aov computes them from its zeroed misses, as NaN).
+        self.uv_partials = any(kind in ('duv_dx', 'duv_dy') for _, kind in self.aovs)
         nested = [key for key in props.keys() if isinstance(props[key], mi.Integrator)]
         if nested:  # Mitsuba's aov can nest one; its "unreferenced property" said nothing
             raise ParameterError(f"{self.name}: renders AOVs alone and takes no nested "
@@ -103,6 +114,8 @@ class HeightFieldAOVIntegrator(HeightFieldIntegrator):
     def sample(self, scene, sampler, ray, medium=None, active=True):
         si = self.geometry(scene).ray_intersect(mi.Ray3f(ray), active)
         valid = si.is_valid()
+        if self.uv_partials:  # ``ray`` is the sensor's RayDifferential3f
+            si.compute_uv_partials(ray)
         si = dr.select(valid, si, dr.zeros(mi.SurfaceInteraction3f))  # as Mitsuba's aov
         values = [value for _, kind in self.aovs for value in aov_values(kind, si, ray)]
         return mi.Spectrum(0), valid, values
