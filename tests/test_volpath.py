@@ -223,6 +223,27 @@ def test_without_media_hf_volpath_renders_what_hf_path_renders():
     np.testing.assert_array_equal(volumetric, path)
 
 
+@pytest.mark.parametrize('medium', [None, 'fog'])
+def test_max_depth_0_sees_the_environment_as_volpath_does(medium):
+    """With ``max_depth`` 0 ``volpath`` traces nothing and returns no light, but its samples
+    have seen a visible environment (alpha 1; ``path`` counts none as seen): hf_volpath
+    had returned hf_path's alpha 0."""
+    exterior = {} if medium is None else {'exterior': fog()}
+    view = sensor(ABOVE, 16, 12)
+    view['film']['pixel_format'] = 'rgba'
+    for hide_emitters in (False, True):
+        integrator = {'max_depth': 0, 'hide_emitters': hide_emitters}
+        images = [np.array(mi.render(load({'type': 'scene', 'sensor': view, **lights(),
+                                           'integrator': {'type': kind, **integrator},
+                                           'terrain': shape}), spp=4))
+                  for load, kind, shape in [
+                      (load_dict, 'hf_volpath', field(TERRAIN, DIFFUSE, **exterior)),
+                      (mi.load_dict, 'volpath', mesh(TERRAIN, DIFFUSE, **exterior))]]
+        np.testing.assert_array_equal(*images)
+        assert (images[0][..., :3] == 0).all()
+        assert (images[0][..., 3] == (0 if hide_emitters else 1)).all()
+
+
 def test_passes_are_bounded_only_where_paths_are_packed():
     """A pass of packed paths keeps state per sample, so ``hf_path`` bounds it
     (``PACKED_WAVEFRONT`` samples); paths traced in one loop (media in ``hf_volpath``,

@@ -175,7 +175,7 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
         ray = mi.Ray3f(ray)
         active = mi.Bool(active)
         width = dr.width(ray.o)
-        sees_environment = (not self.hide_emitters) and scene.environment() is not None
+        sees_environment = self.sees_environment(scene)
         path = PathState.start(width, sees_environment)
         # The camera rays are intersected first, where Embree can be told they are coherent.
         si = geometry.ray_intersect(ray, active, coherent=True)
@@ -224,6 +224,11 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
             sampler.schedule_state()
             dr.eval(radiance, valid)
         return self._result(radiance, valid, sees_environment)
+
+    def sees_environment(self, scene):
+        """Whether the camera sees the environment of ``scene`` (it has one, and
+        ``hide_emitters`` is off): then every sample has seen something."""
+        return (not self.hide_emitters) and scene.environment() is not None
 
     @staticmethod
     def _result(radiance, valid, sees_environment):

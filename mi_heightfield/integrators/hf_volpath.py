@@ -97,8 +97,10 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
         return radiance, valid, []
 
     def sample(self, scene, sampler, ray, medium=None, active=True):
+        if self.max_depth[0] == 0:  # volpath traces nothing, but a visible environment is seen
+            return mi.Spectrum(0), mi.Bool(self.sees_environment(scene)), []
         geometry = self.geometry(scene)
-        if not geometry.features.media or self.max_depth[0] == 0:
+        if not geometry.features.media:
             return super().sample(scene, sampler, ray, medium, active)
         return self.sample_media(scene, geometry, sampler, ray, medium, active)
 
@@ -130,7 +132,7 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
         prev = dr.zeros(mi.Interaction3f)  # the last scattering event
         prev_pdf = mi.Float(1.0)           # its sampled direction's density
         specular_chain = active & (not self.hide_emitters)
-        valid_ray = mi.Bool((not self.hide_emitters) and scene.environment() is not None)
+        valid_ray = mi.Bool(self.sees_environment(scene))
 
         while dr.hint(active, label="hf_volpath"):
             # ------------------- Russian roulette, depth -------------------
