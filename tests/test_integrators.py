@@ -269,6 +269,89 @@ def test_hidden_area_lights_are_seen_through_as_mitsuba_sees_through_them(ours, 
     assert_agree_within_noise(*passes)
 
 
+def sky_bitmap():
+    """A small procedural environment map: a gradient sky with a bright patch (a sun)."""
+    v, u = np.mgrid[0:16, 0:32]
+    rgb = np.stack([0.3 + 0.3 * np.sin(u / 5) ** 2, 0.4 + 0.1 * v / 16, 0.7 - 0.3 * v / 16], -1)
+    rgb[3:5, 10:13] = 40
+    return mi.Bitmap(rgb.astype(np.float32))
+
+
+PANEL = {'type': 'rectangle', 'emitter': {'type': 'area', 'radiance': 2},
+         'to_world': mi.ScalarTransform4f().translate([0.3, 0, 0.9]).rotate([1, 0, 0], 150)
+         .scale(0.3)}
+METER = {'type': 'disk', 'bsdf': MATERIAL,
+         'to_world': mi.ScalarTransform4f().translate([0.1, 0.2, 0.8]).scale(0.2)
+         .rotate([1, 0, 0], 180),
+         'sensor': {'type': 'irradiancemeter', 'sampler': {'type': 'independent'},
+                    'film': {'type': 'hdrfilm', 'width': 1, 'height': 1}}}
+SPOT = {'type': 'spot', 'intensity': 8.0, 'cutoff_angle': 25,
+        'to_world': mi.ScalarTransform4f().look_at(origin=[0.5, -0.5, 1.5], target=[0, 0, 0],
+                                                   up=[0, 0, 1])}
+# name -> (sensor, shapes and emitters, path's parameters, the field's BSDF)
+SAME_SEED = {
+    'orthographic': ({'type': 'orthographic', 'to_world': mi.ScalarTransform4f().look_at(
+        origin=VIEWS['oblique'][0], target=VIEWS['oblique'][1], up=[0, 0, 1]).scale(1.5)},
+        lights(), {}, MATERIAL),
+    'thinlens-shutter': ({'type': 'thinlens', 'aperture_radius': 0.05, 'focus_distance': 2.5,
+                          'shutter_open': 0, 'shutter_close': 1}, lights(), {}, MATERIAL),
+    # Its ray meets the surface inside a cell (from [0.3, -0.2, 1] it meets an edge between
+    # cells of different normals, which the field and the mesh give to different cells).
+    'radiancemeter': ({'type': 'radiancemeter', 'origin': [0.31, -0.2, 1],
+                       'direction': [-0.1, 0.2, -1]}, lights(), {}, MATERIAL),
+    'irradiancemeter': (None, {**lights(), 'meter': METER}, {}, MATERIAL),  # the only sensor
+    'crop-border-lanczos': ({'film': {'crop_offset_x': 3, 'crop_offset_y': 7, 'crop_width': 22,
+                                      'crop_height': 11, 'sample_border': True,
+                                      'rfilter': {'type': 'lanczos'}}}, lights(), {}, MATERIAL),
+    'xyza': ({'film': {'pixel_format': 'xyza', 'width': 20, 'height': 30}}, lights(), {},
+             MATERIAL),
+    'point-spot': ({}, {'point': {'type': 'point', 'position': [0.2, -0.3, 1], 'intensity': 2},
+                        'spot': SPOT}, {}, MATERIAL),
+    'envmap-panel-mirror': ({}, {'env': {'type': 'envmap', 'bitmap': sky_bitmap()},
+                                 'panel': PANEL}, {'max_depth': 3},
+                            {'type': 'roughconductor', 'alpha': 0.05}),
+    'hidden-envmap-panel': ({}, {'env': {'type': 'envmap', 'bitmap': sky_bitmap()},
+                                'panel': PANEL}, {'hide_emitters': True},
+                            {'type': 'roughconductor', 'alpha': 0.05}),
+    'depth-1': ({}, {'env': {'type': 'envmap', 'bitmap': sky_bitmap()}, 'panel': PANEL},
+                {'max_depth': 1}, MATERIAL),
+    'roulette-from-1': ({}, lights(), {'rr_depth': 1, 'max_depth': -1}, MATERIAL),
+}
+
+
+@pytest.mark.parametrize('name', sorted(SAME_SEED))
+def test_one_pass_draws_the_samples_path_draws_on_the_mesh(name):
+    """In one pass, under BSDFs with smooth lobes, hf_path on the field draws the random
+    numbers path draws on its mesh, in the same order, whatever the sensor, film and
+    emitters: the same image for the same seed, but where a path's float rounding sends it
+    elsewhere (at most 0.13% of the pixels, the means within 1.4e-5). Over more passes,
+    or through delta lobes, the streams part (hf_path draws where a path scatters, path in
+    every iteration of its loop), and the images agree within the noise."""
+    view, others, parameters, bsdf = SAME_SEED[name]
+    scene = {'type': 'scene', **others}
+    if view is not None:  # the oblique perspective view, changed by ``view``
+        film = {**sensor('oblique', 32, 24)['film'], 'pixel_format': 'rgba',
+                **view.get('film', {})}
+        scene['sensor'] = camera = {**sensor('oblique', 32, 24, 16), **view, 'film': film}
+        if camera['type'] in ('orthographic', 'radiancemeter'):
+            del camera['fov']
+        if camera['type'] == 'radiancemeter':
+            del camera['to_world']
+            film.update(width=1, height=1)
+    integrator = {'max_depth': 4, **parameters}
+    spp = 16 if view is None or film['width'] > 1 else 4096
+    ours, theirs = (np.array(mi.render(load({**scene, 'integrator': {'type': kind,
+                                                                     **integrator},
+                                             'shape': shape}), spp=spp, seed=5))
+                    for load, kind, shape in [(load_dict, 'hf_path', field(bsdf)),
+                                              (mi.load_dict, 'path', mesh(bsdf))])
+    assert ours.shape == theirs.shape and np.isfinite(ours).all()
+    assert theirs.mean() > 0.01
+    differing = np.abs(ours - theirs).max(axis=-1) > 1e-3 * theirs.max()
+    assert differing.mean() <= 0.01
+    assert abs(ours.mean() / theirs.mean() - 1) < 1e-3
+
+
 def test_hf_path_equals_path_without_height_fields():
     scene_dict = mi.cornell_box()
     scene_dict['sensor']['film'].update(width=64, height=64)
