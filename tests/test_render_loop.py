@@ -102,6 +102,16 @@ def test_develop_false_leaves_the_samples_in_the_film():
     np.testing.assert_array_equal(np.array(sensor.film().develop()), image)
 
 
+def test_a_renders_spp_holds_for_that_render_alone():
+    """Mitsuba's C++ loop sets a render's spp on the sensor's sampler, for later renders
+    too; the package's loop, as Mitsuba's Python integrators, renders with a fork of it."""
+    rendered = scene({'type': 'hf_path'}, film={'rfilter': {'type': 'box'}}, spp=4)
+    mi.render(rendered, spp=1)
+    assert rendered.sensors()[0].sampler().sample_count() == 4
+    np.testing.assert_array_equal(np.array(mi.render(rendered, seed=2)),
+                                  np.array(mi.render(rendered, seed=2, spp=4)))
+
+
 def test_pass_layout_divides_like_mitsuba():
     assert pass_layout(1200, 16) == (16, 1)
     assert pass_layout(1200, 16, 4) == (4, 4)
