@@ -91,14 +91,45 @@ class SceneFeatures:
                                                      for medium in media))
 
 
-class SceneGeometry:
-    """Nearest-hit and any-hit queries over Embree's shapes and the height fields."""
+def scene_members(scene):
+    """The objects ``scene`` is made of that decide its :class:`SceneAnalysis`: its shapes,
+    emitters and sensors."""
+    return (*scene.shapes(), *scene.emitters(), *scene.sensors())
+
+
+class SceneAnalysis:
+    """What :class:`SceneGeometry` learns of a scene once: its height fields and its
+    :class:`SceneFeatures`, with the members they were learnt from (:func:`scene_members`),
+    by which the scene is recognised without a reference to it. The scene holds its
+    integrator, which keeps the analysis: a reference back to the scene would make a cycle
+    through the scene's C++ side, which Python's collector cannot see, and the scene, its
+    fields and their mipmaps would never be freed. (A plain class: Dr.Jit would traverse a
+    dataclass held by the integrator into the state of its symbolic loops, the fields'
+    heights included.)"""
 
     def __init__(self, scene):
         check_no_instanced_fields(scene)
-        self.scene = scene
+        self.members = scene_members(scene)
         self.fields = height_fields(scene)
         self.features = SceneFeatures.of(scene)
+
+    def describes(self, scene):
+        """Whether this is the analysis of ``scene``: one made of the very same members
+        (which the analysis keeps alive, so that no other object can take their place)."""
+        members = scene_members(scene)
+        return len(members) == len(self.members) and all(
+            mine is theirs for mine, theirs in zip(self.members, members))
+
+
+class SceneGeometry:
+    """Nearest-hit and any-hit queries over Embree's shapes and the height fields of
+    ``scene`` (its :class:`SceneAnalysis`, made here unless given)."""
+
+    def __init__(self, scene, analysis=None):
+        analysis = analysis or SceneAnalysis(scene)
+        self.scene = scene
+        self.fields = analysis.fields
+        self.features = analysis.features
 
     def ray_intersect(self, ray, active=True, coherent=False):
         """Merged ``mi.SurfaceInteraction3f`` of the nearest hit (``t = inf`` on a miss).

@@ -629,3 +629,30 @@ def test_spectral_and_monochrome_variants_render_what_path_renders(variant):
     media = result['media']
     assert media['finite'] and min(media['means']) > 0
     assert media['failures'] == [], media
+
+
+@pytest.mark.parametrize('integrator', [{'type': 'hf_path'}, {'type': 'hf_volpath'},
+                                        {'type': 'hf_aov', 'aovs': 'dd.y:depth'}])
+def test_a_rendered_scene_is_freed_with_its_fields(integrator):
+    # The integrator had kept the scene it rendered, and the scene holds its integrator: a
+    # cycle through C++ that Python's collector cannot see, so every rendered scene, its
+    # fields and their mipmaps stayed in memory for good.
+    import gc
+    import weakref
+
+    def scene():
+        return mi.load_dict({
+            'type': 'scene', 'integrator': integrator, 'light': {'type': 'constant'},
+            'sensor': {'type': 'perspective', 'film': {'type': 'hdrfilm', 'width': 8,
+                                                       'height': 8},
+                       'to_world': mi.ScalarTransform4f().look_at([0, -3, 2], [0, 0, 0],
+                                                                  [0, 0, 1])},
+            'field': {'type': 'heightfield', 'data': tensor(fbm(17, 17, seed=3))}})
+
+    rendered = scene()
+    field = weakref.ref(rendered.shapes()[0])
+    first = np.array(mi.render(rendered, spp=1))
+    assert np.array_equal(np.array(mi.render(rendered, spp=1)), first)  # analysed once
+    del rendered
+    gc.collect()
+    assert field() is None

@@ -5,7 +5,7 @@ import mitsuba as mi
 
 from . import render as render_loop
 from ..parameters import UINT32_MAX, bool_parameter, integer_parameter
-from ..scene import SceneGeometry
+from ..scene import SceneAnalysis, SceneGeometry
 
 
 class HeightFieldIntegrator(mi.SamplingIntegrator):
@@ -25,7 +25,7 @@ class HeightFieldIntegrator(mi.SamplingIntegrator):
                                              UINT32_MAX, 'leave it out: all in one pass')
         bool_parameter(props, self.name, 'hide_emitters', False)
         super().__init__(props)
-        self._geometry = None
+        self._analysis = None
         self.samples_per_pass = samples_per_pass
 
     def wavefront(self, scene, sampler):
@@ -39,11 +39,16 @@ class HeightFieldIntegrator(mi.SamplingIntegrator):
                                   self.samples_per_pass)
 
     def geometry(self, scene):
-        """The :class:`SceneGeometry` of ``scene``, analysed once per scene."""
-        if self._geometry is None or self._geometry.scene is not scene:
-            self._geometry = SceneGeometry(scene)
-            self.prepare(self._geometry)
-        return self._geometry
+        """The :class:`SceneGeometry` of ``scene``, analysed once per scene. Only the
+        analysis is kept (:class:`SceneAnalysis`), not the scene, which holds its
+        integrator: the two would never be freed."""
+        seen = self._analysis is not None and self._analysis.describes(scene)
+        if not seen:
+            self._analysis = SceneAnalysis(scene)
+        geometry = SceneGeometry(scene, self._analysis)
+        if not seen:
+            self.prepare(geometry)
+        return geometry
 
     def prepare(self, geometry):
         """Called once when the integrator first sees a scene (``geometry`` of it)."""
