@@ -374,6 +374,10 @@ def leaf_intersector(name, linear_steps=8, binary_steps=4):
     return leaves.search_intersector(linear_steps, binary_steps)  # steps checked by the caller
 
 
+#: The face attribute that keeps a field out of the meshes Mitsuba's loader merges.
+UNMERGED_ATTRIBUTE = 'face_heightfield'
+
+
 class HeightField(mi.Mesh):
     """A height field traced with a maximum mipmap (see the module docstring)."""
 
@@ -394,6 +398,10 @@ class HeightField(mi.Mesh):
         _checked_to_world(matrix @ self._ground64)
         self.to_world = mi.ScalarTransform4f(matrix.astype(np.float32))
         super().__init__(props.id() or PLUGIN_NAME, 3, 1, props)
+        # Mitsuba's loader merges the meshes of a scene that share a BSDF (and media) into
+        # one, unless they carry attributes: the field, a mesh to Mitsuba, would become a
+        # plain mesh of its bounding triangle, and vanish from the render.
+        self.add_attribute(UNMERGED_ATTRIBUTE, 1, [0.0])
         self.mipmap = MaxMipmap(mi.Float(heights.ravel()), *heights.shape)
         _checked_height_range(max(map(abs, self.mipmap.height_range)), self.scale[0])
         self.data = mi.TensorXf()

@@ -86,6 +86,31 @@ def test_file_and_xml_entry_points(tmp_path):
     assert 'HeightField[33x21' in str(scene)
 
 
+def test_fields_that_share_a_bsdf_with_other_meshes_stay_fields(tmp_path):
+    """Mitsuba's loader merges meshes that share a BSDF (two identical inline BSDFs are one
+    to it): two fields of one material, and a cube beside them, had become one plain mesh,
+    and the fields were gone from the render."""
+    from mi_heightfield.scene import SceneGeometry
+    mi.Bitmap(fbm(9, 9, seed=1)).write(str(tmp_path / 'heights.exr'))
+    field = ('<shape type="heightfield"><string name="filename" value="{}"/>'
+             '<transform name="to_world"><translate x="{}"/></transform>'
+             '<bsdf type="diffuse"/></shape>')
+    xml = mi.load_string('<scene version="3.0.0">' + field.format(tmp_path / 'heights.exr', -2)
+                         + field.format(tmp_path / 'heights.exr', 2)
+                         + '<shape type="cube"><bsdf type="diffuse"/></shape></scene>')
+    shared = {'type': 'diffuse', 'id': 'ground'}
+    as_dict = mi.load_dict({'type': 'scene', 'ground': shared, **{
+        name: {'type': 'heightfield', 'data': tensor(fbm(9, 9, seed=1)), 'bsdf': {
+            'type': 'ref', 'id': 'ground'}, 'to_world': mi.ScalarTransform4f().translate(
+                [x, 0, 0])} for name, x in (('west', -2), ('east', 2))}})
+    for scene in (xml, as_dict):
+        geometry = SceneGeometry(scene)
+        assert len(geometry.fields) == 2
+        down = mi.Ray3f(mi.Point3f([-2, 2], [0, 0], [5, 5]), mi.Vector3f(0, 0, -1))
+        hits = geometry.ray_intersect_preliminary(down)
+        assert dr.all(dr.isfinite(hits.t)) and hits.shape[0] != hits.shape[1]
+
+
 def test_real_dem_loads_and_traces():
     dem = jacksboro_dem()
     width, _ = jacksboro_extent()
