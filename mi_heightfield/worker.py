@@ -112,15 +112,20 @@ def render_pass(path, defines, digest, seed, spp):
 
 def animated_field(loaded, field):
     """The height field with id ``field`` (None: the scene's only height field), or
-    ``ValueError`` listing the fields."""
-    fields = {shape.id(): shape for shape in height_fields(loaded)}
-    ids = list(fields)
-    if field is None and len(ids) == 1:
-        return fields[ids[0]]
-    if field in fields:
-        return fields[field]
+    ``ValueError`` listing the fields (and how many have no id, which cannot be chosen)."""
+    fields = height_fields(loaded)
+    if field is None and len(fields) == 1:
+        return fields[0]
+    chosen = [shape for shape in fields if field is not None and shape.id() == field]
+    if chosen:
+        return chosen[0]
     wanted = ('has several height fields' if field is None
               else f"has no height field with id '{field}'")
+    ids = [f"'{shape.id()}'" for shape in fields if shape.id()]
+    unnamed = len(fields) - len(ids)
+    if unnamed:
+        ids.append(f"{unnamed} without an id (give {'it' if unnamed == 1 else 'each'} an "
+                   f"id=\"...\" to choose it)")
     raise ValueError(f"the scene {wanted}: choose one by its id (--field): "
                      f"{', '.join(ids) or 'none'}")
 

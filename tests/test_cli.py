@@ -298,6 +298,20 @@ def test_frames_animate_the_only_field_of_a_scene_without_ids(scene_file, capsys
     assert np.abs(first - second).mean() > 1e-3  # each frame has its own heights
 
 
+def test_frames_of_a_scene_with_two_unnamed_fields_ask_for_ids(scene_file, capsys):
+    # Keyed by their empty ids, the two had been one: a frame animated either, unasked.
+    text = scene_file.read_text().replace(' id="terrain"', '')
+    field = text[text.index('<shape'):text.index('</shape>') + len('</shape>')]
+    scene_file.write_text(text.replace('</scene>', field.replace('"0.5"', '"0.2"')
+                                       + '</scene>'))
+    folder = scene_file.parent
+    mi.Bitmap(fbm(33, 41, seed=10)).write(str(folder / 'heights_0.exr'))
+    assert cli.main(['frames', str(scene_file), '--heights', str(folder / 'heights_*.exr'),
+                     '-o', str(folder / 'f_{:02d}.exr'), '--spp', '1']) == 1
+    assert ("the scene has several height fields: choose one by its id (--field): 2 without "
+            "an id (give each an id=\"...\" to choose it)" in capsys.readouterr().err)
+
+
 def test_a_preview_is_a_png(tmp_path, capsys):
     assert cli.main(['trace', '--width', '8', '-o', str(tmp_path / 'preview.exr')]) == 1
     assert "-o " in (err := capsys.readouterr().err) and "name it *.png" in err
