@@ -170,17 +170,40 @@ def test_a_camera_in_the_water_matches_volpath():
     assert agreement.within_noise(), agreement
 
 
+def smoke_box(density, scale):
+    """A null cube over the terrain holding smoke of albedo 0.8: a heterogeneous medium of
+    extinction ``scale`` times the grid ``density`` (its last axis: 1 channel, or 3 of
+    rgb)."""
+    grid = {'type': 'gridvolume', 'grid': mi.VolumeGrid(density),
+            'to_world': mi.ScalarTransform4f().translate([-0.5, -0.5, 0.1]).scale([1, 1, 0.5])}
+    smoke = mi.load_dict({'type': 'heterogeneous', 'scale': scale, 'albedo': 0.8,
+                          'sigma_t': grid})
+    return {'type': 'cube', 'bsdf': NULL, 'interior': smoke,
+            'to_world': mi.ScalarTransform4f().translate([0, 0, 0.35]).scale([0.5, 0.5, 0.25])}
+
+
 def test_a_heterogeneous_medium_matches_volpath():
     """A density grid in a null cube over the terrain: delta tracking for the path, ratio
     tracking and null-surface crossings for shadow rays."""
     density = np.random.default_rng(5).uniform(0, 1, (6, 6, 6, 1)).astype(np.float32)
-    grid = {'type': 'gridvolume', 'grid': mi.VolumeGrid(density),
-            'to_world': mi.ScalarTransform4f().translate([-0.5, -0.5, 0.1]).scale([1, 1, 0.5])}
-    smoke = mi.load_dict({'type': 'heterogeneous', 'scale': 3.0, 'albedo': 0.8,
-                          'sigma_t': grid})
-    box = {'type': 'cube', 'bsdf': NULL, 'interior': smoke,
-           'to_world': mi.ScalarTransform4f().translate([0, 0, 0.35]).scale([0.5, 0.5, 0.25])}
-    common = {'type': 'scene', 'sensor': sensor(ABOVE), **lights(), 'box': box}
+    common = {'type': 'scene', 'sensor': sensor(ABOVE), **lights(),
+              'box': smoke_box(density, 3.0)}
+    agreement = noise_agreement(*render_pair(common, {'terrain': (TERRAIN, DIFFUSE, {})},
+                                             max_depth=6))
+    assert agreement.within_noise(), agreement
+
+
+def test_smoke_without_extinction_in_one_channel_matches_volpath():
+    """An rgb density grid without blue extinction: a path that samples its distances in
+    blue meets only null collisions, where red and green would scatter. Delta tracking
+    tells real collisions from null ones with the mean over the channels of sigma_t /
+    majorant, as volpath does; with the path's own channel's ratio, no blue path ever
+    scattered, and the smoke lost a third of its red and green in-scattering (the image
+    4% darker in red, overall z -10.5)."""
+    grey = np.random.default_rng(5).uniform(0, 1, (6, 6, 6, 1)).astype(np.float32)
+    density = grey * np.array([1.0, 0.5, 0.0], np.float32)
+    common = {'type': 'scene', 'sensor': sensor(ABOVE), **lights(),
+              'box': smoke_box(density, 3.0)}
     agreement = noise_agreement(*render_pair(common, {'terrain': (TERRAIN, DIFFUSE, {})},
                                              max_depth=6))
     assert agreement.within_noise(), agreement
@@ -193,13 +216,8 @@ def test_a_dense_cloud_needs_more_null_collisions_than_surface_crossings():
     peak = 4000.0
     density = np.full((8, 8, 8, 1), 1 / peak, np.float32)
     density[4, 4, 4] = 1
-    grid = {'type': 'gridvolume', 'grid': mi.VolumeGrid(density),
-            'to_world': mi.ScalarTransform4f().translate([-0.5, -0.5, 0.1]).scale([1, 1, 0.5])}
-    cloud = mi.load_dict({'type': 'heterogeneous', 'scale': peak, 'albedo': 0.8,
-                          'sigma_t': grid})
-    box = {'type': 'cube', 'bsdf': NULL, 'interior': cloud,
-           'to_world': mi.ScalarTransform4f().translate([0, 0, 0.35]).scale([0.5, 0.5, 0.25])}
-    common = {'type': 'scene', 'sensor': sensor(ABOVE, 24, 16), **lights(), 'box': box}
+    common = {'type': 'scene', 'sensor': sensor(ABOVE, 24, 16), **lights(),
+              'box': smoke_box(density, peak)}
     agreement = noise_agreement(*render_pair(common, {'terrain': (TERRAIN, DIFFUSE, {})},
                                              max_depth=2))
     assert agreement.within_noise(), agreement

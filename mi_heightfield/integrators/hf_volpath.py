@@ -41,13 +41,14 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
 
     Volumetric path tracing following Mitsuba's ``volpath``: free-flight distances are
     sampled in the current medium with one colour channel per path (spectrally varying
-    extinction is weighted by the ratio of transmittance to that channel's density); a
-    medium scattering event samples the phase function, a surface event the BSDF, and
-    both estimate direct light by next-event estimation with the power heuristic
-    (:mod:`~mi_heightfield.integrators.sampling`, shared with ``hf_path``). Shadow rays
-    accumulate the transmittance of every medium and index-matched surface they cross
-    (:func:`~mi_heightfield.integrators.media.transmittance`). The path's medium starts
-    as the sensor's and changes where a path crosses a shape with media
+    extinction is weighted by the ratio of transmittance to that channel's density), and
+    in heterogeneous media a collision is real with probability the mean over the channels
+    of sigma_t / majorant; a medium scattering event samples the phase function, a surface
+    event the BSDF, and both estimate direct light by next-event estimation with the power
+    heuristic (:mod:`~mi_heightfield.integrators.sampling`, shared with ``hf_path``).
+    Shadow rays accumulate the transmittance of every medium and index-matched surface
+    they cross (:func:`~mi_heightfield.integrators.media.transmittance`). The path's
+    medium starts as the sensor's and changes where a path crosses a shape with media
     (``si.target_medium``), height fields included: a ``heightfield``'s ``interior``
     lies on the side its normal points away from (below it, unless ``flip_normals``).
 
@@ -160,14 +161,18 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
 
             scatter = mi.Bool(in_medium)
             null = mi.Bool(False)
+            real = 1.0  # the probability that a collision is real
             if dr.hint(heterogeneous, mode='scalar'):
-                # Delta tracking: a collision is real with probability sigma_t / majorant.
-                real = index_spectrum(mei.sigma_t, channel) / \
-                    index_spectrum(mei.combined_extinction, channel)
+                # Delta tracking: a collision is real with probability the mean over the
+                # channels of sigma_t / majorant, as in volpath (a channel without majorant,
+                # of a homogeneous medium, has no null collisions). Not the ratio of the
+                # path's channel alone: where that channel has no extinction, a path drawing
+                # its distances in it would never scatter the other channels' light.
+                real = dr.mean(dr.select(mei.combined_extinction > 0,
+                                         mei.sigma_t / mei.combined_extinction, 1))
                 null = in_medium & (sampler.next_1d(in_medium) >= real)
                 scatter &= ~null
-                β = scaled(β, mei.sigma_n * index_spectrum(mei.combined_extinction, channel) /
-                           index_spectrum(mei.sigma_n, channel), null & spectral)
+                β = scaled(β, mei.sigma_n / (1 - real), null & spectral)
                 ray.o[null] = mei.p
                 si.t[null] = si.t - mei.t
 
@@ -175,8 +180,7 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
             prev[scatter] = mei
             active &= depth < self.max_depth
             scatter &= active
-            β = scaled(β, mei.sigma_s * index_spectrum(mei.combined_extinction, channel) /
-                       index_spectrum(mei.sigma_t, channel), scatter & spectral)
+            β = scaled(β, mei.sigma_s / real, scatter & spectral)
             β = scaled(β, mei.sigma_s / mei.sigma_t, scatter & ~spectral)
             phase = mei.medium.phase_function()
             phase[~scatter] = dr.zeros(mi.PhaseFunctionPtr)
