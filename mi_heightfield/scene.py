@@ -12,7 +12,11 @@ made once per scene when the geometry is built, are (see :class:`SceneFeatures`)
 * ``embree``: query Embree only if the scene has shapes other than height fields;
 * ``emitters``: sample emitters (next-event estimation) only if the scene has any;
 * ``media``: trace participating media (``hf_volpath``) only if a shape or a sensor has
-  one; without, ``hf_volpath`` traces exactly the kernel of ``hf_path``;
+  one;
+* ``null_surfaces``: a shape's BSDF has a null component (``null``, ``mask``,
+  ``thindielectric``), whose crossings ``volpath``'s shadow rays pass and its depth does
+  not count, where ``path``'s block and count them; without media or such surfaces
+  ``hf_volpath`` traces exactly the kernel of ``hf_path``;
 * ``heterogeneous_media``: sample null collisions (delta and ratio tracking) only if a
   medium is not homogeneous; homogeneous media get analytic transmittance.
 """
@@ -81,6 +85,7 @@ class SceneFeatures:
     emitters: bool
     media: bool = False
     heterogeneous_media: bool = False
+    null_surfaces: bool = False
 
     @staticmethod
     def of(scene):
@@ -88,7 +93,10 @@ class SceneFeatures:
         return SceneFeatures(embree=len(scene.shapes()) > len(height_fields(scene)),
                              emitters=len(scene.emitters()) > 0, media=bool(media),
                              heterogeneous_media=any(not medium.is_homogeneous()
-                                                     for medium in media))
+                                                     for medium in media),
+                             null_surfaces=any(mi.has_flag(shape.bsdf().flags(),
+                                                           mi.BSDFFlags.Null)
+                                               for shape in scene.shapes()))
 
 
 def scene_members(scene):

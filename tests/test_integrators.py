@@ -226,7 +226,7 @@ def test_a_mask_under_the_sun_alone_renders_as_on_the_mesh(ours, theirs):
     light for it, not even what emitter sampling found at the crossing (``volpath`` keeps
     that). hf_path had counted no sample on a mask as seen (alpha 0 against 0.26 on
     average) and kept that light (21% brighter than path, overall z 9); hf_volpath,
-    which renders hf_path's kernel without media, had the alpha 0 too."""
+    which had rendered hf_path's kernel in scenes without media, had the alpha 0 too."""
     mask = {'type': 'mask', 'opacity': checkerboard(0.1, 0.9, (6, 4)), 'bsdf': MATERIAL}
     field_scene, mesh_scene = patchwork(mask, 'flat', (ours, theirs), sky=False, size=(64, 48))
     passes = rgba_passes(field_scene, 0), rgba_passes(mesh_scene, 1000)

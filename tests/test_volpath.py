@@ -20,7 +20,7 @@ from mi_heightfield.terrain import fbm
 from mi_heightfield.tessellate import tessellate
 
 from conftest import logged_warnings
-from test_integrators import independent_passes, render_kernel
+from test_integrators import checkerboard, independent_passes, render_kernel
 
 TERRAIN = fbm(33, 33, seed=3, amplitude=0.3)   # heights 0 .. 0.3 over [-1, 1]^2
 WAVES = 0.2 * TERRAIN + 0.1                     # water surface, 0.1 .. 0.16
@@ -82,12 +82,12 @@ def mesh(heights, bsdf, **media):
     return tessellate(heights, 1.0, TO_WORLD, bsdf=mi.load_dict(bsdf), **media)
 
 
-def render_pair(common, shapes, max_depth=8, **mesh_media):
+def render_pair(common, shapes, max_depth=8, hide_emitters=False, **mesh_media):
     """``hf_volpath`` on the fields and ``volpath`` on their meshes: independent passes.
 
     ``shapes``: name -> (heights, bsdf dict, media dict); ``mesh_media`` replaces the
     media of the mesh called by the key (the failing variants)."""
-    integrator = {'max_depth': max_depth}
+    integrator = {'max_depth': max_depth, 'hide_emitters': hide_emitters}
     ours = load_dict({**common, 'integrator': {'type': 'hf_volpath', **integrator},
                       **{name: field(heights, bsdf, **media)
                          for name, (heights, bsdf, media) in shapes.items()}})
@@ -180,6 +180,21 @@ def smoke_box(density, scale):
                           'sigma_t': grid})
     return {'type': 'cube', 'bsdf': NULL, 'interior': smoke,
             'to_world': mi.ScalarTransform4f().translate([0, 0, 0.35]).scale([0.5, 0.5, 0.25])}
+
+
+@pytest.mark.parametrize('max_depth, hide_emitters', [(2, False), (-1, True)])
+def test_a_mask_without_media_renders_as_with_volpath(max_depth, hide_emitters):
+    """Waves of checkerboard opacity (a ``mask``, its transparent part a null lobe) over
+    the floor, and no medium: volpath's shadow rays pass the mask's null transmission,
+    its depth does not count the crossings, and with ``hide_emitters`` the sky stays
+    hidden through the mask. hf_volpath had rendered every scene without media with
+    hf_path's kernel, which, as path, blocks those shadow rays and counts the crossings:
+    9% and 12% darker than volpath (overall z -12.6 and -12.0)."""
+    mask = {'type': 'mask', 'opacity': checkerboard(0.1, 0.9, (6, 4)), 'bsdf': DIFFUSE}
+    common = {'type': 'scene', 'sensor': sensor(ABOVE), **lights()}
+    shapes = {'waves': (WAVES, mask, {}), 'floor': (FLOOR, DIFFUSE, {})}
+    agreement = noise_agreement(*render_pair(common, shapes, max_depth, hide_emitters))
+    assert agreement.within_noise(), agreement
 
 
 def test_a_heterogeneous_medium_matches_volpath():

@@ -37,7 +37,7 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
      * - compaction
        - |bool|
        - As ``hf_path``'s (packing the paths alive after the first bounces), in scenes
-         without media. (Default: |true|)
+         that ``hf_path``'s kernel renders (see below). (Default: |true|)
 
     Volumetric path tracing following Mitsuba's ``volpath``: free-flight distances are
     sampled in the current medium with one colour channel per path (spectrally varying
@@ -55,15 +55,17 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
     Every ray, shadow rays included, is intersected with Mitsuba's scene *and* with
     every ``heightfield`` (:class:`mi_heightfield.scene.SceneGeometry`).
 
-    Only what the scene calls for is compiled: without media this is ``hf_path``'s
-    kernel exactly (same samples, same image), but for the light of samples that saw
-    nothing (paths that only crossed null lobes, without a visible environment), which
-    ``hf_path`` drops as ``path`` does and ``volpath`` keeps; null collisions (delta and
-    ratio tracking) only if a medium is heterogeneous, homogeneous media get analytic
-    transmittance along shadow rays; emitter sampling only if the scene has emitters.
-    An emitter sample that the BSDF or phase function gives no value is not traced. As
-    in ``hf_path``, the camera rays are intersected before the loop, where Embree can be
-    told they are coherent.
+    Only what the scene calls for is compiled: without media, and without surfaces
+    whose BSDF has a null component (``null``, ``mask``, ``thindielectric``), this is
+    ``hf_path``'s kernel exactly (same samples, same image). Such surfaces call for
+    ``volpath``'s algorithm even without media: its shadow rays pass their null
+    transmission, its depth does not count their crossings (neither for ``max_depth`` nor
+    for ``hide_emitters``), where ``hf_path``'s, as ``path``'s, block and count. Null
+    collisions (delta and ratio tracking) only if a medium is heterogeneous, homogeneous
+    media get analytic transmittance along shadow rays; emitter sampling only if the scene
+    has emitters. An emitter sample that the BSDF or phase function gives no value is not
+    traced. As in ``hf_path``, the camera rays are intersected before the loop, where
+    Embree can be told they are coherent.
     A path is stopped after ``MAX_NULL_CROSSINGS`` crossings of null surfaces or
     ``MAX_NULL_COLLISIONS`` null collisions in a row, guards against rays that cannot move
     on (see :mod:`.media`). With ``hide_emitters`` the camera rays pass through the shapes
@@ -83,31 +85,32 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
     def prepare(self, geometry):
         """Media are rendered: nothing to warn about."""
 
+    @staticmethod
+    def traces_volpath(features):
+        """Whether a scene of :class:`~mi_heightfield.scene.SceneFeatures` ``features`` is
+        traced by :meth:`sample_media`, ``volpath``'s algorithm: where it has media or
+        surfaces with a null component (see the class docstring); else by ``hf_path``'s
+        kernel."""
+        return features.media or features.null_surfaces
+
     def wavefront(self, scene, sampler):
-        """Paths through media are traced in one loop (not packed), which keeps no state
-        per sample: their passes are bounded only by the render loop."""
-        if self.geometry(scene).features.media:
+        """Paths of :meth:`sample_media` are traced in one loop (not packed), which keeps
+        no state per sample: their passes are bounded only by the render loop."""
+        if self.traces_volpath(self.geometry(scene).features):
             return HeightFieldIntegrator.wavefront(self, scene, sampler)
         return super().wavefront(scene, sampler)
-
-    @staticmethod
-    def _result(radiance, valid, sees_environment):
-        """As Mitsuba's ``volpath``: the radiance gathered, also where the sample saw
-        nothing (its path only crossed null lobes), where ``hf_path``, as ``path``,
-        returns none."""
-        return radiance, valid, []
 
     def sample(self, scene, sampler, ray, medium=None, active=True):
         if self.max_depth[0] == 0:  # volpath traces nothing, but a visible environment is seen
             return mi.Spectrum(0), mi.Bool(self.sees_environment(scene)), []
         geometry = self.geometry(scene)
-        if not geometry.features.media:
+        if not self.traces_volpath(geometry.features):
             return super().sample(scene, sampler, ray, medium, active)
         return self.sample_media(scene, geometry, sampler, ray, medium, active)
 
     @dr.syntax
     def sample_media(self, scene, geometry, sampler, ray, medium, active):
-        """:meth:`sample` of a scene with media (``geometry``: its
+        """:meth:`sample` of a scene with media or null surfaces (``geometry``: its
         :class:`~mi_heightfield.scene.SceneGeometry`; ``medium``: the sensor's or ``None``)."""
         # Plain booleans: a dataclass would become loop state of the symbolic loops.
         heterogeneous = geometry.features.heterogeneous_media
