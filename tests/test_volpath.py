@@ -46,12 +46,13 @@ ABOVE = ([1.6, -1.9, 1.2], [0, 0, 0.1])
 UNDERWATER = ([0.4, -0.5, 0.05], [-0.6, 0.7, 0.25])
 
 
-def water(extinction_scale=1.0):
-    """Water that absorbs red most and scatters (rgb sigma_t 2, 1, 0.5 per unit)."""
+def water(extinction_scale=1.0, albedo=(0.5, 0.7, 0.9), g=0.3):
+    """Water that absorbs red most and scatters (rgb sigma_t 2, 1, 0.5 per unit) with
+    ``albedo`` (rgb) and a Henyey-Greenstein phase function of mean cosine ``g``."""
     return mi.load_dict({'type': 'homogeneous', 'scale': 2.0 * extinction_scale,
                          'sigma_t': {'type': 'rgb', 'value': [1.0, 0.5, 0.25]},
-                         'albedo': {'type': 'rgb', 'value': [0.5, 0.7, 0.9]},
-                         'phase': {'type': 'hg', 'g': 0.3}})
+                         'albedo': {'type': 'rgb', 'value': list(albedo)},
+                         'phase': {'type': 'hg', 'g': g}})
 
 
 def fog():
@@ -82,12 +83,12 @@ def mesh(heights, bsdf, **media):
     return tessellate(heights, 1.0, TO_WORLD, bsdf=mi.load_dict(bsdf), **media)
 
 
-def render_pair(common, shapes, max_depth=8, hide_emitters=False, **mesh_media):
+def render_pair(common, shapes, max_depth=8, hide_emitters=False, rr_depth=5, **mesh_media):
     """``hf_volpath`` on the fields and ``volpath`` on their meshes: independent passes.
 
     ``shapes``: name -> (heights, bsdf dict, media dict); ``mesh_media`` replaces the
     media of the mesh called by the key (the failing variants)."""
-    integrator = {'max_depth': max_depth, 'hide_emitters': hide_emitters}
+    integrator = {'max_depth': max_depth, 'hide_emitters': hide_emitters, 'rr_depth': rr_depth}
     ours = load_dict({**common, 'integrator': {'type': 'hf_volpath', **integrator},
                       **{name: field(heights, bsdf, **media)
                          for name, (heights, bsdf, media) in shapes.items()}})
@@ -170,16 +171,71 @@ def test_a_camera_in_the_water_matches_volpath():
     assert agreement.within_noise(), agreement
 
 
+def smoke(density, scale, to_world=mi.ScalarTransform4f().translate([-0.5, -0.5, 0.1])
+          .scale([1, 1, 0.5])):
+    """A heterogeneous medium of albedo 0.8, its extinction ``scale`` times the grid
+    ``density`` (its last axis: 1 channel, or 3 of rgb) placed by ``to_world``."""
+    grid = {'type': 'gridvolume', 'grid': mi.VolumeGrid(density), 'to_world': to_world}
+    return mi.load_dict({'type': 'heterogeneous', 'scale': scale, 'albedo': 0.8,
+                         'sigma_t': grid})
+
+
 def smoke_box(density, scale):
-    """A null cube over the terrain holding smoke of albedo 0.8: a heterogeneous medium of
-    extinction ``scale`` times the grid ``density`` (its last axis: 1 channel, or 3 of
-    rgb)."""
-    grid = {'type': 'gridvolume', 'grid': mi.VolumeGrid(density),
-            'to_world': mi.ScalarTransform4f().translate([-0.5, -0.5, 0.1]).scale([1, 1, 0.5])}
-    smoke = mi.load_dict({'type': 'heterogeneous', 'scale': scale, 'albedo': 0.8,
-                          'sigma_t': grid})
-    return {'type': 'cube', 'bsdf': NULL, 'interior': smoke,
+    """A null cube over the terrain holding :func:`smoke` of ``density`` and ``scale``."""
+    return {'type': 'cube', 'bsdf': NULL, 'interior': smoke(density, scale),
             'to_world': mi.ScalarTransform4f().translate([0, 0, 0.35]).scale([0.5, 0.5, 0.25])}
+
+
+def test_index_matched_water_scattering_backwards_matches_volpath():
+    """The waves as the index-matched (null) boundary of water that scatters nearly all it
+    meets (albedo 0.99) backwards (Henyey-Greenstein g = -0.7): shadow rays from the water
+    cross the wave field to the sun and sky."""
+    medium = water(albedo=(0.99, 0.99, 0.99), g=-0.7)
+    common = {'type': 'scene', 'sensor': sensor(ABOVE), **lights()}
+    shapes = {'waves': (WAVES, NULL, {'interior': medium}), 'floor': (FLOOR, DIFFUSE, {})}
+    agreement = noise_agreement(*render_pair(common, shapes))
+    assert agreement.within_noise(), agreement
+
+
+def test_nested_media_and_a_mask_in_the_water_match_volpath():
+    """Under index-matched waves, a ball of ink (a null sphere, its own medium inside, the
+    water outside) and a ``mask`` of checkerboard opacity in the water: shadow rays cross
+    up to four boundaries; crossings of the null surfaces and of the mask's transparent
+    part do not count towards ``max_depth`` 3, and Russian roulette starts after the first
+    bounce."""
+    medium = water()
+    ink = mi.load_dict({'type': 'homogeneous', 'scale': 8.0, 'albedo': 0.9,
+                        'sigma_t': {'type': 'rgb', 'value': [0.4, 1.0, 0.1]}})
+    ball = {'type': 'sphere', 'center': [0.1, 0.1, -0.05], 'radius': 0.12, 'bsdf': NULL,
+            'interior': ink, 'exterior': medium}
+    sheet = {'type': 'rectangle', 'bsdf': {'type': 'mask', 'bsdf': DIFFUSE,
+                                           'opacity': checkerboard(0.1, 0.9, (4, 4))},
+             'to_world': mi.ScalarTransform4f().translate([-0.2, -0.1, -0.03])
+             .rotate([1, 0, 0], 70).scale(0.3)}
+    common = {'type': 'scene', 'sensor': sensor(ABOVE), **lights(), 'ball': ball,
+              'sheet': sheet}
+    shapes = {'waves': (WAVES, NULL, {'interior': medium}), 'floor': (FLOOR, DIFFUSE, {})}
+    agreement = noise_agreement(*render_pair(common, shapes, max_depth=3, rr_depth=1))
+    assert agreement.within_noise(), agreement
+
+
+def test_hidden_lights_in_the_water_match_volpath():
+    """A camera in the water under index-matched waves sees a sphere light and a rectangle
+    light in it, with ``hide_emitters``: in a medium its rays stop at the lights' shapes,
+    shaded as their BSDFs, and the lights' light reaches the rest through the water, as
+    the sky's does through the waves."""
+    medium = water()
+    bulb = {'type': 'sphere', 'center': [0.1, 0.15, -0.08], 'radius': 0.1,
+            'emitter': {'type': 'area', 'radiance': {'type': 'rgb', 'value': [4, 3, 2]}}}
+    panel = {'type': 'rectangle', 'emitter': {'type': 'area', 'radiance': 3.0},
+             'to_world': mi.ScalarTransform4f().translate([-0.2, 0.1, 0.0])
+             .rotate([1, 0, 0], 60).scale(0.15)}
+    camera = sensor(([0.4, -0.5, 0.0], [0.0, 0.1, -0.05]), medium=medium)
+    common = {'type': 'scene', 'sensor': camera, 'sky': {'type': 'constant', 'radiance': 0.3},
+              'bulb': bulb, 'panel': panel}
+    shapes = {'waves': (WAVES, NULL, {'interior': medium}), 'floor': (FLOOR, DIFFUSE, {})}
+    agreement = noise_agreement(*render_pair(common, shapes, max_depth=-1, hide_emitters=True))
+    assert agreement.within_noise(), agreement
 
 
 @pytest.mark.parametrize('max_depth, hide_emitters', [(2, False), (-1, True)])
@@ -221,6 +277,19 @@ def test_smoke_without_extinction_in_one_channel_matches_volpath():
               'box': smoke_box(density, 3.0)}
     agreement = noise_agreement(*render_pair(common, {'terrain': (TERRAIN, DIFFUSE, {})},
                                              max_depth=6))
+    assert agreement.within_noise(), agreement
+
+
+def test_smoke_under_the_wave_field_matches_volpath():
+    """Smoke of an rgb density grid fills the basin under index-matched waves, the camera
+    in it: rays leave and enter the heterogeneous medium through the field, shadow rays
+    are ratio-tracked through the smoke and cross the field."""
+    density = np.random.default_rng(6).uniform(0, 1, (8, 8, 4, 3)).astype(np.float32)
+    medium = smoke(density, 3.0, mi.ScalarTransform4f().translate([-1.3, -1.3, -0.35])
+                   .scale([2.6, 2.6, 0.55]))
+    common = {'type': 'scene', 'sensor': sensor(UNDERWATER, medium=medium), **lights()}
+    shapes = {'waves': (WAVES, NULL, {'interior': medium}), 'floor': (FLOOR, DIFFUSE, {})}
+    agreement = noise_agreement(*render_pair(common, shapes, max_depth=6))
     assert agreement.within_noise(), agreement
 
 
