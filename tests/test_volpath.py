@@ -253,26 +253,17 @@ def test_a_mask_without_media_renders_as_with_volpath(max_depth, hide_emitters):
     assert agreement.within_noise(), agreement
 
 
-def test_a_heterogeneous_medium_matches_volpath():
+@pytest.mark.parametrize('channels', [(1.0,), (1.0, 0.5, 0.0)], ids=['grey', 'no blue'])
+def test_a_heterogeneous_medium_matches_volpath(channels):
     """A density grid in a null cube over the terrain: delta tracking for the path, ratio
-    tracking and null-surface crossings for shadow rays."""
-    density = np.random.default_rng(5).uniform(0, 1, (6, 6, 6, 1)).astype(np.float32)
-    common = {'type': 'scene', 'sensor': sensor(ABOVE), **lights(),
-              'box': smoke_box(density, 3.0)}
-    agreement = noise_agreement(*render_pair(common, {'terrain': (TERRAIN, DIFFUSE, {})},
-                                             max_depth=6))
-    assert agreement.within_noise(), agreement
-
-
-def test_smoke_without_extinction_in_one_channel_matches_volpath():
-    """An rgb density grid without blue extinction: a path that samples its distances in
-    blue meets only null collisions, where red and green would scatter. Delta tracking
-    tells real collisions from null ones with the mean over the channels of sigma_t /
-    majorant, as volpath does; with the path's own channel's ratio, no blue path ever
-    scattered, and the smoke lost a third of its red and green in-scattering (the image
-    4% darker in red, overall z -10.5)."""
+    tracking and null-surface crossings for shadow rays. In rgb without blue extinction a
+    path that samples its distances in blue meets only null collisions, where red and
+    green would scatter: delta tracking tells real collisions from null ones with the mean
+    over the channels of sigma_t / majorant, as volpath does; with the path's own
+    channel's ratio no blue path ever scattered, and the smoke lost a third of its red and
+    green in-scattering (the image 4% darker in red, overall z -10.5)."""
     grey = np.random.default_rng(5).uniform(0, 1, (6, 6, 6, 1)).astype(np.float32)
-    density = grey * np.array([1.0, 0.5, 0.0], np.float32)
+    density = grey * np.array(channels, np.float32)
     common = {'type': 'scene', 'sensor': sensor(ABOVE), **lights(),
               'box': smoke_box(density, 3.0)}
     agreement = noise_agreement(*render_pair(common, {'terrain': (TERRAIN, DIFFUSE, {})},
