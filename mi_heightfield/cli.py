@@ -276,8 +276,14 @@ def _cluster_render(args):
     workers = len(set(result.rendered.values()))
     print(f"{args.scene}: rendered {spp} spp in {_count_of(len(result.rendered), 'pass')} "
           f"on {_count_of(workers, 'Dask worker')} in {result.seconds:.2f} s{resumed}, total "
-          f"{time.perf_counter() - start:.2f} s (with the cluster's start-up)")
+          f"{time.perf_counter() - start:.2f} s (with {_cluster_setup(args)})")
     print(f"wrote {' and '.join(map(str, written))}")
+
+
+def _cluster_setup(args):
+    """What a cluster render's total time includes besides its passes: starting a local
+    cluster (``--workers``), or connecting to a running one (``--scheduler``)."""
+    return "the cluster's start-up" if args.scheduler is None else "connecting to the cluster"
 
 
 def _count_of(count, thing):

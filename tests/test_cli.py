@@ -312,6 +312,13 @@ def test_frames_of_a_scene_with_two_unnamed_fields_ask_for_ids(scene_file, capsy
             "an id (give each an id=\"...\" to choose it)" in capsys.readouterr().err)
 
 
+def test_a_cluster_renders_total_says_what_it_includes():
+    # A render on a running cluster (--scheduler) only connects to it: nothing starts up.
+    from argparse import Namespace
+    assert cli._cluster_setup(Namespace(scheduler=None)) == "the cluster's start-up"
+    assert cli._cluster_setup(Namespace(scheduler='host:8786')) == "connecting to the cluster"
+
+
 def test_a_preview_is_a_png(tmp_path, capsys):
     assert cli.main(['trace', '--width', '8', '-o', str(tmp_path / 'preview.exr')]) == 1
     assert "-o " in (err := capsys.readouterr().err) and "name it *.png" in err
