@@ -403,11 +403,18 @@ AOV_INTEGRATORS = ('aov', 'hf_aov')
 def renders_colours(path, variables=()):
     """False where the integrator of scene file ``path`` (``variables`` the ``<default>``
     values) renders AOV channels alone: depths, normals, positions, ... and no colour, so
-    no picture for an 8-bit sRGB file. Read from the XML, without loading the scene."""
-    text, _, _ = converted_scene_file(existing_scene_file(path), dict(variables))
-    integrator = ElementTree.fromstring(text).find('integrator')
-    return (integrator is None or integrator.get('type') not in AOV_INTEGRATORS
-            or integrator.find('integrator') is not None)
+    no picture for an 8-bit sRGB file. Read from the XML, without loading the scene (nor
+    logging the switch of its integrator, which the render logs), its type's ``$name``
+    resolved as the parser resolves it (:func:`convert_xml` resolves it only in scenes with
+    height fields)."""
+    with switches_unlogged():
+        text, _, _ = converted_scene_file(existing_scene_file(path), dict(variables))
+    root = ElementTree.fromstring(text)
+    integrator = root.find('integrator')
+    if integrator is None or integrator.find('integrator') is not None:
+        return True
+    kind = _substituted(integrator.get('type', ''), _scene_variables(root, dict(variables)))
+    return kind not in AOV_INTEGRATORS
 
 
 def load_file(path, **variables):

@@ -279,9 +279,26 @@ def test_a_png_of_aov_channels_alone_is_refused_before_rendering(scene_file, mon
     assert loading.renders_colours(scene_file) is True
 
 
+def test_an_aov_integrator_named_by_a_variable_renders_no_colours(tmp_path):
+    # Without height fields the type is not converted, so its $name is resolved here.
+    scene = tmp_path / 'sphere.xml'
+    scene.write_text('<scene version="3.0.0"><default name="kind" value="path"/>'
+                     '<integrator type="$kind"/><shape type="sphere"/></scene>')
+    assert loading.renders_colours(scene) is True
+    assert loading.renders_colours(scene, {'kind': 'aov'}) is False
+
+
+def test_a_png_render_logs_the_switch_of_its_integrator_once(scene_file, tmp_path):
+    with logged_warnings() as warnings:
+        assert cli.main(['render', str(scene_file), '-o', str(tmp_path / 'out.png'),
+                         '--spp', '1']) == 0
+    assert sum("rendering with 'hf_path'" in text for text in warnings) == 1
+
+
 def test_defines_equal_to_the_scenes_defaults_are_dropped(scene_file):
     assert loading.explicit_variables(scene_file, {'resx': '48', 'spp': '8'}) == {'spp': '8'}
     assert loading.explicit_variables(scene_file, {'resx': '48.0'}) == {'resx': '48.0'}
+
 
 
 def test_frames_animate_the_only_field_of_a_scene_without_ids(scene_file, capsys):
