@@ -107,9 +107,12 @@ def _substituted(value, variables):
 
 def _scene_variables(root, variables):
     """The values of the ``$name``s of the scene XML ``root``: ``variables``, else the
-    scene's ``<default>``s."""
-    defaults = {element.get('name'): element.get('value', '')
-                for element in root.iter('default') if element.get('name')}
+    scene's first ``<default>`` of each name (Mitsuba's parser ignores the later ones, an
+    included file's too)."""
+    defaults = {}
+    for element in root.iter('default'):
+        if element.get('name'):
+            defaults.setdefault(element.get('name'), element.get('value', ''))
     return {**defaults, **variables}
 
 

@@ -300,6 +300,18 @@ def test_defines_equal_to_the_scenes_defaults_are_dropped(scene_file):
     assert loading.explicit_variables(scene_file, {'resx': '48.0'}) == {'resx': '48.0'}
 
 
+def test_a_define_equal_to_a_later_default_is_kept(scene_file):
+    # Mitsuba's parser takes a name's first <default> (here 48) and ignores the included
+    # file's: -D resx=64 renders 64 pixels wide, and must not be dropped as a default.
+    (scene_file.parent / 'wide.xml').write_text(
+        '<scene version="3.0.0"><default name="resx" value="64"/></scene>')
+    text = scene_file.read_text()
+    at = text.index('>', text.index('<default name="resx"')) + 1
+    scene_file.write_text(text[:at] + '<include filename="wide.xml"/>' + text[at:])
+    assert load_file(scene_file).sensors()[0].film().size()[0] == 48
+    assert loading.explicit_variables(scene_file, {'resx': '64'}) == {'resx': '64'}
+    assert loading.explicit_variables(scene_file, {'resx': '48'}) == {}
+
 
 def test_frames_animate_the_only_field_of_a_scene_without_ids(scene_file, capsys):
     # As scenes/terrain.xml: the field has no id (its traverse key is Mitsuba's own name;
