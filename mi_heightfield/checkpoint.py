@@ -12,14 +12,14 @@ flight; :func:`load` restores it, refusing a checkpoint of another render.
 import hashlib
 import json
 import zipfile
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import mitsuba as mi
 
 from .files import atomic_path, unreadable
-from .loading import scene_files
+from .loading import explicit_variables, scene_files
 from .progress import PassSum, pass_plan
 
 
@@ -157,8 +157,13 @@ def save(collector, path):
 def load(path, arguments):
     """The :class:`PassCollector` saved at ``path``, which must be of the render
     ``arguments`` (else ``ValueError`` saying whose it is) and whole (else ``ValueError``
-    naming the file)."""
+    naming the file). Its ``-D`` values equal to the scene's ``<default>`` values are
+    left out, as the render's are (:func:`~mi_heightfield.worker.scene_source`): a
+    checkpoint that kept them is of the same render."""
     stored, header, arrays = _read(path)
+    if stored.scene == arguments.scene:  # its -D values told as the render's are
+        stored = replace(stored, defines=tuple(sorted(explicit_variables(
+            stored.scene, dict(stored.defines)).items())))
     if stored != arguments:
         raise ValueError(f"the checkpoint {path} is of another render "
                          f"({_differences(stored, arguments)}); remove it or render with "

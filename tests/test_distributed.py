@@ -133,6 +133,16 @@ def test_interrupted_render_resumes_to_the_same_bits(client, scenes, tmp_path):
     assert np.array_equal(np.array(result.image), one_process(scenes['box'], 40, 4))
 
 
+def test_a_checkpoint_that_kept_a_define_equal_to_its_default_resumes(scenes, tmp_path):
+    # A checkpoint may hold -D resx=48, the scene's <default>, which renders now leave out.
+    path, defines = worker.scene_source(scenes['box'], {'resx': '48'})
+    assert defines == ()
+    collector = PassCollector(RenderArguments.of(path, (('resx', '48'),), 10, 5))
+    assert collector.add(0, np.zeros((2, 3, 3), np.float32))
+    save(collector, tmp_path / 'state.npz')
+    assert load(tmp_path / 'state.npz', RenderArguments.of(path, defines, 10, 5)).seeds == [0]
+
+
 def test_passes_of_another_variant_do_not_mix(client, scenes, tmp_path):
     # A spectral and an RGB pass have the same shape: workers started with different
     # MI_HEIGHTFIELD_VARIANTs, or a resume in another one, would have averaged them.
