@@ -21,7 +21,7 @@ made once per scene when the geometry is built, are (see :class:`SceneFeatures`)
   medium is not homogeneous; homogeneous media get analytic transmittance.
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import drjit as dr
 import mitsuba as mi
@@ -97,6 +97,15 @@ class SceneFeatures:
                              null_surfaces=any(mi.has_flag(shape.bsdf().flags(),
                                                            mi.BSDFFlags.Null)
                                                for shape in scene.shapes()))
+
+    def from_sensor_in(self, medium):
+        """These features for a render from a sensor in ``medium`` (``None``: in none). A
+        sensor given to ``render()`` need not be one of the scene's, whose media :meth:`of`
+        sees: its medium must be traced all the same, as ``volpath`` traces it."""
+        if medium is None:
+            return self
+        return replace(self, media=True, heterogeneous_media=self.heterogeneous_media
+                       or not medium.is_homogeneous())
 
 
 def scene_members(scene):

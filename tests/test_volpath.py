@@ -171,6 +171,28 @@ def test_a_camera_in_the_water_matches_volpath():
     assert agreement.within_noise(), agreement
 
 
+@pytest.mark.parametrize('medium', ['fog', 'smoke'])
+def test_a_camera_in_a_medium_given_to_render_matches_volpath(medium):
+    """A sensor passed to ``mi.render``, not one of the scene's, in a medium of its own (a
+    homogeneous one, and a grid's, whose null collisions the scene's media alone would not
+    call for): the terrain through it, as volpath renders it. hf_volpath had decided on the
+    scene's sensors alone and traced hf_path's kernel, without the medium."""
+    medium = fog() if medium == 'fog' else smoke(
+        np.random.default_rng(7).uniform(0, 4, (4, 4, 4, 1)).astype(np.float32), 1.0,
+        mi.ScalarTransform4f().translate([-2, -2.5, -0.5]).scale([4, 4, 2]))
+    camera = mi.load_dict(sensor(ABOVE, medium=medium))
+    common = {'type': 'scene', 'sensor': sensor(ABOVE), **lights()}
+    ours = load_dict({**common, 'integrator': {'type': 'hf_volpath'},
+                      'terrain': field(TERRAIN, DIFFUSE)})
+    theirs = mi.load_dict({**common, 'integrator': {'type': 'volpath'},
+                           'terrain': mesh(TERRAIN, DIFFUSE)})
+    passes = [np.stack([np.array(mi.render(scene, sensor=camera, spp=16,
+                                           seed=seed + k))[..., :3] for k in range(8)])
+              for scene, seed in ((ours, 0), (theirs, 1000))]
+    agreement = noise_agreement(*passes)
+    assert agreement.within_noise(), agreement
+
+
 def smoke(density, scale, to_world=mi.ScalarTransform4f().translate([-0.5, -0.5, 0.1])
           .scale([1, 1, 0.5])):
     """A heterogeneous medium of albedo 0.8, its extinction ``scale`` times the grid

@@ -104,17 +104,20 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
         if self.max_depth[0] == 0:  # volpath traces nothing, but a visible environment is seen
             return mi.Spectrum(0), mi.Bool(self.sees_environment(scene)), []
         geometry = self.geometry(scene)
-        if not self.traces_volpath(geometry.features):
+        features = geometry.features.from_sensor_in(medium)
+        if not self.traces_volpath(features):
             return super().sample(scene, sampler, ray, medium, active)
-        return self.sample_media(scene, geometry, sampler, ray, medium, active)
+        return self.sample_media(scene, geometry, features, sampler, ray, medium, active)
 
     @dr.syntax
-    def sample_media(self, scene, geometry, sampler, ray, medium, active):
+    def sample_media(self, scene, geometry, features, sampler, ray, medium, active):
         """:meth:`sample` of a scene with media or null surfaces (``geometry``: its
-        :class:`~mi_heightfield.scene.SceneGeometry`; ``medium``: the sensor's or ``None``)."""
+        :class:`~mi_heightfield.scene.SceneGeometry`; ``features``: its
+        :class:`~mi_heightfield.scene.SceneFeatures` with the sensor's medium; ``medium``:
+        the sensor's or ``None``)."""
         # Plain booleans: a dataclass would become loop state of the symbolic loops.
-        heterogeneous = geometry.features.heterogeneous_media
-        sample_lights = geometry.features.emitters
+        heterogeneous = features.heterogeneous_media
+        sample_lights = features.emitters
         bsdf_ctx = mi.BSDFContext()
         phase_ctx = mi.PhaseFunctionContext(sampler)
 
