@@ -55,7 +55,8 @@
        the ray's origin, are both below this angle is treated as a solid box instead of
        being refined. Set it to the pixel's angular size (e.g. ``fov / width`` in
        radians) for an image within about a pixel of the exact one at a fraction of the
-       iterations on distant terrain. Default 0: exact.
+       iterations on distant terrain. It applies to every ray, shadow rays
+       (``ray_test``) too, each seen from its own origin. Default 0: exact.
    * - ``normals``
      - string
      - Shading normals: ``'smooth'`` (default; vertex normals from central differences
