@@ -360,9 +360,8 @@ def _reject_nodata(values, nodata, largest):
         raise HeightFieldError(
             f"heightfield: 'data' holds {missing} sample{'s' if missing > 1 else ''} equal to "
             f"the field's 'nodata' ({nodata:.9g}); an update takes heights as they are, so "
-            f"fill them first "
-            f"(mi_heightfield.heightmap.as_height_grid(heights, nodata={nodata:.9g}, "
-            f"nodata_fill='nearest'))")
+            f"fill them first (mi_heightfield.heightmap.as_height_grid(heights, "
+            f"nodata={nodata:.9g}, nodata_fill='nearest'))")
 
 
 def leaf_intersector(name, linear_steps=8, binary_steps=4):

@@ -104,8 +104,7 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
     (:mod:`~mi_heightfield.integrators.compaction`), and traced on, packed again after the
     second and the third bounce for the rest: the same samples, so the same image as one
     loop, 1.2-1.3x faster terrain frames. On those wavefronts the shadow rays and the bounce
-    rays are
-    evaluated first and then traced in an order grouped by direction
+    rays are evaluated first and then traced in an order grouped by direction
     (:mod:`mi_heightfield.grouping`), so that the lanes of a packet travel alike: the same
     answers, 1.05-1.06x faster frames at 1024^2. Samplers
     other than ``independent`` tie a lane's samples to its place in the wavefront; with
