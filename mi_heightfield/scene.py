@@ -27,6 +27,7 @@ import drjit as dr
 import mitsuba as mi
 
 from .grouping import field_axes, in_direction_order
+from .lights import FieldLights
 from .shape import HeightField
 
 
@@ -129,6 +130,7 @@ class SceneAnalysis:
         self.members = scene_members(scene)
         self.fields = height_fields(scene)
         self.features = SceneFeatures.of(scene)
+        self.lights = FieldLights(scene, self.fields)
 
     def describes(self, scene):
         """Whether this is the analysis of ``scene``: one made of the very same members
@@ -147,6 +149,7 @@ class SceneGeometry:
         self.scene = scene
         self.fields = analysis.fields
         self.features = analysis.features
+        self.lights = analysis.lights
 
     def ray_intersect(self, ray, active=True, coherent=False):
         """Merged ``mi.SurfaceInteraction3f`` of the nearest hit (``t = inf`` on a miss).
@@ -204,13 +207,24 @@ class SceneGeometry:
             si = dr.select(mask, field.compute_surface_interaction(ray, pi, active=mask), si)
         return si
 
+    def sample_emitter_direction(self, ref, sample, active=True):
+        """A direction from ``ref`` towards a point on one of the scene's emitters, chosen
+        with the 2-D ``sample``, visibility not tested: ``scene.sample_emitter_direction``,
+        with the height fields' area lights sampled on their surfaces (:mod:`..lights`)."""
+        return self.lights.sample_direction(self.scene, ref, sample, active)
+
+    def pdf_emitter_direction(self, ref, ds, active=True):
+        """The density of :meth:`sample_emitter_direction` from ``ref`` for ``ds``."""
+        return self.lights.pdf_direction(self.scene, ref, ds, active)
+
     def past_emitters(self, ray, si, active=True):
         """``(ray, si)`` with ``si``, the nearest hits of ``ray``, moved past the shapes that
         carry an area emitter: where a hit is on one, the ray is spawned on along its
         direction from there, until it meets a surface that emits nothing or leaves the
         scene, as Mitsuba's ``path`` and ``volpath`` skip the emitters a camera ray meets
-        with ``hide_emitters`` (``skip_area_emitters``). Height fields carry no emitter."""
-        if not (self.features.embree and self.features.emitters):
+        with ``hide_emitters`` (``skip_area_emitters``), height fields with area lights
+        among them."""
+        if not ((self.features.embree or self.lights) and self.features.emitters):
             return ray, si
 
         def on_emitter(si, active):

@@ -67,6 +67,11 @@
    * - (nested) ``bsdf``
      - BSDF
      - The surface's BSDF. Default: diffuse.
+   * - (nested) ``emitter``
+     - area light
+     - The surface glows (an ``area`` emitter, any radiance texture over the field's uv),
+       sampled on the field's surface by the package's integrators
+       (:mod:`mi_heightfield.lights`). Default: none.
    * - (nested) ``interior``, ``exterior``
      - medium
      - Participating media on either side of the surface, as on Mitsuba's shapes:
@@ -218,17 +223,18 @@ def _placement(props):
 def _check_parameters(props):
     for key in props.keys():
         value = props[key]
-        if isinstance(value, mi.Emitter):
+        if isinstance(value, mi.Emitter) and not mi.has_flag(value.flags(),
+                                                             mi.EmitterFlags.Surface):
             raise HeightFieldError(
-                "heightfield: a nested emitter (area light) is not supported on a height field; "
-                "light the field with another shape's area light or an environment emitter")
+                f"heightfield: a nested emitter must be an area light (type 'area'), got "
+                f"'{key}', a {value.class_name()}; place other emitters in the scene itself")
         if isinstance(value, mi.Medium):
             if key not in MEDIA:
                 raise HeightFieldError(
                     f"heightfield: a nested medium must be named 'interior' (the side the "
                     f"normal points away from: below, unless flip_normals) or 'exterior', "
                     f"got '{key}'")
-        elif key not in PARAMETERS and not isinstance(value, mi.BSDF):
+        elif key not in PARAMETERS and not isinstance(value, (mi.BSDF, mi.Emitter)):
             raise HeightFieldError(
                 f"heightfield: unknown parameter '{key}'; the parameters are "
                 f"{', '.join(PARAMETERS)}, a nested bsdf and nested media "
@@ -397,7 +403,12 @@ class HeightField(mi.Mesh):
         matrix, self._ground64, self.flip_normals = _placement(props)
         _checked_to_world(matrix @ self._ground64)
         self.to_world = mi.ScalarTransform4f(matrix.astype(np.float32))
-        super().__init__(props.id() or PLUGIN_NAME, 3, 1, props)
+        # Texture coordinates (all zero), so that an area light's radiance texture can be
+        # traced: Mitsuba records every emitter's C++ sampling in its symbolic calls, and a
+        # textured area light asks its shape for ``eval_parameterization``, which refuses a
+        # mesh without them (the package samples the field itself: mi_heightfield.lights).
+        super().__init__(props.id() or PLUGIN_NAME, 3, 1, props,
+                         has_vertex_texcoords=True)
         # Mitsuba's loader merges the meshes of a scene that share a BSDF (and media) into
         # one, unless they carry attributes: the field, a mesh to Mitsuba, would become a
         # plain mesh of its bounding triangle, and vanish from the render.
@@ -420,6 +431,8 @@ class HeightField(mi.Mesh):
         callback.put('scale', self.scale, mi.ParamFlags.NonDifferentiable)
         callback.put('to_world', self.to_world, mi.ParamFlags.NonDifferentiable)
         callback.put('bsdf', self.bsdf(), mi.ParamFlags.Differentiable)
+        if self.emitter() is not None:
+            callback.put('emitter', self.emitter(), mi.ParamFlags.Differentiable)
         for name, medium in (('interior_medium', self.interior_medium()),
                              ('exterior_medium', self.exterior_medium())):
             if medium is not None:
@@ -504,7 +517,12 @@ class HeightField(mi.Mesh):
         # shading normals (transformed by the inverse transpose) must follow them.
         self._normal_sign = dr.opaque(mi.Float, (-1.0 if self.flip_normals else 1.0) * float(
             np.sign(np.linalg.det(to_world[:3, :3]))))
-        self._distribution = None  # of the triangles' areas, rebuilt when sampled
+        # The triangles' areas, rebuilt when sampled; at once for an area light's field,
+        # whose light is sampled within the integrators' symbolic loops, where no array can
+        # be computed.
+        self._distribution = None
+        if self.emitter() is not None:
+            self._position_distribution()
         self._set_bbox_triangle(self.bbox())
 
     def _roll_back(self):
@@ -704,17 +722,33 @@ class HeightField(mi.Mesh):
         v = dr.select(upper, b.x + b.y, b.y)
         return self._position_sample(triangle, ix, iy, u, v, pmf, time, active)
 
-    def pdf_position(self, ps, active=True):
-        """The density of :meth:`sample_position` at ``ps`` (found from ``ps.uv``)."""
+    def _cell_at(self, uv):
+        """The cell ``(ix, iy)``, in-cell ``(u, v)`` and triangle (as numbered by
+        :meth:`_triangle_areas`) of the field's texture coordinates ``uv``."""
         mip = self.mipmap
         nx, ny = dr.opaque(mi.UInt32, mip.nx), dr.opaque(mi.UInt32, mip.ny)
-        gx, gy = ps.uv.x * mi.Float(nx), ps.uv.y * mi.Float(ny)
+        gx, gy = uv.x * mi.Float(nx), uv.y * mi.Float(ny)
         ix = dr.minimum(mi.UInt32(dr.maximum(dr.floor(gx), 0)), nx - 1)
         iy = dr.minimum(mi.UInt32(dr.maximum(dr.floor(gy), 0)), ny - 1)
         u, v = gx - mi.Float(ix), gy - mi.Float(iy)
-        triangle = 2 * (iy * nx + ix) + mi.UInt32(v > u)
+        return 2 * (iy * nx + ix) + mi.UInt32(v > u), ix, iy, u, v
+
+    def pdf_position(self, ps, active=True):
+        """The density of :meth:`sample_position` at ``ps`` (found from ``ps.uv``)."""
+        triangle, ix, iy, u, v = self._cell_at(ps.uv)
         pmf = self._position_distribution().eval_pmf_normalized(triangle, active)
         return self._position_sample(triangle, ix, iy, u, v, pmf, ps.time, active).pdf
+
+    def position_at(self, uv, uv_pdf, time, active=True):
+        """The point of the surface at texture coordinates ``uv`` (``mi.Shape``'s
+        ``eval_parameterization``, as a position sample), whose ``pdf`` is the density per
+        unit of world-space area of points drawn with density ``uv_pdf`` over ``uv``: how
+        an area light samples its radiance texture's own distribution."""
+        triangle, ix, iy, u, v = self._cell_at(uv)
+        cells = dr.opaque(mi.Float, self.mipmap.nx * self.mipmap.ny)
+        # _position_sample takes the probability of the triangle, of density 2 in (u, v).
+        return self._position_sample(triangle, ix, iy, u, v, uv_pdf / (2 * cells), time,
+                                     active)
 
     def sample_direction(self, it, sample, active=True):
         """A direction from ``it`` towards :meth:`sample_position`'s point, its ``pdf`` per

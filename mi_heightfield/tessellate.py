@@ -127,12 +127,13 @@ def _cell_vertices(rows, cols, subdivision):
 
 def tessellate(heights, scale=1.0, to_world=None, subdivision=1, bsdf=None,
                name='heightfield_mesh', normals='flat', flip_normals=False, interior=None,
-               exterior=None):
+               exterior=None, emitter=None):
     """A ``mi.Mesh`` of the field ``heights`` (rows, cols) in world space.
 
     ``normals``: ``'flat'``, ``'smooth'`` or ``'bilinear'`` (see the module docstring);
-    ``bsdf``, ``interior`` and ``exterior``: the mesh's BSDF and media (``mi.BSDF``,
-    ``mi.Medium`` objects, or ``None``).
+    ``bsdf``, ``interior``, ``exterior`` and ``emitter``: the mesh's BSDF, media and area
+    light (``mi.BSDF``, ``mi.Medium``, ``mi.Emitter`` objects, or ``None``; an emitter must
+    not be another shape's already).
     """
     if subdivision < 1:
         raise ValueError(f"subdivision must be >= 1, got {subdivision}")
@@ -153,7 +154,8 @@ def tessellate(heights, scale=1.0, to_world=None, subdivision=1, bsdf=None,
     world = (points @ matrix.T)[:, :3]
     props = mi.Properties()
     props['flip_normals'] = bool(flip_normals)
-    for key, value in (('bsdf', bsdf), ('interior', interior), ('exterior', exterior)):
+    for key, value in (('bsdf', bsdf), ('interior', interior), ('exterior', exterior),
+                       ('emitter', emitter)):
         if value is not None:
             props[key] = value
     mesh = mi.Mesh(name, len(world), len(faces), props, has_vertex_normals=normals != 'flat',

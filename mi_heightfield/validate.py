@@ -2,7 +2,7 @@
 
 Every ``heightfield`` of the scene is checked against the same field tessellated into a
 Mitsuba mesh (:func:`mi_heightfield.tessellate.tessellate`, carrying the field's own BSDF
-object and media) and rendered by Mitsuba's own ``aov`` and ``path`` integrators on Embree
+object and media, and a copy of its area light, if any) and rendered by Mitsuba's own ``aov`` and ``path`` integrators on Embree
 (``volpath`` where the scene has participating media: on its fields, other shapes or
 sensors; our side then renders with ``hf_volpath``), in two comparisons:
 
@@ -83,6 +83,7 @@ import mitsuba as mi
 from .agreement import (NORMAL_TOLERANCE, NoiseAgreement, SurfaceAgreement, noise_agreement,
                         surface_agreement)
 from .bench import markdown_table
+from .lights import copied_area_light
 from .loading import EQUIVALENT_INTEGRATORS
 from .scene import height_fields, scene_media
 from .tessellate import tessellate
@@ -169,6 +170,7 @@ class FieldGeometry:
     bsdf: mi.BSDF
     interior: Optional[mi.Medium]  # the field's media, the same objects on the mesh
     exterior: Optional[mi.Medium]
+    emitter: Optional[mi.Emitter]  # a copy of the field's area light (one per shape)
 
     @staticmethod
     def of(field):
@@ -179,12 +181,15 @@ class FieldGeometry:
         return FieldGeometry(mip.heights.numpy().reshape(mip.rows, mip.cols),
                              float(field.scale[0]), field.object_to_world, normals,
                              field.flip_normals, field.bsdf(), field.interior_medium(),
-                             field.exterior_medium())
+                             field.exterior_medium(),
+                             None if field.emitter() is None else
+                             copied_area_light(field.emitter()))
 
     def mesh(self, subdivision):
         return tessellate(self.heights, self.scale, self.to_world, subdivision, bsdf=self.bsdf,
                           normals=self.normals, flip_normals=self.flip_normals,
-                          interior=self.interior, exterior=self.exterior)
+                          interior=self.interior, exterior=self.exterior,
+                          emitter=self.emitter)
 
 
 @dataclass(frozen=True)

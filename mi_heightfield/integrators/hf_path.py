@@ -260,7 +260,7 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
         if self.hide_emitters:
             scatters &= ~((path.depth == 0) & ~si.is_valid())
         if geometry.features.emitters:
-            mis = emission_weight(scene, si, path.previous, path.previous_pdf,
+            mis = emission_weight(geometry, si, path.previous, path.previous_pdf,
                                   path.previous_delta)
             emitted = si.emitter(scene).eval(si, scatters)
             path.radiance += dr.select(active, path.throughput * mis * emitted, 0)
@@ -280,7 +280,7 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
         same image."""
         shadow = None
         if geometry.features.emitters:
-            shadow = self._next_event(scene, sampler, si, path, scatters)
+            shadow = self._next_event(geometry, sampler, si, path, scatters)
         ray, active = self._bounce(sampler, si, path, scatters)
         if wavefront:
             sampler.schedule_state()
@@ -291,12 +291,12 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
             path.radiance += dr.select(traced & ~test(shadow_ray, traced), contribution, 0)
         return ray, active
 
-    def _next_event(self, scene, sampler, si, path, scatters):
+    def _next_event(self, geometry, sampler, si, path, scatters):
         """Next-event estimation at ``si``: ``(shadow ray, what it adds to the path's
         radiance if unblocked, whether it is traced)``."""
         bsdf = si.bsdf()
         traced = scatters & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
-        ds, em_weight, traced = sample_emitter(scene, si, sampler, traced)
+        ds, em_weight, traced = sample_emitter(geometry, si, sampler, traced)
         wo = si.to_local(ds.d)
         bsdf_value_em, bsdf_pdf_em = bsdf.eval_pdf(mi.BSDFContext(), si, wo, traced)
         # Polarized variants: the BSDF's Mueller matrix from its local Stokes frames into

@@ -204,7 +204,7 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
                     ray, si, on_surface & (depth == 0) & (medium == None))  # noqa: E711
             if dr.hint(sample_lights, mode='scalar'):
                 emitting = on_surface & ~((depth == 0) & self.hide_emitters)
-                mis = emission_weight(scene, si, prev, prev_pdf, specular_chain | (depth == 0),
+                mis = emission_weight(geometry, si, prev, prev_pdf, specular_chain | (depth == 0),
                                       emitting)
                 L = dr.select(emitting, L + β * mis * si.emitter(scene).eval(si, emitting), L)
             on_surface &= si.is_valid()
@@ -215,7 +215,7 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
                 from_surface = on_surface & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth) & \
                     (depth + 1 < self.max_depth)
                 ref = dr.select(from_surface, mi.Interaction3f(si), mi.Interaction3f(mei))
-                ds, em_weight, active_em = sample_emitter(scene, ref, sampler,
+                ds, em_weight, active_em = sample_emitter(geometry, ref, sampler,
                                                           from_surface | sample_emitters)
                 wo = si.to_local(ds.d)
                 bsdf_value, bsdf_pdf = bsdf.eval_pdf(bsdf_ctx, si, wo, active_em & from_surface)

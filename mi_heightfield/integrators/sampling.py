@@ -36,26 +36,28 @@ def mis_weight(pdf_a, pdf_b):
     return dr.detach(dr.select(dr.isfinite(weight), weight, 0), True)
 
 
-def emission_weight(scene, si, prev, prev_pdf, prev_specular, active=True):
-    """MIS weight of the emission that direction sampling at ``prev`` found at ``si``.
+def emission_weight(geometry, si, prev, prev_pdf, prev_specular, active=True):
+    """MIS weight of the emission that direction sampling at ``prev`` found at ``si``
+    (``geometry``: the scene's :class:`~mi_heightfield.scene.SceneGeometry`).
 
     ``prev`` is the last scattering event (an ``mi.Interaction3f``: surface or medium),
     ``prev_pdf`` the solid-angle density of the direction it sampled; ``prev_specular``
     marks events (camera rays, delta lobes) that next-event estimation cannot produce, whose
     emission counts fully (weight 1).
     """
-    ds = mi.DirectionSample3f(scene, si=si, ref=prev)
-    emitter_pdf = scene.pdf_emitter_direction(prev, ds, mi.Bool(active) & ~prev_specular)
+    ds = mi.DirectionSample3f(geometry.scene, si=si, ref=prev)
+    emitter_pdf = geometry.pdf_emitter_direction(prev, ds, mi.Bool(active) & ~prev_specular)
     return mis_weight(prev_pdf, emitter_pdf)
 
 
-def sample_emitter(scene, ref, sampler, active):
-    """A direction from ``ref`` to a sampled emitter point, visibility not tested.
+def sample_emitter(geometry, ref, sampler, active):
+    """A direction from ``ref`` to a sampled emitter point of ``geometry``'s scene,
+    visibility not tested.
 
     Returns ``(ds, weight, active)``: the direction sample, the emitter's radiance divided
     by the sample's density, and ``active`` restricted to samples of non-zero density.
     """
-    ds, weight = scene.sample_emitter_direction(ref, sampler.next_2d(active), False, active)
+    ds, weight = geometry.sample_emitter_direction(ref, sampler.next_2d(active), active)
     return ds, weight, mi.Bool(active) & (ds.pdf != 0.0)
 
 
