@@ -234,6 +234,51 @@ def test_a_mask_under_the_sun_alone_renders_as_on_the_mesh(ours, theirs):
     assert_agree_within_noise(*passes)
 
 
+THIN_MASK = {'type': 'mask', 'opacity': 0.3, 'bsdf': MATERIAL}
+
+
+def masks_at_the_last_depth(ours, theirs, max_depth):
+    """The patchwork field and a floor below it, both under a ``mask`` of opacity 0.3,
+    under a sun alone (no environment), as scenes of ``ours`` (the field) and ``theirs``
+    (its mesh), at ``max_depth``: a path's last vertex often lies on a mask."""
+    view = sensor('oblique', 48, 36, 32)
+    view['film']['pixel_format'] = 'rgba'
+    floor = {'type': 'rectangle', 'bsdf': THIN_MASK,
+             'to_world': mi.ScalarTransform4f().translate([0, 0, -0.4]).scale(3)}
+    common = {'type': 'scene', 'sensor': view, 'sun': lights()['sun'], 'floor': floor}
+    shape = {'type': 'heightfield', 'data': tensor(PATCHWORK), 'to_world': TO_WORLD,
+             'bsdf': THIN_MASK, 'leaf': 'triangles', 'normals': 'flat'}
+    mesh = tessellate(PATCHWORK, 1.0, TO_WORLD, bsdf=mi.load_dict(THIN_MASK))
+    return (load_dict({**common, 'integrator': {'type': ours, 'max_depth': max_depth},
+                       'field': shape}),
+            mi.load_dict({**common, 'integrator': {'type': theirs, 'max_depth': max_depth},
+                          'mesh': mesh}))
+
+
+@pytest.mark.parametrize('ours, theirs, max_depth', [('hf_path', 'path', 1),
+                                                     ('hf_path', 'path', 2),
+                                                     ('hf_volpath', 'volpath', 1),
+                                                     ('hf_volpath', 'volpath', 2)])
+def test_a_mask_at_the_last_depth_is_seen_as_mitsuba_sees_it(ours, theirs, max_depth):
+    """Mitsuba's path (JIT variants) samples the BSDF at a path's last vertex too, and
+    counts the sample as having seen something where the lobe sampled is not a null one:
+    on a mask of opacity 0.3 at the last depth, with probability 0.3. hf_path had drawn no
+    sample there and counted nothing on a mask at the last depth as seen: alpha 0 against
+    0.22 at max_depth 1, and at max_depth 2 (through the field's transparent part to the
+    masked floor) 0.22 against 0.32, the image a third darker (what the sun gave the
+    field's mask is dropped with the samples that saw nothing): overall z -6.8 and -7.0.
+    volpath's depth does not count null crossings: hf_volpath, as it, sees the floor at
+    max_depth 1. Over 8 sets of seeds the alpha's tile means differed by max |z| 2.8, mean
+    |z| 0.80 and overall |z| 1.9 at most (noise_agreement's limits: 5, 1 and 4)."""
+    field_scene, mesh_scene = masks_at_the_last_depth(ours, theirs, max_depth)
+    passes = rgba_passes(field_scene, 0, passes=6, spp=32), \
+        rgba_passes(mesh_scene, 1000, passes=6, spp=32)
+    assert passes[1][..., 3].mean() > 0.15
+    alpha = noise_agreement(passes[0][..., 3:], passes[1][..., 3:])
+    assert alpha.within_noise(), alpha
+    assert_agree_within_noise(*passes)
+
+
 def hidden_light_scene(integrator, ground, fog):
     """The terrain behind a sphere light that the camera sees, a rectangle light above,
     the sky, ``hide_emitters``; ``fog`` a cube of fog on the terrain ``'beside'`` the light
@@ -316,6 +361,8 @@ SAME_SEED = {
     'depth-1': ({}, {'env': {'type': 'envmap', 'bitmap': sky_bitmap()}, 'panel': PANEL},
                 {'max_depth': 1}, MATERIAL),
     'roulette-from-1': ({}, lights(), {'rr_depth': 1, 'max_depth': -1}, MATERIAL),
+    # The BSDF sample at the last depth, which decides the alpha (no environment).
+    'mask-depth-1': ({}, {'sun': lights()['sun']}, {'max_depth': 1}, THIN_MASK),
 }
 
 

@@ -180,7 +180,7 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
         si = geometry.ray_intersect(ray, active, coherent=True)
         if self.hide_emitters:  # the camera sees through the shapes of area lights
             _, si = geometry.past_emitters(ray, si, active)
-        scatters = self._emission(scene, geometry, si, path, active)
+        scatters = self._emission(scene, geometry, sampler, si, path, active)
         if not (self.compaction and width >= self.PACK_FROM
                 and PackedSampler(sampler, width).packable()):
             return self._result(*self._trace(scene, geometry, sampler, si, path, scatters),
@@ -194,8 +194,8 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
             ray, active = self._scatter(scene, geometry, sampler, si, path, scatters,
                                         wavefront=True)
             hit = geometry.ray_intersect_grouped(ray, active)
-            scatters = self._emission(scene, geometry, geometry.surface_interaction(ray, hit),
-                                      path, active)
+            scatters = self._emission(scene, geometry, sampler,
+                                      geometry.surface_interaction(ray, hit), path, active)
             # A path keeps its ray and hit record, not the surface interaction (a third
             # of the memory), which its packed lane computes again.
             sampler.schedule_state()
@@ -246,14 +246,15 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
         def vertex(scatters, si, path, sampler):
             ray, active = self._scatter(scene, geometry, sampler, si, path, scatters)
             si = geometry.ray_intersect(ray, active)
-            return self._emission(scene, geometry, si, path, active), si, path, sampler
+            return (self._emission(scene, geometry, sampler, si, path, active), si, path,
+                    sampler)
 
         _, _, path, _ = dr.while_loop(state=(scatters, si, path, sampler),
                                       cond=lambda scatters, *_: scatters, body=vertex,
                                       label='hf_path')
         return path.radiance, path.valid
 
-    def _emission(self, scene, geometry, si, path, active):
+    def _emission(self, scene, geometry, sampler, si, path, active):
         """Add the emission the path found at ``si`` (with its MIS weight); returns where
         the path scatters on from there."""
         scatters = mi.Bool(active)
@@ -265,11 +266,35 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
             emitted = si.emitter(scene).eval(si, scatters)
             path.radiance += dr.select(active, path.throughput * mis * emitted, 0)
         # A surface without null lobes is something seen, even at the last depth; one
-        # with them, where the path scatters on from it by a lobe of another kind
-        # (:meth:`_bounce`), as in Mitsuba's path.
-        path.valid |= active & si.is_valid() & ~mi.has_flag(si.bsdf().flags(),
-                                                             mi.BSDFFlags.Null)
-        return scatters & (path.depth + 1 < self.max_depth) & si.is_valid()
+        # with them, where the path leaves it by a lobe of another kind (:meth:`_bounce`,
+        # and :meth:`_last_vertex` at the last depth), as in Mitsuba's path.
+        bsdf = si.bsdf()
+        path.valid |= active & si.is_valid() & ~mi.has_flag(bsdf.flags(), mi.BSDFFlags.Null)
+        deeper = path.depth + 1 < self.max_depth
+        if geometry.features.null_surfaces and not self.sees_environment(scene):
+            self._last_vertex(sampler, si, bsdf, path, active & si.is_valid() & ~deeper,
+                              geometry.features.emitters)
+        return scatters & deeper & si.is_valid()
+
+    @staticmethod
+    def _last_vertex(sampler, si, bsdf, path, last, emitters):
+        """Where ``last`` (a path's vertex at its last depth), a BSDF sample that only
+        decides whether the path has seen something: as Mitsuba's path in its JIT
+        variants, which samples the BSDF at the last vertex too (its scalar variants stop
+        there), the path has where the lobe sampled is not a null one (on a ``mask``, with
+        probability its opacity). Only the vertices that need the sample draw numbers for
+        it, on a surface with a null lobe, of a path that has seen nothing yet: in a scene
+        without null lobes the same numbers are drawn as without it. They are the last the
+        path draws, in path's order: where a vertex would sample an emitter (``emitters``,
+        a smooth lobe) the two numbers of the emitter sample path draws there and does not
+        use, then the BSDF sample's three. A lane draws them alike whether its paths are
+        packed or not."""
+        last = last & ~path.valid & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Null)
+        if emitters:
+            sampler.next_2d(last & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth))
+        bsdf_sample, _ = bsdf.sample(mi.BSDFContext(), si, sampler.next_1d(last),
+                                     sampler.next_2d(last), last)
+        path.valid |= last & ~mi.has_flag(bsdf_sample.sampled_type, mi.BSDFFlags.Null)
 
     def _scatter(self, scene, geometry, sampler, si, path, scatters, wavefront=False):
         """Next-event estimation at ``si`` and the next direction from its BSDF, then
@@ -313,8 +338,9 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
         """The next direction from the BSDF at ``si``, then Russian roulette: ``(next ray,
         active)``."""
         bsdf = si.bsdf()
-        # Only a vertex that scatters draws numbers, so that a lane's stream does not
-        # depend on whether its paths were traced packed (hf_path's kernels) or not.
+        # Only a vertex that scatters draws numbers (and, for the alpha, a last vertex on
+        # a null lobe: :meth:`_last_vertex`), so that a lane's stream does not depend on
+        # whether its paths were traced packed (hf_path's kernels) or not.
         live = mi.Bool(scatters)
         bsdf_sample, bsdf_weight = bsdf.sample(mi.BSDFContext(), si, sampler.next_1d(live),
                                                sampler.next_2d(live), live)
