@@ -30,6 +30,11 @@ Files (all float32 single-channel EXRs unless said otherwise):
 ``seafloor_color.png``
     8-bit sRGB colours of the sea floor, 257 x 257 (pixel ``(r, c)`` = sample ``(r, c)``):
     sand, lighter on the ripple crests, with dark patches of sea grass.
+``jacksboro_glow.exr``
+    Radiance of ``lava.xml``'s glowing valleys, RGB float32, one pixel per DEM sample (as
+    ``jacksboro_color.png``): molten rock in the lowest 12% of the DEM's height range (9% of the samples), its
+    glow falling off with height above the valley floor and broken by a dark crust (fBm),
+    the colour of lava at about 1100 K; zero elsewhere.
 ``room_floor.exr``
     Floor relief of ``room.xml``: 129 x 129 fBm heights in metres, 0..0.15, over the
     room's 4 m x 4 m floor.
@@ -81,6 +86,22 @@ def jacksboro_colors(heights=None):
                       blend_mode='soft', vert_exag=3, dx=east_west / cols,
                       dy=north_south / rows, fraction=0.6)[..., :3]
     return np.round(np.clip(rgb, 0, 1) * 255).astype(np.uint8)
+
+
+#: The glow's colour (linear RGB of rock at about 1100 K, normalised) and peak radiance.
+LAVA_COLOR = np.array([1.0, 0.30, 0.04])
+LAVA_RADIANCE = 12.0
+
+
+def jacksboro_glow(heights=None, seed=17):
+    """(rows, cols, 3) float32 radiance of the DEM's valleys (see the module doc)."""
+    from mi_heightfield import terrain
+    heights = jacksboro_heights() if heights is None else heights
+    lo, hi = float(heights.min()), float(heights.max())
+    depth = 1.0 - (heights - lo) / (0.12 * (hi - lo))   # 1 on the valley floor, 0 above
+    crust = terrain.fbm(*heights.shape, amplitude=1.0, roughness=1.4, seed=seed)
+    molten = np.clip(depth, 0, 1) ** 1.5 * np.clip((crust - 0.45) / 0.2, 0, 1)
+    return (LAVA_RADIANCE * molten[..., None] * LAVA_COLOR).astype(np.float32)
 
 
 def _periodic(grid):
@@ -159,11 +180,14 @@ def make_all(out_dir=HERE):
     out_dir.mkdir(parents=True, exist_ok=True)
     dem = jacksboro_heights()
     paths = {name: out_dir / name for name in ('jacksboro.exr', 'jacksboro_color.png',
-                                               'waves.exr', 'seafloor.exr', 'seafloor_color.png',
+                                               'jacksboro_glow.exr', 'waves.exr',
+                                               'seafloor.exr', 'seafloor_color.png',
                                                'room_floor.exr')}
     _write_exr(paths['jacksboro.exr'], dem)
     mi.Bitmap(jacksboro_colors(dem), mi.Bitmap.PixelFormat.RGB).write(
         str(paths['jacksboro_color.png']))
+    mi.Bitmap(jacksboro_glow(dem), mi.Bitmap.PixelFormat.RGB).write(
+        str(paths['jacksboro_glow.exr']))
     _write_exr(paths['waves.exr'], wave_heights())
     _write_exr(paths['seafloor.exr'], seafloor_heights())
     mi.Bitmap(seafloor_colors(), mi.Bitmap.PixelFormat.RGB).write(

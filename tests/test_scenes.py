@@ -8,13 +8,14 @@ import numpy as np
 import pytest
 
 import mi_heightfield  # noqa: F401  (variant, plugins)
+import drjit as dr
 import mitsuba as mi
 from mi_heightfield import HeightField
 
 SCENES = Path(__file__).resolve().parent.parent / 'scenes'
-XML_SCENES = ('terrain', 'water', 'room', 'textured')
-INPUTS = ('jacksboro.exr', 'jacksboro_color.png', 'waves.exr', 'seafloor.exr',
-          'seafloor_color.png', 'room_floor.exr')
+XML_SCENES = ('terrain', 'water', 'room', 'textured', 'lava')
+INPUTS = ('jacksboro.exr', 'jacksboro_color.png', 'jacksboro_glow.exr', 'waves.exr',
+          'seafloor.exr', 'seafloor_color.png', 'room_floor.exr')
 
 
 def make_inputs():
@@ -107,8 +108,8 @@ def sample_positions(rows, cols, count=24, seed=5):
     return np.array(rc)
 
 
-def colors_at_samples(field, heights, rc):
-    """Reflectance of ``field``'s BSDF where vertical rays hit it over samples ``rc``."""
+def surface_at_samples(field, heights, rc):
+    """The surface interactions of vertical rays from above ``field`` over samples ``rc``."""
     rows, cols = heights.shape
     r, c = rc[:, 0].astype(np.float64), rc[:, 1].astype(np.float64)
     # Nudged 1e-4 of a cell towards the middle, so rays over the border still hit.
@@ -126,7 +127,13 @@ def colors_at_samples(field, heights, rc):
     uv = np.array(si.uv)
     assert np.allclose(uv[0], c / (cols - 1), atol=1e-5)
     assert np.allclose(uv[1], r / (rows - 1), atol=1e-5)
-    return np.array(field.bsdf().eval_diffuse_reflectance(si)).T
+    return si
+
+
+def colors_at_samples(field, heights, rc):
+    """Reflectance of ``field``'s BSDF where vertical rays hit it over samples ``rc``."""
+    return np.array(field.bsdf().eval_diffuse_reflectance(surface_at_samples(field, heights,
+                                                                             rc))).T
 
 
 @pytest.mark.parametrize('scene_name, height_file, color_file', [
@@ -149,3 +156,26 @@ def test_texture_lines_up_with_samples(scene_name, height_file, color_file):
     # The check can fail: the vertically flipped image does not match.
     flipped = rgb[heights.shape[0] - 1 - rc[:, 0], rc[:, 1]]
     assert np.abs(got - flipped).max() > 0.05
+
+
+def test_the_lava_glows_on_its_samples_and_lights_the_terrain():
+    """lava.xml's radiance bitmap lies on the DEM's samples as its colour map does (one
+    pixel per sample), and the glowing field lights the terrain around the lava."""
+    scene = mi.load_file(str(SCENES / 'lava.xml'), spp=16, resx=64, resy=48)
+    heights = pixels(SCENES / 'jacksboro.exr')
+    glow = pixels(SCENES / 'jacksboro_glow.exr')
+    assert glow.shape == heights.shape + (3,) and 0.05 < (glow[..., 0] > 0).mean() < 0.15
+    field, = fields(scene)
+    rc = sample_positions(*heights.shape, count=200)
+    rc = rc[glow[rc[:, 0], rc[:, 1], 0] > 0.5]  # glowing samples, away from the lava's edge
+    assert len(rc) >= 3
+    emitted = np.array(field.emitter().eval(surface_at_samples(field, heights, rc))).T
+    np.testing.assert_allclose(emitted, glow[rc[:, 0], rc[:, 1]], rtol=2e-3, atol=1e-3)
+    params = mi.traverse(scene)
+    lit = np.array(mi.render(scene, seed=1))
+    params['ground.emitter.radiance.data'] = dr.zeros(mi.TensorXf, glow.shape)
+    params.update()
+    dark = np.array(mi.render(scene, seed=1))
+    # Where no lava is seen, the terrain is brighter for its light.
+    unlit = lit.mean(axis=2) < 0.5
+    assert lit[unlit].mean() > 1.2 * dark[unlit].mean()
