@@ -34,6 +34,13 @@ class FieldLights:
     def __bool__(self):
         return bool(self.lights)
 
+    def prepare(self):
+        """Build what the lights sample from, outside the integrators' symbolic loops (after
+        an update of a field, its distribution of points by area)."""
+        for light in self.lights:
+            if not light.by_texture:
+                light.field.position_distribution()
+
     def sample_direction(self, scene, ref, sample, active):
         """``scene.sample_emitter_direction(ref, sample, False, active)``, with the fields'
         lights sampled on their surfaces: ``(ds, radiance / density)``."""

@@ -150,6 +150,7 @@ class SceneGeometry:
         self.fields = analysis.fields
         self.features = analysis.features
         self.lights = analysis.lights
+        self.lights.prepare()
 
     def ray_intersect(self, ray, active=True, coherent=False):
         """Merged ``mi.SurfaceInteraction3f`` of the nearest hit (``t = inf`` on a miss).

@@ -517,12 +517,7 @@ class HeightField(mi.Mesh):
         # shading normals (transformed by the inverse transpose) must follow them.
         self._normal_sign = dr.opaque(mi.Float, (-1.0 if self.flip_normals else 1.0) * float(
             np.sign(np.linalg.det(to_world[:3, :3]))))
-        # The triangles' areas, rebuilt when sampled; at once for an area light's field,
-        # whose light is sampled within the integrators' symbolic loops, where no array can
-        # be computed.
-        self._distribution = None
-        if self.emitter() is not None:
-            self._position_distribution()
+        self._distribution = None  # of the triangles' areas, rebuilt when sampled
         self._set_bbox_triangle(self.bbox())
 
     def _roll_back(self):
@@ -680,9 +675,11 @@ class HeightField(mi.Mesh):
     # sampled on a cell's triangle chosen by area, mapped to the leaf's surface at the same
     # (u, v), with the density of that map.
 
-    def _position_distribution(self):
+    def position_distribution(self):
         """The distribution of the triangles (:meth:`_triangle_areas`) by area, built on
-        the first sample after each update (two floats per triangle)."""
+        the first sample after each update (two floats per triangle, 16 bytes per sample;
+        not within a symbolic loop, where no array can be computed: an area light's field
+        builds it before, :mod:`mi_heightfield.lights`)."""
         if self._distribution is None:
             self._distribution = mi.DiscreteDistribution(self._triangle_areas())
         return self._distribution
@@ -708,7 +705,7 @@ class HeightField(mi.Mesh):
         """A point of the surface for the 2-D ``sample``: a triangle of a cell by its area,
         uniformly in ``(u, v)`` over it, on the leaf's surface (for ``triangles``, uniform
         over the area, as a mesh's); ``pdf`` per unit of world-space area."""
-        triangle, reused, pmf = self._position_distribution().sample_reuse_pmf(sample.x, active)
+        triangle, reused, pmf = self.position_distribution().sample_reuse_pmf(sample.x, active)
         # The reused sample exceeds 1 by the CDF's float32 rounding (by up to 3e-4 in one
         # sample in 2e4 of a 2624-triangle field): the point fell on the diagonal's end,
         # where the other triangle's slopes were taken (a density off by up to 3x).
@@ -736,7 +733,7 @@ class HeightField(mi.Mesh):
     def pdf_position(self, ps, active=True):
         """The density of :meth:`sample_position` at ``ps`` (found from ``ps.uv``)."""
         triangle, ix, iy, u, v = self._cell_at(ps.uv)
-        pmf = self._position_distribution().eval_pmf_normalized(triangle, active)
+        pmf = self.position_distribution().eval_pmf_normalized(triangle, active)
         return self._position_sample(triangle, ix, iy, u, v, pmf, ps.time, active).pdf
 
     def position_at(self, uv, uv_pdf, time, active=True):
