@@ -508,11 +508,13 @@ class HeightField(mi.Mesh):
         self._grid_from_world = dr.opaque(mi.Transform4d(self._grid_from_world64))
         self._to_world = dr.opaque(mi.Transform4f(to_world))
         self._scale = dr.opaque(mi.Float, scale)
-        # World-space width of one cell (the longer axis): the level-of-detail test
-        # compares node widths with lod_angle * distance.
-        self._cell_width = max(np.linalg.norm(to_world[:3, 0]) * 2 / mip.nx,
-                               np.linalg.norm(to_world[:3, 1]) * 2 / mip.ny)
-        self._height_unit = abs(scale) * np.linalg.norm(to_world[:3, 2])  # world per raw unit
+        # World-space width of one cell (the longer axis) and of one raw height unit: the
+        # level-of-detail test compares node widths and heights with lod_angle * distance.
+        # Opaque, as the values above: as literals they had compiled the render kernel anew
+        # after every update of the scale, the placement or the grid's size.
+        self._cell_width = dr.opaque(mi.Float, max(np.linalg.norm(to_world[:3, 0]) * 2 / mip.nx,
+                                                   np.linalg.norm(to_world[:3, 1]) * 2 / mip.ny))
+        self._height_unit = dr.opaque(mi.Float, abs(scale) * np.linalg.norm(to_world[:3, 2]))
         # Geometric normals are cross(dp_du, dp_dv), which a mirroring to_world flips;
         # shading normals (transformed by the inverse transpose) must follow them.
         self._normal_sign = dr.opaque(mi.Float, (-1.0 if self.flip_normals else 1.0) * float(

@@ -359,6 +359,33 @@ def test_a_field_of_another_size_renders_with_the_same_kernels(integrator):
     assert launched[0] and launched[1] == launched[0] and launched[2] == launched[0]
 
 
+def _launched_kernels(compute):
+    """The hashes of the Dr.Jit kernels launched while ``compute()`` runs, sorted (a
+    kernel compiled in an earlier process is a cache hit: the hash tells it apart)."""
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        dr.kernel_history_clear()
+        compute()
+        return sorted(kernel['hash'] for kernel in dr.kernel_history()
+                      if kernel['type'] == dr.KernelType.JIT)
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+
+
+def test_level_of_detail_traces_an_updated_field_with_the_same_kernel():
+    # The cell's width and the height unit it compares nodes with had been literals: with
+    # a lod_angle every update of the scale, the placement or the size compiled anew.
+    field = heightfield(fbm(33, 33, seed=6), lod_angle=0.01)
+    params = mi.traverse(field)
+    ray = camera_rays([1.5, -1.5, 1.2], [0, 0, 0], 16)
+    before = _launched_kernels(lambda: dr.eval(field.trace(ray).t))
+    params['data'] = tensor(fbm(41, 29, seed=7))
+    params['scale'] = 0.5
+    params['to_world'] = mi.ScalarTransform4f().scale([2, 1, 1])
+    params.update()
+    assert before and _launched_kernels(lambda: dr.eval(field.trace(ray).t)) == before
+
+
 def _differentiable_scene(field):
     """A 16 x 16 render of ``field`` (or a mesh) under a constant sky, with ``hf_path``."""
     from mi_heightfield.loading import load_dict
