@@ -94,6 +94,29 @@ def test_update_to_another_grid_size():
     assert (field.mipmap.rows, field.mipmap.cols) == (33, 17)
 
 
+def test_only_new_heights_rebuild_the_mipmap():
+    """An update of the scale or the placement alone re-derives the field's transforms from
+    the mipmap it has (the scale still checked against its heights), one of its BSDF alone
+    leaves the field as it is: each had rebuilt the mipmap from its heights."""
+    heights = 100 * fbm(33, 40, seed=19)
+    scene = scene_with(heightfield(heights))
+    (field,) = scene.shapes()
+    params = mi.traverse(scene)
+    samples = field.mipmap.samples
+    params['field.scale'] = 2.0
+    params['field.to_world'] = mi.ScalarTransform4f().translate([1, 0, 0])
+    params.update()
+    assert field.mipmap.samples is samples
+    assert list(field.bbox().max) == pytest.approx([2, 1, 2 * heights.max()])
+    params['field.bsdf.reflectance.value'] = 0.25
+    params.update()
+    assert field.mipmap.samples is samples
+    params['field.scale'] = 1e18
+    with pytest.raises(ValueError, match="heights times 'scale' reach"):
+        params.update()
+    assert field.scale[0] == 2.0
+
+
 @pytest.mark.parametrize('key, value, message', [
     ('field.data', np.full((5, 5), np.nan, np.float32), 'NaN or Inf'),
     ('field.data', np.zeros((1, 5), np.float32), 'at least 2x2'),
