@@ -302,11 +302,18 @@ def _checked_height_range(largest, scale):
 
 def _checked_to_world(matrix):
     """``matrix`` (float64 4x4, the whole object-to-world map) if it is finite, also in
-    float32 (the surface geometry's precision), and its linear part invertible (a
-    condition below 2^40); a field cannot be placed by a singular map."""
+    float32 (the surface geometry's precision), affine, and its linear part invertible (a
+    condition below 2^40); a field cannot be placed by a singular map. A projective last
+    row had been half applied: rays were traced through its inverse, the surface placed
+    by the affine part alone, so hits lay off the surface (by 0.15 for a last row of
+    0, 0, 0.5, 1)."""
     if not np.isfinite(matrix).all():
         raise HeightFieldError("heightfield: 'to_world' must be finite, got NaN or Inf "
                                "entries")
+    if not np.array_equal(matrix[3], [0, 0, 0, 1]):
+        raise HeightFieldError(f"heightfield: 'to_world' must be affine, its last row "
+                               f"0, 0, 0, 1, got {', '.join(f'{v:g}' for v in matrix[3])} "
+                               f"(a projective map cannot place a height field)")
     with np.errstate(over='ignore'):
         if not np.isfinite(matrix.astype(np.float32)).all():
             raise HeightFieldError(f"heightfield: 'to_world' (after the georeference, if any) "

@@ -69,6 +69,9 @@ DICT_CASES = [  # (parameters, expected message)
      "'to_world' must be finite"),
     ({'data': tensor(fbm(5, 5)), 'to_world': mi.ScalarTransform4f().scale([1, 0, 1])},
      "'to_world' must be invertible"),
+    ({'data': tensor(fbm(5, 5)), 'to_world': mi.ScalarTransform4f(
+        [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0.5, 1]])},
+     "'to_world' must be affine, its last row 0, 0, 0, 1, got 0, 0, 0.5, 1"),
     ({'data': tensor(fbm(5, 5)), 'filename': 'x.exr'}, "exactly one of 'filename'"),
     ({}, "exactly one of 'filename'"),
     ({'data': tensor(fbm(5, 5)), 'light': {'type': 'point'}},
@@ -179,6 +182,8 @@ TRAVERSE_CASES = [  # (key, value, expected message)
     ('scale', mi.Float(0.0), "'scale' must be finite and non-zero"),
     ('scale', mi.Float(float('inf')), "'scale' must be finite"),
     ('to_world', mi.ScalarTransform4f().scale([1, 0, 1]), "'to_world' must be invertible"),
+    ('to_world', mi.ScalarProjectiveTransform4f.perspective(60, 0.1, 10),
+     "'to_world' must be affine"),
     ('data', tensor(fbm(9, 11, seed=62) * 1e20), "heights times 'scale' reach"),
     ('scale', mi.Float(1e-40), "outside float32's usable range"),
     ('scale', mi.Float(), "'scale' must hold one value, got 0"),
