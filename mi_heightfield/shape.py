@@ -341,12 +341,14 @@ def _checked_data(data, scale, reading):
     """Validate a ``data`` tensor given through ``mi.traverse`` (kept on the device) as a
     load validates heights: finite, within :data:`HEIGHT_LIMIT` once scaled, and without
     the field's ``nodata`` value or the conventional no-data sentinels unless the field
-    was loaded with ``nodata_fill='keep'`` (``reading``: its :class:`HeightReading`)."""
+    was loaded with ``nodata_fill='keep'`` (``reading``: its :class:`HeightReading`).
+    Returns its ``(rows, cols)``: a ``(rows, cols, 1)`` tensor (a one-channel
+    ``mi.Bitmap``'s) is taken as the load takes it (an update had refused it)."""
     shape = tuple(data.shape)
-    if len(shape) != 2:
+    if not (len(shape) == 2 or (len(shape) == 3 and shape[2] == 1)):
         raise HeightFieldError(f"heightfield: 'data' must be a 2-D tensor of at least 2x2 "
-                               f"heights, got shape {shape}")
-    heightmap.checked_grid_shape(shape, "heightfield 'data'")  # its size (2x2 up, memory)
+                               f"heights (or rows x cols x 1), got shape {shape}")
+    shape = heightmap.checked_grid_shape(shape, "heightfield 'data'")  # 2x2 up, memory
     # One reduction: the largest magnitude, infinite where a sample is NaN or Inf.
     values = data.array
     largest = dr.max(dr.select(dr.isfinite(values), dr.abs(values), dr.inf))[0]
@@ -359,7 +361,8 @@ def _checked_data(data, scale, reading):
         return shape
     _reject_nodata(values, reading.nodata, largest)
     if heightmap.may_hold_sentinel(largest):
-        heightmap.reject_sentinels(data.numpy(), "heightfield 'data'", reading.nodata)
+        heightmap.reject_sentinels(data.numpy().reshape(shape), "heightfield 'data'",
+                                   reading.nodata)
     return shape
 
 

@@ -117,6 +117,20 @@ def test_only_new_heights_rebuild_the_mipmap():
     assert field.scale[0] == 2.0
 
 
+def test_an_update_takes_heights_of_one_channel_as_the_load_does():
+    # A one-channel mi.Bitmap's tensor is rows x cols x 1: the load took it, an update had
+    # refused it as not 2-D.
+    heights = fbm(21, 34, seed=20)
+    bitmap = mi.TensorXf(mi.Bitmap(heights))
+    assert bitmap.shape == (21, 34, 1)
+    field = heightfield(fbm(9, 9, seed=21))
+    params = mi.traverse(field)
+    params['data'] = bitmap
+    params.update()
+    assert params['data'].shape == (21, 34)
+    np.testing.assert_array_equal(params['data'].numpy(), heights)
+
+
 @pytest.mark.parametrize('key, value, message', [
     ('field.data', np.full((5, 5), np.nan, np.float32), 'NaN or Inf'),
     ('field.data', np.zeros((1, 5), np.float32), 'at least 2x2'),
