@@ -324,12 +324,26 @@ def test_surface_area_matches_the_mesh():
     assert dr.width(field.data.array) == heights.size
 
 
+def _launched_kernels(compute):
+    """The hashes of the Dr.Jit kernels launched while ``compute()`` runs, sorted (a
+    kernel compiled in an earlier process is a cache hit: the hash tells it apart)."""
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        dr.kernel_history_clear()
+        compute()
+        return sorted(kernel['hash'] for kernel in dr.kernel_history()
+                      if kernel['type'] == dr.KernelType.JIT)
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+
+
 @pytest.mark.parametrize('packed', [False, True])
 def test_animated_field_reuses_the_render_kernel(packed, monkeypatch):
-    """Re-rendering after each height update compiles nothing new (an animation loop),
-    also when hf_path packs its paths (10 to 17 of them survive here, from frame to frame:
-    never one, whose wavefront is widened by a small kernel of its own, see
-    ``compaction.alive_lanes``)."""
+    """Re-rendering after each height update launches the kernels of the frame before (an
+    animation loop), also when hf_path packs its paths (10 to 17 of them survive here, from
+    frame to frame: never one, whose wavefront is widened by a small kernel of its own, see
+    ``compaction.alive_lanes``). By their hashes: a kernel that an earlier process compiled
+    comes from Dr.Jit's cache on disk, a cache hit, though this render compiled it anew."""
     from mi_heightfield.integrators.hf_path import HeightFieldPathIntegrator
     from mi_heightfield.loading import load_dict
     if packed:
@@ -343,21 +357,16 @@ def test_animated_field_reuses_the_render_kernel(packed, monkeypatch):
         'sun': {'type': 'directional', 'direction': [-0.4, 0.5, -0.7]},
         'water': heightfield(waves[0])})
     params = mi.traverse(scene)
-    dr.eval(mi.render(scene, spp=2))
-    dr.set_flag(dr.JitFlag.KernelHistory, True)
-    try:
-        images = []
-        for heights in waves[1:]:
-            params['water.data'] = tensor(heights)
-            params.update()
-            dr.kernel_history_clear()
-            images.append(np.array(mi.render(scene, spp=2)))
-            compiled = [k for k in dr.kernel_history()
-                        if k['type'] == dr.KernelType.JIT and not k['cache_hit']]
-            assert compiled == [], [k['operation_count'] for k in compiled]
-    finally:
-        dr.set_flag(dr.JitFlag.KernelHistory, False)
-    assert np.abs(images[0] - images[1]).mean() > 1e-4
+    images, launched = [], []
+
+    def render():
+        images.append(np.array(mi.render(scene, spp=2)))
+    for heights in waves:
+        params['water.data'] = tensor(heights)
+        params.update()
+        launched.append(_launched_kernels(render))
+    assert launched[0] and launched[1] == launched[0] and launched[2] == launched[0]
+    assert np.abs(images[1] - images[2]).mean() > 1e-4
 
 
 def test_tensor_refuses_heights_beyond_float32():
@@ -394,19 +403,6 @@ def test_a_field_of_another_size_renders_with_the_same_kernels(integrator):
     finally:
         dr.set_flag(dr.JitFlag.KernelHistory, False)
     assert launched[0] and launched[1] == launched[0] and launched[2] == launched[0]
-
-
-def _launched_kernels(compute):
-    """The hashes of the Dr.Jit kernels launched while ``compute()`` runs, sorted (a
-    kernel compiled in an earlier process is a cache hit: the hash tells it apart)."""
-    dr.set_flag(dr.JitFlag.KernelHistory, True)
-    try:
-        dr.kernel_history_clear()
-        compute()
-        return sorted(kernel['hash'] for kernel in dr.kernel_history()
-                      if kernel['type'] == dr.KernelType.JIT)
-    finally:
-        dr.set_flag(dr.JitFlag.KernelHistory, False)
 
 
 def test_level_of_detail_traces_an_updated_field_with_the_same_kernel():
