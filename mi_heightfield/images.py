@@ -5,6 +5,7 @@ from pathlib import Path
 import numpy as np
 import mitsuba as mi
 
+from .exr_threads import exr_safe_threads
 from .files import atomic_path
 from .preview import write_png
 
@@ -32,7 +33,8 @@ def write_image(output, array, channels=(), preview=True):
             bitmap = mi.Bitmap(array, mi.Bitmap.PixelFormat.MultiChannel, list(channels))
         else:
             bitmap = mi.Bitmap(array)
-        bitmap.write(str(temporary))
+        with exr_safe_threads():
+            bitmap.write(str(temporary))
     if channels or not preview:
         return [output]
     with atomic_path(output.with_suffix('.png')) as temporary:

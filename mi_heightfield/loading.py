@@ -18,6 +18,7 @@ from pathlib import Path
 
 import mitsuba as mi
 
+from .exr_threads import exr_safe_threads
 from .files import file_problem
 from .integrators.common import HeightFieldIntegrator
 from .legacy_xml import CURRENT_SYNTAX, file_version, upgrade_to_current_syntax
@@ -424,7 +425,7 @@ def load_file(path, **variables):
     """``mi.load_file`` for scenes with height fields (``variables`` fill ``<default>``s)."""
     path = existing_scene_file(path)
     text, variables, included = converted_scene_file(path, variables)
-    with relative_to(path, [file.parent for file in included]):
+    with relative_to(path, [file.parent for file in included]), exr_safe_threads():
         try:
             scene = mi.load_string(text, **variables)
         except RuntimeError as error:
@@ -497,4 +498,6 @@ def load_dict(scene_dict):
             nested = any(_is_integrator(value) for value in integrator.values())
             integrator['type'] = equivalent_integrator(integrator['type'], nested)
             scene_dict[key] = integrator
-    return check_integrator(mi.load_dict(scene_dict))
+    with exr_safe_threads():
+        scene = mi.load_dict(scene_dict)
+    return check_integrator(scene)

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import mitsuba as mi
 
+from .exr_threads import exr_safe_threads
 from .loading import EQUIVALENT_INTEGRATORS, existing_scene_file, relative_to
 from .shape import PLUGIN_NAME
 
@@ -136,7 +137,7 @@ class SceneVariants:
         props['rfilter'] = mi.load_dict({'type': 'box'})
 
     def _instantiate(self, config, state):
-        with relative_to(self.path):
+        with relative_to(self.path), exr_safe_threads():
             return mi.parser.instantiate(config, state)
 
     def load_fields(self, **params):

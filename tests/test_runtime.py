@@ -113,3 +113,27 @@ def test_an_avx2_target_can_be_emulated_and_traces_the_same():
     changed, width, avx512, gathers, hits = emulated.stdout.split()
     assert (changed, width, avx512, gathers) == ('True', '8', 'False', 'True')
     assert hits == native.stdout.split()[-1]
+
+
+EXR_WITH_ONE_THREAD = """
+import sys
+import drjit as dr, numpy as np
+import mi_heightfield as mhf
+from mi_heightfield.images import write_image
+dr.set_thread_count(1)  # as each worker of a local cluster of as many workers as cores
+scene = mhf.load_file(sys.argv[1], resx='16', resy='12', spp='1')
+write_image(sys.argv[2], np.ones((4, 4, 3)))
+assert dr.thread_count() == 1
+print('done')
+"""
+
+
+def test_exr_files_are_read_and_written_with_one_dr_jit_thread(tmp_path):
+    # Mitsuba's OpenEXR tasks never ran on a pool of one thread: loading lava.xml (an EXR
+    # radiance texture) and writing an EXR hung for good.
+    scene = Path(__file__).resolve().parents[1] / 'scenes' / 'lava.xml'
+    result = subprocess.run([sys.executable, '-c', EXR_WITH_ONE_THREAD, str(scene),
+                             str(tmp_path / 'out.exr')], capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode == 0 and result.stdout.strip() == 'done', result.stderr
+    assert (tmp_path / 'out.exr').stat().st_size > 0

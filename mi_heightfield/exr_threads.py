@@ -1,0 +1,32 @@
+"""A thread pool that Mitsuba's OpenEXR reads and writes can finish in.
+
+Mitsuba 3.9.1 reads and writes OpenEXR files (``mi.Bitmap``: a ``bitmap`` texture's or an
+``envmap``'s file, an ``.exr`` output) with tasks on Dr.Jit's thread pool and waits for
+them. With one thread in the pool, or none (``dr.set_thread_count(1)``, as each worker of a
+local cluster with as many workers as cores has), the tasks never run and the process
+hangs for good: measured with Dr.Jit 1.5.0, an 8 x 8 RGB EXR written or the 344 x 403
+radiance map of ``scenes/lava.xml`` read never returns, while two threads read it at once.
+The package's own height-map reader uses the OpenEXR module and is not affected.
+"""
+
+from contextlib import contextmanager
+
+import drjit as dr
+
+#: The fewest threads with which Mitsuba's OpenEXR reads and writes return.
+EXR_THREADS = 2
+
+
+@contextmanager
+def exr_safe_threads():
+    """Within the block, Dr.Jit's pool has at least :data:`EXR_THREADS` threads; its size
+    is restored after (a worker that renders with one thread loads its scene with two)."""
+    count = dr.thread_count()
+    if count >= EXR_THREADS:
+        yield
+        return
+    dr.set_thread_count(EXR_THREADS)
+    try:
+        yield
+    finally:
+        dr.set_thread_count(count)
