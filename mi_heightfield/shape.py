@@ -417,12 +417,14 @@ class HeightField(mi.Mesh):
         matrix, self._ground64, self.flip_normals = _placement(props)
         _checked_to_world(matrix @ self._ground64)
         self.to_world = mi.ScalarTransform4f(matrix.astype(np.float32))
-        # Texture coordinates (all zero), so that an area light's radiance texture can be
-        # traced: Mitsuba records every emitter's C++ sampling in its symbolic calls, and a
-        # textured area light asks its shape for ``eval_parameterization``, which refuses a
-        # mesh without them (the package samples the field itself: mi_heightfield.lights).
-        super().__init__(props.id() or PLUGIN_NAME, 3, 1, props,
-                         has_vertex_texcoords=True)
+        # A field with an area light gets texture coordinates (all zero), so that its
+        # radiance texture can be traced: Mitsuba records every emitter's C++ sampling in
+        # its symbolic calls, and a textured area light asks its shape for
+        # ``eval_parameterization``, which refuses a mesh without them (the package samples
+        # the field itself: mi_heightfield.lights). Other fields have none, and the kernels
+        # of their scenes stay as they were.
+        glows = any(isinstance(props[key], mi.Emitter) for key in props.keys())
+        super().__init__(props.id() or PLUGIN_NAME, 3, 1, props, has_vertex_texcoords=glows)
         # Mitsuba's loader merges the meshes of a scene that share a BSDF (and media) into
         # one, unless they carry attributes: the field, a mesh to Mitsuba, would become a
         # plain mesh of its bounding triangle, and vanish from the render.
