@@ -132,18 +132,28 @@ def _per_solid_angle(ds):
     return dr.select(dr.isfinite(factor), factor, 0)
 
 
+class _NestedObjects(mi.TraversalCallback):
+    """The objects that a Mitsuba object's ``traverse`` puts, by name (its values are
+    left out)."""
+
+    def __init__(self):
+        super().__init__()
+        self.objects = {}
+
+    def put(self, name, value, *flags):
+        if isinstance(value, mi.Object):
+            self.objects[name] = value
+
+
 def radiance_texture(emitter):
-    """The radiance texture of the area light ``emitter``, found through its parameters
-    (Mitsuba 3.9.1's Python bindings give it no accessor)."""
-    params = mi.traverse(emitter)
-    textures = {id(node): node for key, (_, _, node, _) in params.properties.items()
-                if key.startswith('radiance.') and key.count('.') == 1
-                and isinstance(node, mi.Texture)}
-    if len(textures) != 1:
-        raise ValueError(f"cannot find the radiance texture of the area light {emitter}: it "
-                         f"exposes no parameters to find it by")
-    texture, = textures.values()
-    return texture
+    """The radiance texture of the area light ``emitter``: the object its ``traverse``
+    puts as ``radiance`` (Mitsuba 3.9.1's Python bindings give it no accessor). Not
+    through the parameters of ``mi.traverse``, which name only the objects that hold
+    values: the default radiance of the spectral variants, a D65 spectrum, holds none of
+    its own (only its nested spectrum does)."""
+    nested = _NestedObjects()
+    emitter.traverse(nested)
+    return nested.objects['radiance']
 
 
 def copied_area_light(emitter):

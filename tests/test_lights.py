@@ -1,6 +1,10 @@
 """Area lights on height fields: hf_path and hf_volpath against path and volpath on the
 tessellated mesh carrying the same light, updates of the light and of the field, validate."""
 
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 import drjit as dr
@@ -29,8 +33,10 @@ CHECKS = checkerboard({'type': 'rgb', 'value': [1.0, 0.6, 0.1]},
 BESIDE = mi.ScalarTransform4f().translate([0.3, 1.6, -0.1]).scale([0.6, 0.5, 0.8])
 
 
-def light(radiance):
-    return {'type': 'area', 'radiance': radiance}
+def light(radiance=None):
+    """An area light of ``radiance``; ``None``: Mitsuba's default (D65 of 1 in spectral
+    variants)."""
+    return {'type': 'area', **({} if radiance is None else {'radiance': radiance})}
 
 
 def emissive_field(radiance, to_world=TO_WORLD):
@@ -92,6 +98,30 @@ def test_two_glowing_fields_light_each_other_as_their_meshes():
     agree('hf_path', 'path',
           field={'ground': emissive_field(GLOW), 'beside': emissive_field(CHECKS, BESIDE)},
           mesh={'ground': emissive_mesh(GLOW), 'beside': emissive_mesh(CHECKS, BESIDE)})
+
+
+#: Run in a process of its own (a variant is chosen once per process): a field glowing with
+#: the default radiance against its mesh, in a spectral variant.
+SPECTRAL_DEFAULT_LIGHT = """
+import sys
+import mitsuba as mi
+mi.set_variant('llvm_ad_spectral')
+sys.path.insert(0, sys.argv[1])
+from test_lights import agree, emissive_field, emissive_mesh
+agree('hf_path', 'path', field={'ground': emissive_field(None)},
+      mesh={'ground': emissive_mesh(None)})
+"""
+
+
+def test_a_field_glows_with_the_default_radiance_of_a_spectral_variant():
+    # The default radiance of the spectral variants is a D65 spectrum, which holds no
+    # parameter of its own (only its nested spectrum does): the field's light had not been
+    # found among the emitter's parameters ("cannot find the radiance texture"), and
+    # every render of the scene failed.
+    run = subprocess.run([sys.executable, '-c', SPECTRAL_DEFAULT_LIGHT,
+                          str(Path(__file__).parent)], capture_output=True, text=True,
+                         timeout=600)
+    assert run.returncode == 0, run.stderr[-3000:]
 
 
 @pytest.mark.parametrize('radiance', ['uniform', 'spots'])
