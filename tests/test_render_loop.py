@@ -112,6 +112,17 @@ def test_a_renders_spp_holds_for_that_render_alone():
                                   np.array(mi.render(rendered, seed=2, spp=4)))
 
 
+def test_a_render_has_the_spp_its_sampler_rounds_it_to():
+    """A sampler that takes only some sample counts rounds a render's spp, as in Mitsuba's
+    loop (stratified: 10 to 16, a square). The package's loop had made its passes of the
+    spp asked for, which the rounded count is no multiple of, and failed ("sample_count
+    should be a multiple of samples_per_wavefront")."""
+    stratified = {'sampler': {'type': 'stratified', 'sample_count': 4}}
+    assert_same_image(*(np.array(mi.render(scene({'type': name}, sensor=stratified), spp=10,
+                                           seed=3))
+                        for name in ('hf_path', 'hf_path_mitsuba_loop')))
+
+
 def test_pass_layout_divides_like_mitsuba():
     assert pass_layout(1200, 16) == (16, 1)
     assert pass_layout(1200, 16, 4) == (4, 4)

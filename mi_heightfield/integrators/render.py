@@ -143,12 +143,13 @@ def render(integrator, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=Tr
         size += 2 * film.rfilter().border_size()
     pixels = dr.prod(size)
     sampler = sensor.sampler().fork()
-    spp = spp or sampler.sample_count()
+    if spp:  # a sampler may round it (stratified ones to a square), as in Mitsuba's loop
+        sampler.set_sample_count(spp)
+    spp = sampler.sample_count()
     per_pass, passes = pass_layout(pixels, spp, samples_per_pass,
                                    integrator.wavefront(scene, sampler))
     evaluate = evaluate or passes > 1
     film.prepare(integrator.aov_names())
-    sampler.set_sample_count(spp)
     sampler.set_samples_per_wavefront(per_pass)
     sampler.seed(seed, pixels * per_pass)
     block = film.create_block()
