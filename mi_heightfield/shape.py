@@ -738,13 +738,17 @@ class HeightField(mi.Mesh):
     def sample_position(self, time, sample, active=True):
         """A point of the surface for the 2-D ``sample``: a triangle of a cell by its area,
         uniformly in ``(u, v)`` over it, on the leaf's surface (for ``triangles``, uniform
-        over the area, as a mesh's); ``pdf`` per unit of world-space area."""
-        triangle, reused, pmf = self.position_distribution().sample_reuse_pmf(sample.x, active)
+        over the area, as a mesh's); ``pdf`` per unit of world-space area. The sample's
+        components are used as ``mi.Mesh`` uses them (``y`` picks the triangle and, reused,
+        is the second of the triangle's coordinates), so that the field's area light, given
+        the sample its scene gives the tessellated mesh's, samples the mesh's point, and
+        the ``x`` that the scene's choice of an emitter has reused is not reused again."""
+        triangle, reused, pmf = self.position_distribution().sample_reuse_pmf(sample.y, active)
         # The reused sample exceeds 1 by the CDF's float32 rounding (by up to 3e-4 in one
-        # sample in 2e4 of a 2624-triangle field): the point fell on the diagonal's end,
-        # where the other triangle's slopes were taken (a density off by up to 3x).
+        # sample in 2e4 of a 2624-triangle field): the point fell beyond the triangle's
+        # edge, where the neighbour's slopes were taken (a density off by up to 3x).
         reused = dr.minimum(reused, dr.one_minus_epsilon(mi.Float))
-        b = mi.warp.square_to_uniform_triangle(mi.Point2f(reused, sample.y))
+        b = mi.warp.square_to_uniform_triangle(mi.Point2f(sample.x, reused))
         upper = (triangle & 1) == 1
         cell = triangle >> 1
         ix, iy = unpacked_cell(cell, dr.opaque(mi.UInt32, self.mipmap.nx))

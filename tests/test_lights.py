@@ -94,6 +94,29 @@ def test_a_glowing_field_renders_as_its_mesh(ours, theirs, radiance, hide_emitte
           mesh={'ground': emissive_mesh(radiance), 'hide_emitters': hide_emitters, 'fog': fog})
 
 
+def ground_first(scene):
+    """``scene`` (a dict) with its ground first: Mitsuba's loader puts the objects of a
+    dict that are made already (the ground's mesh) before the others, and so its light
+    first among the emitters, whose order decides which one a sample picks."""
+    return {'ground': None, **scene}
+
+
+@pytest.mark.parametrize('radiance', [GLOW, LAVA], ids=['uniform', 'spots'])
+def test_one_pass_samples_the_points_path_samples_on_the_mesh(radiance):
+    """At the same seed the field's light samples the points the mesh's light samples (a
+    uniform light picks the triangle with the sample's second component, as mi.Mesh): the
+    same image, but where float rounding sends a path elsewhere (none of these pixels
+    differs by 1e-3 of the largest). By area, the field had picked it with the first
+    component, which the scene's choice of an emitter had reused already: 22% of the
+    pixels differed, by up to 0.053."""
+    ours, theirs = (np.array(mi.render(load(ground_first(lit_scene(kind, ground))), seed=3))
+                    for load, kind, ground in [(load_dict, 'hf_path', emissive_field(radiance)),
+                                               (mi.load_dict, 'path', emissive_mesh(radiance))])
+    differs = np.abs(ours - theirs).max(axis=-1) > 1e-3 * theirs.max()
+    assert differs.mean() < 0.01
+    assert abs(ours.mean() - theirs.mean()) < 1e-4 * theirs.mean()
+
+
 def test_two_glowing_fields_light_each_other_as_their_meshes():
     agree('hf_path', 'path',
           field={'ground': emissive_field(GLOW), 'beside': emissive_field(CHECKS, BESIDE)},
