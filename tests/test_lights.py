@@ -209,6 +209,16 @@ def test_the_light_and_the_field_update_in_place():
                                np.array(mi.render(fresh, spp=4, seed=2)), atol=1e-5)
 
 
+def test_only_a_glowing_field_has_texture_coordinates():
+    """Its radiance texture needs them (see HeightField). On other fields they had added
+    their interpolation (18 operations, in Mitsuba's surface interaction of the field's
+    mesh) to the kernels of every scene with Embree's shapes."""
+    glowing = emissive_field(LAVA)
+    dark = {key: value for key, value in glowing.items() if key != 'emitter'}
+    assert mi.load_dict(glowing).has_vertex_texcoords()
+    assert not mi.load_dict(dark).has_vertex_texcoords()
+
+
 def test_a_copied_light_shares_the_radiance_texture():
     original = mi.load_dict(light(LAVA))
     copy = copied_area_light(original)
