@@ -164,7 +164,9 @@ def _read_channels(path, suffix):
         with OpenEXR.File(str(path), separate_channels=True) as exr:
             return {name: ch.pixels for name, ch in exr.channels().items()}, None, None
     import mitsuba as mi
-    bitmap = mi.Bitmap(str(path))
+    from .exr_threads import exr_safe_threads
+    with exr_safe_threads():  # Mitsuba reads an OpenEXR file by its content, whatever its name
+        bitmap = mi.Bitmap(str(path))
     pixels = np.array(bitmap)
     if suffix == '.png':  # image codes, exact in float32: 65535 is white, not uint16's no-data
         pixels = pixels.astype(np.float32)

@@ -29,6 +29,7 @@ import numpy as np
 import mitsuba as mi
 
 from .checkpoint import files_digest
+from .exr_threads import exr_safe_threads
 from .loading import (explicit_variables, load_file, readable_scene_file, scene_files,
                       switches_unlogged)
 from .progress import render_in_passes
@@ -141,9 +142,15 @@ def heights_key(params, shape):
 def frame_heights(heights, frame, reading):
     """The height grid of ``frame``: ``heights`` is a height map file or a callable from
     the frame number to an array, read as the field reads its own heights (``reading``, a
-    :class:`~mi_heightfield.shape.HeightReading`: its channel and no-data handling)."""
+    :class:`~mi_heightfield.shape.HeightReading`: its channel and no-data handling).
+
+    The callable runs with :func:`~mi_heightfield.exr_threads.exr_safe_threads`: on a
+    worker of one Dr.Jit thread (a local cluster's) a function that reads its frames with
+    ``mi.Bitmap`` from EXR files hung for good."""
     if callable(heights):
-        return reading.grid(heights(frame), source=f'heights({frame})')
+        with exr_safe_threads():
+            values = heights(frame)
+        return reading.grid(values, source=f'heights({frame})')
     return reading.load(Path(heights))
 
 

@@ -137,3 +137,42 @@ def test_exr_files_are_read_and_written_with_one_dr_jit_thread(tmp_path):
                             timeout=120)
     assert result.returncode == 0 and result.stdout.strip() == 'done', result.stderr
     assert (tmp_path / 'out.exr').stat().st_size > 0
+
+
+FRAMES_WITH_ONE_THREAD = """
+import sys
+from pathlib import Path
+import drjit as dr, mitsuba as mi, numpy as np
+from mi_heightfield.frames import render_frames
+from mi_heightfield.images import write_image
+from mi_heightfield.terrain import fbm
+folder, heights = Path(sys.argv[1]), sys.argv[2]
+for frame in range(2):
+    write_image(folder / f'h{frame}.exr', fbm(33, 41, seed=frame)[..., None], preview=False)
+    (folder / f'h{frame}.exr').rename(folder / f'h{frame}.pfm')  # Mitsuba reads by content
+(folder / 'scene.xml').write_text(sys.argv[3])
+
+
+def read_by_mitsuba(frame):  # a user's function reading its frames' EXR files
+    return np.array(mi.Bitmap(str(folder / f'h{frame}.pfm')))
+
+
+dr.set_thread_count(1)  # as each worker of a local cluster of as many workers as cores
+sources = [folder / 'h0.pfm', folder / 'h1.pfm'] if heights == 'files' else read_by_mitsuba
+render_frames(folder / 'scene.xml', sources, str(folder / 'f{:02d}.exr'), frames=2, spp=1,
+              pass_spp=1, report=lambda *progress: None)
+assert dr.thread_count() == 1
+print('done')
+"""
+
+
+@pytest.mark.parametrize('heights', ['files', 'function'])
+def test_frames_of_exr_heights_render_with_one_dr_jit_thread(tmp_path, heights):
+    # A frame's heights read by mi.Bitmap from OpenEXR (a .pfm holding one, or a function
+    # of the frame number that reads EXR files) hung for good on such a worker.
+    from conftest import terrain_scene_xml
+    scene = terrain_scene_xml(rfilter='box', heights='h0.pfm')
+    result = subprocess.run([sys.executable, '-c', FRAMES_WITH_ONE_THREAD, str(tmp_path),
+                             heights, scene], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0 and result.stdout.strip() == 'done', result.stderr
+    assert (tmp_path / 'f01.exr').stat().st_size > 0
