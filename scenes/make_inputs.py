@@ -173,9 +173,12 @@ def room_floor_heights(n=129, seed=3):
 
 
 def make_all(out_dir=HERE):
-    """Write every input file into ``out_dir``; returns their paths."""
+    """Write every input file into ``out_dir``; returns their paths. The EXRs are written
+    with at least two Dr.Jit threads (:mod:`mi_heightfield.exr_threads`): in a process
+    allowed one core, Dr.Jit's pool has one and the first write hung for good."""
     import mi_heightfield  # noqa: F401
     import mitsuba as mi
+    from mi_heightfield.exr_threads import exr_safe_threads
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     dem = jacksboro_heights()
@@ -183,16 +186,17 @@ def make_all(out_dir=HERE):
                                                'jacksboro_glow.exr', 'waves.exr',
                                                'seafloor.exr', 'seafloor_color.png',
                                                'room_floor.exr')}
-    _write_exr(paths['jacksboro.exr'], dem)
-    mi.Bitmap(jacksboro_colors(dem), mi.Bitmap.PixelFormat.RGB).write(
-        str(paths['jacksboro_color.png']))
-    mi.Bitmap(jacksboro_glow(dem), mi.Bitmap.PixelFormat.RGB).write(
-        str(paths['jacksboro_glow.exr']))
-    _write_exr(paths['waves.exr'], wave_heights())
-    _write_exr(paths['seafloor.exr'], seafloor_heights())
-    mi.Bitmap(seafloor_colors(), mi.Bitmap.PixelFormat.RGB).write(
-        str(paths['seafloor_color.png']))
-    _write_exr(paths['room_floor.exr'], room_floor_heights())
+    with exr_safe_threads():
+        _write_exr(paths['jacksboro.exr'], dem)
+        mi.Bitmap(jacksboro_colors(dem), mi.Bitmap.PixelFormat.RGB).write(
+            str(paths['jacksboro_color.png']))
+        mi.Bitmap(jacksboro_glow(dem), mi.Bitmap.PixelFormat.RGB).write(
+            str(paths['jacksboro_glow.exr']))
+        _write_exr(paths['waves.exr'], wave_heights())
+        _write_exr(paths['seafloor.exr'], seafloor_heights())
+        mi.Bitmap(seafloor_colors(), mi.Bitmap.PixelFormat.RGB).write(
+            str(paths['seafloor_color.png']))
+        _write_exr(paths['room_floor.exr'], room_floor_heights())
     return list(paths.values())
 
 

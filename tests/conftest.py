@@ -11,9 +11,16 @@ import numpy as np
 import pytest
 
 import mi_heightfield  # noqa: F401  (selects the variant, registers the plugin)
+import drjit as dr
 import mitsuba as mi
 from mi_heightfield import preview, tensor
+from mi_heightfield.exr_threads import EXR_THREADS
 from mi_heightfield.tessellate import tessellate
+
+# In a process allowed one core Dr.Jit's pool has one thread, and the tests' own EXR files
+# (mi.Bitmap(...).write, mi.Bitmap(path)) hung for good (mi_heightfield/exr_threads.py).
+if dr.thread_count() < EXR_THREADS:
+    dr.set_thread_count(EXR_THREADS)
 
 
 TERRAIN_SCENE = """<scene version="3.0.0">

@@ -2,6 +2,8 @@
 their textures line up with the height samples."""
 
 import importlib.util
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -82,6 +84,25 @@ def test_inputs_regenerate_exactly(tmp_path):
         assert a.dtype == b.dtype and a.shape == b.shape, name
         assert np.array_equal(a, b), f'scenes/{name} differs from what make_inputs.py writes'
     assert total < 3 * 1024 * 1024
+
+
+MAKE_INPUTS_WITH_ONE_THREAD = """
+import importlib.util, sys
+import drjit as dr
+dr.set_thread_count(1)  # as Dr.Jit's pool is in a process allowed one core
+spec = importlib.util.spec_from_file_location('make_inputs', sys.argv[1])
+module = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(module)
+print(len(module.make_all(sys.argv[2])))
+"""
+
+
+def test_inputs_are_made_with_one_dr_jit_thread(tmp_path):
+    # Mitsuba's OpenEXR writes never returned: the script hung on its first file.
+    result = subprocess.run([sys.executable, '-c', MAKE_INPUTS_WITH_ONE_THREAD,
+                             str(SCENES / 'make_inputs.py'), str(tmp_path)],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0 and result.stdout.strip() == str(len(INPUTS)), result.stderr
 
 
 def test_input_contents():
