@@ -2,9 +2,10 @@
 
 Every ``heightfield`` of the scene is checked against the same field tessellated into a
 Mitsuba mesh (:func:`mi_heightfield.tessellate.tessellate`, carrying the field's own BSDF
-object and media, and a copy of its area light, if any) and rendered by Mitsuba's own ``aov`` and ``path`` integrators on Embree
-(``volpath`` where the scene has participating media: on its fields, other shapes or
-sensors; our side then renders with ``hf_volpath``), in two comparisons:
+object and media, and a copy of its area light, if any) and rendered by Mitsuba's own
+``aov`` and ``path`` integrators on Embree (``volpath`` where the scene has participating
+media: on its fields, other shapes or sensors; our side then renders with ``hf_volpath``),
+in two comparisons:
 
 * ``triangles``: the fields with the ``triangles`` leaf and flat normals against meshes of
   the same two triangles per cell (k = 1, shaded by their faces' normals). Both are the
