@@ -29,7 +29,10 @@ EXR_THREADS = 2
 @contextmanager
 def exr_safe_threads():
     """Within the block, Dr.Jit's pool has at least :data:`EXR_THREADS` threads; its size
-    is restored after (a worker that renders with one thread loads its scene with two)."""
+    is restored after (a worker that renders with one thread loads its scene with two).
+    Blocks run in one thread of a process at a time, as the package's loads do: one
+    thread's restore would shrink the pool under another's block. (A lock would not do:
+    a scene's load reads its height maps in the pool's threads, in blocks of their own.)"""
     count = dr.thread_count()
     if count >= EXR_THREADS:
         yield
