@@ -20,6 +20,8 @@ directly, in the same kernels as before.
 import drjit as dr
 import mitsuba as mi
 
+from .shape import direction_towards
+
 
 class FieldLights:
     """The area emitters the height fields ``fields`` of ``scene`` carry, each with its
@@ -93,7 +95,8 @@ class FieldLight:
         if self.by_texture:
             uv, uv_pdf = self.radiance.sample_position(sample, active)
             active = active & (uv_pdf != 0)
-            ds = _towards(self.field.position_at(uv, uv_pdf, ref.time, active), ref)
+            ds = direction_towards(self.field.position_at(uv, uv_pdf, ref.time, active),
+                                   ref)
         else:
             ds = self.field.sample_direction(ref, sample, active)
         active &= (dr.dot(ds.d, ds.n) < 0) & (ds.pdf != 0)
@@ -112,17 +115,6 @@ class FieldLight:
         else:
             pdf = self.field.pdf_direction(ref, ds, active)
         return dr.select(active, pdf, 0)
-
-
-def _towards(ps, ref):
-    """The direction sample from ``ref`` to the position sample ``ps``, its density per
-    unit solid angle."""
-    ds = mi.DirectionSample3f(ps)
-    ds.d = ps.p - ref.p
-    ds.dist = dr.norm(ds.d)
-    ds.d /= ds.dist
-    ds.pdf = ps.pdf * _per_solid_angle(ds)
-    return ds
 
 
 def _per_solid_angle(ds):

@@ -788,14 +788,7 @@ class HeightField(mi.Mesh):
     def sample_direction(self, it, sample, active=True):
         """A direction from ``it`` towards :meth:`sample_position`'s point, its ``pdf`` per
         unit solid angle (as ``mi.Shape.sample_direction``)."""
-        ds = mi.DirectionSample3f(self.sample_position(it.time, sample, active))
-        ds.d = ds.p - it.p
-        dist_squared = dr.squared_norm(ds.d)
-        ds.dist = dr.sqrt(dist_squared)
-        ds.d /= ds.dist
-        x = dist_squared / dr.abs_dot(ds.d, ds.n)
-        ds.pdf *= dr.select(dr.isfinite(x), x, 0)
-        return ds
+        return direction_towards(self.sample_position(it.time, sample, active), it)
 
     def pdf_direction(self, it, ds, active=True):
         """The solid-angle density of :meth:`sample_direction` for ``ds``."""
@@ -806,6 +799,20 @@ class HeightField(mi.Mesh):
         mip = self.mipmap
         return (f"HeightField[{mip.rows}x{mip.cols} samples, scale={float(self.scale[0])}, "
                 f"leaf='{self.leaf}', {mip.bytes_per_sample:.2f} bytes/sample]")
+
+
+def direction_towards(ps, it):
+    """The direction sample from ``it`` to the position sample ``ps``: ``ps.pdf`` (per unit
+    of area) made a density per unit solid angle seen from ``it``, zero where that is not
+    finite."""
+    ds = mi.DirectionSample3f(ps)
+    ds.d = ds.p - it.p
+    dist_squared = dr.squared_norm(ds.d)
+    ds.dist = dr.sqrt(dist_squared)
+    ds.d /= ds.dist
+    x = dist_squared / dr.abs_dot(ds.d, ds.n)
+    ds.pdf *= dr.select(dr.isfinite(x), x, 0)
+    return ds
 
 
 def tensor(array):
