@@ -32,9 +32,9 @@ Files (all float32 single-channel EXRs unless said otherwise):
     sand, lighter on the ripple crests, with dark patches of sea grass.
 ``jacksboro_glow.exr``
     Radiance of ``lava.xml``'s glowing valleys, RGB float32, one pixel per DEM sample (as
-    ``jacksboro_color.png``): molten rock in the lowest 12% of the DEM's height range (9% of the samples), its
-    glow falling off with height above the valley floor and broken by a dark crust (fBm),
-    the colour of lava at about 1100 K; zero elsewhere.
+    ``jacksboro_color.png``): molten rock in the lowest 12% of the DEM's height range (9%
+    of the samples), its glow falling off with height above the valley floor and broken by
+    a dark crust (fBm), the colour of lava at about 1100 K; zero elsewhere.
 ``room_floor.exr``
     Floor relief of ``room.xml``: 129 x 129 fBm heights in metres, 0..0.15, over the
     room's 4 m x 4 m floor.

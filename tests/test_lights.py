@@ -18,7 +18,7 @@ from mi_heightfield.tessellate import tessellate
 
 from test_integrators import (HEIGHTS, TO_WORLD, assert_agree_within_noise, checkerboard,
                               independent_passes, sensor)
-from test_validate import assert_passes
+from test_validate import SENSOR, assert_passes
 
 GROUND = {'type': 'diffuse', 'reflectance': {'type': 'rgb', 'value': [0.5, 0.45, 0.4]}}
 GLOW = {'type': 'rgb', 'value': [1.5, 0.8, 0.3]}
@@ -231,11 +231,7 @@ def test_a_copied_light_shares_the_radiance_texture():
 
 GLOWING_SCENE = """<scene version="3.0.0">
     <integrator type="path"><integer name="max_depth" value="3"/></integrator>
-    <sensor type="perspective">
-        <float name="fov" value="40"/>
-        <transform name="to_world"><lookat origin="1.8,-2.2,1.6" target="0,0,0" up="0,0,1"/></transform>
-        <film type="hdrfilm"><integer name="width" value="64"/><integer name="height" value="48"/></film>
-    </sensor>
+    """ + SENSOR + """
     <emitter type="constant"><rgb name="radiance" value="0.2"/></emitter>
     <shape type="heightfield">
         <string name="filename" value="heights.npy"/>
