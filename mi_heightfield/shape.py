@@ -107,8 +107,11 @@ previous field in place. The mipmap holds the heights in tiles
 read, so the field keeps one copy of its heights (a ``data`` that has been evaluated holds
 a row-major copy until the next update or render, see :meth:`HeightField.release_data_copy`).
 
-Gradients of the BSDF's and the media's parameters work as on any shape; gradients enabled on
-``data`` or ``scale`` are refused (the traversal is not differentiable). ``sample_position``
+``data`` and ``scale`` are differentiable, as a mesh's vertex positions: the traversal
+finds each hit on detached values, and :meth:`HeightField.compute_surface_interaction`
+attaches its distance, point, texture coordinates and frames to the heights, the scale and
+the ray (the interior derivative, the point sliding along the ray, as on Mitsuba's meshes);
+the BSDF's and the media's parameters are differentiable as on any shape. ``sample_position``
 and its kin sample the surface itself (see :meth:`HeightField.sample_position`).
 """
 
@@ -124,7 +127,8 @@ from .geotiff import georeference
 from .mipmap import MaxMipmap
 from .parameters import (bool_parameter, integer_parameter, real_parameter, string_parameter,
                          transform_parameter)
-from .surface import object_geometry, sample_height, smooth_normal
+from .surface import (height_and_slopes, hit_corners, object_geometry, sample_height,
+                      smooth_normal)
 from .traversal import traverse, unpacked_cell
 
 PLUGIN_NAME = 'heightfield'
@@ -443,8 +447,11 @@ class HeightField(mi.Mesh):
         if self._mesh_buffers:
             super().traverse(callback)
             return
-        callback.put('data', self.data, mi.ParamFlags.NonDifferentiable)
-        callback.put('scale', self.scale, mi.ParamFlags.NonDifferentiable)
+        # Differentiable, and discontinuous as a mesh's vertex positions (silhouettes and
+        # shadows move with them); the placement is not differentiable.
+        moving = mi.ParamFlags.Differentiable | mi.ParamFlags.Discontinuous
+        callback.put('data', self.data, moving)
+        callback.put('scale', self.scale, moving)
         callback.put('to_world', self.to_world, mi.ParamFlags.NonDifferentiable)
         callback.put('bsdf', self.bsdf(), mi.ParamFlags.Differentiable)
         if self.emitter() is not None:
@@ -467,7 +474,6 @@ class HeightField(mi.Mesh):
         if not changed:
             return
         try:
-            self._refuse_gradients()
             if dr.width(self.scale) != 1:
                 raise HeightFieldError(f"heightfield: 'scale' must hold one value, got "
                                        f"{dr.width(self.scale)}")
@@ -489,23 +495,11 @@ class HeightField(mi.Mesh):
         """Build the mipmap of the new ``data`` (``shape``: its rows and columns), in place
         for a grid of the same size, and make ``data`` its view."""
         if shape == (self.mipmap.rows, self.mipmap.cols):
-            self.mipmap.update(self.data.array)
+            self.mipmap.update(dr.detach(self.data.array))
         else:
-            self.mipmap = MaxMipmap(self.data.array, *shape)
-        self._view_data()
-
-    def _refuse_gradients(self):
-        """Refuse gradients enabled on ``data`` or ``scale``: the mipmap and its traversal
-        are not differentiable, so a render would leave them a gradient of zero (Mitsuba
-        only warns that they are non-differentiable), and an update would drop them."""
-        for name in ('data', 'scale'):
-            if dr.grad_enabled(getattr(self, name)):
-                raise HeightFieldError(
-                    f"heightfield: gradients with respect to '{name}' are not supported (the "
-                    f"maximum-mipmap traversal is not differentiable); call "
-                    f"dr.disable_grad() on it. Gradients of the BSDF's and the media's "
-                    f"parameters work; for the heights, differentiate a tessellated mesh "
-                    f"(mi_heightfield.tessellate.tessellate) instead")
+            self.mipmap = MaxMipmap(dr.detach(self.data.array), *shape)
+        if not dr.grad_enabled(self.data):  # differentiated heights stay the caller's
+            self._view_data()
 
     def _view_data(self):
         """Make ``data`` the mipmap's heights, row-major and unevaluated (no memory held).
@@ -519,9 +513,11 @@ class HeightField(mi.Mesh):
         ``data`` has been given new heights since (they wait for ``params.update()``).
         ``SceneParameters.update`` evaluates every parameter it holds, so without this a
         field that was not updated would keep a second copy; the integrators call it
-        before they render."""
-        self._refuse_gradients()
+        before they render. Heights whose gradients are tracked stay: the hits' geometry
+        reads them (:meth:`_differentiable_geometry`)."""
         array = self.data.array
+        if array.index_ad:  # tracked, also while the primal render suspends gradients
+            return
         if array.index == self._data_index and array.state != dr.VarState.Unevaluated:
             self._view_data()
 
@@ -538,6 +534,9 @@ class HeightField(mi.Mesh):
         self._grid_from_world64 = grid_from_object @ np.linalg.inv(to_world)
         # Double precision: rays far from the field, or grazing its border, keep their hit.
         self._grid_from_world = dr.opaque(mi.Transform4d(self._grid_from_world64))
+        # In float32, for the derivatives of hits (_attached_hit), whose values it leaves.
+        self._grid_from_world32 = dr.opaque(mi.Transform4f(
+            self._grid_from_world64.astype(np.float32)))
         self._to_world = dr.opaque(mi.Transform4f(to_world))
         self._scale = dr.opaque(mi.Float, scale)
         # World-space width of one cell (the longer axis) and of one raw height unit: the
@@ -609,7 +608,9 @@ class HeightField(mi.Mesh):
         ``any_hit`` runs the shadow-ray kernel, which only finds out whether the ray is
         blocked; ``counters`` collects a profile (see
         :func:`mi_heightfield.traversal.traverse`)."""
-        self._refuse_gradients()
+        # The traversal itself is piecewise constant: its hits are found on the detached
+        # ray, and compute_surface_interaction attaches them again.
+        ray = dr.detach(ray)
         o = self._grid_from_world @ mi.Point3d(ray.o)
         d = self._grid_from_world @ mi.Vector3d(ray.d)
         footprint = None
@@ -648,21 +649,26 @@ class HeightField(mi.Mesh):
         accurate than ``ray(t)``), ``n`` is the geometric normal (``+z`` in object
         space), ``uv`` covers the field in ``[0, 1]^2`` and ``dp_du``, ``dp_dv`` are the
         world-space derivatives along it; the shading frame is ``n`` with its tangent
-        along ``dp_du``, as on Mitsuba's meshes.
+        along ``dp_du``, as on Mitsuba's meshes. Where gradients of the heights, the
+        scale or the ray are tracked, ``t``, ``p``, ``uv`` and the frames carry them
+        (:meth:`_attached_hit`).
         """
         active = mi.Bool(active) & dr.isfinite(pi.t)
         ix, iy = unpacked_cell(pi.prim_index, dr.opaque(mi.UInt32, self.mipmap.nx))
-        u, v = pi.prim_uv.x, pi.prim_uv.y
-        p, dp_du, dp_dv, uv = object_geometry(self.mipmap, self.leaf, self._scale, ix, iy, u, v,
-                                              active)
+        u, v, t = pi.prim_uv.x, pi.prim_uv.y, pi.t
+        heights, scale = self._differentiable_geometry()
+        if heights is not None or scale is not self._scale or dr.grad_enabled(ray):
+            t, u, v = self._attached_hit(ray, t, ix, iy, u, v, heights, scale, active)
+        p, dp_du, dp_dv, uv = object_geometry(self.mipmap, self.leaf, scale, ix, iy, u, v,
+                                              active, heights)
         si = dr.zeros(mi.SurfaceInteraction3f, dr.width(pi.t))
-        si.t = dr.select(active, pi.t, dr.inf)
+        si.t = dr.select(active, t, dr.inf)
         si.p = self._to_world @ p
         si.dp_du, si.dp_dv = self._to_world @ dp_du, self._to_world @ dp_dv
         si.n = self._geometric_normal(si.dp_du, si.dp_dv)
         shading = si.n
         if self.normals == 'smooth':
-            n_object = smooth_normal(self.mipmap, self._scale, ix, iy, u, v, active)
+            n_object = smooth_normal(self.mipmap, scale, ix, iy, u, v, active, heights)
             shading = self._normal_sign * dr.normalize(self._to_world @ mi.Normal3f(n_object))
         # Shading frame as on Mitsuba's meshes: tangent s along dp_du (Gram-Schmidt).
         tangent = dr.normalize(dr.fma(-shading, dr.dot(shading, si.dp_du), si.dp_du))
@@ -674,6 +680,43 @@ class HeightField(mi.Mesh):
         si.time = ray.time
         si.wavelengths = ray.wavelengths
         return si
+
+    def _differentiable_geometry(self):
+        """``(heights, scale)`` for the hit's geometry: ``heights`` the row-major ``data``
+        where its gradients are tracked (else ``None``: the mipmap's detached tiles), and
+        the scale, the opaque one carrying the gradient of ``scale`` where that is tracked
+        (the same object as ``self._scale`` where not)."""
+        heights = self.data.array if dr.grad_enabled(self.data) else None
+        scale = self._scale
+        if dr.grad_enabled(self.scale):
+            scale = scale + (self.scale - dr.detach(self.scale))
+        return heights, scale
+
+    def _attached_hit(self, ray, t, ix, iy, u, v, heights, scale, active):
+        """The hit's ``(t, u, v)`` with the derivatives of the point where ``ray`` meets
+        the surface as both move (the interior derivative: the point slides along the ray,
+        as on Mitsuba's meshes without ``FollowShape``); the values are the traversal's.
+
+        In grid space (the ray ``o + t d``, heights in raw units ``z / scale``), the gap
+        ``g = o.z + t d.z - (scale / scale_0) h(o.x + t d.x - ix, o.y + t d.y - iy)``
+        between the ray and the cell's surface vanishes at the hit. Its derivative with
+        respect to the parameters (the heights, the scale, the ray) at a fixed ``t`` over
+        its derivative along the ray gives ``dt = -dg / g'(t)`` (the implicit function
+        theorem), and ``u``, ``v`` follow the ray to that ``t``. Where the ray grazes the
+        surface (``g' = 0``) the derivative is left out."""
+        o, d = self._grid_from_world32 @ ray.o, self._grid_from_world32 @ ray.d
+
+        def along_ray(t):
+            # The ray's in-cell point at t, with the hit's values (t is the hit's).
+            gx, gy = dr.fma(d.x, t, o.x), dr.fma(d.y, t, o.y)
+            return u + (gx - dr.detach(gx)), v + (gy - dr.detach(gy))
+        corners = hit_corners(self.mipmap, ix, iy, active, heights)
+        h, slope_u, slope_v = height_and_slopes(self.leaf, corners, *along_ray(t))
+        relative = scale / dr.detach(scale)
+        gap = dr.fma(d.z, t, o.z) - relative * h
+        slope = dr.detach(d.z - relative * (slope_u * d.x + slope_v * d.y))
+        t_moved = dr.select(active & (slope != 0), t - (gap - dr.detach(gap)) / slope, t)
+        return (t_moved, *along_ray(t_moved))
 
     def _triangle_areas(self):
         """World-space areas of the two triangles of every cell, as the tessellated mesh
@@ -723,7 +766,9 @@ class HeightField(mi.Mesh):
         was chosen with probability ``pmf``: uniform in ``(u, v)`` over the triangle
         (density 2), divided by the area the surface has per unit of ``(u, v)``."""
         mip = self.mipmap
-        p, dp_du, dp_dv, uv = object_geometry(mip, self.leaf, self._scale, ix, iy, u, v, active)
+        heights, scale = self._differentiable_geometry()
+        p, dp_du, dp_dv, uv = object_geometry(mip, self.leaf, scale, ix, iy, u, v, active,
+                                              heights)
         dp_du, dp_dv = self._to_world @ dp_du, self._to_world @ dp_dv
         nx, ny = dr.opaque(mi.Float, mip.nx), dr.opaque(mi.Float, mip.ny)
         jacobian = dr.norm(dr.cross(dp_du, dp_dv)) / (nx * ny)

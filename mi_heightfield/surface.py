@@ -36,6 +36,17 @@ def cell_corners(samples, sample_tiles, ix, iy, active=True):
                  for y, x in ((y0, x0), (y0, x1), (y1, x0), (y1, x1)))
 
 
+def hit_corners(mip, ix, iy, active=True, heights=None, sizes=None):
+    """Corner heights ``(h00, h10, h01, h11)`` of cell ``(ix, iy)`` for the hit's geometry:
+    from the mipmap's tiles, or from ``heights`` (the row-major ``data`` whose gradients are
+    tracked, see :func:`sample_height`)."""
+    if heights is None:
+        return cell_corners(mip.samples, (sizes or grid_sizes(mip))[2], ix, iy, active)
+    ix, iy = mi.UInt32(ix), mi.UInt32(iy)
+    return tuple(sample_height(mip, iy + dy, ix + dx, active, sizes, heights)
+                 for dy, dx in ((0, 0), (0, 1), (1, 0), (1, 1)))
+
+
 def height_and_slopes(leaf, corners, u, v):
     """Raw height and its derivatives ``dh/du``, ``dh/dv`` (per cell unit) at ``(u, v)``."""
     h00, h10, h01, h11 = corners
@@ -49,11 +60,13 @@ def height_and_slopes(leaf, corners, u, v):
     return bilinear_height(coefficients, u, v), dr.fma(d, v, b), dr.fma(d, u, c)
 
 
-def object_geometry(mip, leaf, scale, ix, iy, u, v, active=True):
-    """Object-space ``(p, dp_dU, dp_dV, UV)`` of the hit (see the module docstring)."""
+def object_geometry(mip, leaf, scale, ix, iy, u, v, active=True, heights=None):
+    """Object-space ``(p, dp_dU, dp_dV, UV)`` of the hit (see the module docstring);
+    ``heights``: see :func:`sample_height`."""
     u, v = dr.clip(u, 0, 1), dr.clip(v, 0, 1)
-    nx, ny, tiles = grid_sizes(mip)
-    corners = cell_corners(mip.samples, tiles, ix, iy, active)
+    sizes = grid_sizes(mip)
+    nx, ny, _ = sizes
+    corners = hit_corners(mip, ix, iy, active, heights, sizes)
     h, slope_u, slope_v = height_and_slopes(leaf, corners, u, v)
     uv = mi.Point2f((mi.Float(ix) + u) / nx, (mi.Float(iy) + v) / ny)
     p = mi.Point3f(2 * uv.x - 1, 2 * uv.y - 1, scale * h)
@@ -62,38 +75,44 @@ def object_geometry(mip, leaf, scale, ix, iy, u, v, active=True):
     return p, dp_du, dp_dv, uv
 
 
-def sample_height(mip, r, c, active=True, sizes=None):
+def sample_height(mip, r, c, active=True, sizes=None, heights=None):
     """Raw height of sample ``(r, c)`` (row, column) of the mipmap's grid (``sizes``: its
-    :func:`grid_sizes`, where the caller has them already)."""
-    tiles = (sizes or grid_sizes(mip))[2]
-    return dr.gather(mi.Float, mip.samples, tiled_index(mi.UInt32(c), mi.UInt32(r), tiles),
-                     active)
+    :func:`grid_sizes`, where the caller has them already). ``heights``, where given, is
+    the same grid row-major with its gradients tracked (a field's ``data`` while it is
+    differentiated): the values are the mipmap's, the derivatives flow to ``heights``."""
+    sizes = sizes or grid_sizes(mip)
+    if heights is not None:
+        columns = mi.UInt32(sizes[0]) + 1
+        return dr.gather(mi.Float, heights, mi.UInt32(r) * columns + mi.UInt32(c), active)
+    return dr.gather(mi.Float, mip.samples,
+                     tiled_index(mi.UInt32(c), mi.UInt32(r), sizes[2]), active)
 
 
-def vertex_normal(mip, scale, r, c, active, sizes):
+def vertex_normal(mip, scale, r, c, active, sizes, heights=None):
     """Object-space unit normal at sample ``(r, c)`` from central differences of heights.
 
     One-sided differences at the border. ``(-scale dh/dgx nx / 2, -scale dh/dgy ny / 2, 1)``
     is the cross product of the surface's grid-space tangents, scaled to have z = 1.
-    ``sizes``: the mipmap's :func:`grid_sizes`.
+    ``sizes``: the mipmap's :func:`grid_sizes`; ``heights``: see :func:`sample_height`.
     """
     nx, ny, _ = sizes
     c0, c1 = dr.maximum(c - 1, 0), dr.minimum(c + 1, mi.Int32(nx))
     r0, r1 = dr.maximum(r - 1, 0), dr.minimum(r + 1, mi.Int32(ny))
     def height(r, c):
-        return sample_height(mip, r, c, active, sizes)
+        return sample_height(mip, r, c, active, sizes, heights)
     slope_x = (height(r, c1) - height(r, c0)) / mi.Float(c1 - c0)
     slope_y = (height(r1, c) - height(r0, c)) / mi.Float(r1 - r0)
     return dr.normalize(mi.Vector3f(-scale * slope_x * (nx / 2), -scale * slope_y * (ny / 2), 1))
 
 
-def smooth_normal(mip, scale, ix, iy, u, v, active=True):
-    """Object-space shading normal: the corners' vertex normals interpolated bilinearly."""
+def smooth_normal(mip, scale, ix, iy, u, v, active=True, heights=None):
+    """Object-space shading normal: the corners' vertex normals interpolated bilinearly
+    (``heights``: see :func:`sample_height`)."""
     ix, iy = mi.Int32(ix), mi.Int32(iy)
     u, v = dr.clip(u, 0, 1), dr.clip(v, 0, 1)
     sizes = grid_sizes(mip)  # once: each opaque value is a parameter of the kernel
-    n00 = vertex_normal(mip, scale, iy, ix, active, sizes)
-    n10 = vertex_normal(mip, scale, iy, ix + 1, active, sizes)
-    n01 = vertex_normal(mip, scale, iy + 1, ix, active, sizes)
-    n11 = vertex_normal(mip, scale, iy + 1, ix + 1, active, sizes)
+    n00 = vertex_normal(mip, scale, iy, ix, active, sizes, heights)
+    n10 = vertex_normal(mip, scale, iy, ix + 1, active, sizes, heights)
+    n01 = vertex_normal(mip, scale, iy + 1, ix, active, sizes, heights)
+    n11 = vertex_normal(mip, scale, iy + 1, ix + 1, active, sizes, heights)
     return dr.normalize(dr.lerp(dr.lerp(n00, n10, u), dr.lerp(n01, n11, u), v))

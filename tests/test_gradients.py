@@ -1,0 +1,255 @@
+"""Gradients with respect to a field's heights and scale: of the hit's geometry against
+finite differences, of rendered images against the tessellated mesh's and against finite
+differences of the render itself."""
+
+import numpy as np
+import pytest
+import drjit as dr
+
+import mitsuba as mi
+from mi_heightfield import tensor
+from mi_heightfield.loading import load_dict
+from mi_heightfield.terrain import fbm
+from mi_heightfield.tessellate import tessellate
+
+from conftest import heightfield
+
+#: Keep the gradients of outputs that other outputs derive from (``p`` from ``uv``).
+KEEP_INTERIOR = dr.ADFlag.ClearEdges
+DIFFUSE = {'type': 'diffuse', 'reflectance': {'type': 'rgb', 'value': [0.5, 0.5, 0.5]}}
+
+
+def _rays(count, seed):
+    """Rays from above towards random points of the field, tilted up to about 30 degrees."""
+    rng = np.random.default_rng(seed)
+    target = np.column_stack([rng.uniform(-0.8, 0.8, (count, 2)), np.zeros(count)])
+    origin = target + np.column_stack([rng.uniform(-1.5, 1.5, (count, 2)), np.full(count, 3)])
+    direction = target - origin
+    return mi.Ray3f(mi.Point3f(*origin.T.astype(np.float32)),
+                    mi.Vector3f(*(direction / np.linalg.norm(direction, axis=1)[:, None])
+                                .T.astype(np.float32)))
+
+
+def _geometry(field, ray):
+    """The hit's ``t``, ``p``, geometric and shading normals and ``uv`` as one flat list."""
+    si = field.compute_surface_interaction(ray, field.ray_intersect_preliminary(ray))
+    return [si.t, *si.p, *si.n, *si.sh_frame.n, *si.uv]
+
+
+def _away_from_edges(field, ray, margin):
+    """Lanes whose hit lies ``margin`` inside its cell and away from the triangles'
+    diagonal: a small change of the heights keeps them in the same triangle."""
+    pi = field.ray_intersect_preliminary(ray)
+    u, v = pi.prim_uv.x.numpy(), pi.prim_uv.y.numpy()
+    return (np.isfinite(pi.t.numpy()) & (np.minimum(u, v) > margin)
+            & (np.maximum(u, v) < 1 - margin) & (np.abs(u - v) > margin))
+
+
+@pytest.mark.parametrize('leaf, normals', [('bilinear', 'smooth'), ('bilinear', 'flat'),
+                                           ('triangles', 'flat'), ('triangles', 'smooth')])
+def test_hit_geometry_follows_the_heights_as_finite_differences_say(leaf, normals):
+    heights = fbm(17, 13, seed=4, amplitude=0.4)
+    direction = np.random.default_rng(5).normal(size=heights.shape).astype(np.float32)
+    ray = _rays(256, seed=6)
+    field = heightfield(heights, leaf=leaf, normals=normals)
+    keep = _away_from_edges(field, ray, 0.02)
+    assert keep.mean() > 0.7
+    params = mi.traverse(field)
+    dr.enable_grad(params['data'])
+    params.update()
+    outputs = _geometry(field, ray)
+    dr.set_grad(params['data'], tensor(direction))
+    derivatives = [value.numpy() for value in dr.forward_to(*outputs, flags=KEEP_INTERIOR)]
+    step = 1e-3
+
+    def shifted(sign):
+        moved = heightfield(heights + sign * step * direction, leaf=leaf, normals=normals)
+        return [value.numpy() for value in _geometry(moved, ray)]
+    finite = [(a - b) / (2 * step) for a, b in zip(shifted(1), shifted(-1))]
+    for name, ad, fd in zip(['t', 'px', 'py', 'pz', 'nx', 'ny', 'nz', 'sx', 'sy', 'sz', 'u',
+                             'v'], derivatives, finite):
+        scale = np.abs(fd[keep]).max()
+        assert scale > 1e-3 or name in ('u', 'v', 'px', 'py')  # the derivatives are there
+        np.testing.assert_allclose(ad[keep], fd[keep], atol=2e-3 * max(scale, 1) + 1e-3,
+                                   err_msg=name)
+
+
+def test_hit_follows_the_scale_and_the_ray_as_finite_differences_say():
+    heights = fbm(17, 17, seed=7, amplitude=0.4)
+    ray = _rays(256, seed=8)
+    field = heightfield(heights, scale=1.5)
+    keep = _away_from_edges(field, ray, 0.02)
+    params = mi.traverse(field)
+    dr.enable_grad(params['scale'])
+    params.update()
+    outputs = _geometry(field, ray)
+    dr.forward_from(params['scale'], flags=KEEP_INTERIOR)
+    ad = [dr.grad(value).numpy() for value in outputs]
+    step = 1e-3
+    up, down = ([value.numpy() for value in _geometry(heightfield(heights, scale=1.5 + s), ray)]
+                for s in (step, -step))
+    for derivative, a, b in zip(ad, up, down):
+        np.testing.assert_allclose(derivative[keep], ((a - b) / (2 * step))[keep], atol=5e-3)
+    assert np.abs(ad[3][keep]).max() > 0.05  # the hit's height moves with the scale
+
+    # A ray whose origin moves (a bounce from a moving surface point) carries its hit along.
+    field = heightfield(heights)
+    keep = _away_from_edges(field, ray, 0.02)
+    moving = mi.Ray3f(ray)
+    dr.enable_grad(moving.o)
+    outputs = _geometry(field, moving)
+    dr.set_grad(moving.o, mi.Vector3f(0.3, -0.2, 0.1))
+    ad = [value.numpy() for value in dr.forward_to(*outputs, flags=KEEP_INTERIOR)]
+    shift = mi.Vector3f(0.3, -0.2, 0.1) * step
+    up, down = ([value.numpy() for value in _geometry(field, mi.Ray3f(ray.o + s, ray.d))]
+                for s in (shift, -shift))
+    for derivative, a, b in zip(ad, up, down):
+        np.testing.assert_allclose(derivative[keep], ((a - b) / (2 * step))[keep], atol=5e-3)
+
+
+#: A sun 27 degrees up (the fields cast shadows), and one 58 degrees up (they cast none).
+LOW_SUN, HIGH_SUN = [-1, 0.5, -0.6], [-0.5, 0.3, -0.8]
+#: A camera looking straight down on the field (no silhouettes).
+TOP_VIEW = {'type': 'orthographic',
+            'to_world': mi.ScalarTransform4f().look_at(origin=[0, 0, 3], target=[0, 0, 0],
+                                                       up=[0, 1, 0])}
+
+
+def _sunlit_scene(shape, integrator='hf_path', film=32, camera=None, sun=LOW_SUN,
+                  max_depth=3, sky=True):
+    """``shape`` under a sun and (with ``sky``) a dim sky, seen obliquely (or through
+    ``camera``)."""
+    sensor = camera or {
+        'type': 'perspective',
+        'to_world': mi.ScalarTransform4f().look_at(origin=[0, -3, 3], target=[0, 0, 0],
+                                                   up=[0, 0, 1])}
+    sensor = {**sensor, 'film': {'type': 'hdrfilm', 'width': film, 'height': film,
+                                 'rfilter': {'type': 'box'}}}
+    return load_dict({'type': 'scene',
+                      'integrator': {'type': integrator, 'max_depth': max_depth},
+                      'sensor': sensor,
+                      'sun': {'type': 'directional', 'direction': sun, 'irradiance': 3.0},
+                      **({'sky': {'type': 'constant', 'radiance': 0.2}} if sky else {}),
+                      'field': shape})
+
+
+def _weighted_sum(image):
+    """A loss that weighs every pixel and channel differently."""
+    weights = np.linspace(0.5, 1.5, image.shape[0] * image.shape[1] * image.shape[2])
+    return dr.sum(image * mi.TensorXf(weights.reshape(image.shape).astype(np.float32)),
+                  axis=None)
+
+
+def _gradient(scene, key, spp=16, seed=1):
+    """The gradient of the weighted image sum with respect to parameter ``key``."""
+    params = mi.traverse(scene)
+    dr.enable_grad(params[key])
+    params.update()
+    dr.backward(_weighted_sum(mi.render(scene, params, spp=spp, seed=seed)))
+    return np.array(dr.grad(params[key]))
+
+
+@pytest.mark.parametrize('integrator', ['hf_path', 'hf_volpath'])
+def test_render_gradients_of_the_heights_and_scale_are_the_tessellated_meshes(integrator):
+    # The same triangles, flat normals: the field's hit points and normals move with its
+    # heights as Mitsuba's mesh's move with its vertices (both attached to the ray).
+    heights = fbm(17, 17, seed=4, amplitude=0.3)
+    scale = 0.8
+    field = heightfield(heights, scale=scale, leaf='triangles', normals='flat', bsdf=DIFFUSE)
+    mesh = tessellate(heights, scale, bsdf=mi.load_dict(DIFFUSE))
+    field_gradient = _gradient(_sunlit_scene(field, integrator, sun=HIGH_SUN),
+                               'field.data').ravel()
+    vertices = _gradient(_sunlit_scene(mesh, integrator, sun=HIGH_SUN), 'field.vertex_positions')
+    mesh_gradient = vertices.reshape(-1, 3)[:, 2] * scale  # z = scale * h
+    assert np.count_nonzero(mesh_gradient) > 0.8 * heights.size
+    # Equal but where a sample's rays differ (one pixel of 1,024 at this seed, 0.55
+    # against 0.51 in the primal render too: a ray along an edge, which the float64 leaf
+    # and Embree's float32 test may decide differently), which moves the gradients of
+    # three vertices.
+    close = np.abs(field_gradient - mesh_gradient) <= 1e-4 * np.abs(mesh_gradient).max()
+    assert close.mean() > 0.98
+    assert (np.linalg.norm(field_gradient - mesh_gradient)
+            < 0.03 * np.linalg.norm(mesh_gradient))
+    field_scale = _gradient(_sunlit_scene(field, integrator, sun=HIGH_SUN), 'field.scale')
+    mesh_scale = np.dot(vertices.reshape(-1, 3)[:, 2], heights.ravel())  # dz/dscale = h
+    np.testing.assert_allclose(field_scale, mesh_scale, rtol=1e-3)
+
+
+def test_render_gradient_of_smooth_bilinear_heights_matches_finite_differences():
+    # A smooth surface seen from straight above (no silhouettes) and lit by a sun high up
+    # (no shadows; a sky would cast soft ones): the image is a smooth function of the heights, and the derivative along a
+    # random direction of the heights is the finite difference of renders with the seed
+    # mi.render gives its differential phase.
+    heights = fbm(17, 17, seed=4, amplitude=0.05)
+    direction = np.random.default_rng(9).normal(size=heights.shape).astype(np.float32)
+    top = {**TOP_VIEW, 'to_world': TOP_VIEW['to_world'] @ mi.ScalarTransform4f().scale(0.9)}
+    scene = _sunlit_scene(heightfield(heights, bsdf=DIFFUSE), film=24, camera=top,
+                          sun=HIGH_SUN, sky=False)
+    gradient = _gradient(scene, 'field.data', spp=4, seed=3)
+    seed = mi.sample_tea_32(3, 1)[0]
+    params = mi.traverse(scene)
+    step = 1e-3
+
+    def loss(sign):
+        params['field.data'] = tensor(heights + sign * step * direction)
+        params.update()
+        return _weighted_sum(mi.render(scene, spp=4, seed=seed)).numpy().item()
+    finite = (loss(1) - loss(-1)) / (2 * step)
+    assert abs(finite) > 1
+    np.testing.assert_allclose(np.sum(gradient * direction), finite, rtol=5e-3)
+
+
+def test_tracked_heights_update_the_field_and_stay_tracked_through_renders():
+    first, second = fbm(17, 17, seed=1), fbm(17, 17, seed=2, amplitude=0.5)
+    scene = _sunlit_scene(heightfield(first, bsdf=DIFFUSE), film=16)
+    params = mi.traverse(scene)
+    new = tensor(second)
+    dr.enable_grad(new)
+    params['field.data'] = new
+    params.update()
+    field = scene.shapes()[0]
+    assert field.mipmap.height_range == pytest.approx((second.min(), second.max()))
+    image = mi.render(scene, spp=4, seed=0)  # a primal render: gradients suspended
+    assert dr.grad_enabled(params['field.data'])  # the render kept the caller's heights
+    reference = _sunlit_scene(heightfield(second, bsdf=DIFFUSE), film=16)
+    np.testing.assert_array_equal(image.numpy(), mi.render(reference, spp=4, seed=0).numpy())
+    dr.backward(_weighted_sum(mi.render(scene, params, spp=4, seed=0)))
+    assert np.count_nonzero(np.array(dr.grad(params['field.data']))) > 0.5 * second.size
+
+
+def test_gradient_descent_on_the_heights_recovers_a_field_from_its_image():
+    # Detail missing from a smoothed field, recovered from a render of the true one.
+    truth = fbm(17, 17, seed=11, amplitude=0.3)
+    smooth = fbm(17, 17, seed=11, amplitude=0.3, roughness=3.5)
+    def scene_of(heights):
+        return _sunlit_scene(heightfield(heights, bsdf=DIFFUSE), camera=TOP_VIEW,
+                             sun=HIGH_SUN, max_depth=2, sky=False)
+    target = mi.render(scene_of(truth), spp=16, seed=0)
+    scene = scene_of(smooth)
+    params = mi.traverse(scene)
+    optimizer = mi.ad.Adam(lr=0.01)
+    optimizer['field.data'] = params['field.data']
+    params.update(optimizer)
+    losses = []
+    for iteration in range(12):
+        image = mi.render(scene, params, spp=4, seed=iteration + 1)
+        loss = dr.mean(dr.square(image - target), axis=None)
+        dr.backward(loss)
+        optimizer.step()
+        params.update(optimizer)
+        losses.append(loss.numpy().item())
+    assert losses[-1] < 0.25 * losses[0]
+    recovered = params['field.data'].numpy()
+    assert (np.abs(recovered - truth)[2:-2, 2:-2].mean()
+            < 0.7 * np.abs(smooth - truth)[2:-2, 2:-2].mean())
+
+
+def test_gradients_of_the_bsdf_are_the_tessellated_meshes():
+    heights = fbm(17, 17, seed=4, amplitude=0.2)
+    field = heightfield(heights, leaf='triangles', normals='flat', bsdf=DIFFUSE)
+    mesh = tessellate(heights, bsdf=mi.load_dict(DIFFUSE))
+    key = 'field.bsdf.reflectance.value'
+    gradient = _gradient(_sunlit_scene(field, film=16), key, spp=4)
+    assert (gradient > 0).all()
+    np.testing.assert_allclose(gradient, _gradient(_sunlit_scene(mesh, film=16), key, spp=4),
+                               rtol=1e-4)
