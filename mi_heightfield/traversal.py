@@ -713,7 +713,7 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
         state = (active & ~crossed, mi.Float(0), *start, mi.UInt32(0))
         on, s_last, _, _, _, _, _, it = dr.while_loop(
             state=state, cond=within_bound, body=any_hit_body,
-            label='heightfield_any_hit',
+            label='heightfield_any_hit', mode='symbolic',
             labels=('active', 's', 'level', 'offset', 'ix', 'iy', 'parent_top', 'iterations'))
         blocked = dr.isinf(s_last) | crossed
         return TraversalResult(hit=blocked, t=dr.select(blocked, 0, dr.inf), cell_x=zero_i,
@@ -733,7 +733,7 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
              mi.Float(0), mi.Float(0), mi.UInt32(0))
     on, _, _, _, _, _, _, t_hit, cell, hu, hv, it = dr.while_loop(
         state=state, cond=within_bound, body=nearest_body,
-        label='heightfield_traversal',
+        label='heightfield_traversal', mode='symbolic',
         labels=('active', 's', 'level', 'offset', 'ix', 'iy', 'parent_top', 't_hit',
                 'hit_cell', 'u', 'v', 'iterations'))
     # A hit is the only way t_hit becomes finite (-inf: a sure crossing, solved below).

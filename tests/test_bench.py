@@ -7,8 +7,8 @@ import drjit as dr
 import mitsuba as mi
 
 from mi_heightfield import runtime
-from mi_heightfield.bench import (RELIEF, WORKLOADS, depths, frames, markdown_table, pareto,
-                                  profile, scaling, secondary, target_stem, workload)
+from mi_heightfield.bench import (RELIEF, WORKLOADS, depths, frames, gradients, markdown_table,
+                                  pareto, profile, scaling, secondary, target_stem, workload)
 from mi_heightfield.counters import OUTCOMES
 
 
@@ -255,3 +255,16 @@ def test_lod_study_measures_against_the_exact_leaf():
         assert exact['disagree'] == 0 and exact['median'] == 0 and exact['rmse'] > 0
         coarse = rows[('MMM bilinear, LOD 4 px', view)]
         assert coarse['iterations'] <= exact['iterations']
+
+
+def test_gradients_quick_run_recovers_detail_and_compares_a_step_with_the_mesh(tmp_path):
+    summary = gradients.main(quick=True, output=tmp_path)
+    assert summary['final_error'] < 0.8 * summary['start_error']
+    # The field's gradients are the mesh's but where a sample's rays differ (an edge).
+    assert len(summary['differences']) == len(gradients.QUICK_COST_SIZES)
+    assert max(whole for whole, _ in summary['differences']) < 0.1
+    assert max(without for _, without in summary['differences']) < 1e-2
+    table = (tmp_path / f"{target_stem('gradients')}.md").read_text()
+    for n in gradients.QUICK_COST_SIZES:
+        assert f'\n| {n} | ' in table
+    assert (tmp_path / 'gradients.png').stat().st_size > 10000

@@ -1,5 +1,5 @@
 """``python -m mi_heightfield.bench NAME [--quick]``: NAME is scenes, scaling, secondary,
-profile, pareto, frames, depths, distributed, media or all.
+profile, pareto, frames, depths, distributed, media, gradients or all.
 
 Every benchmark writes its tables (``*.md``) and plots or images (``*.png``) into
 ``figures/``; ``all`` runs them one after the other. ``--quick`` runs each on smaller
@@ -12,11 +12,11 @@ import time
 
 import mi_heightfield  # noqa: F401  (variant, LLVM check, plugins)
 
-from . import (FIGURES, depths, distributed, frames, media, pareto, profile, scaling, scenes,
-               secondary)
+from . import (FIGURES, depths, distributed, frames, gradients, media, pareto, profile,
+               scaling, scenes, secondary)
 
 BENCHMARKS = ('scenes', 'scaling', 'secondary', 'profile', 'pareto', 'frames', 'depths',
-              'distributed', 'media')
+              'distributed', 'media', 'gradients')
 
 
 def run(name, quick):
@@ -41,8 +41,10 @@ def run(name, quick):
         depths.main(quick=quick, output=output)
     elif name == 'distributed':
         distributed.main(quick=quick, output=output)
-    else:
+    elif name == 'media':
         media.main(spp=4 if quick else 32, output=output)
+    else:
+        gradients.main(quick=quick, output=output)
 
 
 def main():
