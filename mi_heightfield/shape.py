@@ -703,8 +703,10 @@ class HeightField(mi.Mesh):
         respect to the parameters (the heights, the scale, the ray) at a fixed ``t`` over
         its derivative along the ray gives ``dt = -dg / g'(t)`` (the implicit function
         theorem), and ``u``, ``v`` follow the ray to that ``t``. Where the ray grazes the
-        surface (``g' = 0``) the derivative is left out."""
+        surface (``g' = 0``) the derivative is left out, and so are lanes without a hit
+        (whose infinite ``t`` would make the values NaN)."""
         o, d = self._grid_from_world32 @ ray.o, self._grid_from_world32 @ ray.d
+        t = dr.select(active, t, 0)
 
         def along_ray(t):
             # The ray's in-cell point at t, with the hit's values (t is the hit's).

@@ -253,3 +253,17 @@ def test_gradients_of_the_bsdf_are_the_tessellated_meshes():
     assert (gradient > 0).all()
     np.testing.assert_allclose(gradient, _gradient(_sunlit_scene(mesh, film=16), key, spp=4),
                                rtol=1e-4)
+
+
+def test_lanes_without_a_hit_keep_finite_values_and_gradients():
+    field = heightfield(fbm(9, 9, seed=1))
+    params = mi.traverse(field)
+    dr.enable_grad(params['data'])
+    params.update()
+    ray = mi.Ray3f(mi.Point3f([0.1, 5], [0.1, 5], [3, 3]), mi.Vector3f([0, 0], [0, 0], [-1, 1]))
+    si = field.compute_surface_interaction(ray, field.ray_intersect_preliminary(ray))
+    assert np.isinf(si.t.numpy()[1]) and np.isfinite(si.t.numpy()[0])
+    assert np.isfinite(si.uv.numpy()).all() and np.isfinite(si.p.numpy()).all()
+    dr.backward(dr.sum(si.p.z + si.uv.x + si.n.x))
+    gradient = np.array(dr.grad(params['data']))
+    assert np.isfinite(gradient).all() and np.count_nonzero(gradient) == 4  # the hit cell's
