@@ -14,6 +14,7 @@
    * - ``data``
      - tensor
      - Heights as a 2-D ``mi.TensorXf`` (rows, cols); see :func:`mi_heightfield.tensor`.
+       Differentiable, as is ``scale`` (see :meth:`HeightField.compute_surface_interaction`).
    * - ``channel``
      - string
      - Channel to read from a multi-channel file (e.g. ``'R'``, ``'Y'``). Default: none.
