@@ -4,9 +4,14 @@ A cluster finishes passes out of order, and may finish one twice (Dask reruns th
 a worker that died, and a rerun can race its original). :class:`PassCollector` adds each
 seed once, in seed order, through :class:`~mi_heightfield.progress.PassSum`, so the sum
 has the bits of the one-process render; passes that arrive before their turn wait in
-memory. :func:`save` writes all of it (the ordered sum, the waiting passes, the channel
-names) atomically to one ``.npz`` file, so an interrupted render loses only the passes in
-flight; :func:`load` restores it, refusing a checkpoint of another render.
+memory. Each pass comes with the samples per pixel its worker's sampler rendered
+(:func:`~mi_heightfield.progress.rendered_spp`), its weight in the sum: the client need
+not load the scene to know how its sampler rounds a count. :func:`save` writes all of it
+(the ordered sum, the waiting passes, each pass's samples, the channel names) atomically
+to one ``.npz`` file, so an interrupted render loses only the passes in flight;
+:func:`load` restores it, refusing a checkpoint of another render, and one of an earlier
+version, which had weighted each pass by the samples asked of it
+(:data:`UNWEIGHTED_CHECKPOINT`).
 """
 
 import hashlib
@@ -40,6 +45,7 @@ class RenderArguments:
         return RenderArguments(scene, defines, spp, pass_spp, scene_digest(scene, defines))
 
     def plan(self):
+        """The ``(seed, spp asked)`` passes (:func:`~mi_heightfield.progress.pass_plan`)."""
         return pass_plan(self.spp, self.pass_spp)
 
     def describe(self):
@@ -70,25 +76,28 @@ class PassCollector:
     def __init__(self, arguments, channels=(), variant=None):
         self.arguments, self.channels = arguments, tuple(channels)
         self.variant = variant  # the Mitsuba variant of the passes (None: none yet)
-        self.spp_of = dict(arguments.plan())
+        self.asked = dict(arguments.plan())  # seed -> the spp asked of its pass
+        self.spp_of = {}   # seed -> the spp its pass rendered, for each seed added
         self.sum = PassSum()
         self.summed = 0    # seeds 0 .. summed - 1 are in the sum
         self.waiting = {}  # seed -> its image (NumPy), arrived before its turn
 
-    def add(self, seed, image, channels=(), variant=None):
-        """Add the pass ``seed`` (its mean image, rendered in the Mitsuba ``variant``); False
-        if it was already added. Passes of different variants (workers started with
-        different ``MI_HEIGHTFIELD_VARIANT``s, a resume in another one) do not mix: a
-        spectral and an RGB image have the same shape, and would average silently."""
+    def add(self, seed, image, spp, channels=(), variant=None):
+        """Add the pass ``seed``: its mean image of ``spp`` samples per pixel (the count its
+        sampler rendered, its weight), rendered in the Mitsuba ``variant``; False if it was
+        already added. Passes of different variants (workers started with different
+        ``MI_HEIGHTFIELD_VARIANT``s, a resume in another one) do not mix: a spectral and an
+        RGB image have the same shape, and would average silently."""
         if seed < self.summed or seed in self.waiting:
             return False
-        if seed not in self.spp_of:
+        if seed not in self.asked:
             raise ValueError(f"seed {seed} is not a pass of {self.arguments.describe()}")
         self.check_variant(variant, f"pass {seed} of {self.arguments.describe()} was "
                                     f"rendered in")
         self.variant = variant or self.variant
         self.channels = tuple(channels) or self.channels
         self.waiting[seed] = np.asarray(image, dtype=np.float32)
+        self.spp_of[seed] = spp
         while self.summed in self.waiting:
             self.sum.add(mi.TensorXf(self.waiting.pop(self.summed)), self.spp_of[self.summed])
             self.summed += 1
@@ -109,17 +118,17 @@ class PassCollector:
 
     @property
     def spp(self):
-        """Samples per pixel added."""
-        return sum(self.spp_of[seed] for seed in self.seeds)
+        """Samples per pixel added (as rendered)."""
+        return sum(self.spp_of.values())
 
     def missing(self):
-        """The ``(seed, spp)`` passes still to render."""
+        """The ``(seed, spp asked)`` passes still to render."""
         done = set(self.seeds)
         return [(seed, spp) for seed, spp in self.arguments.plan() if seed not in done]
 
     @property
     def complete(self):
-        return self.summed == len(self.spp_of)
+        return self.summed == len(self.asked)
 
     def mean(self):
         """The image: the spp-weighted mean of every pass (once :attr:`complete`)."""
@@ -147,8 +156,8 @@ def save(collector, path):
     for seed, image in collector.waiting.items():
         arrays[f'waiting_{seed}'] = image
     header = {'arguments': asdict(collector.arguments), 'summed': collector.summed,
-              'summed_spp': collector.sum.spp, 'channels': list(collector.channels),
-              'variant': collector.variant}
+              'rendered_spp': sorted(collector.spp_of.items()),
+              'channels': list(collector.channels), 'variant': collector.variant}
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as temporary:
         np.savez(temporary, header=np.array(json.dumps(header)), **arrays)
@@ -169,34 +178,60 @@ def load(path, arguments):
                          f"({_differences(stored, arguments)}); remove it or render with "
                          f"its arguments")
     collector = PassCollector(arguments, header['channels'], header.get('variant'))
-    if 'total' in arrays:
-        collector.sum = PassSum(mi.TensorXf(arrays['total']), header['summed_spp'])
     collector.summed = header['summed']
+    collector.spp_of = {seed: spp for seed, spp in header['rendered_spp']}
+    if 'total' in arrays:
+        collector.sum = PassSum(mi.TensorXf(arrays['total']),
+                                sum(collector.spp_of[seed] for seed in range(collector.summed)))
     collector.waiting = {int(seed): arrays[f'waiting_{seed}']
                          for seed in arrays['waiting_seeds']}
     return collector
 
 
+#: Why a checkpoint of an earlier version (a ``summed_spp``, no ``rendered_spp``) is not
+#: resumed: its sum weighted each pass by the spp asked of it, and it does not say how many
+#: the sampler rendered, so its passes cannot be weighted as a resumed render's are.
+UNWEIGHTED_CHECKPOINT = ("the checkpoint {path} was written by an earlier mi-heightfield, "
+                         "which weighted each pass by the samples asked of it, not by those "
+                         "the scene's sampler rendered (more, for samplers that round a "
+                         "count: orthogonal, stratified, multijitter, ldsampler); remove it "
+                         "to start the render again")
+
+
 def _read(path):
     """``(its RenderArguments, header, {name: array})`` of the checkpoint file ``path``,
-    holding every entry a checkpoint needs (the sum whenever passes were summed, each
-    waiting pass); a ``ValueError`` naming the file if it cannot be read so."""
+    holding every entry a checkpoint needs (:func:`_missing`); a ``ValueError`` naming the
+    file if it cannot be read so, or saying it is of an earlier version
+    (:data:`UNWEIGHTED_CHECKPOINT`)."""
     try:
         with np.load(path) as saved:
             arrays = {name: saved[name] for name in saved.files}
         header = json.loads(str(arrays.pop('header')))
         stored = RenderArguments(**{**header['arguments'], 'defines': tuple(
             map(tuple, header['arguments']['defines']))})
-        needed = [f'waiting_{seed}' for seed in arrays['waiting_seeds']]
-        if header.get('summed'):
-            needed.append('total')
-        missing = [key for key in ('channels', 'summed', 'summed_spp') if key not in header]
-        missing += [name for name in needed if name not in arrays]
+        earlier = 'summed_spp' in header and 'rendered_spp' not in header
+        missing = [] if earlier else _missing(header, arrays)
         if missing:
             raise KeyError(', '.join(missing))
     except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile) as error:
         raise ValueError(unreadable(path, error) + "; remove it to start again") from None
+    if earlier:
+        raise ValueError(UNWEIGHTED_CHECKPOINT.format(path=path))
     return stored, header, arrays
+
+
+def _missing(header, arrays):
+    """The entries of a checkpoint's ``header`` and ``arrays`` that it lacks: the sum
+    whenever passes were summed, each waiting pass, the spp of each pass added."""
+    waiting = arrays['waiting_seeds'].tolist()
+    needed = [f'waiting_{seed}' for seed in waiting] + (['total'] if header.get('summed')
+                                                        else [])
+    missing = [key for key in ('channels', 'summed', 'rendered_spp') if key not in header]
+    missing += [name for name in needed if name not in arrays]
+    if not missing and {seed for seed, _ in header['rendered_spp']} != \
+            {*range(header['summed']), *waiting}:
+        missing.append('rendered_spp of each pass')
+    return missing
 
 
 def _differences(stored, arguments):

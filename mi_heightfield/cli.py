@@ -213,9 +213,9 @@ def render_command(args):
     dr.sync_thread()
     total = time.perf_counter() - start
     print(f"{args.scene}: loaded (with every mipmap) in {loaded:.2f} s, rendered "
-          f"{spp} spp in {_count_of(timings.passes, 'pass')} in {timings.render:.2f} s "
-          f"(first pass, with kernel compilation: {timings.first_pass:.2f} s), "
-          f"total {total:.2f} s")
+          f"{_spp_rendered(timings.spp, spp)} in {_count_of(timings.passes, 'pass')} in "
+          f"{timings.render:.2f} s (first pass, with kernel compilation: "
+          f"{timings.first_pass:.2f} s), total {total:.2f} s")
     print(f"wrote {' and '.join(map(str, written))}")
 
 
@@ -274,9 +274,10 @@ def _cluster_render(args):
     resumed = f", {len(result.resumed)} resumed from {saved}" if result.resumed else ''
     # The workers that rendered, counted by process: a cluster's workers may come and go.
     workers = len(set(result.rendered.values()))
-    print(f"{args.scene}: rendered {spp} spp in {_count_of(len(result.rendered), 'pass')} "
-          f"on {_count_of(workers, 'Dask worker')} in {result.seconds:.2f} s{resumed}, total "
-          f"{time.perf_counter() - start:.2f} s (with {_cluster_setup(args)})")
+    print(f"{args.scene}: rendered {_spp_rendered(result.spp, spp)} in "
+          f"{_count_of(len(result.rendered), 'pass')} on {_count_of(workers, 'Dask worker')} "
+          f"in {result.seconds:.2f} s{resumed}, total {time.perf_counter() - start:.2f} s "
+          f"(with {_cluster_setup(args)})")
     print(f"wrote {' and '.join(map(str, written))}")
 
 
@@ -284,6 +285,14 @@ def _cluster_setup(args):
     """What a cluster render's total time includes besides its passes: starting a local
     cluster (``--workers``), or connecting to a running one (``--scheduler``)."""
     return "the cluster's start-up" if args.scheduler is None else "connecting to the cluster"
+
+
+def _spp_rendered(rendered, asked):
+    """The samples per pixel ``rendered`` of the ``asked`` ones, which a sampler that
+    rounds each pass's count up (orthogonal, stratified, ...) makes more."""
+    if rendered == asked:
+        return f"{rendered} spp"
+    return f"{rendered} spp ({asked} asked, each pass's count rounded by the scene's sampler)"
 
 
 def _count_of(count, thing):

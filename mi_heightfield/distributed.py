@@ -7,7 +7,8 @@ of a running one. :func:`map_unordered` runs tasks and yields their results as t
 finish, without ever waiting for a cluster that has lost its workers, and stops at the
 first task that fails with that task's own error. :func:`render` renders an image in
 passes, each ``(seed, spp)`` pass one task, on workers that load the scene from its file
-(:mod:`mi_heightfield.worker`); the client adds the passes in seed order and saves a
+(:mod:`mi_heightfield.worker`) and say with each pass how many samples its sampler
+rendered, the pass's weight; the client adds the passes in seed order and saves a
 checkpoint after each (:mod:`mi_heightfield.checkpoint`), so the image has the bits of the
 one-process ``render_in_passes`` and an interrupted render can be resumed.
 
@@ -407,6 +408,7 @@ def _result(future):
 class ClusterRender:
     """The image of :func:`render` and where it came from."""
     image: object        # mi.TensorXf (height, width, channels)
+    spp: int             # samples per pixel rendered (the sampler's rounding of each pass's)
     channels: tuple      # the integrator's AOV channel names (empty for plain RGB)
     rendered: dict       # seed -> the id of the worker process that rendered it, this run
     resumed: list        # seeds taken from the checkpoint
@@ -425,7 +427,9 @@ def render(client, scene, spp, pass_spp=16, defines=(), checkpoint_file=None, re
     ``checkpoint_file``, the state is saved there after every pass; ``resume`` continues
     from it if it exists (it is kept: remove it once the image is safe).
     ``report(passes done, passes, elapsed seconds)`` is called after every pass; by
-    default a :class:`~mi_heightfield.progress.ProgressBar` of passes.
+    default a :class:`~mi_heightfield.progress.ProgressBar` of passes. Each pass is
+    weighted by the samples the workers' sampler rendered, which come back with it, as in
+    one process (:func:`~mi_heightfield.progress.rendered_spp`).
     """
     path, defines = worker.scene_source(scene, defines)
     arguments = checkpoint.RenderArguments.of(path, defines, spp, pass_spp)
@@ -443,12 +447,12 @@ def render(client, scene, spp, pass_spp=16, defines=(), checkpoint_file=None, re
              for seed, count in collector.missing()]
     with reporting(report, total, 'pass') as report:
         report(len(resumed), total, 0.0)
-        for seed, (image, channels, variant, pid) in map_unordered(client, worker.render_pass,
-                                                                   tasks):
-            if collector.add(seed, image, channels, variant):
+        for seed, (image, count, channels, variant, pid) in map_unordered(
+                client, worker.render_pass, tasks):
+            if collector.add(seed, image, count, channels, variant):
                 rendered[seed] = pid
                 if checkpoint_file:
                     checkpoint.save(collector, checkpoint_file)
             report(len(collector.seeds), total, time.perf_counter() - start)
-    return ClusterRender(collector.mean(), collector.channels, rendered, resumed,
-                         time.perf_counter() - start)
+    return ClusterRender(collector.mean(), collector.spp, collector.channels, rendered,
+                         resumed, time.perf_counter() - start)

@@ -20,6 +20,7 @@ from tqdm.auto import tqdm
 @dataclass
 class RenderTimings:
     passes: int
+    spp: int           # samples per pixel rendered (the sampler's rounding of each pass's)
     first_pass: float  # seconds, including tracing and compiling the kernel
     render: float      # seconds for all passes
 
@@ -61,11 +62,34 @@ def reporting(report, total, unit):
 
 def pass_plan(spp, pass_spp):
     """The passes of a render of ``spp`` samples per pixel: ``(seed, spp)`` pairs, seeds
-    0, 1, ... and ``pass_spp`` samples each (the last pass takes the rest)."""
+    0, 1, ... and ``pass_spp`` samples each (the last pass takes the rest). These are the
+    counts asked of ``mi.render``; the sampler may render more (:func:`rendered_spp`)."""
     if spp < 1 or pass_spp < 1:
         raise ValueError(f"spp and pass_spp must be >= 1, got {spp} and {pass_spp}")
     return [(seed, min(pass_spp, spp - start))
             for seed, start in enumerate(range(0, spp, pass_spp))]
+
+
+def rendered_spp(scene, spp):
+    """The samples per pixel ``mi.render(scene, spp=spp)`` really renders: ``spp`` as the
+    sampler of the scene's first sensor (the one rendered) rounds it, asked of a clone so
+    that the scene keeps its own count. Samplers that take only some counts round up, with
+    a warning: ``stratified`` to a square, ``multijitter`` to a product of two near
+    factors, ``orthogonal`` to the square of a prime (16 to 25), ``ldsampler`` to a power
+    of 4; ``independent`` keeps every count. This is a pass's weight in a sum of passes:
+    weighted by the counts asked (16 and 4 where 25 and 4 were rendered), a rounding
+    sampler's passes had made an unbiased image noisier than its samples allow, and a
+    wrong count of them. The clone's warning is silenced: the render warns of the same
+    rounding."""
+    sampler = scene.sensors()[0].sampler().clone()
+    logger = mi.logger()
+    level = logger.log_level()
+    logger.set_log_level(mi.LogLevel.Error)
+    try:
+        sampler.set_sample_count(spp)
+    finally:
+        logger.set_log_level(level)
+    return sampler.sample_count()
 
 
 class PassSum:
@@ -79,7 +103,8 @@ class PassSum:
         self.total, self.spp = total, spp
 
     def add(self, image, spp):
-        """Add a pass of ``spp`` samples per pixel (its mean ``image``, a tensor)."""
+        """Add a pass of ``spp`` samples per pixel (its mean ``image``, a tensor): the count
+        its sampler rendered (:func:`rendered_spp`), not the one asked of it."""
         weighted = image * spp
         self.total = weighted if self.total is None else self.total + weighted
         dr.eval(self.total)
@@ -94,18 +119,23 @@ def render_in_passes(scene, spp, pass_spp=16, report=None, integrator=None):
     """Render ``spp`` samples per pixel as passes of ``pass_spp``; their spp-weighted mean.
 
     Each pass has its own seed (:func:`pass_plan`), so the result has the noise of one
-    ``spp`` render; the kernel compiled for the first pass is reused by the others.
-    ``report(done, spp, elapsed seconds)`` is called after every pass; by default a
-    :class:`ProgressBar`. ``integrator`` replaces the scene's (as in ``mi.render``).
+    render of as many samples; the kernel compiled for the first pass is reused by the
+    others. A pass is weighted by the samples its sampler renders (:func:`rendered_spp`),
+    which :attr:`RenderTimings.spp` adds up: more than ``spp`` where the sampler rounds a
+    pass's count up. ``report(done, total, elapsed seconds)``, in samples per pixel
+    rendered, is called after every pass; by default a :class:`ProgressBar`.
+    ``integrator`` replaces the scene's (as in ``mi.render``).
     """
     plan = pass_plan(spp, pass_spp)
+    counts = [rendered_spp(scene, count) for _, count in plan]
+    total = sum(counts)
     passes = PassSum()
     start = time.perf_counter()
     first = None
-    with reporting(report, spp, 'spp') as report:
-        for seed, count in plan:
-            passes.add(mi.render(scene, spp=count, seed=seed, integrator=integrator), count)
+    with reporting(report, total, 'spp') as report:
+        for (seed, asked), count in zip(plan, counts):
+            passes.add(mi.render(scene, spp=asked, seed=seed, integrator=integrator), count)
             first = first if first is not None else time.perf_counter() - start
-            report(passes.spp, spp, time.perf_counter() - start)
-    return passes.mean(), RenderTimings(passes=len(plan), first_pass=first,
+            report(passes.spp, total, time.perf_counter() - start)
+    return passes.mean(), RenderTimings(passes=len(plan), spp=passes.spp, first_pass=first,
                                         render=time.perf_counter() - start)

@@ -32,7 +32,7 @@ from .checkpoint import files_digest
 from .exr_threads import exr_safe_threads
 from .loading import (explicit_variables, load_file, readable_scene_file, scene_files,
                       switches_unlogged)
-from .progress import render_in_passes
+from .progress import render_in_passes, rendered_spp
 from .scene import height_fields
 from .shape import tensor
 
@@ -101,14 +101,17 @@ def variant():
 
 
 def render_pass(path, defines, digest, seed, spp):
-    """One pass of the render of the scene whose description had ``digest``: the mean of
-    ``spp`` samples per pixel with ``seed``, as a float32 array, with the scene's channel
-    names, the Mitsuba variant it was rendered in and this process's id (which worker
-    rendered it)."""
+    """One pass of the render of the scene whose description had ``digest``: ``spp``
+    samples per pixel asked, with ``seed``. Returns their mean, as a float32 array; the
+    samples per pixel the scene's sampler rendered
+    (:func:`~mi_heightfield.progress.rendered_spp`: the pass's weight, which the client
+    cannot learn without loading the scene); the scene's channel names, the Mitsuba
+    variant it was rendered in and this process's id (which worker rendered it)."""
     with RENDERING:
         loaded = scene(path, defines, digest=digest)
         image = mi.render(loaded, spp=spp, seed=seed)
-        return np.array(image), channel_names(loaded), variant(), os.getpid()
+        return (np.array(image), rendered_spp(loaded, spp), channel_names(loaded), variant(),
+                os.getpid())
 
 
 def animated_field(loaded, field):

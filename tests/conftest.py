@@ -31,7 +31,7 @@ TERRAIN_SCENE = """<scene version="3.0.0">
         <transform name="to_world"><lookat origin="1.6,-1.9,1.2" target="0,0,0" up="0,0,1"/></transform>
         <film type="hdrfilm"><integer name="width" value="$resx"/><integer name="height" value="36"/>
             <rfilter type="{rfilter}"/></film>
-        <sampler type="independent"><integer name="sample_count" value="$spp"/></sampler>
+        <sampler type="{sampler}"><integer name="sample_count" value="$spp"/></sampler>
     </sensor>
     <emitter type="directional"><vector name="direction" value="-0.5,0.6,-0.6"/></emitter>
     <shape type="heightfield" id="terrain">
@@ -42,10 +42,13 @@ TERRAIN_SCENE = """<scene version="3.0.0">
 </scene>"""
 
 
-def terrain_scene_xml(integrator='hf_path', rfilter='gaussian', heights='terrain.exr'):
+def terrain_scene_xml(integrator='hf_path', rfilter='gaussian', heights='terrain.exr',
+                      sampler='independent'):
     """A small scene file's XML: a sunlit height field (the file ``heights``, relative to
-    the scene's folder) seen by a 48 x 36 film (``-D resx=...``) with filter ``rfilter``."""
-    return TERRAIN_SCENE.format(integrator=integrator, rfilter=rfilter, heights=heights)
+    the scene's folder) seen by a 48 x 36 film (``-D resx=...``) with filter ``rfilter``
+    and a ``sampler`` of 4 spp (``-D spp=...``)."""
+    return TERRAIN_SCENE.format(integrator=integrator, rfilter=rfilter, heights=heights,
+                                sampler=sampler)
 
 
 def camera_rays(origin, target, width, height=None, fov=45.0):

@@ -3,6 +3,7 @@ resumable renders, frame sequences, and clear errors (one local cluster of 2 wor
 
 import asyncio
 import contextlib
+import json
 import os
 import re
 import signal
@@ -41,15 +42,19 @@ def quiet(*progress):
 
 @pytest.fixture(scope='module')
 def scenes(tmp_path_factory):
-    """Scene files: ``box`` and ``gaussian`` films, and ``broken`` (its heights missing)."""
+    """Scene files: ``box`` and ``gaussian`` films, ``broken`` (its heights missing) and
+    ``orthogonal`` (a box film and an orthogonal sampler, which rounds sample counts)."""
     folder = tmp_path_factory.mktemp('scenes')
     mi.Bitmap(fbm(33, 41, seed=1)).write(str(folder / 'terrain.exr'))
     files = {}
-    for name, rfilter, heights in [('box', 'box', 'terrain.exr'),
-                                   ('gaussian', 'gaussian', 'terrain.exr'),
-                                   ('broken', 'box', 'missing_heights.exr')]:
+    for name, rfilter, heights, sampler in [
+            ('box', 'box', 'terrain.exr', 'independent'),
+            ('gaussian', 'gaussian', 'terrain.exr', 'independent'),
+            ('broken', 'box', 'missing_heights.exr', 'independent'),
+            ('orthogonal', 'box', 'terrain.exr', 'orthogonal')]:
         files[name] = folder / f'{name}.xml'
-        files[name].write_text(terrain_scene_xml(rfilter=rfilter, heights=heights))
+        files[name].write_text(terrain_scene_xml(rfilter=rfilter, heights=heights,
+                                                 sampler=sampler))
     return files
 
 
@@ -138,7 +143,7 @@ def test_a_checkpoint_that_kept_a_define_equal_to_its_default_resumes(scenes, tm
     path, defines = worker.scene_source(scenes['box'], {'resx': '48'})
     assert defines == ()
     collector = PassCollector(RenderArguments.of(path, (('resx', '48'),), 10, 5))
-    assert collector.add(0, np.zeros((2, 3, 3), np.float32))
+    assert collector.add(0, np.zeros((2, 3, 3), np.float32), 5)
     save(collector, tmp_path / 'state.npz')
     assert load(tmp_path / 'state.npz', RenderArguments.of(path, defines, 10, 5)).seeds == [0]
 
@@ -149,7 +154,7 @@ def test_passes_of_another_variant_do_not_mix(client, scenes, tmp_path):
     arguments = RenderArguments(str(scenes['box']), (), 10, 3)
     image = np.zeros((2, 3, 3), np.float32)
     collector = PassCollector(arguments)
-    assert collector.add(0, image, variant='llvm_ad_spectral')
+    assert collector.add(0, image, 3, variant='llvm_ad_spectral')
     save(collector, tmp_path / 'state.npz')
     restored = load(tmp_path / 'state.npz', arguments)
     for kept in (collector, restored):
@@ -157,16 +162,16 @@ def test_passes_of_another_variant_do_not_mix(client, scenes, tmp_path):
                                              "llvm_ad_rgb, the passes before it in "
                                              "llvm_ad_spectral: give every worker .* the same "
                                              "MI_HEIGHTFIELD_VARIANT"):
-            kept.add(1, image, variant='llvm_ad_rgb')
-    assert restored.add(1, image, variant='llvm_ad_spectral')
+            kept.add(1, image, 3, variant='llvm_ad_rgb')
+    assert restored.add(1, image, 3, variant='llvm_ad_spectral')
     # The workers say which variant they render in (the cluster's: the client's here).
     path, defines = worker.scene_source(scenes['box'])
-    _, _, variant, _ = client.submit(worker.render_pass, path, defines, None, 0, 1).result()
+    _, _, _, variant, _ = client.submit(worker.render_pass, path, defines, None, 0, 1).result()
     assert variant == mi.variant()
     # A resume asks the workers before any pass: these render in the client's variant.
     saved = tmp_path / 'spectral.npz'
     spectral = PassCollector(RenderArguments.of(path, (), 10, 3))
-    spectral.add(0, image, variant='llvm_ad_spectral')
+    spectral.add(0, image, 3, variant='llvm_ad_spectral')
     save(spectral, saved)
 
     def no_pass(*_):
@@ -180,22 +185,26 @@ def test_passes_of_another_variant_do_not_mix(client, scenes, tmp_path):
 
 
 def test_passes_add_in_seed_order_whatever_order_they_arrive_in(scenes, tmp_path):
-    arguments = RenderArguments(str(scenes['box']), (), 10, 3)  # passes of 3, 3, 3, 1 spp
+    """Each pass weighs the spp it rendered, kept through a checkpoint: passes of 3, 3, 3
+    and 1 spp asked, rendered as a stratified sampler rounds them, 4, 4, 4 and 1."""
+    arguments = RenderArguments(str(scenes['box']), (), 10, 3)
+    rendered = {0: 4, 1: 4, 2: 4, 3: 1}
     rng = np.random.default_rng(3)
     images = {seed: rng.random((2, 3, 3), dtype=np.float32) for seed in range(4)}
     in_order, shuffled = PassCollector(arguments), PassCollector(arguments)
     for seed in range(4):
-        in_order.add(seed, images[seed])
-    assert shuffled.add(2, images[2]) and shuffled.add(3, images[3])
-    assert not shuffled.add(3, images[3])  # a rerun's duplicate
+        in_order.add(seed, images[seed], rendered[seed])
+    assert shuffled.add(2, images[2], 4) and shuffled.add(3, images[3], 1)
+    assert not shuffled.add(3, images[3], 1)  # a rerun's duplicate
     save(shuffled, tmp_path / 'new' / 'state.npz')  # its folder made
     restored = load(tmp_path / 'new' / 'state.npz', arguments)
-    assert restored.seeds == [2, 3] and restored.spp == 4 and restored.missing() == [(0, 3), (1, 3)]
+    assert restored.seeds == [2, 3] and restored.spp == 5 and restored.missing() == [(0, 3), (1, 3)]
     for seed in (1, 0):
-        restored.add(seed, images[seed])
-    assert restored.complete and not restored.add(0, images[0])
+        restored.add(seed, images[seed], rendered[seed])
+    assert restored.complete and not restored.add(0, images[0], 4)
+    assert restored.spp == in_order.spp == in_order.sum.spp == 13
     assert np.array_equal(np.array(restored.mean()), np.array(in_order.mean()))
-    expected = sum(images[seed] * spp for seed, spp in arguments.plan()) / 10
+    expected = sum(images[seed] * spp for seed, spp in rendered.items()) / 13
     np.testing.assert_allclose(np.array(in_order.mean()), expected, rtol=1e-6)
 
 
@@ -278,13 +287,20 @@ def test_frame_field_is_chosen_by_id(scenes):
         frame_path('out.exr', 0)
 
 
-def test_render_command_on_local_workers_writes_the_one_process_image(scenes, tmp_path, capsys):
-    arguments = ['render', str(scenes['box']), '--spp', '12', '--pass-spp', '4']
+@pytest.mark.parametrize('scene, rendered', [
+    ('box', '12 spp'),
+    # Passes of 5, 5 and 2 spp asked, of 9, 9 and 4 rendered (squares of primes).
+    ('orthogonal', r"22 spp \(12 asked, each pass's count rounded by the scene's sampler\)")])
+def test_render_command_on_local_workers_writes_the_one_process_image(scenes, tmp_path, capsys,
+                                                                      scene, rendered):
+    arguments = ['render', str(scenes[scene]), '--spp', '12', '--pass-spp', '5']
     assert cli.main(arguments + ['-o', str(tmp_path / 'one.exr')]) == 0
     assert cli.main(arguments + ['-o', str(tmp_path / 'two.exr'), '--workers', '2']) == 0
+    printed = capsys.readouterr().out
+    assert re.search(rf'rendered {rendered} in 3 passes in', printed)
     # The workers counted are those that rendered a pass (Dask may give one worker all three).
-    assert re.search(r'rendered 12 spp in 3 passes on (1 Dask worker|2 Dask workers) in',
-                     capsys.readouterr().out)
+    assert re.search(rf'rendered {rendered} in 3 passes on (1 Dask worker|2 Dask workers) in',
+                     printed)
     one, two = (np.array(mi.Bitmap(str(tmp_path / name))) for name in ('one.exr', 'two.exr'))
     assert np.array_equal(one, two)
     assert not checkpoint_path(tmp_path / 'two.exr').exists()  # removed once written
@@ -494,13 +510,30 @@ def test_a_lost_result_is_waited_for_and_a_lost_scheduler_named():
         distributed._result(_FinishedFuture(CommClosedError('Stream is closed')))
 
 
-def interrupted_render(client, scene, saved):
+def interrupted_render(client, scene, saved, spp=40, pass_spp=4):
     def interrupt_after_two(done, total, elapsed):
         if done >= 2:
             raise Interrupted
     with pytest.raises(Interrupted):
-        distributed.render(client, scene, 40, 4, checkpoint_file=saved,
+        distributed.render(client, scene, spp, pass_spp, checkpoint_file=saved,
                            report=interrupt_after_two)
+
+
+def test_passes_weigh_the_spp_their_sampler_renders_resumed_too(client, scenes, tmp_path):
+    """An orthogonal sampler renders 20 spp asked in passes of 6 as 9, 9, 9 and 4 (each
+    count rounded up to the square of a prime). The workers say so with each pass, and the
+    client, which never loads the scene, weighs it so, in the checkpoint and the resumed
+    render too: the one-process image, of 31 spp. The passes had been weighed 6, 6, 6 and
+    2, and the render counted as 20 spp."""
+    saved = checkpoint_path(tmp_path / 'out.exr')
+    interrupted_render(client, scenes['orthogonal'], saved, 20, 6)
+    rendered = {0: 9, 1: 9, 2: 9, 3: 4}
+    kept = load(saved, RenderArguments.of(str(scenes['orthogonal'].resolve()), (), 20, 6))
+    assert kept.spp == sum(rendered[seed] for seed in kept.seeds)
+    result = distributed.render(client, scenes['orthogonal'], 20, 6, checkpoint_file=saved,
+                                resume=True, report=quiet)
+    assert result.resumed == kept.seeds and result.spp == 31
+    assert np.array_equal(np.array(result.image), one_process(scenes['orthogonal'], 20, 6))
 
 
 def test_an_edited_scene_file_is_not_resumed(client, scenes, tmp_path):
@@ -530,7 +563,7 @@ def test_a_damaged_checkpoint_is_named(client, scenes, tmp_path, damage):
     saved = tmp_path / 'out.exr.checkpoint.npz'
     collector = PassCollector(RenderArguments.of(str(scenes['box'].resolve()), (), 40, 4))
     for seed in (0, 1):  # two passes in the sum
-        collector.add(seed, np.full((36, 48, 3), seed, np.float32))
+        collector.add(seed, np.full((36, 48, 3), seed, np.float32), 4)
     save(collector, saved)
     whole = saved.read_bytes()
     if damage == 'no sum':
@@ -542,6 +575,26 @@ def test_a_damaged_checkpoint_is_named(client, scenes, tmp_path, damage):
                            'empty': b''}[damage])
     with pytest.raises(ValueError, match=rf'cannot read {saved}: .*; remove it to start again'):
         distributed.render(client, scenes['box'], 40, 4, checkpoint_file=saved, resume=True)
+
+
+def test_a_checkpoint_of_passes_weighed_by_the_spp_asked_is_refused(scenes, tmp_path):
+    """An earlier version's checkpoint summed its passes weighed by the spp asked of them
+    (``summed_spp``) and kept no count of what each rendered: resumed, its passes would be
+    weighed otherwise than the new ones."""
+    arguments = RenderArguments.of(str(scenes['box'].resolve()), (), 40, 4)
+    collector = PassCollector(arguments)
+    collector.add(0, np.zeros((36, 48, 3), np.float32), 4)
+    saved = tmp_path / 'out.exr.checkpoint.npz'
+    save(collector, saved)
+    with np.load(saved) as arrays:
+        kept = {name: arrays[name] for name in arrays.files}
+    header = json.loads(str(kept.pop('header')))
+    del header['rendered_spp']
+    np.savez(saved, header=np.array(json.dumps({**header, 'summed_spp': 4})), **kept)
+    with pytest.raises(ValueError, match=rf'the checkpoint {saved} was written by an earlier '
+                                         rf'mi-heightfield, which weighted each pass by the '
+                                         rf'samples asked .*; remove it'):
+        load(saved, arguments)
 
 
 def test_a_worker_of_several_threads_renders_the_one_process_image(scenes):

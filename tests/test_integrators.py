@@ -529,6 +529,22 @@ def test_render_in_passes_matches_one_render():
     assert abs(np.array(image).mean() - reference.mean()) < 0.02 * reference.mean()
 
 
+def test_render_in_passes_weighs_each_pass_by_the_spp_its_sampler_renders():
+    """An orthogonal sampler renders 20 spp asked in passes of 16 as 25 + 4 (a pass's count
+    rounded up to the square of a prime): the mean weighs them 25 and 4, and the render
+    counts 29 spp. The passes had been weighed 16 and 4, and counted as 20 spp."""
+    orthogonal = sensor('oblique', 16, 12)
+    orthogonal['sampler'] = {'type': 'orthogonal', 'sample_count': 4}
+    scene = load_dict({'type': 'scene', 'sensor': orthogonal, **lights(),
+                       'integrator': {'type': 'hf_path', 'max_depth': 2}, 'field': field()})
+    calls = []
+    image, timings = render_in_passes(scene, 20, 16, report=lambda *a: calls.append(a[:2]))
+    assert timings.passes == 2 and timings.spp == 29 and calls == [(25, 29), (29, 29)]
+    passes = [np.array(mi.render(scene, spp=spp, seed=seed)) for seed, spp in ((0, 16), (1, 4))]
+    np.testing.assert_allclose(np.array(image), (25 * passes[0] + 4 * passes[1]) / 29,
+                               rtol=1e-6, atol=1e-7)
+
+
 def integrator_xml(plugin, parameters):
     """An ``<integrator>`` scene-file element of type ``plugin`` holding ``parameters``."""
     return f'<integrator version="3.0.0" type="{plugin}">{parameters}</integrator>'

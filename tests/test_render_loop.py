@@ -12,6 +12,7 @@ from mi_heightfield.integrators.hf_aov import HeightFieldAOVIntegrator
 from mi_heightfield.integrators.hf_path import HeightFieldPathIntegrator
 from mi_heightfield.integrators.render import pass_layout
 from mi_heightfield.loading import load_dict
+from mi_heightfield.progress import rendered_spp
 from mi_heightfield.terrain import fbm
 
 
@@ -121,6 +122,27 @@ def test_a_render_has_the_spp_its_sampler_rounds_it_to():
     assert_same_image(*(np.array(mi.render(scene({'type': name}, sensor=stratified), spp=10,
                                            seed=3))
                         for name in ('hf_path', 'hf_path_mitsuba_loop')))
+
+
+@pytest.mark.parametrize('sampler, counts', [
+    ('independent', {3: 3, 5: 5, 10: 10}),
+    ('stratified', {3: 4, 5: 9, 10: 16}),
+    ('multijitter', {3: 3, 5: 6, 10: 12}),
+    ('orthogonal', {3: 4, 5: 9, 10: 25}),
+    ('ldsampler', {3: 4, 5: 16, 10: 16})])
+def test_rendered_spp_is_the_weight_a_render_puts_in_each_pixel(sampler, counts):
+    """:func:`~mi_heightfield.progress.rendered_spp`, a pass's weight in a render in
+    passes, is the count the render loop renders: with a box filter each sample adds its
+    weight 1 to its own pixel, so the film's weight channel holds the spp rendered."""
+    rendered = scene({'type': 'hf_aov', 'aovs': 'dd.y:depth'},
+                     film={'width': 4, 'height': 3, 'rfilter': {'type': 'box'}},
+                     sensor={'sampler': {'type': sampler, 'sample_count': 4}})
+    sensor = rendered.sensors()[0]
+    for asked, count in counts.items():
+        rendered.integrator().render(rendered, sensor, seed=0, spp=asked, develop=False)
+        weights = np.array(sensor.film().bitmap(raw=True))[..., 3]  # R, G, B, W, depth
+        assert rendered_spp(rendered, asked) == count and np.all(weights == count)
+    assert sensor.sampler().sample_count() == 4  # the scene's own count, kept
 
 
 def test_pass_layout_divides_like_mitsuba():
