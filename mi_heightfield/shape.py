@@ -437,6 +437,7 @@ class HeightField(mi.Mesh):
         self.mipmap = MaxMipmap(mi.Float(heights.ravel()), *heights.shape)
         _checked_height_range(max(map(abs, self.mipmap.height_range)), self.scale[0])
         self.data = mi.TensorXf()
+        self._tracked_data = None  # the accepted heights, where tracked (_roll_back)
         self._view_data()
         self._commit(matrix)
 
@@ -486,7 +487,7 @@ class HeightField(mi.Mesh):
             matrix = np.array(self.to_world.matrix, dtype=np.float64)
             _checked_to_world(matrix @ self._ground64)
         except (HeightFieldError, ValueError):
-            self._roll_back()
+            self._roll_back(changed)
             raise
         if 'data' in changed:
             self._rebuild(shape)
@@ -499,7 +500,9 @@ class HeightField(mi.Mesh):
             self.mipmap.update(dr.detach(self.data.array))
         else:
             self.mipmap = MaxMipmap(dr.detach(self.data.array), *shape)
-        if not dr.grad_enabled(self.data):  # differentiated heights stay the caller's
+        # Differentiated heights stay the caller's, and are what a refused update restores.
+        self._tracked_data = mi.TensorXf(self.data) if dr.grad_enabled(self.data) else None
+        if self._tracked_data is None:
             self._view_data()
 
     def _view_data(self):
@@ -540,6 +543,7 @@ class HeightField(mi.Mesh):
             self._grid_from_world64.astype(np.float32)))
         self._to_world = dr.opaque(mi.Transform4f(to_world))
         self._scale = dr.opaque(mi.Float, scale)
+        self._accepted_scale = mi.Float(self.scale)  # tracked where it is (_roll_back)
         # World-space width of one cell (the longer axis) and of one raw height unit: the
         # level-of-detail test compares node widths and heights with lod_angle * distance.
         # Opaque, as the values above: as literals they had compiled the render kernel anew
@@ -554,14 +558,25 @@ class HeightField(mi.Mesh):
         self._distribution = None  # of the triangles' areas, rebuilt when sampled
         self._set_bbox_triangle(self.bbox())
 
-    def _roll_back(self):
-        """Restore the parameters of the last accepted update (the mipmap still holds them),
-        in place: the ``SceneParameters`` of ``mi.traverse`` hold these very objects, and a
-        later update through them must reach the field."""
-        self._view_data()
-        mi.set_property(self.scale, mi.Float(float(self._scale[0])))
-        mi.set_property(self.to_world,
-                        mi.ScalarTransform4f(self._user_to_world64.astype(np.float32)))
+    def _roll_back(self, changed):
+        """Restore the parameters ``changed`` (names among :data:`GEOMETRY_PARAMETERS`) to
+        those of the last accepted update (the mipmap still holds its heights), in place:
+        the ``SceneParameters`` of ``mi.traverse`` hold these very objects, and a later
+        update through them must reach the field. Heights and a scale whose gradients were
+        tracked are restored as the very variables that were accepted, still tracked, and
+        the parameters that did not change are left alone (a refused placement or NaN
+        heights from an optimizer's step had made them the field's detached values, whose
+        gradients later renders left at zero without a word)."""
+        if 'data' in changed:
+            if self._tracked_data is None:
+                self._view_data()
+            else:
+                mi.set_property(self.data, self._tracked_data)
+        if 'scale' in changed:
+            mi.set_property(self.scale, self._accepted_scale)
+        if 'to_world' in changed:
+            mi.set_property(self.to_world,
+                            mi.ScalarTransform4f(self._user_to_world64.astype(np.float32)))
 
     def _set_bbox_triangle(self, box):
         """Make the single (degenerate) triangle span ``box``: right scene bounds, no hits."""

@@ -9,6 +9,7 @@ import drjit as dr
 import mitsuba as mi
 from mi_heightfield import tensor
 from mi_heightfield.loading import load_dict
+from mi_heightfield.shape import HeightFieldError
 from mi_heightfield.terrain import fbm
 from mi_heightfield.tessellate import tessellate
 
@@ -267,3 +268,30 @@ def test_lanes_without_a_hit_keep_finite_values_and_gradients():
     dr.backward(dr.sum(si.p.z + si.uv.x + si.n.x))
     gradient = np.array(dr.grad(params['data']))
     assert np.isfinite(gradient).all() and np.count_nonzero(gradient) == 4  # the hit cell's
+
+
+@pytest.mark.parametrize('key, value', [
+    ('data', tensor(np.full((17, 17), np.nan, np.float32))),
+    ('scale', mi.Float(0.0)),
+    ('to_world', mi.ScalarTransform4f().scale([1, 0, 1])),
+])
+def test_a_refused_update_keeps_the_tracked_heights_and_scale(key, value):
+    # An optimizer's bad step (NaN heights, say) is refused and rolled back: the heights
+    # and the scale go on being differentiated (the rollback had made them the mipmap's
+    # detached values, so later renders gave their gradients zero without a word).
+    heights = fbm(17, 17, seed=4, amplitude=0.4)
+    field = heightfield(heights)
+    params = mi.traverse(field)
+    dr.enable_grad(params['data'], params['scale'])
+    params.update()
+    tracked = params['data'].array.index_ad, params['scale'].index_ad
+    params[key] = value
+    with pytest.raises(HeightFieldError):
+        params.update()
+    assert (params['data'].array.index_ad, params['scale'].index_ad) == tracked
+    np.testing.assert_array_equal(params['data'].numpy(), heights)
+    ray = _rays(64, seed=6)
+    si = field.compute_surface_interaction(ray, field.ray_intersect_preliminary(ray))
+    dr.backward(dr.sum(dr.select(si.is_valid(), si.p.z, 0)))
+    assert np.count_nonzero(dr.grad(params['data']).numpy()) > 0
+    assert dr.grad(params['scale'])[0] != 0
