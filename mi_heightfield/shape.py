@@ -360,7 +360,8 @@ def _checked_data(data, scale, reading):
     if not np.isfinite(largest):
         raise HeightFieldError("heightfield: 'data' contains NaN or Inf heights; fill them "
                                "first (mi_heightfield.heightmap.as_height_grid(..., "
-                               "nodata_fill='nearest'))")
+                               "nodata_fill='nearest')); from an optimizer's step, lower "
+                               "its learning rate (the field keeps its last heights)")
     _checked_height_range(largest, scale)
     if reading.nodata_fill == 'keep':
         return shape
