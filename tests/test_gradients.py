@@ -295,3 +295,45 @@ def test_a_refused_update_keeps_the_tracked_heights_and_scale(key, value):
     dr.backward(dr.sum(dr.select(si.is_valid(), si.p.z, 0)))
     assert np.count_nonzero(dr.grad(params['data']).numpy()) > 0
     assert dr.grad(params['scale'])[0] != 0
+
+
+def _gradient_and_forward(scene, direction, spp):
+    """The heights' gradient of the weighted image sum, and the same loss's derivative
+    along ``direction`` by forward mode (``mi.render``'s differential phase, seed 1)."""
+    params = mi.traverse(scene)
+    dr.enable_grad(params['field.data'])
+    params.update()
+    dr.backward(_weighted_sum(mi.render(scene, params, spp=spp, seed=1)))
+    gradient = np.array(dr.grad(params['field.data']))
+    dr.set_grad(params['field.data'], tensor(direction))
+    image = mi.render(scene, params, spp=spp, seed=1)
+    dr.forward_to(image)
+    weights = _weighted_sum(dr.grad(image)).numpy().item()
+    return gradient, weights
+
+
+def test_large_renders_are_differentiated_a_pass_at_a_time(monkeypatch):
+    # Naive AD keeps every sample's graph: a pass at a time bounds its memory. The passes'
+    # gradients, each with its own seed, are averaged, forward mode as backward.
+    from mi_heightfield.integrators import render as render_loop
+    heights = fbm(17, 17, seed=4, amplitude=0.3)
+    direction = np.random.default_rng(3).normal(size=heights.shape).astype(np.float32)
+    def scene():  # a new one for each gradient: gradients accumulate in a parameter
+        return _sunlit_scene(heightfield(heights, bsdf=DIFFUSE), film=16, sun=HIGH_SUN)
+    seed = mi.sample_tea_32(1, 1)[0]  # the differential phase's
+    singles = []
+    for pass_seed in (seed, mi.sample_tea_32(seed, 1)[0]):
+        single = scene()
+        params = mi.traverse(single)
+        dr.enable_grad(params['field.data'])
+        params.update()
+        with dr.scoped_set_flag(dr.JitFlag.SymbolicLoops, False):  # as Mitsuba's
+            image = single.integrator().render(single, seed=pass_seed, spp=4)
+            dr.backward(_weighted_sum(image))
+        singles.append(np.array(dr.grad(params['field.data'])))
+    monkeypatch.setattr(render_loop, 'GRADIENT_WAVEFRONT', 16 * 16 * 4)
+    gradient, forward = _gradient_and_forward(scene(), direction, spp=8)
+    np.testing.assert_allclose(gradient, 0.5 * (singles[0] + singles[1]), rtol=1e-5,
+                               atol=1e-6 * np.abs(gradient).max())
+    assert not np.allclose(singles[0], singles[1])  # two passes, two estimates
+    np.testing.assert_allclose(forward, np.sum(gradient * direction), rtol=1e-4)

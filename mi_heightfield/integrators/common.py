@@ -13,9 +13,11 @@ class HeightFieldIntegrator(mi.SamplingIntegrator):
 
     It accepts ``samples_per_pass`` as Mitsuba's sampling integrators do (the spp of one
     wavefront, 1 or more; by default all of them) and renders with
-    :func:`.render.render`. It checks ``samples_per_pass`` and ``hide_emitters`` (which
-    Mitsuba's constructor stores) before Mitsuba's constructor reads them, so that a
-    mistyped value is refused with this package's message."""
+    :func:`.render.render`; it differentiates renders a pass at a time
+    (:func:`.render.differentiated_passes`), which bounds the memory of naive AD. It
+    checks ``samples_per_pass`` and ``hide_emitters`` (which Mitsuba's constructor stores)
+    before Mitsuba's constructor reads them, so that a mistyped value is refused with this
+    package's message."""
 
     #: The plugin's name, in messages.
     name = 'heightfield integrator'
@@ -37,6 +39,14 @@ class HeightFieldIntegrator(mi.SamplingIntegrator):
     def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
         return render_loop.render(self, scene, sensor, seed, spp, develop, evaluate,
                                   self.samples_per_pass)
+
+    def render_forward(self, scene, params=None, sensor=0, seed=0, spp=0):
+        return render_loop.render_forward(self, scene, sensor, seed, spp,
+                                          self.samples_per_pass)
+
+    def render_backward(self, scene, params, grad_in, sensor=0, seed=0, spp=0):
+        render_loop.render_backward(self, scene, grad_in, sensor, seed, spp,
+                                    self.samples_per_pass)
 
     def geometry(self, scene):
         """The :class:`SceneGeometry` of ``scene``, analysed once per scene. Only the

@@ -173,3 +173,68 @@ def render(integrator, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=Tr
         dr.eval()
         dr.sync_thread()
     return image
+
+
+#: The most samples one pass of a differentiated render holds: naive AD keeps the graph of
+#: every sample until its backward (or forward) pass, about 200 bytes each (a backward pass
+#: of a 512 x 512 film at 16 spp under a sun and a sky, 4.2 M samples in one pass: 804 MiB;
+#: 1024 x 1024 at 64 spp would need 13 GiB), so larger renders are differentiated a pass at
+#: a time: passes of 2^21 samples, 503 MiB for the 512 x 512 film, whose backward pass
+#: then takes 0.59 s instead of 0.44 s (each pass traces its kernels again; 2^20: 301 MiB,
+#: 0.86 s).
+GRADIENT_WAVEFRONT = 1 << 21
+
+
+def differentiated_passes(integrator, scene, sensor, seed, spp, samples_per_pass=None):
+    """The passes of a render of ``scene`` whose gradients are wanted: ``(image, weight)``
+    pairs, each pass's image developed on its own and rendered with gradients tracked,
+    its weight its share of the render's samples. A pass holds at most
+    :data:`GRADIENT_WAVEFRONT` samples (or ``samples_per_pass`` per pixel), so the AD
+    graph of one pass at a time is kept; one pass renders with ``seed`` itself, as
+    Mitsuba's ``Integrator.render_backward`` does, later ones with seeds derived from it.
+    Symbolic loops are turned off while the passes render and are differentiated, as in
+    Mitsuba's: their iterations are recorded for AD one by one (the traversal's own loops,
+    on detached rays, stay symbolic)."""
+    if isinstance(sensor, int):
+        sensor = scene.sensors()[sensor]
+    film = sensor.film()
+    size = film.crop_size()
+    if film.sample_border():
+        size += 2 * film.rfilter().border_size()
+    sampler = sensor.sampler().fork()
+    if spp:
+        sampler.set_sample_count(spp)
+    spp = sampler.sample_count()
+    wavefront = min(integrator.wavefront(scene, sampler), GRADIENT_WAVEFRONT)
+    per_pass, passes = pass_layout(dr.prod(size), spp, samples_per_pass, wavefront)
+    with dr.scoped_set_flag(dr.JitFlag.SymbolicLoops, False):
+        for index in range(passes):
+            pass_seed = seed if index == 0 else mi.sample_tea_32(seed, index)[0]
+            yield (render(integrator, scene, sensor, pass_seed, per_pass, develop=True,
+                          evaluate=False), 1 / passes)
+
+
+def render_forward(integrator, scene, sensor=0, seed=0, spp=0, samples_per_pass=None):
+    """``mi.Integrator.render_forward`` by naive AD a pass at a time
+    (:func:`differentiated_passes`): the image's derivative along the gradients set on
+    the scene's parameters."""
+    gradient = None
+    for image, weight in differentiated_passes(integrator, scene, sensor, seed, spp,
+                                               samples_per_pass):
+        # The inputs keep their gradients for the next pass (forward_to clears them).
+        dr.forward_to(image, flags=dr.ADFlag.ClearEdges | dr.ADFlag.ClearInterior)
+        part = dr.grad(image) * weight
+        gradient = part if gradient is None else gradient + part
+        dr.eval(gradient)
+    return gradient
+
+
+def render_backward(integrator, scene, grad_in, sensor=0, seed=0, spp=0,
+                    samples_per_pass=None):
+    """``mi.Integrator.render_backward`` by naive AD a pass at a time
+    (:func:`differentiated_passes`): ``grad_in``, the gradient of a loss with respect to
+    the image, propagated to the scene's parameters."""
+    for image, weight in differentiated_passes(integrator, scene, sensor, seed, spp,
+                                               samples_per_pass):
+        dr.backward_from(image * (grad_in * weight))
+
