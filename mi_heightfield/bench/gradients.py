@@ -29,7 +29,7 @@ import numpy as np
 import drjit as dr
 import mitsuba as mi
 
-from . import FIGURES, MemoryGrowth, markdown_table, prose, pyplot, target_stem, times_in_turns
+from . import FIGURES, MemoryGrowth, markdown_table, prose, pyplot, target_stem
 from ..loading import load_dict
 from ..shape import tensor
 from ..terrain import fbm, jacksboro_dem
