@@ -313,27 +313,60 @@ def _gradient_and_forward(scene, direction, spp):
 
 
 def test_large_renders_are_differentiated_a_pass_at_a_time(monkeypatch):
-    # Naive AD keeps every sample's graph: a pass at a time bounds its memory. The passes'
-    # gradients, each with its own seed, are averaged, forward mode as backward.
+    # Naive AD keeps every sample's graph: a pass at a time bounds its memory. The passes
+    # are the wavefronts of one sampler, so their averaged gradients are those of one graph
+    # of the render in passes of as many spp (a box filter), forward mode as backward.
     from mi_heightfield.integrators import render as render_loop
     heights = fbm(17, 17, seed=4, amplitude=0.3)
     direction = np.random.default_rng(3).normal(size=heights.shape).astype(np.float32)
     def scene():  # a new one for each gradient: gradients accumulate in a parameter
         return _sunlit_scene(heightfield(heights, bsdf=DIFFUSE), film=16, sun=HIGH_SUN)
     seed = mi.sample_tea_32(1, 1)[0]  # the differential phase's
-    singles = []
-    for pass_seed in (seed, mi.sample_tea_32(seed, 1)[0]):
-        single = scene()
-        params = mi.traverse(single)
-        dr.enable_grad(params['field.data'])
-        params.update()
-        with dr.scoped_set_flag(dr.JitFlag.SymbolicLoops, False):  # as Mitsuba's
-            image = single.integrator().render(single, seed=pass_seed, spp=4)
-            dr.backward(_weighted_sum(image))
-        singles.append(np.array(dr.grad(params['field.data'])))
+    single = scene()
+    params = mi.traverse(single)
+    dr.enable_grad(params['field.data'])
+    params.update()
+    with dr.scoped_set_flag(dr.JitFlag.SymbolicLoops, False):  # as Mitsuba's
+        image = render_loop.render(single.integrator(), single, seed=seed, spp=8,
+                                   samples_per_pass=4)
+        dr.backward(_weighted_sum(image))
+    reference = np.array(dr.grad(params['field.data']))
     monkeypatch.setattr(render_loop, 'GRADIENT_WAVEFRONT', 16 * 16 * 4)
-    gradient, forward = _gradient_and_forward(scene(), direction, spp=8)
-    np.testing.assert_allclose(gradient, 0.5 * (singles[0] + singles[1]), rtol=1e-5,
+    passes = scene()
+    assert len(list(render_loop.differentiated_passes(passes.integrator(), passes, 0, 0,
+                                                      8))) == 2
+    gradient, forward = _gradient_and_forward(passes, direction, spp=8)
+    np.testing.assert_allclose(gradient, reference, rtol=1e-5,
                                atol=1e-6 * np.abs(gradient).max())
-    assert not np.allclose(singles[0], singles[1])  # two passes, two estimates
     np.testing.assert_allclose(forward, np.sum(gradient * direction), rtol=1e-4)
+
+
+@pytest.mark.parametrize('sampler, counts', [('ldsampler', [8, 8]),
+                                             ('orthogonal', [5, 5, 5, 5, 5])])
+def test_differentiated_passes_render_the_count_their_sampler_rounds_once(monkeypatch,
+                                                                         sampler, counts):
+    # 16 spp asked in passes of at most 8: ldsampler keeps 16, orthogonal rounds it to 25
+    # (then 5 passes of 5). Each pass had asked its count anew and had it rounded again:
+    # 2 passes of 16 (twice the bound), 5 of 9 (45 spp for the render's 25).
+    from mi_heightfield.integrators import render as render_loop
+    scene = _sunlit_scene(heightfield(fbm(9, 9, seed=1), bsdf=DIFFUSE), film=8,
+                          camera={**TOP_VIEW, 'sampler': {'type': sampler, 'sample_count': 4}})
+    monkeypatch.setattr(render_loop, 'GRADIENT_WAVEFRONT', 8 * 8 * 8)
+    film = scene.sensors()[0].film()
+    # The weight channel (R, G, B, W) of a box filter: each sample adds 1 to its pixel.
+    passes = render_loop.differentiated_passes(scene.integrator(), scene, 0, 0, 16)
+    rendered = [int(np.array(film.bitmap(raw=True))[..., 3].mean().round()) for _ in passes]
+    assert rendered == counts
+
+
+def test_differentiated_passes_leave_symbolic_loops_as_they_were():
+    # The flag is the consumer's to set (render_backward's): a generator held it across its
+    # yields, and kept it off for whatever ran while a pass was held.
+    from mi_heightfield.integrators import render as render_loop
+    scene = _sunlit_scene(heightfield(fbm(9, 9, seed=1), bsdf=DIFFUSE), film=8)
+    passes = render_loop.differentiated_passes(scene.integrator(), scene, 0, 0, 4)
+    next(passes)
+    assert dr.flag(dr.JitFlag.SymbolicLoops)
+    with pytest.raises(TypeError):
+        render_loop.render_backward(scene.integrator(), scene, 'no image', 0, 0, 4)
+    assert dr.flag(dr.JitFlag.SymbolicLoops)

@@ -65,6 +65,44 @@ def _largest_divisor(spp, bound):
     return next(d for d in range(min(bound, spp), 0, -1) if spp % d == 0)
 
 
+def _seeded_passes(integrator, scene, sensor, seed, spp, samples_per_pass, bound=None):
+    """Prepare a render of ``spp`` samples per pixel in passes: drop every height field's
+    row-major copy of its heights, prepare the film, and fork the sensor's sampler with the
+    count it rounds ``spp`` to (stratified ones to a square, as in Mitsuba's loop), seeded
+    with ``seed`` for wavefronts of one pass (:func:`pass_layout`; ``bound``, where given,
+    lowers the integrator's own bound on a pass's samples). Returns ``(sensor, sampler,
+    spp, spp per pass, passes, size)``, ``size`` the pixels sampled (the crop window, and
+    the filter's border where the film samples it)."""
+    if isinstance(sensor, int):
+        sensor = scene.sensors()[sensor]
+    for field in height_fields(scene):
+        field.release_data_copy()
+    film = sensor.film()
+    size = film.crop_size()
+    if film.sample_border():
+        size += 2 * film.rfilter().border_size()
+    pixels = dr.prod(size)
+    sampler = sensor.sampler().fork()
+    if spp:
+        sampler.set_sample_count(spp)
+    spp = sampler.sample_count()
+    wavefront = integrator.wavefront(scene, sampler)
+    per_pass, passes = pass_layout(pixels, spp, samples_per_pass,
+                                   wavefront if bound is None else min(wavefront, bound))
+    film.prepare(integrator.aov_names())
+    sampler.set_samples_per_wavefront(per_pass)
+    sampler.seed(seed, pixels * per_pass)
+    return sensor, sampler, spp, per_pass, passes, size
+
+
+def _new_block(film):
+    """An image block of ``film`` for the plain splat (no coalescing)."""
+    block = film.create_block()
+    block.set_offset(film.crop_offset())
+    block.set_coalesce(False)
+    return block
+
+
 def pixel_positions(film, size, spp):
     """Integer film position of each sample of a wavefront of ``size`` pixels (the crop
     window, plus the filter's border where the film samples it) and ``spp`` samples each,
@@ -133,28 +171,11 @@ def render(integrator, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=Tr
     """``mi.SamplingIntegrator.render`` for ``integrator`` (see the module docstring):
     the developed image (a tensor), or an empty tensor with ``develop=False`` (the film
     keeps the samples)."""
-    if isinstance(sensor, int):
-        sensor = scene.sensors()[sensor]
-    for field in height_fields(scene):
-        field.release_data_copy()
+    sensor, sampler, spp, per_pass, passes, size = _seeded_passes(
+        integrator, scene, sensor, seed, spp, samples_per_pass)
     film = sensor.film()
-    size = film.crop_size()
-    if film.sample_border():
-        size += 2 * film.rfilter().border_size()
-    pixels = dr.prod(size)
-    sampler = sensor.sampler().fork()
-    if spp:  # a sampler may round it (stratified ones to a square), as in Mitsuba's loop
-        sampler.set_sample_count(spp)
-    spp = sampler.sample_count()
-    per_pass, passes = pass_layout(pixels, spp, samples_per_pass,
-                                   integrator.wavefront(scene, sampler))
     evaluate = evaluate or passes > 1
-    film.prepare(integrator.aov_names())
-    sampler.set_samples_per_wavefront(per_pass)
-    sampler.seed(seed, pixels * per_pass)
-    block = film.create_block()
-    block.set_offset(film.crop_offset())
-    block.set_coalesce(False)
+    block = _new_block(film)
     position = pixel_positions(film, size, per_pass)
     for index in range(passes):
         render_pass(integrator, scene, sensor, sampler, block, position, spp)
@@ -187,31 +208,34 @@ GRADIENT_WAVEFRONT = 1 << 21
 
 def differentiated_passes(integrator, scene, sensor, seed, spp, samples_per_pass=None):
     """The passes of a render of ``scene`` whose gradients are wanted: ``(image, weight)``
-    pairs, each pass's image developed on its own and rendered with gradients tracked,
-    its weight its share of the render's samples. A pass holds at most
-    :data:`GRADIENT_WAVEFRONT` samples (or ``samples_per_pass`` per pixel), so the AD
-    graph of one pass at a time is kept; one pass renders with ``seed`` itself, as
-    Mitsuba's ``Integrator.render_backward`` does, later ones with seeds derived from it.
-    Symbolic loops are turned off while the passes render and are differentiated, as in
-    Mitsuba's: their iterations are recorded for AD one by one (the traversal's own loops,
-    on detached rays, stay symbolic)."""
-    if isinstance(sensor, int):
-        sensor = scene.sensors()[sensor]
+    pairs, each pass's image developed on its own and rendered with gradients tracked, its
+    weight its share of the render's samples. A pass holds at most
+    :data:`GRADIENT_WAVEFRONT` samples (or ``samples_per_pass`` per pixel), so the AD graph
+    of one pass at a time is kept.
+
+    The passes are the wavefronts of one sampler seeded with ``seed``, as :func:`render`
+    renders passes: the samples of ``render(..., samples_per_pass=...)`` of as many spp per
+    pass, the count as the sampler rounds it once (passes asked for one by one would each
+    round theirs: 5 passes of 9 spp for an ``orthogonal`` sampler's 25, 2 of 16 in passes
+    of 8 for ``ldsampler``'s 16). With a box filter that render's image is the passes' mean.
+
+    Differentiate them with symbolic loops off, as :func:`render_forward` and
+    :func:`render_backward` do (and Mitsuba's ``render_backward``): their iterations are
+    recorded for AD one by one (the traversal's own loops, on detached rays, stay
+    symbolic)."""
+    sensor, sampler, spp, per_pass, passes, size = _seeded_passes(
+        integrator, scene, sensor, seed, spp, samples_per_pass, GRADIENT_WAVEFRONT)
     film = sensor.film()
-    size = film.crop_size()
-    if film.sample_border():
-        size += 2 * film.rfilter().border_size()
-    sampler = sensor.sampler().fork()
-    if spp:
-        sampler.set_sample_count(spp)
-    spp = sampler.sample_count()
-    wavefront = min(integrator.wavefront(scene, sampler), GRADIENT_WAVEFRONT)
-    per_pass, passes = pass_layout(dr.prod(size), spp, samples_per_pass, wavefront)
-    with dr.scoped_set_flag(dr.JitFlag.SymbolicLoops, False):
-        for index in range(passes):
-            pass_seed = seed if index == 0 else mi.sample_tea_32(seed, index)[0]
-            yield (render(integrator, scene, sensor, pass_seed, per_pass, develop=True,
-                          evaluate=False), 1 / passes)
+    position = pixel_positions(film, size, per_pass)
+    for index in range(passes):
+        if index:
+            sampler.advance()
+            sampler.schedule_state()
+            film.prepare(integrator.aov_names())
+        block = _new_block(film)
+        render_pass(integrator, scene, sensor, sampler, block, position, spp)
+        film.put_block(block)
+        yield film.develop(), 1 / passes
 
 
 def render_forward(integrator, scene, sensor=0, seed=0, spp=0, samples_per_pass=None):
@@ -219,13 +243,14 @@ def render_forward(integrator, scene, sensor=0, seed=0, spp=0, samples_per_pass=
     (:func:`differentiated_passes`): the image's derivative along the gradients set on
     the scene's parameters."""
     gradient = None
-    for image, weight in differentiated_passes(integrator, scene, sensor, seed, spp,
-                                               samples_per_pass):
-        # The inputs keep their gradients for the next pass (forward_to clears them).
-        dr.forward_to(image, flags=dr.ADFlag.ClearEdges | dr.ADFlag.ClearInterior)
-        part = dr.grad(image) * weight
-        gradient = part if gradient is None else gradient + part
-        dr.eval(gradient)
+    with dr.scoped_set_flag(dr.JitFlag.SymbolicLoops, False):
+        for image, weight in differentiated_passes(integrator, scene, sensor, seed, spp,
+                                                   samples_per_pass):
+            # The inputs keep their gradients for the next pass (forward_to clears them).
+            dr.forward_to(image, flags=dr.ADFlag.ClearEdges | dr.ADFlag.ClearInterior)
+            part = dr.grad(image) * weight
+            gradient = part if gradient is None else gradient + part
+            dr.eval(gradient)
     return gradient
 
 
@@ -234,7 +259,7 @@ def render_backward(integrator, scene, grad_in, sensor=0, seed=0, spp=0,
     """``mi.Integrator.render_backward`` by naive AD a pass at a time
     (:func:`differentiated_passes`): ``grad_in``, the gradient of a loss with respect to
     the image, propagated to the scene's parameters."""
-    for image, weight in differentiated_passes(integrator, scene, sensor, seed, spp,
-                                               samples_per_pass):
-        dr.backward_from(image * (grad_in * weight))
-
+    with dr.scoped_set_flag(dr.JitFlag.SymbolicLoops, False):
+        for image, weight in differentiated_passes(integrator, scene, sensor, seed, spp,
+                                                   samples_per_pass):
+            dr.backward_from(image * (grad_in * weight))
