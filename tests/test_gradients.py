@@ -370,3 +370,19 @@ def test_differentiated_passes_leave_symbolic_loops_as_they_were():
     with pytest.raises(TypeError):
         render_loop.render_backward(scene.integrator(), scene, 'no image', 0, 0, 4)
     assert dr.flag(dr.JitFlag.SymbolicLoops)
+
+
+def test_hf_aov_differentiates_the_aov_channels_it_renders():
+    # hf_aov's image holds its AOVs alone: its differentiated passes had kept the RGB and
+    # weight channels too, so the backward pass refused the loss's gradient image (7
+    # channels against 4) and forward mode returned a derivative of the wrong shape.
+    heights = fbm(9, 9, seed=4, amplitude=0.3)
+    direction = np.random.default_rng(2).normal(size=heights.shape).astype(np.float32)
+    aovs = {'type': 'hf_aov', 'aovs': 'dd.y:depth,nn:sh_normal'}
+    scene = load_dict({'type': 'scene', 'integrator': aovs, 'sensor': {
+        **TOP_VIEW, 'film': {'type': 'hdrfilm', 'width': 8, 'height': 8,
+                             'rfilter': {'type': 'box'}}},
+        'field': heightfield(heights)})
+    gradient, forward = _gradient_and_forward(scene, direction, spp=2)
+    assert np.count_nonzero(gradient) > 0.5 * heights.size
+    np.testing.assert_allclose(forward, np.sum(gradient * direction), rtol=1e-4)

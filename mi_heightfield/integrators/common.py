@@ -40,6 +40,11 @@ class HeightFieldIntegrator(mi.SamplingIntegrator):
         return render_loop.render(self, scene, sensor, seed, spp, develop, evaluate,
                                   self.samples_per_pass)
 
+    def image_channels(self, image):
+        """The channels of a developed ``image`` that a render returns (all of them here),
+        differentiated renders' passes too."""
+        return image
+
     def render_forward(self, scene, params=None, sensor=0, seed=0, spp=0):
         return render_loop.render_forward(self, scene, sensor, seed, spp,
                                           self.samples_per_pass)

@@ -123,8 +123,11 @@ class HeightFieldAOVIntegrator(HeightFieldIntegrator):
     def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
         """Render, and keep only the AOV channels (as Mitsuba's ``aov`` returns them)."""
         image = super().render(scene, sensor, seed, spp, develop, evaluate)
-        if not develop:
-            return image
+        return self.image_channels(image) if develop else image
+
+    def image_channels(self, image):
+        """Only the AOV channels, as Mitsuba's ``aov`` returns them (and as a differentiated
+        render's gradient image must be shaped)."""
         channels = len(self.aov_names())
         return image[:, :, image.shape[2] - channels:]
 

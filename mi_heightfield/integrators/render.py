@@ -208,8 +208,9 @@ GRADIENT_WAVEFRONT = 1 << 21
 
 def differentiated_passes(integrator, scene, sensor, seed, spp, samples_per_pass=None):
     """The passes of a render of ``scene`` whose gradients are wanted: ``(image, weight)``
-    pairs, each pass's image developed on its own and rendered with gradients tracked, its
-    weight its share of the render's samples. A pass holds at most
+    pairs, each pass's image developed on its own and rendered with gradients tracked (the
+    channels the integrator's render returns), its weight its share of the render's
+    samples. A pass holds at most
     :data:`GRADIENT_WAVEFRONT` samples (or ``samples_per_pass`` per pixel), so the AD graph
     of one pass at a time is kept.
 
@@ -235,7 +236,7 @@ def differentiated_passes(integrator, scene, sensor, seed, spp, samples_per_pass
         block = _new_block(film)
         render_pass(integrator, scene, sensor, sampler, block, position, spp)
         film.put_block(block)
-        yield film.develop(), 1 / passes
+        yield integrator.image_channels(film.develop()), 1 / passes
 
 
 def render_forward(integrator, scene, sensor=0, seed=0, spp=0, samples_per_pass=None):
