@@ -117,7 +117,7 @@ TOP_VIEW = {'type': 'orthographic',
 
 
 def _sunlit_scene(shape, integrator='hf_path', film=32, camera=None, sun=LOW_SUN,
-                  max_depth=3, sky=True):
+                  max_depth=3, sky=True, rfilter='box'):
     """``shape`` under a sun and (with ``sky``) a dim sky, seen obliquely (or through
     ``camera``)."""
     sensor = camera or {
@@ -125,7 +125,7 @@ def _sunlit_scene(shape, integrator='hf_path', film=32, camera=None, sun=LOW_SUN
         'to_world': mi.ScalarTransform4f().look_at(origin=[0, -3, 3], target=[0, 0, 0],
                                                    up=[0, 0, 1])}
     sensor = {**sensor, 'film': {'type': 'hdrfilm', 'width': film, 'height': film,
-                                 'rfilter': {'type': 'box'}}}
+                                 'rfilter': {'type': rfilter}}}
     return load_dict({'type': 'scene',
                       'integrator': {'type': integrator, 'max_depth': max_depth},
                       'sensor': sensor,
@@ -312,15 +312,19 @@ def _gradient_and_forward(scene, direction, spp):
     return gradient, weights
 
 
-def test_large_renders_are_differentiated_a_pass_at_a_time(monkeypatch):
+@pytest.mark.parametrize('rfilter', ['box', 'gaussian'])
+def test_large_renders_are_differentiated_a_pass_at_a_time(monkeypatch, rfilter):
     # Naive AD keeps every sample's graph: a pass at a time bounds its memory. The passes
-    # are the wavefronts of one sampler, so their averaged gradients are those of one graph
-    # of the render in passes of as many spp (a box filter), forward mode as backward.
+    # are the wavefronts of one sampler, so their gradients add up to those of one graph
+    # of the render in passes of as many spp, forward mode as backward; with a Gaussian
+    # filter too, whose pixels weigh each pass by its samples' filter weights (the mean
+    # of the passes' gradients had differed by 5.5% there).
     from mi_heightfield.integrators import render as render_loop
     heights = fbm(17, 17, seed=4, amplitude=0.3)
     direction = np.random.default_rng(3).normal(size=heights.shape).astype(np.float32)
     def scene():  # a new one for each gradient: gradients accumulate in a parameter
-        return _sunlit_scene(heightfield(heights, bsdf=DIFFUSE), film=16, sun=HIGH_SUN)
+        return _sunlit_scene(heightfield(heights, bsdf=DIFFUSE), film=16, sun=HIGH_SUN,
+                             rfilter=rfilter)
     seed = mi.sample_tea_32(1, 1)[0]  # the differential phase's
     single = scene()
     params = mi.traverse(single)

@@ -208,17 +208,22 @@ GRADIENT_WAVEFRONT = 1 << 21
 
 def differentiated_passes(integrator, scene, sensor, seed, spp, samples_per_pass=None):
     """The passes of a render of ``scene`` whose gradients are wanted: ``(image, weight)``
-    pairs, each pass's image developed on its own and rendered with gradients tracked (the
-    channels the integrator's render returns), its weight its share of the render's
-    samples. A pass holds at most
-    :data:`GRADIENT_WAVEFRONT` samples (or ``samples_per_pass`` per pixel), so the AD graph
-    of one pass at a time is kept.
+    pairs, each image rendered with gradients tracked in one pass alone (the channels the
+    integrator's render returns), so that the AD graph of one pass at a time is kept; the
+    weighted images' derivatives add up to the render's. A pass holds at most
+    :data:`GRADIENT_WAVEFRONT` samples (or ``samples_per_pass`` per pixel).
 
     The passes are the wavefronts of one sampler seeded with ``seed``, as :func:`render`
     renders passes: the samples of ``render(..., samples_per_pass=...)`` of as many spp per
     pass, the count as the sampler rounds it once (passes asked for one by one would each
     round theirs: 5 passes of 9 spp for an ``orthogonal`` sampler's 25, 2 of 16 in passes
-    of 8 for ``ldsampler``'s 16). With a box filter that render's image is the passes' mean.
+    of 8 for ``ldsampler``'s 16). With a box filter every pixel weighs each pass alike,
+    and the render's image is the passes' mean (weight ``1 / passes``). Other filters
+    weigh a pass by its samples' filter weights, which vary from pixel to pixel (0.44-1.8
+    times their mean at 1 spp a pass with the Gaussian): the passes are first rendered
+    without gradients, and each pass's image is then developed with the others' detached
+    samples in the film, so that it is the render's image, derivatives of that pass's
+    samples alone (weight 1). That costs one render without gradients more.
 
     Differentiate them with symbolic loops off, as :func:`render_forward` and
     :func:`render_backward` do (and Mitsuba's ``render_backward``): their iterations are
@@ -228,15 +233,39 @@ def differentiated_passes(integrator, scene, sensor, seed, spp, samples_per_pass
         integrator, scene, sensor, seed, spp, samples_per_pass, GRADIENT_WAVEFRONT)
     film = sensor.film()
     position = pixel_positions(film, size, per_pass)
-    for index in range(passes):
-        if index:
-            sampler.advance()
-            sampler.schedule_state()
-            film.prepare(integrator.aov_names())
+
+    def developed(pass_sampler, others=()):
+        # The film holds this pass's samples and the detached blocks of ``others``.
+        film.prepare(integrator.aov_names())
         block = _new_block(film)
-        render_pass(integrator, scene, sensor, sampler, block, position, spp)
-        film.put_block(block)
-        yield integrator.image_channels(film.develop()), 1 / passes
+        render_pass(integrator, scene, sensor, pass_sampler, block, position, spp)
+        for part in (block, *others):
+            film.put_block(part)
+        return integrator.image_channels(film.develop())
+
+    def pass_samplers():
+        # The sampler at the start of each pass (the same object, advanced).
+        for index in range(passes):
+            if index:
+                sampler.advance()
+                sampler.schedule_state()
+                dr.eval()
+            yield sampler
+
+    if passes == 1 or film.rfilter().is_box_filter():
+        for pass_sampler in pass_samplers():
+            yield developed(pass_sampler), 1 / passes
+        return
+    starts, blocks = [], []
+    # Without gradients, symbolic loops are as fast as in any render.
+    with dr.suspend_grad(), dr.scoped_set_flag(dr.JitFlag.SymbolicLoops, True):
+        for pass_sampler in pass_samplers():
+            starts.append(pass_sampler.clone())
+            blocks.append(_new_block(film))
+            render_pass(integrator, scene, sensor, pass_sampler, blocks[-1], position, spp)
+            dr.eval(blocks[-1].tensor())
+    for index, start in enumerate(starts):
+        yield developed(start, blocks[:index] + blocks[index + 1:]), 1.0
 
 
 def render_forward(integrator, scene, sensor=0, seed=0, spp=0, samples_per_pass=None):
