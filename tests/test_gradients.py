@@ -178,9 +178,9 @@ def test_render_gradients_of_the_heights_and_scale_are_the_tessellated_meshes(in
 
 def test_render_gradient_of_smooth_bilinear_heights_matches_finite_differences():
     # A smooth surface seen from straight above (no silhouettes) and lit by a sun high up
-    # (no shadows; a sky would cast soft ones): the image is a smooth function of the heights, and the derivative along a
-    # random direction of the heights is the finite difference of renders with the seed
-    # mi.render gives its differential phase.
+    # (no shadows; a sky would cast soft ones): the image is a smooth function of the
+    # heights, and the derivative along a random direction of the heights is the finite
+    # difference of renders with the seed mi.render gives its differential phase.
     heights = fbm(17, 17, seed=4, amplitude=0.05)
     direction = np.random.default_rng(9).normal(size=heights.shape).astype(np.float32)
     top = {**TOP_VIEW, 'to_world': TOP_VIEW['to_world'] @ mi.ScalarTransform4f().scale(0.9)}
