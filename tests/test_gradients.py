@@ -180,12 +180,14 @@ def test_render_gradient_of_smooth_bilinear_heights_matches_finite_differences()
     # A smooth surface seen from straight above (no silhouettes) and lit by a sun high up
     # (no shadows; a sky would cast soft ones): the image is a smooth function of the
     # heights, and the derivative along a random direction of the heights is the finite
-    # difference of renders with the seed mi.render gives its differential phase.
+    # difference of renders with the seed mi.render gives its differential phase. Direct
+    # light only: a differentiated bounce ray is detached (as in Mitsuba's path), so
+    # beyond it the gradient is not the derivative of the estimate itself.
     heights = fbm(17, 17, seed=4, amplitude=0.05)
     direction = np.random.default_rng(9).normal(size=heights.shape).astype(np.float32)
     top = {**TOP_VIEW, 'to_world': TOP_VIEW['to_world'] @ mi.ScalarTransform4f().scale(0.9)}
     scene = _sunlit_scene(heightfield(heights, bsdf=DIFFUSE), film=24, camera=top,
-                          sun=HIGH_SUN, sky=False)
+                          sun=HIGH_SUN, sky=False, max_depth=2)
     gradient = _gradient(scene, 'field.data', spp=4, seed=3)
     seed = mi.sample_tea_32(3, 1)[0]
     params = mi.traverse(scene)
@@ -390,3 +392,18 @@ def test_hf_aov_differentiates_the_aov_channels_it_renders():
     gradient, forward = _gradient_and_forward(scene, direction, spp=2)
     assert np.count_nonzero(gradient) > 0.5 * heights.size
     np.testing.assert_allclose(forward, np.sum(gradient * direction), rtol=1e-4)
+
+
+def test_hf_path_differentiates_as_mitsubas_path_does():
+    # The same samples as path (its image at the same seed), and path's conventions for
+    # their derivatives (bounce rays and roulette detached, the emitter's point seen from
+    # the moving surface point): the same gradient of a tessellated mesh's vertices, with
+    # indirect light from a sun and a sky (it had differed by 62%, its bounce rays moving
+    # with the surface).
+    heights = fbm(17, 17, seed=4, amplitude=0.3)
+    gradients = [_gradient(_sunlit_scene(tessellate(heights, bsdf=mi.load_dict(DIFFUSE)),
+                                         integrator, max_depth=4), 'field.vertex_positions')
+                 for integrator in ('hf_path', 'path')]
+    assert np.count_nonzero(gradients[1]) > 0.25 * gradients[1].size
+    np.testing.assert_allclose(gradients[0], gradients[1],
+                               atol=1e-5 * np.abs(gradients[1]).max())

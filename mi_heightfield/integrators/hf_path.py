@@ -7,8 +7,8 @@ import mitsuba as mi
 
 from .common import HeightFieldIntegrator
 from .compaction import PackedSampler, alive_lanes, pack
-from .sampling import (emission_weight, next_event_weight, russian_roulette,
-                       sample_emitter)
+from .sampling import (detached_bounce, emission_weight, moving_emitter_sample,
+                       next_event_weight, russian_roulette, sample_emitter)
 from ..parameters import UINT32_MAX, bool_parameter, integer_parameter
 from ..scene import scene_media
 
@@ -322,6 +322,7 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
         bsdf = si.bsdf()
         traced = scatters & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
         ds, em_weight, traced = sample_emitter(geometry, si, sampler, traced)
+        ds, em_weight = moving_emitter_sample(geometry, si, ds, em_weight, traced)
         wo = si.to_local(ds.d)
         bsdf_value_em, bsdf_pdf_em = bsdf.eval_pdf(mi.BSDFContext(), si, wo, traced)
         # Polarized variants: the BSDF's Mueller matrix from its local Stokes frames into
@@ -344,9 +345,10 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
         live = mi.Bool(scatters)
         bsdf_sample, bsdf_weight = bsdf.sample(mi.BSDFContext(), si, sampler.next_1d(live),
                                                sampler.next_2d(live), live)
-        bsdf_weight = si.to_world_mueller(bsdf_weight, -bsdf_sample.wo, si.wi)
         path.valid |= live & ~mi.has_flag(bsdf_sample.sampled_type, mi.BSDFFlags.Null)
-        ray = si.spawn_ray(si.to_world(bsdf_sample.wo))
+        ray, bsdf_weight = detached_bounce(bsdf, si, si.spawn_ray(si.to_world(bsdf_sample.wo)),
+                                           bsdf_weight, live)
+        bsdf_weight = si.to_world_mueller(bsdf_weight, -bsdf_sample.wo, si.wi)
         path.eta *= bsdf_sample.eta
         path.previous = PathState.event(si)
         path.previous_pdf = bsdf_sample.pdf

@@ -7,8 +7,8 @@ from .common import HeightFieldIntegrator
 from .hf_path import HeightFieldPathIntegrator
 from .media import (MAX_NULL_COLLISIONS, MAX_NULL_CROSSINGS, free_flight_channel,
                     index_spectrum, medium_at, transmittance)
-from .sampling import (emission_weight, next_event_weight, russian_roulette, sample_emitter,
-                       scaled)
+from .sampling import (detached_bounce, emission_weight, moving_emitter_sample,
+                       next_event_weight, russian_roulette, sample_emitter, scaled)
 
 
 class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
@@ -217,6 +217,7 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
                 ref = dr.select(from_surface, mi.Interaction3f(si), mi.Interaction3f(mei))
                 ds, em_weight, active_em = sample_emitter(geometry, ref, sampler,
                                                           from_surface | sample_emitters)
+                ds, em_weight = moving_emitter_sample(geometry, ref, ds, em_weight, active_em)
                 wo = si.to_local(ds.d)
                 bsdf_value, bsdf_pdf = bsdf.eval_pdf(bsdf_ctx, si, wo, active_em & from_surface)
                 # Polarized variants: the BSDF's Mueller matrix in the world's Stokes
@@ -247,9 +248,11 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
             # ------------------------------ BSDF sampling ------------------------------
             bs, bsdf_weight = bsdf.sample(bsdf_ctx, si, sampler.next_1d(on_surface),
                                           sampler.next_2d(on_surface), on_surface)
+            bounce, bsdf_weight = detached_bounce(bsdf, si, si.spawn_ray(si.to_world(bs.wo)),
+                                                  bsdf_weight, on_surface)
             β = scaled(β, si.to_world_mueller(bsdf_weight, -bs.wo, si.wi), on_surface)
             η[on_surface] *= bs.eta
-            ray[on_surface] = si.spawn_ray(si.to_world(bs.wo))
+            ray[on_surface] = bounce
             needs_intersection |= on_surface
             real_surface = on_surface & ~mi.has_flag(bs.sampled_type, mi.BSDFFlags.Null)
             depth[real_surface] += 1

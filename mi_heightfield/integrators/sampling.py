@@ -61,6 +61,35 @@ def sample_emitter(geometry, ref, sampler, active):
     return ds, weight, mi.Bool(active) & (ds.pdf != 0.0)
 
 
+def moving_emitter_sample(geometry, ref, ds, weight, active):
+    """The emitter sample ``ds`` (its ``weight``, radiance over density) as a
+    differentiated render needs it: where ``ref``'s point moves with the parameters (the
+    heights of the field it lies on), the emitter's point, drawn detached, is seen from the
+    moving point, and its radiance evaluated with AD, as in Mitsuba's ``path``. Returns
+    ``(ds, weight)``; unchanged where nothing is differentiated."""
+    if not dr.grad_enabled(ref.p):
+        return ds, weight
+    ds.d = dr.normalize(ds.p - ref.p)  # in place: the caller's sample, made for this
+    value = geometry.scene.eval_emitter_direction(ref, ds, active)
+    return ds, dr.select(ds.pdf != 0, value / ds.pdf, 0)
+
+
+def detached_bounce(bsdf, si, ray, weight, active):
+    """The bounce ray ``ray`` sampled from ``bsdf`` at ``si`` (its sample's ``weight``,
+    value over density, in the local frame) as a differentiated render needs it: where the
+    ray moves with the parameters, it is detached, its direction fixed in the world while
+    the surface moves, and the BSDF's value in that direction over its detached density
+    carries the derivative, as in Mitsuba's ``path`` (a direction that turned with the
+    surface would sweep across visibility's discontinuities, whose derivatives are
+    missing, and bias the rest). Returns ``(ray, weight)``; unchanged where nothing is
+    differentiated."""
+    if not dr.grad_enabled(ray):
+        return ray, weight
+    ray = dr.detach(ray)
+    value, pdf = bsdf.eval_pdf(mi.BSDFContext(), si, si.to_local(ray.d), active)
+    return ray, dr.select(pdf > 0, value / dr.detach(pdf), weight)
+
+
 def next_event_weight(ds, scatter_pdf):
     """MIS weight of an emitter sample ``ds`` against the scattering event's density
     ``scatter_pdf`` of the same direction (1 for delta emitters, which only it finds)."""
@@ -72,9 +101,12 @@ def russian_roulette(throughput, eta, sampler, perform, active=True):
     where ``perform`` is set; the survivors' throughput is divided by ``q``.
 
     ``eta^2`` accounts for the radiance scaling of refraction, so a path inside glass or
-    water is not stopped for a throughput that only the interface scaled. Returns
+    water is not stopped for a throughput that only the interface scaled; ``q`` is
+    detached, as in Mitsuba's integrators: the survivors' division by it is the sampling
+    weight of a discrete choice, which carries no derivative. Returns
     ``(throughput, survives)``.
     """
-    q = dr.minimum(dr.max(mi.unpolarized_spectrum(throughput)) * dr.square(eta), 0.95)
+    q = dr.minimum(dr.max(mi.unpolarized_spectrum(dr.detach(throughput))) * dr.square(eta),
+                   0.95)
     survives = ~perform | (sampler.next_1d(active) < q)
     return dr.select(perform, throughput * dr.rcp(q), throughput), survives
