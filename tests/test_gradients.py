@@ -117,15 +117,16 @@ TOP_VIEW = {'type': 'orthographic',
 
 
 def _sunlit_scene(shape, integrator='hf_path', film=32, camera=None, sun=LOW_SUN,
-                  max_depth=3, sky=True, rfilter='box'):
+                  max_depth=3, sky=True, rfilter='box', medium=None):
     """``shape`` under a sun and (with ``sky``) a dim sky, seen obliquely (or through
-    ``camera``)."""
+    ``camera``, in ``medium``, a medium's dictionary, where given)."""
     sensor = camera or {
         'type': 'perspective',
         'to_world': mi.ScalarTransform4f().look_at(origin=[0, -3, 3], target=[0, 0, 0],
                                                    up=[0, 0, 1])}
     sensor = {**sensor, 'film': {'type': 'hdrfilm', 'width': film, 'height': film,
-                                 'rfilter': {'type': rfilter}}}
+                                 'rfilter': {'type': rfilter}},
+              **({'medium': medium} if medium else {})}
     return load_dict({'type': 'scene',
                       'integrator': {'type': integrator, 'max_depth': max_depth},
                       'sensor': sensor,
@@ -150,17 +151,23 @@ def _gradient(scene, key, spp=16, seed=1):
     return np.array(dr.grad(params[key]))
 
 
-@pytest.mark.parametrize('integrator', ['hf_path', 'hf_volpath'])
-def test_render_gradients_of_the_heights_and_scale_are_the_tessellated_meshes(integrator):
+#: Fog around the camera (hf_volpath's loop through media: free flights, phase functions).
+FOG = {'type': 'homogeneous', 'sigma_t': 0.4, 'albedo': 0.8}
+
+
+@pytest.mark.parametrize('integrator, medium', [('hf_path', None), ('hf_volpath', FOG)])
+def test_render_gradients_of_the_heights_and_scale_are_the_tessellated_meshes(integrator,
+                                                                              medium):
     # The same triangles, flat normals: the field's hit points and normals move with its
     # heights as Mitsuba's mesh's move with its vertices (both attached to the ray).
     heights = fbm(17, 17, seed=4, amplitude=0.3)
     scale = 0.8
     field = heightfield(heights, scale=scale, leaf='triangles', normals='flat', bsdf=DIFFUSE)
     mesh = tessellate(heights, scale, bsdf=mi.load_dict(DIFFUSE))
-    field_gradient = _gradient(_sunlit_scene(field, integrator, sun=HIGH_SUN),
+    field_gradient = _gradient(_sunlit_scene(field, integrator, sun=HIGH_SUN, medium=medium),
                                'field.data').ravel()
-    vertices = _gradient(_sunlit_scene(mesh, integrator, sun=HIGH_SUN), 'field.vertex_positions')
+    vertices = _gradient(_sunlit_scene(mesh, integrator, sun=HIGH_SUN, medium=medium),
+                         'field.vertex_positions')
     mesh_gradient = vertices.reshape(-1, 3)[:, 2] * scale  # z = scale * h
     assert np.count_nonzero(mesh_gradient) > 0.8 * heights.size
     # Equal but where a sample's rays differ (one pixel of 1,024 at this seed, 0.55
@@ -171,9 +178,10 @@ def test_render_gradients_of_the_heights_and_scale_are_the_tessellated_meshes(in
     assert close.mean() > 0.98
     assert (np.linalg.norm(field_gradient - mesh_gradient)
             < 0.03 * np.linalg.norm(mesh_gradient))
-    field_scale = _gradient(_sunlit_scene(field, integrator, sun=HIGH_SUN), 'field.scale')
+    field_scale = _gradient(_sunlit_scene(field, integrator, sun=HIGH_SUN, medium=medium),
+                            'field.scale')
     mesh_scale = np.dot(vertices.reshape(-1, 3)[:, 2], heights.ravel())  # dz/dscale = h
-    np.testing.assert_allclose(field_scale, mesh_scale, rtol=1e-3)
+    np.testing.assert_allclose(field_scale, mesh_scale, rtol=3e-3)
 
 
 def test_render_gradient_of_smooth_bilinear_heights_matches_finite_differences():

@@ -346,8 +346,9 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
         bsdf_sample, bsdf_weight = bsdf.sample(mi.BSDFContext(), si, sampler.next_1d(live),
                                                sampler.next_2d(live), live)
         path.valid |= live & ~mi.has_flag(bsdf_sample.sampled_type, mi.BSDFFlags.Null)
-        ray, bsdf_weight = detached_bounce(bsdf, si, si.spawn_ray(si.to_world(bsdf_sample.wo)),
-                                           bsdf_weight, live)
+        ray, bsdf_weight = detached_bounce(
+            si.spawn_ray(si.to_world(bsdf_sample.wo)), bsdf_weight,
+            lambda d: bsdf.eval_pdf(mi.BSDFContext(), si, si.to_local(d), live))
         bsdf_weight = si.to_world_mueller(bsdf_weight, -bsdf_sample.wo, si.wi)
         path.eta *= bsdf_sample.eta
         path.previous = PathState.event(si)

@@ -240,16 +240,20 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
             wo, phase_weight, phase_pdf = phase.sample(phase_ctx, mei, sampler.next_1d(scatter),
                                                        sampler.next_2d(scatter), scatter)
             scatter &= phase_pdf > 0
+            scattered, phase_weight = detached_bounce(
+                mei.spawn_ray(wo), phase_weight,
+                lambda d: phase.eval_pdf(phase_ctx, mei, d, scatter))
             β = scaled(β, phase_weight, scatter)
-            ray[scatter] = mei.spawn_ray(wo)
+            ray[scatter] = scattered
             needs_intersection |= scatter
             prev_pdf[scatter] = phase_pdf
 
             # ------------------------------ BSDF sampling ------------------------------
             bs, bsdf_weight = bsdf.sample(bsdf_ctx, si, sampler.next_1d(on_surface),
                                           sampler.next_2d(on_surface), on_surface)
-            bounce, bsdf_weight = detached_bounce(bsdf, si, si.spawn_ray(si.to_world(bs.wo)),
-                                                  bsdf_weight, on_surface)
+            bounce, bsdf_weight = detached_bounce(
+                si.spawn_ray(si.to_world(bs.wo)), bsdf_weight,
+                lambda d: bsdf.eval_pdf(bsdf_ctx, si, si.to_local(d), on_surface))
             β = scaled(β, si.to_world_mueller(bsdf_weight, -bs.wo, si.wi), on_surface)
             η[on_surface] *= bs.eta
             ray[on_surface] = bounce

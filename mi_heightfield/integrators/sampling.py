@@ -74,19 +74,20 @@ def moving_emitter_sample(geometry, ref, ds, weight, active):
     return ds, dr.select(ds.pdf != 0, value / ds.pdf, 0)
 
 
-def detached_bounce(bsdf, si, ray, weight, active):
-    """The bounce ray ``ray`` sampled from ``bsdf`` at ``si`` (its sample's ``weight``,
-    value over density, in the local frame) as a differentiated render needs it: where the
-    ray moves with the parameters, it is detached, its direction fixed in the world while
-    the surface moves, and the BSDF's value in that direction over its detached density
-    carries the derivative, as in Mitsuba's ``path`` (a direction that turned with the
-    surface would sweep across visibility's discontinuities, whose derivatives are
-    missing, and bias the rest). Returns ``(ray, weight)``; unchanged where nothing is
-    differentiated."""
+def detached_bounce(ray, weight, evaluate):
+    """The bounce ray ``ray`` sampled from a BSDF or a phase function (its sample's
+    ``weight``, value over density) as a differentiated render needs it: where the ray
+    moves with the parameters, it is detached, its direction fixed in the world while the
+    surface (or the medium's scattering point) moves, and the scattering's value in that
+    direction over its detached density carries the derivative, as in Mitsuba's ``path``
+    (a direction that turned with the surface would sweep across visibility's
+    discontinuities, whose derivatives are missing, and bias the rest). ``evaluate(d)``:
+    ``(value, density)`` of the world direction ``d``. Returns ``(ray, weight)``;
+    unchanged where nothing is differentiated."""
     if not dr.grad_enabled(ray):
         return ray, weight
     ray = dr.detach(ray)
-    value, pdf = bsdf.eval_pdf(mi.BSDFContext(), si, si.to_local(ray.d), active)
+    value, pdf = evaluate(ray.d)
     return ray, dr.select(pdf > 0, value / dr.detach(pdf), weight)
 
 
