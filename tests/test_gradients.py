@@ -117,9 +117,10 @@ TOP_VIEW = {'type': 'orthographic',
 
 
 def _sunlit_scene(shape, integrator='hf_path', film=32, camera=None, sun=LOW_SUN,
-                  max_depth=3, sky=True, rfilter='box', medium=None):
+                  max_depth=3, sky=True, rfilter='box', medium=None, others=None):
     """``shape`` under a sun and (with ``sky``) a dim sky, seen obliquely (or through
-    ``camera``, in ``medium``, a medium's dictionary, where given)."""
+    ``camera``, in ``medium``, a medium's dictionary, where given), with the objects of the
+    dictionary ``others``."""
     sensor = camera or {
         'type': 'perspective',
         'to_world': mi.ScalarTransform4f().look_at(origin=[0, -3, 3], target=[0, 0, 0],
@@ -132,7 +133,7 @@ def _sunlit_scene(shape, integrator='hf_path', film=32, camera=None, sun=LOW_SUN
                       'sensor': sensor,
                       'sun': {'type': 'directional', 'direction': sun, 'irradiance': 3.0},
                       **({'sky': {'type': 'constant', 'radiance': 0.2}} if sky else {}),
-                      'field': shape})
+                      'field': shape, **(others or {})})
 
 
 def _weighted_sum(image):
@@ -415,3 +416,30 @@ def test_hf_path_differentiates_as_mitsubas_path_does():
     assert np.count_nonzero(gradients[1]) > 0.25 * gradients[1].size
     np.testing.assert_allclose(gradients[0], gradients[1],
                                atol=1e-5 * np.abs(gradients[1]).max())
+
+
+
+def test_the_gradient_of_a_fogs_extinction_is_its_finite_difference():
+    # The points where a path scatters in the fog move with sigma_t (their free-flight
+    # distances), and the rest of the path moves with them: the ray scattered there keeps
+    # the moving point as its origin, only its direction is detached (a detached ray had
+    # dropped that derivative: 5.5% below the finite difference at these seeds).
+    heights = fbm(17, 17, seed=4, amplitude=0.3)
+    light = {'type': 'rectangle', 'emitter': {'type': 'area', 'radiance': 5.0},
+             'to_world': mi.ScalarTransform4f().translate([0, 0, 1.5]).scale(0.4)
+             @ mi.ScalarTransform4f().rotate([1, 0, 0], 180)}
+
+    def scene(sigma_t):
+        return _sunlit_scene(tessellate(heights, bsdf=mi.load_dict(DIFFUSE)), 'hf_volpath',
+                             max_depth=4, medium={**FOG, 'sigma_t': sigma_t},
+                             others={'light': light})
+    key = 'sensor.medium.sigma_t.value.value'
+    gradient = np.mean([_gradient(scene(0.4), key, spp=256, seed=seed) for seed in range(4)])
+    step = 0.04
+
+    def loss(sigma_t, seed):
+        return _weighted_sum(mi.render(scene(sigma_t), spp=256, seed=seed)).numpy().item()
+    finite = np.mean([(loss(0.4 + step, seed) - loss(0.4 - step, seed)) / (2 * step)
+                      for seed in range(4)])
+    assert finite < -100
+    np.testing.assert_allclose(gradient, finite, rtol=0.025)

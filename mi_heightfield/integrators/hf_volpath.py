@@ -7,8 +7,9 @@ from .common import HeightFieldIntegrator
 from .hf_path import HeightFieldPathIntegrator
 from .media import (MAX_NULL_COLLISIONS, MAX_NULL_CROSSINGS, free_flight_channel,
                     index_spectrum, medium_at, transmittance)
-from .sampling import (detached_bounce, emission_weight, moving_emitter_sample,
-                       next_event_weight, russian_roulette, sample_emitter, scaled)
+from .sampling import (detached_bounce, detached_direction, emission_weight,
+                       moving_emitter_sample, next_event_weight, russian_roulette,
+                       sample_emitter, scaled)
 
 
 class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
@@ -240,11 +241,10 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
             wo, phase_weight, phase_pdf = phase.sample(phase_ctx, mei, sampler.next_1d(scatter),
                                                        sampler.next_2d(scatter), scatter)
             scatter &= phase_pdf > 0
-            scattered, phase_weight = detached_bounce(
-                mei.spawn_ray(wo), phase_weight,
-                lambda d: phase.eval_pdf(phase_ctx, mei, d, scatter))
+            wo, phase_weight = detached_direction(
+                wo, phase_weight, lambda d: phase.eval_pdf(phase_ctx, mei, d, scatter))
             β = scaled(β, phase_weight, scatter)
-            ray[scatter] = scattered
+            ray[scatter] = mei.spawn_ray(wo)
             needs_intersection |= scatter
             prev_pdf[scatter] = phase_pdf
 

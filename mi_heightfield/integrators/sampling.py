@@ -75,20 +75,37 @@ def moving_emitter_sample(geometry, ref, ds, weight, active):
 
 
 def detached_bounce(ray, weight, evaluate):
-    """The bounce ray ``ray`` sampled from a BSDF or a phase function (its sample's
-    ``weight``, value over density) as a differentiated render needs it: where the ray
-    moves with the parameters, it is detached, its direction fixed in the world while the
-    surface (or the medium's scattering point) moves, and the scattering's value in that
-    direction over its detached density carries the derivative, as in Mitsuba's ``path``
-    (a direction that turned with the surface would sweep across visibility's
-    discontinuities, whose derivatives are missing, and bias the rest). ``evaluate(d)``:
-    ``(value, density)`` of the world direction ``d``. Returns ``(ray, weight)``;
-    unchanged where nothing is differentiated."""
+    """The bounce ray ``ray`` sampled from a BSDF (its sample's ``weight``, value over
+    density) as a differentiated render needs it: where the ray moves with the parameters,
+    it is detached, origin and direction fixed in the world while the surface moves, and
+    the BSDF's value in that direction over its detached density carries the derivative,
+    as in Mitsuba's ``path`` (a direction that turned with the surface would sweep across
+    visibility's discontinuities, whose derivatives are missing, and bias the rest).
+    ``evaluate(d)``: ``(value, density)`` of the world direction ``d``. Returns ``(ray,
+    weight)``; unchanged where nothing is differentiated."""
     if not dr.grad_enabled(ray):
         return ray, weight
     ray = dr.detach(ray)
     value, pdf = evaluate(ray.d)
     return ray, dr.select(pdf > 0, value / dr.detach(pdf), weight)
+
+
+def detached_direction(wo, weight, evaluate):
+    """The direction ``wo`` sampled from a medium's phase function (its sample's ``weight``,
+    value over density) as a differentiated render needs it: where the direction moves with
+    the parameters (the phase function's own, such as ``hg``'s ``g``), it is detached and
+    the phase function's value in it over its detached density carries the derivative, as
+    :func:`detached_bounce` does for a surface's bounce. Only the direction: the scattering
+    point, which moves with the medium's extinction (its free-flight distance), stays the
+    origin of the ray spawned from it, so that what the path meets beyond it moves along
+    (a detached origin had dropped that derivative: the gradient of a fog's ``sigma_t``
+    4.8% below its finite difference). ``evaluate(d)``: ``(value, density)`` of ``d``.
+    Returns ``(wo, weight)``; unchanged where nothing is differentiated."""
+    if not dr.grad_enabled(wo):
+        return wo, weight
+    wo = dr.detach(wo)
+    value, pdf = evaluate(wo)
+    return wo, dr.select(pdf > 0, value / dr.detach(pdf), weight)
 
 
 def next_event_weight(ds, scatter_pdf):
