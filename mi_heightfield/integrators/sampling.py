@@ -86,8 +86,7 @@ def detached_bounce(ray, weight, evaluate):
     if not dr.grad_enabled(ray):
         return ray, weight
     ray = dr.detach(ray)
-    value, pdf = evaluate(ray.d)
-    return ray, dr.select(pdf > 0, value / dr.detach(pdf), weight)
+    return ray, _weight_of_detached(ray.d, weight, evaluate)
 
 
 def detached_direction(wo, weight, evaluate):
@@ -104,8 +103,15 @@ def detached_direction(wo, weight, evaluate):
     if not dr.grad_enabled(wo):
         return wo, weight
     wo = dr.detach(wo)
-    value, pdf = evaluate(wo)
-    return wo, dr.select(pdf > 0, value / dr.detach(pdf), weight)
+    return wo, _weight_of_detached(wo, weight, evaluate)
+
+
+def _weight_of_detached(d, weight, evaluate):
+    """The sample weight of the detached direction ``d``: the scattering's value in it
+    (``evaluate(d)``: ``(value, density)``) over the detached density, with the
+    derivative of the value; ``weight`` where the density is zero."""
+    value, pdf = evaluate(d)
+    return dr.select(pdf > 0, value / dr.detach(pdf), weight)
 
 
 def next_event_weight(ds, scatter_pdf):
