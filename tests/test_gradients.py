@@ -443,3 +443,27 @@ def test_the_gradient_of_a_fogs_extinction_is_its_finite_difference():
                       for seed in range(4)])
     assert finite < -100
     np.testing.assert_allclose(gradient, finite, rtol=0.025)
+
+
+def test_the_gradient_of_an_anisotropic_fogs_phase_function_is_its_finite_difference():
+    # Fog in a box with a null boundary, its phase function Henyey-Greenstein's: the
+    # derivative with respect to g (the sampled directions detached, the phase function's
+    # value carrying it) against central differences, each the mean over seeds. (In an
+    # unbounded fog, where a direction sampled from the phase function never reaches an
+    # emitter, the detached MIS weights leave out a share of the derivative: 31% there, and
+    # Mitsuba's volpath 21%.)
+    def scene(g):
+        fog = {'type': 'homogeneous', 'sigma_t': 1.5, 'albedo': 0.8,
+               'phase': {'type': 'hg', 'g': g}}
+        box = {'type': 'cube', 'bsdf': {'type': 'null'}, 'interior': fog,
+               'to_world': mi.ScalarTransform4f().scale(0.8)}
+        return _sunlit_scene(box, 'hf_volpath', film=16, max_depth=4)
+    seeds, spp, step = range(8), 128, 0.02
+
+    def loss(g, seed):
+        return _weighted_sum(mi.render(scene(g), spp=spp, seed=seed)).numpy().item()
+    finite = np.mean([(loss(0.5 + step, s) - loss(0.5 - step, s)) / (2 * step) for s in seeds])
+    gradients = [_gradient(scene(0.5), 'field.interior_medium.phase_function.g', spp=spp,
+                           seed=100 + s).item() for s in seeds]
+    assert abs(finite) > 10
+    np.testing.assert_allclose(np.mean(gradients), finite, rtol=0.04)
