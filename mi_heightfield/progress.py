@@ -76,7 +76,7 @@ def rendered_spp(scene, spp):
     that the scene keeps its own count. Samplers that take only some counts round up, with
     a warning: ``stratified`` to a square, ``multijitter`` to a product of two near
     factors, ``orthogonal`` to the square of a prime (16 to 25), ``ldsampler`` to a power
-    of 4; ``independent`` keeps every count. This is a pass's weight in a sum of passes:
+    of 4 (8 to 16); ``independent`` keeps every count. This is a pass's weight in a sum of passes:
     weighted by the counts asked (16 and 4 where 25 and 4 were rendered), a rounding
     sampler's passes had made an unbiased image noisier than its samples allow, and a
     wrong count of them. The clone's warning is silenced: the render warns of the same

@@ -198,11 +198,11 @@ def render(integrator, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=Tr
 
 #: The most samples one pass of a differentiated render holds: naive AD keeps the graph of
 #: every sample until its backward (or forward) pass, about 200 bytes each (a backward pass
-#: of a 512 x 512 film at 16 spp under a sun and a sky, 4.2 M samples in one pass: 804 MiB;
-#: 1024 x 1024 at 64 spp would need 13 GiB), so larger renders are differentiated a pass at
-#: a time: passes of 2^21 samples, 503 MiB for the 512 x 512 film, whose backward pass
-#: then takes 0.59 s instead of 0.44 s (each pass traces its kernels again; 2^20: 301 MiB,
-#: 0.86 s).
+#: of a 512 x 512 film at 16 spp of a 257^2 field under a sun and a sky, 4.2 M samples in
+#: one pass: 804 MiB; 1024 x 1024 at 64 spp would need 13 GiB), so larger renders are
+#: differentiated a pass at a time: passes of 2^21 samples, 416 MiB for the 512 x 512 film,
+#: whose backward pass then takes 0.66 s instead of 0.49 s (each pass traces its kernels
+#: again; passes of 2^20 samples had needed 301 MiB and 0.86 s in another such scene).
 GRADIENT_WAVEFRONT = 1 << 21
 
 
