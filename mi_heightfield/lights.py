@@ -20,7 +20,7 @@ directly, in the same kernels as before.
 import drjit as dr
 import mitsuba as mi
 
-from .shape import direction_towards
+from .shape import direction_towards, per_solid_angle
 
 
 class FieldLights:
@@ -111,17 +111,10 @@ class FieldLight:
         if self.by_texture:
             uv_pdf = self.radiance.pdf_position(ds.uv, active)
             position = self.field.position_at(ds.uv, uv_pdf, ds.time, active)
-            pdf = position.pdf * _per_solid_angle(ds)
+            pdf = position.pdf * per_solid_angle(ds)
         else:
             pdf = self.field.pdf_direction(ref, ds, active)
         return dr.select(active, pdf, 0)
-
-
-def _per_solid_angle(ds):
-    """The factor from area to solid-angle density at ``ds``: distance squared over the
-    cosine at the surface (zero where that is not finite)."""
-    factor = dr.square(ds.dist) / dr.abs_dot(ds.d, ds.n)
-    return dr.select(dr.isfinite(factor), factor, 0)
 
 
 class _NestedObjects(mi.TraversalCallback):

@@ -867,16 +867,21 @@ class HeightField(mi.Mesh):
 
 def direction_towards(ps, it):
     """The direction sample from ``it`` to the position sample ``ps``: ``ps.pdf`` (per unit
-    of area) made a density per unit solid angle seen from ``it``, zero where that is not
-    finite."""
+    of area) made a density per unit solid angle seen from ``it``
+    (:func:`per_solid_angle`)."""
     ds = mi.DirectionSample3f(ps)
     ds.d = ds.p - it.p
-    dist_squared = dr.squared_norm(ds.d)
-    ds.dist = dr.sqrt(dist_squared)
+    ds.dist = dr.norm(ds.d)
     ds.d /= ds.dist
-    x = dist_squared / dr.abs_dot(ds.d, ds.n)
-    ds.pdf *= dr.select(dr.isfinite(x), x, 0)
+    ds.pdf *= per_solid_angle(ds)
     return ds
+
+
+def per_solid_angle(ds):
+    """The factor from area to solid-angle density at the direction sample ``ds``: distance
+    squared over the cosine at the surface (zero where that is not finite)."""
+    factor = dr.square(ds.dist) / dr.abs_dot(ds.d, ds.n)
+    return dr.select(dr.isfinite(factor), factor, 0)
 
 
 def tensor(array):
