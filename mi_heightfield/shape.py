@@ -674,10 +674,12 @@ class HeightField(mi.Mesh):
         ix, iy = unpacked_cell(pi.prim_index, dr.opaque(mi.UInt32, self.mipmap.nx))
         u, v, t = pi.prim_uv.x, pi.prim_uv.y, pi.t
         heights, scale = self._differentiable_geometry()
-        if heights is not None or scale is not self._scale or dr.grad_enabled(ray):
-            t, u, v = self._attached_hit(ray, t, ix, iy, u, v, heights, scale, active)
+        corners = None  # gathered in object_geometry, unless the attached hit needs them
+        if heights is not None or dr.grad_enabled(self.scale, ray):
+            corners = hit_corners(self.mipmap, ix, iy, active, heights)
+            t, u, v = self._attached_hit(ray, t, ix, iy, u, v, corners, scale, active)
         p, dp_du, dp_dv, uv = object_geometry(self.mipmap, self.leaf, scale, ix, iy, u, v,
-                                              active, heights)
+                                              active, heights, corners)
         si = dr.zeros(mi.SurfaceInteraction3f, dr.width(pi.t))
         si.t = dr.select(active, t, dr.inf)
         si.p = self._to_world @ p
@@ -701,15 +703,15 @@ class HeightField(mi.Mesh):
     def _differentiable_geometry(self):
         """``(heights, scale)`` for the hit's geometry: ``heights`` the row-major ``data``
         where its gradients are tracked (else ``None``: the mipmap's detached tiles), and
-        the scale, the opaque one carrying the gradient of ``scale`` where that is tracked
-        (the same object as ``self._scale`` where not)."""
+        the scale, the opaque one carrying the gradient of ``scale`` where that is
+        tracked."""
         heights = self.data.array if dr.grad_enabled(self.data) else None
         scale = self._scale
         if dr.grad_enabled(self.scale):
             scale = scale + (self.scale - dr.detach(self.scale))
         return heights, scale
 
-    def _attached_hit(self, ray, t, ix, iy, u, v, heights, scale, active):
+    def _attached_hit(self, ray, t, ix, iy, u, v, corners, scale, active):
         """The hit's ``(t, u, v)`` with the derivatives of the point where ``ray`` meets
         the surface as both move (the interior derivative: the point slides along the ray,
         as on Mitsuba's meshes without ``FollowShape``); the values are the traversal's.
@@ -721,7 +723,8 @@ class HeightField(mi.Mesh):
         its derivative along the ray gives ``dt = -dg / g'(t)`` (the implicit function
         theorem), and ``u``, ``v`` follow the ray to that ``t``. Where the ray grazes the
         surface (``g' = 0``) the derivative is left out, and so are lanes without a hit
-        (whose infinite ``t`` would make the values NaN)."""
+        (whose infinite ``t`` would make the values NaN). ``corners``: the cell's heights
+        (:func:`~mi_heightfield.surface.hit_corners`)."""
         o, d = self._grid_from_world32 @ ray.o, self._grid_from_world32 @ ray.d
         t = dr.select(active, t, 0)
 
@@ -729,7 +732,6 @@ class HeightField(mi.Mesh):
             # The ray's in-cell point at t, with the hit's values (t is the hit's).
             gx, gy = dr.fma(d.x, t, o.x), dr.fma(d.y, t, o.y)
             return u + (gx - dr.detach(gx)), v + (gy - dr.detach(gy))
-        corners = hit_corners(self.mipmap, ix, iy, active, heights)
         h, slope_u, slope_v = height_and_slopes(self.leaf, corners, *along_ray(t))
         relative = scale / dr.detach(scale)
         gap = dr.fma(d.z, t, o.z) - relative * h

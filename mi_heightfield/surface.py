@@ -60,13 +60,15 @@ def height_and_slopes(leaf, corners, u, v):
     return bilinear_height(coefficients, u, v), dr.fma(d, v, b), dr.fma(d, u, c)
 
 
-def object_geometry(mip, leaf, scale, ix, iy, u, v, active=True, heights=None):
+def object_geometry(mip, leaf, scale, ix, iy, u, v, active=True, heights=None, corners=None):
     """Object-space ``(p, dp_dU, dp_dV, UV)`` of the hit (see the module docstring);
-    ``heights``: see :func:`sample_height`."""
+    ``heights``: see :func:`sample_height`; ``corners``: the cell's :func:`hit_corners`,
+    where the caller has them already."""
     u, v = dr.clip(u, 0, 1), dr.clip(v, 0, 1)
     sizes = grid_sizes(mip)
     nx, ny, _ = sizes
-    corners = hit_corners(mip, ix, iy, active, heights, sizes)
+    if corners is None:
+        corners = hit_corners(mip, ix, iy, active, heights, sizes)
     h, slope_u, slope_v = height_and_slopes(leaf, corners, u, v)
     uv = mi.Point2f((mi.Float(ix) + u) / nx, (mi.Float(iy) + v) / ny)
     p = mi.Point3f(2 * uv.x - 1, 2 * uv.y - 1, scale * h)
