@@ -70,15 +70,28 @@ def _sun(azimuth, elevation, irradiance=3.0):
             'direction': [-np.cos(a) * np.cos(e), -np.sin(a) * np.cos(e), -np.sin(e)]}
 
 
+def _diffuse_field(heights, scale):
+    """A ``heightfield`` of ``heights`` (NumPy) times ``scale``, with a diffuse BSDF."""
+    return mi.load_dict({'type': 'heightfield', 'data': tensor(heights), 'scale': scale,
+                         'bsdf': {'type': 'diffuse'}})
+
+
+def _seen_from_above(field, sun, film, rfilter='box', view=0.98):
+    """``field`` under the light ``sun`` alone, seen from straight above by an orthographic
+    camera covering ``view`` of its width (``film`` pixels square); ``hf_path``, direct
+    light only."""
+    top = mi.ScalarTransform4f().look_at(origin=[0, 0, 3], target=[0, 0, 0], up=[0, 1, 0])
+    sensor = {'type': 'orthographic', 'to_world': top @ mi.ScalarTransform4f().scale(view),
+              'film': {'type': 'hdrfilm', 'width': film, 'height': film,
+                       'rfilter': {'type': rfilter}}}
+    return load_dict({'type': 'scene', 'integrator': {'type': 'hf_path', 'max_depth': 2},
+                      'sensor': sensor, 'sun': sun, 'field': field})
+
+
 def photometric_scenes(field, film=FILM):
     """One scene per sun of :data:`SUN_AZIMUTHS`, each holding ``field`` (the same object)
-    under that sun alone, seen from straight above; ``hf_path``, direct light only."""
-    top = mi.ScalarTransform4f().look_at(origin=[0, 0, 3], target=[0, 0, 0], up=[0, 1, 0])
-    sensor = {'type': 'orthographic', 'to_world': top @ mi.ScalarTransform4f().scale(0.98),
-              'film': {'type': 'hdrfilm', 'width': film, 'height': film,
-                       'rfilter': {'type': 'box'}}}
-    return [load_dict({'type': 'scene', 'integrator': {'type': 'hf_path', 'max_depth': 2},
-                       'sensor': sensor, 'sun': _sun(azimuth, SUN_ELEVATION), 'field': field})
+    under that sun alone, seen from straight above (:func:`_seen_from_above`)."""
+    return [_seen_from_above(field, _sun(azimuth, SUN_ELEVATION), film)
             for azimuth in SUN_AZIMUTHS]
 
 
@@ -86,12 +99,9 @@ def recover(truth, start, scale, iterations, film=FILM, spp=SPP, report=None):
     """Adam on the heights of a field that starts as ``start``, towards the images of
     ``truth`` (:func:`photometric_scenes`): ``(recovered heights, losses)``; ``report(i,
     loss, heights)`` after every step."""
-    def field_of(heights):
-        return mi.load_dict({'type': 'heightfield', 'data': tensor(heights), 'scale': scale,
-                             'bsdf': {'type': 'diffuse'}})
     targets = [mi.render(scene, spp=TARGET_SPP, seed=0)
-               for scene in photometric_scenes(field_of(truth), film)]
-    scenes = photometric_scenes(field_of(start), film)
+               for scene in photometric_scenes(_diffuse_field(truth, scale), film)]
+    scenes = photometric_scenes(_diffuse_field(start, scale), film)
     params = mi.traverse(scenes[0])  # the field, shared by every scene
     optimizer = mi.ad.Adam(lr=LEARNING_RATE)
     optimizer['field.data'] = params['field.data']
@@ -145,13 +155,8 @@ def _recovery(quick, output):
 def _shaded(heights, scale):
     """A grey image of ``heights`` lit from the north-west, 30 degrees up (not one of the
     suns the recovery saw)."""
-    field = mi.load_dict({'type': 'heightfield', 'data': tensor(heights), 'scale': scale,
-                          'bsdf': {'type': 'diffuse'}})
-    top = mi.ScalarTransform4f().look_at(origin=[0, 0, 3], target=[0, 0, 0], up=[0, 1, 0])
-    scene = load_dict({'type': 'scene', 'integrator': {'type': 'hf_path', 'max_depth': 2},
-                       'sensor': {'type': 'orthographic', 'to_world': top,
-                                  'film': {'type': 'hdrfilm', 'width': 256, 'height': 256}},
-                       'sun': _sun(135.0, 30.0), 'field': field})
+    scene = _seen_from_above(_diffuse_field(heights, scale), _sun(135.0, 30.0), 256,
+                             rfilter='gaussian', view=1.0)
     return np.clip(np.array(mi.render(scene, spp=16))[..., 0], 0, 1) ** (1 / 2.2)
 
 
