@@ -443,7 +443,8 @@ def render(client, scene, spp, pass_spp=16, defines=(), checkpoint_file=None, re
                                          f"render in")
     total = len(arguments.plan())
     resumed, rendered, start = collector.seeds, {}, time.perf_counter()
-    tasks = [(seed, (path, defines, arguments.digest, seed, count))
+    counts = tuple(sorted({count for _, count in arguments.plan()}))
+    tasks = [(seed, (path, defines, arguments.digest, seed, count, counts))
              for seed, count in collector.missing()]
     with reporting(report, total, 'pass') as report:
         report(len(resumed), total, 0.0)

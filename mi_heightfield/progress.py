@@ -92,6 +92,26 @@ def rendered_spp(scene, spp):
     return sampler.sample_count()
 
 
+def rendered_counts(scene, asked, integrator=None):
+    """The samples per pixel :func:`rendered_spp` of passes of ``asked`` spp each, once
+    each is known to render: a pass whose count (as the sampler rounds it) exceeds the
+    ``samples_per_pass`` of ``integrator`` (by default the scene's) and is no multiple of
+    it is refused, naming the options to change. The render loop refuses such a pass only when it reaches it: the
+    last pass of 12 spp of ``--spp 28 --pass-spp 16`` under ``samples_per_pass`` 8 had
+    failed after the first had been rendered (on a cluster, after all the others)."""
+    counts = [rendered_spp(scene, count) for count in asked]
+    per_pass = getattr(integrator or scene.integrator(), 'samples_per_pass', None)
+    for count, rendered in zip(asked, counts):
+        if per_pass is not None and rendered > per_pass and rendered % per_pass:
+            rounded = f" ({count} asked, rounded by the scene's sampler)" \
+                if rendered != count else ''
+            raise ValueError(f"a pass of {rendered} spp{rounded} is no multiple of the "
+                             f"integrator's samples_per_pass ({per_pass}), the spp of each "
+                             f"of its wavefronts: make --spp and --pass-spp multiples of "
+                             f"{per_pass}, or leave samples_per_pass out")
+    return counts
+
+
 class PassSum:
     """The spp-weighted sum of passes, added in seed order.
 
@@ -122,12 +142,13 @@ def render_in_passes(scene, spp, pass_spp=16, report=None, integrator=None):
     render of as many samples; the kernel compiled for the first pass is reused by the
     others. A pass is weighted by the samples its sampler renders (:func:`rendered_spp`),
     which :attr:`RenderTimings.spp` adds up: more than ``spp`` where the sampler rounds a
-    pass's count up. ``report(done, total, elapsed seconds)``, in samples per pixel
-    rendered, is called after every pass; by default a :class:`ProgressBar`.
+    pass's count up; passes that the integrator cannot render are refused before the
+    first (:func:`rendered_counts`). ``report(done, total, elapsed seconds)``, in samples
+    per pixel rendered, is called after every pass; by default a :class:`ProgressBar`.
     ``integrator`` replaces the scene's (as in ``mi.render``).
     """
     plan = pass_plan(spp, pass_spp)
-    counts = [rendered_spp(scene, count) for _, count in plan]
+    counts = rendered_counts(scene, [count for _, count in plan], integrator)
     total = sum(counts)
     passes = PassSum()
     start = time.perf_counter()

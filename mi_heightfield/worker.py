@@ -32,7 +32,7 @@ from .checkpoint import files_digest
 from .exr_threads import exr_safe_threads
 from .loading import (explicit_variables, load_file, readable_scene_file, scene_files,
                       switches_unlogged)
-from .progress import render_in_passes, rendered_spp
+from .progress import render_in_passes, rendered_counts, rendered_spp
 from .scene import height_fields
 from .shape import tensor
 
@@ -100,15 +100,19 @@ def variant():
     return mi.variant()
 
 
-def render_pass(path, defines, digest, seed, spp):
+def render_pass(path, defines, digest, seed, spp, plan_counts=()):
     """One pass of the render of the scene whose description had ``digest``: ``spp``
-    samples per pixel asked, with ``seed``. Returns their mean, as a float32 array; the
-    samples per pixel the scene's sampler rendered
+    samples per pixel asked, with ``seed``, once the scene is known to render passes of
+    each of the render's ``plan_counts`` of spp asked
+    (:func:`~mi_heightfield.progress.rendered_counts`), so that a render's first task, not
+    its last, refuses a pass the scene cannot render. Returns their mean, as a float32
+    array; the samples per pixel the scene's sampler rendered
     (:func:`~mi_heightfield.progress.rendered_spp`: the pass's weight, which the client
     cannot learn without loading the scene); the scene's channel names, the Mitsuba
     variant it was rendered in and this process's id (which worker rendered it)."""
     with RENDERING:
         loaded = scene(path, defines, digest=digest)
+        rendered_counts(loaded, plan_counts or (spp,))
         image = mi.render(loaded, spp=spp, seed=seed)
         return (np.array(image), rendered_spp(loaded, spp), channel_names(loaded), variant(),
                 os.getpid())

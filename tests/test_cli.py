@@ -70,6 +70,24 @@ def test_render_command_reports_errors(tmp_path, capsys):
     assert 'does not exist' in capsys.readouterr().err
 
 
+def test_passes_the_integrators_wavefronts_do_not_divide_are_refused_before_the_first(
+        scene_file, capsys):
+    """--spp 28 in passes of 16 under samples_per_pass 8: the last pass, of 12 spp, cannot
+    be rendered; the render had failed only when it reached it, after the first pass."""
+    scene_file.write_text(scene_file.read_text().replace(
+        '<integer name="max_depth" value="3"/>',
+        '<integer name="max_depth" value="3"/><integer name="samples_per_pass" value="8"/>'))
+    output = scene_file.with_name('out.exr')
+    assert cli.main(['render', str(scene_file), '-o', str(output), '--spp', '28',
+                     '--pass-spp', '16']) == 1
+    err = capsys.readouterr().err
+    assert "a pass of 12 spp is no multiple of the integrator's samples_per_pass (8)" in err
+    assert '--pass-spp' in err and 'spp [' not in err  # no progress bar: no pass rendered
+    assert not output.exists()
+    assert cli.main(['render', str(scene_file), '-o', str(output), '--spp', '24',
+                     '--pass-spp', '16']) == 0  # passes of 16 and 8
+
+
 def test_trace_command_on_a_file(tmp_path, capsys):
     heights = tmp_path / 'h.npy'
     np.save(heights, fbm(20, 30, seed=3))

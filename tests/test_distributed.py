@@ -214,6 +214,23 @@ def test_a_scene_that_fails_on_a_worker_stops_the_render_with_its_error(client, 
     assert failure.value.__notes__ == [distributed.WORKER_NOTE]  # says where it was raised
 
 
+def test_a_pass_the_scene_cannot_render_stops_the_render_before_any_pass(client, scenes,
+                                                                         tmp_path):
+    """Passes of 16, 16 and 12 spp under samples_per_pass 8: every task checks the render's
+    pass counts first, so the last pass's does not fail only once the others are done."""
+    scene = tmp_path / 'per_pass.xml'
+    scene.write_text(scenes['box'].read_text().replace(
+        '<integer name="max_depth" value="3"/>',
+        '<integer name="max_depth" value="3"/><integer name="samples_per_pass" value="8"/>'))
+    (tmp_path / 'terrain.exr').write_bytes((scenes['box'].parent / 'terrain.exr').read_bytes())
+    reports = []
+    with pytest.raises(ValueError, match=r"a pass of 12 spp is no multiple of the "
+                                         r"integrator's samples_per_pass \(8\)"):
+        distributed.render(client, scene, 44, 16,
+                           report=lambda done, total, _: reports.append(done))
+    assert reports == [0]
+
+
 def waves(frame):
     """The heights of an animation's frame (module level: Dask pickles it by reference)."""
     return fbm(33, 41, seed=10 + frame, amplitude=0.3)
