@@ -131,6 +131,9 @@ def read_height_file(path, *, channel=None, nodata=None, nodata_fill='error'):
             f"{path}: channel={channel!r} only applies to image files; "
             "slice the .npy array yourself and use as_height_grid")
 
+    declared = _declared_shape(path, suffix)
+    if declared is not None:  # before decoding: a small file may declare gigabytes
+        checked_grid_shape(declared, str(path))
     try:
         channels, file_nodata, valid = _read_channels(path, suffix)
     except ImportError as exc:  # an optional reader is not installed
@@ -149,6 +152,39 @@ def read_height_file(path, *, channel=None, nodata=None, nodata_fill='error'):
                              nodata_fill=nodata_fill, source=source,
                              valid=None if nodata_fill == 'keep' else valid)
     return HeightFile(heights, nodata)
+
+
+def _declared_shape(path, suffix):
+    """The shape of the samples the height map file ``path`` declares in its header, read
+    without decoding them (``.npy``, ``.png``, ``.exr``, ``.pfm``; a GeoTIFF's reader checks
+    its own), or None where the header cannot be read so (the reader then says why). A
+    grid too large for a field had been refused only once decoded: a 65536^2 16-bit PNG
+    takes 8 GiB as codes and 16 GiB as heights, and a compressed EXR of a few kilobytes
+    can declare as much."""
+    try:
+        if suffix == '.npy':
+            with open(path, 'rb') as file:
+                version = np.lib.format.read_magic(file)
+                header = np.lib.format.read_array_header_1_0 if version == (1, 0) \
+                    else np.lib.format.read_array_header_2_0
+                return header(file)[0]
+        if suffix == '.png':
+            with open(path, 'rb') as file:
+                head = file.read(24)
+            if head[:8] != b'\x89PNG\r\n\x1a\n' or head[12:16] != b'IHDR':
+                return None
+            return int.from_bytes(head[20:24], 'big'), int.from_bytes(head[16:20], 'big')
+        if suffix == '.exr':
+            import OpenEXR
+            low, high = OpenEXR.File(str(path), header_only=True).header()['dataWindow']
+            return int(high[1] - low[1] + 1), int(high[0] - low[0] + 1)
+        if suffix == '.pfm':
+            with open(path, 'rb') as file:
+                kind, cols, rows = file.read(64).split()[:3]
+            return (int(rows), int(cols)) if kind in (b'Pf', b'PF') else None
+    except Exception:  # not such a file after all: the reader's message says so
+        return None
+    return None
 
 
 def _read_channels(path, suffix):

@@ -1,5 +1,7 @@
 import re
+import struct
 import tracemalloc
+import zlib
 
 import numpy as np
 import pytest
@@ -252,6 +254,42 @@ def test_a_thin_grid_is_measured_as_stored():
     with pytest.raises(HeightMapError, match=r'2 x 1073741823 = 2147483646 samples .*'
                        r'MAX_SAMPLES.*8589934592 stored in whole tiles of 8 x 8'):
         as_height_grid(thin)
+
+
+def _declaring(path, rows, cols):
+    """A file ``path`` whose header declares ``rows`` x ``cols`` samples it does not hold."""
+    suffix = path.suffix
+    if suffix == '.npy':
+        with open(path, 'wb') as file:
+            np.lib.format.write_array_header_1_0(
+                file, {'descr': '<f4', 'fortran_order': False, 'shape': (rows, cols)})
+    elif suffix == '.png':
+        def chunk(kind, data):
+            return (len(data).to_bytes(4, 'big') + kind + data
+                    + zlib.crc32(kind + data).to_bytes(4, 'big'))
+        path.write_bytes(b'\x89PNG\r\n\x1a\n' + chunk(b'IHDR', struct.pack(
+            '>IIBBBBB', cols, rows, 16, 0, 0, 0, 0)) + chunk(b'IEND', b''))
+    elif suffix == '.pfm':
+        path.write_bytes(f'Pf\n{cols} {rows}\n-1.0\n'.encode() + bytes(16))
+    else:  # an EXR of 2 x 2 samples whose data window says rows x cols
+        _write_exr(path, {'Z': np.zeros((2, 2), np.float32)})
+        data = path.read_bytes()
+        at = data.index(b'dataWindow\0box2i\0') + len(b'dataWindow\0box2i\0') + 4
+        path.write_bytes(data[:at] + struct.pack('<4i', 0, 0, cols - 1, rows - 1)
+                         + data[at + 16:])
+    return path
+
+
+@pytest.mark.parametrize('suffix', ['.npy', '.png', '.pfm', '.exr'])
+def test_a_file_too_large_is_refused_by_its_header(tmp_path, monkeypatch, suffix):
+    """Refused by the size its header declares, before its samples are decoded: these
+    headers hold none, and had been refused as unreadable (a real file of as many samples
+    had been decoded, into gigabytes, before it was refused)."""
+    path = _declaring(tmp_path / f'huge{suffix}', 2000, 3000)
+    monkeypatch.setattr(heightmap.os, 'sysconf', lambda name: 1024)  # 1 MiB "machine"
+    with pytest.raises(HeightMapError, match=r'huge\.\w+: 2000 x 3000 = 6000000 samples .*'
+                                             r'physical memory; downsample or tile'):
+        load_height_file(path)
 
 
 def test_more_than_physical_memory(monkeypatch):
