@@ -1,6 +1,8 @@
 """Scene XML round trip and the command line."""
 
 import re
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -86,6 +88,17 @@ def test_passes_the_integrators_wavefronts_do_not_divide_are_refused_before_the_
     assert not output.exists()
     assert cli.main(['render', str(scene_file), '-o', str(output), '--spp', '24',
                      '--pass-spp', '16']) == 0  # passes of 16 and 8
+
+
+def test_the_package_runs_as_the_command(scene_file, tmp_path):
+    """``python -m mi_heightfield`` is ``mi-heightfield`` (it had no ``__main__``: "No
+    module named mi_heightfield.__main__")."""
+    output = tmp_path / 'out.exr'
+    result = subprocess.run([sys.executable, '-m', 'mi_heightfield', 'render', str(scene_file),
+                             '-o', str(output), '--spp', '1'], capture_output=True, text=True,
+                            timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert f"wrote {output}" in result.stdout and output.exists()
 
 
 def test_trace_command_on_a_file(tmp_path, capsys):

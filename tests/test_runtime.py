@@ -43,7 +43,8 @@ def test_the_environment_names_the_variant_and_a_wrong_one_is_refused():
 def test_the_command_line_says_a_wrong_variant_in_one_line():
     # A program that imports the package gets the exception (above), with its traceback.
     script = str(Path(sys.executable).with_name('mi-heightfield'))  # pip's console script
-    for command in ([script], [sys.executable, '-m', 'mi_heightfield.cli']):
+    for command in ([script], [sys.executable, '-m', 'mi_heightfield.cli'],
+                    [sys.executable, '-m', 'mi_heightfield']):
         result = subprocess.run([*command, 'trace', '--width', '8'], capture_output=True,
                                 text=True, timeout=300,
                                 env={**os.environ, 'MI_HEIGHTFIELD_VARIANT': 'llvm_ad_rbg'})
