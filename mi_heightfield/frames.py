@@ -16,6 +16,7 @@ from pathlib import Path
 
 from . import worker
 from .checkpoint import scene_digest
+from .heightmap import check_height_file
 from .images import write_image
 from .progress import reporting
 
@@ -64,7 +65,10 @@ def render_frames(scene, heights, output, frames=None, spp=16, pass_spp=16, fiel
             raise ValueError(f"frames must be >= 1 with a callable of heights, got {frames}")
         sources = [heights] * frames
     else:
-        sources = [str(Path(file).resolve()) for file in heights]
+        # Every file checked before the first frame: one that is no height map (a text
+        # file the pattern matched) had stopped the sequence once the frames before it
+        # were rendered.
+        sources = [str(check_height_file(file).resolve()) for file in heights]
     paths = [frame_path(output, frame) for frame in range(len(sources))]
     todo = [frame for frame, file in enumerate(paths) if not (resume and file.exists())]
     done, start = len(paths) - len(todo), time.perf_counter()

@@ -47,7 +47,8 @@ import numpy as np
 from .files import file_problem, unreadable
 from .mipmap import TILE, tiled_size
 
-__all__ = ['HeightMapError', 'HeightFile', 'load_height_file', 'read_height_file',
+__all__ = ['HeightMapError', 'HeightFile', 'check_height_file', 'load_height_file',
+           'read_height_file',
            'as_height_grid', 'checked_grid_shape', 'may_hold_sentinel', 'reject_sentinels',
            'MIN_SAMPLES', 'MAX_SAMPLES']
 
@@ -117,23 +118,13 @@ def read_height_file(path, *, channel=None, nodata=None, nodata_fill='error'):
     :class:`HeightFile` keeps the no-data value used (a tag's too), which later heights
     given for the same field must not hold either.
     """
-    path = Path(path)
-    problem = file_problem(path)  # first: a folder has no extension to be refused for
-    if problem:
-        raise HeightMapError(problem)
+    path = check_height_file(path)
     suffix = path.suffix.lower()
-    if suffix not in _SUPPORTED:
-        raise HeightMapError(
-            f"{path}: unsupported file extension {suffix or '(none)'!r}; "
-            f"supported are {', '.join(_SUPPORTED)}")
     if suffix == '.npy' and channel is not None:
         raise HeightMapError(
             f"{path}: channel={channel!r} only applies to image files; "
             "slice the .npy array yourself and use as_height_grid")
 
-    declared = _declared_shape(path, suffix)
-    if declared is not None:  # before decoding: a small file may declare gigabytes
-        checked_grid_shape(declared, str(path))
     try:
         channels, file_nodata, valid = _read_channels(path, suffix)
     except ImportError as exc:  # an optional reader is not installed
@@ -152,6 +143,26 @@ def read_height_file(path, *, channel=None, nodata=None, nodata_fill='error'):
                              nodata_fill=nodata_fill, source=source,
                              valid=None if nodata_fill == 'keep' else valid)
     return HeightFile(heights, nodata)
+
+
+def check_height_file(path):
+    """``path`` as a ``Path`` once it is known to be a file of a supported format whose
+    header, where it can be read without decoding the samples (:func:`_declared_shape`),
+    declares a grid a field can hold; else the :class:`HeightMapError` that reading it
+    raises. Frame sequences check every file so before the first frame."""
+    path = Path(path)
+    problem = file_problem(path)  # first: a folder has no extension to be refused for
+    if problem:
+        raise HeightMapError(problem)
+    suffix = path.suffix.lower()
+    if suffix not in _SUPPORTED:
+        raise HeightMapError(
+            f"{path}: unsupported file extension {suffix or '(none)'!r}; "
+            f"supported are {', '.join(_SUPPORTED)}")
+    declared = _declared_shape(path, suffix)
+    if declared is not None:  # before decoding: a small file may declare gigabytes
+        checked_grid_shape(declared, str(path))
+    return path
 
 
 def _declared_shape(path, suffix):

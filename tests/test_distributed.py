@@ -18,7 +18,7 @@ import psutil
 import pytest
 
 import mitsuba as mi
-from mi_heightfield import cli, worker
+from mi_heightfield import cli, heightmap, worker
 from mi_heightfield.checkpoint import (PassCollector, RenderArguments, checkpoint_path, load,
                                        lock_path, save, scene_digest)
 from mi_heightfield.files import InUse, exclusive_lock
@@ -269,6 +269,28 @@ def test_frames_command_renders_height_files_and_resumes(scenes, tmp_path, capsy
     assert [first[0].stat().st_mtime_ns, first[2].stat().st_mtime_ns] == stamps
     assert cli.main(arguments[:-2] + ['--heights', str(tmp_path / 'none_*.exr')]) == 1
     assert "--heights" in capsys.readouterr().err
+
+
+def test_a_frame_file_that_is_no_height_map_is_refused_before_the_first_frame(
+        scenes, tmp_path, capsys, monkeypatch):
+    """A pattern that also matches a text file, or a height map declaring too many samples:
+    refused before any frame is rendered (the frames before it had been)."""
+    for frame in range(2):
+        mi.Bitmap(waves(frame)).write(str(tmp_path / f'heights_{frame}.exr'))
+    (tmp_path / 'heights_notes.txt').write_text('frames 0 and 1: waves')
+    output = tmp_path / 'out' / 'frame_{:03d}.exr'
+    assert cli.main(['frames', str(scenes['box']), '--heights', str(tmp_path / 'heights_*'),
+                     '-o', str(output), '--spp', '1']) == 1
+    assert "heights_notes.txt: unsupported file extension '.txt'" in capsys.readouterr().err
+    assert not output.parent.exists()
+    with open(tmp_path / 'heights_huge.npy', 'wb') as file:
+        np.lib.format.write_array_header_1_0(
+            file, {'descr': '<f4', 'fortran_order': False, 'shape': (2000, 3000)})
+    files = [tmp_path / 'heights_0.exr', tmp_path / 'heights_huge.npy']
+    monkeypatch.setattr(heightmap.os, 'sysconf', lambda name: 1024)  # 1 MiB "machine"
+    with pytest.raises(ValueError, match=r'heights_huge\.npy: 2000 x 3000 .* too large'):
+        render_frames(scenes['box'], files, str(output), spp=1, report=quiet)
+    assert not output.parent.exists()
 
 
 def test_frames_are_read_as_the_field_reads_its_heights(tmp_path, capsys):
