@@ -96,9 +96,10 @@ def rendered_counts(scene, asked, integrator=None):
     """The samples per pixel :func:`rendered_spp` of passes of ``asked`` spp each, once
     each is known to render: a pass whose count (as the sampler rounds it) exceeds the
     ``samples_per_pass`` of ``integrator`` (by default the scene's) and is no multiple of
-    it is refused, naming the options to change. The render loop refuses such a pass only when it reaches it: the
-    last pass of 12 spp of ``--spp 28 --pass-spp 16`` under ``samples_per_pass`` 8 had
-    failed after the first had been rendered (on a cluster, after all the others)."""
+    it is refused, naming the options to change. The render loop refuses such a pass only
+    when it reaches it: the last pass of 12 spp of ``--spp 28 --pass-spp 16`` under
+    ``samples_per_pass`` 8 had failed after the first had been rendered (on a cluster,
+    after all the others)."""
     counts = [rendered_spp(scene, count) for count in asked]
     per_pass = getattr(integrator or scene.integrator(), 'samples_per_pass', None)
     for count, rendered in zip(asked, counts):
