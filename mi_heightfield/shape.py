@@ -33,7 +33,9 @@
    * - ``to_world``
      - transform
      - Object-to-world transform. Default: identity. With ``georeference``, applied after
-       it (e.g. a scale by 0.001 for kilometres); ``mi.traverse`` shows the product.
+       it (e.g. a scale by 0.001 for kilometres); ``mi.traverse`` shows this parameter
+       (an update places the ground as a load with it would), ``object_to_world`` the
+       product.
    * - ``georeference``
      - boolean
      - Place a GeoTIFF on its ground: object space maps to x east, y north in the CRS's
