@@ -195,6 +195,10 @@ def _sample_count(scene, path, spp):
 def render_command(args):
     from .images import IMAGE_SUFFIXES, write_image
     _check_output(args.output, f'-o {args.output}', IMAGE_SUFFIXES)
+    preview = Path(args.output).with_suffix('.png')  # written beside an RGB .exr
+    if preview != Path(args.output) and preview.is_dir():
+        raise ValueError(f"-o {args.output}: {preview} (its PNG preview) is a folder; "
+                         f"choose another name")
     _check_colour_output(args.output, args.scene, _variables(args.define))
     if args.workers is not None or args.scheduler is not None:
         return cluster_render_command(args)

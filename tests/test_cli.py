@@ -275,10 +275,13 @@ def _unreachable(*args, **kwargs):
     ('out.txt', "cannot write a '.txt' file; name it *.exr or *.png"),
     ('out', 'cannot write a file without a suffix'),
     ('file/out.exr', 'file is a file, not a folder'),
+    # The .png preview written beside an .exr had failed after the render.
+    ('preview.exr', 'preview.png (its PNG preview) is a folder'),
 ])
 def test_render_output_is_checked_before_loading(scene_file, monkeypatch, capsys, output,
                                                  message):
     (scene_file.parent / 'file').write_text('')
+    (scene_file.parent / 'preview.png').mkdir()
     monkeypatch.setattr(loading, 'load_file', _unreachable)
     assert cli.main(['render', str(scene_file), '-o', str(scene_file.parent / output)]) == 1
     assert message in capsys.readouterr().err
