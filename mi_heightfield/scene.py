@@ -32,8 +32,11 @@ from .shape import HeightField
 
 
 def height_fields(scene):
-    """The ``heightfield`` shapes of ``scene``."""
-    return [shape for shape in scene.shapes() if isinstance(shape, HeightField)]
+    """The ``heightfield`` shapes of ``scene``, each once: a scene file that names a field
+    again by a top-level ``<ref>`` lists it twice among its shapes, and it had been
+    traced twice per ray."""
+    fields = {id(shape): shape for shape in scene.shapes() if isinstance(shape, HeightField)}
+    return list(fields.values())
 
 
 class ShapeGroupError(ValueError):
@@ -91,7 +94,8 @@ class SceneFeatures:
     @staticmethod
     def of(scene):
         media = [medium for _, medium in scene_media(scene)]
-        return SceneFeatures(embree=len(scene.shapes()) > len(height_fields(scene)),
+        return SceneFeatures(embree=any(not isinstance(shape, HeightField)
+                                        for shape in scene.shapes()),
                              emitters=len(scene.emitters()) > 0, media=bool(media),
                              heterogeneous_media=any(not medium.is_homogeneous()
                                                      for medium in media),

@@ -719,3 +719,25 @@ def test_a_rendered_scene_is_freed_with_its_fields(integrator):
     del rendered
     gc.collect()
     assert field() is None
+
+
+def test_a_field_named_twice_by_a_ref_is_traced_once():
+    # A top-level <ref> to a field lists it twice among the scene's shapes: it had been
+    # intersected twice per ray (the same image, twice the traversal).
+    shape = '<shape type="heightfield" id="f"><string name="filename" value="{}"/></shape>'
+    xml = ('<scene version="3.0.0"><integrator type="hf_path"/>{}{}'
+           '<sensor type="perspective"><transform name="to_world"><lookat origin="0, -3, 2" '
+           'target="0, 0, 0" up="0, 0, 1"/></transform><film type="hdrfilm">'
+           '<integer name="width" value="8"/>'
+           '<integer name="height" value="6"/></film></sensor>'
+           '<emitter type="constant"/></scene>')
+    waves = Path(__file__).resolve().parent.parent / 'scenes' / 'waves.exr'
+    once = mi.load_string(xml.format(shape.format(waves), ''))
+    twice = mi.load_string(xml.format(shape.format(waves), '<ref id="f"/>'))
+    assert len(twice.shapes()) == 2
+    geometry = twice.integrator().geometry(twice)
+    assert len(geometry.fields) == 1 and geometry.features.embree is False
+    # (a second traversal adds about a thousand operations to the kernel)
+    extra = render_kernel(twice)['operation_count'] - render_kernel(once)['operation_count']
+    assert abs(extra) < 100, extra
+    assert np.array_equal(np.array(mi.render(twice, spp=2)), np.array(mi.render(once, spp=2)))
