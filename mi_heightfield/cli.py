@@ -456,7 +456,8 @@ def main(argv=None):
                                       'map file per frame')
     _scene_arguments(frames)
     frames.add_argument('--heights', required=True, metavar='PATTERN',
-                        help="height map files, one per frame in sorted order, e.g. "
+                        help="height map files, one per frame in natural order (f_2 before "
+                             "f_10), e.g. "
                              "'maps/*.exr' (quoted: the pattern is expanded here)")
     frames.add_argument('--field', metavar='ID',
                         help="id of the height field to animate (not needed if the scene "

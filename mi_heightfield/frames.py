@@ -11,6 +11,7 @@ Without a Dask client nothing imports ``distributed``.
 """
 
 import glob
+import re
 import time
 from pathlib import Path
 
@@ -22,12 +23,23 @@ from .progress import reporting
 
 
 def height_files(pattern):
-    """The height map files matching the glob ``pattern``, sorted (frame ``i`` = file
-    ``i``), or ``FileNotFoundError`` naming the pattern."""
-    files = sorted(glob.glob(str(pattern)))
+    """The height map files matching the glob ``pattern`` in natural order (frame ``i`` =
+    file ``i``), or ``FileNotFoundError`` naming the pattern. Natural: the digits in a
+    name compare as numbers, so that ``f_2`` comes before ``f_10`` as frame numbers
+    without leading zeros ask (plain sorting had put frame 10 second); zero-padded names
+    keep their order."""
+    files = sorted(glob.glob(str(pattern)), key=_natural_key)
     if not files:
         raise FileNotFoundError(f"--heights {pattern}: no file matches")
     return files
+
+
+def _natural_key(name):
+    """``name`` split into text and numbers, the numbers as integers (for
+    :func:`height_files`): ``'f_10.exr'`` -> ``('f_', 10, '.exr')``, with the name itself
+    last, so that names equal as numbers (``f_2``, ``f_02``) keep a fixed order."""
+    parts = re.split(r'(\d+)', name)
+    return (tuple((0, int(part)) if part.isdigit() else (1, part) for part in parts), name)
 
 
 def frame_path(output, frame):

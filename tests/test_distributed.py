@@ -22,7 +22,7 @@ from mi_heightfield import cli, heightmap, worker
 from mi_heightfield.checkpoint import (PassCollector, RenderArguments, checkpoint_path, load,
                                        lock_path, save, scene_digest)
 from mi_heightfield.files import InUse, exclusive_lock
-from mi_heightfield.frames import frame_path, render_frames
+from mi_heightfield.frames import frame_path, height_files, render_frames
 from mi_heightfield.heightmap import load_height_file
 from mi_heightfield.loading import load_file
 from mi_heightfield.progress import render_in_passes
@@ -766,3 +766,13 @@ def test_a_scheduler_killed_mid_render_is_named_with_the_work_left(scenes, tmp_p
     assert re.search(r"mi-heightfield: the Dask scheduler was lost \(.*\); \d+ of 4000 tasks "
                      r"not done; the passes done are kept in .*out\.exr\.checkpoint\.npz: add "
                      r"--resume to continue once the cluster is back", errors), errors
+
+
+def test_height_files_are_frames_in_natural_order(tmp_path):
+    # Frame numbers without leading zeros: plain sorting had made f_10 the second frame.
+    for name in ('f_10.exr', 'f_2.exr', 'f_1.exr', 'f_0.exr', 'f_11.exr'):
+        (tmp_path / name).write_bytes(b'')
+    assert [Path(file).name for file in height_files(tmp_path / 'f_*.exr')] == [
+        'f_0.exr', 'f_1.exr', 'f_2.exr', 'f_10.exr', 'f_11.exr']
+    with pytest.raises(FileNotFoundError, match=r"--heights .*g_\*\.exr: no file matches"):
+        height_files(tmp_path / 'g_*.exr')
