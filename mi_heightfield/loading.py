@@ -27,6 +27,13 @@ from .shape import HeightField
 
 EQUIVALENT_INTEGRATORS = {'path': 'hf_path', 'volpath': 'hf_volpath', 'aov': 'hf_aov'}
 OUR_INTEGRATORS = set(EQUIVALENT_INTEGRATORS.values())
+#: Mitsuba's integrators that render and differentiate what one of ours does, though
+#: another way: ``prb`` (path replay backpropagation) renders ``path``'s image and, with the
+#: same samples, its gradients (the BSDF's reflectance on a terrain mesh: ``path``,
+#: ``prb`` and ``hf_path`` 0.169801, 0.169801 and 0.169801 at 4 x 256 spp); ``hf_path``
+#: keeps a render's memory bounded by differentiating it pass by pass instead. Their
+#: parameters' defaults that differ from ours are given to ours.
+DIFFERENTIABLE_EQUIVALENTS = {'prb': ('hf_path', {'max_depth': 6})}
 
 
 class IntegratorError(ValueError):
@@ -58,14 +65,24 @@ def _log_switch(message):
 
 
 def equivalent_integrator(kind, has_nested=False):
-    """Our integrator type for Mitsuba's ``kind``, or raise :class:`IntegratorError`."""
+    """``(our integrator type, defaults)`` for Mitsuba's ``kind``: the parameters Mitsuba's
+    gives values other than ours where they are not given (:data:`DIFFERENTIABLE_EQUIVALENTS`),
+    or raise :class:`IntegratorError`."""
     if kind in OUR_INTEGRATORS:
-        return kind
+        return kind, {}
     if kind in EQUIVALENT_INTEGRATORS and not has_nested:
         _log_switch(f"the scene has height fields, which Mitsuba's '{kind}' integrator cannot "
                     f"see: rendering with '{EQUIVALENT_INTEGRATORS[kind]}' and the same "
                     f"parameters")
-        return EQUIVALENT_INTEGRATORS[kind]
+        return EQUIVALENT_INTEGRATORS[kind], {}
+    if kind in DIFFERENTIABLE_EQUIVALENTS:
+        ours, defaults = DIFFERENTIABLE_EQUIVALENTS[kind]
+        _log_switch(f"the scene has height fields, which Mitsuba's '{kind}' integrator cannot "
+                    f"see: rendering with '{ours}' and the same parameters ("
+                    f"{', '.join(f'{name} {value}' for name, value in defaults.items())} "
+                    f"unless given, as '{kind}'), which renders the same image and "
+                    f"differentiates it with the same samples, a pass at a time")
+        return ours, defaults
     nesting = ("; hf_aov takes no nested integrator: render the image and the AOVs in two "
                "renders" if has_nested else '')
     raise IntegratorError(
@@ -93,7 +110,8 @@ def check_integrator(scene):
         raise IntegratorError(
             f"the scene has height fields, but its integrator ({name}) cannot see them; "
             f"use one of {', '.join(sorted(OUR_INTEGRATORS))} (mi_heightfield.load_file and "
-            f"load_dict switch Mitsuba's {', '.join(sorted(EQUIVALENT_INTEGRATORS))} to them "
+            f"load_dict switch Mitsuba's "
+            f"{', '.join(sorted({*EQUIVALENT_INTEGRATORS, *DIFFERENTIABLE_EQUIVALENTS}))} to them "
             f"by themselves)")
     return scene
 
@@ -135,7 +153,13 @@ def convert_xml(text, variables=None):
         kind = _substituted(element.get('type', ''), values)
         if '$' not in kind:
             nested = element.find('integrator') is not None
-            element.set('type', equivalent_integrator(kind, nested))
+            ours, defaults = equivalent_integrator(kind, nested)
+            element.set('type', ours)
+            given = {child.get('name') for child in element}
+            for name, value in defaults.items():
+                if name not in given:
+                    ElementTree.SubElement(element, 'integer', {'name': name,
+                                                                'value': str(value)})
     return _serialized(root, text)
 
 
@@ -458,8 +482,8 @@ def _located(message, path):
 def _is_integrator(value):
     if not isinstance(value, dict) or 'type' not in value:
         return False
-    if value['type'] in OUR_INTEGRATORS:
-        return True
+    if value['type'] in OUR_INTEGRATORS or value['type'] in DIFFERENTIABLE_EQUIVALENTS:
+        return True  # (prb is registered from Python, unknown to the plugin manager)
     try:
         kind = mi.PluginManager.instance().plugin_type(value['type'])
     except Exception:  # an unknown or Python-registered plugin: not one of Mitsuba's
@@ -496,7 +520,8 @@ def load_dict(scene_dict):
         for key in keys:
             integrator = dict(scene_dict[key])
             nested = any(_is_integrator(value) for value in integrator.values())
-            integrator['type'] = equivalent_integrator(integrator['type'], nested)
+            integrator['type'], defaults = equivalent_integrator(integrator['type'], nested)
+            integrator = {**defaults, **integrator}
             scene_dict[key] = integrator
     with exr_safe_threads():
         scene = mi.load_dict(scene_dict)

@@ -151,6 +151,16 @@ def test_an_integrator_type_given_by_a_variable_is_switched(scene_file, variable
     assert isinstance(load_file(scene_file, **variables).integrator(), HeightFieldIntegrator)
 
 
+def test_a_scene_file_for_prb_renders_with_hf_path_at_prbs_depth(scene_file):
+    # prb's max_depth defaults to 6 (hf_path's to no limit); one given is kept.
+    scene_file.write_text(terrain_scene_xml('prb').replace(
+        '<integer name="max_depth" value="3"/>', ''))
+    integrator = load_file(scene_file).integrator()
+    assert isinstance(integrator, HeightFieldIntegrator) and integrator.max_depth[0] == 6
+    scene_file.write_text(terrain_scene_xml('prb'))
+    assert load_file(scene_file).integrator().max_depth[0] == 3
+
+
 def test_an_integrator_type_given_by_a_variable_is_refused_by_its_value(scene_file):
     scene_file.write_text(terrain_scene_xml('$integ').replace(
         '<scene version="3.0.0">', f'<scene version="3.0.0">{INTEGRATOR_VARIABLE}'))

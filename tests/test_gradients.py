@@ -267,6 +267,23 @@ def test_gradients_of_the_bsdf_are_the_tessellated_meshes():
                                rtol=1e-4)
 
 
+def test_a_scene_for_mitsubas_prb_renders_and_differentiates_as_prb_on_the_mesh():
+    # Mitsuba's prb cannot see a field; the scene is loaded with hf_path instead, whose
+    # image and gradients with the same samples are prb's (and path's) on the mesh.
+    heights = fbm(17, 17, seed=4, amplitude=0.2)
+    field = heightfield(heights, leaf='triangles', normals='flat', bsdf=DIFFUSE)
+    mesh = tessellate(heights, bsdf=mi.load_dict(DIFFUSE))
+    ours, theirs = _sunlit_scene(field, 'prb', film=16), _sunlit_scene(mesh, 'prb', film=16)
+    assert type(ours.integrator()).__name__ == 'HeightFieldPathIntegrator'
+    assert type(theirs.integrator()).__name__ == 'PRBIntegrator'
+    np.testing.assert_allclose(np.array(mi.render(ours, spp=4)),
+                               np.array(mi.render(theirs, spp=4)), atol=1e-5)
+    key = 'field.bsdf.reflectance.value'
+    gradient = _gradient(ours, key, spp=4)
+    assert (gradient > 0).all()
+    np.testing.assert_allclose(gradient, _gradient(theirs, key, spp=4), rtol=1e-4)
+
+
 def test_lanes_without_a_hit_keep_finite_values_and_gradients():
     field = heightfield(fbm(9, 9, seed=1))
     params = mi.traverse(field)

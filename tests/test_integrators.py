@@ -499,6 +499,12 @@ def test_built_in_integrators_are_switched_or_refused():
     assert aov.integrator().aov_names() == ['d.T']
     with pytest.raises(IntegratorError, match="'direct' cannot see them"):
         load_dict({**base, 'integrator': {'type': 'direct'}})
+    # prb renders path's image: hf_path with prb's depth of 6 unless given.
+    for given, depth in (({}, 6), ({'max_depth': 3}, 3)):
+        prb = load_dict({**base, 'integrator': {'type': 'prb', **given}}).integrator()
+        assert isinstance(prb, HeightFieldPathIntegrator) and prb.max_depth[0] == depth
+    with pytest.raises(IntegratorError, match=r"\(PathProjectiveIntegrator\) cannot see them"):
+        load_dict({**base, 'integrator': {'type': 'prb_projective'}})
     with pytest.raises(IntegratorError, match='cannot see them'):
         check_integrator(mi.load_dict({**base, 'integrator': {'type': 'path'}}))
 
