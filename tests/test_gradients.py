@@ -420,6 +420,21 @@ def test_hf_aov_differentiates_the_aov_channels_it_renders():
     np.testing.assert_allclose(forward, np.sum(gradient * direction), rtol=1e-4)
 
 
+def test_forward_mode_through_packed_paths_is_the_backward_gradients(monkeypatch):
+    # hf_path packs the paths still alive after a bounce (passes of PACK_FROM samples and
+    # more): their radiance had been scattered back into the wavefront, whose forward
+    # derivative aborted the process in Dr.Jit ("dirty variable encountered").
+    from mi_heightfield.integrators.hf_path import HeightFieldPathIntegrator
+    monkeypatch.setattr(HeightFieldPathIntegrator, 'PACK_FROM', 256)
+    heights = fbm(17, 17, seed=4, amplitude=0.3)
+    direction = np.random.default_rng(3).normal(size=heights.shape).astype(np.float32)
+    scene = _sunlit_scene(heightfield(heights, bsdf=DIFFUSE), film=16, max_depth=5)
+    assert scene.integrator().compaction
+    gradient, forward = _gradient_and_forward(scene, direction, spp=4)
+    assert np.count_nonzero(gradient) > 0.25 * heights.size
+    np.testing.assert_allclose(forward, np.sum(gradient * direction), rtol=1e-4)
+
+
 def test_hf_path_differentiates_as_mitsubas_path_does():
     # The same samples as path (its image at the same seed), and path's conventions for
     # their derivatives (bounce rays and roulette detached, the emitter's point seen from

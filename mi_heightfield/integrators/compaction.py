@@ -80,6 +80,24 @@ def pack(values, index):
     return dr.gather(type(values), values, index)
 
 
+def unpack(packed, index, full):
+    """``full`` (a PyTree of arrays of the whole wavefront) with the lanes ``index``
+    replaced by ``packed`` (their values, in the packed order): the inverse of
+    :func:`pack`.
+
+    A gather from the packed lanes rather than a scatter into ``full``: Dr.Jit 1.5.0's
+    forward-mode derivative of such a scatter aborts the process ("jit_assemble(): dirty
+    variable encountered"), which made ``dr.forward`` through a render whose paths were
+    packed fail; a gather's derivatives are gathers (forward) and scatter-adds (backward).
+    """
+    width = dr.width(full)
+    inside = dr.zeros(mi.Bool, width)
+    dr.scatter(inside, True, index)
+    slot = dr.zeros(mi.UInt32, width)
+    dr.scatter(slot, dr.arange(mi.UInt32, dr.width(index)), index)
+    return dr.select(inside, dr.gather(type(packed), packed, slot, inside), full)
+
+
 class PackedSampler:
     """A sampler narrowed to some lanes of its wavefront, and widened back.
 

@@ -6,7 +6,7 @@ import drjit as dr
 import mitsuba as mi
 
 from .common import HeightFieldIntegrator
-from .compaction import PackedSampler, alive_lanes, pack
+from .compaction import PackedSampler, alive_lanes, pack, unpack
 from .sampling import (detached_bounce, emission_weight, moving_emitter_sample,
                        next_event_weight, russian_roulette, sample_emitter)
 from ..parameters import UINT32_MAX, bool_parameter, integer_parameter
@@ -214,10 +214,7 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
             radiance, valid = self._trace(scene, geometry, sampler, si, path, scatters)
         for packed_sampler, lanes, level_radiance, level_valid in reversed(levels):
             packed_sampler.unpack()
-            level_radiance, level_valid = mi.Spectrum(level_radiance), mi.Bool(level_valid)
-            dr.scatter(level_radiance, radiance, lanes)
-            dr.scatter(level_valid, valid, lanes)
-            radiance, valid = level_radiance, level_valid
+            radiance, valid = unpack((radiance, valid), lanes, (level_radiance, level_valid))
             # Each packed wavefront's kernel runs here, so that the next wider one reads
             # its results and its sampler streams written back.
             sampler.schedule_state()
