@@ -373,6 +373,33 @@ def test_large_renders_are_differentiated_a_pass_at_a_time(monkeypatch, rfilter)
     np.testing.assert_allclose(forward, np.sum(gradient * direction), rtol=1e-4)
 
 
+def test_forward_mode_in_passes_follows_heights_computed_from_other_variables(monkeypatch):
+    # Heights computed from the optimized variables (here base + offset) are interior
+    # variables of the AD graph: forward mode had cleared their derivative after the first
+    # pass, so the others' added nothing (5.56 instead of 18.85 in two passes).
+    from mi_heightfield.integrators import render as render_loop
+    heights = fbm(17, 17, seed=4, amplitude=0.3)
+    direction = np.random.default_rng(3).normal(size=heights.shape).astype(np.float32)
+    monkeypatch.setattr(render_loop, 'GRADIENT_WAVEFRONT', 16 * 16 * 4)
+    scene = _sunlit_scene(heightfield(heights, bsdf=DIFFUSE), film=16, sun=HIGH_SUN)
+    params = mi.traverse(scene)
+    offset = dr.zeros(mi.TensorXf, heights.shape)
+    dr.enable_grad(offset)
+
+    def render():  # a traversal consumes the graph from the offset to the heights
+        params['field.data'] = mi.TensorXf(heights) + offset
+        params.update()
+        return mi.render(scene, params, spp=8, seed=1)
+    dr.backward(_weighted_sum(render()))
+    gradient = np.array(dr.grad(offset))
+    dr.set_grad(offset, tensor(direction))
+    image = render()
+    dr.forward_to(image)
+    forward = _weighted_sum(dr.grad(image)).numpy().item()
+    assert np.count_nonzero(gradient) > 0.5 * heights.size
+    np.testing.assert_allclose(forward, np.sum(gradient * direction), rtol=1e-4)
+
+
 @pytest.mark.parametrize('sampler, counts', [('ldsampler', [8, 8]),
                                              ('orthogonal', [5, 5, 5, 5, 5])])
 def test_differentiated_passes_render_the_count_their_sampler_rounds_once(monkeypatch,

@@ -276,8 +276,11 @@ def render_forward(integrator, scene, sensor=0, seed=0, spp=0, samples_per_pass=
     with dr.scoped_set_flag(dr.JitFlag.SymbolicLoops, False):
         for image, weight in differentiated_passes(integrator, scene, sensor, seed, spp,
                                                    samples_per_pass):
-            # The inputs keep their gradients for the next pass (forward_to clears them).
-            dr.forward_to(image, flags=dr.ADFlag.ClearEdges | dr.ADFlag.ClearInterior)
+            # The inputs keep their gradients for the next pass (forward_to clears them),
+            # and so do parameters computed from other variables (heights as base +
+            # offset, say), interior to the graph: cleared, they had left every pass after
+            # the first without their derivative.
+            dr.forward_to(image, flags=dr.ADFlag.ClearEdges)
             part = dr.grad(image) * weight
             gradient = part if gradient is None else gradient + part
             dr.eval(gradient)
