@@ -60,11 +60,21 @@ def height_and_slopes(leaf, corners, u, v):
     return bilinear_height(coefficients, u, v), dr.fma(d, v, b), dr.fma(d, u, c)
 
 
+def in_cell(x):
+    """The in-cell coordinate ``x`` clamped to ``[0, 1]``, where its derivative is kept:
+    the traversal's hits lie up to 2e-5 outside their cell (float rounding), where
+    ``dr.clip``'s zero derivative had held the point still while its distance moved along
+    the ray (1 hit in 15,000 of a 64^2 field, its point's derivative off by up to 5.7)."""
+    if not dr.grad_enabled(x):
+        return dr.clip(x, 0, 1)
+    return x + (dr.clip(dr.detach(x), 0, 1) - dr.detach(x))
+
+
 def object_geometry(mip, leaf, scale, ix, iy, u, v, active=True, heights=None, corners=None):
     """Object-space ``(p, dp_dU, dp_dV, UV)`` of the hit (see the module docstring);
     ``heights``: see :func:`sample_height`; ``corners``: the cell's :func:`hit_corners`,
     where the caller has them already."""
-    u, v = dr.clip(u, 0, 1), dr.clip(v, 0, 1)
+    u, v = in_cell(u), in_cell(v)
     sizes = grid_sizes(mip)
     nx, ny, _ = sizes
     if corners is None:
@@ -111,7 +121,7 @@ def smooth_normal(mip, scale, ix, iy, u, v, active=True, heights=None):
     """Object-space shading normal: the corners' vertex normals interpolated bilinearly
     (``heights``: see :func:`sample_height`)."""
     ix, iy = mi.Int32(ix), mi.Int32(iy)
-    u, v = dr.clip(u, 0, 1), dr.clip(v, 0, 1)
+    u, v = in_cell(u), in_cell(v)
     sizes = grid_sizes(mip)  # once: each opaque value is a parameter of the kernel
     n00 = vertex_normal(mip, scale, iy, ix, active, sizes, heights)
     n10 = vertex_normal(mip, scale, iy, ix + 1, active, sizes, heights)

@@ -108,6 +108,36 @@ def test_hit_follows_the_scale_and_the_ray_as_finite_differences_say():
         np.testing.assert_allclose(derivative[keep], ((a - b) / (2 * step))[keep], atol=5e-3)
 
 
+@pytest.mark.parametrize('leaf', ['bilinear', 'triangles'])
+def test_hits_a_rounding_outside_their_cell_slide_along_the_ray(leaf):
+    # The traversal puts some hits up to 2e-5 outside their cell's (u, v) square; clamped
+    # with their derivative, those points had stood still while their t moved (dp off by
+    # up to 5.7, where every other hit's dp is d dt to 2e-5).
+    heights = fbm(65, 65, seed=4, amplitude=0.3)
+    rng = np.random.default_rng(1)
+    count = 1 << 18
+    target = np.column_stack([rng.uniform(-0.9, 0.9, (count, 2)), np.zeros(count)])
+    origin = target + np.column_stack([rng.uniform(-3, 3, (count, 2)), np.full(count, 0.8)])
+    direction = target - origin
+    direction /= np.linalg.norm(direction, axis=1)[:, None]
+    ray = mi.Ray3f(mi.Point3f(*origin.T.astype(np.float32)),
+                   mi.Vector3f(*direction.T.astype(np.float32)))
+    field = heightfield(heights, leaf=leaf)
+    pi = field.ray_intersect_preliminary(ray)
+    u, v = pi.prim_uv.x.numpy(), pi.prim_uv.y.numpy()
+    hit = np.isfinite(pi.t.numpy())
+    outside = hit & ((np.minimum(u, v) < 0) | (np.maximum(u, v) > 1))
+    assert outside.sum() >= 5
+    params = mi.traverse(field)
+    dr.enable_grad(params['data'])
+    params.update()
+    si = field.compute_surface_interaction(ray, pi)
+    dr.set_grad(params['data'], tensor(rng.normal(size=heights.shape).astype(np.float32)))
+    dt, *dp = [value.numpy() for value in dr.forward_to(si.t, *si.p, flags=KEEP_INTERIOR)]
+    for axis in range(3):
+        np.testing.assert_allclose(dp[axis][hit], (direction[:, axis] * dt)[hit], atol=1e-4)
+
+
 #: A sun 27 degrees up (the fields cast shadows), and one 58 degrees up (they cast none).
 LOW_SUN, HIGH_SUN = [-1, 0.5, -0.6], [-0.5, 0.3, -0.8]
 #: A camera looking straight down on the field (no silhouettes).
