@@ -43,15 +43,26 @@ class ShapeGroupError(ValueError):
     """A height field inside a ``shapegroup``, which the package cannot trace."""
 
 
+def scene_shapes(scene):
+    """Every shape of ``scene``: its own (``scene.shapes()``) and those inside its
+    ``shapegroup``s, which ``scene.shapes()`` leaves out (it lists their ``instance``
+    shapes) but whose BSDFs and media the paths meet all the same. The parameters of
+    ``mi.traverse`` reach them: every shape has its own (``silhouette_sampling_weight``)."""
+    shapes = {id(shape): shape for shape in scene.shapes()}
+    for _, _, node, _ in mi.traverse(scene).properties.values():
+        if isinstance(node, mi.Shape):
+            shapes.setdefault(id(node), node)
+    return list(shapes.values())
+
+
 def check_no_instanced_fields(scene):
     """Raise :class:`ShapeGroupError` naming the height fields of ``scene`` that sit in a
     ``shapegroup``: its parameters reach them, but they are not among its shapes. Mitsuba
     traces a shapegroup's shapes, through its ``instance`` shapes, with Embree alone, which
     cannot see a height field, so such a field would be silently invisible."""
     direct = {id(shape) for shape in height_fields(scene)}
-    nodes = {id(node): node for _, _, node, _ in mi.traverse(scene).properties.values()}
-    grouped = [node for key, node in nodes.items()
-               if isinstance(node, HeightField) and key not in direct]
+    grouped = [shape for shape in scene_shapes(scene)
+               if isinstance(shape, HeightField) and id(shape) not in direct]
     if grouped:
         names = ', '.join(f"'{field.id()}'" for field in grouped)
         raise ShapeGroupError(
@@ -64,9 +75,10 @@ def check_no_instanced_fields(scene):
 def scene_media(scene):
     """Every participating medium of ``scene`` with where it is: a list of
     ``(place, medium)``, ``place`` such as ``"shape 'water' (interior)"``, ``"a shape
-    without an id (exterior)"`` or ``"sensor 'camera'"``."""
+    without an id (exterior)"`` or ``"sensor 'camera'"`` (the shapes of shapegroups
+    included, :func:`scene_shapes`)."""
     media = []
-    for shape in scene.shapes():
+    for shape in scene_shapes(scene):
         for side, medium in (('interior', shape.interior_medium()),
                              ('exterior', shape.exterior_medium())):
             if medium is not None:
@@ -101,7 +113,7 @@ class SceneFeatures:
                                                      for medium in media),
                              null_surfaces=any(mi.has_flag(shape.bsdf().flags(),
                                                            mi.BSDFFlags.Null)
-                                               for shape in scene.shapes()))
+                                               for shape in scene_shapes(scene)))
 
     def from_sensor_in(self, medium):
         """These features for a render from a sensor in ``medium`` (``None``: in none). A

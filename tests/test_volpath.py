@@ -293,6 +293,26 @@ def test_a_heterogeneous_medium_matches_volpath(channels):
     assert agreement.within_noise(), agreement
 
 
+@pytest.mark.parametrize('kind', ['fog', 'mask'])
+def test_the_shapes_of_a_shapegroup_are_seen_as_volpath_sees_them(kind):
+    """An ``instance`` of a ``shapegroup`` that holds a cube of fog (a null cube and its
+    interior), or a cube under a ``mask``, over the terrain: ``scene.shapes()`` lists the
+    instance, not the cube, whose medium and null lobe volpath meets through it. Judged by
+    the scene's own shapes, hf_volpath had rendered the fog as absent and the mask with
+    hf_path's kernel: 7.6% and 3.2% darker than volpath (overall z -13.4 and -11.1)."""
+    surfaces = {'fog': {'bsdf': NULL, 'interior': fog()},
+                'mask': {'bsdf': {'type': 'mask', 'opacity': 0.3, 'bsdf': DIFFUSE}}}
+    cube = {'type': 'cube', 'to_world': mi.ScalarTransform4f().scale([0.4, 0.4, 0.3]),
+            **surfaces[kind]}
+    common = {'type': 'scene', 'sensor': sensor(ABOVE), **lights(),
+              'group': {'type': 'shapegroup', 'cube': cube},
+              'placed': {'type': 'instance', 'shapegroup': {'type': 'ref', 'id': 'group'},
+                         'to_world': mi.ScalarTransform4f().translate([0, 0, 0.4])}}
+    agreement = noise_agreement(*render_pair(common, {'terrain': (TERRAIN, DIFFUSE, {})},
+                                             max_depth=4))
+    assert agreement.within_noise(), agreement
+
+
 def test_smoke_under_the_wave_field_matches_volpath():
     """Smoke of an rgb density grid fills the basin under index-matched waves, the camera
     in it: rays leave and enter the heterogeneous medium through the field, shadow rays
