@@ -94,7 +94,8 @@ tests the width alone; a wide flat-topped box over rough ground then swallows ra
 skim the ground at a grazing angle, and silhouettes grow by many pixels. With both
 bounds the box lies within about a footprint of the surface in every direction, so the
 image moves by about a pixel at most. The hit is where the ray enters the node's top,
-reported on the cell below that point.
+reported on the cell below that point, and only where the surface there faces the ray
+(:func:`_faces_ray`); a node whose point below is turned away is refined.
 
 Robustness: the node is tracked by integer coordinates, never re-derived from a floored
 position after a step; a step sets the exit axis exactly and keeps the other; only a
@@ -396,19 +397,30 @@ def _no_hit(*_):
     return mi.Bool(False), mi.Float(0), mi.Float(0), mi.Float(0)
 
 
-def _coarse_hit(coarse, found, t_leaf, u, v, ix, iy, x0, y0, x1, y1, o, d, t_lo, s_sink):
-    """Merge level-of-detail hits into the leaf's result: ``(found, t, u, v, cell_x, cell_y)``.
-
-    A node accepted as solid is hit at ``s_sink``; the reported cell is the one under that
-    point (clamped into the node), ``u, v`` the point's position in it.
-    """
+def _coarse_point(x0, y0, x1, y1, o, d, s_sink):
+    """Where a node accepted as solid is hit, at ``s_sink``: ``(cell_x, cell_y, u, v)``,
+    the cell under that point (clamped into the node) and the point's position in it."""
     gx, gy = dr.fma(d.x, s_sink, o.x), dr.fma(d.y, s_sink, o.y)
     cx = dr.clip(mi.Int32(dr.floor(gx)), x0, x1 - 1)
     cy = dr.clip(mi.Int32(dr.floor(gy)), y0, y1 - 1)
-    return (found | coarse, dr.select(coarse, t_lo + s_sink, t_leaf),
-            dr.select(coarse, dr.clip(gx - mi.Float(cx), 0, 1), u),
-            dr.select(coarse, dr.clip(gy - mi.Float(cy), 0, 1), v),
-            dr.select(coarse, cx, ix), dr.select(coarse, cy, iy))
+    return cx, cy, dr.clip(gx - mi.Float(cx), 0, 1), dr.clip(gy - mi.Float(cy), 0, 1)
+
+
+def _faces_ray(corners, u, v, o, d, s_sink):
+    """Whether the bilinear patch over ``corners`` faces the ray at ``(u, v)``: the ray,
+    at ``s_sink``, is on one side of the surface there and heads towards it (the sign of
+    the height gradient's ``dz - dh/du dx - dh/dv dy``). A level-of-detail hit reports the
+    surface under the ray's entry into the node's box, and that point may lie on a slope
+    turned away from the ray, hidden behind the box's top (at 4 pixels, a tenth of the
+    hits of an oblique view of fBm faced away, and shaded black)."""
+    h00, h10, h01, h11 = corners
+    bottom, top = dr.lerp(h00, h10, u), dr.lerp(h01, h11, u)
+    height = dr.lerp(bottom, top, v)
+    slope_u = dr.lerp(h10 - h00, h11 - h01, v)
+    slope_v = top - bottom
+    approach = d.z - dr.fma(slope_u, d.x, slope_v * d.y)
+    above = dr.fma(d.z, s_sink, o.z) >= height
+    return dr.select(above, approach < 0, approach > 0)
 
 
 def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=False,
@@ -594,8 +606,15 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
             coarse = (refine & (mi.Float(size) < footprint[0] * distance)
                       & (top - bottom < footprint[1] * distance)
                       & (dr.fma(d.z, s_sink, o.z) >= bottom - k.tolerance))
-            found, t_leaf, u, v, ix_hit, iy_hit = _coarse_hit(
-                coarse, found, t_leaf, u, v, ix, iy, x0, y0, x1, y1, o, d, t_lo, s_sink)
+            # The hit is on the cell under the entry point, and only where it faces the
+            # ray; elsewhere the node is refined as without level of detail.
+            cx, cy, cu, cv = _coarse_point(x0, y0, x1, y1, o, d, s_sink)
+            corners = cell_corners(mip.samples, k.sample_tiles, cx, cy, coarse)
+            coarse &= _faces_ray(corners, cu, cv, o, d, s_sink)
+            found |= coarse
+            t_leaf = dr.select(coarse, t_lo + s_sink, t_leaf)
+            u, v = dr.select(coarse, cu, u), dr.select(coarse, cv, v)
+            ix_hit, iy_hit = dr.select(coarse, cx, ix), dr.select(coarse, cy, iy)
             refine &= ~coarse
         else:
             ix_hit, iy_hit = ix, iy

@@ -60,6 +60,23 @@ def test_lod_hits_have_a_surface_interaction(terrain):
         assert np.all(np.isfinite(np.array(vector)[:, hit]))
 
 
+def test_lod_hits_face_the_ray(terrain):
+    """A box's hit is reported on the surface under the ray's entry point, which may lie on
+    a slope turned away from the ray, behind the box's top: such nodes are refined. At 4
+    pixels 9.7% of the hits had faced away (diffuse surfaces shaded them black), against
+    0.64% of the exact ones (rays under the field's border)."""
+    heights, rays, exact = terrain
+
+    def facing_away(field):
+        pi = field.ray_intersect_preliminary(rays)
+        si = field.compute_surface_interaction(rays, pi)
+        hit = np.isfinite(pi.t.numpy())
+        return np.mean(np.sum(np.array(si.n) * np.array(rays.d), axis=0)[hit] > 0)
+    lod = heightfield(heights, lod_angle=4 * PIXEL)
+    assert facing_away(lod) < facing_away(heightfield(heights)) + 3e-3
+    assert lod.trace(rays).iterations.numpy().mean() < 0.85 * exact.iterations.numpy().mean()
+
+
 @pytest.mark.parametrize('angle', [-0.1, float('nan'), 4.0])
 def test_bad_lod_angle_is_named(angle):
     with pytest.raises(Exception, match="'lod_angle' must be an angle"):
