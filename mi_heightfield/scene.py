@@ -156,6 +156,53 @@ class SceneAnalysis:
             mine is theirs for mine, theirs in zip(self.members, members))
 
 
+class SceneReach:
+    """The scene's bounding sphere as it is now, for the samples of its infinite emitters
+    (environment, ``directional``), whose shadow rays must leave it.
+
+    Mitsuba 3.9.1's infinite emitters end a sample's shadow ray at twice the radius of the
+    bounding sphere they last saw (or of the point's distance from its centre): a
+    ``directional`` light that of the load (its scene is set once), an environment that of
+    the update before the last (the scene hands it its bounds before recomputing them). A
+    field grown by an update outgrew their shadow rays, which then ended inside the scene:
+    scaled 150x, rays towards the sky 4.1 units long where 427 were needed, and the field's
+    shadows went missing. :meth:`extended` lengthens such rays to the scene's present
+    sphere, as Mitsuba would have computed it (radius ``(1 + RayEpsilon)`` times the
+    box's), and leaves every other sample's bits alone."""
+
+    def __init__(self, emitters, centre, radius):
+        self.emitters = emitters
+        self.centre = centre
+        self.radius = radius
+
+    @staticmethod
+    def of(scene):
+        """The reach of ``scene`` (its centre and radius opaque: no kernel is compiled
+        again when they change), or None where it has no infinite emitter."""
+        infinite = [emitter for emitter in scene.emitters()
+                    if mi.has_flag(emitter.flags(), mi.EmitterFlags.Infinite)]
+        box = scene.bbox()
+        if not infinite or not box.valid():
+            return None
+        sphere = box.bounding_sphere()
+        return SceneReach([mi.EmitterPtr(emitter) for emitter in infinite],
+                          mi.Point3f(*(dr.opaque(mi.Float, c) for c in sphere.center)),
+                          dr.opaque(mi.Float, sphere.radius * (1 + mi.math.RayEpsilon)))
+
+    def extended(self, ref, ds):
+        """``ds``, a sample of the scene's emitters seen from ``ref``, with the shadow ray
+        of an infinite emitter's sample ending beyond the scene's present bounding sphere
+        where it ended before (well within it: by more than float rounding)."""
+        infinite = mi.Bool(False)
+        for emitter in self.emitters:
+            infinite |= ds.emitter == emitter
+        far = 2 * dr.maximum(self.radius, dr.norm(ref.p - self.centre))
+        short = infinite & (ds.dist < far * (1 - 2.0 ** -10))
+        ds.p = dr.select(short, dr.fma(ds.d, far, ref.p), ds.p)
+        ds.dist = dr.select(short, far, ds.dist)
+        return ds
+
+
 class SceneGeometry:
     """Nearest-hit and any-hit queries over Embree's shapes and the height fields of
     ``scene`` (its :class:`SceneAnalysis`, made here unless given)."""
@@ -167,6 +214,7 @@ class SceneGeometry:
         self.features = analysis.features
         self.lights = analysis.lights
         self.lights.prepare()
+        self.reach = SceneReach.of(scene)
 
     def ray_intersect(self, ray, active=True, coherent=False):
         """Merged ``mi.SurfaceInteraction3f`` of the nearest hit (``t = inf`` on a miss).
@@ -228,7 +276,8 @@ class SceneGeometry:
         """A direction from ``ref`` towards a point on one of the scene's emitters, chosen
         with the 2-D ``sample``, visibility not tested: ``scene.sample_emitter_direction``,
         with the height fields' area lights sampled on their surfaces (:mod:`..lights`)."""
-        return self.lights.sample_direction(self.scene, ref, sample, active)
+        ds, weight = self.lights.sample_direction(self.scene, ref, sample, active)
+        return (ds if self.reach is None else self.reach.extended(ref, ds)), weight
 
     def pdf_emitter_direction(self, ref, ds, active=True):
         """The density of :meth:`sample_emitter_direction` from ``ref`` for ``ds``."""

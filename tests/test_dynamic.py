@@ -419,3 +419,43 @@ def test_level_of_detail_traces_an_updated_field_with_the_same_kernel():
     assert before and _launched_kernels(lambda: dr.eval(field.trace(ray).t)) == before
 
 
+
+
+def _ridge_scene(scale):
+    """A flat field with a ridge at x = 0.75 of its half-width, scaled ``scale`` times,
+    seen from above around its centre, under a sun 18 degrees up beyond the ridge (whose
+    shadow covers the centre) and a dim sky."""
+    from mi_heightfield import load_dict
+    heights = np.zeros((33, 33), np.float32)
+    heights[:, 28] = 1.0
+    return load_dict({
+        'type': 'scene', 'integrator': {'type': 'hf_path', 'max_depth': 2},
+        'sensor': {'type': 'orthographic',
+                   'to_world': mi.ScalarTransform4f().look_at(origin=[0, 0, 300], target=[0, 0, 0],
+                                                              up=[0, 1, 0])
+                   @ mi.ScalarTransform4f().scale([20, 20, 1]),
+                   'film': {'type': 'hdrfilm', 'width': 16, 'height': 16,
+                            'rfilter': {'type': 'box'}}},
+        'sun': {'type': 'directional', 'direction': [-0.9, 0.0, -0.3], 'irradiance': 3.0},
+        'sky': {'type': 'constant', 'radiance': 0.1},
+        'field': {'type': 'heightfield', 'data': tensor(heights), 'leaf': 'triangles',
+                  'to_world': mi.ScalarTransform4f().scale(scale)}})
+
+
+def test_shadow_rays_towards_infinite_emitters_leave_a_field_grown_by_an_update():
+    # Mitsuba's directional light keeps the bounds of the load, and its environment those
+    # of the update before the last: the shadow rays from the centre of a field scaled
+    # 150x by an update had ended 2.9 units away, short of the ridge 112 units off that
+    # shades it (the image 4.7x as bright as the same field loaded at that scale).
+    loaded, grown = _ridge_scene(150.0), _ridge_scene(1.0)
+    params = mi.traverse(grown)
+    params['field.to_world'] = mi.ScalarTransform4f().scale(150.0)
+    params.update()
+    expected = np.array(mi.render(loaded, spp=16, seed=1))
+    assert expected.mean() < 0.06  # the centre lies in the ridge's shadow
+    np.testing.assert_array_equal(np.array(mi.render(grown, spp=16, seed=1)), expected)
+    # Shrunk again: the longer rays of the stale sphere leave the scene all the same.
+    params['field.to_world'] = mi.ScalarTransform4f().scale(1.0)
+    params.update()
+    np.testing.assert_array_equal(np.array(mi.render(grown, spp=16, seed=1)),
+                                  np.array(mi.render(_ridge_scene(1.0), spp=16, seed=1)))
