@@ -756,8 +756,8 @@ class HeightField(mi.Mesh):
             return self._to_world @ mi.Point3f(2 * gx / mip.nx - 1, 2 * gy / mip.ny - 1,
                                                self._scale * h)
         p00, p10, p01, p11 = corner(0, 0), corner(1, 0), corner(0, 1), corner(1, 1)
-        lower = 0.5 * dr.norm(dr.cross(p10 - p00, p11 - p00))
-        upper = 0.5 * dr.norm(dr.cross(p11 - p00, p01 - p00))
+        lower = 0.5 * parallelogram_area(p10 - p00, p11 - p00)
+        upper = 0.5 * parallelogram_area(p11 - p00, p01 - p00)
         areas = dr.empty(mi.Float, 2 * mip.nx * mip.ny)
         dr.scatter(areas, lower, 2 * cell)
         dr.scatter(areas, upper, 2 * cell + 1)
@@ -794,7 +794,7 @@ class HeightField(mi.Mesh):
                                               heights)
         dp_du, dp_dv = self._to_world @ dp_du, self._to_world @ dp_dv
         nx, ny = dr.opaque(mi.Float, mip.nx), dr.opaque(mi.Float, mip.ny)
-        jacobian = dr.norm(dr.cross(dp_du, dp_dv)) / (nx * ny)
+        jacobian = parallelogram_area(dp_du / nx, dp_dv / ny)
         ps = dr.zeros(mi.PositionSample3f, dr.width(triangle))
         ps.p = self._to_world @ p
         ps.n = self._geometric_normal(dp_du, dp_dv)
@@ -867,6 +867,18 @@ class HeightField(mi.Mesh):
         mip = self.mipmap
         return (f"HeightField[{mip.rows}x{mip.cols} samples, scale={float(self.scale[0])}, "
                 f"leaf='{self.leaf}', {mip.bytes_per_sample:.2f} bytes/sample]")
+
+
+def parallelogram_area(a, b):
+    """The area of the parallelogram of the vectors ``a`` and ``b``: their lengths times the
+    sine between them, from the cross product of the unit vectors, as
+    :meth:`HeightField._geometric_normal` takes the normal. The squared norm of their own
+    cross product leaves float32 where the area does not: it overflows beyond areas of
+    1.8e19 (the tangents ``dp_du``, ``dp_dv`` span the whole field: a field scaled by
+    2.5e9 had given every light sample the density 0, so that its light was found by BSDF
+    samples alone) and flushes to zero below 1e-19 (the triangles of a field scaled by
+    1e-12 had no area)."""
+    return dr.norm(a) * dr.norm(b) * dr.norm(dr.cross(dr.normalize(a), dr.normalize(b)))
 
 
 def direction_towards(ps, it):

@@ -185,6 +185,25 @@ def test_the_light_is_sampled_on_the_field_with_the_density_it_reports(radiance)
     if radiance == 'spots':
         # 15% of the uv square (an eighth of the texels, filtered bilinearly) glows so.
         assert (emitted[0, facing] > 1).mean() > 0.6
+@pytest.mark.parametrize('size', [1e-12, 3e9])
+def test_a_uniform_light_is_sampled_by_area_at_any_scale_of_the_scene(size):
+    """Its points have the density 1 / area wherever the field lies, as on the field at
+    unit scale. The squared norms of the tangents' cross products had overflowed float32
+    in the field scaled by 3e9 (every sample's density 0, so that the light was found by
+    BSDF samples alone: at the same seed 21% of the pixels of a render differed from
+    path's on the mesh) and flushed to zero at 1e-12 (a field of no area)."""
+    unit = mi.load_dict(emissive_field(GLOW))
+    field = mi.load_dict(emissive_field(GLOW, mi.ScalarTransform4f().scale(size) @ TO_WORLD))
+    assert field.surface_area() == pytest.approx(size ** 2 * unit.surface_area(), rel=1e-4,
+                                                 abs=0)
+    sample = mi.Point2f(*np.random.default_rng(6).random((2, 4096)))
+    ps = field.sample_position(0.0, sample)
+    density = np.array(ps.pdf) * field.surface_area()
+    assert np.isclose(density, 1, rtol=1e-3).mean() > 0.999
+    assert np.isclose(np.array(field.pdf_position(ps)) * field.surface_area(), density,
+                      rtol=1e-4).mean() > 0.999
+
+
 def test_the_light_and_the_field_update_in_place():
     """The light's radiance is a parameter of the field; after an update of the radiance,
     or of the heights, the render is that of a scene loaded with the new values."""
