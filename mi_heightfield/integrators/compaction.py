@@ -85,11 +85,16 @@ def unpack(packed, index, full):
     replaced by ``packed`` (their values, in the packed order): the inverse of
     :func:`pack`.
 
-    A gather from the packed lanes rather than a scatter into ``full``: Dr.Jit 1.5.0's
-    forward-mode derivative of such a scatter aborts the process ("jit_assemble(): dirty
-    variable encountered"), which made ``dr.forward`` through a render whose paths were
-    packed fail; a gather's derivatives are gathers (forward) and scatter-adds (backward).
-    """
+    A scatter into a copy of ``full``, unless derivatives are tracked: then a gather from
+    the packed lanes, since Dr.Jit 1.5.0's forward-mode derivative of such a scatter aborts
+    the process ("jit_assemble(): dirty variable encountered"), which made ``dr.forward``
+    through a render whose paths were packed fail; a gather's derivatives are gathers
+    (forward) and scatter-adds (backward). The gather, with the two scatters that give each
+    lane its slot, made a primal terrain frame 1.04x slower (fBm 1024^2, 16 spp)."""
+    if not (dr.grad_enabled(packed) or dr.grad_enabled(full)):
+        unpacked = dr.copy(full)
+        dr.scatter(unpacked, packed, index)
+        return unpacked
     width = dr.width(full)
     inside = dr.zeros(mi.Bool, width)
     dr.scatter(inside, True, index)
