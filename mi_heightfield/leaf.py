@@ -97,10 +97,16 @@ def bilinear_gap(p, d, corners, s):
 
 
 def bilinear_gap_extremum(p, d, corners):
-    """Where :func:`bilinear_gap`, a quadratic in ``s``, has its extremum (may be inf/NaN)."""
+    """Where :func:`bilinear_gap`, a quadratic in ``s``, has its extremum (may be inf/NaN).
+
+    Divided by ``d.x`` before the product with ``d.y``: the product ``d.x d.y`` over- or
+    underflows float32 where the direction is far from unit length in grid units (a field
+    placed by a ``to_world`` that scales by 1e-20 or 1e20), and the extremum then read as
+    0 or inf, so the screen looked at the ray's ends alone and dropped cells it dips
+    into. The quotient is non-finite only where the extremum lies far beyond the cell."""
     _, B, C, D = bilinear_coefficients(*corners)
     slope0 = d.z - B * d.x - C * d.y - D * dr.fma(p.x, d.y, p.y * d.x)
-    return slope0 / (2 * D * d.x * d.y)
+    return slope0 / d.x / (2 * D * d.y)
 
 
 intersect_bilinear.exact = True

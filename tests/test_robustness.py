@@ -284,3 +284,33 @@ def test_queries_inside_a_dr_jit_call():
     np.testing.assert_array_equal(t.numpy()[odd], direct.t.numpy()[odd])
     np.testing.assert_array_equal(cell.numpy()[hit], direct.prim_index.numpy()[hit])
     np.testing.assert_array_equal(blocked.numpy()[odd], np.isfinite(direct.t.numpy())[odd])
+
+
+@pytest.mark.parametrize('size', [1e-25, 1e-20, 1e20, 1e30])
+def test_fields_placed_at_extreme_sizes(size):
+    """A field scaled by ``to_world`` to 1e-25 .. 1e30 world units: its grid-space ray
+    directions are that far from unit length, and the float32 screen of the bilinear leaf
+    must find the same cells as at size 1 (the extremum of the ray's gap over a cell, a
+    quotient by ``d.x d.y``, had over- or underflowed: 1 ray in 1000 missed its first cell
+    and hit a later one, or nothing)."""
+    heights = fbm(19, 29, seed=5, amplitude=0.4)
+    to_world = mi.ScalarTransform4f().scale(size)
+    field = heightfield(heights, to_world=to_world)
+    rng = np.random.default_rng(52)
+    count = 20000
+    target = np.stack([rng.uniform(-1, 1, count), rng.uniform(-1, 1, count),
+                       rng.uniform(0, 0.4, count)], -1)
+    direction = rng.normal(size=(count, 3))
+    direction[:, 2] = -np.abs(direction[:, 2]) - 0.1
+    direction /= np.linalg.norm(direction, axis=1)[:, None]
+    origin = size * (target - rng.uniform(0.5, 3, count)[:, None] * direction)
+    ray = mi.Ray3f(o=mi.Point3f(origin.T.astype(np.float32)),
+                   d=mi.Vector3f(direction.T.astype(np.float32)))
+    result = field.trace(ray)
+    t, t_ref = result.t.numpy(), reference_t(heights, 1.0, to_world, ray, 'bilinear')
+    hit = np.isfinite(t_ref)
+    assert hit.mean() > 0.8
+    np.testing.assert_array_equal(np.isfinite(t), hit)
+    np.testing.assert_allclose(t[hit], t_ref[hit], rtol=1e-5)
+    np.testing.assert_array_equal(field.ray_test(ray).numpy(), hit)
+    assert not result.exhausted.numpy().any()
