@@ -366,11 +366,15 @@ def crossing_between_ends(leaf, mip, o, d, inv, s_lo, s_hi, active, k):
     gap_a, margin_a = gap_at(s_a, inside)
     under = inside & (gap_a < -margin_a)
     over = inside & (gap_a > margin_a)
-    # Where the ray is the margin beyond the box (above it rising, below it sinking).
+    # Where the ray is the margin beyond the box (above it rising, below it sinking), from
+    # its own d.z: ``inv.z`` is that of the replaced component where d.z is tiny (a field
+    # of raw heights 1e-12 scaled 1e12), steeper than the ray, and had judged rays that
+    # stay over the surface to sink through it (9% of the shadow rays blocked in vain).
+    # A d.z of 0 gives no finite level crossing, so no early judgement.
     rising = d.z > 0
     beyond = SCREEN_MARGIN * k.tolerance
     level = dr.select(rising, k.z_hi + 2 * beyond, k.z_lo - 2 * beyond)
-    s_c = (level - o.z) * inv.z
+    s_c = (level - o.z) / d.z
     leaves_box = (s_c > s_a) & (s_c < s_b)
     crossed = leaves_box & ((under & rising) | (over & ~rising))
 

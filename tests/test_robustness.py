@@ -120,6 +120,33 @@ def test_very_unequal_axes_seen_from_afar(heights, scale, leaf):
     np.testing.assert_array_equal(field.ray_test(ray).numpy(), np.isfinite(t))
 
 
+@pytest.mark.parametrize('raw', [1e-12, 1e-15])
+@pytest.mark.parametrize('leaf', ['bilinear', 'triangles'])
+def test_shadow_rays_over_tiny_raw_heights_scaled_up(raw, leaf):
+    """Raw heights of 1e-12 and 1e-15 scaled back to a field 0.4 high: a ray's grid-space
+    d.z is then below the least direction component the stepping keeps, and is replaced
+    by a steeper one. The shadow-ray kernel must block exactly the rays the nearest-hit
+    one hits (the early judgement of a ray from its ends had taken the replaced slope,
+    and blocked 9% of these rays, which pass over the surface)."""
+    heights = (raw * fbm(19, 29, seed=5, amplitude=0.4)).astype(np.float32)
+    field = heightfield(heights, scale=1 / raw, leaf=leaf)
+    rng = np.random.default_rng(53)
+    count = 8000
+    target = np.stack([rng.uniform(-1, 1, count), rng.uniform(-1, 1, count),
+                       rng.uniform(0, 0.4, count)], -1)
+    direction = rng.normal(size=(count, 3))
+    direction[:, 2] = -np.abs(direction[:, 2]) - 0.1
+    direction /= np.linalg.norm(direction, axis=1)[:, None]
+    origin = target - rng.uniform(0.5, 3, count)[:, None] * direction
+    ray = mi.Ray3f(o=mi.Point3f(origin.T.astype(np.float32)),
+                   d=mi.Vector3f(direction.T.astype(np.float32)))
+    hit = np.isfinite(field.trace(ray).t.numpy())
+    hit_ref = np.isfinite(reference_t(heights, 1 / raw, mi.ScalarTransform4f(), ray, leaf))
+    assert 0.5 < hit_ref.mean() < 0.95
+    assert (hit != hit_ref).sum() <= 2  # touches within the slack of an edge
+    np.testing.assert_array_equal(field.ray_test(ray).numpy(), hit)
+
+
 @pytest.mark.parametrize('height', [0.0, 1e-20, 0.3])
 def test_the_search_leaf_finds_a_flat_field(height):
     """A flat field's surface is where a ray enters its cells' height range, so the
