@@ -165,7 +165,7 @@ class SceneReach:
     ``directional`` light that of the load (its scene is set once), an environment that of
     the update before the last (the scene hands it its bounds before recomputing them). A
     field grown by an update outgrew their shadow rays, which then ended inside the scene:
-    scaled 150x, rays towards the sky 4.1 units long where 427 were needed, and the field's
+    scaled 150x, rays from its centre 2.9 units long where 427 were needed, and the field's
     shadows went missing. :meth:`extended` lengthens such rays to the scene's present
     sphere, as Mitsuba would have computed it (radius ``(1 + RayEpsilon)`` times the
     box's), and leaves every other sample's bits alone."""

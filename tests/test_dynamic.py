@@ -445,7 +445,7 @@ def _ridge_scene(scale):
 def test_shadow_rays_towards_infinite_emitters_leave_a_field_grown_by_an_update():
     # Mitsuba's directional light keeps the bounds of the load, and its environment those
     # of the update before the last: the shadow rays from the centre of a field scaled
-    # 150x by an update had ended 2.9 units away, short of the ridge 112 units off that
+    # 150x by an update had ended 3.0 units away, short of the ridge 112 units off that
     # shades it (the image 4.7x as bright as the same field loaded at that scale).
     loaded, grown = _ridge_scene(150.0), _ridge_scene(1.0)
     params = mi.traverse(grown)
