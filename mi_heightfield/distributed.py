@@ -298,7 +298,10 @@ def map_unordered(client, function, tasks):
     A result is released on the cluster once it has been fetched, so finished tasks hold
     no worker memory and a worker that dies later loses nothing to compute again; one
     whose worker dies before it is fetched is waited for in the loop (Dask computes it
-    again), never in a call that could outlast the cluster. At most
+    again), never in a call that could outlast the cluster: each fetch is given a time,
+    :data:`POLL_SECONDS` at first and twice the last for each fetch of the same result
+    that did not end, so that a result slower to move than a poll (a large image over a
+    slow network) is fetched in the end. At most
     :data:`QUEUED_PER_THREAD` tasks per worker thread are on the cluster at a time (its
     threads counted anew as tasks finish, so workers that join get work); the others are
     submitted as those finish.
@@ -307,6 +310,7 @@ def map_unordered(client, function, tasks):
     tasks = list(tasks)
     waiting = iter(enumerate(tasks))
     futures = {}  # submitted, not yet yielded: future -> key
+    fetch_seconds = {}  # future -> the time given to its next fetch, after one that failed
     yielded = 0
 
     @contextmanager
@@ -344,9 +348,13 @@ def map_unordered(client, function, tasks):
                     done = set()
                 finished = []
                 for future in done:
-                    result = _result(future)
-                    if result is _LOST:  # its worker died after finishing it: Dask
-                        continue         # computes it again, and it is waited for again
+                    seconds = fetch_seconds.get(future, POLL_SECONDS)
+                    result = _result(future, seconds)
+                    if result is _LOST:  # its worker died after finishing it (Dask
+                        # computes it again, and it is waited for again), or it is slow
+                        fetch_seconds[future] = 2 * seconds
+                        continue
+                    fetch_seconds.pop(future, None)
                     future.release()
                     finished.append((futures.pop(future), result))
                 submit()  # before the caller's work on the results (a checkpoint, say)
@@ -383,10 +391,11 @@ FILE_PROBLEM = re.compile(r"does not exist|no such file|file not found|cannot re
                           r"permission denied|in none of the folders", re.IGNORECASE)
 
 
-def _result(future):
+def _result(future, seconds):
     """The result of the finished ``future``, its task's exception raised here, a
     ``RuntimeError`` if Dask gave up on it (cancelled, e.g. the scheduler was lost), or
-    ``_LOST`` if it cannot be fetched within :data:`POLL_SECONDS` (its worker died)."""
+    ``_LOST`` if it cannot be fetched within ``seconds`` (its worker died, or the result
+    takes longer to move)."""
     if future.status == 'lost':
         return _LOST
     if future.status == 'error':
@@ -397,7 +406,7 @@ def _result(future):
     if future.status != 'finished':
         raise RuntimeError(f"task {future.key} was {future.status} by the Dask cluster")
     try:
-        return future.result(timeout=POLL_SECONDS)
+        return future.result(timeout=seconds)
     except TimeoutError:
         return _LOST
     except (OSError, CancelledError) as error:  # the connection to the scheduler closed

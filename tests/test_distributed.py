@@ -544,9 +544,40 @@ class _FinishedFuture:
 
 
 def test_a_lost_result_is_waited_for_and_a_lost_scheduler_named():
-    assert distributed._result(_FinishedFuture(TimeoutError())) is distributed._LOST
+    assert distributed._result(_FinishedFuture(TimeoutError()), 1.0) is distributed._LOST
     with pytest.raises(distributed.SchedulerLost, match='the Dask scheduler was lost'):
-        distributed._result(_FinishedFuture(CommClosedError('Stream is closed')))
+        distributed._result(_FinishedFuture(CommClosedError('Stream is closed')), 1.0)
+
+
+class SlowToSend:
+    """A result whose worker takes 0.3 s to serialize it each time it is fetched, as a large
+    image over a slow network does."""
+
+    def __reduce__(self):
+        time.sleep(0.3)
+        return str, ('sent',)
+
+
+def slow_to_send():
+    return SlowToSend()
+
+
+def test_a_result_slower_to_fetch_than_a_poll_is_fetched(client, monkeypatch):
+    # Each fetch was given POLL_SECONDS and started again after it: a result that takes
+    # longer to fetch (an image of 200 MB over gigabit Ethernet in 1 s) was never fetched,
+    # and the render waited for it for ever.
+    monkeypatch.setattr(distributed, 'POLL_SECONDS', 0.05)
+    fetches = []
+    result = distributed._result
+
+    def counted(future, *timeout):
+        fetches.append(timeout[0] if timeout else distributed.POLL_SECONDS)
+        assert len(fetches) < 20, f"{len(fetches)} fetches of one result"
+        return result(future, *timeout)
+
+    monkeypatch.setattr(distributed, '_result', counted)
+    assert list(distributed.map_unordered(client, slow_to_send, [(0, ())])) == [(0, 'sent')]
+    assert fetches[0] == 0.05 and fetches[-1] > 0.3
 
 
 def interrupted_render(client, scene, saved, spp=40, pass_spp=4):
