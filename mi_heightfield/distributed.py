@@ -56,6 +56,7 @@ POLL_SECONDS = 1.0        # how often a wait checks that the cluster still has w
 #: scan them all nor leaves them to cancel when it stops.
 QUEUED_PER_THREAD = 2
 WORKERLESS_SECONDS = 60   # a cluster without workers for this long ends the wait
+SCHEDULER_SECONDS = 60    # a scheduler that has not answered a call for this long is lost
 
 
 class DrJitThreads(distributed.WorkerPlugin):
@@ -293,8 +294,9 @@ def map_unordered(client, function, tasks):
 
     A task that raises stops the iteration with its exception, as raised on the worker.
     A cluster left without workers for :data:`WORKERLESS_SECONDS` stops it with
-    :class:`WorkersLost`, a lost scheduler with :class:`SchedulerLost` (both say how many
-    tasks were left). However the iteration ends, the tasks still running are cancelled.
+    :class:`WorkersLost`, a lost scheduler, or one that has not answered a call for
+    :data:`SCHEDULER_SECONDS`, with :class:`SchedulerLost` (both say how many tasks were
+    left). However the iteration ends, the tasks still running are cancelled.
     A result is released on the cluster once it has been fetched, so finished tasks hold
     no worker memory and a worker that dies later loses nothing to compute again; one
     whose worker dies before it is fetched is waited for in the loop (Dask computes it
@@ -330,7 +332,7 @@ def map_unordered(client, function, tasks):
 
     def submit():
         # Enough tasks on the cluster to keep its threads busy, as many as it has now.
-        room = QUEUED_PER_THREAD * max(1, sum(client.nthreads().values())) - len(futures)
+        room = QUEUED_PER_THREAD * max(1, sum(_threads(client).values())) - len(futures)
         for index, (key, args) in itertools.islice(waiting, max(0, room)):
             futures[client.submit(function, *args, key=f'{function.__name__}-{key}-{token}',
                                   priority=-index, pure=False)] = key
@@ -358,7 +360,7 @@ def map_unordered(client, function, tasks):
                     future.release()
                     finished.append((futures.pop(future), result))
                 submit()  # before the caller's work on the results (a checkpoint, say)
-                has_workers = bool(client.nthreads())
+                has_workers = bool(_threads(client))
             for key, result in finished:
                 yielded += 1
                 yield key, result
@@ -373,6 +375,18 @@ def map_unordered(client, function, tasks):
     finally:
         with suppress(OSError, CancelledError):  # a scheduler gone takes its tasks along
             client.cancel(list(futures))
+
+
+def _threads(client):
+    """The threads of each worker of ``client``'s cluster, or :class:`SchedulerLost` if the
+    scheduler does not answer within :data:`SCHEDULER_SECONDS`: a scheduler that stopped
+    (Ctrl-Z in its terminal) or hangs keeps its connection open, and the call had waited
+    for it for ever."""
+    try:
+        return client.nthreads(callback_timeout=SCHEDULER_SECONDS)
+    except TimeoutError:
+        raise SchedulerLost(f"the Dask scheduler has not answered for {SCHEDULER_SECONDS} "
+                            f"s") from None
 
 
 def _reason(error):

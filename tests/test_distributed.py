@@ -758,24 +758,42 @@ def test_a_cluster_render_logs_the_integrator_switch_once(scenes, tmp_path):
                                                  "see") == 1
 
 
-def test_a_scheduler_killed_mid_render_is_named_with_the_work_left(scenes, tmp_path):
-    # The scheduler's calls (the threads counted) had failed with the socket's own error,
-    # "Connection reset by peer", saying nothing of the checkpoint.
-    def started(arguments, pattern):
-        process = subprocess.Popen(arguments, stderr=subprocess.PIPE, text=True,
-                                   start_new_session=True)
-        for line in process.stderr:
-            match = re.search(pattern, line)
-            if match:
-                return process, match
-        raise AssertionError(f"{arguments[0]} ended: {process.wait()}")
+def started(arguments, pattern):
+    """The process of ``arguments`` (in a session of its own) and the match of ``pattern``
+    in the first line of its standard error that has one."""
+    process = subprocess.Popen(arguments, stderr=subprocess.PIPE, text=True,
+                               start_new_session=True)
+    for line in process.stderr:
+        match = re.search(pattern, line)
+        if match:
+            return process, match
+    raise AssertionError(f"{arguments[0]} ended: {process.wait()}")
 
+
+def dask_processes():
+    """A ``dask scheduler`` process, a ``dask worker`` process of one thread registered
+    with it, and the scheduler's address."""
     dask = str(Path(sys.executable).with_name('dask'))
     scheduler, match = started([dask, 'scheduler', '--host', '127.0.0.1', '--port', '0',
                                 '--dashboard-address', ':0'], r'Scheduler at:\s+(tcp://\S+)')
     address = match.group(1)
     worker_process, _ = started([dask, 'worker', address, '--nthreads', '1'],
                                 r'Registered to|Starting established connection')
+    return scheduler, worker_process, address
+
+
+def end_dask_processes(scheduler, worker_process):
+    for process in (scheduler, worker_process):
+        if process.poll() is None:
+            process.kill()
+    with contextlib.suppress(ProcessLookupError):  # the nanny's worker process too
+        os.killpg(worker_process.pid, signal.SIGKILL)
+
+
+def test_a_scheduler_killed_mid_render_is_named_with_the_work_left(scenes, tmp_path):
+    # The scheduler's calls (the threads counted) had failed with the socket's own error,
+    # "Connection reset by peer", saying nothing of the checkpoint.
+    scheduler, worker_process, address = dask_processes()
     output = tmp_path / 'out.exr'
     render = subprocess.Popen([sys.executable, '-m', 'mi_heightfield.cli', 'render',
                                str(scenes['box']), '--scheduler', address, '--spp', '4000',
@@ -788,15 +806,35 @@ def test_a_scheduler_killed_mid_render_is_named_with_the_work_left(scenes, tmp_p
         scheduler.kill()
         errors = render.communicate(timeout=120)[1]
     finally:
-        for process in (render, scheduler, worker_process):
-            if process.poll() is None:
-                process.kill()
-        with contextlib.suppress(ProcessLookupError):  # the nanny's worker process too
-            os.killpg(worker_process.pid, signal.SIGKILL)
+        if render.poll() is None:
+            render.kill()
+        end_dask_processes(scheduler, worker_process)
     assert render.returncode == 1
     assert re.search(r"mi-heightfield: the Dask scheduler was lost \(.*\); \d+ of 4000 tasks "
                      r"not done; the passes done are kept in .*out\.exr\.checkpoint\.npz: add "
                      r"--resume to continue once the cluster is back", errors), errors
+
+
+def test_a_scheduler_that_stops_answering_is_named_lost(monkeypatch):
+    # A stopped scheduler (Ctrl-Z in its terminal) keeps its connections open: the count of
+    # the workers' threads after each result had waited for its answer for ever. (Killed
+    # after 60 s, it would be named lost in other words.)
+    monkeypatch.setattr(distributed, 'SCHEDULER_SECONDS', 2)
+    scheduler, worker_process, address = dask_processes()
+    watchdog = threading.Timer(60, scheduler.kill)
+    try:
+        with distributed.connect(scheduler=address, connect_timeout=30) as client:
+            watchdog.start()
+            with pytest.raises(distributed.SchedulerLost, match=r"the Dask scheduler has not "
+                                                                 r"answered for 2 s; \d+ of 50 "
+                                                                 r"tasks not done"):
+                tasks = [(index, (0.05,)) for index in range(50)]
+                for done, _ in enumerate(distributed.map_unordered(client, time.sleep, tasks)):
+                    if done == 1:
+                        scheduler.send_signal(signal.SIGSTOP)
+    finally:
+        watchdog.cancel()
+        end_dask_processes(scheduler, worker_process)
 
 
 def test_height_files_are_frames_in_natural_order(tmp_path):
