@@ -469,7 +469,7 @@ def render(client, scene, spp, pass_spp=16, defines=(), checkpoint_file=None, re
     counts = tuple(sorted({count for _, count in arguments.plan()}))
     tasks = [(seed, (path, defines, arguments.digest, seed, count, counts))
              for seed, count in collector.missing()]
-    with reporting(report, total, 'pass') as report:
+    with reporting(report, total, 'pass', done=len(resumed)) as report:
         report(len(resumed), total, 0.0)
         for seed, (image, count, channels, variant, pid) in map_unordered(
                 client, worker.render_pass, tasks):

@@ -92,7 +92,7 @@ def render_frames(scene, heights, output, frames=None, spp=16, pass_spp=16, fiel
     else:
         from .distributed import map_unordered
         finished = map_unordered(client, worker.render_frame, tasks)
-    with reporting(report, len(paths), 'frame') as report:
+    with reporting(report, len(paths), 'frame', done=done) as report:
         report(done, len(paths), 0.0)
         for frame, (image, channels) in finished:
             write_image(paths[frame], image, channels, preview=False)

@@ -28,11 +28,15 @@ class RenderTimings:
 class ProgressBar:
     """A ``report`` for :func:`render_in_passes`: a tqdm bar of ``total`` spp (or passes,
     frames: ``unit``), shown from its creation (so the first pass's compilation shows as
-    elapsed time) until the last one. ``**options`` go to ``tqdm`` (e.g. ``file=``,
-    ``disable=True``)."""
+    elapsed time) until the last one. ``done``: the units done before it (a resumed
+    render's), shown from the start and left out of the rate, which counted them as done in
+    the moment after its creation (resumed at 50 of 100 passes of 1 s, the first pass said
+    51 passes/s and no time remaining, 49 s from the end). ``**options`` go to ``tqdm``
+    (e.g. ``file=``, ``disable=True``)."""
 
-    def __init__(self, total, unit='spp', **options):
-        self.bar = tqdm(total=total, unit=unit, bar_format='{l_bar}{bar}| {n_fmt}/{total_fmt} '
+    def __init__(self, total, unit='spp', done=0, **options):
+        self.bar = tqdm(total=total, unit=unit, initial=done,
+                        bar_format='{l_bar}{bar}| {n_fmt}/{total_fmt} '
                         f'{unit} [{{elapsed}}<{{remaining}}, {{rate_fmt}}]', **options)
 
     def __call__(self, done, total, elapsed):
@@ -46,14 +50,14 @@ class ProgressBar:
 
 
 @contextmanager
-def reporting(report, total, unit):
-    """``report``, or if it is None a :class:`ProgressBar` of ``total`` ``unit`` that the
-    block's end closes however it ends, so that an interrupted render's message follows
-    the bar instead of being overwritten by it."""
+def reporting(report, total, unit, done=0):
+    """``report``, or if it is None a :class:`ProgressBar` of ``total`` ``unit``, ``done``
+    of them before it, that the block's end closes however it ends, so that an
+    interrupted render's message follows the bar instead of being overwritten by it."""
     if report is not None:
         yield report
         return
-    bar = ProgressBar(total, unit=unit)
+    bar = ProgressBar(total, unit=unit, done=done)
     try:
         yield bar
     finally:

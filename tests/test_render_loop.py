@@ -4,6 +4,7 @@ image up to the rounding of the sums, for every film and sensor feature the loop
 
 import numpy as np
 import pytest
+import tqdm.std
 import drjit as dr
 
 import mitsuba as mi
@@ -12,7 +13,7 @@ from mi_heightfield.integrators.hf_aov import HeightFieldAOVIntegrator
 from mi_heightfield.integrators.hf_path import HeightFieldPathIntegrator
 from mi_heightfield.integrators.render import pass_layout
 from mi_heightfield.loading import load_dict
-from mi_heightfield.progress import rendered_spp
+from mi_heightfield.progress import rendered_spp, reporting
 from mi_heightfield.terrain import fbm
 
 
@@ -167,3 +168,19 @@ def test_pass_layout_divides_like_mitsuba():
 def test_bad_samples_per_pass_is_refused(value):
     with pytest.raises(Exception, match='samples_per_pass'):
         scene({'type': 'hf_path', 'samples_per_pass': value})
+
+
+def test_a_resumed_render_s_bar_rates_only_the_passes_it_renders(monkeypatch):
+    # The passes resumed from a checkpoint had counted as rendered in the bar's first
+    # moment: resumed at 50 of 100 passes of 1 s, the first pass said 51 passes/s and no
+    # time remaining, 49 s from the end.
+    clock = [1000.0]
+    monkeypatch.setattr(tqdm.std, 'time', lambda: clock[0])
+    with reporting(None, 100, 'pass', done=50) as report:
+        clock[0] += 0.001
+        report(50, 100, 0.0)
+        for done in range(51, 54):  # a pass a second
+            clock[0] += 1.0
+            report(done, 100, done - 50.0)
+        rate = report.bar.format_dict['rate']
+        assert report.bar.n == 53 and rate == pytest.approx(1.0, rel=0.01)
