@@ -120,6 +120,20 @@ def test_very_unequal_axes_seen_from_afar(heights, scale, leaf):
     np.testing.assert_array_equal(field.ray_test(ray).numpy(), np.isfinite(t))
 
 
+def _descending_rays(seed, count, size=1.0):
+    """``count`` rays (seeded by ``seed``) aimed down at random points of the box
+    ``[-1, 1]^2 x [0, 0.4]`` from 0.5 to 3 units away, the whole scaled by ``size``."""
+    rng = np.random.default_rng(seed)
+    target = np.stack([rng.uniform(-1, 1, count), rng.uniform(-1, 1, count),
+                       rng.uniform(0, 0.4, count)], -1)
+    direction = rng.normal(size=(count, 3))
+    direction[:, 2] = -np.abs(direction[:, 2]) - 0.1
+    direction /= np.linalg.norm(direction, axis=1)[:, None]
+    origin = size * (target - rng.uniform(0.5, 3, count)[:, None] * direction)
+    return mi.Ray3f(o=mi.Point3f(origin.T.astype(np.float32)),
+                    d=mi.Vector3f(direction.T.astype(np.float32)))
+
+
 @pytest.mark.parametrize('raw', [1e-12, 1e-15])
 @pytest.mark.parametrize('leaf', ['bilinear', 'triangles'])
 def test_shadow_rays_over_tiny_raw_heights_scaled_up(raw, leaf):
@@ -130,16 +144,7 @@ def test_shadow_rays_over_tiny_raw_heights_scaled_up(raw, leaf):
     and blocked 9% of these rays, which pass over the surface)."""
     heights = (raw * fbm(19, 29, seed=5, amplitude=0.4)).astype(np.float32)
     field = heightfield(heights, scale=1 / raw, leaf=leaf)
-    rng = np.random.default_rng(53)
-    count = 8000
-    target = np.stack([rng.uniform(-1, 1, count), rng.uniform(-1, 1, count),
-                       rng.uniform(0, 0.4, count)], -1)
-    direction = rng.normal(size=(count, 3))
-    direction[:, 2] = -np.abs(direction[:, 2]) - 0.1
-    direction /= np.linalg.norm(direction, axis=1)[:, None]
-    origin = target - rng.uniform(0.5, 3, count)[:, None] * direction
-    ray = mi.Ray3f(o=mi.Point3f(origin.T.astype(np.float32)),
-                   d=mi.Vector3f(direction.T.astype(np.float32)))
+    ray = _descending_rays(seed=53, count=8000)
     hit = np.isfinite(field.trace(ray).t.numpy())
     hit_ref = np.isfinite(reference_t(heights, 1 / raw, mi.ScalarTransform4f(), ray, leaf))
     assert 0.5 < hit_ref.mean() < 0.95
@@ -323,16 +328,7 @@ def test_fields_placed_at_extreme_sizes(size):
     heights = fbm(19, 29, seed=5, amplitude=0.4)
     to_world = mi.ScalarTransform4f().scale(size)
     field = heightfield(heights, to_world=to_world)
-    rng = np.random.default_rng(52)
-    count = 20000
-    target = np.stack([rng.uniform(-1, 1, count), rng.uniform(-1, 1, count),
-                       rng.uniform(0, 0.4, count)], -1)
-    direction = rng.normal(size=(count, 3))
-    direction[:, 2] = -np.abs(direction[:, 2]) - 0.1
-    direction /= np.linalg.norm(direction, axis=1)[:, None]
-    origin = size * (target - rng.uniform(0.5, 3, count)[:, None] * direction)
-    ray = mi.Ray3f(o=mi.Point3f(origin.T.astype(np.float32)),
-                   d=mi.Vector3f(direction.T.astype(np.float32)))
+    ray = _descending_rays(seed=52, count=20000, size=size)
     result = field.trace(ray)
     t, t_ref = result.t.numpy(), reference_t(heights, 1.0, to_world, ray, 'bilinear')
     hit = np.isfinite(t_ref)
