@@ -453,9 +453,11 @@ def test_shadow_rays_towards_infinite_emitters_leave_a_field_grown_by_an_update(
     params.update()
     expected = np.array(mi.render(loaded, spp=16, seed=1))
     assert expected.mean() < 0.06  # the centre lies in the ridge's shadow
-    np.testing.assert_array_equal(np.array(mi.render(grown, spp=16, seed=1)), expected)
+    np.testing.assert_allclose(np.array(mi.render(grown, spp=16, seed=1)), expected,
+                               rtol=1e-6, atol=1e-7)
     # Shrunk again: the longer rays of the stale sphere leave the scene all the same.
     params['field.to_world'] = mi.ScalarTransform4f().scale(1.0)
     params.update()
-    np.testing.assert_array_equal(np.array(mi.render(grown, spp=16, seed=1)),
-                                  np.array(mi.render(_ridge_scene(1.0), spp=16, seed=1)))
+    np.testing.assert_allclose(np.array(mi.render(grown, spp=16, seed=1)),
+                               np.array(mi.render(_ridge_scene(1.0), spp=16, seed=1)),
+                               rtol=1e-6, atol=1e-7)

@@ -746,4 +746,6 @@ def test_a_field_named_twice_by_a_ref_is_traced_once():
     # (a second traversal adds about a thousand operations to the kernel)
     extra = render_kernel(twice)['operation_count'] - render_kernel(once)['operation_count']
     assert abs(extra) < 100, extra
-    assert np.array_equal(np.array(mi.render(twice, spp=2)), np.array(mi.render(once, spp=2)))
+    # (equal but for the order in which two threads add samples to a pixel)
+    np.testing.assert_allclose(np.array(mi.render(twice, spp=2)),
+                               np.array(mi.render(once, spp=2)), rtol=1e-5, atol=1e-6)
