@@ -312,6 +312,13 @@ def _kept(saved, when=''):
     return "no pass was done"
 
 
+def _is_cluster_lost(error):
+    """Whether ``error`` is a lost Dask cluster's (:class:`~mi_heightfield.distributed.
+    ClusterLost`), told without importing Dask where no cluster was used."""
+    distributed = sys.modules.get('mi_heightfield.distributed')
+    return distributed is not None and isinstance(error, distributed.ClusterLost)
+
+
 def frames_command(args):
     from .frames import frame_path, height_files, render_frames
     from .images import IMAGE_SUFFIXES
@@ -334,6 +341,12 @@ def frames_command(args):
         print("mi-heightfield: interrupted; the frame files written are complete: add "
               "--resume to render only the others", file=sys.stderr)
         return 130
+    except ConnectionError as error:
+        if not _is_cluster_lost(error):
+            raise
+        print(f"mi-heightfield: {error}; the frame files written are complete: add --resume "
+              f"to render only the others once the cluster is back", file=sys.stderr)
+        return 1
     rendered = f", {len(paths) - kept} rendered" if kept else ''
     resumed = f", {kept} kept from before (--resume)" if kept else ''
     print(f"{args.scene}: {_count_of(len(paths), 'frame')} of {args.spp} spp{rendered} in "

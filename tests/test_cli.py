@@ -304,6 +304,22 @@ def test_frames_output_is_checked_before_rendering(scene_file, monkeypatch, caps
     assert "cannot write a '.txt' file" in capsys.readouterr().err
 
 
+def test_a_frames_run_that_loses_its_cluster_says_how_to_resume(scene_file, monkeypatch,
+                                                                 capsys):
+    # The frames written are complete; the message had been a bare traceback's last line.
+    from mi_heightfield import distributed
+
+    def lost(*args, **kwargs):
+        raise distributed.WorkersLost("the Dask cluster has had no workers for 60 s; 3 of 5 "
+                                      "tasks not done")
+    monkeypatch.setattr(frames, 'render_frames', lost)
+    assert cli.main(['frames', str(scene_file), '--heights', str(scene_file.parent / '*.exr'),
+                     '-o', str(scene_file.parent / 'f_{:02d}.exr')]) == 1
+    assert ("no workers for 60 s; 3 of 5 tasks not done; the frame files written are complete: "
+            "add --resume to render only the others once the cluster is back"
+            in capsys.readouterr().err)
+
+
 @pytest.mark.parametrize('command', ['render', 'frames'])
 @pytest.mark.parametrize('integrator', ['aov', 'hf_aov'])
 def test_a_png_of_aov_channels_alone_is_refused_before_rendering(scene_file, monkeypatch,
