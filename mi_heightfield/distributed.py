@@ -378,12 +378,17 @@ def map_unordered(client, function, tasks):
 
 
 def _threads(client):
-    """The threads of each worker of ``client``'s cluster, or :class:`SchedulerLost` if the
-    scheduler does not answer within :data:`SCHEDULER_SECONDS`: a scheduler that stopped
-    (Ctrl-Z in its terminal) or hangs keeps its connection open, and the call had waited
-    for it for ever."""
+    """The threads of each worker of ``client``'s cluster (:func:`_answer`)."""
+    return _answer(client.nthreads)
+
+
+def _answer(call, *args):
+    """``call(*args)``, a call of a Dask client that the scheduler answers, or
+    :class:`SchedulerLost` if it does not answer within :data:`SCHEDULER_SECONDS`: a
+    scheduler that stopped (Ctrl-Z in its terminal) or hangs keeps its connection open,
+    and such a call had waited for it for ever."""
     try:
-        return client.nthreads(callback_timeout=SCHEDULER_SECONDS)
+        return call(*args, callback_timeout=SCHEDULER_SECONDS)
     except TimeoutError:
         raise SchedulerLost(f"the Dask scheduler has not answered for {SCHEDULER_SECONDS} "
                             f"s") from None
@@ -461,7 +466,7 @@ def render(client, scene, spp, pass_spp=16, defines=(), checkpoint_file=None, re
     else:
         collector = checkpoint.PassCollector(arguments)
     # A resumed render's workers are asked their variant before any pass is rendered.
-    for variant in set(client.run(worker.variant).values()) if collector.seeds else ():
+    for variant in set(_answer(client.run, worker.variant).values()) if collector.seeds else ():
         collector.check_variant(variant, f"the workers resuming {arguments.describe()} "
                                          f"render in")
     total = len(arguments.plan())

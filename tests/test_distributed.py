@@ -837,6 +837,27 @@ def test_a_scheduler_that_stops_answering_is_named_lost(monkeypatch):
         end_dask_processes(scheduler, worker_process)
 
 
+def test_a_resumed_renders_variant_check_names_a_stopped_scheduler_lost(monkeypatch):
+    # A resumed render asks its workers their variant first; with the scheduler stopped
+    # that call had waited for ever.
+    monkeypatch.setattr(distributed, 'SCHEDULER_SECONDS', 2)
+    scheduler, worker_process, address = dask_processes()
+    watchdog = threading.Timer(60, scheduler.kill)
+    try:
+        with distributed.connect(scheduler=address, connect_timeout=30) as client:
+            watchdog.start()
+            assert set(distributed._answer(client.run, worker.variant).values()) == {
+                mi.variant()}
+            scheduler.send_signal(signal.SIGSTOP)
+            start = time.perf_counter()
+            with pytest.raises(distributed.SchedulerLost, match="has not answered for 2 s"):
+                distributed._answer(client.run, worker.variant)
+            assert time.perf_counter() - start < 30
+    finally:
+        watchdog.cancel()
+        end_dask_processes(scheduler, worker_process)
+
+
 def test_height_files_are_frames_in_natural_order(tmp_path):
     # Frame numbers without leading zeros: plain sorting had made f_10 the second frame.
     for name in ('f_10.exr', 'f_2.exr', 'f_1.exr', 'f_0.exr', 'f_11.exr'):
