@@ -815,47 +815,46 @@ def test_a_scheduler_killed_mid_render_is_named_with_the_work_left(scenes, tmp_p
                      r"--resume to continue once the cluster is back", errors), errors
 
 
-def test_a_scheduler_that_stops_answering_is_named_lost(monkeypatch):
-    # A stopped scheduler (Ctrl-Z in its terminal) keeps its connections open: the count of
-    # the workers' threads after each result had waited for its answer for ever. (Killed
-    # after 60 s, it would be named lost in other words.)
+@contextlib.contextmanager
+def scheduler_to_stop(monkeypatch):
+    """``(client, scheduler process)`` of a real scheduler and worker, whose scheduler the
+    block may stop (SIGSTOP); calls to it are given 2 s, and a watchdog kills it after 60."""
     monkeypatch.setattr(distributed, 'SCHEDULER_SECONDS', 2)
     scheduler, worker_process, address = dask_processes()
     watchdog = threading.Timer(60, scheduler.kill)
     try:
         with distributed.connect(scheduler=address, connect_timeout=30) as client:
             watchdog.start()
-            with pytest.raises(distributed.SchedulerLost, match=r"the Dask scheduler has not "
-                                                                 r"answered for 2 s; \d+ of 50 "
-                                                                 r"tasks not done"):
-                tasks = [(index, (0.05,)) for index in range(50)]
-                for done, _ in enumerate(distributed.map_unordered(client, time.sleep, tasks)):
-                    if done == 1:
-                        scheduler.send_signal(signal.SIGSTOP)
+            yield client, scheduler
     finally:
         watchdog.cancel()
         end_dask_processes(scheduler, worker_process)
+
+
+def test_a_scheduler_that_stops_answering_is_named_lost(monkeypatch):
+    # A stopped scheduler (Ctrl-Z in its terminal) keeps its connections open: the count of
+    # the workers' threads after each result had waited for its answer for ever. (Killed
+    # after 60 s, it would be named lost in other words.)
+    with scheduler_to_stop(monkeypatch) as (client, scheduler):
+        with pytest.raises(distributed.SchedulerLost, match=r"the Dask scheduler has not "
+                                                             r"answered for 2 s; \d+ of 50 "
+                                                             r"tasks not done"):
+            tasks = [(index, (0.05,)) for index in range(50)]
+            for done, _ in enumerate(distributed.map_unordered(client, time.sleep, tasks)):
+                if done == 1:
+                    scheduler.send_signal(signal.SIGSTOP)
 
 
 def test_a_resumed_renders_variant_check_names_a_stopped_scheduler_lost(monkeypatch):
     # A resumed render asks its workers their variant first; with the scheduler stopped
     # that call had waited for ever.
-    monkeypatch.setattr(distributed, 'SCHEDULER_SECONDS', 2)
-    scheduler, worker_process, address = dask_processes()
-    watchdog = threading.Timer(60, scheduler.kill)
-    try:
-        with distributed.connect(scheduler=address, connect_timeout=30) as client:
-            watchdog.start()
-            assert set(distributed._answer(client.run, worker.variant).values()) == {
-                mi.variant()}
-            scheduler.send_signal(signal.SIGSTOP)
-            start = time.perf_counter()
-            with pytest.raises(distributed.SchedulerLost, match="has not answered for 2 s"):
-                distributed._answer(client.run, worker.variant)
-            assert time.perf_counter() - start < 30
-    finally:
-        watchdog.cancel()
-        end_dask_processes(scheduler, worker_process)
+    with scheduler_to_stop(monkeypatch) as (client, scheduler):
+        assert set(distributed._answer(client.run, worker.variant).values()) == {mi.variant()}
+        scheduler.send_signal(signal.SIGSTOP)
+        start = time.perf_counter()
+        with pytest.raises(distributed.SchedulerLost, match="has not answered for 2 s"):
+            distributed._answer(client.run, worker.variant)
+        assert time.perf_counter() - start < 30
 
 
 def test_height_files_are_frames_in_natural_order(tmp_path):
