@@ -127,7 +127,7 @@ import mitsuba as mi
 from .leaf import CELL_SLACK
 from .minmax import fast_clip, fast_max, fast_min
 from .mipmap import LEVELS_PER_STEP, MIN_LEVEL, tiled_index, tiled_size, tiles_across
-from .surface import cell_corners
+from .surface import cell_corners, height_and_slopes
 
 #: A direction component below this fraction of the ray's largest one, times the slack
 #: over the box's extent, is replaced by it: across the whole box the ray then drifts by
@@ -417,11 +417,7 @@ def _faces_ray(corners, u, v, o, d, s_sink):
     surface under the ray's entry into the node's box, and that point may lie on a slope
     turned away from the ray, hidden behind the box's top (at 4 pixels, a tenth of the
     hits of an oblique view of fBm faced away, and shaded black)."""
-    h00, h10, h01, h11 = corners
-    bottom, top = dr.lerp(h00, h10, u), dr.lerp(h01, h11, u)
-    height = dr.lerp(bottom, top, v)
-    slope_u = dr.lerp(h10 - h00, h11 - h01, v)
-    slope_v = top - bottom
+    height, slope_u, slope_v = height_and_slopes('bilinear', corners, u, v)
     approach = d.z - dr.fma(slope_u, d.x, slope_v * d.y)
     above = dr.fma(d.z, s_sink, o.z) >= height
     return dr.select(above, approach < 0, approach > 0)
