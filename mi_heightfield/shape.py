@@ -710,7 +710,7 @@ class HeightField(mi.Mesh):
         heights = self.data.array if dr.grad_enabled(self.data) else None
         scale = self._scale
         if dr.grad_enabled(self.scale):
-            scale = scale + (self.scale - dr.detach(self.scale))
+            scale = dr.replace_grad(scale, self.scale)
         return heights, scale
 
     def _attached_hit(self, ray, t, ix, iy, u, v, corners, scale, active):
@@ -733,7 +733,7 @@ class HeightField(mi.Mesh):
         def along_ray(t):
             # The ray's in-cell point at t, with the hit's values (t is the hit's).
             gx, gy = dr.fma(d.x, t, o.x), dr.fma(d.y, t, o.y)
-            return u + (gx - dr.detach(gx)), v + (gy - dr.detach(gy))
+            return dr.replace_grad(u, gx), dr.replace_grad(v, gy)
         h, slope_u, slope_v = height_and_slopes(self.leaf, corners, *along_ray(t))
         relative = scale / dr.detach(scale)
         gap = dr.fma(d.z, t, o.z) - relative * h

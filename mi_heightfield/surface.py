@@ -67,7 +67,7 @@ def in_cell(x):
     the ray (1 hit in 15,000 of a 64^2 field, its point's derivative off by up to 5.7)."""
     if not dr.grad_enabled(x):
         return dr.clip(x, 0, 1)
-    return x + (dr.clip(dr.detach(x), 0, 1) - dr.detach(x))
+    return dr.replace_grad(dr.clip(dr.detach(x), 0, 1), x)
 
 
 def object_geometry(mip, leaf, scale, ix, iy, u, v, active=True, heights=None, corners=None):
