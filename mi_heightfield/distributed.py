@@ -332,7 +332,7 @@ def map_unordered(client, function, tasks):
 
     def submit():
         # Enough tasks on the cluster to keep its threads busy, as many as it has now.
-        room = QUEUED_PER_THREAD * max(1, sum(_threads(client).values())) - len(futures)
+        room = QUEUED_PER_THREAD * max(1, sum(_answer(client.nthreads).values())) - len(futures)
         for index, (key, args) in itertools.islice(waiting, max(0, room)):
             futures[client.submit(function, *args, key=f'{function.__name__}-{key}-{token}',
                                   priority=-index, pure=False)] = key
@@ -360,7 +360,7 @@ def map_unordered(client, function, tasks):
                     future.release()
                     finished.append((futures.pop(future), result))
                 submit()  # before the caller's work on the results (a checkpoint, say)
-                has_workers = bool(_threads(client))
+                has_workers = bool(_answer(client.nthreads))
             for key, result in finished:
                 yielded += 1
                 yield key, result
@@ -375,11 +375,6 @@ def map_unordered(client, function, tasks):
     finally:
         with suppress(OSError, CancelledError):  # a scheduler gone takes its tasks along
             client.cancel(list(futures))
-
-
-def _threads(client):
-    """The threads of each worker of ``client``'s cluster (:func:`_answer`)."""
-    return _answer(client.nthreads)
 
 
 def _answer(call, *args):
