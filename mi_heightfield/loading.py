@@ -32,7 +32,8 @@ OUR_INTEGRATORS = set(EQUIVALENT_INTEGRATORS.values())
 #: same samples, its gradients (the BSDF's reflectance on a terrain mesh: ``path``,
 #: ``prb`` and ``hf_path`` 0.169801, 0.169801 and 0.169801 at 4 x 256 spp); ``hf_path``
 #: keeps a render's memory bounded by differentiating it pass by pass instead. Their
-#: parameters' defaults that differ from ours are given to ours.
+#: parameters' defaults that differ from ours (integers: a scene file gets them as
+#: ``<integer>``) are given to ours.
 DIFFERENTIABLE_EQUIVALENTS = {'prb': ('hf_path', {'max_depth': 6})}
 
 
