@@ -467,7 +467,7 @@ def render(client, scene, spp, pass_spp=16, defines=(), checkpoint_file=None, re
     total = len(arguments.plan())
     resumed, rendered, start = collector.seeds, {}, time.perf_counter()
     counts = tuple(sorted({count for _, count in arguments.plan()}))
-    tasks = [(seed, (path, defines, arguments.digest, seed, count, counts))
+    tasks = [(seed, (path, defines, arguments.digest, seed, count, counts, worker.software()))
              for seed, count in collector.missing()]
     with reporting(report, total, 'pass', done=len(resumed)) as report:
         report(len(resumed), total, 0.0)

@@ -14,7 +14,11 @@ unchanged file.
 A task carries the digest of the scene's description as the client read it when the
 render started (:func:`~mi_heightfield.checkpoint.scene_digest`): a worker that finds the
 file edited since refuses the task (:class:`SceneChanged`) rather than render the new
-scene into the old one's image. A process renders one task at a time (:data:`RENDERING`):
+scene into the old one's image. It also carries the client's Mitsuba and Dr.Jit versions (:func:`software`): a worker
+with others refuses the task (:class:`SoftwareDiffers`), since its passes would not have
+the bits of the others' (kernels compiled by another Dr.Jit, another Mitsuba's plugins) and
+would average into the image unseen. A process renders one task at a time
+(:data:`RENDERING`):
 its scenes are shared, and a worker with several threads (``dask worker`` starts one per
 core) had rendered two passes into one scene at once, or one frame with another's
 heights (images off by up to 7% on a third of the pixels, different in every run);
@@ -26,6 +30,7 @@ import threading
 from pathlib import Path
 
 import numpy as np
+import drjit as dr
 import mitsuba as mi
 
 from .checkpoint import files_digest
@@ -43,6 +48,30 @@ RENDERING = threading.Lock()  # held by the task that renders in this process
 
 class SceneChanged(RuntimeError):
     """The scene file, or one it includes, was edited after its render started."""
+
+
+class SoftwareDiffers(RuntimeError):
+    """The worker's Mitsuba or Dr.Jit is another version than the client's."""
+
+
+def software():
+    """The versions that decide a render's bits besides the scene: ``{package: version}``
+    of Mitsuba and Dr.Jit in this process."""
+    return {'mitsuba': mi.__version__, 'drjit': dr.__version__}
+
+
+def check_software(expected):
+    """Refuse to render for a client whose :func:`software` was ``expected`` (None: no
+    check) if this process's differs."""
+    mine = software()
+    if expected is not None and expected != mine:
+        def listed(versions):
+            return ', '.join(f"{name} {version}" for name, version in sorted(versions.items()))
+        pins = ' '.join(f"{name}=={version}" for name, version in sorted(expected.items()))
+        raise SoftwareDiffers(f"this worker has {listed(mine)}, the client {listed(expected)}: "
+                              f"its images would differ from the others'; install the "
+                              f"client's versions on every worker ('pip install {pins}') "
+                              f"and restart it")
 
 
 def scene_source(path, defines=()):
@@ -100,7 +129,7 @@ def variant():
     return mi.variant()
 
 
-def render_pass(path, defines, digest, seed, spp, plan_counts=()):
+def render_pass(path, defines, digest, seed, spp, plan_counts=(), software=None):
     """One pass of the render of the scene whose description had ``digest``: ``spp``
     samples per pixel asked, with ``seed``, once the scene is known to render passes of
     each of the render's ``plan_counts`` of spp asked
@@ -109,7 +138,9 @@ def render_pass(path, defines, digest, seed, spp, plan_counts=()):
     array; the samples per pixel the scene's sampler rendered
     (:func:`~mi_heightfield.progress.rendered_spp`: the pass's weight, which the client
     cannot learn without loading the scene); the scene's channel names, the Mitsuba
-    variant it was rendered in and this process's id (which worker rendered it)."""
+    variant it was rendered in and this process's id (which worker rendered it). A
+    client's ``software`` (:func:`software`) other than this process's is refused."""
+    check_software(software)
     with RENDERING:
         loaded = scene(path, defines, digest=digest)
         rendered_counts(loaded, plan_counts or (spp,))
@@ -161,11 +192,13 @@ def frame_heights(heights, frame, reading):
     return reading.load(Path(heights))
 
 
-def render_frame(path, defines, digest, field, frame, heights, spp, pass_spp):
+def render_frame(path, defines, digest, field, frame, heights, spp, pass_spp, software=None):
     """Frame ``frame`` of a sequence of the scene whose description had ``digest``: the
     scene's field ``field`` given the heights of :func:`frame_heights` through
     ``mi.traverse`` (the mipmap rebuilt in place, no kernel compiled), rendered in passes
-    as ``mi-heightfield render`` does. Returns the image and the channel names."""
+    as ``mi-heightfield render`` does. Returns the image and the channel names. A client's
+    ``software`` other than this process's is refused (as by :func:`render_pass`)."""
+    check_software(software)
     with RENDERING:
         loaded = scene(path, defines, purpose=('frames', field), digest=digest)
         params = mi.traverse(loaded)

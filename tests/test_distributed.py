@@ -184,6 +184,33 @@ def test_passes_of_another_variant_do_not_mix(client, scenes, tmp_path):
                            report=no_pass)
 
 
+def test_workers_of_other_mitsuba_or_drjit_versions_refuse_the_render(client, scenes,
+                                                                      monkeypatch, tmp_path):
+    # Passes rendered by another Dr.Jit's kernels or Mitsuba's plugins would have averaged
+    # into the image unseen; such a worker refuses the task, for passes and frames alike.
+    path, defines = worker.scene_source(scenes['box'])
+    own = worker.software()
+    assert own == {'mitsuba': mi.__version__, 'drjit': __import__('drjit').__version__}
+    worker.render_pass(path, defines, None, 0, 1, software=own)  # the same versions render
+    monkeypatch.setattr(worker, 'software', lambda: {'mitsuba': '3.8.0', 'drjit': own['drjit']})
+    expected = (f"this worker has drjit {own['drjit']}, mitsuba {mi.__version__}, the client "
+                f"drjit {own['drjit']}, mitsuba 3.8.0: its images would differ from the "
+                f"others'; install the client's versions on every worker \\('pip install "
+                f"drjit=={own['drjit']} mitsuba==3.8.0'\\)")
+
+    def no_pass(done, *_):
+        assert done == 0, 'a pass of other versions was added'
+
+    with pytest.raises(worker.SoftwareDiffers, match=expected):
+        distributed.render(client, scenes['box'], 4, 2, report=no_pass)
+    heights = tmp_path / 'h.npy'
+    np.save(heights, fbm(33, 41, seed=2))
+    with pytest.raises(worker.SoftwareDiffers, match=expected):
+        render_frames(scenes['box'], [heights], str(tmp_path / 'f{:02d}.exr'), spp=1,
+                      client=client, report=quiet)
+    assert not (tmp_path / 'f00.exr').exists()
+
+
 def test_passes_add_in_seed_order_whatever_order_they_arrive_in(scenes, tmp_path):
     """Each pass weighs the spp it rendered, kept through a checkpoint: passes of 3, 3, 3
     and 1 spp asked, rendered as a stratified sampler rounds them, 4, 4, 4 and 1."""
