@@ -50,6 +50,7 @@ poles.
 """
 
 import logging
+import xml.etree.ElementTree as ElementTree
 from contextlib import contextmanager
 from dataclasses import dataclass
 
@@ -84,6 +85,7 @@ USER_DEFINED = 32767
 WGS84_A = 6378137.0
 WGS84_E2 = (2 - 1 / 298.257223563) / 298.257223563
 _NODATA_TAG = 42113  # GDAL_NODATA: the no-data value as ASCII text
+_METADATA_TAG = 42112  # GDAL_METADATA: GDAL's metadata as XML, the bands' scales among them
 
 
 class GeoReferenceError(HeightMapError):
@@ -151,6 +153,30 @@ def _valid_mask(tif, page):
     return None
 
 
+def _refuse_scaled_bands(page, path):
+    """Refuse the bands of ``page`` that GDAL reads as ``stored value x scale + offset`` (the
+    items of role ``scale`` and ``offset`` in its GDAL_METADATA tag, e.g. heights stored as
+    int16 decimetres with scale 0.1): read as stored, their heights would be off by those
+    factors without a word, and no shape parameter gives an offset."""
+    tag = page.tags.get(_METADATA_TAG)
+    if tag is None:
+        return
+    factors = {}  # band number: {'scale': ..., 'offset': ...}
+    for item in ElementTree.fromstring(str(tag.value).strip('\x00 ')).iter('Item'):
+        if item.get('role') in ('scale', 'offset') and item.get('sample') is not None:
+            band = factors.setdefault(int(item.get('sample')) + 1, {})
+            band[item.get('role')] = float(item.text)
+    scaled = [f"band {band} has scale {values.get('scale', 1.0):g} and offset "
+              f"{values.get('offset', 0.0):g}" for band, values in sorted(factors.items())
+              if values.get('scale', 1.0) != 1.0 or values.get('offset', 0.0) != 0.0]
+    if scaled:
+        raise HeightMapError(
+            f"{path}: {', '.join(scaled)} in its GDAL_METADATA tag (GDAL reads the heights as "
+            f"the stored values x scale + offset), which this reader does not apply; write "
+            f"them out unscaled first: gdal_translate -unscale -ot Float32 -a_nodata nan "
+            f"{path} unscaled.tif")
+
+
 def read_geotiff(path):
     """``({band name: (rows, cols) array}, no-data tag or None, mask of valid samples or
     None)`` of a (Geo)TIFF file.
@@ -162,11 +188,12 @@ def read_geotiff(path):
     per-dataset mask, a page of its own), if it marks any sample invalid. A file of several
     images (a stack) is refused, and so is a raster too large for a field, by the size its
     header declares: before decoding, since a small compressed file may declare gigabytes
-    of samples.
+    of samples. So is a file with a band GDAL reads through a scale and an offset.
     """
     with _tifffile().TiffFile(str(path)) as tif:
         page = _image_page(tif, path)
         checked_grid_shape((page.imagelength, page.imagewidth), str(path))
+        _refuse_scaled_bands(page, path)
         pixels = page.asarray()
         tag = page.tags.get(_NODATA_TAG)
         valid = _valid_mask(tif, page)

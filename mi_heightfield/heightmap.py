@@ -112,7 +112,8 @@ def read_height_file(path, *, channel=None, nodata=None, nodata_fill='error'):
       the optional extra ``geotiff``). Rows as stored; bands are named ``'1'``,
       ``'2'``, ... A GDAL no-data tag is the ``nodata`` value unless one is given (a
       tag that is not a number is refused then), and the samples the file's internal
-      mask marks invalid are missing (both are ignored with ``nodata_fill='keep'``).
+      mask marks invalid are missing (both are ignored with ``nodata_fill='keep'``). A
+      band GDAL reads through a scale and an offset is refused.
 
     ``nodata`` and ``nodata_fill`` are passed to :func:`as_height_grid`; the
     :class:`HeightFile` keeps the no-data value used (a tag's too), which later heights

@@ -583,6 +583,39 @@ def test_a_no_data_tag_that_is_no_number_is_named_unless_nodata_is_given(tmp_pat
     assert load_height_file(path, nodata_fill='keep')[1, 2] == -9999
 
 
+def gdal_metadata(*items):
+    """GDAL's GDAL_METADATA tag (42112) holding ``items``, (band index from 0, role, value)."""
+    xml = ''.join(f'<Item name="{role.upper()}" sample="{sample}" role="{role}">{value}</Item>'
+                  for sample, role, value in items)
+    return 42112, 's', 0, f'<GDALMetadata>{xml}</GDALMetadata>', True
+
+
+def test_a_band_with_a_scale_and_offset_is_refused(tmp_path):
+    """GDAL reads int16 decimetres with scale 0.1 and offset 300 as metres (stored 1790:
+    479 m); they had been read as stored, 1790 m, without a word. A scale of 1 and an
+    offset of 0 change nothing."""
+    import tifffile
+    path = tmp_path / 'scaled.tif'
+    stored = np.arange(1790, 1810, dtype=np.int16).reshape(4, 5)
+    tifffile.imwrite(path, stored, extratags=[gdal_metadata(
+        (0, 'offset', '300'), (0, 'scale', '0.100000000000000006'))])
+    for nodata_fill in ('error', 'keep'):
+        with pytest.raises(HeightMapError, match=re.escape(
+                f"{path}: band 1 has scale 0.1 and offset 300 in its GDAL_METADATA tag (GDAL "
+                f"reads the heights as the stored values x scale + offset), which this reader "
+                f"does not apply; write them out unscaled first: gdal_translate -unscale -ot "
+                f"Float32 -a_nodata nan {path} unscaled.tif")):
+            load_height_file(path, nodata_fill=nodata_fill)
+    tifffile.imwrite(path, np.stack([stored] * 2), photometric='minisblack',
+                     planarconfig='separate', extratags=[gdal_metadata((0, 'scale', '1'), (0, 'offset', '0'),
+                                              (1, 'scale', '2'))])
+    with pytest.raises(HeightMapError, match=r"scaled\.tif: band 2 has scale 2 and offset 0 "):
+        load_height_file(path, channel='1')
+    tifffile.imwrite(path, stored, extratags=[gdal_metadata((0, 'scale', '1'),
+                                                            (0, 'offset', '0'))])
+    np.testing.assert_array_equal(load_height_file(path), stored)
+
+
 def test_an_update_holding_the_files_no_data_tag_value_is_refused(tmp_path):
     """The tag is the field's nodata as an explicit one is: an update is not filled, so
     its -500s would have become pits (-500 is no conventional sentinel to be refused)."""
