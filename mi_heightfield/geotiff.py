@@ -53,6 +53,7 @@ import logging
 import xml.etree.ElementTree as ElementTree
 from contextlib import contextmanager
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -144,13 +145,33 @@ def _image_page(tif, path):
         f"tifffile.imwrite('heights.tif', tifffile.imread('{path}'{select})")
 
 
-def _valid_mask(tif, page):
-    """Where the image ``page`` of ``tif`` holds valid samples by its internal mask (the
-    first mask page of its size; GDAL writes it after the image), or None without one."""
+def _valid_mask(tif, page, path):
+    """Where the image ``page`` of ``tif`` (the file ``path``) holds valid samples by its
+    mask, or None without one: its internal mask (the first mask page of its size; GDAL
+    writes it after the image), else the first page of GDAL's side-car mask file
+    ``path.msk``, which GDAL writes where a mask is not internal (per-band masks, or
+    ``GDAL_TIFF_INTERNAL_MASK=NO``) and reads as the file's mask. A side-car of one mask per
+    band, for several bands, is refused: the mask of the band a field takes is not known
+    here."""
+    rows, cols = page.imagelength, page.imagewidth
     for other in tif.pages:
-        if other.is_mask and other.shape[:2] == (page.imagelength, page.imagewidth):
+        if other.is_mask and other.shape[:2] == (rows, cols):
             return other.asarray() != 0
-    return None
+    sidecar = next((found for found in (Path(f'{path}.msk'), Path(f'{path}.MSK'))
+                    if found.is_file()), None)
+    if sidecar is None:
+        return None
+    try:
+        valid = _tifffile().imread(str(sidecar), key=0)
+    except Exception as error:  # named, not taken for the image file's own corruption
+        raise HeightMapError(unreadable(sidecar, error)) from error
+    if valid.shape != (rows, cols):
+        raise HeightMapError(
+            f"{path}: its side-car mask file {sidecar} holds {valid.shape} samples, not one "
+            f"mask of {rows} x {cols} (per-band masks, which this reader does not read); "
+            f"write the band with its mask inside the file: gdal_translate --config "
+            f"GDAL_TIFF_INTERNAL_MASK YES -b <band> -mask mask,<band> {path} masked.tif")
+    return valid != 0
 
 
 def _refuse_scaled_bands(page, path):
@@ -185,10 +206,10 @@ def read_geotiff(path):
     tag is the text of the file's ``GDAL_NODATA`` tag, if it has one (a number, as GDAL
     writes it; read as one only where it is used, so that a file with a broken tag still
     loads with an explicit ``nodata``). The mask is the file's internal one (GDAL's
-    per-dataset mask, a page of its own), if it marks any sample invalid. A file of several
-    images (a stack) is refused, and so is a raster too large for a field, by the size its
-    header declares: before decoding, since a small compressed file may declare gigabytes
-    of samples. So is a file with a band GDAL reads through a scale and an offset.
+    per-dataset mask, a page of its own) or its side-car ``.msk`` file's, if it marks any
+    sample invalid. A file of several images (a stack) is refused, and so is a raster too
+    large for a field, by the size its header declares: before decoding, since a small
+    compressed file may declare gigabytes of samples. So is a file with a band GDAL reads through a scale and an offset.
     """
     with _tifffile().TiffFile(str(path)) as tif:
         page = _image_page(tif, path)
@@ -196,7 +217,7 @@ def read_geotiff(path):
         _refuse_scaled_bands(page, path)
         pixels = page.asarray()
         tag = page.tags.get(_NODATA_TAG)
-        valid = _valid_mask(tif, page)
+        valid = _valid_mask(tif, page, path)
     if 'S' in page.axes:  # samples per pixel, interleaved (YXS) or planar (SYX): bands
         bands = list(np.moveaxis(pixels, page.axes.index('S'), 0))
     else:

@@ -32,7 +32,7 @@ Conventions
   replaces them with the lowest valid height, ``'nearest'`` with the height of
   the nearest valid sample (4-neighbour distance), and ``'keep'`` takes every
   finite sample as a height: no sentinel is looked for and a file's no-data tag
-  and internal mask are ignored (NaN and Inf, which have no height, are still refused; with an
+  and mask are ignored (NaN and Inf, which have no height, are still refused; with an
   explicit ``nodata`` it is a contradiction, refused too). An input without any
   valid sample is always an error.
 """
@@ -111,8 +111,8 @@ def read_height_file(path, *, channel=None, nodata=None, nodata_fill='error'):
       any compression and predictor GDAL writes (:mod:`mi_heightfield.geotiff`; needs
       the optional extra ``geotiff``). Rows as stored; bands are named ``'1'``,
       ``'2'``, ... A GDAL no-data tag is the ``nodata`` value unless one is given (a
-      tag that is not a number is refused then), and the samples the file's internal
-      mask marks invalid are missing (both are ignored with ``nodata_fill='keep'``). A
+      tag that is not a number is refused then), and the samples the file's mask
+      (internal, or GDAL's side-car ``.msk`` file) marks invalid are missing (both are ignored with ``nodata_fill='keep'``). A
       band GDAL reads through a scale and an offset is refused.
 
     ``nodata`` and ``nodata_fill`` are passed to :func:`as_height_grid`; the
@@ -339,7 +339,7 @@ def _invalid_samples(heights, arr, nodata, masked, source):
     declared = missing if masked is None else masked if missing is None else missing | masked
     _reject_overflow(nonfinite, arr, declared, source)
     kinds = [('NaN/Inf', nonfinite), (f'nodata={nodata!r}', missing),
-             ("masked out by the file's internal mask", masked)]
+             ("masked out by the file's mask", masked)]
     words = ' and '.join(kind for kind, where in kinds if where is not None and where.any())
     return (nonfinite if declared is None else nonfinite | declared), words
 

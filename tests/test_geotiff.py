@@ -12,6 +12,7 @@ GDAL.
 import os
 import re
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -425,13 +426,47 @@ def test_samples_outside_an_internal_mask_are_missing(tmp_path):
     tifffile.imwrite(path, stored)
     tifffile.imwrite(path, valid, append=True, subfiletype=4)
     with pytest.raises(HeightMapError, match=r"masked.tif: 8 invalid samples \(masked out by "
-                                             r"the file's internal mask\), first at \(row, "
+                                             r"the file's mask\), first at \(row, "
                                              r"col\) = \(3, 10\)"):
         load_height_file(path)
     filled = load_height_file(path, nodata_fill='nearest')
     np.testing.assert_array_equal(filled[valid], heights[valid].astype(np.float32))
     assert set(np.unique(filled[~valid])) <= set(heights[valid].astype(np.float32))
     np.testing.assert_array_equal(load_height_file(path, nodata_fill='keep'), stored)
+
+
+def test_samples_outside_a_side_car_mask_are_missing(tmp_path):
+    """GDAL writes a mask that is not internal to ``<file>.msk`` and reads it as the file's
+    mask; its 8 masked samples had been read as heights (0 here). One mask per band of a
+    3-band file is refused, naming the command that writes one band with its mask."""
+    import tifffile
+    path = tmp_path / 'masked.tif'
+    heights = (np.arange(20 * 30).reshape(20, 30) % 97 + 300).astype(np.int16)
+    valid = np.ones(heights.shape, bool)
+    valid[3:5, 10:14] = False
+    tifffile.imwrite(path, np.where(valid, heights, 0).astype(np.int16))
+    tifffile.imwrite(f'{path}.msk', valid.astype(np.uint8) * 255)
+    with pytest.raises(HeightMapError, match=r"masked.tif: 8 invalid samples \(masked out by "
+                                             r"the file's mask\), first at \(row, col\) = "
+                                             r"\(3, 10\)"):
+        load_height_file(path)
+    filled = load_height_file(path, nodata_fill='nearest')
+    np.testing.assert_array_equal(filled[valid], heights[valid].astype(np.float32))
+    assert filled.min() >= 300
+    assert load_height_file(path, nodata_fill='keep').min() == 0
+    tifffile.imwrite(path, np.stack([heights] * 3), planarconfig='separate',
+                     photometric='minisblack')
+    tifffile.imwrite(f'{path}.msk', np.stack([valid] * 3).astype(np.uint8) * 255,
+                     planarconfig='separate', photometric='minisblack')
+    with pytest.raises(HeightMapError, match=re.escape(
+            f"{path}: its side-car mask file {path}.msk holds (3, 20, 30) samples, not one "
+            f"mask of 20 x 30 (per-band masks, which this reader does not read); write the "
+            f"band with its mask inside the file: gdal_translate --config "
+            f"GDAL_TIFF_INTERNAL_MASK YES -b <band> -mask mask,<band> {path} masked.tif")):
+        load_height_file(path, channel='1')
+    Path(f'{path}.msk').write_text('hello\n')
+    with pytest.raises(HeightMapError, match=rf"cannot read {re.escape(str(path))}\.msk: "):
+        load_height_file(path, channel='1')
 
 
 def test_a_raster_too_large_is_refused_before_it_is_decoded(tmp_path, monkeypatch):

@@ -432,7 +432,7 @@ def test_a_mask_declares_samples_missing_whatever_they_hold():
     values = np.array([[1, -32768, 3], [4, 5, 6]], np.int16)
     valid = values != -32768
     with pytest.raises(HeightMapError, match=r"m: 1 invalid samples \(masked out by the "
-                                             r"file's internal mask\), first at .* \(0, 1\)"):
+                                             r"file's mask\), first at .* \(0, 1\)"):
         as_height_grid(values, valid=valid, source='m')
     _check_grid(as_height_grid(values, valid=valid, nodata_fill='min'),
                 np.array([[1, 1, 3], [4, 5, 6]], np.float32))
