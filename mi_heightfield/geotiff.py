@@ -174,55 +174,96 @@ def _valid_mask(tif, page, path):
     return valid != 0
 
 
-def _refuse_scaled_bands(page, path):
+def _side_car_bands(path):
+    """``{band number: {'NoDataValue' | 'Scale' | 'Offset': text}}`` from GDAL's side-car
+    file ``path.aux.xml`` (its PAM: where GDAL keeps what it did not write into the file's
+    own tags, e.g. with ``-co PROFILE=GeoTIFF`` or for a file opened read-only), or {}
+    without one. GDAL reads them over the file's own tags; ignored, a no-data value of 0
+    there had been a height of 0."""
+    sidecar = Path(f'{path}.aux.xml')
+    if not sidecar.is_file():
+        return {}
+    try:
+        root = ElementTree.parse(sidecar).getroot()
+    except (OSError, ElementTree.ParseError) as error:
+        raise HeightMapError(unreadable(sidecar, error)) from error
+    return {int(band.get('band', 1)): {field.tag: field.text.strip() for field in band
+                                       if field.tag in ('NoDataValue', 'Scale', 'Offset')
+                                       and field.text}
+            for band in root.iter('PAMRasterBand')}
+
+
+def _refuse_scaled_bands(page, side_car, path):
     """Refuse the bands of ``page`` that GDAL reads as ``stored value x scale + offset`` (the
-    items of role ``scale`` and ``offset`` in its GDAL_METADATA tag, e.g. heights stored as
-    int16 decimetres with scale 0.1): read as stored, their heights would be off by those
-    factors without a word, and no shape parameter gives an offset."""
-    tag = page.tags.get(_METADATA_TAG)
-    if tag is None:
-        return
+    items of role ``scale`` and ``offset`` in its GDAL_METADATA tag, or the ``side_car``'s
+    Scale and Offset, e.g. heights stored as int16 decimetres with scale 0.1): read as
+    stored, their heights would be off by those factors without a word, and no shape
+    parameter gives an offset."""
     factors = {}  # band number: {'scale': ..., 'offset': ...}
-    for item in ElementTree.fromstring(str(tag.value).strip('\x00 ')).iter('Item'):
-        if item.get('role') in ('scale', 'offset') and item.get('sample') is not None:
-            band = factors.setdefault(int(item.get('sample')) + 1, {})
-            band[item.get('role')] = float(item.text)
+    tag = page.tags.get(_METADATA_TAG)
+    if tag is not None:
+        for item in ElementTree.fromstring(str(tag.value).strip('\x00 ')).iter('Item'):
+            if item.get('role') in ('scale', 'offset') and item.get('sample') is not None:
+                band = factors.setdefault(int(item.get('sample')) + 1, {})
+                band[item.get('role')] = float(item.text)
+    for band, fields in side_car.items():
+        for name in ('Scale', 'Offset'):
+            if name in fields:
+                factors.setdefault(band, {})[name.lower()] = float(fields[name])
     scaled = [f"band {band} has scale {values.get('scale', 1.0):g} and offset "
               f"{values.get('offset', 0.0):g}" for band, values in sorted(factors.items())
               if values.get('scale', 1.0) != 1.0 or values.get('offset', 0.0) != 0.0]
     if scaled:
         raise HeightMapError(
-            f"{path}: {', '.join(scaled)} in its GDAL_METADATA tag (GDAL reads the heights as "
-            f"the stored values x scale + offset), which this reader does not apply; write "
+            f"{path}: {', '.join(scaled)} by GDAL's metadata (GDAL reads the heights as the "
+            f"stored values x scale + offset), which this reader does not apply; write "
             f"them out unscaled first: gdal_translate -unscale -ot Float32 -a_nodata nan "
             f"{path} unscaled.tif")
 
 
+def _nodata_text(page, side_car, path):
+    """The text of the no-data value GDAL gives the file ``path``: its side-car's (GDAL reads
+    it over the file's own tag), else its GDAL_NODATA tag's, else None. Side-car values
+    that differ between bands are refused: a field takes one."""
+    values = sorted({fields['NoDataValue'] for fields in side_car.values()
+                     if 'NoDataValue' in fields})
+    if len(values) > 1:
+        raise HeightMapError(
+            f"{path}: its side-car {path}.aux.xml gives its bands the no-data values "
+            f"{', '.join(values)}, where a field takes one; write the band holding the "
+            f"heights to a file of its own: gdal_translate -b <band> {path} band.tif")
+    if values:
+        return values[0]
+    tag = page.tags.get(_NODATA_TAG)
+    return None if tag is None else str(tag.value).strip('\x00 ')
+
+
 def read_geotiff(path):
-    """``({band name: (rows, cols) array}, no-data tag or None, mask of valid samples or
+    """``({band name: (rows, cols) array}, no-data value or None, mask of valid samples or
     None)`` of a (Geo)TIFF file.
 
     Bands are named ``'1'``, ``'2'``, ... as GDAL numbers them; rows as stored. The no-data
-    tag is the text of the file's ``GDAL_NODATA`` tag, if it has one (a number, as GDAL
-    writes it; read as one only where it is used, so that a file with a broken tag still
-    loads with an explicit ``nodata``). The mask is the file's internal one (GDAL's
-    per-dataset mask, a page of its own) or its side-car ``.msk`` file's, if it marks any
-    sample invalid. A file of several images (a stack) is refused, and so is a raster too
-    large for a field, by the size its header declares: before decoding, since a small
-    compressed file may declare gigabytes of samples. So is a file with a band GDAL reads through a scale and an offset.
+    value is the text of the file's ``GDAL_NODATA`` tag or of the NoDataValue in GDAL's
+    side-car ``.aux.xml`` file, if it has one (a number, as GDAL writes it; read as one only
+    where it is used, so that a file with a broken tag still loads with an explicit
+    ``nodata``). The mask is the file's internal one (GDAL's per-dataset mask, a page of its
+    own) or its side-car ``.msk`` file's, if it marks any sample invalid. A file of several
+    images (a stack) is refused, and so is a raster too large for a field, by the size its
+    header declares: before decoding, since a small compressed file may declare gigabytes
+    of samples. So is a file with a band GDAL reads through a scale and an offset.
     """
+    side_car = _side_car_bands(path)
     with _tifffile().TiffFile(str(path)) as tif:
         page = _image_page(tif, path)
         checked_grid_shape((page.imagelength, page.imagewidth), str(path))
-        _refuse_scaled_bands(page, path)
+        _refuse_scaled_bands(page, side_car, path)
+        nodata = _nodata_text(page, side_car, path)
         pixels = page.asarray()
-        tag = page.tags.get(_NODATA_TAG)
         valid = _valid_mask(tif, page, path)
     if 'S' in page.axes:  # samples per pixel, interleaved (YXS) or planar (SYX): bands
         bands = list(np.moveaxis(pixels, page.axes.index('S'), 0))
     else:
         bands = [pixels]
-    nodata = None if tag is None else str(tag.value).strip('\x00 ')
     valid = None if valid is None or valid.all() else valid
     return {str(i + 1): band for i, band in enumerate(bands)}, nodata, valid
 

@@ -110,10 +110,11 @@ def read_height_file(path, *, channel=None, nodata=None, nodata_fill='error'):
     * ``.tif``, ``.tiff``: (Geo)TIFF of any sample type, tiled or in strips, with
       any compression and predictor GDAL writes (:mod:`mi_heightfield.geotiff`; needs
       the optional extra ``geotiff``). Rows as stored; bands are named ``'1'``,
-      ``'2'``, ... A GDAL no-data tag is the ``nodata`` value unless one is given (a
-      tag that is not a number is refused then), and the samples the file's mask
-      (internal, or GDAL's side-car ``.msk`` file) marks invalid are missing (both are ignored with ``nodata_fill='keep'``). A
-      band GDAL reads through a scale and an offset is refused.
+      ``'2'``, ... A GDAL no-data tag (or its side-car ``.aux.xml`` file's value) is the
+      ``nodata`` value unless one is given (a tag that is not a number is refused then),
+      and the samples the file's mask (internal, or GDAL's side-car ``.msk`` file) marks
+      invalid are missing (both are ignored with ``nodata_fill='keep'``). A band GDAL
+      reads through a scale and an offset is refused.
 
     ``nodata`` and ``nodata_fill`` are passed to :func:`as_height_grid`; the
     :class:`HeightFile` keeps the no-data value used (a tag's too), which later heights

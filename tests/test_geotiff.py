@@ -636,19 +636,55 @@ def test_a_band_with_a_scale_and_offset_is_refused(tmp_path):
         (0, 'offset', '300'), (0, 'scale', '0.100000000000000006'))])
     for nodata_fill in ('error', 'keep'):
         with pytest.raises(HeightMapError, match=re.escape(
-                f"{path}: band 1 has scale 0.1 and offset 300 in its GDAL_METADATA tag (GDAL "
-                f"reads the heights as the stored values x scale + offset), which this reader "
-                f"does not apply; write them out unscaled first: gdal_translate -unscale -ot "
+                f"{path}: band 1 has scale 0.1 and offset 300 by GDAL's metadata (GDAL reads "
+                f"the heights as the stored values x scale + offset), which this reader does "
+                f"not apply; write them out unscaled first: gdal_translate -unscale -ot "
                 f"Float32 -a_nodata nan {path} unscaled.tif")):
             load_height_file(path, nodata_fill=nodata_fill)
     tifffile.imwrite(path, np.stack([stored] * 2), photometric='minisblack',
-                     planarconfig='separate', extratags=[gdal_metadata((0, 'scale', '1'), (0, 'offset', '0'),
-                                              (1, 'scale', '2'))])
+                     planarconfig='separate', extratags=[gdal_metadata(
+                         (0, 'scale', '1'), (0, 'offset', '0'), (1, 'scale', '2'))])
     with pytest.raises(HeightMapError, match=r"scaled\.tif: band 2 has scale 2 and offset 0 "):
         load_height_file(path, channel='1')
     tifffile.imwrite(path, stored, extratags=[gdal_metadata((0, 'scale', '1'),
                                                             (0, 'offset', '0'))])
     np.testing.assert_array_equal(load_height_file(path), stored)
+
+
+def test_a_side_car_aux_xml_gives_the_no_data_value_and_scales(tmp_path):
+    """GDAL keeps what a file's tags do not hold (``-co PROFILE=GeoTIFF``, a file opened
+    read-only) in ``<file>.aux.xml`` and reads it over the tags: its no-data value of 0 had
+    been a height of 0 (a pit 300 m deep here), its scale ignored."""
+    import tifffile
+    path, side_car = tmp_path / 'dem.tif', tmp_path / 'dem.tif.aux.xml'
+    heights = np.arange(300, 320, dtype=np.int16).reshape(4, 5)
+    heights[1, 2] = 0
+    tifffile.imwrite(path, heights, extratags=[(42113, 's', 0, '-32768', True)])
+
+    def pam(*bands):
+        side_car.write_text('<PAMDataset>' + ''.join(
+            f'<PAMRasterBand band="{band}">{fields}</PAMRasterBand>'
+            for band, fields in enumerate(bands, 1)) + '</PAMDataset>')
+    pam('<NoDataValue>0.00000000000000E+00</NoDataValue>')
+    with pytest.raises(HeightMapError, match=r"dem\.tif \(GDAL no-data tag 0\.0\): 1 invalid "
+                                             r"samples \(nodata=0\.0\), first at \(row, col\) "
+                                             r"= \(1, 2\)"):
+        load_height_file(path)
+    assert load_height_file(path, nodata_fill='min').min() == 300
+    pam('<NoDataValue>0</NoDataValue><Scale>0.5</Scale>')
+    with pytest.raises(HeightMapError, match=r"dem\.tif: band 1 has scale 0\.5 and offset 0 "
+                                             r"by GDAL's metadata"):
+        load_height_file(path)
+    tifffile.imwrite(path, np.stack([heights] * 2), planarconfig='separate',
+                     photometric='minisblack')
+    pam('<NoDataValue>0</NoDataValue>', '<NoDataValue>-1</NoDataValue>')
+    with pytest.raises(HeightMapError, match=r"dem\.tif\.aux\.xml gives its bands the no-data "
+                                             r"values -1, 0, where a field takes one; .*"
+                                             r"gdal_translate -b <band>"):
+        load_height_file(path, channel='1')
+    side_car.write_text('<PAMDataset><Metadata>')
+    with pytest.raises(HeightMapError, match=r"cannot read .*dem\.tif\.aux\.xml: "):
+        load_height_file(path, channel='1')
 
 
 def test_an_update_holding_the_files_no_data_tag_value_is_refused(tmp_path):
