@@ -107,7 +107,7 @@ def trace_command(args):
         raise
     scale = _auto_scale(shape, args, params.get('georeference', False))
     loaded = time.perf_counter() - start
-    box = shape.bbox()
+    box = shape.exact_bbox()
     centre, extent = box.center(), max(box.extents())
     sensor = perspective_sensor(centre + mi.ScalarVector3f(0.75, -0.95, 0.55) * extent, centre,
                                 args.width, args.width * 3 // 4, fov=40)

@@ -402,6 +402,35 @@ def leaf_intersector(name, linear_steps=8, binary_steps=4):
 #: The parameters ``mi.traverse`` exposes that shape the field; the others (its BSDF's, its
 #: media's) leave it as it is when they change.
 GEOMETRY_PARAMETERS = ('data', 'scale', 'to_world')
+#: How much larger than the field's own box the bounds the scene holds for it may be, per
+#: axis: this factor times the box's extent, plus this fraction of its largest extent.
+SCENE_BOX_LOOSENESS = (2.0, 0.25)
+
+
+def scene_box_for(exact, held):
+    """The bounds the scene should hold for a field whose box is now ``exact``, given those
+    it ``held`` (None at load): ``held`` itself where it contains ``exact`` and is not too
+    loose (:data:`SCENE_BOX_LOOSENESS`), else their union where that is not, else
+    ``exact``. Bounds that keep their union converge to an animation's envelope (waves
+    whose crest rises and falls), so that updates soon stop changing them."""
+    factor, share = SCENE_BOX_LOOSENESS
+    size = np.array(exact.extents(), dtype=np.float64)
+    allowed = factor * size + share * size.max()
+
+    def fits(box):
+        return (box.contains(exact)
+                and (np.array(box.extents(), dtype=np.float64) <= allowed).all())
+
+    if held is not None and fits(held):
+        return held
+    if held is not None:
+        union = mi.ScalarBoundingBox3f(held)
+        union.expand(exact)
+        if fits(union):
+            return union
+    return mi.ScalarBoundingBox3f(exact)
+
+
 #: The face attribute that keeps a field out of the meshes Mitsuba's loader merges.
 UNMERGED_ATTRIBUTE = 'face_heightfield'
 
@@ -559,7 +588,7 @@ class HeightField(mi.Mesh):
         self._normal_sign = dr.opaque(mi.Float, (-1.0 if self.flip_normals else 1.0) * float(
             np.sign(np.linalg.det(to_world[:3, :3]))))
         self._distribution = None  # of the triangles' areas, rebuilt when sampled
-        self._set_bbox_triangle(self.bbox())
+        self._hold_scene_box(self.exact_bbox())
 
     def _roll_back(self, changed):
         """Restore the parameters ``changed`` (names among :data:`GEOMETRY_PARAMETERS`) to
@@ -580,6 +609,18 @@ class HeightField(mi.Mesh):
         if 'to_world' in changed:
             mi.set_property(self.to_world,
                             mi.ScalarTransform4f(self._user_to_world64.astype(np.float32)))
+
+    def _hold_scene_box(self, exact):
+        """Make the bounds the scene holds for the field (:meth:`bbox`) contain its box
+        ``exact``, changing them only where they do not, or where they have grown too loose
+        (:func:`scene_box_for`). The scene rebuilds Embree's BVH over all of its meshes
+        whenever a shape's bounds change (Mitsuba 3.9.1's one BVH per scene): beside a
+        524,288-triangle mesh, 0.46 s for each update of a field's heights, while bounds
+        that still hold the field need no rebuild."""
+        box = scene_box_for(exact, getattr(self, '_scene_box', None))
+        if box is not getattr(self, '_scene_box', None):
+            self._scene_box = box
+            self._set_bbox_triangle(box)
 
     def _set_bbox_triangle(self, box):
         """Make the single (degenerate) triangle span ``box``: right scene bounds, no hits."""
@@ -613,6 +654,15 @@ class HeightField(mi.Mesh):
         return mi.ScalarBoundingBox3f([-1, -1, lo], [1, 1, hi])
 
     def bbox(self):
+        """World-space bounds that contain the field, those the scene and Embree hold for
+        it: its :meth:`exact_bbox` at load, kept by updates that stay within them and do
+        not leave them much larger than the field (:func:`scene_box_for`), so that an
+        animated field's updates rebuild no BVH over the scene's meshes."""
+        return mi.ScalarBoundingBox3f(self._scene_box)
+
+    def exact_bbox(self):
+        """The field's world-space bounding box as it is now: its object-space box
+        (:meth:`object_bbox`) through ``to_world``."""
         box, local = mi.ScalarBoundingBox3f(), self.object_bbox()
         for corner in range(8):
             corner = np.append(np.array(local.corner(corner), dtype=np.float64), 1.0)

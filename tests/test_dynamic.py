@@ -461,3 +461,51 @@ def test_shadow_rays_towards_infinite_emitters_leave_a_field_grown_by_an_update(
     np.testing.assert_allclose(np.array(mi.render(grown, spp=16, seed=1)),
                                np.array(mi.render(_ridge_scene(1.0), spp=16, seed=1)),
                                rtol=1e-6, atol=1e-7)
+
+
+def test_updates_within_the_scenes_bounds_leave_them_and_embrees_bvh_alone():
+    """Mitsuba rebuilds Embree's BVH over every mesh of the scene when a shape's bounds
+    change; bounds kept while they hold the field (and are not much larger) spare an
+    animated field that rebuild on each update (0.26-0.56 s beside 524,288 triangles)."""
+    waves = [0.1 + 0.05 * fbm(33, 33, seed=seed) for seed in range(4)]
+    scene = mi.load_dict({'type': 'scene', 'ball': {'type': 'sphere', 'radius': 0.2},
+                          'field': heightfield(waves[0])})
+    field = next(shape for shape in scene.shapes() if shape.id() == 'field')
+    params = mi.traverse(scene)
+
+    def triangle():  # the bounds' triangle: its values, and the variable holding them
+        buffer = field.vertex_positions_buffer()
+        return buffer.numpy().copy(), buffer.index
+
+    def check_bounds():
+        exact, held = field.exact_bbox(), field.bbox()
+        assert held.contains(exact) and scene.bbox().contains(exact)
+        return exact
+
+    loaded, _ = triangle()
+    assert np.allclose(loaded.reshape(3, 3)[[0, 1]], [list(check_bounds().min),
+                                                      list(check_bounds().max)])
+    crests = []
+    for heights in waves[1:]:
+        params['field.data'] = tensor(heights)
+        params.update()
+        crests.append(check_bounds().max.z)
+    # The crests rose above the load's and fell: the bounds grew to their envelope, once
+    # per new crest, and stayed.
+    envelope = max(crests + [float(waves[0].max())])
+    assert field.bbox().max.z == pytest.approx(envelope)
+    held = triangle()
+    params['field.data'] = tensor(waves[0])  # within the envelope: nothing changes
+    params.update()
+    assert triangle()[1] == held[1]  # not set again: the scene rebuilt nothing
+    assert field.bbox().max.z == pytest.approx(envelope)
+    # Bounds that would be far larger than the field are its own box again.
+    params['field.data'] = tensor(100 * waves[1])
+    params.update()
+    params['field.data'] = tensor(waves[2])
+    params.update()
+    np.testing.assert_allclose(list(field.bbox().max), list(field.exact_bbox().max))
+    # The hits are the field's own, whatever the bounds (against a freshly loaded field).
+    ray = camera_rays([1.5, -1.5, 1.2], [0, 0, 0], 64)
+    fresh = scene_with(heightfield(waves[2])).shapes()[0]
+    np.testing.assert_array_equal(field.trace(ray).t.numpy(), fresh.trace(ray).t.numpy())
