@@ -78,6 +78,23 @@ def _anchor_file_names(state):
             props['filename'] = str(beside.resolve())
 
 
+def _scale_crop_window(props, size, resized):
+    """Scale the crop window that film ``props`` gives (``crop_offset_x``, ``crop_offset_y``,
+    ``crop_width``, ``crop_height``: those it has) from the film's ``size`` to its
+    ``resized`` (width, height), at least one pixel wide, inside the film: left as the
+    file gives them, the window of a 640-pixel film lay outside the film resized to 160,
+    which Mitsuba refuses ("Invalid crop window specification")."""
+    for axis, extent, index in (('x', 'width', 0), ('y', 'height', 1)):
+        factor = resized[index] / size[index]
+        offset = props.get(f'crop_offset_{axis}', 0)
+        start = min(round(offset * factor), resized[index] - 1)
+        if f'crop_offset_{axis}' in props:
+            props[f'crop_offset_{axis}'] = start
+        if f'crop_{extent}' in props:
+            end = round((offset + props[f'crop_{extent}']) * factor)
+            props[f'crop_{extent}'] = min(max(end, start + 1), resized[index]) - start
+
+
 class SceneVariants:
     """A scene file, loaded in variants (see the module docstring).
 
@@ -122,14 +139,18 @@ class SceneVariants:
         return config, state
 
     def _edit_film(self, state, film):
-        """Resize ``film`` to ``self.width`` and give it a box filter (if ``box_filter``)."""
+        """Resize ``film`` to ``self.width``, its crop window with it, and give it a box
+        filter (if ``box_filter``)."""
         props = film.props
         width, height = (props.get(key, default) for key, default in
                          zip(('width', 'height'), FILM_DEFAULT_SIZE))
         if self.width is not None:
-            props['width'] = int(self.width)
-            props['height'] = max(1, round(self.width * height / width))
-        self.film_sizes.append((props.get('width', width), props.get('height', height)))
+            size = (int(self.width), max(1, round(self.width * height / width)))
+            _scale_crop_window(props, (width, height), size)
+            props['width'], props['height'] = size
+            width, height = size
+        # As rendered: the crop window's pixels.
+        self.film_sizes.append((props.get('crop_width', width), props.get('crop_height', height)))
         if not self.box_filter:
             return
         for key, _ in _children(state, film, mi.ObjectType.ReconstructionFilter):

@@ -207,6 +207,25 @@ def test_scene_variants_keep_the_files_pixel_filter_only_when_asked(box_filter, 
         assert expected in str(film.rfilter()).lower()
 
 
+def test_a_films_crop_window_is_resized_with_it(tmp_path):
+    """A crop window of the file's 640 x 480 film (offset 200, 100, size 320 x 240) is the
+    same quarter of the film resized to 160 x 120, and the frames are compared at its size:
+    left as written, it lay outside the resized film, and Mitsuba refused every variant
+    ("Invalid crop window specification")."""
+    path = field_scene(tmp_path)
+    path.write_text(path.read_text().replace(
+        '<integer name="width" value="64"/><integer name="height" value="48"/>',
+        '<integer name="width" value="640"/><integer name="height" value="480"/>'
+        '<integer name="crop_offset_x" value="200"/><integer name="crop_offset_y" value="100"/>'
+        '<integer name="crop_width" value="320"/><integer name="crop_height" value="240"/>'))
+    variants = SceneVariants(path, width=160)
+    assert variants.film_sizes == [(80, 60)]
+    film = variants.load_fields(leaf='triangles').sensors()[0].film()
+    assert (list(film.size()), list(film.crop_offset()), list(film.crop_size())) == \
+        ([160, 120], [50, 25], [80, 60])
+    assert np.array(mi.render(variants.load_fields(), spp=1)).shape[:2] == (60, 80)
+
+
 def test_a_field_in_an_included_file_reads_the_file_beside_it(tmp_path):
     """As ``render`` reads the scene (Mitsuba 3.9.1 looks the name up from the top file's
     folder only: validate had refused a scene that render renders, or read other heights)."""
