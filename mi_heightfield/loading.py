@@ -22,6 +22,7 @@ from .exr_threads import exr_safe_threads
 from .files import file_problem
 from .integrators.common import HeightFieldIntegrator
 from .legacy_xml import CURRENT_SYNTAX, file_version, upgrade_to_current_syntax
+from .runtime import check_active_variant
 from .scene import check_no_instanced_fields, height_fields
 from .shape import HeightField
 
@@ -448,6 +449,7 @@ def renders_colours(path, variables=()):
 
 def load_file(path, **variables):
     """``mi.load_file`` for scenes with height fields (``variables`` fill ``<default>``s)."""
+    check_active_variant()
     path = existing_scene_file(path)
     text, variables, included = converted_scene_file(path, variables)
     with relative_to(path, [file.parent for file in included]), exr_safe_threads():
@@ -510,6 +512,7 @@ def _refuse_none(scene_dict, where=()):
 
 def load_dict(scene_dict):
     """``mi.load_dict`` for scenes with height fields (the dict is not modified)."""
+    check_active_variant()
     _refuse_none(scene_dict)
     scene_dict = dict(scene_dict)
     if any(_is_height_field(value) for value in scene_dict.values()):

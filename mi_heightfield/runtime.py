@@ -48,6 +48,32 @@ def check_variant(variant):
             f"mi_heightfield.")
 
 
+class VariantChangedError(RuntimeError):
+    """Mitsuba's active variant is not the one the package was imported in."""
+
+
+def check_active_variant():
+    """Raise :class:`VariantChangedError` unless Mitsuba's active variant is :data:`VARIANT`,
+    the one the package was imported in: Mitsuba registers a plugin for the active variant
+    alone, and the package's classes derive from that variant's, so after
+    ``mi.set_variant`` to another, ``heightfield`` and the integrators are unknown plugins
+    there (Mitsuba's error had said only 'Plugin "heightfield" not found!')."""
+    active = mi.variant()
+    if active == VARIANT:
+        return
+    if active.startswith(('llvm_', 'cuda_')):
+        remedy = (f"select the variant before importing mi_heightfield (mi.set_variant("
+                  f"'{active}') first, or {VARIANT_ENV}={active}), one variant per process, "
+                  f"or go back with mi.set_variant('{VARIANT}')")
+    else:  # a scalar variant, which the import refuses too (check_variant)
+        remedy = (f"it needs a JIT variant (llvm_* or cuda_*): go back with "
+                  f"mi.set_variant('{VARIANT}')")
+    raise VariantChangedError(
+        f"the active Mitsuba variant is '{active}', but mi_heightfield was imported in "
+        f"'{VARIANT}', the only variant its plugins (heightfield, hf_path, hf_volpath, hf_aov) "
+        f"are registered for; {remedy}")
+
+
 def check_llvm(version):
     """Raise :class:`RuntimeSetupError` if the loaded libLLVM ``version`` is too old."""
     if version is None:

@@ -60,6 +60,34 @@ def test_scalar_variant_is_refused_with_a_remedy():
     assert "mi.set_variant('llvm_ad_rgb')" in result.stderr
 
 
+SWITCHED_VARIANT = """
+import mitsuba as mi, mi_heightfield as mhf
+scene = {'type': 'scene', 'integrator': {'type': 'hf_path'},
+         'field': {'type': 'heightfield', 'data': mhf.tensor([[0, 1], [1, 0]])}}
+for variant in ('llvm_ad_mono', 'scalar_rgb', 'llvm_ad_rgb'):
+    mi.set_variant(variant)
+    try:
+        print(variant, type(mhf.load_dict(scene).integrator()).__name__)
+    except Exception as error:
+        print(variant, type(error).__name__, error)
+"""
+
+
+def test_a_variant_set_after_the_import_is_named_with_the_remedy():
+    """The plugins are registered for the variant of the import alone: in another,
+    load_dict had failed with Mitsuba's 'Plugin "heightfield" not found!' alone."""
+    result = run_python(SWITCHED_VARIANT)
+    assert result.returncode == 0, result.stderr
+    mono, scalar, back = (next(line for line in result.stdout.splitlines()
+                               if line.startswith(variant + ' '))
+                          for variant in ('llvm_ad_mono', 'scalar_rgb', 'llvm_ad_rgb'))
+    assert mono.startswith("llvm_ad_mono VariantChangedError the active Mitsuba variant is "
+                           "'llvm_ad_mono', but mi_heightfield was imported in 'llvm_ad_rgb'")
+    assert "mi.set_variant('llvm_ad_mono') first, or MI_HEIGHTFIELD_VARIANT=llvm_ad_mono" in mono
+    assert scalar.startswith("scalar_rgb VariantChangedError") and "needs a JIT variant" in scalar
+    assert back == "llvm_ad_rgb HeightFieldPathIntegrator"
+
+
 OLD_LLVMS = sorted(path for pattern in ('/usr/lib/*/libLLVM-1[456].so*',
                                          '/usr/lib/llvm-1[456]/lib/libLLVM*.so*')
                    for path in glob.glob(pattern))
