@@ -85,8 +85,13 @@ def equivalent_integrator(kind, has_nested=False):
                     f"unless given, as '{kind}'), which renders the same image and "
                     f"differentiates it with the same samples, a pass at a time")
         return ours, defaults
-    nesting = ("; hf_aov takes no nested integrator: render the image and the AOVs in two "
-               "renders" if has_nested else '')
+    nesting = ''
+    if has_nested and kind == 'aov':
+        nesting = ("; hf_aov takes no nested integrator: render the image and the AOVs in two "
+                   "renders")
+    elif has_nested:  # moment, stokes: they had been told of hf_aov's nesting alone
+        nesting = (f"; an integrator that wraps others, as '{kind}' does, is not supported with "
+                   f"height fields: render with the nested integrator alone")
     raise IntegratorError(
         f"the scene has height fields, but its integrator '{kind}'"
         f"{' (with nested integrators)' if has_nested else ''} cannot see them and has no "

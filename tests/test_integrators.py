@@ -499,6 +499,18 @@ def test_built_in_integrators_are_switched_or_refused():
     assert aov.integrator().aov_names() == ['d.T']
     with pytest.raises(IntegratorError, match="'direct' cannot see them"):
         load_dict({**base, 'integrator': {'type': 'direct'}})
+    # An integrator wrapping others is told what to do, not of hf_aov's nesting.
+    for wrapper, nested in (('moment', 'path'), ('moment', 'hf_path'), ('stokes', 'path')):
+        with pytest.raises(IntegratorError) as refusal:
+            load_dict({**base, 'integrator': {'type': wrapper, 'inner': {'type': nested}}})
+        assert f"'{wrapper}' (with nested integrators)" in str(refusal.value)
+        assert str(refusal.value).endswith(f"an integrator that wraps others, as '{wrapper}' "
+                                           f"does, is not supported with height fields: render "
+                                           f"with the nested integrator alone)")
+    with pytest.raises(IntegratorError, match="hf_aov takes no nested integrator: render the "
+                                              "image and the AOVs in two renders"):
+        load_dict({**base, 'integrator': {'type': 'aov', 'aovs': 'd:depth',
+                                          'inner': {'type': 'path'}}})
     # prb renders path's image: hf_path with prb's depth of 6 unless given.
     for given, depth in (({}, 6), ({'max_depth': 3}, 3)):
         prb = load_dict({**base, 'integrator': {'type': 'prb', **given}}).integrator()
