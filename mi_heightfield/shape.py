@@ -236,6 +236,12 @@ def _check_parameters(props):
             raise HeightFieldError(
                 f"heightfield: a nested emitter must be an area light (type 'area'), got "
                 f"'{key}', a {value.class_name()}; place other emitters in the scene itself")
+        if isinstance(value, mi.Sensor):  # (in a scene file: an unnamed '_arg_0')
+            raise HeightFieldError(
+                f"heightfield: a nested sensor is not supported, got '{key}', a "
+                f"{value.class_name()}: Mitsuba samples a sensor's shape through C++ calls "
+                f"that never reach a height field; attach it to a 'rectangle' or 'disk' "
+                f"placed on or over the field")
         if isinstance(value, mi.Medium):
             if key not in MEDIA:
                 raise HeightFieldError(

@@ -76,6 +76,10 @@ DICT_CASES = [  # (parameters, expected message)
     ({}, "exactly one of 'filename'"),
     ({'data': tensor(fbm(5, 5)), 'light': {'type': 'point'}},
      r"nested emitter must be an area light \(type 'area'\), got 'light', a PointLight"),
+    # An irradiance meter on the field would measure the one triangle Mitsuba sees.
+    ({'data': tensor(fbm(5, 5)), 'meter': {'type': 'irradiancemeter'}},
+     "a nested sensor is not supported, got 'meter', a IrradianceMeter: .*attach it to a "
+     "'rectangle' or 'disk' placed on or over the field"),
     ({'data': tensor(fbm(5, 5)), 'water': {'type': 'homogeneous'}},
      "nested medium must be named 'interior' .* or 'exterior', got 'water'"),
     ({'data': tensor(fbm(5, 5)), 'texture': {'type': 'checkerboard'}},
