@@ -522,7 +522,10 @@ def load_dict(scene_dict):
     scene_dict = dict(scene_dict)
     if any(_is_height_field(value) for value in scene_dict.values()):
         keys = [key for key, value in scene_dict.items() if _is_integrator(value)]
-        if not keys and 'integrator' not in scene_dict:
+        # An instance is the scene's integrator under any key (another had made two:
+        # "Only one integrator can be specified per scene").
+        given = any(isinstance(value, mi.Integrator) for value in scene_dict.values())
+        if not keys and not given and 'integrator' not in scene_dict:
             # (an integrator registered from Python, e.g. a subclass of ours, is kept;
             # check_integrator refuses it below if it cannot see height fields)
             scene_dict['integrator'] = {'type': default_integrator()}

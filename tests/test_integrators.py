@@ -535,6 +535,11 @@ def test_integrators_registered_from_python_are_kept():
     assert kept.integrator().max_depth[0] == 3
     instance = mi.load_dict({'type': 'hf_path', 'max_depth': 2})
     assert load_dict({**base, 'integrator': instance}).integrator() is instance
+    # Under another key too (a default hf_path had been added beside it, and Mitsuba
+    # refused the scene's two integrators); Mitsuba's path is refused by name.
+    assert load_dict({**base, 'mine': instance}).integrator() is instance
+    with pytest.raises(IntegratorError, match=r"\(PathIntegrator\) cannot see them"):
+        load_dict({**base, 'mine': mi.load_dict({'type': 'path'})})
 
 
 def test_render_in_passes_matches_one_render():
