@@ -130,15 +130,20 @@ class _NestedObjects(mi.TraversalCallback):
             self.objects[name] = value
 
 
+def nested_objects(plugin):
+    """The objects that the Mitsuba object ``plugin``'s ``traverse`` puts, by name."""
+    nested = _NestedObjects()
+    plugin.traverse(nested)
+    return nested.objects
+
+
 def radiance_texture(emitter):
     """The radiance texture of the area light ``emitter``: the object its ``traverse``
     puts as ``radiance`` (Mitsuba 3.9.1's Python bindings give it no accessor). Not
     through the parameters of ``mi.traverse``, which name only the objects that hold
     values: the default radiance of the spectral variants, a D65 spectrum, holds none of
     its own (only its nested spectrum does)."""
-    nested = _NestedObjects()
-    emitter.traverse(nested)
-    return nested.objects['radiance']
+    return nested_objects(emitter)['radiance']
 
 
 def copied_area_light(emitter):

@@ -27,7 +27,7 @@ import drjit as dr
 import mitsuba as mi
 
 from .grouping import field_axes, in_direction_order
-from .lights import FieldLights
+from .lights import FieldLights, nested_objects
 from .shape import HeightField
 
 
@@ -55,21 +55,35 @@ def scene_shapes(scene):
     return list(shapes.values())
 
 
+def grouped_shapes(scene):
+    """The shapes inside the shapegroups of ``scene``: those that a shape the scene
+    holds holds in turn (of Mitsuba's shapes, only a shapegroup holds shapes). A shape
+    also in the scene itself (a top-level one that a group names by a ``<ref>``) is among
+    them: ``mi.traverse`` visits it once, where the scene holds it, so its parameters do
+    not tell that a group holds it too."""
+    shapes = {}
+    for holder in nested_objects(scene).values():
+        if isinstance(holder, mi.Shape):
+            for shape in nested_objects(holder).values():
+                if isinstance(shape, mi.Shape):
+                    shapes.setdefault(id(shape), shape)
+    return list(shapes.values())
+
+
 def check_no_instanced_fields(scene):
     """Raise :class:`ShapeGroupError` naming the height fields of ``scene`` that sit in a
-    ``shapegroup``: its parameters reach them, but they are not among its shapes. Mitsuba
-    traces a shapegroup's shapes, through its ``instance`` shapes, with Embree alone, which
-    cannot see a height field, so such a field would be silently invisible."""
-    direct = {id(shape) for shape in height_fields(scene)}
-    grouped = [shape for shape in scene_shapes(scene)
-               if isinstance(shape, HeightField) and id(shape) not in direct]
+    ``shapegroup`` (:func:`grouped_shapes`). Mitsuba traces a shapegroup's shapes, through
+    its ``instance`` shapes, with Embree alone, which cannot see a height field, so the
+    instances of such a field would be silently invisible (also where the scene holds the
+    field itself, which then showed once)."""
+    grouped = [shape for shape in grouped_shapes(scene) if isinstance(shape, HeightField)]
     if grouped:
         names = ', '.join(f"'{field.id()}'" for field in grouped)
         raise ShapeGroupError(
             f"heightfield {names} is inside a shapegroup: Mitsuba traces a shapegroup's "
             f"instances with Embree alone, which cannot see a height field, so it would be "
-            f"invisible; put the field in the scene itself instead, one heightfield per "
-            f"placement, each with its own to_world")
+            f"invisible; take the field out of the shapegroup and place each copy in the "
+            f"scene itself, one heightfield per placement, each with its own to_world")
 
 
 def scene_media(scene):

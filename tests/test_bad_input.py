@@ -179,6 +179,27 @@ def test_a_height_field_in_a_shapegroup_is_refused_not_left_invisible(tmp_path):
         load_file(tmp_path / 'scene.xml')
 
 
+def test_a_height_field_in_the_scene_and_in_a_shapegroup_is_refused(tmp_path):
+    """A field of the scene that a shapegroup names again by a <ref> (or holds as the same
+    object): ``mi.traverse`` visits it once, where the scene holds it, and the check had
+    passed it; the field showed once and its instances nowhere."""
+    write_inputs(tmp_path)
+    (tmp_path / 'scene.xml').write_text(
+        '<scene version="3.0.0"><shape type="heightfield" id="field">'
+        '<string name="filename" value="good.exr"/></shape>'
+        '<shape type="shapegroup" id="group"><ref id="field"/></shape>'
+        '<shape type="instance"><ref id="group"/>'
+        '<transform name="to_world"><translate x="3"/></transform></shape></scene>')
+    message = "heightfield '{}' is inside a shapegroup: .* take the field out of the shapegroup"
+    with pytest.raises(ShapeGroupError, match=message.format('field')):
+        load_file(tmp_path / 'scene.xml')
+    field = mi.load_dict({'type': 'heightfield', 'data': tensor(fbm(9, 9))})
+    with pytest.raises(ShapeGroupError, match=message.format('placed')):
+        load_dict({'type': 'scene', 'placed': field,
+                   'group': {'type': 'shapegroup', 'placed': field},
+                   'inst': {'type': 'instance', 'shapegroup': {'type': 'ref', 'id': 'group'}}})
+
+
 TRAVERSE_CASES = [  # (key, value, expected message)
     ('data', tensor(np.full((9, 11), np.nan, np.float32)), 'NaN or Inf'),
     ('data', mi.TensorXf(np.zeros(99, np.float32)), 'at least 2x2'),
