@@ -522,7 +522,7 @@ class HeightField(mi.Mesh):
                 shape = _checked_data(self.data, scale, self._update_reading)
             else:
                 _checked_height_range(max(map(abs, self.mipmap.height_range)), scale)
-            matrix = np.array(self.to_world.matrix, dtype=np.float64)
+            matrix = self._given_to_world()
             _checked_to_world(matrix @ self._ground64)
         except (HeightFieldError, ValueError):
             self._roll_back(changed)
@@ -530,6 +530,19 @@ class HeightField(mi.Mesh):
         if 'data' in changed:
             self._rebuild(shape)
         self._commit(matrix)
+
+    def _given_to_world(self):
+        """The float64 matrix of the ``to_world`` parameter after an update: the one the
+        field is placed with while the parameter holds its float32 rounding (what
+        ``mi.traverse`` exposes), else the parameter's new value. A placement read in
+        float64 (a scene file's, an ``mi.ScalarTransform4d``) had been rounded to float32
+        by every update, also of the heights or the scale alone: a tile at x = 123554.006
+        moved by 1.8e-3 and opened a crack at its seam, through which 8.4% of the rays
+        landing within 8e-3 of it fell."""
+        given = np.array(self.to_world.matrix, dtype=np.float64)
+        if np.array_equal(given, self._user_to_world64.astype(np.float32)):
+            return self._user_to_world64
+        return given
 
     def _rebuild(self, shape):
         """Build the mipmap of the new ``data`` (``shape``: its rows and columns), in place

@@ -7,7 +7,8 @@ import pytest
 import drjit as dr
 
 import mitsuba as mi
-from mi_heightfield import tensor
+from mi_heightfield import load_dict, tensor
+from mi_heightfield.scene import SceneGeometry, height_fields
 from mi_heightfield.terrain import fbm
 from mi_heightfield.tessellate import tessellate
 
@@ -115,6 +116,50 @@ def test_only_new_heights_rebuild_the_mipmap():
     with pytest.raises(ValueError, match="heights times 'scale' reach"):
         params.update()
     assert field.scale[0] == 2.0
+
+
+def test_an_update_keeps_a_placement_read_in_float64():
+    """Two tiles side by side far from the origin, placed in float64 (as a scene file's
+    transforms are read; here ``mi.ScalarTransform4d``): an update of one tile's scale or
+    heights to the same values leaves it where it was, and a new ``to_world`` is taken as
+    given. Every update had rounded the placement to its float32 value (the one
+    ``mi.traverse`` exposes): the right tile moved by 1.8e-3 and 8.4% of the rays landing
+    within 8e-3 of the seam fell through the crack."""
+    width, seam, cells = 194.425, 123456.7935, 16
+    heights = 50 * fbm(cells + 1, 2 * cells + 1, seed=23)
+    tiles = {name: {'type': 'heightfield', 'data': tensor(part),
+                    'to_world': mi.ScalarTransform4d().translate([seam + side * width / 2, 0, 0])
+                    .scale([width / 2, width / 2, 1])}
+             for name, part, side in (('left', heights[:, :cells + 1], -1),
+                                      ('right', heights[:, cells:], 1))}
+    scene = load_dict({'type': 'scene', **tiles})
+    rng = np.random.default_rng(5)
+    count = 20000
+    y = rng.uniform(-0.9, 0.9, count) * width / 2
+    gy = (y / (width / 2) + 1) / 2 * cells
+    row = np.minimum(gy.astype(int), cells - 1)
+    z = heights[row, cells] + (gy - row) * (heights[row + 1, cells] - heights[row, cells])
+    d = np.stack([np.ones(count), rng.uniform(-0.2, 0.2, count), -np.ones(count)])
+    d /= np.linalg.norm(d, axis=0)
+    target = np.stack([seam + rng.uniform(-8e-3, 8e-3, count), y, z])
+    ray = mi.Ray3f(mi.Point3f((target - 30 * d).astype(np.float32)),
+                   mi.Vector3f(d.astype(np.float32)))
+
+    def hits():
+        return SceneGeometry(scene).ray_intersect_preliminary(ray).t.numpy()
+    loaded = hits()
+    assert np.isfinite(loaded).all()  # watertight where both tiles are placed in float64
+    params = mi.traverse(scene)
+    params['right.scale'] = mi.Float(1.0)
+    params.update()
+    params['right.data'] = tensor(heights[:, cells:])
+    params.update()
+    assert np.array_equal(hits(), loaded)
+    moved = mi.ScalarTransform4f().translate([0, 0, 1]) @ params['right.to_world']
+    params['right.to_world'] = moved
+    params.update()
+    right, = (field for field in height_fields(scene) if field.id() == 'right')
+    assert np.array_equal(np.array(right.object_to_world.matrix), np.array(moved.matrix))
 
 
 def test_an_update_takes_heights_of_one_channel_as_the_load_does():
