@@ -325,6 +325,13 @@ class _Renderer:
     def compare(self, setup, perturb):
         (field_side, field_images, field_passes), geometry = self.fields(setup, perturb)
         mesh_side, mesh_images, mesh_passes = self.meshes(setup, geometry)
+        if not any((images['labels'] >= 0).any() for images in (field_images, mesh_images)):
+            raise ValueError(
+                f"no camera ray of {self.variants.path} meets a height field before the "
+                f"other shapes: validate compares the surfaces that camera rays meet first, "
+                f"so fields that other shapes hide from the sensor (inside a box of fog or "
+                f"glass, say) cannot be compared; validate a copy of the scene without the "
+                f"shapes around the fields, or with the sensor inside them")
         grids = [(part.heights.shape[1] - 1, part.heights.shape[0] - 1) for part in geometry]
         creases = (crease_pixels(field_images, grids, setup.subdivision) |
                    crease_pixels(mesh_images, grids, setup.subdivision))

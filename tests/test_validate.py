@@ -250,6 +250,20 @@ def test_a_film_smaller_than_a_noise_tile_is_refused_before_rendering():
         validate(SCENES / 'terrain.xml', width=9)
 
 
+def test_fields_hidden_by_other_shapes_are_named_as_such(tmp_path):
+    """Fields inside a closed null box, whose faces the camera rays meet first: the first
+    hits cannot be compared, and the error says why (it had read "neither render sees the
+    surface under test")."""
+    path = field_scene(tmp_path)
+    box = ('<shape type="cube"><transform name="to_world"><scale value="1.5"/></transform>'
+           '<bsdf type="null"/></shape>')
+    path.write_text(path.read_text().replace('</scene>', box + '</scene>'))
+    with pytest.raises(ValueError, match=r"no camera ray of .*field.xml meets a height field "
+                                         r"before the other shapes: .*\(inside a box of fog or "
+                                         r"glass"):
+        validate(path, width=16, passes=2, spp=1)
+
+
 def test_a_subdivision_whose_meshes_cannot_fit_is_refused_before_rendering(monkeypatch,
                                                                             capsys):
     # NumPy's "Unable to allocate 373. TiB" had named neither the option nor the fix.
