@@ -120,21 +120,14 @@ def read_height_file(path, *, channel=None, nodata=None, nodata_fill='error'):
     :class:`HeightFile` keeps the no-data value used (a tag's too), which later heights
     given for the same field must not hold either.
     """
-    path = check_height_file(path)
+    path = check_height_file(path, decode_unknown=False)
     suffix = path.suffix.lower()
     if suffix == '.npy' and channel is not None:
         raise HeightMapError(
             f"{path}: channel={channel!r} only applies to image files; "
             "slice the .npy array yourself and use as_height_grid")
 
-    try:
-        channels, file_nodata, valid = _read_channels(path, suffix)
-    except ImportError as exc:  # an optional reader is not installed
-        raise HeightMapError(f"{path}: {exc}") from None
-    except HeightMapError:  # a readable file the readers refuse, with their reason
-        raise
-    except Exception as exc:
-        raise HeightMapError(unreadable(path, exc)) from exc
+    channels, file_nodata, valid = _read_checked(path, suffix)
     source = str(path)
     if nodata is None and file_nodata is not None and nodata_fill != 'keep':
         nodata = _tag_value(file_nodata, path)
@@ -147,11 +140,15 @@ def read_height_file(path, *, channel=None, nodata=None, nodata_fill='error'):
     return HeightFile(heights, nodata)
 
 
-def check_height_file(path):
+def check_height_file(path, decode_unknown=True):
     """``path`` as a ``Path`` once it is known to be a file of a supported format whose
     header, where it can be read without decoding the samples (:func:`_declared_shape`),
     declares a grid a field can hold; else the :class:`HeightMapError` that reading it
-    raises. Frame sequences check every file so before the first frame."""
+    raises. Frame sequences check every file so before the first frame. A file whose
+    header is not recognised (a text file named ``.exr``, say, or a PNG holding a JPEG) is
+    decoded here to find out, unless ``decode_unknown`` is false (the caller then reads
+    it): a text file named as a height map had passed, and stopped a frame sequence once
+    the frames before it were rendered."""
     path = Path(path)
     problem = file_problem(path)  # first: a folder has no extension to be refused for
     if problem:
@@ -164,7 +161,28 @@ def check_height_file(path):
     declared = _declared_shape(path, suffix)
     if declared is not None:  # before decoding: a small file may declare gigabytes
         checked_grid_shape(declared, str(path))
+    elif decode_unknown and not (suffix in ('.tif', '.tiff') and _is_tiff(path)):
+        _read_checked(path, suffix)
     return path
+
+
+def _is_tiff(path):
+    """Whether ``path`` begins as a TIFF or BigTIFF file does (its reader checks the rest)."""
+    with open(path, 'rb') as file:
+        return file.read(4) in (b'II*\x00', b'MM\x00*', b'II+\x00', b'MM\x00+')
+
+
+def _read_checked(path, suffix):
+    """:func:`_read_channels` of ``path``, its failures as the :class:`HeightMapError` that
+    names the file."""
+    try:
+        return _read_channels(path, suffix)
+    except ImportError as exc:  # an optional reader is not installed
+        raise HeightMapError(f"{path}: {exc}") from None
+    except HeightMapError:  # a readable file the readers refuse, with their reason
+        raise
+    except Exception as exc:
+        raise HeightMapError(unreadable(path, exc)) from exc
 
 
 def _declared_shape(path, suffix):
@@ -181,9 +199,11 @@ def _declared_shape(path, suffix):
                 header = np.lib.format.read_array_header_1_0 if version == (1, 0) \
                     else np.lib.format.read_array_header_2_0
                 return header(file)[0]
+        with open(path, 'rb') as file:
+            head = file.read(24)
+        if suffix in ('.png', '.pfm') and head[:4] == b'v/1\x01':  # Mitsuba reads OpenEXR
+            suffix = '.exr'                                          # by its content
         if suffix == '.png':
-            with open(path, 'rb') as file:
-                head = file.read(24)
             if head[:8] != b'\x89PNG\r\n\x1a\n' or head[12:16] != b'IHDR':
                 return None
             return int.from_bytes(head[20:24], 'big'), int.from_bytes(head[16:20], 'big')

@@ -495,3 +495,22 @@ def test_bad_nodata(nodata):
 
 def test_error_is_value_error():
     assert issubclass(HeightMapError, ValueError)
+
+
+@pytest.mark.parametrize('name', ['notes.exr', 'notes.png', 'notes.pfm', 'notes.npy',
+                                  'notes.tif'])
+def test_a_file_named_as_a_height_map_that_is_none_fails_its_check(tmp_path, name):
+    # check_height_file is what frame sequences run on every file before the first frame: a
+    # text file of a height map's extension had passed, and stopped the sequence later.
+    (tmp_path / name).write_text('frames 0 and 1: waves')
+    with pytest.raises(HeightMapError, match=re.escape(str(tmp_path / name))):
+        heightmap.check_height_file(tmp_path / name)
+
+
+def test_a_png_holding_an_exr_passes_its_check_by_its_header(tmp_path, monkeypatch):
+    heights = RNG.uniform(0, 1, (5, 7)).astype(np.float32)
+    _write_exr(tmp_path / 'h.png', {'Y': heights})
+    monkeypatch.setattr(heightmap, '_read_channels', None)  # checked without decoding it
+    assert heightmap.check_height_file(tmp_path / 'h.png') == tmp_path / 'h.png'
+    monkeypatch.undo()
+    _check_grid(load_height_file(tmp_path / 'h.png'), heights)
