@@ -1,6 +1,6 @@
 """Write the input files of the example scenes (height maps and a colour map).
 
-Run ``python scenes/make_inputs.py [OUTPUT_DIR]`` (default: the folder of this script) or
+Run ``python3 scenes/make_inputs.py [OUTPUT_DIR]`` (default: the folder of this script) or
 import it and call :func:`make_all`. Every random choice has a fixed seed, so the files are
 regenerated exactly; ``tests/test_scenes.py`` checks that they match the committed ones.
 
