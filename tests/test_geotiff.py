@@ -412,15 +412,22 @@ def test_a_raster_of_one_row_is_placed_on_no_ground(tmp_path):
         georeference(path)
 
 
+def _masked_heights():
+    """An int16 grid of 20 x 30 heights from 300 up and the mask of its valid samples, 8 of
+    them invalid from (row, col) = (3, 10) on."""
+    heights = (np.arange(20 * 30).reshape(20, 30) % 97 + 300).astype(np.int16)
+    valid = np.ones(heights.shape, bool)
+    valid[3:5, 10:14] = False
+    return heights, valid
+
+
 def test_samples_outside_an_internal_mask_are_missing(tmp_path):
     """GDAL's per-dataset mask (a 1-bit page after the image) marks samples invalid: they
     are missing like no-data (they were read as heights, 0 here), named as masked (they were
     called NaN/Inf), whatever they hold (an int16 sentinel under the mask is no sentinel)."""
     import tifffile
     path = tmp_path / 'masked.tif'
-    heights = (np.arange(20 * 30).reshape(20, 30) % 97 + 300).astype(np.int16)
-    valid = np.ones(heights.shape, bool)
-    valid[3:5, 10:14] = False
+    heights, valid = _masked_heights()
     stored = np.where(valid, heights, 0).astype(np.int16)
     stored[4, 13] = -32768
     tifffile.imwrite(path, stored)
@@ -441,9 +448,7 @@ def test_samples_outside_a_side_car_mask_are_missing(tmp_path):
     3-band file is refused, naming the command that writes one band with its mask."""
     import tifffile
     path = tmp_path / 'masked.tif'
-    heights = (np.arange(20 * 30).reshape(20, 30) % 97 + 300).astype(np.int16)
-    valid = np.ones(heights.shape, bool)
-    valid[3:5, 10:14] = False
+    heights, valid = _masked_heights()
     tifffile.imwrite(path, np.where(valid, heights, 0).astype(np.int16))
     tifffile.imwrite(f'{path}.msk', valid.astype(np.uint8) * 255)
     with pytest.raises(HeightMapError, match=r"masked.tif: 8 invalid samples \(masked out by "
