@@ -421,6 +421,19 @@ def _masked_heights():
     return heights, valid
 
 
+def _masked_samples_missing(path, heights, valid):
+    """The heights of the file ``path`` (of :func:`_masked_heights`) with its masked samples
+    filled from their nearest neighbours, once loading it unfilled was refused, naming
+    them."""
+    with pytest.raises(HeightMapError, match=r"masked.tif: 8 invalid samples \(masked out by "
+                                             r"the file's mask\), first at \(row, col\) = "
+                                             r"\(3, 10\)"):
+        load_height_file(path)
+    filled = load_height_file(path, nodata_fill='nearest')
+    np.testing.assert_array_equal(filled[valid], heights[valid].astype(np.float32))
+    return filled
+
+
 def test_samples_outside_an_internal_mask_are_missing(tmp_path):
     """GDAL's per-dataset mask (a 1-bit page after the image) marks samples invalid: they
     are missing like no-data (they were read as heights, 0 here), named as masked (they were
@@ -432,12 +445,7 @@ def test_samples_outside_an_internal_mask_are_missing(tmp_path):
     stored[4, 13] = -32768
     tifffile.imwrite(path, stored)
     tifffile.imwrite(path, valid, append=True, subfiletype=4)
-    with pytest.raises(HeightMapError, match=r"masked.tif: 8 invalid samples \(masked out by "
-                                             r"the file's mask\), first at \(row, "
-                                             r"col\) = \(3, 10\)"):
-        load_height_file(path)
-    filled = load_height_file(path, nodata_fill='nearest')
-    np.testing.assert_array_equal(filled[valid], heights[valid].astype(np.float32))
+    filled = _masked_samples_missing(path, heights, valid)
     assert set(np.unique(filled[~valid])) <= set(heights[valid].astype(np.float32))
     np.testing.assert_array_equal(load_height_file(path, nodata_fill='keep'), stored)
 
@@ -451,12 +459,7 @@ def test_samples_outside_a_side_car_mask_are_missing(tmp_path):
     heights, valid = _masked_heights()
     tifffile.imwrite(path, np.where(valid, heights, 0).astype(np.int16))
     tifffile.imwrite(f'{path}.msk', valid.astype(np.uint8) * 255)
-    with pytest.raises(HeightMapError, match=r"masked.tif: 8 invalid samples \(masked out by "
-                                             r"the file's mask\), first at \(row, col\) = "
-                                             r"\(3, 10\)"):
-        load_height_file(path)
-    filled = load_height_file(path, nodata_fill='nearest')
-    np.testing.assert_array_equal(filled[valid], heights[valid].astype(np.float32))
+    filled = _masked_samples_missing(path, heights, valid)
     assert filled.min() >= 300
     assert load_height_file(path, nodata_fill='keep').min() == 0
     tifffile.imwrite(path, np.stack([heights] * 3), planarconfig='separate',
