@@ -7,7 +7,8 @@ has the bits of the one-process render; passes that arrive before their turn wai
 memory. Each pass comes with the samples per pixel its worker's sampler rendered
 (:func:`~mi_heightfield.progress.rendered_spp`), its weight in the sum: the client need
 not load the scene to know how its sampler rounds a count. :func:`save` writes all of it
-(the ordered sum, the waiting passes, each pass's samples, the channel names) atomically
+(the ordered sum, the waiting passes, each pass's samples, the channel names, the Mitsuba
+variant and the Mitsuba and Dr.Jit versions they were rendered with) atomically
 to one ``.npz`` file, so an interrupted render loses only the passes in flight;
 :func:`load` restores it, refusing a checkpoint of another render, and one of an earlier
 version, which had weighted each pass by the samples asked of it
@@ -73,9 +74,11 @@ def files_digest(files):
 class PassCollector:
     """The finished passes of the render ``arguments`` (see the module docstring)."""
 
-    def __init__(self, arguments, channels=(), variant=None):
+    def __init__(self, arguments, channels=(), variant=None, software=None):
         self.arguments, self.channels = arguments, tuple(channels)
         self.variant = variant  # the Mitsuba variant of the passes (None: none yet)
+        # The Mitsuba and Dr.Jit versions of the passes (worker.software(); None: unknown).
+        self.software = software
         self.asked = dict(arguments.plan())  # seed -> the spp asked of its pass
         self.spp_of = {}   # seed -> the spp its pass rendered, for each seed added
         self.sum = PassSum()
@@ -157,7 +160,8 @@ def save(collector, path):
         arrays[f'waiting_{seed}'] = image
     header = {'arguments': asdict(collector.arguments), 'summed': collector.summed,
               'rendered_spp': sorted(collector.spp_of.items()),
-              'channels': list(collector.channels), 'variant': collector.variant}
+              'channels': list(collector.channels), 'variant': collector.variant,
+              'software': collector.software}
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as temporary:
         np.savez(temporary, header=np.array(json.dumps(header)), **arrays)
@@ -177,7 +181,8 @@ def load(path, arguments):
         raise ValueError(f"the checkpoint {path} is of another render "
                          f"({_differences(stored, arguments)}); remove it or render with "
                          f"its arguments")
-    collector = PassCollector(arguments, header['channels'], header.get('variant'))
+    collector = PassCollector(arguments, header['channels'], header.get('variant'),
+                              header.get('software'))
     collector.summed = header['summed']
     collector.spp_of = {seed: spp for seed, spp in header['rendered_spp']}
     if 'total' in arrays:

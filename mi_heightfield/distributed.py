@@ -464,10 +464,20 @@ def render(client, scene, spp, pass_spp=16, defines=(), checkpoint_file=None, re
     for variant in set(_answer(client.run, worker.variant).values()) if collector.seeds else ():
         collector.check_variant(variant, f"the workers resuming {arguments.describe()} "
                                          f"render in")
+    # The workers render with the client's versions (worker.check_software); the passes
+    # of a checkpoint, with those it was saved with.
+    software = worker.software()
+    if collector.seeds and collector.software not in (None, software):
+        raise worker.SoftwareDiffers(
+            f"the checkpoint {checkpoint_file} holds passes of {arguments.describe()} "
+            f"rendered with {worker.listed(collector.software)}, this render has "
+            f"{worker.listed(software)}: its passes would average with theirs unseen; "
+            f"resume with the checkpoint's versions, or remove it to render again")
+    collector.software = software
     total = len(arguments.plan())
     resumed, rendered, start = collector.seeds, {}, time.perf_counter()
     counts = tuple(sorted({count for _, count in arguments.plan()}))
-    tasks = [(seed, (path, defines, arguments.digest, seed, count, counts, worker.software()))
+    tasks = [(seed, (path, defines, arguments.digest, seed, count, counts, software))
              for seed, count in collector.missing()]
     with reporting(report, total, 'pass', done=len(resumed)) as report:
         report(len(resumed), total, 0.0)

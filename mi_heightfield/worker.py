@@ -60,13 +60,16 @@ def software():
     return {'mitsuba': mi.__version__, 'drjit': dr.__version__}
 
 
+def listed(versions):
+    """``versions`` (:func:`software`) as text: ``drjit 1.5.0, mitsuba 3.9.1``."""
+    return ', '.join(f"{name} {version}" for name, version in sorted(versions.items()))
+
+
 def check_software(expected):
     """Refuse to render for a client whose :func:`software` was ``expected`` (None: no
     check) if this process's differs."""
     mine = software()
     if expected is not None and expected != mine:
-        def listed(versions):
-            return ', '.join(f"{name} {version}" for name, version in sorted(versions.items()))
         pins = ' '.join(f"{name}=={version}" for name, version in sorted(expected.items()))
         raise SoftwareDiffers(f"this worker has {listed(mine)}, the client {listed(expected)}: "
                               f"its images would differ from the others'; install the "

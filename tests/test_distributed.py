@@ -211,6 +211,38 @@ def test_workers_of_other_mitsuba_or_drjit_versions_refuse_the_render(client, sc
     assert not (tmp_path / 'f00.exr').exists()
 
 
+def test_a_checkpoint_of_other_mitsuba_or_drjit_versions_is_not_resumed(client, scenes,
+                                                                          tmp_path):
+    # The workers are checked against the client, whose versions may have changed since
+    # the checkpoint was saved (an upgrade on every machine): its passes had averaged with
+    # the new ones unseen. A checkpoint keeps the versions of its passes.
+    path, defines = worker.scene_source(scenes['box'])
+    saved = tmp_path / 'older.npz'
+    older = PassCollector(RenderArguments.of(path, (), 10, 3), variant=mi.variant(),
+                          software={**worker.software(), 'mitsuba': '3.8.0'})
+    older.add(0, np.zeros((2, 3, 3), np.float32), 3, variant=mi.variant())
+    save(older, saved)
+
+    def no_pass(*_):
+        raise AssertionError('a pass was rendered beside those of other versions')
+
+    with pytest.raises(worker.SoftwareDiffers, match=re.escape(
+            f"the checkpoint {saved} holds passes of {path} --spp 10 --pass-spp 3 rendered "
+            f"with drjit {worker.software()['drjit']}, mitsuba 3.8.0, this render has "
+            f"{worker.listed(worker.software())}: its passes would average")):
+        distributed.render(client, scenes['box'], 10, 3, checkpoint_file=saved, resume=True,
+                           report=no_pass)
+    # A render's checkpoint holds the versions it rendered with.
+    def interrupt_after_one(done, *_):
+        if done:
+            raise Interrupted
+
+    with pytest.raises(Interrupted):
+        distributed.render(client, scenes['box'], 10, 3, checkpoint_file=saved,
+                           report=interrupt_after_one)
+    assert load(saved, RenderArguments.of(path, (), 10, 3)).software == worker.software()
+
+
 def test_passes_add_in_seed_order_whatever_order_they_arrive_in(scenes, tmp_path):
     """Each pass weighs the spp it rendered, kept through a checkpoint: passes of 3, 3, 3
     and 1 spp asked, rendered as a stratified sampler rounds them, 4, 4, 4 and 1."""
