@@ -238,6 +238,25 @@ def _nodata_text(page, side_car, path):
     return None if tag is None else str(tag.value).strip('\x00 ')
 
 
+def _checked_header(tif, path):
+    """``(image page, no-data text or None)`` of ``tif`` (the file ``path``), once its header
+    and side-car ``.aux.xml`` are known to describe an image a field can take (see
+    :func:`read_geotiff`), without decoding its samples."""
+    side_car = _side_car_bands(path)
+    page = _image_page(tif, path)
+    checked_grid_shape((page.imagelength, page.imagewidth), str(path))
+    _refuse_scaled_bands(page, side_car, path)
+    return page, _nodata_text(page, side_car, path)
+
+
+def check_geotiff(path):
+    """Raise what :func:`read_geotiff` raises for the header and side-car ``.aux.xml`` of
+    the (Geo)TIFF file ``path`` (a stack, a raster too large, a scaled band, ...), without
+    decoding its samples: frame sequences check every file so before the first frame."""
+    with _tifffile().TiffFile(str(path)) as tif:
+        _checked_header(tif, path)
+
+
 def read_geotiff(path):
     """``({band name: (rows, cols) array}, no-data value or None, mask of valid samples or
     None)`` of a (Geo)TIFF file.
@@ -252,12 +271,8 @@ def read_geotiff(path):
     header declares: before decoding, since a small compressed file may declare gigabytes
     of samples. So is a file with a band GDAL reads through a scale and an offset.
     """
-    side_car = _side_car_bands(path)
     with _tifffile().TiffFile(str(path)) as tif:
-        page = _image_page(tif, path)
-        checked_grid_shape((page.imagelength, page.imagewidth), str(path))
-        _refuse_scaled_bands(page, side_car, path)
-        nodata = _nodata_text(page, side_car, path)
+        page, nodata = _checked_header(tif, path)
         pixels = page.asarray()
         valid = _valid_mask(tif, page, path)
     if 'S' in page.axes:  # samples per pixel, interleaved (YXS) or planar (SYX): bands

@@ -146,9 +146,11 @@ def check_height_file(path, decode_unknown=True):
     declares a grid a field can hold; else the :class:`HeightMapError` that reading it
     raises. Frame sequences check every file so before the first frame. A file whose
     header is not recognised (a text file named ``.exr``, say, or a PNG holding a JPEG) is
-    decoded here to find out, unless ``decode_unknown`` is false (the caller then reads
-    it): a text file named as a height map had passed, and stopped a frame sequence once
-    the frames before it were rendered."""
+    decoded here to find out, and a TIFF file's header and side-car ``.aux.xml`` are read
+    as its reader reads them (:func:`~mi_heightfield.geotiff.check_geotiff`), unless
+    ``decode_unknown`` is false (the caller then reads the file): a text file named as a
+    height map, or a TIFF stack, had passed, and stopped a frame sequence once the frames
+    before it were rendered."""
     path = Path(path)
     problem = file_problem(path)  # first: a folder has no extension to be refused for
     if problem:
@@ -161,7 +163,10 @@ def check_height_file(path, decode_unknown=True):
     declared = _declared_shape(path, suffix)
     if declared is not None:  # before decoding: a small file may declare gigabytes
         checked_grid_shape(declared, str(path))
-    elif decode_unknown and not (suffix in ('.tif', '.tiff') and _is_tiff(path)):
+    elif decode_unknown and suffix in ('.tif', '.tiff') and _is_tiff(path):
+        from .geotiff import check_geotiff
+        _checked_call(path, check_geotiff, path)  # its header and side-car, not its samples
+    elif decode_unknown:
         _read_checked(path, suffix)
     return path
 
@@ -175,8 +180,14 @@ def _is_tiff(path):
 def _read_checked(path, suffix):
     """:func:`_read_channels` of ``path``, its failures as the :class:`HeightMapError` that
     names the file."""
+    return _checked_call(path, _read_channels, path, suffix)
+
+
+def _checked_call(path, call, *args):
+    """``call(*args)``, a reading of the file ``path``, its failures as the
+    :class:`HeightMapError` that names the file."""
     try:
-        return _read_channels(path, suffix)
+        return call(*args)
     except ImportError as exc:  # an optional reader is not installed
         raise HeightMapError(f"{path}: {exc}") from None
     except HeightMapError:  # a readable file the readers refuse, with their reason

@@ -497,6 +497,34 @@ def test_a_raster_too_large_is_refused_before_it_is_decoded(tmp_path, monkeypatc
         mi.load_dict({'type': 'heightfield', 'filename': str(path)})
 
 
+def test_the_check_before_a_frame_sequence_reads_a_tiffs_header_as_its_reader_does(
+        tmp_path, monkeypatch):
+    """check_height_file, which frame sequences run on every file before the first frame,
+    had passed any file beginning as a TIFF: a stack, a raster declaring 50000 x 50000
+    samples or a band with a scale stopped the sequence once the frames before it were
+    rendered. They are refused by their headers, the samples not decoded."""
+    import tifffile
+    from mi_heightfield.heightmap import check_height_file
+    heights = np.arange(20, dtype=np.int16).reshape(4, 5)
+    tifffile.imwrite(tmp_path / 'stack.tif', np.stack([heights, heights]))
+    tifffile.imwrite(tmp_path / 'scaled.tif', heights,
+                     extratags=[gdal_metadata((0, 'scale', '0.1'))])
+    tifffile.imwrite(tmp_path / 'huge.tif', np.zeros((16, 16), np.float32), tile=(16, 16))
+    with tifffile.TiffFile(tmp_path / 'huge.tif', mode='r+b') as tif:
+        tif.pages[0].tags['ImageWidth'].overwrite(50000)
+        tif.pages[0].tags['ImageLength'].overwrite(50000)
+    tifffile.imwrite(tmp_path / 'good.tif', heights)
+
+    def decode(*args, **kwargs):
+        raise AssertionError("the samples were decoded")
+    monkeypatch.setattr(tifffile.TiffPage, 'asarray', decode)
+    for name, message in (('stack', 'holds 2 images'), ('scaled', 'band 1 has scale 0.1'),
+                          ('huge', '50000 x 50000 = 2500000000 samples')):
+        with pytest.raises(HeightMapError, match=rf"{name}\.tif:? {message}"):
+            check_height_file(tmp_path / f'{name}.tif')
+    assert check_height_file(tmp_path / 'good.tif') == tmp_path / 'good.tif'
+
+
 UTM_KEYS = {1024: 1, 1025: 1, 3072: 32616, 3076: 9001}
 GEOGRAPHIC_KEYS = {1024: 2, 1025: 1, 2048: 4326}
 TIE = (0.0, 0.0, 0.0, 500000.0, 4000000.0, 0.0)
