@@ -185,12 +185,16 @@ def _side_car_bands(path):
         return {}
     try:
         root = ElementTree.parse(sidecar).getroot()
-    except (OSError, ElementTree.ParseError) as error:
+        bands = {int(band.get('band', 1)): {field.tag: field.text.strip() for field in band
+                                            if field.tag in ('NoDataValue', 'Scale', 'Offset')
+                                            and field.text}
+                 for band in root.iter('PAMRasterBand')}
+        for fields in bands.values():
+            for name in set(fields) & {'Scale', 'Offset'}:
+                float(fields[name])  # a number, else the side-car is named as unreadable
+    except (OSError, ElementTree.ParseError, ValueError) as error:
         raise HeightMapError(unreadable(sidecar, error)) from error
-    return {int(band.get('band', 1)): {field.tag: field.text.strip() for field in band
-                                       if field.tag in ('NoDataValue', 'Scale', 'Offset')
-                                       and field.text}
-            for band in root.iter('PAMRasterBand')}
+    return bands
 
 
 def _refuse_scaled_bands(page, side_car, path):
@@ -201,11 +205,18 @@ def _refuse_scaled_bands(page, side_car, path):
     parameter gives an offset."""
     factors = {}  # band number: {'scale': ..., 'offset': ...}
     tag = page.tags.get(_METADATA_TAG)
-    if tag is not None:
-        for item in ElementTree.fromstring(str(tag.value).strip('\x00 ')).iter('Item'):
+    try:
+        items = () if tag is None else \
+            ElementTree.fromstring(str(tag.value).strip('\x00 ')).iter('Item')
+        for item in items:
             if item.get('role') in ('scale', 'offset') and item.get('sample') is not None:
                 band = factors.setdefault(int(item.get('sample')) + 1, {})
                 band[item.get('role')] = float(item.text)
+    except (ElementTree.ParseError, TypeError, ValueError) as error:
+        raise HeightMapError(
+            f"{path}: its GDAL_METADATA tag cannot be read ({error}), so whether GDAL reads "
+            f"its bands through a scale and an offset is not known; have GDAL write the "
+            f"file again: gdal_translate {path} rewritten.tif") from None
     for band, fields in side_car.items():
         for name in ('Scale', 'Offset'):
             if name in fields:

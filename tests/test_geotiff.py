@@ -685,6 +685,11 @@ def test_a_band_with_a_scale_and_offset_is_refused(tmp_path):
     tifffile.imwrite(path, stored, extratags=[gdal_metadata((0, 'scale', '1'),
                                                             (0, 'offset', '0'))])
     np.testing.assert_array_equal(load_height_file(path), stored)
+    # A tag that cannot be read is named: it had been taken for a corrupt image file.
+    tifffile.imwrite(path, stored, extratags=[gdal_metadata((0, 'scale', 'a & b'))])
+    with pytest.raises(HeightMapError, match=re.escape(
+            f"{path}: its GDAL_METADATA tag cannot be read (not well-formed")):
+        load_height_file(path)
 
 
 def test_a_side_car_aux_xml_gives_the_no_data_value_and_scales(tmp_path):
@@ -721,6 +726,12 @@ def test_a_side_car_aux_xml_gives_the_no_data_value_and_scales(tmp_path):
     side_car.write_text('<PAMDataset><Metadata>')
     with pytest.raises(HeightMapError, match=r"cannot read .*dem\.tif\.aux\.xml: "):
         load_height_file(path, channel='1')
+    # Values that are no numbers name the side-car, not the image file, as unreadable.
+    for fields in ('<Scale>0,5</Scale>', ''):
+        side_car.write_text(f'<PAMDataset><PAMRasterBand band="{2 if fields else "two"}">'
+                            f'{fields}</PAMRasterBand></PAMDataset>')
+        with pytest.raises(HeightMapError, match=r"cannot read .*dem\.tif\.aux\.xml: "):
+            load_height_file(path, channel='1')
 
 
 def test_an_update_holding_the_files_no_data_tag_value_is_refused(tmp_path):
