@@ -14,12 +14,11 @@ unchanged file.
 A task carries the digest of the scene's description as the client read it when the
 render started (:func:`~mi_heightfield.checkpoint.scene_digest`): a worker that finds the
 file edited since refuses the task (:class:`SceneChanged`) rather than render the new
-scene into the old one's image. It also carries the client's Mitsuba and Dr.Jit versions (:func:`software`): a worker
-with others refuses the task (:class:`SoftwareDiffers`), since its passes would not have
-the bits of the others' (kernels compiled by another Dr.Jit, another Mitsuba's plugins) and
-would average into the image unseen. A process renders one task at a time
-(:data:`RENDERING`):
-its scenes are shared, and a worker with several threads (``dask worker`` starts one per
+scene into the old one's image. It also carries the client's Mitsuba and Dr.Jit versions
+(:func:`software`): a worker with others refuses the task (:class:`SoftwareDiffers`), since
+its passes would not have the bits of the others' (kernels compiled by another Dr.Jit,
+another Mitsuba's plugins) and would average into the image unseen. A process renders one
+task at a time (:data:`RENDERING`): its scenes are shared, and a worker with several threads (``dask worker`` starts one per
 core) had rendered two passes into one scene at once, or one frame with another's
 heights (images off by up to 7% on a third of the pixels, different in every run);
 Dr.Jit's own threads use the cores.
