@@ -18,10 +18,10 @@ scene into the old one's image. It also carries the client's Mitsuba and Dr.Jit 
 (:func:`software`): a worker with others refuses the task (:class:`SoftwareDiffers`), since
 its passes would not have the bits of the others' (kernels compiled by another Dr.Jit,
 another Mitsuba's plugins) and would average into the image unseen. A process renders one
-task at a time (:data:`RENDERING`): its scenes are shared, and a worker with several threads (``dask worker`` starts one per
-core) had rendered two passes into one scene at once, or one frame with another's
-heights (images off by up to 7% on a third of the pixels, different in every run);
-Dr.Jit's own threads use the cores.
+task at a time (:data:`RENDERING`): its scenes are shared, and a worker with several
+threads (``dask worker`` starts one per core) had rendered two passes into one scene at
+once, or one frame with another's heights (images off by up to 7% on a third of the
+pixels, different in every run); Dr.Jit's own threads use the cores.
 """
 
 import os
