@@ -13,6 +13,7 @@ Without a Dask client nothing imports ``distributed``.
 import glob
 import re
 import time
+from contextlib import closing
 from pathlib import Path
 
 from . import worker
@@ -93,7 +94,9 @@ def render_frames(scene, heights, output, frames=None, spp=16, pass_spp=16, fiel
     else:
         from .distributed import map_unordered
         finished = map_unordered(client, worker.render_frame, tasks)
-    with reporting(report, len(paths), 'frame', done=done) as report:
+    # Closed however the loop ends (Ctrl-C while a frame is written, a report that raises),
+    # so that the frames still queued on a cluster are cancelled before this returns.
+    with reporting(report, len(paths), 'frame', done=done) as report, closing(finished):
         report(done, len(paths), 0.0)
         for frame, (image, channels) in finished:
             write_image(paths[frame], image, channels, preview=False)

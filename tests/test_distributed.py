@@ -308,6 +308,31 @@ def test_frames_on_the_cluster_are_the_frames_of_one_process(client, scenes, tmp
     assert np.abs(local[0] - local[1]).mean() > 1e-3  # the field moved
 
 
+def test_a_stopped_sequence_leaves_no_frame_on_the_cluster(client, scenes, tmp_path):
+    """Whatever stops the loop over the frames (Ctrl-C while a frame is written, a
+    ``report`` that raises) cancels the frames still queued before the call returns. They
+    had stayed on the cluster, rendering, for as long as the exception's traceback lived
+    (a notebook keeps the last one), and a Ctrl-C of ``frames --workers`` printed
+    "Exception ignored ... RuntimeError: IOLoop is closed" when they were cancelled after
+    the client had closed. (``distributed.render`` loops over the results without naming
+    them, so they end with the loop.)"""
+    def interrupt_after_one(done, total, elapsed):
+        if done >= 1:
+            raise Interrupted
+
+    def held(prefix):  # the tasks the client has on the cluster
+        client.sync(asyncio.sleep, 0.05)
+        return sum(str(name).startswith(prefix) for name in client.futures)
+
+    with pytest.raises(Interrupted) as stopped:
+        render_frames(scenes['box'], waves, str(tmp_path / 'f{:02d}.exr'), frames=8, spp=1,
+                      pass_spp=1, client=client, report=interrupt_after_one)
+    assert stopped.value.__traceback__ is not None and held('render_frame-') == 0
+    with pytest.raises(Interrupted):
+        distributed.render(client, scenes['box'], 8, 1, report=interrupt_after_one)
+    assert held('render_pass-') == 0
+
+
 def test_frames_command_renders_height_files_and_resumes(scenes, tmp_path, capsys):
     for frame in range(3):
         mi.Bitmap(waves(frame)).write(str(tmp_path / f'heights_{frame}.exr'))
