@@ -11,6 +11,7 @@ Without a Dask client nothing imports ``distributed``.
 """
 
 import glob
+import os
 import re
 import time
 from contextlib import closing
@@ -62,7 +63,8 @@ def render_frames(scene, heights, output, frames=None, spp=16, pass_spp=16, fiel
     """Render a frame sequence of the scene file ``scene`` into the files of ``output``
     (:func:`frame_path`) and return their paths, in frame order.
 
-    ``heights``: a list of height map files (frame ``i`` is file ``i``), or a callable from
+    ``heights``: a list of height map files (frame ``i`` is file ``i``), a glob pattern of
+    them (a ``str`` or path, as ``--heights``: :func:`height_files`), or a callable from
     the frame number to an array with ``frames`` frames (called where the frame is
     rendered: on a cluster it must be picklable, e.g. a module-level function or a lambda
     of picklable values). ``field``: the id of the height field to animate (may be omitted
@@ -73,6 +75,8 @@ def render_frames(scene, heights, output, frames=None, spp=16, pass_spp=16, fiel
     :class:`~mi_heightfield.progress.ProgressBar` of frames.
     """
     path, defines = worker.scene_source(scene, defines)
+    if isinstance(heights, (str, os.PathLike)):  # iterated, its characters had been files
+        heights = height_files(heights)
     if callable(heights):
         if frames is None or frames < 1:
             raise ValueError(f"frames must be >= 1 with a callable of heights, got {frames}")

@@ -355,6 +355,24 @@ def test_frames_command_renders_height_files_and_resumes(scenes, tmp_path, capsy
     assert "--heights" in capsys.readouterr().err
 
 
+def test_frames_of_a_pattern_are_the_frames_of_its_files(scenes, tmp_path):
+    # A str or path is a pattern, as --heights (its characters had been taken for the
+    # files: "/ is a directory, not a file").
+    files = []
+    for frame in range(2):
+        files.append(tmp_path / f'heights_{frame}.exr')
+        mi.Bitmap(waves(frame)).write(str(files[-1]))
+    rendered = {}
+    for name, heights in [('list', files), ('str', str(tmp_path / 'heights_*.exr')),
+                          ('path', tmp_path / 'heights_*.exr')]:
+        rendered[name] = [np.array(mi.Bitmap(str(path))) for path in render_frames(
+            scenes['box'], heights, str(tmp_path / name / 'f{:02d}.exr'), spp=1, pass_spp=1,
+            report=quiet)]
+    assert len(rendered['list']) == 2
+    for name in ('str', 'path'):
+        assert all(map(np.array_equal, rendered[name], rendered['list']))
+
+
 def test_a_frame_file_that_is_no_height_map_is_refused_before_the_first_frame(
         scenes, tmp_path, capsys, monkeypatch):
     """A pattern that also matches a text file, or a height map declaring too many samples:
