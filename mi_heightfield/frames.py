@@ -65,7 +65,8 @@ def render_frames(scene, heights, output, frames=None, spp=16, pass_spp=16, fiel
 
     ``heights``: a list of height map files (frame ``i`` is file ``i``), a glob pattern of
     them (a ``str`` or path, as ``--heights``: :func:`height_files`), or a callable from
-    the frame number to an array with ``frames`` frames (called where the frame is
+    the frame number to an array with ``frames`` frames (with files, ``frames`` may be
+    omitted or their number; called where the frame is
     rendered: on a cluster it must be picklable, e.g. a module-level function or a lambda
     of picklable values). ``field``: the id of the height field to animate (may be omitted
     if the scene has one). ``spp``, ``pass_spp``, ``defines``: as for ``render``.
@@ -86,6 +87,10 @@ def render_frames(scene, heights, output, frames=None, spp=16, pass_spp=16, fiel
         # file the pattern matched) had stopped the sequence once the frames before it
         # were rendered.
         sources = [str(check_height_file(file).resolve()) for file in heights]
+        if frames is not None and frames != len(sources):  # had been ignored
+            raise ValueError(f"frames={frames} with {len(sources)} height map files: the "
+                             f"files are the frames; give those to render (e.g. "
+                             f"files[:{frames}])")
     paths = [frame_path(output, frame) for frame in range(len(sources))]
     todo = [frame for frame, file in enumerate(paths) if not (resume and file.exists())]
     done, start = len(paths) - len(todo), time.perf_counter()

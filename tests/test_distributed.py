@@ -355,7 +355,7 @@ def test_frames_command_renders_height_files_and_resumes(scenes, tmp_path, capsy
     assert "--heights" in capsys.readouterr().err
 
 
-def test_frames_of_a_pattern_are_the_frames_of_its_files(scenes, tmp_path):
+def test_height_files_given_in_python_as_a_list_or_a_pattern(scenes, tmp_path):
     # A str or path is a pattern, as --heights (its characters had been taken for the
     # files: "/ is a directory, not a file").
     files = []
@@ -371,6 +371,11 @@ def test_frames_of_a_pattern_are_the_frames_of_its_files(scenes, tmp_path):
     assert len(rendered['list']) == 2
     for name in ('str', 'path'):
         assert all(map(np.array_equal, rendered[name], rendered['list']))
+    # A count of frames other than the files' (it had been ignored, every file rendered).
+    with pytest.raises(ValueError, match=r'frames=1 with 2 height map files'):
+        render_frames(scenes['box'], files, str(tmp_path / 'one' / 'f{:02d}.exr'), frames=1,
+                      report=quiet)
+    assert not (tmp_path / 'one').exists()
 
 
 def test_a_frame_file_that_is_no_height_map_is_refused_before_the_first_frame(
