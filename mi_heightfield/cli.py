@@ -337,7 +337,9 @@ def frames_command(args):
                                   pass_spp=args.pass_spp, field=args.field,
                                   defines=_variables(args.define), client=client,
                                   resume=args.resume)
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, RuntimeError) as error:  # a frame's mi.render: a RuntimeError
+        if not _interrupted(error):
+            raise
         print("mi-heightfield: interrupted; the frame files written are complete: add "
               "--resume to render only the others", file=sys.stderr)
         return 130

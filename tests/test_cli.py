@@ -320,6 +320,23 @@ def test_a_frames_run_that_loses_its_cluster_says_how_to_resume(scene_file, monk
             in capsys.readouterr().err)
 
 
+def test_a_frames_run_interrupted_inside_a_render_says_how_to_resume(scene_file, monkeypatch,
+                                                                    capsys):
+    # Inside mi.render, Dr.Jit hands the KeyboardInterrupt on as a RuntimeError: a Ctrl-C
+    # there (nearly always, in one process) had said "interrupted" alone.
+    def interrupted_in_render(*args, **kwargs):
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as interrupt:
+            raise RuntimeError("drjit.custom(<Render>): error (see above).") from interrupt
+    monkeypatch.setattr(frames, 'render_frames', interrupted_in_render)
+    assert cli.main(['frames', str(scene_file), '--heights', str(scene_file.parent / '*.exr'),
+                     '-o', str(scene_file.parent / 'f_{:02d}.exr')]) == 130
+    assert capsys.readouterr().err == ("mi-heightfield: interrupted; the frame files written "
+                                       "are complete: add --resume to render only the "
+                                       "others\n")
+
+
 @pytest.mark.parametrize('command', ['render', 'frames'])
 @pytest.mark.parametrize('integrator', ['aov', 'hf_aov'])
 def test_a_png_of_aov_channels_alone_is_refused_before_rendering(scene_file, monkeypatch,
