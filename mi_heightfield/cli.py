@@ -320,6 +320,8 @@ def _is_cluster_lost(error):
 
 
 def frames_command(args):
+    from .checkpoint import lock_path
+    from .files import exclusive_lock, folder_for
     from .frames import frame_path, height_files, render_frames
     from .images import IMAGE_SUFFIXES
     from .loading import readable_scene_file, switches_unlogged
@@ -331,8 +333,15 @@ def frames_command(args):
     kept = sum(frame_path(args.output, frame).exists() for frame in range(len(heights))) \
         if args.resume else 0
     start = time.perf_counter()
+    lock = lock_path(frame_path(args.output, 0))
     try:
-        with _cluster(args) as client:
+        # One sequence into a pattern at a time: two would render the same frames twice and
+        # write each file twice, as the render into one file's lock prevents.
+        with folder_for(lock), exclusive_lock(lock, busy=f"another frames command is writing "
+                                                         f"{args.output} (it holds {lock}); "
+                                                         f"wait for it to end, or give "
+                                                         f"another -o"), \
+                _cluster(args) as client:
             paths = render_frames(args.scene, heights, args.output, spp=args.spp,
                                   pass_spp=args.pass_spp, field=args.field,
                                   defines=_variables(args.define), client=client,

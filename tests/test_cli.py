@@ -337,6 +337,22 @@ def test_a_frames_run_interrupted_inside_a_render_says_how_to_resume(scene_file,
                                        "others\n")
 
 
+def test_a_second_frames_run_into_the_same_pattern_is_refused(scene_file, monkeypatch,
+                                                              capsys):
+    # Two would render every frame twice and write each file twice.
+    from mi_heightfield.checkpoint import lock_path
+    from mi_heightfield.files import exclusive_lock
+    monkeypatch.setattr(frames, 'render_frames', _unreachable)
+    pattern = str(scene_file.parent / 'out' / 'f_{:02d}.exr')
+    lock = lock_path(frames.frame_path(pattern, 0))
+    lock.parent.mkdir()
+    with exclusive_lock(lock, busy='held'):
+        assert cli.main(['frames', str(scene_file), '--heights',
+                         str(scene_file.parent / '*.exr'), '-o', pattern]) == 1
+    assert (f"another frames command is writing {pattern} (it holds {lock}); wait for it to "
+            f"end, or give another -o") in capsys.readouterr().err
+
+
 @pytest.mark.parametrize('command', ['render', 'frames'])
 @pytest.mark.parametrize('integrator', ['aov', 'hf_aov'])
 def test_a_png_of_aov_channels_alone_is_refused_before_rendering(scene_file, monkeypatch,
