@@ -44,14 +44,13 @@ class ShapeGroupError(ValueError):
 
 
 def scene_shapes(scene):
-    """Every shape of ``scene``: its own (``scene.shapes()``) and those inside its
-    ``shapegroup``s, which ``scene.shapes()`` leaves out (it lists their ``instance``
-    shapes) but whose BSDFs and media the paths meet all the same. The parameters of
-    ``mi.traverse`` reach them: every shape has its own (``silhouette_sampling_weight``)."""
+    """Every shape of ``scene``, each once: its own (``scene.shapes()``) and those inside
+    its ``shapegroup``s (:func:`grouped_shapes`), which ``scene.shapes()`` leaves out (it
+    lists their ``instance`` shapes) but whose BSDFs and media the paths meet all the
+    same."""
     shapes = {id(shape): shape for shape in scene.shapes()}
-    for _, _, node, _ in mi.traverse(scene).properties.values():
-        if isinstance(node, mi.Shape):
-            shapes.setdefault(id(node), node)
+    for shape in grouped_shapes(scene):
+        shapes.setdefault(id(shape), shape)
     return list(shapes.values())
 
 
