@@ -94,9 +94,9 @@ def render_frames(scene, heights, output, frames=None, spp=16, pass_spp=16, fiel
     paths = [frame_path(output, frame) for frame in range(len(sources))]
     todo = [frame for frame, file in enumerate(paths) if not (resume and file.exists())]
     done, start = len(paths) - len(todo), time.perf_counter()
-    digest = scene_digest(path, defines)
+    digest, software = scene_digest(path, defines), worker.software()
     tasks = [(frame, (path, defines, digest, field, frame, sources[frame], spp, pass_spp,
-                       worker.software()))
+                       software))
              for frame in todo]
     if client is None:
         finished = ((frame, worker.render_frame(*args)) for frame, args in tasks)

@@ -482,6 +482,7 @@ class HeightField(mi.Mesh):
     # -- parameters and updates ---------------------------------------------------------
 
     _mesh_buffers = False
+    _scene_box = None  # the bounds the scene holds for the field (bbox); None before load
 
     def traverse(self, callback):
         if self._mesh_buffers:
@@ -636,8 +637,8 @@ class HeightField(mi.Mesh):
         whenever a shape's bounds change (Mitsuba 3.9.1's one BVH per scene): beside a
         524,288-triangle mesh, 0.46 s for each update of a field's heights, while bounds
         that still hold the field need no rebuild."""
-        box = scene_box_for(exact, getattr(self, '_scene_box', None))
-        if box is not getattr(self, '_scene_box', None):
+        box = scene_box_for(exact, self._scene_box)
+        if box is not self._scene_box:
             self._scene_box = box
             self._set_bbox_triangle(box)
 
