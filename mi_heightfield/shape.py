@@ -413,6 +413,33 @@ GEOMETRY_PARAMETERS = ('data', 'scale', 'to_world')
 SCENE_BOX_LOOSENESS = (2.0, 0.25)
 
 
+#: Grid-space directions of unit world directions whose largest component lies outside
+#: ``[2^-LIMIT, 2^LIMIT]`` are rescaled by a power of two for the traversal (see
+#: :func:`traversal_t_unit`).
+DIRECTION_EXPONENT_LIMIT = 64
+
+
+def traversal_t_unit(grid_from_world):
+    """``None``, or the world-space ``t`` per unit of the traversal's own ``t`` (a power
+    of two, as opaque ``(Float64, Float)``) for a field whose grid-space directions are far
+    from unit length.
+
+    A field placed by a ``to_world`` of 1e37 (or 1e-36) has grid-space ray directions of
+    about 1e-36 (or 1e37) cells per unit: near float32's least normal number the stepping's
+    replacement of tiny components took over whole directions (2.3% of the rays missed
+    their hit at 1e37, 19% at 3e37), and near its largest the reciprocals lost their
+    precision (0.03% at 1e-36). The traversal then runs on the direction times that unit,
+    of about one cell per unit, and its ``t`` is mapped back: exactly, as both are powers of
+    two. ``grid_from_world`` is the float64 4x4 matrix; fields within the limits keep the
+    kernels without the rescale."""
+    largest = float(np.abs(grid_from_world[:3, :3]).max())
+    exponent = int(np.round(np.log2(largest)))
+    if abs(exponent) <= DIRECTION_EXPONENT_LIMIT:
+        return None
+    unit = 2.0 ** -exponent
+    return dr.opaque(mi.Float64, unit), dr.opaque(mi.Float, unit)
+
+
 def scene_box_for(exact, held):
     """The bounds the scene should hold for a field whose box is now ``exact``, given those
     it ``held`` (None at load): ``held`` itself where it contains ``exact`` and is not too
@@ -590,6 +617,7 @@ class HeightField(mi.Mesh):
         self._grid_from_world64 = grid_from_object @ np.linalg.inv(to_world)
         # Double precision: rays far from the field, or grazing its border, keep their hit.
         self._grid_from_world = dr.opaque(mi.Transform4d(self._grid_from_world64))
+        self._t_unit = traversal_t_unit(self._grid_from_world64)
         # In float32, for the derivatives of hits (_attached_hit), whose values it leaves.
         self._grid_from_world32 = dr.opaque(mi.Transform4f(
             self._grid_from_world64.astype(np.float32)))
@@ -702,12 +730,18 @@ class HeightField(mi.Mesh):
         ray = dr.detach(ray)
         o = self._grid_from_world @ mi.Point3d(ray.o)
         d = self._grid_from_world @ mi.Vector3d(ray.d)
+        maxt, angle = ray.maxt, dr.norm(ray.d) * self.lod_angle
+        if self._t_unit is not None:  # the traversal's t in units of _t_unit world t
+            unit64, unit = self._t_unit
+            d, maxt, angle = d * unit64, mi.Float64(maxt) / unit64, angle * unit
         footprint = None
         if self.lod_angle > 0:  # cells and raw height units per unit of t within lod_angle
-            angle = dr.norm(ray.d) * self.lod_angle
             footprint = (angle / self._cell_width, angle / self._height_unit)
-        return traverse(self.mipmap, self._intersect_leaf, o, d, 0.0, ray.maxt, active,
-                        footprint=footprint, any_hit=any_hit, counters=counters)
+        result = traverse(self.mipmap, self._intersect_leaf, o, d, 0.0, maxt, active,
+                          footprint=footprint, any_hit=any_hit, counters=counters)
+        if self._t_unit is not None:
+            result.t = result.t * self._t_unit[1]
+        return result
 
     def ray_intersect_preliminary(self, ray, coherent=False, active=True):
         result = self.trace(ray, active)

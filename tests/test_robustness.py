@@ -318,13 +318,17 @@ def test_queries_inside_a_dr_jit_call():
     np.testing.assert_array_equal(blocked.numpy()[odd], np.isfinite(direct.t.numpy())[odd])
 
 
-@pytest.mark.parametrize('size', [1e-25, 1e-20, 1e20, 1e30])
+@pytest.mark.parametrize('size', [1e-30, 1e-25, 1e-20, 1e20, 1e30, 1e37, 3e37])
 def test_fields_placed_at_extreme_sizes(size):
-    """A field scaled by ``to_world`` to 1e-25 .. 1e30 world units: its grid-space ray
+    """A field scaled by ``to_world`` to 1e-30 .. 3e37 world units: its grid-space ray
     directions are that far from unit length, and the float32 screen of the bilinear leaf
     must find the same cells as at size 1 (the extremum of the ray's gap over a cell, a
     quotient by ``d.x d.y``, had over- or underflowed: 1 ray in 1000 missed its first cell
-    and hit a later one, or nothing)."""
+    and hit a later one, or nothing), as must the stepping (at 1e37 and 3e37 the
+    directions, about 1e-36 cells per unit, lay near float32's least normal number, and
+    2.3% and 19% of the rays missed their hit before the traversal rescaled them,
+    :func:`~mi_heightfield.shape.traversal_t_unit`). From about 1e-34 down the world-space rays
+    themselves lose their bits (float32 denormals)."""
     heights = fbm(19, 29, seed=5, amplitude=0.4)
     to_world = mi.ScalarTransform4f().scale(size)
     field = heightfield(heights, to_world=to_world)
