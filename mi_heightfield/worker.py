@@ -83,7 +83,31 @@ def scene_source(path, defines=()):
     sorted pairs, without those equal to the file's own ``<default>``
     (:func:`~mi_heightfield.loading.explicit_variables`)."""
     path = readable_scene_file(path, defines).resolve()
-    return str(path), tuple(sorted(explicit_variables(path, dict(defines)).items()))
+    defines = explicit_variables(path, dict(defines))
+    return str(path), tuple(sorted(_located(path, defines).items()))
+
+
+def _located(path, defines):
+    """``defines`` with each value that names a file only from this process's working
+    directory made absolute.
+
+    Mitsuba resolves a relative file name from the scene's folder, the folders of the
+    files it includes, then the working directory its process started in. A worker started
+    in another folder (``dask worker`` on another machine, in its user's home) had taken
+    ``-D heights=maps/a.exr`` from its own: a file not found, or another one of that name.
+    Values found from the scene's folders, and those that name no file here, are left as
+    they are, resolved alike on every machine that has the scene at the same path."""
+    folders = [file.parent for file in scene_files(path, defines)]
+    resolver = mi.file_resolver()
+
+    def located(value):
+        relative = Path(value)
+        if (relative.is_absolute() or any((folder / relative).exists() for folder in folders)
+                or not Path(str(resolver.resolve(value))).is_file()):
+            return value
+        return str(Path(str(resolver.resolve(value))).resolve())
+
+    return {name: located(value) for name, value in defines.items()}
 
 
 def scene(path, defines, purpose='passes', digest=None):

@@ -972,3 +972,27 @@ def test_height_files_are_frames_in_natural_order(tmp_path):
         'f_0.exr', 'f_1.exr', 'f_2.exr', 'f_10.exr', 'f_11.exr']
     with pytest.raises(FileNotFoundError, match=r"--heights .*g_\*\.exr: no file matches"):
         height_files(tmp_path / 'g_*.exr')
+
+
+def test_a_define_naming_a_file_from_the_clients_folder_reaches_every_worker(client,
+                                                                             tmp_path):
+    # -D heights=maps/terrain.exr, found from the folder the client runs in: the workers,
+    # started elsewhere, had looked for it in theirs (the file is not beside the scene).
+    scene = tmp_path / 'scenes' / 'relative.xml'
+    scene.parent.mkdir()
+    scene.write_text(terrain_scene_xml(rfilter='box', heights='$heights'))
+    maps = tmp_path / 'work' / 'maps'
+    maps.mkdir(parents=True)
+    mi.Bitmap(fbm(33, 41, seed=1)).write(str(maps / 'terrain.exr'))
+    saved = mi.FileResolver(mi.file_resolver())
+    mi.file_resolver().prepend(str(maps.parent))  # this process's folder, not the workers'
+    try:
+        path, defines = worker.scene_source(scene, {'heights': 'maps/terrain.exr',
+                                                    'resx': '32'})
+        assert dict(defines) == {'heights': str(maps / 'terrain.exr'), 'resx': '32'}
+        result = distributed.render(client, scene, 8, 4, {'heights': 'maps/terrain.exr'},
+                                    report=quiet)
+        expected = one_process(scene, 8, 4, heights='maps/terrain.exr')
+    finally:
+        mi.set_file_resolver(saved)
+    assert np.array_equal(np.array(result.image), expected)
