@@ -249,11 +249,31 @@ class SceneGeometry:
             pi.t = mi.Float(dr.inf)
         nearest = dr.select(active & pi.is_valid(), pi.t, ray.maxt)
         for field in self.fields:
-            hit = field.ray_intersect_preliminary(mi.Ray3f(ray, nearest), active=active)
-            closer = active & dr.isfinite(hit.t) & (hit.t < nearest)
-            pi = dr.select(closer, hit, pi)
-            nearest = dr.select(closer, hit.t, nearest)
+            def nearer(ray, nearest, pi, active, field=field):
+                hit = field.ray_intersect_preliminary(mi.Ray3f(ray, nearest), active=active)
+                closer = active & dr.isfinite(hit.t) & (hit.t < nearest)
+                return dr.select(closer, hit.t, nearest), dr.select(closer, hit, pi)
+
+            nearest, pi = self._where_met(field, ray, nearest, active, nearer, (nearest, pi))
         return pi
+
+    def _where_met(self, field, ray, tmax, active, query, kept):
+        """``query(ray, *kept, active)``, the ``kept`` values updated by ``field``'s answer
+        for ``ray`` within ``tmax``; in a scene of several fields, only in the packets
+        where an ``active`` ray may meet the field's box (:meth:`~mi_heightfield.shape.
+        HeightField.may_meet`), ``kept`` elsewhere.
+
+        Every field's traversal runs in every packet otherwise, and its set-up (the ray in
+        float64 grid space, its entry into the box) costs about what a field's whole
+        traversal does for rays that miss it. The branch returns ``kept`` where it is
+        skipped, never values made inside it (Dr.Jit 1.5.0 emits a constant first made in a
+        branch inside that branch, and code after it that uses the constant fails LLVM's
+        verification). A scene of one field keeps its kernels without the test."""
+        if len(self.fields) == 1:
+            return query(ray, *kept, active)
+        return dr.if_stmt(args=(ray, *kept, active), cond=active & field.may_meet(ray, tmax),
+                          true_fn=query, false_fn=lambda ray, *kept: kept[:-1],
+                          label='heightfield_where_met')
 
     def ray_intersect_grouped(self, ray, active):
         """:meth:`ray_intersect_preliminary` of an evaluated wavefront, outside symbolic
@@ -282,8 +302,23 @@ class SceneGeometry:
             si.time = ray.time
             si.wavelengths = ray.wavelengths
         for field, mask in zip(self.fields, on_field):
-            si = dr.select(mask, field.compute_surface_interaction(ray, pi, active=mask), si)
+            def on(ray, pi, si, mask, field=field):
+                hit = field.compute_surface_interaction(ray, pi, active=mask)
+                return (dr.select(mask, hit, si),)
+
+            si, = self._where_hit(ray, pi, si, mask, on)
         return si
+
+    def _where_hit(self, ray, pi, si, mask, interaction):
+        """``interaction(ray, pi, si, mask)``, a field's surface interactions of the hits
+        ``pi`` where ``mask`` (merged into ``si``); in a scene of several fields only in
+        the packets where some lane hit that field (as :meth:`_where_met` skips
+        traversals)."""
+        if len(self.fields) == 1:
+            return interaction(ray, pi, si, mask)
+        return dr.if_stmt(args=(ray, pi, si, mask), cond=mask, true_fn=interaction,
+                          false_fn=lambda ray, pi, si, mask: (si,),
+                          label='heightfield_where_hit')
 
     def sample_emitter_direction(self, ref, sample, active=True):
         """A direction from ``ref`` towards a point on one of the scene's emitters, chosen
@@ -324,5 +359,9 @@ class SceneGeometry:
         active = mi.Bool(active)
         blocked = self.scene.ray_test(ray, active) if self.features.embree else mi.Bool(False)
         for field in self.fields:
-            blocked |= field.ray_test(ray, active=active & ~blocked)
+            def blocked_by(ray, blocked, active, field=field):
+                return (blocked | field.ray_test(ray, active=active & ~blocked),)
+
+            blocked, = self._where_met(field, ray, ray.maxt, active & ~blocked, blocked_by,
+                                       (blocked,))
         return blocked

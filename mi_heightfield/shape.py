@@ -440,6 +440,26 @@ def traversal_t_unit(grid_from_world):
     return dr.opaque(mi.Float64, unit), dr.opaque(mi.Float, unit)
 
 
+#: The culling box's widening relative to its extent and its corners' magnitudes.
+CULL_BOX_WIDENING = 2.0 ** -16
+#: The slab test's widening relative to the ray origin's magnitude (its coordinates'
+#: absolute sum), for the rounding of ``box - o``.
+CULL_ORIGIN_ROUNDING = 2.0 ** -18
+#: A ray's range widened by this factor for the culling test (rounding of ``t``).
+CULL_T_WIDENING = 1 + 2.0 ** -16
+
+
+def culling_box(box):
+    """The world-space box ``box`` (a ``mi.ScalarBoundingBox3f``) widened for a float32
+    slab test that must never cull a ray that meets it (the traversal widens the field's
+    own box by its slack as well), as opaque ``(lo, hi)`` ``mi.Point3f``: an update moves
+    it without compiling the kernels again."""
+    lo, hi = np.array(box.min, dtype=np.float64), np.array(box.max, dtype=np.float64)
+    margin = CULL_BOX_WIDENING * ((hi - lo).max() + np.abs(lo).max() + np.abs(hi).max())
+    return (dr.opaque(mi.Point3f, (lo - margin).tolist()),
+            dr.opaque(mi.Point3f, (hi + margin).tolist()))
+
+
 def scene_box_for(exact, held):
     """The bounds the scene should hold for a field whose box is now ``exact``, given those
     it ``held`` (None at load): ``held`` itself where it contains ``exact`` and is not too
@@ -636,7 +656,9 @@ class HeightField(mi.Mesh):
         self._normal_sign = dr.opaque(mi.Float, (-1.0 if self.flip_normals else 1.0) * float(
             np.sign(np.linalg.det(to_world[:3, :3]))))
         self._distribution = None  # of the triangles' areas, rebuilt when sampled
-        self._hold_scene_box(self.exact_bbox())
+        exact = self.exact_bbox()
+        self._hold_scene_box(exact)
+        self._cull_box = culling_box(exact)
 
     def _roll_back(self, changed):
         """Restore the parameters ``changed`` (names among :data:`GEOMETRY_PARAMETERS`) to
@@ -742,6 +764,24 @@ class HeightField(mi.Mesh):
         if self._t_unit is not None:
             result.t = result.t * self._t_unit[1]
         return result
+
+    def may_meet(self, ray, tmax):
+        """False where the world-space ``ray`` surely misses the field's box within
+        ``[0, tmax]`` (a float32 slab test of the box widened by :func:`culling_box` and
+        by the rounding of the ray's origin; a NaN slab counts as met): what a scene of
+        several fields tests to skip a field's traversal in packets whose rays all pass
+        beside it."""
+        lo, hi = self._cull_box
+        # The slabs' rounding grows with the origin's distance from the world's origin.
+        reach = (dr.abs(ray.o.x) + dr.abs(ray.o.y) + dr.abs(ray.o.z)) * CULL_ORIGIN_ROUNDING
+        inv = dr.rcp(ray.d)
+        t_lo, t_hi = mi.Float(0), mi.Float(tmax)
+        for axis in range(3):
+            t_a = (lo[axis] - reach - ray.o[axis]) * inv[axis]
+            t_b = (hi[axis] + reach - ray.o[axis]) * inv[axis]
+            t_lo = dr.maximum(dr.minimum(t_a, t_b), t_lo)
+            t_hi = dr.minimum(dr.maximum(t_a, t_b), t_hi)
+        return ~(t_lo > t_hi * CULL_T_WIDENING)
 
     def ray_intersect_preliminary(self, ray, coherent=False, active=True):
         result = self.trace(ray, active)

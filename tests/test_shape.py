@@ -242,3 +242,64 @@ def test_a_bitmap_of_the_heights_lines_up_with_the_field_through_to_uv():
         return np.abs(texture.eval_1(si).numpy() - si.p.z.numpy()).max()
     assert mismatch(to_uv) < 1e-5
     assert mismatch(mi.ScalarTransform4f()) > 0.05  # up to half a texel off without it
+
+
+def test_several_fields_answer_as_each_field_alone():
+    """A scene of several fields traces a field only in the packets whose rays may meet its
+    box (``SceneGeometry._where_met``) and computes its surface interactions only in those
+    with a hit on it: the hits, shadow tests and surface interactions must be those of
+    every field queried in turn, also for rays along the tiles' shared borders, through
+    their corners and grazing the boxes' faces, from near and from 1e4 away."""
+    from mi_heightfield.scene import SceneGeometry
+    heights = fbm(33, 33, seed=3, amplitude=0.3)
+    tiles = {f'tile_{i}{j}': {'type': 'heightfield', 'leaf': 'triangles',
+                              'data': tensor(heights[16 * i:16 * i + 17, 16 * j:16 * j + 17]),
+                              'to_world': mi.ScalarTransform4f().translate(
+                                  [j - 0.5, i - 0.5, 0]).scale([0.5, 0.5, 1])}
+             for i in range(2) for j in range(2)}
+    scene = mi.load_dict({'type': 'scene', **tiles})
+    geometry = SceneGeometry(scene)
+    assert len(geometry.fields) == 4
+    rng = np.random.default_rng(11)
+    count = 6000
+    # Targets on the tiles, a third of them on the shared borders x = 0 or y = 0 (and
+    # their crossing), and rays grazing the boxes' top at the field's highest sample.
+    target = np.stack([rng.uniform(-1, 1, count), rng.uniform(-1, 1, count),
+                       rng.uniform(0, 0.3, count)])
+    target[0, :count // 6] = 0
+    target[1, count // 6:count // 3] = 0
+    target[:2, :count // 20] = 0
+    direction = rng.normal(size=(3, count))
+    direction[2] = -np.abs(direction[2]) - 0.05
+    direction[:, count // 3:count // 2] = [[1], [0.3], [0]]  # level, along the box tops
+    target[2, count // 3:count // 2] = heights.max() * rng.uniform(0.99, 1.01, count // 6)
+    direction /= np.linalg.norm(direction, axis=0)
+    distance = np.where(rng.random(count) < 0.2, 1e4, rng.uniform(0.5, 3, count))
+    origin = target - distance * direction
+    ray = mi.Ray3f(mi.Point3f(origin.astype(np.float32)),
+                   mi.Vector3f(direction.astype(np.float32)))
+    hits = geometry.ray_intersect_preliminary(ray)
+    si = geometry.surface_interaction(ray, hits)
+    blocked = geometry.ray_test(ray)
+    # Each field alone, in turn, with no test of its box.
+    nearest, shape = ray.maxt, dr.zeros(mi.ShapePtr, count)
+    prim, alone_blocked = mi.UInt32(0), mi.Bool(False)
+    for field in geometry.fields:
+        hit = field.ray_intersect_preliminary(mi.Ray3f(ray, nearest))
+        closer = dr.isfinite(hit.t) & (hit.t < nearest)
+        nearest = dr.select(closer, hit.t, nearest)
+        shape, prim = dr.select(closer, hit.shape, shape), dr.select(closer, hit.prim_index, prim)
+        alone_blocked |= field.ray_test(ray)
+    t = hits.t.numpy()
+    assert np.isfinite(t).mean() > 0.5
+    np.testing.assert_array_equal(t, np.where(np.isfinite(t), nearest.numpy(), np.inf))
+    np.testing.assert_array_equal(hits.prim_index.numpy(), prim.numpy())
+    assert dr.all(hits.shape == shape)
+    np.testing.assert_array_equal(blocked.numpy(), alone_blocked.numpy())
+    for field in geometry.fields:
+        mask = hits.shape == mi.ShapePtr(field)
+        assert dr.any(mask)
+        alone = field.compute_surface_interaction(ray, hits, active=mask)
+        for name in ('p', 'n', 'uv', 'dp_du'):
+            mine, theirs = getattr(si, name).numpy(), getattr(alone, name).numpy()
+            np.testing.assert_array_equal(mine[:, mask.numpy()], theirs[:, mask.numpy()])
