@@ -1,5 +1,5 @@
-"""GeoTIFF height maps (SRTM, Copernicus DEM, USGS 3DEP, lidar DEMs): samples, no-data tag and
-georeferencing.
+"""GeoTIFF height maps (SRTM, Copernicus DEM, USGS 3DEP, lidar DEMs): samples, no-data values,
+scales and offsets, and georeferencing.
 
 Reader: ``tifffile`` with ``imagecodecs`` (the optional extra ``geotiff``:
 ``pip install 'mi-heightfield[geotiff]'``), chosen over ``rasterio`` (GDAL) by measuring
@@ -31,6 +31,12 @@ needs only for the grid's geotransform and units, which ``tifffile`` decodes fro
 GeoKeys. (``tifffile`` fails to parse GDAL's float no-data tag ``-3.4028234663852886e+38``
 as float32 and reports 0; the tag is read here as the text it is.)
 
+Bands (:func:`read_geotiff`) as GDAL reads them: a band's no-data value is its
+``NoDataValue`` in the side-car ``.aux.xml`` (GDAL's PAM), else the GDAL_NODATA tag's; its
+scale and offset are the GDAL_METADATA tag's items of role ``scale`` and ``offset`` for it,
+else the side-car's ``Scale`` and ``Offset`` (GDAL 3.6 reads them in these orders), and its
+heights are ``stored value x scale + offset``, its no-data value a stored value.
+
 Georeferencing (:func:`georeference`): the field's object space ``[-1, 1]^2`` spans the
 raster's sample centres, and a north-up GeoTIFF stores its northern row first, so row 0
 lies at object ``y = -1`` but must lie north. The transform maps object space to *ground
@@ -58,7 +64,7 @@ from pathlib import Path
 import numpy as np
 
 from .files import file_problem, unreadable
-from .heightmap import HeightMapError, checked_grid_shape
+from .heightmap import HeightMapError, StoredBand, checked_grid_shape
 
 EXTRA = "pip install 'mi-heightfield[geotiff]'"
 #: GeoTIFF's ``GTRasterTypeGeoKey``: sample values stand for the pixel's area (the
@@ -178,8 +184,8 @@ def _side_car_bands(path):
     """``{band number: {'NoDataValue' | 'Scale' | 'Offset': text}}`` from GDAL's side-car
     file ``path.aux.xml`` (its PAM: where GDAL keeps what it did not write into the file's
     own tags, e.g. with ``-co PROFILE=GeoTIFF`` or for a file opened read-only), or {}
-    without one. GDAL reads them over the file's own tags; ignored, a no-data value of 0
-    there had been a height of 0."""
+    without one (see the module docstring for the order GDAL reads them in); ignored, a
+    no-data value of 0 there had been a height of 0."""
     sidecar = Path(f'{path}.aux.xml')
     if not sidecar.is_file():
         return {}
@@ -197,13 +203,12 @@ def _side_car_bands(path):
     return bands
 
 
-def _refuse_scaled_bands(page, side_car, path):
-    """Refuse the bands of ``page`` that GDAL reads as ``stored value x scale + offset`` (the
-    items of role ``scale`` and ``offset`` in its GDAL_METADATA tag, or the ``side_car``'s
-    Scale and Offset, e.g. heights stored as int16 decimetres with scale 0.1): read as
-    stored, their heights would be off by those factors without a word, and no shape
-    parameter gives an offset."""
-    factors = {}  # band number: {'scale': ..., 'offset': ...}
+def _tag_factors(page, path):
+    """``{band number: (scale, offset)}`` of the bands the GDAL_METADATA tag of ``page``
+    (the file ``path``) gives an item of role ``scale`` or ``offset`` (the other one is 1
+    or 0 then, as GDAL reads it), e.g. heights stored as int16 decimetres with scale 0.1.
+    A tag that cannot be read is refused: what the stored values mean is not known."""
+    factors = {}
     tag = page.tags.get(_METADATA_TAG)
     try:
         items = () if tag is None else \
@@ -217,73 +222,76 @@ def _refuse_scaled_bands(page, side_car, path):
             f"{path}: its GDAL_METADATA tag cannot be read ({error}), so whether GDAL reads "
             f"its bands through a scale and an offset is not known; have GDAL write the "
             f"file again: gdal_translate {path} rewritten.tif") from None
-    for band, fields in side_car.items():
-        for name in ('Scale', 'Offset'):
-            if name in fields:
-                factors.setdefault(band, {})[name.lower()] = float(fields[name])
-    scaled = [f"band {band} has scale {values.get('scale', 1.0):g} and offset "
-              f"{values.get('offset', 0.0):g}" for band, values in sorted(factors.items())
-              if values.get('scale', 1.0) != 1.0 or values.get('offset', 0.0) != 0.0]
-    if scaled:
-        raise HeightMapError(
-            f"{path}: {', '.join(scaled)} by GDAL's metadata (GDAL reads the heights as the "
-            f"stored values x scale + offset), which this reader does not apply; write "
-            f"them out unscaled first: gdal_translate -unscale -ot Float32 -a_nodata nan "
-            f"{path} unscaled.tif")
+    return {band: (values.get('scale', 1.0), values.get('offset', 0.0))
+            for band, values in factors.items()}
 
 
-def _nodata_text(page, side_car, path):
-    """The text of the no-data value GDAL gives the file ``path``: its side-car's (GDAL reads
-    it over the file's own tag), else its GDAL_NODATA tag's, else None. Side-car values
-    that differ between bands are refused: a field takes one."""
-    values = sorted({fields['NoDataValue'] for fields in side_car.values()
-                     if 'NoDataValue' in fields})
-    if len(values) > 1:
-        raise HeightMapError(
-            f"{path}: its side-car {path}.aux.xml gives its bands the no-data values "
-            f"{', '.join(values)}, where a field takes one; write the band holding the "
-            f"heights to a file of its own: gdal_translate -b <band> {path} band.tif")
-    if values:
-        return values[0]
+def _stored_bands(page, side_car, path):
+    """``{band name: StoredBand}`` of the bands of ``page`` (the file ``path``, whose
+    side-car bands are ``side_car``) as GDAL reads them (see the module docstring). A scale
+    or offset that is not finite is refused: no height follows from it."""
     tag = page.tags.get(_NODATA_TAG)
-    return None if tag is None else str(tag.value).strip('\x00 ')
+    tag_nodata = None if tag is None else str(tag.value).strip('\x00 ')
+    factors = _tag_factors(page, path)
+    bands, count = {}, page.samplesperpixel
+    for number in range(1, count + 1):
+        fields = side_car.get(number, {})
+        scale, offset = factors.get(number, (float(fields.get('Scale', 1.0)),
+                                             float(fields.get('Offset', 0.0))))
+        where = "its GDAL_METADATA tag" if number in factors else f"its side-car {path}.aux.xml"
+        if not np.isfinite([scale, offset]).all():
+            raise HeightMapError(
+                f"{path}: {where} gives band {number} the scale {scale!r} and offset "
+                f"{offset!r}, through which its stored values are no heights; fix them: "
+                f"gdal_edit.py -scale <scale> -offset <offset> {path}")
+        if 'NoDataValue' in fields:
+            source = f"side-car {Path(path).name}.aux.xml's NoDataValue" + (
+                f" of band {number}" if count > 1 else "")
+            nodata, fix = fields['NoDataValue'], f"fix or remove it in {path}.aux.xml"
+        else:
+            nodata, source = tag_nodata, "GDAL no-data tag"
+            fix = (f"fix the tag (GDAL_NODATA): gdal_edit.py -a_nodata <value> {path} "
+                   f"(-unsetnodata to remove it)")
+        bands[str(number)] = StoredBand(nodata, source, fix, scale, offset)
+    return bands
 
 
 def _checked_header(tif, path):
-    """``(image page, no-data text or None)`` of ``tif`` (the file ``path``), once its header
-    and side-car ``.aux.xml`` are known to describe an image a field can take (see
+    """``(image page, {band name: StoredBand})`` of ``tif`` (the file ``path``), once its
+    header and side-car ``.aux.xml`` are known to describe an image a field can take (see
     :func:`read_geotiff`), without decoding its samples."""
     side_car = _side_car_bands(path)
     page = _image_page(tif, path)
     checked_grid_shape((page.imagelength, page.imagewidth), str(path))
-    _refuse_scaled_bands(page, side_car, path)
-    return page, _nodata_text(page, side_car, path)
+    return page, _stored_bands(page, side_car, path)
 
 
 def check_geotiff(path):
     """Raise what :func:`read_geotiff` raises for the header and side-car ``.aux.xml`` of
-    the (Geo)TIFF file ``path`` (a stack, a raster too large, a scaled band, ...), without
-    decoding its samples: frame sequences check every file so before the first frame."""
+    the (Geo)TIFF file ``path`` (a stack, a raster too large, a GDAL_METADATA tag that
+    cannot be read, ...), without decoding its samples: frame sequences check every file so
+    before the first frame."""
     with _tifffile().TiffFile(str(path)) as tif:
         _checked_header(tif, path)
 
 
 def read_geotiff(path):
-    """``({band name: (rows, cols) array}, no-data value or None, mask of valid samples or
-    None)`` of a (Geo)TIFF file.
+    """``({band name: (rows, cols) array of stored values}, {band name: StoredBand}, mask
+    of valid samples or None)`` of a (Geo)TIFF file.
 
-    Bands are named ``'1'``, ``'2'``, ... as GDAL numbers them; rows as stored. The no-data
-    value is the text of the file's ``GDAL_NODATA`` tag or of the NoDataValue in GDAL's
-    side-car ``.aux.xml`` file, if it has one (a number, as GDAL writes it; read as one only
-    where it is used, so that a file with a broken tag still loads with an explicit
-    ``nodata``). The mask is the file's internal one (GDAL's per-dataset mask, a page of its
-    own) or its side-car ``.msk`` file's, if it marks any sample invalid. A file of several
-    images (a stack) is refused, and so is a raster too large for a field, by the size its
-    header declares: before decoding, since a small compressed file may declare gigabytes
-    of samples. So is a file with a band GDAL reads through a scale and an offset.
+    Bands are named ``'1'``, ``'2'``, ... as GDAL numbers them; rows as stored. A band's
+    :class:`~mi_heightfield.heightmap.StoredBand` holds its no-data value, the text of its
+    NoDataValue in GDAL's side-car ``.aux.xml`` file or of the file's ``GDAL_NODATA`` tag
+    (a number, as GDAL writes it; read as one only where it is used, so that a file with a
+    broken tag still loads with an explicit ``nodata``), and its GDAL scale and offset
+    (see the module docstring). The mask is the file's internal one (GDAL's per-dataset
+    mask, a page of its own) or its side-car ``.msk`` file's, if it marks any sample
+    invalid. A file of several images (a stack) is refused, and so is a raster too large
+    for a field, by the size its header declares: before decoding, since a small
+    compressed file may declare gigabytes of samples.
     """
     with _tifffile().TiffFile(str(path)) as tif:
-        page, nodata = _checked_header(tif, path)
+        page, stored = _checked_header(tif, path)
         pixels = page.asarray()
         valid = _valid_mask(tif, page, path)
     if 'S' in page.axes:  # samples per pixel, interleaved (YXS) or planar (SYX): bands
@@ -291,7 +299,7 @@ def read_geotiff(path):
     else:
         bands = [pixels]
     valid = None if valid is None or valid.all() else valid
-    return {str(i + 1): band for i, band in enumerate(bands)}, nodata, valid
+    return {str(i + 1): band for i, band in enumerate(bands)}, stored, valid
 
 
 @dataclass(frozen=True)

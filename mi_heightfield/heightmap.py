@@ -13,9 +13,14 @@ Conventions
   index ``c`` the second one; the plugin later maps rows to y and columns to x.
 * Integer inputs are converted to ``float32``. Magnitudes above 2**24 lose
   precision in that conversion (``float32`` has a 24-bit significand).
+* A GeoTIFF band that GDAL reads through a scale and an offset holds stored
+  values, not heights: its heights are ``stored value x scale + offset``,
+  computed in float64 and kept as float32, as GDAL's unscaled reading gives them
+  (e.g. int16 decimetres with scale 0.1: metres). Its no-data value and the
+  sentinels below are of the stored values, as GDAL's no-data value is.
 * No-data: NaN, +Inf and -Inf samples are always invalid, and so are samples
-  equal to ``nodata`` when it is given (a GeoTIFF's GDAL no-data tag gives it
-  unless the caller does: an explicit value overrides the tag, as in GDAL).
+  equal to ``nodata`` when it is given (a GeoTIFF's GDAL no-data value gives it
+  unless the caller does: an explicit value overrides the file's, as in GDAL).
   Conventional sentinels other than ``nodata`` are refused, because silently
   treating them as heights would dig pits as deep as the sentinel (tens of
   kilometres): -32768 in int16 and 65535 in uint16 rasters (not in PNG images,
@@ -47,8 +52,8 @@ import numpy as np
 from .files import file_problem, unreadable
 from .mipmap import TILE, tiled_size
 
-__all__ = ['HeightMapError', 'HeightFile', 'check_height_file', 'load_height_file',
-           'read_height_file',
+__all__ = ['HeightMapError', 'HeightFile', 'StoredBand', 'check_height_file',
+           'load_height_file', 'read_height_file',
            'as_height_grid', 'checked_grid_shape', 'may_hold_sentinel', 'reject_sentinels',
            'MIN_SAMPLES', 'MAX_SAMPLES']
 
@@ -84,9 +89,30 @@ def load_height_file(path, *, channel=None, nodata=None, nodata_fill='error'):
 
 @dataclass(frozen=True)
 class HeightFile:
-    """A height map file's validated grid and the no-data value it was read with."""
+    """A height map file's validated grid and the no-data value it was read with, in the
+    units of the heights: for a band read through a scale and an offset, the stored no-data
+    value x scale + offset (what a void reads as through them), which later heights given
+    for the same field, heights too, must not hold."""
     heights: np.ndarray  # C-contiguous float32, (rows, cols)
-    nodata: object       # the explicit nodata, else the file's no-data tag's, else None
+    nodata: object       # the explicit nodata, else the file's no-data value, else None
+
+
+@dataclass(frozen=True)
+class StoredBand:
+    """What a file says of a channel's stored values beyond the values themselves: its
+    no-data value, as text, and where it comes from, and the scale and offset that make
+    them heights (GDAL's, for a GeoTIFF band; see :mod:`mi_heightfield.geotiff`)."""
+    nodata: object = None       # the no-data value's text, or None
+    nodata_source: str = ''     # where it is, in words: 'GDAL no-data tag', a side-car's
+    nodata_fix: str = ''        # how to fix a no-data value that is no number
+    scale: float = 1.0          # height = stored value x scale + offset
+    offset: float = 0.0
+
+    @property
+    def unscale(self):
+        """``(scale, offset)`` for :func:`as_height_grid`, or None where they change
+        nothing."""
+        return None if (self.scale, self.offset) == (1.0, 0.0) else (self.scale, self.offset)
 
 
 def read_height_file(path, *, channel=None, nodata=None, nodata_fill='error'):
@@ -110,15 +136,17 @@ def read_height_file(path, *, channel=None, nodata=None, nodata_fill='error'):
     * ``.tif``, ``.tiff``: (Geo)TIFF of any sample type, tiled or in strips, with
       any compression and predictor GDAL writes (:mod:`mi_heightfield.geotiff`; needs
       the optional extra ``geotiff``). Rows as stored; bands are named ``'1'``,
-      ``'2'``, ... A GDAL no-data tag (or its side-car ``.aux.xml`` file's value) is the
-      ``nodata`` value unless one is given (a tag that is not a number is refused then),
-      and the samples the file's mask (internal, or GDAL's side-car ``.msk`` file) marks
-      invalid are missing (both are ignored with ``nodata_fill='keep'``). A band GDAL
-      reads through a scale and an offset is refused.
+      ``'2'``, ... The band's GDAL no-data value (its side-car ``.aux.xml`` file's, else
+      the GDAL_NODATA tag's) is the ``nodata`` value unless one is given (a value that
+      is not a number is refused then), and the samples the file's mask (internal, or
+      GDAL's side-car ``.msk`` file) marks invalid are missing (both are ignored with
+      ``nodata_fill='keep'``). A band GDAL reads through a scale and an offset gives the
+      heights stored value x scale + offset; ``nodata``, like the file's, is a stored
+      value.
 
     ``nodata`` and ``nodata_fill`` are passed to :func:`as_height_grid`; the
-    :class:`HeightFile` keeps the no-data value used (a tag's too), which later heights
-    given for the same field must not hold either.
+    :class:`HeightFile` keeps the no-data value used (the file's too), in the units of
+    the heights, which later heights given for the same field must not hold either.
     """
     path = check_height_file(path, decode_unknown=False)
     suffix = path.suffix.lower()
@@ -127,17 +155,20 @@ def read_height_file(path, *, channel=None, nodata=None, nodata_fill='error'):
             f"{path}: channel={channel!r} only applies to image files; "
             "slice the .npy array yourself and use as_height_grid")
 
-    channels, file_nodata, valid = _read_checked(path, suffix)
+    channels, stored, valid = _read_checked(path, suffix)
+    name = _channel_name(channels, channel, path)
+    band = stored.get(name, StoredBand())
     source = str(path)
-    if nodata is None and file_nodata is not None and nodata_fill != 'keep':
-        nodata = _tag_value(file_nodata, path)
-        source = f"{path} (GDAL no-data tag {nodata!r})"
-    elif nodata is not None and file_nodata is not None:  # as GDAL's -srcnodata overrides it
-        source = f"{path} (nodata={nodata!r}, not its GDAL no-data tag {file_nodata})"
-    heights = as_height_grid(_pick_channel(channels, channel, path), nodata=nodata,
+    if nodata is None and band.nodata is not None and nodata_fill != 'keep':
+        nodata = _nodata_value(band, path)
+        source = f"{path} ({band.nodata_source} {nodata!r})"
+    elif nodata is not None and band.nodata is not None:  # as GDAL's -srcnodata overrides it
+        source = f"{path} (nodata={nodata!r}, not its {band.nodata_source} {band.nodata})"
+    heights = as_height_grid(channels if name is None else channels[name], nodata=nodata,
                              nodata_fill=nodata_fill, source=source,
-                             valid=None if nodata_fill == 'keep' else valid)
-    return HeightFile(heights, nodata)
+                             valid=None if nodata_fill == 'keep' else valid,
+                             unscale=band.unscale)
+    return HeightFile(heights, None if nodata is None else nodata * band.scale + band.offset)
 
 
 def check_height_file(path, decode_unknown=True):
@@ -232,17 +263,18 @@ def _declared_shape(path, suffix):
 
 
 def _read_channels(path, suffix):
-    """``({channel name: 2-D array}, or the bare array for .npy; the text of the file's
-    no-data tag or None; its mask of valid samples or None)``."""
+    """``({channel name: 2-D array}, or the bare array for .npy; {channel name:
+    StoredBand} of the channels the file says more of (a GeoTIFF's bands), else {}; its
+    mask of valid samples or None)``."""
     if suffix == '.npy':
-        return np.load(path, allow_pickle=False), None, None
+        return np.load(path, allow_pickle=False), {}, None
     if suffix in ('.tif', '.tiff'):
         from .geotiff import read_geotiff
         return read_geotiff(path)
     if suffix == '.exr':
         import OpenEXR
         with OpenEXR.File(str(path), separate_channels=True) as exr:
-            return {name: ch.pixels for name, ch in exr.channels().items()}, None, None
+            return {name: ch.pixels for name, ch in exr.channels().items()}, {}, None
     import mitsuba as mi
     from .exr_threads import exr_safe_threads
     with exr_safe_threads():  # Mitsuba reads an OpenEXR file by its content, whatever its name
@@ -252,42 +284,43 @@ def _read_channels(path, suffix):
         pixels = pixels.astype(np.float32)
     names = [field.name for field in bitmap.struct_()]
     if pixels.ndim == 2:
-        return {names[0]: pixels}, None, None
-    return {name: pixels[..., i] for i, name in enumerate(names)}, None, None
+        return {names[0]: pixels}, {}, None
+    return {name: pixels[..., i] for i, name in enumerate(names)}, {}, None
 
 
-def _tag_value(text, path):
-    """The number a GeoTIFF's no-data tag ``text`` holds; a tag that holds none is refused
-    (GDAL would read it as 0, a height), naming the ways around it."""
+def _nodata_value(band, path):
+    """The number the no-data value of ``band`` (a :class:`StoredBand` of the file
+    ``path``) holds; one that holds none is refused (GDAL would read it as 0, a height),
+    naming where it is and the ways around it."""
     try:
-        return float(text)
+        return float(band.nodata)
     except ValueError:
         raise HeightMapError(
-            f"{path}: its GDAL no-data tag (GDAL_NODATA) is {text!r}, not a number; give the "
+            f"{path}: its {band.nodata_source} is {band.nodata!r}, not a number; give the "
             f"no-data value with nodata=<value> (or nodata_fill='keep' if the file has no "
-            f"voids), or fix the tag: gdal_edit.py -a_nodata <value> {path} "
-            f"(-unsetnodata to remove it)") from None
+            f"voids), or {band.nodata_fix}") from None
 
 
-def _pick_channel(channels, channel, path):
-    """Select ``channel`` from a reader result, or its only channel."""
+def _channel_name(channels, channel, path):
+    """The name of the channel to read from a reader result: ``channel``, or its only
+    channel; None for a bare array (``.npy``)."""
     if not isinstance(channels, dict):
-        return channels
+        return None
     names = ', '.join(channels)
     if channel is None:
         if len(channels) == 1:
-            return next(iter(channels.values()))
+            return next(iter(channels))
         raise HeightMapError(
             f"{path} has {len(channels)} channels ({names}); pass channel=<name> "
             "to choose the one holding the heights")
     if channel not in channels:
         raise HeightMapError(
             f"{path}: channel={channel!r} not found; available channels: {names}")
-    return channels[channel]
+    return channel
 
 
 def as_height_grid(values, *, nodata=None, nodata_fill='error', source='data', copy=True,
-                   valid=None):
+                   valid=None, unscale=None):
     """Validate ``values`` and return them as a height grid.
 
     ``values`` may be a NumPy array, anything convertible with
@@ -299,6 +332,9 @@ def as_height_grid(values, *, nodata=None, nodata_fill='error', source='data', c
     and the no-data policy). ``source`` names the input in error messages.
     ``valid``, a boolean ``(rows, cols)`` array or None, is the data's own mask (a GeoTIFF's
     internal one): the samples it marks False are missing, whatever their values.
+    ``unscale``, ``(scale, offset)`` or None, makes the values heights as ``value x scale
+    + offset`` (a GeoTIFF band's GDAL scale and offset); ``nodata`` and the sentinels are
+    then values as given, before the scale.
 
     Returns a new C-contiguous ``float32`` array of shape ``(rows, cols)``;
     the caller's array is never modified. With ``copy=False`` a grid that is already
@@ -322,16 +358,15 @@ def as_height_grid(values, *, nodata=None, nodata_fill='error', source='data', c
     if valid is not None and np.shape(valid) != (rows, cols):
         raise HeightMapError(f"{source}: valid has shape {np.shape(valid)}, the heights "
                              f"{(rows, cols)}; pass a mask of the heights' shape")
-    as_is = not copy and arr.dtype == np.float32 and arr.flags.c_contiguous
-    with np.errstate(over='ignore'):
-        heights = arr if as_is else np.array(arr, dtype=np.float32, order='C', copy=True)
+    as_is = not copy and unscale is None and arr.dtype == np.float32 and arr.flags.c_contiguous
+    heights = arr if as_is else _float32_heights(arr, unscale)
 
     if nodata_fill != 'keep':
         reject_sentinels(arr, source, nodata, valid)
     masked = None if valid is None or np.all(valid) else ~np.asarray(valid, bool)
     if masked is None and not _any_invalid(heights, arr, nodata):
         return heights
-    invalid, kinds = _invalid_samples(heights, arr, nodata, masked, source)
+    invalid, kinds = _invalid_samples(heights, arr, nodata, masked, source, unscale)
     if invalid.all():
         raise HeightMapError(
             f"{source}: all {invalid.size} samples are invalid ({kinds}); there is no "
@@ -362,14 +397,32 @@ def _check_options(nodata, nodata_fill, valid, source):
             f"with nodata_fill='min' or 'nearest'")
 
 
-def _invalid_samples(heights, arr, nodata, masked, source):
+def _float32_heights(arr, unscale):
+    """The values ``arr`` as a new C-contiguous float32 array of heights: as they are, or
+    for ``unscale = (scale, offset)`` ``value x scale + offset`` in float64, as GDAL's
+    unscaled reading computes them, block by block (a float64 copy of the grid would be
+    another 8 bytes per sample). Values beyond float32's range become infinite here;
+    :func:`_reject_overflow` names them."""
+    with np.errstate(over='ignore'):
+        if unscale is None:
+            return np.array(arr, dtype=np.float32, order='C', copy=True)
+        scale, offset = unscale
+        heights = np.empty(arr.shape, np.float32)
+        rows = max(1, _SCAN_BLOCK // arr.shape[1])
+        for start in range(0, arr.shape[0], rows):
+            block = np.s_[start:start + rows]
+            heights[block] = arr[block].astype(np.float64) * scale + offset
+        return heights
+
+
+def _invalid_samples(heights, arr, nodata, masked, source, unscale):
     """``(mask of the invalid samples, what made them invalid in words)``: NaN or Inf in
     ``heights``, equal to ``nodata`` in ``arr``, or ``masked``. Finite values of ``arr``
-    that only became infinite as float32 heights are refused."""
+    that only became infinite as float32 heights (through ``unscale``) are refused."""
     nonfinite = ~np.isfinite(heights)
     missing = None if nodata is None else arr == nodata
     declared = missing if masked is None else masked if missing is None else missing | masked
-    _reject_overflow(nonfinite, arr, declared, source)
+    _reject_overflow(nonfinite, arr, declared, source, unscale)
     kinds = [('NaN/Inf', nonfinite), (f'nodata={nodata!r}', missing),
              ("masked out by the file's mask", masked)]
     words = ' and '.join(kind for kind, where in kinds if where is not None and where.any())
@@ -390,16 +443,18 @@ def _any_invalid(heights, arr, nodata):
     return False
 
 
-def _reject_overflow(nonfinite, arr, missing, source):
+def _reject_overflow(nonfinite, arr, missing, source, unscale):
     """Raise where finite input values (other than the ``missing`` ones) became infinite
-    as float32 heights."""
-    if arr.dtype.kind != 'f' or arr.dtype.itemsize <= 4:  # only wider floats overflow it
-        return
+    as float32 heights, named by their heights (through ``unscale``, see
+    :func:`_float32_heights`)."""
+    if unscale is None and (arr.dtype.kind != 'f' or arr.dtype.itemsize <= 4):
+        return  # unscaled, only wider floats overflow float32
     overflow = nonfinite & np.isfinite(arr)
     if missing is not None:
         overflow &= ~missing
     if overflow.any():
-        raise HeightMapError(f"{source}: {float32_overflow(arr, overflow, 'samples')}")
+        values = arr if unscale is None else arr.astype(np.float64) * unscale[0] + unscale[1]
+        raise HeightMapError(f"{source}: {float32_overflow(values, overflow, 'samples')}")
 
 
 def float32_overflow(values, overflow, noun):

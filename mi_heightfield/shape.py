@@ -20,8 +20,9 @@
      - Channel to read from a multi-channel file (e.g. ``'R'``, ``'Y'``). Default: none.
    * - ``nodata``, ``nodata_fill``
      - float, string
-     - Sample value that marks missing data (default: a GeoTIFF's no-data tag), and what
-       to do with missing samples (NaN, Inf, ``nodata``): ``'error'`` (default), ``'min'``
+     - Sample value that marks missing data (default: a GeoTIFF band's GDAL no-data value;
+       for a band GDAL reads through a scale and an offset, a stored value, as GDAL's), and
+       what to do with missing samples (NaN, Inf, ``nodata``): ``'error'`` (default), ``'min'``
        (the lowest valid height) or ``'nearest'`` (the nearest valid sample's). Without
        ``nodata``, conventional sentinels (int16 -32768, uint16 65535, <= -1e38, and
        -99999, -32768, -32767, -9999 far below the other samples) are refused;
@@ -150,7 +151,8 @@ class HeightFieldError(ValueError):
 def _read_heights(props, reading):
     """The validated (rows, cols) float32 height grid named by ``filename`` or ``data``,
     read as ``reading`` (a :class:`HeightReading`) says, and the no-data value it was read
-    with (a GeoTIFF's tag where ``nodata`` is not given): ``(heights, nodata)``."""
+    with (a GeoTIFF's own where ``nodata`` is not given), in the units of the heights (see
+    :class:`~mi_heightfield.heightmap.HeightFile`): ``(heights, nodata)``."""
     has_file, has_data = 'filename' in props, 'data' in props
     if has_file == has_data:
         raise HeightFieldError("heightfield: give exactly one of 'filename' (a height map file) "
@@ -495,7 +497,8 @@ class HeightField(mi.Mesh):
         _check_parameters(props)
         self.reading = HeightReading.of(props)
         heights, nodata = _read_heights(props, self.reading)
-        # Updates are checked against the no-data value of the load, a file's tag included.
+        # Updates, heights, are checked against the load's no-data value as a height (a
+        # file's own included, through its scale and offset).
         self._update_reading = replace(self.reading, nodata=nodata)
         self.scale = mi.Float(_checked_scale(_real(props, 'scale', 1.0)))
         self.leaf = _string(props, 'leaf', 'bilinear')

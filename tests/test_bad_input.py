@@ -34,7 +34,7 @@ FILE_CASES = [  # (file name, extra parameters, expected message)
                         r"of Mitsuba's file resolver \(/.*\); give a path relative"),
     ('corrupt.exr', {}, 'corrupt.exr'),
     ('map.tif', {}, 'cannot read .*map.tif'),
-    ('tagged.tif', {}, "tagged.tif: its GDAL no-data tag \\(GDAL_NODATA\\) is 'none', not a "
+    ('tagged.tif', {}, "tagged.tif: its GDAL no-data tag is 'none', not a "
                        "number; give the no-data value with nodata="),
     ('rgb.exr', {}, 'pass channel='),
     ('strip.npy', {}, 'at least 2x2'),

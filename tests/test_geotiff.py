@@ -21,7 +21,8 @@ import mitsuba as mi
 from mi_heightfield import cli
 from mi_heightfield.files import file_problem
 from mi_heightfield.geotiff import GeoReferenceError, degree_lengths, georeference
-from mi_heightfield.heightmap import HeightMapError, as_height_grid, load_height_file
+from mi_heightfield.heightmap import (HeightMapError, as_height_grid, load_height_file,
+                                      read_height_file)
 
 from conftest import logged_warnings
 from geotiff_data import (DEGREES_PER_PIXEL, FLOAT32_FILE, FLOAT32_NODATA, INT16_FILE,
@@ -501,14 +502,14 @@ def test_the_check_before_a_frame_sequence_reads_a_tiffs_header_as_its_reader_do
         tmp_path, monkeypatch):
     """check_height_file, which frame sequences run on every file before the first frame,
     had passed any file beginning as a TIFF: a stack, a raster declaring 50000 x 50000
-    samples or a band with a scale stopped the sequence once the frames before it were
-    rendered. They are refused by their headers, the samples not decoded."""
+    samples or a GDAL_METADATA tag that cannot be read stopped the sequence once the frames
+    before it were rendered. They are refused by their headers, the samples not decoded."""
     import tifffile
     from mi_heightfield.heightmap import check_height_file
     heights = np.arange(20, dtype=np.int16).reshape(4, 5)
     tifffile.imwrite(tmp_path / 'stack.tif', np.stack([heights, heights]))
     tifffile.imwrite(tmp_path / 'scaled.tif', heights,
-                     extratags=[gdal_metadata((0, 'scale', '0.1'))])
+                     extratags=[gdal_metadata((0, 'scale', 'a & b'))])
     tifffile.imwrite(tmp_path / 'huge.tif', np.zeros((16, 16), np.float32), tile=(16, 16))
     with tifffile.TiffFile(tmp_path / 'huge.tif', mode='r+b') as tif:
         tif.pages[0].tags['ImageWidth'].overwrite(50000)
@@ -518,7 +519,8 @@ def test_the_check_before_a_frame_sequence_reads_a_tiffs_header_as_its_reader_do
     def decode(*args, **kwargs):
         raise AssertionError("the samples were decoded")
     monkeypatch.setattr(tifffile.TiffPage, 'asarray', decode)
-    for name, message in (('stack', 'holds 2 images'), ('scaled', 'band 1 has scale 0.1'),
+    for name, message in (('stack', 'holds 2 images'),
+                          ('scaled', 'its GDAL_METADATA tag cannot be read'),
                           ('huge', '50000 x 50000 = 2500000000 samples')):
         with pytest.raises(HeightMapError, match=rf"{name}\.tif:? {message}"):
             check_height_file(tmp_path / f'{name}.tif')
@@ -646,8 +648,9 @@ def test_a_no_data_tag_that_is_no_number_is_named_unless_nodata_is_given(tmp_pat
     heights[1, 2] = -9999
     tifffile.imwrite(path, heights, extratags=[(42113, 's', 0, tag, True)])
     with pytest.raises(HeightMapError, match=(
-            rf"tagged\.tif: its GDAL no-data tag \(GDAL_NODATA\) is {tag!r}, not a number; "
-            r"give the no-data value with nodata=<value> .*gdal_edit\.py -a_nodata")):
+            rf"tagged\.tif: its GDAL no-data tag is {tag!r}, not a number; give the no-data "
+            r"value with nodata=<value> .*fix the tag \(GDAL_NODATA\): gdal_edit\.py "
+            r"-a_nodata")):
         load_height_file(path)
     filled = load_height_file(path, nodata=-9999, nodata_fill='min')
     assert filled[1, 2] == 0 and filled[0, 0] == 0 and filled.max() == 19
@@ -661,45 +664,126 @@ def gdal_metadata(*items):
     return 42112, 's', 0, f'<GDALMetadata>{xml}</GDALMetadata>', True
 
 
-def test_a_band_with_a_scale_and_offset_is_refused(tmp_path):
-    """GDAL reads int16 decimetres with scale 0.1 and offset 300 as metres (stored 1790:
-    479 m); they had been read as stored, 1790 m, without a word. A scale of 1 and an
-    offset of 0 change nothing."""
+def write_scaled(path, stored, scale, offset, nodata=None, side_car=False):
+    """``stored`` (rows x columns) as ``gdal_translate -a_scale <scale> -a_offset <offset>
+    [-a_nodata <nodata>]`` writes it (GDAL 3.6): the scale and offset as items of the
+    GDAL_METADATA tag and the no-data value as the GDAL_NODATA tag, or with ``side_car``
+    (``-co PROFILE=GeoTIFF``) all three in ``<path>.aux.xml``, in GDAL's notation."""
+    import tifffile
+    if side_car:
+        fields = (f'<NoDataValue>{float(nodata):.14E}</NoDataValue>' if nodata is not None
+                  else '') + f'<Offset>{offset:.16g}</Offset><Scale>{scale:.16g}</Scale>'
+        Path(f'{path}.aux.xml').write_text(
+            f'<PAMDataset><PAMRasterBand band="1">{fields}</PAMRasterBand></PAMDataset>')
+        tifffile.imwrite(path, stored)
+        return
+    tags = [gdal_metadata((0, 'offset', f'{offset:.18g}'), (0, 'scale', f'{scale:.18g}'))]
+    if nodata is not None:
+        tags.append((42113, 's', 0, f'{float(nodata):.18g}', True))
+    tifffile.imwrite(path, stored, extratags=tags)
+
+
+def unscaled(stored, scale, offset):
+    """GDAL's unscaled reading of ``stored``: stored x scale + offset in float64 (GDAL's
+    ``ReadAsArray() * GetScale() + GetOffset()``), kept as float32 heights."""
+    return (stored.astype(np.float64) * scale + offset).astype(np.float32)
+
+
+@pytest.mark.parametrize('side_car', [False, True], ids=['tags', 'side-car'])
+@pytest.mark.parametrize('dtype, scale, offset, nodata', [
+    (np.int16, 0.1, 300.0, -32768), (np.uint16, 0.5, -100.0, 0)], ids=['int16', 'uint16'])
+def test_a_band_with_a_scale_and_offset_is_read_as_gdal_unscales_it(
+        tmp_path, dtype, scale, offset, nodata, side_car):
+    """GDAL reads a band with a scale and an offset as stored x scale + offset (int16
+    decimetres with scale 0.1 and offset 300: stored 200 is 320 m); such a file had been
+    refused. Its no-data value is a stored value: uint16's stored 200 is a height of 0,
+    not the void its no-data value 0 marks (which would read as -100), and the field's
+    no-data value for later heights is the void's height."""
+    path = tmp_path / 'scaled.tif'
+    stored = (np.arange(20).reshape(4, 5) * 7 + 200).astype(dtype)
+    stored[1, 2] = nodata
+    write_scaled(path, stored, scale, offset, nodata, side_car)
+    named = "side-car scaled.tif.aux.xml's NoDataValue" if side_car else "GDAL no-data tag"
+    with pytest.raises(HeightMapError, match=re.escape(
+            f"{path} ({named} {float(nodata)!r}): 1 invalid samples "
+            f"(nodata={float(nodata)!r}), first at (row, col) = (1, 2)")):
+        load_height_file(path)
+    heights, valid = unscaled(stored, scale, offset), stored != nodata
+    read = read_height_file(path, nodata_fill='min')
+    np.testing.assert_array_equal(read.heights[valid], heights[valid])
+    assert read.heights[1, 2] == heights[valid].min()
+    assert read.nodata == nodata * scale + offset
+    np.testing.assert_array_equal(load_height_file(path, nodata_fill='keep'), heights)
+    write_scaled(path, stored, scale, offset, side_car=side_car)  # without a no-data value
+    assert read_height_file(path, nodata=float(nodata), nodata_fill='min').heights[1, 2] == \
+        heights[valid].min()
+
+
+def test_each_band_is_read_through_its_own_scale_and_offset(tmp_path):
+    """A scale of band 2 had refused the file, its band 1 read too. The GDAL_METADATA tag's
+    factors are read over the side-car's, band by band, as GDAL does: band 1 takes the
+    tag's scale 2 and offset 0 (not the side-car's offset 7), band 2, of which the tag says
+    nothing, the side-car's scale 0.5."""
+    import tifffile
+    path = tmp_path / 'bands.tif'
+    stored = np.stack([np.arange(20, dtype=np.int16).reshape(4, 5) + 300] * 2)
+    stored[1] += 5
+
+    def write(*items):
+        tifffile.imwrite(path, stored, photometric='minisblack', planarconfig='separate',
+                         extratags=[gdal_metadata(*items)])
+    write((1, 'scale', '2'), (1, 'offset', '10'))
+    np.testing.assert_array_equal(load_height_file(path, channel='1'), stored[0])
+    np.testing.assert_array_equal(load_height_file(path, channel='2'),
+                                  unscaled(stored[1], 2, 10))
+    write((0, 'scale', '2'))
+    Path(f'{path}.aux.xml').write_text(
+        '<PAMDataset><PAMRasterBand band="1"><Offset>7</Offset></PAMRasterBand>'
+        '<PAMRasterBand band="2"><Scale>0.5</Scale></PAMRasterBand></PAMDataset>')
+    np.testing.assert_array_equal(load_height_file(path, channel='1'),
+                                  unscaled(stored[0], 2, 0))
+    np.testing.assert_array_equal(load_height_file(path, channel='2'),
+                                  unscaled(stored[1], 0.5, 0))
+
+
+def test_scales_that_give_no_heights_are_refused(tmp_path):
+    """A scale of 1 and an offset of 0 change nothing; a scale that is not finite, a tag
+    that cannot be read (it had been taken for a corrupt image file) and heights beyond
+    float32 once scaled are named, not passed on as Inf."""
     import tifffile
     path = tmp_path / 'scaled.tif'
     stored = np.arange(1790, 1810, dtype=np.int16).reshape(4, 5)
-    tifffile.imwrite(path, stored, extratags=[gdal_metadata(
-        (0, 'offset', '300'), (0, 'scale', '0.100000000000000006'))])
-    for nodata_fill in ('error', 'keep'):
-        with pytest.raises(HeightMapError, match=re.escape(
-                f"{path}: band 1 has scale 0.1 and offset 300 by GDAL's metadata (GDAL reads "
-                f"the heights as the stored values x scale + offset), which this reader does "
-                f"not apply; write them out unscaled first: gdal_translate -unscale -ot "
-                f"Float32 -a_nodata nan {path} unscaled.tif")):
-            load_height_file(path, nodata_fill=nodata_fill)
-    tifffile.imwrite(path, np.stack([stored] * 2), photometric='minisblack',
-                     planarconfig='separate', extratags=[gdal_metadata(
-                         (0, 'scale', '1'), (0, 'offset', '0'), (1, 'scale', '2'))])
-    with pytest.raises(HeightMapError, match=r"scaled\.tif: band 2 has scale 2 and offset 0 "):
-        load_height_file(path, channel='1')
     tifffile.imwrite(path, stored, extratags=[gdal_metadata((0, 'scale', '1'),
                                                             (0, 'offset', '0'))])
     np.testing.assert_array_equal(load_height_file(path), stored)
-    # A tag that cannot be read is named: it had been taken for a corrupt image file.
+    tifffile.imwrite(path, stored, extratags=[gdal_metadata((0, 'scale', 'inf'))])
+    with pytest.raises(HeightMapError, match=re.escape(
+            f"{path}: its GDAL_METADATA tag gives band 1 the scale inf and offset 0.0, "
+            f"through which its stored values are no heights; fix them: gdal_edit.py "
+            f"-scale <scale> -offset <offset> {path}")):
+        load_height_file(path)
     tifffile.imwrite(path, stored, extratags=[gdal_metadata((0, 'scale', 'a & b'))])
     with pytest.raises(HeightMapError, match=re.escape(
             f"{path}: its GDAL_METADATA tag cannot be read (not well-formed")):
         load_height_file(path)
+    tifffile.imwrite(path, stored, extratags=[gdal_metadata((0, 'scale', '1e36'))])
+    with pytest.raises(HeightMapError, match=r"scaled\.tif: 20 samples \(e\.g\. 1\.79e\+39\) "
+                                             r"lie beyond float32's range"):
+        load_height_file(path, nodata_fill='nearest')
 
 
-def test_a_side_car_aux_xml_gives_the_no_data_value_and_scales(tmp_path):
+def test_a_side_car_aux_xml_gives_each_band_its_no_data_value(tmp_path):
     """GDAL keeps what a file's tags do not hold (``-co PROFILE=GeoTIFF``, a file opened
-    read-only) in ``<file>.aux.xml`` and reads it over the tags: its no-data value of 0 had
-    been a height of 0 (a pit 300 m deep here), its scale ignored."""
+    read-only) in ``<file>.aux.xml`` and reads a band's NoDataValue there over the tag:
+    its no-data value of 0 had been a height of 0 (a pit 300 m deep here). Each band takes
+    its own (the two bands' had been refused as differing text, ``0`` against GDAL's
+    ``0.00000000000000E+00``), else the tag's, and the messages name the side-car, not the
+    tag."""
     import tifffile
     path, side_car = tmp_path / 'dem.tif', tmp_path / 'dem.tif.aux.xml'
     heights = np.arange(300, 320, dtype=np.int16).reshape(4, 5)
     heights[1, 2] = 0
+    heights[2, 3] = -1
     tifffile.imwrite(path, heights, extratags=[(42113, 's', 0, '-32768', True)])
 
     def pam(*bands):
@@ -707,22 +791,31 @@ def test_a_side_car_aux_xml_gives_the_no_data_value_and_scales(tmp_path):
             f'<PAMRasterBand band="{band}">{fields}</PAMRasterBand>'
             for band, fields in enumerate(bands, 1)) + '</PAMDataset>')
     pam('<NoDataValue>0.00000000000000E+00</NoDataValue>')
-    with pytest.raises(HeightMapError, match=r"dem\.tif \(GDAL no-data tag 0\.0\): 1 invalid "
-                                             r"samples \(nodata=0\.0\), first at \(row, col\) "
-                                             r"= \(1, 2\)"):
+    with pytest.raises(HeightMapError, match=r"dem\.tif \(side-car dem\.tif\.aux\.xml's "
+                                             r"NoDataValue 0\.0\): 1 invalid samples "
+                                             r"\(nodata=0\.0\), first at \(row, col\) = "
+                                             r"\(1, 2\)"):
         load_height_file(path)
-    assert load_height_file(path, nodata_fill='min').min() == 300
-    pam('<NoDataValue>0</NoDataValue><Scale>0.5</Scale>')
-    with pytest.raises(HeightMapError, match=r"dem\.tif: band 1 has scale 0\.5 and offset 0 "
-                                             r"by GDAL's metadata"):
+    assert load_height_file(path, nodata_fill='min')[1, 2] == -1
+    pam('<NoDataValue>none</NoDataValue>')
+    with pytest.raises(HeightMapError, match=re.escape(
+            f"{path}: its side-car dem.tif.aux.xml's NoDataValue is 'none', not a number; "
+            f"give the no-data value with nodata=<value> (or nodata_fill='keep' if the file "
+            f"has no voids), or fix or remove it in {side_car}")):
         load_height_file(path)
-    tifffile.imwrite(path, np.stack([heights] * 2), planarconfig='separate',
-                     photometric='minisblack')
-    pam('<NoDataValue>0</NoDataValue>', '<NoDataValue>-1</NoDataValue>')
-    with pytest.raises(HeightMapError, match=r"dem\.tif\.aux\.xml gives its bands the no-data "
-                                             r"values -1, 0, where a field takes one; .*"
-                                             r"gdal_translate -b <band>"):
-        load_height_file(path, channel='1')
+    bands = np.stack([heights] * 3)
+    bands[2, 0, 0] = -32768
+    tifffile.imwrite(path, bands, planarconfig='separate', photometric='minisblack',
+                     extratags=[(42113, 's', 0, '-32768', True)])
+    pam('<NoDataValue>0</NoDataValue>', '<NoDataValue>-1.00000000000000E+00</NoDataValue>')
+    assert load_height_file(path, channel='1', nodata_fill='min')[1, 2] == -1
+    assert load_height_file(path, channel='2', nodata_fill='min')[2, 3] == 0
+    with pytest.raises(HeightMapError, match=r"dem\.tif \(side-car dem\.tif\.aux\.xml's "
+                                             r"NoDataValue of band 2 -1\.0\): 1 invalid"):
+        load_height_file(path, channel='2')
+    with pytest.raises(HeightMapError, match=r"dem\.tif \(GDAL no-data tag -32768\.0\): "
+                                             r"1 invalid samples"):  # band 3: the tag's
+        load_height_file(path, channel='3')
     side_car.write_text('<PAMDataset><Metadata>')
     with pytest.raises(HeightMapError, match=r"cannot read .*dem\.tif\.aux\.xml: "):
         load_height_file(path, channel='1')
@@ -753,3 +846,26 @@ def test_an_update_holding_the_files_no_data_tag_value_is_refused(tmp_path):
     params['data'] = mi.TensorXf(np.maximum(heights, 0))
     params.update()
     assert field.mipmap.height_range == (0, 19)
+
+
+def test_an_update_of_a_scaled_field_takes_heights_and_refuses_its_voids_height(tmp_path):
+    """A field read through a scale and an offset holds heights, and so does an update:
+    the field's no-data value for it is the stored one's height (-32768 x 0.1 + 300 =
+    -2976.8, what a void reads as through them), not the stored -32768, which no height
+    of the update holds by being a void."""
+    path = tmp_path / 'scaled.tif'
+    stored = (np.arange(20).reshape(4, 5) * 7 + 200).astype(np.int16)
+    stored[1, 2] = -32768
+    write_scaled(path, stored, 0.1, 300.0, -32768)
+    field = mi.load_dict({'type': 'heightfield', 'filename': str(path),
+                          'nodata_fill': 'nearest'})
+    heights = unscaled(stored, 0.1, 300.0)
+    params = mi.traverse(field)
+    params['data'] = mi.TensorXf(heights)
+    with pytest.raises(ValueError, match=r"'data' holds 1 sample equal to the field's "
+                                         r"'nodata' \(-2976\.8\)"):
+        params.update()
+    heights[1, 2] = 400.0
+    params['data'] = mi.TensorXf(heights)
+    params.update()
+    assert field.mipmap.height_range == (320.0, float(heights.max()))
