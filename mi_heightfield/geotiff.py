@@ -53,12 +53,19 @@ flat with a warning in Mitsuba's log. What cannot be placed right is refused wit
 the fix, not passed on as a ground of size 0, Inf or NaN: steps or origins that are not finite
 and non-zero, control points, rotated grids, geocentric or unknown models, rows beyond the
 poles.
+
+The georeferencing and the CRS come from where GDAL (3.6, checked with its GetGeoTransform and
+GetSpatialRef) reads a GeoTIFF's, in its order: the side-car ``.aux.xml`` (GeoTransform, SRS as
+WKT), the file's model tags and GeoKeys, its world file (``.tfw``, ``.tifw``, ``.wld``: the
+first pixel's centre, whatever ``GTRasterTypeGeoKey`` says). A world file names no CRS, and
+without one the degrees-or-metres question has no answer: such a file is refused.
 """
 
 import logging
+import re
 import xml.etree.ElementTree as ElementTree
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -91,6 +98,12 @@ USER_DEFINED = 32767
 #: WGS 84's semi-major axis (m) and squared eccentricity.
 WGS84_A = 6378137.0
 WGS84_E2 = (2 - 1 / 298.257223563) / 298.257223563
+#: The model tags that georeference a GeoTIFF in the file itself.
+MODEL_TAGS = ('ModelTransformation', 'ModelTiepoint', 'ModelPixelScale')
+#: WKT keywords of projected, geographic and compound CRSs (WKT 1 and 2).
+WKT_PROJECTED = ('PROJCS', 'PROJCRS', 'PROJECTEDCRS')
+WKT_GEOGRAPHIC = ('GEOGCS', 'GEOGCRS', 'GEOGRAPHICCRS')
+WKT_COMPOUND = ('COMPD_CS', 'COMPOUNDCRS')
 _NODATA_TAG = 42113  # GDAL_NODATA: the no-data value as ASCII text
 _METADATA_TAG = 42112  # GDAL_METADATA: GDAL's metadata as XML, the bands' scales among them
 
@@ -180,15 +193,25 @@ def _valid_mask(tif, page, path):
     return valid != 0
 
 
-def _side_car_bands(path):
-    """``{band number: {'NoDataValue' | 'Scale' | 'Offset': text}}`` from GDAL's side-car
-    file ``path.aux.xml`` (its PAM: where GDAL keeps what it did not write into the file's
-    own tags, e.g. with ``-co PROFILE=GeoTIFF`` or for a file opened read-only), or {}
-    without one (see the module docstring for the order GDAL reads them in); ignored, a
-    no-data value of 0 there had been a height of 0."""
+@dataclass(frozen=True)
+class _SideCar:
+    """What GDAL's side-car file ``<file>.aux.xml`` (its PAM: where GDAL keeps what it did
+    not write into the file's own tags, e.g. with ``-co PROFILE=GeoTIFF`` or
+    ``PROFILE=BASELINE``, or for a file opened read-only) says of the file: nothing without
+    one (see the module docstring for the order GDAL reads it in)."""
+    name: str = ''              # the side-car's file name
+    bands: dict = field(default_factory=dict)  # {band number: {'NoDataValue' | ...: text}}
+    geotransform: tuple = None  # GDAL's six numbers (x0, dx, rx, y0, ry, dy), or None
+    srs: str = None             # the CRS as WKT, or None
+
+
+def _side_car(path):
+    """The :class:`_SideCar` of the file ``path``; one that cannot be read, or whose
+    numbers are none, is refused, naming it. Ignored, a no-data value of 0 there had been a
+    height of 0."""
     sidecar = Path(f'{path}.aux.xml')
     if not sidecar.is_file():
-        return {}
+        return _SideCar()
     try:
         root = ElementTree.parse(sidecar).getroot()
         bands = {int(band.get('band', 1)): {field.tag: field.text.strip() for field in band
@@ -198,9 +221,15 @@ def _side_car_bands(path):
         for fields in bands.values():
             for name in set(fields) & {'Scale', 'Offset'}:
                 float(fields[name])  # a number, else the side-car is named as unreadable
+        transform = root.findtext('GeoTransform')
+        geotransform = None if transform is None else \
+            tuple(float(number) for number in transform.split(','))
+        if geotransform is not None and len(geotransform) != 6:
+            raise ValueError(f"its GeoTransform holds {len(geotransform)} numbers, not 6")
     except (OSError, ElementTree.ParseError, ValueError) as error:
         raise HeightMapError(unreadable(sidecar, error)) from error
-    return bands
+    srs = (root.findtext('SRS') or '').strip() or None
+    return _SideCar(sidecar.name, bands, geotransform, srs)
 
 
 def _tag_factors(page, path):
@@ -260,10 +289,10 @@ def _checked_header(tif, path):
     """``(image page, {band name: StoredBand})`` of ``tif`` (the file ``path``), once its
     header and side-car ``.aux.xml`` are known to describe an image a field can take (see
     :func:`read_geotiff`), without decoding its samples."""
-    side_car = _side_car_bands(path)
+    side_car = _side_car(path)
     page = _image_page(tif, path)
     checked_grid_shape((page.imagelength, page.imagewidth), str(path))
-    return page, _stored_bands(page, side_car, path)
+    return page, _stored_bands(page, side_car.bands, path)
 
 
 def check_geotiff(path):
@@ -332,43 +361,89 @@ def _values(metadata, tag, count, path):
     return values[:count]
 
 
-def _geotransform(metadata, path):
-    """``(x0, y0, dx, dy)``: the CRS coordinates of raster point (0, 0) and the steps per
-    column and per row, from the ModelTransformation or ModelPixelScale/Tiepoint tags,
-    finite and non-zero."""
+def _model_grid(metadata, path):
+    """``(x0, y0, dx, dy, shear, tags)`` of the file's model tags: the CRS coordinates of
+    raster point (0, 0), the steps per column and per row, the shear terms and the tags'
+    names, from the ModelTransformation or ModelPixelScale/Tiepoint tags."""
     if 'ModelTransformation' in metadata:
         m = _values(metadata, 'ModelTransformation', 16, path).reshape(4, 4)
-        tag, shear = 'ModelTransformation', (m[0, 1], m[1, 0])
-        x0, y0, dx, dy = m[0, 3], m[1, 3], m[0, 0], m[1, 1]
-    elif 'ModelTiepoint' in metadata and 'ModelPixelScale' not in metadata:
+        return m[0, 3], m[1, 3], m[0, 0], m[1, 1], (m[0, 1], m[1, 0]), 'ModelTransformation'
+    if 'ModelPixelScale' not in metadata:
         points = np.size(metadata['ModelTiepoint']) // 6
         raise GeoReferenceError(
             f"{path} is georeferenced by {points} control points (ModelTiepoint tags without "
             f"ModelPixelScale), which georeference does not support: warp it to a north-up "
             f"grid first, e.g. gdalwarp -t_srs <its CRS> in.tif out.tif, or place it with "
             f"to_world instead of georeference")
-    elif 'ModelPixelScale' not in metadata or 'ModelTiepoint' not in metadata:
-        raise GeoReferenceError(f"{path} has no georeferencing (ModelPixelScale and "
-                                f"ModelTiepoint or ModelTransformation tags); place it with "
-                                f"to_world instead of georeference")
+    if 'ModelTiepoint' not in metadata:
+        raise GeoReferenceError(f"{path}: its ModelPixelScale tag has no ModelTiepoint to tie "
+                                f"the grid to its CRS; fix the georeferencing (e.g. "
+                                f"gdal_edit.py -a_ullr <west> <north> <east> <south> {path}), "
+                                f"or place it with to_world instead of georeference")
+    sx, sy = _values(metadata, 'ModelPixelScale', 2, path)
+    i, j, _, x, y = _values(metadata, 'ModelTiepoint', 5, path)
+    # ModelPixelScale's y is positive when north-up; the first tie point ties the grid.
+    with np.errstate(invalid='ignore'):  # an infinite scale times 0: refused by the caller
+        return x - i * sx, y + j * sy, sx, -sy, (0.0, 0.0), 'ModelPixelScale and ModelTiepoint'
+
+
+def _world_file(path):
+    """``(name, six numbers)`` of the world file beside the TIFF ``path`` that GDAL reads,
+    or None: ``dem.tfw``, else ``dem.tifw``, else ``dem.wld`` (for ``dem.tif``; each also
+    in the other case). One that does not hold six numbers is refused, naming it."""
+    path = Path(path)
+    suffix = path.suffix[1:]
+    for extension in (suffix[0] + suffix[-1] + 'w', suffix + 'w', 'wld'):
+        for case in (extension, extension.swapcase()):
+            world = path.with_suffix('.' + case)
+            if world.is_file():
+                try:
+                    numbers = tuple(float(line) for line in world.read_text().split())
+                    if len(numbers) != 6:
+                        raise ValueError(f"{len(numbers)} numbers, where a world file holds "
+                                         f"six")
+                except (OSError, UnicodeDecodeError, ValueError) as error:
+                    raise HeightMapError(unreadable(world, error)) from error
+                return world.name, numbers
+    return None
+
+
+def _grid(metadata, side_car, path):
+    """``(x0, y0, dx, dy, offset, source)``: the CRS coordinates of raster point (0, 0), the
+    steps per column and per row (finite and non-zero), the raster coordinates of sample
+    (0, 0) and the georeferencing's source in words, from the first source GDAL (3.6) reads
+    a GeoTIFF's from: the side-car's GeoTransform (GDAL's geotransform, from the first
+    pixel's corner: its sample lies at 0.5), the file's model tags (PixelIsArea's tie point
+    is a corner too, PixelIsPoint's the sample: 0), the world file (x and y of the first
+    pixel's centre, the sample: 0)."""
+    if side_car.geotransform is not None:
+        x0, dx, rx, y0, ry, dy = side_car.geotransform
+        source, offset = f"side-car {side_car.name}'s GeoTransform", 0.5
+    elif any(tag in metadata for tag in MODEL_TAGS):
+        x0, y0, dx, dy, (rx, ry), source = _model_grid(metadata, path)
+        offset = _raster_offset(metadata, path)
     else:
-        sx, sy = _values(metadata, 'ModelPixelScale', 2, path)
-        i, j, _, x, y = _values(metadata, 'ModelTiepoint', 5, path)
-        # ModelPixelScale's y is positive when north-up; the first tie point ties the grid.
-        tag, shear = 'ModelPixelScale and ModelTiepoint', (0.0, 0.0)
-        with np.errstate(invalid='ignore'):  # an infinite scale times 0: refused below
-            x0, y0, dx, dy = x - i * sx, y + j * sy, sx, -sy
+        world = _world_file(path)
+        if world is None:
+            name = Path(path).name
+            raise GeoReferenceError(
+                f"{path} has no georeferencing (no ModelPixelScale and ModelTiepoint or "
+                f"ModelTransformation tags, no GeoTransform in a side-car {name}.aux.xml, no "
+                f"world file such as {Path(name).stem}.tfw); place it with to_world instead "
+                f"of georeference")
+        (name, (dx, ry, rx, dy, x0, y0)), offset = world, 0.0
+        source = f"world file {name}"
     x0, y0, dx, dy = map(float, (x0, y0, dx, dy))
-    if not np.isfinite([x0, y0, dx, dy, *shear]).all():
-        raise _bad_grid(path, tag, "finite", x0, y0, dx, dy)
-    if any(shear):
+    if not np.isfinite([x0, y0, dx, dy, rx, ry]).all():
+        raise _bad_grid(path, source, "finite", x0, y0, dx, dy)
+    if rx or ry:
         raise GeoReferenceError(
-            f"{path}: the raster is rotated or sheared in its CRS; georeference supports "
-            f"grids aligned with the CRS's axes: warp it first, e.g. gdalwarp -t_srs "
-            f"<its CRS> in.tif out.tif")
+            f"{path}: the raster is rotated or sheared in its CRS (by its {source}); "
+            f"georeference supports grids aligned with the CRS's axes: warp it first, e.g. "
+            f"gdalwarp -t_srs <its CRS> in.tif out.tif")
     if not (dx and dy):
-        raise _bad_grid(path, tag, "non-zero", x0, y0, dx, dy)
-    return x0, y0, dx, dy
+        raise _bad_grid(path, source, "non-zero", x0, y0, dx, dy)
+    return x0, y0, dx, dy, offset, source
 
 
 def _bad_grid(path, tag, needed, x0, y0, dx, dy):
@@ -474,6 +549,103 @@ def _angular_unit(metadata, path):
         f"to_world instead of georeference")
 
 
+@dataclass(frozen=True)
+class _Crs:
+    """What :func:`georeference` needs of a CRS: its name (:attr:`GeoReference.crs`), the
+    unit of a projected one's coordinates in words, or a geographic one's angular unit
+    (its name, degrees per unit)."""
+    name: str
+    units: str = None
+    angular: tuple = None
+
+
+def _geokey_crs(metadata, path):
+    """The :class:`_Crs` the GeoKeys ``metadata`` name."""
+    if _model_type(metadata, path) == MODEL_GEOGRAPHIC:
+        return _Crs(_crs_name(metadata, 'GeographicTypeGeoKey', 'GeogCitationGeoKey'),
+                    angular=_angular_unit(metadata, path))
+    return _Crs(_crs_name(metadata, 'ProjectedCSTypeGeoKey', 'PCSCitationGeoKey'),
+                units=_linear_units(metadata))
+
+
+def _wkt_tree(text):
+    """WKT (1 or 2) as nested lists ``[KEYWORD, value or node, ...]``: strings unquoted,
+    numbers as text."""
+    tokens = re.findall(r'"(?:[^"]|"")*"|[\[\](),]|[^\[\](),"\s]+', text)
+
+    def node(i):  # tokens[i]: a keyword; returns the node and the index after it
+        parsed, i = [tokens[i].upper()], i + 1
+        if i < len(tokens) and tokens[i] in '[(':
+            i += 1
+            while tokens[i] not in '])':
+                if tokens[i] == ',':
+                    i += 1
+                elif tokens[i].startswith('"'):
+                    parsed, i = parsed + [tokens[i][1:-1].replace('""', '"')], i + 1
+                elif tokens[i + 1] in '[(':
+                    child, i = node(i)
+                    parsed.append(child)
+                else:
+                    parsed, i = parsed + [tokens[i]], i + 1
+            i += 1
+        return parsed, i
+    return node(0)[0]
+
+
+def _children(node, keywords):
+    """The nodes among ``node``'s values whose keyword is one of ``keywords``."""
+    return [child for child in node[1:] if isinstance(child, list) and child[0] in keywords]
+
+
+def _wkt_crs(side_car, path):
+    """The :class:`_Crs` of the WKT of ``side_car``'s SRS (a compound CRS's horizontal
+    one): its authority's code, else its name; a projected CRS's unit, a geographic one's
+    angular unit (degrees without one). A CRS of another kind (geocentric, engineering, a
+    vertical one alone) is refused, and so is WKT that cannot be read."""
+    try:
+        root = _wkt_tree(side_car.srs)
+        if root[0] in WKT_COMPOUND:
+            root = (_children(root, WKT_PROJECTED + WKT_GEOGRAPHIC) or [root])[0]
+        name = root[1] if len(root) > 1 and isinstance(root[1], str) else ''
+        ids = [found for found in _children(root, ('AUTHORITY', 'ID')) if len(found) > 2]
+        units = _children(root, ('UNIT', 'LENGTHUNIT', 'ANGLEUNIT')) or [
+            unit for axis in _children(root, ('AXIS',))
+            for unit in _children(axis, ('UNIT', 'LENGTHUNIT', 'ANGLEUNIT'))]
+        unit = (units[0][1], float(units[0][2])) if units else None
+    except (IndexError, TypeError, ValueError) as error:
+        raise HeightMapError(unreadable(Path(f'{path}.aux.xml'),
+                                        f"its SRS is no WKT ({error!r})")) from None
+    crs = f"{ids[0][1]}:{ids[0][2]}" if ids else f"a user-defined CRS ({name})"
+    if root[0] in WKT_PROJECTED:
+        return _Crs(crs, units=unit[0] if unit else "the CRS's units")
+    if root[0] in WKT_GEOGRAPHIC:
+        degrees = 1.0 if unit is None else unit[1] * 180 / np.pi
+        return _Crs(crs, angular=('degrees', 1.0) if np.isclose(degrees, 1, rtol=1e-12, atol=0)
+                    else (f"units of {unit[1]:g} rad", degrees))
+    raise GeoReferenceError(
+        f"{path}: its side-car {side_car.name} gives it a CRS of kind {root[0]} ({name}), "
+        f"neither projected nor geographic, which georeference does not place; reproject "
+        f"it, e.g. gdalwarp -t_srs EPSG:<its UTM zone> in.tif out.tif, or place it with "
+        f"to_world instead of georeference")
+
+
+def _crs(metadata, side_car, source, path):
+    """The :class:`_Crs` of the GeoTIFF ``path``, from the first source GDAL (3.6) reads it
+    from: its side-car's SRS, else its GeoKeys. Without either its coordinates may be
+    degrees or metres (a world file names no CRS), so the file is refused: ``source``
+    names its georeferencing."""
+    if side_car.srs is not None:
+        return _wkt_crs(side_car, path)
+    if any(key == 'GTModelTypeGeoKey' or key.startswith(('Geog', 'Proj', 'PCS'))
+           for key in metadata):
+        return _geokey_crs(metadata, path)
+    raise GeoReferenceError(
+        f"{path}: its georeferencing ({source}) names no CRS, and neither GeoKeys nor a "
+        f"side-car {Path(path).name}.aux.xml do, so whether its coordinates are metres or "
+        f"degrees is not known; give it its CRS: gdal_edit.py -a_srs EPSG:<code> {path}, "
+        f"or place it with to_world instead of georeference")
+
+
 def _checked_latitudes(north, south, crs, path):
     """Refuse a geographic raster whose outer sample rows lie at ``north`` and ``south``
     (degrees) beyond the poles, and warn through Mitsuba's log when it spans more than
@@ -497,7 +669,10 @@ def _checked_latitudes(north, south, crs, path):
 
 
 def georeference(path):
-    """The :class:`GeoReference` of the GeoTIFF ``path`` (see the module docstring).
+    """The :class:`GeoReference` of the GeoTIFF ``path`` (see the module docstring), from
+    its georeferencing and CRS as GDAL reads them: its side-car ``.aux.xml`` first (its
+    GeoTransform and SRS), then its own tags (model tags and GeoKeys), then its world file
+    (``.tfw``, ``.tifw`` or ``.wld``, which names no CRS).
 
     Raises :class:`GeoReferenceError` if the file cannot be placed on its ground, and
     :class:`HeightMapError` if it cannot be read as a height map.
@@ -505,26 +680,22 @@ def georeference(path):
     with _opened(path) as tif:
         page = _image_page(tif, path)
         rows, cols = checked_grid_shape((page.imagelength, page.imagewidth), str(path))
-        metadata = page.geotiff_tags
-    if not metadata:
-        raise GeoReferenceError(f"{path} has no GeoTIFF keys; place it with to_world instead "
-                                f"of georeference")
-    x0, y0, dx, dy = _geotransform(metadata, path)
-    offset = _raster_offset(metadata, path)
+        metadata = page.geotiff_tags or {}
+    side_car = _side_car(path)
+    x0, y0, dx, dy, offset, source = _grid(metadata, side_car, path)
+    crs = _crs(metadata, side_car, source, path)
     centre = (x0 + dx * (offset + (cols - 1) / 2), y0 + dy * (offset + (rows - 1) / 2))
-    if _model_type(metadata, path) == MODEL_GEOGRAPHIC:
-        name, degrees = _angular_unit(metadata, path)
-        crs = _crs_name(metadata, 'GeographicTypeGeoKey', 'GeogCitationGeoKey')
+    if crs.angular is not None:
+        name, degrees = crs.angular
         first, last = (degrees * (y0 + dy * (offset + row)) for row in (0, rows - 1))
-        _checked_latitudes(first, last, crs, path)
+        _checked_latitudes(first, last, crs.name, path)
         east, north = degree_lengths(degrees * centre[1])
         dx, dy, units = dx * degrees * east, dy * degrees * north, 'metre'
-        crs += f" ({name}, here in metres)"
+        name = f"{crs.name} ({name}, here in metres)"
     else:
-        units = _linear_units(metadata)
-        crs = _crs_name(metadata, 'ProjectedCSTypeGeoKey', 'PCSCitationGeoKey')
+        units, name = crs.units, crs.name
     half_x, half_y = dx * (cols - 1) / 2, dy * (rows - 1) / 2
     return GeoReference(matrix=np.diag([half_x, half_y, 1.0, 1.0]),
                         flip_normals=bool(half_x * half_y < 0), units=units,
                         centre=tuple(map(float, centre)),
-                        size=(2 * abs(float(half_x)), 2 * abs(float(half_y))), crs=crs)
+                        size=(2 * abs(float(half_x)), 2 * abs(float(half_y))), crs=name)

@@ -142,10 +142,12 @@ def test_georeference_needs_a_geotiff(tmp_path):
                       'georeference': True})
     plain = tmp_path / 'plain.tif'
     tifffile.imwrite(plain, np.arange(12, dtype=np.float32).reshape(3, 4))
-    with pytest.raises(Exception, match=r'plain\.tif has no GeoTIFF keys; place it with '
+    with pytest.raises(Exception, match=r'plain\.tif has no georeferencing \(no ModelPixelScale '
+                                        r'.* no GeoTransform in a side-car plain\.tif\.aux\.xml, '
+                                        r'no world file such as plain\.tfw\); place it with '
                                         r'to_world'):
         mi.load_dict({'type': 'heightfield', 'filename': str(plain), 'georeference': True})
-    with pytest.raises(GeoReferenceError, match='no GeoTIFF keys'):
+    with pytest.raises(GeoReferenceError, match='has no georeferencing'):
         georeference(plain)
     np.testing.assert_array_equal(load_height_file(plain), np.arange(12).reshape(3, 4))
 
@@ -869,3 +871,137 @@ def test_an_update_of_a_scaled_field_takes_heights_and_refuses_its_voids_height(
     params['data'] = mi.TensorXf(heights)
     params.update()
     assert field.mipmap.height_range == (320.0, float(heights.max()))
+
+
+#: The SRS GDAL 3.6 writes into a side-car .aux.xml for EPSG:32616 and EPSG:4326+5773
+#: (``gdal_translate -co PROFILE=BASELINE -a_srs ...``).
+UTM_WKT = (
+    'PROJCS["WGS 84 / UTM zone 16N",GEOGCS["WGS 84",DATUM["WGS_1984",SPHEROID["WGS 84",'
+    '6378137,298.257223563,AUTHORITY["EPSG","7030"]],AUTHORITY["EPSG","6326"]],PRIMEM['
+    '"Greenwich",0,AUTHORITY["EPSG","8901"]],UNIT["degree",0.0174532925199433,AUTHORITY['
+    '"EPSG","9122"]],AUTHORITY["EPSG","4326"]],PROJECTION["Transverse_Mercator"],PARAMETER['
+    '"latitude_of_origin",0],PARAMETER["central_meridian",-87],PARAMETER["scale_factor",'
+    '0.9996],PARAMETER["false_easting",500000],PARAMETER["false_northing",0],UNIT["metre",1,'
+    'AUTHORITY["EPSG","9001"]],AXIS["Easting",EAST],AXIS["Northing",NORTH],AUTHORITY["EPSG",'
+    '"32616"]]')
+COMPOUND_WKT = (
+    'COMPD_CS["WGS 84 + EGM96 height",GEOGCS["WGS 84",DATUM["WGS_1984",SPHEROID["WGS 84",'
+    '6378137,298.257223563,AUTHORITY["EPSG","7030"]],AUTHORITY["EPSG","6326"]],PRIMEM['
+    '"Greenwich",0,AUTHORITY["EPSG","8901"]],UNIT["degree",0.0174532925199433,AUTHORITY['
+    '"EPSG","9122"]],AXIS["Latitude",NORTH],AXIS["Longitude",EAST],AUTHORITY["EPSG","4326"]],'
+    'VERT_CS["EGM96 height",VERT_DATUM["EGM96 geoid",2005,AUTHORITY["EPSG","5171"]],UNIT['
+    '"metre",1,AUTHORITY["EPSG","9001"]],AXIS["Gravity-related height",UP],AUTHORITY["EPSG",'
+    '"5773"]]]')
+
+
+def write_world_file(path, dx, dy, x, y, rotation=(0.0, 0.0)):
+    """The world file ``path``: pixel sizes ``dx``, ``dy`` (negative north-up), the
+    rotation terms, and the CRS coordinates ``x``, ``y`` of the first pixel's centre."""
+    path.write_text('\n'.join(f'{value!r}' for value in (dx, rotation[0], rotation[1], dy,
+                                                         x, y)) + '\n')
+
+
+def write_side_car(path, geotransform=None, srs=None):
+    """``<path>.aux.xml`` holding GDAL's GeoTransform (x0, dx, rx, y0, ry, dy: from the first
+    pixel's corner) and SRS, as GDAL writes them."""
+    fields = '' if srs is None else f'<SRS>{srs}</SRS>'
+    if geotransform is not None:
+        fields += f"<GeoTransform>{', '.join(f'{v:.16e}' for v in geotransform)}</GeoTransform>"
+    Path(f'{path}.aux.xml').write_text(f'<PAMDataset>{fields}</PAMDataset>')
+
+
+def test_a_world_file_places_the_first_sample_at_its_coordinates(tmp_path):
+    """A world file gives the first pixel's centre, its sample, whatever the raster type
+    (GDAL 3.6: a 7 x 5 PixelIsPoint file with a .tfw of 7 m pixels and first centre
+    (700003.5, 3999996.5) has the geotransform (700000, 7, 0, 4000000, 0, -7)): the file
+    had had "no GeoTIFF keys" to place it by. Its GeoKeys give the CRS; GDAL's other names
+    (.tifw, .wld, in either case) are read too."""
+    path = tmp_path / 'dem.tif'
+    write_geotiff(path, POINT_KEYS)  # keys, no model tags
+    for name in ('dem.tfw', 'dem.TFW', 'dem.tifw', 'dem.wld'):
+        write_world_file(tmp_path / name, 7.0, -7.0, 700003.5, 3999996.5)
+        ground = georeference(path)
+        assert ground.centre == (700003.5 + 3 * 7.0, 3999996.5 - 2 * 7.0)
+        assert (ground.size, ground.crs, ground.units) == ((42.0, 28.0), 'EPSG:32616', 'metre')
+        assert ground.flip_normals
+        (tmp_path / name).unlink()
+
+
+def test_georeferencing_is_read_from_the_side_car_then_the_tags_then_the_world_file(
+        tmp_path):
+    """GDAL 3.6's order: a side-car's GeoTransform (corner-based) over the file's own tags,
+    and those over a world file (which GDAL then ignores); the side-car's SRS over the
+    GeoKeys."""
+    path = tmp_path / 'dem.tif'
+    write_geotiff(path, UTM_KEYS, pixel_scale=(30.0, 30.0, 0.0), tiepoint=TIE)
+    write_world_file(tmp_path / 'dem.tfw', 7.0, -7.0, 700003.5, 3999996.5)
+    tags = georeference(path)
+    assert tags.centre == (500000.0 + 3.5 * 30, 4000000.0 - 2.5 * 30)
+    write_side_car(path, (6e5, 10.0, 0.0, 4e6, 0.0, -10.0))
+    side_car = georeference(path)
+    assert (side_car.centre, side_car.size) == ((6e5 + 3.5 * 10, 4e6 - 2.5 * 10), (60.0, 40.0))
+    assert side_car.crs == 'EPSG:32616'  # the GeoKeys'
+    write_side_car(path, srs=UTM_WKT.replace('"32616"', '"32617"'))
+    srs = georeference(path)
+    assert (srs.crs, srs.centre) == ('EPSG:32617', tags.centre)  # the tags' grid
+
+
+def test_a_side_car_alone_georeferences_a_baseline_tiff(tmp_path):
+    """``-co PROFILE=BASELINE`` writes no GeoTIFF tags: the GeoTransform and the SRS (WKT)
+    are in the side-car. Checked against GDAL 3.6's GetGeoTransform for the files it writes
+    so (a compound CRS's horizontal part is the ground's)."""
+    import tifffile
+    path = tmp_path / 'baseline.tif'
+    tifffile.imwrite(path, np.zeros((4, 5), np.float32))
+    write_side_car(path, (5e5, 30.0, 0.0, 4e6, 0.0, -30.0), UTM_WKT)
+    ground = georeference(path)
+    assert (ground.centre, ground.size) == ((500075.0, 3999940.0), (120.0, 90.0))
+    assert (ground.crs, ground.units) == ('EPSG:32616', 'metre')
+    write_side_car(path, (-84.0, 0.2, 0.0, 37.0, 0.0, -0.25), COMPOUND_WKT)
+    ground = georeference(path)
+    east, north = degree_lengths(36.5)
+    assert ground.centre == (-83.5, 36.5)
+    assert ground.size == pytest.approx((4 * 0.2 * east, 3 * 0.25 * north), rel=1e-12)
+    write_side_car(path, (5e5, 30.0, 0.0, 4e6, 0.0, -30.0),
+                   UTM_WKT.replace('UNIT["metre",1,AUTHORITY["EPSG","9001"]]',
+                                   'UNIT["US survey foot",0.304800609601219]'))
+    assert georeference(path).units == 'US survey foot'
+    write_side_car(path, (5e5, 30.0, 0.0, 4e6, 0.0, -30.0),
+                   'GEOCCS["WGS 84",DATUM["WGS_1984",SPHEROID["WGS 84",6378137,298.2]]]')
+    with pytest.raises(GeoReferenceError, match=r"baseline\.tif: its side-car baseline\.tif"
+                                                r"\.aux\.xml gives it a CRS of kind GEOCCS "
+                                                r"\(WGS 84\), neither projected nor geographic"):
+        georeference(path)
+
+
+def test_georeferencing_without_a_crs_or_rotated_is_refused(tmp_path):
+    """A world file names no CRS: without GeoKeys or a side-car's SRS, metres or degrees
+    are not known, and the file is refused with the command that names its CRS (which
+    GDAL then writes into the file, grid and all). Rotation terms are refused as the
+    tags' are; a world file that holds no six numbers is named as unreadable."""
+    import tifffile
+    path = tmp_path / 'plain.tif'
+    tifffile.imwrite(path, np.zeros((4, 5), np.float32))
+    write_world_file(tmp_path / 'plain.tfw', 30.0, -30.0, 500015.0, 3999985.0)
+    with pytest.raises(GeoReferenceError, match=re.escape(
+            f"{path}: its georeferencing (world file plain.tfw) names no CRS, and neither "
+            f"GeoKeys nor a side-car plain.tif.aux.xml do, so whether its coordinates are "
+            f"metres or degrees is not known; give it its CRS: gdal_edit.py -a_srs "
+            f"EPSG:<code> {path}, or place it with to_world instead of georeference")):
+        georeference(path)
+    write_geotiff(path, UTM_KEYS)
+    write_world_file(tmp_path / 'plain.tfw', 30.0, -30.0, 500015.0, 3999985.0, (0.5, 0.0))
+    with pytest.raises(GeoReferenceError, match=r"plain\.tif: the raster is rotated or "
+                                                r"sheared in its CRS \(by its world file "
+                                                r"plain\.tfw\)"):
+        georeference(path)
+    write_side_car(path, (5e5, 30.0, 0.0, 4e6, 0.0, 0.0))
+    with pytest.raises(GeoReferenceError, match=r"by its side-car plain\.tif\.aux\.xml's "
+                                                r"GeoTransform, a pixel is 30\.0 x 0\.0 .*"
+                                                r"needs non-zero"):
+        georeference(path)
+    Path(f'{path}.aux.xml').unlink()
+    (tmp_path / 'plain.tfw').write_text('30\n0\n0\n-30\n')
+    with pytest.raises(HeightMapError, match=r"cannot read .*plain\.tfw: 4 numbers, where a "
+                                             r"world file holds six"):
+        georeference(path)
