@@ -1005,3 +1005,11 @@ def test_georeferencing_without_a_crs_or_rotated_is_refused(tmp_path):
     with pytest.raises(HeightMapError, match=r"cannot read .*plain\.tfw: 4 numbers, where a "
                                              r"world file holds six"):
         georeference(path)
+
+
+def test_model_tags_without_crs_keys_are_refused(tmp_path):
+    """Model tags and no GeoKey naming a CRS: metres had been assumed ("the CRS's units")."""
+    write_geotiff(tmp_path / 'bare.tif', {}, pixel_scale=(30.0, 30.0, 0.0), tiepoint=TIE)
+    with pytest.raises(GeoReferenceError, match=r"bare\.tif: its georeferencing \(ModelPixelScale "
+                                                r"and ModelTiepoint\) names no CRS"):
+        georeference(tmp_path / 'bare.tif')
