@@ -490,7 +490,9 @@ def main(argv=None):
                         help="output files, a pattern with a field for the frame number "
                              "(default frames/frame_{:04d}.exr; .png for PNG)")
     _sample_arguments(frames, 16, '16')
-    _cluster_arguments(frames, resume='skip the frames whose file exists')
+    _cluster_arguments(frames, resume='skip the frames whose file exists, if each was '
+                                      'rendered from this scene, options and heights (any '
+                                      'other is refused)')
     validate = commands.add_parser(
         'validate', allow_abbrev=False,
         help="check a scene's height fields against their tessellated meshes rendered by "

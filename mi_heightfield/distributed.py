@@ -389,6 +389,12 @@ def _answer(call, *args):
                             f"s") from None
 
 
+def workers_variants(client):
+    """The Mitsuba variants the workers of ``client`` render in, sorted (one, on a cluster
+    whose workers were started alike)."""
+    return sorted(set(_answer(client.run, worker.variant).values()))
+
+
 def _reason(error):
     """The first line of ``error``'s message (Dask's cancellations list every task)."""
     lines = str(error).strip().splitlines()
@@ -461,7 +467,7 @@ def render(client, scene, spp, pass_spp=16, defines=(), checkpoint_file=None, re
     else:
         collector = checkpoint.PassCollector(arguments)
     # A resumed render's workers are asked their variant before any pass is rendered.
-    for variant in set(_answer(client.run, worker.variant).values()) if collector.seeds else ():
+    for variant in workers_variants(client) if collector.seeds else ():
         collector.check_variant(variant, f"the workers resuming {arguments.describe()} "
                                          f"render in")
     # The workers render with the client's versions (worker.check_software); the passes

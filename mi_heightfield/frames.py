@@ -6,11 +6,17 @@ file, or an array from a Python callable) through ``mi.traverse`` and renders th
 the mipmap in place for every frame and reuses its compiled kernels. Every frame is
 rendered with the same seeds, so a static part of the scene has the same noise in every
 frame and a frame does not depend on where it was rendered. Frames are written as they
-finish, atomically, so a frame file that exists is complete and ``resume`` skips it.
-Without a Dask client nothing imports ``distributed``.
+finish, atomically, so a frame file that exists is complete. Each records in its metadata
+what it was rendered from (:func:`frame_identity`: the scene file and its digest, ``-D``
+values, field, spp, the frame's heights and their digest, the Mitsuba variant and
+versions), and ``resume`` keeps a frame file only if that is what the sequence would
+render it from now: any other is refused before a frame is rendered
+(:func:`check_kept_frames`), as a checkpoint of another render is. Without a Dask client
+nothing imports ``distributed``.
 """
 
 import glob
+import json
 import os
 import re
 import time
@@ -19,9 +25,14 @@ from pathlib import Path
 
 from . import worker
 from .checkpoint import scene_digest
+from .files import unreadable
 from .heightmap import check_height_file
-from .images import write_image
+from .images import read_metadata, write_image
 from .progress import reporting
+
+#: The metadata entry in which a frame file records what it was rendered from (an EXR
+#: header attribute, a PNG text chunk): the JSON of its :func:`frame_identity`.
+IDENTITY = 'mi_heightfield.frame'
 
 
 def height_files(pattern):
@@ -58,6 +69,92 @@ def frame_path(output, frame):
     return Path(path)
 
 
+def frame_identity(job, frame, heights, heights_digest, variant):
+    """What frame ``frame`` of a sequence is rendered from, as its file records it: the
+    sequence's ``job`` (``scene``, ``defines``, ``scene_sha256``, ``field``, ``spp``,
+    ``pass_spp``, ``software``: the same for every frame), the frame's ``heights`` (its
+    height map file, or the name of the callable), the
+    :func:`~mi_heightfield.worker.source_digest` of the heights it was given and the
+    Mitsuba ``variant`` it was rendered in; as JSON reads it back (lists, not tuples)."""
+    return json.loads(json.dumps({**job, 'frame': frame, 'heights': heights,
+                                  'heights_sha256': heights_digest, 'variant': variant}))
+
+
+#: What each entry of a :func:`frame_identity` is, in the messages that say it differs.
+IDENTITY_ENTRIES = {'scene': 'the scene file', 'defines': 'the -D values',
+                    'scene_sha256': "the SHA-256 of the scene file and its includes",
+                    'field': 'the --field', 'spp': '--spp', 'pass_spp': '--pass-spp',
+                    'frame': 'the frame number', 'heights': 'the heights',
+                    'heights_sha256': "the SHA-256 of the frame's heights",
+                    'software': 'the Mitsuba and Dr.Jit versions', 'variant': 'the variant'}
+
+
+def _identity_differences(stored, expected):
+    """What ``stored`` (a frame file's identity) has other than ``expected``, as words:
+    ``--spp: 4 in the file, 16 now; ...``."""
+    keys = [key for key in IDENTITY_ENTRIES if stored.get(key) != expected.get(key)]
+    keys += sorted(key for key in {*stored, *expected} - set(IDENTITY_ENTRIES)
+                   if stored.get(key) != expected.get(key))
+    return '; '.join(f"{IDENTITY_ENTRIES.get(key, key)}: {_shown(stored.get(key))} in the "
+                     f"file, {_shown(expected.get(key))} now" for key in keys)
+
+
+def _shown(value):
+    """An identity entry's value as a message shows it (the -D values as -D pairs, the
+    versions as :func:`~mi_heightfield.worker.listed`)."""
+    if isinstance(value, dict):
+        return worker.listed(value)
+    if isinstance(value, list):
+        return ' '.join(f"-D {name}={text}" for name, text in value) or 'none'
+    return 'none' if value is None else str(value)
+
+
+def stored_identity(path):
+    """The :func:`frame_identity` the frame file ``path`` records, or None if it records
+    none (written by an earlier mi-heightfield, or another program); a ``ValueError``
+    naming the file if it cannot be read."""
+    try:
+        text = read_metadata(path, IDENTITY)
+        return None if text is None else json.loads(text)
+    except (RuntimeError, ValueError) as error:
+        raise ValueError(unreadable(path, error) + "; delete it to render it again") from None
+
+
+def check_kept_frames(paths, expected):
+    """Refuse to resume a sequence beside frame files of ``paths`` rendered from anything
+    else than the :func:`frame_identity` ``expected[frame]`` of each: another scene,
+    ``-D`` value, field, spp or heights, another variant or Mitsuba. Mixed in, they would
+    make a sequence of two renders that no one asked for, silently. The message names
+    the first such file, what differs, how many others do, and the fixes. A file that
+    records nothing (an earlier version's) cannot be told to be this sequence's: it is
+    refused too."""
+    differing = []
+    for frame, path in paths.items():
+        stored = stored_identity(path)
+        if stored != expected[frame]:
+            differing.append((path, stored, expected[frame]))
+    if not differing:
+        return
+    path, stored, wanted = differing[0]
+    why = ("records no identity of the render that made it (a frame written by an earlier "
+           "mi-heightfield, or by another program), so it cannot be told to be this "
+           "sequence's" if stored is None
+           else f"was rendered from other inputs than this sequence's "
+                f"({_identity_differences(stored, wanted)})")
+    others = (f" ({len(differing) - 1} more of the {len(paths)} frame files kept differ)"
+              if len(differing) > 1 else '')
+    raise ValueError(f"--resume: the frame file {path} {why}{others}; resume only with the "
+                     f"options and heights the frames were rendered with, or delete the "
+                     f"frame files that differ to render them again (without --resume, "
+                     f"every frame is rendered again)")
+
+
+def _callable_name(function):
+    """The name a frame file records for a callable of heights: its module and name."""
+    name = getattr(function, '__qualname__', type(function).__qualname__)
+    return f"{getattr(function, '__module__', None) or '?'}.{name}()"
+
+
 def render_frames(scene, heights, output, frames=None, spp=16, pass_spp=16, field=None,
                   defines=(), client=None, resume=False, report=None):
     """Render a frame sequence of the scene file ``scene`` into the files of ``output``
@@ -71,7 +168,11 @@ def render_frames(scene, heights, output, frames=None, spp=16, pass_spp=16, fiel
     of picklable values). ``field``: the id of the height field to animate (may be omitted
     if the scene has one). ``spp``, ``pass_spp``, ``defines``: as for ``render``.
     ``client``: a Dask client to render on (see :mod:`mi_heightfield.distributed`), else
-    this process. ``resume``: skip frames whose file exists. ``report(frames done,
+    this process. ``resume``: skip frames whose file exists, once every such file is
+    known to have been rendered from what this sequence renders it from
+    (:func:`check_kept_frames`; on a cluster, in the workers' variant; a callable of
+    heights is called in this process for the frames kept, whose heights are compared by
+    their digest). ``report(frames done,
     frames, elapsed seconds)`` after every frame; by default a
     :class:`~mi_heightfield.progress.ProgressBar` of frames.
     """
@@ -92,9 +193,19 @@ def render_frames(scene, heights, output, frames=None, spp=16, pass_spp=16, fiel
                              f"files are the frames; give those to render (e.g. "
                              f"files[:{frames}])")
     paths = [frame_path(output, frame) for frame in range(len(sources))]
-    todo = [frame for frame, file in enumerate(paths) if not (resume and file.exists())]
-    done, start = len(paths) - len(todo), time.perf_counter()
+    kept = [frame for frame, file in enumerate(paths) if resume and file.exists()]
     digest, software = scene_digest(path, defines), worker.software()
+    job = {'scene': path, 'defines': defines, 'scene_sha256': digest, 'field': field,
+           'spp': spp, 'pass_spp': pass_spp, 'software': software}
+    named = [_callable_name(source) if callable(source) else source for source in sources]
+    if kept:
+        variant = worker.variant() if client is None else _workers_variant(client)
+        check_kept_frames({frame: paths[frame] for frame in kept}, {
+            frame: frame_identity(job, frame, named[frame], worker.source_digest(
+                worker.frame_source(sources[frame], frame)), variant)
+            for frame in kept})
+    todo = sorted(set(range(len(paths))) - set(kept))
+    done, start = len(kept), time.perf_counter()
     tasks = [(frame, (path, defines, digest, field, frame, sources[frame], spp, pass_spp,
                        software))
              for frame in todo]
@@ -107,8 +218,21 @@ def render_frames(scene, heights, output, frames=None, spp=16, pass_spp=16, fiel
     # so that the frames still queued on a cluster are cancelled before this returns.
     with reporting(report, len(paths), 'frame', done=done) as report, closing(finished):
         report(done, len(paths), 0.0)
-        for frame, (image, channels) in finished:
-            write_image(paths[frame], image, channels, preview=False)
+        for frame, (image, channels, heights_digest, variant) in finished:
+            identity = frame_identity(job, frame, named[frame], heights_digest, variant)
+            write_image(paths[frame], image, channels, preview=False,
+                        metadata={IDENTITY: json.dumps(identity)})
             done += 1
             report(done, len(paths), time.perf_counter() - start)
     return paths
+
+
+def _workers_variant(client):
+    """The Mitsuba variant the workers of ``client`` render in, which frames kept from
+    before must have been rendered in; a ``ValueError`` if they render in several."""
+    from .distributed import workers_variants
+    variants = workers_variants(client)
+    if len(variants) > 1:
+        raise ValueError(f"the Dask workers render in the variants {', '.join(variants)}: "
+                         f"give every worker the same MI_HEIGHTFIELD_VARIANT")
+    return variants[0] if variants else worker.variant()

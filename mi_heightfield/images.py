@@ -7,15 +7,17 @@ import mitsuba as mi
 
 from .exr_threads import exr_safe_threads
 from .files import atomic_path
-from .preview import write_png
+from .preview import with_metadata, write_png
 
 #: The files :func:`write_image` writes, by suffix.
 IMAGE_SUFFIXES = ('.exr', '.png')
 
 
-def write_image(output, array, channels=(), preview=True):
+def write_image(output, array, channels=(), preview=True, metadata=None):
     """Write ``array`` (height, width, channels), rendered by an integrator whose AOV
-    channel names are ``channels`` (empty for plain RGB), to ``output`` atomically.
+    channel names are ``channels`` (empty for plain RGB), to ``output`` atomically, with
+    the text ``metadata`` (``{name: str}``; an EXR's header attributes, a PNG's text
+    chunks: :func:`read_metadata` reads them back; not given to the preview).
 
     ``.png``: its first three channels (a monochrome image's one, as grey). Otherwise
     (``.exr``): every channel, named after the
@@ -27,19 +29,33 @@ def write_image(output, array, channels=(), preview=True):
     array = np.ascontiguousarray(array, dtype=np.float32)
     with atomic_path(output) as temporary:
         if output.suffix.lower() == '.png':
-            write_png(temporary, _colour(array))
+            write_png(temporary, _colour(array), metadata)
             return [output]
         if channels and array.shape[2] == len(channels):
             bitmap = mi.Bitmap(array, mi.Bitmap.PixelFormat.MultiChannel, list(channels))
         else:
             bitmap = mi.Bitmap(array)
         with exr_safe_threads():
-            bitmap.write(str(temporary))
+            with_metadata(bitmap, metadata).write(str(temporary))
     if channels or not preview:
         return [output]
     with atomic_path(output.with_suffix('.png')) as temporary:
         write_png(temporary, _colour(array))
     return [output, output.with_suffix('.png')]
+
+
+def read_metadata(path, name):
+    """The text ``name`` of the metadata of the image file ``path`` (:func:`write_image`),
+    or None if it has none so named. Mitsuba 3.9.1's PNG writer stores a text in quotes
+    (``"..."``), and its reader gives them back: they are taken off again."""
+    with exr_safe_threads():
+        metadata = mi.Bitmap(str(path)).metadata()
+    if name not in metadata:
+        return None
+    text = metadata[name]
+    if Path(path).suffix.lower() == '.png' and len(text) >= 2 and text[0] == text[-1] == '"':
+        return text[1:-1]
+    return text
 
 
 def _colour(array):

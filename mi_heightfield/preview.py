@@ -75,8 +75,17 @@ def render_preview(shape, sensor, sun=SUN, albedo=ALBEDO):
                    trace_seconds=seconds, iterations=iterations)
 
 
-def write_png(path, image):
-    """Write linear RGB ``image`` as an sRGB 8-bit PNG."""
+def write_png(path, image, metadata=None):
+    """Write linear RGB ``image`` as an sRGB 8-bit PNG, with the text ``metadata``
+    (``{name: str}``) in its text chunks."""
     bitmap = mi.Bitmap(np.ascontiguousarray(image, dtype=np.float32), mi.Bitmap.PixelFormat.RGB)
     srgb = bitmap.convert(mi.Bitmap.PixelFormat.RGB, mi.Struct.Type.UInt8, srgb_gamma=True)
-    srgb.write(str(path))
+    with_metadata(srgb, metadata).write(str(path))
+
+
+def with_metadata(bitmap, metadata):
+    """``bitmap`` given the text ``metadata`` (``{name: str}``, or None), which its writer
+    stores in the file."""
+    for name, text in (metadata or {}).items():
+        bitmap.metadata()[name] = text
+    return bitmap

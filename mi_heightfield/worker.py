@@ -24,6 +24,7 @@ once, or one frame with another's heights (images off by up to 7% on a third of 
 pixels, different in every run); Dr.Jit's own threads use the cores.
 """
 
+import hashlib
 import os
 import threading
 from pathlib import Path
@@ -203,33 +204,61 @@ def heights_key(params, shape):
                 if node is shape and key.rpartition('.')[2] == 'data')
 
 
-def frame_heights(heights, frame, reading):
-    """The height grid of ``frame``: ``heights`` is a height map file or a callable from
-    the frame number to an array, read as the field reads its own heights (``reading``, a
-    :class:`~mi_heightfield.shape.HeightReading`: its channel and no-data handling).
-
-    The callable runs with :func:`~mi_heightfield.exr_threads.exr_safe_threads`: on a
-    worker of one Dr.Jit thread (a local cluster's) a function that reads its frames with
-    ``mi.Bitmap`` from EXR files hung for good."""
+def frame_source(heights, frame):
+    """What the heights of ``frame`` are read from: ``heights`` is a height map file (its
+    path is returned) or a callable from the frame number to an array (its array for
+    ``frame`` is returned, called with
+    :func:`~mi_heightfield.exr_threads.exr_safe_threads`: on a worker of one Dr.Jit thread
+    (a local cluster's) a function that reads its frames with ``mi.Bitmap`` from EXR files
+    hung for good)."""
     if callable(heights):
         with exr_safe_threads():
-            values = heights(frame)
-        return reading.grid(values, source=f'heights({frame})')
-    return reading.load(Path(heights))
+            return heights(frame)
+    return Path(heights)
+
+
+def source_digest(source):
+    """SHA-256 of a :func:`frame_source`: of the file's bytes, or of the array's element
+    type, shape and values, so that a frame file can tell whether it was rendered from
+    the heights a sequence gives its frame now."""
+    if isinstance(source, Path):
+        return files_digest([source])
+    array = np.ascontiguousarray(source)
+    digest = hashlib.sha256(f"{array.dtype.str} {array.shape}".encode())
+    digest.update(array.tobytes())
+    return digest.hexdigest()
+
+
+def source_heights(source, frame, reading):
+    """The height grid of ``frame`` from its :func:`frame_source`, read as the field reads
+    its own heights (``reading``, a :class:`~mi_heightfield.shape.HeightReading`: its
+    channel and no-data handling)."""
+    if isinstance(source, Path):
+        return reading.load(source)
+    return reading.grid(source, source=f'heights({frame})')
+
+
+def frame_heights(heights, frame, reading):
+    """The height grid of ``frame`` (:func:`frame_source`, :func:`source_heights`)."""
+    return source_heights(frame_source(heights, frame), frame, reading)
 
 
 def render_frame(path, defines, digest, field, frame, heights, spp, pass_spp, software=None):
     """Frame ``frame`` of a sequence of the scene whose description had ``digest``: the
     scene's field ``field`` given the heights of :func:`frame_heights` through
     ``mi.traverse`` (the mipmap rebuilt in place, no kernel compiled), rendered in passes
-    as ``mi-heightfield render`` does. Returns the image and the channel names. A client's
-    ``software`` other than this process's is refused (as by :func:`render_pass`)."""
+    as ``mi-heightfield render`` does. Returns the image, the channel names, the
+    :func:`source_digest` of the heights it was rendered with and the Mitsuba variant it
+    was rendered in (what the frame's file records of them). A client's ``software``
+    other than this process's is refused (as by :func:`render_pass`)."""
     check_software(software)
     with RENDERING:
         loaded = scene(path, defines, purpose=('frames', field), digest=digest)
         params = mi.traverse(loaded)
         shape = animated_field(loaded, field)
-        params[heights_key(params, shape)] = tensor(frame_heights(heights, frame, shape.reading))
+        source = frame_source(heights, frame)
+        params[heights_key(params, shape)] = tensor(source_heights(source, frame,
+                                                                   shape.reading))
         params.update()
         image, _ = render_in_passes(loaded, spp, pass_spp, report=lambda *progress: None)
-        return np.array(image), channel_names(loaded)
+        return np.array(image), channel_names(loaded), source_digest(source), variant()

@@ -22,8 +22,9 @@ from mi_heightfield import cli, heightmap, worker
 from mi_heightfield.checkpoint import (PassCollector, RenderArguments, checkpoint_path, load,
                                        lock_path, save, scene_digest)
 from mi_heightfield.files import InUse, exclusive_lock
-from mi_heightfield.frames import frame_path, height_files, render_frames
+from mi_heightfield.frames import frame_path, height_files, render_frames, stored_identity
 from mi_heightfield.heightmap import load_height_file
+from mi_heightfield.images import write_image
 from mi_heightfield.loading import load_file
 from mi_heightfield.progress import render_in_passes
 from mi_heightfield.scene import height_fields
@@ -353,6 +354,94 @@ def test_frames_command_renders_height_files_and_resumes(scenes, tmp_path, capsy
     assert [first[0].stat().st_mtime_ns, first[2].stat().st_mtime_ns] == stamps
     assert cli.main(arguments[:-2] + ['--heights', str(tmp_path / 'none_*.exr')]) == 1
     assert "--heights" in capsys.readouterr().err
+
+
+def height_maps(folder, seeds):
+    """Height map files ``heights_{frame}.exr`` of the frames' ``waves`` (``seeds``: frame
+    -> the frame of ``waves`` it holds)."""
+    for frame, seed in enumerate(seeds):
+        mi.Bitmap(waves(seed)).write(str(folder / f'heights_{frame}.exr'))
+    return str(folder / 'heights_*.exr')
+
+
+@pytest.mark.parametrize('suffix', ['.exr', '.png'])
+def test_resume_keeps_only_frames_rendered_from_the_same_inputs(scenes, tmp_path, suffix):
+    """A frame file records what it was rendered from; --resume refuses, before rendering,
+    frames of another spp, resolution, scene or heights (they had been kept beside the
+    new ones, silently), and frames that record nothing (an earlier version's)."""
+    heights = height_maps(tmp_path, [0, 1])
+    output = str(tmp_path / 'out' / ('f{:02d}' + suffix))
+    options = dict(spp=1, pass_spp=1)
+    paths = render_frames(scenes['box'], heights, output, report=quiet, **options)
+    stored = stored_identity(paths[1])
+    assert (stored['spp'], stored['frame'], stored['heights']) == (1, 1, str(
+        (tmp_path / 'heights_1.exr').resolve()))
+    assert stored['variant'] == mi.variant() and stored['software'] == worker.software()
+    stamps = [path.stat().st_mtime_ns for path in paths]
+    render_frames(scenes['box'], heights, output, resume=True, report=quiet, **options)
+    assert [path.stat().st_mtime_ns for path in paths] == stamps  # kept: the same inputs
+
+    def refused(message, **changes):
+        before = [path.stat().st_mtime_ns for path in paths]
+        with pytest.raises(ValueError, match=message):
+            render_frames(changes.pop('scene', scenes['box']), heights, output, resume=True,
+                          report=quiet, **{**options, **changes})
+        assert [path.stat().st_mtime_ns for path in paths] == before  # nothing rendered
+
+    fixes = ("resume only with the options and heights the frames were rendered with, or "
+             "delete the frame files that differ to render them again")
+    refused(re.escape(f"--resume: the frame file {paths[0]} was rendered from other inputs "
+                      f"than this sequence's (--spp: 1 in the file, 2 now) (1 more of the 2 "
+                      f"frame files kept differ); {fixes}"), spp=2)
+    refused(r"\(the -D values: none in the file, -D resx=40 now\)", defines={'resx': '40'})
+    refused(r"\(the scene file: .*box.xml in the file, .*gaussian.xml now; the SHA-256",
+            scene=scenes['gaussian'])
+    height_maps(tmp_path, [0, 5])  # frame 1's heights made again, others
+    refused(re.escape(f"the frame file {paths[1]} was rendered from other inputs than this "
+                      f"sequence's (the SHA-256 of the frame's heights: "
+                      f"{stored['heights_sha256']} in the file, "))
+    height_maps(tmp_path, [0, 1])  # the same heights again: the frames are kept
+    render_frames(scenes['box'], heights, output, resume=True, report=quiet, **options)
+    write_image(paths[0], np.zeros((36, 48, 3), np.float32), preview=False)  # no identity
+    refused(re.escape(f"the frame file {paths[0]} records no identity of the render that "
+                      f"made it (a frame written by an earlier mi-heightfield, or by another "
+                      f"program), so it cannot be told to be this sequence's; {fixes}"))
+    assert [path.stat().st_mtime_ns for path in paths][1:] == stamps[1:]
+
+
+def test_resume_compares_the_heights_a_function_gives_its_frames(scenes, tmp_path):
+    output = str(tmp_path / 'f{:02d}.exr')
+    render_frames(scenes['box'], waves, output, frames=2, spp=1, pass_spp=1, report=quiet)
+    stamp = Path(output.format(0)).stat().st_mtime_ns
+    render_frames(scenes['box'], waves, output, frames=2, spp=1, pass_spp=1, resume=True,
+                  report=quiet)
+    assert Path(output.format(0)).stat().st_mtime_ns == stamp
+    with pytest.raises(ValueError, match=r"f00.exr was rendered from other inputs .*the "
+                                         r"heights: .*\.waves\(\) in the file, "
+                                         r".*\.<lambda>\(\) now; the SHA-256"):
+        render_frames(scenes['box'], lambda frame: waves(frame + 1), output, frames=2, spp=1,
+                      pass_spp=1, resume=True, report=quiet)
+
+
+def test_frames_rendered_on_the_cluster_resume_by_the_same_checks(client, scenes, tmp_path):
+    # The cluster's frames record what one process's record (their variant the workers').
+    heights = height_maps(tmp_path, [0, 1])
+    output = str(tmp_path / 'f{:02d}.exr')
+    paths = render_frames(scenes['box'], heights, output, spp=1, pass_spp=1, client=client,
+                          report=quiet)
+    local = render_frames(scenes['box'], heights, str(tmp_path / 'local' / 'f{:02d}.exr'),
+                          spp=1, pass_spp=1, report=quiet)
+    assert [stored_identity(path) for path in paths] == \
+        [stored_identity(path) for path in local]
+    paths[1].unlink()
+    with pytest.raises(ValueError, match=r"f00.exr was rendered from other inputs .*"
+                                         r"\(--spp: 1 in the file, 2 now; --pass-spp: 1 in the file, 2 now\)"):
+        render_frames(scenes['box'], heights, output, spp=2, pass_spp=2, client=client,
+                      resume=True, report=quiet)
+    assert not paths[1].exists()
+    render_frames(scenes['box'], heights, output, spp=1, pass_spp=1, client=client,
+                  resume=True, report=quiet)
+    assert stored_identity(paths[1]) == stored_identity(local[1])
 
 
 def test_height_files_given_in_python_as_a_list_or_a_pattern(scenes, tmp_path):
