@@ -322,7 +322,7 @@ def _is_cluster_lost(error):
 def frames_command(args):
     from .checkpoint import lock_path
     from .files import exclusive_lock, folder_for
-    from .frames import frame_path, height_files, render_frames
+    from .frames import frame_path, frame_paths, height_files, render_frames
     from .images import IMAGE_SUFFIXES
     from .loading import readable_scene_file, switches_unlogged
     with switches_unlogged():  # the render logs it, once
@@ -330,10 +330,10 @@ def frames_command(args):
     _check_output(frame_path(args.output, 0), f'-o {args.output}', IMAGE_SUFFIXES)
     _check_colour_output(args.output, args.scene, _variables(args.define))
     heights = height_files(args.heights)
-    kept = sum(frame_path(args.output, frame).exists() for frame in range(len(heights))) \
-        if args.resume else 0
+    paths = frame_paths(args.output, len(heights))
+    kept = sum(path.exists() for path in paths) if args.resume else 0
     start = time.perf_counter()
-    lock = lock_path(frame_path(args.output, 0))
+    lock = lock_path(paths[0])
     try:
         # One sequence into a pattern at a time: two would render the same frames twice and
         # write each file twice, as the render into one file's lock prevents.

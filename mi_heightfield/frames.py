@@ -58,15 +58,37 @@ def _natural_key(name):
 def frame_path(output, frame):
     """The file of ``frame``: ``output`` is a pattern with one ``str.format`` field for
     the frame number, e.g. ``out/frame_{:04d}.exr``."""
+    path = _formatted(output, frame)
+    if path == _formatted(output, frame + 1):
+        raise ValueError(f"-o {output}: every frame would be written to {path}; add a field "
+                         f"for the frame number, e.g. frame_{{:04d}}.exr")
+    return path
+
+
+def _formatted(output, frame):
+    """``output`` formatted with ``frame`` (a ``ValueError`` if it is not a pattern)."""
     try:
-        path = output.format(frame)
+        return Path(output.format(frame))
     except (IndexError, KeyError, ValueError) as error:
         raise ValueError(f"-o {output}: not a frame pattern ({error}); use one field for "
                          f"the frame number, e.g. frame_{{:04d}}.exr") from None
-    if path == output.format(frame + 1):
-        raise ValueError(f"-o {output}: every frame would be written to {path}; add a field "
-                         f"for the frame number, e.g. frame_{{:04d}}.exr")
-    return Path(path)
+
+
+def frame_paths(output, count):
+    """The files of frames ``0 .. count - 1`` (:func:`frame_path`), or a ``ValueError``
+    naming two frames that would be written to one file, checked before any frame is
+    rendered: a field that truncates (``{!s:.1}``: frames 1 and 10) or a folder the path
+    leaves again (``out/{}/../f.exr``) writes frames to one file, each over the other,
+    where a frame and the next are told apart."""
+    paths, first = [frame_path(output, 0)], {}
+    paths += [_formatted(output, frame) for frame in range(1, count)]
+    for frame, path in enumerate(paths):
+        earlier = first.setdefault(os.path.normpath(os.path.abspath(path)), frame)
+        if earlier != frame:
+            raise ValueError(f"-o {output}: frames {earlier} and {frame} would both be written "
+                             f"to {path}; give the frame number a field that tells all "
+                             f"{count} frames apart, e.g. frame_{{:04d}}.exr")
+    return paths
 
 
 def frame_identity(job, frame, heights, heights_digest, variant):
@@ -192,7 +214,7 @@ def render_frames(scene, heights, output, frames=None, spp=16, pass_spp=16, fiel
             raise ValueError(f"frames={frames} with {len(sources)} height map files: the "
                              f"files are the frames; give those to render (e.g. "
                              f"files[:{frames}])")
-    paths = [frame_path(output, frame) for frame in range(len(sources))]
+    paths = frame_paths(output, len(sources))
     kept = [frame for frame, file in enumerate(paths) if resume and file.exists()]
     digest, software = scene_digest(path, defines), worker.software()
     job = {'scene': path, 'defines': defines, 'scene_sha256': digest, 'field': field,

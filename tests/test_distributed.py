@@ -22,7 +22,8 @@ from mi_heightfield import cli, heightmap, worker
 from mi_heightfield.checkpoint import (PassCollector, RenderArguments, checkpoint_path, load,
                                        lock_path, save, scene_digest)
 from mi_heightfield.files import InUse, exclusive_lock
-from mi_heightfield.frames import frame_path, height_files, render_frames, stored_identity
+from mi_heightfield.frames import (frame_path, frame_paths, height_files, render_frames,
+                                   stored_identity)
 from mi_heightfield.heightmap import load_height_file
 from mi_heightfield.images import write_image
 from mi_heightfield.loading import load_file
@@ -520,6 +521,22 @@ def test_frame_field_is_chosen_by_id(scenes):
         worker.animated_field(two_fields, 'sea')
     with pytest.raises(ValueError, match='-o out.exr: every frame'):
         frame_path('out.exr', 0)
+
+
+@pytest.mark.parametrize('pattern, count, frames', [
+    ('f_{!s:.1}.exr', 11, (1, 10)),  # had been named a pattern without a frame's field
+    ('out/{}/../f.exr', 2, (0, 1)),  # had been written to one file, each over the other
+])
+def test_frames_that_share_a_file_are_refused_before_rendering(scenes, tmp_path, pattern,
+                                                               count, frames):
+    pattern = str(tmp_path / pattern)
+    assert len(set(map(str, frame_paths(pattern, count - 1)))) == count - 1
+    with pytest.raises(ValueError, match=re.escape(
+            f"-o {pattern}: frames {frames[0]} and {frames[1]} would both be written to "
+            f"{pattern.format(frames[1])}; give the frame number a field that tells all "
+            f"{count} frames apart")):
+        render_frames(scenes['box'], waves, pattern, frames=count, report=quiet)
+    assert not any(tmp_path.iterdir())
 
 
 @pytest.mark.parametrize('scene, rendered', [
