@@ -21,6 +21,7 @@ import mitsuba as mi
 from .exr_threads import exr_safe_threads
 from .files import file_problem
 from .integrators.common import HeightFieldIntegrator
+from .integrators.render import check_film_holds
 from .legacy_xml import CURRENT_SYNTAX, file_version, upgrade_to_current_syntax
 from .runtime import check_active_variant
 from .scene import check_no_instanced_fields, height_fields
@@ -109,9 +110,16 @@ def default_integrator():
 
 def check_integrator(scene):
     """Raise :class:`IntegratorError` if ``scene`` has height fields its integrator misses,
-    :class:`~mi_heightfield.scene.ShapeGroupError` if one is inside a shapegroup."""
+    or if the integrator is one of ours rendering AOVs (``hf_aov``) and a sensor's film
+    holds none (a ``specfilm``: :func:`~.integrators.render.check_film_holds`; Mitsuba
+    3.9.1's ``aov`` loads such a scene and crashes the process when it renders it),
+    :class:`~mi_heightfield.scene.ShapeGroupError` if a field is inside a shapegroup."""
     check_no_instanced_fields(scene)
     integrator = scene.integrator()
+    if isinstance(integrator, HeightFieldIntegrator):
+        for index, sensor in enumerate(scene.sensors()):
+            check_film_holds(sensor.film(), integrator.aov_names(),
+                             f"{integrator.name}: sensor '{sensor.id() or index}': ")
     if height_fields(scene) and not isinstance(integrator, HeightFieldIntegrator):
         name = str(integrator).split('[')[0].strip()  # its class, not its whole dump
         raise IntegratorError(

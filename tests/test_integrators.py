@@ -708,7 +708,10 @@ def test_spectral_and_monochrome_variants_render_what_path_renders(variant):
     assert result['written'] == ['.exr', '.png']
     assert result['preview'][0][2] == 3 and result['preview'][1] > 0
     if 'specfilm' in variant:
-        assert "SpecFilm has its own sample format and holds no AOVs" in result['aov_error']
+        # Refused as the scene loads (it had been when rendered; Mitsuba's aov crashes then).
+        assert result['aov_error'] == ("load: hf_aov: sensor 'sensor': SpecFilm has its own sample "
+                                       "format and holds no AOVs; render AOVs into an "
+                                       "'hdrfilm'")
     else:
         assert result['aov_error'] is None and result['means']['hf_aov'] > 0
         assert result['aov_difference'] < 1e-5  # the albedo as Mitsuba converts it

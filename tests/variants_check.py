@@ -7,7 +7,7 @@ integrators; then the terrain under two boxes of media (homogeneous fog, a heter
 density grid) with ``hf_volpath`` on the height field and Mitsuba's ``volpath`` on its mesh,
 independent passes of each. Prints one JSON line: the largest difference of the two mesh
 images and their largest value, each height-field image's mean, the error ``hf_aov`` raises
-with a film that holds no AOVs (else the largest difference of its albedo from Mitsuba's
+with a film that holds no AOVs, after whether at the load or the render (else the largest difference of its albedo from Mitsuba's
 ``aov`` on the mesh), the files the command line's writer makes of the image
 with the shape and mean of its PNG preview, and the media images' means and z-scores
 (:func:`mi_heightfield.agreement.noise_agreement`)."""
@@ -55,18 +55,19 @@ field = {'type': 'heightfield', 'data': mi_heightfield.tensor(heights), 'bsdf': 
 means = {name: float(np.array(mi.render(mi_heightfield.load_dict(scene(
     {'type': name, 'max_depth': 4}, field)), spp=16)).mean())
     for name in ('hf_path', 'hf_volpath')}
-aov_difference = None
+aov_difference, stage = None, 'load'
 try:
     aovs = 'dd.y:depth,alb:albedo'
-    aov = np.array(mi.render(mi_heightfield.load_dict(scene(
-        {'type': 'hf_aov', 'aovs': aovs}, field)), spp=1, seed=5))
+    aov_scene = mi_heightfield.load_dict(scene({'type': 'hf_aov', 'aovs': aovs}, field))
+    stage = 'render'
+    aov = np.array(mi.render(aov_scene, spp=1, seed=5))
     aov_error, means['hf_aov'] = None, float(aov.mean())
     mesh_aov = np.array(mi.render(mi.load_dict(scene(
         {'type': 'aov', 'aovs': aovs}, tessellate(heights, bsdf=mi.load_dict(BSDF)))), spp=1,
         seed=5))
     aov_difference = float(np.abs(aov[..., 1:4] - mesh_aov[..., 1:4]).max())  # the albedo
 except Exception as error:
-    aov_error = str(error.__cause__ or error)
+    aov_error = f"{stage}: {error.__cause__ or error}"
 
 
 def media():

@@ -126,9 +126,7 @@ def sample_channels(film, block, spectrum, wavelengths, valid, aovs):
     alpha = dr.select(valid, mi.Float(1), mi.Float(0))
     value = mi.unpolarized_spectrum(spectrum)  # the intensity of a polarized one
     if mi.has_flag(film.flags(), mi.FilmFlags.Special):
-        if aovs:
-            raise ValueError(f"{str(film).split('[')[0]} has its own sample format and "
-                             f"holds no AOVs; render AOVs into an 'hdrfilm'")
+        check_film_holds(film, aovs)
         return film.prepare_sample(value, wavelengths, block.channel_count(),
                                    weight=mi.Float(1), alpha=alpha)
     if mi.is_spectral:
@@ -139,6 +137,15 @@ def sample_channels(film, block, spectrum, wavelengths, valid, aovs):
         rgb = value
     alpha = [alpha] if mi.has_flag(film.flags(), mi.FilmFlags.Alpha) else []
     return [rgb.x, rgb.y, rgb.z, *alpha, mi.Float(1), *aovs]
+
+
+def check_film_holds(film, aovs, where=''):
+    """Refuse AOV channels (``aovs``, any sequence) for ``film`` if it has its own sample
+    format (``FilmFlags.Special``, a ``specfilm``), which holds none; ``where`` begins the
+    message (the integrator and sensor, where the scene is loaded)."""
+    if aovs and mi.has_flag(film.flags(), mi.FilmFlags.Special):
+        raise ValueError(f"{where}{str(film).split('[')[0]} has its own sample format and "
+                         f"holds no AOVs; render AOVs into an 'hdrfilm'")
 
 
 def render_pass(integrator, scene, sensor, sampler, block, position, spp):
