@@ -11,6 +11,10 @@ from .preview import with_metadata, write_png
 
 #: The files :func:`write_image` writes, by suffix.
 IMAGE_SUFFIXES = ('.exr', '.png')
+#: The names of the colour channels before an image's AOVs, by their count: none
+#: (``hf_aov``), RGB and alpha, or a monochrome variant's luminance and alpha (``moment``
+#: around ``hf_path`` renders RGB, then its AOVs).
+COLOUR_CHANNELS = {0: (), 1: ('Y',), 2: ('Y', 'A'), 3: ('R', 'G', 'B'), 4: ('R', 'G', 'B', 'A')}
 
 
 def write_image(output, array, channels=(), preview=True, metadata=None):
@@ -20,8 +24,8 @@ def write_image(output, array, channels=(), preview=True, metadata=None):
     chunks: :func:`read_metadata` reads them back; not given to the preview).
 
     ``.png``: its first three channels (a monochrome image's one, as grey). Otherwise
-    (``.exr``): every channel, named after the
-    AOVs if there are as many names as channels; an RGB image also gets a ``.png`` beside it
+    (``.exr``): every channel, the AOVs by their names and the colour channels before them
+    (:data:`COLOUR_CHANNELS`); an RGB image also gets a ``.png`` beside it
     if ``preview``. Returns the paths written.
     """
     output = Path(output)
@@ -31,8 +35,10 @@ def write_image(output, array, channels=(), preview=True, metadata=None):
         if output.suffix.lower() == '.png':
             write_png(temporary, _colour(array), metadata)
             return [output]
-        if channels and array.shape[2] == len(channels):
-            bitmap = mi.Bitmap(array, mi.Bitmap.PixelFormat.MultiChannel, list(channels))
+        colours = COLOUR_CHANNELS.get(array.shape[2] - len(channels)) if channels else None
+        if colours is not None:
+            bitmap = mi.Bitmap(array, mi.Bitmap.PixelFormat.MultiChannel,
+                               [*colours, *channels])
         else:
             bitmap = mi.Bitmap(array)
         with exr_safe_threads():

@@ -37,6 +37,11 @@ OUR_INTEGRATORS = set(EQUIVALENT_INTEGRATORS.values())
 #: parameters' defaults that differ from ours (integers: a scene file gets them as
 #: ``<integer>``) are given to ours.
 DIFFERENTIABLE_EQUIVALENTS = {'prb': ('hf_path', {'max_depth': 6})}
+#: Mitsuba's integrators that wrap others and render with their ``sample()``, by their
+#: class name: ``moment`` (each nested integrator's colour as XYZ and its square, the
+#: samples' second moment, as AOVs), whose nested integrators are switched as a scene's
+#: are (:func:`equivalent_integrator`; ``stokes`` is polarized variants' alone).
+WRAPPING_INTEGRATORS = {'moment': 'MomentIntegrator'}
 
 
 class IntegratorError(ValueError):
@@ -71,7 +76,7 @@ def equivalent_integrator(kind, has_nested=False):
     """``(our integrator type, defaults)`` for Mitsuba's ``kind``: the parameters Mitsuba's
     gives values other than ours where they are not given (:data:`DIFFERENTIABLE_EQUIVALENTS`),
     or raise :class:`IntegratorError`."""
-    if kind in OUR_INTEGRATORS:
+    if kind in OUR_INTEGRATORS or (kind in WRAPPING_INTEGRATORS and has_nested):
         return kind, {}
     if kind in EQUIVALENT_INTEGRATORS and not has_nested:
         _log_switch(f"the scene has height fields, which Mitsuba's '{kind}' integrator cannot "
@@ -90,7 +95,7 @@ def equivalent_integrator(kind, has_nested=False):
     if has_nested and kind == 'aov':
         nesting = ("; hf_aov takes no nested integrator: render the image and the AOVs in two "
                    "renders")
-    elif has_nested:  # moment, stokes: they had been told of hf_aov's nesting alone
+    elif has_nested:  # stokes: it had been told of hf_aov's nesting alone
         nesting = (f"; an integrator that wraps others, as '{kind}' does, is not supported with "
                    f"height fields: render with the nested integrator alone")
     raise IntegratorError(
@@ -120,7 +125,10 @@ def check_integrator(scene):
         for index, sensor in enumerate(scene.sensors()):
             check_film_holds(sensor.film(), integrator.aov_names(),
                              f"{integrator.name}: sensor '{sensor.id() or index}': ")
-    if height_fields(scene) and not isinstance(integrator, HeightFieldIntegrator):
+    # A wrapping integrator's nested ones were switched to ours, or refused, as it loaded.
+    wrapping = integrator is not None and \
+        integrator.class_name() in WRAPPING_INTEGRATORS.values()
+    if height_fields(scene) and not (wrapping or isinstance(integrator, HeightFieldIntegrator)):
         name = str(integrator).split('[')[0].strip()  # its class, not its whole dump
         raise IntegratorError(
             f"the scene has height fields, but its integrator ({name}) cannot see them; "
@@ -165,17 +173,26 @@ def convert_xml(text, variables=None):
         ElementTree.SubElement(root, 'integrator', {'type': default_integrator()})
     values = _scene_variables(root, variables or {})
     for element in integrators:
-        kind = _substituted(element.get('type', ''), values)
-        if '$' not in kind:
-            nested = element.find('integrator') is not None
-            ours, defaults = equivalent_integrator(kind, nested)
-            element.set('type', ours)
-            given = {child.get('name') for child in element}
-            for name, value in defaults.items():
-                if name not in given:
-                    ElementTree.SubElement(element, 'integer', {'name': name,
-                                                                'value': str(value)})
+        _convert_integrator(element, values)
     return _serialized(root, text)
+
+
+def _convert_integrator(element, values):
+    """Switch the ``<integrator>`` ``element`` to ours (:func:`equivalent_integrator`),
+    and the integrators nested in one that wraps them (:data:`WRAPPING_INTEGRATORS`)."""
+    kind = _substituted(element.get('type', ''), values)
+    if '$' in kind:
+        return
+    nested = element.findall('integrator')
+    ours, defaults = equivalent_integrator(kind, bool(nested))
+    element.set('type', ours)
+    given = {child.get('name') for child in element}
+    for name, value in defaults.items():
+        if name not in given:
+            ElementTree.SubElement(element, 'integer', {'name': name, 'value': str(value)})
+    if ours in WRAPPING_INTEGRATORS:
+        for child in nested:
+            _convert_integrator(child, values)
 
 
 #: What may come before the root element of XML text: white space, the XML declaration,
@@ -523,6 +540,17 @@ def _refuse_none(scene_dict, where=()):
             _refuse_none(value, (*where, key))
 
 
+def _converted_integrator(integrator):
+    """The integrator dict ``integrator`` switched to ours (:func:`equivalent_integrator`),
+    with the integrators nested in one that wraps them (:data:`WRAPPING_INTEGRATORS`)."""
+    nested = [key for key, value in integrator.items() if _is_integrator(value)]
+    kind, defaults = equivalent_integrator(integrator['type'], bool(nested))
+    integrator = {**defaults, **integrator, 'type': kind}
+    if kind in WRAPPING_INTEGRATORS:
+        integrator.update({key: _converted_integrator(integrator[key]) for key in nested})
+    return integrator
+
+
 def load_dict(scene_dict):
     """``mi.load_dict`` for scenes with height fields (the dict is not modified)."""
     check_active_variant()
@@ -538,11 +566,7 @@ def load_dict(scene_dict):
             # check_integrator refuses it below if it cannot see height fields)
             scene_dict['integrator'] = {'type': default_integrator()}
         for key in keys:
-            integrator = dict(scene_dict[key])
-            nested = any(_is_integrator(value) for value in integrator.values())
-            integrator['type'], defaults = equivalent_integrator(integrator['type'], nested)
-            integrator = {**defaults, **integrator}
-            scene_dict[key] = integrator
+            scene_dict[key] = _converted_integrator(scene_dict[key])
     with exr_safe_threads():
         scene = mi.load_dict(scene_dict)
     return check_integrator(scene)

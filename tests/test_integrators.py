@@ -14,10 +14,14 @@ from mi_heightfield import tensor
 from mi_heightfield.agreement import noise_agreement
 from mi_heightfield.integrators.compaction import PackedSampler
 from mi_heightfield.integrators.hf_path import HeightFieldPathIntegrator
-from mi_heightfield.loading import IntegratorError, check_integrator, load_dict
+from mi_heightfield.loading import (IntegratorError, check_integrator, load_dict,
+                                    load_file)
+from mi_heightfield.images import write_image
 from mi_heightfield.progress import render_in_passes
 from mi_heightfield.terrain import fbm
 from mi_heightfield.tessellate import tessellate
+
+from conftest import terrain_scene_xml
 
 HEIGHTS = fbm(97, 129, seed=21, amplitude=0.3)
 TO_WORLD = mi.ScalarTransform4f().rotate([0, 0, 1], 10).scale([1.2, 0.9, 1])
@@ -499,14 +503,16 @@ def test_built_in_integrators_are_switched_or_refused():
     assert aov.integrator().aov_names() == ['d.T']
     with pytest.raises(IntegratorError, match="'direct' cannot see them"):
         load_dict({**base, 'integrator': {'type': 'direct'}})
-    # An integrator wrapping others is told what to do, not of hf_aov's nesting.
-    for wrapper, nested in (('moment', 'path'), ('moment', 'hf_path'), ('stokes', 'path')):
-        with pytest.raises(IntegratorError) as refusal:
-            load_dict({**base, 'integrator': {'type': wrapper, 'inner': {'type': nested}}})
-        assert f"'{wrapper}' (with nested integrators)" in str(refusal.value)
-        assert str(refusal.value).endswith(f"an integrator that wraps others, as '{wrapper}' "
-                                           f"does, is not supported with height fields: render "
-                                           f"with the nested integrator alone)")
+    # An integrator wrapping others is told what to do, not of hf_aov's nesting (moment
+    # wraps ours: test_moment_of_hf_path_is_its_image_and_second_moment).
+    with pytest.raises(IntegratorError) as refusal:
+        load_dict({**base, 'integrator': {'type': 'stokes', 'inner': {'type': 'path'}}})
+    assert "'stokes' (with nested integrators)" in str(refusal.value)
+    assert str(refusal.value).endswith("an integrator that wraps others, as 'stokes' does, is "
+                                       "not supported with height fields: render with the "
+                                       "nested integrator alone)")
+    with pytest.raises(IntegratorError, match="'direct' cannot see them"):  # nested in moment
+        load_dict({**base, 'integrator': {'type': 'moment', 'inner': {'type': 'direct'}}})
     with pytest.raises(IntegratorError, match="hf_aov takes no nested integrator: render the "
                                               "image and the AOVs in two renders"):
         load_dict({**base, 'integrator': {'type': 'aov', 'aovs': 'd:depth',
@@ -519,6 +525,43 @@ def test_built_in_integrators_are_switched_or_refused():
         load_dict({**base, 'integrator': {'type': 'prb_projective'}})
     with pytest.raises(IntegratorError, match='cannot see them'):
         check_integrator(mi.load_dict({**base, 'integrator': {'type': 'path'}}))
+
+
+def test_moment_of_hf_path_is_its_image_and_second_moment(tmp_path):
+    # Mitsuba's moment renders with its nested integrators' sample(): around hf_path (its
+    # path switched to hf_path, in a dict and a file) the colours are hf_path's own image of
+    # the same seed, and the moments of one sample per pixel (box filter) that sample's XYZ
+    # and its square; of more, the mean of the squares, above the mean's square where the
+    # samples differ.
+    base = {'type': 'scene', 'sensor': sensor('oblique', 16, 12, 1), 'field': field(),
+            **lights()}
+    moment = load_dict({**base, 'integrator': {'type': 'moment', 'inner': {'type': 'path'}}})
+    path = load_dict({**base, 'integrator': {'type': 'hf_path'}})
+    assert moment.integrator().aov_names() == ['inner.X', 'inner.Y', 'inner.Z', 'm2_inner.X',
+                                               'm2_inner.Y', 'm2_inner.Z']
+    to_xyz = np.array([[0.412453, 0.357580, 0.180423], [0.212671, 0.715160, 0.072169],
+                       [0.019334, 0.119193, 0.950227]])
+    for spp in (1, 4):
+        image = np.array(mi.render(moment, spp=spp, seed=7))
+        colours = np.array(mi.render(path, spp=spp, seed=7))
+        np.testing.assert_allclose(image[..., :3], colours, rtol=1e-6, atol=1e-7)
+        xyz, second = image[..., 3:6], image[..., 6:9]
+        np.testing.assert_allclose(xyz, colours @ to_xyz.T, rtol=1e-5, atol=1e-6)
+        assert xyz.max() > 0.1
+        if spp == 1:
+            np.testing.assert_allclose(second, xyz ** 2, rtol=1e-6, atol=1e-9)
+        else:
+            assert (second >= xyz ** 2 * (1 - 1e-6) - 1e-9).all()
+            assert (second > xyz ** 2 * 1.01).mean() > 0.2  # the samples' variance
+    mi.Bitmap(fbm(17, 17, seed=3)).write(str(tmp_path / 'terrain.exr'))
+    scene = tmp_path / 'moment.xml'
+    scene.write_text(terrain_scene_xml('moment').replace(
+        '<integer name="max_depth" value="3"/>', '<integrator type="path"/>'))
+    loaded = load_file(scene, resx='8')
+    written = write_image(tmp_path / 'moment.exr', np.array(mi.render(loaded, spp=1)),
+                          loaded.integrator().aov_names())
+    names = [field.name for field in mi.Bitmap(str(written[0])).struct_()]
+    assert len(names) == 9 and names[:3] == ['R', 'G', 'B'] and names[3].endswith('.X')
 
 
 class DeeperPath(HeightFieldPathIntegrator):
