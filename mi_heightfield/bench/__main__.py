@@ -1,5 +1,5 @@
 """``python -m mi_heightfield.bench NAME [--quick]``: NAME is scenes, scaling, secondary,
-profile, pareto, frames, depths, distributed, media, gradients or all.
+profile, pareto, frames, depths, tiles, distributed, media, gradients or all.
 
 Every benchmark writes its tables (``*.md``) and plots or images (``*.png``) into
 ``figures/``; ``all`` runs them one after the other. ``--quick`` runs each on smaller
@@ -13,10 +13,10 @@ import time
 import mi_heightfield  # noqa: F401  (variant, LLVM check, plugins)
 
 from . import (FIGURES, depths, distributed, frames, gradients, media, pareto, profile,
-               scaling, scenes, secondary)
+               scaling, scenes, secondary, tiles)
 
 BENCHMARKS = ('scenes', 'scaling', 'secondary', 'profile', 'pareto', 'frames', 'depths',
-              'distributed', 'media', 'gradients')
+              'tiles', 'distributed', 'media', 'gradients')
 
 
 def run(name, quick):
@@ -39,6 +39,8 @@ def run(name, quick):
         frames.main(quick=quick, output=output)
     elif name == 'depths':
         depths.main(quick=quick, output=output)
+    elif name == 'tiles':
+        tiles.main(quick=quick, output=output)
     elif name == 'distributed':
         distributed.main(quick=quick, output=output)
     elif name == 'media':

@@ -1,0 +1,129 @@
+"""A terrain in tiles: k x k height fields against one field and against the tiles' meshes.
+
+A DEM often comes in tiles, and a scene may hold them as separate fields. The ``frames``
+benchmark's DEM frame (:mod:`mi_heightfield.bench.frames`: camera, ``sunsky``, material) is
+rendered with its field cut into k x k tiles that share their border samples, each a
+``heightfield`` shape placed where its part of the field lies, and the same tiles
+tessellated into k x k meshes for Mitsuba's ``path`` on Embree. Measured per k: the first
+pass (compiling the kernels, which hold every field's code) and the paired passes (the
+sides taking turns, :func:`frames.paired_pass_seconds`). A scene of several fields traces a
+field only in the packets whose rays may meet its box (``SceneGeometry._where_met``); what
+a pass of tiles costs beyond one field is what that leaves. Writes ``tiles.md``
+(``tiles_avx2.md`` for AVX2 kernels, see :func:`target_stem`).
+"""
+
+import time
+from pathlib import Path
+
+import numpy as np
+import drjit as dr
+import mitsuba as mi
+
+from . import FIGURES, markdown_table, prose, target_stem
+from .frames import (MATERIAL, PAIRED_PASSES, PAIRED_SEED, Field, dem_field,
+                     paired_pass_seconds, relative_rmse, scene_dict)
+from .secondary import cpu_description
+from ..shape import tensor
+from ..tessellate import tessellate
+
+SPLITS = (1, 2, 4, 8)
+QUICK_SPLITS = (1, 2, 4)
+
+NOTE = """
+The `frames` benchmark's DEM frame (N = {n} cells, {width}x{height} pixels, passes of {spp}
+spp, max depth {depth}, `sunsky`) with the field cut into k x k tiles of N/k cells that share
+their border samples: MMM, k x k `heightfield` shapes (`triangles` leaf, flat normals) with
+`hf_path`; mesh, the same tiles tessellated into k x k meshes with Mitsuba's `path` on
+Embree. First pass: the first pass after loading, which compiles the kernels (or loads them
+from Dr.Jit's kernel cache), the mesh's side for comparison. Paired pass: the median of
+{passes} passes per side, the two taking turns pass by pass after the first. Against one
+field: the tiles' paired pass over the k = 1 row's. Rel. RMSE: the first passes' images
+(the same seed), RMS difference over the mesh image's mean. CPU: {cpu}.
+"""
+
+
+def tiled(field, k):
+    """``field`` (a :class:`frames.Field`) as ``k x k`` fields of its ``N/k`` cells (``N``
+    a multiple of ``k``), row-major from the field's corner at grid (0, 0), each with the
+    part of the field's ``[-1, 1]^2`` object square it covers."""
+    n = field.heights.shape[0] - 1
+    cells = n // k
+    tiles = []
+    for i in range(k):
+        for j in range(k):
+            heights = field.heights[i * cells:(i + 1) * cells + 1, j * cells:(j + 1) * cells + 1]
+            centre = [-1 + (2 * j + 1) / k, -1 + (2 * i + 1) / k, 0]
+            to_world = field.to_world @ mi.ScalarTransform4f().translate(centre).scale(
+                [1 / k, 1 / k, 1])
+            tiles.append(Field(np.ascontiguousarray(heights), field.scale, to_world,
+                               field.half_width))
+    return tiles
+
+
+def tiles_scene(tiles, field, renderer, resolution, spp, depth):
+    """The frame's scene with ``tiles`` as height fields (``renderer`` ``'heightfield'``)
+    or as meshes (``'mesh'``)."""
+    integrator = 'hf_path' if renderer == 'heightfield' else 'path'
+    scene = scene_dict(None, integrator, field, resolution, spp, max_depth=depth)
+    del scene['terrain']
+    for index, tile in enumerate(tiles):
+        if renderer == 'heightfield':
+            scene[f'tile_{index}'] = {'type': 'heightfield', 'data': tensor(tile.heights),
+                                      'scale': tile.scale, 'to_world': tile.to_world,
+                                      'leaf': 'triangles', 'normals': 'flat',
+                                      'bsdf': MATERIAL}
+        else:
+            scene[f'tile_{index}'] = tessellate(tile.heights, tile.scale, tile.to_world,
+                                                bsdf=mi.load_dict(MATERIAL))
+    return mi.load_dict(scene)
+
+
+def measure(field, k, resolution, spp, depth):
+    """First-pass and paired-pass seconds of ``field`` in ``k x k`` tiles, both sides."""
+    tiles = tiled(field, k)
+    row = {'k': k, 'cells': (field.heights.shape[0] - 1) // k}
+    scenes, images = [], []
+    for renderer in ('heightfield', 'mesh'):
+        scene = tiles_scene(tiles, field, renderer, resolution, spp, depth)
+        start = time.perf_counter()
+        images.append(np.array(mi.render(scene, spp=spp, seed=PAIRED_SEED))[..., :3])
+        row[renderer] = {'first_pass': time.perf_counter() - start}
+        scenes.append(scene)
+    row['rmse'] = relative_rmse(*images)
+    for renderer, seconds in zip(('heightfield', 'mesh'), paired_pass_seconds(scenes, spp)):
+        row[renderer]['paired_pass'] = seconds
+    return row
+
+
+def table(rows):
+    one = rows[0]['heightfield']['paired_pass']
+    body = [[f"{r['k']} x {r['k']}", r['cells'],
+             f"{r['heightfield']['first_pass']:.1f} / {r['mesh']['first_pass']:.1f}",
+             f"{r['heightfield']['paired_pass']:.3f} / {r['mesh']['paired_pass']:.3f}",
+             f"{r['heightfield']['paired_pass'] / r['mesh']['paired_pass']:.2f}x",
+             f"{r['heightfield']['paired_pass'] / one:.2f}x", f"{r['rmse']:.4f}"]
+            for r in rows]
+    return markdown_table(['tiles', 'cells per tile', 'first pass (s) MMM / mesh',
+                           'paired pass (s) MMM / mesh', 'ratio', 'MMM against one field',
+                           'image rel. RMSE'], body)
+
+
+def main(n=1024, splits=SPLITS, resolution=(320, 180), spp=16, depth=4, quick=False,
+         output=FIGURES):
+    """Run the benchmark and write ``tiles.md`` into ``output``; ``quick`` renders the
+    DEM at N = 256 in up to 4 x 4 tiles, 160 x 90 pixels, 4 spp."""
+    if quick:
+        n, splits, resolution, spp = 256, QUICK_SPLITS, (160, 90), 4
+    field = dem_field(n)
+    rows = []
+    for k in splits:
+        rows.append(measure(field, k, resolution, spp, depth))
+        print(f"{k} x {k} tiles: paired pass {rows[-1]['heightfield']['paired_pass']:.3f} / "
+              f"{rows[-1]['mesh']['paired_pass']:.3f} s (MMM / mesh)", flush=True)
+    text = table(rows) + '\n' + prose(NOTE, n=n, width=resolution[0], height=resolution[1],
+                                      spp=spp, depth=depth, passes=PAIRED_PASSES,
+                                      cpu=cpu_description())
+    output = Path(output)
+    (output / f"{target_stem('tiles')}.md").write_text(text)
+    print(text)
+    return rows
