@@ -86,7 +86,7 @@ from .agreement import (NORMAL_TOLERANCE, NoiseAgreement, SurfaceAgreement, nois
 from .bench import markdown_table
 from .lights import copied_area_light
 from .loading import EQUIVALENT_INTEGRATORS
-from .scene import height_fields, scene_media
+from .scene import check_no_instanced_fields, height_fields, scene_media
 from .tessellate import tessellate
 from .variants import SceneVariants
 
@@ -300,6 +300,9 @@ class _Renderer:
         """The field side of ``setup``, and the geometry of the fields' meshes."""
         start = time.perf_counter()
         scene = self.variants.load_fields(**setup.field_params())
+        # A field in a shapegroup is not among the scene's own: refused as render refuses
+        # it (validate had stopped on its id alone, "mi-heightfield: 'field'").
+        check_no_instanced_fields(scene)
         by_id = {field.id(): field for field in height_fields(scene)}
         fields = [by_id[key] for key in self.variants.field_ids]
         loaded = time.perf_counter() - start

@@ -162,6 +162,20 @@ def test_scene_without_height_fields(tmp_path, capsys):
     assert f"{scene} has no heightfield shape" in capsys.readouterr().err
 
 
+def test_a_field_in_a_shapegroup_is_refused_by_name(tmp_path, capsys):
+    """As ``render`` refuses it: a grouped field is not among the scene's own fields, and
+    validate had stopped on its id alone ("mi-heightfield: 'grouped'")."""
+    np.save(tmp_path / 'heights.npy', fbm(9, 9, seed=1))
+    scene = tmp_path / 'group.xml'
+    scene.write_text(f'<scene version="3.0.0">{SENSOR}<shape type="shapegroup" id="group">'
+                     '<shape type="heightfield" id="grouped"><string name="filename" '
+                     'value="heights.npy"/></shape></shape>'
+                     '<shape type="instance"><ref id="group"/></shape></scene>')
+    assert cli.main(['validate', str(scene), *SMALL]) == 1
+    assert ("mi-heightfield: heightfield 'grouped' is inside a shapegroup: Mitsuba traces"
+            in capsys.readouterr().err)
+
+
 WATER_SCENE = """<scene version="3.0.0">
     <integrator type="volpath"><integer name="max_depth" value="5"/></integrator>
     """ + SENSOR + """
