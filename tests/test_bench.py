@@ -6,10 +6,26 @@ import pytest
 import drjit as dr
 import mitsuba as mi
 
-from mi_heightfield import runtime
+from mi_heightfield import bench, runtime
+from mi_heightfield.bench import __main__ as bench_command
 from mi_heightfield.bench import (RELIEF, WORKLOADS, depths, frames, gradients, markdown_table,
                                   pareto, profile, scaling, secondary, target_stem, workload)
 from mi_heightfield.counters import OUTCOMES
+
+
+def test_the_benchmarks_refuse_to_run_outside_a_clone(monkeypatch, tmp_path):
+    """Run from an installed package, with no scenes/ beside it, the benchmarks are refused
+    before any runs or makes a folder: ``scenes`` had written an empty table into
+    site-packages/figures/."""
+    ran = []
+    monkeypatch.setattr(bench, 'SCENES', tmp_path / 'site-packages' / 'scenes')
+    monkeypatch.setattr(bench_command, 'FIGURES', tmp_path / 'figures')
+    monkeypatch.setattr(bench_command, 'run', lambda *args: ran.append(args))
+    monkeypatch.setattr('sys.argv', ['python -m mi_heightfield.bench', 'scenes', '--quick'])
+    with pytest.raises(SystemExit, match=r"read the repository's scenes/ .* no scenes/ beside "
+                                         r"it; run them from a clone of the repository"):
+        bench_command.main()
+    assert ran == [] and not (tmp_path / 'figures').exists()
 
 
 @pytest.mark.parametrize('name', WORKLOADS)

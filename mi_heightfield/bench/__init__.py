@@ -15,6 +15,19 @@ FIGURES = REPOSITORY / 'figures'
 SCENES = REPOSITORY / 'scenes'
 
 
+def check_repository():
+    """Raise ``SystemExit`` unless the package runs from a clone of the repository, whose
+    ``scenes/`` the benchmarks read and whose ``figures/`` they write: run from an installed
+    package (a wheel ships neither folder), ``scenes`` had written an empty table into
+    ``site-packages/figures/`` and the others their figures there."""
+    if not SCENES.is_dir():
+        raise SystemExit(
+            f"python -m mi_heightfield.bench: the benchmarks read the repository's scenes/ "
+            f"and write its figures/, but this mi_heightfield is installed in "
+            f"{Path(__file__).resolve().parents[1]}, with no {SCENES.name}/ beside it; run "
+            f"them from a clone of the repository (python3 -m pip install -e '.[test]' there)")
+
+
 def markdown_table(header, rows):
     """A GitHub-flavoured Markdown table of ``rows`` (sequences) under ``header``."""
     lines = ['| ' + ' | '.join(header) + ' |', '|' + '---|' * len(header)]

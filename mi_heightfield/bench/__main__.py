@@ -8,45 +8,37 @@ fields with fewer rays and samples (a few minutes in all) and writes into
 """
 
 import argparse
+import importlib
 import time
 
 import mi_heightfield  # noqa: F401  (variant, LLVM check, plugins)
 
-from . import (FIGURES, depths, distributed, frames, gradients, media, pareto, profile,
-               scaling, scenes, secondary, tiles)
+from . import FIGURES, check_repository
 
 BENCHMARKS = ('scenes', 'scaling', 'secondary', 'profile', 'pareto', 'frames', 'depths',
               'tiles', 'distributed', 'media', 'gradients')
 
 
 def run(name, quick):
+    """Run the benchmark ``name``, its module imported here: ``distributed`` needs Dask (the
+    extra of that name), which the others do not."""
+    benchmark = importlib.import_module(f'{__package__}.{name}')
     output = FIGURES / 'quick' if quick else FIGURES
     output.mkdir(parents=True, exist_ok=True)
     if name == 'scenes':
-        scenes.main(spp=8 if quick else 64, output=output)
-    elif name == 'scaling':
-        scaling.main(scaling.QUICK_SIZES if quick else scaling.SIZES, rays=256 if quick else 1024,
-                     repeats=3 if quick else 5, output=output)
-    elif name == 'secondary':
-        secondary.main(secondary.QUICK_SIZES if quick else secondary.SIZES,
+        benchmark.main(spp=8 if quick else 64, output=output)
+    elif name in ('scaling', 'secondary'):
+        benchmark.main(benchmark.QUICK_SIZES if quick else benchmark.SIZES,
                        rays=256 if quick else 1024, repeats=3 if quick else 5, output=output)
     elif name == 'profile':
-        profile.main(profile.QUICK_SIZES if quick else profile.SIZES, rays=256 if quick else 1024,
-                     output=output)
+        benchmark.main(benchmark.QUICK_SIZES if quick else benchmark.SIZES,
+                       rays=256 if quick else 1024, output=output)
     elif name == 'pareto':
-        pareto.main(quick=quick, repeats=3 if quick else 5, output=output)
-    elif name == 'frames':
-        frames.main(quick=quick, output=output)
-    elif name == 'depths':
-        depths.main(quick=quick, output=output)
-    elif name == 'tiles':
-        tiles.main(quick=quick, output=output)
-    elif name == 'distributed':
-        distributed.main(quick=quick, output=output)
+        benchmark.main(quick=quick, repeats=3 if quick else 5, output=output)
     elif name == 'media':
-        media.main(spp=4 if quick else 32, output=output)
-    else:
-        gradients.main(quick=quick, output=output)
+        benchmark.main(spp=4 if quick else 32, output=output)
+    else:  # frames, depths, tiles, distributed, gradients
+        benchmark.main(quick=quick, output=output)
 
 
 def main():
@@ -55,6 +47,7 @@ def main():
     parser.add_argument('--quick', action='store_true',
                         help='small fields, few rays and samples: checks the harness')
     args = parser.parse_args()
+    check_repository()
     for name in BENCHMARKS if args.benchmark == 'all' else (args.benchmark,):
         start = time.perf_counter()
         run(name, args.quick)
