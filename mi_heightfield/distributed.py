@@ -30,9 +30,14 @@ from contextlib import ExitStack, contextmanager, suppress
 from dataclasses import dataclass
 from pathlib import Path
 
-import dask
-import distributed
-import distributed.utils
+try:  # the extra, named where it is missing (the command had said "No module named 'dask'")
+    import dask
+    import distributed
+    import distributed.utils
+except ImportError as error:
+    raise ImportError(f"rendering on a Dask cluster (--workers, --scheduler, a client) needs "
+                      f"the optional package distributed ({error}); install it with pip "
+                      f"install 'mi-heightfield[distributed]'") from None
 
 from . import checkpoint, worker
 from .progress import reporting

@@ -27,6 +27,22 @@ def scene_file(tmp_path):
     return path
 
 
+@pytest.mark.parametrize('command', ['render', 'frames'])
+def test_a_cluster_without_dask_installed_names_the_extra(scene_file, tmp_path, monkeypatch,
+                                                          capsys, command):
+    """``--workers`` where the optional package ``distributed`` is not installed: the
+    command had said "No module named 'dask'" alone."""
+    monkeypatch.setitem(sys.modules, 'dask', None)  # import dask: ImportError
+    monkeypatch.delitem(sys.modules, 'mi_heightfield.distributed', raising=False)
+    heights = ['--heights', str(tmp_path / 'terrain.exr')] if command == 'frames' else []
+    assert cli.main([command, str(scene_file), *heights, '--workers', '1',
+                     '-o', str(tmp_path / ('f{:02d}.exr' if heights else 'out.exr'))]) == 1
+    assert re.fullmatch(r"mi-heightfield: rendering on a Dask cluster \(--workers, --scheduler, "
+                        r"a client\) needs the optional package distributed \(.*dask.*\); "
+                        r"install it with pip install 'mi-heightfield\[distributed\]'\n",
+                        capsys.readouterr().err)
+
+
 def test_xml_round_trip_with_traverse_updates(scene_file, tmp_path):
     scene = load_file(scene_file)  # relative filename, built-in 'path' switched to hf_path
     first = np.array(mi.render(scene, spp=4))
