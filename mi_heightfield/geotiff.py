@@ -113,6 +113,12 @@ class GeoReferenceError(HeightMapError):
     georeferencing, or a grid not aligned with its CRS's axes); ``to_world`` still can."""
 
 
+def _unplaceable(message):
+    """The :class:`GeoReferenceError` of ``message`` (what is wrong and its fix), with the
+    way round it every such refusal offers: placing the field without the georeference."""
+    return GeoReferenceError(f"{message}, or place it with to_world instead of georeference")
+
+
 def degree_lengths(latitude):
     """Metres per degree of longitude and of latitude at ``latitude`` (degrees), on the
     WGS 84 ellipsoid: a degree of its parallel and of its meridian there (a sphere's
@@ -370,16 +376,14 @@ def _model_grid(metadata, path):
         return m[0, 3], m[1, 3], m[0, 0], m[1, 1], (m[0, 1], m[1, 0]), 'ModelTransformation'
     if 'ModelPixelScale' not in metadata:
         points = np.size(metadata['ModelTiepoint']) // 6
-        raise GeoReferenceError(
+        raise _unplaceable(
             f"{path} is georeferenced by {points} control points (ModelTiepoint tags without "
             f"ModelPixelScale), which georeference does not support: warp it to a north-up "
-            f"grid first, e.g. gdalwarp -t_srs <its CRS> in.tif out.tif, or place it with "
-            f"to_world instead of georeference")
+            f"grid first, e.g. gdalwarp -t_srs <its CRS> in.tif out.tif")
     if 'ModelTiepoint' not in metadata:
-        raise GeoReferenceError(f"{path}: its ModelPixelScale tag has no ModelTiepoint to tie "
-                                f"the grid to its CRS; fix the georeferencing (e.g. "
-                                f"gdal_edit.py -a_ullr <west> <north> <east> <south> {path}), "
-                                f"or place it with to_world instead of georeference")
+        raise _unplaceable(f"{path}: its ModelPixelScale tag has no ModelTiepoint to tie "
+                           f"the grid to its CRS; fix the georeferencing (e.g. "
+                           f"gdal_edit.py -a_ullr <west> <north> <east> <south> {path})")
     sx, sy = _values(metadata, 'ModelPixelScale', 2, path)
     i, j, _, x, y = _values(metadata, 'ModelTiepoint', 5, path)
     # ModelPixelScale's y is positive when north-up; the first tie point ties the grid.
@@ -448,11 +452,10 @@ def _grid(metadata, side_car, path):
 
 def _bad_grid(path, tag, needed, x0, y0, dx, dy):
     """The error for a geotransform whose steps or origin are not ``needed``."""
-    return GeoReferenceError(
+    return _unplaceable(
         f"{path}: by its {tag}, a pixel is {dx!r} x {dy!r} and the origin "
         f"({x0!r}, {y0!r}); a grid needs {needed} ones: fix the georeferencing (e.g. "
-        f"gdal_edit.py -a_ullr <west> <north> <east> <south> {path}), or place it with "
-        f"to_world instead of georeference")
+        f"gdal_edit.py -a_ullr <west> <north> <east> <south> {path})")
 
 
 @contextmanager
@@ -509,10 +512,10 @@ def _model_type(metadata, path):
             f"centre), not a map a height grid can lie on; reproject it to a projected CRS, "
             f"e.g. gdalwarp -t_srs EPSG:<its UTM zone> in.tif out.tif")
     if int(code) not in (MODEL_PROJECTED, MODEL_GEOGRAPHIC):
-        raise GeoReferenceError(
+        raise _unplaceable(
             f"{path}: unknown GTModelTypeGeoKey {int(code)} (GeoTIFF defines 1 projected, "
             f"2 geographic, 3 geocentric); set its CRS (e.g. gdal_edit.py -a_srs EPSG:<code> "
-            f"{path}), or place it with to_world instead of georeference")
+            f"{path})")
     return int(code)
 
 
@@ -521,10 +524,9 @@ def _raster_offset(metadata, path):
     GeoTIFF's default, 0 for PixelIsPoint; any other ``GTRasterTypeGeoKey`` is refused."""
     code = int(metadata.get('GTRasterTypeGeoKey', PIXEL_IS_AREA))
     if code not in (PIXEL_IS_AREA, PIXEL_IS_POINT):
-        raise GeoReferenceError(
+        raise _unplaceable(
             f"{path}: unknown GTRasterTypeGeoKey {code} (GeoTIFF defines 1 PixelIsArea, "
-            f"2 PixelIsPoint); fix it (e.g. gdal_edit.py -mo AREA_OR_POINT=Area {path}), or "
-            f"place it with to_world instead of georeference")
+            f"2 PixelIsPoint); fix it (e.g. gdal_edit.py -mo AREA_OR_POINT=Area {path})")
     return 0.0 if code == PIXEL_IS_POINT else 0.5
 
 
@@ -542,11 +544,10 @@ def _angular_unit(metadata, path):
         return f"units of {float(size):g} rad", float(size) * 180 / np.pi
     unit = "a user-defined one without a valid size" if int(code) == USER_DEFINED \
         else f"EPSG unit {int(code)}"
-    raise GeoReferenceError(
+    raise _unplaceable(
         f"{path}: its angular unit (GeogAngularUnitsGeoKey) is {unit}, which georeference "
         f"does not convert (it takes {', '.join(sorted({n for n, _ in ANGULAR_UNITS.values()}))}"
-        f"); reproject it, e.g. gdalwarp -t_srs EPSG:4326 in.tif out.tif, or place it with "
-        f"to_world instead of georeference")
+        f"); reproject it, e.g. gdalwarp -t_srs EPSG:4326 in.tif out.tif")
 
 
 @dataclass(frozen=True)
@@ -622,11 +623,10 @@ def _wkt_crs(side_car, path):
         degrees = 1.0 if unit is None else unit[1] * 180 / np.pi
         return _Crs(crs, angular=('degrees', 1.0) if np.isclose(degrees, 1, rtol=1e-12, atol=0)
                     else (f"units of {unit[1]:g} rad", degrees))
-    raise GeoReferenceError(
+    raise _unplaceable(
         f"{path}: its side-car {side_car.name} gives it a CRS of kind {root[0]} ({name}), "
         f"neither projected nor geographic, which georeference does not place; reproject "
-        f"it, e.g. gdalwarp -t_srs EPSG:<its UTM zone> in.tif out.tif, or place it with "
-        f"to_world instead of georeference")
+        f"it, e.g. gdalwarp -t_srs EPSG:<its UTM zone> in.tif out.tif")
 
 
 def _crs(metadata, side_car, source, path):
@@ -639,11 +639,10 @@ def _crs(metadata, side_car, source, path):
     if any(key == 'GTModelTypeGeoKey' or key.startswith(('Geog', 'Proj', 'PCS'))
            for key in metadata):
         return _geokey_crs(metadata, path)
-    raise GeoReferenceError(
+    raise _unplaceable(
         f"{path}: its georeferencing ({source}) names no CRS, and neither GeoKeys nor a "
         f"side-car {Path(path).name}.aux.xml do, so whether its coordinates are metres or "
-        f"degrees is not known; give it its CRS: gdal_edit.py -a_srs EPSG:<code> {path}, "
-        f"or place it with to_world instead of georeference")
+        f"degrees is not known; give it its CRS: gdal_edit.py -a_srs EPSG:<code> {path}")
 
 
 def _checked_latitudes(north, south, crs, path):
@@ -652,11 +651,10 @@ def _checked_latitudes(north, south, crs, path):
     :data:`FLAT_LATITUDES`: measured at its centre, its east-west size is off at its
     edges."""
     if max(abs(north), abs(south)) > 90:
-        raise GeoReferenceError(
+        raise _unplaceable(
             f"{path}: its rows lie at latitudes {south:g} to {north:g} degrees in {crs}, "
             f"beyond the poles: its georeferencing is wrong (e.g. a projected CRS's "
-            f"coordinates labelled geographic); fix it with gdal_edit.py -a_srs or -a_ullr, "
-            f"or place it with to_world instead of georeference")
+            f"coordinates labelled geographic); fix it with gdal_edit.py -a_srs or -a_ullr")
     if abs(north - south) > FLAT_LATITUDES:
         import mitsuba as mi
         centre = degree_lengths((north + south) / 2)[0]

@@ -9,7 +9,8 @@ import mitsuba as mi
 from mi_heightfield import bench, runtime
 from mi_heightfield.bench import __main__ as bench_command
 from mi_heightfield.bench import (RELIEF, WORKLOADS, depths, frames, gradients, markdown_table,
-                                  pareto, profile, scaling, secondary, target_stem, workload)
+                                  pareto, profile, scaling, secondary, target_stem, tiles,
+                                  workload)
 from mi_heightfield.counters import OUTCOMES
 
 
@@ -284,3 +285,14 @@ def test_gradients_quick_run_recovers_detail_and_compares_a_step_with_the_mesh(t
     for n in gradients.QUICK_COST_SIZES:
         assert f'\n| {n} | ' in table
     assert (tmp_path / 'gradients.png').stat().st_size > 10000
+
+
+def test_tiles_quick_run_renders_each_split_as_its_meshes(tmp_path):
+    rows = tiles.main(quick=True, output=tmp_path)
+    assert [(r['k'], r['cells']) for r in rows] == [(1, 256), (2, 128)]
+    table = (tmp_path / f"{target_stem('tiles')}.md").read_text()
+    assert table.count('\n| 2 x 2 | 128 |') == 1
+    for r in rows:
+        assert r['rmse'] < FRAME_RMSE  # the tiles' fields render as the tiles' meshes
+        for side in ('heightfield', 'mesh'):
+            assert r[side]['first_pass'] > 0 and r[side]['paired_pass'] > 0

@@ -27,7 +27,7 @@ from ..shape import tensor
 from ..tessellate import tessellate
 
 SPLITS = (1, 2, 4, 8)
-QUICK_SPLITS = (1, 2, 4)
+QUICK_SPLITS = (1, 2)
 
 NOTE = """
 The `frames` benchmark's DEM frame (N = {n} cells, {width}x{height} pixels, passes of {spp}
@@ -111,7 +111,7 @@ def table(rows):
 def main(n=1024, splits=SPLITS, resolution=(320, 180), spp=16, depth=4, quick=False,
          output=FIGURES):
     """Run the benchmark and write ``tiles.md`` into ``output``; ``quick`` renders the
-    DEM at N = 256 in up to 4 x 4 tiles, 160 x 90 pixels, 4 spp."""
+    DEM at N = 256 in up to 2 x 2 tiles, 160 x 90 pixels, 4 spp."""
     if quick:
         n, splits, resolution, spp = 256, QUICK_SPLITS, (160, 90), 4
     field = dem_field(n)
