@@ -53,6 +53,20 @@ def test_the_command_line_says_a_wrong_variant_in_one_line():
                                         "not a JIT variant")
 
 
+def test_another_module_run_with_dash_m_gets_the_exception(tmp_path):
+    # Its argv[0] is '-m' while it imports the package, as the command line's is: it had
+    # exited with the command line's one-line message instead of raising.
+    (tmp_path / 'their_tool').mkdir()
+    (tmp_path / 'their_tool' / '__init__.py').write_text('import mi_heightfield\n')
+    (tmp_path / 'their_tool' / '__main__.py').write_text('print("ran")\n')
+    result = subprocess.run([sys.executable, '-m', 'their_tool'], capture_output=True,
+                            text=True, timeout=300, cwd=tmp_path,
+                            env={**os.environ, 'MI_HEIGHTFIELD_VARIANT': 'llvm_ad_rbg'})
+    assert result.returncode == 1 and 'Traceback' in result.stderr
+    assert "RuntimeSetupError: MI_HEIGHTFIELD_VARIANT=llvm_ad_rbg is not a JIT" in result.stderr
+    assert not result.stderr.startswith('mi-heightfield:')
+
+
 def test_scalar_variant_is_refused_with_a_remedy():
     result = run_python("import mitsuba as mi; mi.set_variant('scalar_rgb'); import mi_heightfield")
     assert result.returncode == 1
