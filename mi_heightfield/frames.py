@@ -220,8 +220,10 @@ def render_frames(scene, heights, output, frames=None, spp=16, pass_spp=16, fiel
     job = {'scene': path, 'defines': defines, 'scene_sha256': digest, 'field': field,
            'spp': spp, 'pass_spp': pass_spp, 'software': software}
     named = [_callable_name(source) if callable(source) else source for source in sources]
+    sequence_variant = None  # the variant of the frames kept, else of the first rendered
     if kept:
-        variant = worker.variant() if client is None else _workers_variant(client)
+        variant = sequence_variant = (worker.variant() if client is None
+                                      else _workers_variant(client))
         check_kept_frames({frame: paths[frame] for frame in kept}, {
             frame: frame_identity(job, frame, named[frame], worker.source_digest(
                 worker.frame_source(sources[frame], frame)), variant)
@@ -241,12 +243,26 @@ def render_frames(scene, heights, output, frames=None, spp=16, pass_spp=16, fiel
     with reporting(report, len(paths), 'frame', done=done) as report, closing(finished):
         report(done, len(paths), 0.0)
         for frame, (image, channels, heights_digest, variant) in finished:
+            sequence_variant = _checked_variant(frame, variant, sequence_variant)
             identity = frame_identity(job, frame, named[frame], heights_digest, variant)
             write_image(paths[frame], image, channels, preview=False,
                         metadata={IDENTITY: json.dumps(identity)})
             done += 1
             report(done, len(paths), time.perf_counter() - start)
     return paths
+
+
+def _checked_variant(frame, variant, sequence_variant):
+    """The sequence's variant once frame ``frame`` came back rendered in ``variant``: a
+    worker started with another ``MI_HEIGHTFIELD_VARIANT`` (one that joined the cluster
+    during the sequence) would have written its frames beside the others', spectral
+    frames among RGB ones, unseen."""
+    if sequence_variant not in (None, variant):
+        raise ValueError(f"frame {frame} was rendered in the variant {variant}, the frames "
+                         f"before it in {sequence_variant}: give every Dask worker the "
+                         f"same MI_HEIGHTFIELD_VARIANT, and render the sequence again "
+                         f"with --resume")
+    return variant
 
 
 def _workers_variant(client):

@@ -424,6 +424,25 @@ def test_resume_compares_the_heights_a_function_gives_its_frames(scenes, tmp_pat
                       pass_spp=1, resume=True, report=quiet)
 
 
+def test_frames_rendered_in_another_variant_stop_the_sequence(scenes, tmp_path, monkeypatch):
+    # A worker of another MI_HEIGHTFIELD_VARIANT (one joining a cluster mid-sequence) had
+    # written its frames among the others'; here the second frame comes back spectral.
+    rendered = worker.render_frame
+
+    def from_a_spectral_worker(*args):
+        image, channels, digest, variant = rendered(*args)
+        return image, channels, digest, 'llvm_ad_spectral' if args[4] == 1 else variant
+
+    monkeypatch.setattr(worker, 'render_frame', from_a_spectral_worker)
+    output = str(tmp_path / 'f{:02d}.exr')
+    with pytest.raises(ValueError, match="frame 1 was rendered in the variant "
+                                         "llvm_ad_spectral, the frames before it in "
+                                         "llvm_ad_rgb: give every Dask worker the same"):
+        render_frames(scenes['box'], waves, output, frames=3, spp=1, pass_spp=1,
+                      report=quiet)
+    assert Path(output.format(0)).exists() and not Path(output.format(1)).exists()
+
+
 def test_frames_rendered_on_the_cluster_resume_by_the_same_checks(client, scenes, tmp_path):
     # The cluster's frames record what one process's record (their variant the workers').
     heights = height_maps(tmp_path, [0, 1])
