@@ -538,14 +538,15 @@ def _interrupted(error):
 
 def _message(error):
     """What went wrong: Mitsuba wraps a plugin's exception, traceback included, into its
-    own; the plugin's message is the traceback's last line. Dr.Jit's error in a custom
+    own; the plugin's message is the traceback's last line, without its exception's class
+    name (the message names what is wrong itself). Dr.Jit's error in a custom
     operation (``mi.render``'s) says only "(see above)": its cause is the message. Notes
     added to the exception (where it was raised) follow in parentheses."""
     while error.__cause__ is not None and str(error).rstrip().endswith('(see above).'):
         error = error.__cause__
     text = str(error)
-    if 'Traceback (most recent call last)' in text:
-        text = text.strip().splitlines()[-1]
+    if 'Traceback (most recent call last)' in text:  # its last line: "HeightFieldError: ..."
+        text = re.sub(r'^(\w+\.)*\w*(Error|Exception): ', '', text.strip().splitlines()[-1])
     return ''.join([text] + [f" ({note})" for note in getattr(error, '__notes__', ())])
 
 

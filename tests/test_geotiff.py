@@ -180,7 +180,7 @@ def test_trace_command_previews_a_geotiff(tmp_path, capsys):
     arguments = ['trace', '--input', str(INT16_FILE), '--width', '64', '-o', str(output)]
     assert cli.main(arguments) == 1
     assert capsys.readouterr().err.startswith(
-        f"mi-heightfield: HeightMapError: {INT16_FILE} (GDAL no-data tag -32768.0): 8 invalid")
+        f"mi-heightfield: {INT16_FILE} (GDAL no-data tag -32768.0): 8 invalid")
     assert cli.main([*arguments, '--nodata-fill', 'nearest']) == 0 and output.exists()
     assert "HeightField[40x56 samples, scale=3.0" in capsys.readouterr().out
 
@@ -361,7 +361,7 @@ def test_trace_names_an_input_that_is_not_a_tiff(tmp_path, capsys):
     text = tmp_path / 'text.tif'
     write_text(text)
     assert cli.main(['trace', '--input', str(text), '-o', str(tmp_path / 'out.png')]) == 1
-    assert re.fullmatch(rf"mi-heightfield: (HeightMapError: )?cannot read {re.escape(str(text))}"
+    assert re.fullmatch(rf"mi-heightfield: cannot read {re.escape(str(text))}"
                         rf": not a TIFF file.*; the file may be corrupt or not a valid \.tif "
                         rf"file", capsys.readouterr().err.splitlines()[-1])
 
