@@ -170,10 +170,10 @@ def render_pass(path, defines, digest, seed, spp, plan_counts=(), software=None)
     check_software(software)
     with RENDERING:
         loaded = scene(path, defines, digest=digest)
-        rendered_counts(loaded, plan_counts or (spp,))
+        counts = tuple(plan_counts) if spp in plan_counts else (*plan_counts, spp)
+        weight = dict(zip(counts, rendered_counts(loaded, counts)))[spp]
         image = mi.render(loaded, spp=spp, seed=seed)
-        return (np.array(image), rendered_spp(loaded, spp), channel_names(loaded), variant(),
-                os.getpid())
+        return np.array(image), weight, channel_names(loaded), variant(), os.getpid()
 
 
 def animated_field(loaded, field):
