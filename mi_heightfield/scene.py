@@ -4,7 +4,8 @@ Mitsuba 3.9.1's ray tracer never calls Python shapes, so the package's integrato
 :class:`SceneGeometry` instead of ``scene.ray_intersect``: it queries Embree for the
 ordinary shapes and then each height field, each only up to the nearest hit found so
 far, and returns one merged ``mi.SurfaceInteraction3f``. Shadow rays are any-hit tests
-on both.
+on both. Several fields of one kind are traced as one table (:mod:`~mi_heightfield.
+field_table`), each lane walking its own ray's fields; others field by field.
 
 Specialisation: the traced kernel only contains what the scene calls for. The decisions,
 made once per scene when the geometry is built, are (see :class:`SceneFeatures`):
@@ -26,6 +27,7 @@ from dataclasses import dataclass, replace
 import drjit as dr
 import mitsuba as mi
 
+from .field_table import FieldTable
 from .grouping import field_axes, in_direction_order
 from .lights import FieldLights, nested_objects
 from .shape import HeightField
@@ -160,6 +162,17 @@ class SceneAnalysis:
         self.fields = height_fields(scene)
         self.features = SceneFeatures.of(scene)
         self.lights = FieldLights(scene, self.fields)
+        self._table = None
+
+    def field_table(self):
+        """The :class:`FieldTable` of the fields as they are now (made anew after an
+        update), or None where they do not suit one (:meth:`FieldTable.suits`)."""
+        if not FieldTable.suits(self.fields):
+            return None
+        if self._table is None or not self._table.describes(self.fields):
+            self._table = None  # the old table's arrays are freed before the new ones
+            self._table = FieldTable(self.fields)
+        return self._table
 
     def describes(self, scene):
         """Whether this is the analysis of ``scene``: one made of the very same members
@@ -228,6 +241,7 @@ class SceneGeometry:
         self.lights = analysis.lights
         self.lights.prepare()
         self.reach = SceneReach.of(scene)
+        self.table = analysis.field_table()
 
     def ray_intersect(self, ray, active=True, coherent=False):
         """Merged ``mi.SurfaceInteraction3f`` of the nearest hit (``t = inf`` on a miss).
@@ -248,6 +262,9 @@ class SceneGeometry:
             pi = dr.zeros(mi.PreliminaryIntersection3f, dr.width(ray.o))
             pi.t = mi.Float(dr.inf)
         nearest = dr.select(active & pi.is_valid(), pi.t, ray.maxt)
+        if self.table is not None:
+            hit, on_field = self.table.nearest(ray, nearest, active)
+            return dr.select(active & hit, on_field, pi)
         for field in self.fields:
             def nearer(ray, nearest, pi, active, field=field):
                 hit = field.ray_intersect_preliminary(mi.Ray3f(ray, nearest), active=active)
@@ -358,6 +375,8 @@ class SceneGeometry:
         """Does anything (a shape or a height field) block ``ray`` within its ``maxt``?"""
         active = mi.Bool(active)
         blocked = self.scene.ray_test(ray, active) if self.features.embree else mi.Bool(False)
+        if self.table is not None:
+            return blocked | self.table.blocked(ray, active & ~blocked)
         for field in self.fields:
             def blocked_by(ray, blocked, active, field=field):
                 return (blocked | field.ray_test(ray, active=active & ~blocked),)

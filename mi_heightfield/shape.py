@@ -462,6 +462,29 @@ def culling_box(box):
             dr.opaque(mi.Point3f, (hi + margin).tolist()))
 
 
+def culled_range(lo, hi, ray, tmax):
+    """``(t_lo, t_hi)``, the float32 slab interval of the world-space ``ray`` within the box
+    ``lo``, ``hi`` (a :func:`culling_box`) and ``[0, tmax]``, each slab widened by the
+    rounding of the ray's origin; empty where ``t_lo > t_hi * CULL_T_WIDENING``."""
+    # The slabs' rounding grows with the origin's distance from the world's origin.
+    reach = (dr.abs(ray.o.x) + dr.abs(ray.o.y) + dr.abs(ray.o.z)) * CULL_ORIGIN_ROUNDING
+    inv = dr.rcp(ray.d)
+    t_lo, t_hi = mi.Float(0), mi.Float(tmax)
+    for axis in range(3):
+        t_a = (lo[axis] - reach - ray.o[axis]) * inv[axis]
+        t_b = (hi[axis] + reach - ray.o[axis]) * inv[axis]
+        t_lo = dr.maximum(dr.minimum(t_a, t_b), t_lo)
+        t_hi = dr.minimum(dr.maximum(t_a, t_b), t_hi)
+    return t_lo, t_hi
+
+
+def box_may_meet(lo, hi, ray, tmax):
+    """False where ``ray`` surely misses the box ``lo``, ``hi`` (a :func:`culling_box`)
+    within ``[0, tmax]`` (:func:`culled_range`; a NaN slab counts as met)."""
+    t_lo, t_hi = culled_range(lo, hi, ray, tmax)
+    return ~(t_lo > t_hi * CULL_T_WIDENING)
+
+
 def scene_box_for(exact, held):
     """The bounds the scene should hold for a field whose box is now ``exact``, given those
     it ``held`` (None at load): ``held`` itself where it contains ``exact`` and is not too
@@ -502,9 +525,10 @@ class HeightField(mi.Mesh):
         self._update_reading = replace(self.reading, nodata=nodata)
         self.scale = mi.Float(_checked_scale(_real(props, 'scale', 1.0)))
         self.leaf = _string(props, 'leaf', 'bilinear')
-        self._intersect_leaf = leaf_intersector(
-            self.leaf, _search_steps(props, 'search_linear_steps', 8, 1),
-            _search_steps(props, 'search_binary_steps', 4, 0))
+        # The leaf and its search steps: fields of the same kind share a traced table.
+        self.leaf_kind = (self.leaf, _search_steps(props, 'search_linear_steps', 8, 1),
+                          _search_steps(props, 'search_binary_steps', 4, 0))
+        self._intersect_leaf = leaf_intersector(*self.leaf_kind)
         self.lod_angle = _checked_lod_angle(_real(props, 'lod_angle', 0.0))
         self.normals = _checked_choice('normals', _string(props, 'normals', 'smooth'), NORMALS)
         matrix, self._ground64, self.flip_normals = _placement(props)
@@ -627,9 +651,12 @@ class HeightField(mi.Mesh):
         if array.index == self._data_index and array.state != dr.VarState.Unevaluated:
             self._view_data()
 
+    geometry_version = 0  # counts the commits: a table of fields made before is stale
+
     def _commit(self, user_to_world):
         """Derive everything the kernels read from the current parameters (``to_world``'s
         float64 matrix given)."""
+        self.geometry_version += 1
         self._user_to_world64 = user_to_world
         to_world = user_to_world @ self._ground64
         mip = self.mipmap
@@ -768,23 +795,33 @@ class HeightField(mi.Mesh):
             result.t = result.t * self._t_unit[1]
         return result
 
+    # What a table of fields (mi_heightfield.field_table) reads of each of its fields.
+    @property
+    def intersect_leaf(self):
+        """The leaf intersector the traversal calls (:func:`leaf_intersector`)."""
+        return self._intersect_leaf
+
+    @property
+    def grid_from_world64(self):
+        """The float64 4x4 matrix from world space to grid space (NumPy)."""
+        return self._grid_from_world64
+
+    @property
+    def culling_bounds(self):
+        """The world-space box of :meth:`may_meet`, as opaque ``(lo, hi)``."""
+        return self._cull_box
+
+    @property
+    def rescales_t(self):
+        """Whether the traversal runs in a rescaled ``t`` (:func:`traversal_t_unit`)."""
+        return self._t_unit is not None
+
     def may_meet(self, ray, tmax):
         """False where the world-space ``ray`` surely misses the field's box within
-        ``[0, tmax]`` (a float32 slab test of the box widened by :func:`culling_box` and
-        by the rounding of the ray's origin; a NaN slab counts as met): what a scene of
+        ``[0, tmax]`` (:func:`box_may_meet` of its :func:`culling_box`): what a scene of
         several fields tests to skip a field's traversal in packets whose rays all pass
         beside it."""
-        lo, hi = self._cull_box
-        # The slabs' rounding grows with the origin's distance from the world's origin.
-        reach = (dr.abs(ray.o.x) + dr.abs(ray.o.y) + dr.abs(ray.o.z)) * CULL_ORIGIN_ROUNDING
-        inv = dr.rcp(ray.d)
-        t_lo, t_hi = mi.Float(0), mi.Float(tmax)
-        for axis in range(3):
-            t_a = (lo[axis] - reach - ray.o[axis]) * inv[axis]
-            t_b = (hi[axis] + reach - ray.o[axis]) * inv[axis]
-            t_lo = dr.maximum(dr.minimum(t_a, t_b), t_lo)
-            t_hi = dr.minimum(dr.maximum(t_a, t_b), t_hi)
-        return ~(t_lo > t_hi * CULL_T_WIDENING)
+        return box_may_meet(*self._cull_box, ray, tmax)
 
     def ray_intersect_preliminary(self, ray, coherent=False, active=True):
         result = self.trace(ray, active)

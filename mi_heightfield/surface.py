@@ -26,12 +26,15 @@ def grid_sizes(mip):
             dr.opaque(mi.UInt32, mip.sample_tiles))
 
 
-def cell_corners(samples, sample_tiles, ix, iy, active=True):
+def cell_corners(samples, sample_tiles, ix, iy, active=True, base=None):
     """Corner heights ``(h00, h10, h01, h11)`` of cell ``(ix, iy)`` from a mipmap's tiled
-    ``samples``, ``sample_tiles`` tiles per row (see :mod:`mi_heightfield.mipmap`)."""
+    ``samples``, ``sample_tiles`` tiles per row (see :mod:`mi_heightfield.mipmap`), which
+    start at ``base`` in ``samples`` (a table of fields'; ``None``: at 0)."""
     ix, iy, sample_tiles = mi.UInt32(ix), mi.UInt32(iy), mi.UInt32(sample_tiles)
     x0, x1 = tile_column(ix), tile_column(ix + 1)
     y0, y1 = tile_row(iy, sample_tiles), tile_row(iy + 1, sample_tiles)
+    if base is not None:
+        y0, y1 = y0 + base, y1 + base
     return tuple(dr.gather(mi.Float, samples, y + x, active)
                  for y, x in ((y0, x0), (y0, x1), (y1, x0), (y1, x1)))
 

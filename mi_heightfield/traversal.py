@@ -119,7 +119,7 @@ Every node is processed at most once per ray and the ray crosses at most
 reports such lanes as ``exhausted`` (tests assert there are none).
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import drjit as dr
 import mitsuba as mi
@@ -177,7 +177,8 @@ class TraversalResult:
 
 @dataclass
 class GridConstants:
-    """The mipmap's sizes and bounds as opaque values (one kernel for every field size)."""
+    """The mipmap's sizes and bounds as opaque values (one kernel for every field size), or
+    as one value per lane for a table of fields (:mod:`mi_heightfield.field_table`)."""
     nx: mi.Int32
     ny: mi.Int32
     sample_tiles: mi.Int32  # tiles per row of samples
@@ -191,26 +192,28 @@ class GridConstants:
     slack: mi.Float
     tiny: mi.Float64  # the least direction component per unit of the largest
     bound: mi.UInt32
+    sample_base: mi.UInt32 = None  # where the samples start (a table's; None: at 0)
 
     @staticmethod
-    def of(mip):
+    def values(mip):
+        """The constants of ``mip`` as Python numbers, by field name (without
+        ``sample_base``)."""
         lo, hi = mip.height_range
         span = max(abs(lo), abs(hi), hi - lo, 1e-30)
         tolerance = SKIP_TOLERANCE * span
         slack = grid_slack(mip.nx, mip.ny)
         extent = mip.nx + mip.ny + (hi - lo) + 2 * tolerance  # at least the box's diagonal
-        return GridConstants(
-            nx=dr.opaque(mi.Int32, mip.nx), ny=dr.opaque(mi.Int32, mip.ny),
-            sample_tiles=dr.opaque(mi.Int32, mip.sample_tiles),
-            top=dr.opaque(mi.Int32, mip.top),
-            top_offset=dr.opaque(mi.Int32, mip.level_offsets[mip.top]),
-            cell_offset=dr.opaque(mi.Int32, mip.level_offsets[0]),
-            minima_shift=dr.opaque(mi.Int32, mip.minima_shift),
-            z_lo=dr.opaque(mi.Float, lo - tolerance), z_hi=dr.opaque(mi.Float, hi + tolerance),
-            tolerance=dr.opaque(mi.Float, tolerance),
-            slack=dr.opaque(mi.Float, slack),
-            tiny=dr.opaque(mi.Float64, TINY_RELATIVE * slack / extent),
-            bound=dr.opaque(mi.UInt32, iteration_bound(mip.nx, mip.ny, mip.top)))
+        return dict(nx=mip.nx, ny=mip.ny, sample_tiles=mip.sample_tiles, top=mip.top,
+                    top_offset=mip.level_offsets[mip.top], cell_offset=mip.level_offsets[0],
+                    minima_shift=mip.minima_shift, z_lo=lo - tolerance, z_hi=hi + tolerance,
+                    tolerance=tolerance, slack=slack, tiny=TINY_RELATIVE * slack / extent,
+                    bound=iteration_bound(mip.nx, mip.ny, mip.top))
+
+    @staticmethod
+    def of(mip):
+        kinds = {f.name: f.type for f in fields(GridConstants)}
+        return GridConstants(**{name: dr.opaque(kinds[name], value)
+                                for name, value in GridConstants.values(mip).items()})
 
 
 def unpacked_cell(index, nx):
@@ -359,7 +362,7 @@ def crossing_between_ends(leaf, mip, o, d, inv, s_lo, s_hi, active, k):
     def gap_at(s, fetch):
         point = mi.Point3f(dr.fma(d.x, s, o.x), dr.fma(d.y, s, o.y), dr.fma(d.z, s, o.z))
         ix, iy = _start_cell(point, 0, 0, k)
-        corners = cell_corners(mip.samples, k.sample_tiles, ix, iy, fetch)
+        corners = cell_corners(mip.samples, k.sample_tiles, ix, iy, fetch, k.sample_base)
         cell_point = mi.Vector3f(point.x - mi.Float(ix), point.y - mi.Float(iy), point.z)
         return leaf.gap(cell_point, d, corners, mi.Float(0)), screen_margin(corners, k)
 
@@ -424,7 +427,7 @@ def _faces_ray(corners, u, v, o, d, s_sink):
 
 
 def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=False,
-             counters=None):
+             counters=None, constants=None):
     """Nearest hit of grid-space rays ``o + t d``, ``tmin <= t <= tmax``, with the field.
 
     ``leaf`` is one of the intersectors of :mod:`mi_heightfield.leaf`. The traversal
@@ -452,8 +455,12 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
 
     ``counters``, a :class:`mi_heightfield.counters.TraversalCounters`, is filled with what
     every iteration did (a profile; ``None`` keeps the counting out of the kernel).
+
+    ``constants``, :class:`GridConstants` of one value per lane, traces each lane in its
+    own field of a table (:mod:`mi_heightfield.field_table`), whose arrays ``mip`` then
+    holds; ``None`` takes ``mip``'s own, opaque.
     """
-    k = GridConstants.of(mip)
+    k = GridConstants.of(mip) if constants is None else constants
     # The ray enters in double precision, the exact leaves run in double precision on the
     # ray as given, and the traversal in between in float32.
     o64, d64 = mi.Point3d(o), mi.Vector3d(d)
@@ -518,6 +525,9 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
         # Where node (ix, iy) of a stored level ``width`` nodes wide lies from its start.
         return tiled_index(ix, iy, tiles_across(width))
 
+    def corners_at(ix, iy, fetch=True):
+        return cell_corners(mip.samples, k.sample_tiles, ix, iy, fetch, k.sample_base)
+
     exact = getattr(leaf, 'exact', False)
     if exact:
         def solve_leaf(ix, iy, h00, h10, h01, h11):
@@ -544,14 +554,14 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
             return found | crossed, dr.select(crossed, -dr.inf, t), u, v
 
         def run_leaf(s, s_exit, ix, iy):
-            corners = cell_corners(mip.samples, k.sample_tiles, ix, iy)
+            corners = corners_at(ix, iy)
             maybe = screen_cell(leaf, o, d, inv, ix, iy, corners, s_lo_screen, s_hi_screen, k)
             return dr.if_stmt(args=(ix, iy, *corners), cond=maybe,
                               true_fn=solve_unless_crossing,
                               false_fn=_no_hit, label='heightfield_leaf_solve')
     else:
         def run_leaf(s, s_exit, ix, iy):
-            h00, h10, h01, h11 = cell_corners(mip.samples, k.sample_tiles, ix, iy)
+            h00, h10, h01, h11 = corners_at(ix, iy)
             p = mi.Vector3f(dr.fma(d.x, s, o.x) - mi.Float(ix),
                             dr.fma(d.y, s, o.y) - mi.Float(iy), dr.fma(d.z, s, o.z))
             found, s_leaf, u, v = leaf(p, d, h00, h10, h01, h11, s_min - s, s_max - s,
@@ -609,7 +619,7 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
             # The hit is on the cell under the entry point, and only where it faces the
             # ray; elsewhere the node is refined as without level of detail.
             cx, cy, cu, cv = _coarse_point(x0, y0, x1, y1, o, d, s_sink)
-            corners = cell_corners(mip.samples, k.sample_tiles, cx, cy, coarse)
+            corners = corners_at(cx, cy, coarse)
             coarse &= _faces_ray(corners, cu, cv, o, d, s_sink)
             found |= coarse
             t_leaf = dr.select(coarse, t_lo + s_sink, t_leaf)
@@ -760,7 +770,7 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
     if exact:
         # The lanes that ended at a sure crossing, solved together after the loop.
         deferred = t_hit == -dr.inf
-        corners = cell_corners(mip.samples, k.sample_tiles, cell_x, cell_y, deferred)
+        corners = corners_at(cell_x, cell_y, deferred)
         found, t, u, v = solve_leaf(cell_x, cell_y, *corners)
         t_hit = dr.select(deferred, dr.select(found, t, dr.inf), t_hit)
         hu, hv = dr.select(deferred, u, hu), dr.select(deferred, v, hv)

@@ -56,6 +56,19 @@ def camera_rays(origin, target, width, height=None, fov=45.0):
     return preview.camera_rays(preview.perspective_sensor(origin, target, width, height, fov))
 
 
+def launched_kernels(compute):
+    """The hashes of the Dr.Jit kernels launched while ``compute()`` runs, sorted (a
+    kernel compiled in an earlier process is a cache hit: the hash tells it apart)."""
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        dr.kernel_history_clear()
+        compute()
+        return sorted(kernel['hash'] for kernel in dr.kernel_history()
+                      if kernel['type'] == dr.KernelType.JIT)
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+
+
 def heightfield(heights, **params):
     """A ``heightfield`` shape of the array ``heights`` (NumPy) with plugin ``params``."""
     return mi.load_dict({'type': 'heightfield', 'data': tensor(heights), **params})

@@ -12,7 +12,7 @@ from mi_heightfield.scene import SceneGeometry, height_fields
 from mi_heightfield.terrain import fbm
 from mi_heightfield.tessellate import tessellate
 
-from conftest import camera_rays, heightfield, mesh_scene, random_rays
+from conftest import camera_rays, heightfield, launched_kernels, mesh_scene, random_rays
 
 
 def scene_with(field):
@@ -369,19 +369,6 @@ def test_surface_area_matches_the_mesh():
     assert dr.width(field.data.array) == heights.size
 
 
-def _launched_kernels(compute):
-    """The hashes of the Dr.Jit kernels launched while ``compute()`` runs, sorted (a
-    kernel compiled in an earlier process is a cache hit: the hash tells it apart)."""
-    dr.set_flag(dr.JitFlag.KernelHistory, True)
-    try:
-        dr.kernel_history_clear()
-        compute()
-        return sorted(kernel['hash'] for kernel in dr.kernel_history()
-                      if kernel['type'] == dr.KernelType.JIT)
-    finally:
-        dr.set_flag(dr.JitFlag.KernelHistory, False)
-
-
 @pytest.mark.parametrize('packed', [False, True])
 def test_animated_field_reuses_the_render_kernel(packed, monkeypatch):
     """Re-rendering after each height update launches the kernels of the frame before (an
@@ -409,7 +396,7 @@ def test_animated_field_reuses_the_render_kernel(packed, monkeypatch):
     for heights in waves:
         params['water.data'] = tensor(heights)
         params.update()
-        launched.append(_launched_kernels(render))
+        launched.append(launched_kernels(render))
     assert launched[0] and launched[1] == launched[0] and launched[2] == launched[0]
     assert np.abs(images[1] - images[2]).mean() > 1e-4
 
@@ -456,12 +443,12 @@ def test_level_of_detail_traces_an_updated_field_with_the_same_kernel():
     field = heightfield(fbm(33, 33, seed=6), lod_angle=0.01)
     params = mi.traverse(field)
     ray = camera_rays([1.5, -1.5, 1.2], [0, 0, 0], 16)
-    before = _launched_kernels(lambda: dr.eval(field.trace(ray).t))
+    before = launched_kernels(lambda: dr.eval(field.trace(ray).t))
     params['data'] = tensor(fbm(41, 29, seed=7))
     params['scale'] = 0.5
     params['to_world'] = mi.ScalarTransform4f().scale([2, 1, 1])
     params.update()
-    assert before and _launched_kernels(lambda: dr.eval(field.trace(ray).t)) == before
+    assert before and launched_kernels(lambda: dr.eval(field.trace(ray).t)) == before
 
 
 

@@ -244,15 +244,19 @@ def test_a_bitmap_of_the_heights_lines_up_with_the_field_through_to_uv():
     assert mismatch(mi.ScalarTransform4f()) > 0.05  # up to half a texel off without it
 
 
-def test_several_fields_answer_as_each_field_alone():
-    """A scene of several fields traces a field only in the packets whose rays may meet its
-    box (``SceneGeometry._where_met``) and computes its surface interactions only in those
-    with a hit on it: the hits, shadow tests and surface interactions must be those of
-    every field queried in turn, also for rays along the tiles' shared borders, through
-    their corners and grazing the boxes' faces, from near and from 1e4 away."""
+@pytest.mark.parametrize('last_leaf', ['triangles', 'bilinear'])
+def test_several_fields_answer_as_each_field_alone(last_leaf):
+    """A scene of several fields of one leaf traces them as one table, each lane walking
+    the fields its ray may meet (``mi_heightfield.field_table``); one of mixed leaves
+    traces a field only in the packets whose rays may meet its box
+    (``SceneGeometry._where_met``). Both compute a field's surface interactions only in the
+    packets with a hit on it. The hits, shadow tests and surface interactions must be
+    those of every field queried in turn, also for rays along the tiles' shared borders,
+    through their corners and grazing the boxes' faces, from near and from 1e4 away."""
     from mi_heightfield.scene import SceneGeometry
     heights = fbm(33, 33, seed=3, amplitude=0.3)
-    tiles = {f'tile_{i}{j}': {'type': 'heightfield', 'leaf': 'triangles',
+    tiles = {f'tile_{i}{j}': {'type': 'heightfield',
+                              'leaf': last_leaf if (i, j) == (1, 1) else 'triangles',
                               'data': tensor(heights[16 * i:16 * i + 17, 16 * j:16 * j + 17]),
                               'to_world': mi.ScalarTransform4f().translate(
                                   [j - 0.5, i - 0.5, 0]).scale([0.5, 0.5, 1])}
@@ -260,6 +264,7 @@ def test_several_fields_answer_as_each_field_alone():
     scene = mi.load_dict({'type': 'scene', **tiles})
     geometry = SceneGeometry(scene)
     assert len(geometry.fields) == 4
+    assert (geometry.table is not None) == (last_leaf == 'triangles')
     rng = np.random.default_rng(11)
     count = 6000
     # Targets on the tiles, a third of them on the shared borders x = 0 or y = 0 (and

@@ -1,0 +1,273 @@
+"""One traversal for all the height fields of a scene: a table of their mipmaps.
+
+A scene of several fields (a terrain in tiles) traced field after field runs each field's
+traversal loop in every packet with a lane that may meet the field's box, as long as that
+field's slowest lane: a packet whose rays cross four tiles waits for four loops, each with
+most lanes idle, and the kernels hold one copy of the traversal per field (64 tiles compiled
+for 51 s). In a table, each lane walks the fields its own ray may meet, one after the
+other, in one loop, so that a packet's lanes trace different fields at once and the kernels
+hold the traversal once, whatever the number of fields.
+
+The table holds its fields' tiled samples, maxima and minima one after the other (a copy
+beside each field's own, which the field's own queries and surface interactions read), and
+per field its :class:`~mi_heightfield.traversal.GridConstants` with the starts in those
+arrays, its float64 world-to-grid matrix, its culling box and its shape pointer: a lane
+gathers them by its field's index. Every value is an array in memory, so a new table after an
+update (of heights, scale or placement; :meth:`FieldTable.describes` tells a stale one)
+compiles no kernel anew. A lane's answers are the bits the fields give queried one after the
+other: the same traversal on the same grid-space ray, the nearer hit kept (where two fields
+are hit as near, at a tile's border shared with its neighbour, the one its walk meets first).
+A lane walks the fields in an order by its direction's octant (:func:`walking_orders`), in
+which it crosses tiles, and ends its walk at the first box beyond its nearest hit.
+
+Fields suit one table when they share their leaf intersector and are traced without level of
+detail and without a rescaled ``t`` (:func:`~mi_heightfield.shape.traversal_t_unit`); scenes of
+other fields trace them field by field (:class:`~mi_heightfield.scene.SceneGeometry`).
+"""
+
+from dataclasses import dataclass, fields as dataclass_fields
+
+import numpy as np
+import drjit as dr
+import mitsuba as mi
+
+from .shape import (CULL_BOX_WIDENING, CULL_ORIGIN_ROUNDING, CULL_T_WIDENING, box_may_meet,
+                    culled_range)
+from .traversal import GridConstants, traverse
+
+
+@dataclass
+class TableHits:
+    """Per-ray nearest hit over a table's fields (all Dr.Jit arrays, one entry per ray)."""
+    hit: mi.Bool      # a field was hit within the ray's range
+    t: mi.Float       # hit distance (the range's end where nothing was hit)
+    field: mi.UInt32  # index of the hit field in the table
+    cell_x: mi.Int32  # hit cell and in-cell coordinates, as TraversalResult has them
+    cell_y: mi.Int32
+    u: mi.Float
+    v: mi.Float
+
+
+def _concatenated(arrays):
+    """The ``mi.Float`` ``arrays`` one after the other, and the start of each. Copied
+    through NumPy: ``dr.concat`` compiles a kernel for every layout of sizes, so that a
+    tile updated to another size would compile one anew."""
+    starts = np.cumsum([0] + [dr.width(a) for a in arrays])[:-1]
+    return mi.Float(np.concatenate([a.numpy() for a in arrays])), [int(s) for s in starts]
+
+
+#: The octants of a ray's direction: octant ``(d.x < 0) + 2 (d.y < 0) + 4 (d.z < 0)`` has
+#: the signs ``OCTANT_SIGNS[octant]``, and ``signs . d = |d.x| + |d.y| + |d.z| > 0``.
+OCTANT_SIGNS = np.array([[-1.0 if octant >> axis & 1 else 1.0 for axis in range(3)]
+                         for octant in range(8)])
+
+
+def walking_orders(lo, hi):
+    """The order a lane walks the fields in, for each octant of its direction, from the
+    boxes ``lo``, ``hi`` (``F x 3``, float64): ``(order, near, far)``, each ``8 x F``
+    flattened, ``order`` the fields by ``near``, ``near`` and ``far`` the least and the
+    largest of ``signs . p`` over each box's points ``p`` (widened for float32 rounding).
+
+    Along a ray ``o + t d``, ``signs . p`` grows with ``t``: a box whose ``near`` lies
+    beyond the ray's at ``tmax`` is met only after ``tmax`` (and so are those after it in
+    the order), one whose ``far`` lies before the ray's at ``t = 0`` is behind the origin.
+    Tiles that share their borders are crossed in this order too (a ray with positive
+    x and y crosses each tile one row or column further than the one before), so that once
+    a lane has found its hit, the walk ends at the next tile.
+    """
+    near = (np.minimum(OCTANT_SIGNS[:, None] * lo, OCTANT_SIGNS[:, None] * hi)).sum(axis=2)
+    far = (np.maximum(OCTANT_SIGNS[:, None] * lo, OCTANT_SIGNS[:, None] * hi)).sum(axis=2)
+    widening = CULL_BOX_WIDENING * (np.abs(near) + np.abs(far) + (far - near))
+    order = np.argsort(near, axis=1, kind='stable')
+    near = np.take_along_axis(near - widening, order, axis=1)
+    far = np.take_along_axis(far + widening, order, axis=1)
+    return order.ravel().astype(np.uint32), near.ravel(), far.ravel()
+
+
+class FieldTable:
+    """The mipmaps of ``fields`` (height-field shapes, at least two, that
+    :meth:`suits`) as one, for :meth:`nearest` and :meth:`blocked` queries of world-space
+    rays. A plain class, as :class:`~mi_heightfield.scene.SceneAnalysis` (which holds it):
+    Dr.Jit would traverse a dataclass into the state of the symbolic loops around it."""
+
+    def __init__(self, fields):
+        self.fields = list(fields)
+        self.versions = [field.geometry_version for field in self.fields]
+        mips = [field.mipmap for field in self.fields]
+        self.samples, sample_starts = _concatenated([m.samples for m in mips])
+        self.maxima, maxima_starts = _concatenated([m.maxima for m in mips])
+        self.minima, minima_starts = _concatenated([m.minima for m in mips])
+        columns = {name: [] for name in GridConstants.values(mips[0])}
+        columns['sample_base'] = []
+        for mip, samples, maxima, minima in zip(mips, sample_starts, maxima_starts,
+                                                minima_starts):
+            values = GridConstants.values(mip)
+            # Offsets into the joined arrays; a minimum lies at its maximum's index minus
+            # the shift in both.
+            values['top_offset'] += maxima
+            values['cell_offset'] += maxima
+            values['minima_shift'] += maxima - minima
+            values['sample_base'] = samples
+            for name, value in values.items():
+                columns[name].append(value)
+        kinds = {f.name: f.type for f in dataclass_fields(GridConstants)}
+        self.constants = {name: kinds[name](values) for name, values in columns.items()}
+        matrices = np.array([field.grid_from_world64 for field in self.fields])
+        self.grid_from_world = [[mi.Float64(matrices[:, row, column]) for column in range(4)]
+                                for row in range(3)]
+        boxes = [[np.array(corner.numpy(), dtype=np.float32).ravel()
+                  for corner in field.culling_bounds] for field in self.fields]
+        self.box_lo_values = [[box[0][axis] for box in boxes] for axis in range(3)]
+        self.box_hi_values = [[box[1][axis] for box in boxes] for axis in range(3)]
+        self.box_lo = [mi.Float(values) for values in self.box_lo_values]
+        self.box_hi = [mi.Float(values) for values in self.box_hi_values]
+        order, near, far = walking_orders(*(np.array([box[side] for box in boxes],
+                                                     dtype=np.float64) for side in (0, 1)))
+        self.order, self.near, self.far = mi.UInt32(order), mi.Float(near), mi.Float(far)
+        # The widest box along any octant's signs: a box whose near end lies more than
+        # this before a point lies wholly before it.
+        self.widest = dr.opaque(mi.Float, float((far - near).max()))
+        self.union = (dr.opaque(mi.Point3f, [float(min(c)) for c in self.box_lo_values]),
+                      dr.opaque(mi.Point3f, [float(max(c)) for c in self.box_hi_values]))
+        self.shapes = mi.ShapePtr(self.fields)
+        self.count = dr.opaque(mi.UInt32, len(self.fields))
+        self.leaf = self.fields[0].intersect_leaf
+
+    @staticmethod
+    def suits(fields):
+        """Whether ``fields`` (two or more) can be traced as one table: the same leaf
+        intersector, no level of detail and no rescaled ``t``."""
+        return (len(fields) >= 2 and len({field.leaf_kind for field in fields}) == 1
+                and all(field.lod_angle == 0 and not field.rescales_t for field in fields))
+
+    def describes(self, fields):
+        """Whether the table holds ``fields`` as they are now (no update since)."""
+        return len(fields) == len(self.fields) and all(
+            mine is theirs and version == theirs.geometry_version
+            for mine, version, theirs in zip(self.fields, self.versions, fields))
+
+    def _constants(self, index, active):
+        return GridConstants(**{name: dr.gather(type(column), column, index, active)
+                                for name, column in self.constants.items()})
+
+    def _may_meet(self, index, ray, tmax, active):
+        """False where ``ray`` surely misses field ``index``'s box within ``[0, tmax]``:
+        :meth:`~mi_heightfield.shape.HeightField.may_meet` with the box gathered."""
+        box = [mi.Point3f([dr.gather(mi.Float, column, index, active) for column in side])
+               for side in (self.box_lo, self.box_hi)]
+        return box_may_meet(*box, ray, tmax)
+
+    def _in_grid(self, index, ray, active):
+        """``ray`` in field ``index``'s grid space, in float64 (as the field traces it)."""
+        o, d = mi.Point3d(ray.o), mi.Vector3d(ray.d)
+        rows = [[dr.gather(mi.Float64, entry, index, active) for entry in row]
+                for row in self.grid_from_world]
+        return (mi.Point3d([r[0] * o.x + r[1] * o.y + r[2] * o.z + r[3] for r in rows]),
+                mi.Vector3d([r[0] * d.x + r[1] * d.y + r[2] * d.z for r in rows]))
+
+    def _walk(self, ray, tmax, active, any_hit):
+        """Each lane's fields, in its octant's walking order, those whose box it may meet
+        within the nearest hit so far: a :class:`TableHits` (for ``any_hit``, only
+        ``hit``: the lane stops at its first blocking field)."""
+        ray = dr.detach(ray)
+        zero = dr.zeros(mi.UInt32, dr.width(ray.o))
+        count = self.count
+
+        octant = (mi.UInt32(ray.d.x < 0) + 2 * mi.UInt32(ray.d.y < 0)
+                  + 4 * mi.UInt32(ray.d.z < 0))
+        first = octant * count  # where the lane's order starts in self.order
+        signs = [dr.select(c < 0, mi.Float(-1), mi.Float(1)) for c in ray.d]
+        # The ray's o and d along its octant's signs, and their rounding (in the origin's
+        # magnitude, and in the distance travelled).
+        along_o = signs[0] * ray.o.x + signs[1] * ray.o.y + signs[2] * ray.o.z
+        along_d = dr.abs(ray.d.x) + dr.abs(ray.d.y) + dr.abs(ray.d.z)
+        rounding = (dr.abs(ray.o.x) + dr.abs(ray.o.y) + dr.abs(ray.o.z)) * CULL_ORIGIN_ROUNDING
+
+        # Where the ray leaves the union of the boxes: no box is met beyond it.
+        union_lo, union_hi = culled_range(*self.union, ray, tmax)
+        met = mi.Bool(active) & ~(union_lo > union_hi * CULL_T_WIDENING)
+        leaves = union_hi * CULL_T_WIDENING
+
+        def field_at(position, active):
+            return dr.gather(mi.UInt32, self.order, first + position, active)
+
+        def ends(position, tmax, on):
+            # The walk's next box lies beyond the ray's nearest hit so far (or its exit).
+            near = dr.gather(mi.Float, self.near, first + position, on)
+            reach = dr.fma(along_d, dr.minimum(tmax, leaves), along_o)
+            return on & (near > reach + rounding + dr.abs(reach) * CULL_ORIGIN_ROUNDING)
+
+        # The walk starts at the first box that does not lie wholly behind the origin: a
+        # binary search for the first near end within the widest box of the origin's.
+        behind_key = along_o - rounding - self.widest * (1 + CULL_BOX_WIDENING)
+
+        def searching(lo, hi):
+            return lo < hi
+
+        def halve(lo, hi):
+            mid = (lo + hi) >> 1
+            before = dr.gather(mi.Float, self.near, first + mid, lo < hi) < behind_key
+            return dr.select(before, mid + 1, lo), dr.select(before, hi, mid)
+
+        start, _ = dr.while_loop(state=(zero, dr.select(met, count, 0)), cond=searching,
+                                 body=halve, label='heightfield_table_start')
+
+        def skipped(position, tmax, on):
+            left = on & (position < count)
+            left &= ~ends(position, tmax, left)
+            far = dr.gather(mi.Float, self.far, first + position, left)
+            behind = far < along_o - rounding
+            return left & (behind | ~self._may_meet(field_at(position, left), ray, tmax,
+                                                    left & ~behind))
+
+        def next_position(position, tmax, on):
+            return position + 1, tmax, on
+
+        def unfinished(on, position, *_):
+            return on & (position < count)
+
+        def visit(on, position, tmax, hit, field, cell_x, cell_y, u, v):
+            position, _, _ = dr.while_loop(state=(position, tmax, on), cond=skipped,
+                                           body=next_position, label='heightfield_table_skip')
+            on &= position < count
+            on &= ~ends(position, tmax, on)
+            here = on
+            index = field_at(position, here)
+            o, d = self._in_grid(index, ray, here)
+            found = traverse(self, self.leaf, o, d, 0.0, mi.Float64(tmax), here,
+                             any_hit=any_hit, constants=self._constants(index, here))
+            if any_hit:
+                blocked = here & found.hit
+                return (on & ~blocked, position + 1, tmax, hit | blocked, field, cell_x,
+                        cell_y, u, v)
+            nearer = here & found.hit & (found.t < tmax)
+            return (on, position + 1, dr.select(nearer, found.t, tmax), hit | nearer,
+                    dr.select(nearer, index, field), dr.select(nearer, found.cell_x, cell_x),
+                    dr.select(nearer, found.cell_y, cell_y), dr.select(nearer, found.u, u),
+                    dr.select(nearer, found.v, v))
+
+        state = (met, start, mi.Float(tmax) + mi.Float(zero),
+                 zero != 0, zero, mi.Int32(zero), mi.Int32(zero), mi.Float(zero),
+                 mi.Float(zero))
+        _, _, t, hit, field, cell_x, cell_y, u, v = dr.while_loop(
+            state=state, cond=unfinished, body=visit, label='heightfield_table',
+            labels=('active', 'position', 'tmax', 'hit', 'field', 'cell_x', 'cell_y', 'u',
+                    'v'))
+        return TableHits(hit=hit, t=t, field=field, cell_x=cell_x, cell_y=cell_y, u=u, v=v)
+
+    def nearest(self, ray, tmax, active=True):
+        """The nearest hit of world-space ``ray`` on the table's fields before ``tmax``, as
+        ``(hit, mi.PreliminaryIntersection3f)``: what each field's own
+        ``ray_intersect_preliminary`` gives, where ``hit``."""
+        found = self._walk(ray, tmax, active, any_hit=False)
+        pi = dr.zeros(mi.PreliminaryIntersection3f, dr.width(found.t))
+        pi.t = dr.select(found.hit, found.t, dr.inf)
+        pi.prim_uv = mi.Point2f(found.u, found.v)
+        nx = dr.gather(mi.Int32, self.constants['nx'], found.field, found.hit)
+        pi.prim_index = mi.UInt32(found.cell_y * nx + found.cell_x)
+        pi.shape = dr.gather(mi.ShapePtr, self.shapes, found.field, found.hit)
+        return found.hit, pi
+
+    def blocked(self, ray, active=True):
+        """Does a field of the table block world-space ``ray`` within its ``maxt``?"""
+        return self._walk(ray, ray.maxt, active, any_hit=True).hit

@@ -1,0 +1,199 @@
+"""A scene's fields traced as one table (mi_heightfield.field_table): the lanes' walks, and
+renders that must be those of the fields traced one after the other."""
+
+import numpy as np
+import pytest
+import drjit as dr
+import mitsuba as mi
+
+from mi_heightfield import tensor
+from mi_heightfield.field_table import OCTANT_SIGNS, FieldTable, walking_orders
+from mi_heightfield.loading import load_dict
+from mi_heightfield.terrain import fbm
+
+from conftest import heightfield, launched_kernels
+
+
+def test_walking_orders_bound_every_box_and_sort_them_by_their_near_ends():
+    rng = np.random.default_rng(5)
+    lo = rng.uniform(-10, 10, (20, 3))
+    hi = lo + rng.uniform(0, 3, (20, 3))
+    order, near, far = (a.reshape(8, 20) for a in walking_orders(lo, hi))
+    points = lo[:, None] + rng.random((20, 50, 3)) * (hi - lo)[:, None]  # 50 in each box
+    for octant, signs in enumerate(OCTANT_SIGNS):
+        assert sorted(order[octant]) == list(range(20))
+        assert np.all(np.diff(near[octant]) >= 0)
+        along = (points[order[octant]] * signs).sum(axis=2)
+        assert np.all(along >= near[octant][:, None]) and np.all(along <= far[octant][:, None])
+
+
+def test_a_ray_crosses_tiles_in_the_walks_order():
+    """Tiles that share their borders (4 x 4, one height range) are entered by a ray in
+    the order its octant's walk visits them, so that the walk ends at the tile after the
+    hit."""
+    rng = np.random.default_rng(8)
+    i, j = np.meshgrid(np.arange(4), np.arange(4), indexing='ij')
+    lo = np.stack([j.ravel() - 2.0, i.ravel() - 2.0, np.full(16, -0.1)], axis=1)
+    hi = lo + [1, 1, 0.2]
+    order, _, _ = (a.reshape(8, 16) for a in walking_orders(lo, hi))
+    position = np.argsort(order, axis=1)  # each field's place in each octant's walk
+    checked = 0
+    for _ in range(2000):
+        o = np.append(rng.uniform(-3, 3, 2), rng.uniform(-0.08, 0.08))
+        d = rng.normal(size=3) * [1, 1, 0.1]  # mostly level: they cross several tiles
+        with np.errstate(divide='ignore', invalid='ignore'):
+            t_a, t_b = (lo - o) / d, (hi - o) / d
+        t_in = np.maximum(np.minimum(t_a, t_b).max(axis=1), 0)
+        t_out = np.maximum(t_a, t_b).min(axis=1)
+        crossed = np.flatnonzero(t_in < t_out - 1e-9)
+        octant = int((d[0] < 0) + 2 * (d[1] < 0) + 4 * (d[2] < 0))
+        visits = position[octant][crossed[np.argsort(t_in[crossed])]]
+        assert np.all(np.diff(visits) > 0)
+        checked += len(crossed) > 1
+    assert checked > 600
+
+
+def tiles_of(heights, k, **params):
+    """``heights`` cut into ``k x k`` fields that share their border samples, over
+    [-1, 1]^2 as the whole field would be."""
+    cells = (heights.shape[0] - 1) // k
+    return {f'tile_{i}{j}': {'type': 'heightfield', 'normals': 'flat', **params,
+                             'data': tensor(heights[i * cells:(i + 1) * cells + 1,
+                                                    j * cells:(j + 1) * cells + 1]),
+                             'to_world': mi.ScalarTransform4f().translate(
+                                 [-1 + (2 * j + 1) / k, -1 + (2 * i + 1) / k, 0]).scale(
+                                     [1 / k, 1 / k, 1])}
+            for i in range(k) for j in range(k)}
+
+
+def tiled_scene(heights, k=3, **params):
+    """A path-traced scene of ``k x k`` tiles (box filter: renders repeat bit for bit), a
+    sphere (an Embree shape) half in front of them, a sun and an environment."""
+    return load_dict({
+        'type': 'scene', 'integrator': {'type': 'hf_path', 'max_depth': 4},
+        'sensor': {'type': 'perspective', 'fov': 50,
+                   'to_world': mi.ScalarTransform4f().look_at(origin=[0.3, -2.2, 1.3],
+                                                               target=[0, 0, 0], up=[0, 0, 1]),
+                   'film': {'type': 'hdrfilm', 'width': 48, 'height': 32,
+                            'rfilter': {'type': 'box'}}},
+        'sun': {'type': 'directional', 'direction': [-0.5, 0.6, -0.4], 'irradiance': 3},
+        'sky': {'type': 'constant', 'radiance': 0.3},
+        'ball': {'type': 'sphere', 'center': [0.4, -0.3, 0.25], 'radius': 0.2},
+        **tiles_of(heights, k, **params)})
+
+
+def test_a_table_renders_as_its_fields_traced_one_after_the_other(monkeypatch):
+    heights = fbm(61, 61, seed=4, amplitude=0.4)
+    scene = tiled_scene(heights)
+    image = np.array(mi.render(scene, spp=4))
+    assert scene.integrator()._analysis.field_table() is not None
+    monkeypatch.setattr(FieldTable, 'suits', staticmethod(lambda fields: False))
+    one_by_one = tiled_scene(heights)
+    reference = np.array(mi.render(one_by_one, spp=4))
+    assert one_by_one.integrator()._analysis.field_table() is None
+    assert image.mean() > 0.05
+    np.testing.assert_array_equal(image, reference)
+
+
+def test_an_updated_tile_renders_with_the_same_kernels_as_a_scene_loaded_so():
+    """An update of a tile's heights (to another size too), scale or placement makes the
+    table anew: the render is the one of a scene loaded with the new values, and it
+    launches the kernels of the render before."""
+    heights = fbm(41, 41, seed=6, amplitude=0.3)
+    scene = tiled_scene(heights, k=2)
+    params = mi.traverse(scene)
+    images, launched = [], []
+
+    def render():
+        images.append(np.array(mi.render(scene, spp=2)))
+    launched.append(launched_kernels(render))
+    tables = [scene.integrator()._analysis.field_table()]
+    updated = fbm(33, 29, seed=7, amplitude=0.5)
+    for key, value in (('tile_01.data', tensor(fbm(21, 21, seed=9, amplitude=0.5))),
+                       ('tile_10.data', tensor(updated)), ('tile_11.scale', 1.5)):
+        params[key] = value
+        params.update()
+        launched.append(launched_kernels(render))
+        tables.append(scene.integrator()._analysis.field_table())
+    assert all(kernels == launched[0] for kernels in launched[1:]) and launched[0]
+    assert len({id(table) for table in tables}) == 4
+    reloaded = tiled_scene(heights, k=2)
+    reloaded_params = mi.traverse(reloaded)
+    reloaded_params['tile_01.data'] = tensor(fbm(21, 21, seed=9, amplitude=0.5))
+    reloaded_params['tile_10.data'] = tensor(updated)
+    reloaded_params['tile_11.scale'] = 1.5
+    reloaded_params.update()
+    np.testing.assert_array_equal(images[-1], np.array(mi.render(reloaded, spp=2)))
+    assert np.abs(images[-1] - images[0]).mean() > 1e-3
+
+
+def test_fields_suit_a_table_when_they_share_their_leaf_and_need_no_rescale():
+    heights = fbm(17, 17, seed=2)
+    plain = [heightfield(heights, leaf='triangles') for _ in range(2)]
+    assert FieldTable.suits(plain)
+    assert not FieldTable.suits(plain[:1])
+    assert not FieldTable.suits([plain[0], heightfield(heights, leaf='bilinear')])
+    assert not FieldTable.suits([plain[0], heightfield(heights, leaf='triangles',
+                                                       lod_angle=0.01)])
+    assert not FieldTable.suits([heightfield(heights, leaf='search', search_linear_steps=4),
+                                 heightfield(heights, leaf='search')])
+    huge = mi.ScalarTransform4d().scale([1e-37, 1e-37, 1e-37])
+    assert not FieldTable.suits([plain[0], heightfield(heights, leaf='triangles',
+                                                       to_world=huge)])
+
+
+def overlapping_fields(count, rng):
+    """``count`` fields of different sizes and height ranges, turned, tilted and
+    overlapping over [-1, 1]^2: a walk in any order meets boxes before, around and
+    behind a lane's hit."""
+    fields = {}
+    for index in range(count):
+        rows, cols = rng.integers(9, 40, 2)
+        to_world = (mi.ScalarTransform4f().translate(rng.uniform(-0.8, 0.8, 3).tolist())
+                    .rotate([0, 0, 1], rng.uniform(0, 360))
+                    .rotate([1, 0, 0], rng.uniform(-30, 30))
+                    .scale([rng.uniform(0.2, 0.6), rng.uniform(0.2, 0.6), 1]))
+        fields[f'field_{index}'] = {
+            'type': 'heightfield', 'leaf': 'bilinear', 'to_world': to_world,
+            'data': tensor(fbm(rows, cols, seed=index, amplitude=rng.uniform(0.05, 0.6)))}
+    return fields
+
+
+@pytest.mark.parametrize('layout', ['tiles', 'overlapping'])
+@pytest.mark.parametrize('any_hit', [False, True])
+def test_a_table_answers_rays_from_inside_and_beside_its_boxes(any_hit, layout):
+    """Rays from under the fields, from inside their boxes, level ones (along the tiles'
+    seams) and ones that pass beside every box: the table's answers are the fields' one by
+    one, for tiles (crossed in the walk's order) and for fields that overlap."""
+    from mi_heightfield.scene import SceneGeometry
+    heights = fbm(49, 49, seed=12, amplitude=0.5)
+    fields = (tiles_of(heights, 4, leaf='bilinear') if layout == 'tiles'
+              else overlapping_fields(12, np.random.default_rng(21)))
+    scene = mi.load_dict({'type': 'scene', **fields})
+    geometry = SceneGeometry(scene)
+    assert geometry.table is not None
+    rng = np.random.default_rng(3)
+    count = 20000
+    origin = np.stack([rng.uniform(-1.5, 1.5, count), rng.uniform(-1.5, 1.5, count),
+                       rng.uniform(-0.6, 0.6, count)])
+    origin[:2, :count // 8] = np.round(origin[:2, :count // 8] * 2) / 2  # on the seams
+    direction = rng.normal(size=(3, count))
+    direction[2, count // 8:count // 4] = 0  # level
+    direction /= np.linalg.norm(direction, axis=0)
+    ray = mi.Ray3f(mi.Point3f(origin.astype(np.float32)),
+                   mi.Vector3f(direction.astype(np.float32)))
+    nearest, blocked = ray.maxt, mi.Bool(False)
+    for field in geometry.fields:
+        if any_hit:
+            blocked |= field.ray_test(ray)
+        else:
+            hit = field.ray_intersect_preliminary(mi.Ray3f(ray, nearest))
+            nearest = dr.select(dr.isfinite(hit.t) & (hit.t < nearest), hit.t, nearest)
+    if any_hit:
+        mine = geometry.ray_test(ray).numpy()
+        np.testing.assert_array_equal(mine, blocked.numpy())
+        assert 0.1 < mine.mean() < 0.8
+    else:
+        t = geometry.ray_intersect_preliminary(ray).t.numpy()
+        np.testing.assert_array_equal(t, np.where(np.isfinite(t), nearest.numpy(), np.inf))
+        assert 0.1 < np.isfinite(t).mean() < 0.8
