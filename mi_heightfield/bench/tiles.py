@@ -5,8 +5,8 @@ benchmark's DEM frame (:mod:`mi_heightfield.bench.frames`: camera, ``sunsky``, m
 rendered with its field cut into k x k tiles that share their border samples, each a
 ``heightfield`` shape placed where its part of the field lies, and the same tiles
 tessellated into k x k meshes for Mitsuba's ``path`` on Embree. Measured per k: the first
-pass (compiling the kernels, which hold every field's code) and the paired passes (the
-sides taking turns, :func:`frames.paired_pass_seconds`). Tiles of one kind are traced as
+pass (compiling the kernels) and the paired passes (the sides taking turns,
+:func:`frames.paired_pass_seconds`). Tiles of one kind are traced as
 one table (:mod:`mi_heightfield.field_table`), each lane walking its own ray's tiles; what
 a pass of tiles costs beyond one field is what that leaves. Writes ``tiles.md``
 (``tiles_avx2.md`` for AVX2 kernels, see :func:`target_stem`).
