@@ -179,6 +179,12 @@ def test_a_table_answers_rays_from_inside_and_beside_its_boxes(any_hit, layout):
     origin[:2, :count // 8] = np.round(origin[:2, :count // 8] * 2) / 2  # on the seams
     direction = rng.normal(size=(3, count))
     direction[2, count // 8:count // 4] = 0  # level
+    # Along the axes (-0.0 components included), from the seams and anywhere.
+    axes = np.array([[1, 0, 0], [-1, -0.0, 0], [0, 1, -0.0], [-0.0, -1, 0], [0, 0, -1],
+                     [-0.0, 0, 1]]).T
+    direction[:, count // 4:count // 3] = axes[:, rng.integers(0, 6, count // 3 - count // 4)]
+    origin[:2, count // 4:count // 4 + count // 24] = np.round(
+        origin[:2, count // 4:count // 4 + count // 24] * 2) / 2
     direction /= np.linalg.norm(direction, axis=0)
     ray = mi.Ray3f(mi.Point3f(origin.astype(np.float32)),
                    mi.Vector3f(direction.astype(np.float32)))
