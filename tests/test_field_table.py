@@ -203,3 +203,27 @@ def test_a_table_answers_rays_from_inside_and_beside_its_boxes(any_hit, layout):
         t = geometry.ray_intersect_preliminary(ray).t.numpy()
         np.testing.assert_array_equal(t, np.where(np.isfinite(t), nearest.numpy(), np.inf))
         assert 0.1 < np.isfinite(t).mean() < 0.8
+
+
+def _tile_gradient(scene, key):
+    """The gradient of the image's sum with respect to parameter ``key``."""
+    params = mi.traverse(scene)
+    dr.enable_grad(params[key])
+    params.update()
+    dr.backward(dr.sum(mi.render(scene, params, spp=4, seed=2), axis=None))
+    return np.array(dr.grad(params[key]))
+
+
+def test_the_heights_of_tiles_in_a_table_get_the_gradients_they_get_one_by_one(monkeypatch):
+    """The table traces detached rays, as each field does; the hits' geometry, and so the
+    gradients, come from each field's own surface interaction."""
+    heights = fbm(41, 41, seed=14, amplitude=0.3)
+    with_table = [_tile_gradient(tiled_scene(heights, k=2), key)
+                  for key in ('tile_00.data', 'tile_11.scale')]
+    monkeypatch.setattr(FieldTable, 'suits', staticmethod(lambda fields: False))
+    one_by_one = [_tile_gradient(tiled_scene(heights, k=2), key)
+                  for key in ('tile_00.data', 'tile_11.scale')]
+    assert np.count_nonzero(with_table[0]) > 0.5 * with_table[0].size
+    assert abs(float(with_table[1].ravel()[0])) > 0
+    for mine, theirs in zip(with_table, one_by_one):
+        np.testing.assert_allclose(mine, theirs, rtol=1e-5, atol=1e-6 * np.abs(theirs).max())
