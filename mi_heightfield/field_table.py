@@ -84,6 +84,10 @@ def walking_orders(lo, hi):
     return order.ravel().astype(np.uint32), near.ravel(), far.ravel()
 
 
+#: Floats per place in :attr:`FieldTable.walk` (near, far, lo, hi).
+WALK_VALUES = 8
+
+
 class FieldTable:
     """The mipmaps of ``fields`` (height-field shapes, at least two, that
     :meth:`suits`) as one, for :meth:`nearest` and :meth:`blocked` queries of world-space
@@ -117,18 +121,19 @@ class FieldTable:
                                 for row in range(3)]
         boxes = [[np.array(corner.numpy(), dtype=np.float32).ravel()
                   for corner in field.culling_bounds] for field in self.fields]
-        self.box_lo_values = [[box[0][axis] for box in boxes] for axis in range(3)]
-        self.box_hi_values = [[box[1][axis] for box in boxes] for axis in range(3)]
-        self.box_lo = [mi.Float(values) for values in self.box_lo_values]
-        self.box_hi = [mi.Float(values) for values in self.box_hi_values]
         order, near, far = walking_orders(*(np.array([box[side] for box in boxes],
                                                      dtype=np.float64) for side in (0, 1)))
-        self.order, self.near, self.far = mi.UInt32(order), mi.Float(near), mi.Float(far)
+        self.order = mi.UInt32(order)
+        # What the walk tests at each place of each octant's order, 8 floats in a row (two
+        # packet gathers instead of eight): near, far, the box's lo and hi.
+        lo, hi = (np.array([box[side] for box in boxes])[order] for side in (0, 1))
+        self.walk = mi.Float(np.concatenate([near[:, None], far[:, None], lo, hi], axis=1)
+                             .astype(np.float32).ravel())
         # The widest box along any octant's signs: a box whose near end lies more than
         # this before a point lies wholly before it.
         self.widest = dr.opaque(mi.Float, float((far - near).max()))
-        self.union = (dr.opaque(mi.Point3f, [float(min(c)) for c in self.box_lo_values]),
-                      dr.opaque(mi.Point3f, [float(max(c)) for c in self.box_hi_values]))
+        self.union = (dr.opaque(mi.Point3f, lo.min(axis=0).tolist()),
+                      dr.opaque(mi.Point3f, hi.max(axis=0).tolist()))
         self.shapes = mi.ShapePtr(self.fields)
         self.count = dr.opaque(mi.UInt32, len(self.fields))
         self.leaf = self.fields[0].intersect_leaf
@@ -149,13 +154,6 @@ class FieldTable:
     def _constants(self, index, active):
         return GridConstants(**{name: dr.gather(type(column), column, index, active)
                                 for name, column in self.constants.items()})
-
-    def _may_meet(self, index, ray, tmax, active):
-        """False where ``ray`` surely misses field ``index``'s box within ``[0, tmax]``:
-        :meth:`~mi_heightfield.shape.HeightField.may_meet` with the box gathered."""
-        box = [mi.Point3f([dr.gather(mi.Float, column, index, active) for column in side])
-               for side in (self.box_lo, self.box_hi)]
-        return box_may_meet(*box, ray, tmax)
 
     def _in_grid(self, index, ray, active):
         """``ray`` in field ``index``'s grid space, in float64 (as the field traces it)."""
@@ -191,11 +189,13 @@ class FieldTable:
         def field_at(position, active):
             return dr.gather(mi.UInt32, self.order, first + position, active)
 
-        def ends(position, tmax, on):
-            # The walk's next box lies beyond the ray's nearest hit so far (or its exit).
-            near = dr.gather(mi.Float, self.near, first + position, on)
+        def near_at(position, active):
+            return dr.gather(mi.Float, self.walk, (first + position) * WALK_VALUES, active)
+
+        def beyond(near, tmax):
+            # A box whose near end lies beyond the ray's nearest hit so far (or its exit).
             reach = dr.fma(along_d, dr.minimum(tmax, leaves), along_o)
-            return on & (near > reach + rounding + dr.abs(reach) * CULL_ORIGIN_ROUNDING)
+            return near > reach + rounding + dr.abs(reach) * CULL_ORIGIN_ROUNDING
 
         # The walk starts at the first box that does not lie wholly behind the origin: a
         # binary search for the first near end within the widest box of the origin's.
@@ -206,7 +206,7 @@ class FieldTable:
 
         def halve(lo, hi):
             mid = (lo + hi) >> 1
-            before = dr.gather(mi.Float, self.near, first + mid, lo < hi) < behind_key
+            before = near_at(mid, lo < hi) < behind_key
             return dr.select(before, mid + 1, lo), dr.select(before, hi, mid)
 
         start, _ = dr.while_loop(state=(zero, dr.select(met, count, 0)), cond=searching,
@@ -214,11 +214,13 @@ class FieldTable:
 
         def skipped(position, tmax, on):
             left = on & (position < count)
-            left &= ~ends(position, tmax, left)
-            far = dr.gather(mi.Float, self.far, first + position, left)
-            behind = far < along_o - rounding
-            return left & (behind | ~self._may_meet(field_at(position, left), ray, tmax,
-                                                    left & ~behind))
+            at = (first + position) * (WALK_VALUES // 4)  # in packets of 4 floats
+            head = dr.gather(mi.Vector4f, self.walk, at, left)  # near, far, lo.x, lo.y
+            tail = dr.gather(mi.Vector4f, self.walk, at + 1, left)  # lo.z, hi.x, hi.y, hi.z
+            lo, hi = mi.Point3f(head[2], head[3], tail[0]), mi.Point3f(tail[1], tail[2], tail[3])
+            # Not beyond the nearest hit, and either wholly behind the origin or missed.
+            behind = head[1] < along_o - rounding
+            return left & ~beyond(head[0], tmax) & (behind | ~box_may_meet(lo, hi, ray, tmax))
 
         def next_position(position, tmax, on):
             return position + 1, tmax, on
@@ -230,7 +232,7 @@ class FieldTable:
             position, _, _ = dr.while_loop(state=(position, tmax, on), cond=skipped,
                                            body=next_position, label='heightfield_table_skip')
             on &= position < count
-            on &= ~ends(position, tmax, on)
+            on &= ~beyond(near_at(position, on), tmax)
             here = on
             index = field_at(position, here)
             o, d = self._in_grid(index, ray, here)
