@@ -124,8 +124,8 @@ class FieldTable:
         order, near, far = walking_orders(*(np.array([box[side] for box in boxes],
                                                      dtype=np.float64) for side in (0, 1)))
         self.order = mi.UInt32(order)
-        # What the walk tests at each place of each octant's order, 8 floats in a row (two
-        # packet gathers instead of eight): near, far, the box's lo and hi.
+        # What the walk tests at each place of each octant's order, 8 floats in a row (one
+        # cache line's gathers instead of nine arrays'): near, far, the box's lo and hi.
         lo, hi = (np.array([box[side] for box in boxes])[order] for side in (0, 1))
         self.walk = mi.Float(np.concatenate([near[:, None], far[:, None], lo, hi], axis=1)
                              .astype(np.float32).ravel())
@@ -214,13 +214,15 @@ class FieldTable:
 
         def skipped(position, tmax, on):
             left = on & (position < count)
-            at = (first + position) * (WALK_VALUES // 4)  # in packets of 4 floats
-            head = dr.gather(mi.Vector4f, self.walk, at, left)  # near, far, lo.x, lo.y
-            tail = dr.gather(mi.Vector4f, self.walk, at + 1, left)  # lo.z, hi.x, hi.y, hi.z
-            lo, hi = mi.Point3f(head[2], head[3], tail[0]), mi.Point3f(tail[1], tail[2], tail[3])
+            # One gather per value (Dr.Jit's packet gather, mi.Vector4f, compiled the
+            # render anew after an update of a tile's scale).
+            at = (first + position) * WALK_VALUES
+            near, far, *box = (dr.gather(mi.Float, self.walk, at + i, left)
+                               for i in range(WALK_VALUES))
+            lo, hi = mi.Point3f(*box[:3]), mi.Point3f(*box[3:])
             # Not beyond the nearest hit, and either wholly behind the origin or missed.
-            behind = head[1] < along_o - rounding
-            return left & ~beyond(head[0], tmax) & (behind | ~box_may_meet(lo, hi, ray, tmax))
+            behind = far < along_o - rounding
+            return left & ~beyond(near, tmax) & (behind | ~box_may_meet(lo, hi, ray, tmax))
 
         def next_position(position, tmax, on):
             return position + 1, tmax, on
