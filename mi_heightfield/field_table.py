@@ -17,6 +17,8 @@ update (of heights, scale or placement; :meth:`FieldTable.describes` tells a sta
 compiles no kernel anew. A lane's answers are the bits the fields give queried one after the
 other: the same traversal on the same grid-space ray, the nearer hit kept (where two fields
 are hit as near, at a tile's border shared with its neighbour, the one its walk meets first).
+(The ``search`` leaf samples a cell up to the nearest hit so far, so that its hits may move
+within its own accuracy with the order in which the fields are met.)
 A lane walks the fields in an order by its direction's octant (:func:`walking_orders`), in
 which it crosses tiles, and ends its walk at the first box beyond its nearest hit.
 

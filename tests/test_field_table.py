@@ -142,7 +142,7 @@ def test_fields_suit_a_table_when_they_share_their_leaf_and_need_no_rescale():
                                                        to_world=huge)])
 
 
-def overlapping_fields(count, rng):
+def overlapping_fields(count, rng, leaf='bilinear'):
     """``count`` fields of different sizes and height ranges, turned, tilted and
     overlapping over [-1, 1]^2: a walk in any order meets boxes before, around and
     behind a lane's hit."""
@@ -154,21 +154,23 @@ def overlapping_fields(count, rng):
                     .rotate([1, 0, 0], rng.uniform(-30, 30))
                     .scale([rng.uniform(0.2, 0.6), rng.uniform(0.2, 0.6), 1]))
         fields[f'field_{index}'] = {
-            'type': 'heightfield', 'leaf': 'bilinear', 'to_world': to_world,
+            'type': 'heightfield', 'leaf': leaf, 'to_world': to_world,
             'data': tensor(fbm(rows, cols, seed=index, amplitude=rng.uniform(0.05, 0.6)))}
     return fields
 
 
-@pytest.mark.parametrize('layout', ['tiles', 'overlapping'])
+@pytest.mark.parametrize('layout, leaf', [('tiles', 'bilinear'), ('overlapping', 'bilinear'),
+                                          ('overlapping', 'search'), ('tiles', 'triangles')])
 @pytest.mark.parametrize('any_hit', [False, True])
-def test_a_table_answers_rays_from_inside_and_beside_its_boxes(any_hit, layout):
+def test_a_table_answers_rays_from_inside_and_beside_its_boxes(any_hit, layout, leaf):
     """Rays from under the fields, from inside their boxes, level ones (along the tiles'
     seams) and ones that pass beside every box: the table's answers are the fields' one by
-    one, for tiles (crossed in the walk's order) and for fields that overlap."""
+    one, for tiles (crossed in the walk's order) and for fields that overlap, with the exact
+    leaves and the float32 search."""
     from mi_heightfield.scene import SceneGeometry
     heights = fbm(49, 49, seed=12, amplitude=0.5)
-    fields = (tiles_of(heights, 4, leaf='bilinear') if layout == 'tiles'
-              else overlapping_fields(12, np.random.default_rng(21)))
+    fields = (tiles_of(heights, 4, leaf=leaf) if layout == 'tiles'
+              else overlapping_fields(12, np.random.default_rng(21), leaf))
     scene = mi.load_dict({'type': 'scene', **fields})
     geometry = SceneGeometry(scene)
     assert geometry.table is not None
@@ -200,9 +202,18 @@ def test_a_table_answers_rays_from_inside_and_beside_its_boxes(any_hit, layout):
         np.testing.assert_array_equal(mine, blocked.numpy())
         assert 0.1 < mine.mean() < 0.8
     else:
-        t = geometry.ray_intersect_preliminary(ray).t.numpy()
-        np.testing.assert_array_equal(t, np.where(np.isfinite(t), nearest.numpy(), np.inf))
+        t, expected = geometry.ray_intersect_preliminary(ray).t.numpy(), nearest.numpy()
+        expected = np.where(expected < ray.maxt.numpy(), expected, np.inf)
         assert 0.1 < np.isfinite(t).mean() < 0.8
+        if leaf == 'search':
+            # Sampled: where a cell's samples lie depends on where the range ends, the
+            # nearest hit so far, which the fields meet in another order one by one.
+            np.testing.assert_array_equal(np.isfinite(t), np.isfinite(expected))
+            hit = np.isfinite(t)
+            assert np.mean(t[hit] != expected[hit]) < 0.005
+            np.testing.assert_allclose(t[hit], expected[hit], rtol=0, atol=1e-3)
+        else:
+            np.testing.assert_array_equal(t, expected)
 
 
 def _tile_gradient(scene, key):
