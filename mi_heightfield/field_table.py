@@ -22,9 +22,10 @@ within its own accuracy with the order in which the fields are met.)
 A lane walks the fields in an order by its direction's octant (:func:`walking_orders`), in
 which it crosses tiles, and ends its walk at the first box beyond its nearest hit.
 
-Fields suit one table when they share their leaf intersector and are traced without level of
-detail and without a rescaled ``t`` (:func:`~mi_heightfield.shape.traversal_t_unit`); scenes of
-other fields trace them field by field (:class:`~mi_heightfield.scene.SceneGeometry`).
+Fields suit one table when there are at least :data:`LEAST_FIELDS` of them, they share their
+leaf intersector and are traced without level of detail and without a rescaled ``t``
+(:func:`~mi_heightfield.shape.traversal_t_unit`); scenes of other fields trace them field by
+field (:class:`~mi_heightfield.scene.SceneGeometry`).
 """
 
 from dataclasses import dataclass, fields as dataclass_fields
@@ -88,6 +89,11 @@ def walking_orders(lo, hi):
 
 #: Floats per place in :attr:`FieldTable.walk` (near, far, lo, hi).
 WALK_VALUES = 8
+#: The fewest fields traced as a table. Where every ray meets every field, the walk and
+#: the values gathered per lane are a cost the packets' filling does not repay:
+#: ``scenes/water.xml`` (a water surface over a sea floor) rendered 1.1-1.5x slower as a
+#: table, 2 x 2 tiles about as fast, 4 x 4 tiles 1.1-1.2x faster (AMD EPYC, Zen 5).
+LEAST_FIELDS = 4
 
 
 class FieldTable:
@@ -142,9 +148,9 @@ class FieldTable:
 
     @staticmethod
     def suits(fields):
-        """Whether ``fields`` (two or more) can be traced as one table: the same leaf
-        intersector, no level of detail and no rescaled ``t``."""
-        return (len(fields) >= 2 and len({field.leaf_kind for field in fields}) == 1
+        """Whether ``fields`` are traced as one table: at least :data:`LEAST_FIELDS`, the
+        same leaf intersector, no level of detail and no rescaled ``t``."""
+        return (len(fields) >= LEAST_FIELDS and len({field.leaf_kind for field in fields}) == 1
                 and all(field.lod_angle == 0 and not field.rescales_t for field in fields))
 
     def describes(self, fields):

@@ -129,17 +129,17 @@ def test_an_updated_tile_renders_with_the_same_kernels_as_a_scene_loaded_so():
 
 def test_fields_suit_a_table_when_they_share_their_leaf_and_need_no_rescale():
     heights = fbm(17, 17, seed=2)
-    plain = [heightfield(heights, leaf='triangles') for _ in range(2)]
+    plain = [heightfield(heights, leaf='triangles') for _ in range(4)]
     assert FieldTable.suits(plain)
-    assert not FieldTable.suits(plain[:1])
-    assert not FieldTable.suits([plain[0], heightfield(heights, leaf='bilinear')])
-    assert not FieldTable.suits([plain[0], heightfield(heights, leaf='triangles',
-                                                       lod_angle=0.01)])
+    assert not FieldTable.suits(plain[:3])  # too few to repay the walk (water.xml: 2)
+    assert not FieldTable.suits([*plain[:3], heightfield(heights, leaf='bilinear')])
+    assert not FieldTable.suits([*plain[:3], heightfield(heights, leaf='triangles',
+                                                         lod_angle=0.01)])
     assert not FieldTable.suits([heightfield(heights, leaf='search', search_linear_steps=4),
-                                 heightfield(heights, leaf='search')])
+                                 *(heightfield(heights, leaf='search') for _ in range(3))])
     huge = mi.ScalarTransform4d().scale([1e-37, 1e-37, 1e-37])
-    assert not FieldTable.suits([plain[0], heightfield(heights, leaf='triangles',
-                                                       to_world=huge)])
+    assert not FieldTable.suits([*plain[:3], heightfield(heights, leaf='triangles',
+                                                         to_world=huge)])
 
 
 def overlapping_fields(count, rng, leaf='bilinear'):
