@@ -94,6 +94,10 @@ WALK_VALUES = 8
 #: ``scenes/water.xml`` (a water surface over a sea floor) rendered 1.1-1.5x slower as a
 #: table, 2 x 2 tiles about as fast, 4 x 4 tiles 1.1-1.2x faster (AMD EPYC, Zen 5).
 LEAST_FIELDS = 4
+#: The most samples traced as a table, whose copy of them (about 4.7 bytes each) a scene
+#: then holds beside the fields' own: 2^26 samples (0.3 GiB) in all. Larger fields keep
+#: their memory and are traced field by field.
+MOST_SAMPLES = 2 ** 26
 
 
 class FieldTable:
@@ -148,9 +152,12 @@ class FieldTable:
 
     @staticmethod
     def suits(fields):
-        """Whether ``fields`` are traced as one table: at least :data:`LEAST_FIELDS`, the
-        same leaf intersector, no level of detail and no rescaled ``t``."""
+        """Whether ``fields`` are traced as one table: at least :data:`LEAST_FIELDS`, at
+        most :data:`MOST_SAMPLES` samples in all, the same leaf intersector, no level of
+        detail and no rescaled ``t``."""
         return (len(fields) >= LEAST_FIELDS and len({field.leaf_kind for field in fields}) == 1
+                and sum(field.mipmap.rows * field.mipmap.cols for field in fields)
+                <= MOST_SAMPLES
                 and all(field.lod_angle == 0 and not field.rescales_t for field in fields))
 
     def describes(self, fields):

@@ -7,6 +7,7 @@ import drjit as dr
 import mitsuba as mi
 
 from mi_heightfield import tensor
+from mi_heightfield import field_table
 from mi_heightfield.field_table import OCTANT_SIGNS, FieldTable, walking_orders
 from mi_heightfield.loading import load_dict
 from mi_heightfield.terrain import fbm
@@ -127,10 +128,13 @@ def test_an_updated_tile_renders_with_the_same_kernels_as_a_scene_loaded_so():
     assert np.abs(images[-1] - images[0]).mean() > 1e-3
 
 
-def test_fields_suit_a_table_when_they_share_their_leaf_and_need_no_rescale():
+def test_fields_suit_a_table_when_they_share_their_leaf_and_need_no_rescale(monkeypatch):
     heights = fbm(17, 17, seed=2)
     plain = [heightfield(heights, leaf='triangles') for _ in range(4)]
     assert FieldTable.suits(plain)
+    monkeypatch.setattr(field_table, 'MOST_SAMPLES', 4 * 17 * 17 - 1)  # its copy too large
+    assert not FieldTable.suits(plain)
+    monkeypatch.undo()
     assert not FieldTable.suits(plain[:3])  # too few to repay the walk (water.xml: 2)
     assert not FieldTable.suits([*plain[:3], heightfield(heights, leaf='bilinear')])
     assert not FieldTable.suits([*plain[:3], heightfield(heights, leaf='triangles',
