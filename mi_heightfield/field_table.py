@@ -35,7 +35,7 @@ import drjit as dr
 import mitsuba as mi
 
 from .shape import (CULL_BOX_WIDENING, CULL_ORIGIN_ROUNDING, CULL_T_WIDENING, box_may_meet,
-                    culled_range)
+                    culled_range, origin_rounding, preliminary_intersection)
 from .traversal import GridConstants, traverse
 
 
@@ -194,7 +194,7 @@ class FieldTable:
         # magnitude, and in the distance travelled).
         along_o = signs[0] * ray.o.x + signs[1] * ray.o.y + signs[2] * ray.o.z
         along_d = dr.abs(ray.d.x) + dr.abs(ray.d.y) + dr.abs(ray.d.z)
-        rounding = (dr.abs(ray.o.x) + dr.abs(ray.o.y) + dr.abs(ray.o.z)) * CULL_ORIGIN_ROUNDING
+        rounding = origin_rounding(ray)
 
         # Where the ray leaves the union of the boxes: no box is met beyond it.
         union_lo, union_hi = culled_range(*self.union, ray, tmax)
@@ -250,16 +250,15 @@ class FieldTable:
                                            body=next_position, label='heightfield_table_skip')
             on &= position < count
             on &= ~beyond(near_at(position, on), tmax)
-            here = on
-            index = field_at(position, here)
-            o, d = self._in_grid(index, ray, here)
-            found = traverse(self, self.leaf, o, d, 0.0, mi.Float64(tmax), here,
-                             any_hit=any_hit, constants=self._constants(index, here))
+            index = field_at(position, on)
+            o, d = self._in_grid(index, ray, on)
+            found = traverse(self, self.leaf, o, d, 0.0, mi.Float64(tmax), on,
+                             any_hit=any_hit, constants=self._constants(index, on))
             if any_hit:
-                blocked = here & found.hit
+                blocked = on & found.hit
                 return (on & ~blocked, position + 1, tmax, hit | blocked, field, cell_x,
                         cell_y, u, v)
-            nearer = here & found.hit & (found.t < tmax)
+            nearer = on & found.hit & (found.t < tmax)
             return (on, position + 1, dr.select(nearer, found.t, tmax), hit | nearer,
                     dr.select(nearer, index, field), dr.select(nearer, found.cell_x, cell_x),
                     dr.select(nearer, found.cell_y, cell_y), dr.select(nearer, found.u, u),
@@ -279,13 +278,10 @@ class FieldTable:
         ``(hit, mi.PreliminaryIntersection3f)``: what each field's own
         ``ray_intersect_preliminary`` gives, where ``hit``."""
         found = self._walk(ray, tmax, active, any_hit=False)
-        pi = dr.zeros(mi.PreliminaryIntersection3f, dr.width(found.t))
-        pi.t = dr.select(found.hit, found.t, dr.inf)
-        pi.prim_uv = mi.Point2f(found.u, found.v)
-        nx = dr.gather(mi.Int32, self.constants['nx'], found.field, found.hit)
-        pi.prim_index = mi.UInt32(found.cell_y * nx + found.cell_x)
-        pi.shape = dr.gather(mi.ShapePtr, self.shapes, found.field, found.hit)
-        return found.hit, pi
+        return found.hit, preliminary_intersection(
+            dr.select(found.hit, found.t, dr.inf), found.u, found.v, found.cell_x,
+            found.cell_y, dr.gather(mi.Int32, self.constants['nx'], found.field, found.hit),
+            dr.gather(mi.ShapePtr, self.shapes, found.field, found.hit))
 
     def blocked(self, ray, active=True):
         """Does a field of the table block world-space ``ray`` within its ``maxt``?"""

@@ -462,12 +462,18 @@ def culling_box(box):
             dr.opaque(mi.Point3f, (hi + margin).tolist()))
 
 
+def origin_rounding(ray):
+    """The rounding of float32 positions computed from ``ray``'s origin (its coordinates'
+    absolute sum times :data:`CULL_ORIGIN_ROUNDING`): it grows with the origin's distance
+    from the world's origin."""
+    return (dr.abs(ray.o.x) + dr.abs(ray.o.y) + dr.abs(ray.o.z)) * CULL_ORIGIN_ROUNDING
+
+
 def culled_range(lo, hi, ray, tmax):
     """``(t_lo, t_hi)``, the float32 slab interval of the world-space ``ray`` within the box
     ``lo``, ``hi`` (a :func:`culling_box`) and ``[0, tmax]``, each slab widened by the
     rounding of the ray's origin; empty where ``t_lo > t_hi * CULL_T_WIDENING``."""
-    # The slabs' rounding grows with the origin's distance from the world's origin.
-    reach = (dr.abs(ray.o.x) + dr.abs(ray.o.y) + dr.abs(ray.o.z)) * CULL_ORIGIN_ROUNDING
+    reach = origin_rounding(ray)
     inv = dr.rcp(ray.d)
     t_lo, t_hi = mi.Float(0), mi.Float(tmax)
     for axis in range(3):
@@ -825,13 +831,10 @@ class HeightField(mi.Mesh):
 
     def ray_intersect_preliminary(self, ray, coherent=False, active=True):
         result = self.trace(ray, active)
-        pi = dr.zeros(mi.PreliminaryIntersection3f, dr.width(result.t))
-        pi.t = result.t
-        pi.prim_uv = mi.Point2f(result.u, result.v)
-        pi.prim_index = mi.UInt32(result.cell_y * dr.opaque(mi.Int32, self.mipmap.nx)
-                                  + result.cell_x)
-        pi.shape = dr.select(result.hit, mi.ShapePtr(self), dr.zeros(mi.ShapePtr))
-        return pi
+        return preliminary_intersection(
+            result.t, result.u, result.v, result.cell_x, result.cell_y,
+            dr.opaque(mi.Int32, self.mipmap.nx),
+            dr.select(result.hit, mi.ShapePtr(self), dr.zeros(mi.ShapePtr)))
 
     def ray_test(self, ray, coherent=False, active=True):
         return self.trace(ray, active, any_hit=True).hit
@@ -1051,6 +1054,18 @@ class HeightField(mi.Mesh):
         mip = self.mipmap
         return (f"HeightField[{mip.rows}x{mip.cols} samples, scale={float(self.scale[0])}, "
                 f"leaf='{self.leaf}', {mip.bytes_per_sample:.2f} bytes/sample]")
+
+
+def preliminary_intersection(t, u, v, cell_x, cell_y, nx, shape):
+    """The ``mi.PreliminaryIntersection3f`` of hits at ``t`` in cell ``(cell_x, cell_y)``
+    of a grid ``nx`` cells wide, at ``(u, v)`` in it, on ``shape`` (the null pointer where
+    nothing was hit): a field's primitive is its cell, row-major."""
+    pi = dr.zeros(mi.PreliminaryIntersection3f, dr.width(t))
+    pi.t = t
+    pi.prim_uv = mi.Point2f(u, v)
+    pi.prim_index = mi.UInt32(cell_y * nx + cell_x)
+    pi.shape = shape
+    return pi
 
 
 def parallelogram_area(a, b):
