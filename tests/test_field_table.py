@@ -3,6 +3,7 @@ renders that must be those of the fields traced one after the other."""
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings, strategies as st
 import drjit as dr
 import mitsuba as mi
 
@@ -12,7 +13,7 @@ from mi_heightfield.field_table import OCTANT_SIGNS, FieldTable, walking_orders
 from mi_heightfield.loading import load_dict
 from mi_heightfield.terrain import fbm
 
-from conftest import heightfield, launched_kernels
+from conftest import heightfield, launched_kernels, long_run_scale
 
 
 def test_walking_orders_bound_every_box_and_sort_them_by_their_near_ends():
@@ -163,6 +164,22 @@ def overlapping_fields(count, rng, leaf='bilinear'):
     return fields
 
 
+def answers_one_by_one(geometry, ray, any_hit):
+    """What ``geometry``'s fields say of ``ray`` traced one after the other: whether it is
+    blocked (``any_hit``), or its nearest hit's distance (inf for none within ``maxt``), as
+    NumPy arrays."""
+    nearest, blocked = ray.maxt, mi.Bool(False)
+    for field in geometry.fields:
+        if any_hit:
+            blocked |= field.ray_test(ray)
+        else:
+            hit = field.ray_intersect_preliminary(mi.Ray3f(ray, nearest))
+            nearest = dr.select(dr.isfinite(hit.t) & (hit.t < nearest), hit.t, nearest)
+    if any_hit:
+        return blocked.numpy()
+    return np.where(nearest.numpy() < ray.maxt.numpy(), nearest.numpy(), np.inf)
+
+
 @pytest.mark.parametrize('layout, leaf', [('tiles', 'bilinear'), ('overlapping', 'bilinear'),
                                           ('overlapping', 'search'), ('tiles', 'triangles')])
 @pytest.mark.parametrize('any_hit', [False, True])
@@ -194,20 +211,13 @@ def test_a_table_answers_rays_from_inside_and_beside_its_boxes(any_hit, layout, 
     direction /= np.linalg.norm(direction, axis=0)
     ray = mi.Ray3f(mi.Point3f(origin.astype(np.float32)),
                    mi.Vector3f(direction.astype(np.float32)))
-    nearest, blocked = ray.maxt, mi.Bool(False)
-    for field in geometry.fields:
-        if any_hit:
-            blocked |= field.ray_test(ray)
-        else:
-            hit = field.ray_intersect_preliminary(mi.Ray3f(ray, nearest))
-            nearest = dr.select(dr.isfinite(hit.t) & (hit.t < nearest), hit.t, nearest)
+    expected = answers_one_by_one(geometry, ray, any_hit)
     if any_hit:
         mine = geometry.ray_test(ray).numpy()
-        np.testing.assert_array_equal(mine, blocked.numpy())
+        np.testing.assert_array_equal(mine, expected)
         assert 0.1 < mine.mean() < 0.8
     else:
-        t, expected = geometry.ray_intersect_preliminary(ray).t.numpy(), nearest.numpy()
-        expected = np.where(expected < ray.maxt.numpy(), expected, np.inf)
+        t = geometry.ray_intersect_preliminary(ray).t.numpy()
         assert 0.1 < np.isfinite(t).mean() < 0.8
         if leaf == 'search':
             # Sampled: where a cell's samples lie depends on where the range ends, the
@@ -242,3 +252,51 @@ def test_the_heights_of_tiles_in_a_table_get_the_gradients_they_get_one_by_one(m
     assert abs(float(with_table[1].ravel()[0])) > 0
     for mine, theirs in zip(with_table, one_by_one):
         np.testing.assert_allclose(mine, theirs, rtol=1e-5, atol=1e-6 * np.abs(theirs).max())
+
+
+@settings(max_examples=10 * long_run_scale(), deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow])
+@given(count=st.integers(4, 7), seed=st.integers(0, 2 ** 16),
+       leaf=st.sampled_from(['bilinear', 'triangles']),
+       magnitude=st.sampled_from([1e-3, 1.0, 1e4]), far=st.booleans())
+def test_a_table_of_random_fields_answers_as_they_do_one_by_one(count, seed, leaf, magnitude,
+                                                                 far):
+    """Fields of random sizes (down to one cell), placed, turned, tilted and mirrored at
+    random, of heights flipped by a negative scale too, the whole scene at a world scale
+    from 1e-3 to 1e4 and far from the origin or not; rays from around and inside them, some
+    along the axes and some ending early: the table's nearest hits and shadow tests are the
+    fields' traced one after the other, bit for bit."""
+    from mi_heightfield.scene import SceneGeometry
+    rng = np.random.default_rng(seed)
+    offset = np.array([3e3, -2e3, 1e3]) * magnitude if far else np.zeros(3)
+    fields = {}
+    for index in range(count):
+        rows, cols = rng.integers(2, 24, 2)
+        mirror = rng.choice([-1.0, 1.0], 2)
+        to_world = (mi.ScalarTransform4f().translate((offset + rng.uniform(-1, 1, 3)
+                                                      * magnitude).tolist())
+                    .rotate([0, 0, 1], rng.uniform(0, 360))
+                    .rotate([1, 0, 0], rng.uniform(-40, 40))
+                    .scale((np.array([*(mirror * rng.uniform(0.1, 0.8, 2)), 1]) * magnitude)
+                           .tolist()))
+        fields[f'field_{index}'] = {
+            'type': 'heightfield', 'leaf': leaf, 'to_world': to_world,
+            'scale': float(rng.choice([-1.0, 1.0]) * rng.uniform(0.2, 2.0)),
+            'data': tensor(fbm(rows, cols, seed=seed + index, amplitude=0.5))}
+    geometry = SceneGeometry(mi.load_dict({'type': 'scene', **fields}))
+    assert geometry.table is not None
+    rays = 4096
+    origin = offset[:, None] + rng.uniform(-1.6, 1.6, (3, rays)) * magnitude
+    direction = rng.normal(size=(3, rays))
+    axes = rng.integers(0, 3, rays // 8)
+    direction[:, :rays // 8] = 0.0
+    direction[axes, np.arange(rays // 8)] = rng.choice([-1.0, 1.0], rays // 8)
+    direction /= np.linalg.norm(direction, axis=0)
+    maxt = np.where(rng.random(rays) < 0.25, rng.uniform(0, 2, rays) * magnitude, np.inf)
+    ray = mi.Ray3f(mi.Point3f(origin.astype(np.float32)),
+                   mi.Vector3f(direction.astype(np.float32)), mi.Float(maxt.astype(np.float32)))
+    nearest = geometry.ray_intersect_preliminary(ray).t.numpy()
+    np.testing.assert_array_equal(nearest, answers_one_by_one(geometry, ray, any_hit=False))
+    np.testing.assert_array_equal(geometry.ray_test(ray).numpy(),
+                                  answers_one_by_one(geometry, ray, any_hit=True))
+    assert np.isfinite(nearest).mean() > 0.01
