@@ -86,6 +86,23 @@ def ray_arrays(ray):
             np.array(ray.maxt, dtype=np.float64))
 
 
+def weighted_sum(image):
+    """A loss that weighs every pixel and channel of ``image`` differently."""
+    weights = np.linspace(0.5, 1.5, image.shape[0] * image.shape[1] * image.shape[2])
+    return dr.sum(image * mi.TensorXf(weights.reshape(image.shape).astype(np.float32)),
+                  axis=None)
+
+
+def image_gradient(scene, key, spp=16, seed=1):
+    """The gradient of the weighted sum of ``scene``'s image with respect to its parameter
+    ``key``, as a NumPy array."""
+    params = mi.traverse(scene)
+    dr.enable_grad(params[key])
+    params.update()
+    dr.backward(weighted_sum(mi.render(scene, params, spp=spp, seed=seed)))
+    return np.array(dr.grad(params[key]))
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(12345)

@@ -13,7 +13,10 @@ from mi_heightfield.field_table import OCTANT_SIGNS, FieldTable, walking_orders
 from mi_heightfield.loading import load_dict
 from mi_heightfield.terrain import fbm
 
-from conftest import heightfield, launched_kernels, long_run_scale
+from mi_heightfield.bench.frames import Field
+from mi_heightfield.bench.tiles import tiled
+
+from conftest import heightfield, image_gradient, launched_kernels, long_run_scale
 
 
 def test_walking_orders_bound_every_box_and_sort_them_by_their_near_ends():
@@ -57,15 +60,13 @@ def test_a_ray_crosses_tiles_in_the_walks_order():
 
 def tiles_of(heights, k, **params):
     """``heights`` cut into ``k x k`` fields that share their border samples, over
-    [-1, 1]^2 as the whole field would be."""
-    cells = (heights.shape[0] - 1) // k
-    return {f'tile_{i}{j}': {'type': 'heightfield', 'normals': 'flat', **params,
-                             'data': tensor(heights[i * cells:(i + 1) * cells + 1,
-                                                    j * cells:(j + 1) * cells + 1]),
-                             'to_world': mi.ScalarTransform4f().translate(
-                                 [-1 + (2 * j + 1) / k, -1 + (2 * i + 1) / k, 0]).scale(
-                                     [1 / k, 1 / k, 1])}
-            for i in range(k) for j in range(k)}
+    [-1, 1]^2 as the whole field would be (:func:`bench.tiles.tiled`), as shape dicts
+    ``tile_{row}{column}``."""
+    tiles = tiled(Field(heights, 1.0, mi.ScalarTransform4f(), 1.0), k)
+    return {f'tile_{index // k}{index % k}': {'type': 'heightfield', 'normals': 'flat', **params,
+                                              'data': tensor(tile.heights),
+                                              'to_world': tile.to_world}
+            for index, tile in enumerate(tiles)}
 
 
 def tiled_scene(heights, k=3, **params):
@@ -230,23 +231,14 @@ def test_a_table_answers_rays_from_inside_and_beside_its_boxes(any_hit, layout, 
             np.testing.assert_array_equal(t, expected)
 
 
-def _tile_gradient(scene, key):
-    """The gradient of the image's sum with respect to parameter ``key``."""
-    params = mi.traverse(scene)
-    dr.enable_grad(params[key])
-    params.update()
-    dr.backward(dr.sum(mi.render(scene, params, spp=4, seed=2), axis=None))
-    return np.array(dr.grad(params[key]))
-
-
 def test_the_heights_of_tiles_in_a_table_get_the_gradients_they_get_one_by_one(monkeypatch):
     """The table traces detached rays, as each field does; the hits' geometry, and so the
     gradients, come from each field's own surface interaction."""
     heights = fbm(41, 41, seed=14, amplitude=0.3)
-    with_table = [_tile_gradient(tiled_scene(heights, k=2), key)
+    with_table = [image_gradient(tiled_scene(heights, k=2), key, spp=4, seed=2)
                   for key in ('tile_00.data', 'tile_11.scale')]
     monkeypatch.setattr(FieldTable, 'suits', staticmethod(lambda fields: False))
-    one_by_one = [_tile_gradient(tiled_scene(heights, k=2), key)
+    one_by_one = [image_gradient(tiled_scene(heights, k=2), key, spp=4, seed=2)
                   for key in ('tile_00.data', 'tile_11.scale')]
     assert np.count_nonzero(with_table[0]) > 0.5 * with_table[0].size
     assert abs(float(with_table[1].ravel()[0])) > 0

@@ -13,7 +13,7 @@ from mi_heightfield.shape import HeightFieldError
 from mi_heightfield.terrain import fbm
 from mi_heightfield.tessellate import tessellate
 
-from conftest import heightfield
+from conftest import heightfield, image_gradient, weighted_sum
 
 #: Keep the gradients of outputs that other outputs derive from (``p`` from ``uv``).
 KEEP_INTERIOR = dr.ADFlag.ClearEdges
@@ -166,22 +166,6 @@ def _sunlit_scene(shape, integrator='hf_path', film=32, camera=None, sun=LOW_SUN
                       'field': shape, **(others or {})})
 
 
-def _weighted_sum(image):
-    """A loss that weighs every pixel and channel differently."""
-    weights = np.linspace(0.5, 1.5, image.shape[0] * image.shape[1] * image.shape[2])
-    return dr.sum(image * mi.TensorXf(weights.reshape(image.shape).astype(np.float32)),
-                  axis=None)
-
-
-def _gradient(scene, key, spp=16, seed=1):
-    """The gradient of the weighted image sum with respect to parameter ``key``."""
-    params = mi.traverse(scene)
-    dr.enable_grad(params[key])
-    params.update()
-    dr.backward(_weighted_sum(mi.render(scene, params, spp=spp, seed=seed)))
-    return np.array(dr.grad(params[key]))
-
-
 #: Fog around the camera (hf_volpath's loop through media: free flights, phase functions).
 FOG = {'type': 'homogeneous', 'sigma_t': 0.4, 'albedo': 0.8}
 
@@ -195,10 +179,10 @@ def test_render_gradients_of_the_heights_and_scale_are_the_tessellated_meshes(in
     scale = 0.8
     field = heightfield(heights, scale=scale, leaf='triangles', normals='flat', bsdf=DIFFUSE)
     mesh = tessellate(heights, scale, bsdf=mi.load_dict(DIFFUSE))
-    field_gradient = _gradient(_sunlit_scene(field, integrator, sun=HIGH_SUN, medium=medium),
-                               'field.data').ravel()
-    vertices = _gradient(_sunlit_scene(mesh, integrator, sun=HIGH_SUN, medium=medium),
-                         'field.vertex_positions')
+    field_gradient = image_gradient(
+        _sunlit_scene(field, integrator, sun=HIGH_SUN, medium=medium), 'field.data').ravel()
+    vertices = image_gradient(_sunlit_scene(mesh, integrator, sun=HIGH_SUN, medium=medium),
+                              'field.vertex_positions')
     mesh_gradient = vertices.reshape(-1, 3)[:, 2] * scale  # z = scale * h
     assert np.count_nonzero(mesh_gradient) > 0.8 * heights.size
     # Equal but where a sample's rays differ (one pixel of 1,024 at this seed, 0.55
@@ -209,8 +193,8 @@ def test_render_gradients_of_the_heights_and_scale_are_the_tessellated_meshes(in
     assert close.mean() > 0.98
     assert (np.linalg.norm(field_gradient - mesh_gradient)
             < 0.03 * np.linalg.norm(mesh_gradient))
-    field_scale = _gradient(_sunlit_scene(field, integrator, sun=HIGH_SUN, medium=medium),
-                            'field.scale')
+    field_scale = image_gradient(
+        _sunlit_scene(field, integrator, sun=HIGH_SUN, medium=medium), 'field.scale')
     mesh_scale = np.dot(vertices.reshape(-1, 3)[:, 2], heights.ravel())  # dz/dscale = h
     np.testing.assert_allclose(field_scale, mesh_scale, rtol=3e-3)
 
@@ -227,7 +211,7 @@ def test_render_gradient_of_smooth_bilinear_heights_matches_finite_differences()
     top = {**TOP_VIEW, 'to_world': TOP_VIEW['to_world'] @ mi.ScalarTransform4f().scale(0.9)}
     scene = _sunlit_scene(heightfield(heights, bsdf=DIFFUSE), film=24, camera=top,
                           sun=HIGH_SUN, sky=False, max_depth=2)
-    gradient = _gradient(scene, 'field.data', spp=4, seed=3)
+    gradient = image_gradient(scene, 'field.data', spp=4, seed=3)
     seed = mi.sample_tea_32(3, 1)[0]
     params = mi.traverse(scene)
     step = 1e-3
@@ -235,7 +219,7 @@ def test_render_gradient_of_smooth_bilinear_heights_matches_finite_differences()
     def loss(sign):
         params['field.data'] = tensor(heights + sign * step * direction)
         params.update()
-        return _weighted_sum(mi.render(scene, spp=4, seed=seed)).numpy().item()
+        return weighted_sum(mi.render(scene, spp=4, seed=seed)).numpy().item()
     finite = (loss(1) - loss(-1)) / (2 * step)
     assert abs(finite) > 1
     np.testing.assert_allclose(np.sum(gradient * direction), finite, rtol=5e-3)
@@ -255,7 +239,7 @@ def test_tracked_heights_update_the_field_and_stay_tracked_through_renders():
     assert dr.grad_enabled(params['field.data'])  # the render kept the caller's heights
     reference = _sunlit_scene(heightfield(second, bsdf=DIFFUSE), film=16)
     np.testing.assert_array_equal(image.numpy(), mi.render(reference, spp=4, seed=0).numpy())
-    dr.backward(_weighted_sum(mi.render(scene, params, spp=4, seed=0)))
+    dr.backward(weighted_sum(mi.render(scene, params, spp=4, seed=0)))
     assert np.count_nonzero(np.array(dr.grad(params['field.data']))) > 0.5 * second.size
 
 
@@ -291,10 +275,10 @@ def test_gradients_of_the_bsdf_are_the_tessellated_meshes():
     field = heightfield(heights, leaf='triangles', normals='flat', bsdf=DIFFUSE)
     mesh = tessellate(heights, bsdf=mi.load_dict(DIFFUSE))
     key = 'field.bsdf.reflectance.value'
-    gradient = _gradient(_sunlit_scene(field, film=16), key, spp=4)
+    gradient = image_gradient(_sunlit_scene(field, film=16), key, spp=4)
     assert (gradient > 0).all()
-    np.testing.assert_allclose(gradient, _gradient(_sunlit_scene(mesh, film=16), key, spp=4),
-                               rtol=1e-4)
+    np.testing.assert_allclose(
+        gradient, image_gradient(_sunlit_scene(mesh, film=16), key, spp=4), rtol=1e-4)
 
 
 def test_a_scene_for_mitsubas_prb_renders_and_differentiates_as_prb_on_the_mesh():
@@ -309,9 +293,9 @@ def test_a_scene_for_mitsubas_prb_renders_and_differentiates_as_prb_on_the_mesh(
     np.testing.assert_allclose(np.array(mi.render(ours, spp=4)),
                                np.array(mi.render(theirs, spp=4)), atol=1e-5)
     key = 'field.bsdf.reflectance.value'
-    gradient = _gradient(ours, key, spp=4)
+    gradient = image_gradient(ours, key, spp=4)
     assert (gradient > 0).all()
-    np.testing.assert_allclose(gradient, _gradient(theirs, key, spp=4), rtol=1e-4)
+    np.testing.assert_allclose(gradient, image_gradient(theirs, key, spp=4), rtol=1e-4)
 
 
 def test_lanes_without_a_hit_keep_finite_values_and_gradients():
@@ -361,12 +345,12 @@ def _gradient_and_forward(scene, direction, spp):
     params = mi.traverse(scene)
     dr.enable_grad(params['field.data'])
     params.update()
-    dr.backward(_weighted_sum(mi.render(scene, params, spp=spp, seed=1)))
+    dr.backward(weighted_sum(mi.render(scene, params, spp=spp, seed=1)))
     gradient = np.array(dr.grad(params['field.data']))
     dr.set_grad(params['field.data'], tensor(direction))
     image = mi.render(scene, params, spp=spp, seed=1)
     dr.forward_to(image)
-    weights = _weighted_sum(dr.grad(image)).numpy().item()
+    weights = weighted_sum(dr.grad(image)).numpy().item()
     return gradient, weights
 
 
@@ -391,7 +375,7 @@ def test_large_renders_are_differentiated_a_pass_at_a_time(monkeypatch, rfilter)
     with dr.scoped_set_flag(dr.JitFlag.SymbolicLoops, False):  # as Mitsuba's
         image = render_loop.render(single.integrator(), single, seed=seed, spp=8,
                                    samples_per_pass=4)
-        dr.backward(_weighted_sum(image))
+        dr.backward(weighted_sum(image))
     reference = np.array(dr.grad(params['field.data']))
     monkeypatch.setattr(render_loop, 'GRADIENT_WAVEFRONT', 16 * 16 * 4)
     passes = scene()
@@ -420,12 +404,12 @@ def test_forward_mode_in_passes_follows_heights_computed_from_other_variables(mo
         params['field.data'] = mi.TensorXf(heights) + offset
         params.update()
         return mi.render(scene, params, spp=8, seed=1)
-    dr.backward(_weighted_sum(render()))
+    dr.backward(weighted_sum(render()))
     gradient = np.array(dr.grad(offset))
     dr.set_grad(offset, tensor(direction))
     image = render()
     dr.forward_to(image)
-    forward = _weighted_sum(dr.grad(image)).numpy().item()
+    forward = weighted_sum(dr.grad(image)).numpy().item()
     assert np.count_nonzero(gradient) > 0.5 * heights.size
     np.testing.assert_allclose(forward, np.sum(gradient * direction), rtol=1e-4)
 
@@ -499,8 +483,8 @@ def test_hf_path_differentiates_as_mitsubas_path_does():
     # indirect light from a sun and a sky (it had differed by 62%, its bounce rays moving
     # with the surface).
     heights = fbm(17, 17, seed=4, amplitude=0.3)
-    gradients = [_gradient(_sunlit_scene(tessellate(heights, bsdf=mi.load_dict(DIFFUSE)),
-                                         integrator, max_depth=4), 'field.vertex_positions')
+    gradients = [image_gradient(_sunlit_scene(tessellate(heights, bsdf=mi.load_dict(DIFFUSE)),
+                                              integrator, max_depth=4), 'field.vertex_positions')
                  for integrator in ('hf_path', 'path')]
     assert np.count_nonzero(gradients[1]) > 0.25 * gradients[1].size
     np.testing.assert_allclose(gradients[0], gradients[1],
@@ -523,11 +507,11 @@ def test_the_gradient_of_a_fogs_extinction_is_its_finite_difference():
                              max_depth=4, medium={**FOG, 'sigma_t': sigma_t},
                              others={'light': light})
     key = 'sensor.medium.sigma_t.value.value'
-    gradient = np.mean([_gradient(scene(0.4), key, spp=256, seed=seed) for seed in range(4)])
+    gradient = np.mean([image_gradient(scene(0.4), key, spp=256, seed=seed) for seed in range(4)])
     step = 0.04
 
     def loss(sigma_t, seed):
-        return _weighted_sum(mi.render(scene(sigma_t), spp=256, seed=seed)).numpy().item()
+        return weighted_sum(mi.render(scene(sigma_t), spp=256, seed=seed)).numpy().item()
     finite = np.mean([(loss(0.4 + step, seed) - loss(0.4 - step, seed)) / (2 * step)
                       for seed in range(4)])
     assert finite < -100
@@ -550,9 +534,9 @@ def test_the_gradient_of_an_anisotropic_fogs_phase_function_is_its_finite_differ
     seeds, spp, step = range(8), 128, 0.02
 
     def loss(g, seed):
-        return _weighted_sum(mi.render(scene(g), spp=spp, seed=seed)).numpy().item()
+        return weighted_sum(mi.render(scene(g), spp=spp, seed=seed)).numpy().item()
     finite = np.mean([(loss(0.5 + step, s) - loss(0.5 - step, s)) / (2 * step) for s in seeds])
-    gradients = [_gradient(scene(0.5), 'field.interior_medium.phase_function.g', spp=spp,
-                           seed=100 + s).item() for s in seeds]
+    gradients = [image_gradient(scene(0.5), 'field.interior_medium.phase_function.g', spp=spp,
+                                seed=100 + s).item() for s in seeds]
     assert abs(finite) > 10
     np.testing.assert_allclose(np.mean(gradients), finite, rtol=0.04)
