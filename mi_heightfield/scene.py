@@ -27,7 +27,7 @@ from dataclasses import dataclass, replace
 import drjit as dr
 import mitsuba as mi
 
-from .field_table import FieldTable
+from .field_table import TABLE_HIT, FieldTable
 from .grouping import field_axes, in_direction_order
 from .lights import FieldLights, nested_objects
 from .shape import HeightField
@@ -305,8 +305,14 @@ class SceneGeometry:
 
     def surface_interaction(self, ray, pi):
         """``mi.SurfaceInteraction3f`` of the hits ``pi`` (:meth:`ray_intersect_preliminary`
-        of ``ray``): Mitsuba's for Embree's shapes, the height field's for its own."""
-        on_field = [pi.shape == mi.ShapePtr(field) for field in self.fields]
+        of ``ray``): Mitsuba's for Embree's shapes, the height field's for its own (a
+        table's for all its fields at once, unless their hits carry derivatives)."""
+        table = self.table if self.table is not None and self.table.interacts_for(ray) \
+            else None
+        if table is not None:
+            on_field = [pi.shape_index >= TABLE_HIT]
+        else:
+            on_field = [pi.shape == mi.ShapePtr(field) for field in self.fields]
         elsewhere = pi.is_valid()
         for mask in on_field:
             elsewhere &= ~mask
@@ -318,6 +324,12 @@ class SceneGeometry:
             si.wi = -ray.d
             si.time = ray.time
             si.wavelengths = ray.wavelengths
+        if table is not None:
+            def on_table(ray, pi, si, mask):
+                return (dr.select(mask, table.surface_interaction(ray, pi, mask), si),)
+
+            si, = self._where_hit(ray, pi, si, on_field[0], on_table)
+            return si
         for field, mask in zip(self.fields, on_field):
             def on(ray, pi, si, mask, field=field):
                 hit = field.compute_surface_interaction(ray, pi, active=mask)

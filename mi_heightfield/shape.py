@@ -818,6 +818,22 @@ class HeightField(mi.Mesh):
         return self._cull_box
 
     @property
+    def world_transform(self):
+        """The float32 object-to-world transform the surface interactions apply (opaque)."""
+        return self._to_world
+
+    @property
+    def shading_normal_sign(self):
+        """The sign of the transformed shading normals (opaque): -1 where ``flip_normals``
+        or a mirroring ``to_world`` (but not both) turns them."""
+        return self._normal_sign
+
+    @property
+    def height_scale(self):
+        """The opaque value of ``scale`` the surface interactions apply."""
+        return self._scale
+
+    @property
     def rescales_t(self):
         """Whether the traversal runs in a rescaled ``t`` (:func:`traversal_t_unit`)."""
         return self._t_unit is not None
@@ -839,14 +855,6 @@ class HeightField(mi.Mesh):
     def ray_test(self, ray, coherent=False, active=True):
         return self.trace(ray, active, any_hit=True).hit
 
-    def _geometric_normal(self, dp_du, dp_dv):
-        """The unit geometric normal of world-space tangents ``dp_du``, ``dp_dv`` (flipped
-        by ``flip_normals``). Of the unit tangents: the cross product of the tangents
-        themselves under- or overflows float32 in a field scaled by 1e-12 or 3e9 (a zero
-        or infinite normal)."""
-        n = dr.normalize(dr.cross(dr.normalize(dp_du), dr.normalize(dp_dv)))
-        return -n if self.flip_normals else n
-
     def compute_surface_interaction(self, ray, pi, ray_flags=mi.RayFlags.All,
                                     recursion_depth=0, active=True):
         """World-space surface interaction of a hit found by :meth:`ray_intersect_preliminary`.
@@ -867,27 +875,16 @@ class HeightField(mi.Mesh):
         if heights is not None or dr.grad_enabled(self.scale, ray):
             corners = hit_corners(self.mipmap, ix, iy, active, heights)
             t, u, v = self._attached_hit(ray, t, ix, iy, u, v, corners, scale, active)
-        p, dp_du, dp_dv, uv = object_geometry(self.mipmap, self.leaf, scale, ix, iy, u, v,
-                                              active, heights, corners)
-        si = dr.zeros(mi.SurfaceInteraction3f, dr.width(pi.t))
-        si.t = dr.select(active, t, dr.inf)
-        si.p = self._to_world @ p
-        si.dp_du, si.dp_dv = self._to_world @ dp_du, self._to_world @ dp_dv
-        si.n = self._geometric_normal(si.dp_du, si.dp_dv)
-        shading = si.n
-        if self.normals == 'smooth':
+        geometry = object_geometry(self.mipmap, self.leaf, scale, ix, iy, u, v, active,
+                                   heights, corners)
+
+        def shading_normal(n):
+            if self.normals == 'flat':
+                return n
             n_object = smooth_normal(self.mipmap, scale, ix, iy, u, v, active, heights)
-            shading = self._normal_sign * dr.normalize(self._to_world @ mi.Normal3f(n_object))
-        # Shading frame as on Mitsuba's meshes: tangent s along dp_du (Gram-Schmidt).
-        tangent = dr.normalize(dr.fma(-shading, dr.dot(shading, si.dp_du), si.dp_du))
-        si.sh_frame = mi.Frame3f(tangent, dr.cross(shading, tangent), shading)
-        si.uv = uv
-        si.wi = dr.select(active, si.to_local(-ray.d), -ray.d)
-        si.shape = dr.select(active, mi.ShapePtr(self), dr.zeros(mi.ShapePtr))
-        si.prim_index = pi.prim_index
-        si.time = ray.time
-        si.wavelengths = ray.wavelengths
-        return si
+            return self._normal_sign * dr.normalize(self._to_world @ mi.Normal3f(n_object))
+        return interaction_at(ray, pi, active, t, geometry, self._to_world, self.flip_normals,
+                              shading_normal, mi.ShapePtr(self))
 
     def _differentiable_geometry(self):
         """``(heights, scale)`` for the hit's geometry: ``heights`` the row-major ``data``
@@ -984,7 +981,7 @@ class HeightField(mi.Mesh):
         jacobian = parallelogram_area(dp_du / nx, dp_dv / ny)
         ps = dr.zeros(mi.PositionSample3f, dr.width(triangle))
         ps.p = self._to_world @ p
-        ps.n = self._geometric_normal(dp_du, dp_dv)
+        ps.n = geometric_normal(dp_du, dp_dv, self.flip_normals)
         ps.uv = uv
         ps.time = time
         ps.pdf = dr.select(active & (jacobian > 0), 2 * pmf / jacobian, 0)
@@ -1056,6 +1053,43 @@ class HeightField(mi.Mesh):
                 f"leaf='{self.leaf}', {mip.bytes_per_sample:.2f} bytes/sample]")
 
 
+def geometric_normal(dp_du, dp_dv, flip):
+    """The unit geometric normal of world-space tangents ``dp_du``, ``dp_dv``, turned where
+    ``flip`` (a field's ``flip_normals``, or -1 / 1 per lane). Of the unit tangents: the
+    cross product of the tangents themselves under- or overflows float32 in a field scaled
+    by 1e-12 or 3e9 (a zero or infinite normal)."""
+    n = dr.normalize(dr.cross(dr.normalize(dp_du), dr.normalize(dp_dv)))
+    if isinstance(flip, bool):
+        return -n if flip else n
+    return n * flip
+
+
+def interaction_at(ray, pi, active, t, geometry, to_world, flip, shading_normal, shape):
+    """The ``mi.SurfaceInteraction3f`` of ``ray``'s hits ``pi`` at ``t`` where ``active``,
+    of object-space ``geometry`` (:func:`~mi_heightfield.surface.object_geometry`'s
+    ``(p, dp_du, dp_dv, uv)``) placed by ``to_world``: the geometric normal turned by
+    ``flip`` (see :func:`geometric_normal`), ``shading_normal(n)`` the shading normal for
+    the geometric one, and ``shape`` the hit shape (one field's, or each lane's). The
+    shading frame is the one of Mitsuba's meshes: its tangent along ``dp_du``
+    (Gram-Schmidt)."""
+    p, dp_du, dp_dv, uv = geometry
+    si = dr.zeros(mi.SurfaceInteraction3f, dr.width(pi.t))
+    si.t = dr.select(active, t, dr.inf)
+    si.p = to_world @ p
+    si.dp_du, si.dp_dv = to_world @ dp_du, to_world @ dp_dv
+    si.n = geometric_normal(si.dp_du, si.dp_dv, flip)
+    shading = shading_normal(si.n)
+    tangent = dr.normalize(dr.fma(-shading, dr.dot(shading, si.dp_du), si.dp_du))
+    si.sh_frame = mi.Frame3f(tangent, dr.cross(shading, tangent), shading)
+    si.uv = uv
+    si.wi = dr.select(active, si.to_local(-ray.d), -ray.d)
+    si.shape = dr.select(active, shape, dr.zeros(mi.ShapePtr))
+    si.prim_index = pi.prim_index
+    si.time = ray.time
+    si.wavelengths = ray.wavelengths
+    return si
+
+
 def preliminary_intersection(t, u, v, cell_x, cell_y, nx, shape):
     """The ``mi.PreliminaryIntersection3f`` of hits at ``t`` in cell ``(cell_x, cell_y)``
     of a grid ``nx`` cells wide, at ``(u, v)`` in it, on ``shape`` (the null pointer where
@@ -1071,7 +1105,7 @@ def preliminary_intersection(t, u, v, cell_x, cell_y, nx, shape):
 def parallelogram_area(a, b):
     """The area of the parallelogram of the vectors ``a`` and ``b``: their lengths times the
     sine between them, from the cross product of the unit vectors, as
-    :meth:`HeightField._geometric_normal` takes the normal. The squared norm of their own
+    :func:`geometric_normal` takes the normal. The squared norm of their own
     cross product leaves float32 where the area does not: it overflows beyond areas of
     1.8e19 (the tangents ``dp_du``, ``dp_dv`` span the whole field: a field scaled by
     2.5e9 had given every light sample the density 0, so that its light was found by BSDF

@@ -8,7 +8,8 @@ leaf) in object space, where ``x = -1 + 2 gx / nx``, ``y = -1 + 2 gy / ny`` and
 
 The grid's sizes enter the kernels as opaque values (:func:`grid_sizes`), as they do the
 traversal's: a field of another size (a frame of a resized sequence) renders with the
-kernels already compiled.
+kernels already compiled. The functions read a mipmap, or a table's fields one per lane
+(:class:`LaneGrids`).
 """
 
 import drjit as dr
@@ -18,12 +19,30 @@ from .leaf import bilinear_coefficients, bilinear_height
 from .mipmap import tile_column, tile_row, tiled_index
 
 
+class LaneGrids:
+    """The samples of a table's fields (:mod:`mi_heightfield.field_table`) as the functions
+    here read a mipmap's, each lane in its own field: ``samples`` all fields' tiles one
+    after the other, and per lane its field's sizes ``nx``, ``ny`` (floats), sample tiles
+    per row (unsigned) and ``base``, where its samples start."""
+
+    def __init__(self, samples, nx, ny, sample_tiles, base):
+        self.samples, self.sizes, self.base = samples, (nx, ny, sample_tiles), base
+
+
 def grid_sizes(mip):
     """``(nx, ny, sample tiles per row)`` of ``mip`` as opaque Dr.Jit values: floats for
     the sizes, an unsigned integer for the tiles (literals would compile a kernel per
-    size)."""
+    size); a :class:`LaneGrids`' own, per lane."""
+    if isinstance(mip, LaneGrids):
+        return mip.sizes
     return (dr.opaque(mi.Float, mip.nx), dr.opaque(mi.Float, mip.ny),
             dr.opaque(mi.UInt32, mip.sample_tiles))
+
+
+def _base(mip):
+    """Where ``mip``'s samples start in its ``samples``: a :class:`LaneGrids`' per lane,
+    ``None`` (at 0) for a mipmap."""
+    return mip.base if isinstance(mip, LaneGrids) else None
 
 
 def cell_corners(samples, sample_tiles, ix, iy, active=True, base=None):
@@ -41,10 +60,11 @@ def cell_corners(samples, sample_tiles, ix, iy, active=True, base=None):
 
 def hit_corners(mip, ix, iy, active=True, heights=None, sizes=None):
     """Corner heights ``(h00, h10, h01, h11)`` of cell ``(ix, iy)`` for the hit's geometry:
-    from the mipmap's tiles, or from ``heights`` (the row-major ``data`` whose gradients are
-    tracked, see :func:`sample_height`)."""
+    from the tiles of ``mip`` (a mipmap or :class:`LaneGrids`), or from ``heights`` (the
+    row-major ``data`` whose gradients are tracked, see :func:`sample_height`)."""
     if heights is None:
-        return cell_corners(mip.samples, (sizes or grid_sizes(mip))[2], ix, iy, active)
+        return cell_corners(mip.samples, (sizes or grid_sizes(mip))[2], ix, iy, active,
+                            _base(mip))
     ix, iy = mi.UInt32(ix), mi.UInt32(iy)
     return tuple(sample_height(mip, iy + dy, ix + dx, active, sizes, heights)
                  for dy, dx in ((0, 0), (0, 1), (1, 0), (1, 1)))
@@ -91,7 +111,7 @@ def object_geometry(mip, leaf, scale, ix, iy, u, v, active=True, heights=None, c
 
 
 def sample_height(mip, r, c, active=True, sizes=None, heights=None):
-    """Raw height of sample ``(r, c)`` (row, column) of the mipmap's grid (``sizes``: its
+    """Raw height of sample ``(r, c)`` (row, column) of ``mip``'s grid (``sizes``: its
     :func:`grid_sizes`, where the caller has them already). ``heights``, where given, is
     the same grid row-major with its gradients tracked (a field's ``data`` while it is
     differentiated): the values are the mipmap's, the derivatives flow to ``heights``."""
@@ -99,8 +119,9 @@ def sample_height(mip, r, c, active=True, sizes=None, heights=None):
     if heights is not None:
         columns = mi.UInt32(sizes[0]) + 1
         return dr.gather(mi.Float, heights, mi.UInt32(r) * columns + mi.UInt32(c), active)
-    return dr.gather(mi.Float, mip.samples,
-                     tiled_index(mi.UInt32(c), mi.UInt32(r), sizes[2]), active)
+    index = tiled_index(mi.UInt32(c), mi.UInt32(r), sizes[2])
+    base = _base(mip)
+    return dr.gather(mi.Float, mip.samples, index if base is None else index + base, active)
 
 
 def vertex_normal(mip, scale, r, c, active, sizes, heights=None):

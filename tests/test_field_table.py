@@ -292,3 +292,65 @@ def test_a_table_of_random_fields_answers_as_they_do_one_by_one(count, seed, lea
     np.testing.assert_array_equal(geometry.ray_test(ray).numpy(),
                                   answers_one_by_one(geometry, ray, any_hit=True))
     assert np.isfinite(nearest).mean() > 0.01
+
+
+INTERACTION_FIELDS = ('t', 'p', 'n', 'uv', 'dp_du', 'dp_dv', 'wi', 'prim_index', 'shape')
+
+
+def test_a_tables_surface_interactions_are_each_fields_own(monkeypatch):
+    """Tiles of smooth and of flat normals, some with flip_normals, a mirroring to_world or a
+    negative scale: the table's surface interactions of their hits, all fields in one, are
+    the bits each field's own gives; where a field's heights carry derivatives, each field
+    computes its own (the table's would not attach the hits to them)."""
+    from mi_heightfield.scene import SceneGeometry
+    from mi_heightfield.shape import HeightField
+    heights = fbm(37, 37, seed=8, amplitude=0.4)
+    fields = tiles_of(heights, 3)
+    for index, (name, field) in enumerate(sorted(fields.items())):
+        field['normals'] = ('smooth', 'flat')[index % 2]
+        field['flip_normals'] = index % 3 == 0
+        if index % 4 in (1, 2):
+            field['to_world'] = field['to_world'] @ mi.ScalarTransform4f().scale([1, -1, 1])
+        if index == 5:
+            field['scale'] = -0.7
+    geometry = SceneGeometry(mi.load_dict({'type': 'scene', **fields}))
+    rng = np.random.default_rng(5)
+    count = 4000
+    origin = np.stack([rng.uniform(-1.2, 1.2, count), rng.uniform(-1.2, 1.2, count),
+                       rng.uniform(-1.0, 1.5, count)])
+    target = np.stack([rng.uniform(-1, 1, count), rng.uniform(-1, 1, count),
+                       rng.uniform(-0.2, 0.3, count)])
+    direction = (target - origin) / np.linalg.norm(target - origin, axis=0)
+    ray = mi.Ray3f(mi.Point3f(origin.astype(np.float32)),
+                   mi.Vector3f(direction.astype(np.float32)))
+    pi = geometry.ray_intersect_preliminary(ray)
+    hit = np.isfinite(pi.t.numpy())
+    assert 0.3 < hit.mean() < 0.98
+
+    def each_fields_own():
+        si = dr.zeros(mi.SurfaceInteraction3f, count)
+        for field in geometry.fields:
+            mine = pi.shape == mi.ShapePtr(field)
+            si = dr.select(mine, field.compute_surface_interaction(ray, pi, active=mine), si)
+        return si
+    expected = each_fields_own()
+    with monkeypatch.context() as patched:
+        def refused(*args, **kwargs):
+            raise AssertionError("a field's own surface interaction was computed")
+        patched.setattr(HeightField, 'compute_surface_interaction', refused)
+        table = geometry.surface_interaction(ray, pi)
+    for name in INTERACTION_FIELDS:
+        mine, theirs = (np.array(getattr(si, name)) for si in (table, expected))
+        np.testing.assert_array_equal(mine[..., hit], theirs[..., hit], err_msg=name)
+    for name in ('s', 't', 'n'):
+        np.testing.assert_array_equal(np.array(getattr(table.sh_frame, name))[..., hit],
+                                      np.array(getattr(expected.sh_frame, name))[..., hit])
+    tracked = mi.traverse(geometry.fields[4])
+    dr.enable_grad(tracked['data'])
+    tracked.update()
+    calls = []
+    original = HeightField.compute_surface_interaction
+    monkeypatch.setattr(HeightField, 'compute_surface_interaction',
+                        lambda *args, **kwargs: calls.append(1) or original(*args, **kwargs))
+    geometry.surface_interaction(ray, pi)
+    assert len(calls) == len(geometry.fields)
