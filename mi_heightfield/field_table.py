@@ -20,7 +20,11 @@ are hit as near, at a tile's border shared with its neighbour, the one its walk 
 (The ``search`` leaf samples a cell up to the nearest hit so far, so that its hits may move
 within its own accuracy with the order in which the fields are met.)
 A lane walks the fields in an order by its direction's octant (:func:`walking_orders`), in
-which it crosses tiles, and ends its walk at the first box beyond its nearest hit.
+which it crosses tiles, and ends its walk at the first box beyond its nearest hit. Fields
+whose boxes tile a rectangle in equal cells (:func:`grid_layout`: a terrain in k x k tiles)
+are walked cell by cell along the ray's path instead (:meth:`FieldTable._grid_walk`), so
+that a lane tests only the boxes on its path, not those beside it on the octant's diagonal:
+frames of 8 x 8 tiles 1.44x as fast, 4 x 4 1.18x, 2 x 2 1.07x.
 
 The surface interactions of the table's hits are one piece of code too
 (:meth:`FieldTable.surface_interaction`): a hit carries its field's index, by which each lane
@@ -97,6 +101,60 @@ def walking_orders(lo, hi):
     return order.ravel().astype(np.uint32), near.ravel(), far.ravel()
 
 
+@dataclass
+class GridLayout:
+    """Boxes that tile a rectangle in ``columns x rows`` cells of one size (a terrain cut
+    into tiles): cell ``(i, j)`` spans ``x0 + i pitch_x .. x0 + (i + 1) pitch_x`` (and so
+    in y) and holds field ``fields[j * columns + i]``; every box lies within its cell
+    widened by ``slack`` (world units)."""
+    x0: float
+    y0: float
+    pitch_x: float
+    pitch_y: float
+    columns: int
+    rows: int
+    fields: np.ndarray
+    slack: float
+
+
+def grid_layout(lo, hi, culled_lo, culled_hi):
+    """The :class:`GridLayout` of the boxes ``lo``, ``hi`` (``F x 3``, float64: the fields'
+    own), or None where they do not tile a rectangle in equal cells, one box to a cell (each
+    as wide as its cell, to 1e-3 of it and the rounding of float32 coordinates); its slack
+    covers their culling boxes ``culled_lo``, ``culled_hi``."""
+    centre, size = (lo + hi) / 2, hi - lo
+    rounding = 2.0 ** -20 * np.abs(np.concatenate([lo, hi])).max()
+    axes = []
+    for axis in (0, 1):
+        c, width = centre[:, axis], np.median(size[:, axis])
+        if not width > 0:
+            return None
+        index = np.round((c - c.min()) / width).astype(np.int64)
+        count = int(index.max()) + 1
+        pitch = (c.max() - c.min()) / (count - 1) if count > 1 else width
+        tolerance = 1e-3 * pitch + rounding
+        if (np.abs(c - (c.min() + index * pitch)).max() > tolerance
+                or np.abs(size[:, axis] - pitch).max() > 2 * tolerance):
+            return None
+        axes.append((c.min() - pitch / 2, pitch, count, index))
+    (x0, pitch_x, columns, i), (y0, pitch_y, rows, j) = axes
+    cells = j * columns + i
+    if columns * rows != len(lo) or len(np.unique(cells)) != len(lo):
+        return None
+    fields = np.empty(len(lo), dtype=np.uint32)
+    fields[cells] = np.arange(len(lo))
+    beyond = max(np.max(np.maximum(x0 + i * pitch_x - culled_lo[:, 0],
+                                   culled_hi[:, 0] - x0 - (i + 1) * pitch_x)),
+                 np.max(np.maximum(y0 + j * pitch_y - culled_lo[:, 1],
+                                   culled_hi[:, 1] - y0 - (j + 1) * pitch_y)), 0.0)
+    return GridLayout(x0, y0, pitch_x, pitch_y, columns, rows, fields,
+                      2 * beyond + GRID_SLACK * min(pitch_x, pitch_y))
+
+
+#: The widening of a grid's cells, relative to their size, beyond the widening of the
+#: boxes they hold (:class:`GridLayout`).
+GRID_SLACK = 2.0 ** -12
+
 #: Floats per place in :attr:`FieldTable.walk` (near, far, lo, hi).
 WALK_VALUES = 8
 #: The fewest fields traced as a table. Where every ray meets every field, the walk and
@@ -160,6 +218,22 @@ class FieldTable:
         self.widest = dr.opaque(mi.Float, float((far - near).max()))
         self.union = (dr.opaque(mi.Point3f, lo.min(axis=0).tolist()),
                       dr.opaque(mi.Point3f, hi.max(axis=0).tolist()))
+        # Tiles of a grid are walked cell by cell instead (_grid_walk): each field's box.
+        exact = [field.exact_bbox() for field in self.fields]
+        layout = grid_layout(*(np.array([getattr(box, side) for box in exact], dtype=np.float64)
+                               for side in ('min', 'max')),
+                             *(np.array([box[side] for box in boxes], dtype=np.float64)
+                               for side in (0, 1)))
+        self.grid = None
+        if layout is not None:
+            self.grid = layout
+            self.grid_fields = mi.UInt32(layout.fields)
+            self.boxes = tuple(mi.Point3f(np.array([box[side] for box in boxes]).T)
+                               for side in (0, 1))
+            self.grid_values = {name: dr.opaque(kind, getattr(layout, name)) for name, kind in
+                                (('x0', mi.Float), ('y0', mi.Float), ('pitch_x', mi.Float),
+                                 ('pitch_y', mi.Float), ('columns', mi.Int32),
+                                 ('rows', mi.Int32), ('slack', mi.Float))}
         self.shapes = mi.ShapePtr(self.fields)
         self.count = dr.opaque(mi.UInt32, len(self.fields))
         self.leaf = self.fields[0].intersect_leaf
@@ -204,27 +278,56 @@ class FieldTable:
                 mi.Vector3d([r[0] * d.x + r[1] * d.y + r[2] * d.z for r in rows]))
 
     def _walk(self, ray, tmax, active, any_hit):
-        """Each lane's fields, in its octant's walking order, those whose box it may meet
-        within the nearest hit so far: a :class:`TableHits` (for ``any_hit``, only
-        ``hit``: the lane stops at its first blocking field)."""
+        """Each lane's fields, those whose box it may meet within the nearest hit so far, in
+        the order it meets them: a :class:`TableHits` (for ``any_hit``, only ``hit``: the
+        lane stops at its first blocking field). Tiles of a grid are walked cell by cell
+        (:meth:`_grid_walk`), other fields in the order of the direction's octant
+        (:meth:`_octant_walk`)."""
         ray = dr.detach(ray)
-        zero = dr.zeros(mi.UInt32, dr.width(ray.o))
-        count = self.count
-
-        octant = (mi.UInt32(ray.d.x < 0) + 2 * mi.UInt32(ray.d.y < 0)
-                  + 4 * mi.UInt32(ray.d.z < 0))
-        first = octant * count  # where the lane's order starts in self.order
-        signs = [dr.select(c < 0, mi.Float(-1), mi.Float(1)) for c in ray.d]
-        # The ray's o and d along its octant's signs, and their rounding (in the origin's
-        # magnitude, and in the distance travelled).
-        along_o = signs[0] * ray.o.x + signs[1] * ray.o.y + signs[2] * ray.o.z
-        along_d = dr.abs(ray.d.x) + dr.abs(ray.d.y) + dr.abs(ray.d.z)
         rounding = origin_rounding(ray)
-
         # Where the ray leaves the union of the boxes: no box is met beyond it.
         union_lo, union_hi = culled_range(*self.union, ray, tmax)
         met = mi.Bool(active) & ~(union_lo > union_hi * CULL_T_WIDENING)
         leaves = union_hi * CULL_T_WIDENING
+        zero = dr.zeros(mi.UInt32, dr.width(ray.o))
+        found = (zero != 0, zero, mi.Int32(zero), mi.Int32(zero), mi.Float(zero),
+                 mi.Float(zero))
+        walk = self._grid_walk if self.grid is not None else self._octant_walk
+        t, hit, field, cell_x, cell_y, u, v = walk(ray, mi.Float(tmax) + mi.Float(zero), met,
+                                                   dr.select(met, union_lo, 0),
+                                                   dr.select(met, leaves, 0), rounding, found,
+                                                   any_hit)
+        return TableHits(hit=hit, t=t, field=field, cell_x=cell_x, cell_y=cell_y, u=u, v=v)
+
+    def _visit(self, index, ray, on, tmax, found, any_hit):
+        """Field ``index``'s traversal of ``ray`` within ``tmax`` where ``on``, merged into
+        the hit ``found`` so far (``(hit, field, cell_x, cell_y, u, v)``): ``(on, tmax,
+        found)``, ``on`` off where the ray is blocked (``any_hit``)."""
+        hit, field, cell_x, cell_y, u, v = found
+        o, d = self._in_grid(index, ray, on)
+        result = traverse(self, self.leaf, o, d, 0.0, mi.Float64(tmax), on, any_hit=any_hit,
+                          constants=self._constants(index, on))
+        if any_hit:
+            blocked = on & result.hit
+            return on & ~blocked, tmax, (hit | blocked, field, cell_x, cell_y, u, v)
+        nearer = on & result.hit & (result.t < tmax)
+        return on, dr.select(nearer, result.t, tmax), (
+            hit | nearer, dr.select(nearer, index, field),
+            dr.select(nearer, result.cell_x, cell_x), dr.select(nearer, result.cell_y, cell_y),
+            dr.select(nearer, result.u, u), dr.select(nearer, result.v, v))
+
+    def _octant_walk(self, ray, tmax, met, _, leaves, rounding, found, any_hit):
+        """The walk over the boxes in the order of the lane's octant (:func:`walking_orders`):
+        ``(t, *found)``."""
+        count = self.count
+        octant = (mi.UInt32(ray.d.x < 0) + 2 * mi.UInt32(ray.d.y < 0)
+                  + 4 * mi.UInt32(ray.d.z < 0))
+        first = octant * count  # where the lane's order starts in self.order
+        signs = [dr.select(c < 0, mi.Float(-1), mi.Float(1)) for c in ray.d]
+        # The ray's o and d along its octant's signs (the rounding: in the origin's
+        # magnitude, and in the distance travelled).
+        along_o = signs[0] * ray.o.x + signs[1] * ray.o.y + signs[2] * ray.o.z
+        along_d = dr.abs(ray.d.x) + dr.abs(ray.d.y) + dr.abs(ray.d.z)
 
         def field_at(position, active):
             return dr.gather(mi.UInt32, self.order, first + position, active)
@@ -249,6 +352,7 @@ class FieldTable:
             before = near_at(mid, lo < hi) < behind_key
             return dr.select(before, mid + 1, lo), dr.select(before, hi, mid)
 
+        zero = dr.zeros(mi.UInt32, dr.width(ray.o))
         start, _ = dr.while_loop(state=(zero, dr.select(met, count, 0)), cond=searching,
                                  body=halve, label='heightfield_table_start')
 
@@ -270,33 +374,112 @@ class FieldTable:
         def unfinished(on, position, *_):
             return on & (position < count)
 
-        def visit(on, position, tmax, hit, field, cell_x, cell_y, u, v):
+        def visit(on, position, tmax, *found):
             position, _, _ = dr.while_loop(state=(position, tmax, on), cond=skipped,
                                            body=next_position, label='heightfield_table_skip')
             on &= position < count
             on &= ~beyond(near_at(position, on), tmax)
-            index = field_at(position, on)
-            o, d = self._in_grid(index, ray, on)
-            found = traverse(self, self.leaf, o, d, 0.0, mi.Float64(tmax), on,
-                             any_hit=any_hit, constants=self._constants(index, on))
-            if any_hit:
-                blocked = on & found.hit
-                return (on & ~blocked, position + 1, tmax, hit | blocked, field, cell_x,
-                        cell_y, u, v)
-            nearer = on & found.hit & (found.t < tmax)
-            return (on, position + 1, dr.select(nearer, found.t, tmax), hit | nearer,
-                    dr.select(nearer, index, field), dr.select(nearer, found.cell_x, cell_x),
-                    dr.select(nearer, found.cell_y, cell_y), dr.select(nearer, found.u, u),
-                    dr.select(nearer, found.v, v))
+            on, tmax, found = self._visit(field_at(position, on), ray, on, tmax, found, any_hit)
+            return (on, position + 1, tmax, *found)
 
-        state = (met, start, mi.Float(tmax) + mi.Float(zero),
-                 zero != 0, zero, mi.Int32(zero), mi.Int32(zero), mi.Float(zero),
-                 mi.Float(zero))
-        _, _, t, hit, field, cell_x, cell_y, u, v = dr.while_loop(
-            state=state, cond=unfinished, body=visit, label='heightfield_table',
-            labels=('active', 'position', 'tmax', 'hit', 'field', 'cell_x', 'cell_y', 'u',
-                    'v'))
-        return TableHits(hit=hit, t=t, field=field, cell_x=cell_x, cell_y=cell_y, u=u, v=v)
+        _, _, t, *found = dr.while_loop(
+            state=(met, start, tmax, *found), cond=unfinished, body=visit,
+            label='heightfield_table',
+            labels=('active', 'position', 'tmax', 'hit', 'field', 'cell_x', 'cell_y', 'u', 'v'))
+        return (t, *found)
+
+    def _grid_walk(self, ray, tmax, met, t_start, leaves, rounding, found, any_hit):
+        """The walk over a grid of tiles (:class:`GridLayout`): the cells of the columns the
+        ray's path crosses, column after column in the ray's x direction, and in each the
+        cells of the rows the path crosses while in it, in its y direction, each cell
+        widened so that a tile whose box the slab test may find met is visited; tiles the
+        ray passes above or below are skipped by their box. ``(t, *found)``."""
+        g = self.grid_values
+        d_x, d_y = ray.d.x, ray.d.y
+        step_x = dr.select(d_x < 0, mi.Int32(-1), mi.Int32(1))
+        step_y = dr.select(d_y < 0, mi.Int32(-1), mi.Int32(1))
+        t_end = dr.minimum(tmax, leaves)
+        # The widening: the cells' own, the rounding in the origin's magnitude and along t.
+        widening = g['slack'] + 4 * rounding + CULL_BOX_WIDENING * t_end * (
+            dr.abs(d_x) + dr.abs(d_y))
+
+        def cell_index(x, origin, pitch, count):
+            return dr.clip(mi.Int32(dr.floor((x - origin) / pitch)), 0, count - 1)
+
+        def span(o, d, t_lo, t_hi, origin, pitch, count):
+            # The first and last cell (in the ray's direction along the axis) that the ray's
+            # path between t_lo and t_hi crosses, widened.
+            a, b = dr.fma(d, t_lo, o), dr.fma(d, t_hi, o)
+            low = cell_index(dr.minimum(a, b) - widening, origin, pitch, count)
+            high = cell_index(dr.maximum(a, b) + widening, origin, pitch, count)
+            return dr.select(d < 0, high, low), dr.select(d < 0, low, high)
+
+        inv_x = dr.rcp(d_x)
+
+        def column(i):
+            # Column i's rows, first and last, and when the ray enters the column (widened).
+            edge = g['x0'] + mi.Float(i) * g['pitch_x']
+            t_a = (edge - widening - ray.o.x) * inv_x
+            t_b = (edge + g['pitch_x'] + widening - ray.o.x) * inv_x
+            flat = d_x == 0
+            t_lo = dr.select(flat, t_start, dr.maximum(dr.minimum(t_a, t_b), t_start))
+            t_hi = dr.select(flat, t_end, dr.minimum(dr.maximum(t_a, t_b), t_end))
+            first, last = span(ray.o.y, d_y, t_lo, t_hi, g['y0'], g['pitch_y'], g['rows'])
+            return first, last, t_lo
+
+        first_column, last_column = span(ray.o.x, d_x, t_start, t_end, g['x0'], g['pitch_x'],
+                                         g['columns'])
+        inv_y = dr.rcp(d_y)
+
+        def row_entry(j):
+            # When the ray enters row j (widened), in its y direction.
+            edge = g['y0'] + mi.Float(dr.select(d_y < 0, j + 1, j)) * g['pitch_y']
+            return dr.select(d_y == 0, t_start,
+                             (edge - mi.Float(step_y) * widening - ray.o.y) * inv_y)
+
+        def within(i, j, last, column_lo, tmax, on):
+            # Still among the columns, and the column not beyond the nearest hit.
+            return (on & (mi.Int32(step_x) * (last_column - i) >= 0)
+                    & ~(column_lo > tmax * CULL_T_WIDENING))
+
+        def advance(i, j, last, column_lo, tmax, on):
+            # The next cell: the next row of the column, else the next column's first.
+            row_beyond = row_entry(j + step_y) > tmax * CULL_T_WIDENING
+            next_row = (j != last) & ~row_beyond
+            following = i + step_x
+            first, next_last, next_lo = column(following)
+            return (dr.select(next_row, i, following), dr.select(next_row, j + step_y, first),
+                    dr.select(next_row, last, next_last), dr.select(next_row, column_lo, next_lo),
+                    tmax, on)
+
+        def index_at(i, j, on):
+            return dr.gather(mi.UInt32, self.grid_fields, mi.UInt32(j * g['columns'] + i), on)
+
+        def skipped(i, j, last, column_lo, tmax, on):
+            live = within(i, j, last, column_lo, tmax, on)
+            index = index_at(i, j, live)
+            lo, hi = (dr.gather(mi.Point3f, corner, index, live) for corner in self.boxes)
+            return live & ~box_may_meet(lo, hi, ray, tmax)
+
+        def unfinished(on, i, j, last, column_lo, tmax, *_):
+            return within(i, j, last, column_lo, tmax, on)
+
+        def visit(on, i, j, last, column_lo, tmax, *found):
+            i, j, last, column_lo, _, _ = dr.while_loop(
+                state=(i, j, last, column_lo, tmax, on), cond=skipped, body=advance,
+                label='heightfield_grid_skip')
+            on = within(i, j, last, column_lo, tmax, on)
+            on, tmax, found = self._visit(index_at(i, j, on), ray, on, tmax, found, any_hit)
+            i, j, last, column_lo, _, _ = advance(i, j, last, column_lo, tmax, on)
+            return (on, i, j, last, column_lo, tmax, *found)
+
+        first_row, last_row, column_lo = column(first_column)
+        _, _, _, _, _, t, *found = dr.while_loop(
+            state=(met, first_column, first_row, last_row, column_lo, tmax, *found),
+            cond=unfinished, body=visit, label='heightfield_grid',
+            labels=('active', 'column', 'row', 'last_row', 'column_entry', 'tmax', 'hit',
+                    'field', 'cell_x', 'cell_y', 'u', 'v'))
+        return (t, *found)
 
     def nearest(self, ray, tmax, active=True):
         """The nearest hit of world-space ``ray`` on the table's fields before ``tmax``, as

@@ -354,3 +354,67 @@ def test_a_tables_surface_interactions_are_each_fields_own(monkeypatch):
                         lambda *args, **kwargs: calls.append(1) or original(*args, **kwargs))
     geometry.surface_interaction(ray, pi)
     assert len(calls) == len(geometry.fields)
+
+
+@settings(max_examples=10 * long_run_scale(), deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow])
+@given(columns=st.integers(1, 5), rows=st.integers(2, 5), seed=st.integers(0, 2 ** 16),
+       magnitude=st.sampled_from([1e-3, 1.0, 1e4]), far=st.booleans())
+def test_a_grid_of_random_tiles_answers_as_its_tiles_do_one_by_one(columns, rows, seed,
+                                                                   magnitude, far):
+    """Tiles of one grid (walked cell by cell), each of its own sample count (down to one
+    cell), some mirrored or turned half a turn, heights flipped by a negative scale, the
+    grid at a world scale from 1e-3 to 1e4, near the origin or far from it; rays from above,
+    below and inside, along the seams and through the corners, level ones, along the axes
+    and some ending early: the nearest hits and shadow tests are the tiles' traced one
+    after the other, bit for bit."""
+    from mi_heightfield.scene import SceneGeometry
+    rng = np.random.default_rng(seed)
+    offset = np.array([3e3, -2e3, 1e3]) * magnitude if far else np.zeros(3)
+    pitch = np.array([rng.uniform(0.2, 0.6), rng.uniform(0.2, 0.6)]) * magnitude
+    fields = {}
+    for i in range(columns):
+        for j in range(rows):
+            centre = offset[:2] + (np.array([i, j]) + 0.5) * pitch
+            turn = mi.ScalarTransform4f().rotate([0, 0, 1], float(rng.choice([0, 180])))
+            mirror = mi.ScalarTransform4f().scale([*rng.choice([-1.0, 1.0], 2), 1])
+            to_world = (mi.ScalarTransform4f().translate([*centre, offset[2]])
+                        .scale([*(pitch / 2), magnitude]) @ turn @ mirror)
+            samples = rng.integers(2, 20, 2)
+            fields[f'tile_{i}_{j}'] = {
+                'type': 'heightfield', 'to_world': to_world,
+                'scale': float(rng.choice([-1.0, 1.0]) * rng.uniform(0.2, 2.0)),
+                'leaf': 'triangles' if seed % 2 else 'bilinear',
+                'data': tensor(fbm(*samples, seed=seed + 7 * i + j, amplitude=0.5))}
+    if columns * rows < field_table.LEAST_FIELDS:
+        return
+    geometry = SceneGeometry(mi.load_dict({'type': 'scene', **fields}))
+    assert geometry.table is not None and geometry.table.grid is not None
+    count = 4096
+    size = pitch * [columns, rows]
+    origin = np.concatenate([offset[:2, None] + rng.uniform(-0.2, 1.2, (2, count))
+                             * size[:, None],
+                             offset[2] + rng.uniform(-2, 2, (1, count)) * magnitude])
+    seams = count // 4  # on a seam along x or y, or on a corner
+    on_x = rng.integers(0, columns + 1, seams) * pitch[0] + offset[0]
+    on_y = rng.integers(0, rows + 1, seams) * pitch[1] + offset[1]
+    kind = rng.integers(0, 3, seams)
+    origin[0, :seams] = np.where(kind != 1, on_x, origin[0, :seams])
+    origin[1, :seams] = np.where(kind != 0, on_y, origin[1, :seams])
+    direction = rng.normal(size=(3, count))
+    direction[0, :seams // 2] = np.where(kind[:seams // 2] == 0, 0, direction[0, :seams // 2])
+    direction[1, :seams // 2] = np.where(kind[:seams // 2] == 1, 0, direction[1, :seams // 2])
+    direction[2, seams:2 * seams] = 0  # level
+    axes = rng.integers(0, 3, count // 8)
+    direction[:, -count // 8:] = 0.0
+    direction[axes, np.arange(count - count // 8, count)] = rng.choice([-1.0, 1.0],
+                                                                       count // 8)
+    direction /= np.linalg.norm(direction, axis=0)
+    maxt = np.where(rng.random(count) < 0.25, rng.uniform(0, 2, count) * magnitude, np.inf)
+    ray = mi.Ray3f(mi.Point3f(origin.astype(np.float32)),
+                   mi.Vector3f(direction.astype(np.float32)), mi.Float(maxt.astype(np.float32)))
+    nearest = geometry.ray_intersect_preliminary(ray).t.numpy()
+    np.testing.assert_array_equal(nearest, answers_one_by_one(geometry, ray, any_hit=False))
+    np.testing.assert_array_equal(geometry.ray_test(ray).numpy(),
+                                  answers_one_by_one(geometry, ray, any_hit=True))
+    assert np.isfinite(nearest).mean() > 0.05
