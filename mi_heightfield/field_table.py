@@ -238,14 +238,14 @@ class FieldTable:
         self.count = dr.opaque(mi.UInt32, len(self.fields))
         self.leaf = self.fields[0].intersect_leaf
         # What the surface interactions of the hits read per field (surface_interaction).
+        transforms, normal_signs, scales = zip(*(field.placement for field in self.fields))
         self.transforms = dr.zeros(mi.Transform4f, len(self.fields))
         for part in ('matrix', 'inverse_transpose'):
             setattr(self.transforms, part, mi.Matrix4f(np.concatenate(
-                [np.array(getattr(field.world_transform, part)) for field in self.fields],
-                axis=-1)))
-        self.scales = mi.Float([field.height_scale[0] for field in self.fields])
+                [np.array(getattr(transform, part)) for transform in transforms], axis=-1)))
+        self.scales = mi.Float([scale[0] for scale in scales])
         self.flips = mi.Float([-1.0 if field.flip_normals else 1.0 for field in self.fields])
-        self.normal_signs = mi.Float([field.shading_normal_sign[0] for field in self.fields])
+        self.normal_signs = mi.Float([sign[0] for sign in normal_signs])
         self.smooth = mi.Bool([field.normals == 'smooth' for field in self.fields])
         self.any_smooth = any(field.normals == 'smooth' for field in self.fields)
 

@@ -818,20 +818,11 @@ class HeightField(mi.Mesh):
         return self._cull_box
 
     @property
-    def world_transform(self):
-        """The float32 object-to-world transform the surface interactions apply (opaque)."""
-        return self._to_world
-
-    @property
-    def shading_normal_sign(self):
-        """The sign of the transformed shading normals (opaque): -1 where ``flip_normals``
-        or a mirroring ``to_world`` (but not both) turns them."""
-        return self._normal_sign
-
-    @property
-    def height_scale(self):
-        """The opaque value of ``scale`` the surface interactions apply."""
-        return self._scale
+    def placement(self):
+        """What the surface interactions apply, as opaque values: the float32 object-to-world
+        transform, the sign of the transformed shading normals (-1 where ``flip_normals``
+        or a mirroring ``to_world``, but not both, turns them) and the value of ``scale``."""
+        return self._to_world, self._normal_sign, self._scale
 
     @property
     def rescales_t(self):

@@ -279,19 +279,30 @@ def test_a_table_of_random_fields_answers_as_they_do_one_by_one(count, seed, lea
     assert geometry.table is not None
     rays = 4096
     origin = offset[:, None] + rng.uniform(-1.6, 1.6, (3, rays)) * magnitude
-    direction = rng.normal(size=(3, rays))
-    axes = rng.integers(0, 3, rays // 8)
-    direction[:, :rays // 8] = 0.0
-    direction[axes, np.arange(rays // 8)] = rng.choice([-1.0, 1.0], rays // 8)
+    nearest = assert_answers_one_by_one(geometry, origin, rng.normal(size=(3, rays)), rng,
+                                        magnitude)
+    assert np.isfinite(nearest).mean() > 0.01
+
+
+def assert_answers_one_by_one(geometry, origin, direction, rng, magnitude):
+    """Rays from ``origin`` (``3 x count``), along ``direction`` but for the last eighth,
+    which run along the axes, a quarter ending within ``2 magnitude``: assert that the
+    table of ``geometry`` answers them as its fields do one by one, bit for bit; the nearest
+    hits' distances."""
+    count = origin.shape[1]
+    axes = rng.integers(0, 3, count // 8)
+    direction[:, -count // 8:] = 0.0
+    direction[axes, np.arange(count - count // 8, count)] = rng.choice([-1.0, 1.0],
+                                                                       count // 8)
     direction /= np.linalg.norm(direction, axis=0)
-    maxt = np.where(rng.random(rays) < 0.25, rng.uniform(0, 2, rays) * magnitude, np.inf)
+    maxt = np.where(rng.random(count) < 0.25, rng.uniform(0, 2, count) * magnitude, np.inf)
     ray = mi.Ray3f(mi.Point3f(origin.astype(np.float32)),
                    mi.Vector3f(direction.astype(np.float32)), mi.Float(maxt.astype(np.float32)))
     nearest = geometry.ray_intersect_preliminary(ray).t.numpy()
     np.testing.assert_array_equal(nearest, answers_one_by_one(geometry, ray, any_hit=False))
     np.testing.assert_array_equal(geometry.ray_test(ray).numpy(),
                                   answers_one_by_one(geometry, ray, any_hit=True))
-    assert np.isfinite(nearest).mean() > 0.01
+    return nearest
 
 
 INTERACTION_FIELDS = ('t', 'p', 'n', 'uv', 'dp_du', 'dp_dv', 'wi', 'prim_index', 'shape')
@@ -405,16 +416,5 @@ def test_a_grid_of_random_tiles_answers_as_its_tiles_do_one_by_one(columns, rows
     direction[0, :seams // 2] = np.where(kind[:seams // 2] == 0, 0, direction[0, :seams // 2])
     direction[1, :seams // 2] = np.where(kind[:seams // 2] == 1, 0, direction[1, :seams // 2])
     direction[2, seams:2 * seams] = 0  # level
-    axes = rng.integers(0, 3, count // 8)
-    direction[:, -count // 8:] = 0.0
-    direction[axes, np.arange(count - count // 8, count)] = rng.choice([-1.0, 1.0],
-                                                                       count // 8)
-    direction /= np.linalg.norm(direction, axis=0)
-    maxt = np.where(rng.random(count) < 0.25, rng.uniform(0, 2, count) * magnitude, np.inf)
-    ray = mi.Ray3f(mi.Point3f(origin.astype(np.float32)),
-                   mi.Vector3f(direction.astype(np.float32)), mi.Float(maxt.astype(np.float32)))
-    nearest = geometry.ray_intersect_preliminary(ray).t.numpy()
-    np.testing.assert_array_equal(nearest, answers_one_by_one(geometry, ray, any_hit=False))
-    np.testing.assert_array_equal(geometry.ray_test(ray).numpy(),
-                                  answers_one_by_one(geometry, ray, any_hit=True))
+    nearest = assert_answers_one_by_one(geometry, origin, direction, rng, magnitude)
     assert np.isfinite(nearest).mean() > 0.05
