@@ -41,9 +41,10 @@ Georeferencing (:func:`georeference`): the field's object space ``[-1, 1]^2`` sp
 raster's sample centres, and a north-up GeoTIFF stores its northern row first, so row 0
 lies at object ``y = -1`` but must lie north. The transform maps object space to *ground
 coordinates*: x east and y north, in the CRS's units (metres for geographic CRSs, whose
-degrees are converted with the lengths of a degree at the raster's centre), relative to
-the raster's centre (so world coordinates stay small, as float32 rendering needs), z = the
-height times ``scale``. For a north-up file that is a mirror (y scaled by a negative
+degrees are converted with the lengths of a degree at the raster's centre, or at the
+ground origin's latitude), relative to the raster's centre, or to a ground origin that
+tiles of one CRS share (so world coordinates stay small, as float32 rendering needs), z =
+the height times ``scale``. For a north-up file that is a mirror (y scaled by a negative
 factor), which turns the geometric normal down, so the field flips its normals back:
 :attr:`GeoReference.flip_normals`. The shape's ``georeference`` parameter does both.
 A geographic CRS's coordinates are read in its angular unit (``GeogAngularUnitsGeoKey``), and
@@ -343,7 +344,8 @@ class GeoReference:
     matrix: np.ndarray   # 4 x 4, float64: object space -> ground coordinates
     flip_normals: bool   # the matrix mirrors, so a field must flip its normals to face up
     units: str           # of the ground coordinates (metres for a geographic CRS)
-    centre: tuple        # CRS coordinates (x, y) of the ground's origin, the raster's centre
+    centre: tuple        # CRS coordinates (x, y) of the ground's origin (the raster's
+                         # centre, unless an origin was given)
     size: tuple          # ground (east-west, north-south) between the outer sample centres
     crs: str             # the CRS as the file names it (EPSG code or citation)
 
@@ -645,32 +647,44 @@ def _crs(metadata, side_car, source, path):
         f"degrees is not known; give it its CRS: gdal_edit.py -a_srs EPSG:<code> {path}")
 
 
-def _checked_latitudes(north, south, crs, path):
+def _checked_latitudes(north, south, crs, path, measured_at=None):
     """Refuse a geographic raster whose outer sample rows lie at ``north`` and ``south``
-    (degrees) beyond the poles, and warn through Mitsuba's log when it spans more than
-    :data:`FLAT_LATITUDES`: measured at its centre, its east-west size is off at its
-    edges."""
+    (degrees) beyond the poles, and warn through Mitsuba's log when its rows lie more than
+    half of :data:`FLAT_LATITUDES` from the latitude its degrees are measured at
+    (``measured_at``: its centre's, unless a ground origin's): its east-west size is off
+    there."""
     if max(abs(north), abs(south)) > 90:
         raise _unplaceable(
             f"{path}: its rows lie at latitudes {south:g} to {north:g} degrees in {crs}, "
             f"beyond the poles: its georeferencing is wrong (e.g. a projected CRS's "
             f"coordinates labelled geographic); fix it with gdal_edit.py -a_srs or -a_ullr")
-    if abs(north - south) > FLAT_LATITUDES:
+    at = (north + south) / 2 if measured_at is None else measured_at
+    reach = max(abs(north - at), abs(south - at))
+    if 2 * reach > FLAT_LATITUDES:
         import mitsuba as mi
-        centre = degree_lengths((north + south) / 2)[0]
-        off = max(abs(degree_lengths(edge)[0] / centre - 1) for edge in (north, south))
+        where = (f"spanning {abs(north - south):.3g} degrees of latitude flat with the "
+                 f"lengths of a degree at its centre" if measured_at is None else
+                 f"whose rows lie up to {reach:.3g} degrees of latitude from its ground "
+                 f"origin's ({at:g}) flat with the lengths of a degree there")
+        off = max(abs(degree_lengths(edge)[0] / degree_lengths(at)[0] - 1)
+                  for edge in (north, south))
         mi.Log(mi.LogLevel.Warn,
-               f"{path}: georeference lays a raster spanning {abs(north - south):.3g} "
-               f"degrees of latitude flat with the lengths of a degree at its centre; its "
-               f"east-west size is {off:.0%} off at its edges: for true sizes, reproject it, "
-               f"e.g. gdalwarp -t_srs EPSG:<its UTM zone> in.tif out.tif")
+               f"{path}: georeference lays a raster {where}; its east-west size is {off:.0%} "
+               f"off at its edges: for true sizes, reproject it, e.g. gdalwarp -t_srs "
+               f"EPSG:<its UTM zone> in.tif out.tif")
 
 
-def georeference(path):
+def georeference(path, origin=None):
     """The :class:`GeoReference` of the GeoTIFF ``path`` (see the module docstring), from
     its georeferencing and CRS as GDAL reads them: its side-car ``.aux.xml`` first (its
     GeoTransform and SRS), then its own tags (model tags and GeoKeys), then its world file
     (``.tfw``, ``.tifw`` or ``.wld``, which names no CRS).
+
+    ``origin``, CRS coordinates ``(x, y)`` (in the CRS's own units: degrees, or its angular
+    unit, for a geographic one), puts the ground's origin there instead of at the raster's
+    centre: tiles of one CRS given the same origin lie side by side as they do on the
+    ground. A geographic CRS's degrees then become metres with the lengths of a degree at
+    the origin's latitude, the same for every tile.
 
     Raises :class:`GeoReferenceError` if the file cannot be placed on its ground, and
     :class:`HeightMapError` if it cannot be read as a height map.
@@ -683,17 +697,22 @@ def georeference(path):
     x0, y0, dx, dy, offset, source = _grid(metadata, side_car, path)
     crs = _crs(metadata, side_car, source, path)
     centre = (x0 + dx * (offset + (cols - 1) / 2), y0 + dy * (offset + (rows - 1) / 2))
+    at = centre if origin is None else tuple(map(float, origin))
+    shift = np.subtract(centre, at)
     if crs.angular is not None:
         name, degrees = crs.angular
         first, last = (degrees * (y0 + dy * (offset + row)) for row in (0, rows - 1))
-        _checked_latitudes(first, last, crs.name, path)
-        east, north = degree_lengths(degrees * centre[1])
+        _checked_latitudes(first, last, crs.name, path,
+                           None if origin is None else degrees * at[1])
+        east, north = degree_lengths(degrees * at[1])
         dx, dy, units = dx * degrees * east, dy * degrees * north, 'metre'
+        shift = shift * degrees * np.array([east, north])
         name = f"{crs.name} ({name}, here in metres)"
     else:
         units, name = crs.units, crs.name
     half_x, half_y = dx * (cols - 1) / 2, dy * (rows - 1) / 2
-    return GeoReference(matrix=np.diag([half_x, half_y, 1.0, 1.0]),
-                        flip_normals=bool(half_x * half_y < 0), units=units,
-                        centre=tuple(map(float, centre)),
+    matrix = np.diag([half_x, half_y, 1.0, 1.0])
+    matrix[:2, 3] = shift
+    return GeoReference(matrix=matrix, flip_normals=bool(half_x * half_y < 0), units=units,
+                        centre=tuple(map(float, at)),
                         size=(2 * abs(float(half_x)), 2 * abs(float(half_y))), crs=name)

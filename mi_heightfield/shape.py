@@ -45,6 +45,12 @@
        heights in the ground's units). North-up rows need a mirror, whose downward normals
        the field flips by itself; ``flip_normals`` keeps its meaning (see
        :mod:`mi_heightfield.geotiff`). Default: false.
+   * - ``ground_origin``
+     - point
+     - With ``georeference``: the CRS coordinates ``(x, y)`` (z 0) that the world origin
+       lies at, instead of the raster's centre, so that tiles of one CRS given the same
+       origin lie side by side as on the ground (a geographic CRS's degrees become metres
+       with the lengths of a degree at the origin's latitude). Default: none.
    * - ``leaf``
      - string
      - Level-0 intersector: ``'bilinear'`` (exact bilinear patches, default),
@@ -129,15 +135,15 @@ import mitsuba as mi
 from . import heightmap, leaf as leaves
 from .geotiff import georeference
 from .mipmap import MaxMipmap
-from .parameters import (bool_parameter, integer_parameter, real_parameter, string_parameter,
-                         transform_parameter)
+from .parameters import (bool_parameter, described, integer_parameter, real_parameter,
+                         string_parameter, transform_parameter)
 from .surface import (height_and_slopes, hit_corners, object_geometry, sample_height,
                       smooth_normal)
 from .traversal import traverse, unpacked_cell
 
 PLUGIN_NAME = 'heightfield'
 PARAMETERS = ('filename', 'data', 'channel', 'nodata', 'nodata_fill', 'scale', 'to_world',
-              'georeference', 'leaf', 'search_linear_steps', 'search_binary_steps',
+              'georeference', 'ground_origin', 'leaf', 'search_linear_steps', 'search_binary_steps',
               'lod_angle', 'normals', 'flip_normals')
 NORMALS = ('smooth', 'flat')
 #: Names of the nested media, as on Mitsuba's shapes.
@@ -220,14 +226,37 @@ def _placement(props):
                                    error=HeightFieldError)
     matrix = np.array(to_world.matrix, dtype=np.float64)
     flip_normals = _bool(props, 'flip_normals', False)
+    origin = _ground_origin(props)
     if not _bool(props, 'georeference', False):
+        if origin is not None:
+            raise HeightFieldError("heightfield: 'ground_origin' places a georeferenced "
+                                   "GeoTIFF; set 'georeference' to true, or drop it")
         return matrix, np.eye(4), flip_normals
     path = _filename(props) if 'filename' in props else ''
     if not path.lower().endswith(('.tif', '.tiff')):
         raise HeightFieldError("heightfield: 'georeference' places a GeoTIFF on its ground; "
                                "give a .tif 'filename', or place other data with 'to_world'")
-    ground = georeference(path)
+    ground = georeference(path, origin)
     return matrix, ground.matrix, flip_normals != ground.flip_normals
+
+
+def _ground_origin(props):
+    """The ``ground_origin`` parameter: the CRS coordinates ``(x, y)`` that a georeferenced
+    field's world origin lies at (None: its raster's centre), a point or vector whose z is
+    0."""
+    if 'ground_origin' not in props:
+        return None
+    if props.type('ground_origin') != mi.Properties.Type.Vector:
+        raise HeightFieldError(
+            f"heightfield: 'ground_origin' must be a point, the CRS coordinates (x, y) of the "
+            f"world origin; write <point name=\"ground_origin\" x=\"...\" y=\"...\"/> in a "
+            f"scene file, a list [x, y, 0] in a dict (got {described(props, 'ground_origin')})")
+    x, y, z = (float(value) for value in props['ground_origin'])
+    if not (np.isfinite(x) and np.isfinite(y)) or z != 0:
+        raise HeightFieldError(
+            f"heightfield: 'ground_origin' must be finite CRS coordinates (x, y) with z 0, "
+            f"got ({x:g}, {y:g}, {z:g}); give the x and y of the point the world origin lies at")
+    return x, y
 
 
 def _check_parameters(props):

@@ -1013,3 +1013,135 @@ def test_model_tags_without_crs_keys_are_refused(tmp_path):
     with pytest.raises(GeoReferenceError, match=r"bare\.tif: its georeferencing \(ModelPixelScale "
                                                 r"and ModelTiepoint\) names no CRS"):
         georeference(tmp_path / 'bare.tif')
+
+
+#: GTModelTypeGeoKey geographic, GTRasterTypeGeoKey point, WGS 84.
+GEOGRAPHIC_POINT_KEYS = {1024: 2, 1025: 2, 2048: 4326}
+
+
+def write_tiles(folder, heights, keys, step, corner, rows=2, columns=2):
+    """``heights`` cut into ``rows x columns`` GeoTIFF tiles that share their border samples
+    (PixelIsPoint: each tile's tie point is its first sample), the sample spacing ``step``
+    (x, y) and the first sample at ``corner`` (x, y) in the CRS: their paths, row-major."""
+    cuts = [np.linspace(0, n - 1, k + 1).round().astype(int)
+            for n, k in zip(heights.shape, (rows, columns))]
+    paths = []
+    for i in range(rows):
+        for j in range(columns):
+            r0, r1, c0, c1 = cuts[0][i], cuts[0][i + 1], cuts[1][j], cuts[1][j + 1]
+            path = folder / f'tile_{i}_{j}.tif'
+            write_geotiff(path, keys, np.ascontiguousarray(heights[r0:r1 + 1, c0:c1 + 1]),
+                          pixel_scale=(step[0], step[1], 0.0),
+                          tiepoint=(0.0, 0.0, 0.0, corner[0] + c0 * step[0],
+                                    corner[1] - r0 * step[1], 0.0))
+            paths.append(path)
+    return paths
+
+
+def test_tiles_given_one_ground_origin_lie_as_on_the_ground(tmp_path):
+    """Four projected GeoTIFF tiles of one grid, each georeferenced with the same
+    ``ground_origin``: a vertical ray at any sample of the whole grid meets its height
+    (the tiles meet at their shared samples), and the tiles are traced as a table's grid.
+    Without the origin each tile would lie at the world origin."""
+    from mi_heightfield.scene import SceneGeometry
+    heights = np.random.default_rng(4).uniform(0, 50, (9, 13)).astype(np.float32)
+    step, corner = (30.0, 40.0), (500000.0, 4200000.0)
+    paths = write_tiles(tmp_path, heights, POINT_KEYS, step, corner)
+    origin = (500150.0, 4199900.0)
+    tiles = {path.stem: {'type': 'heightfield', 'filename': str(path), 'georeference': True,
+                         'ground_origin': [*origin, 0.0], 'leaf': 'triangles'}
+             for path in paths}
+    geometry = SceneGeometry(mi.load_dict({'type': 'scene', **tiles}))
+    assert geometry.table is not None and geometry.table.grid is not None
+    r, c = np.meshgrid(np.arange(9), np.arange(13), indexing='ij')
+    x = corner[0] + c * step[0] - origin[0]
+    y = corner[1] - r * step[1] - origin[1]
+    # Just inside the grid's outer samples (rays exactly on the outer border may miss).
+    x, y = np.clip(x, x.min() + 1e-3, x.max() - 1e-3), np.clip(y, y.min() + 1e-3, y.max() - 1e-3)
+    count = x.size
+    ray = mi.Ray3f(mi.Point3f(x.ravel(), y.ravel(), np.full(count, 100.0)),
+                   mi.Vector3f(np.zeros(count), np.zeros(count), -np.ones(count)))
+    t = geometry.ray_intersect_preliminary(ray).t.numpy()
+    np.testing.assert_allclose(100.0 - t, heights.ravel(), atol=0.05)
+    shifted = georeference(paths[3], origin)
+    alone = georeference(paths[3])
+    np.testing.assert_allclose(shifted.matrix[:2, 3], np.subtract(alone.centre, origin))
+    np.testing.assert_array_equal(shifted.matrix[:3, :3], alone.matrix[:3, :3])
+    assert shifted.centre == origin and not alone.matrix[:2, 3].any()
+
+
+def test_geographic_tiles_are_measured_at_the_ground_origins_latitude(tmp_path):
+    """Geographic tiles given one ground origin measure their degrees with the lengths of a
+    degree there, so that their shared samples meet in metres too."""
+    heights = np.zeros((9, 13), dtype=np.float32)
+    step, corner = (0.01, 0.01), (10.0, 46.0)
+    paths = write_tiles(tmp_path, heights, GEOGRAPHIC_POINT_KEYS, step, corner)
+    origin = (10.05, 45.95)
+    east, north = degree_lengths(origin[1])
+    for path in paths:
+        ground = georeference(path, origin)
+        alone = georeference(path)
+        lon, lat = alone.centre
+        np.testing.assert_allclose(ground.matrix[:2, 3], [(lon - origin[0]) * east,
+                                                          (lat - origin[1]) * north])
+        half = np.diag(ground.matrix)[:2]
+        rows, cols = 5, 7
+        np.testing.assert_allclose(np.abs(half), [(cols - 1) / 2 * step[0] * east,
+                                                  (rows - 1) / 2 * step[1] * north])
+    # The last column of tile (0, 0) and the first of tile (0, 1): one longitude.
+    left, right = georeference(paths[0], origin), georeference(paths[1], origin)
+    assert left.matrix[0, 3] + left.matrix[0, 0] == pytest.approx(
+        right.matrix[0, 3] - right.matrix[0, 0], abs=1e-6)
+
+
+@pytest.mark.parametrize('origin, message', [
+    ([1.0, 2.0, 0.0], r"'ground_origin' places a georeferenced GeoTIFF; set 'georeference'"),
+])
+def test_a_ground_origin_needs_a_georeference(origin, message):
+    with pytest.raises(Exception, match=message):
+        mi.load_dict({'type': 'heightfield', 'data': mi.TensorXf(np.zeros((3, 3))),
+                      'ground_origin': origin})
+
+
+@pytest.mark.parametrize('origin, message', [
+    (3.0, r"'ground_origin' must be a point, the CRS coordinates \(x, y\) of the world "
+          r"origin; write <point name=\"ground_origin\""),
+    ([1.0, 2.0, 5.0], r"'ground_origin' must be finite CRS coordinates \(x, y\) with z 0, "
+                      r"got \(1, 2, 5\)"),
+    ([float('nan'), 2.0, 0.0], r"'ground_origin' must be finite"),
+])
+def test_a_ground_origin_is_a_finite_point_on_the_ground(tmp_path, origin, message):
+    path = write_tiles(tmp_path, np.zeros((5, 5), np.float32), POINT_KEYS, (1.0, 1.0),
+                       (0.0, 0.0), 1, 1)[0]
+    with pytest.raises(Exception, match=message):
+        mi.load_dict({'type': 'heightfield', 'filename': str(path), 'georeference': True,
+                      'ground_origin': origin})
+
+
+def test_a_ground_origin_in_a_scene_file(tmp_path):
+    path = write_tiles(tmp_path, np.arange(25, dtype=np.float32).reshape(5, 5), POINT_KEYS,
+                       (10.0, 10.0), (1000.0, 2000.0), 1, 1)[0]
+    (tmp_path / 'scene.xml').write_text(
+        f'<scene version="3.0.0"><shape type="heightfield" id="field">'
+        f'<string name="filename" value="{path}"/><boolean name="georeference" value="true"/>'
+        f'<point name="ground_origin" x="1000" y="2000" z="0"/></shape></scene>')
+    scene = mi.load_file(str(tmp_path / 'scene.xml'))
+    box = scene.shapes()[0].bbox()
+    # The first sample (north-west corner) at the origin, the grid east and south of it.
+    np.testing.assert_allclose([box.min.x, box.max.x, box.min.y, box.max.y],
+                               [0.0, 40.0, -40.0, 0.0], atol=1e-3)
+
+
+def test_a_tile_far_from_its_ground_origins_latitude_is_flattened_with_a_warning(tmp_path):
+    """A small tile measured with the lengths of a degree 16 degrees south of it: its rows
+    lie that far from where its degrees are measured."""
+    path = write_tiles(tmp_path, np.zeros((5, 5), np.float32), GEOGRAPHIC_POINT_KEYS,
+                       (0.01, 0.01), (10.0, 46.0), 1, 1)[0]
+    with logged_warnings() as warnings:
+        georeference(path, (10.0, 45.99))
+    assert warnings == []
+    with logged_warnings() as warnings:
+        georeference(path, (10.0, 30.0))
+    assert len(warnings) == 1 and re.search(
+        r"tile_0_0\.tif: georeference lays a raster whose rows lie up to 16 degrees of "
+        r"latitude from its ground origin's \(30\) flat", warnings[0])
