@@ -477,14 +477,24 @@ def renders_colours(path, variables=()):
     return kind not in AOV_INTEGRATORS
 
 
+#: Scenes of more height fields than this are loaded one shape after the other: Mitsuba's
+#: parallel loader nests the fields' loading on one thread (see
+#: :func:`mi_heightfield.shape.constructed`), which about 150 of them take beyond Python's
+#: recursion limit. 400 fields of 9 x 9 samples load in 0.5 s so.
+MOST_FIELDS_IN_PARALLEL = 64
+#: A height-field shape in a scene file's text.
+_HEIGHT_FIELD_TAG = re.compile(r'<shape\s[^>]*type\s*=\s*["\']heightfield["\']')
+
+
 def load_file(path, **variables):
     """``mi.load_file`` for scenes with height fields (``variables`` fill ``<default>``s)."""
     check_active_variant()
     path = existing_scene_file(path)
     text, variables, included = converted_scene_file(path, variables)
+    parallel = len(_HEIGHT_FIELD_TAG.findall(text)) <= MOST_FIELDS_IN_PARALLEL
     with relative_to(path, [file.parent for file in included]), exr_safe_threads():
         try:
-            scene = mi.load_string(text, **variables)
+            scene = mi.load_string(text, parallel=parallel, **variables)
         except RuntimeError as error:
             located = _located(str(error), path)
             if located == str(error):
@@ -567,6 +577,7 @@ def load_dict(scene_dict):
             scene_dict['integrator'] = {'type': default_integrator()}
         for key in keys:
             scene_dict[key] = _converted_integrator(scene_dict[key])
+    fields = sum(_is_height_field(value) for value in scene_dict.values())
     with exr_safe_threads():
-        scene = mi.load_dict(scene_dict)
+        scene = mi.load_dict(scene_dict, parallel=fields <= MOST_FIELDS_IN_PARALLEL)
     return check_integrator(scene)

@@ -1168,5 +1168,22 @@ def tensor(array):
     return mi.TensorXf(heights)
 
 
+def constructed(props):
+    """The :class:`HeightField` of ``props``, as Mitsuba's loader asks for it. Its parallel
+    loader builds the scene's shapes as tasks of one thread pool, and a thread that waits
+    (for Dr.Jit, reading the heights) runs other tasks meanwhile: each field loaded so nests
+    in the one before on the same thread, and about 150 of them exceed Python's recursion
+    limit. That is refused with the fix (the package's loaders load such scenes one shape
+    after the other: :data:`mi_heightfield.loading.MOST_FIELDS_IN_PARALLEL`)."""
+    try:
+        return HeightField(props)
+    except RecursionError:
+        raise HeightFieldError(
+            "heightfield: Mitsuba's parallel loader nested the loading of this scene's many "
+            "height fields beyond Python's recursion limit; load the scene with "
+            "mi_heightfield.load_dict or load_file (which load it one shape after the "
+            "other), or with mi.load_dict(..., parallel=False)") from None
+
+
 def register():
-    mi.register_shape(PLUGIN_NAME, lambda props: HeightField(props))
+    mi.register_shape(PLUGIN_NAME, constructed)

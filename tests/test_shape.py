@@ -308,3 +308,37 @@ def test_several_fields_answer_as_each_field_alone(last_leaf):
         for name in ('p', 'n', 'uv', 'dp_du'):
             mine, theirs = getattr(si, name).numpy(), getattr(alone, name).numpy()
             np.testing.assert_array_equal(mine[:, mask.numpy()], theirs[:, mask.numpy()])
+
+
+#: More fields than Mitsuba's parallel loader can nest on one thread (about 150).
+MANY_FIELDS = 400
+
+
+def test_a_scene_of_hundreds_of_fields_loads_through_the_packages_loaders(tmp_path):
+    """Mitsuba's parallel loader nests each field's loading in the one before on a waiting
+    thread, and about 150 of them exceeded Python's recursion limit: the package's loaders
+    load such scenes one shape after the other, from a dict and from a scene file; plain
+    ``mi.load_dict`` loads them too, or refuses them with the fix, never worse."""
+    import mi_heightfield
+    np.save(tmp_path / 'tile.npy', fbm(5, 5, seed=1))
+    offsets = [[2.0 * (index % 20), 2.0 * (index // 20), 0.0] for index in range(MANY_FIELDS)]
+    scene = mi_heightfield.load_dict({
+        'type': 'scene', **{f'field_{index}': {
+            'type': 'heightfield', 'filename': str(tmp_path / 'tile.npy'),
+            'to_world': mi.ScalarTransform4f().translate(offset)}
+            for index, offset in enumerate(offsets)}})
+    assert len(scene.shapes()) == MANY_FIELDS
+    shapes = ''.join(f'<shape type="heightfield"><string name="filename" value="tile.npy"/>'
+                     f'<transform name="to_world"><translate value="{x}, {y}, 0"/></transform>'
+                     f'</shape>' for x, y, _ in offsets)
+    (tmp_path / 'many.xml').write_text(f'<scene version="3.0.0">{shapes}</scene>')
+    assert len(mi_heightfield.load_file(tmp_path / 'many.xml').shapes()) == MANY_FIELDS
+    try:
+        plain = mi.load_dict({'type': 'scene', **{
+            f'field_{index}': {'type': 'heightfield', 'filename': str(tmp_path / 'tile.npy'),
+                               'to_world': mi.ScalarTransform4f().translate(offset)}
+            for index, offset in enumerate(offsets)}})
+    except RuntimeError as error:
+        assert "load the scene with mi_heightfield.load_dict or load_file" in str(error)
+    else:
+        assert len(plain.shapes()) == MANY_FIELDS

@@ -16,13 +16,13 @@ import time
 from pathlib import Path
 
 import numpy as np
-import drjit as dr
 import mitsuba as mi
 
 from . import FIGURES, markdown_table, prose, target_stem
 from .frames import (MATERIAL, PAIRED_PASSES, PAIRED_SEED, Field, dem_field,
                      paired_pass_seconds, relative_rmse, scene_dict)
 from .secondary import cpu_description
+from ..loading import load_dict
 from ..shape import tensor
 from ..tessellate import tessellate
 
@@ -75,7 +75,7 @@ def tiles_scene(tiles, field, renderer, resolution, spp, depth):
         else:
             scene[f'tile_{index}'] = tessellate(tile.heights, tile.scale, tile.to_world,
                                                 bsdf=mi.load_dict(MATERIAL))
-    return mi.load_dict(scene)
+    return load_dict(scene)
 
 
 def measure(field, k, resolution, spp, depth):
