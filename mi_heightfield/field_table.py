@@ -218,26 +218,33 @@ class FieldTable:
         self.widest = dr.opaque(mi.Float, float((far - near).max()))
         self.union = (dr.opaque(mi.Point3f, lo.min(axis=0).tolist()),
                       dr.opaque(mi.Point3f, hi.max(axis=0).tolist()))
-        # Tiles of a grid are walked cell by cell instead (_grid_walk): each field's box.
+        # Tiles of a grid are walked cell by cell instead (_grid_walk).
         exact = [field.exact_bbox() for field in self.fields]
-        layout = grid_layout(*(np.array([getattr(box, side) for box in exact], dtype=np.float64)
-                               for side in ('min', 'max')),
-                             *(np.array([box[side] for box in boxes], dtype=np.float64)
-                               for side in (0, 1)))
-        self.grid = None
-        if layout is not None:
-            self.grid = layout
-            self.grid_fields = mi.UInt32(layout.fields)
-            self.boxes = tuple(mi.Point3f(np.array([box[side] for box in boxes]).T)
-                               for side in (0, 1))
-            self.grid_values = {name: dr.opaque(kind, getattr(layout, name)) for name, kind in
-                                (('x0', mi.Float), ('y0', mi.Float), ('pitch_x', mi.Float),
-                                 ('pitch_y', mi.Float), ('columns', mi.Int32),
-                                 ('rows', mi.Int32), ('slack', mi.Float))}
+        self.grid = grid_layout(
+            *(np.array([getattr(box, side) for box in exact], dtype=np.float64)
+              for side in ('min', 'max')),
+            *(np.array([box[side] for box in boxes], dtype=np.float64) for side in (0, 1)))
+        if self.grid is not None:
+            self._hold_grid(boxes)
         self.shapes = mi.ShapePtr(self.fields)
         self.count = dr.opaque(mi.UInt32, len(self.fields))
         self.leaf = self.fields[0].intersect_leaf
-        # What the surface interactions of the hits read per field (surface_interaction).
+        self._hold_placements()
+
+    def _hold_grid(self, boxes):
+        """What :meth:`_grid_walk` reads: the field of each cell, each field's culling box
+        (``boxes``, float32 ``(lo, hi)`` per field) and the grid's numbers, opaque."""
+        self.grid_fields = mi.UInt32(self.grid.fields)
+        self.boxes = tuple(mi.Point3f(np.array([box[side] for box in boxes]).T)
+                           for side in (0, 1))
+        self.grid_values = {name: dr.opaque(kind, getattr(self.grid, name)) for name, kind in
+                            (('x0', mi.Float), ('y0', mi.Float), ('pitch_x', mi.Float),
+                             ('pitch_y', mi.Float), ('columns', mi.Int32), ('rows', mi.Int32),
+                             ('slack', mi.Float))}
+
+    def _hold_placements(self):
+        """What :meth:`surface_interaction` reads per field: its transform, scale, normal
+        flips and kind of shading normal."""
         transforms, normal_signs, scales = zip(*(field.placement for field in self.fields))
         self.transforms = dr.zeros(mi.Transform4f, len(self.fields))
         for part in ('matrix', 'inverse_transpose'):
@@ -439,7 +446,7 @@ class FieldTable:
 
         def within(i, j, last, column_lo, tmax, on):
             # Still among the columns, and the column not beyond the nearest hit.
-            return (on & (mi.Int32(step_x) * (last_column - i) >= 0)
+            return (on & (step_x * (last_column - i) >= 0)
                     & ~(column_lo > tmax * CULL_T_WIDENING))
 
         def advance(i, j, last, column_lo, tmax, on):
@@ -505,10 +512,11 @@ class FieldTable:
     def surface_interaction(self, ray, pi, active):
         """The surface interactions of ``ray``'s hits ``pi`` (of :meth:`nearest`) where
         ``active``, for all the table's fields at once: each lane reads its field's sizes,
-        samples, scale and placement by the index its hit carries. The bits each field's own
-        ``compute_surface_interaction`` gives where :meth:`interacts_for` the ray; a kernel
-        then holds one surface interaction instead of one per field (64 tiles: a quarter of
-        the operations in the kernels of a path-traced frame)."""
+        samples, scale and placement by the index its hit carries. For rays it
+        :meth:`interacts_for`, these are the bits each field's own
+        ``compute_surface_interaction`` gives; a kernel then holds one surface interaction
+        instead of one per field (64 tiles: a quarter of the operations in the kernels of a
+        path-traced frame)."""
         active = mi.Bool(active) & dr.isfinite(pi.t)
         index = pi.shape_index & (TABLE_HIT - 1)
 
