@@ -37,7 +37,7 @@ from .checkpoint import files_digest
 from .exr_threads import exr_safe_threads
 from .loading import (explicit_variables, load_file, readable_scene_file, scene_files,
                       switches_unlogged)
-from .progress import render_in_passes, rendered_counts, rendered_spp
+from .progress import render_in_passes, rendered_counts
 from .scene import height_fields
 from .shape import tensor
 
