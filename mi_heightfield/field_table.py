@@ -103,52 +103,76 @@ def walking_orders(lo, hi):
 
 @dataclass
 class GridLayout:
-    """Boxes that tile a rectangle in ``columns x rows`` cells of one size (a terrain cut
-    into tiles): cell ``(i, j)`` spans ``x0 + i pitch_x .. x0 + (i + 1) pitch_x`` (and so
-    in y) and holds field ``fields[j * columns + i]``; every box lies within its cell
-    widened by ``slack`` (world units)."""
-    x0: float
-    y0: float
-    pitch_x: float
-    pitch_y: float
-    columns: int
-    rows: int
+    """Boxes that tile a rectangle in ``columns x rows`` cells (a terrain cut into tiles):
+    cell ``(i, j)`` spans ``x_edges[i] .. x_edges[i + 1]`` and ``y_edges[j] .. y_edges[j +
+    1]`` and holds field ``fields[j * columns + i]``; every box lies within its cell widened
+    by ``slack`` (world units)."""
+    x_edges: np.ndarray
+    y_edges: np.ndarray
     fields: np.ndarray
     slack: float
+    uniform: bool  # cells of one size: the walk computes their edges instead of reading them
+
+    @property
+    def columns(self):
+        return len(self.x_edges) - 1
+
+    @property
+    def rows(self):
+        return len(self.y_edges) - 1
+
+
+def _grid_edges(lo, hi, tolerance):
+    """The cells' edges along one axis of boxes spanning ``lo .. hi`` there, and each box's
+    cell, or None where the boxes do not fall into cells that share their borders (each box
+    as wide as its cell, to ``tolerance``)."""
+    starts = []
+    for value in np.sort(lo):
+        if not starts or value - starts[-1] > tolerance:
+            starts.append(value)
+    starts = np.array(starts)
+    cell = np.clip(np.searchsorted(starts + tolerance, lo), 0, len(starts) - 1)
+    ends = np.array([np.median(hi[cell == index]) for index in range(len(starts))])
+    if (np.abs(lo - starts[cell]).max() > tolerance or np.abs(hi - ends[cell]).max() > tolerance
+            or np.abs(ends[:-1] - starts[1:]).max(initial=0.0) > 2 * tolerance
+            or (ends - starts).min() <= 4 * tolerance):
+        return None
+    return np.concatenate([[starts[0]], (ends[:-1] + starts[1:]) / 2, [ends[-1]]]), cell
 
 
 def grid_layout(lo, hi, culled_lo, culled_hi):
     """The :class:`GridLayout` of the boxes ``lo``, ``hi`` (``F x 3``, float64: the fields'
-    own), or None where they do not tile a rectangle in equal cells, one box to a cell (each
-    as wide as its cell, to 1e-3 of it and the rounding of float32 coordinates); its slack
-    covers their culling boxes ``culled_lo``, ``culled_hi``."""
-    centre, size = (lo + hi) / 2, hi - lo
+    own), or None where they do not tile a rectangle in cells, one box to a cell (each as
+    wide as its cell, to 1e-3 of the narrowest cell and the rounding of float32
+    coordinates); its slack covers their culling boxes ``culled_lo``, ``culled_hi``."""
     rounding = 2.0 ** -20 * np.abs(np.concatenate([lo, hi])).max()
     axes = []
     for axis in (0, 1):
-        c, width = centre[:, axis], np.median(size[:, axis])
+        width = (hi[:, axis] - lo[:, axis]).min()
         if not width > 0:
             return None
-        index = np.round((c - c.min()) / width).astype(np.int64)
-        count = int(index.max()) + 1
-        pitch = (c.max() - c.min()) / (count - 1) if count > 1 else width
-        tolerance = 1e-3 * pitch + rounding
-        if (np.abs(c - (c.min() + index * pitch)).max() > tolerance
-                or np.abs(size[:, axis] - pitch).max() > 2 * tolerance):
+        found = _grid_edges(lo[:, axis], hi[:, axis], 1e-3 * width + rounding)
+        if found is None:
             return None
-        axes.append((c.min() - pitch / 2, pitch, count, index))
-    (x0, pitch_x, columns, i), (y0, pitch_y, rows, j) = axes
+        axes.append(found)
+    (x_edges, i), (y_edges, j) = axes
+    columns, rows = len(x_edges) - 1, len(y_edges) - 1
+    # Cells of one size (to 1e-3 of it) are taken as exactly equal, the slack covering the rest.
+    uniform = all(np.ptp(np.diff(edges)) <= 1e-3 * np.diff(edges).mean()
+                  for edges in (x_edges, y_edges))
+    if uniform:
+        x_edges, y_edges = (np.linspace(edges[0], edges[-1], len(edges))
+                            for edges in (x_edges, y_edges))
     cells = j * columns + i
     if columns * rows != len(lo) or len(np.unique(cells)) != len(lo):
         return None
     fields = np.empty(len(lo), dtype=np.uint32)
     fields[cells] = np.arange(len(lo))
-    beyond = max(np.max(np.maximum(x0 + i * pitch_x - culled_lo[:, 0],
-                                   culled_hi[:, 0] - x0 - (i + 1) * pitch_x)),
-                 np.max(np.maximum(y0 + j * pitch_y - culled_lo[:, 1],
-                                   culled_hi[:, 1] - y0 - (j + 1) * pitch_y)), 0.0)
-    return GridLayout(x0, y0, pitch_x, pitch_y, columns, rows, fields,
-                      2 * beyond + GRID_SLACK * min(pitch_x, pitch_y))
+    beyond = max(np.max(np.maximum(x_edges[i] - culled_lo[:, 0], culled_hi[:, 0] - x_edges[i + 1])),
+                 np.max(np.maximum(y_edges[j] - culled_lo[:, 1], culled_hi[:, 1] - y_edges[j + 1])),
+                 0.0)
+    cell = min(np.diff(x_edges).min(), np.diff(y_edges).min())
+    return GridLayout(x_edges, y_edges, fields, 2 * beyond + GRID_SLACK * cell, uniform)
 
 
 #: The widening of a grid's cells, relative to their size, beyond the widening of the
@@ -237,10 +261,14 @@ class FieldTable:
         self.grid_fields = mi.UInt32(self.grid.fields)
         self.boxes = tuple(mi.Point3f(np.array([box[side] for box in boxes]).T)
                            for side in (0, 1))
-        self.grid_values = {name: dr.opaque(kind, getattr(self.grid, name)) for name, kind in
-                            (('x0', mi.Float), ('y0', mi.Float), ('pitch_x', mi.Float),
-                             ('pitch_y', mi.Float), ('columns', mi.Int32), ('rows', mi.Int32),
-                             ('slack', mi.Float))}
+        grid = self.grid
+        self.grid_values = {
+            'edges': [mi.Float(edges.astype(np.float32)) for edges in (grid.x_edges, grid.y_edges)],
+            'origin': [dr.opaque(mi.Float, edges[0]) for edges in (grid.x_edges, grid.y_edges)],
+            'pitch': [dr.opaque(mi.Float, (edges[-1] - edges[0]) / (len(edges) - 1))
+                      for edges in (grid.x_edges, grid.y_edges)],
+            'count': [dr.opaque(mi.Int32, count) for count in (grid.columns, grid.rows)],
+            'slack': dr.opaque(mi.Float, grid.slack)}
 
     def _hold_placements(self):
         """What :meth:`surface_interaction` reads per field: its transform, scale, normal
@@ -410,39 +438,61 @@ class FieldTable:
         widening = g['slack'] + 4 * rounding + CULL_BOX_WIDENING * t_end * (
             dr.abs(d_x) + dr.abs(d_y))
 
-        def cell_index(x, origin, pitch, count):
-            return dr.clip(mi.Int32(dr.floor((x - origin) / pitch)), 0, count - 1)
+        counts = g['count']
+        if self.grid.uniform:
+            def edge(axis, index):
+                return g['origin'][axis] + mi.Float(index) * g['pitch'][axis]
 
-        def span(o, d, t_lo, t_hi, origin, pitch, count):
+            def cell_index(x, axis):
+                return dr.clip(mi.Int32(dr.floor((x - g['origin'][axis]) / g['pitch'][axis])),
+                               0, counts[axis] - 1)
+        else:
+            def edge(axis, index):
+                return dr.gather(mi.Float, g['edges'][axis],
+                                 mi.UInt32(dr.clip(index, 0, counts[axis])))
+
+            def cell_index(x, axis):
+                # The cell holding x (clamped to the grid): a binary search of the edges.
+                def halving(lo, hi):
+                    return hi - lo > 1
+
+                def halve(lo, hi):
+                    mid = (lo + hi) >> 1
+                    below = edge(axis, mid) <= x
+                    return dr.select(below, mid, lo), dr.select(below, hi, mid)
+                zero = dr.zeros(mi.Int32, dr.width(x))
+                lo, _ = dr.while_loop(state=(zero, zero + counts[axis]), cond=halving,
+                                      body=halve, label='heightfield_grid_cell')
+                return lo
+
+        def span(o, d, t_lo, t_hi, axis):
             # The first and last cell (in the ray's direction along the axis) that the ray's
             # path between t_lo and t_hi crosses, widened.
             a, b = dr.fma(d, t_lo, o), dr.fma(d, t_hi, o)
-            low = cell_index(dr.minimum(a, b) - widening, origin, pitch, count)
-            high = cell_index(dr.maximum(a, b) + widening, origin, pitch, count)
+            low = cell_index(dr.minimum(a, b) - widening, axis)
+            high = cell_index(dr.maximum(a, b) + widening, axis)
             return dr.select(d < 0, high, low), dr.select(d < 0, low, high)
 
         inv_x = dr.rcp(d_x)
 
         def column(i):
             # Column i's rows, first and last, and when the ray enters the column (widened).
-            edge = g['x0'] + mi.Float(i) * g['pitch_x']
-            t_a = (edge - widening - ray.o.x) * inv_x
-            t_b = (edge + g['pitch_x'] + widening - ray.o.x) * inv_x
+            t_a = (edge(0, i) - widening - ray.o.x) * inv_x
+            t_b = (edge(0, i + 1) + widening - ray.o.x) * inv_x
             flat = d_x == 0
             t_lo = dr.select(flat, t_start, dr.maximum(dr.minimum(t_a, t_b), t_start))
             t_hi = dr.select(flat, t_end, dr.minimum(dr.maximum(t_a, t_b), t_end))
-            first, last = span(ray.o.y, d_y, t_lo, t_hi, g['y0'], g['pitch_y'], g['rows'])
+            first, last = span(ray.o.y, d_y, t_lo, t_hi, 1)
             return first, last, t_lo
 
-        first_column, last_column = span(ray.o.x, d_x, t_start, t_end, g['x0'], g['pitch_x'],
-                                         g['columns'])
+        first_column, last_column = span(ray.o.x, d_x, t_start, t_end, 0)
         inv_y = dr.rcp(d_y)
 
         def row_entry(j):
             # When the ray enters row j (widened), in its y direction.
-            edge = g['y0'] + mi.Float(dr.select(d_y < 0, j + 1, j)) * g['pitch_y']
+            border = edge(1, dr.select(d_y < 0, j + 1, j))
             return dr.select(d_y == 0, t_start,
-                             (edge - mi.Float(step_y) * widening - ray.o.y) * inv_y)
+                             (border - mi.Float(step_y) * widening - ray.o.y) * inv_y)
 
         def within(i, j, last, column_lo, tmax, on):
             # Still among the columns, and the column not beyond the nearest hit.
@@ -460,7 +510,7 @@ class FieldTable:
                     tmax, on)
 
         def index_at(i, j, on):
-            return dr.gather(mi.UInt32, self.grid_fields, mi.UInt32(j * g['columns'] + i), on)
+            return dr.gather(mi.UInt32, self.grid_fields, mi.UInt32(j * counts[0] + i), on)
 
         def skipped(i, j, last, column_lo, tmax, on):
             live = within(i, j, last, column_lo, tmax, on)

@@ -373,24 +373,30 @@ def test_a_tables_surface_interactions_are_each_fields_own(monkeypatch):
        magnitude=st.sampled_from([1e-3, 1.0, 1e4]), far=st.booleans())
 def test_a_grid_of_random_tiles_answers_as_its_tiles_do_one_by_one(columns, rows, seed,
                                                                    magnitude, far):
-    """Tiles of one grid (walked cell by cell), each of its own sample count (down to one
-    cell), some mirrored or turned half a turn, heights flipped by a negative scale, the
-    grid at a world scale from 1e-3 to 1e4, near the origin or far from it; rays from above,
-    below and inside, along the seams and through the corners, level ones, along the axes
-    and some ending early: the nearest hits and shadow tests are the tiles' traced one
-    after the other, bit for bit."""
+    """Tiles of one grid (walked cell by cell), its columns and rows of their own widths
+    (equal in odd seeds), each tile of its own sample count (down to one cell), some
+    mirrored or turned half a turn, heights flipped by a negative scale, the grid at a world
+    scale from 1e-3 to 1e4, near the origin or far from it; rays from above, below and
+    inside, along the seams and through the corners, level ones, along the axes and some
+    ending early: the nearest hits and shadow tests are the tiles' traced one after the
+    other, bit for bit."""
     from mi_heightfield.scene import SceneGeometry
     rng = np.random.default_rng(seed)
     offset = np.array([3e3, -2e3, 1e3]) * magnitude if far else np.zeros(3)
-    pitch = np.array([rng.uniform(0.2, 0.6), rng.uniform(0.2, 0.6)]) * magnitude
+    widths = [rng.uniform(0.2, 0.6, count) * magnitude for count in (columns, rows)]
+    if seed % 2:
+        widths = [np.full_like(width, width[0]) for width in widths]
+    edges = [np.concatenate([[0.0], np.cumsum(width)]) for width in widths]
     fields = {}
     for i in range(columns):
         for j in range(rows):
-            centre = offset[:2] + (np.array([i, j]) + 0.5) * pitch
+            centre = offset[:2] + [(edges[0][i] + edges[0][i + 1]) / 2,
+                                   (edges[1][j] + edges[1][j + 1]) / 2]
+            size = [widths[0][i], widths[1][j]]
             turn = mi.ScalarTransform4f().rotate([0, 0, 1], float(rng.choice([0, 180])))
             mirror = mi.ScalarTransform4f().scale([*rng.choice([-1.0, 1.0], 2), 1])
             to_world = (mi.ScalarTransform4f().translate([*centre, offset[2]])
-                        .scale([*(pitch / 2), magnitude]) @ turn @ mirror)
+                        .scale([size[0] / 2, size[1] / 2, magnitude]) @ turn @ mirror)
             samples = rng.integers(2, 20, 2)
             fields[f'tile_{i}_{j}'] = {
                 'type': 'heightfield', 'to_world': to_world,
@@ -401,14 +407,15 @@ def test_a_grid_of_random_tiles_answers_as_its_tiles_do_one_by_one(columns, rows
         return
     geometry = SceneGeometry(mi.load_dict({'type': 'scene', **fields}))
     assert geometry.table is not None and geometry.table.grid is not None
+    assert geometry.table.grid.uniform == bool(seed % 2)
     count = 4096
-    size = pitch * [columns, rows]
+    size = np.array([edges[0][-1], edges[1][-1]])
     origin = np.concatenate([offset[:2, None] + rng.uniform(-0.2, 1.2, (2, count))
                              * size[:, None],
                              offset[2] + rng.uniform(-2, 2, (1, count)) * magnitude])
     seams = count // 4  # on a seam along x or y, or on a corner
-    on_x = rng.integers(0, columns + 1, seams) * pitch[0] + offset[0]
-    on_y = rng.integers(0, rows + 1, seams) * pitch[1] + offset[1]
+    on_x = edges[0][rng.integers(0, columns + 1, seams)] + offset[0]
+    on_y = edges[1][rng.integers(0, rows + 1, seams)] + offset[1]
     kind = rng.integers(0, 3, seams)
     origin[0, :seams] = np.where(kind != 1, on_x, origin[0, :seams])
     origin[1, :seams] = np.where(kind != 0, on_y, origin[1, :seams])
