@@ -21,7 +21,7 @@ are hit as near, at a tile's border shared with its neighbour, the one its walk 
 within its own accuracy with the order in which the fields are met.)
 A lane walks the fields in an order by its direction's octant (:func:`walking_orders`), in
 which it crosses tiles, and ends its walk at the first box beyond its nearest hit. Fields
-whose boxes tile a rectangle in equal cells (:func:`grid_layout`: a terrain in k x k tiles)
+whose boxes tile a rectangle in cells (:func:`grid_layout`: a terrain in k x k tiles)
 are walked cell by cell along the ray's path instead (:meth:`FieldTable._grid_walk`), so
 that a lane tests only the boxes on its path, not those beside it on the octant's diagonal:
 frames of 8 x 8 tiles 1.44x as fast, 4 x 4 1.18x, 2 x 2 1.07x.
