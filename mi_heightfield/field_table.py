@@ -197,10 +197,10 @@ TABLE_HIT = 1 << 31
 
 
 class FieldTable:
-    """The mipmaps of ``fields`` (height-field shapes, at least two, that
-    :meth:`suits`) as one, for :meth:`nearest` and :meth:`blocked` queries of world-space
-    rays. A plain class, as :class:`~mi_heightfield.scene.SceneAnalysis` (which holds it):
-    Dr.Jit would traverse a dataclass into the state of the symbolic loops around it."""
+    """The mipmaps of ``fields`` (height-field shapes that :meth:`suits`) as one, for
+    :meth:`nearest` and :meth:`blocked` queries of world-space rays. A plain class, as
+    :class:`~mi_heightfield.scene.SceneAnalysis` (which holds it): Dr.Jit would traverse a
+    dataclass into the state of the symbolic loops around it."""
 
     def __init__(self, fields):
         self.fields = list(fields)
@@ -227,48 +227,53 @@ class FieldTable:
         matrices = np.array([field.grid_from_world64 for field in self.fields])
         self.grid_from_world = [[mi.Float64(matrices[:, row, column]) for column in range(4)]
                                 for row in range(3)]
-        boxes = [[np.array(corner.numpy(), dtype=np.float32).ravel()
-                  for corner in field.culling_bounds] for field in self.fields]
-        order, near, far = walking_orders(*(np.array([box[side] for box in boxes],
-                                                     dtype=np.float64) for side in (0, 1)))
-        self.order = mi.UInt32(order)
-        # What the walk tests at each place of each octant's order, 8 floats in a row (one
-        # cache line's gathers instead of nine arrays'): near, far, the box's lo and hi.
-        lo, hi = (np.array([box[side] for box in boxes])[order] for side in (0, 1))
-        self.walk = mi.Float(np.concatenate([near[:, None], far[:, None], lo, hi], axis=1)
-                             .astype(np.float32).ravel())
-        # The widest box along any octant's signs: a box whose near end lies more than
-        # this before a point lies wholly before it.
-        self.widest = dr.opaque(mi.Float, float((far - near).max()))
+        # Each field's culling box, float32: F x 3 corners, low and high.
+        lo, hi = (np.array([np.array(field.culling_bounds[side].numpy(), dtype=np.float32)
+                            .ravel() for field in self.fields]) for side in (0, 1))
         self.union = (dr.opaque(mi.Point3f, lo.min(axis=0).tolist()),
                       dr.opaque(mi.Point3f, hi.max(axis=0).tolist()))
-        # Tiles of a grid are walked cell by cell instead (_grid_walk).
         exact = [field.exact_bbox() for field in self.fields]
         self.grid = grid_layout(
             *(np.array([getattr(box, side) for box in exact], dtype=np.float64)
-              for side in ('min', 'max')),
-            *(np.array([box[side] for box in boxes], dtype=np.float64) for side in (0, 1)))
+              for side in ('min', 'max')), lo.astype(np.float64), hi.astype(np.float64))
         if self.grid is not None:
-            self._hold_grid(boxes)
+            self._hold_grid(lo, hi)
+        else:
+            self._hold_octant_walk(lo, hi)
         self.shapes = mi.ShapePtr(self.fields)
         self.count = dr.opaque(mi.UInt32, len(self.fields))
         self.leaf = self.fields[0].intersect_leaf
         self._hold_placements()
 
-    def _hold_grid(self, boxes):
+    def _hold_octant_walk(self, lo, hi):
+        """What :meth:`_octant_walk` reads, from the fields' culling boxes ``lo``, ``hi``
+        (``F x 3``, float32): each octant's order of the fields, and at each of its places
+        the box's near and far ends along the octant's signs and its corners."""
+        order, near, far = walking_orders(lo.astype(np.float64), hi.astype(np.float64))
+        self.order = mi.UInt32(order)
+        # 8 floats in a row (one cache line's gathers instead of nine arrays').
+        self.walk = mi.Float(np.concatenate([near[:, None], far[:, None], lo[order],
+                                             hi[order]], axis=1).astype(np.float32).ravel())
+        # The widest box along any octant's signs: a box whose near end lies more than
+        # this before a point lies wholly before it.
+        self.widest = dr.opaque(mi.Float, float((far - near).max()))
+
+    def _hold_grid(self, lo, hi):
         """What :meth:`_grid_walk` reads: the field of each cell, each field's culling box
-        (``boxes``, float32 ``(lo, hi)`` per field) and the grid's numbers, opaque."""
-        self.grid_fields = mi.UInt32(self.grid.fields)
-        self.boxes = tuple(mi.Point3f(np.array([box[side] for box in boxes]).T)
-                           for side in (0, 1))
+        (``lo``, ``hi``, ``F x 3``, float32) and the grid's numbers: its edges, or for cells
+        of one size its origin and pitch, opaque."""
         grid = self.grid
-        self.grid_values = {
-            'edges': [mi.Float(edges.astype(np.float32)) for edges in (grid.x_edges, grid.y_edges)],
-            'origin': [dr.opaque(mi.Float, edges[0]) for edges in (grid.x_edges, grid.y_edges)],
-            'pitch': [dr.opaque(mi.Float, (edges[-1] - edges[0]) / (len(edges) - 1))
-                      for edges in (grid.x_edges, grid.y_edges)],
-            'count': [dr.opaque(mi.Int32, count) for count in (grid.columns, grid.rows)],
-            'slack': dr.opaque(mi.Float, grid.slack)}
+        self.grid_fields = mi.UInt32(grid.fields)
+        self.boxes = (mi.Point3f(lo.T), mi.Point3f(hi.T))
+        axes = (grid.x_edges, grid.y_edges)
+        self.grid_values = {'count': [dr.opaque(mi.Int32, len(edges) - 1) for edges in axes],
+                            'slack': dr.opaque(mi.Float, grid.slack)}
+        if grid.uniform:
+            self.grid_values['origin'] = [dr.opaque(mi.Float, edges[0]) for edges in axes]
+            self.grid_values['pitch'] = [dr.opaque(mi.Float, (edges[-1] - edges[0])
+                                                   / (len(edges) - 1)) for edges in axes]
+        else:
+            self.grid_values['edges'] = [mi.Float(edges.astype(np.float32)) for edges in axes]
 
     def _hold_placements(self):
         """What :meth:`surface_interaction` reads per field: its transform, scale, normal
