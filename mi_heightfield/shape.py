@@ -1113,9 +1113,11 @@ def interaction_at(ray, pi, active, t, geometry, to_world, flip, shading_normal,
 def preliminary_intersection(t, u, v, cell_x, cell_y, nx, shape):
     """The ``mi.PreliminaryIntersection3f`` of hits at ``t`` in cell ``(cell_x, cell_y)``
     of a grid ``nx`` cells wide, at ``(u, v)`` in it, on ``shape`` (the null pointer where
-    nothing was hit): a field's primitive is its cell, row-major."""
+    nothing was hit, and ``t`` infinite): a field's primitive is its cell, row-major.
+    ``valid`` marks the hits, as on Mitsuba's own shapes (``pi.is_valid()`` reads it)."""
     pi = dr.zeros(mi.PreliminaryIntersection3f, dr.width(t))
     pi.t = t
+    pi.valid = dr.isfinite(t)
     pi.prim_uv = mi.Point2f(u, v)
     pi.prim_index = mi.UInt32(cell_y * nx + cell_x)
     pi.shape = shape

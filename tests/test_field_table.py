@@ -218,8 +218,10 @@ def test_a_table_answers_rays_from_inside_and_beside_its_boxes(any_hit, layout, 
         np.testing.assert_array_equal(mine, expected)
         assert 0.1 < mine.mean() < 0.8
     else:
-        t = geometry.ray_intersect_preliminary(ray).t.numpy()
+        pi = geometry.ray_intersect_preliminary(ray)
+        t = pi.t.numpy()
         assert 0.1 < np.isfinite(t).mean() < 0.8
+        np.testing.assert_array_equal(pi.is_valid().numpy(), np.isfinite(t))
         if leaf == 'search':
             # Sampled: where a cell's samples lie depends on where the range ends, the
             # nearest hit so far, which the fields meet in another order one by one.

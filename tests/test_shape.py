@@ -30,6 +30,7 @@ def test_preliminary_intersection_and_ray_test():
          + heights[r0 + 1, c0] * (1 - fu) * fv + heights[r0 + 1, c0 + 1] * fu * fv)
     assert t[0] == pytest.approx(5 - (2 * h - 1), rel=1e-5)
     assert np.isinf(t[1]) and np.isinf(t[2])  # beside the field; pointing up, away
+    np.testing.assert_array_equal(pi.is_valid().numpy(), [True, False, False])
     assert pi.prim_index.numpy()[0] == r0 * (cols - 1) + c0
     np.testing.assert_allclose(pi.prim_uv.numpy()[:, 0], [fu, fv], atol=1e-5)
     np.testing.assert_array_equal(shape.ray_test(down).numpy(), [True, False, False])
