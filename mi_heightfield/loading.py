@@ -113,6 +113,24 @@ def default_integrator():
     return 'hf_path'
 
 
+def warn_of_mixed_grounds(fields):
+    """Log a warning where ``fields`` placed by a ``ground_origin`` name more than one CRS:
+    each origin is then in its own CRS's coordinates, and such tiles meet only where every
+    origin names the same point on the ground (one CRS's tiles, given one origin, meet at
+    their shared samples by themselves)."""
+    crss = {}
+    for field in fields:
+        if field.placed_by is not None:
+            crss.setdefault(field.placed_by.crs, []).append(field.id())
+    if len(crss) > 1:
+        named = '; '.join(f"{crs}: {', '.join(ids)}" for crs, ids in sorted(crss.items()))
+        mi.Log(mi.LogLevel.Warn,
+               f"heightfield: the fields placed by 'ground_origin' lie in {len(crss)} CRSs "
+               f"({named}); each 'ground_origin' is read in its own field's CRS, so they "
+               f"line up only if every one names the same point on the ground; reproject "
+               f"the tiles into one CRS (gdalwarp -t_srs) to place them by one origin")
+
+
 def check_integrator(scene):
     """Raise :class:`IntegratorError` if ``scene`` has height fields its integrator misses,
     or if the integrator is one of ours rendering AOVs (``hf_aov``) and a sensor's film
@@ -120,6 +138,7 @@ def check_integrator(scene):
     3.9.1's ``aov`` loads such a scene and crashes the process when it renders it),
     :class:`~mi_heightfield.scene.ShapeGroupError` if a field is inside a shapegroup."""
     check_no_instanced_fields(scene)
+    warn_of_mixed_grounds(height_fields(scene))
     integrator = scene.integrator()
     if isinstance(integrator, HeightFieldIntegrator):
         for index, sensor in enumerate(scene.sensors()):

@@ -218,10 +218,12 @@ def _filename(props):
 
 
 def _placement(props):
-    """``(to_world, ground, flip_normals)``: the ``to_world`` parameter, the map from object
-    space to the GeoTIFF's ground applied before it (identity without ``georeference``),
-    both float64 matrices, and whether the geometric normals are flipped (a north-up
-    ground is a mirror, whose flip the field undoes by itself)."""
+    """``(to_world, ground, flip_normals, placed_by)``: the ``to_world`` parameter, the map
+    from object space to the GeoTIFF's ground applied before it (identity without
+    ``georeference``), both float64 matrices, whether the geometric normals are flipped (a
+    north-up ground is a mirror, whose flip the field undoes by itself), and the
+    :class:`~mi_heightfield.geotiff.GeoReference` of a field placed by a ``ground_origin``
+    (None otherwise: only such fields share a ground with others)."""
     to_world = transform_parameter(props, PLUGIN_NAME, 'to_world', mi.ScalarTransform4f(),
                                    error=HeightFieldError)
     matrix = np.array(to_world.matrix, dtype=np.float64)
@@ -231,13 +233,14 @@ def _placement(props):
         if origin is not None:
             raise HeightFieldError("heightfield: 'ground_origin' places a georeferenced "
                                    "GeoTIFF; set 'georeference' to true, or drop it")
-        return matrix, np.eye(4), flip_normals
+        return matrix, np.eye(4), flip_normals, None
     path = _filename(props) if 'filename' in props else ''
     if not path.lower().endswith(('.tif', '.tiff')):
         raise HeightFieldError("heightfield: 'georeference' places a GeoTIFF on its ground; "
                                "give a .tif 'filename', or place other data with 'to_world'")
     ground = georeference(path, origin)
-    return matrix, ground.matrix, flip_normals != ground.flip_normals
+    return (matrix, ground.matrix, flip_normals != ground.flip_normals,
+            None if origin is None else ground)
 
 
 def _ground_origin(props):
@@ -566,7 +569,7 @@ class HeightField(mi.Mesh):
         self._intersect_leaf = leaf_intersector(*self.leaf_kind)
         self.lod_angle = _checked_lod_angle(_real(props, 'lod_angle', 0.0))
         self.normals = _checked_choice('normals', _string(props, 'normals', 'smooth'), NORMALS)
-        matrix, self._ground64, self.flip_normals = _placement(props)
+        matrix, self._ground64, self.flip_normals, self.placed_by = _placement(props)
         _checked_to_world(matrix @ self._ground64)
         self.to_world = mi.ScalarTransform4f(matrix.astype(np.float32))
         # A field with an area light gets texture coordinates (all zero), so that its

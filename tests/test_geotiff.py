@@ -1145,3 +1145,31 @@ def test_a_tile_far_from_its_ground_origins_latitude_is_flattened_with_a_warning
     assert len(warnings) == 1 and re.search(
         r"tile_0_0\.tif: georeference lays a raster whose rows lie up to 16 degrees of "
         r"latitude from its ground origin's \(30\) flat", warnings[0])
+
+
+def test_fields_placed_by_ground_origins_in_two_crss_are_warned_of(tmp_path):
+    """Tiles of one CRS given one origin load quietly; with a tile of another CRS among
+    them (its origin then in other coordinates), the package's loader names both CRSs and
+    their fields."""
+    from mi_heightfield.loading import load_dict
+    heights = np.zeros((5, 9), np.float32)
+    projected = write_tiles(tmp_path, heights, POINT_KEYS, (10.0, 10.0), (1000.0, 2000.0),
+                            1, 2)
+    (tmp_path / 'geographic').mkdir()
+    geographic = write_tiles(tmp_path / 'geographic', heights, GEOGRAPHIC_POINT_KEYS,
+                             (0.01, 0.01), (10.0, 46.0), 1, 1)
+
+    def tile(path, origin):
+        return {'type': 'heightfield', 'filename': str(path), 'georeference': True,
+                'ground_origin': [*origin, 0.0]}
+
+    one_crs = {f'utm_{i}': tile(path, (1000.0, 2000.0)) for i, path in enumerate(projected)}
+    with logged_warnings() as warnings:
+        load_dict({'type': 'scene', **one_crs})
+    assert not any('CRSs' in warning for warning in warnings)
+    with logged_warnings() as warnings:
+        load_dict({'type': 'scene', **one_crs, 'lonlat': tile(geographic[0], (10.0, 46.0))})
+    mixed = [warning for warning in warnings if 'CRSs' in warning]
+    assert len(mixed) == 1 and re.search(
+        r"the fields placed by 'ground_origin' lie in 2 CRSs \(EPSG:32616: utm_0, utm_1; "
+        r"EPSG:4326 \(degrees, here in metres\): lonlat\).*reproject", mixed[0])
