@@ -8,8 +8,9 @@ for 51 s). In a table, each lane walks the fields its own ray may meet, one afte
 other, in one loop, so that a packet's lanes trace different fields at once and the kernels
 hold the traversal once, whatever the number of fields.
 
-The table holds its fields' tiled samples, maxima and minima one after the other (a copy
-beside each field's own, which the field's own queries and surface interactions read), and
+The table holds its fields' tiled samples, maxima and minima one after the other in one
+pool, of which each field's mipmap then holds a view (:func:`_pooled`: one copy of the
+values, read by the table and by the field's own queries and surface interactions), and
 per field its :class:`~mi_heightfield.traversal.GridConstants` with the starts in those
 arrays, its float64 world-to-grid matrix, its culling box and its shape pointer: a lane
 gathers them by its field's index. Every value is an array in memory, so a new table after an
@@ -47,6 +48,7 @@ import numpy as np
 import drjit as dr
 import mitsuba as mi
 
+from .heightmap import MAX_SAMPLES
 from .shape import (CULL_BOX_WIDENING, CULL_ORIGIN_ROUNDING, CULL_T_WIDENING, box_may_meet,
                     culled_range, interaction_at, origin_rounding, preliminary_intersection)
 from .surface import LaneGrids, object_geometry, smooth_normal
@@ -65,12 +67,24 @@ class TableHits:
     v: mi.Float
 
 
-def _concatenated(arrays):
-    """The ``mi.Float`` ``arrays`` one after the other, and the start of each. Copied
-    through NumPy: ``dr.concat`` compiles a kernel for every layout of sizes, so that a
-    tile updated to another size would compile one anew."""
-    starts = np.cumsum([0] + [dr.width(a) for a in arrays])[:-1]
-    return mi.Float(np.concatenate([a.numpy() for a in arrays])), [int(s) for s in starts]
+def _pooled(mips, name):
+    """The ``name`` arrays of ``mips`` (their tiled samples, maxima or minima) one after the
+    other in one pool, and the start of each in it; each mipmap then holds a view of its
+    part of the pool instead of its own array, which is freed.
+
+    Copied through NumPy: ``dr.concat`` compiles a kernel for every layout of sizes, so
+    that a tile updated to another size would compile one anew. On the LLVM backend a
+    ``mi.Float`` made from a contiguous NumPy array maps that memory and keeps the array
+    alive, and ``.numpy()`` of an evaluated array is a view of its memory: the pool and the
+    fields' views are one copy of the values, and a mipmap's next update builds arrays of
+    its own again (:meth:`~mi_heightfield.mipmap.MaxMipmap.update`, after which the table
+    is made anew)."""
+    arrays = [getattr(mip, name) for mip in mips]
+    starts = [int(start) for start in np.cumsum([0] + [dr.width(a) for a in arrays])[:-1]]
+    pool = np.concatenate([array.numpy() for array in arrays])
+    for mip, start, array in zip(mips, starts, arrays):
+        setattr(mip, name, mi.Float(pool[start:start + dr.width(array)]))
+    return mi.Float(pool), starts
 
 
 #: The octants of a ray's direction: octant ``(d.x < 0) + 2 (d.y < 0) + 4 (d.z < 0)`` has
@@ -186,10 +200,10 @@ WALK_VALUES = 8
 #: ``scenes/water.xml`` (a water surface over a sea floor) rendered 1.1-1.5x slower as a
 #: table, 2 x 2 tiles about as fast, 4 x 4 tiles 1.1-1.2x faster (AMD EPYC, Zen 5).
 LEAST_FIELDS = 4
-#: The most samples traced as a table, whose copy of them (about 4.7 bytes each) a scene
-#: then holds beside the fields' own: 2^26 samples (0.3 GiB) in all. Larger fields keep
-#: their memory and are traced field by field.
-MOST_SAMPLES = 2 ** 26
+#: The most samples a table holds, as stored (padded to the mipmaps' whole tiles): its
+#: pool is addressed with 32-bit indices, as one field's samples are
+#: (:data:`~mi_heightfield.heightmap.MAX_SAMPLES`).
+MOST_SAMPLES = MAX_SAMPLES
 #: Marks a table's hits in their ``mi.PreliminaryIntersection3f``'s ``shape_index``, whose
 #: other bits hold the hit field's index in the table; the indices of Embree's shapes never
 #: reach it.
@@ -206,9 +220,12 @@ class FieldTable:
         self.fields = list(fields)
         self.versions = [field.geometry_version for field in self.fields]
         mips = [field.mipmap for field in self.fields]
-        self.samples, sample_starts = _concatenated([m.samples for m in mips])
-        self.maxima, maxima_starts = _concatenated([m.maxima for m in mips])
-        self.minima, minima_starts = _concatenated([m.minima for m in mips])
+        # One array of a kind at a time: a build holds at most one kind's second copy.
+        self.samples, sample_starts = _pooled(mips, 'samples')
+        self.maxima, maxima_starts = _pooled(mips, 'maxima')
+        self.minima, minima_starts = _pooled(mips, 'minima')
+        for field in self.fields:
+            field.mipmap_moved()
         columns = {name: [] for name in GridConstants.values(mips[0])}
         columns['sample_base'] = []
         for mip, samples, maxima, minima in zip(mips, sample_starts, maxima_starts,
@@ -292,11 +309,10 @@ class FieldTable:
     @staticmethod
     def suits(fields):
         """Whether ``fields`` are traced as one table: at least :data:`LEAST_FIELDS`, at
-        most :data:`MOST_SAMPLES` samples in all, the same leaf intersector, no level of
+        most :data:`MOST_SAMPLES` samples stored in all, the same leaf intersector, no level of
         detail and no rescaled ``t``."""
         return (len(fields) >= LEAST_FIELDS and len({field.leaf_kind for field in fields}) == 1
-                and sum(field.mipmap.rows * field.mipmap.cols for field in fields)
-                <= MOST_SAMPLES
+                and sum(dr.width(field.mipmap.samples) for field in fields) <= MOST_SAMPLES
                 and all(field.lod_angle == 0 and not field.rescales_t for field in fields))
 
     def describes(self, fields):

@@ -689,6 +689,16 @@ class HeightField(mi.Mesh):
         if array.index == self._data_index and array.state != dr.VarState.Unevaluated:
             self._view_data()
 
+    def mipmap_moved(self):
+        """View ``data`` from the mipmap's arrays again after they were replaced by others
+        of the same values (views of a table's pool, :func:`~mi_heightfield.field_table.
+        _pooled`), so that the arrays they replaced are freed; unless ``data`` has been
+        given new heights since (they wait for ``params.update()``) or its gradients are
+        tracked."""
+        array = self.data.array
+        if array.index == self._data_index and not array.index_ad:
+            self._view_data()
+
     geometry_version = 0  # counts the commits: a table of fields made before is stale
 
     def _commit(self, user_to_world):

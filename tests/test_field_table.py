@@ -134,7 +134,9 @@ def test_fields_suit_a_table_when_they_share_their_leaf_and_need_no_rescale(monk
     heights = fbm(17, 17, seed=2)
     plain = [heightfield(heights, leaf='triangles') for _ in range(4)]
     assert FieldTable.suits(plain)
-    monkeypatch.setattr(field_table, 'MOST_SAMPLES', 4 * 17 * 17 - 1)  # its copy too large
+    stored = sum(dr.width(field.mipmap.samples) for field in plain)  # 17² in 8 x 8 tiles
+    assert stored == 4 * 24 * 24
+    monkeypatch.setattr(field_table, 'MOST_SAMPLES', stored - 1)  # beyond 32-bit indices
     assert not FieldTable.suits(plain)
     monkeypatch.undo()
     assert not FieldTable.suits(plain[:3])  # too few to repay the walk (water.xml: 2)
@@ -146,6 +148,36 @@ def test_fields_suit_a_table_when_they_share_their_leaf_and_need_no_rescale(monk
     huge = mi.ScalarTransform4d().scale([1e-37, 1e-37, 1e-37])
     assert not FieldTable.suits([*plain[:3], heightfield(heights, leaf='triangles',
                                                          to_world=huge)])
+
+
+def test_a_tables_fields_hold_views_of_its_pool_and_not_copies_of_their_own():
+    """The table's pool is the one copy of the fields' mipmaps: each field's samples,
+    maxima and minima are views into it, with the values they had, its ``data`` reads
+    them, and an updated field builds arrays of its own that the next table pools."""
+    from mi_heightfield.scene import SceneGeometry, height_fields
+    scene = mi.load_dict({'type': 'scene', **tiles_of(fbm(33, 33, seed=5), 2)})
+    fields = height_fields(scene)
+    before = [{name: getattr(field.mipmap, name).numpy().copy()
+               for name in ('samples', 'maxima', 'minima')} for field in fields]
+    heights = [field.data.numpy().copy() for field in fields]
+    table = SceneGeometry(scene).table
+    assert table is not None and table.fields == fields
+    for field, values, data in zip(fields, before, heights):
+        for name, expected in values.items():
+            mine = getattr(field.mipmap, name).numpy()
+            assert np.shares_memory(mine, getattr(table, name).numpy()), name
+            np.testing.assert_array_equal(mine, expected)
+        np.testing.assert_array_equal(field.data.numpy(), data)
+    params = mi.traverse(scene)
+    params[f'{fields[1].id()}.data'] = mi.TensorXf(heights[1] + 0.25)
+    params.update()
+    assert not np.shares_memory(fields[1].mipmap.samples.numpy(), table.samples.numpy())
+    renewed = SceneGeometry(scene).table
+    assert renewed is not table
+    for field in fields:
+        assert np.shares_memory(field.mipmap.samples.numpy(), renewed.samples.numpy())
+    np.testing.assert_array_equal(fields[1].data.numpy(), heights[1] + 0.25)
+    np.testing.assert_array_equal(fields[0].data.numpy(), heights[0])
 
 
 def overlapping_fields(count, rng, leaf='bilinear'):
