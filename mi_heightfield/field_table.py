@@ -36,10 +36,12 @@ of 19,884), compile in 2.3 instead of 14.4 s and run 1.15-1.21x as fast (4 x 4 t
 1.05-1.06x, 2 x 2 1.00x). Where the fields' heights or scale carry derivatives, each field
 computes its own, which attaches its hits to them.
 
-Fields suit one table when there are at least :data:`LEAST_FIELDS` of them, they share their
-leaf intersector and are traced without level of detail and without a rescaled ``t``
-(:func:`~mi_heightfield.shape.traversal_t_unit`); scenes of other fields trace them field by
-field (:class:`~mi_heightfield.scene.SceneGeometry`).
+A table holds at least :data:`LEAST_FIELDS` fields that share their leaf intersector and are
+traced without level of detail and without a rescaled ``t``
+(:func:`~mi_heightfield.shape.traversal_t_unit`): the most such fields of one leaf, or,
+where those are a grid of tiles but for one field over them, the tiles
+(:meth:`FieldTable.members`). A scene's other fields are traced field by field beside it
+(:class:`~mi_heightfield.scene.SceneGeometry`).
 """
 
 from dataclasses import dataclass, fields as dataclass_fields
@@ -189,6 +191,14 @@ def grid_layout(lo, hi, culled_lo, culled_hi):
     return GridLayout(x_edges, y_edges, fields, 2 * beyond + GRID_SLACK * cell, uniform)
 
 
+def _exact_boxes(fields):
+    """The world-space boxes of ``fields`` as they are now (``exact_bbox``), as ``(lo, hi)``,
+    ``F x 3`` float64 each."""
+    boxes = [field.exact_bbox() for field in fields]
+    return tuple(np.array([getattr(box, side) for box in boxes], dtype=np.float64)
+                 for side in ('min', 'max'))
+
+
 #: The widening of a grid's cells, relative to their size, beyond the widening of the
 #: boxes they hold (:class:`GridLayout`).
 GRID_SLACK = 2.0 ** -12
@@ -211,7 +221,7 @@ TABLE_HIT = 1 << 31
 
 
 class FieldTable:
-    """The mipmaps of ``fields`` (height-field shapes that :meth:`suits`) as one, for
+    """The mipmaps of ``fields`` (height-field shapes, :meth:`members`) as one, for
     :meth:`nearest` and :meth:`blocked` queries of world-space rays. A plain class, as
     :class:`~mi_heightfield.scene.SceneAnalysis` (which holds it): Dr.Jit would traverse a
     dataclass into the state of the symbolic loops around it."""
@@ -249,10 +259,8 @@ class FieldTable:
                             .ravel() for field in self.fields]) for side in (0, 1))
         self.union = (dr.opaque(mi.Point3f, lo.min(axis=0).tolist()),
                       dr.opaque(mi.Point3f, hi.max(axis=0).tolist()))
-        exact = [field.exact_bbox() for field in self.fields]
-        self.grid = grid_layout(
-            *(np.array([getattr(box, side) for box in exact], dtype=np.float64)
-              for side in ('min', 'max')), lo.astype(np.float64), hi.astype(np.float64))
+        self.grid = grid_layout(*_exact_boxes(self.fields), lo.astype(np.float64),
+                                hi.astype(np.float64))
         if self.grid is not None:
             self._hold_grid(lo, hi)
         else:
@@ -307,13 +315,34 @@ class FieldTable:
         self.any_smooth = any(field.normals == 'smooth' for field in self.fields)
 
     @staticmethod
-    def suits(fields):
-        """Whether ``fields`` are traced as one table: at least :data:`LEAST_FIELDS`, at
-        most :data:`MOST_SAMPLES` samples stored in all, the same leaf intersector, no level of
-        detail and no rescaled ``t``."""
-        return (len(fields) >= LEAST_FIELDS and len({field.leaf_kind for field in fields}) == 1
-                and sum(dr.width(field.mipmap.samples) for field in fields) <= MOST_SAMPLES
-                and all(field.lod_angle == 0 and not field.rescales_t for field in fields))
+    def members(fields):
+        """The fields of ``fields`` that one table traces, or None where none suit it.
+
+        A table may hold fields traced without level of detail and without a rescaled
+        ``t``, of one leaf intersector, at least :data:`LEAST_FIELDS` and at most
+        :data:`MOST_SAMPLES` samples: of those, the most that share a leaf. Where they
+        tile a rectangle but for the field of the widest footprint (a water surface
+        over a terrain's tiles), the table holds the tiles alone, walked along their grid,
+        and that field is traced on its own: 4 x 4 tiles of the 1024² DEM under a water
+        surface of their leaf render 1.22x as fast so as in one table walked by octant,
+        under one of another leaf 1.41x as fast as field by field (before, a scene's fields
+        had to share one leaf for a table). The others are traced field by field
+        (:class:`~mi_heightfield.scene.SceneGeometry`)."""
+        kinds = {}
+        for field in fields:
+            if field.lod_angle == 0 and not field.rescales_t:
+                kinds.setdefault(field.leaf_kind, []).append(field)
+        group = max(kinds.values(), key=len, default=[])
+        if len(group) < LEAST_FIELDS or \
+                sum(dr.width(field.mipmap.samples) for field in group) > MOST_SAMPLES:
+            return None
+        lo, hi = _exact_boxes(group)
+        if len(group) > LEAST_FIELDS and grid_layout(lo, hi, lo, hi) is None:
+            footprints = np.prod(hi[:, :2] - lo[:, :2], axis=1)
+            rest = np.arange(len(group)) != np.argmax(footprints)
+            if grid_layout(lo[rest], hi[rest], lo[rest], hi[rest]) is not None:
+                return [field for field, kept in zip(group, rest) if kept]
+        return group
 
     def describes(self, fields):
         """Whether the table holds ``fields`` as they are now (no update since)."""

@@ -166,12 +166,13 @@ class SceneAnalysis:
 
     def field_table(self):
         """The :class:`FieldTable` of the fields as they are now (made anew after an
-        update), or None where they do not suit one (:meth:`FieldTable.suits`)."""
-        if not FieldTable.suits(self.fields):
-            return None
-        if self._table is None or not self._table.describes(self.fields):
+        update), or None where none suit one (:meth:`FieldTable.members`)."""
+        members = FieldTable.members(self.fields)
+        if members is None:
+            self._table = None
+        elif self._table is None or not self._table.describes(members):
             self._table = None  # the old table's arrays are freed before the new ones
-            self._table = FieldTable(self.fields)
+            self._table = FieldTable(members)
         return self._table
 
     def describes(self, scene):
@@ -242,6 +243,9 @@ class SceneGeometry:
         self.lights.prepare()
         self.reach = SceneReach.of(scene)
         self.table = analysis.field_table()
+        # The fields traced one by one: those the table does not hold.
+        tabled = set() if self.table is None else {id(field) for field in self.table.fields}
+        self.loose_fields = [field for field in self.fields if id(field) not in tabled]
 
     def ray_intersect(self, ray, active=True, coherent=False):
         """Merged ``mi.SurfaceInteraction3f`` of the nearest hit (``t = inf`` on a miss).
@@ -264,8 +268,9 @@ class SceneGeometry:
         nearest = dr.select(active & pi.is_valid(), pi.t, ray.maxt)
         if self.table is not None:
             hit, on_field = self.table.nearest(ray, nearest, active)
-            return dr.select(active & hit, on_field, pi)
-        for field in self.fields:
+            pi = dr.select(active & hit, on_field, pi)
+            nearest = dr.select(active & hit, on_field.t, nearest)
+        for field in self.loose_fields:
             def nearer(ray, nearest, pi, active, field=field):
                 hit = field.ray_intersect_preliminary(mi.Ray3f(ray, nearest), active=active)
                 closer = active & dr.isfinite(hit.t) & (hit.t < nearest)
@@ -309,11 +314,10 @@ class SceneGeometry:
         table's for all its fields at once, unless their hits carry derivatives)."""
         table = self.table if self.table is not None and self.table.interacts_for(ray) \
             else None
-        if table is not None:
-            on_field = [pi.shape_index >= TABLE_HIT]
-        else:
-            on_field = [pi.shape == mi.ShapePtr(field) for field in self.fields]
-        elsewhere = pi.is_valid()
+        one_by_one = self.fields if table is None else self.loose_fields
+        on_field = [pi.shape == mi.ShapePtr(field) for field in one_by_one]
+        on_table = None if table is None else pi.shape_index >= TABLE_HIT
+        elsewhere = pi.is_valid() if on_table is None else pi.is_valid() & ~on_table
         for mask in on_field:
             elsewhere &= ~mask
         if self.features.embree:
@@ -325,12 +329,11 @@ class SceneGeometry:
             si.time = ray.time
             si.wavelengths = ray.wavelengths
         if table is not None:
-            def on_table(ray, pi, si, mask):
+            def tabled(ray, pi, si, mask):
                 return (dr.select(mask, table.surface_interaction(ray, pi, mask), si),)
 
-            si, = self._where_hit(ray, pi, si, on_field[0], on_table)
-            return si
-        for field, mask in zip(self.fields, on_field):
+            si, = self._where_hit(ray, pi, si, on_table, tabled)
+        for field, mask in zip(one_by_one, on_field):
             def on(ray, pi, si, mask, field=field):
                 hit = field.compute_surface_interaction(ray, pi, active=mask)
                 return (dr.select(mask, hit, si),)
@@ -388,8 +391,8 @@ class SceneGeometry:
         active = mi.Bool(active)
         blocked = self.scene.ray_test(ray, active) if self.features.embree else mi.Bool(False)
         if self.table is not None:
-            return blocked | self.table.blocked(ray, active & ~blocked)
-        for field in self.fields:
+            blocked |= self.table.blocked(ray, active & ~blocked)
+        for field in self.loose_fields:
             def blocked_by(ray, blocked, active, field=field):
                 return (blocked | field.ray_test(ray, active=active & ~blocked),)
 

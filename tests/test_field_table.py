@@ -16,7 +16,7 @@ from mi_heightfield.terrain import fbm
 from mi_heightfield.bench.frames import Field
 from mi_heightfield.bench.tiles import tiled
 
-from conftest import heightfield, image_gradient, launched_kernels, long_run_scale
+from conftest import camera_rays, heightfield, image_gradient, launched_kernels, long_run_scale
 
 
 def test_walking_orders_bound_every_box_and_sort_them_by_their_near_ends():
@@ -90,7 +90,7 @@ def test_a_table_renders_as_its_fields_traced_one_after_the_other(monkeypatch):
     scene = tiled_scene(heights)
     image = np.array(mi.render(scene, spp=4))
     assert scene.integrator()._analysis.field_table() is not None
-    monkeypatch.setattr(FieldTable, 'suits', staticmethod(lambda fields: False))
+    monkeypatch.setattr(FieldTable, 'members', staticmethod(lambda fields: None))
     one_by_one = tiled_scene(heights)
     reference = np.array(mi.render(one_by_one, spp=4))
     assert one_by_one.integrator()._analysis.field_table() is None
@@ -133,21 +133,67 @@ def test_an_updated_tile_renders_with_the_same_kernels_as_a_scene_loaded_so():
 def test_fields_suit_a_table_when_they_share_their_leaf_and_need_no_rescale(monkeypatch):
     heights = fbm(17, 17, seed=2)
     plain = [heightfield(heights, leaf='triangles') for _ in range(4)]
-    assert FieldTable.suits(plain)
+    assert FieldTable.members(plain) == plain
     stored = sum(dr.width(field.mipmap.samples) for field in plain)  # 17² in 8 x 8 tiles
     assert stored == 4 * 24 * 24
     monkeypatch.setattr(field_table, 'MOST_SAMPLES', stored - 1)  # beyond 32-bit indices
-    assert not FieldTable.suits(plain)
+    assert FieldTable.members(plain) is None
     monkeypatch.undo()
-    assert not FieldTable.suits(plain[:3])  # too few to repay the walk (water.xml: 2)
-    assert not FieldTable.suits([*plain[:3], heightfield(heights, leaf='bilinear')])
-    assert not FieldTable.suits([*plain[:3], heightfield(heights, leaf='triangles',
-                                                         lod_angle=0.01)])
-    assert not FieldTable.suits([heightfield(heights, leaf='search', search_linear_steps=4),
-                                 *(heightfield(heights, leaf='search') for _ in range(3))])
+    assert FieldTable.members(plain[:3]) is None  # too few to repay the walk (water.xml: 2)
+    assert FieldTable.members([*plain[:3], heightfield(heights, leaf='bilinear')]) is None
+    assert FieldTable.members([*plain[:3], heightfield(heights, leaf='triangles',
+                                                       lod_angle=0.01)]) is None
+    assert FieldTable.members([heightfield(heights, leaf='search', search_linear_steps=4),
+                               *(heightfield(heights, leaf='search') for _ in range(3))]) is None
     huge = mi.ScalarTransform4d().scale([1e-37, 1e-37, 1e-37])
-    assert not FieldTable.suits([*plain[:3], heightfield(heights, leaf='triangles',
-                                                         to_world=huge)])
+    assert FieldTable.members([*plain[:3], heightfield(heights, leaf='triangles',
+                                                       to_world=huge)]) is None
+    # The most fields of one leaf, the others beside the table.
+    other = heightfield(heights, leaf='bilinear')
+    assert FieldTable.members([plain[0], other, *plain[1:]]) == plain
+
+
+def water_over_tiles(heights, k, water_leaf):
+    """``heights`` in ``k x k`` tiles of the ``triangles`` leaf under a wavy water surface
+    (of ``water_leaf``) that spans them all, a little wider, at a quarter of their height."""
+    rng = np.random.default_rng(8)
+    level = heights.min() + 0.25 * np.ptp(heights)
+    water = {'type': 'heightfield', 'leaf': water_leaf,
+             'data': tensor((level + 0.01 * rng.standard_normal((17, 17))).astype(np.float32)),
+             'to_world': mi.ScalarTransform4f().scale([1.05, 1.05, 1]),
+             'bsdf': {'type': 'diffuse', 'reflectance': {'type': 'rgb', 'value': [0.1, 0.2, 0.4]}}}
+    return {'type': 'scene', **tiles_of(heights, k, leaf='triangles'), 'water': water}
+
+
+@pytest.mark.parametrize('water_leaf', ['triangles', 'bilinear'])
+def test_tiles_under_a_water_surface_are_a_grid_and_the_water_traced_beside_it(water_leaf):
+    """A water surface over a terrain's tiles, of their leaf or another: the table holds the
+    tiles, walked along their grid, and the water is traced on its own. The answers, the
+    surface interactions and the rendered image are those of every field one by one."""
+    from mi_heightfield.scene import SceneGeometry
+    heights = fbm(33, 33, seed=9, amplitude=0.5)
+    scene = mi.load_dict(water_over_tiles(heights, 4, water_leaf))
+    geometry = SceneGeometry(scene)
+    assert geometry.table is not None and geometry.table.grid is not None
+    assert len(geometry.table.fields) == 16
+    assert [field.id() for field in geometry.loose_fields] == ['water']
+    ray = camera_rays([1.4, -1.6, 1.2], [0, 0, 0], 96)
+    for any_hit in (False, True):
+        expected = answers_one_by_one(geometry, ray, any_hit)
+        mine = (geometry.ray_test(ray) if any_hit
+                else geometry.ray_intersect_preliminary(ray).t).numpy()
+        np.testing.assert_array_equal(mine, expected)
+    pi = geometry.ray_intersect_preliminary(ray)
+    on_water = (pi.shape == mi.ShapePtr(geometry.loose_fields[0])).numpy()
+    on_tiles = (pi.shape_index.numpy() >= field_table.TABLE_HIT)
+    assert on_water.mean() > 0.1 and on_tiles.mean() > 0.1
+    si = geometry.surface_interaction(ray, pi)
+    water_si = geometry.loose_fields[0].compute_surface_interaction(ray, pi)
+    np.testing.assert_array_equal(si.p.numpy()[:, on_water], water_si.p.numpy()[:, on_water])
+    for field in geometry.table.fields:
+        mask = (pi.shape == mi.ShapePtr(field)).numpy()
+        theirs = field.compute_surface_interaction(ray, pi)
+        np.testing.assert_array_equal(si.n.numpy()[:, mask], theirs.n.numpy()[:, mask])
 
 
 def test_a_tables_fields_hold_views_of_its_pool_and_not_copies_of_their_own():
@@ -271,7 +317,7 @@ def test_the_heights_of_tiles_in_a_table_get_the_gradients_they_get_one_by_one(m
     heights = fbm(41, 41, seed=14, amplitude=0.3)
     with_table = [image_gradient(tiled_scene(heights, k=2), key, spp=4, seed=2)
                   for key in ('tile_00.data', 'tile_11.scale')]
-    monkeypatch.setattr(FieldTable, 'suits', staticmethod(lambda fields: False))
+    monkeypatch.setattr(FieldTable, 'members', staticmethod(lambda fields: None))
     one_by_one = [image_gradient(tiled_scene(heights, k=2), key, spp=4, seed=2)
                   for key in ('tile_00.data', 'tile_11.scale')]
     assert np.count_nonzero(with_table[0]) > 0.5 * with_table[0].size
