@@ -289,9 +289,12 @@ def test_gradients_quick_run_recovers_detail_and_compares_a_step_with_the_mesh(t
 
 def test_tiles_quick_run_renders_each_split_as_its_meshes(tmp_path):
     rows = tiles.main(quick=True, output=tmp_path)
-    assert [(r['k'], r['cells']) for r in rows] == [(1, 256), (2, 128)]
+    assert [(r['k'], r['cells'], r['water']) for r in rows] == [
+        (1, 256, False), (2, 128, False), (2, 128, True)]
     table = (tmp_path / f"{target_stem('tiles')}.md").read_text()
     assert table.count('\n| 2 x 2 | 128 |') == 1
+    assert table.count('\n| 2 x 2 under water | 128 |') == 1
+    assert [r['table_bytes'] for r in rows] == [0, 0, 0]  # no table at 1 x 1; pooled
     for r in rows:
         assert r['rmse'] < FRAME_RMSE  # the tiles' fields render as the tiles' meshes
         for side in ('heightfield', 'mesh'):

@@ -8,7 +8,9 @@ tessellated into k x k meshes for Mitsuba's ``path`` on Embree. Measured per k: 
 pass (compiling the kernels) and the paired passes (the sides taking turns,
 :func:`frames.paired_pass_seconds`). Tiles of one kind are traced as
 one table (:mod:`mi_heightfield.field_table`), each lane walking its own ray's tiles; what
-a pass of tiles costs beyond one field is what that leaves. Writes ``tiles.md``
+a pass of tiles costs beyond one field is what that leaves. The last split is rendered
+once more under a water surface over all the tiles (:func:`water_over`), which the table
+leaves out and traces beside its grid. Writes ``tiles.md``
 (``tiles_avx2.md`` for AVX2 kernels, see :func:`target_stem`).
 """
 
@@ -37,8 +39,14 @@ their border samples: MMM, k x k `heightfield` shapes (`triangles` leaf, flat no
 Embree. First pass: the first pass after loading, which compiles the kernels (or loads them
 from Dr.Jit's kernel cache), the mesh's side for comparison. Paired pass: the median of
 {passes} passes per side, the two taking turns pass by pass after the first. Against one
-field: the tiles' paired pass over the k = 1 row's. Rel. RMSE: the first passes' images
-(the same seed), RMS difference over the mesh image's mean. CPU: {cpu}.
+field: the tiles' paired pass over the k = 1 row's. Under water: the last row's tiles under a
+water surface of {water}² samples (`triangles`, flat normals, a blue diffuse BSDF) a quarter of
+the way up the heights, over the tiles and a little beyond them, on both sides: the table
+holds the tiles, walked along their grid, and the water is traced beside it. Table's own
+B/sample: the bytes of the table's samples, maxima and minima that share no memory with the
+fields' own mipmaps, per sample of the field (the table pools the fields' arrays: 0). Rel.
+RMSE: the first passes' images (the same seed), RMS difference over the mesh image's mean.
+CPU: {cpu}.
 """
 
 
@@ -60,35 +68,74 @@ def tiled(field, k):
     return tiles
 
 
-def tiles_scene(tiles, field, renderer, resolution, spp, depth):
-    """The frame's scene with ``tiles`` as height fields (``renderer`` ``'heightfield'``)
-    or as meshes (``'mesh'``)."""
+#: The water surface of the ``under water`` row: a quarter of the way up the DEM's height
+#: range, with ripples of a thousandth of it, on WATER_SAMPLES² samples over the tiles and
+#: a little beyond them (WATER_WIDENING), in a blue diffuse material.
+WATER_LEVEL, WATER_RIPPLES, WATER_SAMPLES, WATER_WIDENING = 0.25, 0.001, 129, 1.02
+WATER_MATERIAL = {'type': 'diffuse', 'reflectance': {'type': 'rgb', 'value': [0.1, 0.2, 0.4]}}
+
+
+def water_over(field):
+    """The water surface over ``field`` (a :class:`frames.Field` in the field's units)."""
+    low, span = float(field.heights.min()), float(np.ptp(field.heights))
+    ripples = np.random.default_rng(PAIRED_SEED).standard_normal((WATER_SAMPLES,) * 2)
+    heights = (low + WATER_LEVEL * span + WATER_RIPPLES * span * ripples).astype(np.float32)
+    to_world = field.to_world @ mi.ScalarTransform4f().scale([WATER_WIDENING,
+                                                             WATER_WIDENING, 1])
+    return Field(heights, field.scale, to_world, field.half_width)
+
+
+def tiles_scene(tiles, field, renderer, resolution, spp, depth, water=None):
+    """The frame's scene with ``tiles`` (and ``water``, a :class:`frames.Field` in
+    :data:`WATER_MATERIAL`, if given) as height fields (``renderer`` ``'heightfield'``) or
+    as meshes (``'mesh'``)."""
     integrator = 'hf_path' if renderer == 'heightfield' else 'path'
     scene = scene_dict(None, integrator, field, resolution, spp, max_depth=depth)
     del scene['terrain']
-    for index, tile in enumerate(tiles):
+    parts = {f'tile_{index}': (tile, MATERIAL) for index, tile in enumerate(tiles)}
+    if water is not None:
+        parts['water'] = (water, WATER_MATERIAL)
+    for name, (part, material) in parts.items():
         if renderer == 'heightfield':
-            scene[f'tile_{index}'] = {'type': 'heightfield', 'data': tensor(tile.heights),
-                                      'scale': tile.scale, 'to_world': tile.to_world,
-                                      'leaf': 'triangles', 'normals': 'flat',
-                                      'bsdf': MATERIAL}
+            scene[name] = {'type': 'heightfield', 'data': tensor(part.heights),
+                           'scale': part.scale, 'to_world': part.to_world,
+                           'leaf': 'triangles', 'normals': 'flat', 'bsdf': material}
         else:
-            scene[f'tile_{index}'] = tessellate(tile.heights, tile.scale, tile.to_world,
-                                                bsdf=mi.load_dict(MATERIAL))
+            scene[name] = tessellate(part.heights, part.scale, part.to_world,
+                                     bsdf=mi.load_dict(material))
     return load_dict(scene)
 
 
-def measure(field, k, resolution, spp, depth):
-    """First-pass and paired-pass seconds of ``field`` in ``k x k`` tiles, both sides."""
+def extra_table_bytes(scene):
+    """The bytes a table of ``scene``'s fields holds beyond the fields' own mipmaps: its
+    samples, maxima and minima that share no memory with theirs (none since the table
+    pools them, :func:`~mi_heightfield.field_table._pooled`); 0 without a table."""
+    from ..scene import SceneGeometry
+    geometry = SceneGeometry(scene)
+    if geometry.table is None:
+        return 0
+    owned = [getattr(field.mipmap, name).numpy() for field in geometry.fields
+             for name in ('samples', 'maxima', 'minima')]
+    pools = (getattr(geometry.table, name).numpy() for name in ('samples', 'maxima', 'minima'))
+    return sum(pool.nbytes for pool in pools
+               if not any(np.shares_memory(pool, array) for array in owned))
+
+
+def measure(field, k, resolution, spp, depth, water=False):
+    """First-pass and paired-pass seconds of ``field`` in ``k x k`` tiles (under
+    :func:`water_over` it, if ``water``), both sides, and the table's bytes per sample
+    beyond the fields' own."""
     tiles = tiled(field, k)
-    row = {'k': k, 'cells': (field.heights.shape[0] - 1) // k}
+    row = {'k': k, 'cells': (field.heights.shape[0] - 1) // k, 'water': water}
+    surface = water_over(field) if water else None
     scenes, images = [], []
     for renderer in ('heightfield', 'mesh'):
-        scene = tiles_scene(tiles, field, renderer, resolution, spp, depth)
+        scene = tiles_scene(tiles, field, renderer, resolution, spp, depth, surface)
         start = time.perf_counter()
         images.append(np.array(mi.render(scene, spp=spp, seed=PAIRED_SEED))[..., :3])
         row[renderer] = {'first_pass': time.perf_counter() - start}
         scenes.append(scene)
+    row['table_bytes'] = extra_table_bytes(scenes[0]) / field.heights.size
     row['rmse'] = relative_rmse(*images)
     for renderer, seconds in zip(('heightfield', 'mesh'), paired_pass_seconds(scenes, spp)):
         row[renderer]['paired_pass'] = seconds
@@ -97,15 +144,16 @@ def measure(field, k, resolution, spp, depth):
 
 def table(rows):
     one = rows[0]['heightfield']['paired_pass']
-    body = [[f"{r['k']} x {r['k']}", r['cells'],
+    body = [[f"{r['k']} x {r['k']}{' under water' if r['water'] else ''}", r['cells'],
              f"{r['heightfield']['first_pass']:.1f} / {r['mesh']['first_pass']:.1f}",
              f"{r['heightfield']['paired_pass']:.3f} / {r['mesh']['paired_pass']:.3f}",
              f"{r['heightfield']['paired_pass'] / r['mesh']['paired_pass']:.2f}x",
-             f"{r['heightfield']['paired_pass'] / one:.2f}x", f"{r['rmse']:.4f}"]
+             '—' if r['water'] else f"{r['heightfield']['paired_pass'] / one:.2f}x",
+             f"{r['table_bytes']:.2f}", f"{r['rmse']:.4f}"]
             for r in rows]
     return markdown_table(['tiles', 'cells per tile', 'first pass (s) MMM / mesh',
                            'paired pass (s) MMM / mesh', 'ratio', 'MMM against one field',
-                           'image rel. RMSE'], body)
+                           "table's own B/sample", 'image rel. RMSE'], body)
 
 
 def main(n=1024, splits=SPLITS, resolution=(320, 180), spp=16, depth=4, quick=False,
@@ -116,13 +164,14 @@ def main(n=1024, splits=SPLITS, resolution=(320, 180), spp=16, depth=4, quick=Fa
         n, splits, resolution, spp = 256, QUICK_SPLITS, (160, 90), 4
     field = dem_field(n)
     rows = []
-    for k in splits:
-        rows.append(measure(field, k, resolution, spp, depth))
-        print(f"{k} x {k} tiles: paired pass {rows[-1]['heightfield']['paired_pass']:.3f} / "
+    for k, water in [(k, False) for k in splits] + [(splits[-1], True)]:
+        rows.append(measure(field, k, resolution, spp, depth, water))
+        print(f"{k} x {k} tiles{' under water' if water else ''}: paired pass "
+              f"{rows[-1]['heightfield']['paired_pass']:.3f} / "
               f"{rows[-1]['mesh']['paired_pass']:.3f} s (MMM / mesh)", flush=True)
     text = table(rows) + '\n' + prose(NOTE, n=n, width=resolution[0], height=resolution[1],
                                       spp=spp, depth=depth, passes=PAIRED_PASSES,
-                                      cpu=cpu_description())
+                                      water=WATER_SAMPLES, cpu=cpu_description())
     output = Path(output)
     (output / f"{target_stem('tiles')}.md").write_text(text)
     print(text)
