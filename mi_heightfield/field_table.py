@@ -324,9 +324,9 @@ class FieldTable:
         tile a rectangle but for the field of the widest footprint (a water surface
         over a terrain's tiles), the table holds the tiles alone, walked along their grid,
         and that field is traced on its own: 4 x 4 tiles of the 1024² DEM under a water
-        surface of their leaf render 1.22x as fast so as in one table walked by octant,
-        under one of another leaf 1.41x as fast as field by field (before, a scene's fields
-        had to share one leaf for a table). The others are traced field by field
+        surface of their leaf render 1.22-1.46x as fast so as in one table walked by octant,
+        under one of another leaf 1.32-1.41x as fast as field by field (before, a scene's
+        fields had to share one leaf for a table). The others are traced field by field
         (:class:`~mi_heightfield.scene.SceneGeometry`)."""
         kinds = {}
         for field in fields:
