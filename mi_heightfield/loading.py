@@ -25,6 +25,7 @@ from .integrators.render import check_film_holds
 from .legacy_xml import CURRENT_SYNTAX, file_version, upgrade_to_current_syntax
 from .runtime import check_active_variant
 from .scene import check_no_instanced_fields, height_fields
+from .tile_checks import warn_of_cracks, warn_of_mixed_grounds
 from .shape import HeightField
 
 EQUIVALENT_INTEGRATORS = {'path': 'hf_path', 'volpath': 'hf_volpath', 'aov': 'hf_aov'}
@@ -113,32 +114,17 @@ def default_integrator():
     return 'hf_path'
 
 
-def warn_of_mixed_grounds(fields):
-    """Log a warning where ``fields`` placed by a ``ground_origin`` name more than one CRS:
-    each origin is then in its own CRS's coordinates, and such tiles meet only where every
-    origin names the same point on the ground (one CRS's tiles, given one origin, meet at
-    their shared samples by themselves)."""
-    crss = {}
-    for field in fields:
-        if field.placed_by is not None:
-            crss.setdefault(field.placed_by.crs, []).append(field.id())
-    if len(crss) > 1:
-        named = '; '.join(f"{crs}: {', '.join(ids)}" for crs, ids in sorted(crss.items()))
-        mi.Log(mi.LogLevel.Warn,
-               f"heightfield: the fields placed by 'ground_origin' lie in {len(crss)} CRSs "
-               f"({named}); each 'ground_origin' is read in its own field's CRS, so they "
-               f"line up only if every one names the same point on the ground; reproject "
-               f"the tiles into one CRS (gdalwarp -t_srs) to place them by one origin")
-
-
 def check_integrator(scene):
     """Raise :class:`IntegratorError` if ``scene`` has height fields its integrator misses,
     or if the integrator is one of ours rendering AOVs (``hf_aov``) and a sensor's film
     holds none (a ``specfilm``: :func:`~.integrators.render.check_film_holds`; Mitsuba
     3.9.1's ``aov`` loads such a scene and crashes the process when it renders it),
-    :class:`~mi_heightfield.scene.ShapeGroupError` if a field is inside a shapegroup."""
+    :class:`~mi_heightfield.scene.ShapeGroupError` if a field is inside a shapegroup; logs
+    the tiles that will not meet (:mod:`~mi_heightfield.tile_checks`)."""
     check_no_instanced_fields(scene)
-    warn_of_mixed_grounds(height_fields(scene))
+    fields = height_fields(scene)
+    warn_of_mixed_grounds(fields)
+    warn_of_cracks(fields)
     integrator = scene.integrator()
     if isinstance(integrator, HeightFieldIntegrator):
         for index, sensor in enumerate(scene.sensors()):
@@ -147,7 +133,7 @@ def check_integrator(scene):
     # A wrapping integrator's nested ones were switched to ours, or refused, as it loaded.
     wrapping = integrator is not None and \
         integrator.class_name() in WRAPPING_INTEGRATORS.values()
-    if height_fields(scene) and not (wrapping or isinstance(integrator, HeightFieldIntegrator)):
+    if fields and not (wrapping or isinstance(integrator, HeightFieldIntegrator)):
         name = str(integrator).split('[')[0].strip()  # its class, not its whole dump
         raise IntegratorError(
             f"the scene has height fields, but its integrator ({name}) cannot see them; "

@@ -1173,3 +1173,25 @@ def test_fields_placed_by_ground_origins_in_two_crss_are_warned_of(tmp_path):
     assert len(mixed) == 1 and re.search(
         r"the fields placed by 'ground_origin' lie in 2 CRSs \(EPSG:32616: utm_0, utm_1; "
         r"EPSG:4326 \(degrees, here in metres\): lonlat\).*reproject", mixed[0])
+
+
+def test_geotiff_tiles_that_do_not_share_border_samples_are_warned_of(tmp_path):
+    """Two GeoTIFF tiles of 8 x 8 samples, the second's first column one pixel after the
+    first's last (as DEM tiles of N x N pixels come): the package's loader warns of the
+    crack between them."""
+    from mi_heightfield.loading import load_dict
+    heights = np.random.default_rng(1).uniform(10, 20, (8, 16)).astype(np.float32)
+    shapes = {}
+    for column in range(2):
+        path = tmp_path / f'tile_{column}.tif'
+        write_geotiff(path, POINT_KEYS, np.ascontiguousarray(heights[:, 8 * column:8 * column + 8]),
+                      pixel_scale=(30.0, 30.0, 0.0),
+                      tiepoint=(0.0, 0.0, 0.0, 1000.0 + 240.0 * column, 2000.0, 0.0))
+        shapes[f'tile_{column}'] = {'type': 'heightfield', 'filename': str(path),
+                                    'georeference': True, 'ground_origin': [1000.0, 2000.0, 0.0]}
+    with logged_warnings() as warnings:
+        load_dict({'type': 'scene', **shapes})
+    cracked = [warning for warning in warnings if 'one cell apart' in warning]
+    assert len(cracked) == 1 and re.search(
+        r"1 pair of fields lie side by side one cell apart \(tile_0 and tile_1 \(30 apart\)\)"
+        r".*gdalbuildvrt", cracked[0])

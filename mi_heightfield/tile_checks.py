@@ -1,0 +1,102 @@
+"""Warnings for height fields meant as the tiles of one terrain that will not meet.
+
+A DEM in tiles is placed tile by tile, and two mistakes leave it torn without any error:
+
+* tiles of two CRSs placed by one ``ground_origin`` (each origin is read in its own
+  tile's CRS, see :func:`mi_heightfield.geotiff.georeference`);
+* tiles that do not share their border samples. Many DEMs come so (N x N pixels a tile,
+  the next tile's first column one pixel on), and the surface of a field spans only its
+  own samples, so that the cells between two such tiles are missing: a crack one sample
+  wide, through which rays fall.
+
+The package's loaders (:func:`mi_heightfield.loading.check_integrator`) log both, with the
+fix; neither stops the scene from loading, as fields may be placed apart on purpose.
+"""
+
+import numpy as np
+import mitsuba as mi
+
+#: How many of the cracks a warning names.
+CRACKS_NAMED = 3
+#: A cell's side counts as along a world axis where its other components are at most this
+#: fraction of it (a quarter turn in float32 leaves 4e-8).
+AXIS_TOLERANCE = 1e-6
+
+
+def warn_of_mixed_grounds(fields):
+    """Log a warning where ``fields`` placed by a ``ground_origin`` name more than one CRS:
+    each origin is then in its own CRS's coordinates, and such tiles meet only where every
+    origin names the same point on the ground (one CRS's tiles, given one origin, meet at
+    their shared samples by themselves)."""
+    crss = {}
+    for field in fields:
+        if field.placed_by is not None:
+            crss.setdefault(field.placed_by.crs, []).append(field.id())
+    if len(crss) > 1:
+        named = '; '.join(f"{crs}: {', '.join(ids)}" for crs, ids in sorted(crss.items()))
+        mi.Log(mi.LogLevel.Warn,
+               f"heightfield: the fields placed by 'ground_origin' lie in {len(crss)} CRSs "
+               f"({named}); each 'ground_origin' is read in its own field's CRS, so they "
+               f"line up only if every one names the same point on the ground; reproject "
+               f"the tiles into one CRS (gdalwarp -t_srs) to place them by one origin")
+
+
+def _level_grids(fields):
+    """The fields whose grids lie level and along the world's x and y axes (turned by
+    quarter turns or mirrored at most), each as ``(field, lo, hi, pitch)``: its world
+    rectangle from its first to its last samples (x, y) and its cell's width along x and
+    y."""
+    def along_x_or_y(cell):  # to float32's rounding of a rotation
+        size = np.abs(cell)
+        return np.argmax(size) != 2 and np.sort(size)[:2].max() <= AXIS_TOLERANCE * size.max()
+
+    grids = []
+    for field in fields:
+        to_world = np.linalg.inv(field.grid_from_world64)  # grid (cell units) -> world
+        cell_x, cell_y = to_world[:3, 0], to_world[:3, 1]
+        if not (along_x_or_y(cell_x) and along_x_or_y(cell_y)):
+            continue  # tilted, or turned by another angle
+        cell_x, cell_y = (np.where(np.abs(cell) == np.abs(cell).max(), cell, 0)
+                          for cell in (cell_x, cell_y))
+        corner = to_world[:2, 3]
+        far = corner + field.mipmap.nx * cell_x[:2] + field.mipmap.ny * cell_y[:2]
+        pitch = np.abs(cell_x[:2] + cell_y[:2])
+        grids.append((field, np.minimum(corner, far), np.maximum(corner, far), pitch))
+    return grids
+
+
+def cracks(fields):
+    """The pairs of ``fields`` (their ids, and the gap's width) that lie side by side with a
+    gap of about one cell between them: level grids of the same cell size, one beyond the
+    other's edge by half a cell to one and a half cells, facing each other along more than
+    a cell."""
+    grids = _level_grids(fields)
+    found = []
+    for index, (first, lo_a, hi_a, pitch) in enumerate(grids):
+        for second, lo_b, hi_b, pitch_b in grids[index + 1:]:
+            if not np.allclose(pitch, pitch_b, rtol=1e-3, atol=0):
+                continue
+            for axis in (0, 1):
+                other = 1 - axis
+                facing = min(hi_a[other], hi_b[other]) - max(lo_a[other], lo_b[other])
+                gap = max(lo_b[axis] - hi_a[axis], lo_a[axis] - hi_b[axis])
+                if facing > pitch[other] and 0.5 * pitch[axis] < gap < 1.5 * pitch[axis]:
+                    found.append((first.id(), second.id(), float(gap)))
+    return found
+
+
+def warn_of_cracks(fields):
+    """Log a warning where :func:`cracks` finds tiles that leave a gap of a cell between
+    them, naming the first :data:`CRACKS_NAMED` and the fix."""
+    found = cracks(fields)
+    if not found:
+        return
+    named = '; '.join(f"{a} and {b} ({gap:.4g} apart)" for a, b, gap in found[:CRACKS_NAMED])
+    more = f" and {len(found) - CRACKS_NAMED} more" if len(found) > CRACKS_NAMED else ''
+    mi.Log(mi.LogLevel.Warn,
+           f"heightfield: {len(found)} pair{'s' if len(found) > 1 else ''} of fields lie "
+           f"side by side one cell apart "
+           f"({named}{more}): tiles that do not share their border samples leave the cells "
+           f"between them out, and rays fall through that crack; give tiles that repeat "
+           f"their neighbours' first row and column (gdal_translate -srcwin with one pixel "
+           f"more), or mosaic them into one raster (gdalbuildvrt, then gdal_translate)")

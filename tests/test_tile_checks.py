@@ -1,0 +1,82 @@
+"""Tiles that will not meet: the cracks between tiles that do not share border samples."""
+
+import numpy as np
+import pytest
+
+import mitsuba as mi
+from mi_heightfield import tensor
+from mi_heightfield.loading import load_dict
+from mi_heightfield.scene import SceneGeometry, height_fields
+from mi_heightfield.terrain import fbm
+from mi_heightfield.tile_checks import cracks
+
+from conftest import logged_warnings
+from test_field_table import tiles_of
+
+
+def blocks(heights, k, spacing=1.0, turn=0.0):
+    """``heights`` cut into ``k x k`` blocks that do *not* share their border samples (as a
+    DEM's tiles of N x N pixels), each placed where its samples lie on a grid of
+    ``spacing`` (world units per sample) turned by ``turn`` degrees about z, as shape dicts
+    ``block_{row}{column}``."""
+    rows, cols = (n // k for n in heights.shape)
+    fields = {}
+    for i in range(k):
+        for j in range(k):
+            block = heights[i * rows:(i + 1) * rows, j * cols:(j + 1) * cols]
+            centre = [spacing * (j * cols + (cols - 1) / 2), spacing * (i * rows + (rows - 1) / 2), 0]
+            to_world = (mi.ScalarTransform4f().rotate([0, 0, 1], turn).translate(centre)
+                        .scale([spacing * (cols - 1) / 2, spacing * (rows - 1) / 2, 1]))
+            fields[f'block_{i}{j}'] = {'type': 'heightfield', 'data': tensor(block),
+                                       'to_world': to_world}
+    return fields
+
+
+@pytest.mark.parametrize('turn', [0.0, 90.0])
+def test_blocks_without_shared_borders_are_cracked_and_rays_fall_through(turn):
+    """2 x 2 blocks that do not share their borders: every neighbouring pair is one cell
+    apart, the warning names them, and a vertical ray into the crack meets nothing."""
+    heights = fbm(16, 16, seed=3, amplitude=0.5) + 1.0
+    scene_dict = {'type': 'scene', **blocks(heights, 2, spacing=0.5, turn=turn)}
+    with logged_warnings() as warnings:
+        scene = load_dict(scene_dict)
+    found = cracks(height_fields(scene))
+    assert sorted((a, b) for a, b, _ in found) == [('block_00', 'block_01'),
+                                                   ('block_00', 'block_10'),
+                                                   ('block_01', 'block_11'),
+                                                   ('block_10', 'block_11')]
+    assert all(gap == pytest.approx(0.5) for _, _, gap in found)
+    named = [warning for warning in warnings if 'one cell apart' in warning]
+    assert len(named) == 1 and '4 pairs of fields lie side by side' in named[0] \
+        and 'block_00 and block_01 (0.5 apart)' in named[0] and 'and 1 more' in named[0]
+    # Between the blocks' samples 7 and 8 along x (3.5 and 4 world units), in the first row.
+    crack = mi.ScalarTransform4f().rotate([0, 0, 1], turn) @ mi.ScalarPoint3f(3.75, 1.0, 10.0)
+    ray = mi.Ray3f(mi.Point3f(*crack), mi.Vector3f(0, 0, -1))
+    beside = mi.Ray3f(mi.Point3f(*(mi.ScalarTransform4f().rotate([0, 0, 1], turn)
+                                   @ mi.ScalarPoint3f(3.25, 1.0, 10.0))), mi.Vector3f(0, 0, -1))
+    geometry = SceneGeometry(scene)
+    assert not geometry.ray_test(ray).numpy()[0]
+    assert geometry.ray_test(beside).numpy()[0]
+
+
+def test_tiles_that_share_their_borders_or_lie_apart_are_not_cracked():
+    heights = fbm(33, 33, seed=4, amplitude=0.5)
+    assert cracks(height_fields(load_dict({'type': 'scene', **tiles_of(heights, 4)}))) == []
+    # Blocks three cells apart, or one cell apart but of different cell sizes.
+    apart = blocks(fbm(16, 16, seed=5), 2, spacing=1.0)
+    for name in ('block_01', 'block_11'):
+        apart[name]['to_world'] = mi.ScalarTransform4f().translate([2.0, 0, 0]) \
+            @ apart[name]['to_world']
+    apart['block_10']['to_world'] = mi.ScalarTransform4f().translate([0, 2.0, 0]) \
+        @ apart['block_10']['to_world']
+    apart['block_11']['to_world'] = mi.ScalarTransform4f().translate([0, 2.0, 0]) \
+        @ apart['block_11']['to_world']
+    with logged_warnings() as warnings:
+        scene = load_dict({'type': 'scene', **apart})
+    assert cracks(height_fields(scene)) == []
+    assert not any('one cell apart' in warning for warning in warnings)
+    coarse = blocks(fbm(16, 16, seed=5), 2, spacing=1.0)
+    coarse['block_01']['data'] = tensor(np.asarray(coarse['block_01']['data'])[::2, ::2].copy())
+    coarse_fields = height_fields(load_dict({'type': 'scene', 'a': coarse['block_00'],
+                                             'b': coarse['block_01']}))
+    assert cracks(coarse_fields) == []
