@@ -450,16 +450,18 @@ def test_a_tables_surface_interactions_are_each_fields_own(monkeypatch):
 @settings(max_examples=10 * long_run_scale(), deadline=None, derandomize=True,
           suppress_health_check=[HealthCheck.too_slow])
 @given(columns=st.integers(1, 5), rows=st.integers(2, 5), seed=st.integers(0, 2 ** 16),
-       magnitude=st.sampled_from([1e-3, 1.0, 1e4]), far=st.booleans())
+       magnitude=st.sampled_from([1e-3, 1.0, 1e4]), far=st.booleans(),
+       overlay=st.sampled_from([None, 'same', 'other']))
 def test_a_grid_of_random_tiles_answers_as_its_tiles_do_one_by_one(columns, rows, seed,
-                                                                   magnitude, far):
+                                                                   magnitude, far, overlay):
     """Tiles of one grid (walked cell by cell), its columns and rows of their own widths
     (equal in odd seeds), each tile of its own sample count (down to one cell), some
     mirrored or turned half a turn, heights flipped by a negative scale, the grid at a world
     scale from 1e-3 to 1e4, near the origin or far from it; rays from above, below and
     inside, along the seams and through the corners, level ones, along the axes and some
-    ending early: the nearest hits and shadow tests are the tiles' traced one after the
-    other, bit for bit."""
+    ending early, and in some grids a field over all the tiles (of their leaf or another,
+    traced beside the table): the nearest hits and shadow tests are the fields' traced one
+    after the other, bit for bit."""
     from mi_heightfield.scene import SceneGeometry
     rng = np.random.default_rng(seed)
     offset = np.array([3e3, -2e3, 1e3]) * magnitude if far else np.zeros(3)
@@ -485,8 +487,20 @@ def test_a_grid_of_random_tiles_answers_as_its_tiles_do_one_by_one(columns, rows
                 'data': tensor(fbm(*samples, seed=seed + 7 * i + j, amplitude=0.5))}
     if columns * rows < field_table.LEAST_FIELDS:
         return
+    tile_leaf = 'triangles' if seed % 2 else 'bilinear'
+    if overlay is not None:  # a wavy surface over the whole grid and a little beyond it
+        span = np.array([edges[0][-1], edges[1][-1]])
+        to_world = (mi.ScalarTransform4f().translate([*(offset[:2] + span / 2), offset[2]])
+                    .scale([*(0.55 * span), magnitude]))
+        fields['overlay'] = {
+            'type': 'heightfield', 'to_world': to_world,
+            'leaf': tile_leaf if overlay == 'same' else {'triangles': 'bilinear',
+                                                         'bilinear': 'triangles'}[tile_leaf],
+            'data': tensor(rng.uniform(-0.3, 0.3) + fbm(9, 9, seed=seed, amplitude=0.1))}
     geometry = SceneGeometry(mi.load_dict({'type': 'scene', **fields}))
     assert geometry.table is not None and geometry.table.grid is not None
+    assert [field.id() for field in geometry.loose_fields] == ([] if overlay is None
+                                                               else ['overlay'])
     assert geometry.table.grid.uniform == bool(seed % 2)
     count = 4096
     size = np.array([edges[0][-1], edges[1][-1]])
