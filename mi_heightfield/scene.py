@@ -163,11 +163,15 @@ class SceneAnalysis:
         self.features = SceneFeatures.of(scene)
         self.lights = FieldLights(scene, self.fields)
         self._table = None
+        self._members = self._versions = None  # the table's fields, as of these versions
 
     def field_table(self):
         """The :class:`FieldTable` of the fields as they are now (made anew after an
         update), or None where none suit one (:meth:`FieldTable.members`)."""
-        members = FieldTable.members(self.fields)
+        versions = [field.geometry_version for field in self.fields]
+        if versions != self._versions:  # 1024 tiles take 0.1 s to sort: once per update
+            self._members, self._versions = FieldTable.members(self.fields), versions
+        members = self._members
         if members is None:
             self._table = None
         elif self._table is None or not self._table.describes(members):
