@@ -37,8 +37,10 @@ of 19,884), compile in 2.3 instead of 14.4 s and run 1.15-1.21x as fast (4 x 4 t
 computes its own, which attaches its hits to them.
 
 A table holds at least :data:`LEAST_FIELDS` fields that share their leaf intersector and are
-traced without level of detail and without a rescaled ``t``
-(:func:`~mi_heightfield.shape.traversal_t_unit`): the most such fields of one leaf, or,
+traced without a rescaled ``t`` (:func:`~mi_heightfield.shape.traversal_t_unit`); with level
+of detail, each lane takes its field's own footprint (none for an exact field), so that 8 x 8
+tiles of the 1024² DEM at a pixel's angle render 2.48x as fast as field by field, their first
+pass compiled in 2.2 instead of 57 s. The most such fields of one leaf, or,
 where those are a grid of tiles but for one field over them, the tiles
 (:meth:`FieldTable.members`). A scene's other fields are traced field by field beside it
 (:class:`~mi_heightfield.scene.SceneGeometry`).
@@ -52,7 +54,8 @@ import mitsuba as mi
 
 from .heightmap import MAX_SAMPLES
 from .shape import (CULL_BOX_WIDENING, CULL_ORIGIN_ROUNDING, CULL_T_WIDENING, box_may_meet,
-                    culled_range, interaction_at, origin_rounding, preliminary_intersection)
+                    culled_range, interaction_at, lod_footprint, origin_rounding,
+                    preliminary_intersection)
 from .surface import LaneGrids, object_geometry, smooth_normal
 from .traversal import GridConstants, traverse, unpacked_cell
 
@@ -266,6 +269,10 @@ class FieldTable:
         else:
             self._hold_octant_walk(lo, hi)
         self.shapes = mi.ShapePtr(self.fields)
+        # Each field's level-of-detail units (Field.lod_units), where one of them has it.
+        units = np.array([field.lod_units for field in self.fields], dtype=np.float32)
+        self.lod = None if not units[:, 0].any() else tuple(mi.Float(column)
+                                                            for column in units.T)
         self.count = dr.opaque(mi.UInt32, len(self.fields))
         self.leaf = self.fields[0].intersect_leaf
         self._hold_placements()
@@ -318,8 +325,8 @@ class FieldTable:
     def members(fields):
         """The fields of ``fields`` that one table traces, or None where none suit it.
 
-        A table may hold fields traced without level of detail and without a rescaled
-        ``t``, of one leaf intersector, at least :data:`LEAST_FIELDS` and at most
+        A table may hold fields traced without a rescaled ``t`` (with level of detail or
+        without), of one leaf intersector, at least :data:`LEAST_FIELDS` and at most
         :data:`MOST_SAMPLES` samples: of those, the most that share a leaf. Where they
         tile a rectangle but for the field of the widest footprint (a water surface
         over a terrain's tiles), the table holds the tiles alone, walked along their grid,
@@ -330,7 +337,7 @@ class FieldTable:
         (:class:`~mi_heightfield.scene.SceneGeometry`)."""
         kinds = {}
         for field in fields:
-            if field.lod_angle == 0 and not field.rescales_t:
+            if not field.rescales_t:
                 kinds.setdefault(field.leaf_kind, []).append(field)
         group = max(kinds.values(), key=len, default=[])
         if len(group) < LEAST_FIELDS or \
@@ -390,8 +397,13 @@ class FieldTable:
         found)``, ``on`` off where the ray is blocked (``any_hit``)."""
         hit, field, cell_x, cell_y, u, v = found
         o, d = self._in_grid(index, ray, on)
+        footprint = None
+        if self.lod is not None:  # as the field's own, from its units (0: exact)
+            angle, cell_width, height_unit = (dr.gather(mi.Float, units, index, on)
+                                              for units in self.lod)
+            footprint = lod_footprint(dr.norm(ray.d) * angle, cell_width, height_unit)
         result = traverse(self, self.leaf, o, d, 0.0, mi.Float64(tmax), on, any_hit=any_hit,
-                          constants=self._constants(index, on))
+                          footprint=footprint, constants=self._constants(index, on))
         if any_hit:
             blocked = on & result.hit
             return on & ~blocked, tmax, (hit | blocked, field, cell_x, cell_y, u, v)

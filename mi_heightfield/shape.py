@@ -836,7 +836,7 @@ class HeightField(mi.Mesh):
             d, maxt, angle = d * unit64, mi.Float64(maxt) / unit64, angle * unit
         footprint = None
         if self.lod_angle > 0:  # cells and raw height units per unit of t within lod_angle
-            footprint = (angle / self._cell_width, angle / self._height_unit)
+            footprint = lod_footprint(angle, self._cell_width, self._height_unit)
         result = traverse(self.mipmap, self._intersect_leaf, o, d, 0.0, maxt, active,
                           footprint=footprint, any_hit=any_hit, counters=counters)
         if self._t_unit is not None:
@@ -865,6 +865,13 @@ class HeightField(mi.Mesh):
         transform, the sign of the transformed shading normals (-1 where ``flip_normals``
         or a mirroring ``to_world``, but not both, turns them) and the value of ``scale``."""
         return self._to_world, self._normal_sign, self._scale
+
+    @property
+    def lod_units(self):
+        """``(lod_angle, cell width, raw height unit)`` as Python floats: the world-space
+        sizes the level of detail divides a ray's cone by (:func:`lod_footprint`), for a
+        table of fields to read per lane."""
+        return self.lod_angle, float(self._cell_width[0]), float(self._height_unit[0])
 
     @property
     def rescales_t(self):
@@ -1121,6 +1128,13 @@ def interaction_at(ray, pi, active, t, geometry, to_world, flip, shading_normal,
     si.time = ray.time
     si.wavelengths = ray.wavelengths
     return si
+
+
+def lod_footprint(angle, cell_width, height_unit):
+    """The level of detail's ``footprint`` (:func:`~mi_heightfield.traversal.traverse`):
+    cells and raw height units per unit of ``t`` within a ray's cone of ``angle`` (times the
+    direction's length), for a field of world-space ``cell_width`` and ``height_unit``."""
+    return angle / cell_width, angle / height_unit
 
 
 def preliminary_intersection(t, u, v, cell_x, cell_y, nx, shape):

@@ -141,8 +141,8 @@ def test_fields_suit_a_table_when_they_share_their_leaf_and_need_no_rescale(monk
     monkeypatch.undo()
     assert FieldTable.members(plain[:3]) is None  # too few to repay the walk (water.xml: 2)
     assert FieldTable.members([*plain[:3], heightfield(heights, leaf='bilinear')]) is None
-    assert FieldTable.members([*plain[:3], heightfield(heights, leaf='triangles',
-                                                       lod_angle=0.01)]) is None
+    with_lod = [*plain[:3], heightfield(heights, leaf='triangles', lod_angle=0.01)]
+    assert FieldTable.members(with_lod) == with_lod  # each lane takes its field's footprint
     assert FieldTable.members([heightfield(heights, leaf='search', search_linear_steps=4),
                                *(heightfield(heights, leaf='search') for _ in range(3))]) is None
     huge = mi.ScalarTransform4d().scale([1e-37, 1e-37, 1e-37])
@@ -151,6 +151,32 @@ def test_fields_suit_a_table_when_they_share_their_leaf_and_need_no_rescale(monk
     # The most fields of one leaf, the others beside the table.
     other = heightfield(heights, leaf='bilinear')
     assert FieldTable.members([plain[0], other, *plain[1:]]) == plain
+
+
+def test_tiles_with_level_of_detail_are_a_table_that_answers_as_they_do_one_by_one():
+    """Tiles with level of detail, some of them exact (``lod_angle`` 0) and the others of
+    two angles: one table, whose lanes take each tile's own footprint, and whose nearest
+    hits and shadow tests are the bits of the tiles traced one by one; the coarse hits
+    are really there (the exact tiles' answers differ)."""
+    from mi_heightfield.scene import SceneGeometry
+    heights = fbm(97, 97, seed=13, amplitude=0.6)
+    fields = tiles_of(heights, 4, leaf='bilinear')
+    for index, name in enumerate(sorted(fields)):
+        fields[name]['lod_angle'] = (0.0, 0.05, 0.1)[index % 3]
+    geometry = SceneGeometry(mi.load_dict({'type': 'scene', **fields}))
+    assert geometry.table is not None and geometry.table.lod is not None
+    assert geometry.loose_fields == []
+    exact = SceneGeometry(mi.load_dict({'type': 'scene', **tiles_of(heights, 4,
+                                                                    leaf='bilinear')}))
+    assert exact.table.lod is None
+    ray = camera_rays([1.6, -1.9, 1.1], [0, 0, 0], 128)
+    t = geometry.ray_intersect_preliminary(ray).t.numpy()
+    np.testing.assert_array_equal(t, answers_one_by_one(geometry, ray, any_hit=False))
+    np.testing.assert_array_equal(geometry.ray_test(ray).numpy(),
+                                  answers_one_by_one(geometry, ray, any_hit=True))
+    exact_t = exact.ray_intersect_preliminary(ray).t.numpy()
+    hit = np.isfinite(t) & np.isfinite(exact_t)
+    assert hit.mean() > 0.3 and np.mean(t[hit] != exact_t[hit]) > 0.2
 
 
 def water_over_tiles(heights, k, water_leaf):
