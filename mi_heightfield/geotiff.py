@@ -689,13 +689,47 @@ def georeference(path, origin=None):
     Raises :class:`GeoReferenceError` if the file cannot be placed on its ground, and
     :class:`HeightMapError` if it cannot be read as a height map.
     """
+    return placed_grid(raster_grid(path), origin, path)
+
+
+@dataclass(frozen=True)
+class RasterGrid:
+    """Where a raster's samples lie in its CRS: sample ``(row, col)`` at ``(x0 + dx (offset
+    + col), y0 + dy (offset + row))``."""
+    rows: int
+    cols: int
+    x0: float
+    y0: float
+    dx: float
+    dy: float
+    offset: float
+    crs: _Crs
+
+    @property
+    def first_sample(self):
+        """CRS coordinates ``(x, y)`` of sample (0, 0)."""
+        return self.x0 + self.dx * self.offset, self.y0 + self.dy * self.offset
+
+
+def raster_grid(path):
+    """The :class:`RasterGrid` of the GeoTIFF ``path``, from its georeferencing and CRS as
+    GDAL reads them (see :func:`georeference`)."""
     with _opened(path) as tif:
         page = _image_page(tif, path)
         rows, cols = checked_grid_shape((page.imagelength, page.imagewidth), str(path))
         metadata = page.geotiff_tags or {}
     side_car = _side_car(path)
     x0, y0, dx, dy, offset, source = _grid(metadata, side_car, path)
-    crs = _crs(metadata, side_car, source, path)
+    return RasterGrid(rows, cols, x0, y0, dx, dy, offset,
+                      _crs(metadata, side_car, source, path))
+
+
+def placed_grid(grid, origin, path):
+    """The :class:`GeoReference` of samples on ``grid`` (a :class:`RasterGrid`), the ground's
+    origin at CRS coordinates ``origin`` (None: the grid's centre); ``path`` names the
+    raster in messages."""
+    rows, cols, x0, y0, dx, dy, offset, crs = (grid.rows, grid.cols, grid.x0, grid.y0,
+                                               grid.dx, grid.dy, grid.offset, grid.crs)
     centre = (x0 + dx * (offset + (cols - 1) / 2), y0 + dy * (offset + (rows - 1) / 2))
     at = centre if origin is None else tuple(map(float, origin))
     shift = np.subtract(centre, at)

@@ -9,7 +9,9 @@
    * - ``filename``
      - string
      - Height map file: float EXR, 8/16-bit PNG (raw integer codes), PFM, ``.npy``, or
-       GeoTIFF (``.tif``, ``.tiff``; needs the extra ``geotiff``), rows as stored.
+       GeoTIFF (``.tif``, ``.tiff``; needs the extra ``geotiff``), rows as stored; or, with
+       ``georeference``, a glob pattern (``tiles/*.tif``) of GeoTIFF tiles of one DEM, laid
+       into one field by their georeferencing (:mod:`mi_heightfield.mosaic`).
        Exactly one of ``filename`` and ``data``.
    * - ``data``
      - tensor
@@ -125,6 +127,7 @@ the BSDF's and the media's parameters are differentiable as on any shape. ``samp
 and its kin sample the surface itself (see :meth:`HeightField.sample_position`).
 """
 
+import glob
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -134,6 +137,7 @@ import mitsuba as mi
 
 from . import heightmap, leaf as leaves
 from .geotiff import georeference
+from .mosaic import is_pattern, mosaic_georeference, read_mosaic
 from .mipmap import MaxMipmap
 from .parameters import (bool_parameter, described, integer_parameter, real_parameter,
                          string_parameter, transform_parameter)
@@ -167,7 +171,14 @@ def _read_heights(props, reading):
         raise HeightFieldError("heightfield: 'channel' picks a channel of a 'filename'; 'data' "
                                "is one grid of heights already (pass the channel's values)")
     if has_file:
-        read = reading.read(_filename(props))
+        if is_pattern(_string(props, 'filename', None)):
+            if not _bool(props, 'georeference', False):
+                raise HeightFieldError(
+                    "heightfield: a 'filename' pattern names GeoTIFF tiles, which are laid "
+                    "into one field by their georeferencing: set 'georeference' to true")
+            read = read_mosaic(_filename(props), reading)
+        else:
+            read = reading.read(_filename(props))
         return read.heights, read.nodata
     # Not copied where it is a valid float32 grid: the mipmap copies it into its tiles.
     return reading.grid(props['data'], source="heightfield 'data'", copy=False), reading.nodata
@@ -205,12 +216,21 @@ def _filename(props):
     """The ``filename`` as Mitsuba's file resolver finds it. A relative name it finds in none
     of its folders is refused naming them (the scene file's folder, the working directory
     where the process started, ...): "maps/h.npy does not exist" alone did not say where it
-    had been looked for, which on a cluster's worker is another machine's folders."""
+    had been looked for, which on a cluster's worker is another machine's folders. A glob
+    pattern of tiles (:mod:`mi_heightfield.mosaic`) is looked for the same way, in the first
+    folder where it matches a file."""
     name = _string(props, 'filename', None)
     resolver = mi.file_resolver()
-    found = str(resolver.resolve(name))
+    folders = [Path(str(resolver[index])) for index in range(len(resolver))]
+    if is_pattern(name):  # tiles (mi_heightfield.mosaic): in the first folder that has any
+        found = next((str(folder / name) for folder in folders if glob.glob(str(folder / name))),
+                     name)
+        if Path(name).is_absolute() or found != name:
+            return found
+    else:
+        found = str(resolver.resolve(name))
     if not Path(name).is_absolute() and not Path(found).exists():
-        folders = ', '.join(str(resolver[index]) for index in range(len(resolver)))
+        folders = ', '.join(map(str, folders))
         raise HeightFieldError(f"heightfield: 'filename' {name} is in none of the folders "
                                f"of Mitsuba's file resolver ({folders}); give a path "
                                f"relative to the scene file, or an absolute one")
@@ -238,7 +258,7 @@ def _placement(props):
     if not path.lower().endswith(('.tif', '.tiff')):
         raise HeightFieldError("heightfield: 'georeference' places a GeoTIFF on its ground; "
                                "give a .tif 'filename', or place other data with 'to_world'")
-    ground = georeference(path, origin)
+    ground = mosaic_georeference(path, origin) if is_pattern(path) else georeference(path, origin)
     return (matrix, ground.matrix, flip_normals != ground.flip_normals,
             None if origin is None else ground)
 

@@ -105,6 +105,8 @@ def warn_of_cracks(fields):
            f"heightfield: {len(found)} pair{'s' if len(found) > 1 else ''} of fields lie "
            f"side by side one cell apart "
            f"({named}{more}): tiles that do not share their border samples leave the cells "
-           f"between them out, and rays fall through that crack; give tiles that repeat "
-           f"their neighbours' first row and column (gdal_translate -srcwin with one pixel "
-           f"more), or mosaic them into one raster (gdalbuildvrt, then gdal_translate)")
+           f"between them out, and rays fall through that crack; read GeoTIFF tiles as one "
+           f"field (a 'filename' pattern such as 'tiles/*.tif' with 'georeference'), give "
+           f"tiles that repeat their neighbours' first row and column (gdal_translate "
+           f"-srcwin with one pixel more), or mosaic them into one raster (gdalbuildvrt, "
+           f"then gdal_translate)")

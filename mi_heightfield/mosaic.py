@@ -1,0 +1,109 @@
+"""GeoTIFF tiles of one DEM read as one height field: a mosaic.
+
+A DEM often comes in tiles, and tiles of N x N pixels, whose neighbour starts one pixel on,
+leave a crack one cell wide between them when each is a field of its own
+(:mod:`mi_heightfield.tile_checks`). A ``filename`` with a glob pattern (``*``, ``?`` or
+``[...]``) and ``georeference`` names such tiles: they are read one by one as the field
+would read each (``channel``, ``nodata``, a tile's own voids filled by ``nodata_fill``) and
+laid on one grid by their georeferencing, as GDAL's ``gdalbuildvrt`` lays them. Samples two
+tiles hold (tiles that repeat their neighbours' border) take the later tile's, by name;
+samples no tile holds (a tile missing from a rectangle) are missing, filled or refused by
+``nodata_fill`` as a tile's voids are. The tiles must share a CRS and a pixel size, and lie
+on one lattice of samples (to a millionth of a pixel).
+
+The field is then one shape, one mipmap and one traversal: no crack, no table of tiles to
+walk, one copy of the samples.
+"""
+
+import glob
+from pathlib import Path
+
+import numpy as np
+
+from .geotiff import GeoReferenceError, RasterGrid, placed_grid, raster_grid
+from .heightmap import HeightFile, HeightMapError, checked_grid_shape
+
+#: The characters that make a ``filename`` a glob pattern of tiles.
+PATTERN_CHARACTERS = '*?['
+#: How far off the lattice of the first tile's samples (in pixels) a tile's may lie.
+LATTICE_TOLERANCE = 1e-6
+
+
+def is_pattern(name):
+    """Whether the ``filename`` ``name`` is a glob pattern of tiles."""
+    return any(character in str(name) for character in PATTERN_CHARACTERS)
+
+
+def tile_paths(pattern):
+    """The files the glob ``pattern`` (absolute, or relative to the working directory)
+    matches, sorted by name; refused where it matches none, or a file that is not a TIFF."""
+    paths = sorted(Path(path) for path in glob.glob(str(pattern)) if Path(path).is_file())
+    if not paths:
+        raise HeightMapError(f"{pattern}: the pattern matches no file; give the tiles' folder "
+                             f"and a pattern such as 'tiles/*.tif'")
+    others = [path.name for path in paths if path.suffix.lower() not in ('.tif', '.tiff')]
+    if others:
+        raise HeightMapError(f"{pattern}: a mosaic is made of GeoTIFF tiles, but the pattern "
+                             f"also matches {', '.join(others[:3])}; narrow it to the .tif "
+                             f"files")
+    return paths
+
+
+def mosaic_grid(paths):
+    """``(grid, places)``: the :class:`~mi_heightfield.geotiff.RasterGrid` of the mosaic of
+    the GeoTIFF tiles ``paths`` and each tile's ``(row, col)`` in it."""
+    grids = [raster_grid(path) for path in paths]
+    first = grids[0]
+    for path, grid in zip(paths, grids):
+        if grid.crs.name != first.crs.name or grid.crs.angular != first.crs.angular:
+            raise GeoReferenceError(
+                f"{path}: its CRS is {grid.crs.name}, {paths[0].name}'s {first.crs.name}; the "
+                f"tiles of a mosaic share one: reproject them (gdalwarp -t_srs)")
+        if not np.allclose([grid.dx, grid.dy], [first.dx, first.dy], rtol=1e-9, atol=0):
+            raise GeoReferenceError(
+                f"{path}: its pixels are {grid.dx!r} x {grid.dy!r}, {paths[0].name}'s "
+                f"{first.dx!r} x {first.dy!r}; the tiles of a mosaic share a pixel size: "
+                f"resample them to one (gdalwarp -tr)")
+    x0, y0 = first.first_sample
+    places = []
+    for path, grid in zip(paths, grids):
+        x, y = grid.first_sample
+        place = np.array([(y - y0) / first.dy, (x - x0) / first.dx])
+        if np.abs(place - np.round(place)).max() > LATTICE_TOLERANCE * max(1.0, *np.abs(place)):
+            raise GeoReferenceError(
+                f"{path}: its first sample lies {place[1]:.6g} columns and {place[0]:.6g} rows "
+                f"from {paths[0].name}'s, off the lattice of its samples; the tiles of a "
+                f"mosaic lie on one: resample them onto one grid (gdalwarp -tap -tr)")
+        places.append(tuple(int(n) for n in np.round(place)))
+    top, left = (min(place[axis] for place in places) for axis in (0, 1))
+    places = [(row - top, col - left) for row, col in places]
+    rows = max(row + grid.rows for (row, _), grid in zip(places, grids))
+    cols = max(col + grid.cols for (_, col), grid in zip(places, grids))
+    checked_grid_shape((rows, cols), f"the mosaic of {len(paths)} tiles")
+    mosaic = RasterGrid(rows, cols, x0 + left * first.dx, y0 + top * first.dy, first.dx,
+                        first.dy, 0.0, first.crs)
+    return mosaic, places
+
+
+def read_mosaic(pattern, reading):
+    """The :class:`~mi_heightfield.heightmap.HeightFile` of the tiles ``pattern`` matches,
+    each read with ``reading`` (a :class:`~mi_heightfield.shape.HeightReading`) and laid
+    on the mosaic's grid (:func:`mosaic_grid`), its missing samples filled by
+    ``reading.nodata_fill``."""
+    paths = tile_paths(pattern)
+    grid, places = mosaic_grid(paths)
+    heights = np.full((grid.rows, grid.cols), np.nan, dtype=np.float32)
+    nodata = None
+    for path, (row, col) in zip(paths, places):
+        tile = reading.read(path)
+        heights[row:row + tile.heights.shape[0], col:col + tile.heights.shape[1]] = tile.heights
+        nodata = tile.nodata if nodata is None else nodata
+    source = f"the mosaic of {len(paths)} tiles {pattern} (samples no tile holds are missing)"
+    return HeightFile(reading.grid(heights, source=source, copy=False), nodata)
+
+
+def mosaic_georeference(pattern, origin=None):
+    """The :class:`~mi_heightfield.geotiff.GeoReference` of the mosaic of the tiles
+    ``pattern`` matches, as :func:`~mi_heightfield.geotiff.georeference` places one file."""
+    grid, _ = mosaic_grid(tile_paths(pattern))
+    return placed_grid(grid, origin, pattern)

@@ -1,0 +1,143 @@
+"""GeoTIFF tiles read as one field: a ``filename`` pattern with ``georeference``."""
+
+import numpy as np
+import pytest
+
+import mitsuba as mi
+from mi_heightfield.loading import load_dict
+from mi_heightfield.scene import SceneGeometry
+from mi_heightfield.tile_checks import cracks
+
+from test_geotiff import GEOGRAPHIC_POINT_KEYS, POINT_KEYS, write_geotiff, write_tiles
+
+SPACING = 30.0  # metres between samples
+CORNER = (1000.0, 2000.0)  # CRS coordinates of the first (north-west) sample
+
+
+def write_blocks(folder, heights, rows=2, columns=3, skip=(), keys=POINT_KEYS, step=SPACING):
+    """``heights`` cut into ``rows x columns`` GeoTIFF tiles that do *not* share their border
+    samples (as DEM tiles of N x N pixels come), but those in ``skip`` ((row, column)s),
+    named ``block_{row}_{column}.tif``."""
+    height, width = heights.shape[0] // rows, heights.shape[1] // columns
+    for i in range(rows):
+        for j in range(columns):
+            if (i, j) in skip:
+                continue
+            write_geotiff(folder / f'block_{i}_{j}.tif', keys,
+                          np.ascontiguousarray(heights[i * height:(i + 1) * height,
+                                                       j * width:(j + 1) * width]),
+                          pixel_scale=(step, step, 0.0),
+                          tiepoint=(0.0, 0.0, 0.0, CORNER[0] + j * width * step,
+                                    CORNER[1] - i * height * step, 0.0))
+
+
+def mosaic(pattern, **params):
+    return {'type': 'heightfield', 'filename': str(pattern), 'georeference': True,
+            'leaf': 'triangles', **params}
+
+
+def heights_of(rows=16, cols=24, seed=1):
+    return np.random.default_rng(seed).uniform(10, 20, (rows, cols)).astype(np.float32)
+
+
+def test_tiles_without_shared_borders_are_one_field_without_cracks(tmp_path):
+    """2 x 3 tiles of 8 x 8 samples, each starting one pixel after its neighbour: one field
+    whose samples are the whole raster's, where the tiles as fields of their own leave a
+    crack; a vertical ray at every cell's centre, the cracks' too, meets the surface."""
+    heights = heights_of()
+    write_blocks(tmp_path, heights)
+    scene = load_dict({'type': 'scene', 'dem': mosaic(tmp_path / 'block_*.tif',
+                                                      leaf='bilinear')})
+    field, = scene.shapes()
+    np.testing.assert_array_equal(field.data.numpy(), heights)
+    apart = load_dict({'type': 'scene', **{
+        path.stem: {'type': 'heightfield', 'filename': str(path), 'georeference': True,
+                    'ground_origin': [*CORNER, 0.0]} for path in sorted(tmp_path.glob('*.tif'))}})
+    assert len(cracks(apart.shapes())) == 7  # 4 between columns, 3 between rows
+    box = field.bbox()
+    width, depth = (box.max.x - box.min.x) / 23, (box.max.y - box.min.y) / 15
+    assert width == pytest.approx(SPACING) and depth == pytest.approx(SPACING)
+    x, y = np.meshgrid(box.min.x + width * (np.arange(23) + 0.5),
+                       box.min.y + depth * (np.arange(15) + 0.5))
+    ray = mi.Ray3f(mi.Point3f(x.ravel(), y.ravel(), np.full(x.size, 100.0)),
+                   mi.Vector3f(0, 0, -1))
+    t = SceneGeometry(scene).ray_intersect_preliminary(ray).t.numpy()
+    assert np.isfinite(t).all()
+    # At a cell's centre the bilinear patch has its corners' mean height.
+    rows_flipped = heights[::-1]  # row 0, the northern one, lies at the largest y
+    centre = (rows_flipped[:-1, :-1] + rows_flipped[1:, 1:] + rows_flipped[:-1, 1:]
+              + rows_flipped[1:, :-1]) / 4
+    np.testing.assert_allclose(100.0 - t, centre.ravel(), rtol=0, atol=1e-4)
+
+
+def test_tiles_that_share_their_borders_make_the_raster_they_were_cut_from(tmp_path):
+    heights = heights_of(17, 25, seed=2)
+    write_tiles(tmp_path, heights, POINT_KEYS, (SPACING, SPACING), CORNER, 2, 3)
+    scene = load_dict({'type': 'scene', 'dem': mosaic(tmp_path / 'tile_*.tif')})
+    np.testing.assert_array_equal(scene.shapes()[0].data.numpy(), heights)
+
+
+def test_a_missing_tile_is_missing_samples(tmp_path):
+    heights = heights_of()
+    write_blocks(tmp_path, heights, skip={(1, 1)})
+    with pytest.raises(Exception, match=r"the mosaic of 5 tiles .*block_\*\.tif \(samples no "
+                                        r"tile holds are missing\).*nodata_fill"):
+        load_dict({'type': 'scene', 'dem': mosaic(tmp_path / 'block_*.tif')})
+    scene = load_dict({'type': 'scene', 'dem': mosaic(tmp_path / 'block_*.tif',
+                                                      nodata_fill='min')})
+    data = scene.shapes()[0].data.numpy()
+    held = np.ones(heights.shape, dtype=bool)
+    held[8:, 8:16] = False
+    np.testing.assert_array_equal(data[held], heights[held])
+    assert np.all(data[~held] == heights[held].min())
+
+
+def test_a_scene_file_names_its_tiles_relative_to_itself(tmp_path):
+    heights = heights_of()
+    (tmp_path / 'tiles').mkdir()
+    write_blocks(tmp_path / 'tiles', heights)
+    (tmp_path / 'scene.xml').write_text(
+        '<scene version="3.0.0"><shape type="heightfield" id="dem">'
+        '<string name="filename" value="tiles/block_*.tif"/>'
+        '<boolean name="georeference" value="true"/>'
+        f'<point name="ground_origin" x="{CORNER[0]}" y="{CORNER[1]}" z="0"/></shape></scene>')
+    field, = mi.load_file(str(tmp_path / 'scene.xml')).shapes()
+    np.testing.assert_array_equal(field.data.numpy(), heights)
+    box = field.bbox()  # the first sample at the origin, the raster east and south of it
+    np.testing.assert_allclose([box.min.x, box.max.x, box.min.y, box.max.y],
+                               [0.0, 23 * SPACING, -15 * SPACING, 0.0], atol=1e-3)
+
+
+@pytest.mark.parametrize('problem, message', [
+    ('crs', r"block_1_1\.tif: its CRS is EPSG:4326.*EPSG:32616; the tiles of a mosaic share "
+            r"one: reproject them"),
+    ('pixel', r"block_1_1\.tif: its pixels are 15\.0 x -15\.0.*share a pixel size"),
+    ('lattice', r"block_1_1\.tif: its first sample lies 8\.5 columns and 8 rows from "
+                r"block_0_0\.tif's, off the lattice"),
+    ('none', r"matches no file; give the tiles' folder"),
+    ('other', r"also matches notes\.txt; narrow it to the \.tif files"),
+    ('plain', r"a 'filename' pattern names GeoTIFF tiles.*set 'georeference' to true"),
+])
+def test_tiles_that_do_not_make_one_raster_are_refused(tmp_path, problem, message):
+    heights = heights_of()
+    write_blocks(tmp_path, heights)
+    odd = tmp_path / 'block_1_1.tif'
+    tile = np.ascontiguousarray(heights[8:, 8:16])
+    if problem == 'crs':
+        write_geotiff(odd, GEOGRAPHIC_POINT_KEYS, tile, pixel_scale=(0.01, 0.01, 0.0),
+                      tiepoint=(0.0, 0.0, 0.0, 10.0, 46.0, 0.0))
+    elif problem == 'pixel':
+        write_geotiff(odd, POINT_KEYS, tile, pixel_scale=(SPACING / 2, SPACING / 2, 0.0),
+                      tiepoint=(0.0, 0.0, 0.0, CORNER[0] + 8 * SPACING, CORNER[1] - 8 * SPACING,
+                                0.0))
+    elif problem == 'lattice':
+        write_geotiff(odd, POINT_KEYS, tile, pixel_scale=(SPACING, SPACING, 0.0),
+                      tiepoint=(0.0, 0.0, 0.0, CORNER[0] + 8.5 * SPACING,
+                                CORNER[1] - 8 * SPACING, 0.0))
+    elif problem == 'other':
+        (tmp_path / 'notes.txt').write_text('not a tile')
+    pattern = tmp_path / ('nothing_*.tif' if problem == 'none' else
+                          '*' if problem == 'other' else 'block_*.tif')
+    params = {'georeference': False} if problem == 'plain' else {}
+    with pytest.raises(Exception, match=message):
+        load_dict({'type': 'scene', 'dem': mosaic(pattern, **params)})
