@@ -36,6 +36,7 @@ def _field_dict(args):
     """The ``heightfield`` dict for ``--input`` (a file, or ``dem`` for the sample DEM)."""
     from . import tensor
     from .files import file_problem
+    from .mosaic import is_pattern
     from .terrain import jacksboro_dem, jacksboro_extent
     import mitsuba as mi
     params = {'type': 'heightfield', 'leaf': args.leaf, 'nodata_fill': args.nodata_fill}
@@ -50,6 +51,9 @@ def _field_dict(args):
         params['data'] = tensor(jacksboro_dem())
         params['scale'] = 2.0 / east_west * args.exaggeration
         params['to_world'] = mi.ScalarTransform4f().scale([1, north_south / east_west, 1])
+    elif is_pattern(args.input):  # GeoTIFF tiles, read as one field on their ground
+        params['filename'] = args.input
+        params['georeference'] = True
     else:
         problem = file_problem(args.input)  # the shape's words would speak of a scene file
         if problem:
@@ -441,8 +445,9 @@ def main(argv=None):
                                      'a shaded PNG')
     trace.add_argument('--input', default='dem',
                        help="height map file (EXR, PNG, PFM, NPY, GeoTIFF: placed on its "
-                            "ground, true relief times the exaggeration) or 'dem' for "
-                            "matplotlib's sample DEM (default)")
+                            "ground, true relief times the exaggeration), a quoted glob "
+                            "pattern of GeoTIFF tiles of one DEM ('tiles/*.tif': one field), "
+                            "or 'dem' for matplotlib's sample DEM (default)")
     trace.add_argument('--scale', type=_factor,
                        help="height scale for a file (default: a GeoTIFF's true relief; "
                             "other files a relief of a tenth of the field's half-width, "

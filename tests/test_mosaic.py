@@ -141,3 +141,13 @@ def test_tiles_that_do_not_make_one_raster_are_refused(tmp_path, problem, messag
     params = {'georeference': False} if problem == 'plain' else {}
     with pytest.raises(Exception, match=message):
         load_dict({'type': 'scene', 'dem': mosaic(pattern, **params)})
+
+
+def test_the_trace_command_previews_tiles_as_one_field(tmp_path, capsys):
+    from mi_heightfield import cli
+    write_blocks(tmp_path, heights_of())
+    output = tmp_path / 'tiles.png'
+    assert cli.main(['trace', '--input', str(tmp_path / 'block_*.tif'), '--width', '48',
+                     '-o', str(output)]) == 0
+    assert output.stat().st_size > 1000
+    assert 'HeightField[16x24 samples' in capsys.readouterr().out
