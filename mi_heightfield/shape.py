@@ -238,12 +238,12 @@ def _filename(props):
 
 
 def _placement(props):
-    """``(to_world, ground, flip_normals, placed_by)``: the ``to_world`` parameter, the map
-    from object space to the GeoTIFF's ground applied before it (identity without
-    ``georeference``), both float64 matrices, whether the geometric normals are flipped (a
-    north-up ground is a mirror, whose flip the field undoes by itself), and the
-    :class:`~mi_heightfield.geotiff.GeoReference` of a field placed by a ``ground_origin``
-    (None otherwise: only such fields share a ground with others)."""
+    """``(to_world, ground, flip_normals, georeference, origin)``: the ``to_world``
+    parameter, the map from object space to the GeoTIFF's ground applied before it
+    (identity without ``georeference``), both float64 matrices, whether the geometric
+    normals are flipped (a north-up ground is a mirror, whose flip the field undoes by
+    itself), the field's :class:`~mi_heightfield.geotiff.GeoReference` (None without
+    ``georeference``) and its ``ground_origin`` (None: none given, the raster's centre)."""
     to_world = transform_parameter(props, PLUGIN_NAME, 'to_world', mi.ScalarTransform4f(),
                                    error=HeightFieldError)
     matrix = np.array(to_world.matrix, dtype=np.float64)
@@ -253,14 +253,13 @@ def _placement(props):
         if origin is not None:
             raise HeightFieldError("heightfield: 'ground_origin' places a georeferenced "
                                    "GeoTIFF; set 'georeference' to true, or drop it")
-        return matrix, np.eye(4), flip_normals, None
+        return matrix, np.eye(4), flip_normals, None, None
     path = _filename(props) if 'filename' in props else ''
     if not path.lower().endswith(('.tif', '.tiff')):
         raise HeightFieldError("heightfield: 'georeference' places a GeoTIFF on its ground; "
                                "give a .tif 'filename', or place other data with 'to_world'")
     ground = mosaic_georeference(path, origin) if is_pattern(path) else georeference(path, origin)
-    return (matrix, ground.matrix, flip_normals != ground.flip_normals,
-            None if origin is None else ground)
+    return matrix, ground.matrix, flip_normals != ground.flip_normals, ground, origin
 
 
 def _ground_origin(props):
@@ -589,7 +588,10 @@ class HeightField(mi.Mesh):
         self._intersect_leaf = leaf_intersector(*self.leaf_kind)
         self.lod_angle = _checked_lod_angle(_real(props, 'lod_angle', 0.0))
         self.normals = _checked_choice('normals', _string(props, 'normals', 'smooth'), NORMALS)
-        matrix, self._ground64, self.flip_normals, self.placed_by = _placement(props)
+        # Where a GeoTIFF's field lies on its ground, for the checks of tiles that will not
+        # meet (mi_heightfield.tile_checks).
+        matrix, self._ground64, self.flip_normals, self.ground, self.ground_origin = \
+            _placement(props)
         _checked_to_world(matrix @ self._ground64)
         self.to_world = mi.ScalarTransform4f(matrix.astype(np.float32))
         # A field with an area light gets texture coordinates (all zero), so that its

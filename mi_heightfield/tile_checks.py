@@ -1,16 +1,17 @@
 """Warnings for height fields meant as the tiles of one terrain that will not meet.
 
-A DEM in tiles is placed tile by tile, and two mistakes leave it torn without any error:
+A DEM in tiles is placed tile by tile, and these mistakes leave it torn without any error:
 
 * tiles of two CRSs placed by one ``ground_origin`` (each origin is read in its own
-  tile's CRS, see :func:`mi_heightfield.geotiff.georeference`);
+  tile's CRS, see :func:`mi_heightfield.geotiff.georeference`), or georeferenced tiles
+  without one, each centred on the world origin;
 * tiles that do not share their border samples. Many DEMs come so (N x N pixels a tile,
   the next tile's first column one pixel on), and the surface of a field spans only its
   own samples, so that the cells between two such tiles are missing: a crack one sample
   wide, through which rays fall.
 
-The package's loaders (:func:`mi_heightfield.loading.check_integrator`) log both, with the
-fix; neither stops the scene from loading, as fields may be placed apart on purpose.
+The package's loaders (:func:`mi_heightfield.loading.check_integrator`) log them, with the
+fix; none stops the scene from loading, as fields may be placed so on purpose.
 """
 
 import numpy as np
@@ -32,8 +33,8 @@ def warn_of_mixed_grounds(fields):
     their shared samples by themselves)."""
     crss = {}
     for field in fields:
-        if field.placed_by is not None:
-            crss.setdefault(field.placed_by.crs, []).append(field.id())
+        if field.ground_origin is not None:
+            crss.setdefault(field.ground.crs, []).append(field.id())
     if len(crss) > 1:
         named = '; '.join(f"{crs}: {', '.join(ids)}" for crs, ids in sorted(crss.items()))
         mi.Log(mi.LogLevel.Warn,
@@ -41,6 +42,23 @@ def warn_of_mixed_grounds(fields):
                f"({named}); each 'ground_origin' is read in its own field's CRS, so they "
                f"line up only if every one names the same point on the ground; reproject "
                f"the tiles into one CRS (gdalwarp -t_srs) to place them by one origin")
+
+
+def warn_of_stacked_grounds(fields):
+    """Log a warning where more than one field is georeferenced without a ``ground_origin``:
+    each is then centred on the world origin, so that tiles of one DEM lie on top of one
+    another instead of side by side."""
+    centred = [field.id() for field in fields
+               if field.ground is not None and field.ground_origin is None]
+    if len(centred) > 1:
+        named = ', '.join(centred[:CRACKS_NAMED]) + (
+            f" and {len(centred) - CRACKS_NAMED} more" if len(centred) > CRACKS_NAMED else '')
+        mi.Log(mi.LogLevel.Warn,
+               f"heightfield: {len(centred)} fields are georeferenced without a "
+               f"'ground_origin' ({named}): each is centred on the world origin, so tiles of "
+               f"one DEM lie on top of one another; give them all one 'ground_origin' (the "
+               f"CRS point the world origin lies at), or read GeoTIFF tiles as one field (a "
+               f"'filename' pattern such as 'tiles/*.tif')")
 
 
 def _level_grids(fields):

@@ -1195,3 +1195,29 @@ def test_geotiff_tiles_that_do_not_share_border_samples_are_warned_of(tmp_path):
     assert len(cracked) == 1 and re.search(
         r"1 pair of fields lie side by side one cell apart \(tile_0 and tile_1 \(30 apart\)\)"
         r".*gdalbuildvrt", cracked[0])
+
+
+def test_georeferenced_tiles_without_a_ground_origin_are_warned_of_as_stacked(tmp_path):
+    """Tiles georeferenced without a ground origin are each centred on the world origin: the
+    loader warns, naming them; with one origin, or read as one field, it does not."""
+    from mi_heightfield.loading import load_dict
+    paths = write_tiles(tmp_path, np.zeros((5, 9), np.float32), POINT_KEYS, (10.0, 10.0),
+                        (1000.0, 2000.0), 1, 2)
+
+    def stacked(**extra):
+        with logged_warnings() as warnings:
+            load_dict({'type': 'scene', **{
+                f'tile_{index}': {'type': 'heightfield', 'filename': str(path),
+                                  'georeference': True, **extra}
+                for index, path in enumerate(paths)}})
+        return [warning for warning in warnings if 'on top of one another' in warning]
+
+    warned = stacked()
+    assert len(warned) == 1 and re.search(
+        r"2 fields are georeferenced without a 'ground_origin' \(tile_0, tile_1\): each is "
+        r"centred on the world origin", warned[0])
+    assert stacked(ground_origin=[1000.0, 2000.0, 0.0]) == []
+    with logged_warnings() as warnings:
+        load_dict({'type': 'scene', 'dem': {'type': 'heightfield', 'georeference': True,
+                                            'filename': str(tmp_path / 'tile_*.tif')}})
+    assert not any('on top of one another' in warning for warning in warnings)
