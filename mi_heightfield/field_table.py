@@ -42,7 +42,8 @@ of detail, each lane takes its field's own footprint (none for an exact field), 
 tiles of the 1024² DEM at a pixel's angle render 2.48x as fast as field by field, their first
 pass compiled in 2.2 instead of 57 s. The most such fields of one leaf, or,
 where those are a grid of tiles but for one field over them, the tiles
-(:meth:`FieldTable.members`). A scene's other fields are traced field by field beside it
+(:meth:`FieldTable.groups`: a table for each leaf). A scene's other fields are traced field by
+field beside its tables
 (:class:`~mi_heightfield.scene.SceneGeometry`).
 """
 
@@ -194,6 +195,21 @@ def grid_layout(lo, hi, culled_lo, culled_hi):
     return GridLayout(x_edges, y_edges, fields, 2 * beyond + GRID_SLACK * cell, uniform)
 
 
+def _table_members(group):
+    """The fields of ``group`` (of one leaf) that a table traces (see
+    :meth:`FieldTable.groups`), or an empty list."""
+    if len(group) < LEAST_FIELDS or \
+            sum(dr.width(field.mipmap.samples) for field in group) > MOST_SAMPLES:
+        return []
+    lo, hi = _exact_boxes(group)
+    if len(group) > LEAST_FIELDS and grid_layout(lo, hi, lo, hi) is None:
+        footprints = np.prod(hi[:, :2] - lo[:, :2], axis=1)
+        rest = np.arange(len(group)) != np.argmax(footprints)
+        if grid_layout(lo[rest], hi[rest], lo[rest], hi[rest]) is not None:
+            return [field for field, kept in zip(group, rest) if kept]
+    return group
+
+
 def _exact_boxes(fields):
     """The world-space boxes of ``fields`` as they are now (``exact_bbox``), as ``(lo, hi)``,
     ``F x 3`` float64 each."""
@@ -218,19 +234,23 @@ LEAST_FIELDS = 4
 #: (:data:`~mi_heightfield.heightmap.MAX_SAMPLES`).
 MOST_SAMPLES = MAX_SAMPLES
 #: Marks a table's hits in their ``mi.PreliminaryIntersection3f``'s ``shape_index``, whose
-#: other bits hold the hit field's index in the table; the indices of Embree's shapes never
-#: reach it.
-TABLE_HIT = 1 << 31
+#: bits from TABLE_SHIFT up hold the table's number in the scene and whose bits below it the
+#: hit field's index in the table; the indices of Embree's shapes never reach it.
+TABLE_HIT, TABLE_SHIFT = 1 << 31, 24
+FIELD_BITS = (1 << TABLE_SHIFT) - 1
 
 
 class FieldTable:
-    """The mipmaps of ``fields`` (height-field shapes, :meth:`members`) as one, for
+    """The mipmaps of ``fields`` (height-field shapes, one of the :meth:`groups`) as one, for
     :meth:`nearest` and :meth:`blocked` queries of world-space rays. A plain class, as
     :class:`~mi_heightfield.scene.SceneAnalysis` (which holds it): Dr.Jit would traverse a
     dataclass into the state of the symbolic loops around it."""
 
-    def __init__(self, fields):
+    def __init__(self, fields, number=0):
         self.fields = list(fields)
+        # What its hits carry in shape_index above the field's index (TABLE_HIT).
+        self.number = number
+        self.marker = TABLE_HIT | number << TABLE_SHIFT
         self.versions = [field.geometry_version for field in self.fields]
         mips = [field.mipmap for field in self.fields]
         # One array of a kind at a time: a build holds at most one kind's second copy.
@@ -322,34 +342,30 @@ class FieldTable:
         self.any_smooth = any(field.normals == 'smooth' for field in self.fields)
 
     @staticmethod
-    def members(fields):
-        """The fields of ``fields`` that one table traces, or None where none suit it.
+    def groups(fields):
+        """The fields of ``fields`` that tables trace, one list per table.
 
         A table may hold fields traced without a rescaled ``t`` (with level of detail or
         without), of one leaf intersector, at least :data:`LEAST_FIELDS` and at most
-        :data:`MOST_SAMPLES` samples: of those, the most that share a leaf. Where they
-        tile a rectangle but for the field of the widest footprint (a water surface
-        over a terrain's tiles), the table holds the tiles alone, walked along their grid,
-        and that field is traced on its own: 4 x 4 tiles of the 1024² DEM under a water
-        surface of their leaf render 1.22-1.46x as fast so as in one table walked by octant,
-        under one of another leaf 1.32-1.41x as fast as field by field (before, a scene's
-        fields had to share one leaf for a table). The others are traced field by field
+        :data:`MOST_SAMPLES` samples: the fields of each leaf make one (the 1024² DEM in 4 x
+        4 tiles under water in 4 x 4 tiles of another leaf: 1.29x as fast as with the water
+        field by field; in 2 x 2 tiles 0.98x). Where they tile a
+        rectangle but for the field of the widest footprint (a water surface over a
+        terrain's tiles), the table holds the tiles alone, walked along their grid, and that
+        field is traced on its own: 4 x 4 tiles of the 1024² DEM under a water surface of
+        their leaf render 1.22-1.46x as fast so as in one table walked by octant, under one
+        of another leaf 1.32-1.41x as fast as field by field (before, a scene's fields had
+        to share one leaf for a table). The others are traced field by field
         (:class:`~mi_heightfield.scene.SceneGeometry`)."""
         kinds = {}
         for field in fields:
             if not field.rescales_t:
                 kinds.setdefault(field.leaf_kind, []).append(field)
-        group = max(kinds.values(), key=len, default=[])
-        if len(group) < LEAST_FIELDS or \
-                sum(dr.width(field.mipmap.samples) for field in group) > MOST_SAMPLES:
-            return None
-        lo, hi = _exact_boxes(group)
-        if len(group) > LEAST_FIELDS and grid_layout(lo, hi, lo, hi) is None:
-            footprints = np.prod(hi[:, :2] - lo[:, :2], axis=1)
-            rest = np.arange(len(group)) != np.argmax(footprints)
-            if grid_layout(lo[rest], hi[rest], lo[rest], hi[rest]) is not None:
-                return [field for field, kept in zip(group, rest) if kept]
-        return group
+        return [members for group in kinds.values() if (members := _table_members(group))]
+
+    def hits(self, pi):
+        """Where the hits ``pi`` are on this table's fields (its :attr:`marker`)."""
+        return (pi.shape_index & ~mi.UInt32(FIELD_BITS)) == self.marker
 
     def describes(self, fields):
         """Whether the table holds ``fields`` as they are now (no update since)."""
@@ -604,14 +620,14 @@ class FieldTable:
         """The nearest hit of world-space ``ray`` on the table's fields before ``tmax``, as
         ``(hit, mi.PreliminaryIntersection3f)``: what each field's own
         ``ray_intersect_preliminary`` gives, where ``hit``, and the field's index in the
-        table in its ``shape_index`` (:data:`TABLE_HIT` set), for
+        table in its ``shape_index`` (with the table's :attr:`marker`), for
         :meth:`surface_interaction`."""
         found = self._walk(ray, tmax, active, any_hit=False)
         pi = preliminary_intersection(
             dr.select(found.hit, found.t, dr.inf), found.u, found.v, found.cell_x,
             found.cell_y, dr.gather(mi.Int32, self.constants['nx'], found.field, found.hit),
             dr.gather(mi.ShapePtr, self.shapes, found.field, found.hit))
-        pi.shape_index = dr.select(found.hit, found.field | TABLE_HIT, 0)
+        pi.shape_index = dr.select(found.hit, found.field | self.marker, 0)
         return found.hit, pi
 
     def interacts_for(self, ray):
@@ -630,7 +646,7 @@ class FieldTable:
         instead of one per field (64 tiles: a quarter of the operations in the kernels of a
         path-traced frame)."""
         active = mi.Bool(active) & dr.isfinite(pi.t)
-        index = pi.shape_index & (TABLE_HIT - 1)
+        index = pi.shape_index & FIELD_BITS
 
         def per_field(name):
             column = self.constants[name]

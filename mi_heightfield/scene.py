@@ -27,7 +27,7 @@ from dataclasses import dataclass, replace
 import drjit as dr
 import mitsuba as mi
 
-from .field_table import TABLE_HIT, FieldTable
+from .field_table import FieldTable
 from .grouping import field_axes, in_direction_order
 from .lights import FieldLights, nested_objects
 from .shape import HeightField
@@ -162,22 +162,22 @@ class SceneAnalysis:
         self.fields = height_fields(scene)
         self.features = SceneFeatures.of(scene)
         self.lights = FieldLights(scene, self.fields)
-        self._table = None
-        self._members = self._versions = None  # the table's fields, as of these versions
+        self._tables = []
+        self._groups = self._versions = None  # the tables' fields, as of these versions
 
-    def field_table(self):
-        """The :class:`FieldTable` of the fields as they are now (made anew after an
-        update), or None where none suit one (:meth:`FieldTable.members`)."""
+    def field_tables(self):
+        """The :class:`FieldTable` of each group of fields that suits one, as they are now
+        (made anew after an update; :meth:`FieldTable.groups`), numbered in order."""
         versions = [field.geometry_version for field in self.fields]
         if versions != self._versions:  # 1024 tiles take 0.1 s to sort: once per update
-            self._members, self._versions = FieldTable.members(self.fields), versions
-        members = self._members
-        if members is None:
-            self._table = None
-        elif self._table is None or not self._table.describes(members):
-            self._table = None  # the old table's arrays are freed before the new ones
-            self._table = FieldTable(members)
-        return self._table
+            self._groups, self._versions = FieldTable.groups(self.fields), versions
+        kept = [next((table for table in self._tables
+                      if table.number == number and table.describes(members)), None)
+                for number, members in enumerate(self._groups)]
+        self._tables = [table for table in kept if table]  # stale ones freed before new ones
+        self._tables = [table or FieldTable(members, number) for number, (table, members)
+                        in enumerate(zip(kept, self._groups))]
+        return self._tables
 
     def describes(self, scene):
         """Whether this is the analysis of ``scene``: one made of the very same members
@@ -246,9 +246,9 @@ class SceneGeometry:
         self.lights = analysis.lights
         self.lights.prepare()
         self.reach = SceneReach.of(scene)
-        self.table = analysis.field_table()
-        # The fields traced one by one: those the table does not hold.
-        tabled = set() if self.table is None else {id(field) for field in self.table.fields}
+        self.tables = analysis.field_tables()
+        # The fields traced one by one: those no table holds.
+        tabled = {id(field) for table in self.tables for field in table.fields}
         self.loose_fields = [field for field in self.fields if id(field) not in tabled]
 
     def ray_intersect(self, ray, active=True, coherent=False):
@@ -279,9 +279,10 @@ class SceneGeometry:
                 return dr.select(closer, hit.t, nearest), dr.select(closer, hit, pi)
 
             nearest, pi = self._where_met(field, ray, nearest, active, nearer, (nearest, pi))
-        if self.table is not None:
-            hit, on_field = self.table.nearest(ray, nearest, active)
+        for table in self.tables:
+            hit, on_field = table.nearest(ray, nearest, active)
             pi = dr.select(active & hit, on_field, pi)
+            nearest = dr.select(active & hit, on_field.t, nearest)
         return pi
 
     def _where_met(self, field, ray, tmax, active, query, kept):
@@ -317,13 +318,13 @@ class SceneGeometry:
         """``mi.SurfaceInteraction3f`` of the hits ``pi`` (:meth:`ray_intersect_preliminary`
         of ``ray``): Mitsuba's for Embree's shapes, the height field's for its own (a
         table's for all its fields at once, unless their hits carry derivatives)."""
-        table = self.table if self.table is not None and self.table.interacts_for(ray) \
-            else None
-        one_by_one = self.fields if table is None else self.loose_fields
+        tables = [table for table in self.tables if table.interacts_for(ray)]
+        tabled = {id(field) for table in tables for field in table.fields}
+        one_by_one = [field for field in self.fields if id(field) not in tabled]
         on_field = [pi.shape == mi.ShapePtr(field) for field in one_by_one]
-        on_table = None if table is None else pi.shape_index >= TABLE_HIT
-        elsewhere = pi.is_valid() if on_table is None else pi.is_valid() & ~on_table
-        for mask in on_field:
+        on_table = [table.hits(pi) for table in tables]
+        elsewhere = pi.is_valid()
+        for mask in on_field + on_table:
             elsewhere &= ~mask
         if self.features.embree:
             si = pi.compute_surface_interaction(ray, mi.RayFlags.All, elsewhere)
@@ -333,11 +334,11 @@ class SceneGeometry:
             si.wi = -ray.d
             si.time = ray.time
             si.wavelengths = ray.wavelengths
-        if table is not None:
-            def tabled(ray, pi, si, mask):
+        for table, mask in zip(tables, on_table):
+            def on_table_of(ray, pi, si, mask, table=table):
                 return (dr.select(mask, table.surface_interaction(ray, pi, mask), si),)
 
-            si, = self._where_hit(ray, pi, si, on_table, tabled)
+            si, = self._where_hit(ray, pi, si, mask, on_table_of)
         for field, mask in zip(one_by_one, on_field):
             def on(ray, pi, si, mask, field=field):
                 hit = field.compute_surface_interaction(ray, pi, active=mask)
@@ -401,6 +402,6 @@ class SceneGeometry:
 
             blocked, = self._where_met(field, ray, ray.maxt, active & ~blocked, blocked_by,
                                        (blocked,))
-        if self.table is not None:
-            blocked |= self.table.blocked(ray, active & ~blocked)
+        for table in self.tables:
+            blocked |= table.blocked(ray, active & ~blocked)
         return blocked

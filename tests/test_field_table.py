@@ -89,11 +89,11 @@ def test_a_table_renders_as_its_fields_traced_one_after_the_other(monkeypatch):
     heights = fbm(61, 61, seed=4, amplitude=0.4)
     scene = tiled_scene(heights)
     image = np.array(mi.render(scene, spp=4))
-    assert scene.integrator()._analysis.field_table() is not None
-    monkeypatch.setattr(FieldTable, 'members', staticmethod(lambda fields: None))
+    assert len(scene.integrator()._analysis.field_tables()) == 1
+    monkeypatch.setattr(FieldTable, 'groups', staticmethod(lambda fields: []))
     one_by_one = tiled_scene(heights)
     reference = np.array(mi.render(one_by_one, spp=4))
-    assert one_by_one.integrator()._analysis.field_table() is None
+    assert one_by_one.integrator()._analysis.field_tables() == []
     assert image.mean() > 0.05
     np.testing.assert_array_equal(image, reference)
 
@@ -110,14 +110,14 @@ def test_an_updated_tile_renders_with_the_same_kernels_as_a_scene_loaded_so():
     def render():
         images.append(np.array(mi.render(scene, spp=2)))
     launched.append(launched_kernels(render))
-    tables = [scene.integrator()._analysis.field_table()]
+    tables = scene.integrator()._analysis.field_tables()
     updated = fbm(33, 29, seed=7, amplitude=0.5)
     for key, value in (('tile_01.data', tensor(fbm(21, 21, seed=9, amplitude=0.5))),
                        ('tile_10.data', tensor(updated)), ('tile_11.scale', 1.5)):
         params[key] = value
         params.update()
         launched.append(launched_kernels(render))
-        tables.append(scene.integrator()._analysis.field_table())
+        tables += scene.integrator()._analysis.field_tables()
     assert all(kernels == launched[0] for kernels in launched[1:]) and launched[0]
     assert len({id(table) for table in tables}) == 4
     reloaded = tiled_scene(heights, k=2)
@@ -133,24 +133,58 @@ def test_an_updated_tile_renders_with_the_same_kernels_as_a_scene_loaded_so():
 def test_fields_suit_a_table_when_they_share_their_leaf_and_need_no_rescale(monkeypatch):
     heights = fbm(17, 17, seed=2)
     plain = [heightfield(heights, leaf='triangles') for _ in range(4)]
-    assert FieldTable.members(plain) == plain
+    assert FieldTable.groups(plain) == [plain]
     stored = sum(dr.width(field.mipmap.samples) for field in plain)  # 17² in 8 x 8 tiles
     assert stored == 4 * 24 * 24
     monkeypatch.setattr(field_table, 'MOST_SAMPLES', stored - 1)  # beyond 32-bit indices
-    assert FieldTable.members(plain) is None
+    assert FieldTable.groups(plain) == []
     monkeypatch.undo()
-    assert FieldTable.members(plain[:3]) is None  # too few to repay the walk (water.xml: 2)
-    assert FieldTable.members([*plain[:3], heightfield(heights, leaf='bilinear')]) is None
+    assert FieldTable.groups(plain[:3]) == []  # too few to repay the walk (water.xml: 2)
+    assert FieldTable.groups([*plain[:3], heightfield(heights, leaf='bilinear')]) == []
     with_lod = [*plain[:3], heightfield(heights, leaf='triangles', lod_angle=0.01)]
-    assert FieldTable.members(with_lod) == with_lod  # each lane takes its field's footprint
-    assert FieldTable.members([heightfield(heights, leaf='search', search_linear_steps=4),
-                               *(heightfield(heights, leaf='search') for _ in range(3))]) is None
+    assert FieldTable.groups(with_lod) == [with_lod]  # each lane takes its field's footprint
+    assert FieldTable.groups([heightfield(heights, leaf='search', search_linear_steps=4),
+                              *(heightfield(heights, leaf='search') for _ in range(3))]) == []
     huge = mi.ScalarTransform4d().scale([1e-37, 1e-37, 1e-37])
-    assert FieldTable.members([*plain[:3], heightfield(heights, leaf='triangles',
-                                                       to_world=huge)]) is None
-    # The most fields of one leaf, the others beside the table.
+    assert FieldTable.groups([*plain[:3], heightfield(heights, leaf='triangles',
+                                                      to_world=huge)]) == []
+    # A table for each leaf with enough fields, the others beside them.
     other = heightfield(heights, leaf='bilinear')
-    assert FieldTable.members([plain[0], other, *plain[1:]]) == plain
+    assert FieldTable.groups([plain[0], other, *plain[1:]]) == [plain]
+    others = [heightfield(heights, leaf='bilinear') for _ in range(4)]
+    assert FieldTable.groups([*others[:2], *plain, *others[2:]]) == [others, plain]
+
+
+def test_two_grids_of_two_leaves_are_two_tables_that_answer_as_their_fields_do():
+    """A terrain in 4 x 4 tiles (``triangles``) under a water surface in 2 x 2 tiles
+    (``bilinear``): a table for each, both walked along their grids, whose hits carry
+    their table's number; the nearest hits, shadow tests and surface interactions are
+    those of every field one by one."""
+    from mi_heightfield.scene import SceneGeometry
+    heights = fbm(33, 33, seed=9, amplitude=0.5)
+    water = 0.25 * heights.min() + 0.01 * fbm(17, 17, seed=2)
+    fields = {**tiles_of(heights, 4, leaf='triangles'),
+              **{name.replace('tile', 'water'): shape
+                 for name, shape in tiles_of(water, 2, leaf='bilinear').items()}}
+    geometry = SceneGeometry(mi.load_dict({'type': 'scene', **fields}))
+    terrain, surface = geometry.tables
+    assert (len(terrain.fields), len(surface.fields)) == (16, 4)
+    assert terrain.grid is not None and surface.grid is not None
+    assert geometry.loose_fields == []
+    ray = camera_rays([1.4, -1.6, 1.2], [0, 0, 0], 96)
+    for any_hit in (False, True):
+        mine = (geometry.ray_test(ray) if any_hit
+                else geometry.ray_intersect_preliminary(ray).t).numpy()
+        np.testing.assert_array_equal(mine, answers_one_by_one(geometry, ray, any_hit))
+    pi = geometry.ray_intersect_preliminary(ray)
+    on = [table.hits(pi).numpy() for table in geometry.tables]
+    assert on[0].mean() > 0.1 and on[1].mean() > 0.1 and not np.any(on[0] & on[1])
+    si = geometry.surface_interaction(ray, pi)
+    for field in geometry.fields:
+        mask = (pi.shape == mi.ShapePtr(field)).numpy()
+        theirs = field.compute_surface_interaction(ray, pi)
+        np.testing.assert_array_equal(si.p.numpy()[:, mask], theirs.p.numpy()[:, mask])
+        np.testing.assert_array_equal(si.n.numpy()[:, mask], theirs.n.numpy()[:, mask])
 
 
 def test_tiles_with_level_of_detail_are_a_table_that_answers_as_they_do_one_by_one():
@@ -164,11 +198,12 @@ def test_tiles_with_level_of_detail_are_a_table_that_answers_as_they_do_one_by_o
     for index, name in enumerate(sorted(fields)):
         fields[name]['lod_angle'] = (0.0, 0.05, 0.1)[index % 3]
     geometry = SceneGeometry(mi.load_dict({'type': 'scene', **fields}))
-    assert geometry.table is not None and geometry.table.lod is not None
+    table, = geometry.tables
+    assert table.lod is not None
     assert geometry.loose_fields == []
     exact = SceneGeometry(mi.load_dict({'type': 'scene', **tiles_of(heights, 4,
                                                                     leaf='bilinear')}))
-    assert exact.table.lod is None
+    assert exact.tables[0].lod is None
     ray = camera_rays([1.6, -1.9, 1.1], [0, 0, 0], 128)
     t = geometry.ray_intersect_preliminary(ray).t.numpy()
     np.testing.assert_array_equal(t, answers_one_by_one(geometry, ray, any_hit=False))
@@ -200,8 +235,8 @@ def test_tiles_under_a_water_surface_are_a_grid_and_the_water_traced_beside_it(w
     heights = fbm(33, 33, seed=9, amplitude=0.5)
     scene = mi.load_dict(water_over_tiles(heights, 4, water_leaf))
     geometry = SceneGeometry(scene)
-    assert geometry.table is not None and geometry.table.grid is not None
-    assert len(geometry.table.fields) == 16
+    table, = geometry.tables
+    assert table.grid is not None and len(table.fields) == 16
     assert [field.id() for field in geometry.loose_fields] == ['water']
     ray = camera_rays([1.4, -1.6, 1.2], [0, 0, 0], 96)
     for any_hit in (False, True):
@@ -216,7 +251,7 @@ def test_tiles_under_a_water_surface_are_a_grid_and_the_water_traced_beside_it(w
     si = geometry.surface_interaction(ray, pi)
     water_si = geometry.loose_fields[0].compute_surface_interaction(ray, pi)
     np.testing.assert_array_equal(si.p.numpy()[:, on_water], water_si.p.numpy()[:, on_water])
-    for field in geometry.table.fields:
+    for field in table.fields:
         mask = (pi.shape == mi.ShapePtr(field)).numpy()
         theirs = field.compute_surface_interaction(ray, pi)
         np.testing.assert_array_equal(si.n.numpy()[:, mask], theirs.n.numpy()[:, mask])
@@ -232,7 +267,7 @@ def test_a_tables_fields_hold_views_of_its_pool_and_not_copies_of_their_own():
     before = [{name: getattr(field.mipmap, name).numpy().copy()
                for name in ('samples', 'maxima', 'minima')} for field in fields]
     heights = [field.data.numpy().copy() for field in fields]
-    table = SceneGeometry(scene).table
+    table, = SceneGeometry(scene).tables
     assert table is not None and table.fields == fields
     for field, values, data in zip(fields, before, heights):
         for name, expected in values.items():
@@ -244,7 +279,7 @@ def test_a_tables_fields_hold_views_of_its_pool_and_not_copies_of_their_own():
     params[f'{fields[1].id()}.data'] = mi.TensorXf(heights[1] + 0.25)
     params.update()
     assert not np.shares_memory(fields[1].mipmap.samples.numpy(), table.samples.numpy())
-    renewed = SceneGeometry(scene).table
+    renewed, = SceneGeometry(scene).tables
     assert renewed is not table
     for field in fields:
         assert np.shares_memory(field.mipmap.samples.numpy(), renewed.samples.numpy())
@@ -299,7 +334,7 @@ def test_a_table_answers_rays_from_inside_and_beside_its_boxes(any_hit, layout, 
               else overlapping_fields(12, np.random.default_rng(21), leaf))
     scene = mi.load_dict({'type': 'scene', **fields})
     geometry = SceneGeometry(scene)
-    assert geometry.table is not None
+    assert len(geometry.tables) == 1
     rng = np.random.default_rng(3)
     count = 20000
     origin = np.stack([rng.uniform(-1.5, 1.5, count), rng.uniform(-1.5, 1.5, count),
@@ -343,7 +378,7 @@ def test_the_heights_of_tiles_in_a_table_get_the_gradients_they_get_one_by_one(m
     heights = fbm(41, 41, seed=14, amplitude=0.3)
     with_table = [image_gradient(tiled_scene(heights, k=2), key, spp=4, seed=2)
                   for key in ('tile_00.data', 'tile_11.scale')]
-    monkeypatch.setattr(FieldTable, 'members', staticmethod(lambda fields: None))
+    monkeypatch.setattr(FieldTable, 'groups', staticmethod(lambda fields: []))
     one_by_one = [image_gradient(tiled_scene(heights, k=2), key, spp=4, seed=2)
                   for key in ('tile_00.data', 'tile_11.scale')]
     assert np.count_nonzero(with_table[0]) > 0.5 * with_table[0].size
@@ -382,7 +417,7 @@ def test_a_table_of_random_fields_answers_as_they_do_one_by_one(count, seed, lea
             'scale': float(rng.choice([-1.0, 1.0]) * rng.uniform(0.2, 2.0)),
             'data': tensor(fbm(rows, cols, seed=seed + index, amplitude=0.5))}
     geometry = SceneGeometry(mi.load_dict({'type': 'scene', **fields}))
-    assert geometry.table is not None
+    assert len(geometry.tables) == 1
     rays = 4096
     origin = offset[:, None] + rng.uniform(-1.6, 1.6, (3, rays)) * magnitude
     nearest = assert_answers_one_by_one(geometry, origin, rng.normal(size=(3, rays)), rng,
@@ -524,10 +559,11 @@ def test_a_grid_of_random_tiles_answers_as_its_tiles_do_one_by_one(columns, rows
                                                          'bilinear': 'triangles'}[tile_leaf],
             'data': tensor(rng.uniform(-0.3, 0.3) + fbm(9, 9, seed=seed, amplitude=0.1))}
     geometry = SceneGeometry(mi.load_dict({'type': 'scene', **fields}))
-    assert geometry.table is not None and geometry.table.grid is not None
+    table, = geometry.tables
+    assert table.grid is not None
     assert [field.id() for field in geometry.loose_fields] == ([] if overlay is None
                                                                else ['overlay'])
-    assert geometry.table.grid.uniform == bool(seed % 2)
+    assert table.grid.uniform == bool(seed % 2)
     count = 4096
     size = np.array([edges[0][-1], edges[1][-1]])
     origin = np.concatenate([offset[:2, None] + rng.uniform(-0.2, 1.2, (2, count))

@@ -1052,7 +1052,8 @@ def test_tiles_given_one_ground_origin_lie_as_on_the_ground(tmp_path):
                          'ground_origin': [*origin, 0.0], 'leaf': 'triangles'}
              for path in paths}
     geometry = SceneGeometry(mi.load_dict({'type': 'scene', **tiles}))
-    assert geometry.table is not None and geometry.table.grid is not None
+    table, = geometry.tables
+    assert table.grid is not None
     r, c = np.meshgrid(np.arange(9), np.arange(13), indexing='ij')
     x = corner[0] + c * step[0] - origin[0]
     y = corner[1] - r * step[1] - origin[1]

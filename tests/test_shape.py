@@ -265,7 +265,7 @@ def test_several_fields_answer_as_each_field_alone(last_leaf):
     scene = mi.load_dict({'type': 'scene', **tiles})
     geometry = SceneGeometry(scene)
     assert len(geometry.fields) == 4
-    assert (geometry.table is not None) == (last_leaf == 'triangles')
+    assert len(geometry.tables) == (last_leaf == 'triangles')
     rng = np.random.default_rng(11)
     count = 6000
     # Targets on the tiles, a third of them on the shared borders x = 0 or y = 0 (and

@@ -107,16 +107,15 @@ def tiles_scene(tiles, field, renderer, resolution, spp, depth, water=None):
 
 
 def extra_table_bytes(scene):
-    """The bytes a table of ``scene``'s fields holds beyond the fields' own mipmaps: its
-    samples, maxima and minima that share no memory with theirs (none since the table
-    pools them, :func:`~mi_heightfield.field_table._pooled`); 0 without a table."""
+    """The bytes the tables of ``scene``'s fields hold beyond the fields' own mipmaps: their
+    samples, maxima and minima that share no memory with theirs (none since a table pools
+    them, :func:`~mi_heightfield.field_table._pooled`); 0 without a table."""
     from ..scene import SceneGeometry
     geometry = SceneGeometry(scene)
-    if geometry.table is None:
-        return 0
     owned = [getattr(field.mipmap, name).numpy() for field in geometry.fields
              for name in ('samples', 'maxima', 'minima')]
-    pools = (getattr(geometry.table, name).numpy() for name in ('samples', 'maxima', 'minima'))
+    pools = (getattr(table, name).numpy() for table in geometry.tables
+             for name in ('samples', 'maxima', 'minima'))
     return sum(pool.nbytes for pool in pools
                if not any(np.shares_memory(pool, array) for array in owned))
 
