@@ -4,8 +4,10 @@ Mitsuba 3.9.1's ray tracer never calls Python shapes, so the package's integrato
 :class:`SceneGeometry` instead of ``scene.ray_intersect``: it queries Embree for the
 ordinary shapes and then each height field, each only up to the nearest hit found so
 far, and returns one merged ``mi.SurfaceInteraction3f``. Shadow rays are any-hit tests
-on both. Several fields of one kind are traced as one table (:mod:`~mi_heightfield.
-field_table`), each lane walking its own ray's fields; others field by field.
+on both. Four or more fields of one kind are traced as one table (:mod:`~mi_heightfield.
+field_table`, a table for each kind), each lane walking its own ray's fields; the others
+field by field, before the tables, so that a water surface over a terrain's tiles bounds
+their walk.
 
 Specialisation: the traced kernel only contains what the scene calls for. The decisions,
 made once per scene when the geometry is built, are (see :class:`SceneFeatures`):
