@@ -14,10 +14,11 @@ SPACING = 30.0  # metres between samples
 CORNER = (1000.0, 2000.0)  # CRS coordinates of the first (north-west) sample
 
 
-def write_blocks(folder, heights, rows=2, columns=3, skip=(), keys=POINT_KEYS, step=SPACING):
+def write_blocks(folder, heights, rows=2, columns=3, skip=(), keys=POINT_KEYS, step=SPACING,
+                 corner=CORNER):
     """``heights`` cut into ``rows x columns`` GeoTIFF tiles that do *not* share their border
     samples (as DEM tiles of N x N pixels come), but those in ``skip`` ((row, column)s),
-    named ``block_{row}_{column}.tif``."""
+    named ``block_{row}_{column}.tif``, the first sample at CRS coordinates ``corner``."""
     height, width = heights.shape[0] // rows, heights.shape[1] // columns
     for i in range(rows):
         for j in range(columns):
@@ -27,8 +28,8 @@ def write_blocks(folder, heights, rows=2, columns=3, skip=(), keys=POINT_KEYS, s
                           np.ascontiguousarray(heights[i * height:(i + 1) * height,
                                                        j * width:(j + 1) * width]),
                           pixel_scale=(step, step, 0.0),
-                          tiepoint=(0.0, 0.0, 0.0, CORNER[0] + j * width * step,
-                                    CORNER[1] - i * height * step, 0.0))
+                          tiepoint=(0.0, 0.0, 0.0, corner[0] + j * width * step,
+                                    corner[1] - i * height * step, 0.0))
 
 
 def mosaic(pattern, **params):
@@ -151,3 +152,18 @@ def test_the_trace_command_previews_tiles_as_one_field(tmp_path, capsys):
                      '-o', str(output)]) == 0
     assert output.stat().st_size > 1000
     assert 'HeightField[16x24 samples' in capsys.readouterr().out
+
+
+def test_geographic_tiles_make_one_field_measured_at_its_centre(tmp_path):
+    """2 x 3 tiles of 0.01° pixels: one field whose size is its samples' span in metres,
+    with the lengths of a degree at the mosaic's centre."""
+    from mi_heightfield.geotiff import degree_lengths
+    heights = heights_of()
+    write_blocks(tmp_path, heights, keys=GEOGRAPHIC_POINT_KEYS, step=0.01, corner=(10.0, 46.0))
+    field, = load_dict({'type': 'scene', 'dem': mosaic(tmp_path / 'block_*.tif')}).shapes()
+    np.testing.assert_array_equal(field.data.numpy(), heights)
+    box = field.bbox()
+    centre_latitude = 46.0 - 0.01 * 15 / 2
+    east, north = degree_lengths(centre_latitude)
+    np.testing.assert_allclose([box.max.x - box.min.x, box.max.y - box.min.y],
+                               [23 * 0.01 * east, 15 * 0.01 * north], rtol=1e-5)
