@@ -37,14 +37,13 @@ of 19,884), compile in 2.3 instead of 14.4 s and run 1.15-1.21x as fast (4 x 4 t
 computes its own, which attaches its hits to them.
 
 A table holds at least :data:`LEAST_FIELDS` fields that share their leaf intersector and are
-traced without a rescaled ``t`` (:func:`~mi_heightfield.shape.traversal_t_unit`); with level
-of detail, each lane takes its field's own footprint (none for an exact field), so that 8 x 8
-tiles of the 1024² DEM at a pixel's angle render 2.48x as fast as field by field, their first
-pass compiled in 2.2 instead of 57 s. The most such fields of one leaf, or,
-where those are a grid of tiles but for one field over them, the tiles
-(:meth:`FieldTable.groups`: a table for each leaf). A scene's other fields are traced field by
-field beside its tables
-(:class:`~mi_heightfield.scene.SceneGeometry`).
+traced without a rescaled ``t`` (:func:`~mi_heightfield.shape.traversal_t_unit`): a scene has
+a table for each leaf with that many, of all of them or, where they are a grid of tiles but
+for one field over them, of the tiles (:meth:`FieldTable.groups`). Its other fields are
+traced field by field beside its tables (:class:`~mi_heightfield.scene.SceneGeometry`). With
+level of detail, each lane takes its field's own footprint (none for an exact field): 8 x 8
+tiles of the 1024² DEM at a pixel's angle render 2.48x as fast as field by field, their
+first pass compiled in 2.2 instead of 57 s.
 """
 
 from dataclasses import dataclass, fields as dataclass_fields
