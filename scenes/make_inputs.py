@@ -38,6 +38,12 @@ Files (all float32 single-channel EXRs unless said otherwise):
 ``room_floor.exr``
     Floor relief of ``room.xml``: 129 x 129 fBm heights in metres, 0..0.15, over the
     room's 4 m x 4 m floor.
+``jacksboro_tile_{row}_{col}.tif``
+    The same DEM as 2 x 2 GeoTIFF tiles of ``dem_tiles.xml``, as a survey ships them: int16
+    metres as in matplotlib's file, 172 x 201 or 202 pixels each, WGS 84 longitudes and
+    latitudes (EPSG:4326, pixels standing for their areas, 3 arc-seconds), each tile
+    starting one pixel after its neighbour (no shared border samples). Written with
+    tifffile (the ``geotiff`` extra).
 """
 
 import sys
@@ -172,6 +178,45 @@ def room_floor_heights(n=129, seed=3):
     return terrain.fbm(n, n, amplitude=0.15, roughness=1.6, seed=seed).astype(np.float32)
 
 
+#: The DEM's tiles (dem_tiles.xml): rows and columns of tiles.
+TILES = (2, 2)
+#: GeoKeys of a geographic WGS 84 raster whose pixels stand for their areas:
+#: GTModelTypeGeoKey geographic, GTRasterTypeGeoKey PixelIsArea, GeographicTypeGeoKey 4326.
+GEOGRAPHIC_AREA_KEYS = ((1024, 2), (1025, 1), (2048, 4326))
+
+
+def jacksboro_tiles(out_dir):
+    """Write the DEM as :data:`TILES` GeoTIFF tiles on its real ground into ``out_dir``
+    (see the module docstring); returns their paths."""
+    try:
+        import tifffile
+    except ImportError:
+        raise SystemExit("make_inputs.py writes the DEM's GeoTIFF tiles with tifffile: pip "
+                         "install 'mi-heightfield[geotiff]'") from None
+    from mi_heightfield import terrain
+    data = terrain._jacksboro()
+    elevation, step = data['elevation'], float(data['dx'])
+    west, north = float(data['xmin']), float(data['ymin'])  # row 0 is the northern edge
+    directory = [1, 1, 0, len(GEOGRAPHIC_AREA_KEYS)]
+    for key, value in GEOGRAPHIC_AREA_KEYS:
+        directory += [key, 0, 1, value]
+    cuts = [np.linspace(0, n, k + 1).round().astype(int)
+            for n, k in zip(elevation.shape, TILES)]
+    paths = []
+    for i in range(TILES[0]):
+        for j in range(TILES[1]):
+            (r0, r1), (c0, c1) = cuts[0][i:i + 2], cuts[1][j:j + 2]
+            path = Path(out_dir) / f'jacksboro_tile_{i}_{j}.tif'
+            tags = [(34735, 'H', len(directory), directory, True),
+                    (33550, 'd', 3, (step, step, 0.0), True),
+                    (33922, 'd', 6, (0.0, 0.0, 0.0, west + c0 * step, north - r0 * step, 0.0),
+                     True)]
+            tifffile.imwrite(path, np.ascontiguousarray(elevation[r0:r1, c0:c1]),
+                             extratags=tags, photometric='minisblack')
+            paths.append(path)
+    return paths
+
+
 def make_all(out_dir=HERE):
     """Write every input file into ``out_dir``; returns their paths. The EXRs are written
     with at least two Dr.Jit threads (:mod:`mi_heightfield.exr_threads`): in a process
@@ -197,7 +242,7 @@ def make_all(out_dir=HERE):
         mi.Bitmap(seafloor_colors(), mi.Bitmap.PixelFormat.RGB).write(
             str(paths['seafloor_color.png']))
         _write_exr(paths['room_floor.exr'], room_floor_heights())
-    return list(paths.values())
+    return list(paths.values()) + jacksboro_tiles(out_dir)
 
 
 if __name__ == '__main__':

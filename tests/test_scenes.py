@@ -15,9 +15,10 @@ import mitsuba as mi
 from mi_heightfield import HeightField
 
 SCENES = Path(__file__).resolve().parent.parent / 'scenes'
-XML_SCENES = ('terrain', 'water', 'room', 'textured', 'lava')
+XML_SCENES = ('terrain', 'water', 'room', 'textured', 'lava', 'dem_tiles')
 INPUTS = ('jacksboro.exr', 'jacksboro_color.png', 'jacksboro_glow.exr', 'waves.exr',
-          'seafloor.exr', 'seafloor_color.png', 'room_floor.exr')
+          'seafloor.exr', 'seafloor_color.png', 'room_floor.exr',
+          *(f'jacksboro_tile_{row}_{col}.tif' for row in range(2) for col in range(2)))
 
 
 def make_inputs():
@@ -80,10 +81,30 @@ def test_inputs_regenerate_exactly(tmp_path):
         size = committed.stat().st_size
         assert size < 1024 * 1024, f'{name} is {size} bytes'
         total += size
+        if name.endswith('.tif'):  # GeoTIFF tiles: their tags too
+            assert committed.read_bytes() == fresh.read_bytes(), \
+                f'scenes/{name} differs from what make_inputs.py writes'
+            continue
         a, b = pixels(committed), pixels(fresh)
         assert a.dtype == b.dtype and a.shape == b.shape, name
         assert np.array_equal(a, b), f'scenes/{name} differs from what make_inputs.py writes'
     assert total < 3 * 1024 * 1024
+
+
+def test_the_dem_tiles_scene_reads_the_dem_from_its_tiles_where_terrain_places_it():
+    """dem_tiles.xml's field, read from the DEM's four GeoTIFF tiles by their
+    georeferencing, holds the DEM's samples, and lies where terrain.xml places the DEM by hand, to half a
+    pixel at its edges: terrain.xml spreads the samples over the pixels' whole extent
+    (jacksboro_extent), the georeference between the outer pixels' centres."""
+    tiles, = fields(mi.load_file(str(SCENES / 'dem_tiles.xml')))
+    whole, = fields(mi.load_file(str(SCENES / 'terrain.xml')))
+    np.testing.assert_array_equal(tiles.data.numpy(), whole.data.numpy())
+    half_pixel = 0.5 * 3 / 3600 * 111.2  # km: 3 arc-seconds of latitude, halved
+    for side in ('min', 'max'):
+        mine, theirs = np.array(getattr(tiles.bbox(), side)), np.array(getattr(whole.bbox(), side))
+        assert np.all(np.abs(mine - theirs)[:2] < half_pixel)
+        assert np.all(np.abs(mine[:2]) < np.abs(theirs[:2]))  # between the pixels' centres
+        assert mine[2] == pytest.approx(theirs[2], abs=1e-6)
 
 
 MAKE_INPUTS_WITH_ONE_THREAD = """

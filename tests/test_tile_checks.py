@@ -24,7 +24,8 @@ def blocks(heights, k, spacing=1.0, turn=0.0):
     for i in range(k):
         for j in range(k):
             block = heights[i * rows:(i + 1) * rows, j * cols:(j + 1) * cols]
-            centre = [spacing * (j * cols + (cols - 1) / 2), spacing * (i * rows + (rows - 1) / 2), 0]
+            centre = [spacing * (j * cols + (cols - 1) / 2),
+                      spacing * (i * rows + (rows - 1) / 2), 0]
             to_world = (mi.ScalarTransform4f().rotate([0, 0, 1], turn).translate(centre)
                         .scale([spacing * (cols - 1) / 2, spacing * (rows - 1) / 2, 1]))
             fields[f'block_{i}{j}'] = {'type': 'heightfield', 'data': tensor(block),
