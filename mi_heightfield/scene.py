@@ -249,9 +249,12 @@ class SceneGeometry:
         self.lights.prepare()
         self.reach = SceneReach.of(scene)
         self.tables = analysis.field_tables()
-        # The fields traced one by one: those no table holds.
-        tabled = {id(field) for table in self.tables for field in table.fields}
-        self.loose_fields = [field for field in self.fields if id(field) not in tabled]
+        self.loose_fields = self._outside(self.tables)  # traced one by one
+
+    def _outside(self, tables):
+        """The scene's fields that none of ``tables`` holds."""
+        tabled = {id(field) for table in tables for field in table.fields}
+        return [field for field in self.fields if id(field) not in tabled]
 
     def ray_intersect(self, ray, active=True, coherent=False):
         """Merged ``mi.SurfaceInteraction3f`` of the nearest hit (``t = inf`` on a miss).
@@ -321,8 +324,7 @@ class SceneGeometry:
         of ``ray``): Mitsuba's for Embree's shapes, the height field's for its own (a
         table's for all its fields at once, unless their hits carry derivatives)."""
         tables = [table for table in self.tables if table.interacts_for(ray)]
-        tabled = {id(field) for table in tables for field in table.fields}
-        one_by_one = [field for field in self.fields if id(field) not in tabled]
+        one_by_one = self._outside(tables)
         on_field = [pi.shape == mi.ShapePtr(field) for field in one_by_one]
         on_table = [table.hits(pi) for table in tables]
         elsewhere = pi.is_valid()

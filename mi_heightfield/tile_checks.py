@@ -17,8 +17,8 @@ fix; none stops the scene from loading, as fields may be placed so on purpose.
 import numpy as np
 import mitsuba as mi
 
-#: How many of the cracks a warning names.
-CRACKS_NAMED = 3
+#: How many fields, or pairs of them, a warning names.
+NAMED = 3
 #: A cell's side counts as along a world axis where its other components are at most this
 #: fraction of it (a quarter turn in float32 leaves 4e-8).
 AXIS_TOLERANCE = 1e-6
@@ -51,14 +51,19 @@ def warn_of_stacked_grounds(fields):
     centred = [field.id() for field in fields
                if field.ground is not None and field.ground_origin is None]
     if len(centred) > 1:
-        named = ', '.join(centred[:CRACKS_NAMED]) + (
-            f" and {len(centred) - CRACKS_NAMED} more" if len(centred) > CRACKS_NAMED else '')
+        named = _listed(centred, ', ')
         mi.Log(mi.LogLevel.Warn,
                f"heightfield: {len(centred)} fields are georeferenced without a "
                f"'ground_origin' ({named}): each is centred on the world origin, so tiles of "
                f"one DEM lie on top of one another; give them all one 'ground_origin' (the "
                f"CRS point the world origin lies at), or read GeoTIFF tiles as one field (a "
                f"'filename' pattern such as 'tiles/*.tif')")
+
+
+def _listed(names, separator):
+    """The first :data:`NAMED` of ``names`` joined by ``separator``, and how many more."""
+    more = f" and {len(names) - NAMED} more" if len(names) > NAMED else ''
+    return separator.join(names[:NAMED]) + more
 
 
 def _level_grids(fields):
@@ -113,16 +118,15 @@ def cracks(fields):
 
 def warn_of_cracks(fields):
     """Log a warning where :func:`cracks` finds tiles that leave a gap of a cell between
-    them, naming the first :data:`CRACKS_NAMED` and the fix."""
+    them, naming the first :data:`NAMED` and the fix."""
     found = cracks(fields)
     if not found:
         return
-    named = '; '.join(f"{a} and {b} ({gap:.4g} apart)" for a, b, gap in found[:CRACKS_NAMED])
-    more = f" and {len(found) - CRACKS_NAMED} more" if len(found) > CRACKS_NAMED else ''
+    named = _listed([f"{a} and {b} ({gap:.4g} apart)" for a, b, gap in found], '; ')
     mi.Log(mi.LogLevel.Warn,
            f"heightfield: {len(found)} pair{'s' if len(found) > 1 else ''} of fields lie "
            f"side by side one cell apart "
-           f"({named}{more}): tiles that do not share their border samples leave the cells "
+           f"({named}): tiles that do not share their border samples leave the cells "
            f"between them out, and rays fall through that crack; read GeoTIFF tiles as one "
            f"field (a 'filename' pattern such as 'tiles/*.tif' with 'georeference'), give "
            f"tiles that repeat their neighbours' first row and column (gdal_translate "
