@@ -53,6 +53,7 @@ import drjit as dr
 import mitsuba as mi
 
 from .heightmap import MAX_SAMPLES
+from .merged_grid import merged_grid
 from .shape import (CULL_BOX_WIDENING, CULL_ORIGIN_ROUNDING, CULL_T_WIDENING, box_may_meet,
                     culled_range, interaction_at, lod_footprint, origin_rounding,
                     preliminary_intersection)
@@ -252,10 +253,16 @@ class FieldTable:
         self.marker = TABLE_HIT | number << TABLE_SHIFT
         self.versions = [field.geometry_version for field in self.fields]
         mips = [field.mipmap for field in self.fields]
-        # One array of a kind at a time: a build holds at most one kind's second copy.
-        self.samples, sample_starts = _pooled(mips, 'samples')
-        self.maxima, maxima_starts = _pooled(mips, 'maxima')
-        self.minima, minima_starts = _pooled(mips, 'minima')
+        # Tiles of one lattice are walked as one merged field, whose samples are theirs.
+        self.merged = merged_grid(self.fields)
+        if self.merged is not None:
+            self.samples, sample_starts = self.merged.mipmap.samples, self.merged.bases
+            maxima_starts = minima_starts = [0] * len(mips)  # the tiles keep their levels
+        else:
+            # One array of a kind at a time: a build holds at most one kind's second copy.
+            self.samples, sample_starts = _pooled(mips, 'samples')
+            self.maxima, maxima_starts = _pooled(mips, 'maxima')
+            self.minima, minima_starts = _pooled(mips, 'minima')
         for field in self.fields:
             field.mipmap_moved()
         columns = {name: [] for name in GridConstants.values(mips[0])}
@@ -281,11 +288,11 @@ class FieldTable:
                             .ravel() for field in self.fields]) for side in (0, 1))
         self.union = (dr.opaque(mi.Point3f, lo.min(axis=0).tolist()),
                       dr.opaque(mi.Point3f, hi.max(axis=0).tolist()))
-        self.grid = grid_layout(*_exact_boxes(self.fields), lo.astype(np.float64),
-                                hi.astype(np.float64))
+        self.grid = None if self.merged is not None else grid_layout(
+            *_exact_boxes(self.fields), lo.astype(np.float64), hi.astype(np.float64))
         if self.grid is not None:
             self._hold_grid(lo, hi)
-        else:
+        elif self.merged is None:
             self._hold_octant_walk(lo, hi)
         self.shapes = mi.ShapePtr(self.fields)
         # Each field's level-of-detail units (Field.lod_units), where one of them has it.
@@ -340,6 +347,13 @@ class FieldTable:
         self.smooth = mi.Bool([field.normals == 'smooth' for field in self.fields])
         self.any_smooth = any(field.normals == 'smooth' for field in self.fields)
 
+    @property
+    def arrays(self):
+        """The samples, maxima and minima the table's traversal reads: the merged grid's
+        (:mod:`~mi_heightfield.merged_grid`), or the pools of its fields' arrays."""
+        held = self.merged.mipmap if self.merged is not None else self
+        return held.samples, held.maxima, held.minima
+
     @staticmethod
     def groups(fields):
         """The fields of ``fields`` that tables trace, one list per table.
@@ -390,6 +404,10 @@ class FieldTable:
         lane stops at its first blocking field). Tiles of a grid are walked cell by cell
         (:meth:`_grid_walk`), other fields in the order of the direction's octant
         (:meth:`_octant_walk`)."""
+        if self.merged is not None:
+            hit, t, field, cell_x, cell_y, u, v = self.merged.trace(ray, tmax, active, any_hit)
+            return TableHits(hit=hit, t=dr.select(hit, t, tmax), field=field, cell_x=cell_x,
+                             cell_y=cell_y, u=u, v=v)
         ray = dr.detach(ray)
         rounding = origin_rounding(ray)
         # Where the ray leaves the union of the boxes: no box is met beyond it.

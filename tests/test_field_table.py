@@ -159,10 +159,11 @@ def test_two_grids_of_two_leaves_are_two_tables_that_answer_as_their_fields_do()
     """A terrain in 4 x 4 tiles (``triangles``) under a water surface in 2 x 2 tiles
     (``bilinear``): a table for each, both walked along their grids, whose hits carry
     their table's number; the nearest hits, shadow tests and surface interactions are
-    those of every field one by one."""
+    those of every field one by one. (Tiles of 9 cells: tiles of a multiple of 8 would
+    merge into one field, :mod:`mi_heightfield.merged_grid`.)"""
     from mi_heightfield.scene import SceneGeometry
-    heights = fbm(33, 33, seed=9, amplitude=0.5)
-    water = 0.25 * heights.min() + 0.01 * fbm(17, 17, seed=2)
+    heights = fbm(37, 37, seed=9, amplitude=0.5)
+    water = 0.25 * heights.min() + 0.01 * fbm(19, 19, seed=2)
     fields = {**tiles_of(heights, 4, leaf='triangles'),
               **{name.replace('tile', 'water'): shape
                  for name, shape in tiles_of(water, 2, leaf='bilinear').items()}}
@@ -230,9 +231,10 @@ def water_over_tiles(heights, k, water_leaf):
 def test_tiles_under_a_water_surface_are_a_grid_and_the_water_traced_beside_it(water_leaf):
     """A water surface over a terrain's tiles, of their leaf or another: the table holds the
     tiles, walked along their grid, and the water is traced on its own. The answers, the
-    surface interactions and the rendered image are those of every field one by one."""
+    surface interactions and the rendered image are those of every field one by one
+    (tiles of 9 cells, which do not merge)."""
     from mi_heightfield.scene import SceneGeometry
-    heights = fbm(33, 33, seed=9, amplitude=0.5)
+    heights = fbm(37, 37, seed=9, amplitude=0.5)
     scene = mi.load_dict(water_over_tiles(heights, 4, water_leaf))
     geometry = SceneGeometry(scene)
     table, = geometry.tables
@@ -260,9 +262,10 @@ def test_tiles_under_a_water_surface_are_a_grid_and_the_water_traced_beside_it(w
 def test_a_tables_fields_hold_views_of_its_pool_and_not_copies_of_their_own():
     """The table's pool is the one copy of the fields' mipmaps: each field's samples,
     maxima and minima are views into it, with the values they had, its ``data`` reads
-    them, and an updated field builds arrays of its own that the next table pools."""
+    them, and an updated field builds arrays of its own that the next table pools (tiles
+    of 17 cells, which do not merge)."""
     from mi_heightfield.scene import SceneGeometry, height_fields
-    scene = mi.load_dict({'type': 'scene', **tiles_of(fbm(33, 33, seed=5), 2)})
+    scene = mi.load_dict({'type': 'scene', **tiles_of(fbm(35, 35, seed=5), 2)})
     fields = height_fields(scene)
     before = [{name: getattr(field.mipmap, name).numpy().copy()
                for name in ('samples', 'maxima', 'minima')} for field in fields]

@@ -7,10 +7,12 @@ rendered with its field cut into k x k tiles that share their border samples, ea
 tessellated into k x k meshes for Mitsuba's ``path`` on Embree. Measured per k: the first
 pass (compiling the kernels) and the paired passes (the sides taking turns,
 :func:`frames.paired_pass_seconds`). Tiles of one kind are traced as
-one table (:mod:`mi_heightfield.field_table`), each lane walking its own ray's tiles; what
-a pass of tiles costs beyond one field is what that leaves. The last split is rendered
+one table (:mod:`mi_heightfield.field_table`): merged into one field where they are one
+lattice, else each lane walking its own ray's tiles; what a pass of tiles costs beyond one
+field is what that leaves. The last split is rendered
 once more under a water surface over all the tiles (:func:`water_over`), which the table
-leaves out and traces beside its grid. Writes ``tiles.md``
+leaves out and traces beside its grid, and once more in tiles one cell wider, which do not
+merge into one field (:mod:`mi_heightfield.merged_grid`). Writes ``tiles.md``
 (``tiles_avx2.md`` for AVX2 kernels, see :func:`target_stem`).
 """
 
@@ -36,7 +38,9 @@ The `frames` benchmark's DEM frame (N = {n} cells, {width}x{height} pixels, pass
 spp, max depth {depth}, `sunsky`) with the field cut into k x k tiles of N/k cells that share
 their border samples: MMM, k x k `heightfield` shapes (`triangles` leaf, flat normals) with
 `hf_path`; mesh, the same tiles tessellated into k x k meshes with Mitsuba's `path` on
-Embree. First pass: the first pass after loading, which compiles the kernels (or loads them
+Embree. Traced as: tiles whose size is a multiple of 8 cells are merged into one field
+(`mi_heightfield.merged_grid`); the last row's tiles, of N/k + 1 cells (a DEM of N + k cells),
+are walked one by one, each lane along its ray's tiles. First pass: the first pass after loading, which compiles the kernels (or loads them
 from Dr.Jit's kernel cache), the mesh's side for comparison. Paired pass: the median of
 {passes} passes per side, the two taking turns pass by pass after the first. Against one
 field: the tiles' paired pass over the k = 1 row's. Under water: the last row's tiles under a
@@ -44,7 +48,8 @@ water surface of {water}² samples (`triangles`, flat normals, a blue diffuse BS
 the way up the heights, over the tiles and a little beyond them, on both sides: the table
 holds the tiles, walked along their grid, and the water is traced beside it. Table's own
 B/sample: the bytes of the table's samples, maxima and minima that share no memory with the
-fields' own mipmaps, per sample of the field (the table pools the fields' arrays: 0). Rel.
+fields' own mipmaps, per sample of the field (a walked table pools the fields' arrays: 0; a
+merged grid's samples are the tiles', its levels its own). Rel.
 RMSE: the first passes' images (the same seed), RMS difference over the mesh image's mean.
 CPU: {cpu}.
 """
@@ -108,16 +113,22 @@ def tiles_scene(tiles, field, renderer, resolution, spp, depth, water=None):
 
 def extra_table_bytes(scene):
     """The bytes the tables of ``scene``'s fields hold beyond the fields' own mipmaps: their
-    samples, maxima and minima that share no memory with theirs (none since a table pools
-    them, :func:`~mi_heightfield.field_table._pooled`); 0 without a table."""
+    samples, maxima and minima that share no memory with theirs (a table pools the fields'
+    arrays, :func:`~mi_heightfield.field_table._pooled`; a merged grid's samples are its
+    tiles', its levels its own, :mod:`~mi_heightfield.merged_grid`); 0 without a table."""
     from ..scene import SceneGeometry
     geometry = SceneGeometry(scene)
     owned = [getattr(field.mipmap, name).numpy() for field in geometry.fields
              for name in ('samples', 'maxima', 'minima')]
-    pools = (getattr(table, name).numpy() for table in geometry.tables
-             for name in ('samples', 'maxima', 'minima'))
-    return sum(pool.nbytes for pool in pools
-               if not any(np.shares_memory(pool, array) for array in owned))
+    held = (array.numpy() for table in geometry.tables for array in table.arrays)
+    return sum(array.nbytes for array in held
+               if not any(np.shares_memory(array, mine) for mine in owned))
+
+
+def merged_tiles(scene):
+    """Whether ``scene``'s tables walk their tiles as one merged field."""
+    from ..scene import SceneGeometry
+    return any(table.merged is not None for table in SceneGeometry(scene).tables)
 
 
 def measure(field, k, resolution, spp, depth, water=False):
@@ -135,6 +146,7 @@ def measure(field, k, resolution, spp, depth, water=False):
         row[renderer] = {'first_pass': time.perf_counter() - start}
         scenes.append(scene)
     row['table_bytes'] = extra_table_bytes(scenes[0]) / field.heights.size
+    row['traced'] = 'one field' if k == 1 else 'merged' if merged_tiles(scenes[0]) else 'walked'
     row['rmse'] = relative_rmse(*images)
     for renderer, seconds in zip(('heightfield', 'mesh'), paired_pass_seconds(scenes, spp)):
         row[renderer]['paired_pass'] = seconds
@@ -144,13 +156,14 @@ def measure(field, k, resolution, spp, depth, water=False):
 def table(rows):
     one = rows[0]['heightfield']['paired_pass']
     body = [[f"{r['k']} x {r['k']}{' under water' if r['water'] else ''}", r['cells'],
+             r['traced'],
              f"{r['heightfield']['first_pass']:.1f} / {r['mesh']['first_pass']:.1f}",
              f"{r['heightfield']['paired_pass']:.3f} / {r['mesh']['paired_pass']:.3f}",
              f"{r['heightfield']['paired_pass'] / r['mesh']['paired_pass']:.2f}x",
              '—' if r['water'] else f"{r['heightfield']['paired_pass'] / one:.2f}x",
              f"{r['table_bytes']:.2f}", f"{r['rmse']:.4f}"]
             for r in rows]
-    return markdown_table(['tiles', 'cells per tile', 'first pass (s) MMM / mesh',
+    return markdown_table(['tiles', 'cells per tile', 'traced as', 'first pass (s) MMM / mesh',
                            'paired pass (s) MMM / mesh', 'ratio', 'MMM against one field',
                            "table's own B/sample", 'image rel. RMSE'], body)
 
@@ -162,10 +175,16 @@ def main(n=1024, splits=SPLITS, resolution=(320, 180), spp=16, depth=4, quick=Fa
     if quick:
         n, splits, resolution, spp = 256, QUICK_SPLITS, (160, 90), 4
     field = dem_field(n)
+    last = splits[-1]
+    # The last split once more of a DEM a cell wider per tile, N / k + 1 cells (not a
+    # multiple of 8): tiles that do not merge, walked one by one.
+    cases = [(field, k, False) for k in splits] + [(field, last, True),
+                                                    (dem_field(n + last), last, False)]
     rows = []
-    for k, water in [(k, False) for k in splits] + [(splits[-1], True)]:
-        rows.append(measure(field, k, resolution, spp, depth, water))
-        print(f"{k} x {k} tiles{' under water' if water else ''}: paired pass "
+    for field_of_case, k, water in cases:
+        rows.append(measure(field_of_case, k, resolution, spp, depth, water))
+        print(f"{k} x {k} tiles{' under water' if water else ''} ({rows[-1]['traced']}): "
+              f"paired pass "
               f"{rows[-1]['heightfield']['paired_pass']:.3f} / "
               f"{rows[-1]['mesh']['paired_pass']:.3f} s (MMM / mesh)", flush=True)
     text = table(rows) + '\n' + prose(NOTE, n=n, width=resolution[0], height=resolution[1],

@@ -1,0 +1,174 @@
+"""Tiles of one lattice traced as one field: a table's tiles merged into one mipmap.
+
+A terrain cut into tiles that share their border samples is one height field on one
+lattice of cells. A table of such tiles (:class:`~mi_heightfield.field_table.FieldTable`)
+walks them tile by tile, each lane restarting its traversal from each tile's root; the
+tiles merged into one field let it walk one hierarchy instead, whose upper levels span
+the tiles, in one loop without restarts. A hit is then mapped back to its tile and that
+tile's cell, with the same ``(u, v)`` in the cell, and each tile shades its own hits as
+before.
+
+Tiles merge where each is a grid of ``Tx x Ty`` cells with ``Tx`` and ``Ty`` multiples of
+the mipmaps' storage tile (:data:`~mi_heightfield.mipmap.TILE`, 8), all of one grid-space
+frame but for whole tiles' translations (the same cell size, orientation and height
+scale), filling a rectangle of ``columns x rows`` tiles, each giving its border samples as
+its neighbour does. The merged mipmap's samples are the tiles' only copy: with tiles a
+multiple of 8 cells wide, a tile's samples are a window of the merged grid's storage tiles,
+and each tile's mipmap reads its samples there
+(:meth:`~mi_heightfield.mipmap.MaxMipmap.read_samples_from`). The tiles keep their own
+levels for their own queries; the merged levels add about 0.55 bytes per sample.
+
+The hits are those of one field on the merged grid: the same traversal in the merged
+grid's frame, whose float64 ray differs from a tile's own by the rounding of a translation
+by whole tiles, so that a hit agrees with the tile's own to rounding (not to the bit), and
+a ray through a shared border finds the hit of either tile.
+"""
+
+import numpy as np
+import drjit as dr
+import mitsuba as mi
+
+from .heightmap import MAX_SAMPLES
+from .mipmap import TILE, MaxMipmap, tiled_index
+from .shape import lod_footprint
+from .traversal import traverse
+
+#: How far a tile's corner may lie from a whole cell of the first tile's grid, in cells,
+#: and how far its frame's axes may differ from the first tile's (relative): the float64
+#: rounding of the tiles' placements, far below a cell.
+PLACEMENT_TOLERANCE = 1e-6
+
+
+def _lattice_offsets(fields):
+    """Each field's grid-space origin in the first field's grid space, as whole cells
+    ``(F x 2, int)``, or None where a field's frame is not the first's translated by whole
+    cells (another cell size, orientation or height scale, or a fraction of a cell)."""
+    first = fields[0].grid_from_world64
+    height_span = max(1.0, *np.abs(fields[0].mipmap.height_range))  # raw height units
+    offsets = []
+    for field in fields:
+        to_first = first @ np.linalg.inv(field.grid_from_world64)
+        offset = to_first[:3, 3]
+        if np.abs(to_first[:3, :3] - np.eye(3)).max() > PLACEMENT_TOLERANCE or \
+                abs(offset[2]) > PLACEMENT_TOLERANCE * height_span:
+            return None
+        whole = np.round(offset[:2])
+        if np.abs(offset[:2] - whole).max() > PLACEMENT_TOLERANCE * max(1.0, *np.abs(whole)):
+            return None
+        offsets.append(whole.astype(np.int64))
+    return np.array(offsets)
+
+
+def _tile_places(fields):
+    """``(columns, rows, column, row, origin)``: where each field lies in a rectangle of
+    tiles of the first field's size, ``origin`` the rectangle's corner in the first
+    field's grid space (whole cells); or None where the fields are not such tiles."""
+    nx, ny = fields[0].mipmap.nx, fields[0].mipmap.ny
+    if nx % TILE or ny % TILE or any((f.mipmap.nx, f.mipmap.ny) != (nx, ny) for f in fields):
+        return None
+    if len({f.leaf_kind for f in fields}) != 1 or len({f.lod_units for f in fields}) != 1:
+        return None
+    offsets = _lattice_offsets(fields)
+    if offsets is None:
+        return None
+    origin = offsets.min(axis=0)
+    steps = offsets - origin
+    if (steps % (nx, ny)).any():
+        return None
+    column, row = (steps // (nx, ny)).T
+    columns, rows = int(column.max()) + 1, int(row.max()) + 1
+    if columns * rows != len(fields) or len(set(zip(column, row))) != len(fields):
+        return None
+    return columns, rows, column, row, origin
+
+
+def _merged_heights(fields, places):
+    """The fields' heights as one row-major ``(rows * ny + 1) x (columns * nx + 1)`` grid,
+    or None where two tiles give a shared border sample differently (bitwise)."""
+    columns, rows, column, row, _ = places
+    nx, ny = fields[0].mipmap.nx, fields[0].mipmap.ny
+    merged = np.full((rows * ny + 1, columns * nx + 1), np.nan, dtype=np.float32)
+    for field, i, j in zip(fields, column, row):
+        tile = np.asarray(field.mipmap.heights.numpy()).reshape(ny + 1, nx + 1)
+        window = merged[j * ny:(j + 1) * ny + 1, i * nx:(i + 1) * nx + 1]
+        given = ~np.isnan(window)
+        if not np.array_equal(window[given], tile[given]):
+            return None
+        window[...] = tile
+    return merged
+
+
+class MergedGrid:
+    """The tiles ``fields`` (a table's, in its order) merged into one mipmap, or see
+    :func:`merged_grid`. A plain class: the table that holds it is one too."""
+
+    def __init__(self, fields, places, heights):
+        columns, rows, column, row, origin = places
+        self.tile_size = (fields[0].mipmap.nx, fields[0].mipmap.ny)
+        self.columns = columns
+        self.mipmap = MaxMipmap(mi.Float(heights.ravel()), *heights.shape)
+        # The merged grid's frame: the first tile's, from the rectangle's corner.
+        shift = np.eye(4)
+        shift[:2, 3] = -origin
+        self.grid_from_world = dr.opaque(mi.Transform4d(shift @ fields[0].grid_from_world64))
+        # The table's index of the tile in each place of the rectangle, row-major.
+        at = np.empty(columns * rows, dtype=np.uint32)
+        at[row * columns + column] = np.arange(len(fields))
+        self.fields_at = mi.UInt32(at)
+        self.tile_counts = (dr.opaque(mi.Int32, columns), dr.opaque(mi.Int32, rows))
+        self.lod_units = fields[0].lod_units
+        self.leaf = fields[0].intersect_leaf
+        # The merged samples in NumPy-owned memory that the merged mipmap and every tile
+        # map (one copy): each tile reads its window from where its first sample lies.
+        samples = self.mipmap.samples.numpy().copy()
+        self.mipmap.samples = mi.Float(samples)
+        across = self.mipmap.sample_tiles
+        nx, ny = self.tile_size
+        self.bases = [int(tiled_index(i * nx, j * ny, across)) for i, j in zip(column, row)]
+        for field, base in zip(fields, self.bases):
+            field.mipmap.read_samples_from(samples, base, across)
+
+    @property
+    def nbytes(self):
+        """Bytes the merged grid adds to its tiles': its levels (the samples are theirs)."""
+        return 4 * (dr.width(self.mipmap.maxima) + dr.width(self.mipmap.minima))
+
+    def trace(self, ray, tmax, active, any_hit):
+        """The merged field's traversal of world-space ``ray`` within ``tmax``, its hit
+        mapped to its tile: ``(hit, t, tile's index in the table, cell_x, cell_y, u, v)``
+        with the cell the tile's own."""
+        ray = dr.detach(ray)
+        o = self.grid_from_world @ mi.Point3d(ray.o)
+        d = self.grid_from_world @ mi.Vector3d(ray.d)
+        angle, cell_width, height_unit = self.lod_units
+        footprint = None
+        if angle > 0:  # as each tile's own (shape.trace)
+            footprint = lod_footprint(dr.norm(ray.d) * angle, dr.opaque(mi.Float, cell_width),
+                                      dr.opaque(mi.Float, height_unit))
+        result = traverse(self.mipmap, self.leaf, o, d, 0.0, mi.Float64(tmax), active,
+                          footprint=footprint, any_hit=any_hit)
+        nx, ny = (dr.opaque(mi.Int32, size) for size in self.tile_size)
+        columns, rows = self.tile_counts
+        # A cell on the rectangle's far border belongs to the last tile.
+        i = dr.minimum(result.cell_x // nx, columns - 1)
+        j = dr.minimum(result.cell_y // ny, rows - 1)
+        tile = dr.gather(mi.UInt32, self.fields_at, mi.UInt32(j * columns + i), result.hit)
+        return (result.hit, result.t, tile, result.cell_x - i * nx, result.cell_y - j * ny,
+                result.u, result.v)
+
+
+def merged_grid(fields):
+    """The :class:`MergedGrid` of ``fields``, or None where they are not tiles of one
+    lattice that merge (see the module docstring) or would hold more samples than one
+    field may."""
+    if len(fields) < 2:
+        return None
+    places = _tile_places(fields)
+    if places is None:
+        return None
+    columns, rows = places[:2]
+    nx, ny = fields[0].mipmap.nx, fields[0].mipmap.ny
+    if (columns * nx + 1) * (rows * ny + 1) > MAX_SAMPLES:
+        return None
+    heights = _merged_heights(fields, places)
+    return None if heights is None else MergedGrid(fields, places, heights)

@@ -1,0 +1,212 @@
+"""Tiles of one lattice traced as one merged field (mi_heightfield.merged_grid): when they
+merge, that their samples stay one copy, and that the answers are the tiles' own to
+rounding."""
+
+import numpy as np
+import pytest
+import drjit as dr
+import mitsuba as mi
+
+from mi_heightfield import tensor
+from mi_heightfield.loading import load_dict
+from mi_heightfield.scene import SceneGeometry, height_fields
+from mi_heightfield.terrain import fbm
+
+from conftest import camera_rays, launched_kernels
+from test_field_table import answers_one_by_one, tiled_scene, tiles_of
+
+VIEW = ([1.4, -1.6, 1.2], [0, 0, 0])
+
+
+def geometry_of(shapes):
+    return SceneGeometry(mi.load_dict({'type': 'scene', **shapes}))
+
+
+def whole_field(heights, **params):
+    """``heights`` as one field over [-1, 1]^2, as :func:`tiles_of` cuts them."""
+    return {'type': 'heightfield', 'normals': 'flat', 'data': tensor(heights), **params}
+
+
+def test_tiles_of_one_lattice_merge_and_their_samples_are_the_merged_grids():
+    heights = fbm(65, 65, seed=3, amplitude=0.5)  # 4 x 4 tiles of 16 cells
+    geometry = geometry_of(tiles_of(heights, 4))
+    table, = geometry.tables
+    merged = table.merged
+    assert merged is not None and table.grid is None
+    np.testing.assert_array_equal(merged.mipmap.heights.numpy(), heights.ravel())
+    samples = merged.mipmap.samples.numpy()
+    for field in table.fields:
+        assert np.shares_memory(field.mipmap.samples.numpy(), samples)
+    # The tiles read the heights they were given, and their own queries still work.
+    for name, shape in tiles_of(heights, 4).items():
+        field, = (f for f in table.fields if f.id() == name)
+        np.testing.assert_array_equal(field.data.numpy(), shape['data'].numpy())
+        np.testing.assert_array_equal(field.mipmap.heights.numpy(), shape['data'].numpy().ravel())
+    # The merged grid adds its levels alone, a small part of the samples' bytes.
+    assert merged.nbytes < 0.2 * 4 * heights.size
+
+
+@pytest.mark.parametrize('leaf', ['bilinear', 'triangles'])
+def test_a_merged_grid_answers_as_the_whole_field_and_its_tiles_to_rounding(leaf):
+    """Nearest hits, shadow tests and surface interactions of 4 x 4 merged tiles against
+    the unsplit field and against the tiles traced one by one: the same hits to rounding,
+    each on the tile (and its cell) that holds the point."""
+    heights = fbm(65, 65, seed=3, amplitude=0.5)
+    geometry = geometry_of(tiles_of(heights, 4, leaf=leaf))
+    assert geometry.tables[0].merged is not None
+    whole = mi.load_dict(whole_field(heights, leaf=leaf))
+    ray = camera_rays(*VIEW, 128)
+    pi = geometry.ray_intersect_preliminary(ray)
+    t = pi.t.numpy()
+    for expected in (whole.ray_intersect_preliminary(ray).t.numpy(),
+                     answers_one_by_one(geometry, ray, any_hit=False)):
+        assert np.mean(np.isfinite(t) == np.isfinite(expected)) > 0.9995
+        both = np.isfinite(t) & np.isfinite(expected)
+        assert both.mean() > 0.5
+        np.testing.assert_allclose(t[both], expected[both], rtol=1e-5)
+    assert np.mean(geometry.ray_test(ray).numpy() == whole.ray_test(ray).numpy()) > 0.9995
+    si = geometry.surface_interaction(ray, pi)
+    reference = whole.compute_surface_interaction(ray, whole.ray_intersect_preliminary(ray))
+    hit = np.isfinite(t) & np.isfinite(reference.t.numpy())
+    np.testing.assert_allclose(si.p.numpy()[:, hit], reference.p.numpy()[:, hit], atol=1e-5)
+    assert np.mean(np.abs(si.n.numpy()[:, hit] - reference.n.numpy()[:, hit]).max(axis=0)
+                   < 1e-4) > 0.999
+    # Each hit lies on its tile, in the tile's own uv.
+    uv = si.uv.numpy()
+    assert uv[:, hit].min() >= 0 and uv[:, hit].max() <= 1
+    for field in geometry.fields:
+        mask = (pi.shape == mi.ShapePtr(field)).numpy() & hit
+        box = field.exact_bbox()
+        p = si.p.numpy()[:, mask]
+        assert mask.any()
+        assert np.all(p[0] >= box.min[0] - 1e-5) and np.all(p[0] <= box.max[0] + 1e-5)
+        assert np.all(p[1] >= box.min[1] - 1e-5) and np.all(p[1] <= box.max[1] + 1e-5)
+        theirs = field.compute_surface_interaction(ray, pi)
+        np.testing.assert_array_equal(si.p.numpy()[:, mask], theirs.p.numpy()[:, mask])
+
+
+def test_rays_along_the_seams_and_from_every_side_find_no_crack():
+    """Vertical rays exactly on the tiles' shared borders and corners, level rays along
+    them and rays from under the surface: every vertical ray hits, as on the whole field."""
+    heights = fbm(49, 49, seed=11, amplitude=0.4)  # 3 x 3 tiles of 16 cells
+    geometry = geometry_of(tiles_of(heights, 3))
+    assert geometry.tables[0].merged is not None
+    whole = mi.load_dict(whole_field(heights))
+    seams = np.linspace(-1, 1, 4)
+    x, y = np.meshgrid(np.concatenate([seams, np.linspace(-1, 1, 97)]), seams)
+    x, y = np.concatenate([x.ravel(), y.ravel()]), np.concatenate([y.ravel(), x.ravel()])
+    down = mi.Ray3f(mi.Point3f(x, y, np.full_like(x, 2.0)), mi.Vector3f(0, 0, -1))
+    up = mi.Ray3f(mi.Point3f(x, y, np.full_like(x, -2.0)), mi.Vector3f(0, 0, 1))
+    inside = (np.abs(x) < 1) & (np.abs(y) < 1)
+    for ray in (down, up):
+        t = geometry.ray_intersect_preliminary(ray).t.numpy()
+        expected = whole.ray_intersect_preliminary(ray).t.numpy()
+        assert np.isfinite(t[inside]).all()
+        np.testing.assert_allclose(t[inside], expected[inside], rtol=1e-6)
+        assert geometry.ray_test(ray).numpy()[inside].all()
+    rng = np.random.default_rng(4)
+    level = mi.Ray3f(mi.Point3f(np.full(200, -1.5), rng.choice(seams, 200),
+                                rng.uniform(-0.3, 0.5, 200)), mi.Vector3f(1, 0, 0))
+    np.testing.assert_array_equal(geometry.ray_test(level).numpy(),
+                                  whole.ray_test(level).numpy())
+
+
+def shifted(shape, dx):
+    """``shape`` moved by ``dx`` world units along x."""
+    return {**shape, 'to_world': mi.ScalarTransform4f().translate([dx, 0, 0]) @ shape['to_world']}
+
+
+@pytest.mark.parametrize('change', ['tiles of 9 cells', 'a border given differently',
+                                    'a tile of another scale', 'a tile off the lattice',
+                                    'a tile missing', 'level of detail in some tiles'])
+def test_tiles_that_are_not_one_lattice_are_walked_tile_by_tile(change):
+    """Tiles merge only where they are one field cut apart; otherwise the table walks them,
+    with the answers of the tiles one by one, bit for bit."""
+    n = 37 if change == 'tiles of 9 cells' else 33
+    heights = fbm(n, n, seed=5, amplitude=0.5)
+    shapes = tiles_of(heights, 4)
+    if change == 'a border given differently':
+        data = shapes['tile_00']['data'].numpy().copy()
+        data[:, -1] += 1e-3
+        shapes['tile_00']['data'] = mi.TensorXf(data)
+    elif change == 'a tile of another scale':
+        shapes['tile_00']['scale'] = 1.0001
+    elif change == 'a tile off the lattice':
+        shapes['tile_00'] = shifted(shapes['tile_00'], 1e-3)
+    elif change == 'a tile missing':
+        del shapes['tile_12']
+    elif change == 'level of detail in some tiles':
+        shapes['tile_00']['lod_angle'] = 0.01
+    geometry = geometry_of(shapes)
+    table, = geometry.tables
+    assert table.merged is None
+    ray = camera_rays(*VIEW, 64)
+    for any_hit in (False, True):
+        mine = (geometry.ray_test(ray) if any_hit
+                else geometry.ray_intersect_preliminary(ray).t).numpy()
+        np.testing.assert_array_equal(mine, answers_one_by_one(geometry, ray, any_hit))
+
+
+def test_tiles_with_one_level_of_detail_merge_and_answer_as_the_whole_field():
+    heights = fbm(65, 65, seed=3, amplitude=0.5)
+    geometry = geometry_of(tiles_of(heights, 4, lod_angle=0.05))
+    assert geometry.tables[0].merged is not None
+    whole = mi.load_dict(whole_field(heights, lod_angle=0.05))
+    exact = mi.load_dict(whole_field(heights))
+    ray = camera_rays(*VIEW, 96)
+    t = geometry.ray_intersect_preliminary(ray).t.numpy()
+    expected = whole.ray_intersect_preliminary(ray).t.numpy()
+    both = np.isfinite(t) & np.isfinite(expected)
+    assert np.mean(np.isfinite(t) == np.isfinite(expected)) > 0.999 and both.mean() > 0.5
+    assert np.mean(np.abs(t[both] - expected[both]) <= 1e-5 * expected[both]) > 0.999
+    exact_t = exact.ray_intersect_preliminary(ray).t.numpy()
+    assert np.mean(t[both] != exact_t[both]) > 0.1  # the coarse hits are really there
+
+
+def test_an_updated_tile_merges_anew_with_the_same_kernels():
+    """An update of a tile's heights makes a new merged grid, which holds the new heights
+    and launches the kernels of the render before; an update to another size leaves the
+    tiles to the walk. Each render is the one of a scene loaded so."""
+    heights = fbm(65, 65, seed=3, amplitude=0.5)
+    scene = tiled_scene(heights, k=4)
+    params = mi.traverse(scene)
+    images = []
+
+    def render():
+        images.append(np.array(mi.render(scene, spp=2)))
+    before = launched_kernels(render)
+    first, = scene.integrator()._analysis.field_tables()
+    assert first.merged is not None
+    new_tile = fbm(17, 17, seed=8, amplitude=0.6)
+    new_tile[:, 0], new_tile[0, :] = heights[16:33, 16], heights[16, 16:33]  # its borders
+    new_tile[:, -1], new_tile[-1, :] = heights[16:33, 32], heights[32, 16:33]
+    params['tile_11.data'] = tensor(new_tile)
+    params.update()
+    assert launched_kernels(render) == before
+    renewed, = scene.integrator()._analysis.field_tables()
+    assert renewed is not first and renewed.merged is not None
+    expected = heights.copy()
+    expected[16:33, 16:33] = new_tile
+    np.testing.assert_array_equal(renewed.merged.mipmap.heights.numpy(), expected.ravel())
+    reloaded = tiled_scene(expected, k=4)
+    np.testing.assert_array_equal(images[-1], np.array(mi.render(reloaded, spp=2)))
+    assert np.abs(images[-1] - images[0]).mean() > 1e-4
+    params['tile_11.data'] = tensor(fbm(21, 21, seed=9, amplitude=0.5))
+    params.update()
+    render()
+    walked, = scene.integrator()._analysis.field_tables()
+    assert walked.merged is None and walked.grid is not None
+
+
+def test_a_merged_grid_renders_as_the_whole_field():
+    """A path-traced frame of 4 x 4 merged tiles against the unsplit field's: the same
+    image but for the paths that rounding sends elsewhere (3% of the pixels' values)."""
+    heights = fbm(65, 65, seed=3, amplitude=0.5)
+    scene = tiled_scene(heights, k=4)
+    image = np.array(mi.render(scene, spp=8))
+    assert scene.integrator()._analysis.field_tables()[0].merged is not None
+    one = tiled_scene(heights, k=1)
+    reference = np.array(mi.render(one, spp=8))
+    assert image.mean() > 0.05
+    assert np.mean(image != reference) < 0.1
+    assert np.abs(image - reference).mean() < 1e-3 * reference.mean()
