@@ -25,7 +25,9 @@ which it crosses tiles, and ends its walk at the first box beyond its nearest hi
 whose boxes tile a rectangle in cells (:func:`grid_layout`: a terrain in k x k tiles)
 are walked cell by cell along the ray's path instead (:meth:`FieldTable._grid_walk`), so
 that a lane tests only the boxes on its path, not those beside it on the octant's diagonal:
-frames of 8 x 8 tiles 1.44x as fast, 4 x 4 1.18x, 2 x 2 1.07x.
+frames of 8 x 8 tiles 1.44x as fast, 4 x 4 1.18x, 2 x 2 1.07x. Tiles that are one field cut
+apart (a multiple of 8 cells each, one lattice, shared borders) are traced as that field
+instead (:mod:`~mi_heightfield.merged_grid`; 8 x 8 tiles 1.26x as fast as the grid walk).
 
 The surface interactions of the table's hits are one piece of code too
 (:meth:`FieldTable.surface_interaction`): a hit carries its field's index, by which each lane

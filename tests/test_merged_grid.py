@@ -4,12 +4,10 @@ rounding."""
 
 import numpy as np
 import pytest
-import drjit as dr
 import mitsuba as mi
 
 from mi_heightfield import tensor
-from mi_heightfield.loading import load_dict
-from mi_heightfield.scene import SceneGeometry, height_fields
+from mi_heightfield.scene import SceneGeometry
 from mi_heightfield.terrain import fbm
 
 from conftest import camera_rays, launched_kernels
@@ -210,3 +208,23 @@ def test_a_merged_grid_renders_as_the_whole_field():
     assert image.mean() > 0.05
     assert np.mean(image != reference) < 0.1
     assert np.abs(image - reference).mean() < 1e-3 * reference.mean()
+
+
+def test_merged_tiles_under_a_water_surface_answer_as_the_fields_one_by_one():
+    """The water over the tiles is traced beside the merged grid, and first: the hits on
+    either are those of the fields one by one, to rounding."""
+    from test_field_table import water_over_tiles
+    heights = fbm(65, 65, seed=9, amplitude=0.5)
+    geometry = SceneGeometry(mi.load_dict(water_over_tiles(heights, 4, 'bilinear')))
+    table, = geometry.tables
+    assert table.merged is not None and [f.id() for f in geometry.loose_fields] == ['water']
+    ray = camera_rays(*VIEW, 96)
+    pi = geometry.ray_intersect_preliminary(ray)
+    t, expected = pi.t.numpy(), answers_one_by_one(geometry, ray, any_hit=False)
+    assert np.mean(np.isfinite(t) == np.isfinite(expected)) > 0.9995
+    both = np.isfinite(t) & np.isfinite(expected)
+    np.testing.assert_allclose(t[both], expected[both], rtol=1e-5)
+    on_water = (pi.shape == mi.ShapePtr(geometry.loose_fields[0])).numpy()
+    assert 0.1 < on_water.mean() < 0.9
+    assert np.mean(geometry.ray_test(ray).numpy()
+                   == answers_one_by_one(geometry, ray, any_hit=True)) > 0.9995
