@@ -9,7 +9,7 @@ other, in one loop, so that a packet's lanes trace different fields at once and 
 hold the traversal once, whatever the number of fields.
 
 The table holds its fields' tiled samples, maxima and minima one after the other in one
-pool, of which each field's mipmap then holds a view (:func:`_pooled`: one copy of the
+pool, of which each field's mipmap then holds a view (:func:`~mi_heightfield.mipmap.pooled`: one copy of the
 values, read by the table and by the field's own queries and surface interactions), and
 per field its :class:`~mi_heightfield.traversal.GridConstants` with the starts in those
 arrays, its float64 world-to-grid matrix, its culling box and its shape pointer: a lane
@@ -26,8 +26,8 @@ whose boxes tile a rectangle in cells (:func:`grid_layout`: a terrain in k x k t
 are walked cell by cell along the ray's path instead (:meth:`FieldTable._grid_walk`), so
 that a lane tests only the boxes on its path, not those beside it on the octant's diagonal:
 frames of 8 x 8 tiles 1.44x as fast, 4 x 4 1.18x, 2 x 2 1.07x. Tiles that are one field cut
-apart (a multiple of 8 cells each, one lattice, shared borders) are traced as that field
-instead (:mod:`~mi_heightfield.merged_grid`; 8 x 8 tiles 1.26x as fast as the grid walk).
+apart (one size, one lattice, shared borders) are traced as that field instead
+(:mod:`~mi_heightfield.merged_grid`; 8 x 8 tiles 1.28x as fast as the grid walk).
 
 The surface interactions of the table's hits are one piece of code too
 (:meth:`FieldTable.surface_interaction`): a hit carries its field's index, by which each lane
@@ -56,6 +56,7 @@ import mitsuba as mi
 
 from .heightmap import MAX_SAMPLES
 from .merged_grid import merged_grid
+from .mipmap import pooled
 from .shape import (CULL_BOX_WIDENING, CULL_ORIGIN_ROUNDING, CULL_T_WIDENING, box_may_meet,
                     culled_range, interaction_at, lod_footprint, origin_rounding,
                     preliminary_intersection)
@@ -73,26 +74,6 @@ class TableHits:
     cell_y: mi.Int32
     u: mi.Float
     v: mi.Float
-
-
-def _pooled(mips, name):
-    """The ``name`` arrays of ``mips`` (their tiled samples, maxima or minima) one after the
-    other in one pool, and the start of each in it; each mipmap then holds a view of its
-    part of the pool instead of its own array, which is freed.
-
-    Copied through NumPy: ``dr.concat`` compiles a kernel for every layout of sizes, so
-    that a tile updated to another size would compile one anew. On the LLVM backend a
-    ``mi.Float`` made from a contiguous NumPy array maps that memory and keeps the array
-    alive, and ``.numpy()`` of an evaluated array is a view of its memory: the pool and the
-    fields' views are one copy of the values, and a mipmap's next update builds arrays of
-    its own again (:meth:`~mi_heightfield.mipmap.MaxMipmap.update`, after which the table
-    is made anew)."""
-    arrays = [getattr(mip, name) for mip in mips]
-    starts = [int(start) for start in np.cumsum([0] + [dr.width(a) for a in arrays])[:-1]]
-    pool = np.concatenate([array.numpy() for array in arrays])
-    for mip, start, array in zip(mips, starts, arrays):
-        setattr(mip, name, mi.Float(pool[start:start + dr.width(array)]))
-    return mi.Float(pool), starts
 
 
 #: The octants of a ray's direction: octant ``(d.x < 0) + 2 (d.y < 0) + 4 (d.z < 0)`` has
@@ -258,13 +239,20 @@ class FieldTable:
         # Tiles of one lattice are walked as one merged field, whose samples are theirs.
         self.merged = merged_grid(self.fields)
         if self.merged is not None:
-            self.samples, sample_starts = self.merged.mipmap.samples, self.merged.bases
-            maxima_starts = minima_starts = [0] * len(mips)  # the tiles keep their levels
+            # The samples pooled in the order of the tiles' places, which the merged grid
+            # reads; the tiles keep their levels.
+            order = self.merged.order
+            self.samples, starts = pooled([mips[index] for index in order], 'samples')
+            sample_starts = [0] * len(mips)
+            for index, start in zip(order, starts):
+                sample_starts[index] = start
+            maxima_starts = minima_starts = [0] * len(mips)
+            self.merged.read_samples(self.samples)
         else:
             # One array of a kind at a time: a build holds at most one kind's second copy.
-            self.samples, sample_starts = _pooled(mips, 'samples')
-            self.maxima, maxima_starts = _pooled(mips, 'maxima')
-            self.minima, minima_starts = _pooled(mips, 'minima')
+            self.samples, sample_starts = pooled(mips, 'samples')
+            self.maxima, maxima_starts = pooled(mips, 'maxima')
+            self.minima, minima_starts = pooled(mips, 'minima')
         for field in self.fields:
             field.mipmap_moved()
         columns = {name: [] for name in GridConstants.values(mips[0])}
@@ -351,10 +339,11 @@ class FieldTable:
 
     @property
     def arrays(self):
-        """The samples, maxima and minima the table's traversal reads: the merged grid's
-        (:mod:`~mi_heightfield.merged_grid`), or the pools of its fields' arrays."""
-        held = self.merged.mipmap if self.merged is not None else self
-        return held.samples, held.maxima, held.minima
+        """The samples, maxima and minima the table's traversal reads: the pool of its
+        fields' samples, and the pools of their levels or a merged grid's own
+        (:mod:`~mi_heightfield.merged_grid`)."""
+        held = self.merged if self.merged is not None else self
+        return self.samples, held.maxima, held.minima
 
     @staticmethod
     def groups(fields):

@@ -8,15 +8,14 @@ the tiles, in one loop without restarts. A hit is then mapped back to its tile a
 tile's cell, with the same ``(u, v)`` in the cell, and each tile shades its own hits as
 before.
 
-Tiles merge where each is a grid of ``Tx x Ty`` cells with ``Tx`` and ``Ty`` multiples of
-the mipmaps' storage tile (:data:`~mi_heightfield.mipmap.TILE`, 8), all of one grid-space
-frame but for whole tiles' translations (the same cell size, orientation and height
-scale), filling a rectangle of ``columns x rows`` tiles, each giving its border samples as
-its neighbour does. The merged mipmap's samples are the tiles' only copy: with tiles a
-multiple of 8 cells wide, a tile's samples are a window of the merged grid's storage tiles,
-and each tile's mipmap reads its samples there
-(:meth:`~mi_heightfield.mipmap.MaxMipmap.read_samples_from`). The tiles keep their own
-levels for their own queries; the merged levels add about 0.55 bytes per sample.
+Tiles merge where each is a grid of the same ``Tx x Ty`` cells, all of one grid-space frame
+but for whole tiles' translations (the same cell size, orientation and height scale), of
+one leaf and level of detail, filling a rectangle of ``columns x rows`` tiles, each giving
+its border samples as its neighbour does. The merged grid holds its levels alone: its
+samples are its tiles', pooled in the order of their places
+(:func:`~mi_heightfield.mipmap.pooled`), from which it reads a cell's corners at its tile's
+cell (:meth:`MergedGrid.corners`), and the tiles keep their own levels for their own
+queries. The merged levels add about 0.55 bytes per sample.
 
 The hits are those of one field on the merged grid: the same traversal in the merged
 grid's frame, whose float64 ray differs from a tile's own by the rounding of a translation
@@ -29,9 +28,10 @@ import drjit as dr
 import mitsuba as mi
 
 from .heightmap import MAX_SAMPLES
-from .mipmap import TILE, MaxMipmap, tiled_index
+from .mipmap import MaxMipmap
 from .shape import lod_footprint
-from .traversal import traverse
+from .surface import cell_corners
+from .traversal import GridConstants, traverse
 
 #: How far a tile's corner may lie from a whole cell of the first tile's grid, in cells,
 #: and how far its frame's axes may differ from the first tile's (relative): the float64
@@ -64,7 +64,7 @@ def _tile_places(fields):
     tiles of the first field's size, ``origin`` the rectangle's corner in the first
     field's grid space (whole cells); or None where the fields are not such tiles."""
     nx, ny = fields[0].mipmap.nx, fields[0].mipmap.ny
-    if nx % TILE or ny % TILE or any((f.mipmap.nx, f.mipmap.ny) != (nx, ny) for f in fields):
+    if any((f.mipmap.nx, f.mipmap.ny) != (nx, ny) for f in fields):
         return None
     if len({f.leaf_kind for f in fields}) != 1 or len({f.lod_units for f in fields}) != 1:
         return None
@@ -100,38 +100,64 @@ def _merged_heights(fields, places):
 
 class MergedGrid:
     """The tiles ``fields`` (a table's, in its order) merged into one mipmap, or see
-    :func:`merged_grid`. A plain class: the table that holds it is one too."""
+    :func:`merged_grid`: what :func:`~mi_heightfield.traversal.traverse` reads of a mipmap
+    (its levels and :meth:`corners`), with the :class:`GridConstants` of the merged grid.
+    A plain class: the table that holds it is one too."""
 
     def __init__(self, fields, places, heights):
         columns, rows, column, row, origin = places
-        self.tile_size = (fields[0].mipmap.nx, fields[0].mipmap.ny)
-        self.columns = columns
-        self.mipmap = MaxMipmap(mi.Float(heights.ravel()), *heights.shape)
+        merged = MaxMipmap(mi.Float(heights.ravel()), *heights.shape)
+        self.maxima, self.minima = merged.maxima, merged.minima
+        self.height_range = merged.height_range
+        self.constants = GridConstants.of(merged)  # the merged samples are dropped with it
         # The merged grid's frame: the first tile's, from the rectangle's corner.
         shift = np.eye(4)
         shift[:2, 3] = -origin
         self.grid_from_world = dr.opaque(mi.Transform4d(shift @ fields[0].grid_from_world64))
-        # The table's index of the tile in each place of the rectangle, row-major.
-        at = np.empty(columns * rows, dtype=np.uint32)
-        at[row * columns + column] = np.arange(len(fields))
-        self.fields_at = mi.UInt32(at)
-        self.tile_counts = (dr.opaque(mi.Int32, columns), dr.opaque(mi.Int32, rows))
+        #: The table's index of the tile in each place of the rectangle, row-major: the
+        #: order in which the table pools their samples (:meth:`read_samples`).
+        self.order = np.empty(columns * rows, dtype=np.int64)
+        self.order[row * columns + column] = np.arange(len(fields))
+        self.fields_at = mi.UInt32(self.order.astype(np.uint32))
+        tile = fields[0].mipmap
+        self.tile_size = tuple(dr.opaque(mi.Int32, size) for size in (tile.nx, tile.ny))
+        self.tile_scales = tuple(dr.opaque(mi.Float, 1 / size) for size in (tile.nx, tile.ny))
+        self.tile_counts = tuple(dr.opaque(mi.Int32, count) for count in (columns, rows))
+        self.tile_sample_tiles = dr.opaque(mi.UInt32, tile.sample_tiles)
+        self.tile_values = dr.opaque(mi.UInt32, dr.width(tile.samples))
+        self.samples = None  # the pool of the tiles' samples (read_samples)
         self.lod_units = fields[0].lod_units
         self.leaf = fields[0].intersect_leaf
-        # The merged samples in NumPy-owned memory that the merged mipmap and every tile
-        # map (one copy): each tile reads its window from where its first sample lies.
-        samples = self.mipmap.samples.numpy().copy()
-        self.mipmap.samples = mi.Float(samples)
-        across = self.mipmap.sample_tiles
-        nx, ny = self.tile_size
-        self.bases = [int(tiled_index(i * nx, j * ny, across)) for i, j in zip(column, row)]
-        for field, base in zip(fields, self.bases):
-            field.mipmap.read_samples_from(samples, base, across)
+
+    def read_samples(self, samples):
+        """Read the tiles' samples from ``samples``, their pool in :attr:`order`."""
+        self.samples = samples
 
     @property
     def nbytes(self):
         """Bytes the merged grid adds to its tiles': its levels (the samples are theirs)."""
-        return 4 * (dr.width(self.mipmap.maxima) + dr.width(self.mipmap.minima))
+        return 4 * (dr.width(self.maxima) + dr.width(self.minima))
+
+    def tile_of(self, ix, iy):
+        """``(place, cell_x, cell_y)``: the row-major place of the tile that holds merged
+        cell ``(ix, iy)``, and the cell in that tile (the float quotient corrected where it
+        rounds into a neighbour)."""
+        (nx, ny), (columns, rows) = self.tile_size, self.tile_counts
+        place = []
+        for c, n, scale, count in ((ix, nx, self.tile_scales[0], columns),
+                                   (iy, ny, self.tile_scales[1], rows)):
+            c = mi.Int32(c)
+            i = mi.Int32(dr.floor((mi.Float(c) + 0.5) * scale))
+            i = dr.select(c < i * n, i - 1, dr.select(c >= (i + 1) * n, i + 1, i))
+            place.append(dr.clip(i, 0, count - 1))
+        i, j = place
+        return j * columns + i, mi.Int32(ix) - i * nx, mi.Int32(iy) - j * ny
+
+    def corners(self, ix, iy, fetch=True):
+        """Corner heights of merged cell ``(ix, iy)``, from its tile's samples in the pool."""
+        place, x, y = self.tile_of(ix, iy)
+        return cell_corners(self.samples, self.tile_sample_tiles, x, y, fetch,
+                            mi.UInt32(place) * self.tile_values)
 
     def trace(self, ray, tmax, active, any_hit):
         """The merged field's traversal of world-space ``ray`` within ``tmax``, its hit
@@ -145,16 +171,11 @@ class MergedGrid:
         if angle > 0:  # as each tile's own (shape.trace)
             footprint = lod_footprint(dr.norm(ray.d) * angle, dr.opaque(mi.Float, cell_width),
                                       dr.opaque(mi.Float, height_unit))
-        result = traverse(self.mipmap, self.leaf, o, d, 0.0, mi.Float64(tmax), active,
-                          footprint=footprint, any_hit=any_hit)
-        nx, ny = (dr.opaque(mi.Int32, size) for size in self.tile_size)
-        columns, rows = self.tile_counts
-        # A cell on the rectangle's far border belongs to the last tile.
-        i = dr.minimum(result.cell_x // nx, columns - 1)
-        j = dr.minimum(result.cell_y // ny, rows - 1)
-        tile = dr.gather(mi.UInt32, self.fields_at, mi.UInt32(j * columns + i), result.hit)
-        return (result.hit, result.t, tile, result.cell_x - i * nx, result.cell_y - j * ny,
-                result.u, result.v)
+        result = traverse(self, self.leaf, o, d, 0.0, mi.Float64(tmax), active,
+                          footprint=footprint, any_hit=any_hit, constants=self.constants)
+        place, cell_x, cell_y = self.tile_of(result.cell_x, result.cell_y)
+        tile = dr.gather(mi.UInt32, self.fields_at, mi.UInt32(place), result.hit)
+        return result.hit, result.t, tile, cell_x, cell_y, result.u, result.v
 
 
 def merged_grid(fields):

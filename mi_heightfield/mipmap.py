@@ -165,6 +165,7 @@ class MaxMipmap:
             raise ValueError(f"a height field needs at least 2x2 samples, got {rows}x{cols}")
         self.rows, self.cols = int(rows), int(cols)
         self.nx, self.ny = self.cols - 1, self.rows - 1
+        self.sample_tiles = tiles_across(self.cols)  # tiles per row of samples
         self.top = top_level(self.nx, self.ny)
         self.shapes = [level_shape(self.nx, self.ny, level) for level in range(self.top + 1)]
         self.stored = stored_levels(self.top)
@@ -187,7 +188,6 @@ class MaxMipmap:
             raise ValueError(f"update() needs {self.rows}x{self.cols} = {self.rows * self.cols} "
                              f"samples, got {dr.width(heights)}")
         dr.eval(heights)
-        self.sample_tiles = tiles_across(self.cols)  # tiles per row of samples
         self.samples = _tiled(heights, self.cols, self.rows)
         # (lowest, highest) sample: the z extent of the field's bounding box.
         low, high = dr.min(heights), dr.max(heights)
@@ -195,24 +195,14 @@ class MaxMipmap:
         self.height_range = (float(low[0]), float(high[0]))
         self.maxima, self.minima = self._build_levels()
 
-    def read_samples_from(self, samples, base, sample_tiles):
-        """Read the samples from the NumPy array ``samples`` (the same values, laid out in
-        tiles ``sample_tiles`` per row, this grid's first sample at ``base``: its window of
-        a merged grid, :mod:`mi_heightfield.merged_grid`), whose memory the view maps, so
-        that the mipmap's own array is freed. The next :meth:`update` lays out its own."""
-        end = base + int(tiled_index(self.nx, self.ny, sample_tiles)) + 1
-        self.samples, self.sample_tiles = mi.Float(samples[base:end]), sample_tiles
-
     @property
     def heights(self):
         """The samples row-major (``rows * cols`` values), gathered from the tiles when
         evaluated (an unevaluated view holds no memory)."""
         index = dr.arange(mi.UInt32, self.rows * self.cols)
         row = index // self.cols
-        # Opaque: a tile reads its window of a merged grid with that grid's row of tiles.
         return dr.gather(mi.Float, self.samples,
-                         tiled_index(index - row * self.cols, row,
-                                     dr.opaque(mi.UInt32, self.sample_tiles)))
+                         tiled_index(index - row * self.cols, row, self.sample_tiles))
 
     def _build_levels(self):
         """``(maxima, minima)`` of the stored levels, each in one flat array (see the
@@ -279,3 +269,23 @@ class MaxMipmap:
                          else (self.maxima, self.level_offsets[index]))
         y, x = np.mgrid[:height, :width]
         return values.numpy()[start + tiled_index(x, y, tiles_across(width))]
+
+
+def pooled(mips, name):
+    """The ``name`` arrays of ``mips`` (their tiled samples, maxima or minima) one after the
+    other in one pool, and the start of each in it; each mipmap then holds a view of its
+    part of the pool instead of its own array, which is freed.
+
+    Copied through NumPy: ``dr.concat`` compiles a kernel for every layout of sizes, so
+    that a tile updated to another size would compile one anew. On the LLVM backend a
+    ``mi.Float`` made from a contiguous NumPy array maps that memory and keeps the array
+    alive, and ``.numpy()`` of an evaluated array is a view of its memory: the pool and the
+    fields' views are one copy of the values, and a mipmap's next update builds arrays of
+    its own again (:meth:`MaxMipmap.update`, after which the table
+    is made anew; :mod:`mi_heightfield.field_table`)."""
+    arrays = [getattr(mip, name) for mip in mips]
+    starts = [int(start) for start in np.cumsum([0] + [dr.width(a) for a in arrays])[:-1]]
+    pool = np.concatenate([array.numpy() for array in arrays])
+    for mip, start, array in zip(mips, starts, arrays):
+        setattr(mip, name, mi.Float(pool[start:start + dr.width(array)]))
+    return mi.Float(pool), starts

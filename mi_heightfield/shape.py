@@ -713,8 +713,8 @@ class HeightField(mi.Mesh):
 
     def mipmap_moved(self):
         """View ``data`` from the mipmap's arrays again after they were replaced by others
-        of the same values (views of a table's pool, :func:`~mi_heightfield.field_table.
-        _pooled`), so that the arrays they replaced are freed; unless ``data`` has been
+        of the same values (views of a table's pool, :func:`~mi_heightfield.mipmap.
+        pooled`), so that the arrays they replaced are freed; unless ``data`` has been
         given new heights since (they wait for ``params.update()``) or its gradients are
         tracked."""
         array = self.data.array

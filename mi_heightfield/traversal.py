@@ -337,6 +337,16 @@ def sure_crossing(leaf, o, d, inv, ix, iy, corners, s_lo, s_hi, k):
                           | ((gap_a < -margin) & (gap_b > margin)))
 
 
+def sample_corners(mip, k, ix, iy, fetch):
+    """Corner heights ``(h00, h10, h01, h11)`` of cell ``(ix, iy)``: from ``mip``'s own
+    ``corners`` where it reads its samples elsewhere (a merged grid of tiles, from the
+    tiles', :mod:`mi_heightfield.merged_grid`), else from its tiled samples."""
+    own = getattr(mip, 'corners', None)
+    if own is not None:
+        return own(ix, iy, fetch)
+    return cell_corners(mip.samples, k.sample_tiles, ix, iy, fetch, k.sample_base)
+
+
 def crossing_between_ends(leaf, mip, o, d, inv, s_lo, s_hi, active, k):
     """True where the float32 ray ``o + s d`` surely crosses the surface at some ``s``
     strictly inside ``[s_lo, s_hi]``, told from two of its points before any traversal
@@ -362,7 +372,7 @@ def crossing_between_ends(leaf, mip, o, d, inv, s_lo, s_hi, active, k):
     def gap_at(s, fetch):
         point = mi.Point3f(dr.fma(d.x, s, o.x), dr.fma(d.y, s, o.y), dr.fma(d.z, s, o.z))
         ix, iy = _start_cell(point, 0, 0, k)
-        corners = cell_corners(mip.samples, k.sample_tiles, ix, iy, fetch, k.sample_base)
+        corners = sample_corners(mip, k, ix, iy, fetch)
         cell_point = mi.Vector3f(point.x - mi.Float(ix), point.y - mi.Float(iy), point.z)
         return leaf.gap(cell_point, d, corners, mi.Float(0)), screen_margin(corners, k)
 
@@ -526,7 +536,7 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
         return tiled_index(ix, iy, tiles_across(width))
 
     def corners_at(ix, iy, fetch=True):
-        return cell_corners(mip.samples, k.sample_tiles, ix, iy, fetch, k.sample_base)
+        return sample_corners(mip, k, ix, iy, fetch)
 
     exact = getattr(leaf, 'exact', False)
     if exact:

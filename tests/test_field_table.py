@@ -69,9 +69,28 @@ def tiles_of(heights, k, **params):
             for index, tile in enumerate(tiles)}
 
 
-def tiled_scene(heights, k=3, **params):
-    """A path-traced scene of ``k x k`` tiles (box filter: renders repeat bit for bit), a
-    sphere (an Embree shape) half in front of them, a sun and an environment."""
+def finer(heights):
+    """The bilinear surface of ``heights`` on twice as many cells along each axis."""
+    rows, cols = heights.shape
+    out = np.empty((2 * rows - 1, 2 * cols - 1), dtype=np.float32)
+    out[::2, ::2] = heights
+    out[1::2, ::2] = (heights[:-1] + heights[1:]) / 2
+    out[:, 1::2] = (out[:, :-1:2] + out[:, 2::2]) / 2
+    return out
+
+
+def walked_tiles_of(heights, k, **params):
+    """:func:`tiles_of`, the first tile on twice as many cells: tiles of two sizes, which
+    the table walks tile by tile rather than merging them (:mod:`mi_heightfield.merged_grid`)."""
+    tiles = tiles_of(heights, k, **params)
+    tiles['tile_00']['data'] = tensor(finer(tiles['tile_00']['data'].numpy()))
+    return tiles
+
+
+def tiled_scene(heights, k=3, tiles=tiles_of, **params):
+    """A path-traced scene of ``k x k`` tiles (``tiles``, :func:`tiles_of` by default; box
+    filter: renders repeat bit for bit), a sphere (an Embree shape) half in front of them,
+    a sun and an environment."""
     return load_dict({
         'type': 'scene', 'integrator': {'type': 'hf_path', 'max_depth': 4},
         'sensor': {'type': 'perspective', 'fov': 50,
@@ -82,16 +101,18 @@ def tiled_scene(heights, k=3, **params):
         'sun': {'type': 'directional', 'direction': [-0.5, 0.6, -0.4], 'irradiance': 3},
         'sky': {'type': 'constant', 'radiance': 0.3},
         'ball': {'type': 'sphere', 'center': [0.4, -0.3, 0.25], 'radius': 0.2},
-        **tiles_of(heights, k, **params)})
+        **tiles(heights, k, **params)})
 
 
 def test_a_table_renders_as_its_fields_traced_one_after_the_other(monkeypatch):
+    """Tiles walked tile by tile (of two sizes: they do not merge) render the bits of the
+    tiles traced one after the other."""
     heights = fbm(61, 61, seed=4, amplitude=0.4)
-    scene = tiled_scene(heights)
+    scene = tiled_scene(heights, tiles=walked_tiles_of)
     image = np.array(mi.render(scene, spp=4))
     assert len(scene.integrator()._analysis.field_tables()) == 1
     monkeypatch.setattr(FieldTable, 'groups', staticmethod(lambda fields: []))
-    one_by_one = tiled_scene(heights)
+    one_by_one = tiled_scene(heights, tiles=walked_tiles_of)
     reference = np.array(mi.render(one_by_one, spp=4))
     assert one_by_one.integrator()._analysis.field_tables() == []
     assert image.mean() > 0.05
@@ -101,9 +122,10 @@ def test_a_table_renders_as_its_fields_traced_one_after_the_other(monkeypatch):
 def test_an_updated_tile_renders_with_the_same_kernels_as_a_scene_loaded_so():
     """An update of a tile's heights (to another size too), scale or placement makes the
     table anew: the render is the one of a scene loaded with the new values, and it
-    launches the kernels of the render before."""
+    launches the kernels of the render before (tiles of two sizes, walked tile by tile
+    before and after)."""
     heights = fbm(41, 41, seed=6, amplitude=0.3)
-    scene = tiled_scene(heights, k=2)
+    scene = tiled_scene(heights, k=2, tiles=walked_tiles_of)
     params = mi.traverse(scene)
     images, launched = [], []
 
@@ -120,7 +142,7 @@ def test_an_updated_tile_renders_with_the_same_kernels_as_a_scene_loaded_so():
         tables += scene.integrator()._analysis.field_tables()
     assert all(kernels == launched[0] for kernels in launched[1:]) and launched[0]
     assert len({id(table) for table in tables}) == 4
-    reloaded = tiled_scene(heights, k=2)
+    reloaded = tiled_scene(heights, k=2, tiles=walked_tiles_of)
     reloaded_params = mi.traverse(reloaded)
     reloaded_params['tile_01.data'] = tensor(fbm(21, 21, seed=9, amplitude=0.5))
     reloaded_params['tile_10.data'] = tensor(updated)
@@ -159,14 +181,13 @@ def test_two_grids_of_two_leaves_are_two_tables_that_answer_as_their_fields_do()
     """A terrain in 4 x 4 tiles (``triangles``) under a water surface in 2 x 2 tiles
     (``bilinear``): a table for each, both walked along their grids, whose hits carry
     their table's number; the nearest hits, shadow tests and surface interactions are
-    those of every field one by one. (Tiles of 9 cells: tiles of a multiple of 8 would
-    merge into one field, :mod:`mi_heightfield.merged_grid`.)"""
+    those of every field one by one (tiles of two sizes, which do not merge)."""
     from mi_heightfield.scene import SceneGeometry
-    heights = fbm(37, 37, seed=9, amplitude=0.5)
-    water = 0.25 * heights.min() + 0.01 * fbm(19, 19, seed=2)
-    fields = {**tiles_of(heights, 4, leaf='triangles'),
+    heights = fbm(33, 33, seed=9, amplitude=0.5)
+    water = 0.25 * heights.min() + 0.01 * fbm(17, 17, seed=2)
+    fields = {**walked_tiles_of(heights, 4, leaf='triangles'),
               **{name.replace('tile', 'water'): shape
-                 for name, shape in tiles_of(water, 2, leaf='bilinear').items()}}
+                 for name, shape in walked_tiles_of(water, 2, leaf='bilinear').items()}}
     geometry = SceneGeometry(mi.load_dict({'type': 'scene', **fields}))
     terrain, surface = geometry.tables
     assert (len(terrain.fields), len(surface.fields)) == (16, 4)
@@ -215,16 +236,18 @@ def test_tiles_with_level_of_detail_are_a_table_that_answers_as_they_do_one_by_o
     assert hit.mean() > 0.3 and np.mean(t[hit] != exact_t[hit]) > 0.2
 
 
-def water_over_tiles(heights, k, water_leaf):
-    """``heights`` in ``k x k`` tiles of the ``triangles`` leaf under a wavy water surface
-    (of ``water_leaf``) that spans them all, a little wider, at a quarter of their height."""
+def water_over_tiles(heights, k, water_leaf, tiles=None):
+    """``heights`` in ``k x k`` tiles of the ``triangles`` leaf (``tiles``, by default
+    :func:`walked_tiles_of`) under a wavy water surface (of ``water_leaf``) that spans them
+    all, a little wider, at a quarter of their height."""
+    tiles = tiles or walked_tiles_of
     rng = np.random.default_rng(8)
     level = heights.min() + 0.25 * np.ptp(heights)
     water = {'type': 'heightfield', 'leaf': water_leaf,
              'data': tensor((level + 0.01 * rng.standard_normal((17, 17))).astype(np.float32)),
              'to_world': mi.ScalarTransform4f().scale([1.05, 1.05, 1]),
              'bsdf': {'type': 'diffuse', 'reflectance': {'type': 'rgb', 'value': [0.1, 0.2, 0.4]}}}
-    return {'type': 'scene', **tiles_of(heights, k, leaf='triangles'), 'water': water}
+    return {'type': 'scene', **tiles(heights, k, leaf='triangles'), 'water': water}
 
 
 @pytest.mark.parametrize('water_leaf', ['triangles', 'bilinear'])
@@ -232,9 +255,9 @@ def test_tiles_under_a_water_surface_are_a_grid_and_the_water_traced_beside_it(w
     """A water surface over a terrain's tiles, of their leaf or another: the table holds the
     tiles, walked along their grid, and the water is traced on its own. The answers, the
     surface interactions and the rendered image are those of every field one by one
-    (tiles of 9 cells, which do not merge)."""
+    (tiles of two sizes, which do not merge)."""
     from mi_heightfield.scene import SceneGeometry
-    heights = fbm(37, 37, seed=9, amplitude=0.5)
+    heights = fbm(33, 33, seed=9, amplitude=0.5)
     scene = mi.load_dict(water_over_tiles(heights, 4, water_leaf))
     geometry = SceneGeometry(scene)
     table, = geometry.tables
@@ -263,9 +286,9 @@ def test_a_tables_fields_hold_views_of_its_pool_and_not_copies_of_their_own():
     """The table's pool is the one copy of the fields' mipmaps: each field's samples,
     maxima and minima are views into it, with the values they had, its ``data`` reads
     them, and an updated field builds arrays of its own that the next table pools (tiles
-    of 17 cells, which do not merge)."""
+    of two sizes, which do not merge)."""
     from mi_heightfield.scene import SceneGeometry, height_fields
-    scene = mi.load_dict({'type': 'scene', **tiles_of(fbm(35, 35, seed=5), 2)})
+    scene = mi.load_dict({'type': 'scene', **walked_tiles_of(fbm(33, 33, seed=5), 2)})
     fields = height_fields(scene)
     before = [{name: getattr(field.mipmap, name).numpy().copy()
                for name in ('samples', 'maxima', 'minima')} for field in fields]

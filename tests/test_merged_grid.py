@@ -4,6 +4,7 @@ rounding."""
 
 import numpy as np
 import pytest
+import drjit as dr
 import mitsuba as mi
 
 from mi_heightfield import tensor
@@ -11,7 +12,7 @@ from mi_heightfield.scene import SceneGeometry
 from mi_heightfield.terrain import fbm
 
 from conftest import camera_rays, launched_kernels
-from test_field_table import answers_one_by_one, tiled_scene, tiles_of
+from test_field_table import answers_one_by_one, tiled_scene, tiles_of, walked_tiles_of
 
 VIEW = ([1.4, -1.6, 1.2], [0, 0, 0])
 
@@ -25,23 +26,26 @@ def whole_field(heights, **params):
     return {'type': 'heightfield', 'normals': 'flat', 'data': tensor(heights), **params}
 
 
-def test_tiles_of_one_lattice_merge_and_their_samples_are_the_merged_grids():
-    heights = fbm(65, 65, seed=3, amplitude=0.5)  # 4 x 4 tiles of 16 cells
-    geometry = geometry_of(tiles_of(heights, 4))
+@pytest.mark.parametrize('n, k', [(65, 4), (37, 4), (52, 3)])  # tiles of 16, 9 and 17 cells
+def test_tiles_of_one_lattice_merge_and_the_merged_grid_reads_their_samples(n, k):
+    heights = fbm(n, n, seed=3, amplitude=0.5)
+    geometry = geometry_of(tiles_of(heights, k))
     table, = geometry.tables
     merged = table.merged
     assert merged is not None and table.grid is None
-    np.testing.assert_array_equal(merged.mipmap.heights.numpy(), heights.ravel())
-    samples = merged.mipmap.samples.numpy()
+    whole = mi.load_dict(whole_field(heights)).mipmap
+    for mine, theirs in ((merged.maxima, whole.maxima), (merged.minima, whole.minima)):
+        np.testing.assert_array_equal(mine.numpy(), theirs.numpy())
+    samples = table.samples.numpy()
     for field in table.fields:
         assert np.shares_memory(field.mipmap.samples.numpy(), samples)
     # The tiles read the heights they were given, and their own queries still work.
-    for name, shape in tiles_of(heights, 4).items():
+    for name, shape in tiles_of(heights, k).items():
         field, = (f for f in table.fields if f.id() == name)
         np.testing.assert_array_equal(field.data.numpy(), shape['data'].numpy())
         np.testing.assert_array_equal(field.mipmap.heights.numpy(), shape['data'].numpy().ravel())
-    # The merged grid adds its levels alone, a small part of the samples' bytes.
-    assert merged.nbytes < 0.2 * 4 * heights.size
+    # The merged grid adds its levels alone: the unsplit field's, without its samples.
+    assert merged.nbytes == whole.nbytes - 4 * dr.width(whole.samples)
 
 
 @pytest.mark.parametrize('leaf', ['bilinear', 'triangles'])
@@ -114,16 +118,17 @@ def shifted(shape, dx):
     return {**shape, 'to_world': mi.ScalarTransform4f().translate([dx, 0, 0]) @ shape['to_world']}
 
 
-@pytest.mark.parametrize('change', ['tiles of 9 cells', 'a border given differently',
+@pytest.mark.parametrize('change', ['a tile of another size', 'a border given differently',
                                     'a tile of another scale', 'a tile off the lattice',
                                     'a tile missing', 'level of detail in some tiles'])
 def test_tiles_that_are_not_one_lattice_are_walked_tile_by_tile(change):
     """Tiles merge only where they are one field cut apart; otherwise the table walks them,
     with the answers of the tiles one by one, bit for bit."""
-    n = 37 if change == 'tiles of 9 cells' else 33
-    heights = fbm(n, n, seed=5, amplitude=0.5)
+    heights = fbm(33, 33, seed=5, amplitude=0.5)
     shapes = tiles_of(heights, 4)
-    if change == 'a border given differently':
+    if change == 'a tile of another size':  # the same surface, its cells halved
+        shapes = walked_tiles_of(heights, 4)
+    elif change == 'a border given differently':
         data = shapes['tile_00']['data'].numpy().copy()
         data[:, -1] += 1e-3
         shapes['tile_00']['data'] = mi.TensorXf(data)
@@ -185,7 +190,8 @@ def test_an_updated_tile_merges_anew_with_the_same_kernels():
     assert renewed is not first and renewed.merged is not None
     expected = heights.copy()
     expected[16:33, 16:33] = new_tile
-    np.testing.assert_array_equal(renewed.merged.mipmap.heights.numpy(), expected.ravel())
+    np.testing.assert_array_equal(renewed.merged.maxima.numpy(),
+                                  mi.load_dict(whole_field(expected)).mipmap.maxima.numpy())
     reloaded = tiled_scene(expected, k=4)
     np.testing.assert_array_equal(images[-1], np.array(mi.render(reloaded, spp=2)))
     assert np.abs(images[-1] - images[0]).mean() > 1e-4
@@ -215,7 +221,7 @@ def test_merged_tiles_under_a_water_surface_answer_as_the_fields_one_by_one():
     either are those of the fields one by one, to rounding."""
     from test_field_table import water_over_tiles
     heights = fbm(65, 65, seed=9, amplitude=0.5)
-    geometry = SceneGeometry(mi.load_dict(water_over_tiles(heights, 4, 'bilinear')))
+    geometry = SceneGeometry(mi.load_dict(water_over_tiles(heights, 4, 'bilinear', tiles_of)))
     table, = geometry.tables
     assert table.merged is not None and [f.id() for f in geometry.loose_fields] == ['water']
     ray = camera_rays(*VIEW, 96)

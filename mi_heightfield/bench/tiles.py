@@ -11,7 +11,7 @@ one table (:mod:`mi_heightfield.field_table`): merged into one field where they 
 lattice, else each lane walking its own ray's tiles; what a pass of tiles costs beyond one
 field is what that leaves. The last split is rendered
 once more under a water surface over all the tiles (:func:`water_over`), which the table
-leaves out and traces beside its grid, and once more in tiles one cell wider, which do not
+leaves out and traces beside its grid, and once more in tiles of two sizes, which do not
 merge into one field (:mod:`mi_heightfield.merged_grid`). Writes ``tiles.md``
 (``tiles_avx2.md`` for AVX2 kernels, see :func:`target_stem`).
 """
@@ -38,8 +38,8 @@ The `frames` benchmark's DEM frame (N = {n} cells, {width}x{height} pixels, pass
 spp, max depth {depth}, `sunsky`) with the field cut into k x k tiles of N/k cells that share
 their border samples: MMM, k x k `heightfield` shapes (`triangles` leaf, flat normals) with
 `hf_path`; mesh, the same tiles tessellated into k x k meshes with Mitsuba's `path` on
-Embree. Traced as: tiles whose size is a multiple of 8 cells are merged into one field
-(`mi_heightfield.merged_grid`); the last row's tiles, of N/k + 1 cells (a DEM of N + k cells),
+Embree. Traced as: tiles of one size that share their borders are merged into one field
+(`mi_heightfield.merged_grid`); the last row's tiles, of two sizes (a DEM of N + k/2 cells),
 are walked one by one, each lane along its ray's tiles. First pass: the first pass after loading, which compiles the kernels (or loads them
 from Dr.Jit's kernel cache), the mesh's side for comparison. Paired pass: the median of
 {passes} passes per side, the two taking turns pass by pass after the first. Against one
@@ -56,18 +56,19 @@ CPU: {cpu}.
 
 
 def tiled(field, k):
-    """``field`` (a :class:`frames.Field`) as ``k x k`` fields of its ``N/k`` cells (``N``
-    a multiple of ``k``), row-major from the field's corner at grid (0, 0), each with the
-    part of the field's ``[-1, 1]^2`` object square it covers."""
+    """``field`` (a :class:`frames.Field`) as ``k x k`` fields, row-major from the field's
+    corner at grid (0, 0), each with the part of the field's ``[-1, 1]^2`` object square it
+    covers: of ``N/k`` cells each, or where ``k`` does not divide ``N``, of the nearest whole
+    numbers of cells (tiles of two sizes)."""
     n = field.heights.shape[0] - 1
-    cells = n // k
+    edges = np.rint(np.linspace(0, n, k + 1)).astype(int)
     tiles = []
     for i in range(k):
         for j in range(k):
-            heights = field.heights[i * cells:(i + 1) * cells + 1, j * cells:(j + 1) * cells + 1]
-            centre = [-1 + (2 * j + 1) / k, -1 + (2 * i + 1) / k, 0]
-            to_world = field.to_world @ mi.ScalarTransform4f().translate(centre).scale(
-                [1 / k, 1 / k, 1])
+            heights = field.heights[edges[i]:edges[i + 1] + 1, edges[j]:edges[j + 1] + 1]
+            centre = [-1 + (edges[j] + edges[j + 1]) / n, -1 + (edges[i] + edges[i + 1]) / n, 0]
+            half = [(edges[j + 1] - edges[j]) / n, (edges[i + 1] - edges[i]) / n, 1]
+            to_world = field.to_world @ mi.ScalarTransform4f().translate(centre).scale(half)
             tiles.append(Field(np.ascontiguousarray(heights), field.scale, to_world,
                                field.half_width))
     return tiles
@@ -114,7 +115,7 @@ def tiles_scene(tiles, field, renderer, resolution, spp, depth, water=None):
 def extra_table_bytes(scene):
     """The bytes the tables of ``scene``'s fields hold beyond the fields' own mipmaps: their
     samples, maxima and minima that share no memory with theirs (a table pools the fields'
-    arrays, :func:`~mi_heightfield.field_table._pooled`; a merged grid's samples are its
+    arrays, :func:`~mi_heightfield.mipmap.pooled`; a merged grid's samples are its
     tiles', its levels its own, :mod:`~mi_heightfield.merged_grid`); 0 without a table."""
     from ..scene import SceneGeometry
     geometry = SceneGeometry(scene)
@@ -136,7 +137,8 @@ def measure(field, k, resolution, spp, depth, water=False):
     :func:`water_over` it, if ``water``), both sides, and the table's bytes per sample
     beyond the fields' own."""
     tiles = tiled(field, k)
-    row = {'k': k, 'cells': (field.heights.shape[0] - 1) // k, 'water': water}
+    row = {'k': k, 'cells': sorted({tile.heights.shape[0] - 1 for tile in tiles}),
+           'water': water}
     surface = water_over(field) if water else None
     scenes, images = [], []
     for renderer in ('heightfield', 'mesh'):
@@ -155,7 +157,8 @@ def measure(field, k, resolution, spp, depth, water=False):
 
 def table(rows):
     one = rows[0]['heightfield']['paired_pass']
-    body = [[f"{r['k']} x {r['k']}{' under water' if r['water'] else ''}", r['cells'],
+    body = [[f"{r['k']} x {r['k']}{' under water' if r['water'] else ''}",
+             ' and '.join(str(cells) for cells in r['cells']),
              r['traced'],
              f"{r['heightfield']['first_pass']:.1f} / {r['mesh']['first_pass']:.1f}",
              f"{r['heightfield']['paired_pass']:.3f} / {r['mesh']['paired_pass']:.3f}",
@@ -176,10 +179,10 @@ def main(n=1024, splits=SPLITS, resolution=(320, 180), spp=16, depth=4, quick=Fa
         n, splits, resolution, spp = 256, QUICK_SPLITS, (160, 90), 4
     field = dem_field(n)
     last = splits[-1]
-    # The last split once more of a DEM a cell wider per tile, N / k + 1 cells (not a
-    # multiple of 8): tiles that do not merge, walked one by one.
+    # The last split once more of a DEM half a cell wider per tile: tiles of N / k and
+    # N / k + 1 cells, which do not merge, walked one by one.
     cases = [(field, k, False) for k in splits] + [(field, last, True),
-                                                    (dem_field(n + last), last, False)]
+                                                    (dem_field(n + last // 2), last, False)]
     rows = []
     for field_of_case, k, water in cases:
         rows.append(measure(field_of_case, k, resolution, spp, depth, water))
