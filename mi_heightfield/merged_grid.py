@@ -35,25 +35,40 @@ from .traversal import GridConstants, traverse
 
 #: How far a tile's corner may lie from a whole cell of the first tile's grid, in cells,
 #: and how far its frame's axes may differ from the first tile's (relative): the float64
-#: rounding of the tiles' placements, far below a cell.
+#: rounding of the tiles' placements, far below a cell. Placements given in float32 (a
+#: ``mi.ScalarTransform4f``) may lie farther off by their own rounding
+#: (:data:`PLACEMENT_ROUNDING` of their world coordinates).
 PLACEMENT_TOLERANCE = 1e-6
+#: The relative rounding of world coordinates given in float32 (2^-24), with a margin.
+PLACEMENT_ROUNDING = 2.0 ** -20
+#: The most a placement's rounding may amount to, in cells, for the tiles to merge: beyond
+#: it their lattice is not known to a tenth of a cell, and they are walked tile by tile.
+LEAST_CERTAIN_CELL = 0.1
 
 
 def _lattice_offsets(fields):
     """Each field's grid-space origin in the first field's grid space, as whole cells
     ``(F x 2, int)``, or None where a field's frame is not the first's translated by whole
-    cells (another cell size, orientation or height scale, or a fraction of a cell)."""
+    cells (another cell size, orientation or height scale, or a fraction of a cell beyond
+    the rounding of the placements)."""
     first = fields[0].grid_from_world64
+    worlds = [np.linalg.inv(field.grid_from_world64) for field in fields]
+    # The rounding of the tiles' world placements, in the first tile's grid units.
+    magnitude = max(np.abs(world[:3, 3]).max() for world in worlds)
+    rounding = PLACEMENT_ROUNDING * magnitude * np.abs(first[:3, :3]).max(axis=1)
+    if rounding[:2].max() > LEAST_CERTAIN_CELL:
+        return None  # the placements cannot tell the tiles' cells apart
     height_span = max(1.0, *np.abs(fields[0].mipmap.height_range))  # raw height units
     offsets = []
-    for field in fields:
-        to_first = first @ np.linalg.inv(field.grid_from_world64)
+    for world in worlds:
+        to_first = first @ world
         offset = to_first[:3, 3]
         if np.abs(to_first[:3, :3] - np.eye(3)).max() > PLACEMENT_TOLERANCE or \
-                abs(offset[2]) > PLACEMENT_TOLERANCE * height_span:
+                abs(offset[2]) > PLACEMENT_TOLERANCE * height_span + rounding[2]:
             return None
         whole = np.round(offset[:2])
-        if np.abs(offset[:2] - whole).max() > PLACEMENT_TOLERANCE * max(1.0, *np.abs(whole)):
+        off = np.abs(offset[:2] - whole)
+        if np.any(off > PLACEMENT_TOLERANCE * np.maximum(1.0, np.abs(whole)) + rounding[:2]):
             return None
         offsets.append(whole.astype(np.int64))
     return np.array(offsets)

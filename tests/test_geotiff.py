@@ -1041,8 +1041,9 @@ def write_tiles(folder, heights, keys, step, corner, rows=2, columns=2):
 def test_tiles_given_one_ground_origin_lie_as_on_the_ground(tmp_path):
     """Four projected GeoTIFF tiles of one grid, each georeferenced with the same
     ``ground_origin``: a vertical ray at any sample of the whole grid meets its height
-    (the tiles meet at their shared samples), and the tiles are traced as a table's grid.
-    Without the origin each tile would lie at the world origin."""
+    (the tiles meet at their shared samples), and the tiles are traced as one merged field
+    (one lattice, :mod:`mi_heightfield.merged_grid`). Without the origin each tile would lie
+    at the world origin."""
     from mi_heightfield.scene import SceneGeometry
     heights = np.random.default_rng(4).uniform(0, 50, (9, 13)).astype(np.float32)
     step, corner = (30.0, 40.0), (500000.0, 4200000.0)
@@ -1053,7 +1054,7 @@ def test_tiles_given_one_ground_origin_lie_as_on_the_ground(tmp_path):
              for path in paths}
     geometry = SceneGeometry(mi.load_dict({'type': 'scene', **tiles}))
     table, = geometry.tables
-    assert table.grid is not None
+    assert table.merged is not None
     r, c = np.meshgrid(np.arange(9), np.arange(13), indexing='ij')
     x = corner[0] + c * step[0] - origin[0]
     y = corner[1] - r * step[1] - origin[1]

@@ -4,6 +4,7 @@ rounding."""
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings, strategies as st
 import drjit as dr
 import mitsuba as mi
 
@@ -11,7 +12,7 @@ from mi_heightfield import tensor
 from mi_heightfield.scene import SceneGeometry
 from mi_heightfield.terrain import fbm
 
-from conftest import camera_rays, launched_kernels
+from conftest import camera_rays, launched_kernels, long_run_scale
 from test_field_table import answers_one_by_one, tiled_scene, tiles_of, walked_tiles_of
 
 VIEW = ([1.4, -1.6, 1.2], [0, 0, 0])
@@ -120,7 +121,8 @@ def shifted(shape, dx):
 
 @pytest.mark.parametrize('change', ['a tile of another size', 'a border given differently',
                                     'a tile of another scale', 'a tile off the lattice',
-                                    'a tile missing', 'level of detail in some tiles'])
+                                    'a tile missing', 'level of detail in some tiles',
+                                    'tiles too far out for their cells'])
 def test_tiles_that_are_not_one_lattice_are_walked_tile_by_tile(change):
     """Tiles merge only where they are one field cut apart; otherwise the table walks them,
     with the answers of the tiles one by one, bit for bit."""
@@ -140,6 +142,8 @@ def test_tiles_that_are_not_one_lattice_are_walked_tile_by_tile(change):
         del shapes['tile_12']
     elif change == 'level of detail in some tiles':
         shapes['tile_00']['lod_angle'] = 0.01
+    elif change == 'tiles too far out for their cells':  # float32 placements: 2 cells' rounding
+        shapes = {name: shifted(shape, 1e5) for name, shape in shapes.items()}
     geometry = geometry_of(shapes)
     table, = geometry.tables
     assert table.merged is None
@@ -234,3 +238,68 @@ def test_merged_tiles_under_a_water_surface_answer_as_the_fields_one_by_one():
     assert 0.1 < on_water.mean() < 0.9
     assert np.mean(geometry.ray_test(ray).numpy()
                    == answers_one_by_one(geometry, ray, any_hit=True)) > 0.9995
+
+
+@settings(max_examples=8 * long_run_scale(), deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow])
+@given(columns=st.integers(2, 5), rows=st.integers(2, 5), cells=st.integers(1, 19),
+       seed=st.integers(0, 2 ** 16), magnitude=st.sampled_from([1e-3, 1.0, 1e4]),
+       far=st.booleans(), leaf=st.sampled_from(['bilinear', 'triangles']))
+def test_merged_tiles_of_random_sizes_answer_as_the_whole_field(columns, rows, cells, seed,
+                                                                magnitude, far, leaf):
+    """``columns x rows`` tiles of ``cells`` cells each (down to one), of one field at a
+    world scale from 1e-3 to 1e4, near the origin or far from it, some with a negative
+    height scale: they merge, and rays from above, below and inside, on the seams and
+    corners, level ones and ones along the axes find the whole field's hits to rounding,
+    and its shadow tests."""
+    if columns * rows < 4:
+        return
+    rng = np.random.default_rng(seed)
+    heights = fbm(rows * cells + 1, columns * cells + 1, seed=seed, amplitude=0.5)
+    # Far: 50 to 250 field widths out (float32 placements round to 1e-3 cells there).
+    offset = np.array([30, -20, 10]) * magnitude * max(columns, rows) if far else np.zeros(3)
+    half = np.array([columns, rows]) * 0.3 * magnitude  # world half-extent of the field
+    scale = float(rng.choice([-1.0, 1.0]) * rng.uniform(0.2, 2.0)) * magnitude
+    shapes = {}
+    for i in range(columns):
+        for j in range(rows):
+            centre = offset[:2] - half + half * np.array([2 * i + 1, 2 * j + 1]) / [columns,
+                                                                                   rows]
+            to_world = (mi.ScalarTransform4f().translate([*centre, offset[2]])
+                        .scale([*(half / [columns, rows]), 1]))
+            shapes[f'tile_{i}_{j}'] = whole_field(
+                heights[j * cells:(j + 1) * cells + 1, i * cells:(i + 1) * cells + 1],
+                leaf=leaf, scale=scale, to_world=to_world)
+    geometry = geometry_of(shapes)
+    table, = geometry.tables
+    assert table.merged is not None
+    whole = mi.load_dict(whole_field(
+        heights, leaf=leaf, scale=scale,
+        to_world=mi.ScalarTransform4f().translate(offset.tolist()).scale([*half, 1])))
+    count = 4096
+    origin = np.concatenate([offset[:2, None] + rng.uniform(-1.2, 1.2, (2, count))
+                             * half[:, None],
+                             offset[2] + rng.uniform(-2, 2, (1, count)) * magnitude])
+    seams = count // 4  # on a seam along x or y, or on a corner
+    on_x = offset[0] - half[0] + 2 * half[0] * rng.integers(0, columns + 1, seams) / columns
+    on_y = offset[1] - half[1] + 2 * half[1] * rng.integers(0, rows + 1, seams) / rows
+    kind = rng.integers(0, 3, seams)
+    origin[0, :seams] = np.where(kind != 1, on_x, origin[0, :seams])
+    origin[1, :seams] = np.where(kind != 0, on_y, origin[1, :seams])
+    direction = rng.normal(size=(3, count))
+    direction[2, seams:2 * seams] = 0  # level
+    axes = rng.integers(0, 3, count // 8)
+    direction[:, -count // 8:] = 0.0
+    direction[axes, np.arange(count - count // 8, count)] = rng.choice([-1.0, 1.0], count // 8)
+    direction /= np.linalg.norm(direction, axis=0)
+    ray = mi.Ray3f(mi.Point3f(origin.astype(np.float32)),
+                   mi.Vector3f(direction.astype(np.float32)))
+    t = geometry.ray_intersect_preliminary(ray).t.numpy()
+    expected = whole.ray_intersect_preliminary(ray).t.numpy()
+    assert np.mean(np.isfinite(t) == np.isfinite(expected)) > 0.998
+    both = np.isfinite(t) & np.isfinite(expected)
+    assert both.mean() > 0.05
+    # To rounding: of the distance, and of the origin's magnitude (a far field).
+    reach = 1e-5 * (expected[both] + np.abs(origin[:, both]).max(axis=0))
+    assert np.mean(np.abs(t[both] - expected[both]) <= reach) > 0.998
+    assert np.mean(geometry.ray_test(ray).numpy() == whole.ray_test(ray).numpy()) > 0.998
