@@ -123,7 +123,6 @@ class MergedGrid:
         columns, rows, column, row, origin = places
         merged = MaxMipmap(mi.Float(heights.ravel()), *heights.shape)
         self.maxima, self.minima = merged.maxima, merged.minima
-        self.height_range = merged.height_range
         self.constants = GridConstants.of(merged)  # the merged samples are dropped with it
         # The merged grid's frame: the first tile's, from the rectangle's corner.
         shift = np.eye(4)

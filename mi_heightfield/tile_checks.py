@@ -8,14 +8,19 @@ A DEM in tiles is placed tile by tile, and these mistakes leave it torn without 
 * tiles that do not share their border samples. Many DEMs come so (N x N pixels a tile,
   the next tile's first column one pixel on), and the surface of a field spans only its
   own samples, so that the cells between two such tiles are missing: a crack one sample
-  wide, through which rays fall.
+  wide, through which rays fall;
+* tiles that share a border but give its samples different heights (each tile scaled or
+  filtered on its own): the surface steps there, with a slit between the two edges.
 
 The package's loaders (:func:`mi_heightfield.loading.check_integrator`) log them, with the
 fix; none stops the scene from loading, as fields may be placed so on purpose.
 """
 
 import numpy as np
+import drjit as dr
 import mitsuba as mi
+
+from .mipmap import tiled_index
 
 #: How many fields, or pairs of them, a warning names.
 NAMED = 3
@@ -90,14 +95,11 @@ def _level_grids(fields):
     return grids
 
 
-def cracks(fields):
-    """The pairs of ``fields`` (their ids, and the gap's width) that lie side by side with a
-    gap of about one cell between them: level grids of the same cell size, one beyond the
-    other's edge by half a cell to one and a half cells, facing each other along more than
-    a cell. Compared a block of :data:`PAIRS_AT_ONCE` pairs at a time (1024 fields: 0.1 s)."""
-    grids = _level_grids(fields)
-    if len(grids) < 2:
-        return []
+def _side_by_side(grids, touching):
+    """The pairs ``(i, j, axis)`` of ``grids`` (:func:`_level_grids`) of the same cell size
+    that face each other along more than a cell, the second beyond the first's edge along
+    ``axis`` by a gap that ``touching(gap, pitch)`` accepts (arrays of the pairs' gaps and
+    cell widths along ``axis``). Compared a block of :data:`PAIRS_AT_ONCE` pairs at a time."""
     lo, hi, pitch = (np.array([grid[part] for grid in grids]) for part in (1, 2, 3))
     found = []
     rows = max(1, PAIRS_AT_ONCE // len(grids))
@@ -109,11 +111,83 @@ def cracks(fields):
             facing = (np.minimum(hi[a, None, other], hi[None, :, other])
                       - np.maximum(lo[a, None, other], lo[None, :, other]))
             gap = lo[None, :, axis] - hi[a, None, axis]  # the second beyond the first
-            cracked = (same & (facing > pitch[a, None, other]) & (gap > 0.5 * pitch[a, None, axis])
-                       & (gap < 1.5 * pitch[a, None, axis]))
-            for i, j in zip(*np.nonzero(cracked)):
-                found.append((min(first + i, j), max(first + i, j), float(gap[i, j])))
-    return [(grids[i][0].id(), grids[j][0].id(), gap) for i, j, gap in sorted(found)]
+            near = same & (facing > pitch[a, None, other]) & touching(gap, pitch[a, None, axis])
+            found += [(first + i, j, axis, float(gap[i, j])) for i, j in zip(*np.nonzero(near))]
+    return found
+
+
+def cracks(fields):
+    """The pairs of ``fields`` (their ids, and the gap's width) that lie side by side with a
+    gap of about one cell between them: level grids of the same cell size, one beyond the
+    other's edge by half a cell to one and a half cells, facing each other along more than
+    a cell (1024 fields: 0.1 s)."""
+    grids = _level_grids(fields)
+    if len(grids) < 2:
+        return []
+    found = _side_by_side(grids, lambda gap, pitch: (gap > 0.5 * pitch) & (gap < 1.5 * pitch))
+    pairs = sorted((min(i, j), max(i, j), gap) for i, j, _, gap in found)
+    return [(grids[i][0].id(), grids[j][0].id(), gap) for i, j, gap in pairs]
+
+
+def _border_heights(field, points):
+    """World z of ``field``'s surface at its samples nearest the world ``points`` (``P x
+    2``), and whether each point lies on one of its samples (to 1e-3 of a cell)."""
+    mip, to_grid = field.mipmap, field.grid_from_world64
+    grid = to_grid[:2, :2] @ points.T + to_grid[:2, 3:4]
+    sample = np.rint(grid)
+    on = (np.abs(grid - sample).max(axis=0) < 1e-3) & (sample[0] >= 0) & (sample[1] >= 0) \
+        & (sample[0] <= mip.nx) & (sample[1] <= mip.ny)
+    x, y = (np.clip(sample[axis], 0, size).astype(np.int64)
+            for axis, size in ((0, mip.nx), (1, mip.ny)))
+    index = mi.UInt32(tiled_index(x, y, mip.sample_tiles).astype(np.uint32))
+    raw = dr.gather(mi.Float, mip.samples, index).numpy().astype(np.float64)
+    world = np.linalg.inv(to_grid) @ np.stack([x, y, raw, np.ones_like(raw)])
+    return world[2], on
+
+
+def steps(fields):
+    """The pairs of ``fields`` (their ids, and the largest difference, in world units) that
+    share a border, side by side on one lattice of samples, but give its samples different
+    heights: the surface steps there, and rays pass through the slit between the two edges.
+    Level grids of the same cell size whose edges meet (to a tenth of a cell)."""
+    grids = _level_grids(fields)
+    if len(grids) < 2:
+        return []
+    found = []
+    for i, j, axis, _ in _side_by_side(grids, lambda gap, pitch: np.abs(gap) < 0.1 * pitch):
+        (a, lo_a, hi_a, pitch), (b, lo_b, hi_b, _) = grids[i], grids[j]
+        other = 1 - axis
+        start, end = max(lo_a[other], lo_b[other]), min(hi_a[other], hi_b[other])
+        along = start + pitch[other] * np.arange(int(np.floor((end - start) / pitch[other]
+                                                              + 1e-3)) + 1)
+        points = np.empty((len(along), 2))
+        points[:, axis], points[:, other] = hi_a[axis], along
+        (za, on_a), (zb, on_b) = _border_heights(a, points), _border_heights(b, points)
+        both = on_a & on_b
+        if not both.any():
+            continue
+        difference = np.abs(za - zb)[both].max()
+        scale = max(np.abs(za[both]).max(), np.abs(zb[both]).max(), pitch.max())
+        if difference > 1e-6 * scale:
+            found.append((min(i, j), max(i, j), float(difference)))
+    return [(grids[i][0].id(), grids[j][0].id(), difference) for i, j, difference in sorted(found)]
+
+
+def warn_of_steps(fields):
+    """Log a warning where :func:`steps` finds tiles whose shared border differs, naming
+    the first :data:`NAMED` and the fix."""
+    found = steps(fields)
+    if not found:
+        return
+    named = _listed([f"{a} and {b} (by up to {difference:.4g})" for a, b, difference in found],
+                    '; ')
+    mi.Log(mi.LogLevel.Warn,
+           f"heightfield: {len(found)} pair{'s' if len(found) > 1 else ''} of fields share "
+           f"a border but give its samples different heights ({named}): the surface steps "
+           f"there and rays pass through the slit between the two edges, and such tiles "
+           f"are traced one by one rather than as one field; give both tiles the same border "
+           f"samples (cut them from one raster, each repeating its neighbour's first row and "
+           f"column)")
 
 
 def warn_of_cracks(fields):

@@ -81,3 +81,30 @@ def test_tiles_that_share_their_borders_or_lie_apart_are_not_cracked():
     coarse_fields = height_fields(load_dict({'type': 'scene', 'a': coarse['block_00'],
                                              'b': coarse['block_01']}))
     assert cracks(coarse_fields) == []
+
+
+@pytest.mark.parametrize('turn', [0.0, 90.0])
+def test_tiles_whose_shared_border_differs_are_stepped_and_named(turn):
+    """4 x 4 tiles of one field, one of them raised by 0.01 (a tile scaled on its own): it
+    and its four neighbours share a border whose samples differ, the warning names them
+    with the step's height, and the tiles are not merged; the field's own tiles (and
+    blocks one cell apart) have no step."""
+    from mi_heightfield.tile_checks import steps
+    heights = fbm(33, 33, seed=4, amplitude=0.5)
+    spin = mi.ScalarTransform4f().rotate([0, 0, 1], turn)
+    tiles = {name: {**shape, 'to_world': spin @ shape['to_world']}
+             for name, shape in tiles_of(heights, 4).items()}
+    assert steps(height_fields(load_dict({'type': 'scene', **tiles}))) == []
+    tiles['tile_11']['data'] = tensor(np.asarray(tiles['tile_11']['data']) + 0.01)
+    with logged_warnings() as warnings:
+        scene = load_dict({'type': 'scene', **tiles})
+    found = steps(height_fields(scene))
+    assert sorted((a, b) for a, b, _ in found) == [('tile_01', 'tile_11'), ('tile_10', 'tile_11'),
+                                                   ('tile_11', 'tile_12'), ('tile_11', 'tile_21')]
+    assert all(step == pytest.approx(0.01, rel=1e-3) for _, _, step in found)
+    named = [warning for warning in warnings if 'share a border' in warning]
+    assert len(named) == 1 and '4 pairs of fields' in named[0] and 'and 1 more' in named[0] \
+        and 'tile_01 and tile_11 (by up to 0.01)' in named[0]
+    assert SceneGeometry(scene).tables[0].merged is None
+    blocked = {'type': 'scene', **blocks(fbm(16, 16, seed=3), 2, spacing=0.5)}
+    assert steps(height_fields(load_dict(blocked))) == []
