@@ -9,8 +9,9 @@ other, in one loop, so that a packet's lanes trace different fields at once and 
 hold the traversal once, whatever the number of fields.
 
 The table holds its fields' tiled samples, maxima and minima one after the other in one
-pool, of which each field's mipmap then holds a view (:func:`~mi_heightfield.mipmap.pooled`: one copy of the
-values, read by the table and by the field's own queries and surface interactions), and
+pool, of which each field's mipmap then holds a view (:func:`~mi_heightfield.mipmap.pooled`:
+one copy of the values, read by the table and by the field's own queries and surface
+interactions), and
 per field its :class:`~mi_heightfield.traversal.GridConstants` with the starts in those
 arrays, its float64 world-to-grid matrix, its culling box and its shape pointer: a lane
 gathers them by its field's index. Every value is an array in memory, so a new table after an

@@ -40,8 +40,9 @@ their border samples: MMM, k x k `heightfield` shapes (`triangles` leaf, flat no
 `hf_path`; mesh, the same tiles tessellated into k x k meshes with Mitsuba's `path` on
 Embree. Traced as: tiles of one size that share their borders are merged into one field
 (`mi_heightfield.merged_grid`); the last row's tiles, of two sizes (a DEM of N + k/2 cells),
-are walked one by one, each lane along its ray's tiles. First pass: the first pass after loading, which compiles the kernels (or loads them
-from Dr.Jit's kernel cache), the mesh's side for comparison. Paired pass: the median of
+are walked one by one, each lane along its ray's tiles. First pass: the first pass after
+loading, which compiles the kernels (or loads them from Dr.Jit's kernel cache), the mesh's
+side for comparison. Paired pass: the median of
 {passes} passes per side, the two taking turns pass by pass after the first. Against one
 field: the tiles' paired pass over the k = 1 row's. Under water: the last row's tiles under a
 water surface of {water}² samples (`triangles`, flat normals, a blue diffuse BSDF) a quarter of
