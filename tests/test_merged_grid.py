@@ -303,3 +303,37 @@ def test_merged_tiles_of_random_sizes_answer_as_the_whole_field(columns, rows, c
     reach = 1e-5 * (expected[both] + np.abs(origin[:, both]).max(axis=0))
     assert np.mean(np.abs(t[both] - expected[both]) <= reach) > 0.998
     assert np.mean(geometry.ray_test(ray).numpy() == whole.ray_test(ray).numpy()) > 0.998
+
+
+def test_far_tiles_placed_in_float32_merge_without_the_gaps_of_their_rounding(monkeypatch):
+    """4 x 4 tiles 777.7 units across at x = 12345.678, placed by float32 transforms:
+    walked tile by tile, float32's rounding leaves gaps between their borders through which
+    vertical rays near the seams fall (8% here); merged, the tiles lie on one lattice and
+    every such ray hits."""
+    from mi_heightfield import field_table
+    heights = fbm(129, 129, seed=2, amplitude=0.3)
+    k, width, x0 = 4, 777.7, 12345.678
+    cells = 128 // k
+    shapes = {}
+    for i in range(k):
+        for j in range(k):
+            centre = [x0 - width / 2 + width * (2 * j + 1) / (2 * k),
+                      -width / 2 + width * (2 * i + 1) / (2 * k), 0]
+            shapes[f'tile_{i}_{j}'] = whole_field(
+                heights[i * cells:(i + 1) * cells + 1, j * cells:(j + 1) * cells + 1],
+                scale=100.0, to_world=mi.ScalarTransform4f().translate(centre).scale(
+                    [width / (2 * k), width / (2 * k), 1]))
+    rng = np.random.default_rng(1)
+    count = 20000
+    x = (x0 - width / 2 + width * rng.integers(1, k, count) / k
+         + rng.uniform(-1, 1, count) * 1e-5 * width / k)
+    y = rng.uniform(-0.49, 0.49, count) * width
+    ray = mi.Ray3f(mi.Point3f(x, y, np.full(count, 1000.0)), mi.Vector3f(0, 0, -1))
+    merged = geometry_of(shapes)
+    assert merged.tables[0].merged is not None
+    assert np.isfinite(merged.ray_intersect_preliminary(ray).t.numpy()).all()
+    assert merged.ray_test(ray).numpy().all()
+    monkeypatch.setattr(field_table, 'merged_grid', lambda fields: None)
+    walked = geometry_of(shapes)
+    assert walked.tables[0].merged is None
+    assert np.mean(~np.isfinite(walked.ray_intersect_preliminary(ray).t.numpy())) > 0.01
