@@ -239,16 +239,9 @@ class FieldTable:
         mips = [field.mipmap for field in self.fields]
         # Tiles of one lattice are walked as one merged field, whose samples are theirs.
         self.merged = merged_grid(self.fields)
-        if self.merged is not None:
-            # The samples pooled in the order of the tiles' places, which the merged grid
-            # reads; the tiles keep their levels.
-            order = self.merged.order
-            self.samples, starts = pooled([mips[index] for index in order], 'samples')
-            sample_starts = [0] * len(mips)
-            for index, start in zip(order, starts):
-                sample_starts[index] = start
+        if self.merged is not None:  # it pooled the samples; the tiles keep their levels
+            self.samples, sample_starts = self.merged.samples, self.merged.sample_starts
             maxima_starts = minima_starts = [0] * len(mips)
-            self.merged.read_samples(self.samples)
         else:
             # One array of a kind at a time: a build holds at most one kind's second copy.
             self.samples, sample_starts = pooled(mips, 'samples')

@@ -28,7 +28,7 @@ import drjit as dr
 import mitsuba as mi
 
 from .heightmap import MAX_SAMPLES
-from .mipmap import MaxMipmap
+from .mipmap import MaxMipmap, pooled
 from .shape import lod_footprint
 from .surface import cell_corners
 from .traversal import GridConstants, traverse
@@ -117,7 +117,8 @@ class MergedGrid:
     """The tiles ``fields`` (a table's, in its order) merged into one mipmap, or see
     :func:`merged_grid`: what :func:`~mi_heightfield.traversal.traverse` reads of a mipmap
     (its levels and :meth:`corners`), with the :class:`GridConstants` of the merged grid.
-    A plain class: the table that holds it is one too."""
+    Making it pools the tiles' samples (their mipmaps then view the pool). A plain class:
+    the table that holds it is one too."""
 
     def __init__(self, fields, places, heights):
         columns, rows, column, row, origin = places
@@ -128,24 +129,25 @@ class MergedGrid:
         shift = np.eye(4)
         shift[:2, 3] = -origin
         self.grid_from_world = dr.opaque(mi.Transform4d(shift @ fields[0].grid_from_world64))
-        #: The table's index of the tile in each place of the rectangle, row-major: the
-        #: order in which the table pools their samples (:meth:`read_samples`).
-        self.order = np.empty(columns * rows, dtype=np.int64)
-        self.order[row * columns + column] = np.arange(len(fields))
-        self.fields_at = mi.UInt32(self.order.astype(np.uint32))
+        # The table's index of the tile in each place of the rectangle, row-major.
+        order = np.empty(columns * rows, dtype=np.int64)
+        order[row * columns + column] = np.arange(len(fields))
+        self.fields_at = mi.UInt32(order.astype(np.uint32))
         tile = fields[0].mipmap
         self.tile_size = tuple(dr.opaque(mi.Int32, size) for size in (tile.nx, tile.ny))
         self.tile_scales = tuple(dr.opaque(mi.Float, 1 / size) for size in (tile.nx, tile.ny))
         self.tile_counts = tuple(dr.opaque(mi.Int32, count) for count in (columns, rows))
         self.tile_sample_tiles = dr.opaque(mi.UInt32, tile.sample_tiles)
         self.tile_values = dr.opaque(mi.UInt32, dr.width(tile.samples))
-        self.samples = None  # the pool of the tiles' samples (read_samples)
+        # The tiles' samples pooled in the order of their places (the table's one copy of
+        # them), each tile's at its place times a tile's stored size, where corners() reads
+        # them; sample_starts gives each tile's start in the table's order.
+        self.samples, starts = pooled([fields[index].mipmap for index in order], 'samples')
+        self.sample_starts = [0] * len(fields)
+        for index, start in zip(order, starts):
+            self.sample_starts[index] = start
         self.lod_units = fields[0].lod_units
         self.leaf = fields[0].intersect_leaf
-
-    def read_samples(self, samples):
-        """Read the tiles' samples from ``samples``, their pool in :attr:`order`."""
-        self.samples = samples
 
     @property
     def nbytes(self):
