@@ -27,7 +27,7 @@ NAMED = 3
 #: A cell's side counts as along a world axis where its other components are at most this
 #: fraction of it (a quarter turn in float32 leaves 4e-8).
 AXIS_TOLERANCE = 1e-6
-#: Pairs of fields compared at once by :func:`cracks` (its arrays' size).
+#: Pairs of fields compared at once by :func:`_side_by_side` (its arrays' size).
 PAIRS_AT_ONCE = 2 ** 18
 
 

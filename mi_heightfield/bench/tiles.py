@@ -27,6 +27,7 @@ from .frames import (MATERIAL, PAIRED_PASSES, PAIRED_SEED, Field, dem_field,
                      paired_pass_seconds, relative_rmse, scene_dict)
 from .secondary import cpu_description
 from ..loading import load_dict
+from ..scene import height_fields
 from ..shape import tensor
 from ..tessellate import tessellate
 
@@ -113,24 +114,26 @@ def tiles_scene(tiles, field, renderer, resolution, spp, depth, water=None):
     return load_dict(scene)
 
 
+def rendered_tables(scene):
+    """The tables of fields ``scene``'s integrator renders with (its first pass made them)."""
+    return scene.integrator()._analysis.field_tables()
+
+
 def extra_table_bytes(scene):
-    """The bytes the tables of ``scene``'s fields hold beyond the fields' own mipmaps: their
+    """The bytes the tables ``scene`` renders with hold beyond its fields' own mipmaps: their
     samples, maxima and minima that share no memory with theirs (a table pools the fields'
     arrays, :func:`~mi_heightfield.mipmap.pooled`; a merged grid's samples are its
     tiles', its levels its own, :mod:`~mi_heightfield.merged_grid`); 0 without a table."""
-    from ..scene import SceneGeometry
-    geometry = SceneGeometry(scene)
-    owned = [getattr(field.mipmap, name).numpy() for field in geometry.fields
+    owned = [getattr(field.mipmap, name).numpy() for field in height_fields(scene)
              for name in ('samples', 'maxima', 'minima')]
-    held = (array.numpy() for table in geometry.tables for array in table.arrays)
+    held = (array.numpy() for table in rendered_tables(scene) for array in table.arrays)
     return sum(array.nbytes for array in held
                if not any(np.shares_memory(array, mine) for mine in owned))
 
 
 def merged_tiles(scene):
-    """Whether ``scene``'s tables walk their tiles as one merged field."""
-    from ..scene import SceneGeometry
-    return any(table.merged is not None for table in SceneGeometry(scene).tables)
+    """Whether the tables ``scene`` renders with walk their tiles as one merged field."""
+    return any(table.merged is not None for table in rendered_tables(scene))
 
 
 def measure(field, k, resolution, spp, depth, water=False):
