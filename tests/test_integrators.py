@@ -776,11 +776,15 @@ def test_a_rendered_scene_is_freed_with_its_fields(integrator):
         return mi.load_dict({
             'type': 'scene', 'integrator': integrator, 'light': {'type': 'constant'},
             'sensor': {'type': 'perspective', 'film': {'type': 'hdrfilm', 'width': 8,
-                                                       'height': 8},
+                                                       'height': 8,
+                                                       'rfilter': {'type': 'box'}},
                        'to_world': mi.ScalarTransform4f().look_at([0, -3, 2], [0, 0, 0],
                                                                   [0, 0, 1])},
             'field': {'type': 'heightfield', 'data': tensor(fbm(17, 17, seed=3))}})
 
+    # The box filter gives each sample one pixel. With a wider one, two threads may add a
+    # pixel's samples in either order (Mitsuba's own film and `path` too), which changes the
+    # image's last bits from one render to the next.
     rendered = scene()
     field = weakref.ref(rendered.shapes()[0])
     first = np.array(mi.render(rendered, spp=1))
