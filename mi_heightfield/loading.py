@@ -25,8 +25,7 @@ from .integrators.render import check_film_holds
 from .legacy_xml import CURRENT_SYNTAX, file_version, upgrade_to_current_syntax
 from .runtime import check_active_variant
 from .scene import check_no_instanced_fields, height_fields
-from .tile_checks import (warn_of_cracks, warn_of_mixed_grounds, warn_of_stacked_grounds,
-                          warn_of_steps)
+from .tile_checks import warn_of_mixed_grounds, warn_of_stacked_grounds, warn_of_torn_tiles
 from .shape import HeightField
 
 EQUIVALENT_INTEGRATORS = {'path': 'hf_path', 'volpath': 'hf_volpath', 'aov': 'hf_aov'}
@@ -126,8 +125,7 @@ def check_integrator(scene):
     fields = height_fields(scene)
     warn_of_mixed_grounds(fields)
     warn_of_stacked_grounds(fields)
-    warn_of_cracks(fields)
-    warn_of_steps(fields)
+    warn_of_torn_tiles(fields)
     integrator = scene.integrator()
     if isinstance(integrator, HeightFieldIntegrator):
         for index, sensor in enumerate(scene.sensors()):

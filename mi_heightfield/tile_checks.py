@@ -29,6 +29,11 @@ NAMED = 3
 AXIS_TOLERANCE = 1e-6
 #: Pairs of fields compared at once by :func:`_side_by_side` (its arrays' size).
 PAIRS_AT_ONCE = 2 ** 18
+#: The gap, in cells, between the edges of two fields that tear a terrain apart: a crack of
+#: one missing cell (tiles that do not share their border samples), and no gap at all (a
+#: shared border, whose samples :func:`steps` compares). Open intervals.
+CRACK_GAP = (0.5, 1.5)
+SHARED_BORDER_GAP = (-0.1, 0.1)
 
 
 def warn_of_mixed_grounds(fields):
@@ -95,38 +100,78 @@ def _level_grids(fields):
     return grids
 
 
-def _side_by_side(grids, touching):
-    """The pairs ``(i, j, axis)`` of ``grids`` (:func:`_level_grids`) of the same cell size
-    that face each other along more than a cell, the second beyond the first's edge along
-    ``axis`` by a gap that ``touching(gap, pitch)`` accepts (arrays of the pairs' gaps and
-    cell widths along ``axis``). Compared a block of :data:`PAIRS_AT_ONCE` pairs at a time."""
+def _side_by_side(grids, gaps):
+    """For each window ``(low, high)`` of ``gaps`` (in cells), the pairs ``(i, j, axis,
+    gap)`` of ``grids`` (:func:`_level_grids`) of the same cell size that face each other
+    along more than a cell, the second beyond the first's edge along ``axis`` by ``gap``
+    world units, strictly between ``low`` and ``high`` cells of the first's width along
+    ``axis``.
+
+    The grids are sorted by their near edge along each axis, so that each is compared only
+    with the grids whose near edge lies within the windows of its far edge (a binary
+    search; widened by a thousandth of a cell, then tested exactly), a block of about
+    :data:`PAIRS_AT_ONCE` pairs at a time: 100 x 100 tiles take 0.2 s, where comparing
+    every pair took 5 s."""
     lo, hi, pitch = (np.array([grid[part] for grid in grids]) for part in (1, 2, 3))
-    found = []
-    rows = max(1, PAIRS_AT_ONCE // len(grids))
-    for first in range(0, len(grids), rows):
-        a = slice(first, first + rows)
-        same = np.all(np.abs(pitch[a, None] - pitch[None]) <= 1e-3 * pitch[a, None], axis=2)
-        for axis in (0, 1):
-            other = 1 - axis
-            facing = (np.minimum(hi[a, None, other], hi[None, :, other])
-                      - np.maximum(lo[a, None, other], lo[None, :, other]))
-            gap = lo[None, :, axis] - hi[a, None, axis]  # the second beyond the first
-            near = same & (facing > pitch[a, None, other]) & touching(gap, pitch[a, None, axis])
-            found += [(first + i, j, axis, float(gap[i, j])) for i, j in zip(*np.nonzero(near))]
+    low, high = min(gap[0] for gap in gaps) - 1e-3, max(gap[1] for gap in gaps) + 1e-3
+    found = [[] for _ in gaps]
+    for axis in (0, 1):
+        other = 1 - axis
+        order = np.argsort(lo[:, axis], kind='stable')
+        near_edges = lo[order, axis]
+        first = np.searchsorted(near_edges, hi[:, axis] + low * pitch[:, axis], 'left')
+        counts = np.searchsorted(near_edges, hi[:, axis] + high * pitch[:, axis],
+                                 'right') - first
+        cuts = np.searchsorted(np.cumsum(counts),
+                               np.arange(PAIRS_AT_ONCE, counts.sum(), PAIRS_AT_ONCE))
+        for rows in np.split(np.arange(len(grids)), cuts):
+            i = np.repeat(rows, counts[rows])
+            within = np.arange(len(i)) - np.repeat(np.cumsum(counts[rows]) - counts[rows],
+                                                   counts[rows])
+            j = order[first[i] + within]
+            same = np.all(np.abs(pitch[i] - pitch[j]) <= 1e-3 * pitch[i], axis=1)
+            facing = (np.minimum(hi[i, other], hi[j, other])
+                      - np.maximum(lo[i, other], lo[j, other]))
+            gap = lo[j, axis] - hi[i, axis]  # the second beyond the first
+            candidate = same & (facing > pitch[i, other]) & (i != j)
+            for window, (least, most) in zip(found, gaps):
+                near = candidate & (gap > least * pitch[i, axis]) & (gap < most * pitch[i, axis])
+                window += [(int(a), int(b), axis, float(g))
+                           for a, b, g in zip(i[near], j[near], gap[near])]
     return found
+
+
+def torn_borders(fields):
+    """Where ``fields``, meant as a terrain's tiles, tear apart, from one search for fields
+    side by side (:func:`_side_by_side`): ``(cracks, steps)``, the pairs of field ids with
+    the gap's width (:data:`CRACK_GAP`), and with the largest difference between the heights
+    they give their shared border (:data:`SHARED_BORDER_GAP`), each sorted."""
+    grids = _level_grids(fields)
+    if len(grids) < 2:
+        return [], []
+    apart, sharing = _side_by_side(grids, (CRACK_GAP, SHARED_BORDER_GAP))
+
+    def named(pairs):
+        return [(grids[i][0].id(), grids[j][0].id(), size)
+                for i, j, size in sorted((min(i, j), max(i, j), size) for i, j, size in pairs)]
+    return named((i, j, gap) for i, j, _, gap in apart), named(_border_steps(grids, sharing))
 
 
 def cracks(fields):
     """The pairs of ``fields`` (their ids, and the gap's width) that lie side by side with a
     gap of about one cell between them: level grids of the same cell size, one beyond the
     other's edge by half a cell to one and a half cells, facing each other along more than
-    a cell (1024 fields: 0.1 s)."""
-    grids = _level_grids(fields)
-    if len(grids) < 2:
-        return []
-    found = _side_by_side(grids, lambda gap, pitch: (gap > 0.5 * pitch) & (gap < 1.5 * pitch))
-    pairs = sorted((min(i, j), max(i, j), gap) for i, j, _, gap in found)
-    return [(grids[i][0].id(), grids[j][0].id(), gap) for i, j, gap in pairs]
+    a cell (:func:`torn_borders`)."""
+    return torn_borders(fields)[0]
+
+
+def steps(fields):
+    """The pairs of ``fields`` (their ids, and the largest difference, in world units) that
+    share a border, side by side on one lattice of samples, but give its samples different
+    heights: the surface steps there, and rays pass through the slit between the two edges.
+    Level grids of the same cell size whose edges meet (to a tenth of a cell;
+    :func:`torn_borders`)."""
+    return torn_borders(fields)[1]
 
 
 def _border_heights(field, points):
@@ -145,40 +190,55 @@ def _border_heights(field, points):
     return world[2], on
 
 
-def steps(fields):
-    """The pairs of ``fields`` (their ids, and the largest difference, in world units) that
-    share a border, side by side on one lattice of samples, but give its samples different
-    heights: the surface steps there, and rays pass through the slit between the two edges.
-    Level grids of the same cell size whose edges meet (to a tenth of a cell)."""
-    grids = _level_grids(fields)
-    if len(grids) < 2:
+def _border_steps(grids, sharing):
+    """The pairs ``(i, j, difference)`` of ``sharing`` (pairs of :func:`_side_by_side` whose
+    edges meet) whose border samples differ in height by more than 1e-6 of their heights or
+    cells."""
+    if not sharing:
         return []
-    found = []
-    for i, j, axis, _ in _side_by_side(grids, lambda gap, pitch: np.abs(gap) < 0.1 * pitch):
-        (a, lo_a, hi_a, pitch), (b, lo_b, hi_b, _) = grids[i], grids[j]
-        other = 1 - axis
-        start, end = max(lo_a[other], lo_b[other]), min(hi_a[other], hi_b[other])
-        along = start + pitch[other] * np.arange(int(np.floor((end - start) / pitch[other]
-                                                              + 1e-3)) + 1)
-        points = np.empty((len(along), 2))
-        points[:, axis], points[:, other] = hi_a[axis], along
-        (za, on_a), (zb, on_b) = _border_heights(a, points), _border_heights(b, points)
-        both = on_a & on_b
-        if not both.any():
-            continue
-        difference = np.abs(za - zb)[both].max()
-        scale = max(np.abs(za[both]).max(), np.abs(zb[both]).max(), pitch.max())
-        if difference > 1e-6 * scale:
-            found.append((min(i, j), max(i, j), float(difference)))
-    return [(grids[i][0].id(), grids[j][0].id(), difference) for i, j, difference in sorted(found)]
+    i, j, axis = (np.array([pair[part] for pair in sharing]) for part in (0, 1, 2))
+    lo, hi, pitch = (np.array([grid[part] for grid in grids]) for part in (1, 2, 3))
+    other = 1 - axis
+    start = np.maximum(lo[i, other], lo[j, other])
+    end = np.minimum(hi[i, other], hi[j, other])
+    step = pitch[i, other]
+    counts = np.floor((end - start) / step + 1e-3).astype(np.int64) + 1
+    starts = np.cumsum(counts) - counts  # each pair's first point
+    pair_of = np.repeat(np.arange(len(i)), counts)
+    along = start[pair_of] + step[pair_of] * (np.arange(len(pair_of)) - starts[pair_of])
+    edge = hi[i, axis][pair_of]
+    points = np.where((axis[pair_of] == 0)[:, None], np.stack([edge, along], axis=1),
+                      np.stack([along, edge], axis=1))
+    # Each field's points, of both sides of its pairs, in one gather.
+    owner = np.concatenate([i[pair_of], j[pair_of]])
+    z, on = np.empty(len(owner)), np.empty(len(owner), bool)
+    by_owner = np.argsort(owner, kind='stable')
+    for mine in np.split(by_owner, np.flatnonzero(np.diff(owner[by_owner])) + 1):
+        z[mine], on[mine] = _border_heights(grids[owner[mine[0]]][0],
+                                            points[mine % len(points)])
+    (z_i, z_j), (on_i, on_j) = np.split(z, 2), np.split(on, 2)
+    both = on_i & on_j
+    difference = np.maximum.reduceat(np.where(both, np.abs(z_i - z_j), 0), starts)
+    scale = np.maximum(np.maximum.reduceat(np.where(both, np.maximum(np.abs(z_i), np.abs(z_j)),
+                                                    0), starts), pitch[i].max(axis=1))
+    stepped = (np.add.reduceat(both, starts) > 0) & (difference > 1e-6 * scale)
+    return [(int(a), int(b), float(d)) for a, b, d in
+            zip(i[stepped], j[stepped], difference[stepped])]
 
 
-def warn_of_steps(fields):
-    """Log a warning where :func:`steps` finds tiles whose shared border differs, naming
-    the first :data:`NAMED` and the fix."""
-    found = steps(fields)
-    if not found:
-        return
+def warn_of_torn_tiles(fields):
+    """Log a warning where :func:`torn_borders` finds tiles that leave a gap of a cell
+    between them, and one where it finds tiles whose shared border differs, each naming the
+    first :data:`NAMED` pairs and the fix."""
+    found_cracks, found_steps = torn_borders(fields)
+    if found_cracks:
+        _warn_of_cracks(found_cracks)
+    if found_steps:
+        _warn_of_steps(found_steps)
+
+
+def _warn_of_steps(found):
+    """Log the steps :func:`torn_borders` found (``found``), with the fix."""
     named = _listed([f"{a} and {b} (by up to {difference:.4g})" for a, b, difference in found],
                     '; ')
     mi.Log(mi.LogLevel.Warn,
@@ -190,12 +250,8 @@ def warn_of_steps(fields):
            f"column)")
 
 
-def warn_of_cracks(fields):
-    """Log a warning where :func:`cracks` finds tiles that leave a gap of a cell between
-    them, naming the first :data:`NAMED` and the fix."""
-    found = cracks(fields)
-    if not found:
-        return
+def _warn_of_cracks(found):
+    """Log the cracks :func:`torn_borders` found (``found``), with the fix."""
     named = _listed([f"{a} and {b} ({gap:.4g} apart)" for a, b, gap in found], '; ')
     mi.Log(mi.LogLevel.Warn,
            f"heightfield: {len(found)} pair{'s' if len(found) > 1 else ''} of fields lie "

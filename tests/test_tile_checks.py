@@ -108,3 +108,36 @@ def test_tiles_whose_shared_border_differs_are_stepped_and_named(turn):
     assert SceneGeometry(scene).tables[0].merged is None
     blocked = {'type': 'scene', **blocks(fbm(16, 16, seed=3), 2, spacing=0.5)}
     assert steps(height_fields(load_dict(blocked))) == []
+
+
+def test_the_sorted_search_finds_what_comparing_every_pair_finds():
+    """Random rectangles of two cell sizes on a lattice of tenths of a cell, many of them
+    side by side, a cell apart, overlapping or on the windows' very edges: the search over
+    grids sorted by their edges (:func:`tile_checks._side_by_side`) finds exactly the
+    pairs that comparing every pair with every other finds."""
+    from mi_heightfield import tile_checks
+    rng = np.random.default_rng(7)
+    windows = (tile_checks.CRACK_GAP, tile_checks.SHARED_BORDER_GAP)
+    seen = [0, 0]
+    for _ in range(20):
+        grids = []
+        for _ in range(int(rng.integers(2, 60))):
+            pitch = np.array([rng.choice([0.5, 1.0])] * 2)
+            lo = rng.integers(0, 40, 2) * pitch / 10 * rng.choice([1, 10], 2)
+            grids.append((None, lo, lo + rng.integers(1, 6, 2) * pitch, pitch))
+        tile_checks_pairs = tile_checks._side_by_side(grids, windows)
+        for window, (found, (least, most)) in enumerate(zip(tile_checks_pairs, windows)):
+            every = []
+            for i, (_, lo_a, hi_a, pitch_a) in enumerate(grids):
+                for j, (_, lo_b, hi_b, pitch_b) in enumerate(grids):
+                    for axis in (0, 1):
+                        other = 1 - axis
+                        gap = lo_b[axis] - hi_a[axis]
+                        facing = min(hi_a[other], hi_b[other]) - max(lo_a[other], lo_b[other])
+                        if (i != j and np.all(np.abs(pitch_a - pitch_b) <= 1e-3 * pitch_a)
+                                and facing > pitch_a[other]
+                                and least * pitch_a[axis] < gap < most * pitch_a[axis]):
+                            every.append((i, j, axis, gap))
+            assert sorted(found) == sorted(every)
+            seen[window] += len(every)
+    assert min(seen) > 20, seen
