@@ -264,9 +264,11 @@ class FieldTable:
                 columns[name].append(value)
         kinds = {f.name: f.type for f in dataclass_fields(GridConstants)}
         self.constants = {name: kinds[name](values) for name, values in columns.items()}
-        matrices = np.array([field.grid_from_world64 for field in self.fields])
-        self.grid_from_world = [[mi.Float64(matrices[:, row, column]) for column in range(4)]
-                                for row in range(3)]
+        # Applied by the same operator as a field applies its own (Transform4d @), whose
+        # fused roundings differ from a plain sum's: the table then gives the fields' bits.
+        self.grid_from_world = dr.zeros(mi.Transform4d, len(self.fields))
+        self.grid_from_world.matrix = mi.Matrix4d(np.stack(
+            [field.grid_from_world64 for field in self.fields], axis=-1))
         # Each field's culling box, float32: F x 3 corners, low and high.
         lo, hi = (np.array([np.array(field.culling_bounds[side].numpy(), dtype=np.float32)
                             .ravel() for field in self.fields]) for side in (0, 1))
@@ -377,11 +379,8 @@ class FieldTable:
 
     def _in_grid(self, index, ray, active):
         """``ray`` in field ``index``'s grid space, in float64 (as the field traces it)."""
-        o, d = mi.Point3d(ray.o), mi.Vector3d(ray.d)
-        rows = [[dr.gather(mi.Float64, entry, index, active) for entry in row]
-                for row in self.grid_from_world]
-        return (mi.Point3d([r[0] * o.x + r[1] * o.y + r[2] * o.z + r[3] for r in rows]),
-                mi.Vector3d([r[0] * d.x + r[1] * d.y + r[2] * d.z for r in rows]))
+        to_grid = dr.gather(mi.Transform4d, self.grid_from_world, index, active)
+        return to_grid @ mi.Point3d(ray.o), to_grid @ mi.Vector3d(ray.d)
 
     def _walk(self, ray, tmax, active, any_hit):
         """Each lane's fields, those whose box it may meet within the nearest hit so far, in
