@@ -8,14 +8,16 @@ the tiles, in one loop without restarts. A hit is then mapped back to its tile a
 tile's cell, with the same ``(u, v)`` in the cell, and each tile shades its own hits as
 before.
 
-Tiles merge where each is a grid of the same ``Tx x Ty`` cells, all of one grid-space frame
-but for whole tiles' translations (the same cell size, orientation and height scale), of
-one leaf and level of detail, filling a rectangle of ``columns x rows`` tiles, each giving
-its border samples as its neighbour does. The merged grid holds its levels alone: its
-samples are its tiles', pooled in the order of their places
-(:func:`~mi_heightfield.mipmap.pooled`), from which it reads a cell's corners at its tile's
-cell (:meth:`MergedGrid.corners`), and the tiles keep their own levels for their own
-queries. The merged levels add about 0.55 bytes per sample.
+Tiles merge where each is a grid of the same ``Tx x Ty`` cells but those of the last
+column and row, which may hold another number (the rest of a raster cut into tiles of one
+size, as ``gdal_retile.py -overlap 1`` cuts it), all of one grid-space frame but for whole
+tiles' translations (the same cell size, orientation and height scale), of one leaf and
+level of detail, filling a rectangle of ``columns x rows`` tiles, each giving its border
+samples as its neighbour does. The merged grid holds its levels alone: its samples are its
+tiles', pooled in the order of their places (:func:`~mi_heightfield.mipmap.pooled`), from
+which it reads a cell's corners at its tile's cell (:meth:`MergedGrid.corners`), and the
+tiles keep their own levels for their own queries. The merged levels add about 0.55 bytes
+per sample.
 
 The hits are those of one field on the merged grid: the same traversal in the merged
 grid's frame, whose float64 ray differs from a tile's own by the rounding of a translation
@@ -74,38 +76,68 @@ def _lattice_offsets(fields):
     return np.array(offsets)
 
 
+def _one_level_of_detail(fields):
+    """Whether ``fields`` share one level of detail: one ``lod_angle``, and world units of
+    a cell and of a height that differ by no more than their placements' rounding (a tile's
+    cell width is computed from its own placement)."""
+    angles, units = zip(*((f.lod_units[0], f.lod_units[1:]) for f in fields))
+    units = np.array(units)
+    return len(set(angles)) == 1 and np.all(
+        np.abs(units - units[0]) <= PLACEMENT_TOLERANCE * np.abs(units[0]))
+
+
 def _tile_places(fields):
-    """``(columns, rows, column, row, origin)``: where each field lies in a rectangle of
-    tiles of the first field's size, ``origin`` the rectangle's corner in the first
-    field's grid space (whole cells); or None where the fields are not such tiles."""
-    nx, ny = fields[0].mipmap.nx, fields[0].mipmap.ny
-    if any((f.mipmap.nx, f.mipmap.ny) != (nx, ny) for f in fields):
-        return None
-    if len({f.leaf_kind for f in fields}) != 1 or len({f.lod_units for f in fields}) != 1:
+    """``(columns, rows, column, row, origin, size, last_size)``: where each field lies in
+    a rectangle of ``columns x rows`` tiles, ``origin`` the rectangle's corner in the first
+    field's grid space (whole cells), ``size`` the cells ``(Tx, Ty)`` of a tile and
+    ``last_size`` those of the last column's and the last row's tiles (a raster cut into
+    tiles of one size leaves the rest in them); or None where the fields are not such
+    tiles."""
+    if len({f.leaf_kind for f in fields}) != 1 or not _one_level_of_detail(fields):
         return None
     offsets = _lattice_offsets(fields)
     if offsets is None:
         return None
     origin = offsets.min(axis=0)
     steps = offsets - origin
-    if (steps % (nx, ny)).any():
+    sizes = np.array([(f.mipmap.nx, f.mipmap.ny) for f in fields])
+    corner = np.flatnonzero((steps == 0).all(axis=1))
+    if len(corner) != 1:
         return None
-    column, row = (steps // (nx, ny)).T
+    size = sizes[corner[0]]
+    if (steps % size).any():
+        return None
+    column, row = (steps // size).T
     columns, rows = int(column.max()) + 1, int(row.max()) + 1
     if columns * rows != len(fields) or len(set(zip(column, row))) != len(fields):
         return None
-    return columns, rows, column, row, origin
+    last_size = []
+    for axis, place, count in ((0, column, columns), (1, row, rows)):
+        last = sizes[place == count - 1, axis]
+        if (sizes[place < count - 1, axis] != size[axis]).any() or (last != last[0]).any():
+            return None
+        last_size.append(int(last[0]))
+    return columns, rows, column, row, origin, tuple(int(n) for n in size), tuple(last_size)
+
+
+def _merged_cells(places):
+    """The merged grid's cells ``(width, height)`` of the tiles' ``places``
+    (:func:`_tile_places`)."""
+    columns, rows, _, _, _, size, last_size = places
+    return tuple((count - 1) * n + last for count, n, last in zip((columns, rows), size,
+                                                                  last_size))
 
 
 def _merged_heights(fields, places):
-    """The fields' heights as one row-major ``(rows * ny + 1) x (columns * nx + 1)`` grid,
-    or None where two tiles give a shared border sample differently (bitwise)."""
-    columns, rows, column, row, _ = places
-    nx, ny = fields[0].mipmap.nx, fields[0].mipmap.ny
-    merged = np.full((rows * ny + 1, columns * nx + 1), np.nan, dtype=np.float32)
+    """The fields' heights as one row-major grid of samples, or None where two tiles give a
+    shared border sample differently (bitwise)."""
+    columns, rows, column, row, _, (nx, ny), _ = places
+    width, height = _merged_cells(places)
+    merged = np.full((height + 1, width + 1), np.nan, dtype=np.float32)
     for field, i, j in zip(fields, column, row):
-        tile = np.asarray(field.mipmap.heights.numpy()).reshape(ny + 1, nx + 1)
-        window = merged[j * ny:(j + 1) * ny + 1, i * nx:(i + 1) * nx + 1]
+        mip = field.mipmap
+        tile = np.asarray(mip.heights.numpy()).reshape(mip.ny + 1, mip.nx + 1)
+        window = merged[j * ny:j * ny + mip.ny + 1, i * nx:i * nx + mip.nx + 1]
         given = ~np.isnan(window)
         if not np.array_equal(window[given], tile[given]):
             return None
@@ -121,7 +153,7 @@ class MergedGrid:
     the table that holds it is one too."""
 
     def __init__(self, fields, places, heights):
-        columns, rows, column, row, origin = places
+        columns, rows, column, row, origin, size, _ = places
         merged = MaxMipmap(mi.Float(heights.ravel()), *heights.shape)
         self.maxima, self.minima = merged.maxima, merged.minima
         self.constants = GridConstants.of(merged)  # the merged samples are dropped with it
@@ -133,19 +165,29 @@ class MergedGrid:
         order = np.empty(columns * rows, dtype=np.int64)
         order[row * columns + column] = np.arange(len(fields))
         self.fields_at = mi.UInt32(order.astype(np.uint32))
-        tile = fields[0].mipmap
-        self.tile_size = tuple(dr.opaque(mi.Int32, size) for size in (tile.nx, tile.ny))
-        self.tile_scales = tuple(dr.opaque(mi.Float, 1 / size) for size in (tile.nx, tile.ny))
+        self.tile_size = tuple(dr.opaque(mi.Int32, n) for n in size)
+        self.tile_scales = tuple(dr.opaque(mi.Float, 1 / n) for n in size)
         self.tile_counts = tuple(dr.opaque(mi.Int32, count) for count in (columns, rows))
-        self.tile_sample_tiles = dr.opaque(mi.UInt32, tile.sample_tiles)
-        self.tile_values = dr.opaque(mi.UInt32, dr.width(tile.samples))
         # The tiles' samples pooled in the order of their places (the table's one copy of
-        # them), each tile's at its place times a tile's stored size, where corners() reads
-        # them; sample_starts gives each tile's start in the table's order.
-        self.samples, starts = pooled([fields[index].mipmap for index in order], 'samples')
+        # them), where corners() reads them; sample_starts gives each tile's start in the
+        # table's order.
+        mips = [fields[index].mipmap for index in order]
+        self.samples, starts = pooled(mips, 'samples')
         self.sample_starts = [0] * len(fields)
         for index, start in zip(order, starts):
             self.sample_starts[index] = start
+        # What corners() finds a tile's samples by: the stored sizes of a tile, of one of
+        # the last column (of the first row) and of one of the last row, so of a row of
+        # tiles; the width in tiles of 8 samples of a tile and of one of the last column.
+        first, last_column = mips[0], mips[columns - 1]
+        tile, column_end, row_end = (dr.width(mip.samples) for mip in (
+            first, last_column, mips[(rows - 1) * columns]))
+        row_size = (columns - 1) * tile + column_end
+        assert starts == [j * row_size + i * (tile if j < rows - 1 else row_end)
+                          for j in range(rows) for i in range(columns)]
+        self.stored_sizes = tuple(dr.opaque(mi.UInt32, n) for n in (row_size, tile, row_end))
+        self.sample_tiles = tuple(dr.opaque(mi.UInt32, mip.sample_tiles)
+                                  for mip in (first, last_column))
         self.lod_units = fields[0].lod_units
         self.leaf = fields[0].intersect_leaf
 
@@ -155,9 +197,9 @@ class MergedGrid:
         return 4 * (dr.width(self.maxima) + dr.width(self.minima))
 
     def tile_of(self, ix, iy):
-        """``(place, cell_x, cell_y)``: the row-major place of the tile that holds merged
-        cell ``(ix, iy)``, and the cell in that tile (the float quotient corrected where it
-        rounds into a neighbour)."""
+        """``(column, row, cell_x, cell_y)``: the tile that holds merged cell ``(ix, iy)``,
+        and the cell in that tile (the float quotient corrected where it rounds into a
+        neighbour; the last column and row take the rest)."""
         (nx, ny), (columns, rows) = self.tile_size, self.tile_counts
         place = []
         for c, n, scale, count in ((ix, nx, self.tile_scales[0], columns),
@@ -167,13 +209,18 @@ class MergedGrid:
             i = dr.select(c < i * n, i - 1, dr.select(c >= (i + 1) * n, i + 1, i))
             place.append(dr.clip(i, 0, count - 1))
         i, j = place
-        return j * columns + i, mi.Int32(ix) - i * nx, mi.Int32(iy) - j * ny
+        return i, j, mi.Int32(ix) - i * nx, mi.Int32(iy) - j * ny
 
     def corners(self, ix, iy, fetch=True):
-        """Corner heights of merged cell ``(ix, iy)``, from its tile's samples in the pool."""
-        place, x, y = self.tile_of(ix, iy)
-        return cell_corners(self.samples, self.tile_sample_tiles, x, y, fetch,
-                            mi.UInt32(place) * self.tile_values)
+        """Corner heights of merged cell ``(ix, iy)``, from its tile's samples in the pool:
+        the rows of tiles before its own are whole rows, and the tiles before it in its
+        row are tiles of the first columns' width, of its row's height."""
+        i, j, x, y = self.tile_of(ix, iy)
+        columns, rows = self.tile_counts
+        row_size, tile, row_end = self.stored_sizes
+        start = mi.UInt32(j) * row_size + mi.UInt32(i) * dr.select(j == rows - 1, row_end, tile)
+        width = dr.select(i == columns - 1, self.sample_tiles[1], self.sample_tiles[0])
+        return cell_corners(self.samples, width, x, y, fetch, start)
 
     def trace(self, ray, tmax, active, any_hit):
         """The merged field's traversal of world-space ``ray`` within ``tmax``, its hit
@@ -189,8 +236,9 @@ class MergedGrid:
                                       dr.opaque(mi.Float, height_unit))
         result = traverse(self, self.leaf, o, d, 0.0, mi.Float64(tmax), active,
                           footprint=footprint, any_hit=any_hit, constants=self.constants)
-        place, cell_x, cell_y = self.tile_of(result.cell_x, result.cell_y)
-        tile = dr.gather(mi.UInt32, self.fields_at, mi.UInt32(place), result.hit)
+        i, j, cell_x, cell_y = self.tile_of(result.cell_x, result.cell_y)
+        tile = dr.gather(mi.UInt32, self.fields_at, mi.UInt32(j * self.tile_counts[0] + i),
+                         result.hit)
         return result.hit, result.t, tile, cell_x, cell_y, result.u, result.v
 
 
@@ -203,9 +251,8 @@ def merged_grid(fields):
     places = _tile_places(fields)
     if places is None:
         return None
-    columns, rows = places[:2]
-    nx, ny = fields[0].mipmap.nx, fields[0].mipmap.ny
-    if (columns * nx + 1) * (rows * ny + 1) > MAX_SAMPLES:
+    width, height = _merged_cells(places)
+    if (width + 1) * (height + 1) > MAX_SAMPLES:
         return None
     heights = _merged_heights(fields, places)
     return None if heights is None else MergedGrid(fields, places, heights)

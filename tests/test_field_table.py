@@ -14,7 +14,7 @@ from mi_heightfield.loading import load_dict
 from mi_heightfield.terrain import fbm
 
 from mi_heightfield.bench.frames import Field
-from mi_heightfield.bench.tiles import tiled
+from mi_heightfield.bench.tiles import tiled, tiles_between
 
 from conftest import camera_rays, heightfield, image_gradient, launched_kernels, long_run_scale
 
@@ -58,11 +58,13 @@ def test_a_ray_crosses_tiles_in_the_walks_order():
     assert checked > 600
 
 
-def tiles_of(heights, k, **params):
+def tiles_of(heights, k, edges=None, **params):
     """``heights`` cut into ``k x k`` fields that share their border samples, over
     [-1, 1]^2 as the whole field would be (:func:`bench.tiles.tiled`), as shape dicts
-    ``tile_{row}{column}``."""
-    tiles = tiled(Field(heights, 1.0, mi.ScalarTransform4f(), 1.0), k)
+    ``tile_{row}{column}``; cut at the sample indices ``edges`` (``k + 1`` of them, from
+    0 to N) where given (:func:`bench.tiles.tiles_between`)."""
+    field = Field(heights, 1.0, mi.ScalarTransform4f(), 1.0)
+    tiles = tiled(field, k) if edges is None else tiles_between(field, edges)
     return {f'tile_{index // k}{index % k}': {'type': 'heightfield', 'normals': 'flat', **params,
                                               'data': tensor(tile.heights),
                                               'to_world': tile.to_world}

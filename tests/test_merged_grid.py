@@ -9,6 +9,8 @@ import drjit as dr
 import mitsuba as mi
 
 from mi_heightfield import tensor
+from mi_heightfield.leaf import CELL_SLACK
+from mi_heightfield.merged_grid import PLACEMENT_ROUNDING
 from mi_heightfield.scene import SceneGeometry
 from mi_heightfield.terrain import fbm
 
@@ -27,10 +29,21 @@ def whole_field(heights, **params):
     return {'type': 'heightfield', 'normals': 'flat', 'data': tensor(heights), **params}
 
 
-@pytest.mark.parametrize('n, k', [(65, 4), (37, 4), (52, 3)])  # tiles of 16, 9 and 17 cells
-def test_tiles_of_one_lattice_merge_and_the_merged_grid_reads_their_samples(n, k):
+def by_size(n, cells):
+    """The edges of tiles of ``cells`` cells cut from a grid of ``n`` samples along an axis,
+    from its corner, the last tile taking the rest (as ``gdal_retile.py -ps cells+1
+    -overlap 1`` cuts a raster): ``k + 1`` sample indices for :func:`tiles_of`."""
+    return [*range(0, n - 1, cells), n - 1]
+
+
+# Tiles of 16, 9 and 17 cells, of 16 but 8 or 20 in the last row and column, of 12 but 1.
+@pytest.mark.parametrize('n, edges', [(65, None), (37, None), (52, None), (41, by_size(41, 16)),
+                                      (53, [0, 16, 32, 52]), (38, by_size(38, 12))])
+def test_tiles_of_one_lattice_merge_and_the_merged_grid_reads_their_samples(n, edges):
     heights = fbm(n, n, seed=3, amplitude=0.5)
-    geometry = geometry_of(tiles_of(heights, k))
+    k = {65: 4, 37: 4, 52: 3}[n] if edges is None else len(edges) - 1
+    shapes = tiles_of(heights, k, edges)
+    geometry = geometry_of(shapes)
     table, = geometry.tables
     merged = table.merged
     assert merged is not None and table.grid is None
@@ -41,7 +54,7 @@ def test_tiles_of_one_lattice_merge_and_the_merged_grid_reads_their_samples(n, k
     for field in table.fields:
         assert np.shares_memory(field.mipmap.samples.numpy(), samples)
     # The tiles read the heights they were given, and their own queries still work.
-    for name, shape in tiles_of(heights, k).items():
+    for name, shape in shapes.items():
         field, = (f for f in table.fields if f.id() == name)
         np.testing.assert_array_equal(field.data.numpy(), shape['data'].numpy())
         np.testing.assert_array_equal(field.mipmap.heights.numpy(), shape['data'].numpy().ravel())
@@ -49,16 +62,20 @@ def test_tiles_of_one_lattice_merge_and_the_merged_grid_reads_their_samples(n, k
     assert merged.nbytes == whole.nbytes - 4 * dr.width(whole.samples)
 
 
-@pytest.mark.parametrize('leaf', ['bilinear', 'triangles'])
-def test_a_merged_grid_answers_as_the_whole_field_and_its_tiles_to_rounding(leaf):
-    """Nearest hits, shadow tests and surface interactions of 4 x 4 merged tiles against
-    the unsplit field and against the tiles traced one by one: the same hits to rounding,
-    each on the tile (and its cell) that holds the point."""
+@pytest.mark.parametrize('leaf, edges', [('bilinear', None), ('triangles', None),
+                                         ('bilinear', by_size(65, 15))])
+def test_a_merged_grid_answers_as_the_whole_field_and_its_tiles_to_rounding(leaf, edges):
+    """Nearest hits, shadow tests and surface interactions of 4 x 4 merged tiles (and of 5
+    x 5 of 15 cells but 4 in the last row and column) against the unsplit field and against
+    the tiles traced one by one: the same hits to rounding, each on the tile (and its cell)
+    that holds the point."""
     heights = fbm(65, 65, seed=3, amplitude=0.5)
-    geometry = geometry_of(tiles_of(heights, 4, leaf=leaf))
+    geometry = geometry_of(tiles_of(heights, 4 if edges is None else len(edges) - 1, edges,
+                                    leaf=leaf))
     assert geometry.tables[0].merged is not None
     whole = mi.load_dict(whole_field(heights, leaf=leaf))
-    ray = camera_rays(*VIEW, 128)
+    # (from above, where the last row's and column's narrow tiles are all in view)
+    ray = camera_rays(*(VIEW if edges is None else ([0.4, -0.5, 3.5], [0, 0, 0])), 128)
     pi = geometry.ray_intersect_preliminary(ray)
     t = pi.t.numpy()
     for expected in (whole.ray_intersect_preliminary(ray).t.numpy(),
@@ -119,7 +136,9 @@ def shifted(shape, dx):
     return {**shape, 'to_world': mi.ScalarTransform4f().translate([dx, 0, 0]) @ shape['to_world']}
 
 
-@pytest.mark.parametrize('change', ['a tile of another size', 'a border given differently',
+@pytest.mark.parametrize('change', ['a tile of another size',
+                                    'tiles of two sizes before the last',
+                                    'a border given differently',
                                     'a tile of another scale', 'a tile off the lattice',
                                     'a tile missing', 'level of detail in some tiles',
                                     'tiles too far out for their cells'])
@@ -130,6 +149,8 @@ def test_tiles_that_are_not_one_lattice_are_walked_tile_by_tile(change):
     shapes = tiles_of(heights, 4)
     if change == 'a tile of another size':  # the same surface, its cells halved
         shapes = walked_tiles_of(heights, 4)
+    elif change == 'tiles of two sizes before the last':
+        shapes = tiles_of(heights, 4, [0, 8, 20, 28, 32])
     elif change == 'a border given differently':
         data = shapes['tile_00']['data'].numpy().copy()
         data[:, -1] += 1e-3
@@ -243,33 +264,36 @@ def test_merged_tiles_under_a_water_surface_answer_as_the_fields_one_by_one():
 @settings(max_examples=8 * long_run_scale(), deadline=None, derandomize=True,
           suppress_health_check=[HealthCheck.too_slow])
 @given(columns=st.integers(2, 5), rows=st.integers(2, 5), cells=st.integers(1, 19),
+       last=st.tuples(st.integers(1, 23), st.integers(1, 23)),
        seed=st.integers(0, 2 ** 16), magnitude=st.sampled_from([1e-3, 1.0, 1e4]),
        far=st.booleans(), leaf=st.sampled_from(['bilinear', 'triangles']))
-def test_merged_tiles_of_random_sizes_answer_as_the_whole_field(columns, rows, cells, seed,
-                                                                magnitude, far, leaf):
-    """``columns x rows`` tiles of ``cells`` cells each (down to one), of one field at a
-    world scale from 1e-3 to 1e4, near the origin or far from it, some with a negative
-    height scale: they merge, and rays from above, below and inside, on the seams and
-    corners, level ones and ones along the axes find the whole field's hits to rounding,
-    and its shadow tests."""
+def test_merged_tiles_of_random_sizes_answer_as_the_whole_field(columns, rows, cells, last,
+                                                                seed, magnitude, far, leaf):
+    """``columns x rows`` tiles of ``cells`` cells each (down to one), the last column's and
+    row's of ``last`` cells, of one field at a world scale from 1e-3 to 1e4, near the origin
+    or far from it, some with a negative height scale: they merge, and rays from above,
+    below and inside, on the seams and corners, level ones and ones along the axes find the
+    whole field's hits to rounding, and its shadow tests."""
     if columns * rows < 4:
         return
     rng = np.random.default_rng(seed)
-    heights = fbm(rows * cells + 1, columns * cells + 1, seed=seed, amplitude=0.5)
+    edges = [np.array([*range(0, (count - 1) * cells + 1, cells), (count - 1) * cells + rest])
+             for count, rest in zip((columns, rows), last)]
+    size = np.array([edges[0][-1], edges[1][-1]])  # the field's cells
+    heights = fbm(size[1] + 1, size[0] + 1, seed=seed, amplitude=0.5)
     # Far: 50 to 250 field widths out (float32 placements round to 1e-3 cells there).
     offset = np.array([30, -20, 10]) * magnitude * max(columns, rows) if far else np.zeros(3)
-    half = np.array([columns, rows]) * 0.3 * magnitude  # world half-extent of the field
+    half = size * 0.3 * magnitude / cells  # world half-extent of the field
     scale = float(rng.choice([-1.0, 1.0]) * rng.uniform(0.2, 2.0)) * magnitude
     shapes = {}
     for i in range(columns):
         for j in range(rows):
-            centre = offset[:2] - half + half * np.array([2 * i + 1, 2 * j + 1]) / [columns,
-                                                                                   rows]
-            to_world = (mi.ScalarTransform4f().translate([*centre, offset[2]])
-                        .scale([*(half / [columns, rows]), 1]))
-            shapes[f'tile_{i}_{j}'] = whole_field(
-                heights[j * cells:(j + 1) * cells + 1, i * cells:(i + 1) * cells + 1],
-                leaf=leaf, scale=scale, to_world=to_world)
+            lo, hi = (np.array([edges[0][i + step], edges[1][j + step]]) for step in (0, 1))
+            to_world = (mi.ScalarTransform4f()
+                        .translate([*(offset[:2] - half + half * (lo + hi) / size), offset[2]])
+                        .scale([*(half * (hi - lo) / size), 1]))
+            shapes[f'tile_{i}_{j}'] = whole_field(heights[lo[1]:hi[1] + 1, lo[0]:hi[0] + 1],
+                                                  leaf=leaf, scale=scale, to_world=to_world)
     geometry = geometry_of(shapes)
     table, = geometry.tables
     assert table.merged is not None
@@ -281,8 +305,8 @@ def test_merged_tiles_of_random_sizes_answer_as_the_whole_field(columns, rows, c
                              * half[:, None],
                              offset[2] + rng.uniform(-2, 2, (1, count)) * magnitude])
     seams = count // 4  # on a seam along x or y, or on a corner
-    on_x = offset[0] - half[0] + 2 * half[0] * rng.integers(0, columns + 1, seams) / columns
-    on_y = offset[1] - half[1] + 2 * half[1] * rng.integers(0, rows + 1, seams) / rows
+    on_x, on_y = (offset[axis] - half[axis] + 2 * half[axis] * rng.choice(edges[axis], seams)
+                  / size[axis] for axis in (0, 1))
     kind = rng.integers(0, 3, seams)
     origin[0, :seams] = np.where(kind != 1, on_x, origin[0, :seams])
     origin[1, :seams] = np.where(kind != 0, on_y, origin[1, :seams])
@@ -299,9 +323,24 @@ def test_merged_tiles_of_random_sizes_answer_as_the_whole_field(columns, rows, c
     assert np.mean(np.isfinite(t) == np.isfinite(expected)) > 0.998
     both = np.isfinite(t) & np.isfinite(expected)
     assert both.mean() > 0.05
-    # To rounding: of the distance, and of the origin's magnitude (a far field).
+    # To rounding: of the distance, and of the origin's magnitude (a far field). But the
+    # tiles' float32 placements put the merged grid's frame off the whole field's by their
+    # rounding (1e-3 cells at 250 field widths out): a ray that enters under the surface
+    # through the field's outer border may meet it just outside in one frame and not in
+    # the other (3e-5 cells out, one ray of 200 cases).
     reach = 1e-5 * (expected[both] + np.abs(origin[:, both]).max(axis=0))
-    assert np.mean(np.abs(t[both] - expected[both]) <= reach) > 0.998
+    close = np.abs(t[both] - expected[both]) <= reach
+    to_grid = whole.grid_from_world64
+    o, d = (to_grid[:3, :3] @ np.array(v.numpy(), dtype=np.float64)[:, both]
+            for v in (ray.o, ray.d))
+    o += to_grid[:3, 3:4]
+    rounding = CELL_SLACK + PLACEMENT_ROUNDING * np.abs(offset[:2] + half).max() * np.abs(
+        to_grid[:2, :2]).max()
+    at_border = np.zeros(close.shape, bool)
+    for hits in (t[both], expected[both]):
+        p = (o + hits * d)[:2]
+        at_border |= np.abs(np.concatenate([p, p - size[:, None]])).min(axis=0) < rounding
+    assert np.all(close | at_border) and np.mean(close) > 0.99
     assert np.mean(geometry.ray_test(ray).numpy() == whole.ray_test(ray).numpy()) > 0.998
 
 

@@ -11,8 +11,9 @@ one table (:mod:`mi_heightfield.field_table`): merged into one field where they 
 lattice, else each lane walking its own ray's tiles; what a pass of tiles costs beyond one
 field is what that leaves. The last split is rendered
 once more under a water surface over all the tiles (:func:`water_over`), which the table
-leaves out and traces beside its grid, and once more in tiles of two sizes, which do not
-merge into one field (:mod:`mi_heightfield.merged_grid`). Writes ``tiles.md``
+leaves out and traces beside its grid, and once more (3 x 3 at least) in tiles of two sizes
+in turn, which do not merge into one field (:mod:`mi_heightfield.merged_grid`: only a last
+row and column may hold another size). Writes ``tiles.md``
 (``tiles_avx2.md`` for AVX2 kernels, see :func:`target_stem`).
 """
 
@@ -40,8 +41,9 @@ spp, max depth {depth}, `sunsky`) with the field cut into k x k tiles of N/k cel
 their border samples: MMM, k x k `heightfield` shapes (`triangles` leaf, flat normals) with
 `hf_path`; mesh, the same tiles tessellated into k x k meshes with Mitsuba's `path` on
 Embree. Traced as: tiles of one size that share their borders are merged into one field
-(`mi_heightfield.merged_grid`); the last row's tiles, of two sizes (a DEM of N + k/2 cells),
-are walked one by one, each lane along its ray's tiles. First pass: the first pass after
+(`mi_heightfield.merged_grid`; a last row and column of another size too); the last row's
+tiles, of two sizes in turn (a DEM of N + k/2 cells, k at least 3), are walked one by one,
+each lane along its ray's tiles. First pass: the first pass after
 loading, which compiles the kernels (or loads them from Dr.Jit's kernel cache), the mesh's
 side for comparison. Paired pass: the median of
 {passes} passes per side, the two taking turns pass by pass after the first. Against one
@@ -58,12 +60,20 @@ CPU: {cpu}.
 
 
 def tiled(field, k):
-    """``field`` (a :class:`frames.Field`) as ``k x k`` fields, row-major from the field's
-    corner at grid (0, 0), each with the part of the field's ``[-1, 1]^2`` object square it
-    covers: of ``N/k`` cells each, or where ``k`` does not divide ``N``, of the nearest whole
-    numbers of cells (tiles of two sizes)."""
+    """``field`` (a :class:`frames.Field`) as ``k x k`` fields (:func:`tiles_between`): of
+    ``N/k`` cells each, or where ``k`` does not divide ``N``, of the nearest whole numbers
+    of cells (tiles of two sizes)."""
     n = field.heights.shape[0] - 1
-    edges = np.rint(np.linspace(0, n, k + 1)).astype(int)
+    return tiles_between(field, np.rint(np.linspace(0, n, k + 1)).astype(int))
+
+
+def tiles_between(field, edges):
+    """``field`` (a :class:`frames.Field`) cut at the sample indices ``edges`` (from 0 to
+    ``N``, along both axes) into fields that share their border samples, row-major from
+    the field's corner at grid (0, 0), each with the part of the field's ``[-1, 1]^2``
+    object square it covers."""
+    n = field.heights.shape[0] - 1
+    k = len(edges) - 1
     tiles = []
     for i in range(k):
         for j in range(k):
@@ -183,10 +193,12 @@ def main(n=1024, splits=SPLITS, resolution=(320, 180), spp=16, depth=4, quick=Fa
         n, splits, resolution, spp = 256, QUICK_SPLITS, (160, 90), 4
     field = dem_field(n)
     last = splits[-1]
-    # The last split once more of a DEM half a cell wider per tile: tiles of N / k and
-    # N / k + 1 cells, which do not merge, walked one by one.
+    # The last split (3 x 3 at least) once more of a DEM half a cell wider per tile: tiles
+    # of N / k and N / k + 1 cells in turn, which do not merge (only a last row and column
+    # may differ), walked one by one.
+    uneven = max(last, 3)
     cases = [(field, k, False) for k in splits] + [(field, last, True),
-                                                    (dem_field(n + last // 2), last, False)]
+                                                    (dem_field(n + uneven // 2), uneven, False)]
     rows = []
     for field_of_case, k, water in cases:
         rows.append(measure(field_of_case, k, resolution, spp, depth, water))
