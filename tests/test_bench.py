@@ -291,15 +291,17 @@ def test_tiles_quick_run_renders_each_split_as_its_meshes(tmp_path):
     rows = tiles.main(quick=True, output=tmp_path)
     assert [(r['k'], r['cells'], r['water'], r['traced']) for r in rows] == [
         (1, [256], False, 'one field'), (2, [128], False, 'merged'),
-        (2, [128], True, 'merged'), (3, [85, 86], False, 'walked')]
+        (2, [128], True, 'merged'), (2, [96, 160], False, 'merged'),
+        (3, [85, 86], False, 'walked')]
     table = (tmp_path / f"{target_stem('tiles')}.md").read_text()
     assert table.count('\n| 2 x 2 | 128 | merged |') == 1
     assert table.count('\n| 2 x 2 under water | 128 | merged |') == 1
+    assert table.count('\n| 2 x 2 | 96 and 160 | merged |') == 1
     assert table.count('\n| 3 x 3 | 85 and 86 | walked |') == 1
     # No table at 1 x 1; a merged grid's levels alone (its samples are the tiles'); pooled.
     bytes_per_sample = [r['table_bytes'] for r in rows]
-    assert bytes_per_sample[0] == bytes_per_sample[3] == 0
-    assert all(0 < b < 1 for b in bytes_per_sample[1:3])
+    assert bytes_per_sample[0] == bytes_per_sample[4] == 0
+    assert all(0 < b < 1 for b in bytes_per_sample[1:4])
     for r in rows:
         assert r['rmse'] < FRAME_RMSE  # the tiles' fields render as the tiles' meshes
         for side in ('heightfield', 'mesh'):

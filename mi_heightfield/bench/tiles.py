@@ -11,8 +11,9 @@ one table (:mod:`mi_heightfield.field_table`): merged into one field where they 
 lattice, else each lane walking its own ray's tiles; what a pass of tiles costs beyond one
 field is what that leaves. The last split is rendered
 once more under a water surface over all the tiles (:func:`water_over`), which the table
-leaves out and traces beside its grid, and once more (3 x 3 at least) in tiles of two sizes
-in turn, which do not merge into one field (:mod:`mi_heightfield.merged_grid`: only a last
+leaves out and traces beside its grid, once more cut into tiles of 5/4 its tiles' size from
+the corner, the rest in the last row and column, which merge, and once more (3 x 3 at
+least) in tiles of two sizes in turn, which do not merge into one field (:mod:`mi_heightfield.merged_grid`: only a last
 row and column may hold another size). Writes ``tiles.md``
 (``tiles_avx2.md`` for AVX2 kernels, see :func:`target_stem`).
 """
@@ -41,9 +42,11 @@ spp, max depth {depth}, `sunsky`) with the field cut into k x k tiles of N/k cel
 their border samples: MMM, k x k `heightfield` shapes (`triangles` leaf, flat normals) with
 `hf_path`; mesh, the same tiles tessellated into k x k meshes with Mitsuba's `path` on
 Embree. Traced as: tiles of one size that share their borders are merged into one field
-(`mi_heightfield.merged_grid`; a last row and column of another size too); the last row's
-tiles, of two sizes in turn (a DEM of N + k/2 cells, k at least 3), are walked one by one,
-each lane along its ray's tiles. First pass: the first pass after
+(`mi_heightfield.merged_grid`), and so are tiles of one size but for the last row and
+column (the row before the last: tiles of 5N/4k cells from the corner, the rest in the last
+row and column, as `gdal_retile.py -overlap 1` cuts a raster); the last row's tiles, of two
+sizes in turn (a DEM of N + k/2 cells, k at least 3), are walked one by one, each lane along
+its ray's tiles. First pass: the first pass after
 loading, which compiles the kernels (or loads them from Dr.Jit's kernel cache), the mesh's
 side for comparison. Paired pass: the median of
 {passes} passes per side, the two taking turns pass by pass after the first. Against one
@@ -146,11 +149,15 @@ def merged_tiles(scene):
     return any(table.merged is not None for table in rendered_tables(scene))
 
 
-def measure(field, k, resolution, spp, depth, water=False):
+def measure(field, k, resolution, spp, depth, water=False, cells=None):
     """First-pass and paired-pass seconds of ``field`` in ``k x k`` tiles (under
-    :func:`water_over` it, if ``water``), both sides, and the table's bytes per sample
-    beyond the fields' own."""
-    tiles = tiled(field, k)
+    :func:`water_over` it, if ``water``; or in tiles of ``cells`` cells from its corner, the
+    last row and column taking the rest, if given), both sides, and the table's bytes per
+    sample beyond the fields' own."""
+    n = field.heights.shape[0] - 1
+    edges = None if cells is None else [*range(0, n, cells), n]
+    tiles = tiled(field, k) if edges is None else tiles_between(field, edges)
+    k = k if edges is None else len(edges) - 1
     row = {'k': k, 'cells': sorted({tile.heights.shape[0] - 1 for tile in tiles}),
            'water': water}
     surface = water_over(field) if water else None
@@ -196,13 +203,17 @@ def main(n=1024, splits=SPLITS, resolution=(320, 180), spp=16, depth=4, quick=Fa
     # The last split (3 x 3 at least) once more of a DEM half a cell wider per tile: tiles
     # of N / k and N / k + 1 cells in turn, which do not merge (only a last row and column
     # may differ), walked one by one.
+    # Tiles of 5/4 the last split's size from the corner, the rest in the last row and
+    # column (as gdal_retile cuts a raster), which merge.
     uneven = max(last, 3)
-    cases = [(field, k, False) for k in splits] + [(field, last, True),
-                                                    (dem_field(n + uneven // 2), uneven, False)]
+    cases = [(field, k, False, None) for k in splits] + [
+        (field, last, True, None), (field, last, False, 5 * n // (4 * last)),
+        (dem_field(n + uneven // 2), uneven, False, None)]
     rows = []
-    for field_of_case, k, water in cases:
-        rows.append(measure(field_of_case, k, resolution, spp, depth, water))
-        print(f"{k} x {k} tiles{' under water' if water else ''} ({rows[-1]['traced']}): "
+    for field_of_case, k, water, cells in cases:
+        rows.append(measure(field_of_case, k, resolution, spp, depth, water, cells))
+        print(f"{rows[-1]['k']} x {rows[-1]['k']} tiles{' under water' if water else ''} "
+              f"of {' and '.join(map(str, rows[-1]['cells']))} cells ({rows[-1]['traced']}): "
               f"paired pass "
               f"{rows[-1]['heightfield']['paired_pass']:.3f} / "
               f"{rows[-1]['mesh']['paired_pass']:.3f} s (MMM / mesh)", flush=True)
