@@ -13,9 +13,9 @@ field is what that leaves. The last split is rendered
 once more under a water surface over all the tiles (:func:`water_over`), which the table
 leaves out and traces beside its grid, once more cut into tiles of 5/4 its tiles' size from
 the corner, the rest in the last row and column, which merge, and once more (3 x 3 at
-least) in tiles of two sizes in turn, which do not merge into one field (:mod:`mi_heightfield.merged_grid`: only a last
-row and column may hold another size). Writes ``tiles.md``
-(``tiles_avx2.md`` for AVX2 kernels, see :func:`target_stem`).
+least) in tiles of two sizes in turn, which do not merge into one field
+(:mod:`mi_heightfield.merged_grid`: only a last row and column may hold another size).
+Writes ``tiles.md`` (``tiles_avx2.md`` for AVX2 kernels, see :func:`target_stem`).
 """
 
 import time
