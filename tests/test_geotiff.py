@@ -1019,12 +1019,14 @@ def test_model_tags_without_crs_keys_are_refused(tmp_path):
 GEOGRAPHIC_POINT_KEYS = {1024: 2, 1025: 2, 2048: 4326}
 
 
-def write_tiles(folder, heights, keys, step, corner, rows=2, columns=2):
+def write_tiles(folder, heights, keys, step, corner, rows=2, columns=2, cuts=None):
     """``heights`` cut into ``rows x columns`` GeoTIFF tiles that share their border samples
     (PixelIsPoint: each tile's tie point is its first sample), the sample spacing ``step``
-    (x, y) and the first sample at ``corner`` (x, y) in the CRS: their paths, row-major."""
-    cuts = [np.linspace(0, n - 1, k + 1).round().astype(int)
-            for n, k in zip(heights.shape, (rows, columns))]
+    (x, y) and the first sample at ``corner`` (x, y) in the CRS: their paths, row-major.
+    ``cuts``: the sample rows and columns to cut at (from 0 to the last), else even ones."""
+    cuts = cuts or [np.linspace(0, n - 1, k + 1).round().astype(int)
+                    for n, k in zip(heights.shape, (rows, columns))]
+    rows, columns = (len(cut) - 1 for cut in cuts)
     paths = []
     for i in range(rows):
         for j in range(columns):
@@ -1038,8 +1040,11 @@ def write_tiles(folder, heights, keys, step, corner, rows=2, columns=2):
     return paths
 
 
-def test_tiles_given_one_ground_origin_lie_as_on_the_ground(tmp_path):
-    """Four projected GeoTIFF tiles of one grid, each georeferenced with the same
+# 2 x 2 tiles of one size, and 3 x 3 cut as gdal_retile.py -overlap 1 cuts a raster: tiles
+# of 3 x 5 cells, those of the last row and column of 2.
+@pytest.mark.parametrize('cuts', [None, [[0, 3, 6, 8], [0, 5, 10, 12]]])
+def test_tiles_given_one_ground_origin_lie_as_on_the_ground(tmp_path, cuts):
+    """Projected GeoTIFF tiles of one grid, each georeferenced with the same
     ``ground_origin``: a vertical ray at any sample of the whole grid meets its height
     (the tiles meet at their shared samples), and the tiles are traced as one merged field
     (one lattice, :mod:`mi_heightfield.merged_grid`). Without the origin each tile would lie
@@ -1047,7 +1052,7 @@ def test_tiles_given_one_ground_origin_lie_as_on_the_ground(tmp_path):
     from mi_heightfield.scene import SceneGeometry
     heights = np.random.default_rng(4).uniform(0, 50, (9, 13)).astype(np.float32)
     step, corner = (30.0, 40.0), (500000.0, 4200000.0)
-    paths = write_tiles(tmp_path, heights, POINT_KEYS, step, corner)
+    paths = write_tiles(tmp_path, heights, POINT_KEYS, step, corner, cuts=cuts)
     origin = (500150.0, 4199900.0)
     tiles = {path.stem: {'type': 'heightfield', 'filename': str(path), 'georeference': True,
                          'ground_origin': [*origin, 0.0], 'leaf': 'triangles'}
