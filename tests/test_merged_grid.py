@@ -37,11 +37,11 @@ def by_size(n, cells):
 
 
 # Tiles of 16, 9 and 17 cells, of 16 but 8 or 20 in the last row and column, of 12 but 1.
-@pytest.mark.parametrize('n, edges', [(65, None), (37, None), (52, None), (41, by_size(41, 16)),
-                                      (53, [0, 16, 32, 52]), (38, by_size(38, 12))])
-def test_tiles_of_one_lattice_merge_and_the_merged_grid_reads_their_samples(n, edges):
+@pytest.mark.parametrize('n, k, edges', [(65, 4, None), (37, 4, None), (52, 3, None),
+                                         (41, 3, by_size(41, 16)), (53, 3, [0, 16, 32, 52]),
+                                         (38, 4, by_size(38, 12))])
+def test_tiles_of_one_lattice_merge_and_the_merged_grid_reads_their_samples(n, k, edges):
     heights = fbm(n, n, seed=3, amplitude=0.5)
-    k = {65: 4, 37: 4, 52: 3}[n] if edges is None else len(edges) - 1
     shapes = tiles_of(heights, k, edges)
     geometry = geometry_of(shapes)
     table, = geometry.tables
