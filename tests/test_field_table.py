@@ -238,11 +238,10 @@ def test_tiles_with_level_of_detail_are_a_table_that_answers_as_they_do_one_by_o
     assert hit.mean() > 0.3 and np.mean(t[hit] != exact_t[hit]) > 0.2
 
 
-def water_over_tiles(heights, k, water_leaf, tiles=None):
+def water_over_tiles(heights, k, water_leaf, tiles=walked_tiles_of):
     """``heights`` in ``k x k`` tiles of the ``triangles`` leaf (``tiles``, by default
     :func:`walked_tiles_of`) under a wavy water surface (of ``water_leaf``) that spans them
     all, a little wider, at a quarter of their height."""
-    tiles = tiles or walked_tiles_of
     rng = np.random.default_rng(8)
     level = heights.min() + 0.25 * np.ptp(heights)
     water = {'type': 'heightfield', 'leaf': water_leaf,

@@ -9,6 +9,7 @@ import drjit as dr
 import mitsuba as mi
 
 from mi_heightfield import tensor
+from mi_heightfield.bench.tiles import edges_by_size
 from mi_heightfield.leaf import CELL_SLACK
 from mi_heightfield.merged_grid import PLACEMENT_ROUNDING
 from mi_heightfield.scene import SceneGeometry
@@ -30,10 +31,9 @@ def whole_field(heights, **params):
 
 
 def by_size(n, cells):
-    """The edges of tiles of ``cells`` cells cut from a grid of ``n`` samples along an axis,
-    from its corner, the last tile taking the rest (as ``gdal_retile.py -ps cells+1
-    -overlap 1`` cuts a raster): ``k + 1`` sample indices for :func:`tiles_of`."""
-    return [*range(0, n - 1, cells), n - 1]
+    """:func:`bench.tiles.edges_by_size` of a grid of ``n`` samples along an axis: ``k + 1``
+    sample indices for :func:`tiles_of`."""
+    return edges_by_size(n - 1, cells)
 
 
 # Tiles of 16, 9 and 17 cells, of 16 but 8 or 20 in the last row and column, of 12 but 1.

@@ -70,6 +70,13 @@ def tiled(field, k):
     return tiles_between(field, np.rint(np.linspace(0, n, k + 1)).astype(int))
 
 
+def edges_by_size(n, cells):
+    """The sample indices at which a grid of ``n`` cells along an axis is cut into tiles of
+    ``cells`` cells from its corner, the last taking the rest (as ``gdal_retile.py -ps
+    cells+1 -overlap 1`` cuts a raster): the ``edges`` of :func:`tiles_between`."""
+    return [*range(0, n, cells), n]
+
+
 def tiles_between(field, edges):
     """``field`` (a :class:`frames.Field`) cut at the sample indices ``edges`` (from 0 to
     ``N``, along both axes) into fields that share their border samples, row-major from
@@ -149,15 +156,11 @@ def merged_tiles(scene):
     return any(table.merged is not None for table in rendered_tables(scene))
 
 
-def measure(field, k, resolution, spp, depth, water=False, cells=None):
-    """First-pass and paired-pass seconds of ``field`` in ``k x k`` tiles (under
-    :func:`water_over` it, if ``water``; or in tiles of ``cells`` cells from its corner, the
-    last row and column taking the rest, if given), both sides, and the table's bytes per
-    sample beyond the fields' own."""
-    n = field.heights.shape[0] - 1
-    edges = None if cells is None else [*range(0, n, cells), n]
-    tiles = tiled(field, k) if edges is None else tiles_between(field, edges)
-    k = k if edges is None else len(edges) - 1
+def measure(field, tiles, resolution, spp, depth, water=False):
+    """First-pass and paired-pass seconds of ``field`` cut into ``tiles`` (k x k of them,
+    :func:`tiled` or :func:`tiles_between`; under :func:`water_over` it, if ``water``), both
+    sides, and the table's bytes per sample beyond the fields' own."""
+    k = round(len(tiles) ** 0.5)
     row = {'k': k, 'cells': sorted({tile.heights.shape[0] - 1 for tile in tiles}),
            'water': water}
     surface = water_over(field) if water else None
@@ -200,18 +203,19 @@ def main(n=1024, splits=SPLITS, resolution=(320, 180), spp=16, depth=4, quick=Fa
         n, splits, resolution, spp = 256, QUICK_SPLITS, (160, 90), 4
     field = dem_field(n)
     last = splits[-1]
+    cases = [(field, tiled(field, k), False) for k in splits] + [(field, tiled(field, last), True)]
+    # Tiles of 5/4 the last split's size from the corner, the rest in the last row and
+    # column (as gdal_retile cuts a raster), which merge.
+    cases.append((field, tiles_between(field, edges_by_size(n, 5 * n // (4 * last))), False))
     # The last split (3 x 3 at least) once more of a DEM half a cell wider per tile: tiles
     # of N / k and N / k + 1 cells in turn, which do not merge (only a last row and column
     # may differ), walked one by one.
-    # Tiles of 5/4 the last split's size from the corner, the rest in the last row and
-    # column (as gdal_retile cuts a raster), which merge.
     uneven = max(last, 3)
-    cases = [(field, k, False, None) for k in splits] + [
-        (field, last, True, None), (field, last, False, 5 * n // (4 * last)),
-        (dem_field(n + uneven // 2), uneven, False, None)]
+    wider = dem_field(n + uneven // 2)
+    cases.append((wider, tiled(wider, uneven), False))
     rows = []
-    for field_of_case, k, water, cells in cases:
-        rows.append(measure(field_of_case, k, resolution, spp, depth, water, cells))
+    for field_of_case, tiles, water in cases:
+        rows.append(measure(field_of_case, tiles, resolution, spp, depth, water))
         print(f"{rows[-1]['k']} x {rows[-1]['k']} tiles{' under water' if water else ''} "
               f"of {' and '.join(map(str, rows[-1]['cells']))} cells ({rows[-1]['traced']}): "
               f"paired pass "
