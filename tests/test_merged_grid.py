@@ -16,7 +16,8 @@ from mi_heightfield.scene import SceneGeometry
 from mi_heightfield.terrain import fbm
 
 from conftest import camera_rays, launched_kernels, long_run_scale
-from test_field_table import answers_one_by_one, tiled_scene, tiles_of, walked_tiles_of
+from test_field_table import (answers_one_by_one, tiled_scene, tiles_of, walked_tiles_of,
+                              water_over_tiles)
 
 VIEW = ([1.4, -1.6, 1.2], [0, 0, 0])
 
@@ -244,7 +245,6 @@ def test_a_merged_grid_renders_as_the_whole_field():
 def test_merged_tiles_under_a_water_surface_answer_as_the_fields_one_by_one():
     """The water over the tiles is traced beside the merged grid, and first: the hits on
     either are those of the fields one by one, to rounding."""
-    from test_field_table import water_over_tiles
     heights = fbm(65, 65, seed=9, amplitude=0.5)
     geometry = SceneGeometry(mi.load_dict(water_over_tiles(heights, 4, 'bilinear', tiles_of)))
     table, = geometry.tables
