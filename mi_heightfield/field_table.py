@@ -224,6 +224,26 @@ TABLE_HIT, TABLE_SHIFT = 1 << 31, 24
 FIELD_BITS = (1 << TABLE_SHIFT) - 1
 
 
+def _constant_columns(mips, sample_starts, maxima_starts, minima_starts):
+    """Each field's :class:`GridConstants` as columns (name: one value per field), its
+    offsets into the pooled arrays that start it at the given places: what a lane reads of
+    its field in the walk, and of its hit's field in a surface interaction."""
+    columns = {name: [] for name in GridConstants.values(mips[0])}
+    columns['sample_base'] = []
+    for mip, samples, maxima, minima in zip(mips, sample_starts, maxima_starts,
+                                            minima_starts):
+        values = GridConstants.values(mip)
+        # Offsets into the joined arrays; a minimum lies at its maximum's index minus the
+        # shift in both.
+        values['top_offset'] += maxima
+        values['cell_offset'] += maxima
+        values['minima_shift'] += maxima - minima
+        values['sample_base'] = samples
+        for name, value in values.items():
+            columns[name].append(value)
+    return columns
+
+
 class FieldTable:
     """The mipmaps of ``fields`` (height-field shapes, one of the :meth:`groups`) as one, for
     :meth:`nearest` and :meth:`blocked` queries of world-space rays. A plain class, as
@@ -249,21 +269,18 @@ class FieldTable:
             self.minima, minima_starts = pooled(mips, 'minima')
         for field in self.fields:
             field.mipmap_moved()
-        columns = {name: [] for name in GridConstants.values(mips[0])}
-        columns['sample_base'] = []
-        for mip, samples, maxima, minima in zip(mips, sample_starts, maxima_starts,
-                                                minima_starts):
-            values = GridConstants.values(mip)
-            # Offsets into the joined arrays; a minimum lies at its maximum's index minus
-            # the shift in both.
-            values['top_offset'] += maxima
-            values['cell_offset'] += maxima
-            values['minima_shift'] += maxima - minima
-            values['sample_base'] = samples
-            for name, value in values.items():
-                columns[name].append(value)
         kinds = {f.name: f.type for f in dataclass_fields(GridConstants)}
-        self.constants = {name: kinds[name](values) for name, values in columns.items()}
+        self.constants = {name: kinds[name](values) for name, values in _constant_columns(
+            mips, sample_starts, maxima_starts, minima_starts).items()}
+        if self.merged is None:
+            self._hold_walk()
+        self.shapes = mi.ShapePtr(self.fields)
+        self._hold_placements()
+
+    def _hold_walk(self):
+        """What the walk over the fields one by one reads (:meth:`_walk`; a merged grid
+        holds its own): each field's transform into its grid, the culling boxes' union and
+        layout (a grid of tiles, else each octant's order) and the level-of-detail units."""
         # Applied by the same operator as a field applies its own (Transform4d @), whose
         # fused roundings differ from a plain sum's: the table then gives the fields' bits.
         self.grid_from_world = dr.zeros(mi.Transform4d, len(self.fields))
@@ -274,20 +291,18 @@ class FieldTable:
                             .ravel() for field in self.fields]) for side in (0, 1))
         self.union = (dr.opaque(mi.Point3f, lo.min(axis=0).tolist()),
                       dr.opaque(mi.Point3f, hi.max(axis=0).tolist()))
-        self.grid = None if self.merged is not None else grid_layout(
-            *_exact_boxes(self.fields), lo.astype(np.float64), hi.astype(np.float64))
+        self.grid = grid_layout(*_exact_boxes(self.fields), lo.astype(np.float64),
+                                hi.astype(np.float64))
         if self.grid is not None:
             self._hold_grid(lo, hi)
-        elif self.merged is None:
+        else:
             self._hold_octant_walk(lo, hi)
-        self.shapes = mi.ShapePtr(self.fields)
         # Each field's level-of-detail units (Field.lod_units), where one of them has it.
         units = np.array([field.lod_units for field in self.fields], dtype=np.float32)
         self.lod = None if not units[:, 0].any() else tuple(mi.Float(column)
                                                             for column in units.T)
         self.count = dr.opaque(mi.UInt32, len(self.fields))
         self.leaf = self.fields[0].intersect_leaf
-        self._hold_placements()
 
     def _hold_octant_walk(self, lo, hi):
         """What :meth:`_octant_walk` reads, from the fields' culling boxes ``lo``, ``hi``

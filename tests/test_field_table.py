@@ -227,7 +227,7 @@ def test_tiles_with_level_of_detail_are_a_table_that_answers_as_they_do_one_by_o
     assert geometry.loose_fields == []
     exact = SceneGeometry(mi.load_dict({'type': 'scene', **tiles_of(heights, 4,
                                                                     leaf='bilinear')}))
-    assert exact.tables[0].lod is None
+    assert exact.tables[0].merged.lod_units[0] == 0  # exact: traced without a footprint
     ray = camera_rays([1.6, -1.9, 1.1], [0, 0, 0], 128)
     t = geometry.ray_intersect_preliminary(ray).t.numpy()
     np.testing.assert_array_equal(t, answers_one_by_one(geometry, ray, any_hit=False))

@@ -47,7 +47,7 @@ def test_tiles_of_one_lattice_merge_and_the_merged_grid_reads_their_samples(n, k
     geometry = geometry_of(shapes)
     table, = geometry.tables
     merged = table.merged
-    assert merged is not None and table.grid is None
+    assert merged is not None
     whole = mi.load_dict(whole_field(heights)).mipmap
     for mine, theirs in ((merged.maxima, whole.maxima), (merged.minima, whole.minima)):
         np.testing.assert_array_equal(mine.numpy(), theirs.numpy())
