@@ -105,6 +105,12 @@ MODEL_TAGS = ('ModelTransformation', 'ModelTiepoint', 'ModelPixelScale')
 WKT_PROJECTED = ('PROJCS', 'PROJCRS', 'PROJECTEDCRS')
 WKT_GEOGRAPHIC = ('GEOGCS', 'GEOGCRS', 'GEOGRAPHICCRS')
 WKT_COMPOUND = ('COMPD_CS', 'COMPOUNDCRS')
+#: WKT 2's geodetic CRS (WKT2_2015 writes a geographic CRS so): geographic with an
+#: ellipsoidal coordinate system, geocentric with a Cartesian one.
+WKT_GEODETIC = ('GEODCRS', 'GEODETICCRS')
+#: WKT 2's CRS bound to a transformation into another (a datum shift to WGS 84, as PROJ
+#: writes a CRS with TOWGS84): its coordinates are its source CRS's.
+WKT_BOUND = ('BOUNDCRS',)
 _NODATA_TAG = 42113  # GDAL_NODATA: the no-data value as ASCII text
 _METADATA_TAG = 42112  # GDAL_METADATA: GDAL's metadata as XML, the bands' scales among them
 
@@ -602,13 +608,20 @@ def _children(node, keywords):
 
 def _wkt_crs(side_car, path):
     """The :class:`_Crs` of the WKT of ``side_car``'s SRS (a compound CRS's horizontal
-    one): its authority's code, else its name; a projected CRS's unit, a geographic one's
+    one, a bound CRS's source, a WKT 2 geodetic CRS of ellipsoidal axes as geographic):
+    its authority's code, else its name; a projected CRS's unit, a geographic one's
     angular unit (degrees without one). A CRS of another kind (geocentric, engineering, a
     vertical one alone) is refused, and so is WKT that cannot be read."""
     try:
         root = _wkt_tree(side_car.srs)
+        sources = _children(root, ('SOURCECRS',)) if root[0] in WKT_BOUND else []
+        if sources and isinstance(sources[0][1], list):
+            root = sources[0][1]
         if root[0] in WKT_COMPOUND:
-            root = (_children(root, WKT_PROJECTED + WKT_GEOGRAPHIC) or [root])[0]
+            root = (_children(root, WKT_PROJECTED + WKT_GEOGRAPHIC + WKT_GEODETIC)
+                    or [root])[0]
+        geographic = root[0] in WKT_GEOGRAPHIC or (root[0] in WKT_GEODETIC and any(
+            str(cs[1]).lower() == 'ellipsoidal' for cs in _children(root, ('CS',))))
         name = root[1] if len(root) > 1 and isinstance(root[1], str) else ''
         ids = [found for found in _children(root, ('AUTHORITY', 'ID')) if len(found) > 2]
         units = _children(root, ('UNIT', 'LENGTHUNIT', 'ANGLEUNIT')) or [
@@ -621,7 +634,7 @@ def _wkt_crs(side_car, path):
     crs = f"{ids[0][1]}:{ids[0][2]}" if ids else f"a user-defined CRS ({name})"
     if root[0] in WKT_PROJECTED:
         return _Crs(crs, units=unit[0] if unit else "the CRS's units")
-    if root[0] in WKT_GEOGRAPHIC:
+    if geographic:
         degrees = 1.0 if unit is None else unit[1] * 180 / np.pi
         return _Crs(crs, angular=('degrees', 1.0) if np.isclose(degrees, 1, rtol=1e-12, atol=0)
                     else (f"units of {unit[1]:g} rad", degrees))

@@ -893,6 +893,57 @@ COMPOUND_WKT = (
     '"metre",1,AUTHORITY["EPSG","9001"]],AXIS["Gravity-related height",UP],AUTHORITY["EPSG",'
     '"5773"]]]')
 
+#: The same kinds of CRS as PROJ 9 writes them in WKT 2 (``pyproj.CRS.to_wkt()``, without their
+#: USAGE and all members of a datum ensemble but the first): EPSG:32616 (WKT2_2019), EPSG:4326
+#: (WKT2_2015, a GEODCRS of ellipsoidal axes), UTM zone 16N on the International ellipsoid with
+#: a datum shift to WGS 84 (a BOUNDCRS: ``+towgs84``) and the geocentric EPSG:4978.
+UTM_WKT2 = (
+    'PROJCRS["WGS 84 / UTM zone 16N",BASEGEOGCRS["WGS 84",ENSEMBLE["World Geodetic System 1'
+    '984 ensemble",MEMBER["World Geodetic System 1984 (Transit)"],ELLIPSOID["WGS 84",637813'
+    '7,298.257223563,LENGTHUNIT["metre",1]],ENSEMBLEACCURACY[2.0]],PRIMEM["Greenwich",0,ANG'
+    'LEUNIT["degree",0.0174532925199433]],ID["EPSG",4326]],CONVERSION["UTM zone 16N",METHOD'
+    '["Transverse Mercator",ID["EPSG",9807]],PARAMETER["Latitude of natural origin",0,ANGLE'
+    'UNIT["degree",0.0174532925199433],ID["EPSG",8801]],PARAMETER["Longitude of natural ori'
+    'gin",-87,ANGLEUNIT["degree",0.0174532925199433],ID["EPSG",8802]],PARAMETER["Scale fact'
+    'or at natural origin",0.9996,SCALEUNIT["unity",1],ID["EPSG",8805]],PARAMETER["False ea'
+    'sting",500000,LENGTHUNIT["metre",1],ID["EPSG",8806]],PARAMETER["False northing",0,LENG'
+    'THUNIT["metre",1],ID["EPSG",8807]]],CS[Cartesian,2],AXIS["(E)",east,ORDER[1],LENGTHUNI'
+    'T["metre",1]],AXIS["(N)",north,ORDER[2],LENGTHUNIT["metre",1]],ID["EPSG",32616]]')
+GEOGRAPHIC_WKT2_2015 = (
+    'GEODCRS["WGS 84",DATUM["World Geodetic System 1984",ELLIPSOID["WGS 84",6378137,298.257'
+    '223563,LENGTHUNIT["metre",1]]],PRIMEM["Greenwich",0,ANGLEUNIT["degree",0.0174532925199'
+    '433]],CS[ellipsoidal,2],AXIS["geodetic latitude (Lat)",north,ORDER[1],ANGLEUNIT["degre'
+    'e",0.0174532925199433]],AXIS["geodetic longitude (Lon)",east,ORDER[2],ANGLEUNIT["degre'
+    'e",0.0174532925199433]],ID["EPSG",4326]]')
+BOUND_WKT2 = (
+    'BOUNDCRS[SOURCECRS[PROJCRS["unknown",BASEGEOGCRS["unknown",DATUM["Unknown based on Int'
+    'ernational 1924 (Hayford 1909, 1910) ellipsoid using towgs84=-87,-98,-121",ELLIPSOID["'
+    'International 1924 (Hayford 1909, 1910)",6378388,297,LENGTHUNIT["metre",1,ID["EPSG",90'
+    '01]]]],PRIMEM["Greenwich",0,ANGLEUNIT["degree",0.0174532925199433],ID["EPSG",8901]]],C'
+    'ONVERSION["UTM zone 16N",METHOD["Transverse Mercator",ID["EPSG",9807]],PARAMETER["Lati'
+    'tude of natural origin",0,ANGLEUNIT["degree",0.0174532925199433],ID["EPSG",8801]],PARA'
+    'METER["Longitude of natural origin",-87,ANGLEUNIT["degree",0.0174532925199433],ID["EPS'
+    'G",8802]],PARAMETER["Scale factor at natural origin",0.9996,SCALEUNIT["unity",1],ID["E'
+    'PSG",8805]],PARAMETER["False easting",500000,LENGTHUNIT["metre",1],ID["EPSG",8806]],PA'
+    'RAMETER["False northing",0,LENGTHUNIT["metre",1],ID["EPSG",8807]],ID["EPSG",16016]],CS'
+    '[Cartesian,2],AXIS["(E)",east,ORDER[1],LENGTHUNIT["metre",1,ID["EPSG",9001]]],AXIS["(N'
+    ')",north,ORDER[2],LENGTHUNIT["metre",1,ID["EPSG",9001]]]]],TARGETCRS[GEOGCRS["WGS 84",'
+    'DATUM["World Geodetic System 1984",ELLIPSOID["WGS 84",6378137,298.257223563,LENGTHUNIT'
+    '["metre",1]]],PRIMEM["Greenwich",0,ANGLEUNIT["degree",0.0174532925199433]],CS[ellipsoi'
+    'dal,2],AXIS["latitude",north,ORDER[1],ANGLEUNIT["degree",0.0174532925199433]],AXIS["lo'
+    'ngitude",east,ORDER[2],ANGLEUNIT["degree",0.0174532925199433]],ID["EPSG",4326]]],ABRID'
+    'GEDTRANSFORMATION["Transformation from unknown to WGS84",METHOD["Geocentric translatio'
+    'ns (geog2D domain)",ID["EPSG",9603]],PARAMETER["X-axis translation",-87,ID["EPSG",8605'
+    ']],PARAMETER["Y-axis translation",-98,ID["EPSG",8606]],PARAMETER["Z-axis translation",'
+    '-121,ID["EPSG",8607]]]]')
+GEOCENTRIC_WKT2 = (
+    'GEODCRS["WGS 84",ENSEMBLE["World Geodetic System 1984 ensemble",MEMBER["World Geodetic'
+    ' System 1984 (Transit)"],ELLIPSOID["WGS 84",6378137,298.257223563,LENGTHUNIT["metre",1'
+    ']],ENSEMBLEACCURACY[2.0]],PRIMEM["Greenwich",0,ANGLEUNIT["degree",0.0174532925199433]]'
+    ',CS[Cartesian,3],AXIS["(X)",geocentricX,ORDER[1],LENGTHUNIT["metre",1]],AXIS["(Y)",geo'
+    'centricY,ORDER[2],LENGTHUNIT["metre",1]],AXIS["(Z)",geocentricZ,ORDER[3],LENGTHUNIT["m'
+    'etre",1]],ID["EPSG",4978]]')
+
 
 def write_world_file(path, dx, dy, x, y, rotation=(0.0, 0.0)):
     """The world file ``path``: pixel sizes ``dx``, ``dy`` (negative north-up), the
@@ -971,6 +1022,31 @@ def test_a_side_car_alone_georeferences_a_baseline_tiff(tmp_path):
     with pytest.raises(GeoReferenceError, match=r"baseline\.tif: its side-car baseline\.tif"
                                                 r"\.aux\.xml gives it a CRS of kind GEOCCS "
                                                 r"\(WGS 84\), neither projected nor geographic"):
+        georeference(path)
+
+
+def test_a_side_car_srs_in_wkt_2_is_read_as_its_wkt_1(tmp_path):
+    """GDAL writes a side-car's SRS in WKT 2 where WKT 1 cannot express the CRS, and PROJ's
+    WKT 2 has its own keywords: the CRS is read as from WKT 1. A projected CRS's code and
+    unit; a WKT2_2015 geographic CRS (GEODCRS, ellipsoidal axes; it had been refused as of
+    another kind); a CRS bound to a datum shift (BOUNDCRS, as PROJ writes one with
+    ``+towgs84``: its source CRS's coordinates; it had been refused). A geocentric GEODCRS
+    is refused as GEOCCS is."""
+    import tifffile
+    path = tmp_path / 'wkt2.tif'
+    tifffile.imwrite(path, np.zeros((4, 5), np.float32))
+    utm, geographic = (5e5, 30.0, 0.0, 4e6, 0.0, -30.0), (-84.0, 0.2, 0.0, 37.0, 0.0, -0.25)
+    def read(geotransform, srs):
+        write_side_car(path, geotransform, srs)
+        ground = georeference(path)
+        return ground.matrix.tolist(), ground.flip_normals, ground.units, ground.centre, \
+            ground.size, ground.crs
+    assert read(utm, UTM_WKT2) == read(utm, UTM_WKT)
+    assert read(geographic, GEOGRAPHIC_WKT2_2015) == read(geographic, COMPOUND_WKT)
+    assert read(utm, BOUND_WKT2) == (*read(utm, UTM_WKT)[:5], 'a user-defined CRS (unknown)')
+    write_side_car(path, utm, GEOCENTRIC_WKT2)
+    with pytest.raises(GeoReferenceError, match=r"a CRS of kind GEODCRS \(WGS 84\), neither "
+                                                r"projected nor geographic"):
         georeference(path)
 
 
