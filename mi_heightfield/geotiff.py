@@ -108,6 +108,10 @@ WKT_COMPOUND = ('COMPD_CS', 'COMPOUNDCRS')
 #: WKT 2's geodetic CRS (WKT2_2015 writes a geographic CRS so): geographic with an
 #: ellipsoidal coordinate system, geocentric with a Cartesian one.
 WKT_GEODETIC = ('GEODCRS', 'GEODETICCRS')
+#: WKT keywords of a local (engineering) CRS, as GDAL reads a GeoTIFF's user-defined
+#: projected CRS without a projection ("Local grid"): planar coordinates in its unit, placed
+#: as a projected CRS's (a Cartesian one; WKT 2 also allows others).
+WKT_LOCAL = ('LOCAL_CS', 'ENGCRS', 'ENGINEERINGCRS')
 #: WKT 2's CRS bound to a transformation into another (a datum shift to WGS 84, as PROJ
 #: writes a CRS with TOWGS84): its coordinates are its source CRS's.
 WKT_BOUND = ('BOUNDCRS',)
@@ -609,9 +613,10 @@ def _children(node, keywords):
 def _wkt_crs(side_car, path):
     """The :class:`_Crs` of the WKT of ``side_car``'s SRS (a compound CRS's horizontal
     one, a bound CRS's source, a WKT 2 geodetic CRS of ellipsoidal axes as geographic):
-    its authority's code, else its name; a projected CRS's unit, a geographic one's
-    angular unit (degrees without one). A CRS of another kind (geocentric, engineering, a
-    vertical one alone) is refused, and so is WKT that cannot be read."""
+    its authority's code, else its name; a projected or local CRS's unit, a geographic
+    one's angular unit (degrees without one). A CRS of another kind (geocentric, a vertical
+    one alone, a local one of other than Cartesian axes) is refused, and so is WKT that
+    cannot be read."""
     try:
         root = _wkt_tree(side_car.srs)
         sources = _children(root, ('SOURCECRS',)) if root[0] in WKT_BOUND else []
@@ -620,8 +625,11 @@ def _wkt_crs(side_car, path):
         if root[0] in WKT_COMPOUND:
             root = (_children(root, WKT_PROJECTED + WKT_GEOGRAPHIC + WKT_GEODETIC)
                     or [root])[0]
-        geographic = root[0] in WKT_GEOGRAPHIC or (root[0] in WKT_GEODETIC and any(
-            str(cs[1]).lower() == 'ellipsoidal' for cs in _children(root, ('CS',))))
+        systems = [str(cs[1]).lower() for cs in _children(root, ('CS',))]
+        geographic = root[0] in WKT_GEOGRAPHIC or (root[0] in WKT_GEODETIC
+                                                   and 'ellipsoidal' in systems)
+        planar = root[0] in WKT_PROJECTED or (root[0] in WKT_LOCAL and all(
+            system == 'cartesian' for system in systems))
         name = root[1] if len(root) > 1 and isinstance(root[1], str) else ''
         ids = [found for found in _children(root, ('AUTHORITY', 'ID')) if len(found) > 2]
         units = _children(root, ('UNIT', 'LENGTHUNIT', 'ANGLEUNIT')) or [
@@ -632,7 +640,7 @@ def _wkt_crs(side_car, path):
         raise HeightMapError(unreadable(Path(f'{path}.aux.xml'),
                                         f"its SRS is no WKT ({error!r})")) from None
     crs = f"{ids[0][1]}:{ids[0][2]}" if ids else f"a user-defined CRS ({name})"
-    if root[0] in WKT_PROJECTED:
+    if planar:
         return _Crs(crs, units=unit[0] if unit else "the CRS's units")
     if geographic:
         degrees = 1.0 if unit is None else unit[1] * 180 / np.pi

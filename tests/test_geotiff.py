@@ -1050,6 +1050,42 @@ def test_a_side_car_srs_in_wkt_2_is_read_as_its_wkt_1(tmp_path):
         georeference(path)
 
 
+#: GDAL 3.6's SRS for a GeoTIFF whose user-defined projected CRS has no projection (the
+#: citation "Survey grid"), as ``gdal_translate -co PROFILE=BASELINE`` writes it into the
+#: copy's side-car, and the same CRS as PROJ 9 writes it in WKT 2.
+LOCAL_WKT = ('LOCAL_CS["Survey grid",UNIT["metre",1,AUTHORITY["EPSG","9001"]],AXIS["Easting",'
+             'EAST],AXIS["Northing",NORTH]]')
+LOCAL_WKT2 = ('ENGCRS["Survey grid",EDATUM["Unknown engineering datum"],CS[Cartesian,2],AXIS['
+              '"easting",east,ORDER[1],LENGTHUNIT["metre",1]],AXIS["northing",north,ORDER[2],'
+              'LENGTHUNIT["metre",1]]]')
+
+
+def test_a_side_car_local_crs_places_the_raster_as_the_geokeys_it_came_from(tmp_path):
+    """A user-defined projected CRS without a projection (a survey's local grid) is placed
+    by its GeoKeys; GDAL reads it as a local CRS (``LOCAL_CS``), and that is what a copy
+    written with ``-co PROFILE=BASELINE`` keeps in its side-car: the copy lies where the
+    original does (it had been refused as a CRS of another kind, with the advice to
+    reproject a grid that names no datum to reproject from). A local CRS of other than
+    Cartesian axes is refused."""
+    import tifffile
+    original, copy = tmp_path / 'survey.tif', tmp_path / 'copy.tif'
+    write_geotiff(original, {1024: 1, 1025: 1, 1026: 'Survey grid', 3076: 9001},
+                  pixel_scale=(10.0, 20.0, 0.0), tiepoint=(0.0, 0.0, 0.0, 1000.0, 5000.0, 0.0))
+    tifffile.imwrite(copy, np.zeros((5, 7), np.float32))
+    geotransform = (1000.0, 10.0, 0.0, 5000.0, 0.0, -20.0)  # as GDAL reads the original
+    ground = georeference(original)
+    for srs in (LOCAL_WKT, LOCAL_WKT2):
+        write_side_car(copy, geotransform, srs)
+        placed = georeference(copy)
+        assert (placed.crs, placed.units, placed.centre, placed.size) == (
+            'a user-defined CRS (Survey grid)', 'metre', ground.centre, ground.size)
+        np.testing.assert_array_equal(placed.matrix, ground.matrix)
+    write_side_car(copy, geotransform, LOCAL_WKT2.replace('CS[Cartesian,2]', 'CS[polar,2]'))
+    with pytest.raises(GeoReferenceError, match=r"a CRS of kind ENGCRS \(Survey grid\), "
+                                                r"neither projected nor geographic"):
+        georeference(copy)
+
+
 def test_georeferencing_without_a_crs_or_rotated_is_refused(tmp_path):
     """A world file names no CRS: without GeoKeys or a side-car's SRS, metres or degrees
     are not known, and the file is refused with the command that names its CRS (which
