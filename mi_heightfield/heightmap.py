@@ -115,7 +115,8 @@ class StoredBand:
         return None if (self.scale, self.offset) == (1.0, 0.0) else (self.scale, self.offset)
 
 
-def read_height_file(path, *, channel=None, nodata=None, nodata_fill='error'):
+def read_height_file(path, *, channel=None, nodata=None, nodata_fill='error',
+                     fill=True):
     """Read a height map file and validate it with :func:`as_height_grid`: a
     :class:`HeightFile`.
 
@@ -144,7 +145,7 @@ def read_height_file(path, *, channel=None, nodata=None, nodata_fill='error'):
       heights stored value x scale + offset; ``nodata``, like the file's, is a stored
       value.
 
-    ``nodata`` and ``nodata_fill`` are passed to :func:`as_height_grid`; the
+    ``nodata``, ``nodata_fill`` and ``fill`` are passed to :func:`as_height_grid`; the
     :class:`HeightFile` keeps the no-data value used (the file's too), in the units of
     the heights, which later heights given for the same field must not hold either.
     """
@@ -167,7 +168,7 @@ def read_height_file(path, *, channel=None, nodata=None, nodata_fill='error'):
     heights = as_height_grid(channels if name is None else channels[name], nodata=nodata,
                              nodata_fill=nodata_fill, source=source,
                              valid=None if nodata_fill == 'keep' else valid,
-                             unscale=band.unscale)
+                             unscale=band.unscale, fill=fill)
     return HeightFile(heights, None if nodata is None else nodata * band.scale + band.offset)
 
 
@@ -320,7 +321,7 @@ def _channel_name(channels, channel, path):
 
 
 def as_height_grid(values, *, nodata=None, nodata_fill='error', source='data', copy=True,
-                   valid=None, unscale=None):
+                   valid=None, unscale=None, fill=True):
     """Validate ``values`` and return them as a height grid.
 
     ``values`` may be a NumPy array, anything convertible with
@@ -334,7 +335,9 @@ def as_height_grid(values, *, nodata=None, nodata_fill='error', source='data', c
     internal one): the samples it marks False are missing, whatever their values.
     ``unscale``, ``(scale, offset)`` or None, makes the values heights as ``value x scale
     + offset`` (a GeoTIFF band's GDAL scale and offset); ``nodata`` and the sentinels are
-    then values as given, before the scale.
+    then values as given, before the scale. ``fill=False`` leaves the missing samples NaN
+    where ``nodata_fill`` would fill them, for a caller that fills them over a larger grid
+    (the mosaic of tiles, whose voids are filled from every tile's samples).
 
     Returns a new C-contiguous ``float32`` array of shape ``(rows, cols)``;
     the caller's array is never modified. With ``copy=False`` a grid that is already
@@ -367,13 +370,14 @@ def as_height_grid(values, *, nodata=None, nodata_fill='error', source='data', c
     if masked is None and not _any_invalid(heights, arr, nodata):
         return heights
     invalid, kinds = _invalid_samples(heights, arr, nodata, masked, source, unscale)
-    if invalid.all():
+    policy = nodata_fill if fill or nodata_fill in ('error', 'keep') else 'mark'
+    if invalid.all() and policy != 'mark':
         raise HeightMapError(
             f"{source}: all {invalid.size} samples are invalid ({kinds}); there is no "
             f"height data to use")
     if as_is:  # filled in a copy: the caller's array is never modified
         heights = heights.copy()
-    _fill_invalid(heights, invalid, kinds, nodata_fill, source)
+    _fill_invalid(heights, invalid, kinds, policy, source)
     return heights
 
 
@@ -589,7 +593,9 @@ def _fill_invalid(heights, invalid, kinds, nodata_fill, source):
         raise HeightMapError(
             f"{source}: {np.count_nonzero(invalid)} invalid samples "
             f"({kinds}), first at (row, col) = ({row}, {col}); {_REMEDY}")
-    if nodata_fill == 'min':
+    if nodata_fill == 'mark':  # left for the caller to fill (as_height_grid's fill=False)
+        heights[invalid] = np.nan
+    elif nodata_fill == 'min':
         heights[invalid] = heights[~invalid].min()
     else:
         _fill_nearest(heights, invalid)

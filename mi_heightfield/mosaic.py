@@ -4,12 +4,15 @@ A DEM often comes in tiles, and tiles of N x N pixels, whose neighbour starts on
 leave a crack one cell wide between them when each is a field of its own
 (:mod:`mi_heightfield.tile_checks`). A ``filename`` with a glob pattern (``*``, ``?`` or
 ``[...]``) and ``georeference`` names such tiles: they are read one by one as the field
-would read each (``channel``, ``nodata``, a tile's own voids filled by ``nodata_fill``) and
+would read each (``channel``, ``nodata``, a tile's voids by its no-data value and mask) and
 laid on one grid by their georeferencing, as GDAL's ``gdalbuildvrt`` lays them. Samples two
-tiles hold (tiles that repeat their neighbours' border) take the later tile's, by name;
-samples no tile holds (a tile missing from a rectangle) are missing, filled or refused by
-``nodata_fill`` as a tile's voids are. The tiles must share a CRS and a pixel size, and lie
-on one lattice of samples (to a millionth of a pixel).
+tiles hold (tiles that repeat their neighbours' border) take the later tile's, by name,
+unless it is a void there. The voids and the samples no tile holds (a tile missing from a
+rectangle) are missing samples of the mosaic, filled or refused by ``nodata_fill`` over the
+whole of it, as the raster ``gdalbuildvrt`` and ``gdal_translate`` make of the tiles is
+(``'nearest'`` fills a void at a tile's border from the tile beside it as well). The tiles
+must share a CRS and a pixel size, and lie on one lattice of samples (to a millionth of a
+pixel).
 
 The field is then one shape, one mipmap and one traversal: no crack, no table of tiles to
 walk, one copy of the samples.
@@ -88,15 +91,17 @@ def mosaic_grid(paths):
 def read_mosaic(pattern, reading):
     """The :class:`~mi_heightfield.heightmap.HeightFile` of the tiles ``pattern`` matches,
     each read with ``reading`` (a :class:`~mi_heightfield.shape.HeightReading`) and laid
-    on the mosaic's grid (:func:`mosaic_grid`), its missing samples filled by
-    ``reading.nodata_fill``."""
+    on the mosaic's grid (:func:`mosaic_grid`), a tile's voids transparent (a later tile's
+    void keeps an earlier tile's sample, as in ``gdalbuildvrt``); its missing samples, the
+    tiles' voids among them, filled by ``reading.nodata_fill`` over the whole mosaic."""
     paths = tile_paths(pattern)
     grid, places = mosaic_grid(paths)
     heights = np.full((grid.rows, grid.cols), np.nan, dtype=np.float32)
     nodata = None
     for path, (row, col) in zip(paths, places):
-        tile = reading.read(path)
-        heights[row:row + tile.heights.shape[0], col:col + tile.heights.shape[1]] = tile.heights
+        tile = reading.read(path, fill=False)  # its voids NaN, filled over the whole mosaic
+        region = heights[row:row + tile.heights.shape[0], col:col + tile.heights.shape[1]]
+        np.copyto(region, tile.heights, where=~np.isnan(tile.heights))
         nodata = tile.nodata if nodata is None else nodata
     source = f"the mosaic of {len(paths)} tiles {pattern} (samples no tile holds are missing)"
     return HeightFile(reading.grid(heights, source=source, copy=False), nodata)

@@ -197,10 +197,11 @@ class HeightReading:
         return HeightReading(_string(props, 'channel', None), _real(props, 'nodata', None),
                              _string(props, 'nodata_fill', 'error'))
 
-    def read(self, path):
-        """The height map file ``path`` read: a :class:`~mi_heightfield.heightmap.HeightFile`."""
+    def read(self, path, fill=True):
+        """The height map file ``path`` read: a :class:`~mi_heightfield.heightmap.HeightFile`
+        (``fill=False``: its missing samples NaN, to be filled over a larger grid)."""
         return heightmap.read_height_file(str(path), channel=self.channel, nodata=self.nodata,
-                                          nodata_fill=self.nodata_fill)
+                                          nodata_fill=self.nodata_fill, fill=fill)
 
     def load(self, path):
         """The validated height grid of the height map file ``path``."""

@@ -93,6 +93,37 @@ def test_a_missing_tile_is_missing_samples(tmp_path):
     assert np.all(data[~held] == heights[held].min())
 
 
+def test_the_tiles_voids_are_filled_over_the_whole_mosaic(tmp_path):
+    """A tile's voids are missing samples of the mosaic, as in the raster gdalbuildvrt and
+    gdal_translate make of the tiles (``tests/test_gdal_agreement.py``): ``'nearest'`` fills
+    a void at a tile's border from the tile beside it, and a later tile's void on a border it
+    shares keeps the earlier tile's sample (before, each tile had filled its own voids from
+    its own samples, over the earlier tile's)."""
+    heights = heights_of()
+    voided = heights.copy()
+    voided[:8, 6:8] = np.nan  # the last two columns of block (0, 0), 8 x 8 samples
+    write_blocks(tmp_path, voided)
+    scene = load_dict({'type': 'scene', 'dem': mosaic(tmp_path / 'block_*.tif',
+                                                      nodata_fill='nearest')})
+    data = scene.shapes()[0].data.numpy()
+    np.testing.assert_array_equal(data[:7, 7], heights[:7, 8])  # from block (0, 1)
+    np.testing.assert_array_equal(data[:7, 6], heights[:7, 5])  # row 7: from below
+    held = np.isfinite(voided)
+    np.testing.assert_array_equal(data[held], heights[held])
+    # 2 x 2 tiles sharing their borders; the later of the two that hold sample (3, 12), on
+    # the column they share, has a void there
+    shared = heights_of(17, 25, seed=2)
+    voided = shared.copy()
+    voided[3, 12] = np.nan
+    for folder, values in (('tiles', shared), ('voided', voided)):
+        (tmp_path / folder).mkdir()
+        write_tiles(tmp_path / folder, values, POINT_KEYS, (SPACING, SPACING), CORNER, 2, 2)
+    (tmp_path / 'voided' / 'tile_0_1.tif').replace(tmp_path / 'tiles' / 'tile_0_1.tif')
+    scene = load_dict({'type': 'scene', 'dem': mosaic(tmp_path / 'tiles' / 'tile_*.tif',
+                                                      nodata_fill='min')})
+    np.testing.assert_array_equal(scene.shapes()[0].data.numpy(), shared)
+
+
 def test_a_scene_file_names_its_tiles_relative_to_itself(tmp_path):
     heights = heights_of()
     (tmp_path / 'tiles').mkdir()

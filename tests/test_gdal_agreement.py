@@ -1,0 +1,148 @@
+"""The GeoTIFF reader against GDAL's own reading of the files GDAL writes.
+
+GDAL's command-line tools (``gdal-bin``, which the README's test command installs) write the
+test DEM (``geotiff_data.INT16_FILE``: int16, EPSG:4326, voids under the no-data tag) in
+the ways DEMs come: the GeoTIFF profiles, cloud-optimised, BigTIFF, each compression and
+predictor, PixelIsPoint, scaled and offset bands, per-dataset masks instead of a no-data
+value, other sample types, a world file, and warped into projected CRSs (Web Mercator,
+UTM, and State Plane in US survey feet). Each file is then read twice: by GDAL
+(``gdalinfo -json``, and ``gdal_translate`` of its band and mask band into plain float64
+and byte TIFFs) and by the package. The heights of the valid samples, the voids, the CRS,
+and the ground's centre and size must be GDAL's. Tiles cut from the DEM with
+``gdal_translate -srcwin`` and read as one field (a ``filename`` pattern) must be the raster
+``gdalbuildvrt`` mosaics from them.
+"""
+
+import json
+import re
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+import mitsuba as mi
+from mi_heightfield.geotiff import degree_lengths, georeference
+from mi_heightfield.heightmap import read_height_file
+from mi_heightfield.mosaic import mosaic_georeference
+
+from geotiff_data import INT16_FILE
+
+pytestmark = pytest.mark.skipif(shutil.which('gdal_translate') is None,
+                                reason="needs GDAL's command-line tools: apt-get install gdal-bin")
+
+#: ``gdal_translate`` options of each variant (``None``: ``gdalwarp -t_srs`` to that CRS).
+VARIANTS = {
+    'as written': [],
+    'baseline profile': ['-co', 'PROFILE=BASELINE'],
+    'geotiff profile': ['-co', 'PROFILE=GeoTIFF'],
+    'cog': ['-of', 'COG'],
+    'bigtiff zstd': ['-co', 'BIGTIFF=YES', '-co', 'COMPRESS=ZSTD', '-co', 'PREDICTOR=2'],
+    'lerc': ['-co', 'COMPRESS=LERC_DEFLATE', '-co', 'MAX_Z_ERROR=0'],
+    'lzma': ['-co', 'COMPRESS=LZMA'],
+    'packbits': ['-co', 'COMPRESS=PACKBITS'],
+    'deflate strips': ['-co', 'COMPRESS=DEFLATE', '-co', 'PREDICTOR=2'],
+    'pixel is point': ['-mo', 'AREA_OR_POINT=Point'],
+    'scaled': ['-a_scale', '0.1', '-a_offset', '300'],
+    'scaled baseline': ['-a_scale', '0.1', '-a_offset', '300', '-co', 'PROFILE=BASELINE'],
+    'internal mask': ['-mask', '1', '-a_nodata', 'none', '--config', 'GDAL_TIFF_INTERNAL_MASK',
+                      'YES'],
+    'external mask': ['-mask', '1', '-a_nodata', 'none', '--config', 'GDAL_TIFF_INTERNAL_MASK',
+                      'NO'],
+    'uint16': ['-ot', 'UInt16', '-a_nodata', '0', '-scale', '0', '2000', '1', '60000'],
+    'byte': ['-ot', 'Byte', '-a_nodata', '255', '-scale', '-32768', '1000', '0', '254'],
+    'int32 world file': ['-ot', 'Int32', '-co', 'TFW=YES', '-co', 'PROFILE=BASELINE'],
+    'float64': ['-ot', 'Float64'],
+    'web mercator': 'EPSG:3857',
+    'utm': 'EPSG:32616',
+    'state plane feet': 'EPSG:2264',
+}
+
+
+def gdal(*command):
+    """Run one of GDAL's tools; its standard output."""
+    done = subprocess.run([str(part) for part in command], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    return done.stdout
+
+
+def written(folder, name, options):
+    """The test DEM written by GDAL as variant ``name``: its path."""
+    path = folder / (re.sub(r'\W', '_', name) + '.tif')
+    if isinstance(options, str):
+        gdal('gdalwarp', '-q', '-r', 'near', '-t_srs', options, INT16_FILE, path)
+    else:
+        gdal('gdal_translate', '-q', *options, INT16_FILE, path)
+    return path
+
+
+def as_gdal_reads(path, folder):
+    """``(heights, valid, info)`` as GDAL reads ``path``: its first band's values through
+    their scale and offset (float64), True where neither the no-data value nor the mask
+    marks a void, and ``gdalinfo -json``'s report."""
+    import tifffile
+    info = json.loads(gdal('gdalinfo', '-json', path))
+    band = info['bands'][0]
+    values, mask = folder / 'values.tif', folder / 'mask.tif'
+    gdal('gdal_translate', '-q', '-b', '1', '-ot', 'Float64', path, values)
+    gdal('gdal_translate', '-q', '-b', 'mask,1', path, mask)
+    stored = tifffile.imread(values)
+    valid = tifffile.imread(mask) > 0
+    if band.get('noDataValue') is not None:
+        valid &= stored != float(band['noDataValue'])
+    return stored * band.get('scale', 1.0) + band.get('offset', 0.0), valid, info
+
+
+def ground_of(info):
+    """``(centre, size)`` of the ground as GDAL's geotransform places it: the raster's centre
+    and the distance between its outer sample centres (a geographic CRS's in metres, by the
+    lengths of a degree at the centre's latitude)."""
+    x0, dx, _, y0, _, dy = info['geoTransform']
+    cols, rows = info['size']
+    centre = (x0 + dx * cols / 2, y0 + dy * rows / 2)
+    size = (abs(dx) * (cols - 1), abs(dy) * (rows - 1))
+    if info['coordinateSystem']['wkt'].startswith(('GEOGCS', 'GEOGCRS')):
+        east, north = degree_lengths(centre[1])
+        size = (size[0] * east, size[1] * north)
+    return centre, size
+
+
+@pytest.mark.parametrize('name', VARIANTS)
+def test_a_file_gdal_writes_is_read_as_gdal_reads_it(tmp_path, name):
+    path = written(tmp_path, name, VARIANTS[name])
+    heights, valid, info = as_gdal_reads(path, tmp_path)
+    ours = read_height_file(path, nodata_fill='min').heights
+    assert ours.shape == heights.shape and (~valid).sum() >= 8
+    # float32 heights: the scaled bands' values x scale + offset as GDAL's, to their rounding
+    np.testing.assert_array_equal(ours[valid], heights[valid].astype(np.float32))
+    assert np.all(ours[~valid] == ours[valid].min())  # every void GDAL sees, and no other
+    centre, size = ground_of(info)
+    ground = georeference(path)
+    assert ground.centre == pytest.approx(centre, rel=1e-12, abs=1e-9)
+    assert ground.size == pytest.approx(size, rel=1e-12)
+    code = re.findall(r'ID\["EPSG",(\d+)\]\]$', info['coordinateSystem']['wkt'])
+    assert ground.crs.startswith(f'EPSG:{code[0]}')
+
+
+def test_tiles_read_as_one_field_are_the_mosaic_gdalbuildvrt_makes(tmp_path):
+    """2 x 3 tiles that do not share their borders (as DEM tiles of N x N pixels come), the
+    last column and row narrower, against ``gdalbuildvrt`` and ``gdal_translate``: the same
+    samples, and the same ground."""
+    cols, rows = json.loads(gdal('gdalinfo', '-json', INT16_FILE))['size']
+    edges_x, edges_y = (0, 20, 40, cols), (0, 24, rows)
+    for i, (x0, x1) in enumerate(zip(edges_x, edges_x[1:])):
+        for j, (y0, y1) in enumerate(zip(edges_y, edges_y[1:])):
+            gdal('gdal_translate', '-q', '-srcwin', x0, y0, x1 - x0, y1 - y0, INT16_FILE,
+                 tmp_path / f'tile_{j}_{i}.tif')
+    tiles = sorted(tmp_path.glob('tile_*.tif'))
+    gdal('gdalbuildvrt', '-q', tmp_path / 'mosaic.vrt', *tiles)
+    gdal('gdal_translate', '-q', tmp_path / 'mosaic.vrt', tmp_path / 'mosaic.tif')
+    pattern = str(tmp_path / 'tile_*.tif')
+    fields = [mi.load_dict({'type': 'heightfield', 'filename': name, 'georeference': True,
+                            'nodata_fill': 'min'})
+              for name in (pattern, str(tmp_path / 'mosaic.tif'))]
+    mosaic, whole = (np.array(mi.traverse(field)['data']) for field in fields)
+    np.testing.assert_array_equal(mosaic, whole)
+    ours, theirs = mosaic_georeference(pattern), georeference(tmp_path / 'mosaic.tif')
+    assert (ours.centre, ours.size, ours.crs) == (theirs.centre, theirs.size, theirs.crs)
+    np.testing.assert_array_equal(ours.matrix, theirs.matrix)
