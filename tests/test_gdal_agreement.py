@@ -4,13 +4,14 @@ GDAL's command-line tools (``gdal-bin``, which the README's test command install
 test DEM (``geotiff_data.INT16_FILE``: int16, EPSG:4326, voids under the no-data tag) in
 the ways DEMs come: the GeoTIFF profiles, cloud-optimised, BigTIFF, each compression and
 predictor, PixelIsPoint, scaled and offset bands, per-dataset masks instead of a no-data
-value, other sample types, a world file, and warped into projected CRSs (Web Mercator,
-UTM, and State Plane in US survey feet). Each file is then read twice: by GDAL
-(``gdalinfo -json``, and ``gdal_translate`` of its band and mask band into plain float64
-and byte TIFFs) and by the package. The heights of the valid samples, the voids, the CRS,
-and the ground's centre and size must be GDAL's. Tiles cut from the DEM with
-``gdal_translate -srcwin`` and read as one field (a ``filename`` pattern) must be the raster
-``gdalbuildvrt`` mosaics from them.
+value, other sample types, a world file, GeoTIFF 1.1's keys, a vertical CRS, and warped
+into projected CRSs (Web Mercator, UTM, NAD27 UTM, State Plane in US survey feet, polar
+stereographic, ESRI's Albers, a Transverse Mercator with a datum shift). Each file is then
+read twice: by GDAL (``gdalinfo -json``, and ``gdal_translate`` of its band and mask band
+into plain float64 and byte TIFFs) and by the package. The heights of the valid samples,
+the voids, the CRS, and the ground's centre and size must be GDAL's. Tiles cut from the
+DEM with ``gdal_translate -srcwin`` and read as one field (a ``filename`` pattern) must be
+the raster ``gdalbuildvrt`` mosaics from them.
 """
 
 import json
@@ -53,9 +54,17 @@ VARIANTS = {
     'byte': ['-ot', 'Byte', '-a_nodata', '255', '-scale', '-32768', '1000', '0', '254'],
     'int32 world file': ['-ot', 'Int32', '-co', 'TFW=YES', '-co', 'PROFILE=BASELINE'],
     'float64': ['-ot', 'Float64'],
+    'geotiff 1.1 keys': ['-co', 'GEOTIFF_VERSION=1.1'],
+    'with a vertical crs': ['-a_srs', 'EPSG:4326+5773'],
     'web mercator': 'EPSG:3857',
     'utm': 'EPSG:32616',
+    'nad27 utm': 'EPSG:26716',
     'state plane feet': 'EPSG:2264',
+    'polar stereographic': 'EPSG:3413',
+    'esri albers': 'ESRI:102008',
+    'transverse mercator with a datum shift': '+proj=tmerc +lat_0=36 +lon_0=-84 +k=1 +x_0=0 '
+                                              '+y_0=0 +ellps=airy +towgs84=446,-125,542 '
+                                              '+units=m',
 }
 
 
@@ -101,7 +110,8 @@ def ground_of(info):
     cols, rows = info['size']
     centre = (x0 + dx * cols / 2, y0 + dy * rows / 2)
     size = (abs(dx) * (cols - 1), abs(dy) * (rows - 1))
-    if info['coordinateSystem']['wkt'].startswith(('GEOGCS', 'GEOGCRS')):
+    # GDAL's WKT 2; a compound CRS's horizontal part first
+    if re.match(r'(COMPOUNDCRS\["[^"]*",\s*)?GEOGCRS', info['coordinateSystem']['wkt']):
         east, north = degree_lengths(centre[1])
         size = (size[0] * east, size[1] * north)
     return centre, size
@@ -120,8 +130,12 @@ def test_a_file_gdal_writes_is_read_as_gdal_reads_it(tmp_path, name):
     ground = georeference(path)
     assert ground.centre == pytest.approx(centre, rel=1e-12, abs=1e-9)
     assert ground.size == pytest.approx(size, rel=1e-12)
-    code = re.findall(r'ID\["EPSG",(\d+)\]\]$', info['coordinateSystem']['wkt'])
-    assert ground.crs.startswith(f'EPSG:{code[0]}')
+    wkt = info['coordinateSystem']['wkt']
+    code = re.findall(r'ID\["EPSG",(\d+)\]\]$', wkt)
+    if code and not wkt.startswith('COMPOUNDCRS'):  # else named by its parts, or its name
+        assert ground.crs.startswith(f'EPSG:{code[0]}')
+    else:
+        assert ground.crs.startswith(('EPSG:4326', 'a user-defined CRS ('))
 
 
 def test_tiles_read_as_one_field_are_the_mosaic_gdalbuildvrt_makes(tmp_path):
