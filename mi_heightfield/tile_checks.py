@@ -247,7 +247,9 @@ def _warn_of_steps(found):
            f"there and rays pass through the slit between the two edges, and such tiles "
            f"are traced one by one rather than as one field; give both tiles the same border "
            f"samples (cut them from one raster, each repeating its neighbour's first row and "
-           f"column)")
+           f"column), or, where the tiles' voids were filled (nodata_fill), each from its own "
+           f"samples, read GeoTIFF tiles as one field with a filename pattern and "
+           f"georeference (filename='tiles/*.tif'), which fills the voids over all of them")
 
 
 def _warn_of_cracks(found):

@@ -8,6 +8,7 @@ from mi_heightfield.loading import load_dict
 from mi_heightfield.scene import SceneGeometry
 from mi_heightfield.tile_checks import cracks
 
+from conftest import logged_warnings
 from test_geotiff import GEOGRAPHIC_POINT_KEYS, POINT_KEYS, write_geotiff, write_tiles
 
 SPACING = 30.0  # metres between samples
@@ -122,6 +123,33 @@ def test_the_tiles_voids_are_filled_over_the_whole_mosaic(tmp_path):
     scene = load_dict({'type': 'scene', 'dem': mosaic(tmp_path / 'tiles' / 'tile_*.tif',
                                                       nodata_fill='min')})
     np.testing.assert_array_equal(scene.shapes()[0].data.numpy(), shared)
+
+
+def test_tiles_whose_voids_each_fills_step_and_are_read_as_one_field_instead(tmp_path):
+    """Tiles cut from one raster (as ``gdal_retile.py -overlap 1`` cuts them) with a void on
+    the border they share: loaded as fields of their own, each fills it with its own lowest
+    sample, so their border steps, and the warning names the mosaic as a fix; read as one
+    field, the void is filled once, with the lowest sample of all."""
+    heights = heights_of(17, 25, seed=4)
+    voided = heights.copy()
+    voided[5:8, 11:14] = np.nan  # across column 12, which tiles 0_0 and 0_1 share
+    write_tiles(tmp_path, voided, POINT_KEYS, (SPACING, SPACING), CORNER, 2, 2)
+    with logged_warnings() as warnings:
+        scene = load_dict({'type': 'scene', **{
+            path.stem: {'type': 'heightfield', 'filename': str(path), 'georeference': True,
+                        'ground_origin': [*CORNER, 0.0], 'nodata_fill': 'min'}
+            for path in sorted(tmp_path.glob('tile_*.tif'))}})
+        SceneGeometry(scene)
+    assert any('tile_0_0 and tile_0_1' in text and "filename='tiles/*.tif'" in text
+               for text in warnings), warnings
+    with logged_warnings() as warnings:
+        scene = load_dict({'type': 'scene', 'dem': mosaic(tmp_path / 'tile_*.tif',
+                                                          nodata_fill='min')})
+    assert not any('steps' in text for text in warnings)
+    data = scene.shapes()[0].data.numpy()
+    held = np.isfinite(voided)
+    np.testing.assert_array_equal(data[held], heights[held])
+    assert np.all(data[~held] == heights[held].min())  # the lowest of all tiles' samples
 
 
 def test_a_scene_file_names_its_tiles_relative_to_itself(tmp_path):
