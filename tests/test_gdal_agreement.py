@@ -11,7 +11,8 @@ read twice: by GDAL (``gdalinfo -json``, and ``gdal_translate`` of its band and 
 into plain float64 and byte TIFFs) and by the package. The heights of the valid samples,
 the voids, the CRS, and the ground's centre and size must be GDAL's. Tiles cut from the
 DEM with ``gdal_translate -srcwin`` and read as one field (a ``filename`` pattern) must be
-the raster ``gdalbuildvrt`` mosaics from them.
+the raster ``gdalbuildvrt`` mosaics from them; tiles that repeat their neighbours' border,
+each a field of its own, must merge and meet the rays the raster meets.
 """
 
 import json
@@ -25,9 +26,12 @@ import pytest
 import mitsuba as mi
 from mi_heightfield.geotiff import degree_lengths, georeference
 from mi_heightfield.heightmap import read_height_file
+from mi_heightfield.loading import load_dict
 from mi_heightfield.mosaic import mosaic_georeference
+from mi_heightfield.scene import SceneGeometry
 
 from geotiff_data import INT16_FILE
+from test_geotiff import POINT_KEYS, write_geotiff
 
 pytestmark = pytest.mark.skipif(shutil.which('gdal_translate') is None,
                                 reason="needs GDAL's command-line tools: apt-get install gdal-bin")
@@ -160,3 +164,39 @@ def test_tiles_read_as_one_field_are_the_mosaic_gdalbuildvrt_makes(tmp_path):
     ours, theirs = mosaic_georeference(pattern), georeference(tmp_path / 'mosaic.tif')
     assert (ours.centre, ours.size, ours.crs) == (theirs.centre, theirs.size, theirs.crs)
     np.testing.assert_array_equal(ours.matrix, theirs.matrix)
+
+
+def test_tiles_cut_with_a_shared_border_merge_and_meet_the_rays_the_raster_meets(tmp_path):
+    """A raster cut into tiles of 16 x 16 pixels that repeat their neighbour's first row and
+    column (as ``gdal_retile.py -ps 16 16 -overlap 1`` cuts it; here ``gdal_translate
+    -srcwin``, so that GDAL georeferences each tile), the last column 3 pixels wide and the
+    last row 12 high, each a field of its own placed by one ``ground_origin``: the tiles
+    merge into one field, and vertical rays meet them where they meet the raster."""
+    heights = np.random.default_rng(5).uniform(300, 800, (42, 48)).astype(np.float32)
+    raster = tmp_path / 'raster.tif'
+    write_geotiff(raster, POINT_KEYS, heights, pixel_scale=(90.0, 90.0, 0.0),
+                  tiepoint=(0.0, 0.0, 0.0, 500000.0, 4000000.0, 0.0))
+    tiles = []
+    for y in range(0, 41, 15):
+        for x in range(0, 47, 15):
+            tiles.append(tmp_path / f'tile_{y}_{x}.tif')
+            gdal('gdal_translate', '-q', '-srcwin', x, y, min(16, 48 - x), min(16, 42 - y),
+                 raster, tiles[-1])
+    origin = [*georeference(raster).centre, 0.0]
+    tiled = load_dict({'type': 'scene', **{path.stem: {
+        'type': 'heightfield', 'filename': str(path), 'georeference': True,
+        'ground_origin': origin} for path in tiles}})
+    whole = load_dict({'type': 'scene', 'raster': {'type': 'heightfield',
+                                                   'filename': str(raster),
+                                                   'georeference': True}})
+    table, = SceneGeometry(tiled).tables
+    assert table.merged is not None and len(table.fields) == 12
+    box = whole.shapes()[0].bbox()
+    rng = np.random.default_rng(6)
+    x, y = (rng.uniform(lo, hi, 4000) for lo, hi in ((box.min.x, box.max.x),
+                                                      (box.min.y, box.max.y)))
+    ray = mi.Ray3f(mi.Point3f(x, y, np.full(x.size, 5000.0)), mi.Vector3f(0, 0, -1))
+    t_tiles, t_whole = (SceneGeometry(scene).ray_intersect_preliminary(ray).t.numpy()
+                        for scene in (tiled, whole))
+    assert np.isfinite(t_whole).all()
+    np.testing.assert_array_equal(t_tiles, t_whole)
