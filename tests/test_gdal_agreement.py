@@ -31,7 +31,7 @@ from mi_heightfield.mosaic import mosaic_georeference
 from mi_heightfield.scene import SceneGeometry
 
 from geotiff_data import INT16_FILE
-from test_geotiff import POINT_KEYS, write_geotiff
+from test_geotiff import GEOGRAPHIC_POINT_KEYS, POINT_KEYS, write_geotiff
 
 pytestmark = pytest.mark.skipif(shutil.which('gdal_translate') is None,
                                 reason="needs GDAL's command-line tools: apt-get install gdal-bin")
@@ -166,7 +166,12 @@ def test_tiles_read_as_one_field_are_the_mosaic_gdalbuildvrt_makes(tmp_path):
     np.testing.assert_array_equal(ours.matrix, theirs.matrix)
 
 
-def test_tiles_cut_with_a_shared_border_merge_and_meet_the_rays_the_raster_meets(tmp_path):
+# A projected raster of 90 m pixels, and a geographic one of 3 arc-seconds.
+@pytest.mark.parametrize('keys, pixel, corner', [
+    (POINT_KEYS, 90.0, (500000.0, 4000000.0)),
+    (GEOGRAPHIC_POINT_KEYS, 1 / 1200, (-84.4, 36.7))])
+def test_tiles_cut_with_a_shared_border_merge_and_meet_the_rays_the_raster_meets(
+        tmp_path, keys, pixel, corner):
     """A raster cut into tiles of 16 x 16 pixels that repeat their neighbour's first row and
     column (as ``gdal_retile.py -ps 16 16 -overlap 1`` cuts it; here ``gdal_translate
     -srcwin``, so that GDAL georeferences each tile), the last column 3 pixels wide and the
@@ -174,8 +179,8 @@ def test_tiles_cut_with_a_shared_border_merge_and_meet_the_rays_the_raster_meets
     merge into one field, and vertical rays meet them where they meet the raster."""
     heights = np.random.default_rng(5).uniform(300, 800, (42, 48)).astype(np.float32)
     raster = tmp_path / 'raster.tif'
-    write_geotiff(raster, POINT_KEYS, heights, pixel_scale=(90.0, 90.0, 0.0),
-                  tiepoint=(0.0, 0.0, 0.0, 500000.0, 4000000.0, 0.0))
+    write_geotiff(raster, keys, heights, pixel_scale=(pixel, pixel, 0.0),
+                  tiepoint=(0.0, 0.0, 0.0, *corner, 0.0))
     tiles = []
     for y in range(0, 41, 15):
         for x in range(0, 47, 15):
