@@ -82,6 +82,14 @@ PIXEL_IS_AREA, PIXEL_IS_POINT = 1, 2
 MODEL_PROJECTED, MODEL_GEOGRAPHIC, MODEL_GEOCENTRIC = 1, 2, 3
 #: EPSG codes of GeoTIFF's ``ProjLinearUnitsGeoKey``.
 LINEAR_UNITS = {9001: 'metre', 9002: 'foot', 9003: 'US survey foot'}
+#: EPSG codes of projected CRSs in metres that DEMs come in, whose files may name no unit
+#: key (GeoTIFF 1.1 keys leave it to the code, as USGS 3DEP's UTM + NAVD88 files do): the
+#: UTM zones of WGS 84, NAD83, NAD83(2011), NAD27 and ETRS89, Web Mercator, and national
+#: grids (LAEA Europe, British, Swiss, Dutch, Conus Albers); checked against PROJ 9's EPSG
+#: database.
+METRE_CRS_CODES = frozenset([*range(32601, 32661), *range(32701, 32761), *range(26901, 26924),
+                             *range(6328, 6349), *range(26701, 26723), *range(25828, 25839),
+                             3857, 3035, 27700, 2056, 28992, 6350])
 #: EPSG codes of GeoTIFF's ``GeogAngularUnitsGeoKey`` that are multiples of a degree:
 #: (the unit's name, in the plural; degrees per unit). The sexagesimal encodings (9107,
 #: 9108, 9110, 9111, ...: degrees, minutes and seconds packed in one number) are not.
@@ -499,10 +507,12 @@ def _crs_name(metadata, code_key, citation_key):
 
 def _linear_units(metadata):
     """The projected CRS's unit of length, in words: a named EPSG unit, a user-defined one
-    by its length in metres, or the CRS's own (its code's definition) without the key."""
+    by its length in metres, or without the key the CRS's own: metres for the codes of
+    :data:`METRE_CRS_CODES`, else its code's definition."""
     code = metadata.get('ProjLinearUnitsGeoKey')
     if code is None:
-        return "the CRS's units"
+        crs = metadata.get('ProjectedCSTypeGeoKey')
+        return 'metre' if crs is not None and int(crs) in METRE_CRS_CODES else "the CRS's units"
     if int(code) == USER_DEFINED:
         size = metadata.get('ProjLinearUnitSizeGeoKey')
         return f"a user-defined unit of {float(size):g} m" if size else "a user-defined unit"

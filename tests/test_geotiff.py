@@ -240,7 +240,8 @@ def test_pixel_is_point_and_model_transformation(tmp_path):
 
 @pytest.mark.parametrize('geokeys, crs, units', [
     ({3072: 32616, 3076: 9001}, 'EPSG:32616', 'metre'),
-    ({3072: 32616}, 'EPSG:32616', "the CRS's units"),  # no unit key: the code's own
+    ({3072: 32616}, 'EPSG:32616', 'metre'),  # no unit key (GeoTIFF 1.1): the code's own
+    ({3072: 2264}, 'EPSG:2264', "the CRS's units"),  # a State Plane in feet: not in the table
     ({3072: 32616, 3076: 9002}, 'EPSG:32616', 'foot'),
     ({3072: 32767, 3073: 'Local grid', 3076: 32767, 3077: 0.25},
      'a user-defined CRS (Local grid)', 'a user-defined unit of 0.25 m'),
