@@ -4,15 +4,15 @@ GDAL's command-line tools (``gdal-bin``, which the README's test command install
 test DEM (``geotiff_data.INT16_FILE``: int16, EPSG:4326, voids under the no-data tag) in
 the ways DEMs come: the GeoTIFF profiles, cloud-optimised, BigTIFF, each compression and
 predictor, PixelIsPoint, scaled and offset bands, per-dataset masks instead of a no-data
-value, other sample types, a world file, GeoTIFF 1.1's keys, a vertical CRS, and warped
-into projected CRSs (Web Mercator, UTM, NAD27 UTM, State Plane in US survey feet, polar
-stereographic, ESRI's Albers, a Transverse Mercator with a datum shift). Each file is then
-read twice: by GDAL (``gdalinfo -json``, and ``gdal_translate`` of its band and mask band
-into plain float64 and byte TIFFs) and by the package. The heights of the valid samples,
-the voids, the CRS, and the ground's centre and size must be GDAL's. Tiles cut from the
-DEM with ``gdal_translate -srcwin`` and read as one field (a ``filename`` pattern) must be
-the raster ``gdalbuildvrt`` mosaics from them; tiles that repeat their neighbours' border,
-each a field of its own, must merge and meet the rays the raster meets.
+value, other sample types, a world file, GeoTIFF 1.1's keys (also in UTM), a vertical CRS,
+and warped into projected CRSs (Web Mercator, UTM, NAD27 UTM, State Plane in US survey
+feet, polar stereographic, ESRI's Albers, a Transverse Mercator with a datum shift). Each
+file is then read twice: by GDAL (``gdalinfo -json``, and ``gdal_translate`` of its band and
+mask band into plain float64 and byte TIFFs) and by the package. The heights of the valid
+samples, the voids, the CRS and its unit, and the ground's centre and size must be GDAL's.
+Tiles cut from the DEM with ``gdal_translate -srcwin`` and read as one field (a ``filename``
+pattern) must be the raster ``gdalbuildvrt`` mosaics from them; tiles that repeat their
+neighbours' border, each a field of its own, must merge and meet the rays the raster meets.
 """
 
 import json
@@ -36,7 +36,8 @@ from test_geotiff import GEOGRAPHIC_POINT_KEYS, POINT_KEYS, write_geotiff
 pytestmark = pytest.mark.skipif(shutil.which('gdal_translate') is None,
                                 reason="needs GDAL's command-line tools: apt-get install gdal-bin")
 
-#: ``gdal_translate`` options of each variant (``None``: ``gdalwarp -t_srs`` to that CRS).
+#: ``gdal_translate`` options of each variant (a string: ``gdalwarp -t_srs`` to that CRS; a
+#: tuple: that CRS and the options after it).
 VARIANTS = {
     'as written': [],
     'baseline profile': ['-co', 'PROFILE=BASELINE'],
@@ -62,6 +63,7 @@ VARIANTS = {
     'with a vertical crs': ['-a_srs', 'EPSG:4326+5773'],
     'web mercator': 'EPSG:3857',
     'utm': 'EPSG:32616',
+    'utm with geotiff 1.1 keys': ('EPSG:32616', '-co', 'GEOTIFF_VERSION=1.1'),
     'nad27 utm': 'EPSG:26716',
     'state plane feet': 'EPSG:2264',
     'polar stereographic': 'EPSG:3413',
@@ -82,8 +84,9 @@ def gdal(*command):
 def written(folder, name, options):
     """The test DEM written by GDAL as variant ``name``: its path."""
     path = folder / (re.sub(r'\W', '_', name) + '.tif')
-    if isinstance(options, str):
-        gdal('gdalwarp', '-q', '-r', 'near', '-t_srs', options, INT16_FILE, path)
+    if isinstance(options, (str, tuple)):
+        crs, *more = (options,) if isinstance(options, str) else options
+        gdal('gdalwarp', '-q', '-r', 'near', '-t_srs', crs, *more, INT16_FILE, path)
     else:
         gdal('gdal_translate', '-q', *options, INT16_FILE, path)
     return path
@@ -135,6 +138,9 @@ def test_a_file_gdal_writes_is_read_as_gdal_reads_it(tmp_path, name):
     assert ground.centre == pytest.approx(centre, rel=1e-12, abs=1e-9)
     assert ground.size == pytest.approx(size, rel=1e-12)
     wkt = info['coordinateSystem']['wkt']
+    # The unit of the coordinates (a geographic CRS's degrees become metres)
+    unit = re.search(r'CS\[Cartesian,2\].*?LENGTHUNIT\["([^"]+)"', wkt, re.S)
+    assert ground.units == (unit.group(1) if unit else 'metre')
     code = re.findall(r'ID\["EPSG",(\d+)\]\]$', wkt)
     if code and not wkt.startswith('COMPOUNDCRS'):  # else named by its parts, or its name
         assert ground.crs.startswith(f'EPSG:{code[0]}')
