@@ -90,10 +90,15 @@ def _write_ascii_grid(path, heights, west, south, nodata):
     path.write_text(header + body + '\n')
 
 
-def _run(*command, stdin=None):
+def run_gdal(*command, stdin=None):
+    """Run one of GDAL's command-line tools (its arguments stringified): its standard output;
+    a failure raises with its standard error."""
+    command = [str(part) for part in command]
     print('+', ' '.join(command), file=sys.stderr)
-    return subprocess.run(command, check=True, capture_output=True, text=True,
-                          input=stdin).stdout
+    done = subprocess.run(command, capture_output=True, text=True, input=stdin)
+    if done.returncode != 0:
+        raise RuntimeError(f"{' '.join(command)} failed ({done.returncode}): {done.stderr}")
+    return done.stdout
 
 
 def main():
@@ -102,13 +107,13 @@ def main():
         int16_source, float32_source = Path(folder, 'int16.asc'), Path(folder, 'float32.asc')
         _write_ascii_grid(int16_source, int16_heights(), west, south, INT16_NODATA)
         _write_ascii_grid(float32_source, float32_heights(), west, south, FLOAT32_NODATA)
-        _run('gdal_translate', '-q', '-a_srs', 'EPSG:4326', '-ot', 'Int16', '-co', 'TILED=YES',
+        run_gdal('gdal_translate', '-q', '-a_srs', 'EPSG:4326', '-ot', 'Int16', '-co', 'TILED=YES',
              '-co', 'BLOCKXSIZE=16', '-co', 'BLOCKYSIZE=16', '-co', 'COMPRESS=LZW',
              str(int16_source), str(INT16_FILE))
-        projected = _run('gdaltransform', '-s_srs', 'EPSG:4326', '-t_srs', UTM,
+        projected = run_gdal('gdaltransform', '-s_srs', 'EPSG:4326', '-t_srs', UTM,
                          stdin=f"{west!r} {north!r}\n{east!r} {south!r}\n")
         (ulx, uly, _), (lrx, lry, _) = (line.split() for line in projected.splitlines())
-        _run('gdal_translate', '-q', '-a_srs', UTM, '-a_ullr', ulx, uly, lrx, lry,
+        run_gdal('gdal_translate', '-q', '-a_srs', UTM, '-a_ullr', ulx, uly, lrx, lry,
              '-ot', 'Float32', '-co', 'COMPRESS=DEFLATE', '-co', 'PREDICTOR=3',
              str(float32_source), str(FLOAT32_FILE))
 

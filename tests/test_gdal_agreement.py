@@ -18,7 +18,6 @@ neighbours' border, each a field of its own, must merge and meet the rays the ra
 import json
 import re
 import shutil
-import subprocess
 
 import numpy as np
 import pytest
@@ -30,7 +29,7 @@ from mi_heightfield.loading import load_dict
 from mi_heightfield.mosaic import mosaic_georeference
 from mi_heightfield.scene import SceneGeometry
 
-from geotiff_data import INT16_FILE
+from geotiff_data import INT16_FILE, run_gdal as gdal
 from test_geotiff import GEOGRAPHIC_POINT_KEYS, POINT_KEYS, write_geotiff
 
 pytestmark = pytest.mark.skipif(shutil.which('gdal_translate') is None,
@@ -72,13 +71,6 @@ VARIANTS = {
                                               '+y_0=0 +ellps=airy +towgs84=446,-125,542 '
                                               '+units=m',
 }
-
-
-def gdal(*command):
-    """Run one of GDAL's tools; its standard output."""
-    done = subprocess.run([str(part) for part in command], capture_output=True, text=True)
-    assert done.returncode == 0, done.stderr
-    return done.stdout
 
 
 def written(folder, name, options):
