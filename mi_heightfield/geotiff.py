@@ -71,6 +71,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import crs_units
 from .files import file_problem, unreadable
 from .heightmap import HeightMapError, StoredBand, checked_grid_shape
 
@@ -80,16 +81,6 @@ EXTRA = "pip install 'mi-heightfield[geotiff]'"
 PIXEL_IS_AREA, PIXEL_IS_POINT = 1, 2
 #: GeoTIFF's ``GTModelTypeGeoKey``.
 MODEL_PROJECTED, MODEL_GEOGRAPHIC, MODEL_GEOCENTRIC = 1, 2, 3
-#: EPSG codes of GeoTIFF's ``ProjLinearUnitsGeoKey``.
-LINEAR_UNITS = {9001: 'metre', 9002: 'foot', 9003: 'US survey foot'}
-#: EPSG codes of projected CRSs in metres that DEMs come in, whose files may name no unit
-#: key (GeoTIFF 1.1 keys leave it to the code, as USGS 3DEP's UTM + NAVD88 files do): the
-#: UTM zones of WGS 84, NAD83, NAD83(2011), NAD27 and ETRS89, Web Mercator, and national
-#: grids (LAEA Europe, British, Swiss, Dutch, Conus Albers); checked against PROJ 9's EPSG
-#: database.
-METRE_CRS_CODES = frozenset([*range(32601, 32661), *range(32701, 32761), *range(26901, 26924),
-                             *range(6328, 6349), *range(26701, 26723), *range(25828, 25839),
-                             3857, 3035, 27700, 2056, 28992, 6350])
 #: EPSG codes of GeoTIFF's ``GeogAngularUnitsGeoKey`` that are multiples of a degree:
 #: (the unit's name, in the plural; degrees per unit). The sexagesimal encodings (9107,
 #: 9108, 9110, 9111, ...: degrees, minutes and seconds packed in one number) are not.
@@ -506,17 +497,18 @@ def _crs_name(metadata, code_key, citation_key):
 
 
 def _linear_units(metadata):
-    """The projected CRS's unit of length, in words: a named EPSG unit, a user-defined one
-    by its length in metres, or without the key the CRS's own: metres for the codes of
-    :data:`METRE_CRS_CODES`, else its code's definition."""
+    """The projected CRS's unit of length, in words: EPSG's name of the unit, a user-defined
+    one by its length in metres, or without the key the unit of the CRS's EPSG code
+    (:mod:`mi_heightfield.crs_units`, as GDAL reads GeoTIFF 1.1 files)."""
     code = metadata.get('ProjLinearUnitsGeoKey')
     if code is None:
         crs = metadata.get('ProjectedCSTypeGeoKey')
-        return 'metre' if crs is not None and int(crs) in METRE_CRS_CODES else "the CRS's units"
+        code = crs_units.projected_unit(crs) if crs is not None else None
+        return crs_units.length_unit_name(code) if code is not None else "the CRS's units"
     if int(code) == USER_DEFINED:
         size = metadata.get('ProjLinearUnitSizeGeoKey')
         return f"a user-defined unit of {float(size):g} m" if size else "a user-defined unit"
-    return LINEAR_UNITS.get(int(code), f"EPSG unit {int(code)}")
+    return crs_units.length_unit_name(code) or f"EPSG unit {int(code)}"
 
 
 def _model_type(metadata, path):
@@ -554,11 +546,13 @@ def _raster_offset(metadata, path):
 
 def _angular_unit(metadata, path):
     """``(name, degrees per unit)`` of a geographic CRS's coordinates, by its
-    ``GeogAngularUnitsGeoKey`` (degrees without it); a unit that is no multiple of the
-    degree is refused, not read as degrees."""
+    ``GeogAngularUnitsGeoKey``, without it by its EPSG code's (degrees, but grads for the
+    Paris meridian's CRSs such as EPSG:4807, as GDAL reads GeoTIFF 1.1 files); a unit that
+    is no multiple of the degree is refused, not read as degrees."""
     code = metadata.get('GeogAngularUnitsGeoKey')
     if code is None:
-        return ANGULAR_UNITS[9102]
+        crs = metadata.get('GeographicTypeGeoKey')
+        code = (crs_units.geographic_unit(crs) if crs is not None else None) or 9102
     if int(code) in ANGULAR_UNITS:
         return ANGULAR_UNITS[int(code)]
     size = metadata.get('GeogAngularUnitSizeGeoKey')  # radians per user-defined unit

@@ -4,9 +4,11 @@ GDAL's command-line tools (``gdal-bin``, which the README's test command install
 test DEM (``geotiff_data.INT16_FILE``: int16, EPSG:4326, voids under the no-data tag) in
 the ways DEMs come: the GeoTIFF profiles, cloud-optimised, BigTIFF, each compression and
 predictor, PixelIsPoint, scaled and offset bands, per-dataset masks instead of a no-data
-value, other sample types, a world file, GeoTIFF 1.1's keys (also in UTM), a vertical CRS,
-and warped into projected CRSs (Web Mercator, UTM, NAD27 UTM, State Plane in US survey
-feet, polar stereographic, ESRI's Albers, a Transverse Mercator with a datum shift). Each
+value, other sample types, a world file, GeoTIFF 1.1's keys (which leave the units to the
+CRS's code: also in UTM, State Plane feet, Indian yards and grads), a vertical CRS, and
+warped into other CRSs (Web Mercator, UTM, NAD27 UTM, State Plane in US survey feet,
+polar stereographic, ESRI's Albers, a Transverse Mercator with a datum shift, NTF (Paris)
+in grads). Each
 file is then read twice: by GDAL (``gdalinfo -json``, and ``gdal_translate`` of its band and
 mask band into plain float64 and byte TIFFs) and by the package. The heights of the valid
 samples, the voids, the CRS and its unit, and the ground's centre and size must be GDAL's.
@@ -65,6 +67,10 @@ VARIANTS = {
     'utm with geotiff 1.1 keys': ('EPSG:32616', '-co', 'GEOTIFF_VERSION=1.1'),
     'nad27 utm': 'EPSG:26716',
     'state plane feet': 'EPSG:2264',
+    'state plane feet with geotiff 1.1 keys': ('EPSG:2264', '-co', 'GEOTIFF_VERSION=1.1'),
+    'indian yards with geotiff 1.1 keys': ('EPSG:24370', '-co', 'GEOTIFF_VERSION=1.1'),
+    'paris grads': 'EPSG:4807',
+    'paris grads with geotiff 1.1 keys': ('EPSG:4807', '-co', 'GEOTIFF_VERSION=1.1'),
     'polar stereographic': 'EPSG:3413',
     'esri albers': 'ESRI:102008',
     'transverse mercator with a datum shift': '+proj=tmerc +lat_0=36 +lon_0=-84 +k=1 +x_0=0 '
@@ -104,15 +110,18 @@ def as_gdal_reads(path, folder):
 def ground_of(info):
     """``(centre, size)`` of the ground as GDAL's geotransform places it: the raster's centre
     and the distance between its outer sample centres (a geographic CRS's in metres, by the
-    lengths of a degree at the centre's latitude)."""
+    lengths of a degree at the centre's latitude, its coordinates in the CRS's angular unit)."""
     x0, dx, _, y0, _, dy = info['geoTransform']
     cols, rows = info['size']
     centre = (x0 + dx * cols / 2, y0 + dy * rows / 2)
     size = (abs(dx) * (cols - 1), abs(dy) * (rows - 1))
     # GDAL's WKT 2; a compound CRS's horizontal part first
-    if re.match(r'(COMPOUNDCRS\["[^"]*",\s*)?GEOGCRS', info['coordinateSystem']['wkt']):
-        east, north = degree_lengths(centre[1])
-        size = (size[0] * east, size[1] * north)
+    wkt = info['coordinateSystem']['wkt']
+    if re.match(r'(COMPOUNDCRS\["[^"]*",\s*)?GEOGCRS', wkt):
+        radians = re.search(r'CS\[ellipsoidal,2\].*?ANGLEUNIT\["[^"]+",([^\]]+)\]', wkt, re.S)
+        degrees = float(radians.group(1)) * 180 / np.pi  # per unit
+        east, north = degree_lengths(centre[1] * degrees)
+        size = (size[0] * degrees * east, size[1] * degrees * north)
     return centre, size
 
 

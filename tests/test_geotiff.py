@@ -241,7 +241,14 @@ def test_pixel_is_point_and_model_transformation(tmp_path):
 @pytest.mark.parametrize('geokeys, crs, units', [
     ({3072: 32616, 3076: 9001}, 'EPSG:32616', 'metre'),
     ({3072: 32616}, 'EPSG:32616', 'metre'),  # no unit key (GeoTIFF 1.1): the code's own
-    ({3072: 2264}, 'EPSG:2264', "the CRS's units"),  # a State Plane in feet: not in the table
+    ({3072: 2264}, 'EPSG:2264', 'US survey foot'),  # a State Plane: its code's unit
+    ({3072: 27700}, 'EPSG:27700', 'metre'),
+    ({3072: 24370}, 'EPSG:24370', 'Indian yard'),  # Kalianpur 1880 / India zone 0
+    ({3072: 29371}, 'EPSG:29371', 'German legal metre'),  # a South West African grid
+    ({3072: 2314}, 'EPSG:2314', "Clarke's foot"),  # Trinidad Grid (ftCla)
+    ({3072: 32616, 3076: 9094}, 'EPSG:32616', 'Gold Coast foot'),  # EPSG's name of the key's
+    ({3072: 32616, 3076: 9999}, 'EPSG:32616', 'EPSG unit 9999'),  # no unit of EPSG's
+    ({3072: 30000}, 'EPSG:30000', "the CRS's units"),  # a code that is no projected CRS
     ({3072: 32616, 3076: 9002}, 'EPSG:32616', 'foot'),
     ({3072: 32767, 3073: 'Local grid', 3076: 32767, 3077: 0.25},
      'a user-defined CRS (Local grid)', 'a user-defined unit of 0.25 m'),
@@ -573,6 +580,17 @@ def test_angular_units_are_converted(tmp_path, code, unit, name):
     assert other.size == pytest.approx(degrees.size, rel=1e-9)
     assert other.centre == pytest.approx(tuple(c / unit for c in degrees.centre), rel=1e-12)
     assert other.crs == f'EPSG:4326 ({name}, here in metres)'
+
+
+def test_without_a_unit_key_a_geographic_crs_is_read_in_its_codes_unit(tmp_path):
+    """GeoTIFF 1.1 keys: NTF (Paris), EPSG:4807, is in grads, as GDAL reads such a file."""
+    keyed = geographic_ground(tmp_path / 'keyed.tif', {**GEOGRAPHIC_KEYS, 2048: 4807, 2054: 9105},
+                              0.9)
+    by_code = geographic_ground(tmp_path / 'code.tif', {**GEOGRAPHIC_KEYS, 2048: 4807}, 0.9)
+    assert (by_code.size, by_code.centre, by_code.crs) == (keyed.size, keyed.centre, keyed.crs)
+    assert by_code.crs == 'EPSG:4807 (grads, here in metres)'
+    degrees = geographic_ground(tmp_path / 'degrees.tif', {**GEOGRAPHIC_KEYS, 2048: 4269})
+    assert by_code.size == pytest.approx(degrees.size, rel=1e-9)
 
 
 def test_an_angular_unit_that_is_not_a_multiple_of_degrees_is_refused(tmp_path):
