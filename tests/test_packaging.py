@@ -42,7 +42,7 @@ def installed_copy(folder):
 @pytest.mark.slow
 def test_an_installed_copy_runs_from_another_folder(tmp_path):
     """From a folder other than the repository's, with only what a wheel ships on the path:
-    ``trace`` reads the sample DEM of the package's data, ``render`` an example scene whose
+    ``trace`` reads the sample DEM of the package's data (and the EPSG units' table is there), ``render`` an example scene whose
     files are named relative to it, a plain ``mi.load_file`` after ``import mi_heightfield``
     finds the plugins, and the benchmarks, which need the repository, are refused."""
     lib = installed_copy(tmp_path)
@@ -55,10 +55,11 @@ def test_an_installed_copy_runs_from_another_folder(tmp_path):
 
     loaded = run('-c', "import mi_heightfield, mitsuba as mi; print(mi_heightfield.__file__); "
                        f"scene = mi.load_file({str(SCENES / 'textured.xml')!r}, resx=16, "
-                       "resy=12, spp=1); print(mi.render(scene).shape)")
+                       "resy=12, spp=1); print(mi.render(scene).shape); "
+                       "from mi_heightfield import crs_units; print(crs_units.projected_unit(2264))")
     assert loaded.returncode == 0, loaded.stderr
     assert loaded.stdout.split() == [str(lib / 'mi_heightfield' / '__init__.py'), '(12,', '16,',
-                                     '3)']
+                                     '3)', '9003']  # the EPSG units' table is package data
     traced = run('-m', 'mi_heightfield', 'trace', '--width', '16', '-o', 'dem.png')
     assert traced.returncode == 0 and (elsewhere / 'dem.png').is_file(), traced.stderr
     rendered = run('-m', 'mi_heightfield', 'render', str(SCENES / 'terrain.xml'), '-o',
