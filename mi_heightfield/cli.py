@@ -19,10 +19,10 @@ CLUSTER_SPP = 64
 
 
 def _georeferenced(path):
-    """Whether the file ``path`` is a GeoTIFF that can be placed on its ground (else says
-    why not on standard error)."""
-    from .geotiff import GeoReferenceError, georeference
-    if not path.lower().endswith(('.tif', '.tiff')):
+    """Whether the file ``path`` is a GeoTIFF or an SRTM tile that can be placed on its
+    ground (else says why not on standard error)."""
+    from .geotiff import GEOREFERENCED_SUFFIXES, GeoReferenceError, georeference
+    if not path.lower().endswith(GEOREFERENCED_SUFFIXES):
         return False
     try:
         georeference(path)
@@ -444,9 +444,10 @@ def main(argv=None):
                                 help='trace a height field from an oblique camera and write '
                                      'a shaded PNG')
     trace.add_argument('--input', default='dem',
-                       help="height map file (EXR, PNG, PFM, NPY, GeoTIFF: placed on its "
-                            "ground, true relief times the exaggeration), a quoted glob "
-                            "pattern of GeoTIFF tiles of one DEM ('tiles/*.tif': one field), "
+                       help="height map file (EXR, PNG, PFM, NPY, GeoTIFF or SRTM .hgt: "
+                            "placed on its ground, true relief times the exaggeration), a "
+                            "quoted glob pattern of tiles of one DEM ('tiles/*.tif', "
+                            "'srtm/*.hgt': one field), "
                             "or 'dem' for matplotlib's sample DEM (default)")
     trace.add_argument('--scale', type=_factor,
                        help="height scale for a file (default: a GeoTIFF's true relief; "

@@ -76,6 +76,9 @@ from .files import file_problem, unreadable
 from .heightmap import HeightMapError, StoredBand, checked_grid_shape
 
 EXTRA = "pip install 'mi-heightfield[geotiff]'"
+#: Suffixes of the files :func:`georeference` places: GeoTIFFs, and SRTM tiles
+#: (:mod:`mi_heightfield.srtm`).
+GEOREFERENCED_SUFFIXES = ('.tif', '.tiff', '.hgt', '.hgt.zip')
 #: GeoTIFF's ``GTRasterTypeGeoKey``: sample values stand for the pixel's area (the
 #: raster point of a sample is its pixel's centre), or for a point at its corner.
 PIXEL_IS_AREA, PIXEL_IS_POINT = 1, 2
@@ -567,7 +570,7 @@ def _angular_unit(metadata, path):
 
 
 @dataclass(frozen=True)
-class _Crs:
+class Crs:
     """What :func:`georeference` needs of a CRS: its name (:attr:`GeoReference.crs`), the
     unit of a projected one's coordinates in words, or a geographic one's angular unit
     (its name, degrees per unit)."""
@@ -577,11 +580,11 @@ class _Crs:
 
 
 def _geokey_crs(metadata, path):
-    """The :class:`_Crs` the GeoKeys ``metadata`` name."""
+    """The :class:`Crs` the GeoKeys ``metadata`` name."""
     if _model_type(metadata, path) == MODEL_GEOGRAPHIC:
-        return _Crs(_crs_name(metadata, 'GeographicTypeGeoKey', 'GeogCitationGeoKey'),
+        return Crs(_crs_name(metadata, 'GeographicTypeGeoKey', 'GeogCitationGeoKey'),
                     angular=_angular_unit(metadata, path))
-    return _Crs(_crs_name(metadata, 'ProjectedCSTypeGeoKey', 'PCSCitationGeoKey'),
+    return Crs(_crs_name(metadata, 'ProjectedCSTypeGeoKey', 'PCSCitationGeoKey'),
                 units=_linear_units(metadata))
 
 
@@ -615,7 +618,7 @@ def _children(node, keywords):
 
 
 def _wkt_crs(side_car, path):
-    """The :class:`_Crs` of the WKT of ``side_car``'s SRS (a compound CRS's horizontal
+    """The :class:`Crs` of the WKT of ``side_car``'s SRS (a compound CRS's horizontal
     one, a bound CRS's source, a WKT 2 geodetic CRS of ellipsoidal axes as geographic):
     its authority's code, else its name; a projected or local CRS's unit, a geographic
     one's angular unit (degrees without one). A CRS of another kind (geocentric, a vertical
@@ -645,10 +648,10 @@ def _wkt_crs(side_car, path):
                                         f"its SRS is no WKT ({error!r})")) from None
     crs = f"{ids[0][1]}:{ids[0][2]}" if ids else f"a user-defined CRS ({name})"
     if planar:
-        return _Crs(crs, units=unit[0] if unit else "the CRS's units")
+        return Crs(crs, units=unit[0] if unit else "the CRS's units")
     if geographic:
         degrees = 1.0 if unit is None else unit[1] * 180 / np.pi
-        return _Crs(crs, angular=('degrees', 1.0) if np.isclose(degrees, 1, rtol=1e-12, atol=0)
+        return Crs(crs, angular=('degrees', 1.0) if np.isclose(degrees, 1, rtol=1e-12, atol=0)
                     else (f"units of {unit[1]:g} rad", degrees))
     raise _unplaceable(
         f"{path}: its side-car {side_car.name} gives it a CRS of kind {root[0]} ({name}), "
@@ -657,7 +660,7 @@ def _wkt_crs(side_car, path):
 
 
 def _crs(metadata, side_car, source, path):
-    """The :class:`_Crs` of the GeoTIFF ``path``, from the first source GDAL (3.6) reads it
+    """The :class:`Crs` of the GeoTIFF ``path``, from the first source GDAL (3.6) reads it
     from: its side-car's SRS, else its GeoKeys. Without either its coordinates may be
     degrees or metres (a world file names no CRS), so the file is refused: ``source``
     names its georeferencing."""
@@ -703,7 +706,8 @@ def georeference(path, origin=None):
     """The :class:`GeoReference` of the GeoTIFF ``path`` (see the module docstring), from
     its georeferencing and CRS as GDAL reads them: its side-car ``.aux.xml`` first (its
     GeoTransform and SRS), then its own tags (model tags and GeoKeys), then its world file
-    (``.tfw``, ``.tifw`` or ``.wld``, which names no CRS).
+    (``.tfw``, ``.tifw`` or ``.wld``, which names no CRS); or of the SRTM tile ``path``
+    (:mod:`mi_heightfield.srtm`: its name places it).
 
     ``origin``, CRS coordinates ``(x, y)`` (in the CRS's own units: degrees, or its angular
     unit, for a geographic one), puts the ground's origin there instead of at the raster's
@@ -728,7 +732,7 @@ class RasterGrid:
     dx: float
     dy: float
     offset: float
-    crs: _Crs
+    crs: Crs
 
     @property
     def first_sample(self):
@@ -738,7 +742,11 @@ class RasterGrid:
 
 def raster_grid(path):
     """The :class:`RasterGrid` of the GeoTIFF ``path``, from its georeferencing and CRS as
-    GDAL reads them (see :func:`georeference`)."""
+    GDAL reads them (see :func:`georeference`), or of the SRTM tile ``path`` (``.hgt``,
+    ``.hgt.zip``: :func:`mi_heightfield.srtm.tile_grid`)."""
+    from . import srtm  # which reads this module's grids
+    if srtm.is_tile(path):
+        return srtm.tile_grid(path)
     with _opened(path) as tif:
         page = _image_page(tif, path)
         rows, cols = checked_grid_shape((page.imagelength, page.imagewidth), str(path))

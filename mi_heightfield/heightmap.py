@@ -73,7 +73,9 @@ _FAR_SENTINELS = (-99999.0, -32768.0, -32767.0, -9999.0)
 #: Samples per block of the scans for invalid samples and sentinels (masks of 1 MiB).
 _SCAN_BLOCK = 1 << 20
 _REMEDY = "pass nodata_fill='min' or 'nearest' to fill them, or clean the data"
-_SUPPORTED = ('.exr', '.png', '.pfm', '.npy', '.tif', '.tiff')
+_SUPPORTED = ('.exr', '.png', '.pfm', '.npy', '.tif', '.tiff', '.hgt', '.hgt.zip')
+#: SRTM tiles' suffixes (:mod:`mi_heightfield.srtm`).
+_SRTM = ('.hgt', '.hgt.zip')
 
 
 class HeightMapError(ValueError):
@@ -144,13 +146,15 @@ def read_height_file(path, *, channel=None, nodata=None, nodata_fill='error',
       ``nodata_fill='keep'``). A band GDAL reads through a scale and an offset gives the
       heights stored value x scale + offset; ``nodata``, like the file's, is a stored
       value.
+    * ``.hgt``, ``.hgt.zip``: an SRTM tile (:mod:`mi_heightfield.srtm`), its band named
+      ``'1'``, -32768 its no-data value, as GDAL reads it.
 
     ``nodata``, ``nodata_fill`` and ``fill`` are passed to :func:`as_height_grid`; the
     :class:`HeightFile` keeps the no-data value used (the file's too), in the units of
     the heights, which later heights given for the same field must not hold either.
     """
     path = check_height_file(path, decode_unknown=False)
-    suffix = path.suffix.lower()
+    suffix = _format_suffix(path)
     if suffix == '.npy' and channel is not None:
         raise HeightMapError(
             f"{path}: channel={channel!r} only applies to image files; "
@@ -187,7 +191,7 @@ def check_height_file(path, decode_unknown=True):
     problem = file_problem(path)  # first: a folder has no extension to be refused for
     if problem:
         raise HeightMapError(problem)
-    suffix = path.suffix.lower()
+    suffix = _format_suffix(path)
     if suffix not in _SUPPORTED:
         raise HeightMapError(
             f"{path}: unsupported file extension {suffix or '(none)'!r}; "
@@ -201,6 +205,13 @@ def check_height_file(path, decode_unknown=True):
     elif decode_unknown:
         _read_checked(path, suffix)
     return path
+
+
+def _format_suffix(path):
+    """The suffix that tells the format of the file ``path``, in lower case: its last one,
+    but ``.hgt.zip`` for a zipped SRTM tile."""
+    name = path.name.lower()
+    return '.hgt.zip' if name.endswith('.hgt.zip') else path.suffix.lower()
 
 
 def _is_tiff(path):
@@ -230,12 +241,15 @@ def _checked_call(path, call, *args):
 
 def _declared_shape(path, suffix):
     """The shape of the samples the height map file ``path`` declares in its header, read
-    without decoding them (``.npy``, ``.png``, ``.exr``, ``.pfm``; a GeoTIFF's reader checks
-    its own), or None where the header cannot be read so (the reader then says why). A
+    without decoding them (``.npy``, ``.png``, ``.exr``, ``.pfm``; an SRTM tile's by its
+    size; a GeoTIFF's reader checks its own), or None where the header cannot be read so (the reader then says why). A
     grid too large for a field had been refused only once decoded: a 65536^2 16-bit PNG
     takes 8 GiB as codes and 16 GiB as heights, and a compressed EXR of a few kilobytes
     can declare as much."""
     try:
+        if suffix in _SRTM:  # by its size (a zipped one's member's)
+            from .srtm import tile_shape
+            return tile_shape(path)
         if suffix == '.npy':
             with open(path, 'rb') as file:
                 version = np.lib.format.read_magic(file)
@@ -272,6 +286,9 @@ def _read_channels(path, suffix):
     if suffix in ('.tif', '.tiff'):
         from .geotiff import read_geotiff
         return read_geotiff(path)
+    if suffix in _SRTM:
+        from .srtm import read_tile
+        return read_tile(path)
     if suffix == '.exr':
         import OpenEXR
         with OpenEXR.File(str(path), separate_channels=True) as exr:

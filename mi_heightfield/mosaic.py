@@ -1,4 +1,5 @@
-"""GeoTIFF tiles of one DEM read as one height field: a mosaic.
+"""GeoTIFF tiles of one DEM, or SRTM tiles (:mod:`mi_heightfield.srtm`), read as one height
+field: a mosaic.
 
 A DEM often comes in tiles, and tiles of N x N pixels, whose neighbour starts one pixel on,
 leave a crack one cell wide between them when each is a field of its own
@@ -23,7 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .geotiff import GeoReferenceError, RasterGrid, placed_grid, raster_grid
+from .geotiff import (GEOREFERENCED_SUFFIXES, GeoReferenceError, RasterGrid, placed_grid,
+                      raster_grid)
 from .heightmap import HeightFile, HeightMapError, checked_grid_shape
 
 #: The characters that make a ``filename`` a glob pattern of tiles.
@@ -39,16 +41,18 @@ def is_pattern(name):
 
 def tile_paths(pattern):
     """The files the glob ``pattern`` (absolute, or relative to the working directory)
-    matches, sorted by name; refused where it matches none, or a file that is not a TIFF."""
+    matches, sorted by name; refused where it matches none, or a file that is neither a
+    TIFF nor an SRTM tile."""
     paths = sorted(Path(path) for path in glob.glob(str(pattern)) if Path(path).is_file())
     if not paths:
         raise HeightMapError(f"{pattern}: the pattern matches no file; give the tiles' folder "
                              f"and a pattern such as 'tiles/*.tif'")
-    others = [path.name for path in paths if path.suffix.lower() not in ('.tif', '.tiff')]
+    others = [path.name for path in paths
+              if not path.name.lower().endswith(GEOREFERENCED_SUFFIXES)]
     if others:
-        raise HeightMapError(f"{pattern}: a mosaic is made of GeoTIFF tiles, but the pattern "
-                             f"also matches {', '.join(others[:3])}; narrow it to the .tif "
-                             f"files")
+        raise HeightMapError(f"{pattern}: a mosaic is made of GeoTIFF or SRTM tiles, but the "
+                             f"pattern also matches {', '.join(others[:3])}; narrow it to "
+                             f"the .tif or .hgt files")
     return paths
 
 

@@ -22,9 +22,13 @@ class Preview:
 
 
 def perspective_sensor(origin, target, width, height=None, fov=45.0):
-    """A pinhole camera at ``origin`` looking at ``target`` with +z up."""
+    """A pinhole camera at ``origin`` looking at ``target`` with +z up, its clip planes at
+    1e-4 and 1e3 times the distance between them: Mitsuba's defaults (0.01 and 10^4 units)
+    had cut every ray short of a georeferenced DEM 100 km wide, 150 km away."""
+    distance = float(np.linalg.norm(np.subtract(target, origin)))
     return mi.load_dict({
         'type': 'perspective', 'fov': fov,
+        'near_clip': 1e-4 * distance, 'far_clip': 1e3 * distance,
         'to_world': mi.ScalarTransform4f().look_at(origin=origin, target=target, up=[0, 0, 1]),
         'film': {'type': 'hdrfilm', 'width': width,
                  'height': width if height is None else height}})

@@ -8,10 +8,11 @@
      - Description
    * - ``filename``
      - string
-     - Height map file: float EXR, 8/16-bit PNG (raw integer codes), PFM, ``.npy``, or
-       GeoTIFF (``.tif``, ``.tiff``; needs the extra ``geotiff``), rows as stored; or, with
-       ``georeference``, a glob pattern (``tiles/*.tif``) of GeoTIFF tiles of one DEM, laid
-       into one field by their georeferencing (:mod:`mi_heightfield.mosaic`).
+     - Height map file: float EXR, 8/16-bit PNG (raw integer codes), PFM, ``.npy``,
+       GeoTIFF (``.tif``, ``.tiff``; needs the extra ``geotiff``) or an SRTM tile (``.hgt``,
+       ``.hgt.zip``), rows as stored; or, with ``georeference``, a glob pattern
+       (``tiles/*.tif``, ``srtm/*.hgt``) of tiles of one DEM, laid into one field by their
+       georeferencing (:mod:`mi_heightfield.mosaic`).
        Exactly one of ``filename`` and ``data``.
    * - ``data``
      - tensor
@@ -41,7 +42,7 @@
        product.
    * - ``georeference``
      - boolean
-     - Place a GeoTIFF on its ground: object space maps to x east, y north in the CRS's
+     - Place a GeoTIFF or an SRTM tile on its ground: object space maps to x east, y north in the CRS's
        units (metres for degrees) from the raster's centre, so the field spans its true
        size, and ``z = scale * height`` (``scale`` is then the vertical exaggeration for
        heights in the ground's units). North-up rows need a mirror, whose downward normals
@@ -136,7 +137,7 @@ import drjit as dr
 import mitsuba as mi
 
 from . import heightmap, leaf as leaves
-from .geotiff import georeference
+from .geotiff import GEOREFERENCED_SUFFIXES, georeference
 from .mosaic import is_pattern, mosaic_georeference, read_mosaic
 from .mipmap import MaxMipmap
 from .parameters import (bool_parameter, described, integer_parameter, real_parameter,
@@ -174,8 +175,8 @@ def _read_heights(props, reading):
         if is_pattern(_string(props, 'filename', None)):
             if not _bool(props, 'georeference', False):
                 raise HeightFieldError(
-                    "heightfield: a 'filename' pattern names GeoTIFF tiles, which are laid "
-                    "into one field by their georeferencing: set 'georeference' to true")
+                    "heightfield: a 'filename' pattern names GeoTIFF or SRTM tiles, which are "
+                    "laid into one field by their georeferencing: set 'georeference' to true")
             read = read_mosaic(_filename(props), reading)
         else:
             read = reading.read(_filename(props))
@@ -256,9 +257,10 @@ def _placement(props):
                                    "GeoTIFF; set 'georeference' to true, or drop it")
         return matrix, np.eye(4), flip_normals, None, None
     path = _filename(props) if 'filename' in props else ''
-    if not path.lower().endswith(('.tif', '.tiff')):
-        raise HeightFieldError("heightfield: 'georeference' places a GeoTIFF on its ground; "
-                               "give a .tif 'filename', or place other data with 'to_world'")
+    if not path.lower().endswith(GEOREFERENCED_SUFFIXES):
+        raise HeightFieldError("heightfield: 'georeference' places a GeoTIFF or an SRTM tile "
+                               "on its ground; give a .tif or .hgt 'filename', or place "
+                               "other data with 'to_world'")
     ground = mosaic_georeference(path, origin) if is_pattern(path) else georeference(path, origin)
     return matrix, ground.matrix, flip_normals != ground.flip_normals, ground, origin
 

@@ -20,6 +20,7 @@ neighbours' border, each a field of its own, must merge and meet the rays the ra
 import json
 import re
 import shutil
+import zipfile
 
 import numpy as np
 import pytest
@@ -127,8 +128,13 @@ def ground_of(info):
 
 @pytest.mark.parametrize('name', VARIANTS)
 def test_a_file_gdal_writes_is_read_as_gdal_reads_it(tmp_path, name):
-    path = written(tmp_path, name, VARIANTS[name])
-    heights, valid, info = as_gdal_reads(path, tmp_path)
+    assert_read_as_gdal_reads(written(tmp_path, name, VARIANTS[name]), tmp_path)
+
+
+def assert_read_as_gdal_reads(path, folder):
+    """The heights of the valid samples, the voids, the ground and the CRS of the file
+    ``path`` as the package reads them are GDAL's."""
+    heights, valid, info = as_gdal_reads(path, folder)
     ours = read_height_file(path, nodata_fill='min').heights
     assert ours.shape == heights.shape and (~valid).sum() >= 8
     # float32 heights: the scaled bands' values x scale + offset as GDAL's, to their rounding
@@ -147,6 +153,48 @@ def test_a_file_gdal_writes_is_read_as_gdal_reads_it(tmp_path, name):
         assert ground.crs.startswith(f'EPSG:{code[0]}')
     else:
         assert ground.crs.startswith(('EPSG:4326', 'a user-defined CRS ('))
+
+
+#: The edges of the pixels of SRTM tile N36W085 at 3 arc-seconds: west, south, east, north.
+SRTM_BOUNDS = (-85 - 1 / 2400, 36 - 1 / 2400, -84 + 1 / 2400, 37 + 1 / 2400)
+
+
+@pytest.mark.parametrize('name', ['N36W085.hgt', 'N36W085.SRTMGL3.hgt.zip'])
+def test_an_srtm_tile_gdal_writes_is_read_as_gdal_reads_it(tmp_path, name):
+    """The test DEM laid into the 3-arc-second tile that holds it (its other samples voids)
+    and written by GDAL's SRTMHGT driver; zipped as NASA serves SRTMGL3's tiles."""
+    gdal('gdalwarp', '-q', '-r', 'near', '-te', *SRTM_BOUNDS, '-ts', 1201, 1201, '-dstnodata',
+         -32768, INT16_FILE, tmp_path / 'tile.tif')
+    gdal('gdal_translate', '-q', '-of', 'SRTMHGT', tmp_path / 'tile.tif',
+         tmp_path / 'N36W085.hgt')
+    if name.endswith('.zip'):
+        with zipfile.ZipFile(tmp_path / name, 'w', zipfile.ZIP_DEFLATED) as archive:
+            archive.write(tmp_path / 'N36W085.hgt', 'N36W085.hgt')
+    assert_read_as_gdal_reads(tmp_path / name, tmp_path)
+
+
+def test_srtm_tiles_read_as_one_field_are_the_mosaic_gdalbuildvrt_makes(tmp_path):
+    """Two tiles side by side, written by GDAL's SRTMHGT driver from one raster: they share
+    the column on their common meridian, and merge into GDAL's mosaic of them."""
+    rng = np.random.default_rng(7)
+    heights = rng.integers(-50, 3000, (1201, 2401)).astype(np.int16)
+    write_geotiff(tmp_path / 'raster.tif', GEOGRAPHIC_POINT_KEYS, heights,
+                  pixel_scale=(1 / 1200, 1 / 1200, 0.0), tiepoint=(0, 0, 0, -85.0, 37.0, 0))
+    for name, column in (('N36W085.hgt', 0), ('N36W084.hgt', 1200)):
+        gdal('gdal_translate', '-q', '-of', 'SRTMHGT', '-srcwin', column, 0, 1201, 1201,
+             tmp_path / 'raster.tif', tmp_path / name)
+    tiles = sorted(tmp_path.glob('*.hgt'))
+    gdal('gdalbuildvrt', '-q', tmp_path / 'mosaic.vrt', *tiles)
+    gdal('gdal_translate', '-q', tmp_path / 'mosaic.vrt', tmp_path / 'mosaic.tif')
+    pattern = str(tmp_path / 'N36W08?.hgt')
+    field = mi.load_dict({'type': 'heightfield', 'filename': pattern, 'georeference': True})
+    np.testing.assert_array_equal(np.array(mi.traverse(field)['data']), heights)
+    ours, theirs = mosaic_georeference(pattern), georeference(tmp_path / 'mosaic.tif')
+    assert [*ours.centre, *ours.size] == pytest.approx([*theirs.centre, *theirs.size],
+                                                        rel=1e-12)
+    assert ours.crs == theirs.crs == 'EPSG:4326 (degrees, here in metres)'
+    assert read_height_file(tmp_path / 'mosaic.tif').heights.tobytes() == heights.astype(
+        np.float32).tobytes()
 
 
 def test_tiles_read_as_one_field_are_the_mosaic_gdalbuildvrt_makes(tmp_path):

@@ -175,8 +175,8 @@ def test_a_scene_file_names_its_tiles_relative_to_itself(tmp_path):
     ('lattice', r"block_1_1\.tif: its first sample lies 8\.5 columns and 8 rows from "
                 r"block_0_0\.tif's, off the lattice"),
     ('none', r"matches no file; give the tiles' folder"),
-    ('other', r"also matches notes\.txt; narrow it to the \.tif files"),
-    ('plain', r"a 'filename' pattern names GeoTIFF tiles.*set 'georeference' to true"),
+    ('other', r"also matches notes\.txt; narrow it to the \.tif or \.hgt files"),
+    ('plain', r"a 'filename' pattern names GeoTIFF or SRTM tiles.*set 'georeference' to true"),
 ])
 def test_tiles_that_do_not_make_one_raster_are_refused(tmp_path, problem, message):
     heights = heights_of()

@@ -1,0 +1,154 @@
+"""SRTM tiles (``.hgt``, ``.hgt.zip``): their names, sizes, byte order, voids, placement and
+mosaics, on tiles written here byte by byte as SRTM's are (GDAL's own reading of the tiles
+its SRTMHGT driver writes is in ``test_gdal_agreement.py``)."""
+
+import re
+import zipfile
+
+import numpy as np
+import pytest
+
+import mitsuba as mi
+from mi_heightfield.geotiff import degree_lengths, georeference
+from mi_heightfield.heightmap import HeightMapError, check_height_file, read_height_file
+from mi_heightfield.scene import SceneGeometry
+from mi_heightfield.srtm import tile_corner
+
+
+def write_tile(path, heights):
+    """An SRTM tile of ``heights`` (rows x cols): big-endian int16, no header."""
+    np.asarray(heights, dtype='>i2').tofile(path)
+    return path
+
+
+def tile_heights(seed, rows=1201, cols=1201, top=4000):
+    return np.random.default_rng(seed).integers(-100, top, (rows, cols)).astype(np.int16)
+
+
+@pytest.mark.parametrize('name, corner', [
+    ('N36W085.hgt', (36, -85)), ('s12e130.hgt', (-12, 130)), ('N00E000.hgt', (0, 0)),
+    ('S90W180.hgt', (-90, -180)), ('N36W085.SRTMGL1.hgt.zip', (36, -85)),
+])
+def test_the_name_places_the_tile(name, corner):
+    assert tile_corner(name) == corner
+
+
+@pytest.mark.parametrize('name, message', [
+    ('dem.hgt', r"dem\.hgt: an SRTM tile's name places it \(e\.g\. N36W085\.hgt.*'dem\.hgt' "
+                r"does not begin so; rename it"),
+    ('N36W85.hgt', r"does not begin so"),
+    ('N95E000.hgt', r"latitude 95, longitude 0, where no tile lies"),
+    ('N10E190.hgt', r"latitude 10, longitude 190, where no tile lies"),
+])
+def test_a_name_that_places_no_tile_is_refused(tmp_path, name, message):
+    path = write_tile(tmp_path / name, np.zeros((1201, 1201)))
+    with pytest.raises(HeightMapError, match=message):
+        read_height_file(path)
+
+
+def test_heights_are_big_endian_rows_north_first(tmp_path):
+    heights = tile_heights(1)
+    heights[0, :3] = [258, -1, 8848]
+    path = write_tile(tmp_path / 'N27E086.hgt', heights)
+    read = read_height_file(path).heights
+    assert read.dtype == np.float32 and read.shape == (1201, 1201)
+    np.testing.assert_array_equal(read, heights)
+    assert list(read[0, :3]) == [258, -1, 8848]  # 0x0102 is 258, not 513
+
+
+@pytest.mark.parametrize('rows, cols', [(1201, 1201), (3601, 3601), (3601, 1801)])
+def test_the_size_tells_the_grid_and_the_name_its_place(tmp_path, rows, cols):
+    path = write_tile(tmp_path / 'N51E010.hgt', np.zeros((rows, cols)))
+    ground = georeference(path)
+    assert ground.centre == pytest.approx((10.5, 51.5), rel=1e-15)
+    east, north = degree_lengths(51.5)
+    assert ground.size == pytest.approx((east, north), rel=1e-12)  # one degree each way
+    assert ground.crs == 'EPSG:4326 (degrees, here in metres)' and ground.units == 'metre'
+    assert ground.flip_normals  # the northern row first: a mirror, as for a north-up GeoTIFF
+
+
+@pytest.mark.parametrize('nbytes', [0, 1000, 2 * 1201 * 1201 - 2, 2 * 1201 * 1201 + 1])
+def test_a_file_of_another_size_is_refused_before_it_is_read(tmp_path, nbytes):
+    path = tmp_path / 'N36W085.hgt'
+    path.write_bytes(bytes(nbytes))
+    message = (rf"N36W085\.hgt: {nbytes:,} bytes, where an SRTM tile of 2-byte samples is "
+               r"1201 x 1201 \(2,884,802 bytes\), 3601 x 3601 .*1801 x 3601 .*fetch it again")
+    with pytest.raises(HeightMapError, match=message):
+        check_height_file(path)
+    with pytest.raises(HeightMapError, match=message):
+        read_height_file(path)
+
+
+def test_voids_are_missing_samples(tmp_path):
+    heights = tile_heights(2)
+    heights[100, 200] = -32768
+    path = write_tile(tmp_path / 'N36W085.hgt', heights)
+    with pytest.raises(HeightMapError, match=r"N36W085\.hgt \(SRTM void value -32768\.0\): 1 "
+                                             r"invalid samples.*\(100, 200\); pass nodata_fill"):
+        read_height_file(path)
+    filled = read_height_file(path, nodata_fill='min')
+    assert filled.heights[100, 200] == np.delete(heights.ravel(), 100 * 1201 + 200).min()
+    assert filled.nodata == -32768
+    kept = read_height_file(path, nodata_fill='keep').heights
+    assert kept[100, 200] == -32768
+
+
+def test_a_zipped_tile_is_read_as_its_member(tmp_path):
+    heights = tile_heights(3)
+    write_tile(tmp_path / 'n36w085.hgt', heights)
+    path = tmp_path / 'N36W085.SRTMGL1.hgt.zip'
+    with zipfile.ZipFile(path, 'w', zipfile.ZIP_DEFLATED) as archive:
+        archive.writestr('readme.txt', 'SRTMGL1')
+        archive.write(tmp_path / 'n36w085.hgt', 'n36w085.hgt')  # the member in either case
+    np.testing.assert_array_equal(read_height_file(path).heights, heights)
+    assert georeference(path).centre == georeference(tmp_path / 'n36w085.hgt').centre
+    check_height_file(path)
+
+
+def test_a_zip_without_the_tiles_member_is_refused(tmp_path):
+    path = tmp_path / 'N36W085.hgt.zip'
+    with zipfile.ZipFile(path, 'w') as archive:
+        archive.writestr('N37W085.hgt', bytes(2 * 1201 * 1201))
+    with pytest.raises(HeightMapError, match=r"N36W085\.hgt\.zip: a zipped SRTM tile holds "
+                                             r"N36W085\.hgt, and this one holds N37W085\.hgt; "
+                                             r"unzip it"):
+        read_height_file(path)
+
+
+def test_tiles_of_a_pattern_merge_into_one_field_and_meet_vertical_rays_at_their_samples(
+        tmp_path):
+    """2 x 2 tiles that repeat each other's border samples, as SRTM's do: one field of
+    2401 x 2401 samples, and a vertical ray over a sample meets it at its height, seams and
+    corners included (heights of 20 m at most: a ray's position in float32 metres, 1e5 from
+    the origin, is off by 0.008 m, which steeper cells would turn into more height)."""
+    whole = tile_heights(4, 2401, 2401, top=-80)
+    for row, north in ((0, 37), (1200, 36)):
+        for col, west in ((0, 85), (1200, 84)):
+            write_tile(tmp_path / f'N{north - 1:02d}W{west:03d}.hgt',
+                       whole[row:row + 1201, col:col + 1201])
+    scene = mi.load_dict({'type': 'scene', 'dem': {
+        'type': 'heightfield', 'filename': str(tmp_path / '*.hgt'), 'georeference': True,
+        'leaf': 'triangles'}})
+    field = scene.shapes()[0]
+    np.testing.assert_array_equal(np.array(mi.traverse(field)['data']), whole)
+    assert field.ground.centre == (-84.0, 36.0)  # the mosaic's centre: the shared corner
+    rng = np.random.default_rng(5)
+    rows, cols = rng.integers(0, 2401, (2, 2000))
+    rows[:3], cols[:3] = 1200, (0, 1200, 2400)  # on the seams and their crossing
+    east, north = degree_lengths(36.0)
+    x, y = (cols - 1200) / 1200 * east, (1200 - rows) / 1200 * north
+    ray = mi.Ray3f(mi.Point3f(x, y, np.full(x.size, 1e4)), mi.Vector3f(0, 0, -1))
+    t = SceneGeometry(scene).ray_intersect_preliminary(ray).t.numpy()
+    np.testing.assert_allclose(1e4 - t, whole[rows, cols], atol=5e-3)
+
+
+def test_trace_previews_a_tile_on_its_ground(tmp_path, capsys):
+    """A tile is 100 km wide, its preview's camera 150 km away: beyond the clip planes of
+    Mitsuba's default camera (10 km), which had left every ray short of it (0% hit)."""
+    from mi_heightfield import cli
+    from mi_heightfield.terrain import jacksboro_terrain
+    path = write_tile(tmp_path / 'N36W084.hgt', jacksboro_terrain(1201))
+    output = tmp_path / 'preview.png'
+    assert cli.main(['trace', '--input', str(path), '--width', '64', '-o', str(output)]) == 0
+    assert float(re.search(r'([\d.]+)% hit', capsys.readouterr().out).group(1)) > 40
+    assert output.is_file()
