@@ -18,18 +18,21 @@ import numpy as np
 CLUSTER_SPP = 64
 
 
-def _georeferenced(path):
-    """Whether the file ``path`` is a GeoTIFF or an SRTM tile that can be placed on its
-    ground (else says why not on standard error)."""
+def _ground(path):
+    """The :class:`~mi_heightfield.geotiff.GeoReference` of the file ``path``, a GeoTIFF or
+    an SRTM tile, or of the tiles a pattern ``path`` names; None for another file, or one
+    that cannot be placed on its ground (which says why on standard error)."""
     from .geotiff import GEOREFERENCED_SUFFIXES, GeoReferenceError, georeference
+    from .mosaic import is_pattern, mosaic_georeference
+    if is_pattern(path):
+        return mosaic_georeference(path)
     if not path.lower().endswith(GEOREFERENCED_SUFFIXES):
-        return False
+        return None
     try:
-        georeference(path)
+        return georeference(path)
     except GeoReferenceError as error:  # readable, but not placed on a ground
         print(f"mi-heightfield: {error}; previewing it over [-1, 1]^2", file=sys.stderr)
-        return False
-    return True
+        return None
 
 
 def _field_dict(args):
@@ -51,16 +54,17 @@ def _field_dict(args):
         params['data'] = tensor(jacksboro_dem())
         params['scale'] = 2.0 / east_west * args.exaggeration
         params['to_world'] = mi.ScalarTransform4f().scale([1, north_south / east_west, 1])
-    elif is_pattern(args.input):  # GeoTIFF tiles, read as one field on their ground
-        params['filename'] = args.input
-        params['georeference'] = True
     else:
-        problem = file_problem(args.input)  # the shape's words would speak of a scene file
-        if problem:
+        problem = None if is_pattern(args.input) else file_problem(args.input)
+        if problem:  # the shape's words would speak of a scene file
             raise ValueError(f"--input {problem}")
+        ground = _ground(args.input)  # tiles of a pattern: one field on their ground
         params['filename'] = args.input
-        params['georeference'] = _georeferenced(args.input)
-        params['scale'] = (1.0 if args.scale is None else args.scale) * args.exaggeration
+        params['georeference'] = ground is not None
+        # A georeferenced file's true relief: its heights' unit over its ground's
+        true_relief = (ground and ground.true_relief_scale) or 1.0
+        params['scale'] = (true_relief if args.scale is None else args.scale) * \
+            args.exaggeration
     return params
 
 
@@ -450,7 +454,8 @@ def main(argv=None):
                             "'srtm/*.hgt': one field), "
                             "or 'dem' for matplotlib's sample DEM (default)")
     trace.add_argument('--scale', type=_factor,
-                       help="height scale for a file (default: a GeoTIFF's true relief; "
+                       help="height scale for a file (default: a georeferenced file's true "
+                            "relief, by its heights' unit and its ground's; "
                             "other files a relief of a tenth of the field's half-width, "
                             "times the exaggeration)")
     trace.add_argument('--channel', help="the channel of a file of several (e.g. G, or a "

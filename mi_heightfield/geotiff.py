@@ -234,8 +234,8 @@ def _side_car(path):
     try:
         root = ElementTree.parse(sidecar).getroot()
         bands = {int(band.get('band', 1)): {field.tag: field.text.strip() for field in band
-                                            if field.tag in ('NoDataValue', 'Scale', 'Offset')
-                                            and field.text}
+                                            if field.tag in ('NoDataValue', 'Scale', 'Offset',
+                                                             'UnitType') and field.text}
                  for band in root.iter('PAMRasterBand')}
         for fields in bands.values():
             for name in set(fields) & {'Scale', 'Offset'}:
@@ -251,27 +251,41 @@ def _side_car(path):
     return _SideCar(sidecar.name, bands, geotransform, srs)
 
 
-def _tag_factors(page, path):
-    """``{band number: (scale, offset)}`` of the bands the GDAL_METADATA tag of ``page``
-    (the file ``path``) gives an item of role ``scale`` or ``offset`` (the other one is 1
-    or 0 then, as GDAL reads it), e.g. heights stored as int16 decimetres with scale 0.1.
-    A tag that cannot be read is refused: what the stored values mean is not known."""
-    factors = {}
+def _tag_items(page, path):
+    """``{band number: {role: value}}`` of the GDAL_METADATA tag of ``page`` (the file
+    ``path``): its items of role ``scale`` or ``offset`` (numbers; the other one is 1 or 0
+    then, as GDAL reads it: e.g. heights stored as int16 decimetres with scale 0.1) and
+    ``unittype`` (the unit of the band's values, text). A tag that cannot be read is
+    refused: what the stored values mean is not known."""
+    items = {}
     tag = page.tags.get(_METADATA_TAG)
     try:
-        items = () if tag is None else \
+        found = () if tag is None else \
             ElementTree.fromstring(str(tag.value).strip('\x00 ')).iter('Item')
-        for item in items:
-            if item.get('role') in ('scale', 'offset') and item.get('sample') is not None:
-                band = factors.setdefault(int(item.get('sample')) + 1, {})
-                band[item.get('role')] = float(item.text)
+        for item in found:
+            role = item.get('role')
+            if role in ('scale', 'offset', 'unittype') and item.get('sample') is not None:
+                band = items.setdefault(int(item.get('sample')) + 1, {})
+                band[role] = (item.text or '').strip() if role == 'unittype' \
+                    else float(item.text)
     except (ElementTree.ParseError, TypeError, ValueError) as error:
         raise HeightMapError(
             f"{path}: its GDAL_METADATA tag cannot be read ({error}), so whether GDAL reads "
             f"its bands through a scale and an offset is not known; have GDAL write the "
             f"file again: gdal_translate {path} rewritten.tif") from None
-    return {band: (values.get('scale', 1.0), values.get('offset', 0.0))
-            for band, values in factors.items()}
+    return items
+
+
+def _vertical_units(metadata):
+    """The unit of the heights that the GeoKeys ``metadata`` name, as GDAL reads them: the
+    unit of the vertical CRS of ``VerticalCSTypeGeoKey``, else EPSG's name of the
+    ``VerticalUnitsGeoKey`` unit; None where they name neither."""
+    crs, code = metadata.get('VerticalCSTypeGeoKey'), metadata.get('VerticalUnitsGeoKey')
+    unit = crs_units.vertical_unit(crs) if crs is not None else None
+    code = unit if unit is not None else code
+    if code is None or int(code) == USER_DEFINED:
+        return None
+    return crs_units.length_unit_name(code) or f"EPSG unit {int(code)}"
 
 
 def _stored_bands(page, side_car, path):
@@ -280,13 +294,15 @@ def _stored_bands(page, side_car, path):
     or offset that is not finite is refused: no height follows from it."""
     tag = page.tags.get(_NODATA_TAG)
     tag_nodata = None if tag is None else str(tag.value).strip('\x00 ')
-    factors = _tag_factors(page, path)
+    items = _tag_items(page, path)
+    vertical = _vertical_units(page.geotiff_tags or {})
     bands, count = {}, page.samplesperpixel
     for number in range(1, count + 1):
-        fields = side_car.get(number, {})
-        scale, offset = factors.get(number, (float(fields.get('Scale', 1.0)),
-                                             float(fields.get('Offset', 0.0))))
-        where = "its GDAL_METADATA tag" if number in factors else f"its side-car {path}.aux.xml"
+        fields, tagged = side_car.get(number, {}), items.get(number, {})
+        factors = {'scale', 'offset'} & set(tagged)
+        scale, offset = (tagged.get('scale', 1.0), tagged.get('offset', 0.0)) if factors else \
+            (float(fields.get('Scale', 1.0)), float(fields.get('Offset', 0.0)))
+        where = "its GDAL_METADATA tag" if factors else f"its side-car {path}.aux.xml"
         if not np.isfinite([scale, offset]).all():
             raise HeightMapError(
                 f"{path}: {where} gives band {number} the scale {scale!r} and offset "
@@ -300,7 +316,9 @@ def _stored_bands(page, side_car, path):
             nodata, source = tag_nodata, "GDAL no-data tag"
             fix = (f"fix the tag (GDAL_NODATA): gdal_edit.py -a_nodata <value> {path} "
                    f"(-unsetnodata to remove it)")
-        bands[str(number)] = StoredBand(nodata, source, fix, scale, offset)
+        # The unit GDAL gives the band: the tag's, the side-car's, the vertical CRS's.
+        units = tagged.get('unittype') or fields.get('UnitType') or vertical
+        bands[str(number)] = StoredBand(nodata, source, fix, scale, offset, units)
     return bands
 
 
@@ -360,6 +378,17 @@ class GeoReference:
                          # centre, unless an origin was given)
     size: tuple          # ground (east-west, north-south) between the outer sample centres
     crs: str             # the CRS as the file names it (EPSG code or citation)
+    height_units: str = None  # of the heights (its first band's), as GDAL names the band's
+                              # unit type ('metre', 'US survey foot', 'ft', ...), or None
+
+    @property
+    def true_relief_scale(self):
+        """The ``scale`` that draws the relief true to the ground (times any exaggeration):
+        metres per height unit over metres per ground unit, 1 where they agree; None where
+        either unit is not known (:func:`mi_heightfield.crs_units.metres_per_unit`)."""
+        heights, ground = (crs_units.metres_per_unit(units)
+                           for units in (self.height_units, self.units))
+        return None if heights is None or ground is None else heights / ground
 
     @property
     def to_world(self):
@@ -733,6 +762,7 @@ class RasterGrid:
     dy: float
     offset: float
     crs: Crs
+    height_units: str = None  # of its (first band's) heights, as GDAL names them, or None
 
     @property
     def first_sample(self):
@@ -747,14 +777,15 @@ def raster_grid(path):
     from . import srtm  # which reads this module's grids
     if srtm.is_tile(path):
         return srtm.tile_grid(path)
+    side_car = _side_car(path)
     with _opened(path) as tif:
         page = _image_page(tif, path)
         rows, cols = checked_grid_shape((page.imagelength, page.imagewidth), str(path))
         metadata = page.geotiff_tags or {}
-    side_car = _side_car(path)
+        units = _stored_bands(page, side_car.bands, path)['1'].units
     x0, y0, dx, dy, offset, source = _grid(metadata, side_car, path)
     return RasterGrid(rows, cols, x0, y0, dx, dy, offset,
-                      _crs(metadata, side_car, source, path))
+                      _crs(metadata, side_car, source, path), units)
 
 
 def placed_grid(grid, origin, path):
@@ -782,4 +813,5 @@ def placed_grid(grid, origin, path):
     matrix[:2, 3] = shift
     return GeoReference(matrix=matrix, flip_normals=bool(half_x * half_y < 0), units=units,
                         centre=tuple(map(float, at)),
-                        size=(2 * abs(float(half_x)), 2 * abs(float(half_y))), crs=name)
+                        size=(2 * abs(float(half_x)), 2 * abs(float(half_y))), crs=name,
+                        height_units=grid.height_units)

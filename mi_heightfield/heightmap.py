@@ -109,6 +109,7 @@ class StoredBand:
     nodata_fix: str = ''        # how to fix a no-data value that is no number
     scale: float = 1.0          # height = stored value x scale + offset
     offset: float = 0.0
+    units: str = None           # of the heights, as GDAL names the band's unit type, or None
 
     @property
     def unscale(self):

@@ -88,7 +88,7 @@ def mosaic_grid(paths):
     cols = max(col + grid.cols for (_, col), grid in zip(places, grids))
     checked_grid_shape((rows, cols), f"the mosaic of {len(paths)} tiles")
     mosaic = RasterGrid(rows, cols, x0 + left * first.dx, y0 + top * first.dy, first.dx,
-                        first.dy, 0.0, first.crs)
+                        first.dy, 0.0, first.crs, first.height_units)
     return mosaic, places
 
 

@@ -262,7 +262,22 @@ def _placement(props):
                                "on its ground; give a .tif or .hgt 'filename', or place "
                                "other data with 'to_world'")
     ground = mosaic_georeference(path, origin) if is_pattern(path) else georeference(path, origin)
+    if 'scale' not in props:
+        _warn_of_other_height_units(ground, path)
     return matrix, ground.matrix, flip_normals != ground.flip_normals, ground, origin
+
+
+def _warn_of_other_height_units(ground, path):
+    """Warn through Mitsuba's log where the georeferenced file ``path`` names its heights'
+    unit and it is not its ground's (heights in feet over a ground in metres, say): without
+    a ``scale`` its relief is then drawn out of proportion, by the units' ratio."""
+    ratio = ground.true_relief_scale
+    if ratio is not None and not np.isclose(ratio, 1.0, rtol=1e-9, atol=0):
+        mi.Log(mi.LogLevel.Warn,
+               f"{path}: its heights are in {ground.height_units} and its ground in "
+               f"{ground.units}, so at scale 1 its relief is drawn {1 / ratio:.4g}x as high "
+               f"as it is; for the true relief give scale={ratio:.9g} (times any "
+               f"exaggeration: GeoReference.true_relief_scale)")
 
 
 def _ground_origin(props):

@@ -33,6 +33,8 @@ TILE_SHAPES = {2 * 1201 * 1201: (1201, 1201), 2 * 3601 * 3601: (3601, 3601),
                2 * 3601 * 1801: (3601, 1801)}
 #: SRTM's void value.
 VOID = -32768
+#: The heights' unit, as GDAL names it.
+UNITS = 'm'
 #: The tile's name: hemisphere, latitude, hemisphere, longitude, then a dot.
 _NAME = re.compile(r'([NS])(\d\d)([EW])(\d\d\d)\.', re.IGNORECASE)
 
@@ -104,15 +106,15 @@ def read_tile(path):
     else:
         data = Path(path).read_bytes()
     heights = np.frombuffer(data, dtype='>i2').reshape(rows, cols).astype(np.int16)
-    band = StoredBand(nodata=str(VOID), nodata_source="SRTM void value")
+    band = StoredBand(nodata=str(VOID), nodata_source="SRTM void value", units=UNITS)
     return {'1': heights}, {'1': band}, None
 
 
 def tile_grid(path):
     """The :class:`~mi_heightfield.geotiff.RasterGrid` of the tile ``path``: GDAL's
     geotransform of it (the corners of its pixels, whose centres are its samples), in
-    EPSG:4326."""
+    EPSG:4326, its heights in metres."""
     (rows, cols), (latitude, longitude) = tile_shape(path), tile_corner(path)
     dx, dy = 1.0 / (cols - 1), -1.0 / (rows - 1)
     return RasterGrid(rows, cols, longitude - dx / 2, latitude + 1 - dy / 2, dx, dy, 0.5,
-                      Crs('EPSG:4326', angular=ANGULAR_UNITS[9102]))
+                      Crs('EPSG:4326', angular=ANGULAR_UNITS[9102]), UNITS)

@@ -8,8 +8,9 @@ that Debian's ``proj-data`` installs (a dependency of ``gdal-bin``)::
 
     python3 tests/epsg_units_data.py [path/to/proj.db]
 
-The table holds EPSG's units of length (code: name), every projected
-CRS's unit of length as runs of consecutive codes that share it, and the geographic CRSs
+The table holds EPSG's units of length (code: name and metres per unit), every projected
+and vertical CRS's unit of length as runs of consecutive codes that share it, and the
+geographic CRSs
 whose angular unit is not the degree (EPSG's grads of the Paris meridian's CRSs; its
 "degree minute second hemisphere" codes hold degrees in a GeoTIFF, as GDAL reads them).
 """
@@ -52,18 +53,19 @@ def table_from_proj_db(path=PROJ_DB):
     try:
         (epsg,), (proj,) = (db.execute("SELECT value FROM metadata WHERE key = ?", (key,))
                             .fetchone() for key in ('EPSG.VERSION', 'PROJ.VERSION'))
-        lengths = {str(code): name for code, name in db.execute(
-            "SELECT code, name FROM unit_of_measure WHERE auth_name = 'EPSG' "
+        lengths = {str(code): [name, factor] for code, name, factor in db.execute(
+            "SELECT code, name, conv_factor FROM unit_of_measure WHERE auth_name = 'EPSG' "
             "AND type = 'length' AND deprecated = 0 AND name NOT LIKE '% per %' "
             "ORDER BY CAST(code AS INTEGER)")}
         projected = _runs(db.execute(_AXIS_UNIT.format(table='projected_crs', where='')))
+        vertical = _runs(db.execute(_AXIS_UNIT.format(table='vertical_crs', where='')))
         geographic = _runs(db.execute(_AXIS_UNIT.format(
             table='geodetic_crs', where="AND crs.type = 'geographic 2D' AND axis.uom_code "
                                         f"NOT IN {DEGREE_UNITS}")))
     finally:
         db.close()
     return {'source': f"PROJ {proj}'s proj.db, EPSG {epsg}", 'length_units': lengths,
-            'projected': projected, 'geographic': geographic}
+            'projected': projected, 'vertical': vertical, 'geographic': geographic}
 
 
 def main():

@@ -42,3 +42,11 @@ def test_geographic_crss_in_grads_and_in_degrees():
     assert crs_units.geographic_unit(4807) == 9105  # NTF (Paris)
     assert {crs_units.geographic_unit(code) for code in (4326, 4269, 4258, 4808)} == {None}
     assert crs_units.length_unit_name(9001) == 'metre' and crs_units.length_unit_name(9102) is None
+
+
+def test_vertical_crss_and_the_lengths_of_units():
+    assert crs_units.length_unit_name(crs_units.vertical_unit(6360)) == 'US survey foot'
+    assert crs_units.vertical_unit(5703) == 9001 and crs_units.vertical_unit(4326) is None
+    assert crs_units.metres_per_unit("Clarke's foot") == 0.3047972654  # EPSG's names
+    assert crs_units.metres_per_unit(' FT ') == 0.3048  # GDAL's unit types, in any case
+    assert crs_units.metres_per_unit('furlong') is None and crs_units.metres_per_unit(None) is None

@@ -5,13 +5,14 @@ test DEM (``geotiff_data.INT16_FILE``: int16, EPSG:4326, voids under the no-data
 the ways DEMs come: the GeoTIFF profiles, cloud-optimised, BigTIFF, each compression and
 predictor, PixelIsPoint, scaled and offset bands, per-dataset masks instead of a no-data
 value, other sample types, a world file, GeoTIFF 1.1's keys (which leave the units to the
-CRS's code: also in UTM, State Plane feet, Indian yards and grads), a vertical CRS, and
-warped into other CRSs (Web Mercator, UTM, NAD27 UTM, State Plane in US survey feet,
-polar stereographic, ESRI's Albers, a Transverse Mercator with a datum shift, NTF (Paris)
-in grads). Each
-file is then read twice: by GDAL (``gdalinfo -json``, and ``gdal_translate`` of its band and
+CRS's code: also in UTM, State Plane feet, Indian yards and grads), vertical CRSs (heights
+in metres, and in US survey feet, also by a side-car), and warped into other CRSs (Web
+Mercator, UTM, NAD27 UTM, State Plane in US survey feet, polar stereographic, ESRI's
+Albers, a Transverse Mercator with a datum shift, NTF (Paris) in grads); SRTM tiles, by
+GDAL's SRTMHGT driver. Each file is then read twice: by GDAL (``gdalinfo -json``, and ``gdal_translate`` of its band and
 mask band into plain float64 and byte TIFFs) and by the package. The heights of the valid
-samples, the voids, the CRS and its unit, and the ground's centre and size must be GDAL's.
+samples, the voids, the CRS and its unit, the heights' unit, and the ground's centre and
+size must be GDAL's.
 Tiles cut from the DEM with ``gdal_translate -srcwin`` and read as one field (a ``filename``
 pattern) must be the raster ``gdalbuildvrt`` mosaics from them; tiles that repeat their
 neighbours' border, each a field of its own, must merge and meet the rays the raster meets.
@@ -70,6 +71,8 @@ VARIANTS = {
     'state plane feet': 'EPSG:2264',
     'state plane feet with geotiff 1.1 keys': ('EPSG:2264', '-co', 'GEOTIFF_VERSION=1.1'),
     'indian yards with geotiff 1.1 keys': ('EPSG:24370', '-co', 'GEOTIFF_VERSION=1.1'),
+    'heights in us survey feet': 'EPSG:32616+6360',
+    'heights in us survey feet, baseline': ('EPSG:32616+6360', '-co', 'PROFILE=BASELINE'),
     'paris grads': 'EPSG:4807',
     'paris grads with geotiff 1.1 keys': ('EPSG:4807', '-co', 'GEOTIFF_VERSION=1.1'),
     'polar stereographic': 'EPSG:3413',
@@ -148,11 +151,24 @@ def assert_read_as_gdal_reads(path, folder):
     # The unit of the coordinates (a geographic CRS's degrees become metres)
     unit = re.search(r'CS\[Cartesian,2\].*?LENGTHUNIT\["([^"]+)"', wkt, re.S)
     assert ground.units == (unit.group(1) if unit else 'metre')
-    code = re.findall(r'ID\["EPSG",(\d+)\]\]$', wkt)
-    if code and not wkt.startswith('COMPOUNDCRS'):  # else named by its parts, or its name
-        assert ground.crs.startswith(f'EPSG:{code[0]}')
-    else:
-        assert ground.crs.startswith(('EPSG:4326', 'a user-defined CRS ('))
+    # The heights' unit: the band's unit type (from a vertical CRS, a side-car, a tag)
+    assert ground.height_units == info['bands'][0].get('unit')
+    # The CRS by its EPSG code; a compound one's by its horizontal part's, else by its name
+    code = re.search(r'ID\["EPSG",(\d+)\]\],\s*VERTCRS' if wkt.startswith('COMPOUNDCRS')
+                     else r'ID\["EPSG",(\d+)\]\]$', wkt)
+    assert ground.crs.startswith(f'EPSG:{code.group(1)}' if code else 'a user-defined CRS (')
+
+
+@pytest.mark.parametrize('unit, metres', [('ft', 0.3048), ('m', 1.0), ('furlong', None)])
+def test_a_band_unit_gdal_edit_gives_is_the_heights_unit(tmp_path, unit, metres):
+    """``gdal_edit.py -units`` writes the band's unit into the GDAL_METADATA tag, which GDAL
+    reads before a vertical CRS's unit: the heights' unit, and their ratio to the ground's
+    metres (None for a unit of no known length)."""
+    path = written(tmp_path, 'feet', VARIANTS['heights in us survey feet'])
+    gdal('gdal_edit.py', '-units', unit, path)
+    assert_read_as_gdal_reads(path, tmp_path)
+    ground = georeference(path)
+    assert ground.height_units == unit and ground.true_relief_scale == metres
 
 
 #: The edges of the pixels of SRTM tile N36W085 at 3 arc-seconds: west, south, east, north.

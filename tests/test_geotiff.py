@@ -1359,3 +1359,42 @@ def test_georeferenced_tiles_without_a_ground_origin_are_warned_of_as_stacked(tm
         load_dict({'type': 'scene', 'dem': {'type': 'heightfield', 'georeference': True,
                                             'filename': str(tmp_path / 'tile_*.tif')}})
     assert not any('on top of one another' in warning for warning in warnings)
+
+
+@pytest.mark.parametrize('keys, units', [
+    ({4099: 9002}, 'foot'),                      # VerticalUnitsGeoKey
+    ({4096: 6360}, 'US survey foot'),            # VerticalCSTypeGeoKey: NAVD88 height (ftUS)
+    ({4096: 6360, 4099: 9001}, 'US survey foot'),  # the vertical CRS's, as GDAL reads it
+    ({4096: 5703}, 'metre'),                     # NAVD88 height
+    ({4096: 32767, 4099: 9003}, 'US survey foot'),  # a user-defined vertical CRS's key
+    ({4096: 32767}, None), ({}, None),
+])
+def test_the_heights_unit_is_read_from_the_vertical_geokeys(tmp_path, keys, units):
+    write_geotiff(tmp_path / 'dem.tif', {**POINT_KEYS, **keys}, pixel_scale=(10.0, 10.0, 0.0),
+                  tiepoint=(0.0, 0.0, 0.0, 500000.0, 4000000.0, 0.0))
+    ground = georeference(tmp_path / 'dem.tif')
+    assert ground.height_units == units
+    metres = {'foot': 0.3048, 'US survey foot': 1200 / 3937, 'metre': 1.0}.get(units)
+    assert ground.true_relief_scale == (None if metres is None else pytest.approx(metres,
+                                                                                rel=1e-15))
+
+
+def test_heights_in_feet_over_metres_warn_without_a_scale_and_trace_draws_true_relief(
+        tmp_path, capsys):
+    path = tmp_path / 'feet.tif'
+    write_geotiff(path, {**POINT_KEYS, 4096: 6360}, pixel_scale=(10.0, 10.0, 0.0),
+                  tiepoint=(0.0, 0.0, 0.0, 500000.0, 4000000.0, 0.0))
+    field = {'type': 'heightfield', 'filename': str(path), 'georeference': True}
+    with logged_warnings() as warnings:
+        mi.load_dict(field)
+    assert len(warnings) == 1 and re.search(
+        r"feet\.tif: its heights are in US survey foot and its ground in metre, so at scale 1 "
+        r"its relief is drawn 3\.281x as high as it is; for the true relief give "
+        r"scale=0\.30480061", warnings[0])
+    with logged_warnings() as warnings:
+        mi.load_dict({**field, 'scale': 2 * 1200 / 3937})  # an exaggeration of 2
+    assert warnings == []
+    assert cli.main(['trace', '--input', str(path), '--width', '16', '-o',
+                     str(tmp_path / 'feet.png'), '--exaggeration', '2']) == 0
+    scale = float(re.search(r'scale=([\d.]+)', capsys.readouterr().out).group(1))
+    assert scale == pytest.approx(2 * 1200 / 3937, rel=1e-7)  # float32
