@@ -12,8 +12,8 @@ unless it is a void there. The voids and the samples no tile holds (a tile missi
 rectangle) are missing samples of the mosaic, filled or refused by ``nodata_fill`` over the
 whole of it, as the raster ``gdalbuildvrt`` and ``gdal_translate`` make of the tiles is
 (``'nearest'`` fills a void at a tile's border from the tile beside it as well). The tiles
-must share a CRS and a pixel size, and lie on one lattice of samples (to a millionth of a
-pixel).
+must share a CRS, a pixel size and the unit of their heights where they name it, and lie on
+one lattice of samples (to a millionth of a pixel).
 
 The field is then one shape, one mipmap and one traversal: no crack, no table of tiles to
 walk, one copy of the samples.
@@ -26,6 +26,7 @@ import numpy as np
 
 from .geotiff import (GEOREFERENCED_SUFFIXES, GeoReferenceError, RasterGrid, placed_grid,
                       raster_grid)
+from .crs_units import metres_per_unit
 from .heightmap import HeightFile, HeightMapError, checked_grid_shape
 
 #: The characters that make a ``filename`` a glob pattern of tiles.
@@ -56,6 +57,17 @@ def tile_paths(pattern):
     return paths
 
 
+def _other_units(units, others):
+    """Whether two tiles' heights' units (as GDAL names them, or None) are surely not one:
+    both named, and of other lengths (or, where a length is not known, other names)."""
+    if units is None or others is None:
+        return False
+    lengths = [metres_per_unit(name) for name in (units, others)]
+    if None in lengths:
+        return units.strip().lower() != others.strip().lower()
+    return not np.isclose(*lengths, rtol=1e-9, atol=0)
+
+
 def mosaic_grid(paths):
     """``(grid, places)``: the :class:`~mi_heightfield.geotiff.RasterGrid` of the mosaic of
     the GeoTIFF tiles ``paths`` and each tile's ``(row, col)`` in it."""
@@ -66,6 +78,11 @@ def mosaic_grid(paths):
             raise GeoReferenceError(
                 f"{path}: its CRS is {grid.crs.name}, {paths[0].name}'s {first.crs.name}; the "
                 f"tiles of a mosaic share one: reproject them (gdalwarp -t_srs)")
+        if _other_units(grid.height_units, first.height_units):
+            raise GeoReferenceError(
+                f"{path}: its heights are in {grid.height_units}, {paths[0].name}'s in "
+                f"{first.height_units}; the tiles of a mosaic share a unit of height: convert "
+                f"them to one (gdal_calc.py --calc 'A*<factor>')")
         if not np.allclose([grid.dx, grid.dy], [first.dx, first.dy], rtol=1e-9, atol=0):
             raise GeoReferenceError(
                 f"{path}: its pixels are {grid.dx!r} x {grid.dy!r}, {paths[0].name}'s "

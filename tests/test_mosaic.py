@@ -172,6 +172,8 @@ def test_a_scene_file_names_its_tiles_relative_to_itself(tmp_path):
     ('crs', r"block_1_1\.tif: its CRS is EPSG:4326.*EPSG:32616; the tiles of a mosaic share "
             r"one: reproject them"),
     ('pixel', r"block_1_1\.tif: its pixels are 15\.0 x -15\.0.*share a pixel size"),
+    ('units', r"block_1_1\.tif: its heights are in US survey foot, block_0_0\.tif's in metre; "
+              r"the tiles of a mosaic share a unit of height: convert them"),
     ('lattice', r"block_1_1\.tif: its first sample lies 8\.5 columns and 8 rows from "
                 r"block_0_0\.tif's, off the lattice"),
     ('none', r"matches no file; give the tiles' folder"),
@@ -188,6 +190,11 @@ def test_tiles_that_do_not_make_one_raster_are_refused(tmp_path, problem, messag
                       tiepoint=(0.0, 0.0, 0.0, 10.0, 46.0, 0.0))
     elif problem == 'pixel':
         write_geotiff(odd, POINT_KEYS, tile, pixel_scale=(SPACING / 2, SPACING / 2, 0.0),
+                      tiepoint=(0.0, 0.0, 0.0, CORNER[0] + 8 * SPACING, CORNER[1] - 8 * SPACING,
+                                0.0))
+    elif problem == 'units':  # NAVD88 height (ftUS) beside NAVD88 height
+        write_blocks(tmp_path, heights, keys={**POINT_KEYS, 4096: 5703})
+        write_geotiff(odd, {**POINT_KEYS, 4096: 6360}, tile, pixel_scale=(SPACING, SPACING, 0.0),
                       tiepoint=(0.0, 0.0, 0.0, CORNER[0] + 8 * SPACING, CORNER[1] - 8 * SPACING,
                                 0.0))
     elif problem == 'lattice':
