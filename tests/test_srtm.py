@@ -152,3 +152,12 @@ def test_trace_previews_a_tile_on_its_ground(tmp_path, capsys):
     assert cli.main(['trace', '--input', str(path), '--width', '64', '-o', str(output)]) == 0
     assert float(re.search(r'([\d.]+)% hit', capsys.readouterr().out).group(1)) > 40
     assert output.is_file()
+
+
+def test_a_corrupt_zip_is_named(tmp_path):
+    path = tmp_path / 'N36W085.SRTMGL1.hgt.zip'
+    path.write_bytes(b'PK\x03\x04 cut short')
+    for read in (check_height_file, read_height_file):
+        with pytest.raises(HeightMapError, match=r"cannot read .*N36W085\.SRTMGL1\.hgt\.zip: "
+                                                 r"File is not a zip file"):
+            read(path)
