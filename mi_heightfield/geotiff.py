@@ -788,6 +788,13 @@ def raster_grid(path):
                       _crs(metadata, side_car, source, path), units)
 
 
+def nearest_turn(longitude, reference, degrees=1.0):
+    """``longitude`` (in units of ``degrees`` degrees) moved by whole turns to lie within
+    half a turn of ``reference``."""
+    turn = 360.0 / degrees
+    return longitude - turn * np.round((longitude - reference) / turn)
+
+
 def placed_grid(grid, origin, path):
     """The :class:`GeoReference` of samples on ``grid`` (a :class:`RasterGrid`), the ground's
     origin at CRS coordinates ``origin`` (None: the grid's centre); ``path`` names the
@@ -799,6 +806,9 @@ def placed_grid(grid, origin, path):
     shift = np.subtract(centre, at)
     if crs.angular is not None:
         name, degrees = crs.angular
+        # East of the origin the short way round: a tile across the antimeridian from it
+        # (179 E beside 180 W) lies beside it, not a whole turn away.
+        shift[0] = nearest_turn(shift[0], 0.0, degrees)
         first, last = (degrees * (y0 + dy * (offset + row)) for row in (0, rows - 1))
         _checked_latitudes(first, last, crs.name, path,
                            None if origin is None else degrees * at[1])

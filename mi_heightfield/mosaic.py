@@ -13,7 +13,8 @@ rectangle) are missing samples of the mosaic, filled or refused by ``nodata_fill
 whole of it, as the raster ``gdalbuildvrt`` and ``gdal_translate`` make of the tiles is
 (``'nearest'`` fills a void at a tile's border from the tile beside it as well). The tiles
 must share a CRS, a pixel size and the unit of their heights where they name it, and lie on
-one lattice of samples (to a millionth of a pixel).
+one lattice of samples (to a millionth of a pixel). Geographic tiles across the antimeridian
+(179 E beside 180 W) lie side by side, the short way round from the first tile.
 
 The field is then one shape, one mipmap and one traversal: no crack, no table of tiles to
 walk, one copy of the samples.
@@ -24,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .geotiff import (GEOREFERENCED_SUFFIXES, GeoReferenceError, RasterGrid, placed_grid,
-                      raster_grid)
+from .geotiff import (GEOREFERENCED_SUFFIXES, GeoReferenceError, RasterGrid, nearest_turn,
+                      placed_grid, raster_grid)
 from .crs_units import metres_per_unit
 from .heightmap import HeightFile, HeightMapError, checked_grid_shape
 
@@ -92,6 +93,8 @@ def mosaic_grid(paths):
     places = []
     for path, grid in zip(paths, grids):
         x, y = grid.first_sample
+        if first.crs.angular is not None:  # across the antimeridian: beside the first tile
+            x = nearest_turn(x, x0, first.crs.angular[1])
         place = np.array([(y - y0) / first.dy, (x - x0) / first.dx])
         if np.abs(place - np.round(place)).max() > LATTICE_TOLERANCE * max(1.0, *np.abs(place)):
             raise GeoReferenceError(

@@ -161,3 +161,28 @@ def test_a_corrupt_zip_is_named(tmp_path):
         with pytest.raises(HeightMapError, match=r"cannot read .*N36W085\.SRTMGL1\.hgt\.zip: "
                                                  r"File is not a zip file"):
             read(path)
+
+
+# The eastern tile first by name, or (in lower case) the western one.
+@pytest.mark.parametrize('east_name', ['S17E179.hgt', 's17e179.hgt'])
+def test_tiles_across_the_antimeridian_lie_side_by_side(tmp_path, east_name):
+    """Fiji's tiles 179 E and 180 W: one field 2° wide centred on 180°, not 360° of voids
+    (gdalbuildvrt's reading), whichever tile comes first; and as two fields placed by one
+    ``ground_origin``, side by side."""
+    whole = tile_heights(8, 1201, 2401, top=-80)
+    folder = tmp_path / 'tiles'
+    folder.mkdir()
+    write_tile(folder / east_name, whole[:, :1201])
+    write_tile(folder / 'S17W180.hgt', whole[:, 1200:])
+    field = mi.load_dict({'type': 'heightfield', 'filename': str(folder / '*.hgt'),
+                          'georeference': True})
+    np.testing.assert_array_equal(np.array(mi.traverse(field)['data']), whole)
+    assert np.remainder(field.ground.centre[0], 360) == pytest.approx(180, abs=1e-9)
+    east, north = degree_lengths(-16.5)
+    assert field.ground.size == pytest.approx((2 * east, north), rel=1e-12)
+    tiles = [mi.load_dict({'type': 'heightfield', 'filename': str(path), 'georeference': True,
+                           'ground_origin': [180.0, -16.5, 0.0]})
+             for path in folder.glob('*.hgt')]
+    boxes = sorted((tile.bbox().min.x, tile.bbox().max.x) for tile in tiles)
+    assert boxes[0][1] == pytest.approx(boxes[1][0], abs=1e-2) == pytest.approx(0.0, abs=1e-2)
+    assert boxes[1][1] - boxes[0][0] == pytest.approx(2 * east, rel=1e-6)
