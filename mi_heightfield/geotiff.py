@@ -35,7 +35,10 @@ Bands (:func:`read_geotiff`) as GDAL reads them: a band's no-data value is its
 ``NoDataValue`` in the side-car ``.aux.xml`` (GDAL's PAM), else the GDAL_NODATA tag's; its
 scale and offset are the GDAL_METADATA tag's items of role ``scale`` and ``offset`` for it,
 else the side-car's ``Scale`` and ``Offset`` (GDAL 3.6 reads them in these orders), and its
-heights are ``stored value x scale + offset``, its no-data value a stored value.
+heights are ``stored value x scale + offset``, its no-data value a stored value. The unit
+of its heights is GDAL's unit type of the band: the GDAL_METADATA tag's item of role
+``unittype``, else the side-car's ``UnitType``, else the unit of the vertical CRS of
+``VerticalCSTypeGeoKey``, else ``VerticalUnitsGeoKey``'s (:attr:`GeoReference.height_units`).
 
 Georeferencing (:func:`georeference`): the field's object space ``[-1, 1]^2`` spans the
 raster's sample centres, and a north-up GeoTIFF stores its northern row first, so row 0
@@ -612,9 +615,9 @@ def _geokey_crs(metadata, path):
     """The :class:`Crs` the GeoKeys ``metadata`` name."""
     if _model_type(metadata, path) == MODEL_GEOGRAPHIC:
         return Crs(_crs_name(metadata, 'GeographicTypeGeoKey', 'GeogCitationGeoKey'),
-                    angular=_angular_unit(metadata, path))
+                   angular=_angular_unit(metadata, path))
     return Crs(_crs_name(metadata, 'ProjectedCSTypeGeoKey', 'PCSCitationGeoKey'),
-                units=_linear_units(metadata))
+               units=_linear_units(metadata))
 
 
 def _wkt_tree(text):
@@ -681,7 +684,7 @@ def _wkt_crs(side_car, path):
     if geographic:
         degrees = 1.0 if unit is None else unit[1] * 180 / np.pi
         return Crs(crs, angular=('degrees', 1.0) if np.isclose(degrees, 1, rtol=1e-12, atol=0)
-                    else (f"units of {unit[1]:g} rad", degrees))
+                   else (f"units of {unit[1]:g} rad", degrees))
     raise _unplaceable(
         f"{path}: its side-car {side_car.name} gives it a CRS of kind {root[0]} ({name}), "
         f"neither projected nor geographic, which georeference does not place; reproject "
