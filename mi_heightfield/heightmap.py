@@ -194,9 +194,12 @@ def check_height_file(path, decode_unknown=True):
         raise HeightMapError(problem)
     suffix = _format_suffix(path)
     if suffix not in _SUPPORTED:
+        # A zipped DEM other than an SRTM tile named as one (NASADEM_HGT_n36w085.zip holds
+        # n36w085.hgt): its member is what a field reads.
+        unzip = "; unzip it and give the height map it holds" if suffix == '.zip' else ''
         raise HeightMapError(
             f"{path}: unsupported file extension {suffix or '(none)'!r}; "
-            f"supported are {', '.join(_SUPPORTED)}")
+            f"supported are {', '.join(_SUPPORTED)}{unzip}")
     declared = _declared_shape(path, suffix)
     if declared is not None:  # before decoding: a small file may declare gigabytes
         checked_grid_shape(declared, str(path))

@@ -186,3 +186,15 @@ def test_tiles_across_the_antimeridian_lie_side_by_side(tmp_path, east_name):
     boxes = sorted((tile.bbox().min.x, tile.bbox().max.x) for tile in tiles)
     assert boxes[0][1] == pytest.approx(boxes[1][0], abs=1e-2) == pytest.approx(0.0, abs=1e-2)
     assert boxes[1][1] - boxes[0][0] == pytest.approx(2 * east, rel=1e-6)
+
+
+def test_another_zip_is_refused_with_the_advice_to_unzip_it(tmp_path):
+    """NASADEM's ``NASADEM_HGT_n36w085.zip`` is not named as a tile is (GDAL reads it only
+    through ``/vsizip/``): the member it holds is the height map."""
+    path = tmp_path / 'NASADEM_HGT_n36w085.zip'
+    with zipfile.ZipFile(path, 'w') as archive:
+        archive.writestr('n36w085.hgt', bytes(2 * 1201 * 1201))
+    with pytest.raises(HeightMapError, match=r"unsupported file extension '\.zip'; supported "
+                                             r"are .*\.hgt, \.hgt\.zip; unzip it and give the "
+                                             r"height map it holds"):
+        read_height_file(path)
