@@ -217,7 +217,8 @@ def test_the_trace_command_previews_tiles_as_one_field(tmp_path, capsys):
     assert cli.main(['trace', '--input', str(tmp_path / 'block_*.tif'), '--width', '48',
                      '-o', str(output)]) == 0
     assert output.stat().st_size > 1000
-    assert 'HeightField[16x24 samples' in capsys.readouterr().out
+    # the default exaggeration of 3, as for one file (tiles had been drawn at scale 1)
+    assert 'HeightField[16x24 samples, scale=3.0,' in capsys.readouterr().out
 
 
 def test_geographic_tiles_make_one_field_measured_at_its_centre(tmp_path):
