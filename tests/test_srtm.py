@@ -105,10 +105,15 @@ def test_a_zipped_tile_is_read_as_its_member(tmp_path):
     check_height_file(path)
 
 
-def test_a_zip_without_the_tiles_member_is_refused(tmp_path):
-    path = tmp_path / 'N36W085.hgt.zip'
+def zip_holding(path, member):
+    """A zip file ``path`` that holds a 3-arc-second tile of zeros as ``member``."""
     with zipfile.ZipFile(path, 'w') as archive:
-        archive.writestr('N37W085.hgt', bytes(2 * 1201 * 1201))
+        archive.writestr(member, bytes(2 * 1201 * 1201))
+    return path
+
+
+def test_a_zip_without_the_tiles_member_is_refused(tmp_path):
+    path = zip_holding(tmp_path / 'N36W085.hgt.zip', 'N37W085.hgt')
     with pytest.raises(HeightMapError, match=r"N36W085\.hgt\.zip: a zipped SRTM tile holds "
                                              r"N36W085\.hgt, and this one holds N37W085\.hgt; "
                                              r"unzip it"):
@@ -191,9 +196,7 @@ def test_tiles_across_the_antimeridian_lie_side_by_side(tmp_path, east_name):
 def test_another_zip_is_refused_with_the_advice_to_unzip_it(tmp_path):
     """NASADEM's ``NASADEM_HGT_n36w085.zip`` is not named as a tile is (GDAL reads it only
     through ``/vsizip/``): the member it holds is the height map."""
-    path = tmp_path / 'NASADEM_HGT_n36w085.zip'
-    with zipfile.ZipFile(path, 'w') as archive:
-        archive.writestr('n36w085.hgt', bytes(2 * 1201 * 1201))
+    path = zip_holding(tmp_path / 'NASADEM_HGT_n36w085.zip', 'n36w085.hgt')
     with pytest.raises(HeightMapError, match=r"unsupported file extension '\.zip'; supported "
                                              r"are .*\.hgt, \.hgt\.zip; unzip it and give the "
                                              r"height map it holds"):
