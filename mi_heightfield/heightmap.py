@@ -237,8 +237,12 @@ def _checked_call(path, call, *args):
         return call(*args)
     except ImportError as exc:  # an optional reader is not installed
         raise HeightMapError(f"{path}: {exc}") from None
-    except HeightMapError:  # a readable file the readers refuse, with their reason
+    except (HeightMapError, RecursionError):  # a reason of the readers', or no file's fault
         raise
+    except SystemError as exc:  # Python's recursion limit met inside its C code (NumPy's
+        if 'recursion' in str(exc):  # .npy header: "AST constructor recursion depth
+            raise RecursionError(str(exc)) from exc  # mismatch"): no fault of the file
+        raise HeightMapError(unreadable(path, exc)) from exc
     except Exception as exc:
         raise HeightMapError(unreadable(path, exc)) from exc
 

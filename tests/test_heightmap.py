@@ -514,3 +514,22 @@ def test_a_png_holding_an_exr_passes_its_check_by_its_header(tmp_path, monkeypat
     assert heightmap.check_height_file(tmp_path / 'h.png') == tmp_path / 'h.png'
     monkeypatch.undo()
     _check_grid(load_height_file(tmp_path / 'h.png'), heights)
+
+
+def test_the_recursion_limit_met_while_reading_is_no_corrupt_file(tmp_path):
+    """Mitsuba's parallel loader nests fields' loads until Python's recursion limit; met
+    inside NumPy's reading of a ``.npy`` header it is a SystemError of Python's ``ast``, which
+    had been reported as a corrupt file: it stays a recursion error (the shape names the fix),
+    and other errors of the readers still name the file."""
+    from mi_heightfield.heightmap import _checked_call
+
+    def failing(error):
+        raise error
+
+    path = tmp_path / 'h.npy'
+    with pytest.raises(RecursionError, match='AST constructor recursion depth mismatch'):
+        _checked_call(path, failing, SystemError('AST constructor recursion depth mismatch'))
+    with pytest.raises(RecursionError):
+        _checked_call(path, failing, RecursionError('maximum recursion depth exceeded'))
+    with pytest.raises(HeightMapError, match=r"cannot read .*h\.npy: bad"):
+        _checked_call(path, failing, SystemError('bad'))
