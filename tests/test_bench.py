@@ -239,8 +239,30 @@ def test_depths_quick_run_splits_each_frame_into_its_stages(tmp_path):
             assert sum(depths.stages(r, side)) == pytest.approx(
                 r['passes'][depths.DEPTHS[-1]][side])
         assert r['sky'] > 0
+        # The kernels of the two hf_path passes pair up, and their parts add up to the pass.
+        assert sum(mmm for mmm, _ in r['kernels'].values()) == pytest.approx(
+            r['kernel_totals'][0])
+        assert sum(mesh for _, mesh in r['kernels'].values()) == pytest.approx(
+            r['kernel_totals'][2])
     for stage in depths.STAGES:
         assert f"| {stage} |" in table
+    assert '| the whole pass (its kernels) |' in table
+
+
+def test_a_pass_kernels_are_put_in_their_parts_by_the_fields_kernels():
+    from mi_heightfield.bench import kernels
+    any_hit, nearest = {'heightfield_any_hit'}, {'heightfield_traversal'}
+    # (ms, lanes, loops) of a pass with one packed wavefront: first kernel, grouping,
+    # shadow and bounce rays, shading; the same packed; the last loop; the splat.
+    field = [(100, 64, nearest), (1, 64, set()), (40, 64, any_hit), (1, 64, set()),
+             (50, 64, nearest), (20, 64, set()), (8, 16, set()), (7, 16, any_hit),
+             (9, 16, nearest), (3, 4, {'hf_path', *any_hit, *nearest}), (10, 64, set())]
+    mesh = [(ms * 2, lanes, set()) for ms, lanes, _ in field]
+    parts = kernels.parts(field, mesh)
+    assert list(parts) == list(kernels.PARTS)
+    assert [mmm for mmm, _ in parts.values()] == [100, 40, 50, 7, 9, 3, 40]
+    assert all(mesh == 2 * mmm for mmm, mesh in parts.values())
+    assert kernels.parts(field, mesh[:-1]) is None  # passes that cannot be paired
 
 
 def test_sun_elevation_is_the_sunsky_direction_angle():

@@ -10,8 +10,10 @@ depth the scenes take turns pass by pass (:func:`frames.paired_pass_seconds`).
 Differences between depths, on the two sides that share the render loop (``hf_path``),
 give what each stage of a path costs each kind of geometry: the camera rays and their hits
 (depth 1 less the sky alone), the first vertex (depth 2 less depth 1) and the later
-vertices, whose packets hold only the paths still alive (full depth less depth 2). Writes
-``depths.md`` (``depths_avx2.md`` for AVX2 kernels, see :func:`target_stem`).
+vertices, whose packets hold only the paths still alive (full depth less depth 2). A pass
+of the full depth on those two sides is also split kernel by kernel
+(:mod:`mi_heightfield.bench.kernels`). Writes ``depths.md`` (``depths_avx2.md`` for AVX2
+kernels, see :func:`target_stem`).
 """
 
 from pathlib import Path
@@ -20,6 +22,7 @@ import drjit as dr
 import mitsuba as mi
 
 from . import FIGURES, markdown_table, prose, target_stem
+from . import kernels
 from .frames import (MAX_DEPTH, PAIRED_PASSES, PAIRED_SEED, WORKLOADS, heightfield_shape,
                      mesh_shape, paired_pass_seconds, scene_dict)
 from .secondary import cpu_description
@@ -45,6 +48,15 @@ bounce ray and shading (depth 2 less depth 1); the later vertices (depth {depth}
 """
 
 STAGES = ('the sky alone', 'camera rays and their hits', 'first vertex', 'later vertices')
+
+KERNELS_NOTE = """
+One pass of the full depth on each side rendered by `hf_path`, split by Dr.Jit's kernel
+history (`execution_time` of every kernel of the pass, ms): the two passes launch the same
+kernels in the same order, paired one to one and put in a part by the field's kernel (its
+place in the pass and the traversal loops it holds). One pass each, after one untimed pass;
+`mesh with path` is the mesh's pass by Mitsuba's `path` (one kernel), for the ratio the
+goal is set in.
+"""
 
 
 def field_scene(shape, field, resolution, spp):
@@ -83,6 +95,10 @@ def measure(name, n, resolution, pass_spp):
         row['passes'][depth] = dict(zip((renderer for renderer, _, _ in SIDES), seconds))
         if depth == DEPTHS[0]:
             row['sky'] = seconds[-1]
+    passes = [kernels.pass_kernels(scenes[geometry], integrator_at(integrator, MAX_DEPTH),
+                                   pass_spp) for _, geometry, integrator in SIDES]
+    row['kernels'] = kernels.parts(passes[0], passes[2])
+    row['kernel_totals'] = [sum(ms for ms, _, _ in kernel) for kernel in passes]
     return row
 
 
@@ -117,6 +133,21 @@ def stage_table(rows):
                            'MMM - mesh (s)', "share of MMM's pass"], body)
 
 
+def kernel_table(rows):
+    body = []
+    for r in rows:
+        if r['kernels'] is None:  # the passes launched different kernels: not paired
+            continue
+        for part, (mmm, mesh) in r['kernels'].items():
+            body.append([r['workload'], r['N'], part, f"{mmm:.0f} / {mesh:.0f}"])
+        field, path, mesh = r['kernel_totals']
+        body.append([r['workload'], r['N'], 'the whole pass (its kernels)',
+                     f"{field:.0f} / {mesh:.0f}; mesh with path {path:.0f} "
+                     f"({field / path:.2f}x)"])
+    return markdown_table(['field', 'N', 'part of the pass', 'ms: MMM / mesh (both hf_path)'],
+                          body)
+
+
 def main(n=1024, resolution=(640, 360), pass_spp=16, quick=False, output=FIGURES,
          workloads=tuple(WORKLOADS)):
     """Run the benchmark for ``workloads`` (both fields) at ``n`` cells and write
@@ -133,7 +164,8 @@ def main(n=1024, resolution=(640, 360), pass_spp=16, quick=False, output=FIGURES
     text = (depth_table(rows) + '\n'
             + prose(NOTE, width=resolution[0], height=resolution[1], spp=pass_spp,
                     depth=MAX_DEPTH, passes=PAIRED_PASSES, cpu=cpu_description())
-            + '\n' + stage_table(rows) + '\n' + prose(STAGES_NOTE, depth=MAX_DEPTH))
+            + '\n' + stage_table(rows) + '\n' + prose(STAGES_NOTE, depth=MAX_DEPTH)
+            + '\n' + kernel_table(rows) + '\n' + prose(KERNELS_NOTE))
     (output / f"{target_stem('depths')}.md").write_text(text)
     print(text)
     return rows
