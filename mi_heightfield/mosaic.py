@@ -71,7 +71,7 @@ def _other_units(units, others):
 
 def mosaic_grid(paths):
     """``(grid, places)``: the :class:`~mi_heightfield.geotiff.RasterGrid` of the mosaic of
-    the GeoTIFF tiles ``paths`` and each tile's ``(row, col)`` in it."""
+    the tiles ``paths`` and each tile's rectangle in it, ``(row, col, rows, cols)``."""
     grids = [raster_grid(path) for path in paths]
     first = grids[0]
     for path, grid in zip(paths, grids):
@@ -103,13 +103,47 @@ def mosaic_grid(paths):
                 f"mosaic lie on one: resample them onto one grid (gdalwarp -tap -tr)")
         places.append(tuple(int(n) for n in np.round(place)))
     top, left = (min(place[axis] for place in places) for axis in (0, 1))
-    places = [(row - top, col - left) for row, col in places]
-    rows = max(row + grid.rows for (row, _), grid in zip(places, grids))
-    cols = max(col + grid.cols for (_, col), grid in zip(places, grids))
+    places = [(row - top, col - left, grid.rows, grid.cols)
+              for (row, col), grid in zip(places, grids)]
+    rows = max(row + height for row, _, height, _ in places)
+    cols = max(col + width for _, col, _, width in places)
     checked_grid_shape((rows, cols), f"the mosaic of {len(paths)} tiles")
     mosaic = RasterGrid(rows, cols, x0 + left * first.dx, y0 + top * first.dy, first.dx,
                         first.dy, 0.0, first.crs, first.height_units)
     return mosaic, places
+
+
+def uncovered_samples(grid, places):
+    """``(count, (row, col) of the first)`` of the samples of the mosaic ``grid`` that no
+    tile covers (``places`` as :func:`mosaic_grid` gives them), counted over the
+    rectangles the tiles' edges cut the mosaic into rather than sample by sample: tiles far
+    apart make a rectangle of gigabytes."""
+    rows = np.unique([0, grid.rows, *(r for r, _, _, _ in places),
+                      *(r + n for r, _, n, _ in places)])
+    cols = np.unique([0, grid.cols, *(c for _, c, _, _ in places),
+                      *(c + m for _, c, _, m in places)])
+    covered = np.zeros((len(rows) - 1, len(cols) - 1), dtype=bool)
+    for row, col, height, width in places:
+        covered[np.searchsorted(rows, row):np.searchsorted(rows, row + height),
+                np.searchsorted(cols, col):np.searchsorted(cols, col + width)] = True
+    areas = np.outer(np.diff(rows), np.diff(cols))
+    count = int(areas[~covered].sum())
+    if not count:
+        return 0, None
+    i, j = np.argwhere(~covered)[0]
+    return count, (int(rows[i]), int(cols[j]))
+
+
+def _refuse_uncovered(grid, places, pattern):
+    """Refuse the mosaic ``grid`` of the tiles ``pattern`` matches where its tiles (at
+    ``places``) leave samples uncovered, naming how many and the first."""
+    count, first = uncovered_samples(grid, places)
+    if count:
+        raise HeightMapError(
+            f"{pattern}: the tiles cover {grid.rows * grid.cols - count:,} of the "
+            f"{grid.rows} x {grid.cols} samples of their mosaic's rectangle, and no tile holds "
+            f"the other {count:,}, first at (row, col) = {first}; give the tiles missing from "
+            f"the rectangle, or pass nodata_fill='min' or 'nearest' to fill it")
 
 
 def read_mosaic(pattern, reading):
@@ -120,9 +154,11 @@ def read_mosaic(pattern, reading):
     tiles' voids among them, filled by ``reading.nodata_fill`` over the whole mosaic."""
     paths = tile_paths(pattern)
     grid, places = mosaic_grid(paths)
+    if reading.nodata_fill in ('error', 'keep'):  # which refuse missing samples: before
+        _refuse_uncovered(grid, places, pattern)  # the whole rectangle is allocated
     heights = np.full((grid.rows, grid.cols), np.nan, dtype=np.float32)
     nodata = None
-    for path, (row, col) in zip(paths, places):
+    for path, (row, col, _, _) in zip(paths, places):
         tile = reading.read(path, fill=False)  # its voids NaN, filled over the whole mosaic
         region = heights[row:row + tile.heights.shape[0], col:col + tile.heights.shape[1]]
         np.copyto(region, tile.heights, where=~np.isnan(tile.heights))

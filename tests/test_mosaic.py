@@ -82,8 +82,10 @@ def test_tiles_that_share_their_borders_make_the_raster_they_were_cut_from(tmp_p
 def test_a_missing_tile_is_missing_samples(tmp_path):
     heights = heights_of()
     write_blocks(tmp_path, heights, skip={(1, 1)})
-    with pytest.raises(Exception, match=r"the mosaic of 5 tiles .*block_\*\.tif \(samples no "
-                                        r"tile holds are missing\).*nodata_fill"):
+    with pytest.raises(Exception, match=r"block_\*\.tif: the tiles cover 320 of the 16 x 24 "
+                                        r"samples of their mosaic's rectangle, and no tile "
+                                        r"holds the other 64, first at \(row, col\) = \(8, 8\); "
+                                        r"give the tiles missing.*nodata_fill='min'"):
         load_dict({'type': 'scene', 'dem': mosaic(tmp_path / 'block_*.tif')})
     scene = load_dict({'type': 'scene', 'dem': mosaic(tmp_path / 'block_*.tif',
                                                       nodata_fill='min')})

@@ -201,3 +201,22 @@ def test_another_zip_is_refused_with_the_advice_to_unzip_it(tmp_path):
                                              r"are .*\.hgt, \.hgt\.zip; unzip it and give the "
                                              r"height map it holds"):
         read_height_file(path)
+
+
+def test_tiles_far_apart_are_refused_before_their_rectangle_is_allocated(tmp_path):
+    """Two tiles 40° apart span a rectangle of 1201 x 49201 samples (236 MB as float32),
+    nearly all held by no tile: refused by counting, not after filling it with voids."""
+    import tracemalloc
+    for name in ('N10E000.hgt', 'N10E040.hgt'):
+        write_tile(tmp_path / name, tile_heights(9))
+    tracemalloc.start()
+    try:
+        with pytest.raises(Exception, match=r"the tiles cover 2,884,802 of the 1201 x 49201 "
+                                            r"samples .*no tile holds the other 56,205,599, "
+                                            r"first at \(row, col\) = \(0, 1201\)"):
+            mi.load_dict({'type': 'heightfield', 'filename': str(tmp_path / '*.hgt'),
+                          'georeference': True})
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 50 * 2 ** 20
