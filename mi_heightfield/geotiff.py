@@ -81,7 +81,7 @@ from .heightmap import HeightMapError, StoredBand, checked_grid_shape
 EXTRA = "pip install 'mi-heightfield[geotiff]'"
 #: Suffixes of the files :func:`georeference` places: GeoTIFFs, and SRTM tiles
 #: (:mod:`mi_heightfield.srtm`).
-GEOREFERENCED_SUFFIXES = ('.tif', '.tiff', '.hgt', '.hgt.zip')
+GEOREFERENCED_SUFFIXES = ('.tif', '.tiff', '.hgt', '.hgt.zip', '.hgt.gz')
 #: GeoTIFF's ``GTRasterTypeGeoKey``: sample values stand for the pixel's area (the
 #: raster point of a sample is its pixel's centre), or for a point at its corner.
 PIXEL_IS_AREA, PIXEL_IS_POINT = 1, 2
@@ -776,7 +776,7 @@ class RasterGrid:
 def raster_grid(path):
     """The :class:`RasterGrid` of the GeoTIFF ``path``, from its georeferencing and CRS as
     GDAL reads them (see :func:`georeference`), or of the SRTM tile ``path`` (``.hgt``,
-    ``.hgt.zip``: :func:`mi_heightfield.srtm.tile_grid`)."""
+    ``.hgt.zip``, ``.hgt.gz``: :func:`mi_heightfield.srtm.tile_grid`)."""
     from . import srtm  # which reads this module's grids
     if srtm.is_tile(path):
         return srtm.tile_grid(path)

@@ -73,9 +73,10 @@ _FAR_SENTINELS = (-99999.0, -32768.0, -32767.0, -9999.0)
 #: Samples per block of the scans for invalid samples and sentinels (masks of 1 MiB).
 _SCAN_BLOCK = 1 << 20
 _REMEDY = "pass nodata_fill='min' or 'nearest' to fill them, or clean the data"
-_SUPPORTED = ('.exr', '.png', '.pfm', '.npy', '.tif', '.tiff', '.hgt', '.hgt.zip')
+_SUPPORTED = ('.exr', '.png', '.pfm', '.npy', '.tif', '.tiff', '.hgt', '.hgt.zip',
+              '.hgt.gz')
 #: SRTM tiles' suffixes (:mod:`mi_heightfield.srtm`).
-_SRTM = ('.hgt', '.hgt.zip')
+_SRTM = ('.hgt', '.hgt.zip', '.hgt.gz')
 
 
 class HeightMapError(ValueError):
@@ -147,8 +148,8 @@ def read_height_file(path, *, channel=None, nodata=None, nodata_fill='error',
       ``nodata_fill='keep'``). A band GDAL reads through a scale and an offset gives the
       heights stored value x scale + offset; ``nodata``, like the file's, is a stored
       value.
-    * ``.hgt``, ``.hgt.zip``: an SRTM tile (:mod:`mi_heightfield.srtm`), its band named
-      ``'1'``, -32768 its no-data value, as GDAL reads it.
+    * ``.hgt``, ``.hgt.zip``, ``.hgt.gz``: an SRTM tile (:mod:`mi_heightfield.srtm`), its
+      band named ``'1'``, -32768 its no-data value, as GDAL reads it.
 
     ``nodata``, ``nodata_fill`` and ``fill`` are passed to :func:`as_height_grid`; the
     :class:`HeightFile` keeps the no-data value used (the file's too), in the units of
@@ -213,9 +214,9 @@ def check_height_file(path, decode_unknown=True):
 
 def _format_suffix(path):
     """The suffix that tells the format of the file ``path``, in lower case: its last one,
-    but ``.hgt.zip`` for a zipped SRTM tile."""
+    but ``.hgt.zip`` or ``.hgt.gz`` for a zipped or gzipped SRTM tile."""
     name = path.name.lower()
-    return '.hgt.zip' if name.endswith('.hgt.zip') else path.suffix.lower()
+    return next((suffix for suffix in _SRTM[1:] if name.endswith(suffix)), path.suffix.lower())
 
 
 def _is_tiff(path):
@@ -250,10 +251,10 @@ def _checked_call(path, call, *args):
 def _declared_shape(path, suffix):
     """The shape of the samples the height map file ``path`` declares in its header, read
     without decoding them (``.npy``, ``.png``, ``.exr``, ``.pfm``; an SRTM tile's by its
-    size; a GeoTIFF's reader checks its own), or None where the header cannot be read so (the reader then says why). A
-    grid too large for a field had been refused only once decoded: a 65536^2 16-bit PNG
-    takes 8 GiB as codes and 16 GiB as heights, and a compressed EXR of a few kilobytes
-    can declare as much."""
+    size; a GeoTIFF's reader checks its own), or None where the header cannot be read so
+    (the reader then says why). A grid too large for a field had been refused only once
+    decoded: a 65536^2 16-bit PNG takes 8 GiB as codes and 16 GiB as heights, and a
+    compressed EXR of a few kilobytes can declare as much."""
     try:
         if suffix in _SRTM:  # by its size (a zipped one's member's)
             from .srtm import tile_shape

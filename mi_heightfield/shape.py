@@ -10,7 +10,7 @@
      - string
      - Height map file: float EXR, 8/16-bit PNG (raw integer codes), PFM, ``.npy``,
        GeoTIFF (``.tif``, ``.tiff``; needs the extra ``geotiff``) or an SRTM tile (``.hgt``,
-       ``.hgt.zip``), rows as stored; or, with ``georeference``, a glob pattern
+       ``.hgt.zip``, ``.hgt.gz``), rows as stored; or, with ``georeference``, a glob pattern
        (``tiles/*.tif``, ``srtm/*.hgt``) of tiles of one DEM, laid into one field by their
        georeferencing (:mod:`mi_heightfield.mosaic`).
        Exactly one of ``filename`` and ``data``.
@@ -42,12 +42,14 @@
        product.
    * - ``georeference``
      - boolean
-     - Place a GeoTIFF or an SRTM tile on its ground: object space maps to x east, y north in the CRS's
-       units (metres for degrees) from the raster's centre, so the field spans its true
-       size, and ``z = scale * height`` (``scale`` is then the vertical exaggeration for
-       heights in the ground's units). North-up rows need a mirror, whose downward normals
-       the field flips by itself; ``flip_normals`` keeps its meaning (see
-       :mod:`mi_heightfield.geotiff`). Default: false.
+     - Place a GeoTIFF or an SRTM tile on its ground: object space maps to x east, y north
+       in the CRS's units (metres for degrees) from the raster's centre, so the field spans
+       its true size, and ``z = scale * height`` (``scale`` is then the vertical
+       exaggeration for heights in the ground's units; without a ``scale``, heights in
+       another unit than the ground's warn, naming the scale of the true relief). North-up
+       rows need a mirror, whose downward normals the field flips by itself;
+       ``flip_normals`` keeps its meaning (see :mod:`mi_heightfield.geotiff`). Default:
+       false.
    * - ``ground_origin``
      - point
      - With ``georeference``: the CRS coordinates ``(x, y)`` (z 0) that the world origin

@@ -1,4 +1,5 @@
-"""SRTM height tiles: ``N36W085.hgt``, and NASA's zipped ``N36W085.SRTMGL1.hgt.zip``.
+"""SRTM height tiles: ``N36W085.hgt``, NASA's zipped ``N36W085.SRTMGL1.hgt.zip``, and the
+gzipped ``N36W085.hgt.gz`` of the AWS Terrain Tiles' ``skadi`` set.
 
 The Shuttle Radar Topography Mission's DEMs (SRTMGL1 and SRTMGL3, NASADEM's ``.hgt``, and
 the many mirrors of SRTM v2 and v3) come as tiles of one degree by one degree: raw
@@ -16,9 +17,12 @@ name place the tile (``N``/``S``, two digits of latitude, ``E``/``W``, three of 
 either case), the file's size tells the grid (no other size is a tile), the samples are
 points on a grid of EPSG:4326 whose south-west one lies at the named corner, and -32768 is
 the no-data value. A ``.hgt.zip`` file is read without unpacking it to disk: its member of
-the tile's seven characters and ``.hgt``, as GDAL's ``/vsizip/`` finds it.
+the tile's seven characters and ``.hgt``, as GDAL's ``/vsizip/`` finds it; a ``.hgt.gz``
+file as GDAL 3.6 reads it through ``/vsigzip/`` (its size from the gzip trailer, before any
+decompression).
 """
 
+import gzip
 import re
 import zipfile
 from pathlib import Path
@@ -39,9 +43,13 @@ UNITS = 'm'
 _NAME = re.compile(r'([NS])(\d\d)([EW])(\d\d\d)\.', re.IGNORECASE)
 
 
+#: The suffixes of SRTM tiles' files: plain, zipped, gzipped.
+SUFFIXES = ('.hgt', '.hgt.zip', '.hgt.gz')
+
+
 def is_tile(path):
-    """Whether ``path`` is named as an SRTM tile's file is (``.hgt``, ``.hgt.zip``)."""
-    return str(path).lower().endswith(('.hgt', '.hgt.zip'))
+    """Whether ``path`` is named as an SRTM tile's file is (:data:`SUFFIXES`)."""
+    return str(path).lower().endswith(SUFFIXES)
 
 
 def tile_corner(path):
@@ -81,9 +89,14 @@ def tile_shape(path):
     """``(rows, cols)`` of the tile ``path`` by its size (a zipped one's member's, without
     unpacking it): a file of any other size is refused, naming the sizes of tiles."""
     tile_corner(path)
-    if str(path).lower().endswith('.zip'):
+    name = str(path).lower()
+    if name.endswith('.zip'):
         with zipfile.ZipFile(path) as archive:
             size = _zip_member(archive, path).file_size
+    elif name.endswith('.gz'):  # the trailer's size of the data (mod 2^32: a tile is less)
+        with open(path, 'rb') as file:
+            file.seek(-4, 2)
+            size = int.from_bytes(file.read(4), 'little')
     else:
         size = Path(path).stat().st_size
     if size not in TILE_SHAPES:
@@ -100,9 +113,12 @@ def read_tile(path):
     :func:`~mi_heightfield.geotiff.read_geotiff` gives a GeoTIFF's band: the tile's samples,
     northern row first, with -32768 as its no-data value."""
     rows, cols = tile_shape(path)
-    if str(path).lower().endswith('.zip'):
+    name = str(path).lower()
+    if name.endswith('.zip'):
         with zipfile.ZipFile(path) as archive:
             data = archive.read(_zip_member(archive, path))
+    elif name.endswith('.gz'):
+        data = gzip.decompress(Path(path).read_bytes())
     else:
         data = Path(path).read_bytes()
     heights = np.frombuffer(data, dtype='>i2').reshape(rows, cols).astype(np.int16)

@@ -1,6 +1,6 @@
-"""SRTM tiles (``.hgt``, ``.hgt.zip``): their names, sizes, byte order, voids, placement and
-mosaics, on tiles written here byte by byte as SRTM's are (GDAL's own reading of the tiles
-its SRTMHGT driver writes is in ``test_gdal_agreement.py``)."""
+"""SRTM tiles (``.hgt``, ``.hgt.zip``, ``.hgt.gz``): their names, sizes, byte order, voids,
+placement and mosaics, on tiles written here byte by byte as SRTM's are (GDAL's own reading
+of the tiles its SRTMHGT driver writes is in ``test_gdal_agreement.py``)."""
 
 import re
 import zipfile
@@ -198,8 +198,8 @@ def test_another_zip_is_refused_with_the_advice_to_unzip_it(tmp_path):
     through ``/vsizip/``): the member it holds is the height map."""
     path = zip_holding(tmp_path / 'NASADEM_HGT_n36w085.zip', 'n36w085.hgt')
     with pytest.raises(HeightMapError, match=r"unsupported file extension '\.zip'; supported "
-                                             r"are .*\.hgt, \.hgt\.zip; unzip it and give the "
-                                             r"height map it holds"):
+                                             r"are .*\.hgt, \.hgt\.zip, \.hgt\.gz; unzip it and "
+                                             r"give the height map it holds"):
         read_height_file(path)
 
 
@@ -220,3 +220,19 @@ def test_tiles_far_apart_are_refused_before_their_rectangle_is_allocated(tmp_pat
     finally:
         tracemalloc.stop()
     assert peak < 50 * 2 ** 20
+
+
+def test_a_gzipped_tile_is_read_as_its_data(tmp_path):
+    """The AWS Terrain Tiles' ``skadi`` set serves ``N36W085.hgt.gz`` (GDAL 3.6 reads it
+    through ``/vsigzip/``): the tile's size from the gzip trailer, before decompressing."""
+    import gzip
+    heights = tile_heights(10, 3601, 1801)
+    plain = write_tile(tmp_path / 'N61W150.hgt', heights)
+    path = tmp_path / 'N61W150.hgt.gz'
+    path.write_bytes(gzip.compress(plain.read_bytes()))
+    np.testing.assert_array_equal(read_height_file(path).heights, heights)
+    assert georeference(path).size == georeference(plain).size
+    check_height_file(path)
+    path.write_bytes(gzip.compress(plain.read_bytes()[:-2]))  # a sample short
+    with pytest.raises(HeightMapError, match=r"12,970,800 bytes, where an SRTM tile"):
+        check_height_file(path)
