@@ -10,10 +10,27 @@ from mi_heightfield import crs_units
 from epsg_units_data import PROJ_DB, TABLE_FILE, table_from_proj_db
 
 
+def units_by_code(runs):
+    """``{CRS code: unit code}`` of a table's runs of one kind of CRS."""
+    return {code: unit for unit, spans in runs.items() for first, last in spans
+            for code in range(first, last + 1)}
+
+
 @pytest.mark.skipif(not PROJ_DB.exists(), reason=f"needs PROJ's database {PROJ_DB} "
                     "(apt-get install proj-data; gdal-bin brings it)")
 def test_the_table_is_proj_databases():
-    assert json.loads(TABLE_FILE.read_text()) == table_from_proj_db(PROJ_DB)
+    """The table made from the installed ``proj.db`` is the shipped one; from another
+    version of EPSG's dataset (another Debian), every code both hold has the same unit."""
+    shipped, installed = json.loads(TABLE_FILE.read_text()), table_from_proj_db(PROJ_DB)
+    if shipped['source'] == installed['source']:
+        assert shipped == installed
+        return
+    for kind in ('projected', 'vertical', 'geographic'):
+        ours, theirs = (units_by_code(table[kind]) for table in (shipped, installed))
+        both = ours.keys() & theirs.keys()
+        assert len(both) > 0.9 * len(ours) and all(ours[c] == theirs[c] for c in both), kind
+    names = shipped['length_units'].keys() & installed['length_units'].keys()
+    assert all(shipped['length_units'][c] == installed['length_units'][c] for c in names)
 
 
 def test_every_projected_code_has_one_unit_of_length_of_epsgs():
