@@ -129,6 +129,11 @@ def trace_command(args):
     if scale is not None:
         print(f"heights of no known unit scaled by {scale:.4g} (a relief of "
               f"{AUTO_RELIEF * args.exaggeration:g} of the half-width); give --scale for another")
+    if shape.ground is not None:  # where the preview lies, and in which units
+        (east, north), ground = shape.ground.size, shape.ground
+        heights = ground.height_units or "a unit the file does not name"
+        print(f"on its ground: {east:.6g} x {north:.6g} {ground.units} in {ground.crs}, "
+              f"heights in {heights}")
     print(f"{rays} primary rays in {preview.trace_seconds * 1e3:.1f} ms "
           f"({rays / preview.trace_seconds / 1e6:.2f} Mrays/s), {hit.mean():.1%} hit; "
           f"iterations per ray mean {preview.iterations.mean():.1f}, "

@@ -1396,5 +1396,7 @@ def test_heights_in_feet_over_metres_warn_without_a_scale_and_trace_draws_true_r
     assert warnings == []
     assert cli.main(['trace', '--input', str(path), '--width', '16', '-o',
                      str(tmp_path / 'feet.png'), '--exaggeration', '2']) == 0
-    scale = float(re.search(r'scale=([\d.]+)', capsys.readouterr().out).group(1))
+    out = capsys.readouterr().out
+    assert 'metre in EPSG:32616, heights in US survey foot' in out
+    scale = float(re.search(r'scale=([\d.]+)', out).group(1))
     assert scale == pytest.approx(2 * 1200 / 3937, rel=1e-7)  # float32

@@ -155,7 +155,11 @@ def test_trace_previews_a_tile_on_its_ground(tmp_path, capsys):
     path = write_tile(tmp_path / 'N36W084.hgt', jacksboro_terrain(1201))
     output = tmp_path / 'preview.png'
     assert cli.main(['trace', '--input', str(path), '--width', '64', '-o', str(output)]) == 0
-    assert float(re.search(r'([\d.]+)% hit', capsys.readouterr().out).group(1)) > 40
+    out = capsys.readouterr().out
+    assert float(re.search(r'([\d.]+)% hit', out).group(1)) > 40
+    # where it lies, and in which units (one degree by one at 36.5 N)
+    assert ('on its ground: 89591.1 x 110968 metre in EPSG:4326 (degrees, here in metres), '
+            'heights in m\n') in out
     assert output.is_file()
 
 
