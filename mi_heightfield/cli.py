@@ -22,14 +22,14 @@ def _ground(path):
     """The :class:`~mi_heightfield.geotiff.GeoReference` of the file ``path``, a GeoTIFF or
     an SRTM tile, or of the tiles a pattern ``path`` names; None for another file, or one
     that cannot be placed on its ground (which says why on standard error)."""
-    from .geotiff import GEOREFERENCED_SUFFIXES, GeoReferenceError, georeference
-    from .mosaic import is_pattern, mosaic_georeference
+    from .geotiff import GEOREFERENCED_SUFFIXES, GeoReferenceError
+    from .mosaic import ground_of, is_pattern
     if is_pattern(path):
-        return mosaic_georeference(path)
+        return ground_of(path)
     if not path.lower().endswith(GEOREFERENCED_SUFFIXES):
         return None
     try:
-        return georeference(path)
+        return ground_of(path)
     except GeoReferenceError as error:  # readable, but not placed on a ground
         print(f"mi-heightfield: {error}; previewing it over [-1, 1]^2", file=sys.stderr)
         return None

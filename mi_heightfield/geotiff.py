@@ -76,12 +76,12 @@ import numpy as np
 
 from . import crs_units
 from .files import file_problem, unreadable
-from .heightmap import HeightMapError, StoredBand, checked_grid_shape
+from .heightmap import SRTM_SUFFIXES, HeightMapError, StoredBand, checked_grid_shape
 
 EXTRA = "pip install 'mi-heightfield[geotiff]'"
 #: Suffixes of the files :func:`georeference` places: GeoTIFFs, and SRTM tiles
 #: (:mod:`mi_heightfield.srtm`).
-GEOREFERENCED_SUFFIXES = ('.tif', '.tiff', '.hgt', '.hgt.zip', '.hgt.gz')
+GEOREFERENCED_SUFFIXES = ('.tif', '.tiff', *SRTM_SUFFIXES)
 #: GeoTIFF's ``GTRasterTypeGeoKey``: sample values stand for the pixel's area (the
 #: raster point of a sample is its pixel's centre), or for a point at its corner.
 PIXEL_IS_AREA, PIXEL_IS_POINT = 1, 2
@@ -288,6 +288,12 @@ def _vertical_units(metadata):
     code = unit if unit is not None else code
     if code is None or int(code) == USER_DEFINED:
         return None
+    return _length_unit_name(code)
+
+
+def _length_unit_name(code):
+    """EPSG's name of the unit of length ``code``, or its code in words for one EPSG does
+    not name a unit of length."""
     return crs_units.length_unit_name(code) or f"EPSG unit {int(code)}"
 
 
@@ -543,7 +549,7 @@ def _linear_units(metadata):
     if int(code) == USER_DEFINED:
         size = metadata.get('ProjLinearUnitSizeGeoKey')
         return f"a user-defined unit of {float(size):g} m" if size else "a user-defined unit"
-    return crs_units.length_unit_name(code) or f"EPSG unit {int(code)}"
+    return _length_unit_name(code)
 
 
 def _model_type(metadata, path):

@@ -73,10 +73,12 @@ _FAR_SENTINELS = (-99999.0, -32768.0, -32767.0, -9999.0)
 #: Samples per block of the scans for invalid samples and sentinels (masks of 1 MiB).
 _SCAN_BLOCK = 1 << 20
 _REMEDY = "pass nodata_fill='min' or 'nearest' to fill them, or clean the data"
-_SUPPORTED = ('.exr', '.png', '.pfm', '.npy', '.tif', '.tiff', '.hgt', '.hgt.zip',
-              '.hgt.gz')
-#: SRTM tiles' suffixes (:mod:`mi_heightfield.srtm`).
-_SRTM = ('.hgt', '.hgt.zip', '.hgt.gz')
+#: SRTM tiles' suffixes (:mod:`mi_heightfield.srtm`): plain, zipped, gzipped.
+SRTM_SUFFIXES = ('.hgt', '.hgt.zip', '.hgt.gz')
+_SUPPORTED = ('.exr', '.png', '.pfm', '.npy', '.tif', '.tiff', *SRTM_SUFFIXES)
+#: The ``nodata_fill`` policies that refuse missing samples rather than fill them
+#: (``'keep'`` keeps no-data values as heights, but NaN and Inf have none).
+REFUSING_FILLS = ('error', 'keep')
 
 
 class HeightMapError(ValueError):
@@ -216,7 +218,8 @@ def _format_suffix(path):
     """The suffix that tells the format of the file ``path``, in lower case: its last one,
     but ``.hgt.zip`` or ``.hgt.gz`` for a zipped or gzipped SRTM tile."""
     name = path.name.lower()
-    return next((suffix for suffix in _SRTM[1:] if name.endswith(suffix)), path.suffix.lower())
+    return next((suffix for suffix in SRTM_SUFFIXES if suffix.count('.') == 2
+                 and name.endswith(suffix)), path.suffix.lower())
 
 
 def _is_tiff(path):
@@ -256,7 +259,7 @@ def _declared_shape(path, suffix):
     decoded: a 65536^2 16-bit PNG takes 8 GiB as codes and 16 GiB as heights, and a
     compressed EXR of a few kilobytes can declare as much."""
     try:
-        if suffix in _SRTM:  # by its size (a zipped one's member's)
+        if suffix in SRTM_SUFFIXES:  # by its size (a zipped one's member's)
             from .srtm import tile_shape
             return tile_shape(path)
         if suffix == '.npy':
@@ -295,7 +298,7 @@ def _read_channels(path, suffix):
     if suffix in ('.tif', '.tiff'):
         from .geotiff import read_geotiff
         return read_geotiff(path)
-    if suffix in _SRTM:
+    if suffix in SRTM_SUFFIXES:
         from .srtm import read_tile
         return read_tile(path)
     if suffix == '.exr':
@@ -396,7 +399,7 @@ def as_height_grid(values, *, nodata=None, nodata_fill='error', source='data', c
     if masked is None and not _any_invalid(heights, arr, nodata):
         return heights
     invalid, kinds = _invalid_samples(heights, arr, nodata, masked, source, unscale)
-    policy = nodata_fill if fill or nodata_fill in ('error', 'keep') else 'mark'
+    policy = nodata_fill if fill or nodata_fill in REFUSING_FILLS else 'mark'
     if invalid.all() and policy != 'mark':
         raise HeightMapError(
             f"{source}: all {invalid.size} samples are invalid ({kinds}); there is no "
@@ -614,7 +617,7 @@ def reject_sentinels(arr, source, nodata=None, valid=None):
 def _fill_invalid(heights, invalid, kinds, nodata_fill, source):
     """Apply the ``nodata_fill`` policy to ``heights`` in place; ``kinds`` says what made
     the ``invalid`` samples invalid."""
-    if nodata_fill in ('error', 'keep'):  # 'keep': NaN and Inf have no height to keep
+    if nodata_fill in REFUSING_FILLS:
         row, col = np.unravel_index(np.argmax(invalid), invalid.shape)
         raise HeightMapError(
             f"{source}: {np.count_nonzero(invalid)} invalid samples "

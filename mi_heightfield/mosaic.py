@@ -25,10 +25,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .geotiff import (GEOREFERENCED_SUFFIXES, GeoReferenceError, RasterGrid, nearest_turn,
-                      placed_grid, raster_grid)
+from .geotiff import (GEOREFERENCED_SUFFIXES, GeoReferenceError, RasterGrid, georeference,
+                      nearest_turn, placed_grid, raster_grid)
 from .crs_units import metres_per_unit
-from .heightmap import HeightFile, HeightMapError, checked_grid_shape
+from .heightmap import REFUSING_FILLS, HeightFile, HeightMapError, checked_grid_shape
 
 #: The characters that make a ``filename`` a glob pattern of tiles.
 PATTERN_CHARACTERS = '*?['
@@ -154,8 +154,8 @@ def read_mosaic(pattern, reading):
     tiles' voids among them, filled by ``reading.nodata_fill`` over the whole mosaic."""
     paths = tile_paths(pattern)
     grid, places = mosaic_grid(paths)
-    if reading.nodata_fill in ('error', 'keep'):  # which refuse missing samples: before
-        _refuse_uncovered(grid, places, pattern)  # the whole rectangle is allocated
+    if reading.nodata_fill in REFUSING_FILLS:  # before the whole rectangle is allocated
+        _refuse_uncovered(grid, places, pattern)
     heights = np.full((grid.rows, grid.cols), np.nan, dtype=np.float32)
     nodata = None
     for path, (row, col, _, _) in zip(paths, places):
@@ -172,3 +172,9 @@ def mosaic_georeference(pattern, origin=None):
     ``pattern`` matches, as :func:`~mi_heightfield.geotiff.georeference` places one file."""
     grid, _ = mosaic_grid(tile_paths(pattern))
     return placed_grid(grid, origin, pattern)
+
+
+def ground_of(name, origin=None):
+    """The :class:`~mi_heightfield.geotiff.GeoReference` of the file ``name``, or of the
+    mosaic of the tiles it names where it is a pattern (:func:`is_pattern`)."""
+    return (mosaic_georeference if is_pattern(name) else georeference)(name, origin)

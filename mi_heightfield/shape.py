@@ -139,8 +139,8 @@ import drjit as dr
 import mitsuba as mi
 
 from . import heightmap, leaf as leaves
-from .geotiff import GEOREFERENCED_SUFFIXES, georeference
-from .mosaic import is_pattern, mosaic_georeference, read_mosaic
+from .geotiff import GEOREFERENCED_SUFFIXES
+from .mosaic import ground_of, is_pattern, read_mosaic
 from .mipmap import MaxMipmap
 from .parameters import (bool_parameter, described, integer_parameter, real_parameter,
                          string_parameter, transform_parameter)
@@ -263,7 +263,7 @@ def _placement(props):
         raise HeightFieldError("heightfield: 'georeference' places a GeoTIFF or an SRTM tile "
                                "on its ground; give a .tif or .hgt 'filename', or place "
                                "other data with 'to_world'")
-    ground = mosaic_georeference(path, origin) if is_pattern(path) else georeference(path, origin)
+    ground = ground_of(path, origin)
     if 'scale' not in props:
         _warn_of_other_height_units(ground, path)
     return matrix, ground.matrix, flip_normals != ground.flip_normals, ground, origin

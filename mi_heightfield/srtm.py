@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from .geotiff import ANGULAR_UNITS, Crs, RasterGrid
-from .heightmap import HeightMapError, StoredBand
+from .heightmap import SRTM_SUFFIXES, HeightMapError, StoredBand
 
 #: Bytes of a tile: its ``(rows, cols)`` of 2-byte samples.
 TILE_SHAPES = {2 * 1201 * 1201: (1201, 1201), 2 * 3601 * 3601: (3601, 3601),
@@ -43,13 +43,10 @@ UNITS = 'm'
 _NAME = re.compile(r'([NS])(\d\d)([EW])(\d\d\d)\.', re.IGNORECASE)
 
 
-#: The suffixes of SRTM tiles' files: plain, zipped, gzipped.
-SUFFIXES = ('.hgt', '.hgt.zip', '.hgt.gz')
-
-
 def is_tile(path):
-    """Whether ``path`` is named as an SRTM tile's file is (:data:`SUFFIXES`)."""
-    return str(path).lower().endswith(SUFFIXES)
+    """Whether ``path`` is named as an SRTM tile's file is
+    (:data:`~mi_heightfield.heightmap.SRTM_SUFFIXES`)."""
+    return str(path).lower().endswith(SRTM_SUFFIXES)
 
 
 def tile_corner(path):

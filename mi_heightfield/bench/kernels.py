@@ -18,10 +18,14 @@ import mitsuba as mi
 from .frames import PAIRED_SEED
 
 #: The parts of a pass, in the order the tables give them.
-PARTS = ('the first kernel (camera rays, their hits, the first vertex\'s samples)',
-         "the first vertex's shadow rays", "the first vertex's bounce rays",
-         "the packed vertices' shadow rays", "the packed vertices' bounce rays",
-         "the last vertices' loop", 'shading, grouping, packing and the splat')
+FIRST_KERNEL = "the first kernel (camera rays, their hits, the first vertex's samples)"
+FIRST_SHADOW, FIRST_BOUNCE = "the first vertex's shadow rays", "the first vertex's bounce rays"
+PACKED_SHADOW = "the packed vertices' shadow rays"
+PACKED_BOUNCE = "the packed vertices' bounce rays"
+LAST_LOOP = "the last vertices' loop"
+THE_REST = 'shading, grouping, packing and the splat'
+PARTS = (FIRST_KERNEL, FIRST_SHADOW, FIRST_BOUNCE, PACKED_SHADOW, PACKED_BOUNCE, LAST_LOOP,
+         THE_REST)
 
 
 def pass_kernels(scene, integrator, pass_spp):
@@ -58,15 +62,15 @@ def part_of(index, kernel, full_width):
     :func:`pass_kernels` gives it; ``full_width``: the lanes of the pass's first kernel)."""
     _, lanes, labels = kernel
     if index == 0:
-        return PARTS[0]
+        return FIRST_KERNEL
     if 'hf_path' in labels:
-        return PARTS[5]
+        return LAST_LOOP
     first = lanes == full_width
     if 'heightfield_any_hit' in labels:
-        return PARTS[1] if first else PARTS[3]
+        return FIRST_SHADOW if first else PACKED_SHADOW
     if 'heightfield_traversal' in labels:
-        return PARTS[2] if first else PARTS[4]
-    return PARTS[6]
+        return FIRST_BOUNCE if first else PACKED_BOUNCE
+    return THE_REST
 
 
 def parts(field_kernels, mesh_kernels):
