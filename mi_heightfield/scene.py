@@ -256,15 +256,25 @@ class SceneGeometry:
         tabled = {id(field) for table in tables for field in table.fields}
         return [field for field in self.fields if id(field) not in tabled]
 
-    def ray_intersect(self, ray, active=True, coherent=False):
+    def prepare_view(self, view):
+        """Make the horizon tables of ``view`` (a :class:`~mi_heightfield.horizon.
+        PinholeView`) for the fields traced one by one, which start its rays at their
+        bounds, now rather than where a kernel is being traced."""
+        for field in self.loose_fields:
+            field.horizon_table(view)
+
+    def ray_intersect(self, ray, active=True, coherent=False, view=None):
         """Merged ``mi.SurfaceInteraction3f`` of the nearest hit (``t = inf`` on a miss).
 
         ``coherent`` (a Python bool) tells Embree the rays are coherent, as for camera rays:
-        it then traces them as packets (1.7x faster on a grazing view of a terrain mesh)."""
+        it then traces them as packets (1.7x faster on a grazing view of a terrain mesh).
+        ``view`` (a :class:`~mi_heightfield.horizon.PinholeView`, camera rays) starts the
+        fields' traversals of the rays through its position at their horizon tables'
+        bounds."""
         return self.surface_interaction(ray, self.ray_intersect_preliminary(ray, active,
-                                                                            coherent))
+                                                                            coherent, view))
 
-    def ray_intersect_preliminary(self, ray, active=True, coherent=False):
+    def ray_intersect_preliminary(self, ray, active=True, coherent=False, view=None):
         """The nearest hit as a ``mi.PreliminaryIntersection3f`` (of Embree's shape or of a
         height field, its ``shape``; ``t = inf`` on a miss): what a path needs to keep of
         a hit to compute its :meth:`surface_interaction` later."""
@@ -279,7 +289,8 @@ class SceneGeometry:
         # the walk of the tiles under it (1.05-1.07x as fast a frame as the table first).
         for field in self.loose_fields:
             def nearer(ray, nearest, pi, active, field=field):
-                hit = field.ray_intersect_preliminary(mi.Ray3f(ray, nearest), active=active)
+                hit = field.ray_intersect_preliminary(mi.Ray3f(ray, nearest), active=active,
+                                                      view=view)
                 closer = active & dr.isfinite(hit.t) & (hit.t < nearest)
                 return dr.select(closer, hit.t, nearest), dr.select(closer, hit, pi)
 

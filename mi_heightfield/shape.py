@@ -861,12 +861,15 @@ class HeightField(mi.Mesh):
 
     # -- ray queries (signatures of mi.Shape) -------------------------------------------
 
-    def trace(self, ray, active=True, any_hit=False, counters=None):
+    def trace(self, ray, active=True, any_hit=False, counters=None, view=None):
         """Traverse the field with world-space ``ray``: a :class:`TraversalResult`.
 
         ``any_hit`` runs the shadow-ray kernel, which only finds out whether the ray is
         blocked; ``counters`` collects a profile (see
-        :func:`mi_heightfield.traversal.traverse`)."""
+        :func:`mi_heightfield.traversal.traverse`). ``view``, a
+        :class:`~mi_heightfield.horizon.PinholeView`, starts the rays that pass through
+        its position where its horizon table says they may first meet the field (camera
+        rays; the same hits)."""
         # The traversal itself is piecewise constant: its hits are found on the detached
         # ray, and compute_surface_interaction attaches them again.
         ray = dr.detach(ray)
@@ -879,11 +882,31 @@ class HeightField(mi.Mesh):
         footprint = None
         if self.lod_angle > 0:  # cells and raw height units per unit of t within lod_angle
             footprint = lod_footprint(angle, self._cell_width, self._height_unit)
-        result = traverse(self.mipmap, self._intersect_leaf, o, d, 0.0, maxt, active,
-                          footprint=footprint, any_hit=any_hit, counters=counters)
+        tmin, near_start = 0.0, None
+        table = None if any_hit else self.horizon_table(view)
+        if table is not None:
+            tmin, near_start = table.starts(o, d, active)
+        result = traverse(self.mipmap, self._intersect_leaf, o, d, tmin, maxt, active,
+                          footprint=footprint, any_hit=any_hit, counters=counters,
+                          near_start=near_start)
         if self._t_unit is not None:
             result.t = result.t * self._t_unit[1]
         return result
+
+    _horizon = None  # (key, table): the horizon table of the last view traced
+
+    def horizon_table(self, view):
+        """The :class:`~mi_heightfield.horizon.HorizonTable` of ``view`` over the field as
+        it is now (made when the view or the field changes), or ``None`` (no view, a
+        view the table cannot serve, or a level of detail, whose hits may lie before the
+        surface's)."""
+        if view is None or self.lod_angle > 0:
+            return None
+        key = (view.key, self.geometry_version)
+        if self._horizon is None or self._horizon[0] != key:
+            self._horizon = None  # the last one freed first
+            self._horizon = (key, view.table(self.mipmap, self._grid_from_world64))
+        return self._horizon[1]
 
     # What a table of fields (mi_heightfield.field_table) reads of each of its fields.
     @property
@@ -927,8 +950,8 @@ class HeightField(mi.Mesh):
         beside it."""
         return box_may_meet(*self._cull_box, ray, tmax)
 
-    def ray_intersect_preliminary(self, ray, coherent=False, active=True):
-        result = self.trace(ray, active)
+    def ray_intersect_preliminary(self, ray, coherent=False, active=True, view=None):
+        result = self.trace(ray, active, view=view)
         return preliminary_intersection(
             result.t, result.u, result.v, result.cell_x, result.cell_y,
             dr.opaque(mi.Int32, self.mipmap.nx),

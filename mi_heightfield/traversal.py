@@ -437,7 +437,7 @@ def _faces_ray(corners, u, v, o, d, s_sink):
 
 
 def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=False,
-             counters=None, constants=None):
+             counters=None, constants=None, near_start=None):
     """Nearest hit of grid-space rays ``o + t d``, ``tmin <= t <= tmax``, with the field.
 
     ``leaf`` is one of the intersectors of :mod:`mi_heightfield.leaf`. The traversal
@@ -721,12 +721,24 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
     # ray never clears its parent, and a rising one climbs only one level that way); from
     # the root it refines straight into the coarsest node it is not above.
     in_air = has_parent & (o.z > start_parent + k.tolerance)
-    inside &= ~in_air
     has_parent &= ~in_air
-    start = (dr.select(inside, 0, k.top + zero_i),
-             dr.select(inside, k.cell_offset, k.top_offset) + zero_i,
-             dr.select(inside, start_x, 0), dr.select(inside, start_y, 0),
-             dr.select(has_parent, start_parent, dr.inf))
+    if near_start is None:
+        inside &= ~in_air
+        start = (dr.select(inside, 0, k.top + zero_i),
+                 dr.select(inside, k.cell_offset, k.top_offset) + zero_i,
+                 dr.select(inside, start_x, 0), dr.select(inside, start_y, 0),
+                 dr.select(has_parent, start_parent, dr.inf))
+    else:
+        # A ray started just before its hit (near_start) starts in its start point's node
+        # of the first stored level when in the air there: it is close to the ground.
+        in_node = in_air & mi.Bool(near_start) & (k.top > first)
+        inside &= ~in_air | in_node
+        start = (dr.select(in_node, first, dr.select(inside, 0, k.top)) + zero_i,
+                 dr.select(in_node, k.cell_offset + level_size(0),
+                           dr.select(inside, k.cell_offset, k.top_offset)) + zero_i,
+                 dr.select(in_node, start_x >> first, dr.select(inside, start_x, 0)),
+                 dr.select(in_node, start_y >> first, dr.select(inside, start_y, 0)),
+                 dr.select(has_parent, start_parent, dr.inf))
 
     def within_bound(on, *state):  # the iteration count is the last state variable
         return on & (state[-1] < k.bound)

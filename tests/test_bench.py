@@ -203,8 +203,15 @@ def test_frames_quick_run_writes_table_and_matching_images(tmp_path):
         ('fbm', 256), ('dem', 256), ('fbm', 512), ('dem', 512)]
     table = (tmp_path / f"{target_stem('frames')}.md").read_text()
     # One row per frame, and the first-vertex rays of the smallest N's frames.
-    assert table.count('\n| fbm |') == 2 + 5 and table.count('\n| dem |') == 2 + 5
+    assert table.count('\n| fbm |') == 2 + 6 and table.count('\n| dem |') == 2 + 6
     assert '\n| dem | 256 | shadow (sunsky sample) |' in table
+    # The camera rays from the horizon table: fewer iterations, a table made and sized.
+    for name in frames.WORKLOADS:
+        lines = {line.split(' | ')[2]: line.split(' | ') for line in table.splitlines()
+                 if line.startswith(f'| {name} | 256 | camera')}
+        plain, tabled = lines['camera'], lines['camera, horizon table']
+        assert float(tabled[6]) < 0.8 * float(plain[6])
+        assert tabled[7].endswith('MB |') and float(tabled[7].split(' ms')[0]) > 0
     for r in rows:
         assert (tmp_path / f"frames_{r['workload']}_{r['N']}.png").stat().st_size > 1000
         for renderer in frames.RENDERERS:

@@ -32,6 +32,7 @@ from .. import runtime
 from ..preview import write_png
 from .secondary import (SEED, GroupedQueries, cosine_directions, cpu_description,
                         ratio_cells, throughput_row)
+from ..horizon import PinholeView
 from ..progress import render_in_passes
 from ..shape import HeightField, tensor
 from ..terrain import jacksboro_terrain, jacksboro_terrain_extent, jacksboro_tiles
@@ -80,7 +81,9 @@ FRAME_RAYS_NOTE = """
 The frame's first-vertex rays traced alone (full packets): its camera rays, the spp of a
 pixel side by side (Embree told they are coherent), and from their hits on the mesh a cosine
 bounce and a shadow ray towards a `sunsky` sample where it lies above the surface's tangent
-plane (the shadow rays `hf_path` traces). Grouped: the same rays, which the field traces in
+plane (the shadow rays `hf_path` traces). Horizon table: the camera rays started where the
+camera's horizon table says they may first meet the field (`horizon.py`), as `hf_path` traces
+them; the table's making (the median of 5 after a first) is not in the ray rate. Grouped: the same rays, which the field traces in
 an order grouped by direction, as `hf_path` traces them (the ordering and the scatter back
 timed with them; Embree in their own order, as Mitsuba's `path`). Later vertices trace
 packets in which only the paths still alive are active (see `secondary.md`, sparse packets).
@@ -283,9 +286,39 @@ def first_vertex_rays(scene, spp, seed=SEED):
     return sets
 
 
+class ViewedQueries:
+    """A field's closest-hit queries of camera rays as the render loop traces them: started
+    at the horizon table of the camera's ``view`` (:mod:`mi_heightfield.horizon`), made
+    before the timed calls, as the render loop makes it before a render."""
+
+    def __init__(self, field, view):
+        self.field, self.view = field, view
+        field.horizon_table(view)
+
+    def ray_intersect_preliminary(self, ray, coherent=False, active=True):
+        return self.field.ray_intersect_preliminary(ray, active=active, view=self.view)
+
+    def trace(self, ray, active=True, any_hit=False):
+        return self.field.trace(ray, active, any_hit=any_hit, view=self.view)
+
+
+def table_build(shape, view, repeats=5):
+    """``(milliseconds, bytes)`` of making ``view``'s horizon table over ``shape``: the
+    median of ``repeats`` builds after a first one (which compiles its kernels)."""
+    seconds = []
+    for _ in range(repeats + 1):
+        start = time.perf_counter()
+        table = view.table(shape.mipmap, shape.grid_from_world64)
+        dr.sync_thread()
+        seconds.append(time.perf_counter() - start)
+    return 1e3 * float(np.median(seconds[1:])), table.nbytes
+
+
 def measure_frame_rays(name, n, resolution, spp, repeats=5):
     """The frame's first-vertex rays (:func:`first_vertex_rays`) traced alone, by the field
-    and by Embree on the mesh, in one process: rows of Mrays/s and packet iterations."""
+    and by Embree on the mesh, in one process: rows of Mrays/s and packet iterations. The
+    camera rays are traced from the box's entry and from the camera's horizon table, whose
+    making the second row times."""
     field = WORKLOADS[name](n)
     shape = heightfield_shape(field)
     scene = mi.load_dict(scene_dict(mesh_shape(field), 'path', field, resolution, spp))
@@ -294,16 +327,26 @@ def measure_frame_rays(name, n, resolution, spp, repeats=5):
     for kind, (ray, any_hit, coherent) in first_vertex_rays(scene, spp).items():
         rows.append(throughput_row(shape, scene, ray, any_hit, repeats, coherent,
                                    workload=name, N=n, kind=kind, rays=dr.width(ray.o)))
-        if not coherent:  # as hf_path traces them: grouped by direction
+        if coherent:  # camera rays, as hf_path traces them: from the horizon table
+            view = PinholeView.of(scene.sensors()[0])
+            milliseconds, nbytes = table_build(shape, view)
+            rows.append(throughput_row(ViewedQueries(shape, view), scene, ray, any_hit,
+                                       repeats, coherent, workload=name, N=n,
+                                       kind=f'{kind}, horizon table', rays=dr.width(ray.o),
+                                       table_ms=milliseconds, table_bytes=nbytes))
+        else:  # as hf_path traces them: grouped by direction
             rows.append(throughput_row(grouped, scene, ray, any_hit, repeats, workload=name,
                                        N=n, kind=f'{kind}, grouped', rays=dr.width(ray.o)))
     return rows
 
 
 def frame_rays_table(rows):
-    body = [[r['workload'], r['N'], r['kind'], f"{r['rays']:,}", *ratio_cells(r)] for r in rows]
+    body = [[r['workload'], r['N'], r['kind'], f"{r['rays']:,}", *ratio_cells(r),
+             f"{r['table_ms']:.0f} ms, {r['table_bytes'] / 1e6:.1f} MB" if 'table_ms' in r
+             else ''] for r in rows]
     return markdown_table(['field', 'N', 'rays', 'count', 'Mrays/s MMM / Embree', 'ratio',
-                           'packet iterations'], body) + '\n' + prose(FRAME_RAYS_NOTE)
+                           'packet iterations', 'horizon table: making, size'],
+                          body) + '\n' + prose(FRAME_RAYS_NOTE)
 
 
 def measure_low_sun(n, elevation, resolution=LOW_SUN_RESOLUTION, pass_spp=16):

@@ -21,6 +21,10 @@ class HeightFieldIntegrator(mi.SamplingIntegrator):
 
     #: The plugin's name, in messages.
     name = 'heightfield integrator'
+    #: The :class:`~mi_heightfield.horizon.PinholeView` of the pass being rendered (set by
+    #: :func:`.render.render_pass`), whose camera rays the fields may start late; ``None``
+    #: outside a pass, or for a camera whose rays do not share an origin.
+    camera_view = None
 
     def __init__(self, props=mi.Properties()):
         samples_per_pass = integer_parameter(props, self.name, 'samples_per_pass', None, 1,

@@ -177,7 +177,8 @@ class HeightFieldPathIntegrator(HeightFieldIntegrator):
         sees_environment = self.sees_environment(scene)
         path = PathState.start(width, sees_environment)
         # The camera rays are intersected first, where Embree can be told they are coherent.
-        si = geometry.ray_intersect(ray, active, coherent=True)
+        si = geometry.ray_intersect(ray, active, coherent=True,
+                                     view=self.camera_view)
         if self.hide_emitters:  # the camera sees through the shapes of area lights
             _, si = geometry.past_emitters(ray, si, active)
         scatters = self._emission(scene, geometry, sampler, si, path, active)

@@ -135,7 +135,7 @@ class HeightFieldVolPathIntegrator(HeightFieldPathIntegrator):
         # are coherent (as in hf_path); the loop intersects a ray again only after a
         # scattering or null event has spawned a new one. The nearest hit does not depend
         # on the free-flight distance, so shortening the ray to it first changes nothing.
-        si = geometry.ray_intersect(ray, active, coherent=True)
+        si = geometry.ray_intersect(ray, active, coherent=True, view=self.camera_view)
         needs_intersection = mi.Bool(False)
         prev = dr.zeros(mi.Interaction3f)  # the last scattering event
         prev_pdf = mi.Float(1.0)           # its sampled direction's density

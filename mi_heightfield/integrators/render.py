@@ -26,6 +26,7 @@ it renders, every height field drops the row-major copy of its heights that a
 import drjit as dr
 import mitsuba as mi
 
+from ..horizon import PinholeView
 from ..scene import height_fields
 
 #: The largest wavefront of one pass (Mitsuba's limit: 32-bit sample indices).
@@ -71,12 +72,14 @@ def _seeded_passes(integrator, scene, sensor, seed, spp, samples_per_pass, bound
     count it rounds ``spp`` to (stratified ones to a square, as in Mitsuba's loop), seeded
     with ``seed`` for wavefronts of one pass (:func:`pass_layout`; ``bound``, where given,
     lowers the integrator's own bound on a pass's samples). Returns ``(sensor, sampler,
-    spp, spp per pass, passes, size)``, ``size`` the pixels sampled (the crop window, and
-    the filter's border where the film samples it)."""
+    spp, spp per pass, passes, size, view)``, ``size`` the pixels sampled (the crop window,
+    and the filter's border where the film samples it), ``view`` the sensor's
+    :func:`camera_view`."""
     if isinstance(sensor, int):
         sensor = scene.sensors()[sensor]
     for field in height_fields(scene):
         field.release_data_copy()
+    view = camera_view(integrator, scene, sensor)
     film = sensor.film()
     size = film.crop_size()
     if film.sample_border():
@@ -92,7 +95,20 @@ def _seeded_passes(integrator, scene, sensor, seed, spp, samples_per_pass, bound
     film.prepare(integrator.aov_names())
     sampler.set_samples_per_wavefront(per_pass)
     sampler.seed(seed, pixels * per_pass)
-    return sensor, sampler, spp, per_pass, passes, size
+    return sensor, sampler, spp, per_pass, passes, size, view
+
+
+def camera_view(integrator, scene, sensor):
+    """The :class:`~mi_heightfield.horizon.PinholeView` of ``sensor``'s rays, or ``None``
+    where they have no common origin, with the horizon tables of the scene's fields made
+    for it: the fields start the camera rays at the tables' bounds. Both are made before
+    anything of the render is traced: evaluated in the middle of a pass, they would split
+    its kernel, and start a new scope of Dr.Jit's common subexpressions (the sampler's
+    seeding, traced before them, would then be traced twice)."""
+    view = PinholeView.of(sensor)
+    if view is not None:
+        integrator.geometry(scene).prepare_view(view)
+    return view
 
 
 def _new_block(film):
@@ -148,10 +164,12 @@ def check_film_holds(film, aovs, where=''):
                          f"holds no AOVs; render AOVs into an 'hdrfilm'")
 
 
-def render_pass(integrator, scene, sensor, sampler, block, position, spp):
+def render_pass(integrator, scene, sensor, sampler, block, position, spp, view=None):
     """Trace one wavefront and splat it into ``block``: per sample, a position in its pixel,
     an aperture sample (thin lenses), a time (an open shutter) and a wavelength sample
-    (spectral variants), in that order (Mitsuba's), then ``integrator.sample``."""
+    (spectral variants), in that order (Mitsuba's), then ``integrator.sample``, which
+    sees ``view`` (see :func:`camera_view`) as its ``camera_view`` for this pass."""
+    integrator.camera_view = view
     film = sensor.film()
     scale = dr.rcp(mi.ScalarVector2f(film.crop_size()))
     offset = -mi.ScalarVector2f(film.crop_offset()) * scale
@@ -166,7 +184,11 @@ def render_pass(integrator, scene, sensor, sampler, block, position, spp):
                                                  aperture)
     if ray.has_differentials:
         ray.scale_differential(spp ** -0.5)
-    spectrum, valid, aovs = integrator.sample(scene, sampler, ray, sensor.get_medium(), True)
+    try:
+        spectrum, valid, aovs = integrator.sample(scene, sampler, ray, sensor.get_medium(),
+                                                  True)
+    finally:
+        integrator.camera_view = None
     channels = sample_channels(film, block, weight * spectrum, ray.wavelengths, valid, aovs)
     # With the box filter the sample lands in its pixel exactly (as in Mitsuba).
     block.put(mi.Vector2f(position) if film.rfilter().is_box_filter() else sample_position,
@@ -178,14 +200,14 @@ def render(integrator, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=Tr
     """``mi.SamplingIntegrator.render`` for ``integrator`` (see the module docstring):
     the developed image (a tensor), or an empty tensor with ``develop=False`` (the film
     keeps the samples)."""
-    sensor, sampler, spp, per_pass, passes, size = _seeded_passes(
+    sensor, sampler, spp, per_pass, passes, size, view = _seeded_passes(
         integrator, scene, sensor, seed, spp, samples_per_pass)
     film = sensor.film()
     evaluate = evaluate or passes > 1
     block = _new_block(film)
     position = pixel_positions(film, size, per_pass)
     for index in range(passes):
-        render_pass(integrator, scene, sensor, sampler, block, position, spp)
+        render_pass(integrator, scene, sensor, sampler, block, position, spp, view)
         if index + 1 < passes:
             sampler.advance()
             sampler.schedule_state()
@@ -236,7 +258,7 @@ def differentiated_passes(integrator, scene, sensor, seed, spp, samples_per_pass
     :func:`render_backward` do (and Mitsuba's ``render_backward``): their iterations are
     recorded for AD one by one (the traversal's own loops, on detached rays, stay
     symbolic)."""
-    sensor, sampler, spp, per_pass, passes, size = _seeded_passes(
+    sensor, sampler, spp, per_pass, passes, size, view = _seeded_passes(
         integrator, scene, sensor, seed, spp, samples_per_pass, GRADIENT_WAVEFRONT)
     film = sensor.film()
     position = pixel_positions(film, size, per_pass)
@@ -245,7 +267,7 @@ def differentiated_passes(integrator, scene, sensor, seed, spp, samples_per_pass
         # The film holds this pass's samples and the detached blocks of ``others``.
         film.prepare(integrator.aov_names())
         block = _new_block(film)
-        render_pass(integrator, scene, sensor, pass_sampler, block, position, spp)
+        render_pass(integrator, scene, sensor, pass_sampler, block, position, spp, view)
         for part in (block, *others):
             film.put_block(part)
         return integrator.image_channels(film.develop())
@@ -269,7 +291,8 @@ def differentiated_passes(integrator, scene, sensor, seed, spp, samples_per_pass
         for pass_sampler in pass_samplers():
             starts.append(pass_sampler.clone())
             blocks.append(_new_block(film))
-            render_pass(integrator, scene, sensor, pass_sampler, blocks[-1], position, spp)
+            render_pass(integrator, scene, sensor, pass_sampler, blocks[-1], position, spp,
+                        view)
             dr.eval(blocks[-1].tensor())
     for index, start in enumerate(starts):
         yield developed(start, blocks[:index] + blocks[index + 1:]), 1.0
