@@ -285,13 +285,18 @@ def test_frame_rays_are_the_first_vertex_of_the_frame():
     a shadow ray from those whose emitter sample lies above the tangent plane (as `hf_path`
     traces them), traced on both sides."""
     rows = frames.measure_frame_rays('fbm', 64, (32, 18), 4, repeats=1)
-    assert [r['kind'] for r in rows] == ['camera', 'bounce', 'bounce, grouped',
-                                         'shadow (sunsky sample)',
-                                         'shadow (sunsky sample), grouped']
-    assert rows[0]['rays'] == 32 * 18 * 4
-    assert 0 < rows[3]['rays'] < rows[1]['rays'] <= rows[0]['rays']
-    assert rows[2]['rays'] == rows[1]['rays'] and rows[4]['rays'] == rows[3]['rays']
+    kinds = {r['kind']: r for r in rows}
+    assert list(kinds) == ['camera', 'camera, horizon table', 'bounce', 'bounce, grouped',
+                           'shadow (sunsky sample)', 'shadow (sunsky sample), grouped']
+    camera, bounce, shadow = kinds['camera'], kinds['bounce'], kinds['shadow (sunsky sample)']
+    assert camera['rays'] == kinds['camera, horizon table']['rays'] == 32 * 18 * 4
+    assert 0 < shadow['rays'] < bounce['rays'] <= camera['rays']
+    assert kinds['bounce, grouped']['rays'] == bounce['rays']
+    assert kinds['shadow (sunsky sample), grouped']['rays'] == shadow['rays']
     assert all(r['mmm'] > 0 and r['embree'] > 0 and r['packet'] > 0 for r in rows)
+    # Only the camera rays from the table carry its making.
+    assert [kind for kind, r in kinds.items() if 'table_ms' in r] == ['camera, horizon table']
+    assert kinds['camera, horizon table']['table_bytes'] > 0
 
 
 def test_lod_study_measures_against_the_exact_leaf():
