@@ -10,7 +10,7 @@ import mitsuba as mi
 from mi_heightfield import horizon, preview
 from mi_heightfield.horizon import PinholeView
 
-from conftest import heightfield
+from conftest import heightfield, launched_kernels
 
 
 def _fields(rng):
@@ -179,6 +179,38 @@ def test_a_render_with_and_without_the_table():
     try:
         PinholeView.of = staticmethod(lambda sensor: None)
         without = np.array(mi.render(scene, spp=4, seed=3))
+    finally:
+        PinholeView.of = staticmethod(of)
+    np.testing.assert_allclose(with_table, without, rtol=1e-5, atol=1e-6)
+
+
+def test_a_moving_camera_makes_its_tables_with_the_same_kernels():
+    """Each position of a camera animated through ``mi.traverse`` makes a new table, by the
+    same kernels as the last (the view's layout is passed as opaque values), and renders
+    what the traversal from the box's entry renders."""
+    rng = np.random.default_rng(11)
+    heights = (0.3 * rng.random((48, 40))).astype(np.float32)
+    scene = mi.load_dict({
+        'type': 'scene', 'integrator': {'type': 'hf_path', 'max_depth': 2},
+        'sensor': {'type': 'perspective', 'fov': 50,
+                   'film': {'type': 'hdrfilm', 'width': 24, 'height': 16}},
+        'sun': {'type': 'directional', 'direction': [-0.4, 0.3, -0.6]},
+        'field': {'type': 'heightfield', 'data': mi.TensorXf(heights[..., None])}})
+    field, params = scene.shapes()[0], mi.traverse(scene)
+    launched, keys = [], []
+    for origin in ([1.8, -1.6, 0.5], [-1.5, -1.9, 0.8], [0.3, 2.2, 0.35]):
+        params['sensor.to_world'] = mi.ScalarTransform4f().look_at(
+            origin=origin, target=[0, 0, 0], up=[0, 0, 1])
+        params.update()
+        launched.append(launched_kernels(lambda: dr.eval(mi.render(scene, spp=2, seed=1))))
+        keys.append(field._horizon[0])
+    assert len(set(keys)) == 3
+    assert launched[0] and launched[1] == launched[0] and launched[2] == launched[0]
+    with_table = np.array(mi.render(scene, spp=2, seed=1))
+    of = PinholeView.of
+    try:
+        PinholeView.of = staticmethod(lambda sensor: None)
+        without = np.array(mi.render(scene, spp=2, seed=1))
     finally:
         PinholeView.of = staticmethod(of)
     np.testing.assert_allclose(with_table, without, rtol=1e-5, atol=1e-6)
