@@ -157,6 +157,17 @@ def test_the_table_follows_the_heights_and_the_camera(rng):
     assert shape.horizon_table(turned) is not shape.horizon_table(view)
 
 
+def render_without_tables(scene, spp, seed):
+    """The scene's image with no camera seen as a pinhole, so that no horizon table is
+    made and every camera ray starts at the box's entry."""
+    of = PinholeView.of
+    try:
+        PinholeView.of = staticmethod(lambda sensor: None)
+        return np.array(mi.render(scene, spp=spp, seed=seed))
+    finally:
+        PinholeView.of = staticmethod(of)
+
+
 def test_a_render_with_and_without_the_table():
     """hf_path's camera rays start at the table's bound in a render: the image is the one
     rendered without it (to the float rounding of kernels compiled apart)."""
@@ -175,13 +186,8 @@ def test_a_render_with_and_without_the_table():
     field = scene.shapes()[0]
     with_table = np.array(mi.render(scene, spp=4, seed=3))
     assert field._horizon is not None  # the pass made the table
-    of = PinholeView.of
-    try:
-        PinholeView.of = staticmethod(lambda sensor: None)
-        without = np.array(mi.render(scene, spp=4, seed=3))
-    finally:
-        PinholeView.of = staticmethod(of)
-    np.testing.assert_allclose(with_table, without, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(with_table, render_without_tables(scene, spp=4, seed=3),
+                               rtol=1e-5, atol=1e-6)
 
 
 def test_a_moving_camera_makes_its_tables_with_the_same_kernels():
@@ -207,10 +213,5 @@ def test_a_moving_camera_makes_its_tables_with_the_same_kernels():
     assert len(set(keys)) == 3
     assert launched[0] and launched[1] == launched[0] and launched[2] == launched[0]
     with_table = np.array(mi.render(scene, spp=2, seed=1))
-    of = PinholeView.of
-    try:
-        PinholeView.of = staticmethod(lambda sensor: None)
-        without = np.array(mi.render(scene, spp=2, seed=1))
-    finally:
-        PinholeView.of = staticmethod(of)
-    np.testing.assert_allclose(with_table, without, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(with_table, render_without_tables(scene, spp=2, seed=1),
+                               rtol=1e-5, atol=1e-6)
