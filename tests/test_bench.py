@@ -49,7 +49,13 @@ def test_scaling_measure_reports_every_column(tmp_path):
         assert row['mmm'][view] > 0 and row['embree'][view] > 0
         counts = row['iterations'][view]
         assert 0 < counts['mean'] <= counts['p99'] <= counts['max']
-    assert '(mesh not built)' not in scaling.table([row], 32, 1)
+        # from the camera's horizon table: timed, and fewer iterations than from the box
+        assert row['mmm_table'][view] > 0
+        assert 0 < row['iterations_table'][view]['mean'] < counts['mean']
+        milliseconds, nbytes = row['table'][view]
+        assert milliseconds > 0 and nbytes > 0
+    text = scaling.table([row], 32, 1)
+    assert '(mesh not built)' not in text and 'low from the table' in text
 
 
 def test_secondary_rays_are_measured_per_kind():

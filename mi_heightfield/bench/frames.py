@@ -32,6 +32,7 @@ from .. import runtime
 from ..preview import write_png
 from .secondary import (SEED, GroupedQueries, cosine_directions, cpu_description,
                         ratio_cells, throughput_row)
+from .viewed import ViewedQueries, table_build
 from ..horizon import PinholeView
 from ..progress import render_in_passes
 from ..shape import HeightField, tensor
@@ -284,34 +285,6 @@ def first_vertex_rays(scene, spp, seed=SEED):
     for ray, _, _ in sets.values():
         dr.make_opaque(ray)
     return sets
-
-
-class ViewedQueries:
-    """A field's closest-hit queries of camera rays as the render loop traces them: started
-    at the horizon table of the camera's ``view`` (:mod:`mi_heightfield.horizon`), made
-    before the timed calls, as the render loop makes it before a render."""
-
-    def __init__(self, field, view):
-        self.field, self.view = field, view
-        field.horizon_table(view)
-
-    def ray_intersect_preliminary(self, ray, coherent=False, active=True):
-        return self.field.ray_intersect_preliminary(ray, active=active, view=self.view)
-
-    def trace(self, ray, active=True, any_hit=False):
-        return self.field.trace(ray, active, any_hit=any_hit, view=self.view)
-
-
-def table_build(shape, view, repeats=5):
-    """``(milliseconds, bytes)`` of making ``view``'s horizon table over ``shape``: the
-    median of ``repeats`` builds after a first one (which compiles its kernels)."""
-    seconds = []
-    for _ in range(repeats + 1):
-        start = time.perf_counter()
-        table = view.table(shape.mipmap, shape.grid_from_world64)
-        dr.sync_thread()
-        seconds.append(time.perf_counter() - start)
-    return 1e3 * float(np.median(seconds[1:])), table.nbytes
 
 
 def measure_frame_rays(name, n, resolution, spp, repeats=5):

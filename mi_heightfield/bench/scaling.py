@@ -26,6 +26,8 @@ import mitsuba as mi
 from . import (FIGURES, WORKLOADS, MemoryGrowth, embree_method, markdown_table,
                measure_every_size, prose, pyplot, size_axes, target_stem, times_in_turns,
                workload, write_results)
+from .viewed import ViewedQueries, table_build
+from ..horizon import PinholeView
 from ..preview import camera_rays, perspective_sensor, render_preview, write_png
 from ..shape import tensor
 from ..tessellate import tessellate
@@ -48,6 +50,13 @@ tracing; both include the rays' and results' buffers and the kernels, a constant
 dominates at small N. Process peak RSS: the whole process's while building and tracing,
 the input array included. The mesh is not built above N = {mesh_limit}.
 """
+HORIZON_NOTE = """
+The same camera rays started where their camera's horizon table says they may first meet
+the field (`horizon.py`), as `hf_path` and `hf_volpath` trace a pinhole camera's
+rays; the same hits. The table is made once per camera position and field (the median of 5
+makings after a first, not in the ray rate); the field, the field from the table and the
+mesh take turns call by call.
+"""
 """Largest N traced as a mesh: at 8192 the mesh alone (vertices, uv, indices) is 2.9 GB
 before Embree's BVH, and its build would take about 2 minutes (4x the 4096 one)."""
 SIZES = (256, 512, 1024, 2048, 4096, 8192, 16384)
@@ -65,15 +74,30 @@ def evaluated(*values):
     dr.sync_thread()
 
 
-def trace_views(targets, rays, repeats):
-    """Per target, Mrays/s of ``target.ray_intersect_preliminary`` for every view, and the
+def as_is(target):
+    """A target of :func:`trace_views` that traces every view's rays alike."""
+    return lambda sensor: target
+
+
+def from_horizon_table(field):
+    """A target of :func:`trace_views`: ``field`` tracing each view's camera rays from
+    its horizon table, as the render loop does (the table made before the timed calls)."""
+    return lambda sensor: ViewedQueries(field, PinholeView.of(sensor))
+
+
+def trace_views(makers, rays, repeats):
+    """Per target, Mrays/s of its ``ray_intersect_preliminary`` for every view, and the
     seconds its first call took beyond the median (kernel compilation or cache load, per
-    view): ``[(speeds, first_calls), ...]``. The targets take turns in every timed round,
-    so that a change in the machine's speed during the run affects them alike."""
-    results = [({}, {}) for _ in targets]
+    view): ``[(speeds, first_calls), ...]``. ``makers`` give each view's target from the
+    view's sensor (:func:`as_is`, :func:`from_horizon_table`). The targets take turns in
+    every timed round, so that a change in the machine's speed during the run affects them
+    alike."""
+    results = [({}, {}) for _ in makers]
     for view, (origin, look_at) in VIEWS.items():
-        ray = camera_rays(perspective_sensor(origin, look_at, rays, rays))
+        sensor = perspective_sensor(origin, look_at, rays, rays)
+        ray = camera_rays(sensor)
         evaluated(ray.o.x)
+        targets = [make(sensor) for make in makers]
 
         def tracer(target):
             def trace():  # camera rays: coherent, as Mitsuba's integrators trace them
@@ -87,15 +111,25 @@ def trace_views(targets, rays, repeats):
     return results
 
 
-def iteration_counts(field, rays):
+def iteration_counts(make, rays):
+    """Per view, the mean, p99 and maximum traversal iterations of its camera rays traced
+    by ``make(sensor)`` (a maker of :func:`trace_views`)."""
     counts = {}
     for view, (origin, look_at) in VIEWS.items():
-        iterations = field.trace(camera_rays(perspective_sensor(origin, look_at, rays, rays)))
-        iterations = iterations.iterations.numpy()
+        sensor = perspective_sensor(origin, look_at, rays, rays)
+        iterations = make(sensor).trace(camera_rays(sensor)).iterations.numpy()
         counts[view] = {'mean': float(iterations.mean()),
                         'p99': float(np.percentile(iterations, 99)),
                         'max': int(iterations.max())}
     return counts
+
+
+def table_costs(field, rays):
+    """Per view, ``(milliseconds, bytes)`` of making its camera's horizon table over
+    ``field`` (:func:`mi_heightfield.bench.viewed.table_build`)."""
+    return {view: table_build(field, PinholeView.of(perspective_sensor(origin, look_at,
+                                                                        rays, rays)))
+            for view, (origin, look_at) in VIEWS.items()}
 
 
 def benchmark_field(heights):
@@ -128,8 +162,8 @@ def measure(name, n, rays, repeats, output):
     evaluated(field.mipmap.maxima)
     row['mmm_build_s'] = time.perf_counter() - start
     row['mmm_bytes'] = field.mipmap.bytes_per_sample
-    (row['mmm'], row['mmm_compile']), = trace_views([field], rays, repeats)
-    row['iterations'] = iteration_counts(field, rays)
+    (row['mmm'], row['mmm_compile']), = trace_views([as_is(field)], rays, repeats)
+    row['iterations'] = iteration_counts(as_is(field), rays)
     if n in PREVIEW_SIZES:
         preview = render_preview(field, perspective_sensor(*VIEWS['oblique'], 960, 540))
         write_png(output / f'large_{name}_{n}.png', preview.image)
@@ -137,9 +171,15 @@ def measure(name, n, rays, repeats, output):
     row['mmm_process_peak'] = memory.process_peak() / 2 ** 30
     row['mmm_steady'] = memory.held() / samples
     row['update_ms'] = update_ms(field, heights, repeats)
-    del field
+    # The camera rays from their horizon tables, after the memory measured above (a table
+    # is kept on the field for its camera).
+    row['iterations_table'] = iteration_counts(from_horizon_table(field), rays)
+    row['table'] = table_costs(field, rays)
     if n > MESH_LIMIT:
+        (row['mmm'], _), (row['mmm_table'], _) = trace_views(
+            [as_is(field), from_horizon_table(field)], rays, repeats)
         return row
+    del field
     memory = MemoryGrowth()
     start = time.perf_counter()
     scene = mi.load_dict({'type': 'scene', 'mesh': tessellate(heights)})
@@ -147,21 +187,22 @@ def measure(name, n, rays, repeats, output):
     row['mesh_build_s'] = time.perf_counter() - start
     # Mesh data: float32 positions and uv per vertex, three uint32 per triangle.
     row['mesh_bytes'] = (samples * (12 + 8) + 2 * n * n * 12) / samples
-    (row['embree'], row['embree_compile']), = trace_views([scene], rays, repeats)
+    (row['embree'], row['embree_compile']), = trace_views([as_is(scene)], rays, repeats)
     row['mesh_rss'] = memory.peak() / samples
     row['mesh_process_peak'] = memory.process_peak() / 2 ** 30
     row['mesh_steady'] = memory.held() / samples
     # The ratios: the field (built again, its memory measured above) and the mesh traced
     # in turns, round by round.
     field = benchmark_field(heights)
-    (row['mmm'], _), (row['embree'], _) = trace_views([field, scene], rays, repeats)
+    (row['mmm'], _), (row['mmm_table'], _), (row['embree'], _) = trace_views(
+        [as_is(field), from_horizon_table(field), as_is(scene)], rays, repeats)
     return row
 
 
-def _ratio(row, view):
+def _ratio(row, view, key='mmm'):
     if 'embree' not in row:
-        return f"{row['mmm'][view]:.1f} / - (mesh not built)"
-    mmm, embree = row['mmm'][view], row['embree'][view]
+        return f"{row[key][view]:.1f} / - (mesh not built)"
+    mmm, embree = row[key][view], row['embree'][view]
     return f"{mmm:.1f} / {embree:.1f} ({mmm / embree:.2f}x)"
 
 
@@ -190,7 +231,21 @@ def table(rows, rays, repeats):
               + [f'iterations {view} mean / p99 / max' for view in VIEWS]
               + ['first call extra (s) MMM / Embree', 'process peak RSS (GiB) MMM / mesh'])
     note = prose(NOTE, rays=rays, method=embree_method(repeats), mesh_limit=MESH_LIMIT)
-    return markdown_table(header, body) + '\n' + note
+    return markdown_table(header, body) + '\n' + note + '\n' + horizon_table(rows)
+
+
+def horizon_table(rows):
+    """The camera rays traced from their horizon tables, as the render loop traces them."""
+    body = [[r['workload'], r['N']] + [_ratio(r, view, 'mmm_table') for view in VIEWS]
+            + ["{mean:.1f} / {p99:.0f}".format(**r['iterations_table'][view]) for view in VIEWS]
+            + [' / '.join(f"{r['table'][view][0]:.0f}" for view in VIEWS),
+               ' / '.join(f"{r['table'][view][1] / 1e6:.1f}" for view in VIEWS)]
+            for r in rows]
+    header = (['workload', 'N'] + [f'{view} from the table: Mrays/s MMM / Embree'
+                                   for view in VIEWS]
+              + [f'iterations {view} mean / p99' for view in VIEWS]
+              + [f'table making (ms) {" / ".join(VIEWS)}', 'table size (MB)'])
+    return markdown_table(header, body) + '\n' + prose(HORIZON_NOTE)
 
 
 def plot(rows, path):
