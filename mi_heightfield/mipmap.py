@@ -189,11 +189,10 @@ class MaxMipmap:
                              f"samples, got {dr.width(heights)}")
         dr.eval(heights)
         self.samples = _tiled(heights, self.cols, self.rows)
+        dr.eval(self.samples)
+        self.maxima, self.minima, (high, low) = self._build_levels(heights)
         # (lowest, highest) sample: the z extent of the field's bounding box.
-        low, high = dr.min(heights), dr.max(heights)
-        dr.eval(self.samples, low, high)
         self.height_range = (float(low[0]), float(high[0]))
-        self.maxima, self.minima = self._build_levels()
 
     @property
     def heights(self):
@@ -204,13 +203,19 @@ class MaxMipmap:
         return dr.gather(mi.Float, self.samples,
                          tiled_index(index - row * self.cols, row, self.sample_tiles))
 
-    def _build_levels(self):
-        """``(maxima, minima)`` of the stored levels, each in one flat array (see the
-        module docstring). The first stored level (2, or the top below it) is built from
-        the samples' tiles directly, each level above row-major from the one below (the
-        odd ones as temporaries), then tiled."""
-        if self.top == 0:
-            return dr.zeros(mi.Float, 1), dr.zeros(mi.Float, 1)  # a single cell
+    def _build_levels(self, heights):
+        """``(maxima, minima, (highest, lowest))``: the stored levels' bounds, each in one
+        flat array (see the module docstring), and the root's, the highest and lowest of
+        all ``heights`` (one value each). The first stored level (2, or the top below it)
+        is built from the row-major heights directly (a node's five rows of five
+        consecutive samples; from the samples' tiles the kernel took 35 ms instead of 19 at
+        4096^2, Zen 5 EPYC), each level above row-major from the one below (the odd ones as
+        temporaries), then tiled. The root's bounds are the reductions of the heights,
+        without the two passes over every sample that ``dr.max`` and ``dr.min`` took (12
+        ms)."""
+        if self.top == 0:  # a single cell
+            return dr.zeros(mi.Float, 1), dr.zeros(mi.Float, 1), (dr.max(heights),
+                                                                  dr.min(heights))
         first = min(self.top, LEVELS_PER_STEP)
         width, height = self.shapes[first]
         i, j = _node_coordinates(width, height)
@@ -219,8 +224,7 @@ class MaxMipmap:
         span = 1 << first
         xs = [dr.minimum(span * i + k, self.nx) for k in range(span + 1)]
         ys = [dr.minimum(span * j + k, self.ny) for k in range(span + 1)]
-        level = _bounds_over(self.samples, self.samples,
-                             lambda x, y: tiled_index(x, y, self.sample_tiles), xs, ys)
+        level = _bounds_over(heights, heights, lambda x, y: y * self.cols + x, xs, ys)
         dr.eval(level)
         levels = {first: level}
         for below in range(first, self.top):
@@ -238,8 +242,9 @@ class MaxMipmap:
         lows = [_tiled(levels[level][1], *self.shapes[level]) for level in self.minima_levels]
         maxima = dr.concat(highs) if len(highs) > 1 else highs[0]
         minima = dr.concat(lows) if len(lows) > 1 else lows[0] if lows else dr.zeros(mi.Float, 1)
-        dr.eval(maxima, minima)
-        return maxima, minima
+        root = levels[self.top]
+        dr.eval(maxima, minima, root)
+        return maxima, minima, root
 
     @property
     def nbytes(self):
