@@ -5,7 +5,8 @@ mipmap build and update time against tessellation plus Embree BVH build, bytes p
 sample of both (data, and the process's peak resident memory), primary-ray throughput
 for an oblique and a grazing view from above the field's box and a low view from inside
 it, below its highest peaks (1024 x 1024 rays unless ``--rays`` says otherwise), and
-iterations per ray. Every timing is the median of ``repeats`` runs after a warm-up
+iterations per ray; the same rays also started at their camera's horizon table, as the
+render loop traces them (:mod:`mi_heightfield.bench.viewed`), and the table's making. Every timing is the median of ``repeats`` runs after a warm-up
 run, with ``dr.eval`` and ``dr.sync_thread`` around the timed region; kernel compilation
 is in the warm-up only. Each N runs in a fresh process (so that peak memory is its own),
 the mipmap first, then the mesh on the same rays; then the two are traced again in turns,
@@ -39,6 +40,8 @@ VIEWS = {'oblique': ([1.5, -1.5, 1.1], [0, 0, 0.1]),
          'grazing': ([-0.95, -0.95, 0.36], [1.0, 0.6, 0.22]),
          'low': ([-0.95, -0.95, 0.26], [1.0, 0.6, 0.12])}
 MESH_LIMIT = 4096
+"""Largest N traced as a mesh: at 8192 the mesh alone (vertices, uv, indices) is 2.9 GB
+before Embree's BVH, and its build would take about 2 minutes (4x the 4096 one)."""
 
 NOTE = """
 {rays}x{rays} primary rays, heights up to 0.3 over [-1, 1]^2, `triangles` leaf. {method};
@@ -57,8 +60,6 @@ rays; the same hits. The table is made once per camera position and field (the m
 makings after a first, not in the ray rate); the field, the field from the table and the
 mesh take turns call by call.
 """
-"""Largest N traced as a mesh: at 8192 the mesh alone (vertices, uv, indices) is 2.9 GB
-before Embree's BVH, and its build would take about 2 minutes (4x the 4096 one)."""
 SIZES = (256, 512, 1024, 2048, 4096, 8192, 16384)
 QUICK_SIZES = (256, 512, 1024)
 PREVIEW_SIZES = (16384,)  # sizes also rendered to an image, the proof that they fit
