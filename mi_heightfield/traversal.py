@@ -722,23 +722,20 @@ def traverse(mip, leaf, o, d, tmin, tmax, active=True, footprint=None, any_hit=F
     # the root it refines straight into the coarsest node it is not above.
     in_air = has_parent & (o.z > start_parent + k.tolerance)
     has_parent &= ~in_air
-    if near_start is None:
-        inside &= ~in_air
-        start = (dr.select(inside, 0, k.top + zero_i),
-                 dr.select(inside, k.cell_offset, k.top_offset) + zero_i,
-                 dr.select(inside, start_x, 0), dr.select(inside, start_y, 0),
-                 dr.select(has_parent, start_parent, dr.inf))
-    else:
+    in_node = None
+    if near_start is not None:
         # A ray started just before its hit (near_start) starts in its start point's node
         # of the first stored level when in the air there: it is close to the ground.
         in_node = in_air & mi.Bool(near_start) & (k.top > first)
-        inside &= ~in_air | in_node
-        start = (dr.select(in_node, first, dr.select(inside, 0, k.top)) + zero_i,
-                 dr.select(in_node, k.cell_offset + level_size(0),
-                           dr.select(inside, k.cell_offset, k.top_offset)) + zero_i,
-                 dr.select(in_node, start_x >> first, dr.select(inside, start_x, 0)),
-                 dr.select(in_node, start_y >> first, dr.select(inside, start_y, 0)),
-                 dr.select(has_parent, start_parent, dr.inf))
+    inside &= ~in_air if in_node is None else ~in_air | in_node
+    level = dr.select(inside, 0, k.top + zero_i)
+    offset = dr.select(inside, k.cell_offset, k.top_offset)
+    x, y = dr.select(inside, start_x, 0), dr.select(inside, start_y, 0)
+    if in_node is not None:
+        level = dr.select(in_node, first, level)
+        offset = dr.select(in_node, k.cell_offset + level_size(0), offset)
+        x, y = dr.select(in_node, start_x >> first, x), dr.select(in_node, start_y >> first, y)
+    start = (level, offset + zero_i, x, y, dr.select(has_parent, start_parent, dr.inf))
 
     def within_bound(on, *state):  # the iteration count is the last state variable
         return on & (state[-1] < k.bound)
