@@ -75,6 +75,13 @@ def evaluated(*values):
     dr.sync_thread()
 
 
+def view_sensors(rays):
+    """``(view, sensor)`` for every view of :data:`VIEWS`: its camera with a film of
+    ``rays x rays`` pixels."""
+    for view, (origin, look_at) in VIEWS.items():
+        yield view, perspective_sensor(origin, look_at, rays, rays)
+
+
 def as_is(target):
     """A target of :func:`trace_views` that traces every view's rays alike."""
     return lambda sensor: target
@@ -94,8 +101,7 @@ def trace_views(makers, rays, repeats):
     every timed round, so that a change in the machine's speed during the run affects them
     alike."""
     results = [({}, {}) for _ in makers]
-    for view, (origin, look_at) in VIEWS.items():
-        sensor = perspective_sensor(origin, look_at, rays, rays)
+    for view, sensor in view_sensors(rays):
         ray = camera_rays(sensor)
         evaluated(ray.o.x)
         targets = [make(sensor) for make in makers]
@@ -116,8 +122,7 @@ def iteration_counts(make, rays):
     """Per view, the mean, p99 and maximum traversal iterations of its camera rays traced
     by ``make(sensor)`` (a maker of :func:`trace_views`)."""
     counts = {}
-    for view, (origin, look_at) in VIEWS.items():
-        sensor = perspective_sensor(origin, look_at, rays, rays)
+    for view, sensor in view_sensors(rays):
         iterations = make(sensor).trace(camera_rays(sensor)).iterations.numpy()
         counts[view] = {'mean': float(iterations.mean()),
                         'p99': float(np.percentile(iterations, 99)),
@@ -128,9 +133,8 @@ def iteration_counts(make, rays):
 def table_costs(field, rays):
     """Per view, ``(milliseconds, bytes)`` of making its camera's horizon table over
     ``field`` (:func:`mi_heightfield.bench.viewed.table_build`)."""
-    return {view: table_build(field, PinholeView.of(perspective_sensor(origin, look_at,
-                                                                        rays, rays)))
-            for view, (origin, look_at) in VIEWS.items()}
+    return {view: table_build(field, PinholeView.of(sensor))
+            for view, sensor in view_sensors(rays)}
 
 
 def benchmark_field(heights):
