@@ -179,9 +179,9 @@ class HorizonTable:
         first_wedge = mi.Int32(dr.maximum(first_wedge, 0))
         last_wedge = mi.Int32(dr.minimum(last_wedge, last))
         # The highest elevation bin the cell's bound reaches (none: it blocks no ray).
-        level = dr.floor((bound - sin_lo) / sin_step)
-        blocks = ~behind & (level >= 0) & (first_wedge <= last_wedge)
-        row = mi.UInt32(dr.minimum(level, mi.Float(bins - 1)))
+        top_bin = dr.floor((bound - sin_lo) / sin_step)
+        blocks = ~behind & (top_bin >= 0) & (first_wedge <= last_wedge)
+        row = mi.UInt32(dr.minimum(top_bin, mi.Float(bins - 1)))
         # The cells' minima are reduced into a buffer of the largest table's size, always
         # the same: Dr.Jit's Expand mode (per-thread copies, 1.1-2.2x as fast as atomics
         # at 4096²) compiles the target's size into its kernel.
